@@ -19,9 +19,12 @@
 //! assert!(l[0] > l[2]); // bellows 1 shortens, its coils close up
 //! ```
 
+pub mod cantilever;
 pub mod error;
+pub mod fit;
 pub mod geometry;
 pub mod inductance;
 pub mod kinematics;
+pub mod paper;
 
 pub use error::{ModelError, Result};

@@ -1,0 +1,101 @@
+//! Table I: how well v_a is explained by four combinations of a half's sensors.
+//!
+//! The grid's θ is the whole joint's bend; the modelled half bends θ/2. That is
+//! the only reading under which the paper's RMSE and R² agree with each other
+//! (R² = 1 − RMSE²/Var(v_a) needs a standard deviation of v_a near 19.6°,
+//! which half-bends of up to 45° give and whole bends of up to 90° do not).
+
+use serde::Serialize;
+
+use super::model_grid;
+use crate::error::Result;
+use crate::fit::{fit, term_count};
+use crate::geometry::JointGeometry;
+use crate::inductance::section_inductances;
+
+/// One row of Table I.
+#[derive(Debug, Clone, Serialize)]
+pub struct Table1Row {
+    /// The regression, as the paper writes it.
+    pub regression: &'static str,
+    /// Our RMSE of v_a, degrees.
+    pub rmse_deg: f64,
+    /// Our R².
+    pub r2: f64,
+    /// The paper's RMSE, degrees.
+    pub paper_rmse_deg: f64,
+    /// The paper's R².
+    pub paper_r2: f64,
+    /// Polynomial terms.
+    pub terms: usize,
+}
+
+/// The four rows, in the paper's order.
+#[derive(Debug, Clone, Serialize)]
+pub struct Table1 {
+    /// Rows 1–4.
+    pub rows: Vec<Table1Row>,
+}
+
+/// The model inductances [L1a, L2a, L3a, L4a] and v_a over the Table I grid.
+pub fn grid_samples(geometry: &JointGeometry) -> Result<(Vec<[f64; 4]>, Vec<f64>, Vec<f64>)> {
+    let grid = model_grid();
+    let mut l = Vec::with_capacity(grid.len());
+    let mut u = Vec::with_capacity(grid.len());
+    let mut v = Vec::with_capacity(grid.len());
+    for whole in grid {
+        let half = whole.scaled(0.5);
+        l.push(section_inductances(geometry, half)?);
+        u.push(half.u_rad);
+        v.push(half.v_rad);
+    }
+    Ok((l, u, v))
+}
+
+/// Computes Table I for `geometry` (degree-4 polynomials, in-sample residuals as in the paper).
+pub fn table1(geometry: &JointGeometry) -> Result<Table1> {
+    geometry.validate()?;
+    let (l, _u, v) = grid_samples(geometry)?;
+    let col = |f: &dyn Fn(&[f64; 4]) -> f64| l.iter().map(f).collect::<Vec<f64>>();
+    let l1 = col(&|x| x[0]);
+    let l2 = col(&|x| x[1]);
+    let d13 = col(&|x| x[0] - x[2]);
+    let d24 = col(&|x| x[1] - x[3]);
+    let specs: [(&'static str, Vec<&[f64]>, f64, f64); 4] = [
+        ("v_a = f(L1a)", vec![&l1], 0.323, 0.999_728_6),
+        ("v_a = f(L1a - L3a)", vec![&d13], 0.149, 0.999_942_1),
+        ("v_a = f(L1a, L2a)", vec![&l1, &l2], 0.029, 0.999_997_9),
+        ("v_a = f(L1a - L3a, L2a - L4a)", vec![&d13, &d24], 0.020, 0.999_999_0),
+    ];
+    let mut rows = Vec::with_capacity(4);
+    for (regression, inputs, paper_rmse_deg, paper_r2) in specs {
+        let f = fit(&inputs, &v, 4)?;
+        rows.push(Table1Row {
+            regression,
+            rmse_deg: f.stats.rmse.to_degrees(),
+            r2: f.stats.r2,
+            paper_rmse_deg,
+            paper_r2,
+            terms: term_count(inputs.len(), 4),
+        });
+    }
+    Ok(Table1 { rows })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_1_to_3_are_within_25_percent_of_the_paper() {
+        let t = table1(&JointGeometry::default()).expect("default geometry is valid");
+        for row in &t.rows {
+            eprintln!("{:35} {:.4} {:.8} (paper {} {})", row.regression, row.rmse_deg, row.r2, row.paper_rmse_deg, row.paper_r2);
+        }
+        for row in &t.rows[..3] {
+            let rel = (row.rmse_deg - row.paper_rmse_deg).abs() / row.paper_rmse_deg;
+            assert!(rel <= 0.25, "{}: {} vs paper {}", row.regression, row.rmse_deg, row.paper_rmse_deg);
+        }
+        assert_eq!(t.rows.iter().map(|r| r.terms).collect::<Vec<_>>(), vec![5, 5, 15, 15]);
+    }
+}
