@@ -20,7 +20,9 @@
 //! ```
 
 pub mod cantilever;
+pub mod design;
 pub mod error;
+pub mod estimator;
 pub mod fit;
 pub mod geometry;
 pub mod inductance;

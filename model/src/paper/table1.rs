@@ -98,4 +98,34 @@ mod tests {
         }
         assert_eq!(t.rows.iter().map(|r| r.terms).collect::<Vec<_>>(), vec![5, 5, 15, 15]);
     }
+
+    /// Why row 4 does worse than row 3 (README): the mirror symmetries of a
+    /// section give L3(u, v) = L1(u, −v) and L4(u, v) = L2(−u, v), so d13 = L1 − L3
+    /// is odd in v and even in u, d24 odd in u and even in v, and v must be odd
+    /// in d13 and even in d24. Of the 15 degree-4 terms only d13, d13³ and
+    /// d13·d24² have that parity: the other 12 can only fit nothing. A
+    /// least-squares fit on those three alone leaves the same residual.
+    #[test]
+    fn row4_only_has_three_usable_terms() {
+        let g = JointGeometry::default();
+        let (l, _u, v) = grid_samples(&g).expect("valid");
+        let n = l.len();
+        let scale = l.iter().map(|x| (x[0] - x[2]).abs()).fold(0.0, f64::max);
+        let cols = |x: &[f64; 4]| {
+            let (a, b) = ((x[0] - x[2]) / scale, (x[1] - x[3]) / scale);
+            [a, a * a * a, a * b * b]
+        };
+        let a = nalgebra::DMatrix::from_fn(n, 3, |i, j| cols(&l[i])[j]);
+        let y = nalgebra::DVector::from_column_slice(&v);
+        let c = a.clone().svd(true, true).solve(&y, 1e-14).expect("full rank");
+        let rmse3 = ((a * c - &y).norm_squared() / n as f64).sqrt().to_degrees();
+        let t = table1(&g).expect("valid");
+        let rmse15 = t.rows[3].rmse_deg;
+        assert!(((rmse3 - rmse15) / rmse15).abs() < 1e-3, "3 odd terms {rmse3} vs 15 terms {rmse15}");
+        // And the symmetry itself holds in the model.
+        let b = crate::kinematics::Bend { u_rad: 0.17, v_rad: 0.29 };
+        let p = section_inductances(&g, b).expect("valid");
+        let m = section_inductances(&g, crate::kinematics::Bend { u_rad: 0.17, v_rad: -0.29 }).expect("valid");
+        assert!(((p[2] - m[0]) / p[2]).abs() < 1e-12);
+    }
 }

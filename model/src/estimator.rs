@@ -1,0 +1,183 @@
+//! The estimator: four inductances and a calibration → the bend of each half →
+//! the pose of the joint (Sections III-A and IV-A).
+//!
+//! Channel order follows the paper (Fig. 3): [L1a, L2a, L3b, L4b] — the distal
+//! half a is sensed on bellows 1 and 2, the proximal half b on bellows 3 and 4.
+//! Each half has two polynomials, u = f(L, L′) and v = f(L, L′).
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result, finite};
+use crate::fit::{FitStats, Polynomial, fit};
+use crate::geometry::JointGeometry;
+use crate::inductance::section_inductances;
+use crate::kinematics::{Bend, JointPose, angle_between};
+use crate::paper::model_grid;
+
+/// The two polynomials of one half: its u and v from its two inductances.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HalfCalibration {
+    /// u of the half, radians, from its two inductances (henries).
+    pub u: Polynomial,
+    /// v of the half, radians, from its two inductances (henries).
+    pub v: Polynomial,
+}
+
+impl HalfCalibration {
+    /// The bend of the half from its two inductances.
+    pub fn bend(&self, l: [f64; 2]) -> Result<Bend> {
+        Bend::new(self.u.eval(&l)?, self.v.eval(&l)?)
+    }
+
+    /// Whether both inductances lie within the calibrated range (widened by `margin`).
+    pub fn in_range(&self, l: [f64; 2], margin: f64) -> bool {
+        self.u.in_range(&l, margin) && self.v.in_range(&l, margin)
+    }
+
+    fn validate(&self, half: &str) -> Result<()> {
+        for (name, p) in [("u", &self.u), ("v", &self.v)] {
+            p.validate().map_err(|e| ModelError::Dimension(format!("{half} {name}: {e}")))?;
+            if p.inputs() != 2 {
+                return Err(ModelError::Dimension(format!("{half} {name} polynomial must take 2 inductances, takes {}", p.inputs())));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A calibration of the whole joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointCalibration {
+    /// Half a, from [L1a, L2a] (channels 0 and 1).
+    pub distal: HalfCalibration,
+    /// Half b, from [L3b, L4b] (channels 2 and 3).
+    pub proximal: HalfCalibration,
+}
+
+/// One estimate of the joint's shape.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Estimate {
+    /// The composed pose.
+    pub pose: JointPose,
+    /// Whether all four inductances lay inside the calibrated range.
+    pub in_range: bool,
+}
+
+/// Fraction of each input's calibrated width an inductance may stray outside
+/// it before the estimate is flagged as extrapolated.
+pub const RANGE_MARGIN: f64 = 0.02;
+
+impl JointCalibration {
+    /// Checks both halves (two inputs each, coefficients consistent and finite).
+    pub fn validate(&self) -> Result<()> {
+        self.distal.validate("distal")?;
+        self.proximal.validate("proximal")
+    }
+
+    /// Estimates the pose from [L1a, L2a, L3b, L4b] in henries for a cable of length `h_m`.
+    pub fn estimate(&self, inductances_h: [f64; 4], h_m: f64) -> Result<Estimate> {
+        for l in inductances_h {
+            finite("inductance", l)?;
+        }
+        let la = [inductances_h[0], inductances_h[1]];
+        let lb = [inductances_h[2], inductances_h[3]];
+        let distal = self.distal.bend(la)?;
+        let proximal = self.proximal.bend(lb)?;
+        let pose = JointPose::from_halves(proximal, distal, h_m)?;
+        let in_range = self.distal.in_range(la, RANGE_MARGIN) && self.proximal.in_range(lb, RANGE_MARGIN);
+        Ok(Estimate { pose, in_range })
+    }
+
+    /// The calibration the model itself predicts for `geometry`: each half's u
+    /// and v regressed (two-variable, degree 4) on its two inductances over the
+    /// Table I grid, the half bending θ/2. What a joint uses before a measured
+    /// calibration exists; its statistics are returned beside it.
+    pub fn from_model(geometry: &JointGeometry) -> Result<(Self, ModelCalibrationStats)> {
+        geometry.validate()?;
+        let grid = model_grid();
+        let mut l = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
+        let (mut u, mut v) = (Vec::new(), Vec::new());
+        for whole in grid {
+            let half = whole.scaled(0.5);
+            let li = section_inductances(geometry, half)?;
+            for k in 0..4 {
+                l[k].push(li[k]);
+            }
+            u.push(half.u_rad);
+            v.push(half.v_rad);
+        }
+        let fu_a = fit(&[&l[0], &l[1]], &u, 4)?;
+        let fv_a = fit(&[&l[0], &l[1]], &v, 4)?;
+        let fu_b = fit(&[&l[2], &l[3]], &u, 4)?;
+        let fv_b = fit(&[&l[2], &l[3]], &v, 4)?;
+        let stats = ModelCalibrationStats { distal_u: fu_a.stats, distal_v: fv_a.stats, proximal_u: fu_b.stats, proximal_v: fv_b.stats };
+        let cal = JointCalibration {
+            distal: HalfCalibration { u: fu_a.polynomial, v: fv_a.polynomial },
+            proximal: HalfCalibration { u: fu_b.polynomial, v: fv_b.polynomial },
+        };
+        Ok((cal, stats))
+    }
+}
+
+/// In-sample statistics of a model-generated calibration (radians).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelCalibrationStats {
+    /// u of the distal half.
+    pub distal_u: FitStats,
+    /// v of the distal half.
+    pub distal_v: FitStats,
+    /// u of the proximal half.
+    pub proximal_u: FitStats,
+    /// v of the proximal half.
+    pub proximal_v: FitStats,
+}
+
+/// The orientation error of Section IV-A: the angle between the estimated and
+/// the true tip z-axes, radians.
+pub fn orientation_error_rad(estimate: &JointPose, true_axis: &Vector3<f64>) -> f64 {
+    angle_between(&estimate.tip_axis(), true_axis)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_calibration_recovers_unequal_halves() {
+        let g = JointGeometry::default();
+        let (cal, stats) = JointCalibration::from_model(&g).expect("default geometry");
+        assert!(stats.distal_v.rmse.to_degrees() < 0.05, "{stats:?}");
+        let proximal = Bend { u_rad: 0.2, v_rad: 0.35 };
+        let distal = Bend { u_rad: -0.1, v_rad: -0.25 };
+        let la = section_inductances(&g, distal).expect("valid");
+        let lb = section_inductances(&g, proximal).expect("valid");
+        let est = cal.estimate([la[0], la[1], lb[2], lb[3]], g.cable_length_m).expect("finite");
+        assert!(est.in_range);
+        let truth = JointPose::from_halves(proximal, distal, g.cable_length_m).expect("finite");
+        let err = orientation_error_rad(&est.pose, &truth.tip_axis()).to_degrees();
+        assert!(err < 0.1, "orientation error {err}°");
+        assert!((est.pose.distal.v_rad - distal.v_rad).abs().to_degrees() < 0.1);
+        assert!((est.pose.tip_position_m() - truth.tip_position_m()).norm() < 0.5e-3);
+    }
+
+    #[test]
+    fn out_of_range_inductances_are_flagged_not_hidden() {
+        let g = JointGeometry::default();
+        let (cal, _) = JointCalibration::from_model(&g).expect("default geometry");
+        let l = section_inductances(&g, Bend::STRAIGHT).expect("valid");
+        let est = cal.estimate([l[0] * 1.5, l[1], l[2], l[3]], g.cable_length_m).expect("finite");
+        assert!(!est.in_range);
+        assert!(cal.estimate([f64::NAN, l[1], l[2], l[3]], g.cable_length_m).is_err());
+    }
+
+    #[test]
+    fn calibration_with_wrong_inputs_is_rejected() {
+        let g = JointGeometry::default();
+        let (mut cal, _) = JointCalibration::from_model(&g).expect("default geometry");
+        assert!(cal.validate().is_ok());
+        cal.proximal.v.coefficients.pop();
+        let err = cal.validate().unwrap_err().to_string();
+        assert!(err.contains("proximal v"), "{err}");
+    }
+}
