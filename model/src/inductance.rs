@@ -80,6 +80,14 @@ pub fn section_circuit_inductance(geometry: &JointGeometry, layout: &CircuitLayo
     let r = geometry.loop_radius_m;
     let s = &layout.arc_positions_m;
     let base = coil_loop(&Frame::identity(), b, bellows, r)?;
+    // The plane normal to the bending axis through both centres mirrors every
+    // pair onto itself; straight, any plane containing the axis and the bellows does.
+    let theta = bend.theta_rad();
+    let mirror = if theta > 0.0 {
+        Vector3::new(bend.u_rad / theta, bend.v_rad / theta, 0.0)
+    } else {
+        Vector3::z().cross(&bellows_direction(bellows)?)
+    };
     // (Δs, M) pairs already integrated; a few dozen at most, so a linear scan wins.
     let mut memo: Vec<(f64, f64)> = Vec::with_capacity(s.len());
     let mut total = 0.0;
@@ -91,7 +99,7 @@ pub fn section_circuit_inductance(geometry: &JointGeometry, layout: &CircuitLayo
                 Some(&(_, m)) => m,
                 None => {
                     let other = coil_loop(&section_frame(bend.scaled(ds / hs_m), ds), b, bellows, r)?;
-                    let m = mutual_fast(&base, &other)?;
+                    let (m, _) = mutual::mutual_fast_with(&base, &other, Some(mirror), mutual::SECTION_REL_TOL)?;
                     memo.push((ds, m));
                     m
                 }
@@ -167,6 +175,31 @@ mod tests {
             let loops = section_circuit_loops(&g, &g.circuit, bend, hs, k).expect("valid");
             let all = circuit_inductance(&loops, &g.circuit.turns, g.wire_radius_m).expect("valid");
             assert!(((fast - all) / all).abs() < 1e-12, "bellows {k}: {fast} vs {all}");
+        }
+    }
+
+    /// The production section evaluation (mirror-halved, refinement stopped at
+    /// SECTION_REL_TOL) against circuits assembled from converged Neumann
+    /// integrals (Eq. 7) for every pair: ≤ 1e-9 relative up to a 45° half bend.
+    #[test]
+    fn section_matches_converged_neumann_to_1e9() {
+        let g = JointGeometry::default();
+        let hs = g.half_length_m();
+        for bend in [Bend::from_theta_phi(std::f64::consts::FRAC_PI_4, 0.3), Bend::from_theta_phi(0.5, 2.2), Bend::from_theta_phi(1e-3, -1.0)] {
+            let fast = section_inductances(&g, bend).expect("valid");
+            for k in 1..=4 {
+                let loops = section_circuit_loops(&g, &g.circuit, bend, hs, k).expect("valid");
+                let mut l = 0.0;
+                for (i, li) in loops.iter().enumerate() {
+                    l += self_inductance(g.circuit.turns[i], li.radius_m, g.wire_radius_m).expect("valid");
+                    for (j, lj) in loops.iter().enumerate().skip(i + 1) {
+                        let (m, _) = mutual_neumann(li, lj, mutual::NeumannOptions::default()).expect("converges");
+                        l += 2.0 * f64::from(g.circuit.turns[i] * g.circuit.turns[j]) * m;
+                    }
+                }
+                let rel = ((fast[k - 1] - l) / l).abs();
+                assert!(rel <= 1e-9, "bend {bend:?} bellows {k}: {} vs Neumann {l} ({rel:e})", fast[k - 1]);
+            }
         }
     }
 

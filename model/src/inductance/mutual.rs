@@ -14,7 +14,7 @@
 
 use nalgebra::Vector3;
 
-use super::elliptic::k_and_g;
+use super::elliptic::{k_and_g, k_and_g_x4};
 use crate::error::{ModelError, Result, finite, positive};
 
 /// Magnetic permeability of free space, H/m (the paper's μ ≈ 4π·10⁻⁷ for plastic and air).
@@ -76,7 +76,13 @@ const REL_TOL: f64 = 1e-13;
 const FAST_MAX_POINTS: usize = 1 << 16;
 
 /// Points of the first trapezoid level of the fast method.
-const FAST_START_POINTS: usize = 16;
+const FAST_START_POINTS: usize = 8;
+
+/// Refinement tolerance of the section evaluation, which runs for both halves
+/// of the joint on every simulated sample: the change between the last two
+/// levels, whose square bounds the error (see [`mutual_fast_with`]). A test
+/// holds the resulting circuit inductances to 1e-9 of the Neumann integral.
+pub const SECTION_REL_TOL: f64 = 1e-7;
 
 /// M between loops `a` and `b` (henries) by the single-integral method.
 ///
@@ -87,61 +93,154 @@ const FAST_START_POINTS: usize = 16;
 /// A_φ/ρ = (8 μ0 R² / π)·G(m) / D^{3/2}, D = (R + ρ)² + z², which is regular
 /// on the axis (ρ = 0). M = ∮_B A·dl = ∫₀^{2π} (A_φ/ρ)·((n_A × ρ⃗)·p′(t)) dt.
 pub fn mutual_fast(a: &Loop, b: &Loop) -> Result<f64> {
-    let (e1, e2) = b.basis();
-    let rb = b.radius_m;
-    let ra = a.radius_m;
-    let ra2 = ra * ra;
-    let na = a.normal;
-    let offset = b.centre_m - a.centre_m;
-    let mut closest = f64::INFINITY;
+    Ok(mutual_fast_with(a, b, None, REL_TOL)?.0)
+}
 
-    // Integrand of the trapezoid sum at parameter t on loop B.
-    let mut integrand = |t: f64| -> Result<f64> {
-        let (s, c) = t.sin_cos();
-        let d = offset + rb * (c * e1 + s * e2);
-        let tangent = rb * (c * e2 - s * e1);
-        let z = d.dot(&na);
-        let rho_vec = d - z * na;
-        let rho2 = rho_vec.norm_squared();
-        let rho = rho2.sqrt();
-        let dsum = (ra + rho) * (ra + rho) + z * z;
-        // 1 − m = ((R − ρ)² + z²)/D, computed without cancellation.
-        let one_minus_m = ((ra - rho) * (ra - rho) + z * z) / dsum;
-        closest = closest.min(((ra - rho) * (ra - rho) + z * z).sqrt());
-        if one_minus_m < 1e-14 {
-            return Err(ModelError::LoopsTooClose { distance_m: closest });
+/// [`mutual_fast`] with an optional mirror plane and a refinement tolerance,
+/// returning M and the number of integrand evaluations spent.
+///
+/// `rel_tol` bounds the relative change between the last two trapezoid
+/// levels. The periodic trapezoidal rule's error falls like ρ^N, so the error
+/// of the finer level is of the order of the square of that change: a
+/// tolerance of 1e-7 leaves errors near 1e-14 ([`SECTION_REL_TOL`]).
+///
+/// `mirror_normal`, if given, is the unit normal of a plane through both
+/// centres that contains both loop normals. Reflection in it maps each loop
+/// onto itself (reversing its circulation), so the integrand is even about the
+/// point of loop B in that plane and half the trapezoid points are redundant.
+/// Every pair of coils on one bellows of a constant-curvature section has
+/// such a plane: the one normal to the bending axis.
+pub fn mutual_fast_with(a: &Loop, b: &Loop, mirror_normal: Option<Vector3<f64>>, rel_tol: f64) -> Result<(f64, usize)> {
+    let (e1, e2) = match mirror_normal {
+        Some(m) => {
+            let e1 = m.cross(&b.normal);
+            let norm = e1.norm();
+            if (norm - 1.0).abs() > 1e-9 || m.dot(&(b.centre_m - a.centre_m)).abs() > 1e-9 * b.radius_m || m.dot(&a.normal).abs() > 1e-9 {
+                return Err(ModelError::Geometry("mirror plane does not contain both loop axes".into()));
+            }
+            (e1 / norm, b.normal.cross(&(e1 / norm)))
         }
-        let m = 1.0 - one_minus_m;
-        let (_, g) = k_and_g(m.max(0.0));
-        Ok(g / (dsum * dsum.sqrt()) * na.cross(&rho_vec).dot(&tangent))
+        None => b.basis(),
     };
-
-    let scale = 8.0 * MU0 * ra2 / std::f64::consts::PI;
+    let integrand = Integrand::new(a, b, e1, e2);
+    let scale = 8.0 * MU0 * a.radius_m * a.radius_m / std::f64::consts::PI;
+    let symmetric = mirror_normal.is_some();
     let mut n = FAST_START_POINTS;
-    let mut sum = 0.0;
-    for i in 0..n {
-        sum += integrand(std::f64::consts::TAU * i as f64 / n as f64)?;
-    }
-    let mut estimate = scale * sum * std::f64::consts::TAU / n as f64;
+    let mut evaluations = 0;
+    // Trapezoid sum over t_i = 2πi/n. With the mirror, f(t) = f(−t): the
+    // points i = 0 and n/2 count once and those in between twice.
+    let tau = std::f64::consts::TAU;
+    // Node i of 2n (the midpoints of level n are the odd nodes of level 2n).
+    let node = |i: usize, of: usize| node_sin_cos(i, of);
+    let mut sum = if symmetric {
+        let interior = (1..n / 2).map(|i| (node(i, n), 2.0));
+        integrand.sum([(node(0, n), 1.0), (node(n / 2, n), 1.0)].into_iter().chain(interior))?
+    } else {
+        integrand.sum((0..n).map(|i| (node(i, n), 1.0)))?
+    };
+    evaluations += if symmetric { n / 2 + 1 } else { n };
+    let mut estimate = scale * sum * tau / n as f64;
     loop {
         // Refine: the new level's points are the midpoints of the old.
-        for i in 0..n {
-            sum += integrand(std::f64::consts::TAU * (i as f64 + 0.5) / n as f64)?;
-        }
+        let (count, weight) = if symmetric { (n / 2, 2.0) } else { (n, 1.0) };
+        sum += integrand.sum((0..count).map(|i| (node(2 * i + 1, 2 * n), weight)))?;
+        evaluations += count;
         n *= 2;
         let refined = scale * sum * std::f64::consts::TAU / n as f64;
         let change = (refined - estimate).abs();
-        if change <= REL_TOL * refined.abs() || change <= 1e-24 {
-            return Ok(refined);
+        if change <= rel_tol * refined.abs() || change <= 1e-24 {
+            return Ok((refined, evaluations));
         }
         if n >= FAST_MAX_POINTS {
             return Err(ModelError::NoConvergence {
                 what: "mutual inductance (fast)",
-                evaluations: n,
+                evaluations,
                 last_change: change / refined.abs().max(1e-300),
             });
         }
         estimate = refined;
+    }
+}
+
+/// Nodes per turn held in the sine table: levels up to this many points read
+/// it, finer ones (only for loops nearly touching) compute sin_cos.
+const NODE_TABLE: usize = 256;
+
+/// (sin, cos) of 2π·i/n, from a table computed once where n divides [`NODE_TABLE`].
+fn node_sin_cos(i: usize, n: usize) -> (f64, f64) {
+    static TABLE: std::sync::OnceLock<Vec<(f64, f64)>> = std::sync::OnceLock::new();
+    if n <= NODE_TABLE && NODE_TABLE % n == 0 {
+        let table = TABLE.get_or_init(|| (0..NODE_TABLE).map(|k| (std::f64::consts::TAU * k as f64 / NODE_TABLE as f64).sin_cos()).collect());
+        table[(i * (NODE_TABLE / n)) % NODE_TABLE]
+    } else {
+        (std::f64::consts::TAU * i as f64 / n as f64).sin_cos()
+    }
+}
+
+/// The integrand of [`mutual_fast_with`], (A_φ/ρ)/(8μ0R²/π) · (n_A × ρ⃗)·p′(t),
+/// for points p(t) = c_B + r_B(cos t·e1 + sin t·e2) of loop B.
+struct Integrand {
+    offset: Vector3<f64>,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    na: Vector3<f64>,
+    ra: f64,
+}
+
+impl Integrand {
+    fn new(a: &Loop, b: &Loop, e1: Vector3<f64>, e2: Vector3<f64>) -> Self {
+        Integrand { offset: b.centre_m - a.centre_m, e1: b.radius_m * e1, e2: b.radius_m * e2, na: a.normal, ra: a.radius_m }
+    }
+
+    /// The geometric part at the point with (sin t, cos t):
+    /// (1 − m, 1/D^{3/2} · (n_A × ρ⃗)·p′, distance to loop A).
+    #[inline]
+    fn geometry(&self, (s, c): (f64, f64)) -> (f64, f64, f64) {
+        let d = self.offset + c * self.e1 + s * self.e2;
+        let tangent = c * self.e2 - s * self.e1;
+        let z = d.dot(&self.na);
+        let rho_vec = d - z * self.na;
+        let rho = rho_vec.norm();
+        let dsum = (self.ra + rho) * (self.ra + rho) + z * z;
+        // 1 − m = ((R − ρ)² + z²)/D, computed without cancellation.
+        let gap2 = (self.ra - rho) * (self.ra - rho) + z * z;
+        (gap2 / dsum, self.na.cross(&rho_vec).dot(&tangent) / (dsum * dsum.sqrt()), gap2.sqrt())
+    }
+
+    /// Σ weight·f(t) over the points ((sin t, cos t), weight), four at a time.
+    fn sum(&self, points: impl Iterator<Item = ((f64, f64), f64)>) -> Result<f64> {
+        let mut total = 0.0;
+        let mut m = [0.5; 4];
+        let mut factor = [0.0; 4];
+        let mut lanes = 0;
+        for (t, w) in points {
+            let (one_minus_m, f, distance) = self.geometry(t);
+            if one_minus_m < 1e-14 {
+                return Err(ModelError::LoopsTooClose { distance_m: distance });
+            }
+            m[lanes] = (1.0 - one_minus_m).max(0.0);
+            factor[lanes] = w * f;
+            lanes += 1;
+            if lanes == 4 {
+                total += Self::reduce(&m, &factor);
+                lanes = 0;
+            }
+        }
+        if lanes > 0 {
+            // Unused lanes get factor 0 and a harmless m.
+            for i in lanes..4 {
+                m[i] = 0.5;
+                factor[i] = 0.0;
+            }
+            total += Self::reduce(&m, &factor);
+        }
+        Ok(total)
+    }
+
+    #[inline]
+    fn reduce(m: &[f64; 4], factor: &[f64; 4]) -> f64 {
+        let kg = k_and_g_x4(*m);
+        (0..4).map(|i| factor[i] * kg[i].1).sum()
     }
 }
 

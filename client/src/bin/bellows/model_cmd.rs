@@ -1,0 +1,352 @@
+//! `bellows model …`: the paper's model results and design figures, offline.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use bellows_model::design::design;
+use bellows_model::fit::fit;
+use bellows_model::geometry::{CircuitLayout, JointGeometry};
+use bellows_model::inductance::{self, Loop, mutual::NeumannOptions};
+use bellows_model::kinematics::{Bend, section_frame};
+use bellows_model::paper::{fig6_ratio, table1::table1, table2::table2};
+use clap::{Args, Subcommand, ValueEnum};
+use nalgebra::Vector3;
+use serde_json::json;
+
+#[derive(Debug, Subcommand)]
+pub enum ModelCommand {
+    /// Table I: v_a regressed on four sensor combinations over the model grid.
+    Table1(TableArgs),
+    /// Table II: a 2 cm lateral displacement estimated with 1, 2 and 3 circuits.
+    Table2(TableArgs),
+    /// Fig. 6: how fast dM/dh' falls with separation (ratio at 0.05 D vs 1 D).
+    Fig6(JsonArg),
+    /// Mutual inductance of two circular filaments.
+    #[command(allow_negative_numbers = true)]
+    Mutual(MutualArgs),
+    /// The four circuits of one section at a bend (u, v).
+    #[command(allow_negative_numbers = true)]
+    Section(SectionArgs),
+    /// Sensor-design figures (Section III-C) for a geometry.
+    #[command(allow_negative_numbers = true)]
+    Design(DesignArgs),
+    /// Time the hot paths (medians): mutual inductance, a section, a 200k-sample fit.
+    Bench(JsonArg),
+}
+
+#[derive(Debug, Args)]
+pub struct JsonArg {
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct TableArgs {
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The joint geometry; every default is the paper's joint (Section II).
+#[derive(Debug, Args, Clone)]
+pub struct GeometryArgs {
+    /// b: bellows centre to central cable, metres.
+    #[arg(long, default_value_t = 0.049)]
+    bellows_offset_m: f64,
+    /// h: central cable length between the plates, metres.
+    #[arg(long, default_value_t = 0.197)]
+    cable_length_m: f64,
+    /// Convolutions (major diameters) between the plates; pitch = h / convolutions.
+    #[arg(long, default_value_t = 26)]
+    convolutions: u32,
+    /// Loop radius (bellows minor radius), metres.
+    #[arg(long, default_value_t = 0.0245)]
+    loop_radius_m: f64,
+    /// Wire radius, metres.
+    #[arg(long, default_value_t = 0.00057)]
+    wire_radius_m: f64,
+    /// Tank capacitance, farads.
+    #[arg(long, default_value_t = 100e-12)]
+    tank_capacitance_f: f64,
+    /// Wire resistance, ohms per metre.
+    #[arg(long, default_value_t = 0.538)]
+    wire_ohm_per_m: f64,
+    /// Coils per half-circuit when --s is not given (at k·pitch, k = 1…N).
+    #[arg(long, default_value_t = 12)]
+    coils: usize,
+    /// Coil arc positions from the section base, metres (default k·pitch).
+    #[arg(long, value_delimiter = ',')]
+    s: Option<Vec<f64>>,
+    /// Turns of each coil (default 1, 2, …, 2, 1).
+    #[arg(long, value_delimiter = ',')]
+    turns: Option<Vec<u32>>,
+}
+
+impl GeometryArgs {
+    fn to_geometry(&self) -> Result<JointGeometry> {
+        if self.convolutions == 0 {
+            bail!("--convolutions must be at least 1");
+        }
+        let pitch = self.cable_length_m / f64::from(self.convolutions);
+        let circuit = match (&self.s, &self.turns) {
+            (None, None) => CircuitLayout::evenly_spaced(self.coils, pitch),
+            (Some(s), None) => CircuitLayout { arc_positions_m: s.clone(), turns: CircuitLayout::evenly_spaced(s.len(), pitch).turns },
+            (None, Some(t)) => CircuitLayout { arc_positions_m: CircuitLayout::evenly_spaced(t.len(), pitch).arc_positions_m, turns: t.clone() },
+            (Some(s), Some(t)) => CircuitLayout { arc_positions_m: s.clone(), turns: t.clone() },
+        };
+        let g = JointGeometry {
+            bellows_offset_m: self.bellows_offset_m,
+            cable_length_m: self.cable_length_m,
+            convolutions: self.convolutions,
+            loop_radius_m: self.loop_radius_m,
+            wire_radius_m: self.wire_radius_m,
+            circuit,
+            tank_capacitance_f: self.tank_capacitance_f,
+            wire_resistance_ohm_per_m: self.wire_ohm_per_m,
+        };
+        g.validate().context("invalid geometry")?;
+        Ok(g)
+    }
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Method {
+    /// Single integral of the closed-form vector potential (production).
+    Fast,
+    /// The Neumann double integral of Eq. 7 (reference).
+    Neumann,
+}
+
+#[derive(Debug, Args)]
+pub struct MutualArgs {
+    /// Centre of loop 1, metres: X,Y,Z.
+    #[arg(long, value_parser = parse_vec3)]
+    c1: Vector3<f64>,
+    /// Unit normal of loop 1: X,Y,Z.
+    #[arg(long, value_parser = parse_vec3)]
+    n1: Vector3<f64>,
+    /// Radius of loop 1, metres.
+    #[arg(long)]
+    r1: f64,
+    /// Centre of loop 2, metres: X,Y,Z.
+    #[arg(long, value_parser = parse_vec3)]
+    c2: Vector3<f64>,
+    /// Unit normal of loop 2: X,Y,Z.
+    #[arg(long, value_parser = parse_vec3)]
+    n2: Vector3<f64>,
+    /// Radius of loop 2, metres.
+    #[arg(long)]
+    r2: f64,
+    /// Integration method.
+    #[arg(long, value_enum, default_value_t = Method::Fast)]
+    method: Method,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct SectionArgs {
+    /// u of the section, radians.
+    #[arg(long)]
+    u: f64,
+    /// v of the section, radians.
+    #[arg(long)]
+    v: f64,
+    /// Section length, metres (default h/2).
+    #[arg(long)]
+    hs: Option<f64>,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct DesignArgs {
+    /// Bend of the half towards bellows 1 at which to evaluate, radians.
+    #[arg(long, default_value_t = 0.0)]
+    v: f64,
+    /// Excitation frequency for Q, hertz (default: the LC resonance).
+    #[arg(long)]
+    excitation_hz: Option<f64>,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_vec3(s: &str) -> std::result::Result<Vector3<f64>, String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    if parts.len() != 3 {
+        return Err(format!("expected X,Y,Z (three comma-separated numbers), got {s:?}"));
+    }
+    let mut v = [0.0; 3];
+    for (slot, p) in v.iter_mut().zip(parts) {
+        *slot = p.trim().parse().map_err(|e| format!("{p:?} is not a number: {e}"))?;
+    }
+    Ok(Vector3::from(v))
+}
+
+fn print_json(value: &impl serde::Serialize) -> Result<()> {
+    println!("{}", serde_json::to_string(value)?);
+    Ok(())
+}
+
+pub fn run(cmd: ModelCommand) -> Result<()> {
+    match cmd {
+        ModelCommand::Table1(a) => {
+            let t = table1(&a.geometry.to_geometry()?)?;
+            if a.json {
+                return print_json(&t);
+            }
+            println!("Table I: model estimates of v_a (4th-order polynomials, 243 poses)");
+            println!("{:<32} {:>10} {:>12} {:>12} {:>12} {:>6}", "regression", "RMSE (°)", "R²", "paper RMSE", "paper R²", "terms");
+            for r in &t.rows {
+                println!("{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}", r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms);
+            }
+            Ok(())
+        }
+        ModelCommand::Table2(a) => {
+            let t = table2(&a.geometry.to_geometry()?)?;
+            if a.json {
+                return print_json(&t);
+            }
+            println!("Table II: model error estimating a 2 cm lateral displacement (estimate − truth)");
+            println!("{:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "circuits", "d (mm)", "paper", "l (mm)", "paper", "θ (°)", "paper");
+            for r in &t.rows {
+                println!(
+                    "{:>8} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2}",
+                    r.circuits, r.d_err_mm, r.paper_d_err_mm, r.l_err_mm, r.paper_l_err_mm, r.theta_err_deg, r.paper_theta_err_deg
+                );
+            }
+            println!("(the paper's 1-circuit d error is −(20 + 1.01) where its own θ implies +1.01 − 20; compare magnitudes)");
+            Ok(())
+        }
+        ModelCommand::Fig6(a) => {
+            let ratio = fig6_ratio()?;
+            if a.json {
+                return print_json(&json!({ "ratio": ratio }));
+            }
+            println!("|dM/dh'| at h' = 0.05 D is {ratio:.1} times that at h' = 1 D (coaxial loops, D = 1 m)");
+            Ok(())
+        }
+        ModelCommand::Mutual(a) => {
+            let l1 = Loop::new(a.c1, a.n1, a.r1).context("loop 1")?;
+            let l2 = Loop::new(a.c2, a.n2, a.r2).context("loop 2")?;
+            let m = match a.method {
+                Method::Fast => inductance::mutual_fast(&l1, &l2)?,
+                Method::Neumann => inductance::mutual_neumann(&l1, &l2, NeumannOptions::default())?.0,
+            };
+            if a.json {
+                return print_json(&json!({ "mutual_h": m }));
+            }
+            println!("M = {m:.12e} H");
+            Ok(())
+        }
+        ModelCommand::Section(a) => {
+            let g = a.geometry.to_geometry()?;
+            let hs = a.hs.unwrap_or_else(|| g.half_length_m());
+            let bend = Bend::new(a.u, a.v)?;
+            let l = inductance::section_inductances_with(&g, &g.circuit, bend, hs)?;
+            let mut f = [0.0; 4];
+            for (fi, li) in f.iter_mut().zip(l) {
+                *fi = inductance::resonant_frequency(li, g.tank_capacitance_f)?;
+            }
+            if a.json {
+                return print_json(&json!({ "inductance_h": l, "frequency_hz": f }));
+            }
+            println!("{:>8} {:>14} {:>14}", "bellows", "L (µH)", "f (MHz)");
+            for k in 0..4 {
+                println!("{:>8} {:>14.6} {:>14.6}", k + 1, l[k] * 1e6, f[k] * 1e-6);
+            }
+            Ok(())
+        }
+        ModelCommand::Design(a) => {
+            let g = a.geometry.to_geometry()?;
+            let d = design(&g, a.v, a.excitation_hz)?;
+            if a.json {
+                return print_json(&d);
+            }
+            println!("inductance        {:>12.4} µH", d.inductance_h * 1e6);
+            println!("frequency         {:>12.4} MHz", d.frequency_hz * 1e-6);
+            println!("dL/dθ             {:>12.4} µH/rad", d.dl_dtheta_h_per_rad * 1e6);
+            println!("df/dθ             {:>12.2} kHz/rad", d.df_dtheta_hz_per_rad * 1e-3);
+            println!("wire length       {:>12.3} m", d.wire_length_m);
+            println!("resistance        {:>12.3} Ω", d.resistance_ohm);
+            println!("Q (Eq. 8)         {:>12.1}", d.q_factor);
+            Ok(())
+        }
+        ModelCommand::Bench(a) => {
+            let b = bench()?;
+            if a.json {
+                return print_json(&b);
+            }
+            println!("mutual inductance (adjacent coils, 45° half bend): {:.2} µs", b.mutual_us);
+            println!("one section, four circuits (45° half bend):        {:.2} µs", b.section_us);
+            println!("200 000-sample two-variable degree-4 fit:          {:.2} ms", b.fit_200k_ms);
+            Ok(())
+        }
+    }
+}
+
+#[derive(Debug, serde::Serialize)]
+struct BenchFigures {
+    mutual_us: f64,
+    section_us: f64,
+    fit_200k_ms: f64,
+}
+
+/// Median of `runs` timings of `f`, in seconds.
+fn median_secs(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut t = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let start = Instant::now();
+        f()?;
+        t.push(start.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+/// The worst case the targets name: a 45° half bend, in any direction.
+fn bench() -> Result<BenchFigures> {
+    let g = JointGeometry::default();
+    let hs = g.half_length_m();
+    let bend = Bend::from_theta_phi(std::f64::consts::FRAC_PI_4, 0.3);
+    let p = g.pitch_m();
+    let a = inductance::coil_loop(&bellows_model::kinematics::Frame::identity(), g.bellows_offset_m, 1, g.loop_radius_m)?;
+    let b = inductance::coil_loop(&section_frame(bend.scaled(p / hs), p), g.bellows_offset_m, 1, g.loop_radius_m)?;
+    // Batches of 100 calls so each timing is well above the clock's resolution.
+    let mutual = median_secs(51, || {
+        for _ in 0..100 {
+            std::hint::black_box(inductance::mutual_fast(std::hint::black_box(&a), &b)?);
+        }
+        Ok(())
+    })? / 100.0;
+    let section = median_secs(201, || {
+        std::hint::black_box(inductance::section_inductances(&g, std::hint::black_box(bend))?);
+        Ok(())
+    })?;
+    let n = 200_000;
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let x: Vec<f64> = (0..n).map(|_| 14e-6 + 2e-6 * next()).collect();
+    let y: Vec<f64> = (0..n).map(|_| 14e-6 + 2e-6 * next()).collect();
+    let t: Vec<f64> = x.iter().zip(&y).map(|(a, b)| (a - 15e-6) * 1e5 + (b - 15e-6).powi(2) * 1e10).collect();
+    let fit_s = median_secs(7, || {
+        std::hint::black_box(fit(&[&x, &y], &t, 4)?);
+        Ok(())
+    })?;
+    Ok(BenchFigures { mutual_us: mutual * 1e6, section_us: section * 1e6, fit_200k_ms: fit_s * 1e3 })
+}
