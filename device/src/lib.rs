@@ -1,1 +1,7 @@
-//! Placeholder: filled by a later issue.
+//! # bellows-device
+//!
+//! Everything between the host and the hardware: the bridge wire protocol
+//! (framing, messages by direction), the LDC1614 driver over register
+//! passthrough, the serial transport that survives unplugging, and the mock
+//! bridge and IMU that speak the same bytes over pseudo-terminals. The device
+//! issue fills it; the maths it needs comes from `bellows-model`.

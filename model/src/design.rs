@@ -98,8 +98,7 @@ mod tests {
 
     #[test]
     fn bad_design_input_is_an_error() {
-        let mut g = JointGeometry::default();
-        g.loop_radius_m = -1.0;
+        let g = JointGeometry { loop_radius_m: -1.0, ..Default::default() };
         assert!(design(&g, 0.0, None).is_err());
         assert!(design(&JointGeometry::default(), 0.0, Some(0.0)).is_err());
     }

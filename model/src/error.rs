@@ -88,19 +88,11 @@ pub type Result<T, E = ModelError> = std::result::Result<T, E>;
 
 /// Checks that `value` is finite, naming it in the error.
 pub(crate) fn finite(what: &'static str, value: f64) -> Result<f64> {
-    if value.is_finite() {
-        Ok(value)
-    } else {
-        Err(ModelError::NotFinite { what, value })
-    }
+    if value.is_finite() { Ok(value) } else { Err(ModelError::NotFinite { what, value }) }
 }
 
 /// Checks that `value` is finite and strictly positive.
 pub(crate) fn positive(what: &'static str, value: f64) -> Result<f64> {
     finite(what, value)?;
-    if value > 0.0 {
-        Ok(value)
-    } else {
-        Err(ModelError::NotPositive { what, value })
-    }
+    if value > 0.0 { Ok(value) } else { Err(ModelError::NotPositive { what, value }) }
 }

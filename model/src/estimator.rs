@@ -11,9 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ModelError, Result, finite};
 use crate::fit::{FitStats, Polynomial, fit};
 use crate::geometry::JointGeometry;
-use crate::inductance::section_inductances;
 use crate::kinematics::{Bend, JointPose, angle_between};
-use crate::paper::model_grid;
+use crate::paper::table1::grid_samples;
 
 /// The two polynomials of one half: its u and v from its two inductances.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -95,22 +94,14 @@ impl JointCalibration {
     /// calibration exists; its statistics are returned beside it.
     pub fn from_model(geometry: &JointGeometry) -> Result<(Self, ModelCalibrationStats)> {
         geometry.validate()?;
-        let grid = model_grid();
-        let mut l = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
-        let (mut u, mut v) = (Vec::new(), Vec::new());
-        for whole in grid {
-            let half = whole.scaled(0.5);
-            let li = section_inductances(geometry, half)?;
-            for k in 0..4 {
-                l[k].push(li[k]);
-            }
-            u.push(half.u_rad);
-            v.push(half.v_rad);
-        }
-        let fu_a = fit(&[&l[0], &l[1]], &u, 4)?;
-        let fv_a = fit(&[&l[0], &l[1]], &v, 4)?;
-        let fu_b = fit(&[&l[2], &l[3]], &u, 4)?;
-        let fv_b = fit(&[&l[2], &l[3]], &v, 4)?;
+        let samples = grid_samples(geometry)?;
+        let col = |k: usize| samples.inductances_h.iter().map(|l| l[k]).collect::<Vec<f64>>();
+        let l = [col(0), col(1), col(2), col(3)];
+        let (u, v) = (&samples.u_rad, &samples.v_rad);
+        let fu_a = fit(&[&l[0], &l[1]], u, 4)?;
+        let fv_a = fit(&[&l[0], &l[1]], v, 4)?;
+        let fu_b = fit(&[&l[2], &l[3]], u, 4)?;
+        let fv_b = fit(&[&l[2], &l[3]], v, 4)?;
         let stats = ModelCalibrationStats { distal_u: fu_a.stats, distal_v: fv_a.stats, proximal_u: fu_b.stats, proximal_v: fv_b.stats };
         let cal = JointCalibration {
             distal: HalfCalibration { u: fu_a.polynomial, v: fv_a.polynomial },
@@ -142,6 +133,7 @@ pub fn orientation_error_rad(estimate: &JointPose, true_axis: &Vector3<f64>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::inductance::section_inductances;
 
     #[test]
     fn model_calibration_recovers_unequal_halves() {

@@ -368,10 +368,8 @@ impl QrAccumulator {
         }
         let mut c = vec![0.0; n];
         for k in (0..n).rev() {
-            let mut s = self.qty[k];
-            for j in (k + 1)..n {
-                s -= self.r[k * n + j] * c[j];
-            }
+            let row = &self.r[k * n + k + 1..(k + 1) * n];
+            let s = self.qty[k] - row.iter().zip(&c[k + 1..]).map(|(r, c)| r * c).sum::<f64>();
             c[k] = s / self.r[k * n + k];
         }
         Ok(c)

@@ -40,7 +40,11 @@ impl CircuitLayout {
                 return Err(ModelError::Geometry(format!("coil {} at arc length {s} m lies outside its section (0 to {hs_m} m)", i + 1)));
             }
             if i > 0 && s <= self.arc_positions_m[i - 1] {
-                return Err(ModelError::Geometry(format!("coil positions must increase: coil {} at {s} m follows {} m", i + 1, self.arc_positions_m[i - 1])));
+                return Err(ModelError::Geometry(format!(
+                    "coil positions must increase: coil {} at {s} m follows {} m",
+                    i + 1,
+                    self.arc_positions_m[i - 1]
+                )));
             }
         }
         if let Some(i) = self.turns.iter().position(|&n| n == 0) {

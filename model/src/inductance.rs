@@ -22,9 +22,7 @@ pub fn self_inductance(turns: u32, loop_radius_m: f64, wire_radius_m: f64) -> Re
     positive("wire radius", wire_radius_m)?;
     let log = (8.0 * loop_radius_m / wire_radius_m).ln() - 2.0;
     if log <= 0.0 {
-        return Err(ModelError::Geometry(format!(
-            "wire radius {wire_radius_m} m is too thick for loop radius {loop_radius_m} m"
-        )));
+        return Err(ModelError::Geometry(format!("wire radius {wire_radius_m} m is too thick for loop radius {loop_radius_m} m")));
     }
     let n = f64::from(turns);
     Ok(MU0 * n * n * loop_radius_m * log)
@@ -185,7 +183,9 @@ mod tests {
     fn section_matches_converged_neumann_to_1e9() {
         let g = JointGeometry::default();
         let hs = g.half_length_m();
-        for bend in [Bend::from_theta_phi(std::f64::consts::FRAC_PI_4, 0.3), Bend::from_theta_phi(0.5, 2.2), Bend::from_theta_phi(1e-3, -1.0)] {
+        for bend in
+            [Bend::from_theta_phi(std::f64::consts::FRAC_PI_4, 0.3), Bend::from_theta_phi(0.5, 2.2), Bend::from_theta_phi(1e-3, -1.0)]
+        {
             let fast = section_inductances(&g, bend).expect("valid");
             for k in 1..=4 {
                 let loops = section_circuit_loops(&g, &g.circuit, bend, hs, k).expect("valid");

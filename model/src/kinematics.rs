@@ -345,8 +345,7 @@ mod tests {
     #[test]
     fn s_shape_has_lateral_displacement_without_rotation() {
         // Equal and opposite halves: level tip, displaced towards +x — what no IMU sees.
-        let pose = JointPose::from_halves(Bend { u_rad: 0.0, v_rad: 0.2 }, Bend { u_rad: 0.0, v_rad: -0.2 }, H)
-            .expect("finite pose");
+        let pose = JointPose::from_halves(Bend { u_rad: 0.0, v_rad: 0.2 }, Bend { u_rad: 0.0, v_rad: -0.2 }, H).expect("finite pose");
         assert!(pose.overall.theta_rad() < 1e-15);
         let d = pose.lateral_displacement_m();
         // Each half is an arc of radius (h/2)/θ: x = 2·(h/2)(1 − cos θ)/θ.
@@ -359,8 +358,7 @@ mod tests {
 
     #[test]
     fn arm_tip_is_along_the_tip_axis() {
-        let pose = JointPose::from_halves(Bend { u_rad: 0.0, v_rad: 0.3 }, Bend { u_rad: 0.0, v_rad: 0.3 }, H)
-            .expect("finite pose");
+        let pose = JointPose::from_halves(Bend { u_rad: 0.0, v_rad: 0.3 }, Bend { u_rad: 0.0, v_rad: 0.3 }, H).expect("finite pose");
         let arm = pose.arm_tip_m(0.38);
         let expect = pose.tip_position_m() + 0.38 * pose.tip_axis();
         assert!((arm - expect).norm() < 1e-15);

@@ -169,8 +169,9 @@ const NODE_TABLE: usize = 256;
 /// (sin, cos) of 2π·i/n, from a table computed once where n divides [`NODE_TABLE`].
 fn node_sin_cos(i: usize, n: usize) -> (f64, f64) {
     static TABLE: std::sync::OnceLock<Vec<(f64, f64)>> = std::sync::OnceLock::new();
-    if n <= NODE_TABLE && NODE_TABLE % n == 0 {
-        let table = TABLE.get_or_init(|| (0..NODE_TABLE).map(|k| (std::f64::consts::TAU * k as f64 / NODE_TABLE as f64).sin_cos()).collect());
+    if n <= NODE_TABLE && NODE_TABLE.is_multiple_of(n) {
+        let table =
+            TABLE.get_or_init(|| (0..NODE_TABLE).map(|k| (std::f64::consts::TAU * k as f64 / NODE_TABLE as f64).sin_cos()).collect());
         table[(i * (NODE_TABLE / n)) % NODE_TABLE]
     } else {
         (std::f64::consts::TAU * i as f64 / n as f64).sin_cos()
@@ -376,13 +377,13 @@ mod tests {
     fn general_poses_fast_matches_neumann() {
         let cases = [
             // (centre of B, normal of B, radius of B)
-            ([0.01, 0.0, 0.0075], [0.0, 0.0, 1.0], R),            // offset, parallel
-            ([0.0, 0.0, 0.0075], [0.1, 0.0, 1.0], R),             // tilted
+            ([0.01, 0.0, 0.0075], [0.0, 0.0, 1.0], R),             // offset, parallel
+            ([0.0, 0.0, 0.0075], [0.1, 0.0, 1.0], R),              // tilted
             ([0.004, -0.003, 0.008], [0.05, -0.07, 1.0], 0.9 * R), // offset + tilted, other radius
-            ([0.0, 0.0, 0.02 * R], [0.0, 0.0, 1.0], R),           // close: gap 0.02 r
+            ([0.0, 0.0, 0.02 * R], [0.0, 0.0, 1.0], R),            // close: gap 0.02 r
             ([0.003, 0.0, 0.02 * R + 0.0], [0.0, 0.0, 1.0], R),    // close and offset
-            ([0.05, 0.02, 0.03], [0.6, 0.0, 0.8], R),             // far, strongly tilted
-            ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.3 * R),          // small loop inside, perpendicular: M = 0
+            ([0.05, 0.02, 0.03], [0.6, 0.0, 0.8], R),              // far, strongly tilted
+            ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.3 * R),           // small loop inside, perpendicular: M = 0
         ];
         let a = lp([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], R);
         for (c, n, r) in cases {
@@ -424,10 +425,7 @@ mod tests {
         let a = lp([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], R);
         let b = lp([0.0, 0.0, gap], [0.0, 0.0, 1.0], R);
         let exact = mutual_coaxial_maxwell(R, R, gap).expect("separate");
-        let errs: Vec<f64> = [32, 64, 128, 256, 512]
-            .iter()
-            .map(|&n| rel(neumann_fixed(&a, &b, n).expect("separate"), exact))
-            .collect();
+        let errs: Vec<f64> = [32, 64, 128, 256, 512].iter().map(|&n| rel(neumann_fixed(&a, &b, n).expect("separate"), exact)).collect();
         for w in errs.windows(2) {
             assert!(w[1] < w[0] || w[1] < 1e-13, "not converging: {errs:?}");
         }

@@ -37,25 +37,33 @@ pub struct Table1 {
     pub rows: Vec<Table1Row>,
 }
 
-/// The model inductances [L1a, L2a, L3a, L4a] and v_a over the Table I grid.
-pub fn grid_samples(geometry: &JointGeometry) -> Result<(Vec<[f64; 4]>, Vec<f64>, Vec<f64>)> {
-    let grid = model_grid();
-    let mut l = Vec::with_capacity(grid.len());
-    let mut u = Vec::with_capacity(grid.len());
-    let mut v = Vec::with_capacity(grid.len());
-    for whole in grid {
+/// The model's view of one half over the Table I grid.
+#[derive(Debug, Clone, Default)]
+pub struct GridSamples {
+    /// [L1a, L2a, L3a, L4a] of each pose, henries.
+    pub inductances_h: Vec<[f64; 4]>,
+    /// u of the half at each pose, radians.
+    pub u_rad: Vec<f64>,
+    /// v of the half at each pose, radians.
+    pub v_rad: Vec<f64>,
+}
+
+/// The model inductances and the half's (u, v) over the Table I grid (the half bends θ/2).
+pub fn grid_samples(geometry: &JointGeometry) -> Result<GridSamples> {
+    let mut out = GridSamples::default();
+    for whole in model_grid() {
         let half = whole.scaled(0.5);
-        l.push(section_inductances(geometry, half)?);
-        u.push(half.u_rad);
-        v.push(half.v_rad);
+        out.inductances_h.push(section_inductances(geometry, half)?);
+        out.u_rad.push(half.u_rad);
+        out.v_rad.push(half.v_rad);
     }
-    Ok((l, u, v))
+    Ok(out)
 }
 
 /// Computes Table I for `geometry` (degree-4 polynomials, in-sample residuals as in the paper).
 pub fn table1(geometry: &JointGeometry) -> Result<Table1> {
     geometry.validate()?;
-    let (l, _u, v) = grid_samples(geometry)?;
+    let GridSamples { inductances_h: l, v_rad: v, .. } = grid_samples(geometry)?;
     let col = |f: &dyn Fn(&[f64; 4]) -> f64| l.iter().map(f).collect::<Vec<f64>>();
     let l1 = col(&|x| x[0]);
     let l2 = col(&|x| x[1]);
@@ -108,7 +116,7 @@ mod tests {
     #[test]
     fn row4_only_has_three_usable_terms() {
         let g = JointGeometry::default();
-        let (l, _u, v) = grid_samples(&g).expect("valid");
+        let GridSamples { inductances_h: l, v_rad: v, .. } = grid_samples(&g).expect("valid");
         let n = l.len();
         let scale = l.iter().map(|x| (x[0] - x[2]).abs()).fold(0.0, f64::max);
         let cols = |x: &[f64; 4]| {

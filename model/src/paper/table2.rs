@@ -158,7 +158,10 @@ mod tests {
     fn more_circuits_see_more_of_the_displacement() {
         let t = table2(&JointGeometry::default()).expect("default geometry is valid");
         for r in &t.rows {
-            eprintln!("{} circuits: d {:.3} mm, l {:.3} mm, theta {:.3} deg (paper {} {} {})", r.circuits, r.d_err_mm, r.l_err_mm, r.theta_err_deg, r.paper_d_err_mm, r.paper_l_err_mm, r.paper_theta_err_deg);
+            eprintln!(
+                "{} circuits: d {:.3} mm, l {:.3} mm, theta {:.3} deg (paper {} {} {})",
+                r.circuits, r.d_err_mm, r.l_err_mm, r.theta_err_deg, r.paper_d_err_mm, r.paper_l_err_mm, r.paper_theta_err_deg
+            );
         }
         let d: Vec<f64> = t.rows.iter().map(|r| r.d_err_mm.abs()).collect();
         // One constant-curvature section cannot see a level S-shape at all.

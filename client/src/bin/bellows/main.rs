@@ -11,7 +11,7 @@ use clap::{Parser, Subcommand};
 
 /// Shape sensing for bellows-driven continuum joints.
 #[derive(Debug, Parser)]
-#[command(name = "bellows", version, about, propagate_version = true)]
+#[command(name = "bellows", version, propagate_version = true)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

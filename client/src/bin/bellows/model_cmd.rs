@@ -94,7 +94,9 @@ impl GeometryArgs {
         let circuit = match (&self.s, &self.turns) {
             (None, None) => CircuitLayout::evenly_spaced(self.coils, pitch),
             (Some(s), None) => CircuitLayout { arc_positions_m: s.clone(), turns: CircuitLayout::evenly_spaced(s.len(), pitch).turns },
-            (None, Some(t)) => CircuitLayout { arc_positions_m: CircuitLayout::evenly_spaced(t.len(), pitch).arc_positions_m, turns: t.clone() },
+            (None, Some(t)) => {
+                CircuitLayout { arc_positions_m: CircuitLayout::evenly_spaced(t.len(), pitch).arc_positions_m, turns: t.clone() }
+            }
             (Some(s), Some(t)) => CircuitLayout { arc_positions_m: s.clone(), turns: t.clone() },
         };
         let g = JointGeometry {
@@ -208,7 +210,10 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             println!("Table I: model estimates of v_a (4th-order polynomials, 243 poses)");
             println!("{:<32} {:>10} {:>12} {:>12} {:>12} {:>6}", "regression", "RMSE (°)", "R²", "paper RMSE", "paper R²", "terms");
             for r in &t.rows {
-                println!("{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}", r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms);
+                println!(
+                    "{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}",
+                    r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms
+                );
             }
             Ok(())
         }

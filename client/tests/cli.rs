@@ -1,0 +1,133 @@
+//! The `bellows` binary as a user runs it: exit codes, JSON field names, errors.
+
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn bellows(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bellows")).args(args).output().expect("the bellows binary runs")
+}
+
+/// Runs a command that must succeed and print one JSON object.
+fn json(args: &[&str]) -> Value {
+    let out = bellows(args);
+    assert!(out.status.success(), "{args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    assert_eq!(text.lines().count(), 1, "one JSON object on one line: {text}");
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v[key].as_f64().unwrap_or_else(|| panic!("{key} missing or not a number in {v}"))
+}
+
+#[test]
+fn table1_json_has_the_papers_rows() {
+    let v = json(&["model", "table1", "--json"]);
+    let rows = v["rows"].as_array().expect("rows array");
+    assert_eq!(rows.len(), 4);
+    for key in ["rmse_deg", "r2", "paper_rmse_deg", "paper_r2", "terms"] {
+        num(&rows[0], key);
+    }
+    assert_eq!(rows[0]["regression"], "v_a = f(L1a)");
+    assert_eq!(rows[2]["terms"], 15);
+    assert_eq!(num(&rows[0], "paper_rmse_deg"), 0.323);
+    // Rows 1–3 within 25 % of the paper.
+    for row in &rows[..3] {
+        let (ours, paper) = (num(row, "rmse_deg"), num(row, "paper_rmse_deg"));
+        assert!((ours - paper).abs() <= 0.25 * paper, "{row}");
+    }
+}
+
+#[test]
+fn table2_json_has_three_rows() {
+    let v = json(&["model", "table2", "--json"]);
+    let rows = v["rows"].as_array().expect("rows array");
+    assert_eq!(rows.iter().map(|r| r["circuits"].as_u64()).collect::<Vec<_>>(), vec![Some(1), Some(2), Some(3)]);
+    for key in ["d_err_mm", "l_err_mm", "theta_err_deg", "paper_d_err_mm", "paper_l_err_mm", "paper_theta_err_deg"] {
+        num(&rows[1], key);
+    }
+    assert!(num(&rows[0], "d_err_mm").abs() > num(&rows[2], "d_err_mm").abs());
+}
+
+#[test]
+fn fig6_ratio_is_about_two_orders_of_magnitude() {
+    let r = num(&json(&["model", "fig6", "--json"]), "ratio");
+    assert!((50.0..500.0).contains(&r), "{r}");
+}
+
+#[test]
+fn mutual_by_both_methods_agrees() {
+    let base = [
+        "model",
+        "mutual",
+        "--c1",
+        "0,0,0",
+        "--n1",
+        "0,0,1",
+        "--r1",
+        "0.0245",
+        "--c2",
+        "0.003,-0.002,0.008",
+        "--n2",
+        "0,0,1",
+        "--r2",
+        "0.0245",
+        "--json",
+    ];
+    let fast = num(&json(&base), "mutual_h");
+    let mut args = base.to_vec();
+    args.extend(["--method", "neumann"]);
+    let neumann = num(&json(&args), "mutual_h");
+    assert!(fast > 0.0 && ((fast - neumann) / neumann).abs() < 1e-9, "{fast} vs {neumann}");
+}
+
+#[test]
+fn mutual_rejects_a_non_unit_normal_with_a_clear_message() {
+    let out = bellows(&[
+        "model", "mutual", "--c1", "0,0,0", "--n1", "0,1,1", "--r1", "0.02", "--c2", "0,0,0.01", "--n2", "0,0,1", "--r2", "0.02",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("loop 1") && err.contains("unit vector"), "{err}");
+    let out =
+        bellows(&["model", "mutual", "--c1", "0,0", "--n1", "0,0,1", "--r1", "0.02", "--c2", "0,0,0.01", "--n2", "0,0,1", "--r2", "0.02"]);
+    assert_eq!(out.status.code(), Some(2), "a malformed vector is a usage error");
+}
+
+#[test]
+fn section_reports_four_inductances_and_frequencies() {
+    let v = json(&["model", "section", "--u", "0", "--v", "-0.3", "--json"]);
+    let l: Vec<f64> = v["inductance_h"].as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect();
+    let f: Vec<f64> = v["frequency_hz"].as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect();
+    assert_eq!((l.len(), f.len()), (4, 4));
+    // v < 0 bends towards bellows 3: its coils close up.
+    assert!(l[2] > l[0] && f[2] < f[0]);
+    // Custom coil positions and turns.
+    let v = json(&["model", "section", "--u", "0.1", "--v", "0", "--hs", "0.05", "--s", "0.01,0.02,0.03", "--turns", "1,3,1", "--json"]);
+    assert_eq!(v["inductance_h"].as_array().map(Vec::len), Some(4));
+    let out = bellows(&["model", "section", "--u", "0", "--v", "0", "--s", "0.01,0.02", "--turns", "1,2,1"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("2 coil positions but 3 turn counts"));
+}
+
+#[test]
+fn design_reports_the_sensor_figures() {
+    let v = json(&["model", "design", "--json"]);
+    for key in ["inductance_h", "frequency_hz", "dl_dtheta_h_per_rad", "df_dtheta_hz_per_rad", "q_factor"] {
+        num(&v, key);
+    }
+    let thick = json(&["model", "design", "--coils", "8", "--json"]);
+    assert!(num(&thick, "inductance_h") < num(&v, "inductance_h"));
+    let out = bellows(&["model", "design", "--loop-radius-m", "-0.01"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("loop radius must be positive"));
+}
+
+#[test]
+fn bench_prints_its_figures() {
+    let v = json(&["model", "bench", "--json"]);
+    for key in ["mutual_us", "section_us", "fit_200k_ms"] {
+        assert!(num(&v, key) > 0.0);
+    }
+}
