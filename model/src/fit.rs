@@ -302,7 +302,15 @@ pub fn evaluate(polynomial: &Polynomial, inputs: &[&[f64]], target: &[f64]) -> R
         sse += (target[i] - y).powi(2);
         sst += (target[i] - mean).powi(2);
     }
-    let r2 = if sst > 0.0 { 1.0 - sse / sst } else { f64::NAN };
+    // R² is undefined for a constant target; report 1 for an exact fit and 0
+    // otherwise rather than pass a NaN on into stored statistics.
+    let r2 = if sst > 0.0 {
+        1.0 - sse / sst
+    } else if sse <= f64::EPSILON * n as f64 {
+        1.0
+    } else {
+        0.0
+    };
     Ok(FitStats { rmse: (sse / n as f64).sqrt(), r2, samples: n })
 }
 
@@ -462,6 +470,15 @@ mod tests {
         for k in 0..terms {
             assert!((c[k] - big.polynomial.coefficients[k]).abs() < 1e-9, "term {k}");
         }
+    }
+
+    #[test]
+    fn constant_target_has_a_finite_r2() {
+        let x: Vec<f64> = (0..20).map(f64::from).collect();
+        let y = vec![3.0; 20];
+        let f = fit(&[&x], &y, 2).expect("well posed");
+        assert_eq!(f.stats.r2, 1.0);
+        assert!(f.stats.rmse < 1e-12);
     }
 
     #[test]

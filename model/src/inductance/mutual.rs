@@ -34,18 +34,26 @@ pub struct Loop {
 impl Loop {
     /// A loop, validated: finite centre, unit normal (to 1e-9), positive radius.
     pub fn new(centre_m: Vector3<f64>, normal: Vector3<f64>, radius_m: f64) -> Result<Self> {
-        for (what, c) in [("loop centre x", centre_m.x), ("loop centre y", centre_m.y), ("loop centre z", centre_m.z)] {
-            finite(what, c)?;
+        let l = Loop { centre_m, normal, radius_m };
+        l.validate()?;
+        Ok(l)
+    }
+
+    /// Checks the loop (the fields are public, so a loop may be built without [`Loop::new`]).
+    pub fn validate(&self) -> Result<()> {
+        let c = self.centre_m;
+        for (what, v) in [("loop centre x", c.x), ("loop centre y", c.y), ("loop centre z", c.z)] {
+            finite(what, v)?;
         }
-        for c in normal.iter() {
-            finite("loop normal component", *c)?;
+        for v in self.normal.iter() {
+            finite("loop normal component", *v)?;
         }
-        let norm = normal.norm();
+        let norm = self.normal.norm();
         if (norm - 1.0).abs() > 1e-9 {
             return Err(ModelError::NotUnit { what: "loop normal", norm });
         }
-        positive("loop radius", radius_m)?;
-        Ok(Loop { centre_m, normal, radius_m })
+        positive("loop radius", self.radius_m)?;
+        Ok(())
     }
 
     /// Two unit vectors (e1, e2) spanning the loop's plane with e1 × e2 = normal,
@@ -111,6 +119,8 @@ pub fn mutual_fast(a: &Loop, b: &Loop) -> Result<f64> {
 /// Every pair of coils on one bellows of a constant-curvature section has
 /// such a plane: the one normal to the bending axis.
 pub fn mutual_fast_with(a: &Loop, b: &Loop, mirror_normal: Option<Vector3<f64>>, rel_tol: f64) -> Result<(f64, usize)> {
+    a.validate()?;
+    b.validate()?;
     let (e1, e2) = match mirror_normal {
         Some(m) => {
             let e1 = m.cross(&b.normal);
@@ -263,6 +273,8 @@ impl Default for NeumannOptions {
 /// M by the Neumann double integral (Eq. 7) on an N×N periodic trapezoid grid.
 /// Returns the value and the number of points per loop it converged at.
 pub fn mutual_neumann(a: &Loop, b: &Loop, opts: NeumannOptions) -> Result<(f64, usize)> {
+    a.validate()?;
+    b.validate()?;
     let mut n = 32;
     let mut prev = neumann_fixed(a, b, n)?;
     loop {
@@ -447,6 +459,16 @@ mod tests {
         assert!(matches!(Loop::new(c, Vector3::z(), 0.0), Err(ModelError::NotPositive { .. })));
         assert!(matches!(Loop::new(c, Vector3::z(), -1.0), Err(ModelError::NotPositive { .. })));
         assert!(matches!(Loop::new(Vector3::new(f64::NAN, 0.0, 0.0), Vector3::z(), R), Err(ModelError::NotFinite { .. })));
+    }
+
+    #[test]
+    fn loops_built_by_hand_are_checked_too() {
+        let a = lp([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], R);
+        let bad = Loop { centre_m: Vector3::new(0.0, f64::NAN, 0.01), ..a };
+        assert!(matches!(mutual_fast(&a, &bad), Err(ModelError::NotFinite { .. })));
+        assert!(matches!(mutual_neumann(&bad, &a, NeumannOptions::default()), Err(ModelError::NotFinite { .. })));
+        let tiny = Loop { radius_m: 0.0, ..a };
+        assert!(matches!(mutual_fast(&tiny, &a), Err(ModelError::NotPositive { .. })));
     }
 
     #[test]
