@@ -48,7 +48,8 @@ pub fn coil_loop(frame: &Frame, bellows_offset_m: f64, bellows: usize, radius_m:
     Ok(Loop { centre_m: centre.coords, normal, radius_m })
 }
 
-/// Inductance of a circuit of arbitrary loops (Eq. 4): Σ L'(N_i) + Σ_{i≠j} N_i N_j M_ij.
+/// Inductance of a circuit of arbitrary loops (Eq. 4): Σ L'(N_i) + Σ_{i≠j} N_i N_j M_ij,
+/// each M refined to [`mutual::SECTION_REL_TOL`] (errors near 1e-14).
 pub fn circuit_inductance(loops: &[Loop], turns: &[u32], wire_radius_m: f64) -> Result<f64> {
     if loops.len() != turns.len() {
         return Err(ModelError::Dimension(format!("{} loops but {} turn counts", loops.len(), turns.len())));
@@ -58,7 +59,7 @@ pub fn circuit_inductance(loops: &[Loop], turns: &[u32], wire_radius_m: f64) -> 
         total += self_inductance(ni, li.radius_m, wire_radius_m)?;
         for (lj, &nj) in loops.iter().zip(turns).skip(i + 1) {
             // M is symmetric: each unordered pair counts twice in Σ_{i≠j}.
-            total += 2.0 * f64::from(ni) * f64::from(nj) * mutual_fast(li, lj)?;
+            total += 2.0 * f64::from(ni) * f64::from(nj) * mutual::mutual_fast_with(li, lj, None, mutual::SECTION_REL_TOL)?.0;
         }
     }
     Ok(total)

@@ -28,5 +28,6 @@ pub mod geometry;
 pub mod inductance;
 pub mod kinematics;
 pub mod paper;
+pub mod sim;
 
 pub use error::{ModelError, Result};

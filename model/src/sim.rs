@@ -1,0 +1,19 @@
+//! The simulated joint: the plant the mock device reports on.
+//!
+//! Deliberately richer than the estimator's model, so that experiments on it
+//! test something: non-uniform curvature from the loads ([`rod`]), regulators
+//! with lag and saturation ([`regulator`]), as-built coil errors the host does
+//! not know ([`sensor`]), the LDC1614's conversion ([`ldc`]) and a noisy,
+//! biased IMU ([`imu`]). Everything is pure and steps in whatever time it is
+//! given, so the same code runs in real time inside the mock and in virtual
+//! time in the experiments.
+
+pub mod imu;
+pub mod joint;
+pub mod ldc;
+pub mod regulator;
+pub mod rng;
+pub mod rod;
+pub mod sensor;
+
+pub use joint::{SimConfig, SimJoint};

@@ -1,0 +1,243 @@
+//! The whole simulated joint: regulators → bellows pressures → rod shape →
+//! as-built coil inductances → tank frequencies, plus the IMU's view.
+
+use nalgebra::{Rotation3, UnitQuaternion};
+use serde::{Deserialize, Serialize};
+
+use super::imu::{ImuParams, SimImu};
+use super::regulator::Regulator;
+use super::rng::SimRng;
+use super::rod::{Rod, RodParams};
+use super::sensor::{AsBuilt, BuildTolerances};
+use crate::error::{ModelError, Result, finite};
+use crate::geometry::JointGeometry;
+use crate::kinematics::{Bend, Frame};
+
+/// The default seed of the build errors, the IMU bias and all noise.
+pub const DEFAULT_SEED: u64 = 0xB311_0005;
+
+/// Everything that defines a simulated joint (defaults: docs/simulator.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimConfig {
+    /// The joint as drawn; the build errs from it by `tolerances`.
+    pub geometry: JointGeometry,
+    /// Mechanics.
+    pub rod: RodParams,
+    /// Build errors the host does not know.
+    pub tolerances: BuildTolerances,
+    /// IMU error model.
+    pub imu: ImuParams,
+    /// Regulator first-order lag, seconds.
+    pub regulator_time_constant_s: f64,
+    /// Regulator output ceiling (gauge), pascals.
+    pub regulator_max_pa: f64,
+    /// Seed of the build errors, the IMU bias and all noise.
+    pub seed: u64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            geometry: JointGeometry::default(),
+            rod: RodParams::default(),
+            tolerances: BuildTolerances::default(),
+            imu: ImuParams::default(),
+            regulator_time_constant_s: 0.05,
+            regulator_max_pa: 0.62e6,
+            seed: DEFAULT_SEED,
+        }
+    }
+}
+
+impl SimConfig {
+    /// A joint built exactly to drawing with a perfect IMU: for tests that
+    /// compare against the model to the last digit.
+    pub fn exact() -> Self {
+        SimConfig { tolerances: BuildTolerances::EXACT, imu: ImuParams { noise_rad: 0.0, bias_rad: 0.0 }, ..Default::default() }
+    }
+}
+
+/// The simulated joint.
+#[derive(Debug, Clone)]
+pub struct SimJoint {
+    rod: Rod,
+    regulators: [Regulator; 4],
+    commands_pa: [f64; 4],
+    sensor: AsBuilt,
+    imu: SimImu,
+    rng: SimRng,
+    /// Relative inductance drop per channel from nearby metal (eddy currents), 0 = none.
+    metal_bias: [f64; 4],
+    time_s: f64,
+}
+
+impl SimJoint {
+    /// Builds the joint (draws its as-built errors) and lets it hang at rest.
+    pub fn new(config: &SimConfig) -> Result<Self> {
+        let mut rng = SimRng::new(config.seed);
+        let mut rod_params = config.rod.clone();
+        rod_params.length_m = config.geometry.cable_length_m;
+        rod_params.bellows_offset_m = config.geometry.bellows_offset_m;
+        let rod = Rod::new(rod_params)?;
+        let sensor = AsBuilt::build(&config.geometry, &config.tolerances, &mut rng)?;
+        let imu = SimImu::new(config.imu, &mut rng);
+        let reg = Regulator::new(config.regulator_time_constant_s, config.regulator_max_pa)?;
+        Ok(SimJoint { rod, regulators: [reg; 4], commands_pa: [0.0; 4], sensor, imu, rng, metal_bias: [0.0; 4], time_s: 0.0 })
+    }
+
+    /// Simulated time since start, seconds.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// Sets the four regulator commands (gauge, Pa). Non-finite values are refused.
+    pub fn set_commands_pa(&mut self, commands: [f64; 4]) -> Result<()> {
+        for c in commands {
+            finite("regulator command", c)?;
+        }
+        self.commands_pa = commands;
+        Ok(())
+    }
+
+    /// The present commands.
+    pub fn commands_pa(&self) -> [f64; 4] {
+        self.commands_pa
+    }
+
+    /// Bellows pressures now (regulator outputs), Pa.
+    pub fn pressures_pa(&self) -> [f64; 4] {
+        self.regulators.map(|r| r.output_pa)
+    }
+
+    /// Advances the joint by `dt_s` seconds.
+    pub fn step(&mut self, dt_s: f64) {
+        for (r, &c) in self.regulators.iter_mut().zip(&self.commands_pa) {
+            r.step(dt_s, c);
+        }
+        self.rod.step(dt_s, self.pressures_pa());
+        self.time_s += dt_s;
+    }
+
+    /// Sets the regulators to their commands at once and lets the rod settle
+    /// (a joint left long enough at constant pressure).
+    pub fn settle(&mut self) -> Result<()> {
+        for (r, &c) in self.regulators.iter_mut().zip(&self.commands_pa) {
+            r.output_pa = c.clamp(0.0, r.max_output_pa);
+        }
+        self.rod.settle(self.pressures_pa())
+    }
+
+    /// Changes the payload.
+    pub fn set_payload_kg(&mut self, kg: f64) -> Result<()> {
+        self.rod.set_payload_kg(kg)
+    }
+
+    /// Changes the lateral force at the distal plate (base coordinates, N).
+    pub fn set_tip_force_n(&mut self, force: [f64; 3]) -> Result<()> {
+        self.rod.set_tip_force_n(force)
+    }
+
+    /// Puts metal near a channel's bellows: its inductance drops by `fraction`.
+    pub fn set_metal_bias(&mut self, channel: usize, fraction: f64) -> Result<()> {
+        finite("metal bias", fraction)?;
+        if !(0.0..0.5).contains(&fraction) {
+            return Err(ModelError::OutOfRange { what: "metal bias", value: fraction, min: 0.0, max: 0.5 });
+        }
+        let slot = self.metal_bias.get_mut(channel).ok_or_else(|| ModelError::Geometry(format!("no channel {channel}")))?;
+        *slot = fraction;
+        Ok(())
+    }
+
+    /// True circuit inductances now, including any metal bias, henries.
+    pub fn inductances_h(&self) -> Result<[f64; 4]> {
+        let mut l = self.sensor.inductances(&self.rod)?;
+        for (x, b) in l.iter_mut().zip(&self.metal_bias) {
+            *x *= 1.0 - b;
+        }
+        Ok(l)
+    }
+
+    /// True tank frequencies now, hertz.
+    pub fn frequencies_hz(&self) -> Result<[f64; 4]> {
+        self.sensor.frequencies(self.inductances_h()?)
+    }
+
+    /// The as-built sensor (what the host does not know).
+    pub fn as_built(&self) -> &AsBuilt {
+        &self.sensor
+    }
+
+    /// Mechanics.
+    pub fn rod(&self) -> &Rod {
+        &self.rod
+    }
+
+    /// Frame of the distal plate.
+    pub fn tip_frame(&self) -> Frame {
+        self.rod.tip_frame()
+    }
+
+    /// True rotation of the distal plate relative to the base.
+    pub fn tip_rotation(&self) -> Rotation3<f64> {
+        self.tip_frame().rotation
+    }
+
+    /// What the IMU reads now (draws noise).
+    pub fn imu_reading(&mut self) -> UnitQuaternion<f64> {
+        let truth = self.tip_rotation();
+        self.imu.read(&truth, &mut self.rng)
+    }
+
+    /// True (proximal, distal) halves read as constant-curvature sections.
+    pub fn half_bends(&self) -> Result<(Bend, Bend)> {
+        self.rod.half_bends()
+    }
+
+    /// The simulator's random source (for readout noise drawn by the caller).
+    pub fn rng(&mut self) -> &mut SimRng {
+        &mut self.rng
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pressure_step_moves_the_joint_and_the_inductances() {
+        let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
+        j.set_commands_pa([0.2e6; 4]).expect("finite");
+        j.settle().expect("settles");
+        let l0 = j.inductances_h().expect("valid");
+        // ΔP₃ > 0 bends towards bellows 1: ch0 (bellows 1, distal) rises.
+        j.set_commands_pa([0.15e6, 0.2e6, 0.25e6, 0.2e6]).expect("finite");
+        for _ in 0..3000 {
+            j.step(1e-3);
+        }
+        let l1 = j.inductances_h().expect("valid");
+        assert!(l1[0] > l0[0] && l1[2] < l0[2], "{l0:?} → {l1:?}");
+        let (prox, dist) = j.half_bends().expect("valid");
+        assert!(prox.v_rad > 0.25 && dist.v_rad > 0.25, "{prox:?} {dist:?}");
+        assert!((j.pressures_pa()[2] - 0.25e6).abs() < 1.0);
+        assert!(j.set_commands_pa([f64::NAN, 0.0, 0.0, 0.0]).is_err());
+    }
+
+    #[test]
+    fn metal_lowers_one_channel() {
+        let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
+        let l0 = j.inductances_h().expect("valid");
+        j.set_metal_bias(1, 0.01).expect("in range");
+        let l1 = j.inductances_h().expect("valid");
+        assert!((l1[1] / l0[1] - 0.99).abs() < 1e-12 && l1[0] == l0[0]);
+        assert!(j.set_metal_bias(7, 0.01).is_err());
+    }
+
+    #[test]
+    fn same_seed_same_joint() {
+        let a = SimJoint::new(&SimConfig::default()).expect("defaults");
+        let b = SimJoint::new(&SimConfig::default()).expect("defaults");
+        assert_eq!(a.inductances_h().expect("valid"), b.inductances_h().expect("valid"));
+        let c = SimJoint::new(&SimConfig { seed: 1, ..Default::default() }).expect("valid");
+        assert_ne!(a.inductances_h().expect("valid"), c.inductances_h().expect("valid"));
+    }
+}
