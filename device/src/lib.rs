@@ -1,7 +1,9 @@
 //! # bellows-device
 //!
 //! Everything between the host and the hardware: the bridge wire protocol
-//! (framing, messages by direction), the LDC1614 driver over register
-//! passthrough, the serial transport that survives unplugging, and the mock
-//! bridge and IMU that speak the same bytes over pseudo-terminals. The device
-//! issue fills it; the maths it needs comes from `bellows-model`.
+//! ([`protocol`]: framing, messages by direction), the LDC1614 driver over
+//! register passthrough, the serial transport that survives unplugging, and
+//! the mock bridge and IMU that speak the same bytes over pseudo-terminals.
+//! The maths it needs (the simulated joint) comes from `bellows-model`.
+
+pub mod protocol;

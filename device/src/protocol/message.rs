@@ -1,0 +1,504 @@
+//! The bridge's messages, split by direction, with their byte layouts.
+//!
+//! All multi-byte fields are little-endian. docs/bridge-protocol.md is the
+//! specification; these types are its only implementation on the host and in
+//! the mock, so the two cannot drift apart.
+
+use super::frame::RawFrame;
+
+/// The protocol version this implementation speaks (identify reply byte 0).
+pub const PROTOCOL_VERSION: u8 = 1;
+
+/// Capability bits of the identify reply.
+pub mod capability {
+    /// An LDC1614 sits on the bridge's I²C bus.
+    pub const LDC1614: u32 = 1 << 0;
+    /// Four regulator outputs (DACs).
+    pub const REGULATORS: u32 = 1 << 1;
+    /// The output watchdog is implemented.
+    pub const OUTPUT_WATCHDOG: u32 = 1 << 2;
+    /// Streaming faster than the I²C bus allows (the mock's stress mode).
+    pub const STRESS: u32 = 1 << 3;
+}
+
+/// Message type codes. Host → bridge are below 0x80, bridge → host above.
+pub mod kind {
+    /// Host: ask for the identify reply.
+    pub const IDENTIFY: u8 = 0x01;
+    /// Host: write an LDC1614 register.
+    pub const WRITE_REGISTER: u8 = 0x02;
+    /// Host: read an LDC1614 register.
+    pub const READ_REGISTER: u8 = 0x03;
+    /// Host: start streaming samples.
+    pub const START_STREAM: u8 = 0x04;
+    /// Host: stop streaming.
+    pub const STOP_STREAM: u8 = 0x05;
+    /// Host: set the four regulator outputs.
+    pub const SET_OUTPUTS: u8 = 0x06;
+    /// Host: I am alive (feeds the output watchdog).
+    pub const HEARTBEAT: u8 = 0x07;
+    /// Host: configure the output watchdog.
+    pub const CONFIGURE_WATCHDOG: u8 = 0x08;
+    /// Host: ask for a status report now.
+    pub const GET_STATUS: u8 = 0x09;
+    /// Bridge: identify reply.
+    pub const IDENTIFY_REPLY: u8 = 0x81;
+    /// Bridge: a register's value.
+    pub const REGISTER_VALUE: u8 = 0x82;
+    /// Bridge: one four-channel sample.
+    pub const SAMPLE: u8 = 0x83;
+    /// Bridge: a command was carried out.
+    pub const ACK: u8 = 0x84;
+    /// Bridge: a command failed, or an asynchronous fault.
+    pub const ERROR: u8 = 0x85;
+    /// Bridge: periodic status.
+    pub const STATUS: u8 = 0x86;
+}
+
+/// A message from the host to the bridge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HostMessage {
+    /// Ask for [`BridgeMessage::IdentifyReply`].
+    Identify,
+    /// Write `value` to LDC1614 register `addr`.
+    WriteRegister {
+        /// Register address.
+        addr: u8,
+        /// Value.
+        value: u16,
+    },
+    /// Read LDC1614 register `addr`.
+    ReadRegister {
+        /// Register address.
+        addr: u8,
+    },
+    /// Start streaming one sample every `period_us` microseconds.
+    StartStream {
+        /// Sample period, µs (≥ 100).
+        period_us: u32,
+    },
+    /// Stop streaming.
+    StopStream,
+    /// Set the four DAC outputs (counts).
+    SetOutputs {
+        /// DAC counts of regulators 1…4.
+        counts: [u16; 4],
+    },
+    /// Feed the output watchdog.
+    Heartbeat,
+    /// Configure the output watchdog.
+    ConfigureWatchdog {
+        /// Silence from the host after which outputs go safe, ms (≥ 10).
+        timeout_ms: u16,
+        /// DAC counts of the safe state.
+        safe_counts: [u16; 4],
+    },
+    /// Ask for [`BridgeMessage::Status`] now.
+    GetStatus,
+}
+
+/// Error codes of [`BridgeMessage::Error`].
+pub mod error_code {
+    /// The message type is not known.
+    pub const UNKNOWN_TYPE: u8 = 1;
+    /// The payload has the wrong length for its type.
+    pub const BAD_LENGTH: u8 = 2;
+    /// An argument is out of range (e.g. a reserved register, a period too short).
+    pub const BAD_ARGUMENT: u8 = 3;
+    /// The I²C transaction with the LDC1614 failed.
+    pub const I2C: u8 = 4;
+    /// The output watchdog fired; outputs are in the safe state.
+    pub const WATCHDOG: u8 = 5;
+    /// Samples were lost: the host did not keep up, or the bus did not.
+    pub const OVERFLOW: u8 = 6;
+}
+
+/// A message from the bridge to the host.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BridgeMessage {
+    /// Who the bridge is.
+    IdentifyReply {
+        /// [`PROTOCOL_VERSION`] of the bridge.
+        protocol_version: u8,
+        /// Firmware version (major, minor, patch).
+        firmware: [u8; 3],
+        /// [`capability`] bits.
+        capabilities: u32,
+        /// Rate of the bridge's microsecond clock as measured by its crystal, Hz (nominally 1 000 000).
+        clock_hz: u32,
+        /// Sensor channels.
+        channels: u8,
+    },
+    /// A register's value, in answer to a read.
+    RegisterValue {
+        /// Register address.
+        addr: u8,
+        /// Value.
+        value: u16,
+    },
+    /// One four-channel conversion set.
+    Sample(Sample),
+    /// The command with frame sequence `for_seq` was carried out.
+    Ack {
+        /// Sequence number of the host frame acknowledged.
+        for_seq: u16,
+        /// Its type.
+        for_type: u8,
+    },
+    /// A command failed (`for_seq` names it) or an asynchronous fault (`for_seq` 0, `for_type` 0).
+    Error {
+        /// Sequence number of the host frame, or 0.
+        for_seq: u16,
+        /// Its type, or 0.
+        for_type: u8,
+        /// [`error_code`].
+        code: u8,
+        /// Code-specific detail (the register address, the samples lost, …).
+        detail: u16,
+    },
+    /// Periodic status (every 100 ms while streaming, and on request).
+    Status(Status),
+}
+
+/// A sample as the bridge read it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Sample {
+    /// Bridge-assigned sample counter (increments per conversion set, wraps at 2³²).
+    pub sample_seq: u32,
+    /// Bridge clock when STATUS was read for this set, µs (wraps at 2³²).
+    pub time_us: u32,
+    /// The STATUS register read before the data.
+    pub status: u16,
+    /// (DATAx_MSB << 16) | DATAx_LSB for x = 0…3, error bits included.
+    pub data: [u32; 4],
+}
+
+/// The bridge's periodic status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Status {
+    /// Bridge clock, µs.
+    pub time_us: u32,
+    /// Samples waiting in the bridge's transmit buffer.
+    pub buffered: u16,
+    /// Samples lost since start (buffer full or conversion overwritten).
+    pub overflows: u32,
+    /// Failed I²C transactions since start.
+    pub i2c_errors: u16,
+    /// Host frames dropped for bad CRC or framing since start.
+    pub rx_errors: u16,
+    /// 1 while the output watchdog holds the outputs safe.
+    pub watchdog_tripped: u8,
+    /// DAC counts now on the outputs.
+    pub outputs: [u16; 4],
+}
+
+/// Why a well-framed payload is not a valid message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessageError {
+    /// The type code is not defined in this direction.
+    UnknownType(u8),
+    /// The payload length does not fit the type.
+    BadLength {
+        /// Type code.
+        msg_type: u8,
+        /// Length received.
+        len: usize,
+    },
+}
+
+struct Reader<'a>(&'a [u8]);
+
+impl Reader<'_> {
+    fn u8(&mut self) -> u8 {
+        let (v, rest) = self.0.split_first().map(|(v, r)| (*v, r)).unwrap_or((0, &[]));
+        self.0 = rest;
+        v
+    }
+    fn u16(&mut self) -> u16 {
+        u16::from_le_bytes([self.u8(), self.u8()])
+    }
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes([self.u8(), self.u8(), self.u8(), self.u8()])
+    }
+    fn u16x4(&mut self) -> [u16; 4] {
+        [self.u16(), self.u16(), self.u16(), self.u16()]
+    }
+}
+
+fn check(msg_type: u8, payload: &[u8], len: usize) -> Result<Reader<'_>, MessageError> {
+    if payload.len() == len { Ok(Reader(payload)) } else { Err(MessageError::BadLength { msg_type, len: payload.len() }) }
+}
+
+fn put_u16x4(out: &mut Vec<u8>, v: &[u16; 4]) {
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
+impl HostMessage {
+    /// Type code.
+    pub fn kind(&self) -> u8 {
+        match self {
+            HostMessage::Identify => kind::IDENTIFY,
+            HostMessage::WriteRegister { .. } => kind::WRITE_REGISTER,
+            HostMessage::ReadRegister { .. } => kind::READ_REGISTER,
+            HostMessage::StartStream { .. } => kind::START_STREAM,
+            HostMessage::StopStream => kind::STOP_STREAM,
+            HostMessage::SetOutputs { .. } => kind::SET_OUTPUTS,
+            HostMessage::Heartbeat => kind::HEARTBEAT,
+            HostMessage::ConfigureWatchdog { .. } => kind::CONFIGURE_WATCHDOG,
+            HostMessage::GetStatus => kind::GET_STATUS,
+        }
+    }
+
+    /// Payload bytes.
+    pub fn payload(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(10);
+        match self {
+            HostMessage::Identify | HostMessage::StopStream | HostMessage::Heartbeat | HostMessage::GetStatus => {}
+            HostMessage::WriteRegister { addr, value } => {
+                out.push(*addr);
+                out.extend_from_slice(&value.to_le_bytes());
+            }
+            HostMessage::ReadRegister { addr } => out.push(*addr),
+            HostMessage::StartStream { period_us } => out.extend_from_slice(&period_us.to_le_bytes()),
+            HostMessage::SetOutputs { counts } => put_u16x4(&mut out, counts),
+            HostMessage::ConfigureWatchdog { timeout_ms, safe_counts } => {
+                out.extend_from_slice(&timeout_ms.to_le_bytes());
+                put_u16x4(&mut out, safe_counts);
+            }
+        }
+        out
+    }
+
+    /// Parses a frame received by the bridge.
+    pub fn parse(frame: &RawFrame) -> Result<Self, MessageError> {
+        let (t, p) = (frame.msg_type, frame.payload.as_slice());
+        Ok(match t {
+            kind::IDENTIFY => check(t, p, 0).map(|_| HostMessage::Identify)?,
+            kind::WRITE_REGISTER => {
+                let mut r = check(t, p, 3)?;
+                HostMessage::WriteRegister { addr: r.u8(), value: r.u16() }
+            }
+            kind::READ_REGISTER => HostMessage::ReadRegister { addr: check(t, p, 1)?.u8() },
+            kind::START_STREAM => HostMessage::StartStream { period_us: check(t, p, 4)?.u32() },
+            kind::STOP_STREAM => check(t, p, 0).map(|_| HostMessage::StopStream)?,
+            kind::SET_OUTPUTS => HostMessage::SetOutputs { counts: check(t, p, 8)?.u16x4() },
+            kind::HEARTBEAT => check(t, p, 0).map(|_| HostMessage::Heartbeat)?,
+            kind::CONFIGURE_WATCHDOG => {
+                let mut r = check(t, p, 10)?;
+                HostMessage::ConfigureWatchdog { timeout_ms: r.u16(), safe_counts: r.u16x4() }
+            }
+            kind::GET_STATUS => check(t, p, 0).map(|_| HostMessage::GetStatus)?,
+            other => return Err(MessageError::UnknownType(other)),
+        })
+    }
+}
+
+impl BridgeMessage {
+    /// Type code.
+    pub fn kind(&self) -> u8 {
+        match self {
+            BridgeMessage::IdentifyReply { .. } => kind::IDENTIFY_REPLY,
+            BridgeMessage::RegisterValue { .. } => kind::REGISTER_VALUE,
+            BridgeMessage::Sample(_) => kind::SAMPLE,
+            BridgeMessage::Ack { .. } => kind::ACK,
+            BridgeMessage::Error { .. } => kind::ERROR,
+            BridgeMessage::Status(_) => kind::STATUS,
+        }
+    }
+
+    /// Payload bytes.
+    pub fn payload(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(32);
+        match self {
+            BridgeMessage::IdentifyReply { protocol_version, firmware, capabilities, clock_hz, channels } => {
+                out.push(*protocol_version);
+                out.extend_from_slice(firmware);
+                out.extend_from_slice(&capabilities.to_le_bytes());
+                out.extend_from_slice(&clock_hz.to_le_bytes());
+                out.push(*channels);
+            }
+            BridgeMessage::RegisterValue { addr, value } => {
+                out.push(*addr);
+                out.extend_from_slice(&value.to_le_bytes());
+            }
+            BridgeMessage::Sample(s) => {
+                out.extend_from_slice(&s.sample_seq.to_le_bytes());
+                out.extend_from_slice(&s.time_us.to_le_bytes());
+                out.extend_from_slice(&s.status.to_le_bytes());
+                for d in s.data {
+                    out.extend_from_slice(&d.to_le_bytes());
+                }
+            }
+            BridgeMessage::Ack { for_seq, for_type } => {
+                out.extend_from_slice(&for_seq.to_le_bytes());
+                out.push(*for_type);
+            }
+            BridgeMessage::Error { for_seq, for_type, code, detail } => {
+                out.extend_from_slice(&for_seq.to_le_bytes());
+                out.push(*for_type);
+                out.push(*code);
+                out.extend_from_slice(&detail.to_le_bytes());
+            }
+            BridgeMessage::Status(s) => {
+                out.extend_from_slice(&s.time_us.to_le_bytes());
+                out.extend_from_slice(&s.buffered.to_le_bytes());
+                out.extend_from_slice(&s.overflows.to_le_bytes());
+                out.extend_from_slice(&s.i2c_errors.to_le_bytes());
+                out.extend_from_slice(&s.rx_errors.to_le_bytes());
+                out.push(s.watchdog_tripped);
+                put_u16x4(&mut out, &s.outputs);
+            }
+        }
+        out
+    }
+
+    /// Parses a frame received by the host.
+    pub fn parse(frame: &RawFrame) -> Result<Self, MessageError> {
+        let (t, p) = (frame.msg_type, frame.payload.as_slice());
+        Ok(match t {
+            kind::IDENTIFY_REPLY => {
+                let mut r = check(t, p, 13)?;
+                BridgeMessage::IdentifyReply {
+                    protocol_version: r.u8(),
+                    firmware: [r.u8(), r.u8(), r.u8()],
+                    capabilities: r.u32(),
+                    clock_hz: r.u32(),
+                    channels: r.u8(),
+                }
+            }
+            kind::REGISTER_VALUE => {
+                let mut r = check(t, p, 3)?;
+                BridgeMessage::RegisterValue { addr: r.u8(), value: r.u16() }
+            }
+            kind::SAMPLE => {
+                let mut r = check(t, p, 26)?;
+                BridgeMessage::Sample(Sample {
+                    sample_seq: r.u32(),
+                    time_us: r.u32(),
+                    status: r.u16(),
+                    data: [r.u32(), r.u32(), r.u32(), r.u32()],
+                })
+            }
+            kind::ACK => {
+                let mut r = check(t, p, 3)?;
+                BridgeMessage::Ack { for_seq: r.u16(), for_type: r.u8() }
+            }
+            kind::ERROR => {
+                let mut r = check(t, p, 6)?;
+                BridgeMessage::Error { for_seq: r.u16(), for_type: r.u8(), code: r.u8(), detail: r.u16() }
+            }
+            kind::STATUS => {
+                let mut r = check(t, p, 23)?;
+                BridgeMessage::Status(Status {
+                    time_us: r.u32(),
+                    buffered: r.u16(),
+                    overflows: r.u32(),
+                    i2c_errors: r.u16(),
+                    rx_errors: r.u16(),
+                    watchdog_tripped: r.u8(),
+                    outputs: r.u16x4(),
+                })
+            }
+            other => return Err(MessageError::UnknownType(other)),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::frame::{FrameDecoder, encode_frame};
+    use super::*;
+    use proptest::prelude::*;
+
+    fn host_strategy() -> impl Strategy<Value = HostMessage> {
+        prop_oneof![
+            Just(HostMessage::Identify),
+            (any::<u8>(), any::<u16>()).prop_map(|(addr, value)| HostMessage::WriteRegister { addr, value }),
+            any::<u8>().prop_map(|addr| HostMessage::ReadRegister { addr }),
+            any::<u32>().prop_map(|period_us| HostMessage::StartStream { period_us }),
+            Just(HostMessage::StopStream),
+            any::<[u16; 4]>().prop_map(|counts| HostMessage::SetOutputs { counts }),
+            Just(HostMessage::Heartbeat),
+            (any::<u16>(), any::<[u16; 4]>())
+                .prop_map(|(timeout_ms, safe_counts)| HostMessage::ConfigureWatchdog { timeout_ms, safe_counts }),
+            Just(HostMessage::GetStatus),
+        ]
+    }
+
+    fn bridge_strategy() -> impl Strategy<Value = BridgeMessage> {
+        prop_oneof![
+            (any::<u8>(), any::<[u8; 3]>(), any::<u32>(), any::<u32>(), any::<u8>()).prop_map(
+                |(protocol_version, firmware, capabilities, clock_hz, channels)| {
+                    BridgeMessage::IdentifyReply { protocol_version, firmware, capabilities, clock_hz, channels }
+                }
+            ),
+            (any::<u8>(), any::<u16>()).prop_map(|(addr, value)| BridgeMessage::RegisterValue { addr, value }),
+            (any::<u32>(), any::<u32>(), any::<u16>(), any::<[u32; 4]>())
+                .prop_map(|(sample_seq, time_us, status, data)| BridgeMessage::Sample(Sample { sample_seq, time_us, status, data })),
+            (any::<u16>(), any::<u8>()).prop_map(|(for_seq, for_type)| BridgeMessage::Ack { for_seq, for_type }),
+            (any::<u16>(), any::<u8>(), any::<u8>(), any::<u16>()).prop_map(|(for_seq, for_type, code, detail)| BridgeMessage::Error {
+                for_seq,
+                for_type,
+                code,
+                detail
+            }),
+            (any::<u32>(), any::<u16>(), any::<u32>(), any::<u16>(), any::<u16>(), any::<u8>(), any::<[u16; 4]>()).prop_map(
+                |(time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs)| {
+                    BridgeMessage::Status(Status { time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs })
+                }
+            ),
+        ]
+    }
+
+    fn through_the_wire(t: u8, seq: u16, payload: &[u8]) -> RawFrame {
+        let mut wire = Vec::new();
+        encode_frame(t, seq, payload, &mut wire);
+        let mut d = FrameDecoder::new();
+        let mut got = None;
+        d.push(&wire, |r| got = r.ok());
+        got.expect("a frame")
+    }
+
+    #[test]
+    fn sample_frame_size_fits_the_link_budget() {
+        // ~35 bytes a sample on the wire: 1 kHz is 350 kbit/s at 10 bits a byte.
+        let mut wire = Vec::new();
+        let s = BridgeMessage::Sample(Sample { sample_seq: 1, time_us: 2, status: 3, data: [0x0FFF_FFFF; 4] });
+        encode_frame(s.kind(), 1, &s.payload(), &mut wire);
+        assert!(wire.len() <= 36, "{}", wire.len());
+    }
+
+    #[test]
+    fn wrong_lengths_and_types_are_refused() {
+        let f = RawFrame { msg_type: kind::SAMPLE, seq: 0, payload: vec![0; 25] };
+        assert_eq!(BridgeMessage::parse(&f), Err(MessageError::BadLength { msg_type: kind::SAMPLE, len: 25 }));
+        let f = RawFrame { msg_type: kind::SAMPLE, seq: 0, payload: vec![] };
+        assert!(HostMessage::parse(&f).is_err(), "bridge types are not host messages");
+        let f = RawFrame { msg_type: 0x7F, seq: 0, payload: vec![] };
+        assert_eq!(HostMessage::parse(&f), Err(MessageError::UnknownType(0x7F)));
+    }
+
+    proptest! {
+        #[test]
+        fn host_messages_round_trip(m in host_strategy(), seq in any::<u16>()) {
+            let f = through_the_wire(m.kind(), seq, &m.payload());
+            prop_assert_eq!(f.seq, seq);
+            prop_assert_eq!(HostMessage::parse(&f), Ok(m));
+        }
+
+        #[test]
+        fn bridge_messages_round_trip(m in bridge_strategy(), seq in any::<u16>()) {
+            let f = through_the_wire(m.kind(), seq, &m.payload());
+            prop_assert_eq!(BridgeMessage::parse(&f), Ok(m));
+        }
+
+        #[test]
+        fn arbitrary_payloads_never_panic(t in any::<u8>(), payload in proptest::collection::vec(any::<u8>(), 0..64)) {
+            let f = RawFrame { msg_type: t, seq: 0, payload };
+            let _ = HostMessage::parse(&f);
+            let _ = BridgeMessage::parse(&f);
+        }
+    }
+}
