@@ -6,4 +6,8 @@
 //! the mock bridge and IMU that speak the same bytes over pseudo-terminals.
 //! The maths it needs (the simulated joint) comes from `bellows-model`.
 
+pub mod error;
+pub mod ldc1614;
 pub mod protocol;
+
+pub use error::DeviceError;

@@ -1,0 +1,286 @@
+//! A typed LDC1614 configuration, validated against the datasheet's limits
+//! (DS-A Table 43 and §8.1) before any register is written.
+
+use super::registers::{self as reg, config, error_config, mux_config};
+use crate::error::DeviceError;
+
+/// Where the reference clock comes from.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "source", rename_all = "snake_case")]
+pub enum ClockSource {
+    /// The internal oscillator (35–55 MHz, 43.4 MHz typical).
+    Internal {
+        /// Nominal frequency used for conversion, hertz.
+        f_clk_hz: f64,
+    },
+    /// A clock on CLKIN (2–40 MHz).
+    External {
+        /// Its frequency, hertz.
+        f_clk_hz: f64,
+    },
+}
+
+impl ClockSource {
+    /// The clock frequency, hertz.
+    pub fn f_clk_hz(&self) -> f64 {
+        match *self {
+            ClockSource::Internal { f_clk_hz } | ClockSource::External { f_clk_hz } => f_clk_hz,
+        }
+    }
+}
+
+/// Input deglitch filter bandwidth (MUX_CONFIG[2:0]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Deglitch {
+    /// 1.0 MHz (b001).
+    Mhz1,
+    /// 3.3 MHz (b100).
+    Mhz3_3,
+    /// 10 MHz (b101).
+    Mhz10,
+    /// 33 MHz (b111; the register table and reset value, not Table 45's b011).
+    Mhz33,
+}
+
+impl Deglitch {
+    /// Register bits.
+    pub fn bits(self) -> u16 {
+        match self {
+            Deglitch::Mhz1 => 0b001,
+            Deglitch::Mhz3_3 => 0b100,
+            Deglitch::Mhz10 => 0b101,
+            Deglitch::Mhz33 => 0b111,
+        }
+    }
+
+    /// The lowest setting above `f_sensor_max_hz` (DS-A §8.1.7).
+    pub fn for_sensor_frequency(f_sensor_max_hz: f64) -> Result<Self, DeviceError> {
+        [(1.0e6, Deglitch::Mhz1), (3.3e6, Deglitch::Mhz3_3), (10e6, Deglitch::Mhz10), (33e6, Deglitch::Mhz33)]
+            .into_iter()
+            .find(|(f, _)| f_sensor_max_hz < *f)
+            .map(|(_, d)| d)
+            .ok_or_else(|| {
+                DeviceError::InvalidConfig(format!("sensor frequency {f_sensor_max_hz} Hz exceeds every deglitch setting (33 MHz)"))
+            })
+    }
+}
+
+/// One channel's conversion settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ChannelConfig {
+    /// RCOUNTx: conversion time is (16·RCOUNT + 4)/f_REF.
+    pub rcount: u16,
+    /// SETTLECOUNTx: settle time is 16·SETTLECOUNT/f_REF.
+    pub settlecount: u16,
+    /// OFFSETx, subtracted from the code (2¹² LSB each).
+    pub offset: u16,
+    /// FIN_DIVIDERx (1–15).
+    pub fin_divider: u16,
+    /// FREF_DIVIDERx (1–1023).
+    pub fref_divider: u16,
+    /// IDRIVEx (0–31), used with RP_OVERRIDE_EN.
+    pub idrive: u16,
+}
+
+impl Default for ChannelConfig {
+    /// Full resolution for 3.5–7 MHz tanks with a 40 MHz clock: RCOUNT 0x04D6
+    /// (TI's example, ~500 four-channel sets/s), SETTLECOUNT 32 (above Q·f_REF/(16 f)
+    /// = 26 for Q = 36 at 3.56 MHz), dividers 1, IDRIVE 1 (≈ 19 µA for 1.5 V on ~60 kΩ).
+    fn default() -> Self {
+        ChannelConfig { rcount: 0x04D6, settlecount: 32, offset: 0, fin_divider: 1, fref_divider: 1, idrive: 1 }
+    }
+}
+
+/// The whole chip's configuration.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LdcConfig {
+    /// Reference clock.
+    pub clock: ClockSource,
+    /// Per-channel settings.
+    pub channels: [ChannelConfig; 4],
+    /// Highest sensor frequency expected, hertz (chooses the deglitch, checks f_IN).
+    pub max_sensor_hz: f64,
+    /// ERROR_CONFIG: default routes every error into DATAx_MSB and DRDY to INTB.
+    pub error_config: u16,
+}
+
+impl Default for LdcConfig {
+    fn default() -> Self {
+        LdcConfig {
+            clock: ClockSource::External { f_clk_hz: 40e6 },
+            channels: [ChannelConfig::default(); 4],
+            max_sensor_hz: 7.5e6,
+            error_config: error_config::UR_ERR2OUT
+                | error_config::OR_ERR2OUT
+                | error_config::WD_ERR2OUT
+                | error_config::AH_ERR2OUT
+                | error_config::AL_ERR2OUT
+                | error_config::DRDY_2INT,
+        }
+    }
+}
+
+/// Channel switch delay of autoscan (DS-A eq. 8): 692 ns + 5/f_REF.
+pub fn switch_delay_s(f_ref_hz: f64) -> f64 {
+    692e-9 + 5.0 / f_ref_hz
+}
+
+impl LdcConfig {
+    /// f_REF of channel `ch`, hertz.
+    pub fn f_ref_hz(&self, ch: usize) -> f64 {
+        self.clock.f_clk_hz() / f64::from(self.channels[ch].fref_divider.max(1))
+    }
+
+    /// One channel's dwell in autoscan: settle + conversion + switch, seconds.
+    pub fn dwell_s(&self, ch: usize) -> f64 {
+        let c = &self.channels[ch];
+        let f_ref = self.f_ref_hz(ch);
+        let settle = if c.settlecount <= 1 { 32.0 } else { 16.0 * f64::from(c.settlecount) } / f_ref;
+        let conversion = (16.0 * f64::from(c.rcount) + 4.0) / f_ref;
+        settle + conversion + switch_delay_s(f_ref)
+    }
+
+    /// Time for one four-channel set, seconds, and its rate.
+    pub fn set_period_s(&self) -> f64 {
+        (0..4).map(|ch| self.dwell_s(ch)).sum()
+    }
+
+    /// Checks every constraint of DS-A Table 43 and the register fields.
+    pub fn validate(&self) -> Result<(), DeviceError> {
+        let bad = |m: String| Err(DeviceError::InvalidConfig(m));
+        let f_clk = self.clock.f_clk_hz();
+        if !f_clk.is_finite() || f_clk <= 0.0 {
+            return bad(format!("clock frequency {f_clk} Hz is not a positive number"));
+        }
+        match self.clock {
+            ClockSource::External { .. } if !(2e6..=40e6).contains(&f_clk) => {
+                return bad(format!("external clock {f_clk} Hz is outside CLKIN's 2–40 MHz"));
+            }
+            ClockSource::Internal { .. } if !(35e6..=55e6).contains(&f_clk) => {
+                return bad(format!("internal oscillator {f_clk} Hz is outside its 35–55 MHz"));
+            }
+            _ => {}
+        }
+        if !self.max_sensor_hz.is_finite() || !(1e3..=10e6).contains(&self.max_sensor_hz) {
+            return bad(format!("maximum sensor frequency {} Hz is outside the LDC1614's 1 kHz–10 MHz", self.max_sensor_hz));
+        }
+        let f_ref_max = match self.clock {
+            ClockSource::Internal { .. } => 55e6,
+            ClockSource::External { .. } => 40e6,
+        };
+        for (ch, c) in self.channels.iter().enumerate() {
+            if c.fref_divider == 0 || c.fref_divider > 0x3FF {
+                return bad(format!("channel {ch}: FREF_DIVIDER {} must be 1–1023", c.fref_divider));
+            }
+            if c.fin_divider == 0 || c.fin_divider > 15 {
+                return bad(format!("channel {ch}: FIN_DIVIDER {} must be 1–15", c.fin_divider));
+            }
+            let f_ref = self.f_ref_hz(ch);
+            if f_ref > f_ref_max {
+                return bad(format!("channel {ch}: f_REF {f_ref} Hz exceeds {f_ref_max} Hz for multi-channel use with this clock"));
+            }
+            if self.max_sensor_hz >= 8.75e6 && c.fin_divider < 2 {
+                return bad(format!("channel {ch}: FIN_DIVIDER must be at least 2 for sensor frequencies at or above 8.75 MHz"));
+            }
+            let f_in = self.max_sensor_hz / f64::from(c.fin_divider);
+            if f_in >= f_ref / 4.0 {
+                return bad(format!("channel {ch}: f_IN {f_in} Hz must be below f_REF/4 = {} Hz", f_ref / 4.0));
+            }
+            if c.rcount <= 8 {
+                return bad(format!("channel {ch}: RCOUNT {} must be above 8", c.rcount));
+            }
+            if c.settlecount <= 3 {
+                return bad(format!("channel {ch}: SETTLECOUNT {} must be above 3", c.settlecount));
+            }
+            if c.idrive > 31 {
+                return bad(format!("channel {ch}: IDRIVE {} must be 0–31", c.idrive));
+            }
+        }
+        if self.error_config & 0x0702 != 0 {
+            return bad(format!("ERROR_CONFIG {:#06x} sets reserved bits", self.error_config));
+        }
+        Ok(())
+    }
+
+    /// MUX_CONFIG: four-channel autoscan with the deglitch for the sensor frequency.
+    pub fn mux_config(&self) -> Result<u16, DeviceError> {
+        let d = Deglitch::for_sensor_frequency(self.max_sensor_hz)?;
+        Ok(mux_config::AUTOSCAN_EN | (0b10 << mux_config::RR_SEQUENCE_SHIFT) | mux_config::RESERVED | d.bits())
+    }
+
+    /// CONFIG for continuous conversion: active, RP override, full-current
+    /// activation, automatic amplitude correction off (DS-A Table 41).
+    pub fn config_active(&self) -> u16 {
+        let ext = matches!(self.clock, ClockSource::External { .. });
+        config::RP_OVERRIDE_EN | config::AUTO_AMP_DIS | if ext { config::REF_CLK_SRC } else { 0 } | config::RESERVED
+    }
+
+    /// The register writes that configure the chip, in order, CONFIG last
+    /// (the chip must be configured in sleep; clearing SLEEP_MODE_EN starts it).
+    pub fn register_writes(&self) -> Result<Vec<(u8, u16)>, DeviceError> {
+        self.validate()?;
+        let mut w = Vec::with_capacity(24);
+        for (ch, c) in self.channels.iter().enumerate() {
+            w.push((reg::rcount(ch), c.rcount));
+            w.push((reg::settlecount(ch), c.settlecount));
+            w.push((reg::offset(ch), c.offset));
+            w.push((reg::clock_dividers(ch), (c.fin_divider << 12) | c.fref_divider));
+            w.push((reg::drive_current(ch), c.idrive << 11));
+        }
+        w.push((reg::ERROR_CONFIG, self.error_config));
+        w.push((reg::MUX_CONFIG, self.mux_config()?));
+        w.push((reg::CONFIG, self.config_active()));
+        Ok(w)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_matches_the_derived_registers() {
+        let c = LdcConfig::default();
+        c.validate().expect("defaults are valid");
+        // device-facts.md: 4-channel autoscan, 10 MHz deglitch → 0xC20D; CONFIG 0x1601 with CLKIN.
+        assert_eq!(c.mux_config().expect("valid"), 0xC20D);
+        assert_eq!(c.config_active(), 0x1601);
+        let w = c.register_writes().expect("valid");
+        assert_eq!(w.last(), Some(&(reg::CONFIG, 0x1601)));
+        assert!(w.contains(&(reg::clock_dividers(2), 0x1001)));
+        // RCOUNT 0x04D6 with SETTLECOUNT 32 and 40 MHz: ~488 sets per second.
+        let rate = 1.0 / c.set_period_s();
+        assert!((480.0..500.0).contains(&rate), "{rate}");
+    }
+
+    #[test]
+    fn each_constraint_names_itself() {
+        let cases: Vec<(Box<dyn Fn(&mut LdcConfig)>, &str)> = vec![
+            (Box::new(|c| c.clock = ClockSource::External { f_clk_hz: 50e6 }), "2–40 MHz"),
+            (Box::new(|c| c.clock = ClockSource::Internal { f_clk_hz: 20e6 }), "35–55 MHz"),
+            (Box::new(|c| c.channels[1].rcount = 8), "RCOUNT 8 must be above 8"),
+            (Box::new(|c| c.channels[2].settlecount = 3), "SETTLECOUNT 3"),
+            (Box::new(|c| c.channels[0].fin_divider = 0), "FIN_DIVIDER 0"),
+            (Box::new(|c| c.channels[3].fref_divider = 0), "FREF_DIVIDER 0"),
+            (Box::new(|c| c.channels[0].idrive = 32), "IDRIVE 32"),
+            (Box::new(|c| c.max_sensor_hz = 9e6), "at least 2 for sensor frequencies at or above 8.75 MHz"),
+            (Box::new(|c| c.channels[1].fref_divider = 8), "f_IN"),
+            (Box::new(|c| c.max_sensor_hz = 20e6), "1 kHz–10 MHz"),
+            (Box::new(|c| c.error_config = 0x0100), "reserved"),
+        ];
+        for (mutate, needle) in cases {
+            let mut c = LdcConfig::default();
+            mutate(&mut c);
+            let err = c.validate().expect_err(needle).to_string();
+            assert!(err.contains(needle), "{err} should mention {needle}");
+        }
+    }
+
+    #[test]
+    fn deglitch_choice() {
+        assert_eq!(Deglitch::for_sensor_frequency(0.5e6).expect("ok"), Deglitch::Mhz1);
+        assert_eq!(Deglitch::for_sensor_frequency(3.0e6).expect("ok"), Deglitch::Mhz3_3);
+        assert_eq!(Deglitch::for_sensor_frequency(7.1e6).expect("ok"), Deglitch::Mhz10);
+        assert_eq!(Deglitch::Mhz33.bits(), 0b111);
+    }
+}
