@@ -11,3 +11,4 @@ pub mod ldc1614;
 pub mod protocol;
 
 pub use error::DeviceError;
+pub mod mock;

@@ -1,0 +1,7 @@
+//! The mock device: the bridge firmware and an LDC1614 emulated byte for
+//! byte, reporting on the simulated joint of `bellows_model::sim`, plus a
+//! Yost 3-Space IMU, with faults to inject.
+
+pub mod bridge;
+pub mod chip;
+pub mod virtual_link;

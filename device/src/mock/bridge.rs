@@ -1,0 +1,455 @@
+//! The bridge firmware, emulated: what runs on the microcontroller between
+//! the host's serial port, the LDC1614 on I²C and the regulators' DACs.
+//!
+//! Pure and driven by the time it is given, so that tests run it in virtual
+//! time and the pty runner in real time. Streaming works as on the real part:
+//! the firmware polls STATUS at the requested period, and when DRDY shows a
+//! new four-channel set it reads DATA0..3 MSB then LSB and sends a sample
+//! stamped with its clock at the STATUS read. Sets it never saw count as overflows.
+
+use bellows_model::sim::rng::SimRng;
+use bellows_model::sim::{SimConfig, SimJoint};
+
+use super::chip::EmulatedLdc;
+use crate::ldc1614::registers::{self as reg, status};
+use crate::protocol::message::{PROTOCOL_VERSION, capability, error_code};
+use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, Sample, Status, encode_bridge};
+
+/// Fixed properties of the emulated bridge hardware.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BridgeHardware {
+    /// Firmware version reported on identify.
+    pub firmware: [u8; 3],
+    /// The LDC1614's reference clock (CLKIN), hertz.
+    pub f_clk_hz: f64,
+    /// Pressure a full-scale DAC count (65 535) commands, gauge, pascals.
+    pub dac_full_scale_pa: f64,
+    /// Interval of unsolicited status frames while streaming, seconds.
+    pub status_interval_s: f64,
+    /// Time the I²C reads of one sample take (STATUS + 8 data registers at 400 kHz), seconds.
+    pub i2c_read_s: f64,
+    /// Ignore I²C timing and convert at whatever rate the host asks (stress testing).
+    pub stress: bool,
+    /// Output watchdog timeout at power-up, seconds.
+    pub watchdog_timeout_s: f64,
+    /// Parallel resistance of each tank, ohms (Q·ωL with Q ≈ 180 at 4.6 MHz, 11.7 µH).
+    pub rp_ohm: [f64; 4],
+}
+
+impl Default for BridgeHardware {
+    fn default() -> Self {
+        BridgeHardware {
+            firmware: [0, 1, 0],
+            f_clk_hz: 40e6,
+            dac_full_scale_pa: 0.62e6,
+            status_interval_s: 0.1,
+            i2c_read_s: 1.1e-3,
+            stress: false,
+            watchdog_timeout_s: 0.25,
+            rp_ohm: [60e3; 4],
+        }
+    }
+}
+
+/// Faults to inject; all off by default.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Faults {
+    /// Probability that each byte sent to the host is corrupted.
+    pub corrupt_rate: f64,
+    /// Probability that each frame to the host is dropped.
+    pub drop_rate: f64,
+    /// The bridge hangs: reads nothing, sends nothing, but keeps its outputs.
+    pub stalled: bool,
+    /// Bridge crystal error, parts per million.
+    pub clock_drift_ppm: f64,
+    /// A broken coil on this channel: its tank barely oscillates.
+    pub broken_coil: Option<usize>,
+    /// This channel's frequency is driven past f_REF/4 (over-range).
+    pub over_range: Option<usize>,
+}
+
+/// Output watchdog state.
+#[derive(Debug, Clone, Copy)]
+struct Watchdog {
+    timeout_s: f64,
+    safe_counts: [u16; 4],
+    last_heard_s: f64,
+    tripped: bool,
+}
+
+/// Counters the bridge reports in its status frames.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BridgeCounters {
+    /// Samples sent.
+    pub samples_sent: u64,
+    /// Conversion sets never read (overflows).
+    pub overflows: u32,
+    /// Host frames dropped for framing or CRC.
+    pub rx_errors: u16,
+    /// Failed I²C transactions.
+    pub i2c_errors: u16,
+    /// Frames dropped by the drop fault.
+    pub frames_dropped: u64,
+}
+
+/// The emulated bridge with its chip and joint.
+pub struct MockBridge {
+    hw: BridgeHardware,
+    chip: EmulatedLdc,
+    joint: SimJoint,
+    faults: Faults,
+    decoder: FrameDecoder,
+    out: Vec<u8>,
+    tx_seq: u16,
+    stream_period_s: Option<f64>,
+    next_poll_s: f64,
+    next_status_s: f64,
+    sample_seq: u32,
+    sets_seen: u64,
+    outputs: [u16; 4],
+    watchdog: Watchdog,
+    counters: BridgeCounters,
+    physics_time_s: f64,
+    rng: SimRng,
+    last_rx_decode_errors: u64,
+}
+
+/// Physics step of the joint, seconds.
+const PHYSICS_DT_S: f64 = 1e-3;
+
+impl MockBridge {
+    /// A bridge at power-up, its chip asleep and its outputs at 0 Pa.
+    pub fn new(hw: BridgeHardware, sim: &SimConfig) -> Result<Self, bellows_model::ModelError> {
+        let joint = SimJoint::new(sim)?;
+        let chip = EmulatedLdc::new(hw.rp_ohm, sim.seed ^ 0x1DC);
+        let watchdog = Watchdog { timeout_s: hw.watchdog_timeout_s, safe_counts: [0; 4], last_heard_s: 0.0, tripped: false };
+        Ok(MockBridge {
+            hw,
+            chip,
+            joint,
+            faults: Faults::default(),
+            decoder: FrameDecoder::new(),
+            out: Vec::with_capacity(4096),
+            tx_seq: 0,
+            stream_period_s: None,
+            next_poll_s: 0.0,
+            next_status_s: 0.0,
+            sample_seq: 0,
+            sets_seen: 0,
+            outputs: [0; 4],
+            watchdog,
+            counters: BridgeCounters::default(),
+            physics_time_s: 0.0,
+            rng: SimRng::new(sim.seed ^ 0xFA17),
+            last_rx_decode_errors: 0,
+        })
+    }
+
+    /// The simulated joint (payload, tip force, metal bias, truth).
+    pub fn joint(&self) -> &SimJoint {
+        &self.joint
+    }
+
+    /// The simulated joint, mutable.
+    pub fn joint_mut(&mut self) -> &mut SimJoint {
+        &mut self.joint
+    }
+
+    /// The emulated chip.
+    pub fn chip_mut(&mut self) -> &mut EmulatedLdc {
+        &mut self.chip
+    }
+
+    /// Faults now in force.
+    pub fn faults(&self) -> &Faults {
+        &self.faults
+    }
+
+    /// Replaces the faults.
+    pub fn set_faults(&mut self, faults: Faults) {
+        for ch in 0..4 {
+            let rp = if faults.broken_coil == Some(ch) { 500.0 } else { self.hw.rp_ohm[ch] };
+            self.chip.set_rp_ohm(ch, rp);
+        }
+        self.faults = faults;
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> BridgeCounters {
+        self.counters
+    }
+
+    /// DAC counts on the outputs now.
+    pub fn outputs(&self) -> [u16; 4] {
+        self.outputs
+    }
+
+    /// Whether the output watchdog holds the outputs safe.
+    pub fn watchdog_tripped(&self) -> bool {
+        self.watchdog.tripped
+    }
+
+    /// Whether samples are being streamed.
+    pub fn streaming(&self) -> bool {
+        self.stream_period_s.is_some()
+    }
+
+    /// The bridge's microsecond clock at host time `now_s` (drifts with the fault).
+    pub fn clock_us(&self, now_s: f64) -> u32 {
+        let t = now_s * (1.0 + self.faults.clock_drift_ppm * 1e-6);
+        // The clock wraps at 2³² µs (71.6 minutes), as a 32-bit MCU timer does.
+        ((t * 1e6) as u64 & 0xFFFF_FFFF) as u32
+    }
+
+    /// Pressure the DACs command, pascals.
+    fn commands_pa(&self) -> [f64; 4] {
+        self.outputs.map(|c| f64::from(c) / 65535.0 * self.hw.dac_full_scale_pa)
+    }
+
+    fn send(&mut self, msg: BridgeMessage) {
+        if self.faults.drop_rate > 0.0 && self.rng.uniform() < self.faults.drop_rate {
+            self.counters.frames_dropped += 1;
+            self.tx_seq = self.tx_seq.wrapping_add(1);
+            return;
+        }
+        let start = self.out.len();
+        encode_bridge(&msg, self.tx_seq, &mut self.out);
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        if self.faults.corrupt_rate > 0.0 {
+            for b in &mut self.out[start..] {
+                if self.rng.uniform() < self.faults.corrupt_rate {
+                    *b ^= 1 << (self.rng.next_u64() % 8);
+                }
+            }
+        }
+    }
+
+    /// Takes the bytes queued for the host.
+    pub fn take_output(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.out)
+    }
+
+    /// Bytes from the host at time `now_s`.
+    pub fn receive(&mut self, bytes: &[u8], now_s: f64) {
+        if self.faults.stalled {
+            return;
+        }
+        let mut frames = Vec::new();
+        self.decoder.push(bytes, |r| frames.push(r));
+        let s = self.decoder.stats();
+        let errors = s.crc_errors + s.malformed + s.oversize;
+        self.counters.rx_errors = self.counters.rx_errors.wrapping_add((errors - self.last_rx_decode_errors) as u16);
+        self.last_rx_decode_errors = errors;
+        for frame in frames.into_iter().flatten() {
+            self.watchdog.last_heard_s = now_s;
+            match HostMessage::parse(&frame) {
+                Ok(msg) => self.handle(msg, frame.seq, now_s),
+                Err(crate::protocol::MessageError::UnknownType(t)) => {
+                    self.send(BridgeMessage::Error { for_seq: frame.seq, for_type: t, code: error_code::UNKNOWN_TYPE, detail: 0 })
+                }
+                Err(crate::protocol::MessageError::BadLength { msg_type, len }) => self.send(BridgeMessage::Error {
+                    for_seq: frame.seq,
+                    for_type: msg_type,
+                    code: error_code::BAD_LENGTH,
+                    detail: len as u16,
+                }),
+            }
+        }
+    }
+
+    fn handle(&mut self, msg: HostMessage, seq: u16, now_s: f64) {
+        let t = msg.kind();
+        let ack = BridgeMessage::Ack { for_seq: seq, for_type: t };
+        let refuse = |code: u8, detail: u16| BridgeMessage::Error { for_seq: seq, for_type: t, code, detail };
+        let reply = match msg {
+            HostMessage::Identify => {
+                let mut caps = capability::LDC1614 | capability::REGULATORS | capability::OUTPUT_WATCHDOG;
+                if self.hw.stress {
+                    caps |= capability::STRESS;
+                }
+                BridgeMessage::IdentifyReply {
+                    protocol_version: PROTOCOL_VERSION,
+                    firmware: self.hw.firmware,
+                    capabilities: caps,
+                    clock_hz: 1_000_000,
+                    channels: 4,
+                }
+            }
+            HostMessage::WriteRegister { addr, value } => {
+                self.advance(now_s);
+                match self.chip.write(addr, value, now_s) {
+                    Ok(()) => ack,
+                    Err(_) => {
+                        self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
+                        refuse(error_code::I2C, u16::from(addr))
+                    }
+                }
+            }
+            HostMessage::ReadRegister { addr } => {
+                self.advance(now_s);
+                match self.chip.read(addr) {
+                    Ok(value) => BridgeMessage::RegisterValue { addr, value },
+                    Err(_) => {
+                        self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
+                        refuse(error_code::I2C, u16::from(addr))
+                    }
+                }
+            }
+            HostMessage::StartStream { period_us } => {
+                if period_us < 100 {
+                    refuse(error_code::BAD_ARGUMENT, 0)
+                } else {
+                    self.advance(now_s);
+                    self.stream_period_s = Some(f64::from(period_us) * 1e-6);
+                    self.next_poll_s = now_s;
+                    self.next_status_s = now_s;
+                    self.sets_seen = self.chip.sets_completed;
+                    ack
+                }
+            }
+            HostMessage::StopStream => {
+                self.stream_period_s = None;
+                ack
+            }
+            HostMessage::SetOutputs { counts } => {
+                self.advance(now_s);
+                self.outputs = counts;
+                self.watchdog.tripped = false;
+                ack
+            }
+            HostMessage::Heartbeat => ack,
+            HostMessage::ConfigureWatchdog { timeout_ms, safe_counts } => {
+                if timeout_ms < 10 {
+                    refuse(error_code::BAD_ARGUMENT, timeout_ms)
+                } else {
+                    self.watchdog.timeout_s = f64::from(timeout_ms) * 1e-3;
+                    self.watchdog.safe_counts = safe_counts;
+                    ack
+                }
+            }
+            HostMessage::GetStatus => BridgeMessage::Status(self.status(now_s)),
+        };
+        self.send(reply);
+    }
+
+    fn status(&self, now_s: f64) -> Status {
+        Status {
+            time_us: self.clock_us(now_s),
+            buffered: 0,
+            overflows: self.counters.overflows,
+            i2c_errors: self.counters.i2c_errors,
+            rx_errors: self.counters.rx_errors,
+            watchdog_tripped: u8::from(self.watchdog.tripped),
+            outputs: self.outputs,
+        }
+    }
+
+    /// Steps the joint's physics to `now_s` and lets the chip convert up to it.
+    fn advance(&mut self, now_s: f64) {
+        let commands = self.commands_pa();
+        if self.joint.set_commands_pa(commands).is_err() {
+            // Counts are finite by construction; keep the previous commands otherwise.
+        }
+        while self.physics_time_s + PHYSICS_DT_S <= now_s {
+            self.joint.step(PHYSICS_DT_S);
+            self.physics_time_s += PHYSICS_DT_S;
+        }
+        if self.hw.stress {
+            return; // stress mode converts at the poll instead
+        }
+        let f_clk = self.hw.f_clk_hz;
+        let frequencies = self.frequencies();
+        self.chip.advance(now_s, f_clk, |_| frequencies);
+    }
+
+    /// The tank frequencies the chip sees now, with the over-range fault applied.
+    fn frequencies(&self) -> [f64; 4] {
+        let mut f = self.joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
+        if let Some(ch) = self.faults.over_range
+            && let Some(x) = f.get_mut(ch)
+        {
+            *x = 0.3 * self.hw.f_clk_hz; // f_IN above f_REF/4
+        }
+        f
+    }
+
+    /// Runs the firmware's loop up to `now_s`: watchdog, streaming, status.
+    pub fn poll(&mut self, now_s: f64) {
+        if self.faults.stalled {
+            return;
+        }
+        // The output watchdog: silence from the host puts the outputs in their safe state.
+        if !self.watchdog.tripped && now_s - self.watchdog.last_heard_s > self.watchdog.timeout_s {
+            self.watchdog.tripped = true;
+            self.advance(now_s);
+            self.outputs = self.watchdog.safe_counts;
+            self.send(BridgeMessage::Error { for_seq: 0, for_type: 0, code: error_code::WATCHDOG, detail: 0 });
+        }
+        let Some(period) = self.stream_period_s else {
+            self.advance(now_s);
+            return;
+        };
+        // Polls are spaced by the period, or by the I²C reads if those take longer.
+        let spacing = if self.hw.stress { period } else { period.max(self.hw.i2c_read_s) };
+        while self.next_poll_s <= now_s {
+            let t = self.next_poll_s;
+            self.advance(t);
+            if self.hw.stress {
+                let f = self.frequencies();
+                let f_clk = self.hw.f_clk_hz;
+                self.chip.force_set(t, f_clk, f);
+            }
+            let st = self.chip.read(reg::STATUS).unwrap_or(0);
+            if st & status::DRDY != 0 {
+                let mut data = [0u32; 4];
+                for (ch, d) in data.iter_mut().enumerate() {
+                    let msb = self.chip.read(reg::data_msb(ch)).unwrap_or(0);
+                    let lsb = self.chip.read(reg::data_lsb(ch)).unwrap_or(0);
+                    *d = (u32::from(msb) << 16) | u32::from(lsb);
+                }
+                let sets = self.chip.sets_completed;
+                let missed = sets.saturating_sub(self.sets_seen).saturating_sub(1);
+                if missed > 0 {
+                    self.counters.overflows = self.counters.overflows.wrapping_add(missed as u32);
+                    self.send(BridgeMessage::Error {
+                        for_seq: 0,
+                        for_type: 0,
+                        code: error_code::OVERFLOW,
+                        detail: missed.min(0xFFFF) as u16,
+                    });
+                }
+                self.sets_seen = sets;
+                let sample = Sample { sample_seq: self.sample_seq, time_us: self.clock_us(t), status: st, data };
+                self.sample_seq = self.sample_seq.wrapping_add(1);
+                self.counters.samples_sent += 1;
+                self.send(BridgeMessage::Sample(sample));
+            }
+            if t >= self.next_status_s {
+                self.next_status_s = t + self.hw.status_interval_s;
+                let s = self.status(t);
+                self.send(BridgeMessage::Status(s));
+            }
+            self.next_poll_s += spacing;
+            // After a long pause (a stall), do not replay every missed poll.
+            if now_s - self.next_poll_s > 0.5 {
+                self.next_poll_s = now_s;
+            }
+        }
+    }
+
+    /// When the firmware next has something to do, host seconds.
+    pub fn next_deadline_s(&self) -> f64 {
+        let watchdog = if self.watchdog.tripped { f64::INFINITY } else { self.watchdog.last_heard_s + self.watchdog.timeout_s };
+        match self.stream_period_s {
+            Some(_) => self.next_poll_s.min(watchdog),
+            None => watchdog.min(self.physics_time_s + 0.01),
+        }
+    }
+
+    /// The host went away (the USB link dropped): streaming stops, the
+    /// watchdog keeps running, queued output is discarded.
+    pub fn host_lost(&mut self) {
+        self.stream_period_s = None;
+        self.out.clear();
+    }
+}

@@ -1,0 +1,231 @@
+//! The host's side of a link to an in-process [`MockBridge`] in virtual time:
+//! every message goes through the real encoder, the bridge's byte decoder,
+//! the firmware, and back through the host's decoder. No pty, no clock — for
+//! deterministic tests of the driver and firmware, and for experiments that
+//! run minutes of joint time in seconds.
+
+use super::bridge::MockBridge;
+use crate::error::DeviceError;
+use crate::ldc1614::RegisterBus;
+use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, encode_host};
+
+/// A host talking to a mock bridge in virtual time.
+pub struct VirtualLink {
+    /// The bridge.
+    pub bridge: MockBridge,
+    /// Virtual host time, seconds.
+    pub now_s: f64,
+    decoder: FrameDecoder,
+    tx_seq: u16,
+    /// Messages received and not yet taken by a request.
+    pub inbox: Vec<BridgeMessage>,
+    /// Seconds a byte takes each way (10 bits at 921 600 baud ≈ 11 µs).
+    pub byte_time_s: f64,
+}
+
+impl VirtualLink {
+    /// A link to `bridge` at virtual time 0.
+    pub fn new(bridge: MockBridge) -> Self {
+        VirtualLink { bridge, now_s: 0.0, decoder: FrameDecoder::new(), tx_seq: 0, inbox: Vec::new(), byte_time_s: 10.0 / 921_600.0 }
+    }
+
+    /// Sends a message; returns its frame sequence number.
+    pub fn send(&mut self, msg: &HostMessage) -> u16 {
+        let seq = self.tx_seq;
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        let mut bytes = Vec::new();
+        encode_host(msg, seq, &mut bytes);
+        self.now_s += bytes.len() as f64 * self.byte_time_s;
+        self.bridge.receive(&bytes, self.now_s);
+        self.pump();
+        seq
+    }
+
+    /// Sends raw bytes (garbage, half frames) to the bridge.
+    pub fn send_raw(&mut self, bytes: &[u8]) {
+        self.bridge.receive(bytes, self.now_s);
+        self.pump();
+    }
+
+    fn pump(&mut self) {
+        self.bridge.poll(self.now_s);
+        let out = self.bridge.take_output();
+        self.now_s += out.len() as f64 * self.byte_time_s;
+        let mut msgs = Vec::new();
+        self.decoder.push(&out, |r| {
+            if let Ok(f) = r
+                && let Ok(m) = BridgeMessage::parse(&f)
+            {
+                msgs.push(m);
+            }
+        });
+        self.inbox.extend(msgs);
+    }
+
+    /// Advances virtual time by `dt_s`, letting the bridge run.
+    pub fn run_for(&mut self, dt_s: f64) {
+        let end = self.now_s + dt_s;
+        while self.now_s < end {
+            let next = self.bridge.next_deadline_s().clamp(self.now_s + 1e-5, end);
+            self.now_s = next;
+            self.pump();
+        }
+    }
+
+    /// Takes every received message matching `pred`.
+    pub fn take(&mut self, mut pred: impl FnMut(&BridgeMessage) -> bool) -> Vec<BridgeMessage> {
+        let (hit, keep): (Vec<_>, Vec<_>) = self.inbox.drain(..).partition(|m| pred(m));
+        self.inbox = keep;
+        hit
+    }
+
+    /// Sends a command and returns the reply that answers it (Ack, Error, or the typed reply).
+    pub fn request(&mut self, msg: &HostMessage, what: &'static str) -> Result<BridgeMessage, DeviceError> {
+        let seq = self.send(msg);
+        for _ in 0..100 {
+            let found = self.inbox.iter().position(|m| match m {
+                BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
+                BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
+                BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
+                BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
+                _ => false,
+            });
+            if let Some(i) = found {
+                let reply = self.inbox.remove(i);
+                if let BridgeMessage::Error { code, detail, .. } = reply {
+                    return Err(DeviceError::Refused { command: what, code, detail });
+                }
+                return Ok(reply);
+            }
+            self.run_for(1e-4);
+        }
+        Err(DeviceError::Timeout(what))
+    }
+}
+
+impl RegisterBus for VirtualLink {
+    async fn write_register(&mut self, addr: u8, value: u16) -> Result<(), DeviceError> {
+        self.request(&HostMessage::WriteRegister { addr, value }, "register write").map(|_| ())
+    }
+
+    async fn read_register(&mut self, addr: u8) -> Result<u16, DeviceError> {
+        match self.request(&HostMessage::ReadRegister { addr }, "register read")? {
+            BridgeMessage::RegisterValue { value, .. } => Ok(value),
+            other => Err(DeviceError::InvalidArgument(format!("unexpected reply to a register read: {other:?}"))),
+        }
+    }
+
+    async fn wait(&mut self, seconds: f64) {
+        self.run_for(seconds);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ldc1614::{self, LdcConfig, convert};
+    use crate::mock::bridge::{BridgeHardware, Faults};
+    use crate::protocol::message::error_code;
+    use bellows_model::sim::SimConfig;
+
+    fn link(sim: &SimConfig) -> VirtualLink {
+        VirtualLink::new(MockBridge::new(BridgeHardware::default(), sim).expect("valid sim"))
+    }
+
+    fn block_on<F: std::future::Future>(f: F) -> F::Output {
+        tokio::runtime::Builder::new_current_thread().build().expect("runtime").block_on(f)
+    }
+
+    fn samples(link: &mut VirtualLink) -> Vec<crate::protocol::Sample> {
+        link.take(|m| matches!(m, BridgeMessage::Sample(_)))
+            .into_iter()
+            .filter_map(|m| if let BridgeMessage::Sample(s) = m { Some(s) } else { None })
+            .collect()
+    }
+
+    #[test]
+    fn identify_configure_and_stream_without_gaps() {
+        let mut l = link(&SimConfig::default());
+        let id = l.request(&HostMessage::Identify, "identify").expect("answers");
+        assert!(matches!(id, BridgeMessage::IdentifyReply { protocol_version: 1, channels: 4, .. }));
+        let cfg = LdcConfig::default();
+        block_on(ldc1614::configure(&mut l, &cfg)).expect("configures");
+        let period_us = (cfg.set_period_s() * 0.5e6) as u32;
+        l.request(&HostMessage::StartStream { period_us }, "start").expect("acked");
+        for _ in 0..20 {
+            l.run_for(0.1);
+            l.request(&HostMessage::Heartbeat, "heartbeat").expect("acked");
+        }
+        let s = samples(&mut l);
+        // ~488 sets/s for 2 s, every one delivered, in order.
+        assert!(s.len() > 900, "{}", s.len());
+        for w in s.windows(2) {
+            assert_eq!(w[1].sample_seq, w[0].sample_seq + 1);
+            assert!(w[1].time_us > w[0].time_us);
+        }
+        let r = convert(&cfg, &[104e-12; 4], s[10].status, &s[10].data);
+        assert!(r.iter().all(|c| c.inductance_h.is_some()), "{r:?}");
+        assert_eq!(l.bridge.counters().overflows, 0);
+    }
+
+    #[test]
+    fn wrong_chip_id_is_refused_by_the_driver() {
+        let mut l = link(&SimConfig::default());
+        // A register the chip does not have is a NACK, reported with its address.
+        let err = block_on(l.read_register(0x1D)).expect_err("0x1D does not exist");
+        assert!(matches!(err, DeviceError::Refused { code: error_code::I2C, detail: 0x1D, .. }), "{err}");
+        block_on(ldc1614::check_identity(&mut l)).expect("a real LDC1614");
+    }
+
+    #[test]
+    fn drive_current_calibration_reads_init_idrive() {
+        let mut l = link(&SimConfig::default());
+        let cfg = LdcConfig::default();
+        let tuned = block_on(ldc1614::calibrate_drive_current(&mut l, &cfg)).expect("calibrates");
+        for ch in 0..4 {
+            let vp = 4.0 * crate::mock::chip::idrive_current_a(tuned.channels[ch].idrive) * 60e3 / std::f64::consts::PI;
+            assert!((1.2..=1.8).contains(&vp), "channel {ch}: IDRIVE {} gives {vp} V", tuned.channels[ch].idrive);
+        }
+    }
+
+    #[test]
+    fn output_watchdog_fires_on_silence_and_clears_on_a_command() {
+        let mut l = link(&SimConfig::default());
+        l.request(&HostMessage::ConfigureWatchdog { timeout_ms: 50, safe_counts: [100; 4] }, "watchdog").expect("acked");
+        l.request(&HostMessage::SetOutputs { counts: [20_000; 4] }, "outputs").expect("acked");
+        l.run_for(0.04);
+        assert_eq!(l.bridge.outputs(), [20_000; 4]);
+        l.run_for(0.02);
+        assert!(l.bridge.watchdog_tripped());
+        assert_eq!(l.bridge.outputs(), [100; 4]);
+        assert!(!l.take(|m| matches!(m, BridgeMessage::Error { code: error_code::WATCHDOG, .. })).is_empty());
+        l.request(&HostMessage::SetOutputs { counts: [30_000; 4] }, "outputs").expect("acked");
+        assert!(!l.bridge.watchdog_tripped());
+        assert!(l.request(&HostMessage::ConfigureWatchdog { timeout_ms: 5, safe_counts: [0; 4] }, "watchdog").is_err());
+    }
+
+    #[test]
+    fn broken_coil_reaches_the_sample_quality() {
+        let mut l = link(&SimConfig::default());
+        let cfg = LdcConfig::default();
+        block_on(ldc1614::configure(&mut l, &cfg)).expect("configures");
+        l.bridge.set_faults(Faults { broken_coil: Some(2), over_range: Some(0), ..Default::default() });
+        l.request(&HostMessage::StartStream { period_us: 1000 }, "start").expect("acked");
+        l.run_for(0.05);
+        let s = samples(&mut l);
+        let r = convert(&cfg, &[104e-12; 4], s.last().expect("samples").status, &s.last().expect("samples").data);
+        assert!(r[2].inductance_h.is_none() && r[2].quality.names().contains(&"amplitude"), "{:?}", r[2]);
+        assert!(r[0].inductance_h.is_none() && r[0].quality.names().contains(&"over_range"), "{:?}", r[0]);
+        assert!(r[1].inductance_h.is_some() && r[3].inductance_h.is_some());
+    }
+
+    #[test]
+    fn garbage_from_the_host_is_counted_not_fatal() {
+        let mut l = link(&SimConfig::default());
+        l.send_raw(&[0x42; 40]);
+        l.send_raw(&[0x00, 0x13, 0x00]);
+        let id = l.request(&HostMessage::Identify, "identify").expect("still answers");
+        assert!(matches!(id, BridgeMessage::IdentifyReply { .. }));
+        assert!(l.bridge.counters().rx_errors >= 1);
+    }
+}
