@@ -255,7 +255,8 @@ mod tests {
 
     #[test]
     fn each_constraint_names_itself() {
-        let cases: Vec<(Box<dyn Fn(&mut LdcConfig)>, &str)> = vec![
+        type Mutation = Box<dyn Fn(&mut LdcConfig)>;
+        let cases: Vec<(Mutation, &str)> = vec![
             (Box::new(|c| c.clock = ClockSource::External { f_clk_hz: 50e6 }), "2–40 MHz"),
             (Box::new(|c| c.clock = ClockSource::Internal { f_clk_hz: 20e6 }), "35–55 MHz"),
             (Box::new(|c| c.channels[1].rcount = 8), "RCOUNT 8 must be above 8"),

@@ -28,8 +28,8 @@ pub const F_INT_HZ: f64 = 43.4e6;
 /// between are interpolated geometrically between those anchors.
 pub fn idrive_current_a(code: u16) -> f64 {
     let c = f64::from(code.min(31));
-    let (lo, hi, c0, c1) = if c <= 18.0 { (16e-6, 212e-6, 0.0, 18.0) } else { (212e-6, 1563e-6, 18.0, 31.0) };
-    lo * (hi / lo as f64).powf((c - c0) / (c1 - c0))
+    let (lo, hi, c0, c1): (f64, f64, f64, f64) = if c <= 18.0 { (16e-6, 212e-6, 0.0, 18.0) } else { (212e-6, 1563e-6, 18.0, 31.0) };
+    lo * (hi / lo).powf((c - c0) / (c1 - c0))
 }
 
 /// One channel's latest conversion, before it is read.
@@ -309,7 +309,7 @@ impl EmulatedLdc {
         Ok(match addr {
             0x00..=0x07 => {
                 let ch = usize::from(addr / 2);
-                if addr % 2 == 0 {
+                if addr.is_multiple_of(2) {
                     let c = self.shadow[ch];
                     let ec = self.regs[usize::from(reg::ERROR_CONFIG)];
                     let mut msb = ((c.code >> 16) & 0x0FFF) as u16;
