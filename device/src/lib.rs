@@ -12,3 +12,4 @@ pub mod protocol;
 
 pub use error::DeviceError;
 pub mod mock;
+pub mod yost;

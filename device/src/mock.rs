@@ -5,3 +5,4 @@
 pub mod bridge;
 pub mod chip;
 pub mod virtual_link;
+pub mod imu;
