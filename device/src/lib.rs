@@ -6,9 +6,11 @@
 //! the mock bridge and IMU that speak the same bytes over pseudo-terminals.
 //! The maths it needs (the simulated joint) comes from `bellows-model`.
 
+pub mod clock;
 pub mod error;
 pub mod ldc1614;
 pub mod protocol;
+pub mod regulator;
 
 pub use error::DeviceError;
 pub mod mock;

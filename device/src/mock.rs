@@ -4,5 +4,9 @@
 
 pub mod bridge;
 pub mod chip;
-pub mod virtual_link;
 pub mod imu;
+pub mod pty;
+pub mod virtual_link;
+
+pub use bridge::{BridgeHardware, Faults, MockBridge};
+pub use pty::{Control, MockDevice, MockOptions, MockSnapshot};

@@ -100,11 +100,19 @@ pub fn checksum(bytes: &[u8]) -> u8 {
 
 /// Length of the response header for a bitfield.
 pub fn header_len(bits: u32) -> usize {
-    [(header::SUCCESS, 1), (header::TIMESTAMP, 4), (header::ECHO, 1), (header::CHECKSUM, 1), (header::LOGICAL_ID, 1), (header::SERIAL, 4), (header::LENGTH, 1)]
-        .iter()
-        .filter(|(b, _)| bits & b != 0)
-        .map(|(_, n)| n)
-        .sum()
+    [
+        (header::SUCCESS, 1),
+        (header::TIMESTAMP, 4),
+        (header::ECHO, 1),
+        (header::CHECKSUM, 1),
+        (header::LOGICAL_ID, 1),
+        (header::SERIAL, 4),
+        (header::LENGTH, 1),
+    ]
+    .iter()
+    .filter(|(b, _)| bits & b != 0)
+    .map(|(_, n)| n)
+    .sum()
 }
 
 /// A quaternion as 16 big-endian bytes, x, y, z, w.

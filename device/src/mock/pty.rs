@@ -1,0 +1,321 @@
+//! The mock device in real time on pseudo-terminals.
+//!
+//! One thread owns both pty masters (bridge and IMU) and runs the emulated
+//! firmware, the IMU and the joint against the wall clock. The host opens the
+//! slave side like any serial port, so the real serial code is exercised. A
+//! link path, if given, is a symlink to the slave that is replaced when the
+//! pty is recreated (the disconnect fault), as /dev/serial/by-id/… is when a
+//! USB device re-enumerates.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bellows_model::sim::SimConfig;
+use serialport::{SerialPort, TTYPort};
+
+use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge};
+use super::imu::MockImu;
+
+/// How to start the mock.
+#[derive(Debug, Clone)]
+pub struct MockOptions {
+    /// Symlink to create for the bridge's port.
+    pub link: Option<PathBuf>,
+    /// Symlink to create for the IMU's port.
+    pub imu_link: Option<PathBuf>,
+    /// The bridge hardware.
+    pub hardware: BridgeHardware,
+    /// The simulated joint.
+    pub sim: SimConfig,
+    /// Faults from the start.
+    pub faults: Faults,
+    /// Drop the link for one second every this many seconds (a flaky cable).
+    pub flaky_period_s: Option<f64>,
+}
+
+impl Default for MockOptions {
+    fn default() -> Self {
+        MockOptions {
+            link: None,
+            imu_link: None,
+            hardware: BridgeHardware::default(),
+            sim: SimConfig::default(),
+            faults: Faults::default(),
+            flaky_period_s: None,
+        }
+    }
+}
+
+/// A change made while the mock runs.
+#[derive(Debug, Clone)]
+pub enum Control {
+    /// Replace the faults.
+    SetFaults(Faults),
+    /// Change the payload, kg.
+    SetPayloadKg(f64),
+    /// Change the force at the distal plate (base axes), N.
+    SetTipForceN([f64; 3]),
+    /// Metal near a channel's bellows: its inductance drops by this fraction.
+    SetMetalBias(usize, f64),
+    /// Close the bridge's pty now and recreate it after this many seconds.
+    Disconnect(f64),
+}
+
+/// What the mock reports about itself.
+#[derive(Debug, Clone, Default)]
+pub struct MockSnapshot {
+    /// Device path of the bridge's pty slave now.
+    pub link_device: PathBuf,
+    /// Device path of the IMU's pty slave.
+    pub imu_device: PathBuf,
+    /// Whether a host has the bridge's port open.
+    pub host_connected: bool,
+    /// Firmware counters.
+    pub counters: BridgeCounters,
+    /// Regulator outputs (DAC counts).
+    pub outputs: [u16; 4],
+    /// Bellows pressures, Pa.
+    pub pressures_pa: [f64; 4],
+    /// Whether the output watchdog is tripped.
+    pub watchdog_tripped: bool,
+    /// True inductances, H.
+    pub inductances_h: [f64; 4],
+    /// Seconds since start.
+    pub time_s: f64,
+    /// Times the bridge's pty was recreated.
+    pub reconnects: u64,
+    /// Bytes the host did not read in time and were dropped.
+    pub bytes_dropped: u64,
+}
+
+/// A running mock; stops when dropped.
+pub struct MockDevice {
+    control: mpsc::Sender<Option<Control>>,
+    snapshot: Arc<Mutex<MockSnapshot>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    link: PathBuf,
+    imu_link: PathBuf,
+}
+
+/// A pty whose slave the host opens; we keep only the master.
+struct Pty {
+    master: TTYPort,
+    slave_path: PathBuf,
+}
+
+fn open_pty() -> std::io::Result<Pty> {
+    let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
+    let slave_path = slave.name().map(PathBuf::from).ok_or_else(|| std::io::Error::other("pty slave has no name"))?;
+    // The slave was opened exclusively (TIOCEXCL); close it so the host can open it.
+    drop(slave);
+    master.set_timeout(Duration::ZERO).map_err(std::io::Error::other)?;
+    Ok(Pty { master, slave_path })
+}
+
+fn relink(link: Option<&Path>, target: &Path) -> std::io::Result<()> {
+    if let Some(link) = link {
+        let tmp = link.with_extension("tmp-link");
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(target, &tmp)?;
+        // rename() replaces the old link atomically: a host never sees it missing.
+        std::fs::rename(&tmp, link)?;
+    }
+    Ok(())
+}
+
+impl MockDevice {
+    /// Creates the ptys (and links) and starts the mock's thread.
+    pub fn spawn(opts: MockOptions) -> std::io::Result<MockDevice> {
+        let mut bridge = MockBridge::new(opts.hardware.clone(), &opts.sim).map_err(std::io::Error::other)?;
+        bridge.set_faults(opts.faults.clone());
+        let link_pty = open_pty()?;
+        let imu_pty = open_pty()?;
+        relink(opts.link.as_deref(), &link_pty.slave_path)?;
+        relink(opts.imu_link.as_deref(), &imu_pty.slave_path)?;
+        let link = opts.link.clone().unwrap_or_else(|| link_pty.slave_path.clone());
+        let imu_link = opts.imu_link.clone().unwrap_or_else(|| imu_pty.slave_path.clone());
+        let snapshot = Arc::new(Mutex::new(MockSnapshot {
+            link_device: link_pty.slave_path.clone(),
+            imu_device: imu_pty.slave_path.clone(),
+            ..Default::default()
+        }));
+        let (tx, rx) = mpsc::channel();
+        let snap = Arc::clone(&snapshot);
+        let thread =
+            std::thread::Builder::new().name("bellows-mock".into()).spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap))?;
+        Ok(MockDevice { control: tx, snapshot, thread: Some(thread), link, imu_link })
+    }
+
+    /// Path the host opens for the bridge (the link, or the pty slave).
+    pub fn link_path(&self) -> &Path {
+        &self.link
+    }
+
+    /// Path the host opens for the IMU.
+    pub fn imu_path(&self) -> &Path {
+        &self.imu_link
+    }
+
+    /// Sends a change to the running mock.
+    pub fn control(&self, c: Control) {
+        // A stopped mock has no receiver; there is nothing left to control.
+        let _ = self.control.send(Some(c));
+    }
+
+    /// The mock's latest state.
+    pub fn snapshot(&self) -> MockSnapshot {
+        self.snapshot.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// Stops the thread and closes the ptys.
+    pub fn stop(&mut self) {
+        let _ = self.control.send(None);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for MockDevice {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn run(
+    mut bridge: MockBridge,
+    link_pty: Pty,
+    imu_pty: Pty,
+    opts: MockOptions,
+    rx: mpsc::Receiver<Option<Control>>,
+    snapshot: Arc<Mutex<MockSnapshot>>,
+) {
+    let start = Instant::now();
+    let mut imu = MockImu::new();
+    let mut link = Some(link_pty);
+    let mut imu_pty = imu_pty;
+    let mut reconnect_at: Option<f64> = None;
+    let mut host_connected = false;
+    let mut imu_connected = false;
+    let mut reconnects = 0u64;
+    let mut bytes_dropped = 0u64;
+    let mut next_flake = opts.flaky_period_s;
+    let mut buf = [0u8; 4096];
+    let mut last_snapshot = -1.0;
+    loop {
+        let now = start.elapsed().as_secs_f64();
+        // Control messages.
+        loop {
+            match rx.try_recv() {
+                Ok(None) | Err(mpsc::TryRecvError::Disconnected) => return,
+                Ok(Some(c)) => match c {
+                    Control::SetFaults(f) => bridge.set_faults(f),
+                    Control::SetPayloadKg(kg) => {
+                        let _ = bridge.joint_mut().set_payload_kg(kg);
+                    }
+                    Control::SetTipForceN(f) => {
+                        let _ = bridge.joint_mut().set_tip_force_n(f);
+                    }
+                    Control::SetMetalBias(ch, x) => {
+                        let _ = bridge.joint_mut().set_metal_bias(ch, x);
+                    }
+                    Control::Disconnect(secs) => {
+                        link = None;
+                        host_connected = false;
+                        bridge.host_lost();
+                        reconnect_at = Some(now + secs.max(0.0));
+                    }
+                },
+                Err(mpsc::TryRecvError::Empty) => break,
+            }
+        }
+        if let Some(p) = opts.flaky_period_s
+            && let Some(t) = next_flake
+            && now >= t
+        {
+            link = None;
+            host_connected = false;
+            bridge.host_lost();
+            reconnect_at = Some(now + 1.0);
+            next_flake = Some(t + p);
+        }
+        if let Some(t) = reconnect_at
+            && now >= t
+        {
+            match open_pty().and_then(|p| relink(opts.link.as_deref(), &p.slave_path).map(|()| p)) {
+                Ok(p) => {
+                    if let Ok(mut s) = snapshot.lock() {
+                        s.link_device = p.slave_path.clone();
+                    }
+                    link = Some(p);
+                    reconnects += 1;
+                    reconnect_at = None;
+                }
+                Err(_) => reconnect_at = Some(now + 0.1),
+            }
+        }
+        // Bridge port: read what the host sent.
+        if let Some(p) = link.as_mut() {
+            match p.master.read(&mut buf) {
+                Ok(n) if n > 0 => {
+                    host_connected = true;
+                    bridge.receive(&buf[..n], now);
+                }
+                Ok(_) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => host_connected = true,
+                Err(_) => {
+                    // EIO: no process has the slave open.
+                    if host_connected {
+                        bridge.host_lost();
+                    }
+                    host_connected = false;
+                }
+            }
+        }
+        bridge.poll(now);
+        let out = bridge.take_output();
+        if let Some(p) = link.as_mut()
+            && host_connected
+            && !out.is_empty()
+            && p.master.write_all(&out).is_err()
+        {
+            bytes_dropped += out.len() as u64;
+        }
+        // IMU port.
+        let reading = bridge.joint_mut().imu_reading();
+        match imu_pty.master.read(&mut buf) {
+            Ok(n) if n > 0 => {
+                imu_connected = true;
+                imu.receive(&buf[..n], now, reading);
+            }
+            Err(e) if e.kind() != std::io::ErrorKind::TimedOut => imu_connected = false,
+            _ => {}
+        }
+        imu.poll(now, reading);
+        let out = imu.take_output();
+        if imu_connected && !out.is_empty() && imu_pty.master.write_all(&out).is_err() {
+            bytes_dropped += out.len() as u64;
+        }
+        if now - last_snapshot > 0.02 {
+            last_snapshot = now;
+            if let Ok(mut s) = snapshot.lock() {
+                s.host_connected = host_connected;
+                s.counters = bridge.counters();
+                s.outputs = bridge.outputs();
+                s.pressures_pa = bridge.joint().pressures_pa();
+                s.watchdog_tripped = bridge.watchdog_tripped();
+                s.inductances_h = bridge.joint().inductances_h().unwrap_or_default();
+                s.time_s = now;
+                s.reconnects = reconnects;
+                s.bytes_dropped = bytes_dropped;
+            }
+        }
+        // Sleep until the next thing is due, but poll the ports at least every 0.5 ms.
+        let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + 5e-4);
+        let wait = (next - start.elapsed().as_secs_f64()).max(5e-5);
+        std::thread::sleep(Duration::from_secs_f64(wait));
+    }
+}
