@@ -9,6 +9,7 @@
 pub mod clock;
 pub mod error;
 pub mod ldc1614;
+pub mod link;
 pub mod protocol;
 pub mod regulator;
 

@@ -34,6 +34,8 @@ pub struct BridgeHardware {
     pub watchdog_timeout_s: f64,
     /// Parallel resistance of each tank, ohms (Q·ωL with Q ≈ 180 at 4.6 MHz, 11.7 µH).
     pub rp_ohm: [f64; 4],
+    /// Whether the chip adds conversion noise (off for exact comparisons).
+    pub noise: bool,
 }
 
 impl Default for BridgeHardware {
@@ -47,6 +49,7 @@ impl Default for BridgeHardware {
             stress: false,
             watchdog_timeout_s: 0.25,
             rp_ohm: [60e3; 4],
+            noise: true,
         }
     }
 }
@@ -121,7 +124,8 @@ impl MockBridge {
     /// A bridge at power-up, its chip asleep and its outputs at 0 Pa.
     pub fn new(hw: BridgeHardware, sim: &SimConfig) -> Result<Self, bellows_model::ModelError> {
         let joint = SimJoint::new(sim)?;
-        let chip = EmulatedLdc::new(hw.rp_ohm, sim.seed ^ 0x1DC);
+        let mut chip = EmulatedLdc::new(hw.rp_ohm, sim.seed ^ 0x1DC);
+        chip.noise = hw.noise;
         let watchdog = Watchdog { timeout_s: hw.watchdog_timeout_s, safe_counts: [0; 4], last_heard_s: 0.0, tripped: false };
         Ok(MockBridge {
             hw,

@@ -20,7 +20,7 @@ use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge};
 use super::imu::MockImu;
 
 /// How to start the mock.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct MockOptions {
     /// Symlink to create for the bridge's port.
     pub link: Option<PathBuf>,
@@ -34,19 +34,6 @@ pub struct MockOptions {
     pub faults: Faults,
     /// Drop the link for one second every this many seconds (a flaky cable).
     pub flaky_period_s: Option<f64>,
-}
-
-impl Default for MockOptions {
-    fn default() -> Self {
-        MockOptions {
-            link: None,
-            imu_link: None,
-            hardware: BridgeHardware::default(),
-            sim: SimConfig::default(),
-            faults: Faults::default(),
-            flaky_period_s: None,
-        }
-    }
 }
 
 /// A change made while the mock runs.

@@ -1,0 +1,756 @@
+//! The link to one bridge: a task that owns the serial port.
+//!
+//! Commands come in on a bounded `mpsc` with `oneshot` replies; samples go
+//! out on a `broadcast` (for streams; a lagging receiver is told how many it
+//! missed, it never slows the link) and a `watch` (the latest). The state
+//! (connecting, connected, reconnecting, failed) is a `watch` too, with the
+//! reason. The task survives unplugging: a read error, end of file or silence
+//! past [`LinkConfig::silence_timeout`] closes the port; it reopens the *path*
+//! with backoff (so `/dev/serial/by-id/…` names and symlinks follow a
+//! re-enumerated device), re-identifies, reconfigures the chip and resumes
+//! streaming. A sample is stamped once, where it enters the host.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+use tokio_serial::SerialStream;
+use tokio_util::sync::CancellationToken;
+use tracing::{debug, info, warn};
+
+use crate::clock::ClockSync;
+use crate::error::DeviceError;
+use crate::ldc1614::{self, ChannelReading, LdcConfig, RegisterBus};
+use crate::protocol::message::{PROTOCOL_VERSION, error_code};
+use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, encode_host};
+use crate::regulator::RegulatorConfig;
+
+/// Everything the link needs to know, validated before use.
+#[derive(Debug, Clone)]
+pub struct LinkConfig {
+    /// Serial device path (a symlink or /dev/serial/by-id/… name is fine).
+    pub path: PathBuf,
+    /// Baud rate (a USB-CDC bridge ignores it; a UART needs ≥ 921 600 for 1 kHz).
+    pub baud: u32,
+    /// Chip configuration written at every (re)connection.
+    pub ldc: LdcConfig,
+    /// Calibrate each channel's drive current at connection (DS-A §8.1.5.2).
+    pub calibrate_drive_current: bool,
+    /// Total tank capacitance per channel as the host believes it, farads.
+    pub tank_capacitance_f: [f64; 4],
+    /// Regulator scaling and limits.
+    pub regulators: RegulatorConfig,
+    /// Bridge output watchdog: silence after which it goes safe.
+    pub watchdog_timeout: Duration,
+    /// Interval of heartbeats to the bridge.
+    pub heartbeat_interval: Duration,
+    /// Silence from the bridge after which the link is considered lost.
+    pub silence_timeout: Duration,
+    /// Time to wait for each reply.
+    pub request_timeout: Duration,
+    /// Attempts per request.
+    pub request_attempts: u32,
+    /// First reconnection delay; doubles up to `backoff_max`.
+    pub backoff_min: Duration,
+    /// Longest reconnection delay.
+    pub backoff_max: Duration,
+    /// Capacity of the sample broadcast.
+    pub sample_buffer: usize,
+}
+
+impl LinkConfig {
+    /// Defaults for a bridge on `path`.
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        LinkConfig {
+            path: path.into(),
+            baud: 921_600,
+            ldc: LdcConfig::default(),
+            calibrate_drive_current: true,
+            // 100 pF capacitor + the LDC1614's 4 pF input capacitance.
+            tank_capacitance_f: [104e-12; 4],
+            regulators: RegulatorConfig::default(),
+            watchdog_timeout: Duration::from_millis(250),
+            heartbeat_interval: Duration::from_millis(50),
+            silence_timeout: Duration::from_millis(500),
+            request_timeout: Duration::from_millis(200),
+            request_attempts: 3,
+            backoff_min: Duration::from_millis(100),
+            backoff_max: Duration::from_secs(2),
+            sample_buffer: 4096,
+        }
+    }
+
+    /// Checks the configuration.
+    pub fn validate(&self) -> Result<(), DeviceError> {
+        self.ldc.validate()?;
+        self.regulators.validate()?;
+        if let Some(c) = self.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
+            return Err(DeviceError::InvalidArgument(format!("tank capacitance {c} F must be positive")));
+        }
+        let ms = self.watchdog_timeout.as_millis();
+        if !(10..=60_000).contains(&ms) {
+            return Err(DeviceError::InvalidArgument(format!("watchdog timeout {ms} ms must be 10 ms to 60 s")));
+        }
+        if self.heartbeat_interval >= self.watchdog_timeout {
+            return Err(DeviceError::InvalidArgument("heartbeat interval must be shorter than the watchdog timeout".into()));
+        }
+        if self.request_attempts == 0 || self.sample_buffer == 0 {
+            return Err(DeviceError::InvalidArgument("request attempts and sample buffer must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// What the bridge said about itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BridgeInfo {
+    /// Protocol version.
+    pub protocol_version: u8,
+    /// Firmware version.
+    pub firmware: [u8; 3],
+    /// Capability bits.
+    pub capabilities: u32,
+}
+
+/// State of the link, with the reason when it is not connected.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LinkState {
+    /// Opening the port for the first time.
+    Connecting,
+    /// Streaming.
+    Connected(BridgeInfo),
+    /// Lost; trying again.
+    Reconnecting {
+        /// Why the last attempt or connection ended.
+        reason: String,
+        /// Attempts since the link was last up.
+        attempt: u32,
+    },
+    /// A fault that retrying cannot fix (wrong chip, wrong protocol); waits for a reconnect request.
+    Failed {
+        /// What is wrong.
+        reason: String,
+    },
+    /// The link was shut down.
+    Stopped,
+}
+
+/// One sample as the host received it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkSample {
+    /// The bridge's sample counter.
+    pub bridge_seq: u32,
+    /// Samples this link has received, across reconnects.
+    pub link_seq: u64,
+    /// Samples the bridge sent before this one that never arrived (same connection).
+    pub lost_before: u64,
+    /// Connection generation (increments at every reconnection).
+    pub connection: u64,
+    /// Bridge timestamp, unwrapped, µs.
+    pub bridge_time_us: u64,
+    /// Acquisition time on the link's clock (seconds since [`Link::epoch`]), from the clock mapping.
+    pub acquired_s: f64,
+    /// Arrival time on the same clock.
+    pub received_s: f64,
+    /// STATUS as read with the sample.
+    pub status: u16,
+    /// The four channels.
+    pub channels: [ChannelReading; 4],
+}
+
+/// Counters, updated by the link task and read by anyone.
+#[derive(Debug, Default)]
+pub struct LinkCounters {
+    /// Samples received.
+    pub samples: AtomicU64,
+    /// Frames dropped for a CRC mismatch.
+    pub crc_errors: AtomicU64,
+    /// Frames dropped as malformed or oversize.
+    pub malformed: AtomicU64,
+    /// Gaps in the bridge's sample sequence.
+    pub sequence_gaps: AtomicU64,
+    /// Samples lost in those gaps.
+    pub samples_lost: AtomicU64,
+    /// Conversion sets the bridge reported it never read.
+    pub bridge_overflows: AtomicU64,
+    /// Times the link came back after a loss.
+    pub reconnects: AtomicU64,
+    /// Times the bridge's output watchdog fired.
+    pub watchdog_trips: AtomicU64,
+}
+
+/// A snapshot of [`LinkCounters`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CountersSnapshot {
+    /// Samples received.
+    pub samples: u64,
+    /// CRC errors.
+    pub crc_errors: u64,
+    /// Malformed frames.
+    pub malformed: u64,
+    /// Sequence gaps.
+    pub sequence_gaps: u64,
+    /// Samples lost.
+    pub samples_lost: u64,
+    /// Bridge overflows.
+    pub bridge_overflows: u64,
+    /// Reconnections.
+    pub reconnects: u64,
+    /// Watchdog trips.
+    pub watchdog_trips: u64,
+}
+
+impl LinkCounters {
+    /// Reads every counter.
+    pub fn snapshot(&self) -> CountersSnapshot {
+        let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        CountersSnapshot {
+            samples: r(&self.samples),
+            crc_errors: r(&self.crc_errors),
+            malformed: r(&self.malformed),
+            sequence_gaps: r(&self.sequence_gaps),
+            samples_lost: r(&self.samples_lost),
+            bridge_overflows: r(&self.bridge_overflows),
+            reconnects: r(&self.reconnects),
+            watchdog_trips: r(&self.watchdog_trips),
+        }
+    }
+}
+
+enum Command {
+    SetPressures([f64; 4], oneshot::Sender<Result<[u16; 4], DeviceError>>),
+    WriteRegister(u8, u16, oneshot::Sender<Result<(), DeviceError>>),
+    ReadRegister(u8, oneshot::Sender<Result<u16, DeviceError>>),
+    Reconfigure(Box<LdcConfig>, oneshot::Sender<Result<(), DeviceError>>),
+    Reconnect,
+}
+
+/// Handle to a running link.
+#[derive(Clone)]
+pub struct Link {
+    commands: mpsc::Sender<Command>,
+    samples: broadcast::Sender<LinkSample>,
+    latest: watch::Receiver<Option<LinkSample>>,
+    state: watch::Receiver<LinkState>,
+    ldc: watch::Receiver<LdcConfig>,
+    counters: Arc<LinkCounters>,
+    epoch: Instant,
+}
+
+impl Link {
+    /// Starts the link task; it runs until `cancel` fires, leaving the outputs safe.
+    pub fn spawn(config: LinkConfig, cancel: CancellationToken) -> Result<Link, DeviceError> {
+        config.validate()?;
+        let (cmd_tx, cmd_rx) = mpsc::channel(64);
+        let (sample_tx, _) = broadcast::channel(config.sample_buffer);
+        let (latest_tx, latest) = watch::channel(None);
+        let (state_tx, state) = watch::channel(LinkState::Connecting);
+        let (ldc_tx, ldc) = watch::channel(config.ldc);
+        let counters = Arc::new(LinkCounters::default());
+        let epoch = Instant::now();
+        let task = LinkTask {
+            config,
+            commands: cmd_rx,
+            samples: sample_tx.clone(),
+            latest: latest_tx,
+            state: state_tx,
+            ldc: ldc_tx,
+            counters: Arc::clone(&counters),
+            epoch,
+            cancel,
+            link_seq: 0,
+            connection: 0,
+        };
+        tokio::spawn(task.run());
+        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch })
+    }
+
+    /// A receiver of every sample from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<LinkSample> {
+        self.samples.subscribe()
+    }
+
+    /// The latest sample.
+    pub fn latest(&self) -> watch::Receiver<Option<LinkSample>> {
+        self.latest.clone()
+    }
+
+    /// The link's state.
+    pub fn state(&self) -> watch::Receiver<LinkState> {
+        self.state.clone()
+    }
+
+    /// The chip configuration in force.
+    pub fn ldc_config(&self) -> LdcConfig {
+        *self.ldc.borrow()
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> CountersSnapshot {
+        self.counters.snapshot()
+    }
+
+    /// The instant that sample times count from.
+    pub fn epoch(&self) -> Instant {
+        self.epoch
+    }
+
+    async fn call<T>(&self, make: impl FnOnce(oneshot::Sender<Result<T, DeviceError>>) -> Command) -> Result<T, DeviceError> {
+        let (tx, rx) = oneshot::channel();
+        self.commands.send(make(tx)).await.map_err(|_| DeviceError::NotConnected("link stopped".into()))?;
+        rx.await.map_err(|_| DeviceError::NotConnected("link dropped the request".into()))?
+    }
+
+    /// Commands the four regulators (pascals, clamped to the limits); returns the DAC counts sent.
+    pub async fn set_pressures_pa(&self, pressures: [f64; 4]) -> Result<[u16; 4], DeviceError> {
+        self.call(|tx| Command::SetPressures(pressures, tx)).await
+    }
+
+    /// Writes an LDC1614 register through the passthrough.
+    pub async fn write_register(&self, addr: u8, value: u16) -> Result<(), DeviceError> {
+        self.call(|tx| Command::WriteRegister(addr, value, tx)).await
+    }
+
+    /// Reads an LDC1614 register through the passthrough.
+    pub async fn read_register(&self, addr: u8) -> Result<u16, DeviceError> {
+        self.call(|tx| Command::ReadRegister(addr, tx)).await
+    }
+
+    /// Validates and applies a new chip configuration (kept across reconnects).
+    pub async fn reconfigure(&self, ldc: LdcConfig) -> Result<(), DeviceError> {
+        ldc.validate()?;
+        self.call(|tx| Command::Reconfigure(Box::new(ldc), tx)).await
+    }
+
+    /// Drops the connection and connects again (also leaves the failed state).
+    pub async fn reconnect(&self) -> Result<(), DeviceError> {
+        self.commands.send(Command::Reconnect).await.map_err(|_| DeviceError::NotConnected("link stopped".into()))
+    }
+}
+
+struct LinkTask {
+    config: LinkConfig,
+    commands: mpsc::Receiver<Command>,
+    samples: broadcast::Sender<LinkSample>,
+    latest: watch::Sender<Option<LinkSample>>,
+    state: watch::Sender<LinkState>,
+    ldc: watch::Sender<LdcConfig>,
+    counters: Arc<LinkCounters>,
+    epoch: Instant,
+    cancel: CancellationToken,
+    link_seq: u64,
+    connection: u64,
+}
+
+/// How a session ended without an error.
+enum SessionEnd {
+    Cancelled,
+    ReconnectRequested,
+}
+
+fn is_permanent(e: &DeviceError) -> bool {
+    matches!(e, DeviceError::WrongDevice { .. } | DeviceError::ProtocolVersion { .. } | DeviceError::InvalidConfig(_))
+}
+
+impl LinkTask {
+    async fn run(mut self) {
+        let mut attempt = 0u32;
+        let mut backoff = self.config.backoff_min;
+        loop {
+            if self.cancel.is_cancelled() {
+                break;
+            }
+            let result = self.session().await;
+            match result {
+                Ok(SessionEnd::Cancelled) => break,
+                Ok(SessionEnd::ReconnectRequested) => {
+                    attempt = 0;
+                    backoff = self.config.backoff_min;
+                    self.state.send_replace(LinkState::Reconnecting { reason: "reconnect requested".into(), attempt: 0 });
+                }
+                Err(e) if is_permanent(&e) => {
+                    warn!(port = %self.config.path.display(), error = %e, "bridge link failed");
+                    self.state.send_replace(LinkState::Failed { reason: e.to_string() });
+                    // Wait for a reconnect request (configuration fixed) or shutdown.
+                    loop {
+                        tokio::select! {
+                            _ = self.cancel.cancelled() => {
+                                self.state.send_replace(LinkState::Stopped);
+                                return;
+                            }
+                            cmd = self.commands.recv() => match cmd {
+                                None => return,
+                                Some(Command::Reconnect) => break,
+                                Some(Command::Reconfigure(cfg, reply)) => {
+                                    self.config.ldc = *cfg;
+                                    self.ldc.send_replace(*cfg);
+                                    let _ = reply.send(Ok(()));
+                                    break;
+                                }
+                                Some(other) => reject(other, "link failed"),
+                            }
+                        }
+                    }
+                    attempt = 0;
+                }
+                Err(e) => {
+                    attempt += 1;
+                    let reason = e.to_string();
+                    debug!(port = %self.config.path.display(), attempt, %reason, "bridge link down");
+                    self.state.send_replace(LinkState::Reconnecting { reason, attempt });
+                    let sleep = tokio::time::sleep(backoff);
+                    tokio::pin!(sleep);
+                    // Commands during the backoff fail fast instead of waiting.
+                    loop {
+                        tokio::select! {
+                            _ = &mut sleep => break,
+                            _ = self.cancel.cancelled() => break,
+                            cmd = self.commands.recv() => match cmd {
+                                None => return,
+                                Some(Command::Reconnect) => break,
+                                Some(other) => reject(other, "reconnecting"),
+                            }
+                        }
+                    }
+                    backoff = (backoff * 2).min(self.config.backoff_max);
+                }
+            }
+        }
+        self.state.send_replace(LinkState::Stopped);
+    }
+
+    async fn session(&mut self) -> Result<SessionEnd, DeviceError> {
+        let path = self.config.path.display().to_string();
+        let builder = tokio_serial::new(path.clone(), self.config.baud);
+        let port = SerialStream::open(&builder).map_err(|e| DeviceError::Serial { path: path.clone(), source: e.into() })?;
+        let mut conn = Conn {
+            port,
+            path: path.clone(),
+            decoder: FrameDecoder::new(),
+            tx_seq: 0,
+            replies: Vec::new(),
+            clock: ClockSync::new(),
+            expected_bridge_seq: None,
+            last_frame_seq: None,
+            last_rx: Instant::now(),
+            request_timeout: self.config.request_timeout,
+            attempts: self.config.request_attempts,
+            sink: SampleSink {
+                samples: self.samples.clone(),
+                latest: self.latest.clone(),
+                counters: Arc::clone(&self.counters),
+                epoch: self.epoch,
+                ldc: self.config.ldc,
+                tank: self.config.tank_capacitance_f,
+                link_seq: self.link_seq,
+                connection: self.connection,
+                streaming: false,
+            },
+        };
+        let result = self.drive(&mut conn).await;
+        self.link_seq = conn.sink.link_seq;
+        if result.is_err() {
+            self.connection += 1;
+        }
+        result
+    }
+
+    async fn drive(&mut self, conn: &mut Conn) -> Result<SessionEnd, DeviceError> {
+        let info = match conn.request(&HostMessage::Identify, "identify").await? {
+            BridgeMessage::IdentifyReply { protocol_version, firmware, capabilities, .. } => {
+                BridgeInfo { protocol_version, firmware, capabilities }
+            }
+            other => return Err(DeviceError::InvalidArgument(format!("unexpected reply to identify: {other:?}"))),
+        };
+        if info.protocol_version != PROTOCOL_VERSION {
+            return Err(DeviceError::ProtocolVersion { found: info.protocol_version, expected: PROTOCOL_VERSION });
+        }
+        conn.request(&HostMessage::StopStream, "stop stream").await?;
+        let safe = self.config.regulators.safe_counts();
+        let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
+        conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
+        self.start_chip(conn).await?;
+        if self.connection > 0 {
+            self.counters.reconnects.fetch_add(1, Ordering::Relaxed);
+        }
+        info!(port = %conn.path, firmware = ?info.firmware, "bridge connected");
+        self.state.send_replace(LinkState::Connected(info));
+        let mut heartbeat = tokio::time::interval(self.config.heartbeat_interval);
+        heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut buf = [0u8; 4096];
+        loop {
+            let silence = tokio::time::sleep_until((conn.last_rx + self.config.silence_timeout).into());
+            tokio::select! {
+                _ = self.cancel.cancelled() => {
+                    // Leave the joint safe: outputs to the safe state, streaming off. Wait for
+                    // the acknowledgement: bytes still in the pty or USB buffer when the port
+                    // closes can be discarded, and this command must not be.
+                    if let Err(e) = conn.request(&HostMessage::SetOutputs { counts: safe }, "safe outputs").await {
+                        warn!(port = %conn.path, error = %e, "could not confirm the safe state; the bridge watchdog will apply it");
+                    }
+                    let _ = conn.request(&HostMessage::StopStream, "stop stream").await;
+                    return Ok(SessionEnd::Cancelled);
+                }
+                n = conn.port.read(&mut buf) => {
+                    let n = n.map_err(|e| DeviceError::Serial { path: conn.path.clone(), source: e })?;
+                    if n == 0 {
+                        return Err(DeviceError::Serial { path: conn.path.clone(), source: std::io::Error::from(std::io::ErrorKind::UnexpectedEof) });
+                    }
+                    conn.ingest(&buf[..n]);
+                }
+                cmd = self.commands.recv() => match cmd {
+                    None => return Ok(SessionEnd::Cancelled),
+                    Some(Command::Reconnect) => return Ok(SessionEnd::ReconnectRequested),
+                    Some(Command::SetPressures(p, reply)) => {
+                        let counts = self.config.regulators.counts(p);
+                        let r = conn.request(&HostMessage::SetOutputs { counts }, "set outputs").await.map(|_| counts);
+                        let failed = r.is_err();
+                        let _ = reply.send(r);
+                        if failed {
+                            return Err(DeviceError::Timeout("set outputs"));
+                        }
+                    }
+                    Some(Command::WriteRegister(a, v, reply)) => {
+                        let _ = reply.send(conn.write_register(a, v).await);
+                    }
+                    Some(Command::ReadRegister(a, reply)) => {
+                        let _ = reply.send(conn.read_register(a).await);
+                    }
+                    Some(Command::Reconfigure(cfg, reply)) => {
+                        let old = self.config.ldc;
+                        self.config.ldc = *cfg;
+                        let r = self.start_chip(conn).await;
+                        if r.is_err() {
+                            self.config.ldc = old;
+                            let _ = self.start_chip(conn).await;
+                        }
+                        let _ = reply.send(r);
+                    }
+                },
+                _ = heartbeat.tick() => {
+                    conn.send(&HostMessage::Heartbeat).await?;
+                }
+                _ = silence => {
+                    return Err(DeviceError::NotConnected(format!("bridge silent for {} ms", self.config.silence_timeout.as_millis())));
+                }
+            }
+        }
+    }
+
+    /// Configures the chip (with drive-current calibration if asked) and starts streaming.
+    async fn start_chip(&mut self, conn: &mut Conn) -> Result<(), DeviceError> {
+        conn.request(&HostMessage::StopStream, "stop stream").await?;
+        conn.sink.streaming = false;
+        let mut cfg = self.config.ldc;
+        if self.config.calibrate_drive_current {
+            cfg = ldc1614::calibrate_drive_current(conn, &cfg).await?;
+        }
+        ldc1614::configure(conn, &cfg).await?;
+        self.ldc.send_replace(cfg);
+        conn.sink.ldc = cfg;
+        // Poll at twice the conversion rate so that no set waits for a poll.
+        let period_us = ((cfg.set_period_s() * 0.5e6) as u32).max(100);
+        conn.expected_bridge_seq = None;
+        conn.request(&HostMessage::StartStream { period_us }, "start stream").await?;
+        conn.sink.streaming = true;
+        Ok(())
+    }
+}
+
+fn reject(cmd: Command, why: &str) {
+    let e = || DeviceError::NotConnected(why.to_string());
+    match cmd {
+        Command::SetPressures(_, r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::WriteRegister(_, _, r) | Command::Reconfigure(_, r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::ReadRegister(_, r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::Reconnect => {}
+    }
+}
+
+/// Where converted samples go.
+struct SampleSink {
+    samples: broadcast::Sender<LinkSample>,
+    latest: watch::Sender<Option<LinkSample>>,
+    counters: Arc<LinkCounters>,
+    epoch: Instant,
+    ldc: LdcConfig,
+    tank: [f64; 4],
+    link_seq: u64,
+    connection: u64,
+    streaming: bool,
+}
+
+/// One open connection.
+struct Conn {
+    port: SerialStream,
+    path: String,
+    decoder: FrameDecoder,
+    tx_seq: u16,
+    replies: Vec<(u16, BridgeMessage)>,
+    clock: ClockSync,
+    expected_bridge_seq: Option<u32>,
+    last_frame_seq: Option<u16>,
+    last_rx: Instant,
+    request_timeout: Duration,
+    attempts: u32,
+    sink: SampleSink,
+}
+
+impl Conn {
+    async fn send(&mut self, msg: &HostMessage) -> Result<u16, DeviceError> {
+        let seq = self.tx_seq;
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        let mut bytes = Vec::with_capacity(24);
+        encode_host(msg, seq, &mut bytes);
+        self.port.write_all(&bytes).await.map_err(|e| DeviceError::Serial { path: self.path.clone(), source: e })?;
+        Ok(seq)
+    }
+
+    /// Decodes bytes; samples go to the sink, everything else waits for a request.
+    fn ingest(&mut self, bytes: &[u8]) {
+        let now = Instant::now();
+        let received_s = now.duration_since(self.sink.epoch).as_secs_f64();
+        let before = self.decoder.stats();
+        let mut frames = Vec::new();
+        self.decoder.push(bytes, |r| frames.push(r));
+        let after = self.decoder.stats();
+        let c = Arc::clone(&self.sink.counters);
+        c.crc_errors.fetch_add(after.crc_errors - before.crc_errors, Ordering::Relaxed);
+        c.malformed.fetch_add((after.malformed + after.oversize) - (before.malformed + before.oversize), Ordering::Relaxed);
+        for frame in frames.into_iter().flatten() {
+            self.last_rx = now;
+            if let Some(last) = self.last_frame_seq
+                && frame.seq != last.wrapping_add(1)
+            {
+                debug!(expected = last.wrapping_add(1), got = frame.seq, "bridge frame sequence gap");
+            }
+            self.last_frame_seq = Some(frame.seq);
+            match BridgeMessage::parse(&frame) {
+                Ok(BridgeMessage::Sample(s)) => self.on_sample(s, received_s),
+                Ok(BridgeMessage::Error { for_seq: 0, for_type: 0, code, detail }) => match code {
+                    error_code::WATCHDOG => {
+                        c.watchdog_trips.fetch_add(1, Ordering::Relaxed);
+                        warn!(port = %self.path, "bridge output watchdog fired: outputs in the safe state");
+                    }
+                    error_code::OVERFLOW => {
+                        c.bridge_overflows.fetch_add(u64::from(detail), Ordering::Relaxed);
+                    }
+                    other => warn!(port = %self.path, code = other, detail, "bridge reported a fault"),
+                },
+                Ok(BridgeMessage::Status(_)) if self.replies.len() > 64 => {}
+                Ok(m) => {
+                    self.replies.push((frame.seq, m));
+                    // Unclaimed replies (answers to timed-out requests, periodic status) are bounded.
+                    if self.replies.len() > 128 {
+                        self.replies.remove(0);
+                    }
+                }
+                Err(e) => debug!(port = %self.path, error = ?e, "undecodable bridge message"),
+            }
+        }
+    }
+
+    fn on_sample(&mut self, s: crate::protocol::Sample, received_s: f64) {
+        let sink = &mut self.sink;
+        if !sink.streaming {
+            return; // a sample still in flight from before a reconfiguration
+        }
+        let lost = match self.expected_bridge_seq {
+            Some(e) => u64::from(s.sample_seq.wrapping_sub(e)),
+            None => 0,
+        };
+        // A jump backwards or absurdly far is a bridge restart, not a loss.
+        let lost = if lost > 1 << 30 { 0 } else { lost };
+        if lost > 0 {
+            sink.counters.sequence_gaps.fetch_add(1, Ordering::Relaxed);
+            sink.counters.samples_lost.fetch_add(lost, Ordering::Relaxed);
+        }
+        self.expected_bridge_seq = Some(s.sample_seq.wrapping_add(1));
+        let acquired_s = self.clock.observe(s.time_us, received_s);
+        let channels = ldc1614::convert(&sink.ldc, &sink.tank, s.status, &s.data);
+        let sample = LinkSample {
+            bridge_seq: s.sample_seq,
+            link_seq: sink.link_seq,
+            lost_before: lost,
+            connection: sink.connection,
+            bridge_time_us: self.clock.unwrap(s.time_us),
+            acquired_s,
+            received_s,
+            status: s.status,
+            channels,
+        };
+        sink.link_seq += 1;
+        sink.counters.samples.fetch_add(1, Ordering::Relaxed);
+        // No receivers is fine: nobody is listening yet.
+        let _ = sink.samples.send(sample);
+        sink.latest.send_replace(Some(sample));
+    }
+
+    /// Sends a request and waits for its answer, resending on timeout.
+    async fn request(&mut self, msg: &HostMessage, what: &'static str) -> Result<BridgeMessage, DeviceError> {
+        let mut buf = [0u8; 2048];
+        for _ in 0..self.attempts {
+            let seq = self.send(msg).await?;
+            let deadline = tokio::time::Instant::now() + self.request_timeout;
+            loop {
+                if let Some(i) = self.replies.iter().position(|(_, m)| answers(msg, seq, m)) {
+                    let (_, reply) = self.replies.remove(i);
+                    if let BridgeMessage::Error { code, detail, .. } = reply {
+                        return Err(DeviceError::Refused { command: what, code, detail });
+                    }
+                    return Ok(reply);
+                }
+                match tokio::time::timeout_at(deadline, self.port.read(&mut buf)).await {
+                    Err(_) => break, // timed out: resend
+                    Ok(Err(e)) => return Err(DeviceError::Serial { path: self.path.clone(), source: e }),
+                    Ok(Ok(0)) => {
+                        return Err(DeviceError::Serial {
+                            path: self.path.clone(),
+                            source: std::io::Error::from(std::io::ErrorKind::UnexpectedEof),
+                        });
+                    }
+                    Ok(Ok(n)) => self.ingest(&buf[..n]),
+                }
+            }
+            debug!(port = %self.path, what, "no reply, resending");
+        }
+        Err(DeviceError::Timeout(what))
+    }
+}
+
+/// Whether `reply` answers `msg` sent with sequence `seq`.
+fn answers(msg: &HostMessage, seq: u16, reply: &BridgeMessage) -> bool {
+    match reply {
+        BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
+        BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
+        BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
+        BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
+        BridgeMessage::Sample(_) => false,
+    }
+}
+
+impl RegisterBus for Conn {
+    async fn write_register(&mut self, addr: u8, value: u16) -> Result<(), DeviceError> {
+        self.request(&HostMessage::WriteRegister { addr, value }, "register write").await.map(|_| ())
+    }
+
+    async fn read_register(&mut self, addr: u8) -> Result<u16, DeviceError> {
+        match self.request(&HostMessage::ReadRegister { addr }, "register read").await? {
+            BridgeMessage::RegisterValue { value, .. } => Ok(value),
+            other => Err(DeviceError::InvalidArgument(format!("unexpected reply to a register read: {other:?}"))),
+        }
+    }
+
+    async fn wait(&mut self, seconds: f64) {
+        tokio::time::sleep(Duration::from_secs_f64(seconds.max(0.0))).await;
+    }
+}

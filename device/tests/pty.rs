@@ -1,0 +1,245 @@
+//! The device layer over real pseudo-terminals: the mock bridge and IMU on
+//! ptys, the host's real serial code (tokio-serial) on the other side.
+
+use std::io::{Read, Write};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use bellows_device::ldc1614::{LdcConfig, Quality};
+use bellows_device::link::{Link, LinkConfig, LinkSample, LinkState};
+use bellows_device::mock::{BridgeHardware, Control, Faults, MockDevice, MockOptions};
+use bellows_device::protocol::{BridgeMessage, FrameDecoder, HostMessage, encode_host};
+use bellows_device::yost;
+use bellows_model::sim::SimConfig;
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+
+fn temp_link(name: &str) -> PathBuf {
+    static N: AtomicU32 = AtomicU32::new(0);
+    let dir = std::env::temp_dir().join(format!("bellows-test-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir.join(name)
+}
+
+/// An exact mock (no build errors, no noise) behind a symlink.
+fn exact_mock() -> MockDevice {
+    MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        imu_link: Some(temp_link("imu")),
+        hardware: BridgeHardware { noise: false, ..Default::default() },
+        sim: SimConfig::exact(),
+        ..Default::default()
+    })
+    .expect("mock starts")
+}
+
+async fn wait_state(link: &Link, pred: impl Fn(&LinkState) -> bool, secs: u64) -> LinkState {
+    let mut rx = link.state();
+    let r = tokio::time::timeout(Duration::from_secs(secs), rx.wait_for(|s| pred(s))).await;
+    match r {
+        Ok(Ok(s)) => s.clone(),
+        _ => panic!("state not reached in {secs} s; now {:?}", *link.state().borrow()),
+    }
+}
+
+async fn next_samples(rx: &mut broadcast::Receiver<LinkSample>, n: usize) -> Vec<LinkSample> {
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        match tokio::time::timeout(Duration::from_secs(5), rx.recv()).await {
+            Ok(Ok(s)) => out.push(s),
+            Ok(Err(broadcast::error::RecvError::Lagged(k))) => panic!("test receiver lagged by {k}"),
+            Ok(Err(e)) => panic!("{e}"),
+            Err(_) => panic!("no sample for 5 s after {}", out.len()),
+        }
+    }
+    out
+}
+
+fn fast_ldc() -> LdcConfig {
+    // RCOUNT 0x0400, SETTLECOUNT 16: about 590 four-channel sets per second.
+    let mut c = LdcConfig::default();
+    for ch in &mut c.channels {
+        ch.rcount = 0x0400;
+        ch.settlecount = 16;
+    }
+    c
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn identify_configure_and_stream_1000_samples_without_gaps() {
+    let mock = exact_mock();
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    let state = wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    assert!(matches!(state, LinkState::Connected(info) if info.protocol_version == 1));
+    // Drive-current calibration ran and left IDRIVE values that give 1.2–1.8 V.
+    assert!(link.ldc_config().channels.iter().all(|c| c.idrive > 0));
+    let samples = next_samples(&mut rx, 1000).await;
+    let span = samples[999].acquired_s - samples[0].acquired_s;
+    let rate = 999.0 / span;
+    assert!(rate >= 500.0, "{rate} samples/s");
+    for w in samples.windows(2) {
+        assert_eq!(w[1].bridge_seq, w[0].bridge_seq.wrapping_add(1), "gap");
+        assert_eq!(w[1].lost_before, 0);
+    }
+    // The joint hangs still at 0 Pa: the host's inductance equals the mock's to
+    // the code quantisation. Half an LSB of f_REF/2²⁸ in f is δL/L = f_REF/(2²⁸ f),
+    // since L ∝ f⁻²; at f_REF = 40 MHz and f ≈ 4.6 MHz that is 3.2e-8.
+    let truth = mock.snapshot().inductances_h;
+    let last = samples[999];
+    for ch in 0..4 {
+        let c = &last.channels[ch];
+        assert!(c.quality.is_ok(), "channel {ch}: {:?}", c.quality.names());
+        let l = c.inductance_h.expect("clean channel");
+        let f = c.frequency_hz.expect("clean channel");
+        let bound = 40e6 / ((1u64 << 28) as f64 * f) * 1.0001;
+        let rel = ((l - truth[ch]) / truth[ch]).abs();
+        assert!(rel <= bound, "channel {ch}: {l} vs {} ({rel:e} > {bound:e})", truth[ch]);
+    }
+    assert_eq!(link.counters().crc_errors, 0);
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reconnects_after_the_mock_recreates_its_pty() {
+    let mock = exact_mock();
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let before = next_samples(&mut rx, 50).await;
+    mock.control(Control::Disconnect(0.5));
+    let lost = wait_state(&link, |s| matches!(s, LinkState::Reconnecting { .. }), 5).await;
+    if let LinkState::Reconnecting { reason, .. } = lost {
+        assert!(!reason.is_empty());
+    }
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    // A new pty behind the same link (the kernel may reuse the pts number).
+    assert_eq!(mock.snapshot().reconnects, 1);
+    // Samples from the new connection: link_seq keeps counting, the connection generation moved on.
+    let after = loop {
+        let s = next_samples(&mut rx, 1).await[0];
+        if s.connection > before[0].connection {
+            break s;
+        }
+    };
+    assert!(after.link_seq > before[49].link_seq);
+    assert_eq!(link.counters().reconnects, 1);
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn error_flags_reach_the_sample_quality() {
+    let mock = exact_mock();
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    mock.control(Control::SetFaults(Faults { broken_coil: Some(3), ..Default::default() }));
+    // Within a few sets the flag shows, and that channel yields no inductance.
+    let mut seen = false;
+    for s in next_samples(&mut rx, 200).await {
+        let q: Quality = s.channels[3].quality;
+        if q.is_error() {
+            assert!(s.channels[3].inductance_h.is_none());
+            assert!(s.channels[0].inductance_h.is_some());
+            seen = true;
+        }
+    }
+    assert!(seen, "the broken coil never showed in the quality");
+    cancel.cancel();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn output_watchdog_fires_when_the_host_goes_silent() {
+    let mock = exact_mock();
+    let path = mock.link_path().to_path_buf();
+    // A host that commands pressure and then dies: raw bytes on the real port.
+    let snapshot = tokio::task::spawn_blocking(move || {
+        let mut port = serialport::new(path.to_string_lossy(), 921_600).timeout(Duration::from_millis(200)).open().expect("opens");
+        let mut out = Vec::new();
+        encode_host(&HostMessage::ConfigureWatchdog { timeout_ms: 100, safe_counts: [0; 4] }, 0, &mut out);
+        encode_host(&HostMessage::SetOutputs { counts: [10_000, 20_000, 30_000, 40_000] }, 1, &mut out);
+        port.write_all(&out).expect("writes");
+        let mut dec = FrameDecoder::new();
+        let mut acks = 0;
+        let mut buf = [0u8; 256];
+        while acks < 2 {
+            let n = port.read(&mut buf).expect("reply");
+            dec.push(&buf[..n], |r| {
+                if let Ok(f) = r
+                    && matches!(BridgeMessage::parse(&f), Ok(BridgeMessage::Ack { .. }))
+                {
+                    acks += 1;
+                }
+            });
+        }
+        port
+    })
+    .await
+    .expect("joins");
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(mock.snapshot().outputs, [10_000, 20_000, 30_000, 40_000]);
+    // Silence: within the 100 ms timeout plus the mock's 20 ms snapshot period, outputs go to 0.
+    let mut tripped = false;
+    for _ in 0..50 {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let s = mock.snapshot();
+        if s.watchdog_tripped {
+            assert_eq!(s.outputs, [0; 4]);
+            tripped = true;
+            break;
+        }
+    }
+    assert!(tripped, "watchdog did not fire");
+    drop(snapshot);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn imu_answers_the_real_command_bytes_on_its_own_port() {
+    let mock = exact_mock();
+    let path = mock.imu_path().to_path_buf();
+    let q = tokio::task::spawn_blocking(move || {
+        let mut port = serialport::new(path.to_string_lossy(), 115_200).timeout(Duration::from_millis(500)).open().expect("opens");
+        port.write_all(&[0xF7, 0x00, 0x00]).expect("writes");
+        let mut buf = [0u8; 16];
+        port.read_exact(&mut buf).expect("16 bytes of quaternion");
+        yost::quaternion_from_bytes(&buf).expect("unit quaternion")
+    })
+    .await
+    .expect("joins");
+    // The joint hangs straight and the exact IMU has no bias or noise.
+    assert!(q.angle() < 1e-6, "{}", q.angle());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_leaves_the_outputs_safe() {
+    let mock = exact_mock();
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    // Far above the limit: the driver clamps to 0.41 MPa.
+    let counts = link.set_pressures_pa([0.2e6, 5e6, f64::NAN, -1.0]).await.expect("sent");
+    let limit = bellows_device::regulator::RegulatorChannel::default().counts(0.41e6);
+    assert_eq!(counts[1], limit);
+    assert_eq!(counts[2], 0);
+    assert_eq!(counts[3], 0);
+    tokio::time::sleep(Duration::from_millis(60)).await;
+    assert_eq!(mock.snapshot().outputs, counts);
+    cancel.cancel();
+    wait_state(&link, |s| matches!(s, LinkState::Stopped), 5).await;
+    tokio::time::sleep(Duration::from_millis(60)).await;
+    assert_eq!(mock.snapshot().outputs, [0; 4]);
+}
