@@ -4,9 +4,11 @@
 
 pub mod bridge;
 pub mod chip;
+pub mod faults_spec;
 pub mod imu;
 pub mod pty;
 pub mod virtual_link;
 
 pub use bridge::{BridgeHardware, Faults, MockBridge};
+pub use faults_spec::FaultSpec;
 pub use pty::{Control, MockDevice, MockOptions, MockSnapshot};

@@ -1,0 +1,216 @@
+//! `bellows-mock`: the simulated joint behind a byte-faithful bridge and IMU
+//! on pseudo-terminals, for running bellowsd or your own host code without
+//! hardware.
+//!
+//! Control while running: connect to the `--control` Unix socket and send one
+//! command per line; each gets one reply line:
+//! `fault KIND[=VALUE]`, `clear`, `payload KG`, `tip-force NEWTONS`,
+//! `metal CH FRACTION`, `disconnect SECONDS`, `status` (a JSON object).
+
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::UnixListener;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use bellows_device::mock::{BridgeHardware, Control, FaultSpec, Faults, MockDevice, MockOptions};
+use bellows_model::sim::SimConfig;
+use clap::Parser;
+
+/// Simulated bellows joint on pseudo-terminals.
+#[derive(Debug, Parser)]
+#[command(name = "bellows-mock", version)]
+struct Args {
+    /// Symlink to create for the bridge's serial port.
+    #[arg(long)]
+    link: Option<PathBuf>,
+    /// Symlink to create for the IMU's serial port.
+    #[arg(long)]
+    imu_link: Option<PathBuf>,
+    /// Payload at the end of the arm, kg.
+    #[arg(long, default_value_t = 0.0)]
+    payload_kg: f64,
+    /// Lateral force at the distal plate towards bellows 1, newtons.
+    #[arg(long, default_value_t = 0.0)]
+    tip_force_n: f64,
+    /// Fault to inject from the start: corrupt=RATE, drop=RATE, stall, drift=PPM,
+    /// broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS. Repeatable.
+    #[arg(long = "fault", value_name = "KIND[=VALUE]")]
+    faults: Vec<FaultSpec>,
+    /// Seed of the as-built errors, the IMU bias and all noise.
+    #[arg(long, default_value_t = bellows_model::sim::joint::DEFAULT_SEED)]
+    seed: u64,
+    /// Build the joint exactly to drawing (no coil or capacitor errors, perfect IMU).
+    #[arg(long)]
+    exact: bool,
+    /// Switch off the LDC1614's conversion noise.
+    #[arg(long)]
+    no_noise: bool,
+    /// Stress mode: convert at whatever rate the host asks, ignoring I²C timing.
+    #[arg(long)]
+    stress: bool,
+    /// Unix socket for runtime control.
+    #[arg(long)]
+    control: Option<PathBuf>,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    let args = Args::parse();
+    let mut faults = Faults::default();
+    let mut flaky = None;
+    let mut metal = Vec::new();
+    for f in &args.faults {
+        f.apply(&mut faults);
+        match *f {
+            FaultSpec::Flaky(p) => flaky = Some(p),
+            FaultSpec::Metal(ch, x) => metal.push((ch, x)),
+            _ => {}
+        }
+    }
+    let mut sim = if args.exact { SimConfig::exact() } else { SimConfig::default() };
+    sim.seed = args.seed;
+    sim.rod.payload_kg = args.payload_kg;
+    sim.rod.tip_force_n = [args.tip_force_n, 0.0, 0.0];
+    let opts = MockOptions {
+        link: args.link.clone(),
+        imu_link: args.imu_link.clone(),
+        hardware: BridgeHardware { stress: args.stress, noise: !args.no_noise, ..Default::default() },
+        sim,
+        faults: faults.clone(),
+        flaky_period_s: flaky,
+    };
+    let mock = Arc::new(Mutex::new(MockDevice::spawn(opts).context("starting the mock")?));
+    {
+        let m = mock.lock().map_err(|_| anyhow::anyhow!("mock lock poisoned"))?;
+        for (ch, x) in metal {
+            m.control(Control::SetMetalBias(ch, x));
+        }
+        let snap = m.snapshot();
+        println!("bridge: {} -> {}", m.link_path().display(), snap.link_device.display());
+        println!("imu:    {} -> {}", m.imu_path().display(), snap.imu_device.display());
+    }
+    if let Some(path) = &args.control {
+        let _ = std::fs::remove_file(path);
+        let listener = UnixListener::bind(path).with_context(|| format!("binding the control socket {}", path.display()))?;
+        println!("control: {}", path.display());
+        let mock = Arc::clone(&mock);
+        std::thread::spawn(move || {
+            let faults = Arc::new(Mutex::new(faults));
+            for stream in listener.incoming().flatten() {
+                let mock = Arc::clone(&mock);
+                let faults = Arc::clone(&faults);
+                std::thread::spawn(move || serve_control(stream, &mock, &faults));
+            }
+        });
+    }
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    rt.block_on(async {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r?,
+            _ = term.recv() => {}
+        }
+        anyhow::Ok(())
+    })?;
+    if let Ok(mut m) = mock.lock() {
+        m.stop();
+    }
+    // Leave no dangling links behind: a host must not open a dead pty by them.
+    for path in [&args.control, &args.link, &args.imu_link].into_iter().flatten() {
+        let _ = std::fs::remove_file(path);
+    }
+    Ok(())
+}
+
+fn serve_control(stream: std::os::unix::net::UnixStream, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) {
+    let Ok(mut writer) = stream.try_clone() else { return };
+    for line in BufReader::new(stream).lines().map_while(Result::ok) {
+        let reply = match handle(line.trim(), mock, faults) {
+            Ok(s) => s,
+            Err(e) => format!("error: {e}"),
+        };
+        if writeln!(writer, "{reply}").is_err() {
+            return;
+        }
+    }
+}
+
+fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Result<String, String> {
+    let m = mock.lock().map_err(|_| "mock lock poisoned".to_string())?;
+    let mut words = line.split_whitespace();
+    let num = |w: Option<&str>| -> Result<f64, String> {
+        let w = w.ok_or("missing value")?;
+        let x: f64 = w.parse().map_err(|_| format!("{w:?} is not a number"))?;
+        x.is_finite().then_some(x).ok_or_else(|| "value must be finite".to_string())
+    };
+    match words.next() {
+        Some("fault") => {
+            let spec: FaultSpec = words.next().ok_or("fault needs KIND[=VALUE]")?.parse()?;
+            let mut f = faults.lock().map_err(|_| "fault lock poisoned".to_string())?;
+            match spec {
+                FaultSpec::Metal(ch, x) => m.control(Control::SetMetalBias(ch, x)),
+                FaultSpec::Flaky(_) => return Err("flaky is a start-up option; use disconnect SECONDS".into()),
+                _ => {
+                    spec.apply(&mut f);
+                    m.control(Control::SetFaults(f.clone()));
+                }
+            }
+            Ok("ok".into())
+        }
+        Some("clear") => {
+            let mut f = faults.lock().map_err(|_| "fault lock poisoned".to_string())?;
+            *f = Faults::default();
+            m.control(Control::SetFaults(f.clone()));
+            for ch in 0..4 {
+                m.control(Control::SetMetalBias(ch, 0.0));
+            }
+            Ok("ok".into())
+        }
+        Some("payload") => {
+            let kg = num(words.next())?;
+            if kg < 0.0 {
+                return Err("payload must not be negative".into());
+            }
+            m.control(Control::SetPayloadKg(kg));
+            Ok("ok".into())
+        }
+        Some("tip-force") => {
+            m.control(Control::SetTipForceN([num(words.next())?, 0.0, 0.0]));
+            Ok("ok".into())
+        }
+        Some("metal") => {
+            let ch = num(words.next())? as usize;
+            let x = num(words.next())?;
+            if ch > 3 || !(0.0..0.5).contains(&x) {
+                return Err("metal CH FRACTION needs a channel 0–3 and a fraction in [0, 0.5)".into());
+            }
+            m.control(Control::SetMetalBias(ch, x));
+            Ok("ok".into())
+        }
+        Some("disconnect") => {
+            m.control(Control::Disconnect(num(words.next())?.max(0.0)));
+            Ok("ok".into())
+        }
+        Some("status") => {
+            let s = m.snapshot();
+            Ok(serde_json::json!({
+                "time_s": s.time_s,
+                "host_connected": s.host_connected,
+                "link_device": s.link_device,
+                "samples_sent": s.counters.samples_sent,
+                "overflows": s.counters.overflows,
+                "rx_errors": s.counters.rx_errors,
+                "frames_dropped": s.counters.frames_dropped,
+                "outputs": s.outputs,
+                "pressures_pa": s.pressures_pa,
+                "watchdog_tripped": s.watchdog_tripped,
+                "inductances_h": s.inductances_h,
+                "reconnects": s.reconnects,
+            })
+            .to_string())
+        }
+        Some(other) => Err(format!("unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, status)")),
+        None => Err("empty command".into()),
+    }
+}

@@ -1,0 +1,129 @@
+//! Fault specifications as users write them: `KIND[=VALUE]`, on the
+//! `bellows-mock` command line and over its control socket.
+
+use super::bridge::Faults;
+
+/// A parsed `--fault` argument.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FaultSpec {
+    /// `corrupt=RATE`: each byte to the host flipped with this probability.
+    Corrupt(f64),
+    /// `drop=RATE`: each frame to the host dropped with this probability.
+    Drop(f64),
+    /// `stall`: the bridge stops answering and streaming.
+    Stall,
+    /// `drift=PPM`: the bridge crystal runs fast (or slow, negative).
+    Drift(f64),
+    /// `broken-coil=CH`: the coil on channel CH is broken (amplitude error).
+    BrokenCoil(usize),
+    /// `over-range=CH`: channel CH over-ranges.
+    OverRange(usize),
+    /// `metal=CH[:FRACTION]`: metal near the bellows of channel CH lowers its inductance.
+    Metal(usize, f64),
+    /// `flaky=SECONDS`: the link drops for one second every SECONDS.
+    Flaky(f64),
+}
+
+fn channel(v: &str) -> Result<usize, String> {
+    let ch: usize = v.parse().map_err(|_| format!("{v:?} is not a channel number"))?;
+    if ch > 3 {
+        return Err(format!("channel {ch} does not exist (0–3)"));
+    }
+    Ok(ch)
+}
+
+fn number(kind: &str, v: Option<&str>) -> Result<f64, String> {
+    let v = v.ok_or_else(|| format!("fault {kind} needs a value ({kind}=VALUE)"))?;
+    let x: f64 = v.parse().map_err(|_| format!("{v:?} is not a number"))?;
+    if !x.is_finite() {
+        return Err(format!("{kind} value must be finite"));
+    }
+    Ok(x)
+}
+
+fn rate(kind: &str, v: Option<&str>) -> Result<f64, String> {
+    let x = number(kind, v)?;
+    if !(0.0..=1.0).contains(&x) {
+        return Err(format!("{kind} rate {x} must be between 0 and 1"));
+    }
+    Ok(x)
+}
+
+impl std::str::FromStr for FaultSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (kind, value) = match s.split_once('=') {
+            Some((k, v)) => (k.trim(), Some(v.trim())),
+            None => (s.trim(), None),
+        };
+        Ok(match kind {
+            "corrupt" => FaultSpec::Corrupt(rate(kind, value)?),
+            "drop" => FaultSpec::Drop(rate(kind, value)?),
+            "stall" => FaultSpec::Stall,
+            "drift" => FaultSpec::Drift(number(kind, value)?),
+            "broken-coil" => FaultSpec::BrokenCoil(channel(value.ok_or("broken-coil needs a channel")?)?),
+            "over-range" => FaultSpec::OverRange(channel(value.ok_or("over-range needs a channel")?)?),
+            "metal" => {
+                let v = value.ok_or("metal needs a channel")?;
+                let (ch, frac) = match v.split_once(':') {
+                    Some((c, f)) => (channel(c)?, number("metal", Some(f))?),
+                    None => (channel(v)?, 0.005),
+                };
+                if !(0.0..0.5).contains(&frac) {
+                    return Err(format!("metal fraction {frac} must be in [0, 0.5)"));
+                }
+                FaultSpec::Metal(ch, frac)
+            }
+            "flaky" => {
+                let p = number(kind, value)?;
+                if p <= 1.0 {
+                    return Err("flaky period must exceed the 1 s outage".into());
+                }
+                FaultSpec::Flaky(p)
+            }
+            other => {
+                return Err(format!(
+                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS)"
+                ));
+            }
+        })
+    }
+}
+
+impl FaultSpec {
+    /// Applies the bridge-level part of the fault to `faults`.
+    pub fn apply(&self, faults: &mut Faults) {
+        match *self {
+            FaultSpec::Corrupt(r) => faults.corrupt_rate = r,
+            FaultSpec::Drop(r) => faults.drop_rate = r,
+            FaultSpec::Stall => faults.stalled = true,
+            FaultSpec::Drift(p) => faults.clock_drift_ppm = p,
+            FaultSpec::BrokenCoil(c) => faults.broken_coil = Some(c),
+            FaultSpec::OverRange(c) => faults.over_range = Some(c),
+            FaultSpec::Metal(..) | FaultSpec::Flaky(_) => {}
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_every_kind_and_refuses_nonsense() {
+        assert_eq!("corrupt=0.01".parse(), Ok(FaultSpec::Corrupt(0.01)));
+        assert_eq!("stall".parse(), Ok(FaultSpec::Stall));
+        assert_eq!("drift=-150".parse(), Ok(FaultSpec::Drift(-150.0)));
+        assert_eq!("broken-coil=2".parse(), Ok(FaultSpec::BrokenCoil(2)));
+        assert_eq!("metal=1".parse(), Ok(FaultSpec::Metal(1, 0.005)));
+        assert_eq!("metal=1:0.02".parse(), Ok(FaultSpec::Metal(1, 0.02)));
+        assert_eq!("flaky=5".parse(), Ok(FaultSpec::Flaky(5.0)));
+        for bad in ["corrupt=2", "drop", "broken-coil=7", "metal=0:0.9", "flaky=0.5", "drift=nan", "gremlins"] {
+            assert!(bad.parse::<FaultSpec>().is_err(), "{bad}");
+        }
+        let mut f = Faults::default();
+        FaultSpec::BrokenCoil(1).apply(&mut f);
+        assert_eq!(f.broken_coil, Some(1));
+    }
+}
