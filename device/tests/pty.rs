@@ -243,3 +243,43 @@ async fn shutdown_leaves_the_outputs_safe() {
     tokio::time::sleep(Duration::from_millis(60)).await;
     assert_eq!(mock.snapshot().outputs, [0; 4]);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clock_mapping_follows_a_drifting_bridge_crystal() {
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        hardware: BridgeHardware { noise: false, ..Default::default() },
+        sim: SimConfig::exact(),
+        faults: Faults { clock_drift_ppm: 2000.0, ..Default::default() },
+        ..Default::default()
+    })
+    .expect("mock starts");
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let samples = next_samples(&mut rx, 2400).await; // about 4 s
+    let first = samples[0];
+    let mut delays = Vec::new();
+    let (mut earliest_mapped, mut earliest_naive): (f64, f64) = (f64::INFINITY, f64::INFINITY);
+    for s in &samples[600..] {
+        // Mapped acquisition precedes arrival by the transport delay, which is
+        // never negative; bursts from the mock thread make it large at times.
+        let delay = s.received_s - s.acquired_s;
+        delays.push(delay);
+        earliest_mapped = earliest_mapped.min(delay);
+        // Taking the bridge clock at face value drifts 2 ms per second, and
+        // soon puts acquisition after arrival.
+        let naive = first.received_s + (s.bridge_time_us - first.bridge_time_us) as f64 * 1e-6;
+        earliest_naive = earliest_naive.min(s.received_s - naive);
+    }
+    delays.sort_by(f64::total_cmp);
+    let median = delays[delays.len() / 2];
+    assert!(earliest_mapped > -0.5e-3, "mapped acquisition after arrival by {} s", -earliest_mapped);
+    assert!(median < 1.5e-3, "median mapped delay {median} s");
+    assert!(earliest_naive < -4e-3, "unmapped, the drift should put acquisition after arrival: {earliest_naive}");
+    cancel.cancel();
+}

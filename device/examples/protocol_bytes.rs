@@ -1,0 +1,59 @@
+//! Prints the byte-level example of every bridge message for docs/bridge-protocol.md.
+
+use bellows_device::protocol::message::{capability, error_code};
+use bellows_device::protocol::{BridgeMessage, HostMessage, Sample, Status, encode_bridge, encode_host};
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02X}")).collect::<Vec<_>>().join(" ")
+}
+
+fn main() {
+    let host = [
+        HostMessage::Identify,
+        HostMessage::WriteRegister { addr: 0x1A, value: 0x1601 },
+        HostMessage::ReadRegister { addr: 0x7F },
+        HostMessage::StartStream { period_us: 1000 },
+        HostMessage::StopStream,
+        HostMessage::SetOutputs { counts: [21140, 21140, 21140, 21140] },
+        HostMessage::Heartbeat,
+        HostMessage::ConfigureWatchdog { timeout_ms: 250, safe_counts: [0; 4] },
+        HostMessage::GetStatus,
+    ];
+    for (seq, m) in host.iter().enumerate() {
+        let mut out = Vec::new();
+        encode_host(m, seq as u16 + 1, &mut out);
+        println!("| host | {:?} | seq {} | `{}` | `{}` |", m, seq + 1, hex(&m.payload()), hex(&out));
+    }
+    let bridge = [
+        BridgeMessage::IdentifyReply {
+            protocol_version: 1,
+            firmware: [0, 1, 0],
+            capabilities: capability::LDC1614 | capability::REGULATORS | capability::OUTPUT_WATCHDOG,
+            clock_hz: 1_000_000,
+            channels: 4,
+        },
+        BridgeMessage::RegisterValue { addr: 0x7F, value: 0x3055 },
+        BridgeMessage::Sample(Sample {
+            sample_seq: 42,
+            time_us: 1_234_567,
+            status: 0x004F,
+            data: [0x0209_2C4C, 0x0208_F1D3, 0x0209_0A11, 0x0209_1B7E],
+        }),
+        BridgeMessage::Ack { for_seq: 2, for_type: 0x02 },
+        BridgeMessage::Error { for_seq: 3, for_type: 0x03, code: error_code::I2C, detail: 0x1D },
+        BridgeMessage::Status(Status {
+            time_us: 1_300_000,
+            buffered: 0,
+            overflows: 0,
+            i2c_errors: 0,
+            rx_errors: 1,
+            watchdog_tripped: 0,
+            outputs: [21140; 4],
+        }),
+    ];
+    for (seq, m) in bridge.iter().enumerate() {
+        let mut out = Vec::new();
+        encode_bridge(m, seq as u16 + 100, &mut out);
+        println!("| bridge | {:?} | seq {} | `{}` | `{}` |", m, seq + 100, hex(&m.payload()), hex(&out));
+    }
+}
