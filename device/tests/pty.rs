@@ -283,3 +283,34 @@ async fn clock_mapping_follows_a_drifting_bridge_crystal() {
     assert!(earliest_naive < -4e-3, "unmapped, the drift should put acquisition after arrival: {earliest_naive}");
     cancel.cancel();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn corruption_and_drops_are_counted_and_streaming_goes_on() {
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        hardware: BridgeHardware { noise: false, ..Default::default() },
+        sim: SimConfig::exact(),
+        ..Default::default()
+    })
+    .expect("mock starts");
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    // Set-up is over: now one byte in 2 000 is flipped and one frame in 50 lost.
+    mock.control(Control::SetFaults(Faults { corrupt_rate: 5e-4, drop_rate: 0.02, ..Default::default() }));
+    let samples = next_samples(&mut rx, 1200).await;
+    let c = link.counters();
+    assert!(c.crc_errors + c.malformed > 0, "{c:?}");
+    assert!(c.sequence_gaps > 0 && c.samples_lost >= c.sequence_gaps, "{c:?}");
+    // What got through is intact and in order.
+    for w in samples.windows(2) {
+        assert!(w[1].bridge_seq.wrapping_sub(w[0].bridge_seq) >= 1);
+        assert_eq!(u64::from(w[1].bridge_seq.wrapping_sub(w[0].bridge_seq)) - 1, w[1].lost_before);
+    }
+    assert!(matches!(*link.state().borrow(), LinkState::Connected(_)));
+    cancel.cancel();
+}
