@@ -241,7 +241,8 @@ pub struct Link {
 }
 
 impl Link {
-    /// Starts the link task; it runs until `cancel` fires, leaving the outputs safe.
+    /// Starts the link task. It runs until `cancel` fires or every handle is
+    /// dropped, and leaves the outputs in the safe state when it stops.
     pub fn spawn(config: LinkConfig, cancel: CancellationToken) -> Result<Link, DeviceError> {
         config.validate()?;
         let (cmd_tx, cmd_rx) = mpsc::channel(64);

@@ -66,16 +66,23 @@ fn fast_ldc() -> LdcConfig {
     c
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn identify_configure_and_stream_1000_samples_without_gaps() {
-    let mock = exact_mock();
+/// A link to `mock` with the fast chip set-up, connected.
+async fn connect(mock: &MockDevice, calibrate: bool) -> (Link, CancellationToken, broadcast::Receiver<LinkSample>) {
     let cancel = CancellationToken::new();
     let mut cfg = LinkConfig::new(mock.link_path());
     cfg.ldc = fast_ldc();
+    cfg.calibrate_drive_current = calibrate;
     let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
-    let mut rx = link.subscribe();
-    let state = wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
-    assert!(matches!(state, LinkState::Connected(info) if info.protocol_version == 1));
+    let rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    (link, cancel, rx)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn identify_configure_and_stream_1000_samples_without_gaps() {
+    let mock = exact_mock();
+    let (link, cancel, mut rx) = connect(&mock, true).await;
+    assert!(matches!(&*link.state().borrow(), LinkState::Connected(info) if info.protocol_version == 1));
     // Drive-current calibration ran and left IDRIVE values that give 1.2–1.8 V.
     assert!(link.ldc_config().channels.iter().all(|c| c.idrive > 0));
     let samples = next_samples(&mut rx, 1000).await;
@@ -107,13 +114,7 @@ async fn identify_configure_and_stream_1000_samples_without_gaps() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reconnects_after_the_mock_recreates_its_pty() {
     let mock = exact_mock();
-    let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.ldc = fast_ldc();
-    cfg.calibrate_drive_current = false;
-    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
-    let mut rx = link.subscribe();
-    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let (link, cancel, mut rx) = connect(&mock, false).await;
     let before = next_samples(&mut rx, 50).await;
     mock.control(Control::Disconnect(0.5));
     let lost = wait_state(&link, |s| matches!(s, LinkState::Reconnecting { .. }), 5).await;
@@ -138,13 +139,7 @@ async fn reconnects_after_the_mock_recreates_its_pty() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn error_flags_reach_the_sample_quality() {
     let mock = exact_mock();
-    let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.ldc = fast_ldc();
-    cfg.calibrate_drive_current = false;
-    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
-    let mut rx = link.subscribe();
-    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let (_link, cancel, mut rx) = connect(&mock, false).await;
     mock.control(Control::SetFaults(Faults { broken_coil: Some(3), ..Default::default() }));
     // Within a few sets the flag shows, and that channel yields no inductance.
     let mut seen = false;
@@ -254,13 +249,7 @@ async fn clock_mapping_follows_a_drifting_bridge_crystal() {
         ..Default::default()
     })
     .expect("mock starts");
-    let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.ldc = fast_ldc();
-    cfg.calibrate_drive_current = false;
-    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
-    let mut rx = link.subscribe();
-    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let (_link, cancel, mut rx) = connect(&mock, false).await;
     let samples = next_samples(&mut rx, 2400).await; // about 4 s
     let first = samples[0];
     let mut delays = Vec::new();
@@ -293,13 +282,7 @@ async fn corruption_and_drops_are_counted_and_streaming_goes_on() {
         ..Default::default()
     })
     .expect("mock starts");
-    let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.ldc = fast_ldc();
-    cfg.calibrate_drive_current = false;
-    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
-    let mut rx = link.subscribe();
-    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let (link, cancel, mut rx) = connect(&mock, false).await;
     // Set-up is over: now one byte in 2 000 is flipped and one frame in 50 lost.
     mock.control(Control::SetFaults(Faults { corrupt_rate: 5e-4, drop_rate: 0.02, ..Default::default() }));
     let samples = next_samples(&mut rx, 1200).await;
