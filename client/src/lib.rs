@@ -1,9 +1,376 @@
 //! # bellows-client
 //!
-//! The typed client library for the `bellows.v1` gRPC API, and the `bellows`
-//! command-line tool (`src/bin/bellows`). The CLI's `model` commands run the
-//! joint model offline through `bellows-model`; the client never depends on
-//! the server or device crates.
+//! A typed async client for the `bellows.v1` gRPC API with plain Rust types
+//! (no prost types needed), and the `bellows` command-line tool
+//! (`src/bin/bellows`). The CLI's `model` commands run the joint model
+//! offline through `bellows-model`; the client never depends on the server
+//! or device crates.
 //!
-//! The gRPC client arrives with the server; until then this crate carries
-//! only the CLI.
+//! ```no_run
+//! # async fn demo() -> Result<(), bellows_client::ClientError> {
+//! let mut c = bellows_client::Client::connect("http://127.0.0.1:50051").await?;
+//! for j in c.list_joints().await? {
+//!     println!("{} is {}", j.name, j.device_state);
+//! }
+//! let pose = c.get_pose("joint0").await?;
+//! println!("tip at {:?} m", pose.tip_position_m);
+//! # Ok(()) }
+//! ```
+
+use std::time::{Duration, SystemTime};
+
+use bellows_proto::v1 as pb;
+use bellows_proto::v1::joint_service_client::JointServiceClient;
+use thiserror::Error;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Status};
+
+/// Why a call failed, sorted so that a program (or the CLI's exit code) can react.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// The server could not be reached, or is shutting down.
+    #[error("server unavailable: {0}")]
+    Unavailable(String),
+    /// No valid token.
+    #[error("not authenticated: {0}")]
+    Unauthenticated(String),
+    /// The token's role does not allow the call.
+    #[error("permission denied: {0}")]
+    PermissionDenied(String),
+    /// The named thing does not exist.
+    #[error("not found: {0}")]
+    NotFound(String),
+    /// The request was malformed or out of range.
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+    /// Anything else the server said.
+    #[error("{code:?}: {message}")]
+    Other {
+        /// The gRPC code.
+        code: Code,
+        /// The server's message.
+        message: String,
+    },
+}
+
+impl From<Status> for ClientError {
+    fn from(s: Status) -> Self {
+        let m = s.message().to_string();
+        match s.code() {
+            Code::Unavailable => ClientError::Unavailable(m),
+            Code::Unauthenticated => ClientError::Unauthenticated(m),
+            Code::PermissionDenied => ClientError::PermissionDenied(m),
+            Code::NotFound => ClientError::NotFound(m),
+            Code::InvalidArgument => ClientError::InvalidArgument(m),
+            code => ClientError::Other { code, message: m },
+        }
+    }
+}
+
+/// One half's (or the whole joint's) bend.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Bend {
+    /// u, radians.
+    pub u_rad: f64,
+    /// v, radians.
+    pub v_rad: f64,
+    /// Bend angle θ, radians.
+    pub theta_rad: f64,
+    /// Bend direction φ, radians.
+    pub phi_rad: f64,
+}
+
+impl From<Option<pb::Bend>> for Bend {
+    fn from(b: Option<pb::Bend>) -> Self {
+        b.map(|b| Bend { u_rad: b.u_rad, v_rad: b.v_rad, theta_rad: b.theta_rad, phi_rad: b.phi_rad }).unwrap_or_default()
+    }
+}
+
+/// A pose estimate.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Pose {
+    /// Sequence number (monotonic per joint within the epoch).
+    pub sequence: u64,
+    /// Stream epoch.
+    pub epoch: u64,
+    /// Acquisition time.
+    pub acquired_time: Option<SystemTime>,
+    /// [L1a, L2a, L3b, L4b], henries (NaN where a channel was flagged).
+    pub inductance_h: Vec<f64>,
+    /// Proximal half.
+    pub proximal: Bend,
+    /// Distal half.
+    pub distal: Bend,
+    /// The whole joint as one constant-curvature section.
+    pub overall: Bend,
+    /// Tip orientation quaternion (x, y, z, w).
+    pub orientation: [f64; 4],
+    /// Tip position, metres.
+    pub tip_position_m: [f64; 3],
+    /// End of the arm, metres, if configured.
+    pub arm_tip_position_m: Option<[f64; 3]>,
+    /// Calibration version used.
+    pub calibration_version: String,
+    /// Nothing is wrong with the estimate.
+    pub quality_ok: bool,
+    /// What is wrong, in words (empty when nothing is).
+    pub quality_notes: Vec<String>,
+}
+
+fn time(t: Option<prost_types::Timestamp>) -> Option<SystemTime> {
+    let t = t?;
+    let d = Duration::new(u64::try_from(t.seconds).ok()?, u32::try_from(t.nanos).ok()?);
+    SystemTime::UNIX_EPOCH.checked_add(d)
+}
+
+impl From<pb::Pose> for Pose {
+    fn from(p: pb::Pose) -> Self {
+        let v3 = |v: Option<pb::Vector3>| v.map(|v| [v.x, v.y, v.z]).unwrap_or([f64::NAN; 3]);
+        let q = p.quality.unwrap_or_default();
+        let mut notes = Vec::new();
+        for (ch, f) in q.channel_flags.iter().enumerate() {
+            if !f.flags.is_empty() {
+                notes.push(format!("ch{ch}: {}", f.flags.join(",")));
+            }
+        }
+        if q.outside_calibrated_range {
+            notes.push("outside calibrated range".into());
+        }
+        if q.model_default_calibration {
+            notes.push("model-default calibration".into());
+        }
+        if q.held {
+            notes.push("held (last good estimate)".into());
+        }
+        Pose {
+            sequence: p.sequence,
+            epoch: p.epoch,
+            acquired_time: time(p.acquired_time),
+            inductance_h: p.inductance_h,
+            proximal: p.proximal.into(),
+            distal: p.distal.into(),
+            overall: p.overall.into(),
+            orientation: p.orientation.map(|q| [q.x, q.y, q.z, q.w]).unwrap_or([0.0, 0.0, 0.0, 1.0]),
+            tip_position_m: v3(p.tip_position_m),
+            arm_tip_position_m: p.arm_tip_position_m.map(|v| [v.x, v.y, v.z]),
+            calibration_version: p.calibration_version,
+            quality_ok: q.ok,
+            quality_notes: notes,
+        }
+    }
+}
+
+/// A joint as `list_joints` reports it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct JointInfo {
+    /// Name.
+    pub name: String,
+    /// Device state in words ("connected", "reconnecting", …).
+    pub device_state: String,
+    /// Why, when not connected.
+    pub device_state_reason: String,
+    /// Bridge firmware.
+    pub bridge_firmware: String,
+    /// Calibration in use.
+    pub calibration_version: String,
+    /// Samples received.
+    pub samples: u64,
+    /// CRC errors.
+    pub crc_errors: u64,
+    /// Samples lost on the link.
+    pub samples_lost: u64,
+    /// Poses dropped for slow subscribers.
+    pub subscriber_drops: u64,
+    /// Reconnections.
+    pub reconnects: u64,
+    /// Stream epoch.
+    pub epoch: u64,
+    /// Last sequence number.
+    pub last_sequence: u64,
+    /// Device path.
+    pub device_path: String,
+}
+
+impl From<pb::Joint> for JointInfo {
+    fn from(j: pb::Joint) -> Self {
+        let state = pb::DeviceState::try_from(j.device_state).unwrap_or(pb::DeviceState::Unspecified);
+        let c = j.counters.unwrap_or_default();
+        JointInfo {
+            name: j.name,
+            device_state: state.as_str_name().trim_start_matches("DEVICE_STATE_").to_lowercase(),
+            device_state_reason: j.device_state_reason,
+            bridge_firmware: j.bridge_firmware,
+            calibration_version: j.calibration_version,
+            samples: c.samples,
+            crc_errors: c.crc_errors,
+            samples_lost: c.samples_lost,
+            subscriber_drops: c.subscriber_drops,
+            reconnects: c.reconnects,
+            epoch: j.epoch,
+            last_sequence: j.last_sequence,
+            device_path: j.device_path,
+        }
+    }
+}
+
+/// What a pose stream yields.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StreamItem {
+    /// A pose, and how many this subscriber missed before it.
+    Pose(Box<Pose>, u64),
+    /// Sequence numbers that will never arrive, and why.
+    Gap {
+        /// First missing.
+        first: u64,
+        /// Last missing.
+        last: u64,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// How to subscribe.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StreamOptions {
+    /// Highest rate, Hz (0: every pose).
+    pub max_rate_hz: f64,
+    /// Every n-th pose.
+    pub decimation: u32,
+    /// Keep only the newest pose when slow (otherwise a bounded queue).
+    pub latest_only: bool,
+    /// Queue length (0: server default).
+    pub queue_depth: u32,
+}
+
+/// A connection to a bellows server.
+#[derive(Clone)]
+pub struct Client {
+    joints: JointServiceClient<Channel>,
+}
+
+impl Client {
+    /// Connects to `addr` (e.g. `http://127.0.0.1:50051`).
+    pub async fn connect(addr: &str) -> Result<Client, ClientError> {
+        let endpoint =
+            Endpoint::from_shared(addr.to_string()).map_err(|e| ClientError::InvalidArgument(format!("server address {addr:?}: {e}")))?;
+        let channel = endpoint
+            .connect_timeout(Duration::from_secs(3))
+            .tcp_nodelay(true)
+            .connect()
+            .await
+            .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {e}")))?;
+        Ok(Client { joints: JointServiceClient::new(channel) })
+    }
+
+    /// The joints the server owns.
+    pub async fn list_joints(&mut self) -> Result<Vec<JointInfo>, ClientError> {
+        let r = self.joints.list_joints(pb::ListJointsRequest {}).await?;
+        Ok(r.into_inner().joints.into_iter().map(JointInfo::from).collect())
+    }
+
+    /// One joint.
+    pub async fn get_joint(&mut self, joint: &str) -> Result<JointInfo, ClientError> {
+        let r = self.joints.get_joint(pb::GetJointRequest { joint: joint.into() }).await?;
+        r.into_inner().joint.map(JointInfo::from).ok_or_else(|| ClientError::Other { code: Code::Internal, message: "empty reply".into() })
+    }
+
+    /// The latest pose.
+    pub async fn get_pose(&mut self, joint: &str) -> Result<Pose, ClientError> {
+        let r = self.joints.get_pose(pb::GetPoseRequest { joint: joint.into() }).await?;
+        r.into_inner().pose.map(Pose::from).ok_or_else(|| ClientError::Other { code: Code::Internal, message: "empty reply".into() })
+    }
+
+    /// The raw gRPC client, for calls this wrapper does not cover yet.
+    pub fn raw(&self) -> JointServiceClient<Channel> {
+        self.joints.clone()
+    }
+
+    /// Subscribes to a joint's poses, resuming after `resume` (epoch, last sequence) if given.
+    pub async fn stream_pose(
+        &mut self,
+        joint: &str,
+        opts: StreamOptions,
+        resume: Option<(u64, u64)>,
+    ) -> Result<tonic::Streaming<pb::StreamPoseResponse>, ClientError> {
+        let policy = if opts.latest_only { pb::DeliveryPolicy::LatestOnly } else { pb::DeliveryPolicy::Queue };
+        let req = pb::StreamPoseRequest {
+            joint: joint.into(),
+            max_rate_hz: opts.max_rate_hz,
+            decimation: opts.decimation,
+            policy: policy as i32,
+            queue_depth: opts.queue_depth,
+            resume: resume.map(|(epoch, last_sequence)| pb::ResumePoint { epoch, last_sequence }),
+        };
+        Ok(self.joints.stream_pose(req).await?.into_inner())
+    }
+}
+
+/// Converts one stream message.
+pub fn stream_item(m: pb::StreamPoseResponse) -> Option<StreamItem> {
+    match m.event? {
+        pb::stream_pose_response::Event::Pose(p) => Some(StreamItem::Pose(Box::new(p.into()), m.missed)),
+        pb::stream_pose_response::Event::Gap(g) => {
+            Some(StreamItem::Gap { first: g.first_sequence, last: g.last_sequence, reason: g.reason })
+        }
+    }
+}
+
+/// A pose stream that survives server restarts and network drops: it
+/// reconnects with backoff and resumes after the last sequence it delivered.
+pub struct ResumingStream {
+    addr: String,
+    joint: String,
+    opts: StreamOptions,
+    last: Option<(u64, u64)>,
+    inner: Option<tonic::Streaming<pb::StreamPoseResponse>>,
+}
+
+impl ResumingStream {
+    /// A stream of `joint`'s poses from `addr`.
+    pub fn new(addr: &str, joint: &str, opts: StreamOptions) -> Self {
+        ResumingStream { addr: addr.into(), joint: joint.into(), opts, last: None, inner: None }
+    }
+
+    /// The next item, reconnecting as often as needed (up to `patience` of trying).
+    pub async fn next(&mut self, patience: Duration) -> Result<StreamItem, ClientError> {
+        let deadline = tokio::time::Instant::now() + patience;
+        let mut backoff = Duration::from_millis(50);
+        loop {
+            if self.inner.is_none() {
+                // A server that is down is retried; a request it refuses is final.
+                if let Ok(mut c) = Client::connect(&self.addr).await {
+                    match c.stream_pose(&self.joint, self.opts, self.last).await {
+                        Ok(s) => self.inner = Some(s),
+                        Err(e @ (ClientError::NotFound(_) | ClientError::InvalidArgument(_))) => return Err(e),
+                        Err(_) => {}
+                    }
+                }
+            }
+            if let Some(s) = self.inner.as_mut() {
+                match s.message().await {
+                    Ok(Some(m)) => {
+                        if let Some(item) = stream_item(m) {
+                            match &item {
+                                StreamItem::Pose(p, _) => self.last = Some((p.epoch, p.sequence)),
+                                StreamItem::Gap { last, .. } if *last != u64::MAX => {
+                                    if let Some((e, _)) = self.last {
+                                        self.last = Some((e, *last));
+                                    }
+                                }
+                                StreamItem::Gap { .. } => self.last = None,
+                            }
+                            return Ok(item);
+                        }
+                    }
+                    Ok(None) | Err(_) => self.inner = None,
+                }
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Err(ClientError::Unavailable(format!("no stream from {} for {} s", self.addr, patience.as_secs())));
+            }
+            tokio::time::sleep(backoff).await;
+            backoff = (backoff * 2).min(Duration::from_secs(1));
+        }
+    }
+}

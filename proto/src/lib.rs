@@ -1,5 +1,14 @@
 //! # bellows-proto
 //!
 //! The `bellows.v1` gRPC API: the `.proto` files under `proto/proto/` and the
-//! code generated from them (with `protox`, so no `protoc` is needed). Nothing
-//! else lives here. The server issue adds the services.
+//! code tonic generates from them (compiled with `protox`, so no `protoc` is
+//! needed). Nothing else lives here.
+
+/// Package `bellows.v1`.
+#[allow(missing_docs, clippy::all)]
+pub mod v1 {
+    tonic::include_proto!("bellows.v1");
+
+    /// The encoded file descriptor set, for server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/bellows_descriptor.bin"));
+}

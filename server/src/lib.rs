@@ -1,5 +1,116 @@
 //! # bellows-server
 //!
-//! The library behind `bellowsd`: typed configuration, device supervision,
-//! the estimation pipeline, the gRPC services and SQLite storage. The server
-//! issue fills it.
+//! The library behind `bellowsd`: typed configuration ([`config`]), one
+//! runtime per joint ([`joint`]: device link, estimation pipeline, fan-out),
+//! the gRPC services ([`service`]), standard health and reflection.
+//!
+//! [`run`] takes an already-bound listener, so tests bind port 0 and the
+//! binary binds the configured address.
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), bellows_server::error::ServerError> {
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+//! let shutdown = tokio_util::sync::CancellationToken::new();
+//! bellows_server::run(listener, bellows_server::config::Config::default_mock(), shutdown).await
+//! # }
+//! ```
+
+pub mod config;
+pub mod convert;
+pub mod error;
+pub mod joint;
+pub mod service;
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use bellows_device::link::LinkState;
+use bellows_proto::v1::joint_service_server::JointServiceServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic_health::ServingStatus;
+use tracing::{info, warn};
+
+use crate::config::Config;
+use crate::error::ServerError;
+use crate::joint::JointRuntime;
+use crate::service::joint::{JointApi, new_epoch};
+
+/// Serves `config` on `listener` until `shutdown` fires, then ends every
+/// stream with a status, puts every joint's outputs in the safe state and returns.
+pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationToken) -> Result<(), ServerError> {
+    config.validate()?;
+    let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
+    let epoch = new_epoch();
+    // Devices get their own token: they must outlive the gRPC server's
+    // shutdown long enough to acknowledge the safe state.
+    let devices = CancellationToken::new();
+    let mut joints = BTreeMap::new();
+    for j in &config.joints {
+        let rt = JointRuntime::start(j.clone(), epoch, config.ring, devices.clone())?;
+        joints.insert(j.name.clone(), rt);
+    }
+    let joints = Arc::new(joints);
+
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_service_status("", ServingStatus::Serving).await;
+    for (name, j) in joints.iter() {
+        // Health follows the device: SERVING only while samples stream.
+        let mut state = j.link.state();
+        let reporter = reporter.clone();
+        let name = name.clone();
+        let stop = shutdown.clone();
+        tokio::spawn(async move {
+            loop {
+                let serving = matches!(*state.borrow_and_update(), LinkState::Connected(_));
+                let status = if serving { ServingStatus::Serving } else { ServingStatus::NotServing };
+                reporter.set_service_status(&name, status).await;
+                tokio::select! {
+                    _ = stop.cancelled() => {
+                        reporter.set_service_status(&name, ServingStatus::NotServing).await;
+                        return;
+                    }
+                    r = state.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
+    let reflection = |v1: bool| {
+        let b = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(bellows_proto::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
+        if v1 { b.build_v1().map(|s| (Some(s), None)) } else { b.build_v1alpha().map(|s| (None, Some(s))) }
+    };
+    let (Some(refl_v1), _) = reflection(true).map_err(|e| ServerError::Config(format!("reflection: {e}")))? else {
+        return Err(ServerError::Config("reflection v1 did not build".into()));
+    };
+    let (_, Some(refl_v1alpha)) = reflection(false).map_err(|e| ServerError::Config(format!("reflection: {e}")))? else {
+        return Err(ServerError::Config("reflection v1alpha did not build".into()));
+    };
+
+    let api = JointApi::new(Arc::clone(&joints), shutdown.clone());
+    info!(%addr, joints = joints.len(), epoch, "bellowsd serving");
+    let serve = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .add_service(JointServiceServer::new(api))
+        .add_service(health)
+        .add_service(refl_v1)
+        .add_service(refl_v1alpha)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled_owned());
+    let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
+    // Streams have ended with a status. Now every joint to its safe state.
+    devices.cancel();
+    let grace = config.shutdown_grace;
+    for (name, j) in joints.iter() {
+        let mut state = j.link.state();
+        if tokio::time::timeout(grace, state.wait_for(|s| matches!(s, LinkState::Stopped))).await.is_err() {
+            warn!(joint = %name, "device did not stop in time; the bridge watchdog will make it safe");
+        }
+    }
+    // Give the mock threads a moment to see the last frames before they are dropped.
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    info!("bellowsd stopped");
+    result
+}

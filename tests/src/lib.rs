@@ -1,10 +1,18 @@
 //! # bellows-e2e
 //!
 //! The end-to-end suite (in `tests/`) and the `bellows-bench` binary, which
-//! drive bellows from outside over its real paths. This library holds the
-//! helpers they share.
+//! drive bellows from outside over its real paths: the mock on a pty, the
+//! real serial code, gRPC over TCP on port 0. This library holds the helpers
+//! they share.
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use bellows_server::config::Config;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
 
 /// The path of a workspace binary built beside the running test executable.
 ///
@@ -17,4 +25,61 @@ pub fn workspace_bin(name: &str) -> Option<PathBuf> {
     let dir = exe.parent()?.parent()?;
     let path = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
     path.is_file().then_some(path)
+}
+
+/// A fresh temporary directory for one test.
+pub fn temp_dir(tag: &str) -> PathBuf {
+    static N: AtomicU32 = AtomicU32::new(0);
+    let dir = std::env::temp_dir().join(format!("bellows-e2e-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let _ = std::fs::create_dir_all(&dir);
+    dir
+}
+
+/// A server running in-process on 127.0.0.1, port 0.
+pub struct TestServer {
+    /// Where it listens.
+    pub addr: SocketAddr,
+    /// Fires its shutdown.
+    pub shutdown: CancellationToken,
+    /// The server task.
+    pub task: JoinHandle<Result<(), bellows_server::error::ServerError>>,
+}
+
+impl TestServer {
+    /// The `http://` address for clients.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Shuts down and waits for `run` to return.
+    pub async fn stop(self) -> Result<(), bellows_server::error::ServerError> {
+        self.shutdown.cancel();
+        self.task.await.unwrap_or_else(|e| panic!("server task panicked: {e}"))
+    }
+}
+
+/// Starts `bellows_server::run` with `config` on a port-0 listener.
+pub async fn spawn_server(mut config: Config) -> TestServer {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind port 0");
+    let addr = listener.local_addr().expect("local addr");
+    config.listen = addr;
+    let shutdown = CancellationToken::new();
+    let task = tokio::spawn(bellows_server::run(listener, config, shutdown.clone()));
+    TestServer { addr, shutdown, task }
+}
+
+/// Waits until `f` returns `Some`, polling every 20 ms, for at most `secs`.
+pub async fn eventually<T, F, Fut>(secs: u64, mut f: F) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(v) = f().await {
+            return v;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "condition not met within {secs} s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }

@@ -1,9 +1,13 @@
 //! `bellows`: the command-line tool for bellows joints.
 //!
-//! The `model` commands run offline on the joint model alone; the commands
-//! that talk to a server arrive with the server.
+//! The `model` commands run offline on the joint model alone; `joints`,
+//! `joint` and `pose` talk to a running bellowsd.
+//!
+//! Exit codes: 0 success, 1 failure, 2 usage or invalid argument, 3 server
+//! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
 mod model_cmd;
+mod server_cmd;
 
 use std::process::ExitCode;
 
@@ -13,6 +17,8 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "bellows", version, propagate_version = true)]
 struct Cli {
+    #[command(flatten)]
+    server: server_cmd::ServerArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -22,6 +28,12 @@ enum Command {
     /// Offline model computations: the paper's tables, inductances, sensor design.
     #[command(subcommand)]
     Model(model_cmd::ModelCommand),
+    /// The joints a server owns.
+    Joints(server_cmd::JointsArgs),
+    /// One joint's state and counters.
+    Joint(server_cmd::JointArgs),
+    /// The latest pose, or a live stream of them with --follow.
+    Pose(server_cmd::PoseArgs),
 }
 
 /// Exit code for a command that ran but failed (bad input, numerical failure).
@@ -30,13 +42,16 @@ const EXIT_FAILED: u8 = 1;
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Model(cmd) => model_cmd::run(cmd),
+        Command::Model(cmd) => model_cmd::run(cmd).map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
+        Command::Joints(a) => server_cmd::run(server_cmd::joints(&cli.server, a)),
+        Command::Joint(a) => server_cmd::run(server_cmd::joint(&cli.server, a)),
+        Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("bellows: {e:#}");
-            ExitCode::from(EXIT_FAILED)
+        Err((code, message)) => {
+            eprintln!("bellows: {message}");
+            ExitCode::from(code)
         }
     }
 }

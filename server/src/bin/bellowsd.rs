@@ -1,0 +1,101 @@
+//! `bellowsd`: serves pose estimates of bellows joints over gRPC.
+//!
+//! With no arguments it serves one simulated joint, `joint0`, on
+//! 127.0.0.1:50051 (the mock bridge runs in-process behind a pseudo-terminal,
+//! so the real serial path is exercised).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use bellows_server::config::{Config, DeviceSource, FileConfig, JointConfig};
+use clap::Parser;
+use tokio_util::sync::CancellationToken;
+
+/// Pose estimation for inductance-sensed bellows joints.
+#[derive(Debug, Parser)]
+#[command(name = "bellowsd", version)]
+struct Args {
+    /// TOML configuration file.
+    #[arg(long, env = "BELLOWS_CONFIG")]
+    config: Option<PathBuf>,
+    /// Address to listen on.
+    #[arg(long, env = "BELLOWS_LISTEN")]
+    listen: Option<std::net::SocketAddr>,
+    /// Bridge of joint0: "mock" for the simulated joint, or a serial device path.
+    #[arg(long, env = "BELLOWS_DEVICE")]
+    device: Option<String>,
+    /// IMU serial path of joint0.
+    #[arg(long, env = "BELLOWS_IMU")]
+    imu: Option<PathBuf>,
+    /// Allow a non-loopback listener without TLS and tokens.
+    #[arg(long)]
+    insecure: bool,
+}
+
+fn config(args: Args) -> Result<Config> {
+    let mut cfg = Config::default_mock();
+    if let Some(path) = &args.config {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let file: FileConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if let Some(l) = file.listen {
+            cfg.listen = l;
+        }
+        if let Some(r) = file.ring_seconds {
+            anyhow::ensure!(r.is_finite() && r > 0.0, "ring_seconds must be positive");
+            cfg.ring = std::time::Duration::from_secs_f64(r);
+        }
+        if !file.joints.is_empty() {
+            cfg.joints = file.joints.into_iter().map(|j| j.into_joint()).collect();
+        }
+    }
+    if let Some(l) = args.listen {
+        cfg.listen = l;
+    }
+    if let Some(dev) = args.device {
+        let device = if dev == "mock" { DeviceSource::Mock { payload_kg: 0.0 } } else { DeviceSource::Serial(dev.into()) };
+        match cfg.joints.first_mut() {
+            Some(j) => j.device = device,
+            None => cfg.joints.push(JointConfig::new("joint0", device)),
+        }
+    }
+    if let Some(imu) = args.imu
+        && let Some(j) = cfg.joints.first_mut()
+    {
+        j.imu = Some(imu);
+    }
+    cfg.insecure = args.insecure;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let cfg = config(Args::parse())?;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(cfg.listen).await.with_context(|| format!("binding {}", cfg.listen))?;
+        let shutdown = CancellationToken::new();
+        let signal = shutdown.clone();
+        tokio::spawn(async move {
+            let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(e) => {
+                    tracing::error!(error = %e, "cannot watch SIGTERM");
+                    return;
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            tracing::info!("shutting down");
+            signal.cancel();
+        });
+        bellows_server::run(listener, cfg, shutdown).await?;
+        anyhow::Ok(())
+    })
+}

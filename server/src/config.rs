@@ -1,0 +1,225 @@
+//! Configuration: flags and environment (clap) over an optional TOML file,
+//! validated once into [`Config`] and passed down by value.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use bellows_device::ldc1614::LdcConfig;
+use bellows_device::regulator::RegulatorConfig;
+use bellows_model::geometry::JointGeometry;
+use serde::Deserialize;
+
+use crate::error::ServerError;
+
+/// Where a joint's bridge is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DeviceSource {
+    /// The built-in simulated joint, run in-process behind a pseudo-terminal.
+    Mock {
+        /// Payload on the simulated arm, kg.
+        payload_kg: f64,
+    },
+    /// A serial device path.
+    Serial(PathBuf),
+}
+
+/// One joint.
+#[derive(Debug, Clone)]
+pub struct JointConfig {
+    /// Its name, used in every call.
+    pub name: String,
+    /// Its bridge.
+    pub device: DeviceSource,
+    /// Baud rate of the bridge's port.
+    pub baud: u32,
+    /// IMU serial port, if any.
+    pub imu: Option<PathBuf>,
+    /// Geometry as built to drawing (snapshotted into runs).
+    pub geometry: JointGeometry,
+    /// Total tank capacitance per channel as the host believes it, farads.
+    pub tank_capacitance_f: [f64; 4],
+    /// LDC1614 configuration.
+    pub ldc: LdcConfig,
+    /// Regulator scaling and limits.
+    pub regulators: RegulatorConfig,
+    /// End-effector arm length on the distal plate, metres (the paper's 38 cm).
+    pub arm_length_m: Option<f64>,
+}
+
+impl JointConfig {
+    /// A joint with defaults for the paper's geometry.
+    pub fn new(name: impl Into<String>, device: DeviceSource) -> Self {
+        JointConfig {
+            name: name.into(),
+            device,
+            baud: 921_600,
+            imu: None,
+            geometry: JointGeometry::default(),
+            tank_capacitance_f: [104e-12; 4],
+            ldc: LdcConfig::default(),
+            regulators: RegulatorConfig::default(),
+            arm_length_m: Some(0.38),
+        }
+    }
+}
+
+/// The validated server configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Address to listen on.
+    pub listen: SocketAddr,
+    /// The joints.
+    pub joints: Vec<JointConfig>,
+    /// How long poses stay in memory for resuming streams.
+    pub ring: Duration,
+    /// Allow a non-loopback listener without TLS and tokens.
+    pub insecure: bool,
+    /// Time allowed for a graceful shutdown.
+    pub shutdown_grace: Duration,
+}
+
+impl Config {
+    /// One simulated joint `joint0` on 127.0.0.1:50051.
+    pub fn default_mock() -> Self {
+        Config {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            joints: vec![JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 })],
+            ring: Duration::from_secs(10),
+            insecure: false,
+            shutdown_grace: Duration::from_secs(5),
+        }
+    }
+
+    /// Checks everything; the error names the first fault.
+    pub fn validate(&self) -> Result<(), ServerError> {
+        if self.joints.is_empty() {
+            return Err(ServerError::Config("at least one joint is needed".into()));
+        }
+        for (i, j) in self.joints.iter().enumerate() {
+            if j.name.is_empty() || !j.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+                return Err(ServerError::Config(format!("joint name {:?} must be non-empty letters, digits, '-' or '_'", j.name)));
+            }
+            if self.joints[..i].iter().any(|k| k.name == j.name) {
+                return Err(ServerError::Config(format!("joint name {:?} is used twice", j.name)));
+            }
+            j.geometry.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            j.ldc.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            j.regulators.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
+                return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
+            }
+            if let Some(a) = j.arm_length_m
+                && (!a.is_finite() || a < 0.0)
+            {
+                return Err(ServerError::Config(format!("joint {}: arm length {a} m must be non-negative", j.name)));
+            }
+        }
+        if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
+            return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
+        }
+        if !self.listen.ip().is_loopback() && !self.insecure {
+            return Err(ServerError::Config(format!(
+                "refusing to listen on {} without TLS and tokens; pass --insecure to do it anyway",
+                self.listen
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The TOML file's shape (every field optional; flags override it).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    /// Listen address.
+    pub listen: Option<SocketAddr>,
+    /// Seconds of poses kept in memory.
+    pub ring_seconds: Option<f64>,
+    /// Joints.
+    #[serde(default)]
+    pub joints: Vec<FileJoint>,
+}
+
+/// One joint in the TOML file.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileJoint {
+    /// Name.
+    pub name: String,
+    /// "mock" or a serial path.
+    pub device: String,
+    /// Baud rate.
+    pub baud: Option<u32>,
+    /// IMU serial path.
+    pub imu: Option<PathBuf>,
+    /// Payload of the mock, kg.
+    pub mock_payload_kg: Option<f64>,
+    /// Tank capacitance per channel, farads.
+    pub tank_capacitance_f: Option<[f64; 4]>,
+    /// Arm length, metres.
+    pub arm_length_m: Option<f64>,
+    /// Geometry overrides.
+    pub geometry: Option<JointGeometry>,
+}
+
+impl FileJoint {
+    /// Into a joint configuration.
+    pub fn into_joint(self) -> JointConfig {
+        let device = if self.device == "mock" {
+            DeviceSource::Mock { payload_kg: self.mock_payload_kg.unwrap_or(0.0) }
+        } else {
+            DeviceSource::Serial(PathBuf::from(self.device))
+        };
+        let mut j = JointConfig::new(self.name, device);
+        if let Some(b) = self.baud {
+            j.baud = b;
+        }
+        j.imu = self.imu;
+        if let Some(c) = self.tank_capacitance_f {
+            j.tank_capacitance_f = c;
+        }
+        if self.arm_length_m.is_some() {
+            j.arm_length_m = self.arm_length_m;
+        }
+        if let Some(g) = self.geometry {
+            j.geometry = g;
+        }
+        j
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_refuses_unsafe_listeners() {
+        let mut c = Config::default_mock();
+        c.validate().expect("default");
+        c.listen = "0.0.0.0:50051".parse().expect("addr");
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("--insecure"), "{e}");
+        c.insecure = true;
+        c.validate().expect("explicitly insecure");
+        c.joints.push(c.joints[0].clone());
+        assert!(c.validate().unwrap_err().to_string().contains("used twice"));
+    }
+
+    #[test]
+    fn toml_joints_parse_and_unknown_keys_are_refused() {
+        let f: FileConfig = toml::from_str(
+            r#"
+            listen = "127.0.0.1:6000"
+            [[joints]]
+            name = "elbow"
+            device = "/dev/serial/by-id/usb-bridge"
+            tank_capacitance_f = [1.05e-10, 1.05e-10, 1.04e-10, 1.04e-10]
+            "#,
+        )
+        .expect("valid toml");
+        let j = f.joints.into_iter().next().expect("one joint").into_joint();
+        assert_eq!(j.device, DeviceSource::Serial("/dev/serial/by-id/usb-bridge".into()));
+        assert!(toml::from_str::<FileConfig>("lisen = \"x\"").is_err());
+    }
+}

@@ -1,0 +1,175 @@
+//! Conversions between the domain types and the `bellows.v1` messages, in
+//! one place so that units and conventions are decided once.
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use bellows_device::ldc1614::{ChannelConfig, ClockSource, LdcConfig};
+use bellows_device::link::{LinkSample, LinkState};
+use bellows_model::kinematics::{Bend, JointPose};
+use bellows_proto::v1 as pb;
+use nalgebra::Vector3;
+
+use crate::error::ServerError;
+use crate::joint::ActiveCalibration;
+
+/// A protobuf timestamp for a system time.
+pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
+    let d = t.duration_since(UNIX_EPOCH).unwrap_or_default();
+    prost_types::Timestamp { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+}
+
+fn duration(d: Duration) -> prost_types::Duration {
+    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+}
+
+fn bend(b: &Bend) -> pb::Bend {
+    pb::Bend { u_rad: b.u_rad, v_rad: b.v_rad, theta_rad: b.theta_rad(), phi_rad: b.phi_rad() }
+}
+
+fn vec3(v: &Vector3<f64>) -> pb::Vector3 {
+    pb::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+/// The API's device state, its reason and the firmware version.
+pub fn device_state(s: &LinkState) -> (pb::DeviceState, String, String) {
+    match s {
+        LinkState::Connecting => (pb::DeviceState::Connecting, String::new(), String::new()),
+        LinkState::Connected(info) => {
+            let f = info.firmware;
+            (pb::DeviceState::Connected, String::new(), format!("{}.{}.{}", f[0], f[1], f[2]))
+        }
+        LinkState::Reconnecting { reason, attempt } => {
+            (pb::DeviceState::Reconnecting, format!("{reason} (attempt {attempt})"), String::new())
+        }
+        LinkState::Failed { reason } => (pb::DeviceState::Failed, reason.clone(), String::new()),
+        LinkState::Stopped => (pb::DeviceState::Stopped, "server shutting down".into(), String::new()),
+    }
+}
+
+/// The LDC1614 configuration as the API shows it.
+pub fn ldc_to_proto(c: &LdcConfig) -> pb::LdcConfig {
+    let (clock_hz, external) = match c.clock {
+        ClockSource::External { f_clk_hz } => (f_clk_hz, true),
+        ClockSource::Internal { f_clk_hz } => (f_clk_hz, false),
+    };
+    pb::LdcConfig {
+        clock_hz,
+        external_clock: external,
+        channels: c
+            .channels
+            .iter()
+            .map(|ch| pb::LdcChannelConfig {
+                rcount: u32::from(ch.rcount),
+                settlecount: u32::from(ch.settlecount),
+                offset: u32::from(ch.offset),
+                fin_divider: u32::from(ch.fin_divider),
+                fref_divider: u32::from(ch.fref_divider),
+                idrive: u32::from(ch.idrive),
+            })
+            .collect(),
+        max_sensor_frequency_hz: c.max_sensor_hz,
+        error_config: u32::from(c.error_config),
+        set_period: Some(duration(Duration::from_secs_f64(c.set_period_s().max(0.0)))),
+    }
+}
+
+fn field16(what: &str, ch: usize, v: u32) -> Result<u16, ServerError> {
+    u16::try_from(v).map_err(|_| ServerError::InvalidArgument(format!("channel {ch}: {what} {v} does not fit its 16-bit register")))
+}
+
+/// An LDC1614 configuration from the API, validated against the datasheet.
+pub fn ldc_from_proto(p: &pb::LdcConfig) -> Result<LdcConfig, ServerError> {
+    if p.channels.len() != 4 {
+        return Err(ServerError::InvalidArgument(format!("ldc_config needs 4 channels, got {}", p.channels.len())));
+    }
+    let mut channels = [ChannelConfig::default(); 4];
+    for (i, (slot, c)) in channels.iter_mut().zip(&p.channels).enumerate() {
+        *slot = ChannelConfig {
+            rcount: field16("rcount", i, c.rcount)?,
+            settlecount: field16("settlecount", i, c.settlecount)?,
+            offset: field16("offset", i, c.offset)?,
+            fin_divider: field16("fin_divider", i, c.fin_divider)?,
+            fref_divider: field16("fref_divider", i, c.fref_divider)?,
+            idrive: field16("idrive", i, c.idrive)?,
+        };
+    }
+    let clock =
+        if p.external_clock { ClockSource::External { f_clk_hz: p.clock_hz } } else { ClockSource::Internal { f_clk_hz: p.clock_hz } };
+    let cfg = LdcConfig {
+        clock,
+        channels,
+        max_sensor_hz: p.max_sensor_frequency_hz,
+        error_config: u16::try_from(p.error_config)
+            .map_err(|_| ServerError::InvalidArgument(format!("error_config {} does not fit its 16-bit register", p.error_config)))?,
+    };
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// One pose estimate as the API sends it.
+#[allow(clippy::too_many_arguments)]
+pub fn pose_to_proto(
+    sequence: u64,
+    epoch: u64,
+    acquired: SystemTime,
+    host_time: SystemTime,
+    sample: &LinkSample,
+    pose: &JointPose,
+    arm_tip: Option<Vector3<f64>>,
+    cal: &ActiveCalibration,
+    outside_range: bool,
+    held: bool,
+) -> pb::Pose {
+    let q = pose.quaternion();
+    let tip = pose.tip_position_m();
+    let channel_flags: Vec<pb::ChannelFlags> =
+        sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
+    let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
+    pb::Pose {
+        sequence,
+        epoch,
+        acquired_time: Some(timestamp(acquired)),
+        host_time: Some(timestamp(host_time)),
+        inductance_h: sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect(),
+        proximal: Some(bend(&pose.proximal)),
+        distal: Some(bend(&pose.distal)),
+        overall: Some(bend(&pose.overall)),
+        twist_rad: pose.twist_rad,
+        orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+        tip_position_m: Some(vec3(&tip)),
+        lateral_displacement_x_m: tip.x,
+        lateral_displacement_y_m: tip.y,
+        arm_tip_position_m: arm_tip.as_ref().map(vec3),
+        calibration_version: cal.version.clone(),
+        quality: Some(pb::PoseQuality {
+            ok: sensor_ok && !outside_range && !cal.model_default && !held,
+            channel_flags,
+            outside_calibrated_range: outside_range,
+            model_default_calibration: cal.model_default,
+            held,
+        }),
+    }
+}
+
+/// A raw sample as StreamRaw sends it.
+pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSample, missed: u64) -> pb::StreamRawResponse {
+    pb::StreamRawResponse {
+        sequence,
+        epoch,
+        bridge_sequence: s.bridge_seq,
+        acquired_time: Some(timestamp(acquired)),
+        status: u32::from(s.status),
+        channels: s
+            .channels
+            .iter()
+            .map(|c| pb::RawChannel {
+                raw: c.raw,
+                code: c.code,
+                frequency_hz: c.frequency_hz,
+                inductance_h: c.inductance_h,
+                flags: c.quality.names().into_iter().map(String::from).collect(),
+            })
+            .collect(),
+        missed,
+    }
+}

@@ -1,0 +1,313 @@
+//! One joint at run time: its device link, its estimation pipeline, its
+//! in-memory ring of recent poses and its fan-out to subscribers.
+//!
+//! The pipeline task is the only consumer of the link's sample broadcast that
+//! does work per sample: it converts, estimates, numbers and publishes. It
+//! never waits on a subscriber: poses go out on a `broadcast`, where a slow
+//! subscriber falls behind on its own and is told how many it missed.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use bellows_device::link::{Link, LinkConfig, LinkSample, LinkState};
+use bellows_device::mock::{MockDevice, MockOptions};
+use bellows_model::estimator::{Estimate, JointCalibration};
+use bellows_proto::v1 as pb;
+use tokio::sync::{broadcast, watch};
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
+
+use crate::config::{DeviceSource, JointConfig};
+use crate::convert;
+use crate::error::ServerError;
+
+/// A calibration in use, with its version.
+#[derive(Debug, Clone)]
+pub struct ActiveCalibration {
+    /// Version label.
+    pub version: String,
+    /// True for the calibration generated from the model.
+    pub model_default: bool,
+    /// The polynomials.
+    pub calibration: Arc<JointCalibration>,
+}
+
+/// What subscribers receive: a pose or the news that some will never come.
+#[derive(Debug, Clone)]
+pub enum PoseEvent {
+    /// An estimate.
+    Pose(Arc<pb::Pose>),
+    /// Sequence numbers that were skipped (samples lost on the link, or a reconnection).
+    Gap {
+        /// First missing.
+        first: u64,
+        /// Last missing.
+        last: u64,
+        /// Why.
+        reason: &'static str,
+    },
+}
+
+impl PoseEvent {
+    /// The last sequence number this event covers.
+    pub fn last_sequence(&self) -> u64 {
+        match self {
+            PoseEvent::Pose(p) => p.sequence,
+            PoseEvent::Gap { last, .. } => *last,
+        }
+    }
+}
+
+/// A joint being served.
+pub struct JointRuntime {
+    /// Configuration.
+    pub config: JointConfig,
+    /// The device link.
+    pub link: Link,
+    /// Poses (and gaps) as they are made.
+    pub events: broadcast::Sender<PoseEvent>,
+    /// Raw samples with their sequence number, for StreamRaw.
+    pub raw: broadcast::Sender<(u64, LinkSample)>,
+    /// The latest pose.
+    pub latest: watch::Receiver<Option<Arc<pb::Pose>>>,
+    /// Recent events for resuming subscribers.
+    pub ring: Arc<Mutex<VecDeque<PoseEvent>>>,
+    /// The calibration in use (swapped without stopping the pipeline).
+    pub calibration: watch::Sender<ActiveCalibration>,
+    /// Stream epoch of this server run.
+    pub epoch: u64,
+    /// Poses not delivered to slow subscribers.
+    pub subscriber_drops: Arc<std::sync::atomic::AtomicU64>,
+    /// Last sequence number assigned.
+    pub last_sequence: Arc<std::sync::atomic::AtomicU64>,
+    /// The in-process mock, if this joint is simulated (kept alive here).
+    pub mock: Option<MockDevice>,
+}
+
+/// Capacity of a joint's pose broadcast: a subscriber more than this many
+/// poses behind is told it missed them.
+const EVENT_BUFFER: usize = 4096;
+
+impl JointRuntime {
+    /// Starts the joint's device link (and mock) and its pipeline.
+    pub fn start(config: JointConfig, epoch: u64, ring: Duration, cancel: CancellationToken) -> Result<Arc<JointRuntime>, ServerError> {
+        let (mock, path) = match &config.device {
+            DeviceSource::Mock { payload_kg } => {
+                let dir = std::env::temp_dir().join(format!("bellowsd-{}-{}", std::process::id(), epoch));
+                std::fs::create_dir_all(&dir)
+                    .map_err(|e| ServerError::Io { context: "creating the mock's directory".into(), source: e })?;
+                let mut opts = MockOptions {
+                    link: Some(dir.join(&config.name)),
+                    imu_link: Some(dir.join(format!("{}-imu", config.name))),
+                    ..Default::default()
+                };
+                opts.sim.rod.payload_kg = *payload_kg;
+                opts.sim.geometry = config.geometry.clone();
+                let mock =
+                    MockDevice::spawn(opts).map_err(|e| ServerError::Io { context: "starting the simulated joint".into(), source: e })?;
+                let path = mock.link_path().to_path_buf();
+                info!(joint = %config.name, path = %path.display(), "simulated joint on a pseudo-terminal");
+                (Some(mock), path)
+            }
+            DeviceSource::Serial(p) => (None, p.clone()),
+        };
+        let mut link_cfg = LinkConfig::new(path);
+        link_cfg.baud = config.baud;
+        link_cfg.ldc = config.ldc;
+        link_cfg.tank_capacitance_f = config.tank_capacitance_f;
+        link_cfg.regulators = config.regulators;
+        let link = Link::spawn(link_cfg, cancel.child_token())?;
+        let (cal, stats) = JointCalibration::from_model(&config.geometry)?;
+        info!(joint = %config.name, rmse_v_deg = stats.distal_v.rmse.to_degrees(), "model-generated default calibration");
+        let (cal_tx, cal_rx) =
+            watch::channel(ActiveCalibration { version: "model-default".into(), model_default: true, calibration: Arc::new(cal) });
+        let (events, _) = broadcast::channel(EVENT_BUFFER);
+        let (raw, _) = broadcast::channel(EVENT_BUFFER);
+        let (latest_tx, latest) = watch::channel(None);
+        let ring_buf = Arc::new(Mutex::new(VecDeque::new()));
+        let last_sequence = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let rt = Arc::new(JointRuntime {
+            config: config.clone(),
+            link: link.clone(),
+            events: events.clone(),
+            raw: raw.clone(),
+            latest,
+            ring: Arc::clone(&ring_buf),
+            calibration: cal_tx,
+            epoch,
+            subscriber_drops: Arc::default(),
+            last_sequence: Arc::clone(&last_sequence),
+            mock,
+        });
+        let pipeline = Pipeline {
+            name: config.name.clone(),
+            arm_length_m: config.arm_length_m,
+            h_m: config.geometry.cable_length_m,
+            epoch,
+            link_epoch: (link.epoch(), SystemTime::now() - link.epoch().elapsed()),
+            samples: link.subscribe(),
+            calibration: cal_rx,
+            events,
+            raw,
+            latest: latest_tx,
+            ring: ring_buf,
+            ring_span: ring,
+            next_sequence: 1,
+            last_connection: None,
+            last_good: None,
+            last_sequence,
+        };
+        tokio::spawn(pipeline.run(cancel));
+        Ok(rt)
+    }
+
+    /// The joint's state as the API reports it.
+    pub fn to_proto(&self) -> pb::Joint {
+        let state = self.link.state().borrow().clone();
+        let (device_state, reason, firmware) = convert::device_state(&state);
+        let c = self.link.counters();
+        let cal = self.calibration.borrow().clone();
+        pb::Joint {
+            name: self.config.name.clone(),
+            device_state: device_state as i32,
+            device_state_reason: reason,
+            bridge_firmware: firmware,
+            ldc_config: Some(convert::ldc_to_proto(&self.link.ldc_config())),
+            calibration_version: cal.version,
+            calibration_is_model_default: cal.model_default,
+            counters: Some(pb::JointCounters {
+                samples: c.samples,
+                crc_errors: c.crc_errors,
+                malformed_frames: c.malformed,
+                sequence_gaps: c.sequence_gaps,
+                samples_lost: c.samples_lost,
+                bridge_overflows: c.bridge_overflows,
+                reconnects: c.reconnects,
+                subscriber_drops: self.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed),
+                watchdog_trips: c.watchdog_trips,
+            }),
+            device_path: match &self.config.device {
+                DeviceSource::Serial(p) => p.display().to_string(),
+                DeviceSource::Mock { .. } => self.mock.as_ref().map(|m| m.link_path().display().to_string()).unwrap_or_default(),
+            },
+            epoch: self.epoch,
+            last_sequence: self.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
+        }
+    }
+
+    /// Whether the device is streaming.
+    pub fn connected(&self) -> bool {
+        matches!(*self.link.state().borrow(), LinkState::Connected(_))
+    }
+}
+
+struct Pipeline {
+    name: String,
+    arm_length_m: Option<f64>,
+    h_m: f64,
+    epoch: u64,
+    link_epoch: (Instant, SystemTime),
+    samples: broadcast::Receiver<LinkSample>,
+    calibration: watch::Receiver<ActiveCalibration>,
+    events: broadcast::Sender<PoseEvent>,
+    raw: broadcast::Sender<(u64, LinkSample)>,
+    latest: watch::Sender<Option<Arc<pb::Pose>>>,
+    ring: Arc<Mutex<VecDeque<PoseEvent>>>,
+    ring_span: Duration,
+    next_sequence: u64,
+    last_connection: Option<u64>,
+    last_good: Option<Estimate>,
+    last_sequence: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Pipeline {
+    async fn run(mut self, cancel: CancellationToken) {
+        loop {
+            let sample = tokio::select! {
+                _ = cancel.cancelled() => return,
+                r = self.samples.recv() => r,
+            };
+            match sample {
+                Ok(s) => self.on_sample(s),
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    // The pipeline itself fell behind the link: those samples are lost to everyone.
+                    warn!(joint = %self.name, lost = n, "estimation pipeline lagged");
+                    let first = self.next_sequence;
+                    self.next_sequence += n;
+                    self.publish(PoseEvent::Gap { first, last: self.next_sequence - 1, reason: "server pipeline lagged" });
+                }
+                Err(broadcast::error::RecvError::Closed) => return,
+            }
+        }
+    }
+
+    fn publish(&mut self, ev: PoseEvent) {
+        self.last_sequence.store(ev.last_sequence(), std::sync::atomic::Ordering::Relaxed);
+        if let Ok(mut ring) = self.ring.lock() {
+            ring.push_back(ev.clone());
+            // Keep the ring to its span: at the joint's rate, the last `ring_span` of poses.
+            let cap = (self.ring_span.as_secs_f64() * 2000.0) as usize;
+            while ring.len() > cap.max(16) {
+                ring.pop_front();
+            }
+        }
+        // No subscribers is fine.
+        let _ = self.events.send(ev);
+    }
+
+    fn on_sample(&mut self, s: LinkSample) {
+        // Sequence numbers follow the bridge's: lost samples leave a gap, and
+        // a reconnection (whose loss is unknown) is marked as one.
+        if self.last_connection.is_some_and(|c| c != s.connection) {
+            let at = self.next_sequence;
+            self.next_sequence += 1;
+            self.publish(PoseEvent::Gap { first: at, last: at, reason: "device reconnected" });
+        }
+        self.last_connection = Some(s.connection);
+        if s.lost_before > 0 {
+            let first = self.next_sequence;
+            self.next_sequence += s.lost_before;
+            self.publish(PoseEvent::Gap { first, last: self.next_sequence - 1, reason: "samples lost on the serial link" });
+        }
+        let sequence = self.next_sequence;
+        self.next_sequence += 1;
+        let _ = self.raw.send((sequence, s));
+        let cal = self.calibration.borrow().clone();
+        let l = [0, 1, 2, 3].map(|c| s.channels[c].inductance_h);
+        let mut held = false;
+        let estimate = match l {
+            [Some(a), Some(b), Some(c), Some(d)] => match cal.calibration.estimate([a, b, c, d], self.h_m) {
+                Ok(e) => {
+                    self.last_good = Some(e.clone());
+                    Some(e)
+                }
+                Err(_) => {
+                    held = true;
+                    self.last_good.clone()
+                }
+            },
+            _ => {
+                held = true;
+                self.last_good.clone()
+            }
+        };
+        let Some(estimate) = estimate else { return };
+        let acquired = self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0));
+        let pose = convert::pose_to_proto(
+            sequence,
+            self.epoch,
+            acquired,
+            SystemTime::now(),
+            &s,
+            &estimate.pose,
+            self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
+            &cal,
+            !estimate.in_range,
+            held,
+        );
+        let pose = Arc::new(pose);
+        self.latest.send_replace(Some(Arc::clone(&pose)));
+        self.publish(PoseEvent::Pose(pose));
+    }
+}

@@ -1,0 +1,298 @@
+//! bellowsd end to end: the mock on a pty, the real serial code, gRPC over TCP.
+
+use std::time::{Duration, Instant};
+
+use bellows_client::{Client, ClientError, StreamItem, StreamOptions, stream_item};
+use bellows_device::mock::{Control, MockDevice, MockOptions};
+use bellows_e2e::{eventually, spawn_server, temp_dir};
+use bellows_proto::v1 as pb;
+use bellows_server::config::{Config, DeviceSource, JointConfig};
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+async fn client(url: &str) -> Client {
+    eventually(10, || async { Client::connect(url).await.ok() }).await
+}
+
+/// Waits for the first pose so that the joint is known to be streaming.
+async fn first_pose(c: &mut Client, joint: &str) -> bellows_client::Pose {
+    let c = c.clone();
+    let joint = joint.to_string();
+    eventually(15, move || {
+        let mut c = c.clone();
+        let joint = joint.clone();
+        async move { c.get_pose(&joint).await.ok() }
+    })
+    .await
+}
+
+async fn collect(stream: &mut tonic::Streaming<pb::StreamPoseResponse>, n: usize) -> Vec<StreamItem> {
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        let m = tokio::time::timeout(Duration::from_secs(5), stream.message())
+            .await
+            .expect("a message in 5 s")
+            .expect("stream ok")
+            .expect("not ended");
+        if let Some(item) = stream_item(m) {
+            out.push(item);
+        }
+    }
+    out
+}
+
+fn poses(items: &[StreamItem]) -> Vec<(u64, u64)> {
+    items.iter().filter_map(|i| if let StreamItem::Pose(p, missed) = i { Some((p.sequence, *missed)) } else { None }).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pose_stream_has_continuous_sequence_numbers() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    let items = collect(&mut s, 400).await;
+    let seqs = poses(&items);
+    for w in seqs.windows(2) {
+        assert_eq!(w[1].0, w[0].0 + 1, "sequence jumped");
+        assert_eq!(w[1].1, 0, "nothing missed");
+    }
+    let j = c.get_joint("joint0").await.expect("joint");
+    assert_eq!(j.device_state, "connected");
+    assert_eq!(j.calibration_version, "model-default");
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_joints_at_once() {
+    let mut cfg = Config::default_mock();
+    cfg.joints.push(JointConfig::new("joint1", DeviceSource::Mock { payload_kg: 9.0 }));
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    let names: Vec<String> = c.list_joints().await.expect("list").into_iter().map(|j| j.name).collect();
+    assert_eq!(names, vec!["joint0", "joint1"]);
+    let a = first_pose(&mut c, "joint0").await;
+    let b = first_pose(&mut c, "joint1").await;
+    assert_eq!(a.epoch, b.epoch, "one server run, one epoch");
+    let mut sa = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    let mut sb = c.stream_pose("joint1", StreamOptions::default(), None).await.expect("stream");
+    assert_eq!(poses(&collect(&mut sa, 100).await).len(), 100);
+    assert_eq!(poses(&collect(&mut sb, 100).await).len(), 100);
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_subscriber_does_not_delay_a_fast_one() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    // The slow one takes 30 ms per message and wants only the newest pose. Its
+    // HTTP/2 window is small, as a constrained client's would be: what the
+    // transport holds in flight is the client's window; what the server holds
+    // for it is the policy's (one pose for latest-only).
+    let channel = tonic::transport::Endpoint::from_shared(server.url())
+        .expect("url")
+        .initial_stream_window_size(Some(8 * 1024))
+        .initial_connection_window_size(Some(16 * 1024))
+        .connect()
+        .await
+        .expect("connect");
+    let mut slow_client = pb::joint_service_client::JointServiceClient::new(channel);
+    let req = pb::StreamPoseRequest { joint: "joint0".into(), policy: pb::DeliveryPolicy::LatestOnly as i32, ..Default::default() };
+    let mut slow = slow_client.stream_pose(req).await.expect("stream").into_inner();
+    let slow_task = tokio::spawn(async move {
+        let mut missed = 0;
+        for _ in 0..60 {
+            let m = slow.message().await.expect("ok").expect("open");
+            missed += m.missed;
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+        missed
+    });
+    let mut fast = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    let start = Instant::now();
+    let items = collect(&mut fast, 480).await;
+    let elapsed = start.elapsed().as_secs_f64();
+    let seqs = poses(&items);
+    assert!(seqs.iter().all(|(_, m)| *m == 0), "the fast subscriber missed poses");
+    // About 480 poses a second from the default chip set-up: the fast one keeps pace.
+    assert!(elapsed < 1.6, "fast subscriber took {elapsed} s for 480 poses");
+    let slow_missed = slow_task.await.expect("slow task");
+    assert!(slow_missed > 100, "the slow subscriber should have skipped poses, missed {slow_missed}");
+    let j = c.get_joint("joint0").await.expect("joint");
+    assert!(j.subscriber_drops > 0);
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_subscriber_resumes_from_the_ring_without_loss() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    let first = poses(&collect(&mut s, 50).await);
+    let (last_seq, _) = *first.last().expect("poses");
+    let epoch = c.get_pose("joint0").await.expect("pose").epoch;
+    drop(s);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), Some((epoch, last_seq))).await.expect("stream");
+    let resumed = poses(&collect(&mut s, 300).await);
+    assert_eq!(resumed[0].0, last_seq + 1, "resume continues right after the last pose");
+    for w in resumed.windows(2) {
+        assert_eq!(w[1].0, w[0].0 + 1);
+    }
+    // From another epoch (a restarted server) the client is told exactly that.
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), Some((epoch - 1, 10))).await.expect("stream");
+    match collect(&mut s, 1).await.remove(0) {
+        StreamItem::Gap { first, reason, .. } => {
+            assert_eq!(first, 11);
+            assert!(reason.contains("epoch"), "{reason}");
+        }
+        other => panic!("expected a gap, got {other:?}"),
+    }
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
+    // The mock runs here, so the test can pull its plug.
+    let dir = temp_dir("unplug");
+    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() }).expect("mock");
+    let mut cfg = Config::default_mock();
+    cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    let channel = tonic::transport::Endpoint::from_shared(server.url()).expect("url").connect().await.expect("connect");
+    let mut health = HealthClient::new(channel);
+    let status = |h: &mut HealthClient<tonic::transport::Channel>, name: &'static str| {
+        let mut h = h.clone();
+        async move { h.check(tonic_health::pb::HealthCheckRequest { service: name.into() }).await.map(|r| r.into_inner().status()) }
+    };
+    assert_eq!(status(&mut health, "arm").await.expect("known"), ServingStatus::Serving);
+    assert_eq!(status(&mut health, "").await.expect("overall"), ServingStatus::Serving);
+    let mut s = c.stream_pose("arm", StreamOptions::default(), None).await.expect("stream");
+    collect(&mut s, 20).await;
+    mock.control(Control::Disconnect(1.0));
+    eventually(5, || {
+        let mut h = health.clone();
+        async move {
+            (h.check(tonic_health::pb::HealthCheckRequest { service: "arm".into() }).await.ok()?.into_inner().status()
+                == ServingStatus::NotServing)
+                .then_some(())
+        }
+    })
+    .await;
+    let j = c.get_joint("arm").await.expect("joint");
+    assert_eq!(j.device_state, "reconnecting", "{j:?}");
+    assert!(!j.device_state_reason.is_empty());
+    // After the pty comes back the stream reports the gap and goes on.
+    let mut saw_gap = false;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut after = 0;
+    while after < 20 {
+        assert!(Instant::now() < deadline, "no recovery");
+        let m = tokio::time::timeout(Duration::from_secs(10), s.message()).await.expect("message").expect("ok").expect("open");
+        match stream_item(m) {
+            Some(StreamItem::Gap { reason, .. }) => {
+                assert!(reason.contains("reconnected"), "{reason}");
+                saw_gap = true;
+            }
+            Some(StreamItem::Pose(..)) if saw_gap => after += 1,
+            _ => {}
+        }
+    }
+    assert_eq!(status(&mut health, "arm").await.expect("known"), ServingStatus::Serving);
+    assert!(c.get_joint("arm").await.expect("joint").reconnects >= 1);
+    server.stop().await.expect("clean shutdown");
+    drop(mock);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_say_what_is_wrong() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    match c.get_pose("elbow").await {
+        Err(ClientError::NotFound(m)) => assert!(m.contains("elbow"), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    let mut raw = c.raw();
+    let bad_rate = pb::StreamPoseRequest { joint: "joint0".into(), max_rate_hz: -5.0, ..Default::default() };
+    let e = raw.stream_pose(bad_rate).await.expect_err("negative rate");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("max_rate_hz"), "{}", e.message());
+    let deep = pb::StreamPoseRequest { joint: "joint0".into(), queue_depth: 1_000_000, ..Default::default() };
+    assert_eq!(raw.stream_pose(deep).await.expect_err("too deep").code(), Code::InvalidArgument);
+    // An LDC1614 configuration that breaks the datasheet: RCOUNT 8 is too short.
+    let mut cfg = raw
+        .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
+        .await
+        .expect("config")
+        .into_inner()
+        .ldc_config
+        .expect("set");
+    cfg.channels[2].rcount = 8;
+    let e = raw
+        .set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg.clone()) })
+        .await
+        .expect_err("invalid");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("channel 2") && e.message().contains("RCOUNT"), "{}", e.message());
+    cfg.channels.pop();
+    let e =
+        raw.set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await.expect_err("3 channels");
+    assert!(e.message().contains("4 channels"), "{}", e.message());
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_valid_device_config_is_applied_and_streaming_resumes() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let mut raw = c.raw();
+    let mut cfg = raw
+        .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
+        .await
+        .expect("config")
+        .into_inner()
+        .ldc_config
+        .expect("set");
+    for ch in &mut cfg.channels {
+        ch.rcount = 0x0800;
+    }
+    let applied = raw
+        .set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) })
+        .await
+        .expect("valid")
+        .into_inner();
+    assert!(applied.ldc_config.expect("set").channels.iter().all(|c| c.rcount == 0x0800));
+    let before = c.get_joint("joint0").await.expect("joint").samples;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(c.get_joint("joint0").await.expect("joint").samples > before + 50, "streaming resumed");
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_ends_streams_with_a_status() {
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    collect(&mut s, 10).await;
+    let shutdown = server.shutdown.clone();
+    shutdown.cancel();
+    let end = loop {
+        match tokio::time::timeout(Duration::from_secs(5), s.message()).await.expect("ends in time") {
+            Ok(Some(_)) => continue,
+            Ok(None) => break None,
+            Err(status) => break Some(status),
+        }
+    };
+    let status = end.expect("the stream ends with a status, not silently");
+    assert_eq!(status.code(), Code::Unavailable);
+    assert!(status.message().contains("shutting down"));
+    server.task.await.expect("joins").expect("run returns Ok");
+}
