@@ -22,7 +22,10 @@ use std::time::{Duration, SystemTime};
 use bellows_proto::v1 as pb;
 use bellows_proto::v1::joint_service_client::JointServiceClient;
 use thiserror::Error;
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Code, Status};
 
 /// Why a call failed, sorted so that a program (or the CLI's exit code) can react.
@@ -243,24 +246,80 @@ pub struct StreamOptions {
     pub queue_depth: u32,
 }
 
+/// Adds `authorization: Bearer <token>` to every call.
+#[derive(Clone, Default)]
+pub struct TokenInterceptor {
+    header: Option<MetadataValue<Ascii>>,
+}
+
+impl Interceptor for TokenInterceptor {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, Status> {
+        if let Some(h) = &self.header {
+            req.metadata_mut().insert("authorization", h.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// How to reach a server.
+#[derive(Debug, Clone, Default)]
+pub struct ConnectOptions {
+    /// Bearer token, if the server has tokens configured.
+    pub token: Option<String>,
+    /// PEM of the CA that signed the server's certificate (TLS; use an https:// address).
+    pub tls_ca_pem: Option<Vec<u8>>,
+    /// Name to check the server's certificate against (default: the address's host).
+    pub tls_domain: Option<String>,
+}
+
+/// The typed gRPC client with the token interceptor.
+pub type JointClient = JointServiceClient<InterceptedService<Channel, TokenInterceptor>>;
+
 /// A connection to a bellows server.
 #[derive(Clone)]
 pub struct Client {
-    joints: JointServiceClient<Channel>,
+    joints: JointClient,
+    channel: Channel,
 }
 
 impl Client {
-    /// Connects to `addr` (e.g. `http://127.0.0.1:50051`).
+    /// Connects to `addr` (e.g. `http://127.0.0.1:50051`) without a token or TLS.
     pub async fn connect(addr: &str) -> Result<Client, ClientError> {
-        let endpoint =
+        Self::connect_with(addr, &ConnectOptions::default()).await
+    }
+
+    /// Connects to `addr` with a token and/or TLS.
+    pub async fn connect_with(addr: &str, opts: &ConnectOptions) -> Result<Client, ClientError> {
+        let mut endpoint =
             Endpoint::from_shared(addr.to_string()).map_err(|e| ClientError::InvalidArgument(format!("server address {addr:?}: {e}")))?;
+        if let Some(ca) = &opts.tls_ca_pem {
+            let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+            if let Some(d) = &opts.tls_domain {
+                tls = tls.domain_name(d.clone());
+            }
+            endpoint = endpoint.tls_config(tls).map_err(|e| ClientError::InvalidArgument(format!("TLS: {e}")))?;
+        }
+        let header = match &opts.token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse::<MetadataValue<Ascii>>()
+                    .map_err(|_| ClientError::InvalidArgument("the token must be printable ASCII".into()))?,
+            ),
+            None => None,
+        };
         let channel = endpoint
             .connect_timeout(Duration::from_secs(3))
             .tcp_nodelay(true)
             .connect()
             .await
             .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {e}")))?;
-        Ok(Client { joints: JointServiceClient::new(channel) })
+        let joints = JointServiceClient::with_interceptor(channel.clone(), TokenInterceptor { header });
+        Ok(Client { joints, channel })
+    }
+
+    /// The underlying channel (for health checks and other services).
+    pub fn channel(&self) -> Channel {
+        self.channel.clone()
     }
 
     /// The joints the server owns.
@@ -281,8 +340,8 @@ impl Client {
         r.into_inner().pose.map(Pose::from).ok_or_else(|| ClientError::Other { code: Code::Internal, message: "empty reply".into() })
     }
 
-    /// The raw gRPC client, for calls this wrapper does not cover yet.
-    pub fn raw(&self) -> JointServiceClient<Channel> {
+    /// The generated gRPC client (with the token), for calls this wrapper does not cover.
+    pub fn raw(&self) -> JointClient {
         self.joints.clone()
     }
 
@@ -320,6 +379,7 @@ pub fn stream_item(m: pb::StreamPoseResponse) -> Option<StreamItem> {
 /// reconnects with backoff and resumes after the last sequence it delivered.
 pub struct ResumingStream {
     addr: String,
+    connect: ConnectOptions,
     joint: String,
     opts: StreamOptions,
     last: Option<(u64, u64)>,
@@ -328,8 +388,8 @@ pub struct ResumingStream {
 
 impl ResumingStream {
     /// A stream of `joint`'s poses from `addr`.
-    pub fn new(addr: &str, joint: &str, opts: StreamOptions) -> Self {
-        ResumingStream { addr: addr.into(), joint: joint.into(), opts, last: None, inner: None }
+    pub fn new(addr: &str, connect: ConnectOptions, joint: &str, opts: StreamOptions) -> Self {
+        ResumingStream { addr: addr.into(), connect, joint: joint.into(), opts, last: None, inner: None }
     }
 
     /// The next item, reconnecting as often as needed (up to `patience` of trying).
@@ -339,10 +399,15 @@ impl ResumingStream {
         loop {
             if self.inner.is_none() {
                 // A server that is down is retried; a request it refuses is final.
-                if let Ok(mut c) = Client::connect(&self.addr).await {
+                if let Ok(mut c) = Client::connect_with(&self.addr, &self.connect).await {
                     match c.stream_pose(&self.joint, self.opts, self.last).await {
                         Ok(s) => self.inner = Some(s),
-                        Err(e @ (ClientError::NotFound(_) | ClientError::InvalidArgument(_))) => return Err(e),
+                        Err(
+                            e @ (ClientError::NotFound(_)
+                            | ClientError::InvalidArgument(_)
+                            | ClientError::Unauthenticated(_)
+                            | ClientError::PermissionDenied(_)),
+                        ) => return Err(e),
                         Err(_) => {}
                     }
                 }

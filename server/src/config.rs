@@ -64,6 +64,16 @@ impl JointConfig {
     }
 }
 
+/// PEM files for TLS.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    /// Certificate chain.
+    pub cert: PathBuf,
+    /// Private key.
+    pub key: PathBuf,
+}
+
 /// The validated server configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -75,6 +85,10 @@ pub struct Config {
     pub ring: Duration,
     /// Allow a non-loopback listener without TLS and tokens.
     pub insecure: bool,
+    /// Bearer tokens; none means every caller is an `anonymous` admin (loopback only).
+    pub tokens: Vec<crate::auth::TokenEntry>,
+    /// TLS certificate chain and key (PEM files), if TLS is on.
+    pub tls: Option<TlsFiles>,
     /// Time allowed for a graceful shutdown.
     pub shutdown_grace: Duration,
 }
@@ -87,6 +101,8 @@ impl Config {
             joints: vec![JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 })],
             ring: Duration::from_secs(10),
             insecure: false,
+            tokens: Vec::new(),
+            tls: None,
             shutdown_grace: Duration::from_secs(5),
         }
     }
@@ -118,11 +134,20 @@ impl Config {
         if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
             return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
         }
-        if !self.listen.ip().is_loopback() && !self.insecure {
+        let protected = self.tls.is_some() && !self.tokens.is_empty();
+        if !self.listen.ip().is_loopback() && !protected && !self.insecure {
             return Err(ServerError::Config(format!(
                 "refusing to listen on {} without TLS and tokens; pass --insecure to do it anyway",
                 self.listen
             )));
+        }
+        for (i, t) in self.tokens.iter().enumerate() {
+            if t.token.len() < 16 || t.name.is_empty() {
+                return Err(ServerError::Config(format!("token {:?} needs a name and at least 16 characters of secret", t.name)));
+            }
+            if self.tokens[..i].iter().any(|u| u.token == t.token) {
+                return Err(ServerError::Config(format!("token of {:?} is also another's", t.name)));
+            }
         }
         Ok(())
     }
@@ -139,6 +164,11 @@ pub struct FileConfig {
     /// Joints.
     #[serde(default)]
     pub joints: Vec<FileJoint>,
+    /// Bearer tokens.
+    #[serde(default)]
+    pub tokens: Vec<crate::auth::TokenEntry>,
+    /// TLS files.
+    pub tls: Option<TlsFiles>,
 }
 
 /// One joint in the TOML file.

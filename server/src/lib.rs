@@ -15,6 +15,7 @@
 //! # }
 //! ```
 
+pub mod auth;
 pub mod config;
 pub mod convert;
 pub mod error;
@@ -91,9 +92,22 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     };
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone());
-    info!(%addr, joints = joints.len(), epoch, "bellowsd serving");
-    let serve = tonic::transport::Server::builder()
-        .tcp_nodelay(true)
+    let auth = auth::Auth::new(config.tokens.clone());
+    if !auth.enabled() {
+        warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");
+    }
+    let mut builder = tonic::transport::Server::builder().tcp_nodelay(true);
+    if let Some(tls) = &config.tls {
+        let read =
+            |p: &std::path::Path| std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e });
+        let identity = tonic::transport::Identity::from_pem(read(&tls.cert)?, read(&tls.key)?);
+        builder = builder
+            .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+            .map_err(|e| ServerError::Config(format!("TLS: {e}")))?;
+    }
+    info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
+    let serve = builder
+        .layer(auth::AuthLayer::new(auth))
         .add_service(JointServiceServer::new(api))
         .add_service(health)
         .add_service(refl_v1)

@@ -296,3 +296,101 @@ async fn shutdown_ends_streams_with_a_status() {
     assert!(status.message().contains("shutting down"));
     server.task.await.expect("joins").expect("run returns Ok");
 }
+
+fn token(name: &str, secret: &str, role: bellows_server::auth::Role) -> bellows_server::auth::TokenEntry {
+    bellows_server::auth::TokenEntry { name: name.into(), token: secret.into(), role }
+}
+
+async fn as_user(url: &str, secret: Option<&str>) -> Client {
+    let opts = bellows_client::ConnectOptions { token: secret.map(String::from), ..Default::default() };
+    let url = url.to_string();
+    eventually(10, move || {
+        let opts = opts.clone();
+        let url = url.clone();
+        async move { Client::connect_with(&url, &opts).await.ok() }
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_and_roles_are_enforced() {
+    use bellows_server::auth::Role;
+    let mut cfg = Config::default_mock();
+    cfg.tokens = vec![
+        token("vera", "viewer-secret-0123456789", Role::Viewer),
+        token("otto", "operator-secret-0123456789", Role::Operator),
+        token("ada", "admin-secret-0123456789", Role::Admin),
+    ];
+    let server = spawn_server(cfg).await;
+    let url = server.url();
+    let mut viewer = as_user(&url, Some("viewer-secret-0123456789")).await;
+    first_pose(&mut viewer, "joint0").await;
+    // No token, a wrong token: UNAUTHENTICATED.
+    match as_user(&url, None).await.get_pose("joint0").await {
+        Err(ClientError::Unauthenticated(m)) => assert!(m.contains("authorization"), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(as_user(&url, Some("guess-guess-guess-guess")).await.list_joints().await, Err(ClientError::Unauthenticated(_))));
+    // The viewer reads but may not configure or reconnect.
+    let cfg_req = |c: &Client| {
+        let mut raw = c.raw();
+        async move {
+            let cfg = raw.get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() }).await?.into_inner().ldc_config;
+            raw.set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: cfg }).await.map(|_| ())
+        }
+    };
+    let e = cfg_req(&viewer).await.expect_err("viewer");
+    assert_eq!(e.code(), Code::PermissionDenied);
+    assert!(e.message().contains("vera") && e.message().contains("Admin"), "{}", e.message());
+    let reconnect = |c: &Client| {
+        let mut raw = c.raw();
+        async move { raw.reconnect_device(pb::ReconnectDeviceRequest { joint: "joint0".into() }).await.map(|_| ()) }
+    };
+    assert_eq!(reconnect(&viewer).await.expect_err("viewer").code(), Code::PermissionDenied);
+    // The operator may reconnect, not configure; the admin may do both (roles nest).
+    let operator = as_user(&url, Some("operator-secret-0123456789")).await;
+    reconnect(&operator).await.expect("operator reconnects");
+    assert_eq!(cfg_req(&operator).await.expect_err("operator").code(), Code::PermissionDenied);
+    let mut admin = as_user(&url, Some("admin-secret-0123456789")).await;
+    first_pose(&mut admin, "joint0").await;
+    cfg_req(&admin).await.expect("admin configures");
+    assert!(admin.get_pose("joint0").await.is_ok(), "admin ⊇ viewer");
+    // Health stays open for load balancers.
+    let mut health = HealthClient::new(as_user(&url, None).await.channel());
+    let r = health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.expect("open");
+    assert_eq!(r.into_inner().status(), ServingStatus::Serving);
+    server.stop().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_with_a_certificate_made_in_the_test() {
+    let dir = temp_dir("tls");
+    let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("self-signed certificate");
+    let cert_pem = certified.cert.pem();
+    std::fs::write(dir.join("cert.pem"), &cert_pem).expect("write");
+    std::fs::write(dir.join("key.pem"), certified.signing_key.serialize_pem()).expect("write");
+    let mut cfg = Config::default_mock();
+    cfg.tls = Some(bellows_server::config::TlsFiles { cert: dir.join("cert.pem"), key: dir.join("key.pem") });
+    let server = spawn_server(cfg).await;
+    let url = format!("https://localhost:{}", server.addr.port());
+    let opts = bellows_client::ConnectOptions {
+        tls_ca_pem: Some(cert_pem.into_bytes()),
+        tls_domain: Some("localhost".into()),
+        ..Default::default()
+    };
+    let mut c = eventually(10, || {
+        let opts = opts.clone();
+        let url = url.clone();
+        async move { Client::connect_with(&url, &opts).await.ok() }
+    })
+    .await;
+    let p = first_pose(&mut c, "joint0").await;
+    assert!(p.sequence > 0);
+    // Plain text against the TLS port does not get an answer.
+    let plain = Client::connect(&server.url()).await;
+    match plain {
+        Err(_) => {}
+        Ok(mut pc) => assert!(pc.list_joints().await.is_err(), "plaintext must not work against TLS"),
+    }
+    server.stop().await.expect("clean shutdown");
+}

@@ -47,6 +47,8 @@ fn config(args: Args) -> Result<Config> {
         if !file.joints.is_empty() {
             cfg.joints = file.joints.into_iter().map(|j| j.into_joint()).collect();
         }
+        cfg.tokens = file.tokens;
+        cfg.tls = file.tls;
     }
     if let Some(l) = args.listen {
         cfg.listen = l;

@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use bellows_client::{Client, ClientError, ResumingStream, StreamItem, StreamOptions};
+use bellows_client::{Client, ClientError, ConnectOptions, ResumingStream, StreamItem, StreamOptions};
 use clap::Args;
 
 /// Options shared by every server command.
@@ -11,6 +11,26 @@ pub struct ServerArgs {
     /// Server address.
     #[arg(long, global = true, env = "BELLOWS_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
+    /// Bearer token.
+    #[arg(long, global = true, env = "BELLOWS_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// PEM file of the CA that signed the server's certificate (use an https:// --server).
+    #[arg(long, global = true, env = "BELLOWS_TLS_CA")]
+    pub tls_ca: Option<std::path::PathBuf>,
+}
+
+impl ServerArgs {
+    fn options(&self) -> Result<ConnectOptions, ClientError> {
+        let tls_ca_pem = match &self.tls_ca {
+            Some(p) => Some(std::fs::read(p).map_err(|e| ClientError::InvalidArgument(format!("--tls-ca {}: {e}", p.display())))?),
+            None => None,
+        };
+        Ok(ConnectOptions { token: self.token.clone(), tls_ca_pem, tls_domain: None })
+    }
+
+    async fn connect(&self) -> Result<Client, ClientError> {
+        Client::connect_with(&self.server, &self.options()?).await
+    }
 }
 
 #[derive(Debug, Args)]
@@ -49,7 +69,7 @@ pub struct PoseArgs {
 }
 
 pub async fn joints(s: &ServerArgs, a: JointsArgs) -> Result<(), ClientError> {
-    let mut c = Client::connect(&s.server).await?;
+    let mut c = s.connect().await?;
     let js = c.list_joints().await?;
     if a.json {
         println!("{}", serde_json::to_string(&js).unwrap_or_default());
@@ -66,7 +86,7 @@ pub async fn joints(s: &ServerArgs, a: JointsArgs) -> Result<(), ClientError> {
 }
 
 pub async fn joint(s: &ServerArgs, a: JointArgs) -> Result<(), ClientError> {
-    let mut c = Client::connect(&s.server).await?;
+    let mut c = s.connect().await?;
     let j = c.get_joint(&a.name).await?;
     if a.json {
         println!("{}", serde_json::to_string(&j).unwrap_or_default());
@@ -111,13 +131,13 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
         return Err(ClientError::InvalidArgument(format!("--rate {} must be a positive number", a.rate)));
     }
     if !a.follow {
-        let mut c = Client::connect(&s.server).await?;
+        let mut c = s.connect().await?;
         let p = c.get_pose(&a.joint).await?;
         print_pose(&p, 0, a.json);
         return Ok(());
     }
     let opts = StreamOptions { max_rate_hz: a.rate, latest_only: true, ..Default::default() };
-    let mut stream = ResumingStream::new(&s.server, &a.joint, opts);
+    let mut stream = ResumingStream::new(&s.server, s.options()?, &a.joint, opts);
     let mut n = 0u64;
     loop {
         match stream.next(Duration::from_secs(30)).await? {
