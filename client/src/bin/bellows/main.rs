@@ -34,6 +34,11 @@ enum Command {
     Joint(server_cmd::JointArgs),
     /// The latest pose, or a live stream of them with --follow.
     Pose(server_cmd::PoseArgs),
+    /// Raw codes, frequencies, inductances and quality flags.
+    Raw(server_cmd::RawArgs),
+    /// The joint's device: LDC1614 configuration, reconnect.
+    #[command(subcommand)]
+    Device(server_cmd::DeviceCommand),
 }
 
 /// Exit code for a command that ran but failed (bad input, numerical failure).
@@ -46,6 +51,8 @@ fn main() -> ExitCode {
         Command::Joints(a) => server_cmd::run(server_cmd::joints(&cli.server, a)),
         Command::Joint(a) => server_cmd::run(server_cmd::joint(&cli.server, a)),
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
+        Command::Raw(a) => server_cmd::run(server_cmd::raw(&cli.server, a)),
+        Command::Device(c) => server_cmd::run(server_cmd::device(&cli.server, c)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -173,3 +173,179 @@ pub fn run<F: std::future::Future<Output = Result<(), ClientError>>>(f: F) -> Re
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| (1, e.to_string()))?;
     rt.block_on(f).map_err(|e| (exit_code(&e), e.to_string()))
 }
+
+#[derive(Debug, Args)]
+pub struct RawArgs {
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Stop after this many samples.
+    #[arg(long, default_value_t = 20)]
+    count: u64,
+    /// Send every n-th sample.
+    #[arg(long, default_value_t = 1)]
+    every: u32,
+    /// JSON lines instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
+    let c = s.connect().await?;
+    let mut raw = c.raw();
+    let req = bellows_proto::v1::StreamRawRequest { joint: a.joint.clone(), decimation: a.every };
+    let mut stream = raw.stream_raw(req).await?.into_inner();
+    if !a.json {
+        println!("{:>8} {:>8}  {:>6}  channel: code  frequency (MHz)  inductance (µH)  flags", "sequence", "bridge", "status");
+    }
+    for _ in 0..a.count {
+        let Some(m) = stream.message().await? else { break };
+        if a.json {
+            let ch: Vec<_> = m
+                .channels
+                .iter()
+                .map(|c| serde_json::json!({"raw": c.raw, "code": c.code, "frequency_hz": c.frequency_hz, "inductance_h": c.inductance_h, "flags": c.flags}))
+                .collect();
+            println!(
+                "{}",
+                serde_json::json!({"sequence": m.sequence, "bridge_sequence": m.bridge_sequence, "status": m.status, "missed": m.missed, "channels": ch})
+            );
+            continue;
+        }
+        let cells: Vec<String> = m
+            .channels
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                format!(
+                    "{i}: {:>9} {:>9.5} {:>8.4} {}",
+                    c.code,
+                    c.frequency_hz.map_or(f64::NAN, |f| f * 1e-6),
+                    c.inductance_h.map_or(f64::NAN, |l| l * 1e6),
+                    if c.flags.is_empty() { "ok".to_string() } else { c.flags.join(",") }
+                )
+            })
+            .collect();
+        println!("{:>8} {:>8}  {:#06x}  {}", m.sequence, m.bridge_sequence, m.status, cells.join(" | "));
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum DeviceCommand {
+    /// Show (or change) the LDC1614 configuration; changed fields apply to all four channels.
+    Config(DeviceConfigArgs),
+    /// Drop the device connection and connect again.
+    Reconnect {
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct DeviceConfigArgs {
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// New RCOUNT (conversion time).
+    #[arg(long)]
+    rcount: Option<u32>,
+    /// New SETTLECOUNT.
+    #[arg(long)]
+    settlecount: Option<u32>,
+    /// New IDRIVE (drive current code).
+    #[arg(long)]
+    idrive: Option<u32>,
+    /// New FIN_DIVIDER.
+    #[arg(long)]
+    fin_divider: Option<u32>,
+    /// New FREF_DIVIDER.
+    #[arg(long)]
+    fref_divider: Option<u32>,
+    /// One JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn print_config(cfg: &bellows_proto::v1::LdcConfig, tank: &[f64], json: bool) {
+    let period = cfg.set_period.as_ref().map_or(f64::NAN, |d| d.seconds as f64 + f64::from(d.nanos) * 1e-9);
+    if json {
+        let ch: Vec<_> = cfg
+            .channels
+            .iter()
+            .map(|c| serde_json::json!({"rcount": c.rcount, "settlecount": c.settlecount, "offset": c.offset, "fin_divider": c.fin_divider, "fref_divider": c.fref_divider, "idrive": c.idrive}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({"clock_hz": cfg.clock_hz, "external_clock": cfg.external_clock, "max_sensor_frequency_hz": cfg.max_sensor_frequency_hz,
+                "error_config": cfg.error_config, "set_period_s": period, "channels": ch, "tank_capacitance_f": tank})
+        );
+        return;
+    }
+    println!(
+        "clock {:.3} MHz ({}), max sensor frequency {:.2} MHz, ERROR_CONFIG {:#06x}",
+        cfg.clock_hz * 1e-6,
+        if cfg.external_clock { "CLKIN" } else { "internal" },
+        cfg.max_sensor_frequency_hz * 1e-6,
+        cfg.error_config
+    );
+    println!("four-channel set every {:.3} ms ({:.0} sets/s)", period * 1e3, 1.0 / period);
+    println!(
+        "{:>3} {:>7} {:>11} {:>7} {:>4} {:>5} {:>7} {:>10}",
+        "ch", "RCOUNT", "SETTLECOUNT", "OFFSET", "FIN", "FREF", "IDRIVE", "tank (pF)"
+    );
+    for (i, c) in cfg.channels.iter().enumerate() {
+        println!(
+            "{:>3} {:>7} {:>11} {:>7} {:>4} {:>5} {:>7} {:>10.1}",
+            i,
+            c.rcount,
+            c.settlecount,
+            c.offset,
+            c.fin_divider,
+            c.fref_divider,
+            c.idrive,
+            tank.get(i).copied().unwrap_or(f64::NAN) * 1e12
+        );
+    }
+}
+
+pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientError> {
+    let c = s.connect().await?;
+    let mut raw = c.raw();
+    match cmd {
+        DeviceCommand::Reconnect { joint } => {
+            raw.reconnect_device(bellows_proto::v1::ReconnectDeviceRequest { joint }).await?;
+            println!("reconnecting");
+            Ok(())
+        }
+        DeviceCommand::Config(a) => {
+            let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner();
+            let mut cfg = got.ldc_config.unwrap_or_default();
+            let changes = [a.rcount, a.settlecount, a.idrive, a.fin_divider, a.fref_divider];
+            if changes.iter().any(Option::is_some) {
+                for ch in &mut cfg.channels {
+                    if let Some(v) = a.rcount {
+                        ch.rcount = v;
+                    }
+                    if let Some(v) = a.settlecount {
+                        ch.settlecount = v;
+                    }
+                    if let Some(v) = a.idrive {
+                        ch.idrive = v;
+                    }
+                    if let Some(v) = a.fin_divider {
+                        ch.fin_divider = v;
+                    }
+                    if let Some(v) = a.fref_divider {
+                        ch.fref_divider = v;
+                    }
+                }
+                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint, ldc_config: Some(cfg) };
+                cfg = raw.set_device_config(req).await?.into_inner().ldc_config.unwrap_or_default();
+            }
+            print_config(&cfg, &got.tank_capacitance_f, a.json);
+            Ok(())
+        }
+    }
+}
