@@ -340,6 +340,29 @@ impl Client {
         r.into_inner().pose.map(Pose::from).ok_or_else(|| ClientError::Other { code: Code::Internal, message: "empty reply".into() })
     }
 
+    /// Raw samples of a joint (every `decimation`-th).
+    pub async fn stream_raw(&mut self, joint: &str, decimation: u32) -> Result<tonic::Streaming<pb::StreamRawResponse>, ClientError> {
+        Ok(self.joints.stream_raw(pb::StreamRawRequest { joint: joint.into(), decimation }).await?.into_inner())
+    }
+
+    /// A joint's LDC1614 configuration and tank capacitances (farads).
+    pub async fn get_device_config(&mut self, joint: &str) -> Result<(pb::LdcConfig, Vec<f64>), ClientError> {
+        let r = self.joints.get_device_config(pb::GetDeviceConfigRequest { joint: joint.into() }).await?.into_inner();
+        Ok((r.ldc_config.unwrap_or_default(), r.tank_capacitance_f))
+    }
+
+    /// Validates and applies an LDC1614 configuration; returns what is now in force.
+    pub async fn set_device_config(&mut self, joint: &str, config: pb::LdcConfig) -> Result<pb::LdcConfig, ClientError> {
+        let r = self.joints.set_device_config(pb::SetDeviceConfigRequest { joint: joint.into(), ldc_config: Some(config) }).await?;
+        Ok(r.into_inner().ldc_config.unwrap_or_default())
+    }
+
+    /// Asks the server to drop and re-establish the joint's device connection.
+    pub async fn reconnect_device(&mut self, joint: &str) -> Result<(), ClientError> {
+        self.joints.reconnect_device(pb::ReconnectDeviceRequest { joint: joint.into() }).await?;
+        Ok(())
+    }
+
     /// The generated gRPC client (with the token), for calls this wrapper does not cover.
     pub fn raw(&self) -> JointClient {
         self.joints.clone()

@@ -29,7 +29,6 @@ use std::time::Duration;
 use bellows_device::link::LinkState;
 use bellows_proto::v1::joint_service_server::JointServiceServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tonic_health::ServingStatus;
 use tracing::{info, warn};
@@ -112,7 +111,13 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         .add_service(health)
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled_owned());
+        // TCP_NODELAY on every accepted connection: `tcp_nodelay` above only applies to
+        // listeners tonic binds itself, and with Nagle's algorithm and delayed ACKs
+        // small pose messages wait ~10 ms (measured with bellows-bench stream).
+        .serve_with_incoming_shutdown(
+            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            shutdown.cancelled_owned(),
+        );
     let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
     // Streams have ended with a status. Now every joint to its safe state.
     devices.cancel();

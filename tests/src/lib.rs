@@ -21,10 +21,10 @@ use tokio_util::sync::CancellationToken;
 /// the target directory the test executable was built into.
 pub fn workspace_bin(name: &str) -> Option<PathBuf> {
     let exe = std::env::current_exe().ok()?;
-    // target/<profile>/deps/<test-binary> → target/<profile>/<name>
-    let dir = exe.parent()?.parent()?;
-    let path = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
-    path.is_file().then_some(path)
+    let file = format!("{name}{}", std::env::consts::EXE_SUFFIX);
+    // A binary lives in target/<profile>/, a test in target/<profile>/deps/.
+    let here = exe.parent()?;
+    [Some(here), here.parent()].into_iter().flatten().map(|d| d.join(&file)).find(|p| p.is_file())
 }
 
 /// A fresh temporary directory for one test.

@@ -79,6 +79,7 @@ fn main() -> Result<()> {
         sim,
         faults: faults.clone(),
         flaky_period_s: flaky,
+        sample_log: None,
     };
     let mock = Arc::new(Mutex::new(MockDevice::spawn(opts).context("starting the mock")?));
     {

@@ -34,6 +34,9 @@ pub struct MockOptions {
     pub faults: Faults,
     /// Drop the link for one second every this many seconds (a flaky cable).
     pub flaky_period_s: Option<f64>,
+    /// Receives (sample_seq, wall time) as each sample's frame is written to
+    /// the pty, for latency benchmarks; full means dropped, never waited on.
+    pub sample_log: Option<mpsc::SyncSender<(u32, std::time::SystemTime)>>,
 }
 
 /// A change made while the mock runs.
@@ -262,14 +265,21 @@ fn run(
                 }
             }
         }
+        let sent_before = bridge.counters().samples_sent;
         bridge.poll(now);
         let out = bridge.take_output();
         if let Some(p) = link.as_mut()
             && host_connected
             && !out.is_empty()
-            && p.master.write_all(&out).is_err()
         {
-            bytes_dropped += out.len() as u64;
+            if p.master.write_all(&out).is_err() {
+                bytes_dropped += out.len() as u64;
+            } else if let Some(log) = &opts.sample_log {
+                let at = std::time::SystemTime::now();
+                for seq in sent_before..bridge.counters().samples_sent {
+                    let _ = log.try_send((seq as u32, at));
+                }
+            }
         }
         // IMU port.
         let reading = bridge.joint_mut().imu_reading();

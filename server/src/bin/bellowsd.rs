@@ -30,6 +30,11 @@ struct Args {
     /// Allow a non-loopback listener without TLS and tokens.
     #[arg(long)]
     insecure: bool,
+    /// Runtime threads: 1 runs everything on one thread (lowest CPU and
+    /// latency up to ~16 subscribers on 2 cores); more spread many
+    /// subscribers' streams over cores.
+    #[arg(long, env = "BELLOWS_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    threads: u16,
 }
 
 fn config(args: Args) -> Result<Config> {
@@ -76,8 +81,18 @@ fn main() -> Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .init();
-    let cfg = config(Args::parse())?;
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let args = Args::parse();
+    let threads = args.threads;
+    let cfg = config(args)?;
+    // One thread by default: every task here only moves data between channels
+    // and sockets, and on a 2-core machine a wake-up on another thread costs
+    // more than the work itself (bellows-bench stream measures both). The
+    // mock's simulation has its own OS thread either way.
+    let rt = if threads == 1 {
+        tokio::runtime::Builder::new_current_thread().enable_all().build()?
+    } else {
+        tokio::runtime::Builder::new_multi_thread().worker_threads(usize::from(threads)).enable_all().build()?
+    };
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(cfg.listen).await.with_context(|| format!("binding {}", cfg.listen))?;
         let shutdown = CancellationToken::new();

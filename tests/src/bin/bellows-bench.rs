@@ -1,0 +1,411 @@
+//! `bellows-bench`: end-to-end figures of the whole system.
+//!
+//! `stream [--subscribers N] [--rate HZ] [--seconds S] --json`: latency from
+//! the mock writing a sample's frame to its pty to a gRPC client receiving
+//! that sample's pose, over N concurrent pose subscribers. The mock runs in
+//! this process (it logs when each sample is written); bellowsd runs as a
+//! separate process (its CPU is read from /proc); one extra StreamRaw
+//! subscriber maps pose sequence numbers to bridge sample numbers. The
+//! baseline is the same client against a minimal tonic server that forwards
+//! a prebuilt pose at the same rate without any work (`baseline-server`).
+
+use std::collections::HashMap;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use anyhow::{Context, Result, bail};
+use bellows_client::Client;
+use bellows_device::mock::{BridgeHardware, MockDevice, MockOptions};
+use bellows_proto::v1 as pb;
+use clap::{Parser, Subcommand};
+use serde_json::json;
+
+#[derive(Debug, Parser)]
+#[command(name = "bellows-bench", version)]
+struct Args {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Pose streaming latency through bellowsd, beside a bare tonic baseline.
+    Stream {
+        /// Concurrent pose subscribers.
+        #[arg(long, default_value_t = 16)]
+        subscribers: usize,
+        /// Sensor rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Seconds to measure.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// bellowsd --threads.
+        #[arg(long, default_value_t = 1)]
+        server_threads: u16,
+    },
+    /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
+    BaselineServer {
+        /// Address to listen on.
+        #[arg(long)]
+        listen: std::net::SocketAddr,
+        /// Rate, Hz.
+        #[arg(long)]
+        rate: f64,
+    },
+}
+
+fn main() -> Result<()> {
+    match Args::parse().cmd {
+        Cmd::Stream { subscribers, rate, seconds, json, server_threads } => stream(subscribers, rate, seconds, json, server_threads),
+        Cmd::BaselineServer { listen, rate } => baseline_server(listen, rate),
+    }
+}
+
+fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+fn cpu_seconds(pid: u32) -> Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    let after = stat.rsplit_once(')').context("malformed stat")?.1;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let u: f64 = f.get(11).context("utime")?.parse()?;
+    let s: f64 = f.get(12).context("stime")?.parse()?;
+    // USER_HZ is 100 on every mainstream Linux configuration.
+    Ok((u + s) / 100.0)
+}
+
+struct Reaped(Child);
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Subscribes `n` clients and records (sequence, receive time, missed) until `until`.
+async fn subscribe_all(url: &str, n: usize, until: Instant) -> Result<Vec<Vec<(u64, SystemTime, u64, Option<SystemTime>)>>> {
+    let mut tasks = Vec::new();
+    for _ in 0..n {
+        let c = Client::connect(url).await?;
+        let mut raw = c.raw();
+        let req = pb::StreamPoseRequest {
+            joint: "joint0".into(),
+            policy: pb::DeliveryPolicy::Queue as i32,
+            queue_depth: 1024,
+            ..Default::default()
+        };
+        let mut s = raw.stream_pose(req).await?.into_inner();
+        tasks.push(tokio::spawn(async move {
+            let mut got = Vec::with_capacity(20_000);
+            while Instant::now() < until {
+                match tokio::time::timeout(Duration::from_secs(2), s.message()).await {
+                    Ok(Ok(Some(m))) => {
+                        let now = SystemTime::now();
+                        if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event {
+                            let host = p
+                                .host_time
+                                .and_then(|t| SystemTime::UNIX_EPOCH.checked_add(Duration::new(t.seconds as u64, t.nanos as u32)));
+                            got.push((p.sequence, now, m.missed, host));
+                        }
+                    }
+                    _ => break,
+                }
+            }
+            got
+        }));
+    }
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await?);
+    }
+    Ok(out)
+}
+
+fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_threads: u16) -> Result<()> {
+    if !(rate > 0.0 && rate <= 5000.0) || subscribers == 0 || !(seconds > 0.0) {
+        bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
+    }
+    let bellowsd =
+        bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
+    let me = std::env::current_exe()?;
+    let dir = bellows_e2e::temp_dir("bench");
+    let (log_tx, log_rx) = std::sync::mpsc::sync_channel(1 << 20);
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(dir.join("bridge")),
+        hardware: BridgeHardware { stress: true, ..Default::default() },
+        sample_log: Some(log_tx),
+        ..Default::default()
+    })?;
+    let written: Arc<Mutex<HashMap<u32, SystemTime>>> = Arc::default();
+    {
+        let written = Arc::clone(&written);
+        std::thread::spawn(move || {
+            for (seq, t) in log_rx {
+                if let Ok(mut w) = written.lock() {
+                    w.insert(seq, t);
+                }
+            }
+        });
+    }
+    let port = free_port()?;
+    let server = Reaped(
+        Command::new(&bellowsd)
+            .args(["--threads", &server_threads.to_string(), "--listen", &format!("127.0.0.1:{port}"), "--device"])
+            .arg(mock.link_path())
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .context("starting bellowsd")?,
+    );
+    let base_port = free_port()?;
+    let baseline = Reaped(
+        Command::new(&me)
+            .args(["baseline-server", "--listen", &format!("127.0.0.1:{base_port}"), "--rate", &rate.to_string()])
+            .stdout(Stdio::null())
+            .spawn()
+            .context("starting the baseline server")?,
+    );
+    let baseline_pid = baseline.0.id();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let url = format!("http://127.0.0.1:{port}");
+    let report = rt.block_on(async {
+        let c = bellows_e2e::eventually(20, || {
+            let url = url.clone();
+            async move { Client::connect(&url).await.ok() }
+        })
+        .await;
+        // Stress mode converts at every poll; the link polls at twice the set rate.
+        let mut cfg = c
+            .raw()
+            .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
+            .await?
+            .into_inner()
+            .ldc_config
+            .context("config")?;
+        let dwell = 2.0 / rate / 4.0;
+        let rcount = ((dwell - 0.817e-6) * 40e6 - 4.0 - 16.0 * 16.0) / 16.0;
+        for ch in &mut cfg.channels {
+            ch.settlecount = 16;
+            ch.rcount = rcount.clamp(16.0, 65535.0) as u32;
+        }
+        c.raw().set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await?;
+        bellows_e2e::eventually(20, || {
+            let mut c = c.clone();
+            async move { c.get_pose("joint0").await.ok() }
+        })
+        .await;
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        // The sequence → bridge sample map, from StreamRaw.
+        let mut raw_stream = c.raw().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
+        let seq_map: Arc<Mutex<HashMap<u64, u32>>> = Arc::default();
+        let until = Instant::now() + Duration::from_secs_f64(seconds);
+        let map2 = Arc::clone(&seq_map);
+        let raw_task = tokio::spawn(async move {
+            while Instant::now() < until + Duration::from_millis(500) {
+                match tokio::time::timeout(Duration::from_secs(2), raw_stream.message()).await {
+                    Ok(Ok(Some(m))) => {
+                        if let Ok(mut mp) = map2.lock() {
+                            mp.insert(m.sequence, m.bridge_sequence);
+                        }
+                    }
+                    _ => break,
+                }
+            }
+        });
+        let pid = server.0.id();
+        let cpu0 = cpu_seconds(pid)?;
+        let w0 = Instant::now();
+        let results = subscribe_all(&url, subscribers, until).await?;
+        let wall = w0.elapsed().as_secs_f64();
+        let cpu = cpu_seconds(pid)? - cpu0;
+        let _ = raw_task.await;
+        // Latencies.
+        let map = seq_map.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
+        let written = written.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
+        let mut lat = Vec::new();
+        let mut dropped = 0u64;
+        let mut received = 0usize;
+        for sub in &results {
+            received += sub.len();
+            for w in sub.windows(2) {
+                dropped += w[1].0.saturating_sub(w[0].0 + 1);
+            }
+            for (seq, recv, missed, _) in sub {
+                dropped += missed;
+                if let Some(bseq) = map.get(seq)
+                    && let Some(t) = written.get(bseq)
+                    && let Ok(d) = recv.duration_since(*t)
+                {
+                    lat.push(d.as_secs_f64() * 1e6);
+                }
+            }
+        }
+        lat.sort_by(f64::total_cmp);
+        // Where the time goes: before the estimate (device, link, pipeline) and after it (fan-out, gRPC).
+        let mut after_estimate: Vec<f64> = results
+            .iter()
+            .flatten()
+            .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
+            .collect();
+        after_estimate.sort_by(f64::total_cmp);
+        // The baseline, with the same client code.
+        let burl = format!("http://127.0.0.1:{base_port}");
+        bellows_e2e::eventually(20, || {
+            let u = burl.clone();
+            async move { Client::connect(&u).await.ok() }
+        })
+        .await;
+        let buntil = Instant::now() + Duration::from_secs_f64(seconds.min(5.0));
+        let bcpu0 = cpu_seconds(baseline_pid)?;
+        let bw0 = Instant::now();
+        let bres = subscribe_all(&burl, subscribers, buntil).await?;
+        let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
+        let mut blat: Vec<f64> = bres
+            .iter()
+            .flatten()
+            .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
+            .collect();
+        blat.sort_by(f64::total_cmp);
+        anyhow::Ok(json!({
+            "subscribers": subscribers,
+            "rate_hz": received as f64 / subscribers as f64 / wall,
+            "p50_us": percentile(&lat, 0.5),
+            "p99_us": percentile(&lat, 0.99),
+            "p999_us": percentile(&lat, 0.999),
+            "dropped": dropped,
+            "server_cpu_percent": cpu / wall * 100.0,
+            "baseline_p50_us": percentile(&blat, 0.5),
+            "baseline_p99_us": percentile(&blat, 0.99),
+            "baseline_server_cpu_percent": baseline_cpu,
+            "latency_samples": lat.len(),
+            "estimate_to_client_p50_us": percentile(&after_estimate, 0.5),
+            "estimate_to_client_p99_us": percentile(&after_estimate, 0.99),
+        }))
+    })?;
+    drop(server);
+    drop(baseline);
+    drop(mock);
+    let _ = std::fs::remove_dir_all(&dir);
+    if json_out {
+        println!("{report}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+/// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
+/// with the send time in host_time, through a broadcast and per-subscriber
+/// forwarders — the shape of a bare tonic fan-out, with no estimation.
+fn baseline_server(listen: std::net::SocketAddr, rate: f64) -> Result<()> {
+    use bellows_proto::v1::joint_service_server::{JointService, JointServiceServer};
+    use tokio::sync::broadcast;
+    use tonic::{Request, Response, Status};
+
+    #[derive(Clone)]
+    struct Baseline(broadcast::Sender<pb::Pose>);
+
+    #[tonic::async_trait]
+    impl JointService for Baseline {
+        async fn list_joints(&self, _: Request<pb::ListJointsRequest>) -> Result<Response<pb::ListJointsResponse>, Status> {
+            Ok(Response::new(pb::ListJointsResponse { joints: vec![] }))
+        }
+        async fn get_joint(&self, _: Request<pb::GetJointRequest>) -> Result<Response<pb::GetJointResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn get_pose(&self, _: Request<pb::GetPoseRequest>) -> Result<Response<pb::GetPoseResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        type StreamPoseStream = tokio_stream::wrappers::ReceiverStream<Result<pb::StreamPoseResponse, Status>>;
+        async fn stream_pose(&self, _: Request<pb::StreamPoseRequest>) -> Result<Response<Self::StreamPoseStream>, Status> {
+            let (tx, rx) = tokio::sync::mpsc::channel(256);
+            let mut sub = self.0.subscribe();
+            tokio::spawn(async move {
+                while let Ok(p) = sub.recv().await {
+                    if tx
+                        .send(Ok(pb::StreamPoseResponse { event: Some(pb::stream_pose_response::Event::Pose(p)), missed: 0 }))
+                        .await
+                        .is_err()
+                    {
+                        return;
+                    }
+                }
+            });
+            Ok(Response::new(tokio_stream::wrappers::ReceiverStream::new(rx)))
+        }
+        type StreamRawStream = tokio_stream::wrappers::ReceiverStream<Result<pb::StreamRawResponse, Status>>;
+        async fn stream_raw(&self, _: Request<pb::StreamRawRequest>) -> Result<Response<Self::StreamRawStream>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn get_device_config(&self, _: Request<pb::GetDeviceConfigRequest>) -> Result<Response<pb::GetDeviceConfigResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn set_device_config(&self, _: Request<pb::SetDeviceConfigRequest>) -> Result<Response<pb::SetDeviceConfigResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn reconnect_device(&self, _: Request<pb::ReconnectDeviceRequest>) -> Result<Response<pb::ReconnectDeviceResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+    }
+
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let (tx, _) = broadcast::channel(4096);
+        // A pose of the real message's size (every field set), so the baseline moves the same bytes.
+        let bend = Some(pb::Bend { u_rad: 0.1, v_rad: -0.2, theta_rad: 0.22, phi_rad: 0.4 });
+        let v = Some(pb::Vector3 { x: 0.01, y: -0.02, z: 0.19 });
+        let template = pb::Pose {
+            epoch: 1,
+            acquired_time: Some(bellows_server::convert::timestamp(SystemTime::now())),
+            inductance_h: vec![1.2e-5; 4],
+            proximal: bend,
+            distal: bend,
+            overall: bend,
+            twist_rad: 0.001,
+            orientation: Some(pb::Quaternion { x: 0.1, y: 0.1, z: 0.0, w: 0.99 }),
+            tip_position_m: v,
+            lateral_displacement_x_m: 0.01,
+            lateral_displacement_y_m: -0.02,
+            arm_tip_position_m: v,
+            calibration_version: "model-default".into(),
+            quality: Some(pb::PoseQuality {
+                ok: false,
+                channel_flags: vec![pb::ChannelFlags::default(); 4],
+                outside_calibrated_range: false,
+                model_default_calibration: true,
+                held: false,
+            }),
+            ..Default::default()
+        };
+        let ticker = tx.clone();
+        tokio::spawn(async move {
+            let mut iv = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+            let mut seq = 0;
+            loop {
+                iv.tick().await;
+                seq += 1;
+                let mut p = template.clone();
+                p.sequence = seq;
+                p.host_time = Some(bellows_server::convert::timestamp(SystemTime::now()));
+                let _ = ticker.send(p);
+            }
+        });
+        tonic::transport::Server::builder().tcp_nodelay(true).add_service(JointServiceServer::new(Baseline(tx))).serve(listen).await?;
+        anyhow::Ok(())
+    })?;
+    Ok(())
+}
