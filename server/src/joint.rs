@@ -94,7 +94,10 @@ impl JointRuntime {
     pub fn start(config: JointConfig, epoch: u64, ring: Duration, cancel: CancellationToken) -> Result<Arc<JointRuntime>, ServerError> {
         let (mock, path) = match &config.device {
             DeviceSource::Mock { payload_kg } => {
-                let dir = std::env::temp_dir().join(format!("bellowsd-{}-{}", std::process::id(), epoch));
+                // Unique per joint runtime: two servers in one process (tests) may share an epoch.
+                static MOCKS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+                let n = MOCKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let dir = std::env::temp_dir().join(format!("bellowsd-{}-{epoch}-{n}", std::process::id()));
                 std::fs::create_dir_all(&dir)
                     .map_err(|e| ServerError::Io { context: "creating the mock's directory".into(), source: e })?;
                 let mut opts = MockOptions {

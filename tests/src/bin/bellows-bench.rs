@@ -136,7 +136,8 @@ async fn subscribe_all(url: &str, n: usize, until: Instant) -> Result<Vec<Vec<(u
 }
 
 fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_threads: u16) -> Result<()> {
-    if !(rate > 0.0 && rate <= 5000.0) || subscribers == 0 || !(seconds > 0.0) {
+    let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
+    if !valid {
         bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
     }
     let bellowsd =
