@@ -1,0 +1,49 @@
+//! The per-joint pipeline without gRPC: a calibration swapped mid-stream
+//! takes effect between two samples and drops nothing.
+
+use std::time::Duration;
+
+use bellows_model::estimator::JointCalibration;
+use bellows_server::config::{DeviceSource, JointConfig};
+use bellows_server::joint::{ActiveCalibration, JointRuntime, PoseEvent};
+use tokio_util::sync::CancellationToken;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibration_hot_swap_keeps_the_stream_whole() {
+    let cancel = CancellationToken::new();
+    let cfg = JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 });
+    let rt = JointRuntime::start(cfg.clone(), 1, Duration::from_secs(5), cancel.clone()).expect("starts");
+    let mut events = rt.events.subscribe();
+    // Wait for poses.
+    let first = loop {
+        match tokio::time::timeout(Duration::from_secs(15), events.recv()).await.expect("poses arrive").expect("open") {
+            PoseEvent::Pose(p) => break p.sequence,
+            PoseEvent::Gap { .. } => {}
+        }
+    };
+    let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
+    rt.calibration.send_replace(ActiveCalibration {
+        version: "joint0-v2".into(),
+        model_default: false,
+        calibration: std::sync::Arc::new(cal),
+    });
+    let mut last = first;
+    let mut swapped_at = None;
+    for _ in 0..400 {
+        match tokio::time::timeout(Duration::from_secs(5), events.recv()).await.expect("no stall").expect("not lagged") {
+            PoseEvent::Pose(p) => {
+                assert_eq!(p.sequence, last + 1, "no pose lost across the swap");
+                last = p.sequence;
+                if p.calibration_version == "joint0-v2" {
+                    swapped_at.get_or_insert(p.sequence);
+                    assert!(!p.quality.as_ref().expect("quality").model_default_calibration);
+                } else {
+                    assert!(swapped_at.is_none(), "no pose goes back to the old version");
+                }
+            }
+            PoseEvent::Gap { reason, .. } => panic!("unexpected gap: {reason}"),
+        }
+    }
+    assert!(swapped_at.is_some_and(|s| s <= first + 10), "the new calibration applies within a few samples");
+    cancel.cancel();
+}
