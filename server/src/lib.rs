@@ -21,6 +21,7 @@ pub mod convert;
 pub mod error;
 pub mod joint;
 pub mod service;
+pub mod store;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;

@@ -1,0 +1,321 @@
+//! Run logs in SQLite: one [`Store`] owns the pool; migrations from the
+//! top-level `migrations/` are embedded and applied at start; WAL mode so
+//! that readers never block the writer, and the writer commits small
+//! transactions that survive a killed process.
+
+pub mod record;
+pub mod writer;
+
+use std::path::Path;
+use std::str::FromStr;
+
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, SqlitePool};
+use thiserror::Error;
+
+/// What can go wrong with the database.
+#[derive(Debug, Error)]
+#[non_exhaustive]
+pub enum StoreError {
+    /// SQLite or the pool failed.
+    #[error("database: {0}")]
+    Sql(#[from] sqlx::Error),
+    /// A migration failed.
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The file was written by a newer bellowsd.
+    #[error("database schema version {found} is newer than this bellowsd knows ({known}); refusing to touch it")]
+    NewerSchema {
+        /// Version in the file.
+        found: i64,
+        /// Newest version embedded here.
+        known: i64,
+    },
+    /// No run with that id.
+    #[error("no run {0}")]
+    UnknownRun(i64),
+    /// A query argument is wrong.
+    #[error("{0}")]
+    InvalidArgument(String),
+}
+
+/// The migrations, embedded at compile time (see build.rs).
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
+/// State of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunState {
+    /// Recording.
+    Running,
+    /// Stopped normally.
+    Completed,
+    /// The server died while it ran.
+    Interrupted,
+    /// Ended by a fault.
+    Failed,
+}
+
+impl RunState {
+    /// As stored.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            RunState::Running => "running",
+            RunState::Completed => "completed",
+            RunState::Interrupted => "interrupted",
+            RunState::Failed => "failed",
+        }
+    }
+}
+
+impl FromStr for RunState {
+    type Err = StoreError;
+    fn from_str(s: &str) -> Result<Self, StoreError> {
+        Ok(match s {
+            "running" => RunState::Running,
+            "completed" => RunState::Completed,
+            "interrupted" => RunState::Interrupted,
+            "failed" => RunState::Failed,
+            other => return Err(StoreError::InvalidArgument(format!("unknown run state {other:?}"))),
+        })
+    }
+}
+
+/// A run's metadata.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Run {
+    /// Id.
+    pub run_id: i64,
+    /// Joint.
+    pub joint: String,
+    /// Label.
+    pub label: String,
+    /// Notes.
+    pub notes: String,
+    /// Who started it.
+    pub started_by: String,
+    /// Start, µs since 1970.
+    pub started_at_us: i64,
+    /// End, µs since 1970.
+    pub ended_at_us: Option<i64>,
+    /// State.
+    pub state: RunState,
+    /// Calibration versions in effect (JSON array).
+    pub calibration_versions: String,
+    /// Configuration snapshot (JSON).
+    pub config_snapshot: String,
+    /// Samples stored.
+    pub sample_count: i64,
+    /// Samples lost on the link.
+    pub samples_lost: i64,
+    /// Samples the writer could not keep.
+    pub writer_lost: i64,
+}
+
+fn run_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<Run, StoreError> {
+    Ok(Run {
+        run_id: r.try_get("run_id")?,
+        joint: r.try_get("joint")?,
+        label: r.try_get("label")?,
+        notes: r.try_get("notes")?,
+        started_by: r.try_get("started_by")?,
+        started_at_us: r.try_get("started_at_us")?,
+        ended_at_us: r.try_get("ended_at_us")?,
+        state: r.try_get::<String, _>("state")?.parse()?,
+        calibration_versions: r.try_get("calibration_versions")?,
+        config_snapshot: r.try_get("config_snapshot")?,
+        sample_count: r.try_get("sample_count")?,
+        samples_lost: r.try_get("samples_lost")?,
+        writer_lost: r.try_get("writer_lost")?,
+    })
+}
+
+/// A filter for [`Store::list_runs`].
+#[derive(Debug, Clone, Default)]
+pub struct RunFilter {
+    /// Only this joint.
+    pub joint: Option<String>,
+    /// Only this label.
+    pub label: Option<String>,
+    /// Only this state.
+    pub state: Option<RunState>,
+    /// Started at or after, µs.
+    pub from_us: Option<i64>,
+    /// Started before, µs.
+    pub to_us: Option<i64>,
+}
+
+/// The database.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if missing) and migrates the database at `path`, and
+    /// marks runs left `running` by a previous process as interrupted.
+    pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // NORMAL in WAL mode: a commit survives the process being killed
+            // (only a power loss can undo the last transactions).
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(opts).await?;
+        let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+        let has_table: bool =
+            sqlx::query_scalar("SELECT COUNT(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = '_sqlx_migrations'")
+                .fetch_one(&pool)
+                .await?;
+        if has_table {
+            let found: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations").fetch_one(&pool).await?;
+            if let Some(found) = found
+                && found > known
+            {
+                return Err(StoreError::NewerSchema { found, known });
+            }
+        }
+        MIGRATOR.run(&pool).await?;
+        let now = now_us();
+        let n = sqlx::query("UPDATE runs SET state = 'interrupted', ended_at_us = COALESCE(ended_at_us, ?) WHERE state = 'running'")
+            .bind(now)
+            .execute(&pool)
+            .await?
+            .rows_affected();
+        if n > 0 {
+            tracing::warn!(runs = n, "runs left running by a previous process marked interrupted");
+        }
+        Ok(Store { pool })
+    }
+
+    /// The schema version (newest applied migration).
+    pub async fn schema_version(&self) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar::<_, Option<i64>>("SELECT MAX(version) FROM _sqlx_migrations").fetch_one(&self.pool).await?.unwrap_or(0))
+    }
+
+    /// The pool (for the writer).
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Records a new run; returns its id.
+    pub async fn start_run(
+        &self,
+        joint: &str,
+        label: &str,
+        notes: &str,
+        started_by: &str,
+        calibration: &str,
+        config: &str,
+    ) -> Result<i64, StoreError> {
+        let versions = serde_json::to_string(&[calibration]).unwrap_or_else(|_| "[]".into());
+        let id = sqlx::query(
+            "INSERT INTO runs (joint, label, notes, started_by, started_at_us, state, calibration_versions, config_snapshot) VALUES (?, ?, ?, ?, ?, 'running', ?, ?)",
+        )
+        .bind(joint)
+        .bind(label)
+        .bind(notes)
+        .bind(started_by)
+        .bind(now_us())
+        .bind(versions)
+        .bind(config)
+        .execute(&self.pool)
+        .await?
+        .last_insert_rowid();
+        Ok(id)
+    }
+
+    /// Ends a run.
+    pub async fn end_run(&self, run_id: i64, state: RunState) -> Result<(), StoreError> {
+        let n = sqlx::query("UPDATE runs SET state = ?, ended_at_us = ? WHERE run_id = ? AND state = 'running'")
+            .bind(state.as_str())
+            .bind(now_us())
+            .bind(run_id)
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
+        if n == 0 {
+            self.get_run(run_id).await?;
+        }
+        Ok(())
+    }
+
+    /// One run.
+    pub async fn get_run(&self, run_id: i64) -> Result<Run, StoreError> {
+        let row = sqlx::query("SELECT * FROM runs WHERE run_id = ?").bind(run_id).fetch_optional(&self.pool).await?;
+        row.as_ref().map(run_from_row).transpose()?.ok_or(StoreError::UnknownRun(run_id))
+    }
+
+    /// Runs matching `filter`, newest first, `limit` at most, after run id `before` (paging).
+    pub async fn list_runs(&self, filter: &RunFilter, limit: i64, before: Option<i64>) -> Result<Vec<Run>, StoreError> {
+        if let (Some(a), Some(b)) = (filter.from_us, filter.to_us)
+            && a > b
+        {
+            return Err(StoreError::InvalidArgument(format!("time range is reversed: from {a} µs is after to {b} µs")));
+        }
+        let rows = sqlx::query(
+            "SELECT * FROM runs WHERE (?1 IS NULL OR joint = ?1) AND (?2 IS NULL OR label = ?2) AND (?3 IS NULL OR state = ?3) \
+             AND (?4 IS NULL OR started_at_us >= ?4) AND (?5 IS NULL OR started_at_us < ?5) AND (?6 IS NULL OR run_id < ?6) \
+             ORDER BY run_id DESC LIMIT ?7",
+        )
+        .bind(&filter.joint)
+        .bind(&filter.label)
+        .bind(filter.state.map(|s| s.as_str()))
+        .bind(filter.from_us)
+        .bind(filter.to_us)
+        .bind(before)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(run_from_row).collect()
+    }
+
+    /// Deletes a run with its samples and events (not a running one).
+    pub async fn delete_run(&self, run_id: i64) -> Result<(), StoreError> {
+        let run = self.get_run(run_id).await?;
+        if run.state == RunState::Running {
+            return Err(StoreError::InvalidArgument(format!("run {run_id} is still running; stop it first")));
+        }
+        sqlx::query("DELETE FROM runs WHERE run_id = ?").bind(run_id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Sample blocks of a run overlapping [from, to) µs, in order, a page at a time
+    /// (after `after_sequence`), so that a long run never sits in memory whole.
+    pub async fn read_blocks(
+        &self,
+        run_id: i64,
+        from_us: i64,
+        to_us: i64,
+        after_sequence: i64,
+        limit: i64,
+    ) -> Result<Vec<(i64, Vec<u8>)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT first_sequence, data FROM sample_blocks WHERE run_id = ? AND t_last_us >= ? AND t_first_us < ? AND first_sequence > ? \
+             ORDER BY first_sequence LIMIT ?",
+        )
+        .bind(run_id)
+        .bind(from_us)
+        .bind(to_us)
+        .bind(after_sequence)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(|r| Ok((r.try_get("first_sequence")?, r.try_get("data")?))).collect()
+    }
+
+    /// Events of a run.
+    pub async fn events(&self, run_id: i64) -> Result<Vec<(i64, String, String)>, StoreError> {
+        let rows =
+            sqlx::query("SELECT t_us, kind, detail FROM events WHERE run_id = ? ORDER BY t_us").bind(run_id).fetch_all(&self.pool).await?;
+        rows.iter().map(|r| Ok((r.try_get("t_us")?, r.try_get("kind")?, r.try_get("detail")?))).collect()
+    }
+}
+
+/// Microseconds since 1970 now.
+pub fn now_us() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0)
+}

@@ -1,0 +1,109 @@
+//! The run store against real SQLite files.
+
+use bellows_server::store::record::{SampleRecord, decode_block};
+use bellows_server::store::writer::Writer;
+use bellows_server::store::{RunFilter, RunState, Store, StoreError};
+
+fn temp_db(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("bellows-store-{tag}-{}-{}", std::process::id(), bellows_server::store::now_us()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    dir.join("bellows.db")
+}
+
+fn record(seq: u64) -> SampleRecord {
+    SampleRecord {
+        sequence: seq,
+        acquired_us: 1_000_000 + seq as i64 * 1000,
+        status: 0x4F,
+        raw: [seq as u32; 4],
+        quality: [0; 4],
+        inductance_h: [1.2e-5; 4],
+        bends_rad: [0.1, 0.2, 0.3, 0.4],
+        setpoint_rad: [f64::NAN; 2],
+        pressures_pa: [f64::NAN; 4],
+        imu: [f64::NAN; 4],
+    }
+}
+
+#[tokio::test]
+async fn record_flush_read_and_filter() {
+    let path = temp_db("rw");
+    let store = Store::open(&path).await.expect("opens");
+    assert_eq!(store.schema_version().await.expect("version"), 1);
+    let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
+    let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
+    let (w, stats) = Writer::spawn(store.clone());
+    for s in 1..=1000 {
+        w.sample(a, record(s), if s == 500 { 3 } else { 0 });
+    }
+    w.flush().await.expect("commits");
+    assert_eq!(stats.committed.load(std::sync::atomic::Ordering::Relaxed), 1000);
+    let run = store.get_run(a).await.expect("exists");
+    assert_eq!((run.sample_count, run.samples_lost, run.writer_lost), (1000, 3, 0));
+    // Read back in pages of blocks, in order.
+    let mut seqs = Vec::new();
+    let mut after = 0;
+    loop {
+        let blocks = store.read_blocks(a, 0, i64::MAX, after, 2).await.expect("reads");
+        if blocks.is_empty() {
+            break;
+        }
+        for (first, data) in blocks {
+            after = first;
+            seqs.extend(decode_block(&data).map(|r| r.sequence));
+        }
+    }
+    assert_eq!(seqs, (1..=1000).collect::<Vec<u64>>());
+    // Filters and pages.
+    store.end_run(b, RunState::Completed).await.expect("ends");
+    let only = store.list_runs(&RunFilter { joint: Some("joint1".into()), ..Default::default() }, 10, None).await.expect("lists");
+    assert_eq!(only.iter().map(|r| r.run_id).collect::<Vec<_>>(), vec![b]);
+    let running = store.list_runs(&RunFilter { state: Some(RunState::Running), ..Default::default() }, 10, None).await.expect("lists");
+    assert_eq!(running.iter().map(|r| r.run_id).collect::<Vec<_>>(), vec![a]);
+    let page1 = store.list_runs(&RunFilter::default(), 1, None).await.expect("lists");
+    let page2 = store.list_runs(&RunFilter::default(), 1, Some(page1[0].run_id)).await.expect("lists");
+    assert_eq!((page1[0].run_id, page2[0].run_id), (b, a));
+    let bad = store.list_runs(&RunFilter { from_us: Some(10), to_us: Some(5), ..Default::default() }, 10, None).await;
+    assert!(matches!(bad, Err(StoreError::InvalidArgument(m)) if m.contains("reversed")));
+    assert!(matches!(store.get_run(999).await, Err(StoreError::UnknownRun(999))));
+    assert!(store.delete_run(a).await.is_err(), "a running run cannot be deleted");
+    store.delete_run(b).await.expect("deletes");
+    assert!(matches!(store.get_run(b).await, Err(StoreError::UnknownRun(_))));
+}
+
+#[tokio::test]
+async fn reopening_keeps_data_and_marks_running_runs_interrupted() {
+    let path = temp_db("reopen");
+    let id = {
+        let store = Store::open(&path).await.expect("opens");
+        let id = store.start_run("joint0", "crash", "", "ada", "v1", "{}").await.expect("run");
+        let (w, _) = Writer::spawn(store.clone());
+        for s in 1..=10 {
+            w.sample(id, record(s), 0);
+        }
+        w.flush().await.expect("commits");
+        id
+    };
+    let store = Store::open(&path).await.expect("reopens: migrations already applied");
+    let run = store.get_run(id).await.expect("kept");
+    assert_eq!(run.state, RunState::Interrupted);
+    assert_eq!(run.sample_count, 10);
+    let integrity: String = sqlx::query_scalar("PRAGMA integrity_check").fetch_one(store.pool()).await.expect("pragma");
+    assert_eq!(integrity, "ok");
+}
+
+#[tokio::test]
+async fn a_database_from_a_newer_schema_is_refused() {
+    let path = temp_db("newer");
+    {
+        let store = Store::open(&path).await.expect("opens");
+        sqlx::query("INSERT INTO _sqlx_migrations (version, description, installed_on, success, checksum, execution_time) VALUES (99, 'future', CURRENT_TIMESTAMP, 1, x'00', 0)")
+            .execute(store.pool())
+            .await
+            .expect("pretend a newer binary migrated it");
+    }
+    match Store::open(&path).await {
+        Err(StoreError::NewerSchema { found: 99, known: 1 }) => {}
+        other => panic!("{other:?}"),
+    }
+}
