@@ -280,6 +280,7 @@ pub type JointClient = JointServiceClient<InterceptedService<Channel, TokenInter
 pub struct Client {
     joints: JointClient,
     channel: Channel,
+    interceptor: TokenInterceptor,
 }
 
 impl Client {
@@ -313,13 +314,19 @@ impl Client {
             .connect()
             .await
             .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {e}")))?;
-        let joints = JointServiceClient::with_interceptor(channel.clone(), TokenInterceptor { header });
-        Ok(Client { joints, channel })
+        let interceptor = TokenInterceptor { header };
+        let joints = JointServiceClient::with_interceptor(channel.clone(), interceptor.clone());
+        Ok(Client { joints, channel, interceptor })
     }
 
     /// The underlying channel (for health checks and other services).
     pub fn channel(&self) -> Channel {
         self.channel.clone()
+    }
+
+    /// The token interceptor, to build clients of other services on [`Client::channel`].
+    pub fn interceptor(&self) -> TokenInterceptor {
+        self.interceptor.clone()
     }
 
     /// The joints the server owns.

@@ -58,9 +58,12 @@ pub fn required_role(path: &str) -> Option<Role> {
         | "/bellows.v1.JointService/GetPose"
         | "/bellows.v1.JointService/StreamPose"
         | "/bellows.v1.JointService/StreamRaw"
-        | "/bellows.v1.JointService/GetDeviceConfig" => Role::Viewer,
-        "/bellows.v1.JointService/ReconnectDevice" => Role::Operator,
-        "/bellows.v1.JointService/SetDeviceConfig" => Role::Admin,
+        | "/bellows.v1.JointService/GetDeviceConfig"
+        | "/bellows.v1.RunService/ListRuns"
+        | "/bellows.v1.RunService/GetRun"
+        | "/bellows.v1.RunService/ReadRun" => Role::Viewer,
+        "/bellows.v1.JointService/ReconnectDevice" | "/bellows.v1.RunService/StartRun" | "/bellows.v1.RunService/StopRun" => Role::Operator,
+        "/bellows.v1.JointService/SetDeviceConfig" | "/bellows.v1.RunService/DeleteRun" => Role::Admin,
         // A method this table does not know needs the highest role: fail safe.
         _ => Role::Admin,
     })

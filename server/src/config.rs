@@ -79,6 +79,8 @@ pub struct TlsFiles {
 pub struct Config {
     /// Address to listen on.
     pub listen: SocketAddr,
+    /// SQLite database of run logs (created if missing).
+    pub db: PathBuf,
     /// The joints.
     pub joints: Vec<JointConfig>,
     /// How long poses stay in memory for resuming streams.
@@ -94,10 +96,11 @@ pub struct Config {
 }
 
 impl Config {
-    /// One simulated joint `joint0` on 127.0.0.1:50051.
+    /// One simulated joint `joint0` on 127.0.0.1:50051, runs in `bellows.db` in the working directory.
     pub fn default_mock() -> Self {
         Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            db: PathBuf::from("bellows.db"),
             joints: vec![JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 })],
             ring: Duration::from_secs(10),
             insecure: false,
@@ -159,6 +162,8 @@ impl Config {
 pub struct FileConfig {
     /// Listen address.
     pub listen: Option<SocketAddr>,
+    /// Database path.
+    pub db: Option<PathBuf>,
     /// Seconds of poses kept in memory.
     pub ring_seconds: Option<f64>,
     /// Joints.

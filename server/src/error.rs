@@ -25,6 +25,12 @@ pub enum ServerError {
     /// A model failure.
     #[error(transparent)]
     Model(#[from] bellows_model::ModelError),
+    /// The run store.
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    /// The request conflicts with the present state.
+    #[error("{0}")]
+    FailedPrecondition(String),
     /// I/O (binding, files).
     #[error("{context}: {source}")]
     Io {
@@ -48,6 +54,11 @@ impl From<ServerError> for Status {
             ServerError::Device(_) => Code::FailedPrecondition,
             ServerError::Model(_) => Code::InvalidArgument,
             ServerError::Io { .. } => Code::Internal,
+            ServerError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ServerError::Store(crate::store::StoreError::UnknownRun(_)) => Code::NotFound,
+            ServerError::Store(crate::store::StoreError::InvalidArgument(_)) => Code::InvalidArgument,
+            ServerError::Store(crate::store::StoreError::NewerSchema { .. }) => Code::FailedPrecondition,
+            ServerError::Store(_) => Code::Internal,
         };
         if code == Code::Internal {
             // Details stay in the log; the client learns only that it failed.

@@ -83,6 +83,8 @@ pub struct JointRuntime {
     pub last_sequence: Arc<std::sync::atomic::AtomicU64>,
     /// The in-process mock, if this joint is simulated (kept alive here).
     pub mock: Option<MockDevice>,
+    /// The run being recorded, if any.
+    pub recording: watch::Sender<Option<i64>>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -91,7 +93,13 @@ const EVENT_BUFFER: usize = 4096;
 
 impl JointRuntime {
     /// Starts the joint's device link (and mock) and its pipeline.
-    pub fn start(config: JointConfig, epoch: u64, ring: Duration, cancel: CancellationToken) -> Result<Arc<JointRuntime>, ServerError> {
+    pub fn start(
+        config: JointConfig,
+        epoch: u64,
+        ring: Duration,
+        writer: Option<crate::store::writer::Writer>,
+        cancel: CancellationToken,
+    ) -> Result<Arc<JointRuntime>, ServerError> {
         let (mock, path) = match &config.device {
             DeviceSource::Mock { payload_kg } => {
                 // Unique per joint runtime: two servers in one process (tests) may share an epoch.
@@ -130,6 +138,7 @@ impl JointRuntime {
         let (latest_tx, latest) = watch::channel(None);
         let ring_buf = Arc::new(Mutex::new(VecDeque::new()));
         let last_sequence = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let (recording, recording_rx) = watch::channel(None);
         let rt = Arc::new(JointRuntime {
             config: config.clone(),
             link: link.clone(),
@@ -142,6 +151,7 @@ impl JointRuntime {
             subscriber_drops: Arc::default(),
             last_sequence: Arc::clone(&last_sequence),
             mock,
+            recording,
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -160,6 +170,8 @@ impl JointRuntime {
             last_connection: None,
             last_good: None,
             last_sequence,
+            writer,
+            recording: recording_rx,
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -222,6 +234,8 @@ struct Pipeline {
     last_connection: Option<u64>,
     last_good: Option<Estimate>,
     last_sequence: Arc<std::sync::atomic::AtomicU64>,
+    writer: Option<crate::store::writer::Writer>,
+    recording: watch::Receiver<Option<i64>>,
 }
 
 impl Pipeline {
@@ -295,8 +309,25 @@ impl Pipeline {
                 self.last_good.clone()
             }
         };
-        let Some(estimate) = estimate else { return };
         let acquired = self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0));
+        // Raw data is always recorded, estimate or not, so a run can be re-estimated later.
+        if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
+            let b = estimate.as_ref().map(|e| [e.pose.distal.u_rad, e.pose.distal.v_rad, e.pose.proximal.u_rad, e.pose.proximal.v_rad]);
+            let rec = crate::store::record::SampleRecord {
+                sequence,
+                acquired_us: acquired.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0),
+                status: s.status,
+                raw: [0, 1, 2, 3].map(|c| s.channels[c].raw),
+                quality: [0, 1, 2, 3].map(|c| s.channels[c].quality.0),
+                inductance_h: l.map(|x| x.unwrap_or(f64::NAN)),
+                bends_rad: b.unwrap_or([f64::NAN; 4]),
+                setpoint_rad: [f64::NAN; 2],
+                pressures_pa: [f64::NAN; 4],
+                imu: [f64::NAN; 4],
+            };
+            w.sample(run, rec, s.lost_before);
+        }
+        let Some(estimate) = estimate else { return };
         let pose = convert::pose_to_proto(
             sequence,
             self.epoch,

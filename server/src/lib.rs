@@ -45,12 +45,16 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     config.validate()?;
     let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
     let epoch = new_epoch();
+    let store = store::Store::open(&config.db).await?;
+    let schema = store.schema_version().await?;
+    info!(db = %config.db.display(), schema, "run store open");
+    let (writer, _writer_stats) = store::writer::Writer::spawn(store.clone());
     // Devices get their own token: they must outlive the gRPC server's
     // shutdown long enough to acknowledge the safe state.
     let devices = CancellationToken::new();
     let mut joints = BTreeMap::new();
     for j in &config.joints {
-        let rt = JointRuntime::start(j.clone(), epoch, config.ring, devices.clone())?;
+        let rt = JointRuntime::start(j.clone(), epoch, config.ring, Some(writer.clone()), devices.clone())?;
         joints.insert(j.name.clone(), rt);
     }
     let joints = Arc::new(joints);
@@ -92,6 +96,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     };
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone());
+    let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
     let auth = auth::Auth::new(config.tokens.clone());
     if !auth.enabled() {
         warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");
@@ -109,6 +114,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let serve = builder
         .layer(auth::AuthLayer::new(auth))
         .add_service(JointServiceServer::new(api))
+        .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
         .add_service(health)
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
@@ -120,7 +126,12 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             shutdown.cancelled_owned(),
         );
     let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
-    // Streams have ended with a status. Now every joint to its safe state.
+    // Streams have ended with a status. Running runs end as completed, their samples committed.
+    runs.stop_all().await;
+    if let Err(e) = writer.flush().await {
+        warn!(error = %e, "could not flush the run writer at shutdown");
+    }
+    // Now every joint to its safe state.
     devices.cancel();
     let grace = config.shutdown_grace;
     for (name, j) in joints.iter() {

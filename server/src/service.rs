@@ -1,3 +1,4 @@
 //! gRPC services.
 
 pub mod joint;
+pub mod runs;

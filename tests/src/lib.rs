@@ -63,6 +63,7 @@ pub async fn spawn_server(mut config: Config) -> TestServer {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind port 0");
     let addr = listener.local_addr().expect("local addr");
     config.listen = addr;
+    config.db = temp_dir("db").join("bellows.db");
     let shutdown = CancellationToken::new();
     let task = tokio::spawn(bellows_server::run(listener, config, shutdown.clone()));
     TestServer { addr, shutdown, task }

@@ -394,3 +394,67 @@ async fn tls_with_a_certificate_made_in_the_test() {
     }
     server.stop().await.expect("clean shutdown");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn runs_record_list_page_read_and_refuse_bad_queries() {
+    use bellows_proto::v1::run_service_client::RunServiceClient;
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    let start = |label: &str| pb::StartRunRequest { joint: "joint0".into(), label: label.into(), notes: String::new() };
+    let a = runs.start_run(start("first")).await.expect("starts").into_inner().run.expect("run");
+    assert_eq!(a.started_by, "anonymous");
+    // One run per joint at a time.
+    let e = runs.start_run(start("second")).await.expect_err("already recording");
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains(&a.run_id.to_string()), "{}", e.message());
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let stopped = runs.stop_run(pb::StopRunRequest { run_id: a.run_id }).await.expect("stops").into_inner().run.expect("run");
+    assert!(stopped.sample_count > 200, "{} samples in 0.8 s", stopped.sample_count);
+    assert_eq!(stopped.state, pb::RunState::Completed as i32);
+    let b = runs.start_run(start("second")).await.expect("starts").into_inner().run.expect("run");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    runs.stop_run(pb::StopRunRequest { run_id: b.run_id }).await.expect("stops");
+    // Filters and pages.
+    let lister = runs.clone();
+    let list = |req: pb::ListRunsRequest| {
+        let mut r = lister.clone();
+        async move { r.list_runs(req).await.map(|x| x.into_inner()) }
+    };
+    let by_label = list(pb::ListRunsRequest { label: "first".into(), ..Default::default() }).await.expect("lists");
+    assert_eq!(by_label.runs.iter().map(|r| r.run_id).collect::<Vec<_>>(), vec![a.run_id]);
+    let p1 = list(pb::ListRunsRequest { page_size: 1, ..Default::default() }).await.expect("lists");
+    assert_eq!(p1.runs[0].run_id, b.run_id);
+    let p2 = list(pb::ListRunsRequest { page_size: 1, page_token: p1.next_page_token.clone(), ..Default::default() }).await.expect("lists");
+    assert_eq!(p2.runs[0].run_id, a.run_id);
+    // ReadRun with decimation: every 10th, in order, all from this run.
+    let mut s = runs.read_run(pb::ReadRunRequest { run_id: a.run_id, every: 10, ..Default::default() }).await.expect("reads").into_inner();
+    let mut got = Vec::new();
+    while let Some(batch) = s.message().await.expect("ok") {
+        got.extend(batch.samples);
+    }
+    assert_eq!(got.len() as i64, (stopped.sample_count + 9) / 10);
+    for w in got.windows(2) {
+        assert_eq!(w[1].sequence, w[0].sequence + 10);
+    }
+    assert!(got.iter().all(|x| x.raw.len() == 4 && x.inductance_h.len() == 4));
+    // Bad queries.
+    let t = |s: i64| Some(prost_types::Timestamp { seconds: s, nanos: 0 });
+    let e = list(pb::ListRunsRequest { start_after: t(200), start_before: t(100), ..Default::default() }).await.expect_err("reversed");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("reversed"), "{}", e.message());
+    let e = list(pb::ListRunsRequest { page_token: "garbage".into(), ..Default::default() }).await.expect_err("bad token");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    let e = runs.get_run(pb::GetRunRequest { run_id: 4242 }).await.expect_err("unknown");
+    assert_eq!(e.code(), Code::NotFound);
+    assert!(e.message().contains("4242"));
+    let e = runs
+        .read_run(pb::ReadRunRequest { run_id: a.run_id, from_time: t(200), to_time: t(100), ..Default::default() })
+        .await
+        .expect_err("reversed");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    runs.delete_run(pb::DeleteRunRequest { run_id: a.run_id }).await.expect("deletes");
+    assert_eq!(runs.get_run(pb::GetRunRequest { run_id: a.run_id }).await.expect_err("gone").code(), Code::NotFound);
+    server.stop().await.expect("clean shutdown");
+}

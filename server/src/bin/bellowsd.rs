@@ -21,6 +21,9 @@ struct Args {
     /// Address to listen on.
     #[arg(long, env = "BELLOWS_LISTEN")]
     listen: Option<std::net::SocketAddr>,
+    /// SQLite database of run logs (created if missing).
+    #[arg(long, env = "BELLOWS_DB")]
+    db: Option<PathBuf>,
     /// Bridge of joint0: "mock" for the simulated joint, or a serial device path.
     #[arg(long, env = "BELLOWS_DEVICE")]
     device: Option<String>,
@@ -45,6 +48,9 @@ fn config(args: Args) -> Result<Config> {
         if let Some(l) = file.listen {
             cfg.listen = l;
         }
+        if let Some(d) = file.db {
+            cfg.db = d;
+        }
         if let Some(r) = file.ring_seconds {
             anyhow::ensure!(r.is_finite() && r > 0.0, "ring_seconds must be positive");
             cfg.ring = std::time::Duration::from_secs_f64(r);
@@ -57,6 +63,9 @@ fn config(args: Args) -> Result<Config> {
     }
     if let Some(l) = args.listen {
         cfg.listen = l;
+    }
+    if let Some(d) = args.db {
+        cfg.db = d;
     }
     if let Some(dev) = args.device {
         let device = if dev == "mock" { DeviceSource::Mock { payload_kg: 0.0 } } else { DeviceSource::Serial(dev.into()) };

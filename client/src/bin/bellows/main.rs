@@ -7,6 +7,7 @@
 //! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
 mod model_cmd;
+mod runs_cmd;
 mod server_cmd;
 
 use std::process::ExitCode;
@@ -39,6 +40,9 @@ enum Command {
     /// The joint's device: LDC1614 configuration, reconnect.
     #[command(subcommand)]
     Device(server_cmd::DeviceCommand),
+    /// Run logs: start, stop, list, show, read, delete.
+    #[command(subcommand)]
+    Runs(runs_cmd::RunsCommand),
 }
 
 /// Exit code for a command that ran but failed (bad input, numerical failure).
@@ -53,6 +57,7 @@ fn main() -> ExitCode {
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
         Command::Raw(a) => server_cmd::run(server_cmd::raw(&cli.server, a)),
         Command::Device(c) => server_cmd::run(server_cmd::device(&cli.server, c)),
+        Command::Runs(c) => server_cmd::run(runs_cmd::run(&cli.server, c)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

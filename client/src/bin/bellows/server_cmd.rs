@@ -28,7 +28,7 @@ impl ServerArgs {
         Ok(ConnectOptions { token: self.token.clone(), tls_ca_pem, tls_domain: None })
     }
 
-    async fn connect(&self) -> Result<Client, ClientError> {
+    pub async fn connect(&self) -> Result<Client, ClientError> {
         Client::connect_with(&self.server, &self.options()?).await
     }
 }

@@ -1,0 +1,215 @@
+//! `bellows runs …`: run logs on the server.
+
+use bellows_client::ClientError;
+use bellows_proto::v1 as pb;
+use bellows_proto::v1::run_service_client::RunServiceClient;
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use crate::server_cmd::ServerArgs;
+
+#[derive(Debug, Subcommand)]
+pub enum RunsCommand {
+    /// Start recording a joint; prints the run id.
+    Start {
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+        /// Label.
+        #[arg(long)]
+        label: String,
+        /// Notes.
+        #[arg(long, default_value = "")]
+        notes: String,
+        /// Print {"run_id": N}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Stop a run.
+    Stop {
+        /// Run id.
+        run: i64,
+    },
+    /// List runs, newest first.
+    List(ListArgs),
+    /// One run's metadata and summary.
+    Show {
+        /// Run id.
+        run: i64,
+        /// One JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// A run's samples.
+    Read {
+        /// Run id.
+        run: i64,
+        /// Only from this time (RFC 3339 or µs since 1970).
+        #[arg(long)]
+        from: Option<String>,
+        /// Only before this time.
+        #[arg(long)]
+        to: Option<String>,
+        /// Every n-th sample.
+        #[arg(long, default_value_t = 1)]
+        every: u32,
+        /// JSON lines.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Delete a run (admin).
+    Delete {
+        /// Run id.
+        run: i64,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct ListArgs {
+    /// Only this joint.
+    #[arg(long)]
+    joint: Option<String>,
+    /// Only this label.
+    #[arg(long)]
+    label: Option<String>,
+    /// Only this state: running, completed, interrupted, failed.
+    #[arg(long)]
+    state: Option<String>,
+    /// One JSON array.
+    #[arg(long)]
+    json: bool,
+}
+
+fn run_json(r: &pb::Run) -> serde_json::Value {
+    let state =
+        pb::RunState::try_from(r.state).unwrap_or(pb::RunState::Unspecified).as_str_name().trim_start_matches("RUN_STATE_").to_lowercase();
+    json!({
+        "run_id": r.run_id, "joint": r.joint, "label": r.label, "notes": r.notes, "state": state,
+        "started_by": r.started_by, "start_time_us": r.start_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
+        "duration_s": r.duration_s, "sample_count": r.sample_count, "samples_lost": r.samples_lost, "writer_lost": r.writer_lost,
+        "calibration_versions": r.calibration_versions,
+    })
+}
+
+fn parse_time(s: &str) -> Result<prost_types::Timestamp, ClientError> {
+    if let Ok(us) = s.parse::<i64>() {
+        return Ok(prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 });
+    }
+    s.parse::<prost_types::Timestamp>()
+        .map_err(|e| ClientError::InvalidArgument(format!("time {s:?}: {e} (use RFC 3339 or µs since 1970)")))
+}
+
+pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
+    let c = s.connect().await?;
+    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    match cmd {
+        RunsCommand::Start { joint, label, notes, json } => {
+            let r = runs.start_run(pb::StartRunRequest { joint, label, notes }).await?.into_inner().run.unwrap_or_default();
+            if json {
+                println!("{}", json!({"run_id": r.run_id}));
+            } else {
+                println!("{}", r.run_id);
+            }
+        }
+        RunsCommand::Stop { run } => {
+            let r = runs.stop_run(pb::StopRunRequest { run_id: run }).await?.into_inner().run.unwrap_or_default();
+            println!(
+                "run {} stopped: {} samples, {} lost on the link, {} lost by the writer",
+                r.run_id, r.sample_count, r.samples_lost, r.writer_lost
+            );
+        }
+        RunsCommand::List(a) => {
+            let state = match a.state.as_deref() {
+                None => pb::RunState::Unspecified,
+                Some(s) => pb::RunState::from_str_name(&format!("RUN_STATE_{}", s.to_uppercase()))
+                    .ok_or_else(|| ClientError::InvalidArgument(format!("--state {s:?}: use running, completed, interrupted or failed")))?,
+            };
+            let mut all = Vec::new();
+            let mut token = String::new();
+            loop {
+                let req = pb::ListRunsRequest {
+                    joint: a.joint.clone().unwrap_or_default(),
+                    label: a.label.clone().unwrap_or_default(),
+                    state: state as i32,
+                    page_size: 200,
+                    page_token: token.clone(),
+                    ..Default::default()
+                };
+                let r = runs.list_runs(req).await?.into_inner();
+                all.extend(r.runs);
+                if r.next_page_token.is_empty() {
+                    break;
+                }
+                token = r.next_page_token;
+            }
+            if a.json {
+                println!("{}", serde_json::Value::Array(all.iter().map(run_json).collect()));
+            } else {
+                println!("{:>6} {:<10} {:<20} {:<12} {:>9} {:>10}", "run", "joint", "label", "state", "samples", "duration");
+                for r in &all {
+                    let j = run_json(r);
+                    println!(
+                        "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s",
+                        r.run_id,
+                        r.joint,
+                        r.label,
+                        j["state"].as_str().unwrap_or(""),
+                        r.sample_count,
+                        r.duration_s
+                    );
+                }
+            }
+        }
+        RunsCommand::Show { run, json } => {
+            let r = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner().run.unwrap_or_default();
+            let j = run_json(&r);
+            if json {
+                println!("{j}");
+            } else {
+                for (k, v) in j.as_object().into_iter().flatten() {
+                    println!("{k:<22} {v}");
+                }
+            }
+        }
+        RunsCommand::Read { run, from, to, every, json } => {
+            let req = pb::ReadRunRequest {
+                run_id: run,
+                from_time: from.as_deref().map(parse_time).transpose()?,
+                to_time: to.as_deref().map(parse_time).transpose()?,
+                every,
+                omit_raw: false,
+            };
+            let mut stream = runs.read_run(req).await?.into_inner();
+            if !json {
+                println!("{:>8} {:>18}  {:>9} {:>9} {:>9} {:>9}", "sequence", "acquired (µs)", "u_a (°)", "v_a (°)", "u_b (°)", "v_b (°)");
+            }
+            while let Some(batch) = stream.message().await? {
+                for s in batch.samples {
+                    if json {
+                        println!(
+                            "{}",
+                            json!({"sequence": s.sequence, "acquired_time_us": s.acquired_time_us, "inductance_h": s.inductance_h,
+                                "distal_u_rad": s.distal_u_rad, "distal_v_rad": s.distal_v_rad, "proximal_u_rad": s.proximal_u_rad, "proximal_v_rad": s.proximal_v_rad,
+                                "raw": s.raw, "quality": s.quality, "status": s.status})
+                        );
+                    } else {
+                        println!(
+                            "{:>8} {:>18}  {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+                            s.sequence,
+                            s.acquired_time_us,
+                            s.distal_u_rad.to_degrees(),
+                            s.distal_v_rad.to_degrees(),
+                            s.proximal_u_rad.to_degrees(),
+                            s.proximal_v_rad.to_degrees()
+                        );
+                    }
+                }
+            }
+        }
+        RunsCommand::Delete { run } => {
+            runs.delete_run(pb::DeleteRunRequest { run_id: run }).await?;
+            println!("run {run} deleted");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,261 @@
+//! `bellows.v1.RunService`.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use bellows_proto::v1 as pb;
+use bellows_proto::v1::run_service_server::RunService;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+use tracing::{info, instrument};
+
+use crate::auth::Caller;
+use crate::error::ServerError;
+use crate::joint::JointRuntime;
+use crate::store::record::decode_block;
+use crate::store::writer::Writer;
+use crate::store::{Run, RunFilter, RunState, Store};
+
+/// The service over the run store.
+#[derive(Clone)]
+pub struct RunApi {
+    store: Store,
+    writer: Writer,
+    joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
+}
+
+/// Samples per ReadRun message.
+const READ_BATCH: usize = 500;
+
+fn ts(us: Option<i64>) -> Option<prost_types::Timestamp> {
+    us.map(|u| prost_types::Timestamp { seconds: u.div_euclid(1_000_000), nanos: (u.rem_euclid(1_000_000) * 1000) as i32 })
+}
+
+fn us(t: &Option<prost_types::Timestamp>) -> Option<i64> {
+    t.as_ref().map(|t| t.seconds.saturating_mul(1_000_000).saturating_add(i64::from(t.nanos) / 1000))
+}
+
+fn state_to_proto(s: RunState) -> pb::RunState {
+    match s {
+        RunState::Running => pb::RunState::Running,
+        RunState::Completed => pb::RunState::Completed,
+        RunState::Interrupted => pb::RunState::Interrupted,
+        RunState::Failed => pb::RunState::Failed,
+    }
+}
+
+/// A run as the API shows it.
+pub fn run_to_proto(r: &Run) -> pb::Run {
+    let end = r.ended_at_us.unwrap_or_else(crate::store::now_us);
+    pb::Run {
+        run_id: r.run_id,
+        joint: r.joint.clone(),
+        label: r.label.clone(),
+        notes: r.notes.clone(),
+        started_by: r.started_by.clone(),
+        start_time: ts(Some(r.started_at_us)),
+        end_time: ts(r.ended_at_us),
+        state: state_to_proto(r.state) as i32,
+        calibration_versions: serde_json::from_str(&r.calibration_versions).unwrap_or_default(),
+        config_snapshot_json: r.config_snapshot.clone(),
+        sample_count: r.sample_count,
+        samples_lost: r.samples_lost,
+        writer_lost: r.writer_lost,
+        duration_s: (end - r.started_at_us) as f64 * 1e-6,
+    }
+}
+
+impl RunApi {
+    /// A service over `store`, recording through `writer`.
+    pub fn new(store: Store, writer: Writer, joints: Arc<BTreeMap<String, Arc<JointRuntime>>>) -> Self {
+        RunApi { store, writer, joints }
+    }
+
+    /// Ends every running run (server shutdown), committing what was recorded.
+    pub async fn stop_all(&self) {
+        for j in self.joints.values() {
+            let active = *j.recording.borrow();
+            if let Some(id) = active {
+                j.recording.send_replace(None);
+                let _ = self.writer.flush().await;
+                let _ = self.store.end_run(id, RunState::Completed).await;
+                info!(run = id, joint = %j.config.name, "run completed at shutdown");
+            }
+        }
+    }
+}
+
+fn caller<T>(r: &Request<T>) -> String {
+    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
+}
+
+fn snapshot(j: &JointRuntime) -> String {
+    serde_json::json!({
+        "name": j.config.name,
+        "device": format!("{:?}", j.config.device),
+        "baud": j.config.baud,
+        "geometry": j.config.geometry,
+        "tank_capacitance_f": j.config.tank_capacitance_f,
+        "ldc": j.link.ldc_config(),
+        "regulators": j.config.regulators,
+        "arm_length_m": j.config.arm_length_m,
+    })
+    .to_string()
+}
+
+#[tonic::async_trait]
+impl RunService for RunApi {
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn start_run(&self, r: Request<pb::StartRunRequest>) -> Result<Response<pb::StartRunResponse>, Status> {
+        let who = caller(&r);
+        let req = r.into_inner();
+        let j = self.joints.get(&req.joint).ok_or_else(|| ServerError::UnknownJoint(req.joint.clone()))?;
+        if req.label.trim().is_empty() {
+            return Err(ServerError::InvalidArgument("a run needs a label".into()).into());
+        }
+        if let Some(active) = *j.recording.borrow() {
+            return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", req.joint)).into());
+        }
+        let cal = j.calibration.borrow().version.clone();
+        let id = self.store.start_run(&req.joint, &req.label, &req.notes, &who, &cal, &snapshot(j)).await.map_err(ServerError::from)?;
+        j.recording.send_replace(Some(id));
+        info!(run = id, joint = %req.joint, by = %who, "run started");
+        let run = self.store.get_run(id).await.map_err(ServerError::from)?;
+        Ok(Response::new(pb::StartRunResponse { run: Some(run_to_proto(&run)) }))
+    }
+
+    #[instrument(skip_all, fields(run = r.get_ref().run_id))]
+    async fn stop_run(&self, r: Request<pb::StopRunRequest>) -> Result<Response<pb::StopRunResponse>, Status> {
+        let id = r.get_ref().run_id;
+        let run = self.store.get_run(id).await.map_err(ServerError::from)?;
+        if run.state != RunState::Running {
+            return Err(ServerError::FailedPrecondition(format!("run {id} is not running (it is {})", run.state.as_str())).into());
+        }
+        if let Some(j) = self.joints.get(&run.joint)
+            && *j.recording.borrow() == Some(id)
+        {
+            j.recording.send_replace(None);
+        }
+        self.writer.flush().await.map_err(ServerError::from)?;
+        self.store.end_run(id, RunState::Completed).await.map_err(ServerError::from)?;
+        let run = self.store.get_run(id).await.map_err(ServerError::from)?;
+        Ok(Response::new(pb::StopRunResponse { run: Some(run_to_proto(&run)) }))
+    }
+
+    #[instrument(skip_all)]
+    async fn list_runs(&self, r: Request<pb::ListRunsRequest>) -> Result<Response<pb::ListRunsResponse>, Status> {
+        let req = r.into_inner();
+        let size = match req.page_size {
+            0 => 100,
+            n @ 1..=1000 => i64::from(n),
+            n => return Err(ServerError::InvalidArgument(format!("page_size {n} must be 1 to 1000")).into()),
+        };
+        let before =
+            if req.page_token.is_empty() {
+                None
+            } else {
+                Some(req.page_token.strip_prefix("before:").and_then(|t| t.parse::<i64>().ok()).ok_or_else(|| {
+                    ServerError::InvalidArgument(format!("page_token {:?} is not one this server issued", req.page_token))
+                })?)
+            };
+        let state = match pb::RunState::try_from(req.state) {
+            Ok(pb::RunState::Unspecified) => None,
+            Ok(pb::RunState::Running) => Some(RunState::Running),
+            Ok(pb::RunState::Completed) => Some(RunState::Completed),
+            Ok(pb::RunState::Interrupted) => Some(RunState::Interrupted),
+            Ok(pb::RunState::Failed) => Some(RunState::Failed),
+            Err(_) => return Err(ServerError::InvalidArgument(format!("state {} is not a RunState", req.state)).into()),
+        };
+        let filter = RunFilter {
+            joint: (!req.joint.is_empty()).then_some(req.joint),
+            label: (!req.label.is_empty()).then_some(req.label),
+            state,
+            from_us: us(&req.start_after),
+            to_us: us(&req.start_before),
+        };
+        let runs = self.store.list_runs(&filter, size, before).await.map_err(ServerError::from)?;
+        let next =
+            if runs.len() as i64 == size { runs.last().map(|r| format!("before:{}", r.run_id)).unwrap_or_default() } else { String::new() };
+        Ok(Response::new(pb::ListRunsResponse { runs: runs.iter().map(run_to_proto).collect(), next_page_token: next }))
+    }
+
+    #[instrument(skip_all, fields(run = r.get_ref().run_id))]
+    async fn get_run(&self, r: Request<pb::GetRunRequest>) -> Result<Response<pb::GetRunResponse>, Status> {
+        let run = self.store.get_run(r.get_ref().run_id).await.map_err(ServerError::from)?;
+        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)) }))
+    }
+
+    type ReadRunStream = ReceiverStream<Result<pb::ReadRunResponse, Status>>;
+
+    #[instrument(skip_all, fields(run = r.get_ref().run_id))]
+    async fn read_run(&self, r: Request<pb::ReadRunRequest>) -> Result<Response<Self::ReadRunStream>, Status> {
+        let req = r.into_inner();
+        self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
+        let from = us(&req.from_time).unwrap_or(i64::MIN);
+        let to = us(&req.to_time).unwrap_or(i64::MAX);
+        if from > to {
+            return Err(ServerError::InvalidArgument("from_time is after to_time".into()).into());
+        }
+        let every = u64::from(req.every.max(1));
+        let (tx, rx) = mpsc::channel(8);
+        let store = self.store.clone();
+        tokio::spawn(async move {
+            let (mut after, mut n) = (i64::MIN, 0u64);
+            let mut batch = Vec::with_capacity(READ_BATCH);
+            loop {
+                // Eight blocks (~2 000 samples) at a time: a long run never sits in memory whole.
+                let blocks = match store.read_blocks(req.run_id, from, to, after, 8).await {
+                    Ok(b) => b,
+                    Err(e) => {
+                        let _ = tx.send(Err(Status::from(ServerError::from(e)))).await;
+                        return;
+                    }
+                };
+                if blocks.is_empty() {
+                    break;
+                }
+                for (first, data) in blocks {
+                    after = first;
+                    for rec in decode_block(&data).filter(|r| r.acquired_us >= from && r.acquired_us < to) {
+                        n += 1;
+                        if !(n - 1).is_multiple_of(every) {
+                            continue;
+                        }
+                        batch.push(pb::RunSample {
+                            sequence: rec.sequence,
+                            acquired_time_us: rec.acquired_us,
+                            inductance_h: rec.inductance_h.to_vec(),
+                            distal_u_rad: rec.bends_rad[0],
+                            distal_v_rad: rec.bends_rad[1],
+                            proximal_u_rad: rec.bends_rad[2],
+                            proximal_v_rad: rec.bends_rad[3],
+                            raw: if req.omit_raw { vec![] } else { rec.raw.to_vec() },
+                            quality: if req.omit_raw { vec![] } else { rec.quality.iter().map(|q| u32::from(*q)).collect() },
+                            status: u32::from(rec.status),
+                        });
+                        if batch.len() == READ_BATCH
+                            && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()
+                        {
+                            return; // the client left
+                        }
+                    }
+                }
+            }
+            if !batch.is_empty() {
+                let _ = tx.send(Ok(pb::ReadRunResponse { samples: batch })).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    #[instrument(skip_all, fields(run = r.get_ref().run_id))]
+    async fn delete_run(&self, r: Request<pb::DeleteRunRequest>) -> Result<Response<pb::DeleteRunResponse>, Status> {
+        let id = r.get_ref().run_id;
+        self.store.delete_run(id).await.map_err(|e| match e {
+            crate::store::StoreError::InvalidArgument(m) => ServerError::FailedPrecondition(m),
+            other => ServerError::from(other),
+        })?;
+        Ok(Response::new(pb::DeleteRunResponse {}))
+    }
+}

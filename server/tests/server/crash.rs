@@ -1,0 +1,101 @@
+//! bellowsd killed with SIGKILL mid-run: the database survives intact, every
+//! sample older than the flush interval is there, and the run is marked
+//! interrupted at the next start.
+
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use bellows_client::Client;
+use bellows_proto::v1 as pb;
+use bellows_proto::v1::run_service_client::RunServiceClient;
+use bellows_server::store::record::decode_block;
+use bellows_server::store::{RunState, Store};
+
+struct Killed(Child);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(db: &std::path::Path, port: u16) -> Killed {
+    Killed(
+        Command::new(env!("CARGO_BIN_EXE_bellowsd"))
+            .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
+            .arg(db)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("bellowsd starts"),
+    )
+}
+
+async fn connect(port: u16) -> Client {
+    for _ in 0..300 {
+        if let Ok(mut c) = Client::connect(&format!("http://127.0.0.1:{port}")).await
+            && c.get_pose("joint0").await.is_ok()
+        {
+            return c;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("bellowsd did not come up");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
+    let dir = std::env::temp_dir().join(format!("bellows-crash-{}-{}", std::process::id(), bellows_server::store::now_us()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let db = dir.join("bellows.db");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
+    let mut server = spawn(&db, port);
+    let c = connect(port).await;
+    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    let run = runs
+        .start_run(pb::StartRunRequest { joint: "joint0".into(), label: "crash".into(), notes: String::new() })
+        .await
+        .expect("starts")
+        .into_inner()
+        .run
+        .expect("run");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // A pose acquired well over the flush interval (100 ms; bound 250 ms) before the kill.
+    let old = c.clone().get_pose("joint0").await.expect("pose").sequence;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server.0.kill().expect("SIGKILL");
+    let _ = server.0.wait();
+    drop(server);
+    // The file as the killed process left it.
+    let store = Store::open(&db).await.expect("opens after the crash");
+    let integrity: String = sqlx::query_scalar("PRAGMA integrity_check").fetch_one(store.pool()).await.expect("pragma");
+    assert_eq!(integrity, "ok");
+    let stored = store.get_run(run.run_id).await.expect("run kept");
+    assert_eq!(stored.state, RunState::Interrupted, "marked at the next open");
+    let mut seqs = Vec::new();
+    let mut after = i64::MIN;
+    loop {
+        let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await.expect("reads");
+        if blocks.is_empty() {
+            break;
+        }
+        for (first, data) in blocks {
+            after = first;
+            seqs.extend(decode_block(&data).map(|r| r.sequence));
+        }
+    }
+    let last = *seqs.last().expect("samples were committed");
+    assert!(last >= old, "pose {old} was acquired > 250 ms before the kill but the last stored sample is {last}");
+    for w in seqs.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "no hole in what was committed");
+    }
+    assert_eq!(stored.sample_count as usize, seqs.len(), "counters agree with the blocks");
+    drop(store);
+    // A restarted server reports the run as interrupted too.
+    let _server = spawn(&db, port);
+    let c = connect(port).await;
+    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    let r = runs.get_run(pb::GetRunRequest { run_id: run.run_id }).await.expect("exists").into_inner().run.expect("run");
+    assert_eq!(r.state, pb::RunState::Interrupted as i32);
+}
