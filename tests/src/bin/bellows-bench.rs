@@ -48,6 +48,15 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         server_threads: u16,
     },
+    /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
+    Ingest {
+        /// Samples in the run that ReadRun reads back.
+        #[arg(long, default_value_t = 600_000)]
+        samples: u64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
     BaselineServer {
         /// Address to listen on.
@@ -63,6 +72,7 @@ fn main() -> Result<()> {
     match Args::parse().cmd {
         Cmd::Stream { subscribers, rate, seconds, json, server_threads } => stream(subscribers, rate, seconds, json, server_threads),
         Cmd::BaselineServer { listen, rate } => baseline_server(listen, rate),
+        Cmd::Ingest { samples, json } => ingest(samples, json),
     }
 }
 
@@ -408,5 +418,141 @@ fn baseline_server(listen: std::net::SocketAddr, rate: f64) -> Result<()> {
         tonic::transport::Server::builder().tcp_nodelay(true).add_service(JointServiceServer::new(Baseline(tx))).serve(listen).await?;
         anyhow::Ok(())
     })?;
+    Ok(())
+}
+
+fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
+    bellows_server::store::record::SampleRecord {
+        sequence: seq,
+        acquired_us: 1_800_000_000_000_000 + seq as i64 * 1000,
+        status: 0x004F,
+        raw: [0x0209_2C4C + seq as u32; 4],
+        quality: [0; 4],
+        inductance_h: [1.24e-5, 1.27e-5, 1.20e-5, 1.23e-5],
+        bends_rad: [-0.24, 0.17, 0.15, -0.07],
+        setpoint_rad: [f64::NAN; 2],
+        pressures_pa: [f64::NAN; 4],
+        imu: [f64::NAN; 4],
+    }
+}
+
+/// Feeds the writer at `rate` samples/s for `seconds`; returns (committed per second, lost).
+async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
+    use bellows_server::store::writer::Writer;
+    let run = store.start_run("bench", "ingest", "", "bench", "v", "{}").await?;
+    let (w, _) = Writer::spawn(store.clone());
+    let per_ms = (rate / 1000.0).ceil() as u64;
+    let start = Instant::now();
+    let mut seq = 0u64;
+    let mut iv = tokio::time::interval(Duration::from_millis(1));
+    while start.elapsed().as_secs_f64() < seconds {
+        iv.tick().await;
+        let due = (start.elapsed().as_secs_f64() * rate) as u64;
+        while seq < due.min(seq + per_ms * 20) {
+            seq += 1;
+            w.sample(run, sample(seq), 0);
+        }
+    }
+    w.flush().await?;
+    let wall = start.elapsed().as_secs_f64();
+    let r = store.get_run(run).await?;
+    store.end_run(run, bellows_server::store::RunState::Completed).await?;
+    Ok((r.sample_count as f64 / wall, r.writer_lost))
+}
+
+fn ingest(samples: u64, json_out: bool) -> Result<()> {
+    use bellows_server::store::Store;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let dir = bellows_e2e::temp_dir("ingest");
+    let report = rt.block_on(async {
+        // 1. The highest rate the writer sustains with zero loss (doubling until it loses).
+        let store = Store::open(&dir.join("writer.db")).await?;
+        let mut best = (0.0, 0i64);
+        let mut rate = 20_000.0;
+        while rate <= 1_280_000.0 {
+            let (achieved, lost) = feed(&store, rate, 2.0).await?;
+            if lost > 0 || achieved < rate * 0.95 {
+                break;
+            }
+            best = (achieved, lost);
+            rate *= 2.0;
+        }
+        // 2. The same rows as plain batched inserts: blocks of 256 in transactions of 100 blocks.
+        let base = Store::open(&dir.join("baseline.db")).await?;
+        let run = base.start_run("bench", "baseline", "", "bench", "v", "{}").await?;
+        let n = 400_000u64;
+        let t0 = Instant::now();
+        let mut seq = 0;
+        while seq < n {
+            let mut tx = base.pool().begin().await?;
+            for _ in 0..100 {
+                let mut data = Vec::with_capacity(256 * bellows_server::store::record::LEN);
+                let first = seq + 1;
+                for _ in 0..256 {
+                    seq += 1;
+                    sample(seq).encode(&mut data);
+                }
+                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, 1, ?)")
+                    .bind(run)
+                    .bind(first as i64)
+                    .bind(seq as i64)
+                    .bind(sample(first).acquired_us)
+                    .bind(sample(seq).acquired_us)
+                    .bind(data)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+        }
+        let baseline = seq as f64 / t0.elapsed().as_secs_f64();
+        // 3. A run of `samples` read back through bellowsd's ReadRun over gRPC.
+        let db = dir.join("read.db");
+        let rstore = Store::open(&db).await?;
+        let (_, lost) = feed(&rstore, (samples as f64 / 2.0).max(1000.0), 2.0).await?;
+        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the read test");
+        let read_run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(rstore.pool()).await?;
+        let stored: i64 = rstore.get_run(read_run).await?.sample_count;
+        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(rstore.pool()).await?;
+        let bytes = std::fs::metadata(&db)?.len() as f64;
+        drop(rstore);
+        let mut cfg = bellows_server::config::Config::default_mock();
+        cfg.db = db.clone();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        cfg.listen = addr;
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
+        let url = format!("http://{addr}");
+        let c = bellows_e2e::eventually(20, || {
+            let u = url.clone();
+            async move { Client::connect(&u).await.ok() }
+        })
+        .await;
+        let mut runs = pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+        let t0 = Instant::now();
+        let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
+        let mut read = 0u64;
+        while let Some(batch) = s.message().await? {
+            read += batch.samples.len() as u64;
+        }
+        let read_rate = read as f64 / t0.elapsed().as_secs_f64();
+        shutdown.cancel();
+        let _ = server.await;
+        anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
+        anyhow::Ok(json!({
+            "samples_per_s": best.0,
+            "lost": best.1,
+            "baseline_samples_per_s": baseline,
+            "read_samples_per_s": read_rate,
+            "read_samples": read,
+            "bytes_per_sample": bytes / stored as f64,
+        }))
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    if json_out {
+        println!("{report}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
     Ok(())
 }
