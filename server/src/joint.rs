@@ -85,6 +85,8 @@ pub struct JointRuntime {
     pub mock: Option<MockDevice>,
     /// The run being recorded, if any.
     pub recording: watch::Sender<Option<i64>>,
+    /// The run writer, if the server has a store.
+    pub writer: Option<crate::store::writer::Writer>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -152,6 +154,7 @@ impl JointRuntime {
             last_sequence: Arc::clone(&last_sequence),
             mock,
             recording,
+            writer: writer.clone(),
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -172,6 +175,7 @@ impl JointRuntime {
             last_sequence,
             writer,
             recording: recording_rx,
+            flagged: [false; 4],
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -211,6 +215,15 @@ impl JointRuntime {
         }
     }
 
+    /// Records an event on the joint's active run, if one is recording.
+    pub async fn record_event(&self, kind: &str, detail: &str) {
+        // Copy the id out: the watch guard must not live across the await.
+        let run = *self.recording.borrow();
+        if let (Some(w), Some(run)) = (&self.writer, run) {
+            w.event(run, crate::store::now_us(), kind, detail).await;
+        }
+    }
+
     /// Whether the device is streaming.
     pub fn connected(&self) -> bool {
         matches!(*self.link.state().borrow(), LinkState::Connected(_))
@@ -236,6 +249,8 @@ struct Pipeline {
     last_sequence: Arc<std::sync::atomic::AtomicU64>,
     writer: Option<crate::store::writer::Writer>,
     recording: watch::Receiver<Option<i64>>,
+    /// Channels flagged in the previous sample, to record faults when they start.
+    flagged: [bool; 4],
 }
 
 impl Pipeline {
@@ -256,6 +271,15 @@ impl Pipeline {
                 }
                 Err(broadcast::error::RecvError::Closed) => return,
             }
+        }
+    }
+
+    /// Records an event on the run being recorded, if any (never waits on the writer).
+    fn event(&self, kind: &'static str, detail: String) {
+        if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
+            let w = w.clone();
+            let t = crate::store::now_us();
+            tokio::spawn(async move { w.event(run, t, kind, &detail).await });
         }
     }
 
@@ -280,6 +304,16 @@ impl Pipeline {
             let at = self.next_sequence;
             self.next_sequence += 1;
             self.publish(PoseEvent::Gap { first: at, last: at, reason: "device reconnected" });
+            self.event("reconnect", format!("device reconnected; sequence {at} marks the gap"));
+        }
+        // Sensor faults are recorded when they begin, not on every sample.
+        for ch in 0..4 {
+            let q = s.channels[ch].quality;
+            let bad = q.is_error();
+            if bad && !self.flagged[ch] {
+                self.event("sensor_fault", format!("channel {ch}: {}", q.names().join(",")));
+            }
+            self.flagged[ch] = bad;
         }
         self.last_connection = Some(s.connection);
         if s.lost_before > 0 {

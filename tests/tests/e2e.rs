@@ -409,8 +409,15 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
     let e = runs.start_run(start("second")).await.expect_err("already recording");
     assert_eq!(e.code(), Code::FailedPrecondition);
     assert!(e.message().contains(&a.run_id.to_string()), "{}", e.message());
-    tokio::time::sleep(Duration::from_millis(800)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    // A configuration change during the run is recorded as an event.
+    let mut raw = c.raw();
+    let cfg = raw.get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() }).await.expect("config").into_inner().ldc_config;
+    raw.set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: cfg }).await.expect("applies");
+    tokio::time::sleep(Duration::from_millis(500)).await;
     let stopped = runs.stop_run(pb::StopRunRequest { run_id: a.run_id }).await.expect("stops").into_inner().run.expect("run");
+    let shown = runs.get_run(pb::GetRunRequest { run_id: a.run_id }).await.expect("shows").into_inner();
+    assert!(shown.events.iter().any(|e| e.kind == "config_change" && e.detail.contains("rcount")), "{:?}", shown.events);
     assert!(stopped.sample_count > 200, "{} samples in 0.8 s", stopped.sample_count);
     assert_eq!(stopped.state, pb::RunState::Completed as i32);
     let b = runs.start_run(start("second")).await.expect("starts").into_inner().run.expect("run");

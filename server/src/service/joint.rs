@@ -337,6 +337,7 @@ impl JointService for JointApi {
         let p = req.ldc_config.ok_or_else(|| ServerError::InvalidArgument("ldc_config is required".into()))?;
         let cfg = convert::ldc_from_proto(&p)?;
         j.link.reconfigure(cfg).await.map_err(ServerError::from)?;
+        j.record_event("config_change", &format!("LDC1614 reconfigured: {}", serde_json::to_string(&cfg).unwrap_or_default())).await;
         Ok(Response::new(pb::SetDeviceConfigResponse { ldc_config: Some(convert::ldc_to_proto(&j.link.ldc_config())) }))
     }
 

@@ -183,7 +183,9 @@ impl RunService for RunApi {
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn get_run(&self, r: Request<pb::GetRunRequest>) -> Result<Response<pb::GetRunResponse>, Status> {
         let run = self.store.get_run(r.get_ref().run_id).await.map_err(ServerError::from)?;
-        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)) }))
+        let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
+        let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
+        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)), events }))
     }
 
     type ReadRunStream = ReceiverStream<Result<pb::ReadRunResponse, Status>>;

@@ -161,13 +161,23 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
             }
         }
         RunsCommand::Show { run, json } => {
-            let r = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner().run.unwrap_or_default();
-            let j = run_json(&r);
+            let resp = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
+            let r = resp.run.unwrap_or_default();
+            let mut j = run_json(&r);
+            let events: Vec<_> = resp
+                .events
+                .iter()
+                .map(|e| json!({"time_us": e.time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000), "kind": e.kind, "detail": e.detail}))
+                .collect();
             if json {
+                j["events"] = serde_json::Value::Array(events);
                 println!("{j}");
             } else {
                 for (k, v) in j.as_object().into_iter().flatten() {
                     println!("{k:<22} {v}");
+                }
+                for e in &resp.events {
+                    println!("event {:<16} {}", e.kind, e.detail);
                 }
             }
         }
