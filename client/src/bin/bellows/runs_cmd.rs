@@ -57,11 +57,31 @@ pub enum RunsCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Write a run's samples to a file.
+    Export {
+        /// Run id.
+        run: i64,
+        /// File format.
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        /// Output file.
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Delete a run (admin).
     Delete {
         /// Run id.
         run: i64,
     },
+}
+
+/// Export formats.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// Comma-separated values with a header row.
+    Csv,
+    /// One JSON object per line.
+    Jsonl,
 }
 
 #[derive(Debug, Args)]
@@ -215,6 +235,56 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                     }
                 }
             }
+        }
+        RunsCommand::Export { run, format, out } => {
+            use std::io::Write;
+            let file = std::fs::File::create(&out).map_err(|e| ClientError::InvalidArgument(format!("{}: {e}", out.display())))?;
+            let mut w = std::io::BufWriter::new(file);
+            let io = |e: std::io::Error| ClientError::InvalidArgument(format!("writing {}: {e}", out.display()));
+            if matches!(format, ExportFormat::Csv) {
+                writeln!(
+                    w,
+                    "sequence,acquired_time_us,l1a_h,l2a_h,l3b_h,l4b_h,distal_u_rad,distal_v_rad,proximal_u_rad,proximal_v_rad,status,raw0,raw1,raw2,raw3,quality0,quality1,quality2,quality3"
+                )
+                .map_err(io)?;
+            }
+            let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
+            let mut n = 0u64;
+            while let Some(batch) = stream.message().await? {
+                for s in batch.samples {
+                    n += 1;
+                    match format {
+                        ExportFormat::Csv => {
+                            let l: Vec<String> = s.inductance_h.iter().map(|x| x.to_string()).collect();
+                            let raw: Vec<String> = s.raw.iter().map(|x| x.to_string()).collect();
+                            let q: Vec<String> = s.quality.iter().map(|x| x.to_string()).collect();
+                            writeln!(
+                                w,
+                                "{},{},{},{},{},{},{},{},{},{}",
+                                s.sequence,
+                                s.acquired_time_us,
+                                l.join(","),
+                                s.distal_u_rad,
+                                s.distal_v_rad,
+                                s.proximal_u_rad,
+                                s.proximal_v_rad,
+                                s.status,
+                                raw.join(","),
+                                q.join(",")
+                            )
+                            .map_err(io)?;
+                        }
+                        ExportFormat::Jsonl => {
+                            let line = json!({"sequence": s.sequence, "acquired_time_us": s.acquired_time_us, "inductance_h": s.inductance_h,
+                                "distal_u_rad": s.distal_u_rad, "distal_v_rad": s.distal_v_rad, "proximal_u_rad": s.proximal_u_rad,
+                                "proximal_v_rad": s.proximal_v_rad, "status": s.status, "raw": s.raw, "quality": s.quality});
+                            writeln!(w, "{line}").map_err(io)?;
+                        }
+                    }
+                }
+            }
+            w.flush().map_err(io)?;
+            println!("{n} samples written to {}", out.display());
         }
         RunsCommand::Delete { run } => {
             runs.delete_run(pb::DeleteRunRequest { run_id: run }).await?;
