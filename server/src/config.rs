@@ -45,6 +45,10 @@ pub struct JointConfig {
     pub regulators: RegulatorConfig,
     /// End-effector arm length on the distal plate, metres (the paper's 38 cm).
     pub arm_length_m: Option<f64>,
+    /// Delete this joint's runs older than this.
+    pub retention_max_age: Option<std::time::Duration>,
+    /// Delete this joint's oldest runs while its samples take more than this many bytes.
+    pub retention_max_bytes: Option<u64>,
 }
 
 impl JointConfig {
@@ -60,6 +64,8 @@ impl JointConfig {
             ldc: LdcConfig::default(),
             regulators: RegulatorConfig::default(),
             arm_length_m: Some(0.38),
+            retention_max_age: None,
+            retention_max_bytes: None,
         }
     }
 }
@@ -196,6 +202,10 @@ pub struct FileJoint {
     pub arm_length_m: Option<f64>,
     /// Geometry overrides.
     pub geometry: Option<JointGeometry>,
+    /// Retention: maximum age of runs, days.
+    pub retention_max_age_days: Option<f64>,
+    /// Retention: maximum bytes of samples.
+    pub retention_max_bytes: Option<u64>,
 }
 
 impl FileJoint {
@@ -220,6 +230,9 @@ impl FileJoint {
         if let Some(g) = self.geometry {
             j.geometry = g;
         }
+        j.retention_max_age =
+            self.retention_max_age_days.filter(|d| d.is_finite() && *d > 0.0).map(|d| std::time::Duration::from_secs_f64(d * 86_400.0));
+        j.retention_max_bytes = self.retention_max_bytes;
         j
     }
 }

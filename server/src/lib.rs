@@ -49,6 +49,25 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let schema = store.schema_version().await?;
     info!(db = %config.db.display(), schema, "run store open");
     let (writer, _writer_stats) = store::writer::Writer::spawn(store.clone());
+    // Retention runs in the background, once at start and then every minute.
+    for j in config.joints.iter().filter(|j| j.retention_max_age.is_some() || j.retention_max_bytes.is_some()) {
+        let (store, name, stop) = (store.clone(), j.name.clone(), shutdown.clone());
+        let age = j.retention_max_age.map(|d| d.as_micros() as i64);
+        let bytes = j.retention_max_bytes.map(|b| b.min(i64::MAX as u64) as i64);
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(60));
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => return,
+                    _ = tick.tick() => match store.apply_retention(&name, age, bytes).await {
+                        Ok(ids) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
+                        Ok(_) => {}
+                        Err(e) => warn!(joint = %name, error = %e, "retention failed"),
+                    },
+                }
+            }
+        });
+    }
     // Devices get their own token: they must outlive the gRPC server's
     // shutdown long enough to acknowledge the safe state.
     let devices = CancellationToken::new();

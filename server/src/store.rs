@@ -307,6 +307,48 @@ impl Store {
         rows.iter().map(|r| Ok((r.try_get("first_sequence")?, r.try_get("data")?))).collect()
     }
 
+    /// Retention for one joint: deletes its runs (never a running one) that
+    /// started before `max_age_us` ago, then its oldest runs while its samples
+    /// take more than `max_bytes`. Returns the ids deleted.
+    pub async fn apply_retention(&self, joint: &str, max_age_us: Option<i64>, max_bytes: Option<i64>) -> Result<Vec<i64>, StoreError> {
+        let mut deleted = Vec::new();
+        if let Some(age) = max_age_us {
+            let cutoff = now_us() - age;
+            let ids: Vec<i64> =
+                sqlx::query_scalar("SELECT run_id FROM runs WHERE joint = ? AND state != 'running' AND started_at_us < ? ORDER BY run_id")
+                    .bind(joint)
+                    .bind(cutoff)
+                    .fetch_all(&self.pool)
+                    .await?;
+            for id in ids {
+                sqlx::query("DELETE FROM runs WHERE run_id = ? AND state != 'running'").bind(id).execute(&self.pool).await?;
+                deleted.push(id);
+            }
+        }
+        if let Some(limit) = max_bytes {
+            loop {
+                let used: i64 = sqlx::query_scalar(
+                    "SELECT COALESCE(SUM(LENGTH(b.data)), 0) FROM sample_blocks b JOIN runs r ON r.run_id = b.run_id WHERE r.joint = ?",
+                )
+                .bind(joint)
+                .fetch_one(&self.pool)
+                .await?;
+                if used <= limit {
+                    break;
+                }
+                let oldest: Option<i64> =
+                    sqlx::query_scalar("SELECT run_id FROM runs WHERE joint = ? AND state != 'running' ORDER BY run_id LIMIT 1")
+                        .bind(joint)
+                        .fetch_optional(&self.pool)
+                        .await?;
+                let Some(id) = oldest else { break }; // only a running run is left: keep it
+                sqlx::query("DELETE FROM runs WHERE run_id = ?").bind(id).execute(&self.pool).await?;
+                deleted.push(id);
+            }
+        }
+        Ok(deleted)
+    }
+
     /// Events of a run.
     pub async fn events(&self, run_id: i64) -> Result<Vec<(i64, String, String)>, StoreError> {
         let rows =

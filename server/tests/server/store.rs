@@ -107,3 +107,39 @@ async fn a_database_from_a_newer_schema_is_refused() {
         other => panic!("{other:?}"),
     }
 }
+
+#[tokio::test]
+async fn retention_removes_old_and_oversized_runs_but_never_a_running_one() {
+    let path = temp_db("retention");
+    let store = Store::open(&path).await.expect("opens");
+    let (w, _) = Writer::spawn(store.clone());
+    let mut ids = Vec::new();
+    for i in 0..4 {
+        let id = store.start_run("joint0", &format!("r{i}"), "", "ada", "v1", "{}").await.expect("run");
+        for s in 1..=300 {
+            w.sample(id, record(s + 1000 * i), 0);
+        }
+        w.flush().await.expect("commits");
+        if i < 3 {
+            store.end_run(id, RunState::Completed).await.expect("ends");
+        }
+        ids.push(id);
+    }
+    let other = store.start_run("joint1", "keep", "", "ada", "v1", "{}").await.expect("run");
+    store.end_run(other, RunState::Completed).await.expect("ends");
+    // Make the first two look two days old.
+    for id in &ids[..2] {
+        sqlx::query("UPDATE runs SET started_at_us = started_at_us - 172800000000 WHERE run_id = ?")
+            .bind(id)
+            .execute(store.pool())
+            .await
+            .expect("age");
+    }
+    let gone = store.apply_retention("joint0", Some(86_400_000_000), None).await.expect("applies");
+    assert_eq!(gone, ids[..2].to_vec());
+    // A size limit smaller than one run leaves only the running run.
+    let gone = store.apply_retention("joint0", None, Some(1000)).await.expect("applies");
+    assert_eq!(gone, vec![ids[2]]);
+    assert_eq!(store.get_run(ids[3]).await.expect("running run kept").state, RunState::Running);
+    assert!(store.get_run(other).await.is_ok(), "another joint's runs are untouched");
+}
