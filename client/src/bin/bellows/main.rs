@@ -7,6 +7,7 @@
 //! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
 mod model_cmd;
+mod plot;
 mod runs_cmd;
 mod server_cmd;
 

@@ -68,6 +68,14 @@ pub enum RunsCommand {
         #[arg(long)]
         out: std::path::PathBuf,
     },
+    /// Draw a run to a PNG: rotation components of each half, inductances, events.
+    Plot {
+        /// Run id.
+        run: i64,
+        /// Output PNG.
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Delete a run (admin).
     Delete {
         /// Run id.
@@ -285,6 +293,19 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
             }
             w.flush().map_err(io)?;
             println!("{n} samples written to {}", out.display());
+        }
+        RunsCommand::Plot { run, out } => {
+            let got = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
+            let r = got.run.unwrap_or_default();
+            let every = crate::plot::every_for(r.sample_count);
+            let mut stream =
+                runs.read_run(pb::ReadRunRequest { run_id: run, every, omit_raw: true, ..Default::default() }).await?.into_inner();
+            let mut samples = Vec::new();
+            while let Some(batch) = stream.message().await? {
+                samples.extend(batch.samples);
+            }
+            crate::plot::draw(&out, &r, &samples, &got.events)?;
+            println!("{} samples of run {run} plotted to {}", samples.len(), out.display());
         }
         RunsCommand::Delete { run } => {
             runs.delete_run(pb::DeleteRunRequest { run_id: run }).await?;
