@@ -10,6 +10,11 @@ use plotters::prelude::*;
 /// DejaVu Sans (Bitstream Vera licence, client/assets/DejaVuSans-LICENSE.txt).
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
+/// One line of a panel: its legend, colour, and the value it draws from a sample.
+type Line = (&'static str, RGBColor, Box<dyn Fn(&pb::RunSample) -> f64>);
+/// One panel: its y-axis label and its lines.
+type Panel = (&'static str, Vec<Line>);
+
 /// At most this many points per series; longer runs are decimated.
 const MAX_POINTS: i64 = 4000;
 
@@ -38,7 +43,7 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
         .map_err(err)?;
     let panels = body.split_evenly((3, 1));
     let deg = |x: f64| x.to_degrees();
-    let series: [(&str, Vec<(&str, RGBColor, Box<dyn Fn(&pb::RunSample) -> f64>)>); 3] = [
+    let series: [Panel; 3] = [
         (
             "u (°)",
             vec![
