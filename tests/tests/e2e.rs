@@ -27,6 +27,14 @@ async fn first_pose(c: &mut Client, joint: &str) -> bellows_client::Pose {
     .await
 }
 
+/// A server on `cfg` with joint0 streaming, and a client.
+async fn serving(cfg: Config) -> (bellows_e2e::TestServer, Client) {
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    (server, c)
+}
+
 async fn collect(stream: &mut tonic::Streaming<pb::StreamPoseResponse>, n: usize) -> Vec<StreamItem> {
     let mut out = Vec::with_capacity(n);
     while out.len() < n {
@@ -48,9 +56,7 @@ fn poses(items: &[StreamItem]) -> Vec<(u64, u64)> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pose_stream_has_continuous_sequence_numbers() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
     let items = collect(&mut s, 400).await;
     let seqs = poses(&items);
@@ -84,9 +90,7 @@ async fn two_joints_at_once() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_subscriber_does_not_delay_a_fast_one() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     // The slow one takes 30 ms per message and wants only the newest pose. Its
     // HTTP/2 window is small, as a constrained client's would be: what the
     // transport holds in flight is the client's window; what the server holds
@@ -127,9 +131,7 @@ async fn a_slow_subscriber_does_not_delay_a_fast_one() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_subscriber_resumes_from_the_ring_without_loss() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
     let first = poses(&collect(&mut s, 50).await);
     let (last_seq, _) = *first.last().expect("poses");
@@ -211,9 +213,7 @@ async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_requests_say_what_is_wrong() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     match c.get_pose("elbow").await {
         Err(ClientError::NotFound(m)) => assert!(m.contains("elbow"), "{m}"),
         other => panic!("{other:?}"),
@@ -249,9 +249,7 @@ async fn bad_requests_say_what_is_wrong() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_valid_device_config_is_applied_and_streaming_resumes() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     let mut raw = c.raw();
     let mut cfg = raw
         .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
@@ -277,9 +275,7 @@ async fn a_valid_device_config_is_applied_and_streaming_resumes() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_ends_streams_with_a_status() {
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, mut c) = serving(Config::default_mock()).await;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
     collect(&mut s, 10).await;
     let shutdown = server.shutdown.clone();
@@ -398,9 +394,7 @@ async fn tls_with_a_certificate_made_in_the_test() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn runs_record_list_page_read_and_refuse_bad_queries() {
     use bellows_proto::v1::run_service_client::RunServiceClient;
-    let server = spawn_server(Config::default_mock()).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "joint0").await;
+    let (server, c) = serving(Config::default_mock()).await;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
     let start = |label: &str| pb::StartRunRequest { joint: "joint0".into(), label: label.into(), notes: String::new() };
     let a = runs.start_run(start("first")).await.expect("starts").into_inner().run.expect("run");

@@ -76,6 +76,16 @@ fn main() -> Result<()> {
     }
 }
 
+/// One JSON line with --json, pretty JSON otherwise.
+fn print_report(report: &serde_json::Value, json_out: bool) -> Result<()> {
+    if json_out {
+        println!("{report}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(report)?);
+    }
+    Ok(())
+}
+
 fn free_port() -> Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
@@ -311,12 +321,7 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
     drop(baseline);
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
-    if json_out {
-        println!("{report}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    }
-    Ok(())
+    print_report(&report, json_out)
 }
 
 /// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
@@ -549,10 +554,5 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
         }))
     })?;
     let _ = std::fs::remove_dir_all(&dir);
-    if json_out {
-        println!("{report}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    }
-    Ok(())
+    print_report(&report, json_out)
 }
