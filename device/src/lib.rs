@@ -8,6 +8,7 @@
 
 pub mod clock;
 pub mod error;
+pub mod imu;
 pub mod ldc1614;
 pub mod link;
 pub mod protocol;

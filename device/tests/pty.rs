@@ -297,3 +297,28 @@ async fn corruption_and_drops_are_counted_and_streaming_goes_on() {
     assert!(matches!(*link.state().borrow(), LinkState::Connected(_)));
     cancel.cancel();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_imu_reader_streams_the_plates_orientation() {
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        imu_link: Some(temp_link("imu")),
+        sim: SimConfig::exact(),
+        ..Default::default()
+    })
+    .expect("mock starts");
+    let cancel = CancellationToken::new();
+    let mut rx = bellows_device::imu::spawn(mock.imu_path().to_path_buf(), 115_200, cancel.clone());
+    let mut readings = 0;
+    let start = std::time::Instant::now();
+    while readings < 50 {
+        tokio::time::timeout(Duration::from_secs(5), rx.changed()).await.expect("readings arrive").expect("open");
+        let r = rx.borrow_and_update().expect("a reading");
+        // The exact simulated IMU on a straight joint reads the identity.
+        assert!(r.orientation.angle() < 1e-6);
+        readings += 1;
+    }
+    let rate = f64::from(readings) / start.elapsed().as_secs_f64();
+    assert!(rate > 50.0, "{rate} readings/s at a 100 Hz stream");
+    cancel.cancel();
+}

@@ -131,6 +131,9 @@ impl JointRuntime {
         link_cfg.tank_capacitance_f = config.tank_capacitance_f;
         link_cfg.regulators = config.regulators;
         let link = Link::spawn(link_cfg, cancel.child_token())?;
+        // The IMU, if the joint has one (the simulated joint always does).
+        let imu_path = config.imu.clone().or_else(|| mock.as_ref().map(|m| m.imu_path().to_path_buf()));
+        let imu = imu_path.map(|p| bellows_device::imu::spawn(p, 115_200, cancel.child_token()));
         let (cal, stats) = JointCalibration::from_model(&config.geometry)?;
         info!(joint = %config.name, rmse_v_deg = stats.distal_v.rmse.to_degrees(), "model-generated default calibration");
         let (cal_tx, cal_rx) =
@@ -176,6 +179,7 @@ impl JointRuntime {
             writer,
             recording: recording_rx,
             flagged: [false; 4],
+            imu,
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -251,6 +255,8 @@ struct Pipeline {
     recording: watch::Receiver<Option<i64>>,
     /// Channels flagged in the previous sample, to record faults when they start.
     flagged: [bool; 4],
+    /// The IMU's latest reading, if the joint has an IMU.
+    imu: Option<watch::Receiver<Option<bellows_device::imu::ImuReading>>>,
 }
 
 impl Pipeline {
@@ -271,6 +277,19 @@ impl Pipeline {
                 }
                 Err(broadcast::error::RecvError::Closed) => return,
             }
+        }
+    }
+
+    /// The IMU quaternion (x, y, z, w) if a reading is fresh (at most 100 ms old), else NaN.
+    fn imu_now(&self) -> [f64; 4] {
+        let Some(rx) = &self.imu else { return [f64::NAN; 4] };
+        let r = *rx.borrow();
+        match r {
+            Some(r) if r.received.elapsed().is_ok_and(|age| age < Duration::from_millis(100)) => {
+                let q = r.orientation;
+                [q.i, q.j, q.k, q.w]
+            }
+            _ => [f64::NAN; 4],
         }
     }
 
@@ -357,7 +376,7 @@ impl Pipeline {
                 bends_rad: b.unwrap_or([f64::NAN; 4]),
                 setpoint_rad: [f64::NAN; 2],
                 pressures_pa: [f64::NAN; 4],
-                imu: [f64::NAN; 4],
+                imu: self.imu_now(),
             };
             w.sample(run, rec, s.lost_before);
         }

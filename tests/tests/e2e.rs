@@ -412,6 +412,12 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
     let stopped = runs.stop_run(pb::StopRunRequest { run_id: a.run_id }).await.expect("stops").into_inner().run.expect("run");
     let shown = runs.get_run(pb::GetRunRequest { run_id: a.run_id }).await.expect("shows").into_inner();
     assert!(shown.events.iter().any(|e| e.kind == "config_change" && e.detail.contains("rcount")), "{:?}", shown.events);
+    // The simulated joint's IMU was recorded with the samples, and the summary compares them.
+    let summary = shown.run.expect("run");
+    assert!(summary.imu_samples > summary.sample_count / 2, "{} of {} samples carry the IMU", summary.imu_samples, summary.sample_count);
+    let rms = summary.rms_imu_error_deg.expect("an RMS against the IMU");
+    // The model-default calibration does not know the as-built errors: degrees, not tens of degrees.
+    assert!(rms > 0.1 && rms < 20.0, "{rms}°");
     assert!(stopped.sample_count > 200, "{} samples in 0.8 s", stopped.sample_count);
     assert_eq!(stopped.state, pb::RunState::Completed as i32);
     let b = runs.start_run(start("second")).await.expect("starts").into_inner().run.expect("run");

@@ -63,7 +63,49 @@ pub fn run_to_proto(r: &Run) -> pb::Run {
         samples_lost: r.samples_lost,
         writer_lost: r.writer_lost,
         duration_s: (end - r.started_at_us) as f64 * 1e-6,
+        rms_imu_error_deg: None,
+        imu_samples: 0,
     }
+}
+
+/// RMS of the angle between the estimated tip axis and the IMU's, over the
+/// samples of a run that have both (Section IV-A). Reads the run a page at a time.
+async fn imu_error(store: &Store, run: &Run) -> Result<(Option<f64>, i64), ServerError> {
+    let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot)
+        .ok()
+        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
+        .unwrap_or(0.197);
+    let (mut sum, mut n) = (0.0, 0i64);
+    let mut after = i64::MIN;
+    loop {
+        let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
+        if blocks.is_empty() {
+            break;
+        }
+        for (first, data) in blocks {
+            after = first;
+            for r in decode_block(&data) {
+                let [ua, va, ub, vb] = r.bends_rad;
+                let [x, y, z, w] = r.imu;
+                if ![ua, va, ub, vb, x, y, z, w].iter().all(|v| v.is_finite()) {
+                    continue;
+                }
+                let Ok(pose) = bellows_model::kinematics::JointPose::from_halves(
+                    bellows_model::kinematics::Bend { u_rad: ub, v_rad: vb },
+                    bellows_model::kinematics::Bend { u_rad: ua, v_rad: va },
+                    h,
+                ) else {
+                    continue;
+                };
+                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+                let truth = q * nalgebra::Vector3::z();
+                let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);
+                sum += e * e;
+                n += 1;
+            }
+        }
+    }
+    Ok(((n > 0).then(|| (sum / n as f64).sqrt().to_degrees()), n))
 }
 
 impl RunApi {
@@ -185,7 +227,9 @@ impl RunService for RunApi {
         let run = self.store.get_run(r.get_ref().run_id).await.map_err(ServerError::from)?;
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
-        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)), events }))
+        let mut p = run_to_proto(&run);
+        (p.rms_imu_error_deg, p.imu_samples) = imu_error(&self.store, &run).await?;
+        Ok(Response::new(pb::GetRunResponse { run: Some(p), events }))
     }
 
     type ReadRunStream = ReceiverStream<Result<pb::ReadRunResponse, Status>>;

@@ -116,6 +116,7 @@ fn run_json(r: &pb::Run) -> serde_json::Value {
         "started_by": r.started_by, "start_time_us": r.start_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
         "duration_s": r.duration_s, "sample_count": r.sample_count, "samples_lost": r.samples_lost, "writer_lost": r.writer_lost,
         "calibration_versions": r.calibration_versions,
+        "rms_imu_error_deg": r.rms_imu_error_deg, "imu_samples": r.imu_samples,
     })
 }
 
