@@ -56,6 +56,17 @@ async fn next_samples(rx: &mut broadcast::Receiver<LinkSample>, n: usize) -> Vec
     out
 }
 
+/// Polls the mock's snapshot (published every 20 ms) until `pred` holds, for at most 2 s.
+async fn until_snapshot(mock: &MockDevice, what: &str, pred: impl Fn(&bellows_device::mock::MockSnapshot) -> bool) {
+    for _ in 0..100 {
+        if pred(&mock.snapshot()) {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("{what}: not reached in 2 s; snapshot {:?}", mock.snapshot());
+}
+
 fn fast_ldc() -> LdcConfig {
     // RCOUNT 0x0400, SETTLECOUNT 16: about 590 four-channel sets per second.
     let mut c = LdcConfig::default();
@@ -122,8 +133,9 @@ async fn reconnects_after_the_mock_recreates_its_pty() {
         assert!(!reason.is_empty());
     }
     wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
-    // A new pty behind the same link (the kernel may reuse the pts number).
-    assert_eq!(mock.snapshot().reconnects, 1);
+    // A new pty behind the same link (the kernel may reuse the pts number). The
+    // mock publishes its snapshot every 20 ms, so give it a moment.
+    until_snapshot(&mock, "pty recreated once", |s| s.reconnects == 1).await;
     // Samples from the new connection: link_seq keeps counting, the connection generation moved on.
     let after = loop {
         let s = next_samples(&mut rx, 1).await[0];
@@ -183,8 +195,7 @@ async fn output_watchdog_fires_when_the_host_goes_silent() {
     })
     .await
     .expect("joins");
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    assert_eq!(mock.snapshot().outputs, [10_000, 20_000, 30_000, 40_000]);
+    until_snapshot(&mock, "outputs commanded", |s| s.outputs == [10_000, 20_000, 30_000, 40_000]).await;
     // Silence: within the 100 ms timeout plus the mock's 20 ms snapshot period, outputs go to 0.
     let mut tripped = false;
     for _ in 0..50 {
@@ -231,12 +242,10 @@ async fn shutdown_leaves_the_outputs_safe() {
     assert_eq!(counts[1], limit);
     assert_eq!(counts[2], 0);
     assert_eq!(counts[3], 0);
-    tokio::time::sleep(Duration::from_millis(60)).await;
-    assert_eq!(mock.snapshot().outputs, counts);
+    until_snapshot(&mock, "outputs commanded", |s| s.outputs == counts).await;
     cancel.cancel();
     wait_state(&link, |s| matches!(s, LinkState::Stopped), 5).await;
-    tokio::time::sleep(Duration::from_millis(60)).await;
-    assert_eq!(mock.snapshot().outputs, [0; 4]);
+    until_snapshot(&mock, "outputs safe after shutdown", |s| s.outputs == [0; 4]).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
