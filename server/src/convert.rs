@@ -173,3 +173,46 @@ pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSam
         missed,
     }
 }
+
+/// A pose rebuilt from a run log record (for resuming streams older than the ring).
+pub fn logged_pose(
+    r: &crate::store::record::SampleRecord,
+    epoch: u64,
+    pose: &JointPose,
+    arm_m: Option<f64>,
+    calibration: &str,
+) -> pb::Pose {
+    let q = pose.quaternion();
+    let tip = pose.tip_position_m();
+    let at = UNIX_EPOCH + Duration::from_micros(r.acquired_us.max(0) as u64);
+    let flags: Vec<pb::ChannelFlags> = r
+        .quality
+        .iter()
+        .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
+        .collect();
+    let model_default = calibration == "model-default";
+    pb::Pose {
+        sequence: r.sequence,
+        epoch,
+        acquired_time: Some(timestamp(at)),
+        host_time: Some(timestamp(at)),
+        inductance_h: r.inductance_h.to_vec(),
+        proximal: Some(bend(&pose.proximal)),
+        distal: Some(bend(&pose.distal)),
+        overall: Some(bend(&pose.overall)),
+        twist_rad: pose.twist_rad,
+        orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+        tip_position_m: Some(vec3(&tip)),
+        lateral_displacement_x_m: tip.x,
+        lateral_displacement_y_m: tip.y,
+        arm_tip_position_m: arm_m.map(|a| vec3(&pose.arm_tip_m(a))),
+        calibration_version: calibration.to_string(),
+        quality: Some(pb::PoseQuality {
+            ok: r.quality.iter().all(|q| *q == 0) && !model_default,
+            channel_flags: flags,
+            outside_calibrated_range: false,
+            model_default_calibration: model_default,
+            held: false,
+        }),
+    }
+}

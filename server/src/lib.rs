@@ -114,7 +114,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         return Err(ServerError::Config("reflection v1alpha did not build".into()));
     };
 
-    let api = JointApi::new(Arc::clone(&joints), shutdown.clone());
+    let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
     let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
     let auth = auth::Auth::new(config.tokens.clone());
     if !auth.enabled() {

@@ -22,12 +22,14 @@ use crate::joint::{JointRuntime, PoseEvent};
 pub struct JointApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     shutdown: CancellationToken,
+    store: Option<crate::store::Store>,
 }
 
 impl JointApi {
-    /// A service over `joints`; streams end when `shutdown` fires.
-    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, shutdown: CancellationToken) -> Self {
-        JointApi { joints, shutdown }
+    /// A service over `joints`; streams end when `shutdown` fires; resumes
+    /// older than the ring are back-filled from `store`'s run logs.
+    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, shutdown: CancellationToken, store: Option<crate::store::Store>) -> Self {
+        JointApi { joints, shutdown, store }
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
@@ -246,17 +248,36 @@ impl JointService for JointApi {
                 // Another server run: nothing of the old epoch can be replayed.
                 let _ = tx.try_send(Ok(gap(resume.last_sequence.saturating_add(1), u64::MAX, "server restarted (epoch changed)", 0)));
             } else {
-                let ring = j.ring.lock().map_err(|_| Status::internal("ring lock poisoned"))?;
-                let oldest = ring.front().map(|e| match e {
-                    PoseEvent::Pose(p) => p.sequence,
-                    PoseEvent::Gap { first, .. } => *first,
-                });
+                let (oldest, from_ring) = {
+                    let ring = j.ring.lock().map_err(|_| Status::internal("ring lock poisoned"))?;
+                    let oldest = ring.front().map(|e| match e {
+                        PoseEvent::Pose(p) => p.sequence,
+                        PoseEvent::Gap { first, .. } => *first,
+                    });
+                    (oldest, ring.iter().filter(|e| e.last_sequence() > resume.last_sequence).cloned().collect::<Vec<_>>())
+                };
                 if let Some(oldest) = oldest
                     && oldest > resume.last_sequence + 1
                 {
-                    backlog.push(PoseEvent::Gap { first: resume.last_sequence + 1, last: oldest - 1, reason: "not in the in-memory ring" });
+                    // Older than the ring: from the run log where the joint was recording, a gap elsewhere.
+                    let logged = match &self.store {
+                        Some(store) => backfill(store, &j, resume.last_sequence + 1, oldest - 1).await?,
+                        None => Vec::new(),
+                    };
+                    let mut next = resume.last_sequence + 1;
+                    for ev in logged {
+                        let seq = ev.last_sequence();
+                        if seq > next {
+                            backlog.push(PoseEvent::Gap { first: next, last: seq - 1, reason: "not in the in-memory ring or a run log" });
+                        }
+                        next = seq + 1;
+                        backlog.push(ev);
+                    }
+                    if next < oldest {
+                        backlog.push(PoseEvent::Gap { first: next, last: oldest - 1, reason: "not in the in-memory ring or a run log" });
+                    }
                 }
-                backlog.extend(ring.iter().filter(|e| e.last_sequence() > resume.last_sequence).cloned());
+                backlog.extend(from_ring);
                 last_sent = resume.last_sequence;
             }
         }
@@ -347,6 +368,54 @@ impl JointService for JointApi {
         j.link.reconnect().await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ReconnectDeviceResponse {}))
     }
+}
+
+/// Poses with sequence numbers in [first, last] rebuilt from the joint's run
+/// logs of this epoch (at most 100 000, to bound the memory of one resume).
+async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, last: u64) -> Result<Vec<PoseEvent>, ServerError> {
+    use crate::store::record::decode_block;
+    let filter = crate::store::RunFilter { joint: Some(j.config.name.clone()), ..Default::default() };
+    let runs = store.list_runs(&filter, 50, None).await?;
+    let mut out = Vec::new();
+    let h = j.config.geometry.cable_length_m;
+    // Newest runs first; sequences only mean something within this server run.
+    for run in runs.iter().rev() {
+        if run.started_at_us < (j.epoch as i64) {
+            continue;
+        }
+        let calibration =
+            serde_json::from_str::<Vec<String>>(&run.calibration_versions).ok().and_then(|v| v.into_iter().last()).unwrap_or_default();
+        let mut after = first as i64 - 1 - 256;
+        loop {
+            let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
+            if blocks.is_empty() {
+                break;
+            }
+            for (block_first, data) in blocks {
+                after = block_first;
+                for r in decode_block(&data).filter(|r| r.sequence >= first && r.sequence <= last) {
+                    let [ua, va, ub, vb] = r.bends_rad;
+                    let Ok(pose) = bellows_model::kinematics::JointPose::from_halves(
+                        bellows_model::kinematics::Bend { u_rad: ub, v_rad: vb },
+                        bellows_model::kinematics::Bend { u_rad: ua, v_rad: va },
+                        h,
+                    ) else {
+                        continue;
+                    };
+                    out.push(PoseEvent::Pose(Arc::new(convert::logged_pose(&r, j.epoch, &pose, j.config.arm_length_m, &calibration))));
+                    if out.len() >= 100_000 {
+                        return Ok(out);
+                    }
+                }
+                if block_first as u64 > last {
+                    break;
+                }
+            }
+        }
+    }
+    out.sort_by_key(|e| e.last_sequence());
+    out.dedup_by_key(|e| e.last_sequence());
+    Ok(out)
 }
 
 fn state_word(j: &JointRuntime) -> String {
