@@ -20,6 +20,7 @@
 //! ```
 
 pub mod cantilever;
+pub mod control;
 pub mod design;
 pub mod error;
 pub mod estimator;
