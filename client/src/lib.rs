@@ -324,6 +324,11 @@ impl Client {
         self.channel.clone()
     }
 
+    /// A typed RunService client on the same connection and token.
+    pub fn runs(&self) -> bellows_proto::v1::run_service_client::RunServiceClient<InterceptedService<Channel, TokenInterceptor>> {
+        bellows_proto::v1::run_service_client::RunServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())
+    }
+
     /// The token interceptor, to build clients of other services on [`Client::channel`].
     pub fn interceptor(&self) -> TokenInterceptor {
         self.interceptor.clone()

@@ -2,7 +2,6 @@
 
 use bellows_client::ClientError;
 use bellows_proto::v1 as pb;
-use bellows_proto::v1::run_service_client::RunServiceClient;
 use clap::{Args, Subcommand};
 use serde_json::json;
 
@@ -130,7 +129,7 @@ fn parse_time(s: &str) -> Result<prost_types::Timestamp, ClientError> {
 
 pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
     let c = s.connect().await?;
-    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    let mut runs = c.runs();
     match cmd {
         RunsCommand::Start { joint, label, notes, json } => {
             let r = runs.start_run(pb::StartRunRequest { joint, label, notes }).await?.into_inner().run.unwrap_or_default();
