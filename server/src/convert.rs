@@ -120,17 +120,41 @@ pub fn pose_to_proto(
     outside_range: bool,
     held: bool,
 ) -> pb::Pose {
-    let q = pose.quaternion();
-    let tip = pose.tip_position_m();
     let channel_flags: Vec<pb::ChannelFlags> =
         sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
     let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
+    let quality = pb::PoseQuality {
+        ok: sensor_ok && !outside_range && !cal.model_default && !held,
+        channel_flags,
+        outside_calibrated_range: outside_range,
+        model_default_calibration: cal.model_default,
+        held,
+    };
+    let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
+    pose_message(sequence, epoch, acquired, host_time, inductance_h, pose, arm_tip, &cal.version, quality)
+}
+
+/// The parts of a pose message every source of estimates shares.
+#[allow(clippy::too_many_arguments)]
+fn pose_message(
+    sequence: u64,
+    epoch: u64,
+    acquired: SystemTime,
+    host_time: SystemTime,
+    inductance_h: Vec<f64>,
+    pose: &JointPose,
+    arm_tip: Option<Vector3<f64>>,
+    calibration_version: &str,
+    quality: pb::PoseQuality,
+) -> pb::Pose {
+    let q = pose.quaternion();
+    let tip = pose.tip_position_m();
     pb::Pose {
         sequence,
         epoch,
         acquired_time: Some(timestamp(acquired)),
         host_time: Some(timestamp(host_time)),
-        inductance_h: sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect(),
+        inductance_h,
         proximal: Some(bend(&pose.proximal)),
         distal: Some(bend(&pose.distal)),
         overall: Some(bend(&pose.overall)),
@@ -140,14 +164,8 @@ pub fn pose_to_proto(
         lateral_displacement_x_m: tip.x,
         lateral_displacement_y_m: tip.y,
         arm_tip_position_m: arm_tip.as_ref().map(vec3),
-        calibration_version: cal.version.clone(),
-        quality: Some(pb::PoseQuality {
-            ok: sensor_ok && !outside_range && !cal.model_default && !held,
-            channel_flags,
-            outside_calibrated_range: outside_range,
-            model_default_calibration: cal.model_default,
-            held,
-        }),
+        calibration_version: calibration_version.to_string(),
+        quality: Some(quality),
     }
 }
 
@@ -182,8 +200,6 @@ pub fn logged_pose(
     arm_m: Option<f64>,
     calibration: &str,
 ) -> pb::Pose {
-    let q = pose.quaternion();
-    let tip = pose.tip_position_m();
     let at = UNIX_EPOCH + Duration::from_micros(r.acquired_us.max(0) as u64);
     let flags: Vec<pb::ChannelFlags> = r
         .quality
@@ -191,28 +207,12 @@ pub fn logged_pose(
         .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
         .collect();
     let model_default = calibration == "model-default";
-    pb::Pose {
-        sequence: r.sequence,
-        epoch,
-        acquired_time: Some(timestamp(at)),
-        host_time: Some(timestamp(at)),
-        inductance_h: r.inductance_h.to_vec(),
-        proximal: Some(bend(&pose.proximal)),
-        distal: Some(bend(&pose.distal)),
-        overall: Some(bend(&pose.overall)),
-        twist_rad: pose.twist_rad,
-        orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
-        tip_position_m: Some(vec3(&tip)),
-        lateral_displacement_x_m: tip.x,
-        lateral_displacement_y_m: tip.y,
-        arm_tip_position_m: arm_m.map(|a| vec3(&pose.arm_tip_m(a))),
-        calibration_version: calibration.to_string(),
-        quality: Some(pb::PoseQuality {
-            ok: r.quality.iter().all(|q| *q == 0) && !model_default,
-            channel_flags: flags,
-            outside_calibrated_range: false,
-            model_default_calibration: model_default,
-            held: false,
-        }),
-    }
+    let quality = pb::PoseQuality {
+        ok: r.quality.iter().all(|q| *q == 0) && !model_default,
+        channel_flags: flags,
+        outside_calibrated_range: false,
+        model_default_calibration: model_default,
+        held: false,
+    };
+    pose_message(r.sequence, epoch, at, at, r.inductance_h.to_vec(), pose, arm_m.map(|a| pose.arm_tip_m(a)), calibration, quality)
 }

@@ -394,14 +394,7 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
             for (block_first, data) in blocks {
                 after = block_first;
                 for r in decode_block(&data).filter(|r| r.sequence >= first && r.sequence <= last) {
-                    let [ua, va, ub, vb] = r.bends_rad;
-                    let Ok(pose) = bellows_model::kinematics::JointPose::from_halves(
-                        bellows_model::kinematics::Bend { u_rad: ub, v_rad: vb },
-                        bellows_model::kinematics::Bend { u_rad: ua, v_rad: va },
-                        h,
-                    ) else {
-                        continue;
-                    };
+                    let Some(pose) = r.pose(h) else { continue };
                     out.push(PoseEvent::Pose(Arc::new(convert::logged_pose(&r, j.epoch, &pose, j.config.arm_length_m, &calibration))));
                     if out.len() >= 100_000 {
                         return Ok(out);

@@ -85,18 +85,11 @@ async fn imu_error(store: &Store, run: &Run) -> Result<(Option<f64>, i64), Serve
         for (first, data) in blocks {
             after = first;
             for r in decode_block(&data) {
-                let [ua, va, ub, vb] = r.bends_rad;
                 let [x, y, z, w] = r.imu;
-                if ![ua, va, ub, vb, x, y, z, w].iter().all(|v| v.is_finite()) {
+                if ![x, y, z, w].iter().all(|v| v.is_finite()) {
                     continue;
                 }
-                let Ok(pose) = bellows_model::kinematics::JointPose::from_halves(
-                    bellows_model::kinematics::Bend { u_rad: ub, v_rad: vb },
-                    bellows_model::kinematics::Bend { u_rad: ua, v_rad: va },
-                    h,
-                ) else {
-                    continue;
-                };
+                let Some(pose) = r.pose(h) else { continue };
                 let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
                 let truth = q * nalgebra::Vector3::z();
                 let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);

@@ -95,6 +95,19 @@ impl SampleRecord {
     }
 }
 
+impl SampleRecord {
+    /// The joint pose of the stored estimate (cable length `h_m`), if the sample had one.
+    pub fn pose(&self, h_m: f64) -> Option<bellows_model::kinematics::JointPose> {
+        let [ua, va, ub, vb] = self.bends_rad;
+        bellows_model::kinematics::JointPose::from_halves(
+            bellows_model::kinematics::Bend { u_rad: ub, v_rad: vb },
+            bellows_model::kinematics::Bend { u_rad: ua, v_rad: va },
+            h_m,
+        )
+        .ok()
+    }
+}
+
 /// Splits a block's blob into records; a blob of the wrong size yields nothing past the damage.
 pub fn decode_block(data: &[u8]) -> impl Iterator<Item = SampleRecord> + '_ {
     data.chunks_exact(LEN).filter_map(SampleRecord::decode)
