@@ -144,6 +144,9 @@ async fn a_subscriber_resumes_from_the_ring_without_loss() {
     for w in resumed.windows(2) {
         assert_eq!(w[1].0, w[0].0 + 1);
     }
+    // A resume point beyond anything this epoch has numbered is refused, not trusted.
+    let e = c.stream_pose("joint0", StreamOptions::default(), Some((epoch, u64::MAX))).await.expect_err("beyond the newest");
+    assert!(matches!(e, ClientError::InvalidArgument(ref m) if m.contains("beyond the newest")), "{e}");
     // From another epoch (a restarted server) the client is told exactly that.
     let mut s = c.stream_pose("joint0", StreamOptions::default(), Some((epoch - 1, 10))).await.expect("stream");
     match collect(&mut s, 1).await.remove(0) {

@@ -244,6 +244,14 @@ impl JointService for JointApi {
         let mut backlog = Vec::new();
         let mut last_sent = 0;
         if let Some(resume) = req.resume {
+            let newest = j.last_sequence.load(Ordering::Relaxed);
+            if resume.epoch == j.epoch && resume.last_sequence > newest {
+                return Err(ServerError::InvalidArgument(format!(
+                    "resume point {} is beyond the newest sequence {newest} of this epoch",
+                    resume.last_sequence
+                ))
+                .into());
+            }
             if resume.epoch != j.epoch {
                 // Another server run: nothing of the old epoch can be replayed.
                 let _ = tx.try_send(Ok(gap(resume.last_sequence.saturating_add(1), u64::MAX, "server restarted (epoch changed)", 0)));
@@ -256,15 +264,16 @@ impl JointService for JointApi {
                     });
                     (oldest, ring.iter().filter(|e| e.last_sequence() > resume.last_sequence).cloned().collect::<Vec<_>>())
                 };
+                let from = resume.last_sequence.saturating_add(1);
                 if let Some(oldest) = oldest
-                    && oldest > resume.last_sequence + 1
+                    && oldest > from
                 {
                     // Older than the ring: from the run log where the joint was recording, a gap elsewhere.
                     let logged = match &self.store {
-                        Some(store) => backfill(store, &j, resume.last_sequence + 1, oldest - 1).await?,
+                        Some(store) => backfill(store, &j, from, oldest - 1).await?,
                         None => Vec::new(),
                     };
-                    let mut next = resume.last_sequence + 1;
+                    let mut next = from;
                     for ev in logged {
                         let seq = ev.last_sequence();
                         if seq > next {
@@ -385,7 +394,8 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
         }
         let calibration =
             serde_json::from_str::<Vec<String>>(&run.calibration_versions).ok().and_then(|v| v.into_iter().last()).unwrap_or_default();
-        let mut after = first as i64 - 1 - 256;
+        // The block holding `first` may start up to 255 sequences before it.
+        let mut after = i64::try_from(first).unwrap_or(i64::MAX).saturating_sub(257);
         loop {
             let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
             if blocks.is_empty() {
