@@ -88,6 +88,8 @@ pub struct MockDevice {
     thread: Option<std::thread::JoinHandle<()>>,
     link: PathBuf,
     imu_link: PathBuf,
+    /// Symlinks this mock created, removed when it stops.
+    created_links: Vec<PathBuf>,
 }
 
 /// A pty whose slave the host opens; we keep only the master.
@@ -125,6 +127,7 @@ impl MockDevice {
         let imu_pty = open_pty()?;
         relink(opts.link.as_deref(), &link_pty.slave_path)?;
         relink(opts.imu_link.as_deref(), &imu_pty.slave_path)?;
+        let created_links: Vec<PathBuf> = [opts.link.clone(), opts.imu_link.clone()].into_iter().flatten().collect();
         let link = opts.link.clone().unwrap_or_else(|| link_pty.slave_path.clone());
         let imu_link = opts.imu_link.clone().unwrap_or_else(|| imu_pty.slave_path.clone());
         let snapshot = Arc::new(Mutex::new(MockSnapshot {
@@ -136,7 +139,7 @@ impl MockDevice {
         let snap = Arc::clone(&snapshot);
         let thread =
             std::thread::Builder::new().name("bellows-mock".into()).spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap))?;
-        Ok(MockDevice { control: tx, snapshot, thread: Some(thread), link, imu_link })
+        Ok(MockDevice { control: tx, snapshot, thread: Some(thread), link, imu_link, created_links })
     }
 
     /// Path the host opens for the bridge (the link, or the pty slave).
@@ -160,11 +163,15 @@ impl MockDevice {
         self.snapshot.lock().map(|s| s.clone()).unwrap_or_default()
     }
 
-    /// Stops the thread and closes the ptys.
+    /// Stops the thread, closes the ptys and removes the links it made, so
+    /// that nothing opens a dead pty through them later.
     pub fn stop(&mut self) {
         let _ = self.control.send(None);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
+        }
+        for l in self.created_links.drain(..) {
+            let _ = std::fs::remove_file(l);
         }
     }
 }
