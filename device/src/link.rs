@@ -703,7 +703,7 @@ impl Conn {
             let seq = self.send(msg).await?;
             let deadline = tokio::time::Instant::now() + self.request_timeout;
             loop {
-                if let Some(i) = self.replies.iter().position(|(_, m)| answers(msg, seq, m)) {
+                if let Some(i) = self.replies.iter().position(|(_, m)| m.answers(msg, seq)) {
                     let (_, reply) = self.replies.remove(i);
                     if let BridgeMessage::Error { code, detail, .. } = reply {
                         return Err(DeviceError::Refused { command: what, code, detail });
@@ -725,17 +725,6 @@ impl Conn {
             debug!(port = %self.path, what, "no reply, resending");
         }
         Err(DeviceError::Timeout(what))
-    }
-}
-
-/// Whether `reply` answers `msg` sent with sequence `seq`.
-fn answers(msg: &HostMessage, seq: u16, reply: &BridgeMessage) -> bool {
-    match reply {
-        BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
-        BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
-        BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
-        BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
-        BridgeMessage::Sample(_) => false,
     }
 }
 

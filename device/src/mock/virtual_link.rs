@@ -83,13 +83,7 @@ impl VirtualLink {
     pub fn request(&mut self, msg: &HostMessage, what: &'static str) -> Result<BridgeMessage, DeviceError> {
         let seq = self.send(msg);
         for _ in 0..100 {
-            let found = self.inbox.iter().position(|m| match m {
-                BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
-                BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
-                BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
-                BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
-                _ => false,
-            });
+            let found = self.inbox.iter().position(|m| m.answers(msg, seq));
             if let Some(i) = found {
                 let reply = self.inbox.remove(i);
                 if let BridgeMessage::Error { code, detail, .. } = reply {

@@ -296,6 +296,17 @@ impl HostMessage {
 }
 
 impl BridgeMessage {
+    /// Whether this message answers `msg`, sent in the frame with sequence `seq`.
+    pub fn answers(&self, msg: &HostMessage, seq: u16) -> bool {
+        match self {
+            BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
+            BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
+            BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
+            BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
+            BridgeMessage::Sample(_) => false,
+        }
+    }
+
     /// Type code.
     pub fn kind(&self) -> u8 {
         match self {
