@@ -24,6 +24,7 @@ pub mod control;
 pub mod design;
 pub mod error;
 pub mod estimator;
+pub mod experiment;
 pub mod fit;
 pub mod geometry;
 pub mod inductance;

@@ -6,6 +6,7 @@
 //! Exit codes: 0 success, 1 failure, 2 usage or invalid argument, 3 server
 //! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
+mod experiment_cmd;
 mod model_cmd;
 mod plot;
 mod runs_cmd;
@@ -41,6 +42,9 @@ enum Command {
     /// The joint's device: LDC1614 configuration, reconnect.
     #[command(subcommand)]
     Device(server_cmd::DeviceCommand),
+    /// The paper's experiments on the simulated joint, in virtual time.
+    #[command(subcommand)]
+    Experiment(experiment_cmd::ExperimentCommand),
     /// Run logs: start, stop, list, show, read, delete.
     #[command(subcommand)]
     Runs(runs_cmd::RunsCommand),
@@ -53,6 +57,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Model(cmd) => model_cmd::run(cmd).map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
+        Command::Experiment(c) => match c {
+            experiment_cmd::ExperimentCommand::Calibrate(a) => experiment_cmd::run_calibrate(a),
+            experiment_cmd::ExperimentCommand::Lateral(a) => experiment_cmd::run_lateral(a),
+            experiment_cmd::ExperimentCommand::Track(a) => experiment_cmd::run_track(a),
+        }
+        .map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
         Command::Joints(a) => server_cmd::run(server_cmd::joints(&cli.server, a)),
         Command::Joint(a) => server_cmd::run(server_cmd::joint(&cli.server, a)),
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),

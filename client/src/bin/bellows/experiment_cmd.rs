@@ -1,0 +1,291 @@
+//! `bellows experiment …`: the paper's Section IV experiments on the
+//! simulated joint, in virtual time, through the model's own estimator, fit
+//! and controller (docs/experiments.md).
+
+use anyhow::{Result, bail};
+use bellows_model::experiment::calibrate::{self, Calibrator, CaptureOptions, PAPER_RMSE_DEG};
+use bellows_model::experiment::lateral::{self, LateralOptions, PAPER_V_ERR_DEG, PAPER_X_ERR_MM};
+use bellows_model::experiment::track::{self, Feedback, TrackOptions, TrackReport};
+use bellows_model::experiment::{Rig, calibrate::CalibrateReport};
+use bellows_model::sim::joint::{DEFAULT_SEED, SimConfig};
+use clap::{Args, Subcommand, ValueEnum};
+use serde_json::{Value, json};
+
+#[derive(Debug, Subcommand)]
+pub enum ExperimentCommand {
+    /// Table III: calibration over five payloads, verified on separate data.
+    Calibrate(CalibrateArgs),
+    /// Table IV: a lateral tip force, the end levelled; x and v errors.
+    Lateral(LateralArgs),
+    /// Table V: step tracking with inductance or IMU feedback.
+    Track(TrackArgs),
+}
+
+#[derive(Debug, Args, Clone)]
+pub struct CommonArgs {
+    /// Seed of the simulated joint (its build errors and all noise).
+    #[arg(long, default_value_t = DEFAULT_SEED)]
+    seed: u64,
+    /// Seconds of calibration sequence per payload (the paper's 11 minutes over five payloads: 132).
+    #[arg(long, default_value_t = 132.0)]
+    calibration_seconds: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct LateralArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Tip force towards bellows 1, newtons.
+    #[arg(long, default_value_t = 90.0)]
+    force_n: f64,
+    /// Repetitions.
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FeedbackArg {
+    Inductance,
+    Imu,
+}
+
+#[derive(Debug, Args)]
+pub struct TrackArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Payload at the end of the arm, kilograms (the paper: 0 or 9).
+    #[arg(long, default_value_t = 0.0)]
+    payload_kg: f64,
+    /// Feedback source.
+    #[arg(long, value_enum, default_value_t = FeedbackArg::Inductance)]
+    feedback: FeedbackArg,
+    /// Run both feedback types and compare them step by step (paired t-test).
+    #[arg(long)]
+    compare: bool,
+    /// Steps in the sequence.
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    /// Times the sequence runs.
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Run a shortened version on a live bellowsd over gRPC instead (needs --server).
+    #[arg(long)]
+    realtime: bool,
+}
+
+impl FeedbackArg {
+    fn feedback(self) -> Feedback {
+        match self {
+            FeedbackArg::Inductance => Feedback::Inductance,
+            FeedbackArg::Imu => Feedback::Imu,
+        }
+    }
+}
+
+fn capture_options(c: &CommonArgs) -> CaptureOptions {
+    CaptureOptions { seconds_per_payload: c.calibration_seconds, ..Default::default() }
+}
+
+fn sim(c: &CommonArgs) -> SimConfig {
+    SimConfig { seed: c.seed, ..Default::default() }
+}
+
+/// Calibrates a fresh simulated joint as Section IV-A does.
+fn calibrated_rig(c: &CommonArgs) -> Result<(Rig, CalibrateReport, f64)> {
+    let s = sim(c);
+    let (rig, report) = calibrate::run(&s, &capture_options(c))?;
+    Ok((rig, report, s.geometry.cable_length_m))
+}
+
+fn print(json: bool, value: &Value, text: impl FnOnce()) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(value)?);
+    } else {
+        text();
+    }
+    Ok(())
+}
+
+pub fn run_calibrate(a: CalibrateArgs) -> Result<()> {
+    let (_, r, _) = calibrated_rig(&a.common)?;
+    let (p1, p2, p3) = PAPER_RMSE_DEG;
+    let v = json!({
+        "rmse_deg": {"one_variable": r.one_variable_deg, "two_variable": r.two_variable_deg, "two_variable_degree3": r.two_variable_degree3_deg},
+        "paper_rmse_deg": {"one_variable": p1, "two_variable": p2, "two_variable_degree3": p3},
+        "fit_samples": r.fit_samples,
+        "verify_samples": r.verify_samples,
+        "payloads_kg": calibrate::PAPER_PAYLOADS_KG,
+        "sample_rate_hz": 1.0 / CaptureOptions::default().sample_period_s,
+    });
+    print(a.common.json, &v, || {
+        println!("Table III on the simulated joint: orientation RMSE on separate verification data");
+        println!("  ({} fit samples, {} verification samples, payloads 0/2.3/4.5/6.8/9 kg, 20 Hz)", r.fit_samples, r.verify_samples);
+        println!("{:<40} {:>10} {:>10}", "polynomials", "RMSE (°)", "paper");
+        println!("{:<40} {:>10.3} {:>10.2}", "one-variable, 4th order", r.one_variable_deg, p1);
+        println!("{:<40} {:>10.3} {:>10.2}", "two-variable, 4th order", r.two_variable_deg, p2);
+        println!("{:<40} {:>10.3} {:>10.2}", "two-variable, 3rd order", r.two_variable_degree3_deg, p3);
+    })
+}
+
+pub fn run_lateral(a: LateralArgs) -> Result<()> {
+    let (mut rig, cal, h) = calibrated_rig(&a.common)?;
+    let opts = LateralOptions { force_n: a.force_n, repeats: a.repeats, ..Default::default() };
+    let r = lateral::lateral(&mut rig, &Calibrator::TwoVariable(cal.calibration), h, &opts)?;
+    let m = |f: fn(&lateral::LateralRun) -> f64| r.mean_sd(f).0;
+    let s = |f: fn(&lateral::LateralRun) -> f64| r.mean_sd(f).1;
+    let v = json!({
+        "x_err_mm": {
+            "inductance_entire": m(|r| r.x_inductance_entire_mm), "inductance_final": m(|r| r.x_inductance_final_mm),
+            "imu_entire": m(|r| r.x_imu_entire_mm), "imu_final": m(|r| r.x_imu_final_mm),
+        },
+        "x_err_sd_mm": {
+            "inductance_entire": s(|r| r.x_inductance_entire_mm), "inductance_final": s(|r| r.x_inductance_final_mm),
+            "imu_entire": s(|r| r.x_imu_entire_mm), "imu_final": s(|r| r.x_imu_final_mm),
+        },
+        "x_mean_err_mm": {
+            "inductance_entire": m(|r| r.x_mean_mm[0]), "inductance_final": m(|r| r.x_mean_mm[1]),
+            "imu_entire": m(|r| r.x_mean_mm[2]), "imu_final": m(|r| r.x_mean_mm[3]),
+        },
+        "v_err_deg": {"inductance_entire": m(|r| r.v_inductance_entire_deg), "inductance_final": m(|r| r.v_inductance_final_deg)},
+        "paper_x_err_mm": {
+            "imu_entire": PAPER_X_ERR_MM[0], "imu_final": PAPER_X_ERR_MM[1],
+            "inductance_entire": PAPER_X_ERR_MM[2], "inductance_final": PAPER_X_ERR_MM[3],
+        },
+        "paper_x_mean_err_mm": {"inductance_final": -1.27, "imu_final": -14.1},
+        "paper_v_err_deg": {"inductance_entire": PAPER_V_ERR_DEG[0], "inductance_final": PAPER_V_ERR_DEG[1]},
+        "final_displacement_mm": m(|r| r.final_displacement_mm),
+        "final_tilt_deg": m(|r| r.final_tilt_deg),
+        "force_n": a.force_n,
+        "repeats": a.repeats,
+    });
+    print(a.common.json, &v, || {
+        println!(
+            "Table IV on the simulated joint: {:.1} N towards bellows 1, levelled to {:.2}°, {:.1} mm displaced ({} repetitions)",
+            a.force_n,
+            m(|r| r.final_tilt_deg),
+            m(|r| r.final_displacement_mm),
+            a.repeats
+        );
+        println!("{:<30} {:>16} {:>16} {:>10} {:>10}", "estimate (RMS error)", "IMU only", "inductance", "paper IMU", "paper ind.");
+        let row = |name: &str, imu: (f64, f64), ind: (f64, f64), p: (f64, f64)| {
+            println!("{:<30} {:>8.2} (SD {:.2}) {:>8.2} (SD {:.2}) {:>10.2} {:>10.2}", name, imu.0, imu.1, ind.0, ind.1, p.0, p.1)
+        };
+        row(
+            "x (mm), entire test",
+            r.mean_sd(|r| r.x_imu_entire_mm),
+            r.mean_sd(|r| r.x_inductance_entire_mm),
+            (PAPER_X_ERR_MM[0], PAPER_X_ERR_MM[2]),
+        );
+        row(
+            "x (mm), final condition",
+            r.mean_sd(|r| r.x_imu_final_mm),
+            r.mean_sd(|r| r.x_inductance_final_mm),
+            (PAPER_X_ERR_MM[1], PAPER_X_ERR_MM[3]),
+        );
+        println!(
+            "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
+            "v (°), entire test",
+            "truth",
+            m(|r| r.v_inductance_entire_deg),
+            s(|r| r.v_inductance_entire_deg),
+            "truth",
+            PAPER_V_ERR_DEG[0]
+        );
+        println!(
+            "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
+            "v (°), final condition",
+            "truth",
+            m(|r| r.v_inductance_final_deg),
+            s(|r| r.v_inductance_final_deg),
+            "truth",
+            PAPER_V_ERR_DEG[1]
+        );
+        println!(
+            "signed mean x error, final: inductance {:.2} mm (paper −1.27), IMU {:.2} mm (paper −14.1)",
+            m(|r| r.x_mean_mm[1]),
+            m(|r| r.x_mean_mm[3])
+        );
+    })
+}
+
+fn track_json(r: &TrackReport) -> Value {
+    let paper = track::paper_table5(r.payload_kg, r.feedback);
+    json!({
+        "payload_kg": r.payload_kg,
+        "feedback": r.feedback.name(),
+        "first_5s_rms_deg": r.first_5s_rms_deg,
+        "first_5s_sd_deg": r.first_5s_sd_deg,
+        "last_5s_rms_deg": r.last_5s_rms_deg,
+        "last_5s_sd_deg": r.last_5s_sd_deg,
+        "first_5s_true_rms_deg": r.first_5s_true_rms_deg,
+        "last_5s_true_rms_deg": r.last_5s_true_rms_deg,
+        "paper_first_5s_rms_deg": paper.map(|p| p.0),
+        "paper_last_5s_rms_deg": paper.map(|p| p.1),
+        "steps": r.steps.len(),
+        "held_ticks": r.held_ticks,
+        "saturated_ticks": r.saturated_ticks,
+        "loop_period_ms": 15.0,
+        "sensor_rate_hz": 1.0 / 0.015,
+    })
+}
+
+fn print_track(r: &TrackReport) {
+    let paper = track::paper_table5(r.payload_kg, r.feedback);
+    let p = |k: usize| paper.map_or("—".to_string(), |p| format!("{:.2}", if k == 0 { p.0 } else { p.1 }));
+    println!("Table V, {} kg, {} feedback ({} steps): RMS tracking error per step (°)", r.payload_kg, r.feedback.name(), r.steps.len());
+    println!("{:<18} {:>18} {:>14} {:>8}", "period", "vs IMU", "vs true pose", "paper");
+    println!(
+        "{:<18} {:>8.2} (SD {:>5.2}) {:>14.2} {:>8}",
+        "first 5 seconds",
+        r.first_5s_rms_deg,
+        r.first_5s_sd_deg,
+        r.first_5s_true_rms_deg,
+        p(0)
+    );
+    println!(
+        "{:<18} {:>8.2} (SD {:>5.2}) {:>14.2} {:>8}",
+        "last 5 seconds",
+        r.last_5s_rms_deg,
+        r.last_5s_sd_deg,
+        r.last_5s_true_rms_deg,
+        p(1)
+    );
+}
+
+pub fn run_track(a: TrackArgs) -> Result<()> {
+    if a.realtime {
+        bail!("--realtime needs a server: give --server ADDR (see `bellows experiment track --help`)");
+    }
+    let (rig, cal, h) = calibrated_rig(&a.common)?;
+    let cal = Calibrator::TwoVariable(cal.calibration);
+    let opts = |fb| TrackOptions { steps: a.steps, repeats: a.repeats, ..TrackOptions::paper(a.payload_kg, fb) };
+    if a.compare {
+        let ind = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Inductance))?;
+        let imu = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Imu))?;
+        let c = track::compare(&ind, &imu);
+        let v = json!({"inductance": track_json(&ind), "imu": track_json(&imu), "paired_t": c});
+        return print(a.common.json, &v, || {
+            print_track(&ind);
+            print_track(&imu);
+            for (name, t) in [("first 5 s", c.first_5s), ("last 5 s", c.last_5s)] {
+                if let Some(t) = t {
+                    println!(
+                        "paired t-test, {name}: inductance − IMU = {:+.3}°, t = {:.2}, df = {}, p = {:.3}",
+                        t.mean_difference, t.t, t.df, t.p
+                    );
+                }
+            }
+        });
+    }
+    let r = track::track(&mut rig.clone(), &cal, h, &opts(a.feedback.feedback()))?;
+    print(a.common.json, &track_json(&r), || print_track(&r))
+}
