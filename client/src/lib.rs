@@ -193,6 +193,27 @@ pub struct JointInfo {
     pub last_sequence: u64,
     /// Device path.
     pub device_path: String,
+    /// Who holds the control lease ("" when nobody).
+    pub control_holder: String,
+    /// Loop timing of the running or last control session.
+    pub control_timing: Option<ControlTiming>,
+}
+
+/// Control loop timing, microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ControlTiming {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks more than a period late.
+    pub overruns: u64,
+    /// Tick lateness p50.
+    pub jitter_p50_us: f64,
+    /// Tick lateness p99.
+    pub jitter_p99_us: f64,
+    /// Sample arrival → regulator command written, p50.
+    pub sample_to_command_p50_us: f64,
+    /// Sample arrival → regulator command written, p99.
+    pub sample_to_command_p99_us: f64,
 }
 
 impl From<pb::Joint> for JointInfo {
@@ -213,6 +234,15 @@ impl From<pb::Joint> for JointInfo {
             epoch: j.epoch,
             last_sequence: j.last_sequence,
             device_path: j.device_path,
+            control_holder: j.control_holder,
+            control_timing: j.control_timing.map(|t| ControlTiming {
+                ticks: t.ticks,
+                overruns: t.overruns,
+                jitter_p50_us: t.jitter_p50_us,
+                jitter_p99_us: t.jitter_p99_us,
+                sample_to_command_p50_us: t.sample_to_command_p50_us,
+                sample_to_command_p99_us: t.sample_to_command_p99_us,
+            }),
         }
     }
 }
@@ -329,6 +359,46 @@ impl Client {
         bellows_proto::v1::run_service_client::RunServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())
     }
 
+    /// A typed ControlService client on the same connection and token.
+    pub fn control(&self) -> ControlClient {
+        bellows_proto::v1::control_service_client::ControlServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())
+    }
+
+    /// Opens a control session on `joint` (taking its lease); `setpoint` as
+    /// (u, v) radians, or `None` to hold where the joint is.
+    pub async fn open_control(
+        &self,
+        joint: &str,
+        feedback: pb::FeedbackSource,
+        setpoint: Option<(f64, f64)>,
+        label: &str,
+    ) -> Result<ControlSession, ClientError> {
+        ControlSession::open(self.control(), joint, feedback, setpoint, label).await
+    }
+
+    /// Open-loop pressures P1…P4 in pascals; returns what was commanded after clamping.
+    pub async fn set_pressures(&self, joint: &str, pressures_pa: [f64; 4]) -> Result<Vec<f64>, ClientError> {
+        let r = self.control().set_pressures(pb::SetPressuresRequest { joint: joint.into(), pressures_pa: pressures_pa.to_vec() }).await?;
+        Ok(r.into_inner().pressures_pa)
+    }
+
+    /// Ends any session on `joint` and puts it in its safe state.
+    pub async fn stop_control(&self, joint: &str) -> Result<pb::StopResponse, ClientError> {
+        Ok(self.control().stop(pb::StopRequest { joint: joint.into() }).await?.into_inner())
+    }
+
+    /// The joint's controller configuration.
+    pub async fn controller_config(&self, joint: &str) -> Result<pb::ControllerConfig, ClientError> {
+        let r = self.control().get_controller_config(pb::GetControllerConfigRequest { joint: joint.into() }).await?;
+        r.into_inner().config.ok_or_else(|| ClientError::Other { code: Code::Internal, message: "no config in the reply".into() })
+    }
+
+    /// Replaces the joint's controller configuration (validated by the server).
+    pub async fn set_controller_config(&self, joint: &str, config: pb::ControllerConfig) -> Result<pb::ControllerConfig, ClientError> {
+        let r = self.control().set_controller_config(pb::SetControllerConfigRequest { joint: joint.into(), config: Some(config) }).await?;
+        r.into_inner().config.ok_or_else(|| ClientError::Other { code: Code::Internal, message: "no config in the reply".into() })
+    }
+
     /// The token interceptor, to build clients of other services on [`Client::channel`].
     pub fn interceptor(&self) -> TokenInterceptor {
         self.interceptor.clone()
@@ -397,6 +467,86 @@ impl Client {
             resume: resume.map(|(epoch, last_sequence)| pb::ResumePoint { epoch, last_sequence }),
         };
         Ok(self.joints.stream_pose(req).await?.into_inner())
+    }
+}
+
+/// A typed ControlService client.
+pub type ControlClient = bellows_proto::v1::control_service_client::ControlServiceClient<InterceptedService<Channel, TokenInterceptor>>;
+
+/// An open control session: send setpoints, read the controller's ticks.
+///
+/// The server's deadman ends the session if nothing is sent for its deadman
+/// time (250 ms by default): send setpoints or [`ControlSession::heartbeat`]s
+/// more often than that. Dropping the session ends it too, and the joint goes
+/// to its safe state.
+pub struct ControlSession {
+    tx: tokio::sync::mpsc::Sender<pb::ControlRequest>,
+    responses: tonic::Streaming<pb::ControlResponse>,
+    /// What the server said when it opened the session.
+    pub opened: pb::SessionOpened,
+}
+
+impl ControlSession {
+    async fn open(
+        mut client: ControlClient,
+        joint: &str,
+        feedback: pb::FeedbackSource,
+        setpoint: Option<(f64, f64)>,
+        label: &str,
+    ) -> Result<ControlSession, ClientError> {
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        let open = pb::OpenSession {
+            joint: joint.into(),
+            feedback: feedback as i32,
+            label: label.into(),
+            setpoint: setpoint.map(|(u, v)| pb::Setpoint { u_rad: u, v_rad: v }),
+        };
+        tx.send(pb::ControlRequest { command: Some(pb::control_request::Command::Open(open)) })
+            .await
+            .map_err(|_| ClientError::Unavailable("control stream closed".into()))?;
+        let mut responses = client.control(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
+        match responses.message().await? {
+            Some(pb::ControlResponse { event: Some(pb::control_response::Event::Opened(opened)) }) => {
+                Ok(ControlSession { tx, responses, opened })
+            }
+            other => Err(ClientError::Other { code: Code::Internal, message: format!("expected `opened`, got {other:?}") }),
+        }
+    }
+
+    async fn send(&self, c: pb::control_request::Command) -> Result<(), ClientError> {
+        self.tx.send(pb::ControlRequest { command: Some(c) }).await.map_err(|_| ClientError::Unavailable("control stream closed".into()))
+    }
+
+    /// A new whole-joint setpoint (u, v), radians.
+    pub async fn set(&self, u_rad: f64, v_rad: f64) -> Result<(), ClientError> {
+        self.send(pb::control_request::Command::Setpoint(pb::Setpoint { u_rad, v_rad })).await
+    }
+
+    /// A timed trajectory: (seconds from now, u, v).
+    pub async fn trajectory(&self, points: &[(f64, f64, f64)]) -> Result<(), ClientError> {
+        let points = points
+            .iter()
+            .map(|&(t, u, v)| pb::TrajectoryPoint {
+                at: Some(prost_types::Duration { seconds: t.trunc() as i64, nanos: (t.fract() * 1e9) as i32 }),
+                setpoint: Some(pb::Setpoint { u_rad: u, v_rad: v }),
+            })
+            .collect();
+        self.send(pb::control_request::Command::Trajectory(pb::Trajectory { points })).await
+    }
+
+    /// Keeps the deadman satisfied.
+    pub async fn heartbeat(&self) -> Result<(), ClientError> {
+        self.send(pb::control_request::Command::Heartbeat(pb::Heartbeat {})).await
+    }
+
+    /// Ends the session normally; read on to get its `ended` message.
+    pub async fn finish(&self) -> Result<(), ClientError> {
+        self.send(pb::control_request::Command::Finish(pb::Finish {})).await
+    }
+
+    /// The next message from the server (`None` when the stream ended cleanly).
+    pub async fn next(&mut self) -> Result<Option<pb::control_response::Event>, ClientError> {
+        Ok(self.responses.message().await?.and_then(|m| m.event))
     }
 }
 

@@ -161,6 +161,15 @@ pub struct LinkSample {
     pub channels: [ChannelReading; 4],
 }
 
+/// A regulator command the bridge acknowledged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OutputsWritten {
+    /// DAC counts sent.
+    pub counts: [u16; 4],
+    /// When the frame was written to the serial port.
+    pub written: Instant,
+}
+
 /// Counters, updated by the link task and read by anyone.
 #[derive(Debug, Default)]
 pub struct LinkCounters {
@@ -221,7 +230,7 @@ impl LinkCounters {
 }
 
 enum Command {
-    SetPressures([f64; 4], oneshot::Sender<Result<[u16; 4], DeviceError>>),
+    SetPressures([f64; 4], oneshot::Sender<Result<OutputsWritten, DeviceError>>),
     WriteRegister(u8, u16, oneshot::Sender<Result<(), DeviceError>>),
     ReadRegister(u8, oneshot::Sender<Result<u16, DeviceError>>),
     Reconfigure(Box<LdcConfig>, oneshot::Sender<Result<(), DeviceError>>),
@@ -305,8 +314,9 @@ impl Link {
         rx.await.map_err(|_| DeviceError::NotConnected("link dropped the request".into()))?
     }
 
-    /// Commands the four regulators (pascals, clamped to the limits); returns the DAC counts sent.
-    pub async fn set_pressures_pa(&self, pressures: [f64; 4]) -> Result<[u16; 4], DeviceError> {
+    /// Commands the four regulators (pascals, clamped to the limits); returns
+    /// the DAC counts sent and when they were written, once the bridge acknowledged.
+    pub async fn set_pressures_pa(&self, pressures: [f64; 4]) -> Result<OutputsWritten, DeviceError> {
         self.call(|tx| Command::SetPressures(pressures, tx)).await
     }
 
@@ -437,6 +447,7 @@ impl LinkTask {
             expected_bridge_seq: None,
             last_frame_seq: None,
             last_rx: Instant::now(),
+            last_write: Instant::now(),
             request_timeout: self.config.request_timeout,
             attempts: self.config.request_attempts,
             sink: SampleSink {
@@ -507,7 +518,10 @@ impl LinkTask {
                     Some(Command::Reconnect) => return Ok(SessionEnd::ReconnectRequested),
                     Some(Command::SetPressures(p, reply)) => {
                         let counts = self.config.regulators.counts(p);
-                        let r = conn.request(&HostMessage::SetOutputs { counts }, "set outputs").await.map(|_| counts);
+                        let r = conn
+                            .request(&HostMessage::SetOutputs { counts }, "set outputs")
+                            .await
+                            .map(|_| OutputsWritten { counts, written: conn.last_write });
                         let failed = r.is_err();
                         let _ = reply.send(r);
                         if failed {
@@ -601,6 +615,8 @@ struct Conn {
     expected_bridge_seq: Option<u32>,
     last_frame_seq: Option<u16>,
     last_rx: Instant,
+    /// When the last frame went to the port (for command latency).
+    last_write: Instant,
     request_timeout: Duration,
     attempts: u32,
     sink: SampleSink,
@@ -613,6 +629,7 @@ impl Conn {
         let mut bytes = Vec::with_capacity(24);
         encode_host(msg, seq, &mut bytes);
         self.port.write_all(&bytes).await.map_err(|e| DeviceError::Serial { path: self.path.clone(), source: e })?;
+        self.last_write = Instant::now();
         Ok(seq)
     }
 

@@ -237,7 +237,7 @@ async fn shutdown_leaves_the_outputs_safe() {
     let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
     wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
     // Far above the limit: the driver clamps to 0.41 MPa.
-    let counts = link.set_pressures_pa([0.2e6, 5e6, f64::NAN, -1.0]).await.expect("sent");
+    let counts = link.set_pressures_pa([0.2e6, 5e6, f64::NAN, -1.0]).await.expect("sent").counts;
     let limit = bellows_device::regulator::RegulatorChannel::default().counts(0.41e6);
     assert_eq!(counts[1], limit);
     assert_eq!(counts[2], 0);

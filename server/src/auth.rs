@@ -61,9 +61,17 @@ pub fn required_role(path: &str) -> Option<Role> {
         | "/bellows.v1.JointService/GetDeviceConfig"
         | "/bellows.v1.RunService/ListRuns"
         | "/bellows.v1.RunService/GetRun"
-        | "/bellows.v1.RunService/ReadRun" => Role::Viewer,
-        "/bellows.v1.JointService/ReconnectDevice" | "/bellows.v1.RunService/StartRun" | "/bellows.v1.RunService/StopRun" => Role::Operator,
-        "/bellows.v1.JointService/SetDeviceConfig" | "/bellows.v1.RunService/DeleteRun" => Role::Admin,
+        | "/bellows.v1.RunService/ReadRun"
+        | "/bellows.v1.ControlService/GetControllerConfig" => Role::Viewer,
+        "/bellows.v1.JointService/ReconnectDevice"
+        | "/bellows.v1.RunService/StartRun"
+        | "/bellows.v1.RunService/StopRun"
+        | "/bellows.v1.ControlService/Control"
+        | "/bellows.v1.ControlService/SetPressures"
+        | "/bellows.v1.ControlService/Stop" => Role::Operator,
+        "/bellows.v1.JointService/SetDeviceConfig"
+        | "/bellows.v1.RunService/DeleteRun"
+        | "/bellows.v1.ControlService/SetControllerConfig" => Role::Admin,
         // A method this table does not know needs the highest role: fail safe.
         _ => Role::Admin,
     })

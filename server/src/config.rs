@@ -49,6 +49,15 @@ pub struct JointConfig {
     pub retention_max_age: Option<std::time::Duration>,
     /// Delete this joint's oldest runs while its samples take more than this many bytes.
     pub retention_max_bytes: Option<u64>,
+    /// The controller (changed at run time by SetControllerConfig).
+    pub control: crate::control::ControlSettings,
+}
+
+impl JointConfig {
+    /// The lowest regulator limit of the joint's four outputs, pascals.
+    pub fn pressure_limit_pa(&self) -> f64 {
+        self.regulators.channels.iter().map(|c| c.limit_pa).fold(f64::INFINITY, f64::min)
+    }
 }
 
 impl JointConfig {
@@ -66,6 +75,7 @@ impl JointConfig {
             arm_length_m: Some(0.38),
             retention_max_age: None,
             retention_max_bytes: None,
+            control: crate::control::ControlSettings::default(),
         }
     }
 }
@@ -131,6 +141,7 @@ impl Config {
             j.geometry.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.ldc.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.regulators.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            j.control.validate(j.pressure_limit_pa()).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
                 return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
             }

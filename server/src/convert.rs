@@ -216,3 +216,74 @@ pub fn logged_pose(
     };
     pose_message(r.sequence, epoch, at, at, r.inductance_h.to_vec(), pose, arm_m.map(|a| pose.arm_tip_m(a)), calibration, quality)
 }
+
+/// Loop timing for the API.
+pub fn timing_to_proto(t: &crate::control::TimingSummary) -> pb::ControlTiming {
+    pb::ControlTiming {
+        ticks: t.ticks,
+        overruns: t.overruns,
+        jitter_p50_us: t.jitter_p50_us,
+        jitter_p99_us: t.jitter_p99_us,
+        sample_to_command_p50_us: t.sample_to_command_p50_us,
+        sample_to_command_p99_us: t.sample_to_command_p99_us,
+        ticks_dropped: t.ticks_dropped,
+    }
+}
+
+fn duration_to_proto(d: std::time::Duration) -> prost_types::Duration {
+    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+}
+
+fn duration_from_proto(what: &str, d: &Option<prost_types::Duration>) -> Result<std::time::Duration, ServerError> {
+    let d = d.as_ref().ok_or_else(|| ServerError::InvalidArgument(format!("controller: {what} is missing")))?;
+    if d.seconds < 0 || d.nanos < 0 || d.nanos >= 1_000_000_000 {
+        return Err(ServerError::InvalidArgument(format!("controller: {what} must be a non-negative duration")));
+    }
+    Ok(std::time::Duration::new(d.seconds as u64, d.nanos as u32))
+}
+
+/// The controller configuration for the API.
+pub fn control_to_proto(c: &crate::control::ControlSettings) -> pb::ControllerConfig {
+    pb::ControllerConfig {
+        a_p_pa_per_rad: c.law.a_p_pa_per_rad,
+        p_base_pa: c.law.p_base_pa,
+        k_p_per_s: c.law.k_p_per_s,
+        k_d: c.law.k_d,
+        loop_period: Some(duration_to_proto(std::time::Duration::from_secs_f64(c.law.period_s))),
+        p_max_pa: c.law.p_max_pa,
+        derivative_ticks: c.law.derivative_ticks as u32,
+        deadman: Some(duration_to_proto(c.deadman)),
+        safe_state: match c.safe_state {
+            crate::control::SafePolicy::Base => pb::SafeStatePolicy::Base,
+            crate::control::SafePolicy::Hold => pb::SafeStatePolicy::Hold,
+        } as i32,
+        max_sample_age: Some(duration_to_proto(c.max_sample_age)),
+        fault_hold: Some(duration_to_proto(c.fault_hold)),
+    }
+}
+
+/// A controller configuration from the API, checked against the regulators' `limit_pa`.
+pub fn control_from_proto(p: &pb::ControllerConfig, limit_pa: f64) -> Result<crate::control::ControlSettings, ServerError> {
+    let safe_state = match pb::SafeStatePolicy::try_from(p.safe_state) {
+        Ok(pb::SafeStatePolicy::Base) => crate::control::SafePolicy::Base,
+        Ok(pb::SafeStatePolicy::Hold) => crate::control::SafePolicy::Hold,
+        _ => return Err(ServerError::InvalidArgument(format!("controller: safe_state {} is not BASE or HOLD", p.safe_state))),
+    };
+    let s = crate::control::ControlSettings {
+        law: bellows_model::control::ControllerConfig {
+            a_p_pa_per_rad: p.a_p_pa_per_rad,
+            p_base_pa: p.p_base_pa,
+            k_p_per_s: p.k_p_per_s,
+            k_d: p.k_d,
+            period_s: duration_from_proto("loop_period", &p.loop_period)?.as_secs_f64(),
+            p_max_pa: p.p_max_pa,
+            derivative_ticks: p.derivative_ticks as usize,
+        },
+        deadman: duration_from_proto("deadman", &p.deadman)?,
+        safe_state,
+        max_sample_age: duration_from_proto("max_sample_age", &p.max_sample_age)?,
+        fault_hold: duration_from_proto("fault_hold", &p.fault_hold)?,
+    };
+    s.validate(limit_pa)?;
+    Ok(s)
+}

@@ -19,6 +19,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::config::{DeviceSource, JointConfig};
+use crate::control::{ControlRecord, Feedback, JointControl};
 use crate::convert;
 use crate::error::ServerError;
 
@@ -87,6 +88,10 @@ pub struct JointRuntime {
     pub recording: watch::Sender<Option<i64>>,
     /// The run writer, if the server has a store.
     pub writer: Option<crate::store::writer::Writer>,
+    /// Control: lease, settings, timing, what the run log records.
+    pub control: Arc<JointControl>,
+    /// The newest sample's estimate as the controller sees it.
+    pub feedback: watch::Receiver<Option<Feedback>>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -144,6 +149,8 @@ impl JointRuntime {
         let ring_buf = Arc::new(Mutex::new(VecDeque::new()));
         let last_sequence = Arc::new(std::sync::atomic::AtomicU64::new(0));
         let (recording, recording_rx) = watch::channel(None);
+        let control = Arc::new(JointControl::new(config.control));
+        let (feedback_tx, feedback) = watch::channel(None);
         let rt = Arc::new(JointRuntime {
             config: config.clone(),
             link: link.clone(),
@@ -158,6 +165,8 @@ impl JointRuntime {
             mock,
             recording,
             writer: writer.clone(),
+            control: Arc::clone(&control),
+            feedback,
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -180,6 +189,8 @@ impl JointRuntime {
             recording: recording_rx,
             flagged: [false; 4],
             imu,
+            feedback: feedback_tx,
+            control_record: control.record.subscribe(),
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -216,6 +227,8 @@ impl JointRuntime {
             },
             epoch: self.epoch,
             last_sequence: self.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
+            control_holder: self.control.holder().unwrap_or_default(),
+            control_timing: self.control.timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| convert::timing_to_proto(&t)),
         }
     }
 
@@ -232,6 +245,16 @@ impl JointRuntime {
     pub fn connected(&self) -> bool {
         matches!(*self.link.state().borrow(), LinkState::Connected(_))
     }
+}
+
+/// The IMU quaternion (x, y, z, w) read as one constant-curvature section, if finite.
+fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
+    if !q.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let [x, y, z, w] = q;
+    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).to_rotation_matrix();
+    bellows_model::kinematics::bend_from_rotation(&r).ok().map(|(b, _)| b)
 }
 
 struct Pipeline {
@@ -257,6 +280,10 @@ struct Pipeline {
     flagged: [bool; 4],
     /// The IMU's latest reading, if the joint has an IMU.
     imu: Option<watch::Receiver<Option<bellows_device::imu::ImuReading>>>,
+    /// What the controller reads.
+    feedback: watch::Sender<Option<Feedback>>,
+    /// Setpoint and pressures while controlled.
+    control_record: watch::Receiver<Option<ControlRecord>>,
 }
 
 impl Pipeline {
@@ -363,8 +390,19 @@ impl Pipeline {
             }
         };
         let acquired = self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0));
+        let imu = self.imu_now();
+        let imu_bend = imu_bend(imu);
+        self.feedback.send_replace(Some(Feedback {
+            sequence,
+            received: self.link_epoch.0 + Duration::from_secs_f64(s.received_s.max(0.0)),
+            estimate: if held { None } else { estimate.as_ref().map(|e| e.pose.overall) },
+            sensor_error: s.channels.iter().any(|c| c.quality.is_error()),
+            in_range: estimate.as_ref().is_some_and(|e| e.in_range),
+            imu: imu_bend,
+        }));
         // Raw data is always recorded, estimate or not, so a run can be re-estimated later.
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
+            let control = *self.control_record.borrow();
             let b = estimate.as_ref().map(|e| [e.pose.distal.u_rad, e.pose.distal.v_rad, e.pose.proximal.u_rad, e.pose.proximal.v_rad]);
             let rec = crate::store::record::SampleRecord {
                 sequence,
@@ -374,9 +412,9 @@ impl Pipeline {
                 quality: [0, 1, 2, 3].map(|c| s.channels[c].quality.0),
                 inductance_h: l.map(|x| x.unwrap_or(f64::NAN)),
                 bends_rad: b.unwrap_or([f64::NAN; 4]),
-                setpoint_rad: [f64::NAN; 2],
-                pressures_pa: [f64::NAN; 4],
-                imu: self.imu_now(),
+                setpoint_rad: control.map_or([f64::NAN; 2], |c| c.setpoint_rad),
+                pressures_pa: control.map_or([f64::NAN; 4], |c| c.pressures_pa),
+                imu,
             };
             w.sample(run, rec, s.lost_before);
         }

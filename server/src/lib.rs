@@ -17,6 +17,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod control;
 pub mod convert;
 pub mod error;
 pub mod joint;
@@ -116,6 +117,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
     let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
+    let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone())?;
     let auth = auth::Auth::new(config.tokens.clone());
     if !auth.enabled() {
         warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");
@@ -134,6 +136,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         .layer(auth::AuthLayer::new(auth))
         .add_service(JointServiceServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
+        .add_service(bellows_proto::v1::control_service_server::ControlServiceServer::new(control.clone()))
         .add_service(health)
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
@@ -145,6 +148,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             shutdown.cancelled_owned(),
         );
     let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
+    // Control sessions end first: each puts its joint in the safe state and ends its run.
+    control.stop_all().await;
     // Streams have ended with a status. Running runs end as completed, their samples committed.
     runs.stop_all().await;
     if let Err(e) = writer.flush().await {

@@ -1,4 +1,5 @@
 //! gRPC services.
 
+pub mod control;
 pub mod joint;
 pub mod runs;

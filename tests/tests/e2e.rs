@@ -11,6 +11,9 @@ use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
+#[path = "e2e/control.rs"]
+mod control;
+
 async fn client(url: &str) -> Client {
     eventually(10, || async { Client::connect(url).await.ok() }).await
 }

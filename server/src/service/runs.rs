@@ -65,17 +65,28 @@ pub fn run_to_proto(r: &Run) -> pb::Run {
         duration_s: (end - r.started_at_us) as f64 * 1e-6,
         rms_imu_error_deg: None,
         imu_samples: 0,
+        rms_tracking_error_deg: None,
+        controlled_samples: 0,
     }
 }
 
-/// RMS of the angle between the estimated tip axis and the IMU's, over the
-/// samples of a run that have both (Section IV-A). Reads the run a page at a time.
-async fn imu_error(store: &Store, run: &Run) -> Result<(Option<f64>, i64), ServerError> {
+/// A run's error summaries, in one pass that reads it a page at a time.
+#[derive(Debug, Default, Clone, Copy)]
+struct Summary {
+    /// RMS angle between the estimated tip axis and the IMU's (Section IV-A), degrees.
+    imu_rms_deg: Option<f64>,
+    imu_samples: i64,
+    /// RMS angle between the setpoint's tip axis and the estimate's, degrees.
+    tracking_rms_deg: Option<f64>,
+    controlled_samples: i64,
+}
+
+async fn summarise(store: &Store, run: &Run) -> Result<Summary, ServerError> {
     let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot)
         .ok()
         .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
         .unwrap_or(0.197);
-    let (mut sum, mut n) = (0.0, 0i64);
+    let (mut imu_sum, mut imu_n, mut trk_sum, mut trk_n) = (0.0, 0i64, 0.0, 0i64);
     let mut after = i64::MIN;
     loop {
         let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
@@ -85,20 +96,29 @@ async fn imu_error(store: &Store, run: &Run) -> Result<(Option<f64>, i64), Serve
         for (first, data) in blocks {
             after = first;
             for r in decode_block(&data) {
+                let Some(pose) = r.pose(h) else { continue };
+                let [u, v] = r.setpoint_rad;
+                if u.is_finite() && v.is_finite() {
+                    let target = bellows_model::kinematics::bend_rotation(bellows_model::kinematics::Bend { u_rad: u, v_rad: v })
+                        * nalgebra::Vector3::z();
+                    let e = bellows_model::estimator::orientation_error_rad(&pose, &target);
+                    trk_sum += e * e;
+                    trk_n += 1;
+                }
                 let [x, y, z, w] = r.imu;
                 if ![x, y, z, w].iter().all(|v| v.is_finite()) {
                     continue;
                 }
-                let Some(pose) = r.pose(h) else { continue };
                 let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
                 let truth = q * nalgebra::Vector3::z();
                 let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);
-                sum += e * e;
-                n += 1;
+                imu_sum += e * e;
+                imu_n += 1;
             }
         }
     }
-    Ok(((n > 0).then(|| (sum / n as f64).sqrt().to_degrees()), n))
+    let rms = |sum: f64, n: i64| (n > 0).then(|| (sum / n as f64).sqrt().to_degrees());
+    Ok(Summary { imu_rms_deg: rms(imu_sum, imu_n), imu_samples: imu_n, tracking_rms_deg: rms(trk_sum, trk_n), controlled_samples: trk_n })
 }
 
 impl RunApi {
@@ -139,6 +159,30 @@ fn snapshot(j: &JointRuntime) -> String {
     .to_string()
 }
 
+/// Starts recording a run on `j`; FAILED_PRECONDITION if it already records one.
+pub async fn start_recording(store: &Store, j: &JointRuntime, label: &str, notes: &str, who: &str) -> Result<i64, ServerError> {
+    if let Some(active) = *j.recording.borrow() {
+        return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config.name)));
+    }
+    let cal = j.calibration.borrow().version.clone();
+    let id = store.start_run(&j.config.name, label, notes, who, &cal, &snapshot(j)).await?;
+    j.recording.send_replace(Some(id));
+    info!(run = id, joint = %j.config.name, by = %who, label, "run started");
+    Ok(id)
+}
+
+/// Stops recording run `id` on `j`: no new samples, the recorded ones
+/// committed, the run ended in `state`.
+pub async fn stop_recording(store: &Store, writer: &Writer, j: &JointRuntime, id: i64, state: RunState) -> Result<(), ServerError> {
+    if *j.recording.borrow() == Some(id) {
+        j.recording.send_replace(None);
+    }
+    writer.flush().await?;
+    store.end_run(id, state).await?;
+    info!(run = id, joint = %j.config.name, state = state.as_str(), "run ended");
+    Ok(())
+}
+
 #[tonic::async_trait]
 impl RunService for RunApi {
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
@@ -149,13 +193,7 @@ impl RunService for RunApi {
         if req.label.trim().is_empty() {
             return Err(ServerError::InvalidArgument("a run needs a label".into()).into());
         }
-        if let Some(active) = *j.recording.borrow() {
-            return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", req.joint)).into());
-        }
-        let cal = j.calibration.borrow().version.clone();
-        let id = self.store.start_run(&req.joint, &req.label, &req.notes, &who, &cal, &snapshot(j)).await.map_err(ServerError::from)?;
-        j.recording.send_replace(Some(id));
-        info!(run = id, joint = %req.joint, by = %who, "run started");
+        let id = start_recording(&self.store, j, &req.label, &req.notes, &who).await?;
         let run = self.store.get_run(id).await.map_err(ServerError::from)?;
         Ok(Response::new(pb::StartRunResponse { run: Some(run_to_proto(&run)) }))
     }
@@ -167,13 +205,13 @@ impl RunService for RunApi {
         if run.state != RunState::Running {
             return Err(ServerError::FailedPrecondition(format!("run {id} is not running (it is {})", run.state.as_str())).into());
         }
-        if let Some(j) = self.joints.get(&run.joint)
-            && *j.recording.borrow() == Some(id)
-        {
-            j.recording.send_replace(None);
+        match self.joints.get(&run.joint) {
+            Some(j) => stop_recording(&self.store, &self.writer, j, id, RunState::Completed).await?,
+            None => {
+                self.writer.flush().await.map_err(ServerError::from)?;
+                self.store.end_run(id, RunState::Completed).await.map_err(ServerError::from)?;
+            }
         }
-        self.writer.flush().await.map_err(ServerError::from)?;
-        self.store.end_run(id, RunState::Completed).await.map_err(ServerError::from)?;
         let run = self.store.get_run(id).await.map_err(ServerError::from)?;
         Ok(Response::new(pb::StopRunResponse { run: Some(run_to_proto(&run)) }))
     }
@@ -221,7 +259,9 @@ impl RunService for RunApi {
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
         let mut p = run_to_proto(&run);
-        (p.rms_imu_error_deg, p.imu_samples) = imu_error(&self.store, &run).await?;
+        let sum = summarise(&self.store, &run).await?;
+        (p.rms_imu_error_deg, p.imu_samples) = (sum.imu_rms_deg, sum.imu_samples);
+        (p.rms_tracking_error_deg, p.controlled_samples) = (sum.tracking_rms_deg, sum.controlled_samples);
         Ok(Response::new(pb::GetRunResponse { run: Some(p), events }))
     }
 
@@ -272,6 +312,10 @@ impl RunService for RunApi {
                             raw: if req.omit_raw { vec![] } else { rec.raw.to_vec() },
                             quality: if req.omit_raw { vec![] } else { rec.quality.iter().map(|q| u32::from(*q)).collect() },
                             status: u32::from(rec.status),
+                            setpoint_u_rad: rec.setpoint_rad[0],
+                            setpoint_v_rad: rec.setpoint_rad[1],
+                            pressures_pa: if rec.pressures_pa.iter().all(|p| p.is_finite()) { rec.pressures_pa.to_vec() } else { vec![] },
+                            imu_quaternion: if rec.imu.iter().all(|q| q.is_finite()) { rec.imu.to_vec() } else { vec![] },
                         });
                         if batch.len() == READ_BATCH
                             && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()

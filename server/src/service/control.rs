@@ -1,0 +1,577 @@
+//! `bellows.v1.ControlService`: sessions with a lease and a deadman, open-loop
+//! pressures, Stop, and the controller configuration.
+//!
+//! Sessions run on the server's control thread (its own single-threaded
+//! runtime), so pose streaming and the run writer never delay a tick.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bellows_model::control::Controller;
+use bellows_model::kinematics::Bend;
+use bellows_proto::v1 as pb;
+use bellows_proto::v1::control_service_server::ControlService;
+use tokio::sync::mpsc;
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::{info, instrument, warn};
+
+use crate::auth::Caller;
+use crate::control::{ControlRecord, ControlSettings, Lease, MicrosHistogram, TimingSummary};
+use crate::convert::{self, timestamp};
+use crate::error::ServerError;
+use crate::joint::JointRuntime;
+use crate::service::runs::{start_recording, stop_recording};
+use crate::store::writer::Writer;
+use crate::store::{RunState, Store};
+
+/// The largest whole-joint bend a setpoint may ask for: the joint's range (Section II).
+const MAX_SETPOINT_RAD: f64 = std::f64::consts::FRAC_PI_2;
+
+/// How long a client has to send `open` after the stream starts.
+const OPEN_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Ticks buffered for a slow client before they are dropped (and counted).
+const TICK_BUFFER: usize = 256;
+
+/// The control service.
+#[derive(Clone)]
+pub struct ControlApi {
+    joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
+    store: Store,
+    writer: Writer,
+    runtime: tokio::runtime::Handle,
+    thread_done: CancellationToken,
+}
+
+fn caller<T>(r: &Request<T>) -> String {
+    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
+}
+
+/// Checks a setpoint from a client.
+fn setpoint(s: &pb::Setpoint) -> Result<Bend, ServerError> {
+    let b = Bend::new(s.u_rad, s.v_rad).map_err(|e| ServerError::InvalidArgument(format!("setpoint: {e}")))?;
+    if b.theta_rad() > MAX_SETPOINT_RAD {
+        return Err(ServerError::InvalidArgument(format!(
+            "setpoint ({:.3}, {:.3}) rad bends {:.1}°, beyond the joint's ±90° range",
+            s.u_rad,
+            s.v_rad,
+            b.theta_rad().to_degrees()
+        )));
+    }
+    Ok(b)
+}
+
+/// The session's setpoint: fixed, or a timed trajectory.
+#[derive(Debug, Clone)]
+enum Target {
+    Fixed(Bend),
+    Trajectory { start: Instant, points: Vec<(Duration, Bend)> },
+}
+
+impl Target {
+    fn at(&self, now: Instant) -> Bend {
+        match self {
+            Target::Fixed(b) => *b,
+            Target::Trajectory { start, points } => {
+                let t = now.saturating_duration_since(*start);
+                points.iter().rev().find(|(at, _)| *at <= t).or(points.first()).map_or(Bend::STRAIGHT, |(_, b)| *b)
+            }
+        }
+    }
+
+    fn from_trajectory(t: &pb::Trajectory, now: Instant) -> Result<Target, ServerError> {
+        if t.points.is_empty() || t.points.len() > 100_000 {
+            return Err(ServerError::InvalidArgument("a trajectory needs 1 to 100 000 points".into()));
+        }
+        let mut points = Vec::with_capacity(t.points.len());
+        for (i, p) in t.points.iter().enumerate() {
+            let at = p.at.as_ref().ok_or_else(|| ServerError::InvalidArgument(format!("trajectory point {i} has no time")))?;
+            if at.seconds < 0 || at.nanos < 0 {
+                return Err(ServerError::InvalidArgument(format!("trajectory point {i} has a negative time")));
+            }
+            let at = Duration::new(at.seconds as u64, at.nanos.clamp(0, 999_999_999) as u32);
+            if points.last().is_some_and(|(prev, _): &(Duration, Bend)| *prev > at) {
+                return Err(ServerError::InvalidArgument(format!("trajectory point {i} is earlier than the one before")));
+            }
+            let sp = p.setpoint.as_ref().ok_or_else(|| ServerError::InvalidArgument(format!("trajectory point {i} has no setpoint")))?;
+            points.push((at, setpoint(sp).map_err(|e| ServerError::InvalidArgument(format!("trajectory point {i}: {e}")))?));
+        }
+        Ok(Target::Trajectory { start: now, points })
+    }
+}
+
+/// Feedback chosen for a session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    Inductance,
+    Imu,
+}
+
+impl ControlApi {
+    /// The service; starts the control thread.
+    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer) -> Result<Self, ServerError> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread_done = CancellationToken::new();
+        let done = thread_done.clone();
+        std::thread::Builder::new()
+            .name("bellows-control".into())
+            .spawn(move || match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                Ok(rt) => {
+                    let _ = tx.send(Ok(rt.handle().clone()));
+                    rt.block_on(done.cancelled());
+                }
+                Err(e) => {
+                    let _ = tx.send(Err(e));
+                }
+            })
+            .map_err(|e| ServerError::Io { context: "starting the control thread".into(), source: e })?;
+        let runtime = rx
+            .recv()
+            .map_err(|_| ServerError::Config("the control thread did not start".into()))?
+            .map_err(|e| ServerError::Io { context: "building the control runtime".into(), source: e })?;
+        Ok(ControlApi { joints, store, writer, runtime, thread_done })
+    }
+
+    fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
+        self.joints.get(name).ok_or_else(|| ServerError::UnknownJoint(name.to_string()))
+    }
+
+    /// Ends every session (server shutdown): each puts its joint in the safe
+    /// state and ends its run; then the control thread stops.
+    pub async fn stop_all(&self) {
+        for j in self.joints.values() {
+            j.control.stop_session("server shutdown");
+        }
+        for j in self.joints.values() {
+            let deadline = Instant::now() + Duration::from_secs(2);
+            while j.control.holder().is_some() && Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+        }
+        self.thread_done.cancel();
+    }
+}
+
+/// Waits until `j`'s lease is free, at most `limit`.
+async fn wait_released(j: &JointRuntime, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    while j.control.holder().is_some() && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+#[tonic::async_trait]
+impl ControlService for ControlApi {
+    type ControlStream = ReceiverStream<Result<pb::ControlResponse, Status>>;
+
+    #[instrument(skip_all)]
+    async fn control(&self, r: Request<Streaming<pb::ControlRequest>>) -> Result<Response<Self::ControlStream>, Status> {
+        let who = caller(&r);
+        let mut inbound = r.into_inner();
+        let first = tokio::time::timeout(OPEN_TIMEOUT, inbound.message())
+            .await
+            .map_err(|_| ServerError::InvalidArgument("the first message must open a session, within 5 s".into()))??
+            .ok_or_else(|| ServerError::InvalidArgument("the stream closed before opening a session".into()))?;
+        let Some(pb::control_request::Command::Open(open)) = first.command else {
+            return Err(ServerError::InvalidArgument("the first message of a Control stream must be `open`".into()).into());
+        };
+        let j = Arc::clone(self.joint(&open.joint)?);
+        let source = match pb::FeedbackSource::try_from(open.feedback) {
+            Ok(pb::FeedbackSource::Inductance | pb::FeedbackSource::Unspecified) => Source::Inductance,
+            Ok(pb::FeedbackSource::Imu) => Source::Imu,
+            Err(_) => return Err(ServerError::InvalidArgument(format!("feedback {} is not a FeedbackSource", open.feedback)).into()),
+        };
+        if !j.connected() {
+            return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config.name)).into());
+        }
+        let target = match &open.setpoint {
+            Some(s) => setpoint(s)?,
+            // Bumpless: without a setpoint the joint holds where it is.
+            None => {
+                let fb = *j.feedback.borrow();
+                fb.and_then(|f| if source == Source::Imu { f.imu } else { f.estimate })
+                    .ok_or_else(|| ServerError::Unavailable(format!("joint {} has no estimate to hold; give a setpoint", j.config.name)))?
+            }
+        };
+        let settings = j.control.settings();
+        let lease = j.control.acquire(&j.config.name, &who)?;
+        let existing = *j.recording.borrow();
+        let (run_id, own_run) = match existing {
+            Some(id) => (id, false),
+            None => {
+                let label = if open.label.trim().is_empty() { "control session".to_string() } else { open.label.clone() };
+                match start_recording(&self.store, &j, &label, &format!("feedback: {source:?}"), &who).await {
+                    Ok(id) => (id, true),
+                    Err(e) => {
+                        j.control.release(lease.session);
+                        return Err(e.into());
+                    }
+                }
+            }
+        };
+        if let Some(w) = &j.writer {
+            let detail =
+                format!("session {} by {who}, feedback {source:?}, setpoint ({:.4}, {:.4}) rad", lease.session, target.u_rad, target.v_rad);
+            w.event(run_id, crate::store::now_us(), "control_start", &detail).await;
+        }
+        let (tx, rx) = mpsc::channel(TICK_BUFFER);
+        let opened = pb::ControlResponse {
+            event: Some(pb::control_response::Event::Opened(pb::SessionOpened {
+                joint: j.config.name.clone(),
+                run_id,
+                config: Some(convert::control_to_proto(&settings)),
+                feedback: match source {
+                    Source::Inductance => pb::FeedbackSource::Inductance,
+                    Source::Imu => pb::FeedbackSource::Imu,
+                } as i32,
+            })),
+        };
+        let _ = tx.try_send(Ok(opened));
+        info!(joint = %j.config.name, by = %who, session = lease.session, run = run_id, "control session opened");
+        let session = Session {
+            joint: j,
+            settings,
+            source,
+            lease,
+            inbound,
+            tx,
+            run_id,
+            own_run,
+            store: self.store.clone(),
+            writer: self.writer.clone(),
+            target: Target::Fixed(target),
+        };
+        self.runtime.spawn(session.run());
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn set_pressures(&self, r: Request<pb::SetPressuresRequest>) -> Result<Response<pb::SetPressuresResponse>, Status> {
+        let who = caller(&r);
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let p: [f64; 4] = req
+            .pressures_pa
+            .as_slice()
+            .try_into()
+            .map_err(|_| ServerError::InvalidArgument(format!("pressures_pa needs 4 values, got {}", req.pressures_pa.len())))?;
+        if let Some(i) = p.iter().position(|v| !v.is_finite()) {
+            return Err(ServerError::InvalidArgument(format!("pressures_pa[{i}] is not finite")).into());
+        }
+        if let Some(holder) = j.control.holder() {
+            return Err(
+                ServerError::FailedPrecondition(format!("joint {} is controlled by {holder}; Stop the session first", req.joint)).into()
+            );
+        }
+        let limit = j.control.settings().law.p_max_pa.min(j.config.pressure_limit_pa());
+        let clamped = p.map(|v| v.clamp(0.0, limit));
+        j.link.set_pressures_pa(clamped).await.map_err(ServerError::from)?;
+        j.control.set_commanded(clamped);
+        j.record_event("set_pressures", &format!("{clamped:?} Pa by {who}")).await;
+        Ok(Response::new(pb::SetPressuresResponse { pressures_pa: clamped.to_vec() }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn stop(&self, r: Request<pb::StopRequest>) -> Result<Response<pb::StopResponse>, Status> {
+        let who = caller(&r);
+        let j = self.joint(&r.get_ref().joint)?;
+        let ended = j.control.stop_session(&who);
+        if ended {
+            // The session applies the safe state itself; wait for it (a few loop periods).
+            wait_released(j, Duration::from_secs(2)).await;
+        }
+        let settings = j.control.settings();
+        let safe = settings.safe_pressures(j.control.commanded());
+        if !ended || j.control.holder().is_none() {
+            j.link.set_pressures_pa(safe).await.map_err(ServerError::from)?;
+            j.control.set_commanded(safe);
+        }
+        j.record_event("stop", &format!("safe state {safe:?} Pa by {who}")).await;
+        info!(joint = %j.config.name, by = %who, session_ended = ended, "stop");
+        Ok(Response::new(pb::StopResponse { safe_pressures_pa: safe.to_vec(), session_ended: ended }))
+    }
+
+    async fn get_controller_config(
+        &self,
+        r: Request<pb::GetControllerConfigRequest>,
+    ) -> Result<Response<pb::GetControllerConfigResponse>, Status> {
+        let j = self.joint(&r.get_ref().joint)?;
+        Ok(Response::new(pb::GetControllerConfigResponse { config: Some(convert::control_to_proto(&j.control.settings())) }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn set_controller_config(
+        &self,
+        r: Request<pb::SetControllerConfigRequest>,
+    ) -> Result<Response<pb::SetControllerConfigResponse>, Status> {
+        let who = caller(&r);
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let p = req.config.ok_or_else(|| ServerError::InvalidArgument("config is missing".into()))?;
+        let s = convert::control_from_proto(&p, j.config.pressure_limit_pa())?;
+        *j.control.settings.lock().unwrap_or_else(|p| p.into_inner()) = s;
+        j.record_event("config_change", &format!("controller by {who}: {}", serde_json::to_string(&s).unwrap_or_default())).await;
+        info!(joint = %j.config.name, by = %who, "controller configuration changed");
+        Ok(Response::new(pb::SetControllerConfigResponse { config: Some(convert::control_to_proto(&s)) }))
+    }
+}
+
+/// A running session.
+struct Session {
+    joint: Arc<JointRuntime>,
+    settings: ControlSettings,
+    source: Source,
+    lease: Lease,
+    inbound: Streaming<pb::ControlRequest>,
+    tx: mpsc::Sender<Result<pb::ControlResponse, Status>>,
+    run_id: i64,
+    own_run: bool,
+    store: Store,
+    writer: Writer,
+    target: Target,
+}
+
+/// Why a session ended, with the words for the client.
+type End = (pb::SessionEndReason, String);
+
+impl Session {
+    async fn event(&self, kind: &str, detail: &str) {
+        self.writer.event(self.run_id, crate::store::now_us(), kind, detail).await;
+    }
+
+    async fn run(mut self) {
+        let cfg = self.settings.law;
+        let mut ctrl = match Controller::new(cfg) {
+            Ok(c) => c,
+            Err(e) => return self.finish((pb::SessionEndReason::InvalidRequest, format!("controller: {e}")), Stats::default()).await,
+        };
+        // Bumpless: the integrator starts from what the regulators were last told.
+        ctrl.start_from(self.joint.control.commanded().unwrap_or([cfg.p_base_pa; 4]));
+        let period = Duration::from_secs_f64(cfg.period_s);
+        let start = Instant::now();
+        let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut last_heard = Instant::now();
+        let mut fault_since: Option<Instant> = None;
+        let mut stats = Stats::default();
+        let mut last_summary = Instant::now();
+        let end: End = loop {
+            tokio::select! {
+                biased;
+                _ = self.lease.cancel.cancelled() => {
+                    let by = self.lease.stopped_by.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
+                    break (pb::SessionEndReason::Stopped, format!("stopped by {by}"));
+                }
+                msg = self.inbound.next() => match msg {
+                    Some(Ok(m)) => {
+                        last_heard = Instant::now();
+                        match m.command {
+                            Some(pb::control_request::Command::Setpoint(s)) => match setpoint(&s) {
+                                Ok(b) => {
+                                    self.target = Target::Fixed(b);
+                                    self.event("setpoint", &format!("({:.4}, {:.4}) rad", b.u_rad, b.v_rad)).await;
+                                }
+                                Err(e) => break (pb::SessionEndReason::InvalidRequest, e.to_string()),
+                            },
+                            Some(pb::control_request::Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now()) {
+                                Ok(target) => {
+                                    self.target = target;
+                                    self.event("setpoint", &format!("trajectory of {} points", t.points.len())).await;
+                                }
+                                Err(e) => break (pb::SessionEndReason::InvalidRequest, e.to_string()),
+                            },
+                            Some(pb::control_request::Command::Finish(_)) => break (pb::SessionEndReason::Finished, "finished by the client".into()),
+                            Some(pb::control_request::Command::Open(_)) => {
+                                break (pb::SessionEndReason::InvalidRequest, "this stream already has a session".into())
+                            }
+                            Some(pb::control_request::Command::Heartbeat(_)) | None => {}
+                        }
+                    }
+                    Some(Err(s)) => break (pb::SessionEndReason::ClientGone, format!("the client's stream broke: {}", s.message())),
+                    None => break (pb::SessionEndReason::ClientGone, "the client closed its stream".into()),
+                },
+                scheduled = interval.tick() => {
+                    let now = Instant::now();
+                    let late = now.saturating_duration_since(scheduled.into_std());
+                    let silent = now.saturating_duration_since(last_heard);
+                    if silent > self.settings.deadman {
+                        break (pb::SessionEndReason::Deadman, format!(
+                            "no message for {} ms (deadman {} ms)", silent.as_millis(), self.settings.deadman.as_millis()));
+                    }
+                    if !self.joint.connected() {
+                        break (pb::SessionEndReason::DeviceDisconnected, "the device disconnected".into());
+                    }
+                    let mut flags = Vec::new();
+                    let fb = *self.joint.feedback.borrow();
+                    let estimate = match fb {
+                        None => None,
+                        Some(f) => {
+                            if now.saturating_duration_since(f.received) > self.settings.max_sample_age {
+                                flags.push(pb::ControlFlag::StaleSample);
+                            }
+                            match self.source {
+                                Source::Inductance => {
+                                    if f.sensor_error {
+                                        flags.push(pb::ControlFlag::SensorError);
+                                    }
+                                    if f.estimate.is_some() && !f.in_range {
+                                        flags.push(pb::ControlFlag::OutsideCalibratedRange);
+                                    }
+                                    f.estimate
+                                }
+                                Source::Imu => f.imu,
+                            }
+                        }
+                    };
+                    if estimate.is_none() {
+                        flags.push(pb::ControlFlag::NoEstimate);
+                    }
+                    let faulted = !flags.is_empty();
+                    if faulted {
+                        let first = fault_since.is_none();
+                        let since = *fault_since.get_or_insert(now);
+                        if first {
+                            let names: Vec<&str> = flags.iter().map(|f| f.as_str_name()).collect();
+                            self.event("control_hold", &names.join(",")).await;
+                        }
+                        if now.saturating_duration_since(since) > self.settings.fault_hold {
+                            let names: Vec<&str> = flags.iter().map(|f| f.as_str_name()).collect();
+                            break (pb::SessionEndReason::SensorFault, format!(
+                                "sensor fault for more than {} ms: {}", self.settings.fault_hold.as_millis(), names.join(", ")));
+                        }
+                    } else {
+                        fault_since = None;
+                    }
+                    if late > period {
+                        stats.overruns += 1;
+                        flags.push(pb::ControlFlag::Overrun);
+                    }
+                    stats.jitter.record(late);
+                    let sp = self.target.at(now);
+                    let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
+                    let used = if faulted { nan } else { estimate.unwrap_or(nan) };
+                    let out = ctrl.step(now.saturating_duration_since(start).as_secs_f64(), sp, used);
+                    let written = match self.joint.link.set_pressures_pa(out.pressures_pa).await {
+                        Ok(w) => w,
+                        Err(e) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
+                    };
+                    self.joint.control.set_commanded(out.pressures_pa);
+                    self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
+                    let latency = fb.filter(|_| !faulted).map(|f| written.written.saturating_duration_since(f.received));
+                    if let Some(l) = latency {
+                        stats.latency.record(l);
+                    }
+                    if out.saturated.iter().any(|s| *s) {
+                        flags.push(pb::ControlFlag::Saturated);
+                    }
+                    stats.ticks += 1;
+                    let tick = pb::ControllerTick {
+                        tick: stats.ticks,
+                        time: Some(timestamp(std::time::SystemTime::now())),
+                        sample_sequence: fb.map_or(0, |f| f.sequence),
+                        setpoint: Some(pb::Setpoint { u_rad: sp.u_rad, v_rad: sp.v_rad }),
+                        estimate: Some(pb::Setpoint { u_rad: used.u_rad, v_rad: used.v_rad }),
+                        error_u_rad: out.error_rad[0],
+                        error_v_rad: out.error_rad[1],
+                        dp2_pa: out.dp2_pa,
+                        dp3_pa: out.dp3_pa,
+                        pressures_pa: out.pressures_pa.to_vec(),
+                        saturated_u: out.saturated[0],
+                        saturated_v: out.saturated[1],
+                        held: out.held,
+                        flags: flags.iter().map(|f| *f as i32).collect(),
+                        sample_to_command_us: latency.map_or(f64::NAN, |l| l.as_secs_f64() * 1e6),
+                        jitter_us: late.as_secs_f64() * 1e6,
+                    };
+                    match self.tx.try_send(Ok(pb::ControlResponse { event: Some(pb::control_response::Event::Tick(tick)) })) {
+                        Ok(()) => {}
+                        Err(mpsc::error::TrySendError::Full(_)) => stats.dropped += 1,
+                        Err(mpsc::error::TrySendError::Closed(_)) => break (pb::SessionEndReason::ClientGone, "the client stopped listening".into()),
+                    }
+                    if last_summary.elapsed() >= Duration::from_secs(1) {
+                        last_summary = Instant::now();
+                        *self.joint.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(stats.summary());
+                    }
+                }
+            }
+        };
+        self.finish(end, stats).await
+    }
+
+    /// Safe state, lease released, run ended, client told.
+    async fn finish(self, (reason, detail): End, stats: Stats) {
+        let j = &self.joint;
+        let safe = self.settings.safe_pressures(j.control.commanded());
+        match j.link.set_pressures_pa(safe).await {
+            Ok(_) => j.control.set_commanded(safe),
+            Err(e) => warn!(joint = %j.config.name, error = %e, "could not command the safe state; the bridge watchdog will"),
+        }
+        j.control.record.send_replace(None);
+        let summary = stats.summary();
+        *j.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);
+        if self.own_run && *j.recording.borrow() == Some(self.run_id) {
+            j.recording.send_replace(None);
+        }
+        j.control.release(self.lease.session);
+        info!(joint = %j.config.name, session = self.lease.session, reason = reason.as_str_name(), %detail, "control session ended");
+        let timing = serde_json::to_string(&summary).unwrap_or_default();
+        self.event("control_end", &format!("{}: {detail}; safe state {safe:?} Pa; timing {timing}", reason.as_str_name())).await;
+        if self.own_run {
+            let state = match reason {
+                pb::SessionEndReason::Finished | pb::SessionEndReason::Stopped => RunState::Completed,
+                pb::SessionEndReason::ClientGone | pb::SessionEndReason::Deadman => RunState::Interrupted,
+                _ => RunState::Failed,
+            };
+            if let Err(e) = stop_recording(&self.store, &self.writer, j, self.run_id, state).await {
+                warn!(run = self.run_id, error = %e, "could not end the control session's run");
+            }
+        }
+        let ended = pb::ControlResponse {
+            event: Some(pb::control_response::Event::Ended(pb::SessionEnded {
+                reason: reason as i32,
+                detail: detail.clone(),
+                safe_pressures_pa: safe.to_vec(),
+                timing: Some(convert::timing_to_proto(&summary)),
+            })),
+        };
+        let send = |m| tokio::time::timeout(Duration::from_millis(500), self.tx.send(m));
+        let _ = send(Ok(ended)).await;
+        let status = match reason {
+            pb::SessionEndReason::Finished | pb::SessionEndReason::ClientGone => None,
+            pb::SessionEndReason::InvalidRequest => Some(Status::invalid_argument(detail)),
+            pb::SessionEndReason::DeviceDisconnected | pb::SessionEndReason::CommandFailed => Some(Status::unavailable(detail)),
+            _ => Some(Status::aborted(detail)),
+        };
+        if let Some(s) = status {
+            let _ = send(Err(s)).await;
+        }
+    }
+}
+
+/// Timing gathered over a session.
+#[derive(Default)]
+struct Stats {
+    ticks: u64,
+    overruns: u64,
+    dropped: u64,
+    jitter: MicrosHistogram,
+    latency: MicrosHistogram,
+}
+
+impl Stats {
+    fn summary(&self) -> TimingSummary {
+        TimingSummary {
+            ticks: self.ticks,
+            overruns: self.overruns,
+            jitter_p50_us: self.jitter.quantile_us(0.5),
+            jitter_p99_us: self.jitter.quantile_us(0.99),
+            sample_to_command_p50_us: self.latency.quantile_us(0.5),
+            sample_to_command_p99_us: self.latency.quantile_us(0.99),
+            ticks_dropped: self.dropped,
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! ControlService end to end: convergence, the lease, the deadman, limits,
+//! faults and configuration, against the mock over a pty.
+
+use super::*;
+use bellows_client::ControlSession;
+use bellows_device::mock::bridge::Faults;
+use bellows_device::regulator::RegulatorConfig;
+use pb::control_response::Event;
+
+/// Reads session messages until `f` says stop, for at most `secs`; with
+/// `beat`, feeds the deadman every 100 ms meanwhile.
+async fn until_event<T>(s: &mut ControlSession, secs: u64, beat: bool, mut f: impl FnMut(&Event) -> Option<T>) -> T {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    let mut last_beat = Instant::now();
+    loop {
+        if beat && last_beat.elapsed() > Duration::from_millis(100) {
+            // The session may have just ended; a failed send is not the test's concern.
+            let _ = s.heartbeat().await;
+            last_beat = Instant::now();
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        let ev = tokio::time::timeout(left, s.next()).await.expect("in time").expect("stream ok").expect("not ended");
+        if let Some(v) = f(&ev) {
+            return v;
+        }
+    }
+}
+
+fn tick(ev: &Event) -> Option<&pb::ControllerTick> {
+    if let Event::Tick(t) = ev { Some(t) } else { None }
+}
+
+fn ended(ev: &Event) -> Option<pb::SessionEnded> {
+    if let Event::Ended(e) = ev { Some(e.clone()) } else { None }
+}
+
+/// Keeps the deadman fed while reading ticks until `n` consecutive ones satisfy `ok`.
+async fn converge(s: &mut ControlSession, n: usize, secs: u64, ok: impl Fn(&pb::ControllerTick) -> bool) -> pb::ControllerTick {
+    let mut run = 0;
+    let mut last_beat = Instant::now();
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        assert!(Instant::now() < deadline, "did not converge in {secs} s");
+        if last_beat.elapsed() > Duration::from_millis(100) {
+            s.heartbeat().await.expect("heartbeat");
+            last_beat = Instant::now();
+        }
+        let ev = tokio::time::timeout(Duration::from_secs(2), s.next()).await.expect("a tick").expect("ok").expect("open");
+        if let Some(t) = tick(&ev) {
+            assert!(t.pressures_pa.iter().all(|p| (0.0..=0.41e6).contains(p)), "{t:?}");
+            run = if ok(t) { run + 1 } else { 0 };
+            if run >= n {
+                return t.clone();
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn control_converges_holds_the_lease_and_records_a_run() {
+    let (server, mut c) = serving(Config::default_mock()).await;
+    let mut s = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((0.0, 0.3)), "converge").await.expect("opens");
+    let run_id = s.opened.run_id;
+    assert_eq!(s.opened.config.as_ref().expect("config").p_base_pa, 0.2e6);
+    // The lease is exclusive, and open-loop commands are refused meanwhile.
+    let err = c.open_control("joint0", pb::FeedbackSource::Inductance, None, "").await.err().expect("second session refused");
+    assert!(matches!(&err, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("anonymous")), "{err}");
+    let err = c.set_pressures("joint0", [0.2e6; 4]).await.unwrap_err();
+    assert!(err.to_string().contains("controlled by anonymous"), "{err}");
+    assert_eq!(c.get_joint("joint0").await.expect("joint").control_holder, "anonymous");
+    // 0.3 rad about y from a joint near straight: the estimate settles within half a degree.
+    let t = converge(&mut s, 20, 15, |t| t.error_u_rad.hypot(t.error_v_rad).to_degrees() < 0.5).await;
+    assert!(!t.held && t.sample_sequence > 0 && t.sample_to_command_us.is_finite(), "{t:?}");
+    // A new setpoint moves it again.
+    s.set(0.2, -0.2).await.expect("setpoint");
+    converge(&mut s, 20, 15, |t| t.setpoint.as_ref().is_some_and(|p| p.u_rad == 0.2) && t.error_u_rad.abs() < 0.01).await;
+    s.finish().await.expect("finish");
+    let e = until_event(&mut s, 5, false, ended).await;
+    assert_eq!(e.reason(), pb::SessionEndReason::Finished);
+    assert_eq!(e.safe_pressures_pa, vec![0.2e6; 4]);
+    assert!(e.timing.as_ref().is_some_and(|t| t.ticks > 100), "{e:?}");
+    // The session was a run, with setpoints and pressures per sample.
+    let mut runs = c.runs();
+    let got = eventually(5, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id }).await.ok()?.into_inner();
+            (r.run.as_ref()?.state() == pb::RunState::Completed).then_some(r)
+        }
+    })
+    .await;
+    let run = got.run.expect("run");
+    assert!(run.controlled_samples > 100 && run.rms_tracking_error_deg.is_some_and(f64::is_finite), "{run:?}");
+    let kinds: Vec<&str> = got.events.iter().map(|e| e.kind.as_str()).collect();
+    for k in ["control_start", "setpoint", "control_end"] {
+        assert!(kinds.contains(&k), "{kinds:?}");
+    }
+    let mut read = runs.read_run(pb::ReadRunRequest { run_id, ..Default::default() }).await.expect("read").into_inner();
+    let batch = read.message().await.expect("ok").expect("a batch");
+    let controlled = batch.samples.iter().filter(|s| s.setpoint_v_rad == 0.3 && s.pressures_pa.len() == 4).count();
+    assert!(controlled > 0, "no sample carries the setpoint");
+    assert!(c.get_joint("joint0").await.expect("joint").control_timing.is_some_and(|t| t.ticks > 100));
+    assert_eq!(c.get_joint("joint0").await.expect("joint").control_holder, "");
+    server.stop().await.expect("clean stop");
+}
+
+/// The mock outside the server, so a test can read its outputs and inject faults.
+async fn external(tag: &str) -> (MockDevice, bellows_e2e::TestServer, Client) {
+    let dir = temp_dir(tag);
+    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })
+        .expect("mock");
+    let mut cfg = Config::default_mock();
+    let mut j = JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()));
+    j.imu = Some(mock.imu_path().to_path_buf());
+    cfg.joints = vec![j];
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    (mock, server, c)
+}
+
+fn base_counts() -> [u16; 4] {
+    RegulatorConfig::default().counts([0.2e6; 4])
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_deadman_and_a_dropped_client_make_the_joint_safe() {
+    let (mock, server, c) = external("deadman").await;
+    // Leave the joint somewhere else first, so the safe state is visible.
+    c.set_pressures("arm", [0.15e6, 0.25e6, 0.25e6, 0.15e6]).await.expect("open loop");
+    // IMU feedback, and then silence: the deadman (250 ms) must act within a loop period of it.
+    let mut s = c.open_control("arm", pb::FeedbackSource::Imu, None, "deadman").await.expect("opens");
+    let opened = Instant::now();
+    let e = until_event(&mut s, 3, false, ended).await;
+    let took = opened.elapsed();
+    assert_eq!(e.reason(), pb::SessionEndReason::Deadman, "{e:?}");
+    assert!(took >= Duration::from_millis(250) && took < Duration::from_millis(250 + 15 + 100), "deadman took {took:?}");
+    let status = tokio::time::timeout(Duration::from_secs(1), s.next()).await.expect("status in time").unwrap_err();
+    assert!(status.to_string().contains("deadman"), "{status}");
+    until_snapshot(&mock, |m| m.outputs == base_counts()).await;
+    // A client that vanishes: the lease comes free and the run is interrupted.
+    let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "dropped").await.expect("opens again");
+    let run_id = s.opened.run_id;
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    drop(s);
+    let mut c2 = c.clone();
+    eventually(2, || {
+        let mut c2 = c2.clone();
+        async move { c2.get_joint("arm").await.ok().filter(|j| j.control_holder.is_empty()).map(|_| ()) }
+    })
+    .await;
+    until_snapshot(&mock, |m| m.outputs == base_counts()).await;
+    let runs = c2.runs();
+    let r = eventually(5, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id }).await.ok()?.into_inner().run?;
+            (r.state() == pb::RunState::Interrupted).then_some(r)
+        }
+    })
+    .await;
+    assert_eq!(r.label, "dropped");
+    let _ = c2.get_joint("arm").await;
+    server.stop().await.expect("clean stop");
+    drop(mock);
+}
+
+/// Polls the mock's snapshot until `f` holds (5 s).
+async fn until_snapshot(mock: &MockDevice, f: impl Fn(&bellows_device::mock::MockSnapshot) -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let snap = mock.snapshot();
+        if f(&snap) {
+            return;
+        }
+        assert!(Instant::now() < deadline, "mock never reached the state: {:?}", snap.outputs);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sensor_fault_during_control_goes_safe_and_is_recorded() {
+    let (mock, server, c) = external("fault").await;
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.1, 0.1)), "fault").await.expect("opens");
+    let run_id = s.opened.run_id;
+    converge(&mut s, 10, 10, |t| !t.held).await;
+    mock.control(Control::SetFaults(Faults { broken_coil: Some(1), ..Default::default() }));
+    // The controller holds at once, then gives up after fault_hold (200 ms).
+    let mut held = false;
+    let e = until_event(&mut s, 5, true, |ev| {
+        if let Some(t) = tick(ev) {
+            held |= t.held && t.flags.contains(&(pb::ControlFlag::SensorError as i32));
+        }
+        ended(ev)
+    })
+    .await;
+    assert!(held, "the controller acted on garbage instead of holding");
+    assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");
+    assert!(e.detail.contains("SENSOR_ERROR"), "{e:?}");
+    until_snapshot(&mock, |m| m.outputs == base_counts()).await;
+    let runs = c.runs();
+    let got = eventually(5, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id }).await.ok()?.into_inner();
+            (r.run.as_ref()?.state() == pb::RunState::Failed).then_some(r)
+        }
+    })
+    .await;
+    assert!(got.events.iter().any(|e| e.kind == "control_hold"), "{:?}", got.events);
+    mock.control(Control::SetFaults(Faults::default()));
+    server.stop().await.expect("clean stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn extreme_setpoints_stay_within_limits_and_bad_config_is_refused() {
+    let (server, c) = serving(Config::default_mock()).await;
+    let good = c.controller_config("joint0").await.expect("config");
+    let bad = |f: fn(&mut pb::ControllerConfig)| {
+        let mut b = good;
+        f(&mut b);
+        b
+    };
+    for (cfg, words) in [
+        (bad(|b| b.k_p_per_s = -1.0), "gains"),
+        (bad(|b| b.p_max_pa = 0.6e6), "regulators' limit"),
+        (bad(|b| b.deadman = Some(prost_types::Duration { seconds: 0, nanos: 5_000_000 })), "deadman"),
+        (bad(|b| b.loop_period = None), "loop_period is missing"),
+        (bad(|b| b.loop_period = Some(prost_types::Duration { seconds: 0, nanos: 100_000 })), "loop period"),
+        (bad(|b| b.safe_state = 7), "safe_state"),
+        (bad(|b| b.a_p_pa_per_rad = f64::NAN), "a_p"),
+    ] {
+        let err = c.set_controller_config("joint0", cfg).await.unwrap_err();
+        assert!(matches!(&err, ClientError::InvalidArgument(m) if m.contains(words)), "{words}: {err}");
+    }
+    assert_eq!(c.controller_config("joint0").await.expect("unchanged"), good);
+    // A stiff controller and a setpoint at the end of the range: the pressure
+    // differences saturate, and no pressure leaves [0, P_max].
+    let stiff = c.set_controller_config("joint0", bad(|b| b.k_p_per_s = 40.0)).await.expect("valid");
+    assert_eq!(stiff.k_p_per_s, 40.0);
+    let mut s = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((1.0, 1.1)), "extreme").await.expect("opens");
+    converge(&mut s, 30, 10, |t| t.saturated_u || t.saturated_v).await;
+    // A setpoint beyond the joint's range ends the session with the reason.
+    s.set(2.0, 2.0).await.expect("sent");
+    let e = until_event(&mut s, 3, false, ended).await;
+    assert_eq!(e.reason(), pb::SessionEndReason::InvalidRequest);
+    assert!(e.detail.contains("±90°"), "{e:?}");
+    let err = tokio::time::timeout(Duration::from_secs(1), s.next()).await.expect("in time").unwrap_err();
+    assert!(matches!(err, ClientError::InvalidArgument(_)), "{err}");
+    // Stop with no session still puts the joint in its safe state.
+    let stop = c.stop_control("joint0").await.expect("stop");
+    assert!(!stop.session_ended && stop.safe_pressures_pa == vec![0.2e6; 4], "{stop:?}");
+    server.stop().await.expect("clean stop");
+}
