@@ -170,6 +170,21 @@ pub struct OutputsWritten {
     pub written: Instant,
 }
 
+/// A queued regulator command's outcome, to be collected later.
+#[derive(Debug)]
+pub struct PendingOutputs(oneshot::Receiver<Result<OutputsWritten, DeviceError>>);
+
+impl PendingOutputs {
+    /// The outcome if it has arrived.
+    pub fn try_take(&mut self) -> Option<Result<OutputsWritten, DeviceError>> {
+        match self.0.try_recv() {
+            Ok(r) => Some(r),
+            Err(oneshot::error::TryRecvError::Empty) => None,
+            Err(oneshot::error::TryRecvError::Closed) => Some(Err(DeviceError::NotConnected("link dropped the request".into()))),
+        }
+    }
+}
+
 /// Counters, updated by the link task and read by anyone.
 #[derive(Debug, Default)]
 pub struct LinkCounters {
@@ -318,6 +333,18 @@ impl Link {
     /// the DAC counts sent and when they were written, once the bridge acknowledged.
     pub async fn set_pressures_pa(&self, pressures: [f64; 4]) -> Result<OutputsWritten, DeviceError> {
         self.call(|tx| Command::SetPressures(pressures, tx)).await
+    }
+
+    /// Queues a regulator command without waiting for it: for loops that must
+    /// not stall on the bridge's acknowledgement. The result arrives in the
+    /// returned [`PendingOutputs`]. Fails at once if the link's queue is full.
+    pub fn try_set_pressures_pa(&self, pressures: [f64; 4]) -> Result<PendingOutputs, DeviceError> {
+        let (tx, rx) = oneshot::channel();
+        self.commands.try_send(Command::SetPressures(pressures, tx)).map_err(|e| match e {
+            mpsc::error::TrySendError::Full(_) => DeviceError::Timeout("the link's command queue is full"),
+            mpsc::error::TrySendError::Closed(_) => DeviceError::NotConnected("link stopped".into()),
+        })?;
+        Ok(PendingOutputs(rx))
     }
 
     /// Writes an LDC1614 register through the passthrough.

@@ -8,8 +8,8 @@
 //! default LDC1614 configuration), the derivative's regression assumes evenly
 //! spaced ticks, and the deadman must be checked even when samples stop. Each
 //! tick takes the newest estimate, so its age is at most one sample period
-//! plus the pipeline's latency; ticks run on the server's control thread,
-//! apart from streaming, so a burst of pose subscribers cannot delay them.
+//! plus the pipeline's latency; each session runs on a thread of its own,
+//! apart from streaming, so a burst of pose subscribers cannot delay it.
 //!
 //! **Safety.** Every pressure the law produces is in [0, P_max]; the device
 //! layer clamps again to the regulators' limit. A session ends in the safe
@@ -209,6 +209,8 @@ pub struct TimingSummary {
     pub sample_to_command_p99_us: f64,
     /// Ticks a slow client did not receive.
     pub ticks_dropped: u64,
+    /// Ticks whose command was not sent because the previous one was still unacknowledged.
+    pub commands_coalesced: u64,
 }
 
 /// A joint's control state, shared by the service, the session and the pipeline.

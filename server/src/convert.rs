@@ -227,6 +227,7 @@ pub fn timing_to_proto(t: &crate::control::TimingSummary) -> pb::ControlTiming {
         sample_to_command_p50_us: t.sample_to_command_p50_us,
         sample_to_command_p99_us: t.sample_to_command_p99_us,
         ticks_dropped: t.ticks_dropped,
+        commands_coalesced: t.commands_coalesced,
     }
 }
 

@@ -117,7 +117,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
     let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
-    let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone())?;
+    let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let auth = auth::Auth::new(config.tokens.clone());
     if !auth.enabled() {
         warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");

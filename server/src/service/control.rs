@@ -1,8 +1,12 @@
 //! `bellows.v1.ControlService`: sessions with a lease and a deadman, open-loop
 //! pressures, Stop, and the controller configuration.
 //!
-//! Sessions run on the server's control thread (its own single-threaded
-//! runtime), so pose streaming and the run writer never delay a tick.
+//! Each session runs on a thread of its own (with a single-threaded runtime),
+//! so pose streaming, the run writer and other joints never delay a tick.
+//! Ticks are timed in two stages: an async sleep to 3 ms before the tick
+//! (during which client messages are read), then a blocking sleep to the
+//! tick itself, because the async timer's 1 ms granularity would otherwise
+//! make every tick up to a millisecond late.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -15,7 +19,6 @@ use bellows_proto::v1::control_service_server::ControlService;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
-use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::{info, instrument, warn};
 
@@ -34,6 +37,9 @@ const MAX_SETPOINT_RAD: f64 = std::f64::consts::FRAC_PI_2;
 /// How long a client has to send `open` after the stream starts.
 const OPEN_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// How long before a tick the async sleep ends and the precise one begins.
+const COARSE_MARGIN: Duration = Duration::from_millis(3);
+
 /// Ticks buffered for a slow client before they are dropped (and counted).
 const TICK_BUFFER: usize = 256;
 
@@ -43,8 +49,6 @@ pub struct ControlApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     store: Store,
     writer: Writer,
-    runtime: tokio::runtime::Handle,
-    thread_done: CancellationToken,
 }
 
 fn caller<T>(r: &Request<T>) -> String {
@@ -112,28 +116,9 @@ enum Source {
 }
 
 impl ControlApi {
-    /// The service; starts the control thread.
-    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer) -> Result<Self, ServerError> {
-        let (tx, rx) = std::sync::mpsc::channel();
-        let thread_done = CancellationToken::new();
-        let done = thread_done.clone();
-        std::thread::Builder::new()
-            .name("bellows-control".into())
-            .spawn(move || match tokio::runtime::Builder::new_current_thread().enable_all().build() {
-                Ok(rt) => {
-                    let _ = tx.send(Ok(rt.handle().clone()));
-                    rt.block_on(done.cancelled());
-                }
-                Err(e) => {
-                    let _ = tx.send(Err(e));
-                }
-            })
-            .map_err(|e| ServerError::Io { context: "starting the control thread".into(), source: e })?;
-        let runtime = rx
-            .recv()
-            .map_err(|_| ServerError::Config("the control thread did not start".into()))?
-            .map_err(|e| ServerError::Io { context: "building the control runtime".into(), source: e })?;
-        Ok(ControlApi { joints, store, writer, runtime, thread_done })
+    /// The service.
+    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer) -> Self {
+        ControlApi { joints, store, writer }
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
@@ -141,7 +126,7 @@ impl ControlApi {
     }
 
     /// Ends every session (server shutdown): each puts its joint in the safe
-    /// state and ends its run; then the control thread stops.
+    /// state and ends its run.
     pub async fn stop_all(&self) {
         for j in self.joints.values() {
             j.control.stop_session("server shutdown");
@@ -152,7 +137,6 @@ impl ControlApi {
                 tokio::time::sleep(Duration::from_millis(5)).await;
             }
         }
-        self.thread_done.cancel();
     }
 }
 
@@ -245,7 +229,20 @@ impl ControlService for ControlApi {
             writer: self.writer.clone(),
             target: Target::Fixed(target),
         };
-        self.runtime.spawn(session.run());
+        let name = format!("control-{}", session.joint.config.name);
+        let session_no = session.lease.session;
+        let joint = Arc::clone(&session.joint);
+        // Each session has a thread of its own: its ticks wait for nothing else.
+        let spawned = std::thread::Builder::new().name(name).spawn(move || {
+            match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                Ok(rt) => rt.block_on(session.run()),
+                Err(e) => warn!(error = %e, "could not build a control runtime"),
+            }
+        });
+        if let Err(e) = spawned {
+            joint.control.release(session_no);
+            return Err(ServerError::Io { context: "starting a control thread".into(), source: e }.into());
+        }
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
@@ -353,11 +350,12 @@ impl Session {
         ctrl.start_from(self.joint.control.commanded().unwrap_or([cfg.p_base_pa; 4]));
         let period = Duration::from_secs_f64(cfg.period_s);
         let start = Instant::now();
-        let mut interval = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
-        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut next = start + period;
         let mut last_heard = Instant::now();
         let mut fault_since: Option<Instant> = None;
         let mut stats = Stats::default();
+        // The command in flight, with the arrival time of the sample it answers.
+        let mut pending: Option<(bellows_device::link::PendingOutputs, Option<Instant>)> = None;
         let mut last_summary = Instant::now();
         let end: End = loop {
             tokio::select! {
@@ -394,9 +392,20 @@ impl Session {
                     Some(Err(s)) => break (pb::SessionEndReason::ClientGone, format!("the client's stream broke: {}", s.message())),
                     None => break (pb::SessionEndReason::ClientGone, "the client closed its stream".into()),
                 },
-                scheduled = interval.tick() => {
+                _ = tokio::time::sleep_until(tokio::time::Instant::from_std(next.checked_sub(COARSE_MARGIN).unwrap_or(next))) => {
+                    let wait = next.saturating_duration_since(Instant::now());
+                    if !wait.is_zero() {
+                        // This thread is the session's own: blocking it delays nothing else.
+                        std::thread::sleep(wait);
+                    }
                     let now = Instant::now();
-                    let late = now.saturating_duration_since(scheduled.into_std());
+                    let late = now.saturating_duration_since(next);
+                    next += period;
+                    if next <= now {
+                        // Skip the ticks already missed rather than bursting to catch up.
+                        let behind = now.saturating_duration_since(next).as_nanos() / period.as_nanos().max(1) + 1;
+                        next += period * behind as u32;
+                    }
                     let silent = now.saturating_duration_since(last_heard);
                     if silent > self.settings.deadman {
                         break (pb::SessionEndReason::Deadman, format!(
@@ -455,16 +464,33 @@ impl Session {
                     let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
                     let used = if faulted { nan } else { estimate.unwrap_or(nan) };
                     let out = ctrl.step(now.saturating_duration_since(start).as_secs_f64(), sp, used);
-                    let written = match self.joint.link.set_pressures_pa(out.pressures_pa).await {
-                        Ok(w) => w,
-                        Err(e) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
-                    };
-                    self.joint.control.set_commanded(out.pressures_pa);
-                    self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
-                    let latency = fb.filter(|_| !faulted).map(|f| written.written.saturating_duration_since(f.received));
+                    // Collect the previous command's acknowledgement without waiting for it.
+                    let mut latency = None;
+                    if let Some((p, received)) = pending.as_mut() {
+                        match p.try_take() {
+                            Some(Ok(w)) => {
+                                latency = received.map(|r| w.written.saturating_duration_since(r));
+                                pending = None;
+                            }
+                            Some(Err(e)) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
+                            None => {}
+                        }
+                    }
                     if let Some(l) = latency {
                         stats.latency.record(l);
                     }
+                    if pending.is_none() {
+                        match self.joint.link.try_set_pressures_pa(out.pressures_pa) {
+                            Ok(p) => pending = Some((p, fb.filter(|_| !faulted).map(|f| f.received))),
+                            Err(e) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
+                        }
+                    } else {
+                        // The bridge has not yet acknowledged the last command: this
+                        // tick's pressures are superseded by the next tick's.
+                        stats.coalesced += 1;
+                    }
+                    self.joint.control.set_commanded(out.pressures_pa);
+                    self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
                     if out.saturated.iter().any(|s| *s) {
                         flags.push(pb::ControlFlag::Saturated);
                     }
@@ -558,6 +584,7 @@ struct Stats {
     ticks: u64,
     overruns: u64,
     dropped: u64,
+    coalesced: u64,
     jitter: MicrosHistogram,
     latency: MicrosHistogram,
 }
@@ -572,6 +599,7 @@ impl Stats {
             sample_to_command_p50_us: self.latency.quantile_us(0.5),
             sample_to_command_p99_us: self.latency.quantile_us(0.99),
             ticks_dropped: self.dropped,
+            commands_coalesced: self.coalesced,
         }
     }
 }
