@@ -77,9 +77,15 @@ pub struct TrackArgs {
     /// Times the sequence runs.
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    /// Run a shortened version on a live bellowsd over gRPC instead (needs --server).
+    /// Run a shortened version on a live bellowsd over gRPC instead (the global --server).
     #[arg(long)]
     realtime: bool,
+    /// With --realtime: seconds per step.
+    #[arg(long, default_value_t = 6.0)]
+    realtime_step_s: f64,
+    /// With --realtime: the joint.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
 }
 
 impl FeedbackArg {
@@ -261,9 +267,34 @@ fn print_track(r: &TrackReport) {
     );
 }
 
-pub fn run_track(a: TrackArgs) -> Result<()> {
+pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result<()> {
     if a.realtime {
-        bail!("--realtime needs a server: give --server ADDR (see `bellows experiment track --help`)");
+        if a.compare {
+            bail!("--compare runs in virtual time only");
+        }
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        let v = rt.block_on(realtime(server, &a))?;
+        return print(a.common.json, &v, || {
+            println!(
+                "Table V, shortened, live on {} ({} steps of {} s, {} feedback, payload assumed {} kg)",
+                server.server,
+                v["steps"],
+                a.realtime_step_s,
+                a.feedback.feedback().name(),
+                a.payload_kg
+            );
+            println!(
+                "  first window RMS vs IMU: {:.2}°   last window: {:.2}°",
+                v["first_5s_rms_deg"].as_f64().unwrap_or(f64::NAN),
+                v["last_5s_rms_deg"].as_f64().unwrap_or(f64::NAN)
+            );
+            println!(
+                "  first window RMS vs estimate: {:.2}°   last window: {:.2}°   (run {})",
+                v["first_5s_estimate_rms_deg"].as_f64().unwrap_or(f64::NAN),
+                v["last_5s_estimate_rms_deg"].as_f64().unwrap_or(f64::NAN),
+                v["run_id"]
+            );
+        });
     }
     let (rig, cal, h) = calibrated_rig(&a.common)?;
     let cal = Calibrator::TwoVariable(cal.calibration);
@@ -288,4 +319,142 @@ pub fn run_track(a: TrackArgs) -> Result<()> {
     }
     let r = track::track(&mut rig.clone(), &cal, h, &opts(a.feedback.feedback()))?;
     print(a.common.json, &track_json(&r), || print_track(&r))
+}
+
+/// One recorded sample: (step index, seconds into the step, error vs IMU, error vs estimate), degrees.
+type Row = (usize, f64, Option<f64>, Option<f64>);
+
+/// The shortened experiment on a live server: one control session through
+/// the step sequence, then the run it recorded read back, split at each
+/// setpoint change, and scored against the IMU the run logged (the server's
+/// simulated truth is not visible over the API; the estimate's own tracking
+/// error is reported beside).
+async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
+    use bellows_model::kinematics::{Bend, JointPose, angle_between, bend_rotation};
+    use bellows_proto::v1 as pb;
+    use std::time::{Duration, Instant};
+    let c = server.connect().await?;
+    let fb = match a.feedback {
+        FeedbackArg::Inductance => pb::FeedbackSource::Inductance,
+        FeedbackArg::Imu => pb::FeedbackSource::Imu,
+    };
+    let prior = c.controller_config(&a.joint).await?;
+    let k_d = if a.payload_kg > 0.0 { 0.1 } else { 0.0 };
+    if prior.k_d != k_d {
+        c.set_controller_config(&a.joint, pb::ControllerConfig { k_d, ..prior }).await?;
+    }
+    let seq = track::step_sequence(a.payload_kg, a.steps);
+    let step = Duration::from_secs_f64(a.realtime_step_s);
+    let mut s = c.open_control(&a.joint, fb, Some((seq[0].u_rad, seq[0].v_rad)), "experiment track (realtime)").await?;
+    let run_id = s.opened.run_id;
+    let t0 = Instant::now();
+    let mut result = Ok(());
+    'steps: for (k, sp) in seq.iter().enumerate() {
+        if k > 0 {
+            s.set(sp.u_rad, sp.v_rad).await?;
+        }
+        let end = t0 + step * (k as u32 + 1);
+        let mut beat = Instant::now();
+        while Instant::now() < end {
+            if beat.elapsed() > Duration::from_millis(50) {
+                s.heartbeat().await?;
+                beat = Instant::now();
+            }
+            match tokio::time::timeout(Duration::from_millis(50), s.next()).await {
+                Ok(Ok(Some(pb::control_response::Event::Ended(e)))) => {
+                    result = Err(anyhow::anyhow!("the session ended early: {:?}: {}", e.reason(), e.detail));
+                    break 'steps;
+                }
+                Ok(Err(e)) => {
+                    result = Err(e.into());
+                    break 'steps;
+                }
+                _ => {}
+            }
+        }
+    }
+    if result.is_ok() {
+        s.finish().await?;
+        while let Ok(Ok(Some(ev))) = tokio::time::timeout(Duration::from_secs(5), s.next()).await {
+            if matches!(ev, pb::control_response::Event::Ended(_)) {
+                break;
+            }
+        }
+    }
+    if prior.k_d != k_d {
+        c.set_controller_config(&a.joint, prior).await?;
+    }
+    result?;
+    // The recorded run, scored per step.
+    let mut runs = c.runs();
+    let run = runs.get_run(pb::GetRunRequest { run_id }).await?.into_inner().run.ok_or_else(|| anyhow::anyhow!("run {run_id} vanished"))?;
+    let h = serde_json::from_str::<Value>(&run.config_snapshot_json)
+        .ok()
+        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
+        .unwrap_or(0.197);
+    let mut stream = runs.read_run(pb::ReadRunRequest { run_id, omit_raw: true, ..Default::default() }).await?.into_inner();
+    let mut rows: Vec<Row> = Vec::new();
+    let (mut step_k, mut step_start, mut last_sp) = (0usize, None::<i64>, None::<(f64, f64)>);
+    while let Some(batch) = stream.message().await? {
+        for smp in batch.samples {
+            let sp = (smp.setpoint_u_rad, smp.setpoint_v_rad);
+            if !(sp.0.is_finite() && sp.1.is_finite()) {
+                continue;
+            }
+            if last_sp.is_some_and(|l| l != sp) {
+                step_k += 1;
+                step_start = None;
+            }
+            last_sp = Some(sp);
+            let t0 = *step_start.get_or_insert(smp.acquired_time_us);
+            let target = bend_rotation(Bend { u_rad: sp.0, v_rad: sp.1 }) * nalgebra::Vector3::z();
+            let est = JointPose::from_halves(
+                Bend { u_rad: smp.proximal_u_rad, v_rad: smp.proximal_v_rad },
+                Bend { u_rad: smp.distal_u_rad, v_rad: smp.distal_v_rad },
+                h,
+            )
+            .ok()
+            .map(|p| angle_between(&target, &p.tip_axis()).to_degrees());
+            let imu = (smp.imu_quaternion.len() == 4).then(|| {
+                let q = &smp.imu_quaternion;
+                let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]));
+                angle_between(&target, &(r * nalgebra::Vector3::z())).to_degrees()
+            });
+            rows.push((step_k, (smp.acquired_time_us - t0) as f64 * 1e-6, imu, est));
+        }
+    }
+    let window = (a.realtime_step_s / 2.0).min(5.0);
+    let steps = step_k + 1;
+    let score = |pick: fn(&Row) -> Option<f64>, first: bool| {
+        let per_step: Vec<f64> = (0..steps)
+            .filter_map(|k| {
+                let e: Vec<f64> = rows
+                    .iter()
+                    .filter(|r| r.0 == k && if first { r.1 < window } else { r.1 >= a.realtime_step_s - window })
+                    .filter_map(pick)
+                    .collect();
+                (!e.is_empty()).then(|| bellows_model::experiment::stats::rms(&e))
+            })
+            .collect();
+        (!per_step.is_empty()).then(|| bellows_model::experiment::stats::mean(&per_step))
+    };
+    let paper = track::paper_table5(a.payload_kg, a.feedback.feedback());
+    Ok(json!({
+        "payload_kg": a.payload_kg,
+        "feedback": a.feedback.feedback().name(),
+        "first_5s_rms_deg": score(|r| r.2, true),
+        "last_5s_rms_deg": score(|r| r.2, false),
+        "first_5s_true_rms_deg": null,
+        "last_5s_true_rms_deg": null,
+        "first_5s_estimate_rms_deg": score(|r| r.3, true),
+        "last_5s_estimate_rms_deg": score(|r| r.3, false),
+        "paper_first_5s_rms_deg": paper.map(|p| p.0),
+        "paper_last_5s_rms_deg": paper.map(|p| p.1),
+        "steps": steps,
+        "step_s": a.realtime_step_s,
+        "window_s": window,
+        "run_id": run_id,
+        "samples": rows.len(),
+        "realtime": true,
+    }))
 }

@@ -6,6 +6,7 @@
 //! Exit codes: 0 success, 1 failure, 2 usage or invalid argument, 3 server
 //! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
+mod control_cmd;
 mod experiment_cmd;
 mod model_cmd;
 mod plot;
@@ -42,6 +43,9 @@ enum Command {
     /// The joint's device: LDC1614 configuration, reconnect.
     #[command(subcommand)]
     Device(server_cmd::DeviceCommand),
+    /// Closed-loop control: configuration, open-loop pressures, Stop, holding a setpoint.
+    #[command(subcommand)]
+    Control(control_cmd::ControlCommand),
     /// The paper's experiments on the simulated joint, in virtual time.
     #[command(subcommand)]
     Experiment(experiment_cmd::ExperimentCommand),
@@ -60,7 +64,7 @@ fn main() -> ExitCode {
         Command::Experiment(c) => match c {
             experiment_cmd::ExperimentCommand::Calibrate(a) => experiment_cmd::run_calibrate(a),
             experiment_cmd::ExperimentCommand::Lateral(a) => experiment_cmd::run_lateral(a),
-            experiment_cmd::ExperimentCommand::Track(a) => experiment_cmd::run_track(a),
+            experiment_cmd::ExperimentCommand::Track(a) => experiment_cmd::run_track(a, &cli.server),
         }
         .map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
         Command::Joints(a) => server_cmd::run(server_cmd::joints(&cli.server, a)),
@@ -68,6 +72,7 @@ fn main() -> ExitCode {
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
         Command::Raw(a) => server_cmd::run(server_cmd::raw(&cli.server, a)),
         Command::Device(c) => server_cmd::run(server_cmd::device(&cli.server, c)),
+        Command::Control(c) => server_cmd::run(control_cmd::run(&cli.server, c)),
         Command::Runs(c) => server_cmd::run(runs_cmd::run(&cli.server, c)),
     };
     match result {
