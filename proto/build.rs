@@ -4,7 +4,12 @@
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let files = ["proto/bellows/v1/joint.proto", "proto/bellows/v1/runs.proto", "proto/bellows/v1/control.proto"];
+    let files = [
+        "proto/bellows/v1/joint.proto",
+        "proto/bellows/v1/runs.proto",
+        "proto/bellows/v1/control.proto",
+        "proto/bellows/v1/calibration.proto",
+    ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(files, ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);

@@ -359,6 +359,16 @@ impl Client {
         bellows_proto::v1::run_service_client::RunServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())
     }
 
+    /// A typed CalibrationService client on the same connection and token.
+    pub fn calibrations(
+        &self,
+    ) -> bellows_proto::v1::calibration_service_client::CalibrationServiceClient<InterceptedService<Channel, TokenInterceptor>> {
+        bellows_proto::v1::calibration_service_client::CalibrationServiceClient::with_interceptor(
+            self.channel.clone(),
+            self.interceptor.clone(),
+        )
+    }
+
     /// A typed ControlService client on the same connection and token.
     pub fn control(&self) -> ControlClient {
         bellows_proto::v1::control_service_client::ControlServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())

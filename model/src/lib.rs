@@ -22,6 +22,7 @@
 pub mod cantilever;
 pub mod control;
 pub mod design;
+pub mod document;
 pub mod error;
 pub mod estimator;
 pub mod experiment;

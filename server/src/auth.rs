@@ -62,7 +62,11 @@ pub fn required_role(path: &str) -> Option<Role> {
         | "/bellows.v1.RunService/ListRuns"
         | "/bellows.v1.RunService/GetRun"
         | "/bellows.v1.RunService/ReadRun"
-        | "/bellows.v1.ControlService/GetControllerConfig" => Role::Viewer,
+        | "/bellows.v1.RunService/ReEstimate"
+        | "/bellows.v1.ControlService/GetControllerConfig"
+        | "/bellows.v1.CalibrationService/ListCalibrations"
+        | "/bellows.v1.CalibrationService/GetCalibration"
+        | "/bellows.v1.CalibrationService/ExportCalibration" => Role::Viewer,
         "/bellows.v1.JointService/ReconnectDevice"
         | "/bellows.v1.RunService/StartRun"
         | "/bellows.v1.RunService/StopRun"

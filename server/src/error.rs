@@ -55,7 +55,9 @@ impl From<ServerError> for Status {
             ServerError::Model(_) => Code::InvalidArgument,
             ServerError::Io { .. } => Code::Internal,
             ServerError::FailedPrecondition(_) => Code::FailedPrecondition,
-            ServerError::Store(crate::store::StoreError::UnknownRun(_)) => Code::NotFound,
+            ServerError::Store(crate::store::StoreError::UnknownRun(_) | crate::store::StoreError::UnknownCalibration(..)) => {
+                Code::NotFound
+            }
             ServerError::Store(crate::store::StoreError::InvalidArgument(_)) => Code::InvalidArgument,
             ServerError::Store(crate::store::StoreError::NewerSchema { .. }) => Code::FailedPrecondition,
             ServerError::Store(_) => Code::Internal,

@@ -32,6 +32,18 @@ pub struct ActiveCalibration {
     pub model_default: bool,
     /// The polynomials.
     pub calibration: Arc<JointCalibration>,
+    /// LDC1614 channel of each circuit, in the estimator's order [L1a, L2a, L3b, L4b].
+    pub channel_order: [usize; 4],
+}
+
+impl ActiveCalibration {
+    /// The model-generated default's version label.
+    pub const MODEL_DEFAULT: &'static str = "model-default";
+
+    /// The stored version number (0 for the model default).
+    pub fn version_number(&self) -> u32 {
+        if self.model_default { 0 } else { self.version.parse().unwrap_or(0) }
+    }
 }
 
 /// What subscribers receive: a pose or the news that some will never come.
@@ -92,6 +104,8 @@ pub struct JointRuntime {
     pub control: Arc<JointControl>,
     /// The newest sample's estimate as the controller sees it.
     pub feedback: watch::Receiver<Option<Feedback>>,
+    /// The calibration generated from the joint's model (version 0).
+    pub model_default: ActiveCalibration,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -141,8 +155,13 @@ impl JointRuntime {
         let imu = imu_path.map(|p| bellows_device::imu::spawn(p, 115_200, cancel.child_token()));
         let (cal, stats) = JointCalibration::from_model(&config.geometry)?;
         info!(joint = %config.name, rmse_v_deg = stats.distal_v.rmse.to_degrees(), "model-generated default calibration");
-        let (cal_tx, cal_rx) =
-            watch::channel(ActiveCalibration { version: "model-default".into(), model_default: true, calibration: Arc::new(cal) });
+        let model_default = ActiveCalibration {
+            version: ActiveCalibration::MODEL_DEFAULT.into(),
+            model_default: true,
+            calibration: Arc::new(cal),
+            channel_order: [0, 1, 2, 3],
+        };
+        let (cal_tx, cal_rx) = watch::channel(model_default.clone());
         let (events, _) = broadcast::channel(EVENT_BUFFER);
         let (raw, _) = broadcast::channel(EVENT_BUFFER);
         let (latest_tx, latest) = watch::channel(None);
@@ -167,6 +186,7 @@ impl JointRuntime {
             writer: writer.clone(),
             control: Arc::clone(&control),
             feedback,
+            model_default,
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -239,6 +259,11 @@ impl JointRuntime {
         if let (Some(w), Some(run)) = (&self.writer, run) {
             w.event(run, crate::store::now_us(), kind, detail).await;
         }
+    }
+
+    /// Samples received from the device since the server started.
+    pub fn counters_samples(&self) -> u64 {
+        self.link.counters().samples
     }
 
     /// Whether the device is streaming.
@@ -373,7 +398,9 @@ impl Pipeline {
         let cal = self.calibration.borrow().clone();
         let l = [0, 1, 2, 3].map(|c| s.channels[c].inductance_h);
         let mut held = false;
-        let estimate = match l {
+        // The estimator reads circuits; the calibration says which channel each is on.
+        let circuits = cal.channel_order.map(|c| l[c.min(3)]);
+        let estimate = match circuits {
             [Some(a), Some(b), Some(c), Some(d)] => match cal.calibration.estimate([a, b, c, d], self.h_m) {
                 Ok(e) => {
                     self.last_good = Some(e.clone());

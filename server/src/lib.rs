@@ -16,6 +16,7 @@
 //! ```
 
 pub mod auth;
+pub mod calibration;
 pub mod config;
 pub mod control;
 pub mod convert;
@@ -117,6 +118,10 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
     let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
+    for j in joints.values() {
+        calibration::restore(&store, j).await;
+    }
+    let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let auth = auth::Auth::new(config.tokens.clone());
     if !auth.enabled() {
@@ -137,6 +142,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         .add_service(JointServiceServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
         .add_service(bellows_proto::v1::control_service_server::ControlServiceServer::new(control.clone()))
+        .add_service(bellows_proto::v1::calibration_service_server::CalibrationServiceServer::new(calibrations))
         .add_service(health)
         .add_service(refl_v1)
         .add_service(refl_v1alpha)

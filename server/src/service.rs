@@ -1,5 +1,6 @@
 //! gRPC services.
 
+pub mod calibration;
 pub mod control;
 pub mod joint;
 pub mod runs;

@@ -37,6 +37,9 @@ pub enum StoreError {
     /// A query argument is wrong.
     #[error("{0}")]
     InvalidArgument(String),
+    /// No such calibration version.
+    #[error("joint {0} has no calibration version {1}")]
+    UnknownCalibration(String, u32),
 }
 
 /// The migrations, embedded at compile time (see build.rs).
@@ -355,6 +358,140 @@ impl Store {
             sqlx::query("SELECT t_us, kind, detail FROM events WHERE run_id = ? ORDER BY t_us").bind(run_id).fetch_all(&self.pool).await?;
         rows.iter().map(|r| Ok((r.try_get("t_us")?, r.try_get("kind")?, r.try_get("detail")?))).collect()
     }
+
+    /// Adds a calibration version to a running run's list of versions in effect.
+    pub async fn add_run_calibration(&self, run_id: i64, version: &str) -> Result<(), StoreError> {
+        let run = self.get_run(run_id).await?;
+        let mut v: Vec<String> = serde_json::from_str(&run.calibration_versions).unwrap_or_default();
+        if !v.iter().any(|x| x == version) {
+            v.push(version.to_string());
+        }
+        sqlx::query("UPDATE runs SET calibration_versions = ? WHERE run_id = ?")
+            .bind(serde_json::to_string(&v).unwrap_or_else(|_| "[]".into()))
+            .bind(run_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Stores a new calibration version of `joint`; returns its number.
+    /// The version is assigned inside the insert's transaction, so two
+    /// uploads at once cannot take the same number.
+    pub async fn insert_calibration(
+        &self,
+        joint: &str,
+        author: &str,
+        method: &str,
+        content_hash: &str,
+        document: impl Fn(u32, i64) -> String,
+    ) -> Result<StoredCalibration, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let next: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) + 1 FROM calibrations WHERE joint = ?")
+            .bind(joint)
+            .fetch_one(&mut *tx)
+            .await?;
+        let version = u32::try_from(next).map_err(|_| StoreError::InvalidArgument("too many calibration versions".into()))?;
+        let created = now_us();
+        let doc = document(version, created);
+        sqlx::query(
+            "INSERT INTO calibrations (joint, version, created_at_us, author, method, content_hash, document) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(joint)
+        .bind(next)
+        .bind(created)
+        .bind(author)
+        .bind(method)
+        .bind(content_hash)
+        .bind(&doc)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(StoredCalibration {
+            joint: joint.into(),
+            version,
+            created_at_us: created,
+            author: author.into(),
+            method: method.into(),
+            content_hash: content_hash.into(),
+            document: doc,
+        })
+    }
+
+    /// One calibration version.
+    pub async fn get_calibration(&self, joint: &str, version: u32) -> Result<StoredCalibration, StoreError> {
+        let row = sqlx::query("SELECT * FROM calibrations WHERE joint = ? AND version = ?")
+            .bind(joint)
+            .bind(i64::from(version))
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(calibration_from_row).transpose()?.ok_or_else(|| StoreError::UnknownCalibration(joint.into(), version))
+    }
+
+    /// Every version of `joint`'s calibrations, oldest first.
+    pub async fn list_calibrations(&self, joint: &str) -> Result<Vec<StoredCalibration>, StoreError> {
+        let rows = sqlx::query("SELECT * FROM calibrations WHERE joint = ? ORDER BY version").bind(joint).fetch_all(&self.pool).await?;
+        rows.iter().map(calibration_from_row).collect()
+    }
+
+    /// Records that `version` (0: the model default) became active on `joint`.
+    pub async fn record_activation(&self, joint: &str, version: u32, by: &str) -> Result<(), StoreError> {
+        sqlx::query("INSERT INTO calibration_activations (joint, version, activated_at_us, activated_by) VALUES (?, ?, ?, ?)")
+            .bind(joint)
+            .bind(i64::from(version))
+            .bind(now_us())
+            .bind(by)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// The activation history of `joint`, newest first: (version, time µs, by).
+    pub async fn activations(&self, joint: &str) -> Result<Vec<(u32, i64, String)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT version, activated_at_us, activated_by FROM calibration_activations WHERE joint = ? ORDER BY activation_id DESC",
+        )
+        .bind(joint)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                let v: i64 = r.try_get("version")?;
+                Ok((u32::try_from(v).unwrap_or(0), r.try_get("activated_at_us")?, r.try_get("activated_by")?))
+            })
+            .collect()
+    }
+}
+
+/// A stored calibration version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredCalibration {
+    /// Its joint.
+    pub joint: String,
+    /// Its version on that joint.
+    pub version: u32,
+    /// When it was stored, µs.
+    pub created_at_us: i64,
+    /// Who stored it.
+    pub author: String,
+    /// How it was made.
+    pub method: String,
+    /// SHA-256 of its content.
+    pub content_hash: String,
+    /// The JSON document.
+    pub document: String,
+}
+
+fn calibration_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<StoredCalibration, StoreError> {
+    let v: i64 = r.try_get("version")?;
+    Ok(StoredCalibration {
+        joint: r.try_get("joint")?,
+        version: u32::try_from(v).map_err(|_| StoreError::InvalidArgument(format!("stored version {v} is out of range")))?,
+        created_at_us: r.try_get("created_at_us")?,
+        author: r.try_get("author")?,
+        method: r.try_get("method")?,
+        content_hash: r.try_get("content_hash")?,
+        document: r.try_get("document")?,
+    })
 }
 
 /// Microseconds since 1970 now.

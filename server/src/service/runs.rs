@@ -332,6 +332,87 @@ impl RunService for RunApi {
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
+    #[instrument(skip_all, fields(run = r.get_ref().run_id, version = r.get_ref().calibration_version))]
+    async fn re_estimate(&self, r: Request<pb::ReEstimateRequest>) -> Result<Response<pb::ReEstimateResponse>, Status> {
+        let req = r.into_inner();
+        let run = self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
+        let j = self.joints.get(&run.joint).ok_or_else(|| {
+            ServerError::FailedPrecondition(format!("run {}'s joint {} is not configured on this server", run.run_id, run.joint))
+        })?;
+        let (cal, order) = if req.calibration_version == 0 {
+            (Arc::clone(&j.model_default.calibration), j.model_default.channel_order)
+        } else {
+            let stored = self.store.get_calibration(&run.joint, req.calibration_version).await.map_err(ServerError::from)?;
+            let (doc, cal, order) = crate::calibration::parse_document(&stored.document)?;
+            // The run's own configuration, not today's, decides whether the calibration applies.
+            let snap: serde_json::Value = serde_json::from_str(&run.config_snapshot).unwrap_or_default();
+            if let Some(tanks) = snap["tank_capacitance_f"].as_array() {
+                for (i, (a, b)) in doc.tank_capacitance_f.iter().zip(tanks.iter().filter_map(|t| t.as_f64())).enumerate() {
+                    if (a - b).abs() > 1e-9 * b.abs() {
+                        return Err(ServerError::FailedPrecondition(format!(
+                            "calibration {} was fitted with tank_capacitance_f[{i}] = {a:e} F, run {} was recorded with {b:e} F",
+                            req.calibration_version, run.run_id
+                        ))
+                        .into());
+                    }
+                }
+            }
+            (Arc::new(cal), order)
+        };
+        let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot)
+            .ok()
+            .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
+            .unwrap_or(j.config.geometry.cable_length_m);
+        let z = nalgebra::Vector3::z();
+        let (mut n, mut outside, mut imu_n) = (0i64, 0i64, 0i64);
+        let (mut d_angle, mut d_tip, mut d_bend) = (0.0, 0.0, [0.0f64; 4]);
+        let (mut e_old, mut e_new) = (0.0, 0.0);
+        let mut after = i64::MIN;
+        loop {
+            let blocks = self.store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await.map_err(ServerError::from)?;
+            if blocks.is_empty() {
+                break;
+            }
+            for (first, data) in blocks {
+                after = first;
+                for rec in decode_block(&data) {
+                    let l = order.map(|c| rec.inductance_h[c.min(3)]);
+                    let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
+                    n += 1;
+                    outside += i64::from(!new.in_range);
+                    let p = &new.pose;
+                    d_angle += bellows_model::kinematics::angle_between(&old.tip_axis(), &p.tip_axis()).powi(2);
+                    d_tip += (old.tip_position_m() - p.tip_position_m()).norm_squared();
+                    let nb = [p.distal.u_rad, p.distal.v_rad, p.proximal.u_rad, p.proximal.v_rad];
+                    for k in 0..4 {
+                        d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
+                    }
+                    let [x, y, zz, w] = rec.imu;
+                    if [x, y, zz, w].iter().all(|v| v.is_finite()) {
+                        let truth = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, zz)) * z;
+                        e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
+                        e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
+                        imu_n += 1;
+                    }
+                }
+            }
+        }
+        let rms = |s: f64, n: i64| if n > 0 { (s / n as f64).sqrt() } else { f64::NAN };
+        Ok(Response::new(pb::ReEstimateResponse {
+            run_id: run.run_id,
+            calibration_version: req.calibration_version,
+            recorded_calibration_versions: serde_json::from_str(&run.calibration_versions).unwrap_or_default(),
+            samples: n,
+            rms_difference_deg: rms(d_angle, n).to_degrees(),
+            rms_bend_difference_rad: d_bend.iter().map(|s| rms(*s, n)).collect(),
+            rms_tip_difference_m: rms(d_tip, n),
+            imu_samples: imu_n,
+            recorded_rms_imu_error_deg: (imu_n > 0).then(|| rms(e_old, imu_n).to_degrees()),
+            reestimated_rms_imu_error_deg: (imu_n > 0).then(|| rms(e_new, imu_n).to_degrees()),
+            outside_range_samples: outside,
+        }))
+    }
+
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn delete_run(&self, r: Request<pb::DeleteRunRequest>) -> Result<Response<pb::DeleteRunResponse>, Status> {
         let id = r.get_ref().run_id;

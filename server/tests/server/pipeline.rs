@@ -26,6 +26,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
         version: "joint0-v2".into(),
         model_default: false,
         calibration: std::sync::Arc::new(cal),
+        channel_order: [0, 1, 2, 3],
     });
     let mut last = first;
     let mut swapped_at = None;

@@ -29,7 +29,7 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 1);
+    assert_eq!(store.schema_version().await.expect("version"), 2);
     let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
     let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
@@ -103,7 +103,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 1 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 2 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -142,4 +142,35 @@ async fn retention_removes_old_and_oversized_runs_but_never_a_running_one() {
     assert_eq!(gone, vec![ids[2]]);
     assert_eq!(store.get_run(ids[3]).await.expect("running run kept").state, RunState::Running);
     assert!(store.get_run(other).await.is_ok(), "another joint's runs are untouched");
+}
+
+#[tokio::test]
+async fn migrating_an_existing_database_keeps_its_runs() {
+    use bellows_server::store::MIGRATOR;
+    let path = temp_db("migrate");
+    {
+        // A database as the first schema left it, with a run in it.
+        let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(&path).create_if_missing(true);
+        let pool = sqlx::SqlitePool::connect_with(opts).await.expect("pool");
+        let first = sqlx::migrate::Migrator {
+            migrations: std::borrow::Cow::Owned(MIGRATOR.migrations[..1].to_vec()),
+            ..sqlx::migrate::Migrator::DEFAULT
+        };
+        first.run(&pool).await.expect("schema 1");
+        sqlx::query("INSERT INTO runs (joint, label, started_by, started_at_us, state, calibration_versions, config_snapshot) VALUES ('joint0', 'old', 'ada', 5, 'completed', '[]', '{}')")
+            .execute(&pool)
+            .await
+            .expect("a run");
+        pool.close().await;
+    }
+    let store = Store::open(&path).await.expect("migrates");
+    assert_eq!(store.schema_version().await.expect("version"), 2);
+    let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
+    assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
+    // The new table is there, and what it stores cannot be changed.
+    let c = store.insert_calibration("joint0", "ada", "test", "abc", |v, _| format!("{{\"v\": {v}}}")).await.expect("stores");
+    assert_eq!(c.version, 1);
+    let e = sqlx::query("UPDATE calibrations SET document = 'tampered' WHERE joint = 'joint0'").execute(store.pool()).await.unwrap_err();
+    assert!(e.to_string().contains("immutable"), "{e}");
+    assert_eq!(store.get_calibration("joint0", 1).await.expect("still there").document, "{\"v\": 1}");
 }

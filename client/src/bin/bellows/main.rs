@@ -6,6 +6,7 @@
 //! Exit codes: 0 success, 1 failure, 2 usage or invalid argument, 3 server
 //! unavailable, 4 not authenticated, 5 permission denied, 6 not found.
 
+mod calib_cmd;
 mod control_cmd;
 mod experiment_cmd;
 mod model_cmd;
@@ -43,6 +44,9 @@ enum Command {
     /// The joint's device: LDC1614 configuration, reconnect.
     #[command(subcommand)]
     Device(server_cmd::DeviceCommand),
+    /// Versioned calibrations: list, show, upload, export, import, activate, rollback, fit, capture, plot.
+    #[command(subcommand)]
+    Calib(calib_cmd::CalibCommand),
     /// Closed-loop control: configuration, open-loop pressures, Stop, holding a setpoint.
     #[command(subcommand)]
     Control(control_cmd::ControlCommand),
@@ -72,6 +76,7 @@ fn main() -> ExitCode {
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
         Command::Raw(a) => server_cmd::run(server_cmd::raw(&cli.server, a)),
         Command::Device(c) => server_cmd::run(server_cmd::device(&cli.server, c)),
+        Command::Calib(c) => server_cmd::run(calib_cmd::run(&cli.server, c)),
         Command::Control(c) => server_cmd::run(control_cmd::run(&cli.server, c)),
         Command::Runs(c) => server_cmd::run(runs_cmd::run(&cli.server, c)),
     };

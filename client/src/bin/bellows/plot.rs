@@ -1,10 +1,13 @@
-//! `bellows runs plot`: what a person looks at after a run — each half's
-//! rotation components over time (like the paper's Figs. 9 and 12), the
-//! inductances, and the run's events marked on the time axis. The font is
+//! `bellows runs plot`: what a person looks at after a run — each rotation
+//! component over time, the estimate beside the IMU's truth and the setpoint
+//! (like the paper's Figs. 9 and 12), the inductances, the commanded
+//! pressures, and the run's events marked on the time axis. The font is
 //! embedded (DejaVu Sans, client/assets/), so no system fonts are needed.
 
 use bellows_client::ClientError;
+use bellows_model::kinematics::{Bend, JointPose, bend_from_rotation};
 use bellows_proto::v1 as pb;
+use nalgebra::{Quaternion, UnitQuaternion};
 use plotters::prelude::*;
 
 /// DejaVu Sans (Bitstream Vera licence, client/assets/DejaVuSans-LICENSE.txt).
@@ -31,7 +34,7 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
     let t0 = samples[0].acquired_time_us;
     let t = |us: i64| (us - t0) as f64 * 1e-6;
     let t_end = t(samples[samples.len() - 1].acquired_time_us).max(1e-3);
-    let root = BitMapBackend::new(out, (1400, 1000)).into_drawing_area();
+    let root = BitMapBackend::new(out, (1400, 1300)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
     let (title, body) = root.split_vertically(40);
     title
@@ -41,15 +44,37 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
             ("sans-serif", 22),
         ))
         .map_err(err)?;
-    let panels = body.split_evenly((3, 1));
+    let panels = body.split_evenly((4, 1));
     let deg = |x: f64| x.to_degrees();
-    let series: [Panel; 3] = [
+    let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot_json)
+        .ok()
+        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
+        .unwrap_or(0.197);
+    // The whole joint read as one section: composed from the halves, and the IMU's.
+    let joint = move |s: &pb::RunSample| {
+        JointPose::from_halves(
+            Bend { u_rad: s.proximal_u_rad, v_rad: s.proximal_v_rad },
+            Bend { u_rad: s.distal_u_rad, v_rad: s.distal_v_rad },
+            h,
+        )
+        .map_or(Bend { u_rad: f64::NAN, v_rad: f64::NAN }, |p| p.overall)
+    };
+    let imu = |s: &pb::RunSample| match s.imu_quaternion.as_slice() {
+        [x, y, z, w] => bend_from_rotation(&UnitQuaternion::from_quaternion(Quaternion::new(*w, *x, *y, *z)).to_rotation_matrix())
+            .map_or(Bend { u_rad: f64::NAN, v_rad: f64::NAN }, |(b, _)| b),
+        _ => Bend { u_rad: f64::NAN, v_rad: f64::NAN },
+    };
+    let kpa = |i: usize| move |s: &pb::RunSample| s.pressures_pa.get(i).copied().unwrap_or(f64::NAN) * 1e-3;
+    let grey = RGBColor(150, 150, 150);
+    let series: [Panel; 4] = [
         (
             "u (°)",
             vec![
                 ("distal u_a", BLUE, Box::new(move |s: &pb::RunSample| deg(s.distal_u_rad))),
                 ("proximal u_b", RED, Box::new(move |s: &pb::RunSample| deg(s.proximal_u_rad))),
-                ("joint u_a + u_b", BLACK, Box::new(move |s: &pb::RunSample| deg(s.distal_u_rad + s.proximal_u_rad))),
+                ("joint u (inductance)", BLACK, Box::new(move |s: &pb::RunSample| deg(joint(s).u_rad))),
+                ("IMU û", GREEN, Box::new(move |s: &pb::RunSample| deg(imu(s).u_rad))),
+                ("setpoint u", grey, Box::new(move |s: &pb::RunSample| deg(s.setpoint_u_rad))),
             ],
         ),
         (
@@ -57,7 +82,9 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
             vec![
                 ("distal v_a", BLUE, Box::new(move |s: &pb::RunSample| deg(s.distal_v_rad))),
                 ("proximal v_b", RED, Box::new(move |s: &pb::RunSample| deg(s.proximal_v_rad))),
-                ("joint v_a + v_b", BLACK, Box::new(move |s: &pb::RunSample| deg(s.distal_v_rad + s.proximal_v_rad))),
+                ("joint v (inductance)", BLACK, Box::new(move |s: &pb::RunSample| deg(joint(s).v_rad))),
+                ("IMU v̂", GREEN, Box::new(move |s: &pb::RunSample| deg(imu(s).v_rad))),
+                ("setpoint v", grey, Box::new(move |s: &pb::RunSample| deg(s.setpoint_v_rad))),
             ],
         ),
         (
@@ -67,6 +94,15 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
                 ("L2a", GREEN, Box::new(|s: &pb::RunSample| s.inductance_h.get(1).copied().unwrap_or(f64::NAN) * 1e6)),
                 ("L3b", RED, Box::new(|s: &pb::RunSample| s.inductance_h.get(2).copied().unwrap_or(f64::NAN) * 1e6)),
                 ("L4b", MAGENTA, Box::new(|s: &pb::RunSample| s.inductance_h.get(3).copied().unwrap_or(f64::NAN) * 1e6)),
+            ],
+        ),
+        (
+            "commanded pressure (kPa)",
+            vec![
+                ("P1", BLUE, Box::new(kpa(0))),
+                ("P2", GREEN, Box::new(kpa(1))),
+                ("P3", RED, Box::new(kpa(2))),
+                ("P4", MAGENTA, Box::new(kpa(3))),
             ],
         ),
     ];
@@ -127,4 +163,112 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
 /// Decimation that keeps a run to about [`MAX_POINTS`] points.
 pub fn every_for(sample_count: i64) -> u32 {
     (sample_count / MAX_POINTS).clamp(1, u32::MAX as i64) as u32
+}
+
+/// One verification sample: estimate u, v; IMU û, v̂; orientation error; degrees.
+type VerifyRow = (f64, f64, f64, f64, f64);
+/// Picks one value of a row.
+type Pick = fn(&VerifyRow) -> f64;
+
+/// `bellows calib plot`: a calibration's estimate against the IMU over its
+/// verification samples (like Fig. 9: u and v of the whole joint), and the
+/// distribution of the orientation error (the angle between tip axes).
+pub fn draw_calibration(
+    out: &std::path::Path,
+    doc: &bellows_model::document::CalibrationDocument,
+    calibration: &bellows_model::estimator::JointCalibration,
+    order: [usize; 4],
+    samples: &[pb::RunSample],
+) -> Result<(), ClientError> {
+    use bellows_model::kinematics::angle_between;
+    let h = doc.geometry.cable_length_m;
+    // (index, estimate u, v, IMU u, v, error), degrees.
+    let mut rows = Vec::with_capacity(samples.len());
+    for s in samples {
+        let l = order.map(|c| s.inductance_h.get(c).copied().unwrap_or(f64::NAN));
+        let (Ok(e), [x, y, z, w]) = (calibration.estimate(l, h), s.imu_quaternion.as_slice()) else { continue };
+        let r = UnitQuaternion::from_quaternion(Quaternion::new(*w, *x, *y, *z)).to_rotation_matrix();
+        let Ok((imu, _)) = bend_from_rotation(&r) else { continue };
+        let err_deg = angle_between(&e.pose.tip_axis(), &(r * nalgebra::Vector3::z())).to_degrees();
+        rows.push((
+            e.pose.overall.u_rad.to_degrees(),
+            e.pose.overall.v_rad.to_degrees(),
+            imu.u_rad.to_degrees(),
+            imu.v_rad.to_degrees(),
+            err_deg,
+        ));
+    }
+    if rows.is_empty() {
+        return Err(ClientError::InvalidArgument("no verification samples with inductances and an IMU reading".into()));
+    }
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| err("the embedded font did not load"))?;
+    let stride = (rows.len() / MAX_POINTS as usize).max(1);
+    let root = BitMapBackend::new(out, (1400, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let (title, body) = root.split_vertically(40);
+    let rmse = (rows.iter().map(|r| r.4 * r.4).sum::<f64>() / rows.len() as f64).sqrt();
+    title
+        .draw(&Text::new(
+            format!("joint {} calibration {} · {} verification samples · orientation RMSE {rmse:.3}°", doc.joint, doc.version, rows.len()),
+            (20, 10),
+            ("sans-serif", 22),
+        ))
+        .map_err(err)?;
+    let (top, bottom) = body.split_vertically(620);
+    let halves = top.split_evenly((2, 1));
+    for (k, area) in halves.iter().enumerate() {
+        let (name, est, imu): (&str, Pick, Pick) = if k == 0 { ("u (°)", |r| r.0, |r| r.2) } else { ("v (°)", |r| r.1, |r| r.3) };
+        let (lo, hi) =
+            rows.iter().flat_map(|r| [est(r), imu(r)]).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+        let pad = ((hi - lo) * 0.08).max(0.5);
+        let mut chart = ChartBuilder::on(area)
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0.0..rows.len() as f64, (lo - pad)..(hi + pad))
+            .map_err(err)?;
+        chart.configure_mesh().x_desc("verification sample").y_desc(name).label_style(("sans-serif", 14)).draw().map_err(err)?;
+        for (label, color, f) in [("IMU", RED, imu), ("inductance estimate", BLUE, est)] {
+            let pts = rows.iter().enumerate().step_by(stride).map(|(i, r)| (i as f64, f(r)));
+            chart
+                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                .map_err(err)?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(err)?;
+    }
+    // The error distribution.
+    const BINS: usize = 40;
+    let top_err = rows.iter().map(|r| r.4).fold(0.0f64, f64::max).max(1e-3);
+    let width = top_err / BINS as f64;
+    let mut counts = [0u32; BINS];
+    for r in &rows {
+        counts[((r.4 / width) as usize).min(BINS - 1)] += 1;
+    }
+    let peak = counts.iter().copied().max().unwrap_or(1).max(1);
+    let mut chart = ChartBuilder::on(&bottom)
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..top_err, 0u32..peak + peak / 10 + 1)
+        .map_err(err)?;
+    chart.configure_mesh().x_desc("orientation error (°)").y_desc("samples").label_style(("sans-serif", 14)).draw().map_err(err)?;
+    chart
+        .draw_series(
+            counts
+                .iter()
+                .enumerate()
+                .map(|(i, &n)| Rectangle::new([(i as f64 * width, 0), ((i + 1) as f64 * width, n)], BLUE.mix(0.6).filled())),
+        )
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
 }

@@ -31,6 +31,17 @@ pub enum RunsCommand {
     },
     /// List runs, newest first.
     List(ListArgs),
+    /// Recompute a run's estimates under another calibration version and compare.
+    Reestimate {
+        /// Run id.
+        run: i64,
+        /// Calibration version of the run's joint (0: the model default).
+        #[arg(long)]
+        calibration: u32,
+        /// One JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// One run's metadata and summary.
     Show {
         /// Run id.
@@ -116,6 +127,7 @@ fn run_json(r: &pb::Run) -> serde_json::Value {
         "duration_s": r.duration_s, "sample_count": r.sample_count, "samples_lost": r.samples_lost, "writer_lost": r.writer_lost,
         "calibration_versions": r.calibration_versions,
         "rms_imu_error_deg": r.rms_imu_error_deg, "imu_samples": r.imu_samples,
+        "rms_tracking_error_deg": r.rms_tracking_error_deg, "controlled_samples": r.controlled_samples,
     })
 }
 
@@ -306,6 +318,37 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
             }
             crate::plot::draw(&out, &r, &samples, &got.events)?;
             println!("{} samples of run {run} plotted to {}", samples.len(), out.display());
+        }
+        RunsCommand::Reestimate { run, calibration, json } => {
+            let r = runs.re_estimate(pb::ReEstimateRequest { run_id: run, calibration_version: calibration }).await?.into_inner();
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "run_id": r.run_id, "calibration_version": r.calibration_version,
+                        "recorded_calibration_versions": r.recorded_calibration_versions, "samples": r.samples,
+                        "rms_difference_deg": r.rms_difference_deg, "rms_bend_difference_rad": r.rms_bend_difference_rad,
+                        "rms_tip_difference_m": r.rms_tip_difference_m, "imu_samples": r.imu_samples,
+                        "recorded_rms_imu_error_deg": r.recorded_rms_imu_error_deg,
+                        "reestimated_rms_imu_error_deg": r.reestimated_rms_imu_error_deg,
+                        "outside_range_samples": r.outside_range_samples,
+                    })
+                );
+            } else {
+                println!(
+                    "run {} re-estimated under calibration {} (recorded under {:?})",
+                    r.run_id, r.calibration_version, r.recorded_calibration_versions
+                );
+                println!("  samples                 {} ({} outside the calibrated range)", r.samples, r.outside_range_samples);
+                println!("  RMS orientation change  {:.3}°", r.rms_difference_deg);
+                println!("  RMS tip position change {:.2} mm", r.rms_tip_difference_m * 1e3);
+                let b: Vec<String> = r.rms_bend_difference_rad.iter().map(|x| format!("{:.3}°", x.to_degrees())).collect();
+                println!("  RMS bend change         distal u/v, proximal u/v: {}", b.join(", "));
+                match (r.recorded_rms_imu_error_deg, r.reestimated_rms_imu_error_deg) {
+                    (Some(a), Some(b)) => println!("  vs IMU ({} samples)     recorded {a:.3}°, re-estimated {b:.3}°", r.imu_samples),
+                    _ => println!("  no IMU readings in the run"),
+                }
+            }
         }
         RunsCommand::Delete { run } => {
             runs.delete_run(pb::DeleteRunRequest { run_id: run }).await?;

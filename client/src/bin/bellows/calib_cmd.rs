@@ -1,0 +1,422 @@
+//! `bellows calib …`: versioned calibrations on a server — list, show,
+//! upload, export, import, activate, rollback, fit from runs, capture, plot.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use bellows_client::ClientError;
+use bellows_model::document::CalibrationDocument;
+use bellows_proto::v1 as pb;
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use crate::server_cmd::ServerArgs;
+
+#[derive(Debug, Subcommand)]
+pub enum CalibCommand {
+    /// Every stored version, and which is active.
+    List(JointJson),
+    /// One version: provenance, statistics, range.
+    Show(VersionArgs),
+    /// Store a calibration document (docs/calibration.md) as a new version (admin).
+    Upload(FileArgs),
+    /// Print or write a version's document.
+    Export(ExportArgs),
+    /// Store a document exported from another joint or server as a new version (admin).
+    Import(FileArgs),
+    /// Make a version the one the pipeline uses (0: the model default) (admin).
+    Activate(VersionArgs),
+    /// Go back to the version active before this one (admin).
+    Rollback(JointJson),
+    /// Fit a new version on recorded runs (admin).
+    Fit(FitArgs),
+    /// Run the calibration procedure on the joint and fit the result (admin).
+    Capture(CaptureArgs),
+    /// Estimate vs IMU over a version's verification data (like Fig. 9), and the error distribution.
+    Plot(PlotArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct JointJson {
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct VersionArgs {
+    /// Version number.
+    version: u32,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct FileArgs {
+    /// The JSON document.
+    file: PathBuf,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Activate it at once.
+    #[arg(long)]
+    activate: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Version number.
+    version: u32,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Write here instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct FitArgs {
+    /// Runs to fit on.
+    #[arg(required = true)]
+    runs: Vec<i64>,
+    /// Runs to verify on (default: the last 20 % of the samples).
+    #[arg(long, num_args = 1..)]
+    holdout: Vec<i64>,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Activate the new version.
+    #[arg(long)]
+    activate: bool,
+    /// JSON output.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CaptureArgs {
+    /// Seconds of pseudo-random ΔP sequence per payload.
+    #[arg(long)]
+    duration: f64,
+    /// Seconds of the separate verification sequence per payload (default: a quarter of --duration).
+    #[arg(long)]
+    verify: Option<f64>,
+    /// Payloads to repeat at, kg, comma-separated (simulated joints only).
+    #[arg(long, value_delimiter = ',')]
+    payloads_kg: Vec<f64>,
+    /// Seconds each ΔP pair is held.
+    #[arg(long)]
+    hold: Option<f64>,
+    /// Largest |ΔP|, pascals.
+    #[arg(long, default_value_t = 0.0)]
+    dp_max_pa: f64,
+    /// Seed of the sequence.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Activate the new version.
+    #[arg(long)]
+    activate: bool,
+    /// JSON output (no progress bar).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    /// Version number.
+    version: u32,
+    /// The PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+}
+
+fn dur(s: f64) -> prost_types::Duration {
+    let d = Duration::from_secs_f64(s.max(0.0));
+    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+}
+
+fn info_json(i: &pb::CalibrationInfo) -> serde_json::Value {
+    json!({
+        "joint": i.joint, "version": i.version, "content_hash": i.content_hash, "author": i.author, "method": i.method,
+        "created_us": i.create_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
+        "source_runs": i.source_runs, "holdout_runs": i.holdout_runs, "active": i.active,
+        "holdout_orientation_rmse_deg": i.holdout_orientation_rmse_deg,
+        "inductance_min_h": i.inductance_min_h, "inductance_max_h": i.inductance_max_h,
+    })
+}
+
+fn report_json(r: &pb::FitReport) -> serde_json::Value {
+    json!({
+        "fit_samples": r.fit_samples, "holdout_samples": r.holdout_samples,
+        "rmse_deg": {"two_variable": r.two_variable_rmse_deg, "two_variable_degree3": r.two_variable_degree3_rmse_deg, "one_variable": r.one_variable_rmse_deg},
+        "fit_rmse_rad": r.fit_rmse_rad, "fit_r2": r.fit_r2,
+    })
+}
+
+fn print_report(r: &pb::FitReport) {
+    println!("  {} samples fitted, {} verified", r.fit_samples, r.holdout_samples);
+    println!("  orientation RMSE on the verification data (Table III):");
+    println!("    two-variable, 4th order  {:.3}°  (stored)", r.two_variable_rmse_deg);
+    println!("    two-variable, 3rd order  {:.3}°", r.two_variable_degree3_rmse_deg);
+    println!("    one-variable, 4th order  {:.3}°", r.one_variable_rmse_deg);
+}
+
+fn read(path: &PathBuf) -> Result<String, ClientError> {
+    std::fs::read_to_string(path).map_err(|e| ClientError::InvalidArgument(format!("reading {}: {e}", path.display())))
+}
+
+pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientError> {
+    let c = server.connect().await?;
+    let mut cal = c.calibrations();
+    match cmd {
+        CalibCommand::List(a) => {
+            let r = cal.list_calibrations(pb::ListCalibrationsRequest { joint: a.joint.clone() }).await?.into_inner();
+            if a.json {
+                println!(
+                    "{}",
+                    json!({"active_version": r.active_version, "calibrations": r.calibrations.iter().map(info_json).collect::<Vec<_>>()})
+                );
+                return Ok(());
+            }
+            println!("{:>3} {:>7} {:>10} {:<12} {:<16} method", "", "version", "RMSE (°)", "author", "hash");
+            println!(
+                "{:>3} {:>7} {:>10} {:<12} {:<16} generated from the joint's model",
+                if r.active_version == 0 { "*" } else { "" },
+                0,
+                "—",
+                "—",
+                "—"
+            );
+            for i in &r.calibrations {
+                println!(
+                    "{:>3} {:>7} {:>10} {:<12} {:<16} {}",
+                    if i.active { "*" } else { "" },
+                    i.version,
+                    i.holdout_orientation_rmse_deg.map_or("—".into(), |x| format!("{x:.3}")),
+                    i.author,
+                    &i.content_hash[..i.content_hash.len().min(16)],
+                    i.method
+                );
+            }
+        }
+        CalibCommand::Show(a) => {
+            let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner();
+            let i = r.info.unwrap_or_default();
+            let doc: Option<CalibrationDocument> = serde_json::from_str(&r.document_json).ok();
+            if a.json {
+                println!(
+                    "{}",
+                    json!({"info": info_json(&i), "provenance": doc.as_ref().map(|d| &d.provenance), "statistics": doc.as_ref().map(|d| &d.statistics)})
+                );
+                return Ok(());
+            }
+            println!("joint {} calibration {}{}", i.joint, i.version, if i.active { " (active)" } else { "" });
+            println!("  hash     {}", i.content_hash);
+            println!("  author   {}", i.author);
+            println!("  method   {}", i.method);
+            println!("  runs     fitted on {:?}, verified on {:?}", i.source_runs, i.holdout_runs);
+            if let Some(r) = i.holdout_orientation_rmse_deg {
+                println!("  RMSE     {r:.3}° on the verification data");
+            }
+            for (k, name) in ["L1a", "L2a", "L3b", "L4b"].iter().enumerate() {
+                if let (Some(lo), Some(hi)) = (i.inductance_min_h.get(k), i.inductance_max_h.get(k)) {
+                    println!("  {name}      {:.4} to {:.4} µH", lo * 1e6, hi * 1e6);
+                }
+            }
+            if let Some(c) = doc.as_ref().and_then(|d| d.statistics.comparison) {
+                println!(
+                    "  compared two-variable deg 4 {:.3}°, deg 3 {:.3}°, one-variable {:.3}°",
+                    c.two_variable, c.two_variable_degree3, c.one_variable
+                );
+            }
+        }
+        CalibCommand::Upload(a) => {
+            let doc = read(&a.file)?;
+            let i = cal
+                .upload_calibration(pb::UploadCalibrationRequest { joint: a.joint.clone(), document_json: doc })
+                .await?
+                .into_inner()
+                .info
+                .unwrap_or_default();
+            println!("stored as version {} (hash {})", i.version, i.content_hash);
+            if a.activate {
+                cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: i.version }).await?;
+                println!("version {} active", i.version);
+            }
+        }
+        CalibCommand::Import(a) => {
+            let doc = read(&a.file)?;
+            let i = cal
+                .import_calibration(pb::ImportCalibrationRequest { joint: a.joint.clone(), document_json: doc })
+                .await?
+                .into_inner()
+                .info
+                .unwrap_or_default();
+            println!("imported as version {} (hash {})", i.version, i.content_hash);
+            if a.activate {
+                cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: i.version }).await?;
+                println!("version {} active", i.version);
+            }
+        }
+        CalibCommand::Export(a) => {
+            let doc = cal
+                .export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version })
+                .await?
+                .into_inner()
+                .document_json;
+            match a.out {
+                Some(p) => {
+                    std::fs::write(&p, doc).map_err(|e| ClientError::InvalidArgument(format!("writing {}: {e}", p.display())))?;
+                    println!("wrote {}", p.display());
+                }
+                None => println!("{doc}"),
+            }
+        }
+        CalibCommand::Activate(a) => {
+            cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?;
+            println!("joint {}: version {} active", a.joint, a.version);
+        }
+        CalibCommand::Rollback(a) => {
+            let r = cal.rollback_calibration(pb::RollbackCalibrationRequest { joint: a.joint.clone() }).await?.into_inner();
+            if a.json {
+                println!("{}", json!({"active_version": r.active_version}));
+            } else {
+                println!("joint {}: rolled back to version {}", a.joint, r.active_version);
+            }
+        }
+        CalibCommand::Fit(a) => {
+            let r = cal
+                .fit_calibration(pb::FitCalibrationRequest {
+                    joint: a.joint,
+                    run_ids: a.runs,
+                    holdout_run_ids: a.holdout,
+                    holdout_fraction: 0.0,
+                    activate: a.activate,
+                })
+                .await?
+                .into_inner();
+            let (i, rep) = (r.info.unwrap_or_default(), r.report.unwrap_or_default());
+            if a.json {
+                println!("{}", json!({"info": info_json(&i), "report": report_json(&rep)}));
+            } else {
+                println!("stored as version {}{}", i.version, if i.active { ", active" } else { "" });
+                print_report(&rep);
+            }
+        }
+        CalibCommand::Capture(a) => capture(&mut cal, a).await?,
+        CalibCommand::Plot(a) => {
+            let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?.into_inner();
+            let doc: CalibrationDocument = serde_json::from_str(&r.document_json).map_err(|e| ClientError::Other {
+                code: tonic::Code::Internal,
+                message: format!("the server sent a document this client cannot read: {e}"),
+            })?;
+            let (calibration, order) = doc.validate().map_err(|e| ClientError::InvalidArgument(e.to_string()))?;
+            let runs: Vec<i64> = if doc.provenance.holdout_runs.is_empty() {
+                doc.provenance.source_runs.clone()
+            } else {
+                doc.provenance.holdout_runs.clone()
+            };
+            if runs.is_empty() {
+                return Err(ClientError::InvalidArgument(format!("version {} names no runs to plot against", a.version)));
+            }
+            let ranges: Vec<(Option<prost_types::Timestamp>, Option<prost_types::Timestamp>)> =
+                if doc.provenance.holdout_time_ranges_us.is_empty() {
+                    vec![(None, None)]
+                } else {
+                    doc.provenance.holdout_time_ranges_us.iter().map(|[a, b]| (Some(ts(*a)), Some(ts(*b)))).collect()
+                };
+            let mut samples = Vec::new();
+            let mut rr = c.runs();
+            for run in runs {
+                for (from, to) in &ranges {
+                    let mut s = rr
+                        .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true })
+                        .await?
+                        .into_inner();
+                    while let Some(b) = s.message().await? {
+                        samples.extend(b.samples.into_iter().filter(|s| s.imu_quaternion.len() == 4 && s.inductance_h.len() == 4));
+                    }
+                }
+            }
+            crate::plot::draw_calibration(&a.out, &doc, &calibration, order, &samples)?;
+            println!("wrote {} ({} verification samples)", a.out.display(), samples.len());
+        }
+    }
+    Ok(())
+}
+
+fn ts(us: i64) -> prost_types::Timestamp {
+    prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 }
+}
+
+async fn capture(cal: &mut crate::calib_cmd::CalClient, a: CaptureArgs) -> Result<(), ClientError> {
+    let req = pb::CaptureCalibrationRequest {
+        joint: a.joint,
+        duration: Some(dur(a.duration)),
+        verify_duration: a.verify.map(dur),
+        payloads_kg: a.payloads_kg,
+        hold: a.hold.map(dur),
+        dp_max_pa: a.dp_max_pa,
+        seed: a.seed,
+        activate: a.activate,
+    };
+    let mut s = cal.capture_calibration(req).await?.into_inner();
+    let bar = (!a.json).then(|| {
+        let b = indicatif::ProgressBar::new(1000);
+        if let Ok(style) = indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {percent:>3}% {msg}") {
+            b.set_style(style);
+        }
+        b
+    });
+    while let Some(m) = s.message().await? {
+        match m.event {
+            Some(pb::capture_calibration_response::Event::Progress(p)) => {
+                if let Some(b) = &bar {
+                    b.set_position((p.fraction * 1000.0) as u64);
+                    let payload = if p.payload_kg.is_finite() { format!(" at {} kg", p.payload_kg) } else { String::new() };
+                    b.set_message(format!(
+                        "{}{payload}: ΔP₂ {:+.0} kPa ΔP₃ {:+.0} kPa, {} samples",
+                        p.phase,
+                        p.dp2_pa / 1e3,
+                        p.dp3_pa / 1e3,
+                        p.samples
+                    ));
+                }
+            }
+            Some(pb::capture_calibration_response::Event::Result(r)) => {
+                let (i, rep) = (r.info.unwrap_or_default(), r.report.unwrap_or_default());
+                if let Some(b) = &bar {
+                    b.finish_with_message("done");
+                }
+                if a.json {
+                    println!("{}", json!({"run_id": r.run_id, "info": info_json(&i), "report": report_json(&rep)}));
+                } else {
+                    println!("captured in run {}; stored as version {}{}", r.run_id, i.version, if i.active { ", active" } else { "" });
+                    print_report(&rep);
+                }
+                return Ok(());
+            }
+            None => {}
+        }
+    }
+    Err(ClientError::Other { code: tonic::Code::Internal, message: "the capture stream ended without a result".into() })
+}
+
+/// The calibration client type.
+pub type CalClient = bellows_proto::v1::calibration_service_client::CalibrationServiceClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
+>;

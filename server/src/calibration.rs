@@ -1,0 +1,235 @@
+//! Calibrations on the server: storing documents, checking them against the
+//! joint, activating them in the running pipeline, and fitting new ones from
+//! recorded samples. The maths is the model's ([`bellows_model::experiment::calibrate`]).
+
+use std::sync::Arc;
+
+use bellows_model::document::{CalibrationDocument, Comparison, Provenance, Statistics};
+use bellows_model::estimator::JointCalibration;
+use bellows_model::experiment::calibrate::{
+    CalibrationSample, Calibrator, PolynomialKind, fit_calibration, holdout_stats, orientation_rmse_deg,
+};
+use bellows_proto::v1 as pb;
+use sha2::Digest;
+use tracing::{info, warn};
+
+use crate::error::ServerError;
+use crate::joint::{ActiveCalibration, JointRuntime};
+use crate::store::record::{SampleRecord, decode_block};
+use crate::store::{Store, StoredCalibration};
+
+/// SHA-256 of a document's content, hex.
+pub fn content_hash(doc: &CalibrationDocument) -> String {
+    sha2::Sha256::digest(doc.canonical_content().as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Parses and validates a document from a client; INVALID_ARGUMENT names the fault.
+pub fn parse_document(json: &str) -> Result<(CalibrationDocument, JointCalibration, [usize; 4]), ServerError> {
+    // The path of the offending field, not just a line and column.
+    let de = &mut serde_json::Deserializer::from_str(json);
+    let doc: CalibrationDocument = serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        ServerError::InvalidArgument(format!("calibration document: {path}: {}", e.into_inner()))
+    })?;
+    let (cal, order) = doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
+    Ok((doc, cal, order))
+}
+
+/// Why a calibration cannot be used on `j`, if it cannot: the tank
+/// capacitances and geometry it was fitted with must be the joint's.
+pub fn incompatibility(doc: &CalibrationDocument, j: &JointRuntime) -> Option<String> {
+    for (i, (a, b)) in doc.tank_capacitance_f.iter().zip(&j.config.tank_capacitance_f).enumerate() {
+        if (a - b).abs() > 1e-9 * b.abs() {
+            return Some(format!("tank_capacitance_f[{i}]: the calibration was fitted with {a:e} F, joint {} has {b:e} F", j.config.name));
+        }
+    }
+    let (a, b) = (serde_json::to_value(&doc.geometry).ok()?, serde_json::to_value(&j.config.geometry).ok()?);
+    first_difference("geometry", &a, &b)
+        .map(|(path, x, y)| format!("{path}: the calibration was fitted with {x}, joint {} has {y}", j.config.name))
+}
+
+fn first_difference(path: &str, a: &serde_json::Value, b: &serde_json::Value) -> Option<(String, String, String)> {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            x.iter().find_map(|(k, v)| first_difference(&format!("{path}.{k}"), v, y.get(k).unwrap_or(&serde_json::Value::Null)))
+        }
+        _ if a != b => Some((path.to_string(), a.to_string(), b.to_string())),
+        _ => None,
+    }
+}
+
+/// The API's summary of a stored version.
+pub fn info(s: &StoredCalibration, active: bool) -> pb::CalibrationInfo {
+    let doc: Option<CalibrationDocument> = serde_json::from_str(&s.document).ok();
+    let ranges = doc.as_ref().map(|d| d.inductance_range_h());
+    pb::CalibrationInfo {
+        joint: s.joint.clone(),
+        version: s.version,
+        content_hash: s.content_hash.clone(),
+        create_time: Some(crate::convert::timestamp(
+            std::time::UNIX_EPOCH + std::time::Duration::from_micros(u64::try_from(s.created_at_us).unwrap_or(0)),
+        )),
+        author: s.author.clone(),
+        method: s.method.clone(),
+        source_runs: doc.as_ref().map(|d| d.provenance.source_runs.clone()).unwrap_or_default(),
+        holdout_runs: doc.as_ref().map(|d| d.provenance.holdout_runs.clone()).unwrap_or_default(),
+        active,
+        holdout_orientation_rmse_deg: doc.as_ref().and_then(|d| d.statistics.holdout_orientation_rmse_deg),
+        inductance_min_h: ranges.map(|r| r.iter().map(|x| x.min).collect()).unwrap_or_default(),
+        inductance_max_h: ranges.map(|r| r.iter().map(|x| x.max).collect()).unwrap_or_default(),
+    }
+}
+
+/// Stores `doc` as the next version of `j` by `author`.
+pub async fn store_document(
+    store: &Store,
+    j: &JointRuntime,
+    mut doc: CalibrationDocument,
+    author: &str,
+) -> Result<StoredCalibration, ServerError> {
+    doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
+    doc.joint = j.config.name.clone();
+    if doc.provenance.author.is_empty() {
+        doc.provenance.author = author.to_string();
+    }
+    let hash = content_hash(&doc);
+    let method = doc.provenance.method.clone();
+    let stored = store
+        .insert_calibration(&j.config.name, author, &method, &hash, |version, created| {
+            let mut d = doc.clone();
+            d.version = version;
+            d.created_at_us = created;
+            d.content_hash = hash.clone();
+            serde_json::to_string_pretty(&d).unwrap_or_default()
+        })
+        .await?;
+    info!(joint = %j.config.name, version = stored.version, hash = %stored.content_hash, by = author, "calibration stored");
+    Ok(stored)
+}
+
+/// Makes `version` (0: the model default) the one `j`'s pipeline uses. The
+/// swap is one `watch` send: the pipeline picks it up at its next sample, and
+/// no stream is touched.
+pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str) -> Result<ActiveCalibration, ServerError> {
+    let active = if version == 0 {
+        j.model_default.clone()
+    } else {
+        let stored = store.get_calibration(&j.config.name, version).await?;
+        let (doc, cal, order) = parse_document(&stored.document).map_err(|e| {
+            ServerError::FailedPrecondition(format!("stored calibration {version} of {} no longer validates: {e}", j.config.name))
+        })?;
+        if let Some(why) = incompatibility(&doc, j) {
+            return Err(ServerError::FailedPrecondition(format!("calibration {version} does not fit this joint: {why}")));
+        }
+        ActiveCalibration { version: version.to_string(), model_default: false, calibration: Arc::new(cal), channel_order: order }
+    };
+    j.calibration.send_replace(active.clone());
+    store.record_activation(&j.config.name, version, by).await?;
+    let run = *j.recording.borrow();
+    if let Some(run) = run {
+        store.add_run_calibration(run, &active.version).await?;
+    }
+    j.record_event("calibration_activated", &format!("version {} by {by}", active.version)).await;
+    info!(joint = %j.config.name, version = %active.version, by, "calibration activated");
+    Ok(active)
+}
+
+/// At start: the joint's last active calibration, if it still fits the joint.
+pub async fn restore(store: &Store, j: &JointRuntime) {
+    let Ok(history) = store.activations(&j.config.name).await else { return };
+    let Some(&(version, _, _)) = history.first() else { return };
+    if version == 0 {
+        return;
+    }
+    match store.get_calibration(&j.config.name, version).await.map_err(ServerError::from).and_then(|s| parse_document(&s.document)) {
+        Ok((doc, cal, order)) => match incompatibility(&doc, j) {
+            None => {
+                j.calibration.send_replace(ActiveCalibration {
+                    version: version.to_string(),
+                    model_default: false,
+                    calibration: Arc::new(cal),
+                    channel_order: order,
+                });
+                info!(joint = %j.config.name, version, "calibration restored");
+            }
+            Some(why) => {
+                warn!(joint = %j.config.name, version, %why, "the last active calibration no longer fits; using the model default")
+            }
+        },
+        Err(e) => warn!(joint = %j.config.name, version, error = %e, "the last active calibration cannot be read; using the model default"),
+    }
+}
+
+/// The calibration samples of a run: every sample with four inductances and
+/// an IMU reading, acquired in [from_us, to_us), in the estimator's circuit order.
+pub async fn run_samples(store: &Store, run_id: i64, from_us: i64, to_us: i64) -> Result<Vec<CalibrationSample>, ServerError> {
+    let mut out = Vec::new();
+    let mut after = i64::MIN;
+    loop {
+        let blocks = store.read_blocks(run_id, from_us, to_us, after, 32).await?;
+        if blocks.is_empty() {
+            break;
+        }
+        for (first, data) in blocks {
+            after = first;
+            out.extend(decode_block(&data).filter(|r| r.acquired_us >= from_us && r.acquired_us < to_us).filter_map(|r| sample(&r)));
+        }
+    }
+    Ok(out)
+}
+
+fn sample(r: &SampleRecord) -> Option<CalibrationSample> {
+    if !r.inductance_h.iter().chain(&r.imu).all(|v| v.is_finite()) {
+        return None;
+    }
+    let [x, y, z, w] = r.imu;
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    Some(CalibrationSample { inductance_h: r.inductance_h, imu: q.to_rotation_matrix() })
+}
+
+/// Fits the paper's calibration (two-variable, degree 4) on `train`, checks
+/// it and the alternatives of Table III on `holdout`, and writes the document.
+pub fn fit_document(
+    j: &JointRuntime,
+    train: &[CalibrationSample],
+    holdout: &[CalibrationSample],
+    provenance: Provenance,
+) -> Result<(CalibrationDocument, pb::FitReport), ServerError> {
+    const MIN_SAMPLES: usize = 100;
+    if train.len() < MIN_SAMPLES || holdout.len() < 10 {
+        return Err(ServerError::FailedPrecondition(format!(
+            "a fit needs at least {MIN_SAMPLES} samples with four inductances and an IMU reading, and 10 to verify on; got {} and {}",
+            train.len(),
+            holdout.len()
+        )));
+    }
+    let h = j.config.geometry.cable_length_m;
+    let fit = |kind| fit_calibration(train, kind).map_err(|e| ServerError::FailedPrecondition(format!("the fit failed ({kind:?}): {e}")));
+    let (two, fit_stats) = fit(PolynomialKind::TwoVariable { degree: 4 })?;
+    let (three, _) = fit(PolynomialKind::TwoVariable { degree: 3 })?;
+    let (one, _) = fit(PolynomialKind::OneVariable { degree: 4 })?;
+    let Calibrator::TwoVariable(cal) = &two else {
+        return Err(ServerError::Config("a two-variable fit returned another kind".into()));
+    };
+    let rmse = |c: &Calibrator| orientation_rmse_deg(c, holdout, h).map_err(ServerError::from);
+    let comparison = Comparison { two_variable: rmse(&two)?, two_variable_degree3: rmse(&three)?, one_variable: rmse(&one)? };
+    let holdout_fit = holdout_stats(cal, holdout)?;
+    let statistics = Statistics {
+        fit: Some(fit_stats),
+        holdout: Some(holdout_fit),
+        holdout_orientation_rmse_deg: Some(comparison.two_variable),
+        comparison: Some(comparison),
+    };
+    let doc = CalibrationDocument::new(cal, &j.config.geometry, j.config.tank_capacitance_f, provenance, statistics);
+    let s = [fit_stats.distal_u, fit_stats.distal_v, fit_stats.proximal_u, fit_stats.proximal_v];
+    let report = pb::FitReport {
+        fit_samples: train.len() as u64,
+        holdout_samples: holdout.len() as u64,
+        two_variable_rmse_deg: comparison.two_variable,
+        two_variable_degree3_rmse_deg: comparison.two_variable_degree3,
+        one_variable_rmse_deg: comparison.one_variable,
+        fit_rmse_rad: s.iter().map(|x| x.rmse).collect(),
+        fit_r2: s.iter().map(|x| x.r2).collect(),
+    };
+    Ok((doc, report))
+}

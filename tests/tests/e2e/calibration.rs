@@ -1,0 +1,205 @@
+//! CalibrationService end to end: validation, versions, activation without
+//! a gap, export and import, capture and fit against the mock, and
+//! re-estimating a run under another calibration.
+
+use super::*;
+use bellows_model::document::{CalibrationDocument, Provenance, Statistics};
+use bellows_model::estimator::JointCalibration;
+use bellows_model::geometry::JointGeometry;
+
+/// Breaks one field of a document.
+type Breaker = fn(&mut CalibrationDocument);
+
+fn model_document() -> CalibrationDocument {
+    let g = JointGeometry::default();
+    let (cal, _) = JointCalibration::from_model(&g).expect("model");
+    CalibrationDocument::new(
+        &cal,
+        &g,
+        [104e-12; 4],
+        Provenance { method: "test: model grid".into(), ..Default::default() },
+        Statistics::default(),
+    )
+}
+
+async fn upload(c: &Client, doc: &CalibrationDocument) -> Result<pb::CalibrationInfo, ClientError> {
+    let json = serde_json::to_string(doc).expect("serialises");
+    let r = c.calibrations().upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: json }).await?;
+    Ok(r.into_inner().info.expect("info"))
+}
+
+async fn activate(c: &Client, version: u32) -> Result<(), ClientError> {
+    c.calibrations().activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version }).await?;
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_validation_versions_rollback_export_and_import() {
+    let (server, mut c) = serving(Config::default_mock()).await;
+    // Every fault class is refused with its reason, and nothing is stored.
+    let cases: Vec<(Breaker, &str)> = vec![
+        // JSON has no NaN: it travels as null, and the path says where.
+        (|d| d.distal.u.coefficients[2] = f64::NAN, "distal.u.coefficients[2]: invalid type: null"),
+        (|d| d.proximal.v.coefficients.truncate(9), "proximal.v.coefficients has 9 values for 15 terms"),
+        (|d| d.distal.v.degree = 3, "distal.v.terms has 15 terms; a degree-3"),
+        (|d| d.channel_map.insert("L9z".into(), 2).map_or((), |_| ()), "not a circuit"),
+        (|d| d.geometry.bellows_offset_m = 0.0, "geometry"),
+        (|d| d.proximal.u.input_ranges_h[0] = bellows_model::document::RangeDocument { min: 3e-5, max: 1e-5 }, "input_ranges_h[0]"),
+    ];
+    for (break_it, words) in cases {
+        let mut d = model_document();
+        break_it(&mut d);
+        let e = upload(&c, &d).await.unwrap_err();
+        assert!(matches!(&e, ClientError::InvalidArgument(m) if m.contains(words)), "{words}: {e}");
+    }
+    let e = c
+        .calibrations()
+        .upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: "{not json".into() })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    let list = c.calibrations().list_calibrations(pb::ListCalibrationsRequest { joint: "joint0".into() }).await.expect("list").into_inner();
+    assert!(list.calibrations.is_empty() && list.active_version == 0, "{list:?}");
+    // Two versions, then activate, roll back.
+    let v1 = upload(&c, &model_document()).await.expect("valid");
+    let mut d2 = model_document();
+    d2.distal.v.coefficients[0] += 0.01;
+    let v2 = upload(&c, &d2).await.expect("valid");
+    assert_eq!((v1.version, v2.version), (1, 2));
+    assert_ne!(v1.content_hash, v2.content_hash);
+    assert_eq!(v1.inductance_min_h.len(), 4);
+    activate(&c, 1).await.expect("activates");
+    activate(&c, 2).await.expect("activates");
+    assert_eq!(c.get_joint("joint0").await.expect("joint").calibration_version, "2");
+    let r = c.calibrations().rollback_calibration(pb::RollbackCalibrationRequest { joint: "joint0".into() }).await.expect("rolls back");
+    assert_eq!(r.into_inner().active_version, 1);
+    assert_eq!(c.get_joint("joint0").await.expect("joint").calibration_version, "1");
+    // A calibration fitted with other capacitors does not fit this joint.
+    let mut other = model_document();
+    other.tank_capacitance_f[2] = 110e-12;
+    let v3 = upload(&c, &other).await.expect("stores");
+    let e = activate(&c, v3.version).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("tank_capacitance_f[2]")),
+        "{e}"
+    );
+    assert!(matches!(activate(&c, 99).await.unwrap_err(), ClientError::NotFound(_)));
+    // Export → import: the same polynomials under a new version, its origin noted.
+    let exported = c
+        .calibrations()
+        .export_calibration(pb::ExportCalibrationRequest { joint: "joint0".into(), version: 2 })
+        .await
+        .expect("export")
+        .into_inner();
+    let imported = c
+        .calibrations()
+        .import_calibration(pb::ImportCalibrationRequest { joint: "joint0".into(), document_json: exported.document_json.clone() })
+        .await
+        .expect("import")
+        .into_inner()
+        .info
+        .expect("info");
+    assert_eq!(imported.version, 4);
+    let back =
+        c.calibrations().get_calibration(pb::GetCalibrationRequest { joint: "joint0".into(), version: 4 }).await.expect("get").into_inner();
+    let a: CalibrationDocument = serde_json::from_str(&exported.document_json).expect("doc");
+    let b: CalibrationDocument = serde_json::from_str(&back.document_json).expect("doc");
+    assert_eq!((a.distal, a.proximal, a.version), (b.distal, b.proximal, 2));
+    assert!(b.provenance.notes.contains("imported from joint \"joint0\" version 2"), "{:?}", b.provenance);
+    server.stop().await.expect("clean stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
+    let (server, mut c) = serving(Config::default_mock()).await;
+    let v = upload(&c, &model_document()).await.expect("valid").version;
+    let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
+    let before = collect(&mut s, 50).await;
+    activate(&c, v).await.expect("activates");
+    let after = collect(&mut s, 300).await;
+    let all: Vec<&StreamItem> = before.iter().chain(&after).collect();
+    let mut last = None;
+    let mut versions = Vec::new();
+    for item in all {
+        let StreamItem::Pose(p, missed) = item else { panic!("a gap during activation: {item:?}") };
+        assert_eq!(*missed, 0);
+        if let Some(l) = last {
+            assert_eq!(p.sequence, l + 1, "sequence jumped");
+        }
+        last = Some(p.sequence);
+        if versions.last() != Some(&p.calibration_version) {
+            versions.push(p.calibration_version.clone());
+        }
+    }
+    assert_eq!(versions, vec!["model-default".to_string(), v.to_string()]);
+    server.stop().await.expect("clean stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn capture_fit_activate_and_reestimate_against_the_mock() {
+    let (server, mut c) = serving(Config::default_mock()).await;
+    let dur = |s: f64| Some(prost_types::Duration { seconds: s.trunc() as i64, nanos: (s.fract() * 1e9) as i32 });
+    let req = pb::CaptureCalibrationRequest {
+        joint: "joint0".into(),
+        duration: dur(10.0),
+        verify_duration: dur(4.0),
+        hold: dur(0.5),
+        seed: 7,
+        activate: true,
+        ..Default::default()
+    };
+    let mut s = c.calibrations().capture_calibration(req.clone()).await.expect("starts").into_inner();
+    // While it runs the joint is leased to the capture.
+    let holder = c.get_joint("joint0").await.expect("joint").control_holder;
+    assert!(holder.starts_with("calibration capture by"), "{holder}");
+    let err = c.calibrations().capture_calibration(req).await.expect_err("a second capture must be refused");
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+    let (mut progress, mut result) = (0, None);
+    while let Some(m) = tokio::time::timeout(Duration::from_secs(30), s.message()).await.expect("in time").expect("ok") {
+        match m.event {
+            Some(pb::capture_calibration_response::Event::Progress(p)) => {
+                assert!((0.0..=1.0).contains(&p.fraction));
+                progress += 1;
+            }
+            Some(pb::capture_calibration_response::Event::Result(r)) => result = Some(r),
+            None => {}
+        }
+    }
+    let r = result.expect("a result");
+    assert!(progress > 10, "{progress} progress messages");
+    let report = r.report.expect("report");
+    let info = r.info.expect("info");
+    assert!(info.active && report.fit_samples > 1000 && report.holdout_samples > 300, "{report:?}");
+    // The as-built errors the model default cannot know (~8° of bias) are
+    // calibrated away; what remains of a 14 s capture is mostly motion between
+    // 100 Hz IMU readings.
+    assert!(report.two_variable_rmse_deg < 5.0, "{report:?}");
+    let j = c.get_joint("joint0").await.expect("joint");
+    assert_eq!(j.calibration_version, info.version.to_string());
+    assert_eq!(j.control_holder, "");
+    // The capture run was recorded under the model default; re-estimated under
+    // the new calibration it agrees far better with the IMU.
+    let re = c
+        .runs()
+        .re_estimate(pb::ReEstimateRequest { run_id: r.run_id, calibration_version: info.version })
+        .await
+        .expect("re-estimates")
+        .into_inner();
+    assert!(re.samples > 1000 && re.imu_samples > 1000, "{re:?}");
+    assert_eq!(re.recorded_calibration_versions, vec!["model-default".to_string()]);
+    let (recorded, new) = (re.recorded_rms_imu_error_deg.expect("imu"), re.reestimated_rms_imu_error_deg.expect("imu"));
+    assert!(new < recorded - 2.0, "recorded under the model default {recorded}°, re-estimated {new}°");
+    assert!(re.rms_difference_deg > 2.0, "{re:?}");
+    // Fit from the same run: a new version with its own statistics.
+    let fit = c
+        .calibrations()
+        .fit_calibration(pb::FitCalibrationRequest { joint: "joint0".into(), run_ids: vec![r.run_id], ..Default::default() })
+        .await
+        .expect("fits")
+        .into_inner();
+    assert_eq!(fit.info.expect("info").version, info.version + 1);
+    assert!(fit.report.expect("report").two_variable_rmse_deg.is_finite());
+    let e = c.runs().re_estimate(pb::ReEstimateRequest { run_id: r.run_id, calibration_version: 77 }).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    server.stop().await.expect("clean stop");
+}
