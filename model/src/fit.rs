@@ -223,14 +223,32 @@ const RANK_TOL: f64 = 1e-10;
 ///
 /// `inputs` holds one slice per input variable (columns), each as long as `target`.
 pub fn fit(inputs: &[&[f64]], target: &[f64], degree: u32) -> Result<Fit> {
+    let mut fits = fit_many(inputs, &[target], degree)?;
+    fits.pop().ok_or_else(|| ModelError::Dimension("no fit returned".into()))
+}
+
+/// Fits one polynomial per target on the same inputs with a single QR
+/// factorisation of the shared design matrix (a half's u and v, say).
+pub fn fit_many(inputs: &[&[f64]], targets: &[&[f64]], degree: u32) -> Result<Vec<Fit>> {
     let n_in = inputs.len();
     if n_in == 0 {
         return Err(ModelError::Dimension("a fit needs at least one input".into()));
     }
-    let rows = target.len();
+    if targets.is_empty() {
+        return Err(ModelError::Dimension("a fit needs at least one target".into()));
+    }
+    let rows = targets[0].len();
     for (i, col) in inputs.iter().enumerate() {
         if col.len() != rows {
             return Err(ModelError::Dimension(format!("input {i} has {} samples, the target {rows}", col.len())));
+        }
+    }
+    for (i, t) in targets.iter().enumerate() {
+        if t.len() != rows {
+            return Err(ModelError::Dimension(format!("target {i} has {} samples, the inputs {rows}", t.len())));
+        }
+        if let Some(&y) = t.iter().find(|y| !y.is_finite()) {
+            return Err(ModelError::NotFinite { what: "regression target", value: y });
         }
     }
     let terms = term_count(n_in, degree);
@@ -249,13 +267,11 @@ pub fn fit(inputs: &[&[f64]], target: &[f64], degree: u32) -> Result<Fit> {
         }
         ranges.push(InputRange { min, max });
     }
-    if let Some(&y) = target.iter().find(|y| !y.is_finite()) {
-        return Err(ModelError::NotFinite { what: "regression target", value: y });
-    }
 
-    let mut qr = QrAccumulator::new(terms);
+    let m = targets.len();
+    let mut qr = QrAccumulator::new(terms, m);
     let mut block = vec![0.0; BLOCK_ROWS * terms];
-    let mut yblock = vec![0.0; BLOCK_ROWS];
+    let mut yblock = vec![0.0; BLOCK_ROWS * m];
     let mut row = vec![0.0; terms];
     let mut scaled = vec![0.0; n_in];
     let mut start = 0;
@@ -269,15 +285,26 @@ pub fn fit(inputs: &[&[f64]], target: &[f64], degree: u32) -> Result<Fit> {
             for (t, &v) in row.iter().enumerate() {
                 block[t * c + i] = v;
             }
-            yblock[i] = target[start + i];
+            for (k, target) in targets.iter().enumerate() {
+                yblock[k * c + i] = target[start + i];
+            }
         }
-        qr.add_block(&mut block[..c * terms], &mut yblock[..c], c);
+        qr.add_block(&mut block[..c * terms], &mut yblock[..c * m], c);
         start += c;
     }
-    let coefficients = qr.solve()?;
-    let polynomial = Polynomial { degree, ranges, coefficients };
-    let stats = evaluate(&polynomial, inputs, target)?;
-    Ok(Fit { polynomial, stats })
+    // The residual came out of the factorisation: no second pass over the data.
+    Ok(qr
+        .solve()?
+        .into_iter()
+        .zip(targets)
+        .zip(&qr.sse)
+        .map(|((coefficients, target), &sse)| {
+            let polynomial = Polynomial { degree, ranges: ranges.clone(), coefficients };
+            let mean = target.iter().sum::<f64>() / rows as f64;
+            let sst: f64 = target.iter().map(|y| (y - mean).powi(2)).sum();
+            Fit { polynomial, stats: stats_from(sse, sst, rows) }
+        })
+        .collect())
 }
 
 /// RMSE and R² of `polynomial` on samples (e.g. holdout data).
@@ -302,6 +329,11 @@ pub fn evaluate(polynomial: &Polynomial, inputs: &[&[f64]], target: &[f64]) -> R
         sse += (target[i] - y).powi(2);
         sst += (target[i] - mean).powi(2);
     }
+    Ok(stats_from(sse, sst, n))
+}
+
+/// RMSE and R² from the residual and total sums of squares.
+fn stats_from(sse: f64, sst: f64, n: usize) -> FitStats {
     // R² is undefined for a constant target; report 1 for an exact fit and 0
     // otherwise rather than pass a NaN on into stored statistics.
     let r2 = if sst > 0.0 {
@@ -311,20 +343,27 @@ pub fn evaluate(polynomial: &Polynomial, inputs: &[&[f64]], target: &[f64]) -> R
     } else {
         0.0
     };
-    Ok(FitStats { rmse: (sse / n as f64).sqrt(), r2, samples: n })
+    FitStats { rmse: (sse / n as f64).sqrt(), r2, samples: n }
 }
 
-/// R (upper triangular, row-major) and Qᵀy of the rows seen so far.
+/// R (upper triangular, row-major) and Qᵀy of the rows seen so far, for
+/// `m` right-hand sides at once (targets that share the design, such as a
+/// half's u and v: one factorisation serves both).
 struct QrAccumulator {
     n: usize,
+    m: usize,
     r: Vec<f64>,
+    /// Qᵀy, n × m, column per target.
     qty: Vec<f64>,
     col_norm2: Vec<f64>,
+    /// Squared norm of the part of each target no combination of the terms
+    /// reaches: the least-squares residual sum, accumulated block by block.
+    sse: Vec<f64>,
 }
 
 impl QrAccumulator {
-    fn new(n: usize) -> Self {
-        QrAccumulator { n, r: vec![0.0; n * n], qty: vec![0.0; n], col_norm2: vec![0.0; n] }
+    fn new(n: usize, m: usize) -> Self {
+        QrAccumulator { n, m, r: vec![0.0; n * n], qty: vec![0.0; n * m], col_norm2: vec![0.0; n], sse: vec![0.0; m] }
     }
 
     /// Reduces [R; A] (A column-major, `c` rows) back to triangular form with
@@ -356,31 +395,44 @@ impl QrAccumulator {
                     *cv -= s * xv;
                 }
             }
-            let dot: f64 = v0 * self.qty[k] + xs.iter().zip(y.iter()).map(|(a, b)| a * b).sum::<f64>();
-            let s = beta * dot;
-            self.qty[k] -= s * v0;
-            for (yv, xv) in y.iter_mut().zip(xs) {
-                *yv -= s * xv;
+            for t in 0..self.m {
+                let yc = &mut y[t * c..(t + 1) * c];
+                let q = &mut self.qty[t * n + k];
+                let dot: f64 = v0 * *q + xs.iter().zip(yc.iter()).map(|(a, b)| a * b).sum::<f64>();
+                let s = beta * dot;
+                *q -= s * v0;
+                for (yv, xv) in yc.iter_mut().zip(xs) {
+                    *yv -= s * xv;
+                }
             }
             self.r[k * n + k] = alpha;
         }
+        // What is left of the block's targets is orthogonal to every column.
+        for t in 0..self.m {
+            self.sse[t] += y[t * c..(t + 1) * c].iter().map(|v| v * v).sum::<f64>();
+        }
     }
 
-    /// Back-substitution R c = Qᵀy, refusing rank-deficient designs.
-    fn solve(&self) -> Result<Vec<f64>> {
+    /// Back-substitution R c = Qᵀy for every target, refusing rank-deficient designs.
+    fn solve(&self) -> Result<Vec<Vec<f64>>> {
         let n = self.n;
         for k in 0..n {
             if self.r[k * n + k].abs() <= RANK_TOL * self.col_norm2[k].sqrt() || self.col_norm2[k] == 0.0 {
                 return Err(ModelError::Singular { term: k });
             }
         }
-        let mut c = vec![0.0; n];
-        for k in (0..n).rev() {
-            let row = &self.r[k * n + k + 1..(k + 1) * n];
-            let s = self.qty[k] - row.iter().zip(&c[k + 1..]).map(|(r, c)| r * c).sum::<f64>();
-            c[k] = s / self.r[k * n + k];
+        let mut out = Vec::with_capacity(self.m);
+        for t in 0..self.m {
+            let qty = &self.qty[t * n..(t + 1) * n];
+            let mut c = vec![0.0; n];
+            for k in (0..n).rev() {
+                let row = &self.r[k * n + k + 1..(k + 1) * n];
+                let s = qty[k] - row.iter().zip(&c[k + 1..]).map(|(r, c)| r * c).sum::<f64>();
+                c[k] = s / self.r[k * n + k];
+            }
+            out.push(c);
         }
-        Ok(c)
+        Ok(out)
     }
 }
 
@@ -442,6 +494,30 @@ mod tests {
         assert!(matches!(fit(&[&x[..5]], &y, 1), Err(ModelError::Dimension(_))));
         assert!(Polynomial::new(4, vec![InputRange { min: 0.0, max: 1.0 }], vec![1.0; 4]).is_err());
         assert!(Polynomial::new(1, vec![InputRange { min: 0.0, max: 1.0 }], vec![1.0, f64::NAN]).is_err());
+    }
+
+    #[test]
+    fn one_factorisation_for_many_targets_equals_separate_fits() {
+        let n = 2 * BLOCK_ROWS + 5;
+        let x: Vec<f64> = (0..n).map(|i| (i as f64 * 0.61).sin()).collect();
+        let z: Vec<f64> = (0..n).map(|i| (i as f64 * 0.23).cos()).collect();
+        let a: Vec<f64> = x.iter().zip(&z).map(|(x, z)| x * z + 0.3 * x.powi(3)).collect();
+        let b: Vec<f64> = x.iter().zip(&z).map(|(x, z)| (x - z).exp()).collect();
+        let both = fit_many(&[&x, &z], &[&a, &b], 4).expect("well posed");
+        for (joint, alone) in both.iter().zip([fit(&[&x, &z], &a, 4), fit(&[&x, &z], &b, 4)]) {
+            let alone = alone.expect("well posed");
+            for (p, q) in joint.polynomial.coefficients.iter().zip(&alone.polynomial.coefficients) {
+                assert!((p - q).abs() < 1e-12, "{p} vs {q}");
+            }
+            assert_eq!(joint.stats.samples, n);
+            // The residual taken from the factorisation equals a second pass over the data.
+            let t = if std::ptr::eq(joint, &both[0]) { &a } else { &b };
+            let again = evaluate(&joint.polynomial, &[&x, &z], t).expect("evaluates");
+            assert!((joint.stats.rmse - again.rmse).abs() <= 1e-9 * again.rmse + 1e-12, "{:?} vs {again:?}", joint.stats);
+            assert!((joint.stats.r2 - again.r2).abs() < 1e-9);
+        }
+        assert!(fit_many(&[&x], &[], 2).is_err());
+        assert!(fit_many(&[&x], &[&a[..10]], 2).is_err());
     }
 
     #[test]

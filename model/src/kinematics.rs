@@ -133,8 +133,18 @@ pub fn bellows_lengths(bend: Bend, hs_m: f64, b_m: f64) -> [f64; 4] {
 /// can report it instead of silently folding it into u and v.
 pub fn bend_from_rotation(rotation: &Rotation3<f64>) -> Result<(Bend, f64)> {
     let m = rotation.matrix();
-    let (x, y, zz) = (m[(0, 2)], m[(1, 2)], m[(2, 2)]);
-    for (what, value) in [("rotation[0,2]", x), ("rotation[1,2]", y), ("rotation[2,2]", zz)] {
+    let bend = bend_from_axis(&Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]))?;
+    let twist_rot = bend_rotation(bend).inverse() * rotation;
+    let tm = twist_rot.matrix();
+    let twist = tm[(1, 0)].atan2(tm[(0, 0)]);
+    Ok((bend, twist))
+}
+
+/// The bend of the one constant-curvature section whose tip z-axis is `axis`
+/// (a unit vector): the part of [`bend_from_rotation`] that needs no twist.
+pub fn bend_from_axis(axis: &Vector3<f64>) -> Result<Bend> {
+    let (x, y, zz) = (axis.x, axis.y, axis.z);
+    for (what, value) in [("axis x", x), ("axis y", y), ("axis z", zz)] {
         finite(what, value)?;
     }
     let sin_theta = x.hypot(y);
@@ -145,11 +155,7 @@ pub fn bend_from_rotation(rotation: &Rotation3<f64>) -> Result<(Bend, f64)> {
     }
     // z-axis of Eq. 2 is (ζ v, −ζ u, cos θ); ζ > 0 for θ < π.
     let zt = zeta(theta);
-    let bend = Bend { u_rad: -y / zt, v_rad: x / zt };
-    let twist_rot = bend_rotation(bend).inverse() * rotation;
-    let tm = twist_rot.matrix();
-    let twist = tm[(1, 0)].atan2(tm[(0, 0)]);
-    Ok((bend, twist))
+    Ok(Bend { u_rad: -y / zt, v_rad: x / zt })
 }
 
 /// The pose of the whole joint: proximal half b from the base, then distal half a.

@@ -16,8 +16,8 @@ use serde::{Deserialize, Serialize};
 use super::rig::Rig;
 use crate::error::{ModelError, Result};
 use crate::estimator::{HalfCalibration, JointCalibration};
-use crate::fit::{FitStats, Polynomial, evaluate, fit};
-use crate::kinematics::{Bend, JointPose, angle_between, bend_from_rotation};
+use crate::fit::{FitStats, Polynomial, evaluate, fit, fit_many};
+use crate::kinematics::{Bend, JointPose, angle_between, bend_from_axis};
 use crate::sim::joint::SimConfig;
 use crate::sim::rng::SimRng;
 
@@ -184,7 +184,8 @@ fn targets(samples: &[CalibrationSample]) -> Result<Targets> {
     let (mut u, mut v) = (Vec::with_capacity(samples.len()), Vec::with_capacity(samples.len()));
     for s in samples {
         // A reading at θ ≈ π has no unique (û, v̂); such samples teach nothing.
-        let Ok((b, _)) = bend_from_rotation(&s.imu) else { continue };
+        // Only the tip axis matters (the twist is not needed here).
+        let Ok(b) = bend_from_axis(&(s.imu * nalgebra::Vector3::z())) else { continue };
         l.push(s.inductance_h);
         u.push(b.u_rad / 2.0);
         v.push(b.v_rad / 2.0);
@@ -203,10 +204,15 @@ pub fn fit_calibration(samples: &[CalibrationSample], kind: PolynomialKind) -> R
     let c: [Vec<f64>; 4] = [column(&l, 0), column(&l, 1), column(&l, 2), column(&l, 3)];
     match kind {
         PolynomialKind::TwoVariable { degree } => {
-            let ua = fit(&[&c[0], &c[1]], &u, degree)?;
-            let va = fit(&[&c[0], &c[1]], &v, degree)?;
-            let ub = fit(&[&c[2], &c[3]], &u, degree)?;
-            let vb = fit(&[&c[2], &c[3]], &v, degree)?;
+            // u and v of a half share their design: one factorisation each,
+            // the two halves side by side on two threads.
+            let (a, b) = std::thread::scope(|sc| {
+                let b = sc.spawn(|| fit_many(&[&c[2], &c[3]], &[&u, &v], degree));
+                let a = fit_many(&[&c[0], &c[1]], &[&u, &v], degree);
+                (a, b.join().unwrap_or_else(|_| Err(ModelError::Dimension("the proximal fit panicked".into()))))
+            });
+            let [ua, va]: [_; 2] = a?.try_into().map_err(|_| ModelError::Dimension("expected two fits".into()))?;
+            let [ub, vb]: [_; 2] = b?.try_into().map_err(|_| ModelError::Dimension("expected two fits".into()))?;
             let stats = HalfStats { distal_u: ua.stats, distal_v: va.stats, proximal_u: ub.stats, proximal_v: vb.stats };
             let cal = JointCalibration {
                 distal: HalfCalibration { u: ua.polynomial, v: va.polynomial },

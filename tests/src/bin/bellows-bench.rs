@@ -72,6 +72,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Calibration figures: fitting 200 000 samples, and activation latency under a live pose stream.
+    Calib {
+        /// Samples in the timed fit.
+        #[arg(long, default_value_t = 200_000)]
+        samples: usize,
+        /// Activations to time.
+        #[arg(long, default_value_t = 10)]
+        activations: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
     BaselineServer {
         /// Address to listen on.
@@ -89,6 +101,7 @@ fn main() -> Result<()> {
         Cmd::BaselineServer { listen, rate } => baseline_server(listen, rate),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
+        Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
     }
 }
 
@@ -338,6 +351,98 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
     print_report(&report, json_out)
+}
+
+/// Times the paper's calibration fit (two-variable, degree 4, both halves)
+/// on `n` synthetic samples, median of five; then, on an in-process server
+/// with the simulated joint, the time from calling ActivateCalibration to
+/// the first pose estimated under the new version, over `activations` swaps.
+fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> {
+    use bellows_model::document::{CalibrationDocument, Provenance, Statistics};
+    use bellows_model::estimator::JointCalibration;
+    use bellows_model::experiment::calibrate::{CalibrationSample, PolynomialKind, fit_calibration};
+    use bellows_model::geometry::JointGeometry;
+    use bellows_model::kinematics::{Bend, bend_rotation};
+    if n < 1000 || activations == 0 {
+        bail!("--samples must be at least 1000 and --activations at least 1");
+    }
+    // Synthetic samples: inductances spread over the sensor's range, the IMU a smooth function of them.
+    let mut rng = bellows_model::sim::rng::SimRng::new(42);
+    let samples: Vec<CalibrationSample> = (0..n)
+        .map(|_| {
+            let l: [f64; 4] = std::array::from_fn(|_| rng.uniform_in(10e-6, 16e-6));
+            let u = 0.8 * (l[1] - 13e-6) / 3e-6 + 0.05 * ((l[0] - 13e-6) / 3e-6).powi(2);
+            let v = 0.8 * (l[0] - 13e-6) / 3e-6 - 0.05 * ((l[1] - 13e-6) / 3e-6).powi(2);
+            CalibrationSample { inductance_h: [l[0], l[1], l[0] * 0.98, l[1] * 1.01], imu: bend_rotation(Bend { u_rad: u, v_rad: v }) }
+        })
+        .collect();
+    let mut times = Vec::new();
+    for _ in 0..5 {
+        let t = Instant::now();
+        fit_calibration(&samples, PolynomialKind::TwoVariable { degree: 4 })?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    let fit_ms = times[2];
+
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let (activation_ms, activation_max_ms) = rt.block_on(async {
+        let server = bellows_e2e::spawn_server(bellows_server::config::Config::default_mock()).await;
+        let url = server.url();
+        let mut c = bellows_e2e::eventually(20, || {
+            let url = url.clone();
+            async move { Client::connect(&url).await.ok() }
+        })
+        .await;
+        bellows_e2e::eventually(20, || {
+            let mut c = c.clone();
+            async move { c.get_pose("joint0").await.ok() }
+        })
+        .await;
+        let g = JointGeometry::default();
+        let (cal, _) = JointCalibration::from_model(&g)?;
+        let doc = CalibrationDocument::new(
+            &cal,
+            &g,
+            [104e-12; 4],
+            Provenance { method: "bench".into(), ..Default::default() },
+            Statistics::default(),
+        );
+        let json = serde_json::to_string(&doc)?;
+        let mut cals = c.calibrations();
+        for _ in 0..2 {
+            cals.upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: json.clone() }).await?;
+        }
+        let mut s = c.stream_pose("joint0", bellows_client::StreamOptions::default(), None).await?;
+        let mut lat = Vec::new();
+        for k in 0..activations {
+            let version = 1 + (k % 2) as u32;
+            let t = Instant::now();
+            cals.activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version }).await?;
+            loop {
+                let m = tokio::time::timeout(Duration::from_secs(5), s.message()).await??.context("stream ended")?;
+                if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event
+                    && p.calibration_version == version.to_string()
+                {
+                    lat.push(t.elapsed().as_secs_f64() * 1e3);
+                    break;
+                }
+            }
+        }
+        server.stop().await?;
+        lat.sort_by(f64::total_cmp);
+        anyhow::Ok((percentile(&lat, 0.5), lat.last().copied().unwrap_or(f64::NAN)))
+    })?;
+    print_report(
+        &json!({
+            "fit_200k_ms": fit_ms,
+            "fit_samples": n,
+            "activation_ms": activation_ms,
+            "activation_max_ms": activation_max_ms,
+            "activations": activations,
+        }),
+        json_out,
+    )
 }
 
 /// Runs one control session on bellowsd (a separate process, the mock in
