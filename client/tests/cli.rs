@@ -131,3 +131,41 @@ fn bench_prints_its_figures() {
         assert!(num(&v, key) > 0.0);
     }
 }
+
+#[test]
+fn experiment_calibrate_json_has_table3s_keys_and_two_variable_wins() {
+    let v = json(&["experiment", "calibrate", "--calibration-seconds", "30", "--json"]);
+    for key in ["one_variable", "two_variable", "two_variable_degree3"] {
+        num(&v["rmse_deg"], key);
+        num(&v["paper_rmse_deg"], key);
+    }
+    assert!(num(&v["rmse_deg"], "two_variable") < num(&v["rmse_deg"], "one_variable"), "{v}");
+    assert_eq!(num(&v["paper_rmse_deg"], "two_variable"), 1.11);
+}
+
+#[test]
+fn experiment_track_json_has_table5s_keys_and_converges() {
+    let v = json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--json"]);
+    for key in ["payload_kg", "first_5s_rms_deg", "last_5s_rms_deg", "first_5s_true_rms_deg", "last_5s_true_rms_deg", "paper_first_5s_rms_deg", "paper_last_5s_rms_deg"] {
+        num(&v, key);
+    }
+    assert_eq!(v["feedback"], "inductance");
+    assert!(num(&v, "first_5s_rms_deg") >= 3.0 * num(&v, "last_5s_rms_deg"), "{v}");
+    let bad = bellows(&["experiment", "track", "--realtime", "--compare"]);
+    assert_eq!(bad.status.code(), Some(1));
+}
+
+#[test]
+fn experiment_lateral_json_has_table4s_keys() {
+    let v = json(&["experiment", "lateral", "--calibration-seconds", "20", "--repeats", "1", "--json"]);
+    for key in ["inductance_entire", "inductance_final", "imu_entire", "imu_final"] {
+        num(&v["x_err_mm"], key);
+        num(&v["x_mean_err_mm"], key);
+        num(&v["paper_x_err_mm"], key);
+    }
+    for key in ["inductance_entire", "inductance_final"] {
+        num(&v["v_err_deg"], key);
+        num(&v["paper_v_err_deg"], key);
+    }
+    assert!(num(&v["x_err_mm"], "inductance_final") <= num(&v["x_err_mm"], "imu_final") / 5.0, "{v}");
+}
