@@ -146,7 +146,15 @@ fn experiment_calibrate_json_has_table3s_keys_and_two_variable_wins() {
 #[test]
 fn experiment_track_json_has_table5s_keys_and_converges() {
     let v = json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--json"]);
-    for key in ["payload_kg", "first_5s_rms_deg", "last_5s_rms_deg", "first_5s_true_rms_deg", "last_5s_true_rms_deg", "paper_first_5s_rms_deg", "paper_last_5s_rms_deg"] {
+    for key in [
+        "payload_kg",
+        "first_5s_rms_deg",
+        "last_5s_rms_deg",
+        "first_5s_true_rms_deg",
+        "last_5s_true_rms_deg",
+        "paper_first_5s_rms_deg",
+        "paper_last_5s_rms_deg",
+    ] {
         num(&v, key);
     }
     assert_eq!(v["feedback"], "inductance");

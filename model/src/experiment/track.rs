@@ -152,6 +152,8 @@ pub struct TrackReport {
     pub first_5s_true_rms_deg: f64,
     /// The same against the true pose.
     pub last_5s_true_rms_deg: f64,
+    /// Mean angle between consecutive setpoints' tip axes (the first from straight), degrees.
+    pub mean_step_deg: f64,
     /// Ticks where the controller held (no usable estimate).
     pub held_ticks: usize,
     /// Ticks where a pressure difference sat at its limit.
@@ -196,9 +198,12 @@ pub fn track(rig: &mut Rig, calibration: &Calibrator, h_m: f64, opts: &TrackOpti
     let mut ticks = Vec::with_capacity(ticks_per_step * opts.steps * opts.repeats);
     let (mut held_ticks, mut saturated_ticks) = (0, 0);
     let mut t = 0.0;
+    let (mut previous, mut step_sizes) = (Bend::STRAIGHT, Vec::new());
     for _ in 0..opts.repeats {
         for &sp in &sequence {
             let target = axis(sp);
+            step_sizes.push(angle_between(&axis(previous), &target).to_degrees());
+            previous = sp;
             let (mut first, mut last, mut first_true, mut last_true) = (vec![], vec![], vec![], vec![]);
             for i in 0..ticks_per_step {
                 let r = rig.read()?;
@@ -253,6 +258,7 @@ pub fn track(rig: &mut Rig, calibration: &Calibrator, h_m: f64, opts: &TrackOpti
         last_5s_sd_deg: sd(&last),
         first_5s_true_rms_deg: mean(&col(|s| s.first_true_rms_deg)),
         last_5s_true_rms_deg: mean(&col(|s| s.last_true_rms_deg)),
+        mean_step_deg: mean(&step_sizes),
         held_ticks,
         saturated_ticks,
         steps,

@@ -237,6 +237,7 @@ fn track_json(r: &TrackReport) -> Value {
         "paper_first_5s_rms_deg": paper.map(|p| p.0),
         "paper_last_5s_rms_deg": paper.map(|p| p.1),
         "steps": r.steps.len(),
+        "mean_step_deg": r.mean_step_deg,
         "held_ticks": r.held_ticks,
         "saturated_ticks": r.saturated_ticks,
         "loop_period_ms": 15.0,
