@@ -327,6 +327,31 @@ mod tests {
     }
 
     #[test]
+    fn the_fit_recovers_the_generating_polynomials() {
+        // Each half bends by a known quadratic of its own inductances; the IMU
+        // reads the sum of the two halves' bends as one section (the
+        // calibration's own assumption, so the fit must be exact).
+        let mut rng = SimRng::new(3);
+        let f = |a: f64, b: f64| (0.3 * (a - 13e-6) / 3e-6 - 0.1 * ((b - 13e-6) / 3e-6).powi(2), 0.2 * (b - 13e-6) / 3e-6);
+        let samples: Vec<CalibrationSample> = (0..3000)
+            .map(|_| {
+                let (a, b) = (rng.uniform_in(10e-6, 16e-6), rng.uniform_in(10e-6, 16e-6));
+                let (u, v) = f(a, b);
+                let imu = crate::kinematics::bend_rotation(Bend { u_rad: 2.0 * u, v_rad: 2.0 * v });
+                CalibrationSample { inductance_h: [a, b, a, b], imu }
+            })
+            .collect();
+        let (cal, stats) = fit_calibration(&samples, PolynomialKind::TwoVariable { degree: 4 }).expect("well posed");
+        assert!(stats.distal_u.rmse < 1e-10 && stats.proximal_v.rmse < 1e-10, "{stats:?}");
+        let Calibrator::TwoVariable(c) = cal else { panic!("two-variable") };
+        for (a, b) in [(11e-6, 12e-6), (15.5e-6, 10.5e-6)] {
+            let (u, v) = f(a, b);
+            let d = c.distal.bend([a, b]).expect("in range");
+            assert!((d.u_rad - u).abs() < 1e-9 && (d.v_rad - v).abs() < 1e-9, "{d:?} vs ({u}, {v})");
+        }
+    }
+
+    #[test]
     fn the_sequence_is_seeded_and_bounded() {
         let a = pressure_sequence(7, 100, 0.09e6);
         assert_eq!(a, pressure_sequence(7, 100, 0.09e6));

@@ -113,6 +113,15 @@ async fn upload_validation_versions_rollback_export_and_import() {
 async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
     let (server, mut c) = serving(Config::default_mock()).await;
     let v = upload(&c, &model_document()).await.expect("valid").version;
+    let run_id = c
+        .runs()
+        .start_run(pb::StartRunRequest { joint: "joint0".into(), label: "swap".into(), notes: String::new() })
+        .await
+        .expect("run")
+        .into_inner()
+        .run
+        .expect("run")
+        .run_id;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
     let before = collect(&mut s, 50).await;
     activate(&c, v).await.expect("activates");
@@ -132,6 +141,11 @@ async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
         }
     }
     assert_eq!(versions, vec!["model-default".to_string(), v.to_string()]);
+    // The running run knows both versions and when the swap happened.
+    let run = c.runs().stop_run(pb::StopRunRequest { run_id }).await.expect("stops").into_inner().run.expect("run");
+    assert_eq!(run.calibration_versions, vec!["model-default".to_string(), v.to_string()]);
+    let got = c.runs().get_run(pb::GetRunRequest { run_id }).await.expect("get").into_inner();
+    assert!(got.events.iter().any(|e| e.kind == "calibration_activated" && e.detail.contains(&format!("version {v}"))), "{:?}", got.events);
     server.stop().await.expect("clean stop");
 }
 
