@@ -47,6 +47,9 @@ enum Cmd {
         /// bellowsd --threads.
         #[arg(long, default_value_t = 1)]
         server_threads: u16,
+        /// Worker threads of the bench's own client runtime (0: a single-threaded runtime).
+        #[arg(long, default_value_t = 2)]
+        client_threads: usize,
     },
     /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
     Ingest {
@@ -92,13 +95,18 @@ enum Cmd {
         /// Rate, Hz.
         #[arg(long)]
         rate: f64,
+        /// Runtime worker threads, as bellowsd's --threads (1: single-threaded).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
     },
 }
 
 fn main() -> Result<()> {
     match Args::parse().cmd {
-        Cmd::Stream { subscribers, rate, seconds, json, server_threads } => stream(subscribers, rate, seconds, json, server_threads),
-        Cmd::BaselineServer { listen, rate } => baseline_server(listen, rate),
+        Cmd::Stream { subscribers, rate, seconds, json, server_threads, client_threads } => {
+            stream(subscribers, rate, seconds, json, server_threads, client_threads)
+        }
+        Cmd::BaselineServer { listen, rate, threads } => baseline_server(listen, rate, threads),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
@@ -184,7 +192,7 @@ async fn subscribe_all(url: &str, n: usize, until: Instant) -> Result<Vec<Vec<(u
     Ok(out)
 }
 
-fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_threads: u16) -> Result<()> {
+fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_threads: u16, client_threads: usize) -> Result<()> {
     let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
     if !valid {
         bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
@@ -224,13 +232,27 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
     let base_port = free_port()?;
     let baseline = Reaped(
         Command::new(&me)
-            .args(["baseline-server", "--listen", &format!("127.0.0.1:{base_port}"), "--rate", &rate.to_string()])
+            .args([
+                "baseline-server",
+                "--listen",
+                &format!("127.0.0.1:{base_port}"),
+                "--rate",
+                &rate.to_string(),
+                "--threads",
+                &server_threads.to_string(),
+            ])
             .stdout(Stdio::null())
             .spawn()
             .context("starting the baseline server")?,
     );
     let baseline_pid = baseline.0.id();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    // Two client workers by default: one thread cannot decode 64 subscribers'
+    // poses at 1 kHz here (measured: p99 8.6 ms single-threaded).
+    let rt = if client_threads == 0 {
+        tokio::runtime::Builder::new_current_thread().enable_all().build()?
+    } else {
+        tokio::runtime::Builder::new_multi_thread().worker_threads(client_threads).enable_all().build()?
+    };
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {
         let c = bellows_e2e::eventually(20, || {
@@ -332,6 +354,8 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
         blat.sort_by(f64::total_cmp);
         anyhow::Ok(json!({
             "subscribers": subscribers,
+            "server_threads": server_threads,
+            "client_threads": client_threads,
             "rate_hz": received as f64 / subscribers as f64 / wall,
             "p50_us": percentile(&lat, 0.5),
             "p99_us": percentile(&lat, 0.99),
@@ -548,7 +572,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
 /// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
 /// with the send time in host_time, through a broadcast and per-subscriber
 /// forwarders — the shape of a bare tonic fan-out, with no estimation.
-fn baseline_server(listen: std::net::SocketAddr, rate: f64) -> Result<()> {
+fn baseline_server(listen: std::net::SocketAddr, rate: f64, threads: usize) -> Result<()> {
     use bellows_proto::v1::joint_service_server::{JointService, JointServiceServer};
     use tokio::sync::broadcast;
     use tonic::{Request, Response, Status};
@@ -599,7 +623,11 @@ fn baseline_server(listen: std::net::SocketAddr, rate: f64) -> Result<()> {
         }
     }
 
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = if threads <= 1 {
+        tokio::runtime::Builder::new_current_thread().enable_all().build()?
+    } else {
+        tokio::runtime::Builder::new_multi_thread().worker_threads(threads).enable_all().build()?
+    };
     rt.block_on(async move {
         let (tx, _) = broadcast::channel(4096);
         // A pose of the real message's size (every field set), so the baseline moves the same bytes.
