@@ -242,7 +242,7 @@ impl FileJoint {
             j.geometry = g;
         }
         j.retention_max_age =
-            self.retention_max_age_days.filter(|d| d.is_finite() && *d > 0.0).map(|d| std::time::Duration::from_secs_f64(d * 86_400.0));
+            self.retention_max_age_days.and_then(|d| std::time::Duration::try_from_secs_f64(d * 86_400.0).ok()).filter(|d| !d.is_zero());
         j.retention_max_bytes = self.retention_max_bytes;
         j
     }

@@ -231,6 +231,10 @@ async fn bad_requests_say_what_is_wrong() {
     let e = raw.stream_pose(bad_rate).await.expect_err("negative rate");
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("max_rate_hz"), "{}", e.message());
+    // A rate so small its interval would not fit a Duration is refused, not a panic.
+    let tiny = pb::StreamPoseRequest { joint: "joint0".into(), max_rate_hz: 1e-300, ..Default::default() };
+    let e = raw.stream_pose(tiny).await.expect_err("tiny rate");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e}");
     let deep = pb::StreamPoseRequest { joint: "joint0".into(), queue_depth: 1_000_000, ..Default::default() };
     assert_eq!(raw.stream_pose(deep).await.expect_err("too deep").code(), Code::InvalidArgument);
     // An LDC1614 configuration that breaks the datasheet: RCOUNT 8 is too short.

@@ -52,7 +52,7 @@ fn config(args: Args) -> Result<Config> {
             cfg.db = d;
         }
         if let Some(r) = file.ring_seconds {
-            anyhow::ensure!(r.is_finite() && r > 0.0, "ring_seconds must be positive");
+            anyhow::ensure!(r.is_finite() && r > 0.0 && r <= 600.0, "ring_seconds must be positive and at most 600");
             cfg.ring = std::time::Duration::from_secs_f64(r);
         }
         if !file.joints.is_empty() {

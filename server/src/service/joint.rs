@@ -52,8 +52,12 @@ struct Contract {
 }
 
 fn contract(r: &pb::StreamPoseRequest) -> Result<Contract, ServerError> {
-    if !r.max_rate_hz.is_finite() || r.max_rate_hz < 0.0 || r.max_rate_hz > 1e5 {
-        return Err(ServerError::InvalidArgument(format!("max_rate_hz {} must be between 0 (no limit) and 100000", r.max_rate_hz)));
+    let rate_ok = r.max_rate_hz == 0.0 || (r.max_rate_hz.is_finite() && (1e-3..=1e5).contains(&r.max_rate_hz));
+    if !rate_ok {
+        return Err(ServerError::InvalidArgument(format!(
+            "max_rate_hz {} must be 0 (no limit) or between 0.001 and 100000",
+            r.max_rate_hz
+        )));
     }
     let latest_only = match pb::DeliveryPolicy::try_from(r.policy) {
         Ok(pb::DeliveryPolicy::LatestOnly) => true,

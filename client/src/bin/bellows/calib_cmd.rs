@@ -145,7 +145,8 @@ pub struct PlotArgs {
 }
 
 fn dur(s: f64) -> prost_types::Duration {
-    let d = Duration::from_secs_f64(s.max(0.0));
+    // Out-of-range values go to the server as they are, so that it names them.
+    let d = Duration::try_from_secs_f64(s).unwrap_or(Duration::MAX);
     prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
 }
 

@@ -119,7 +119,8 @@ pub struct HoldArgs {
 }
 
 fn duration(ms: f64) -> prost_types::Duration {
-    let d = Duration::from_secs_f64((ms / 1e3).max(0.0));
+    // Out-of-range values go to the server as they are, so that it names them.
+    let d = Duration::try_from_secs_f64(ms / 1e3).unwrap_or(Duration::MAX);
     prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
 }
 
@@ -207,7 +208,11 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
             let mut s = c.open_control(&a.joint, fb, Some((a.u_deg.to_radians(), a.v_deg.to_radians())), "bellows control hold").await?;
             println!("session open, recording run {}", s.opened.run_id);
             println!("{:>7} {:>9} {:>9} {:>9} {:>9} {:>44}  flags", "tick", "u (°)", "v (°)", "e_u (°)", "e_v (°)", "P1…P4 (kPa)");
-            let end = Instant::now() + Duration::from_secs_f64(a.seconds.max(0.0));
+            let hold = Duration::try_from_secs_f64(a.seconds)
+                .ok()
+                .filter(|d| *d <= Duration::from_secs(86_400))
+                .ok_or_else(|| ClientError::InvalidArgument(format!("--seconds {} must be 0 to 86400", a.seconds)))?;
+            let end = Instant::now() + hold;
             let mut beat = Instant::now();
             let mut finishing = false;
             loop {

@@ -345,7 +345,10 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
         c.set_controller_config(&a.joint, pb::ControllerConfig { k_d, ..prior }).await?;
     }
     let seq = track::step_sequence(a.payload_kg, a.steps);
-    let step = Duration::from_secs_f64(a.realtime_step_s);
+    let step = Duration::try_from_secs_f64(a.realtime_step_s)
+        .ok()
+        .filter(|d| (Duration::from_secs(1)..=Duration::from_secs(600)).contains(d))
+        .ok_or_else(|| anyhow::anyhow!("--realtime-step-s {} must be 1 to 600", a.realtime_step_s))?;
     let mut s = c.open_control(&a.joint, fb, Some((seq[0].u_rad, seq[0].v_rad)), "experiment track (realtime)").await?;
     let run_id = s.opened.run_id;
     let t0 = Instant::now();
