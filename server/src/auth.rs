@@ -184,6 +184,11 @@ where
     }
 }
 
+/// The name of whoever made a request (the token's name; `anonymous` without tokens).
+pub fn caller_name<T>(r: &tonic::Request<T>) -> String {
+    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

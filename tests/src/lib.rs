@@ -84,3 +84,15 @@ where
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
+
+/// Connects to `url` and waits until `joint` has a pose (20 s at most).
+pub async fn connect_streaming(url: &str, joint: &str) -> bellows_client::Client {
+    let c = eventually(20, || async { bellows_client::Client::connect(url).await.ok() }).await;
+    eventually(20, || {
+        let mut c = c.clone();
+        let joint = joint.to_string();
+        async move { c.get_pose(&joint).await.ok() }
+    })
+    .await;
+    c
+}

@@ -13,7 +13,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{info, instrument, warn};
 
-use crate::auth::Caller;
+use crate::auth::caller_name as caller;
 use crate::calibration::{activate, fit_document, info, parse_document, run_samples, store_document};
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
@@ -27,10 +27,6 @@ pub struct CalibrationApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     store: Store,
     writer: Writer,
-}
-
-fn caller<T>(r: &Request<T>) -> String {
-    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
 }
 
 fn duration(d: &Option<prost_types::Duration>, what: &str, default: Duration, range: (f64, f64)) -> Result<Duration, ServerError> {

@@ -22,7 +22,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::{info, instrument, warn};
 
-use crate::auth::Caller;
+use crate::auth::caller_name as caller;
 use crate::control::{ControlRecord, ControlSettings, Lease, MicrosHistogram, TimingSummary};
 use crate::convert::{self, timestamp};
 use crate::error::ServerError;
@@ -49,10 +49,6 @@ pub struct ControlApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     store: Store,
     writer: Writer,
-}
-
-fn caller<T>(r: &Request<T>) -> String {
-    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
 }
 
 /// Checks a setpoint from a client.

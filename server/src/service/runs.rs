@@ -10,7 +10,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 
-use crate::auth::Caller;
+use crate::auth::caller_name as caller;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
 use crate::store::record::decode_block;
@@ -139,10 +139,6 @@ impl RunApi {
             }
         }
     }
-}
-
-fn caller<T>(r: &Request<T>) -> String {
-    r.extensions().get::<Caller>().map(|c| c.name.clone()).unwrap_or_else(|| "anonymous".into())
 }
 
 fn snapshot(j: &JointRuntime) -> String {

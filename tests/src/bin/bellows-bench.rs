@@ -412,17 +412,7 @@ fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let (activation_ms, activation_max_ms) = rt.block_on(async {
         let server = bellows_e2e::spawn_server(bellows_server::config::Config::default_mock()).await;
-        let url = server.url();
-        let mut c = bellows_e2e::eventually(20, || {
-            let url = url.clone();
-            async move { Client::connect(&url).await.ok() }
-        })
-        .await;
-        bellows_e2e::eventually(20, || {
-            let mut c = c.clone();
-            async move { c.get_pose("joint0").await.ok() }
-        })
-        .await;
+        let mut c = bellows_e2e::connect_streaming(&server.url(), "joint0").await;
         let g = JointGeometry::default();
         let (cal, _) = JointCalibration::from_model(&g)?;
         let doc = CalibrationDocument::new(
@@ -497,16 +487,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {
-        let c = bellows_e2e::eventually(20, || {
-            let url = url.clone();
-            async move { Client::connect(&url).await.ok() }
-        })
-        .await;
-        bellows_e2e::eventually(20, || {
-            let mut c = c.clone();
-            async move { c.get_pose("joint0").await.ok() }
-        })
-        .await;
+        let c = bellows_e2e::connect_streaming(&url, "joint0").await;
         let mut cfg = c.controller_config("joint0").await?;
         let period = Duration::from_secs_f64(period_ms / 1e3);
         cfg.loop_period =

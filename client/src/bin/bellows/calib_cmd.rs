@@ -10,7 +10,7 @@ use bellows_proto::v1 as pb;
 use clap::{Args, Subcommand};
 use serde_json::json;
 
-use crate::server_cmd::ServerArgs;
+use crate::server_cmd::{JointJson, ServerArgs};
 
 #[derive(Debug, Subcommand)]
 pub enum CalibCommand {
@@ -34,16 +34,6 @@ pub enum CalibCommand {
     Capture(CaptureArgs),
     /// Estimate vs IMU over a version's verification data (like Fig. 9), and the error distribution.
     Plot(PlotArgs),
-}
-
-#[derive(Debug, Args)]
-pub struct JointJson {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// JSON output.
-    #[arg(long)]
-    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -245,34 +235,8 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
                 );
             }
         }
-        CalibCommand::Upload(a) => {
-            let doc = read(&a.file)?;
-            let i = cal
-                .upload_calibration(pb::UploadCalibrationRequest { joint: a.joint.clone(), document_json: doc })
-                .await?
-                .into_inner()
-                .info
-                .unwrap_or_default();
-            println!("stored as version {} (hash {})", i.version, i.content_hash);
-            if a.activate {
-                cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: i.version }).await?;
-                println!("version {} active", i.version);
-            }
-        }
-        CalibCommand::Import(a) => {
-            let doc = read(&a.file)?;
-            let i = cal
-                .import_calibration(pb::ImportCalibrationRequest { joint: a.joint.clone(), document_json: doc })
-                .await?
-                .into_inner()
-                .info
-                .unwrap_or_default();
-            println!("imported as version {} (hash {})", i.version, i.content_hash);
-            if a.activate {
-                cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: i.version }).await?;
-                println!("version {} active", i.version);
-            }
-        }
+        CalibCommand::Upload(a) => store(&mut cal, a, false).await?,
+        CalibCommand::Import(a) => store(&mut cal, a, true).await?,
         CalibCommand::Export(a) => {
             let doc = cal
                 .export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version })
@@ -360,11 +324,29 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
     Ok(())
 }
 
+/// Upload (this joint's document) or import (one from elsewhere), then activate if asked.
+async fn store(cal: &mut CalClient, a: FileArgs, import: bool) -> Result<(), ClientError> {
+    let document_json = read(&a.file)?;
+    let joint = a.joint.clone();
+    let info = if import {
+        cal.import_calibration(pb::ImportCalibrationRequest { joint, document_json }).await?.into_inner().info
+    } else {
+        cal.upload_calibration(pb::UploadCalibrationRequest { joint, document_json }).await?.into_inner().info
+    }
+    .unwrap_or_default();
+    println!("{} as version {} (hash {})", if import { "imported" } else { "stored" }, info.version, info.content_hash);
+    if a.activate {
+        cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: info.version }).await?;
+        println!("version {} active", info.version);
+    }
+    Ok(())
+}
+
 fn ts(us: i64) -> prost_types::Timestamp {
     prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 }
 }
 
-async fn capture(cal: &mut crate::calib_cmd::CalClient, a: CaptureArgs) -> Result<(), ClientError> {
+async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError> {
     let req = pb::CaptureCalibrationRequest {
         joint: a.joint,
         duration: Some(dur(a.duration)),

@@ -7,7 +7,7 @@ use bellows_client::ClientError;
 use bellows_proto::v1 as pb;
 use clap::{Args, Subcommand, ValueEnum};
 
-use crate::server_cmd::ServerArgs;
+use crate::server_cmd::{JointJson, ServerArgs};
 
 #[derive(Debug, Subcommand)]
 pub enum ControlCommand {
@@ -31,16 +31,6 @@ pub struct JointArg {
     /// Joint name.
     #[arg(long, default_value = "joint0")]
     joint: String,
-}
-
-#[derive(Debug, Args)]
-pub struct JointJson {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// One JSON object.
-    #[arg(long)]
-    json: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]

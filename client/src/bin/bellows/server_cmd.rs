@@ -33,6 +33,17 @@ impl ServerArgs {
     }
 }
 
+/// A joint and whether to print JSON: the arguments of many commands.
+#[derive(Debug, Args)]
+pub struct JointJson {
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    pub joint: String,
+    /// JSON output.
+    #[arg(long)]
+    pub json: bool,
+}
+
 #[derive(Debug, Args)]
 pub struct JointsArgs {
     /// One JSON array instead of a table.
