@@ -288,6 +288,7 @@ impl Link {
             cancel,
             link_seq: 0,
             connection: 0,
+            tx_seq: 0,
         };
         tokio::spawn(task.run());
         Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch })
@@ -381,6 +382,8 @@ struct LinkTask {
     cancel: CancellationToken,
     link_seq: u64,
     connection: u64,
+    /// The next frame sequence number, carried across connections.
+    tx_seq: u16,
 }
 
 /// How a session ended without an error.
@@ -468,7 +471,9 @@ impl LinkTask {
             port,
             path: path.clone(),
             decoder: FrameDecoder::new(),
-            tx_seq: 0,
+            // Numbering goes on across connections, so that replies still in
+            // flight from the last one cannot match this one's requests.
+            tx_seq: self.tx_seq,
             replies: Vec::new(),
             clock: ClockSync::new(),
             expected_bridge_seq: None,
@@ -491,6 +496,7 @@ impl LinkTask {
         };
         let result = self.drive(&mut conn).await;
         self.link_seq = conn.sink.link_seq;
+        self.tx_seq = conn.tx_seq.wrapping_add(1000);
         if result.is_err() {
             self.connection += 1;
         }

@@ -299,7 +299,12 @@ impl BridgeMessage {
     /// Whether this message answers `msg`, sent in the frame with sequence `seq`.
     pub fn answers(&self, msg: &HostMessage, seq: u16) -> bool {
         match self {
-            BridgeMessage::Ack { for_seq, .. } | BridgeMessage::Error { for_seq, .. } => *for_seq == seq,
+            // Sequence and type both: a late acknowledgement of another frame that
+            // happens to carry the same number (from before a reconnection, say)
+            // must not be taken for this one's.
+            BridgeMessage::Ack { for_seq, for_type } | BridgeMessage::Error { for_seq, for_type, .. } => {
+                *for_seq == seq && *for_type == msg.kind()
+            }
             BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
             BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
             BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
@@ -470,6 +475,17 @@ mod tests {
         let mut got = None;
         d.push(&wire, |r| got = r.ok());
         got.expect("a frame")
+    }
+
+    #[test]
+    fn an_ack_answers_only_the_frame_it_names() {
+        let read = HostMessage::ReadRegister { addr: 0x1A };
+        // A late heartbeat acknowledgement with the same number is not the read's answer.
+        assert!(!BridgeMessage::Ack { for_seq: 66, for_type: kind::HEARTBEAT }.answers(&read, 66));
+        assert!(BridgeMessage::Error { for_seq: 66, for_type: kind::READ_REGISTER, code: 1, detail: 0 }.answers(&read, 66));
+        assert!(BridgeMessage::RegisterValue { addr: 0x1A, value: 7 }.answers(&read, 66));
+        assert!(BridgeMessage::Ack { for_seq: 9, for_type: kind::HEARTBEAT }.answers(&HostMessage::Heartbeat, 9));
+        assert!(!BridgeMessage::Ack { for_seq: 10, for_type: kind::HEARTBEAT }.answers(&HostMessage::Heartbeat, 9));
     }
 
     #[test]
