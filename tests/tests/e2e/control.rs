@@ -131,6 +131,10 @@ async fn the_deadman_and_a_dropped_client_make_the_joint_safe() {
     // IMU feedback, and then silence: the deadman (250 ms) must act within a loop period of it.
     let mut s = c.open_control("arm", pb::FeedbackSource::Imu, None, "deadman").await.expect("opens");
     let opened = Instant::now();
+    // Bumpless: the first tick carries on from the pressures already commanded.
+    let first = until_event(&mut s, 2, false, |ev| tick(ev).cloned()).await;
+    let open_loop = [0.15e6, 0.25e6, 0.25e6, 0.15e6];
+    assert!(first.pressures_pa.iter().zip(open_loop).all(|(p, q)| (p - q).abs() < 2e3), "{first:?}");
     let e = until_event(&mut s, 3, false, ended).await;
     let took = opened.elapsed();
     assert_eq!(e.reason(), pb::SessionEndReason::Deadman, "{e:?}");
@@ -209,6 +213,18 @@ async fn a_sensor_fault_during_control_goes_safe_and_is_recorded() {
     .await;
     assert!(got.events.iter().any(|e| e.kind == "control_hold"), "{:?}", got.events);
     mock.control(Control::SetFaults(Faults::default()));
+    // Pulling the plug ends a session at once, as a disconnect.
+    let mut c2 = c.clone();
+    // Once the coil is whole again there is an estimate to hold.
+    let mut s = eventually(5, || {
+        let c = c.clone();
+        async move { c.open_control("arm", pb::FeedbackSource::Inductance, None, "unplugged").await.ok() }
+    })
+    .await;
+    mock.control(Control::Disconnect(1.0));
+    let e = until_event(&mut s, 5, true, ended).await;
+    assert_eq!(e.reason(), pb::SessionEndReason::DeviceDisconnected, "{e:?}");
+    let _ = c2.get_joint("arm").await;
     server.stop().await.expect("clean stop");
 }
 
