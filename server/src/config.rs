@@ -217,11 +217,74 @@ pub struct FileJoint {
     pub retention_max_age_days: Option<f64>,
     /// Retention: maximum bytes of samples.
     pub retention_max_bytes: Option<u64>,
+    /// The controller; fields left out keep their defaults (docs/control.md).
+    pub controller: Option<FileController>,
+}
+
+/// A joint's controller in the TOML file (SI, with times in milliseconds).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileController {
+    /// k_p, 1/s.
+    pub k_p_per_s: Option<f64>,
+    /// k_d.
+    pub k_d: Option<f64>,
+    /// a_p, Pa/rad.
+    pub a_p_pa_per_rad: Option<f64>,
+    /// P_base, Pa.
+    pub p_base_pa: Option<f64>,
+    /// P_max, Pa.
+    pub p_max_pa: Option<f64>,
+    /// Loop period, ms.
+    pub loop_period_ms: Option<f64>,
+    /// Ticks in the derivative's regression.
+    pub derivative_ticks: Option<usize>,
+    /// Deadman, ms.
+    pub deadman_ms: Option<f64>,
+    /// "base" or "hold".
+    pub safe_state: Option<crate::control::SafePolicy>,
+    /// Stale-sample limit, ms.
+    pub max_sample_age_ms: Option<f64>,
+    /// Fault hold, ms.
+    pub fault_hold_ms: Option<f64>,
+}
+
+impl FileController {
+    /// Applies the given fields over `c`; durations that are not finite and non-negative are errors.
+    pub fn apply(&self, c: &mut crate::control::ControlSettings) -> Result<(), ServerError> {
+        let ms = |what: &str, v: f64| {
+            std::time::Duration::try_from_secs_f64(v / 1e3)
+                .map_err(|_| ServerError::Config(format!("controller.{what} = {v} ms is not a duration")))
+        };
+        let law = &mut c.law;
+        law.k_p_per_s = self.k_p_per_s.unwrap_or(law.k_p_per_s);
+        law.k_d = self.k_d.unwrap_or(law.k_d);
+        law.a_p_pa_per_rad = self.a_p_pa_per_rad.unwrap_or(law.a_p_pa_per_rad);
+        law.p_base_pa = self.p_base_pa.unwrap_or(law.p_base_pa);
+        law.p_max_pa = self.p_max_pa.unwrap_or(law.p_max_pa);
+        law.derivative_ticks = self.derivative_ticks.unwrap_or(law.derivative_ticks);
+        if let Some(v) = self.loop_period_ms {
+            law.period_s = ms("loop_period_ms", v)?.as_secs_f64();
+        }
+        if let Some(v) = self.deadman_ms {
+            c.deadman = ms("deadman_ms", v)?;
+        }
+        if let Some(v) = self.max_sample_age_ms {
+            c.max_sample_age = ms("max_sample_age_ms", v)?;
+        }
+        if let Some(v) = self.fault_hold_ms {
+            c.fault_hold = ms("fault_hold_ms", v)?;
+        }
+        if let Some(p) = self.safe_state {
+            c.safe_state = p;
+        }
+        Ok(())
+    }
 }
 
 impl FileJoint {
     /// Into a joint configuration.
-    pub fn into_joint(self) -> JointConfig {
+    pub fn into_joint(self) -> Result<JointConfig, ServerError> {
         let device = if self.device == "mock" {
             DeviceSource::Mock { payload_kg: self.mock_payload_kg.unwrap_or(0.0) }
         } else {
@@ -244,7 +307,10 @@ impl FileJoint {
         j.retention_max_age =
             self.retention_max_age_days.and_then(|d| std::time::Duration::try_from_secs_f64(d * 86_400.0).ok()).filter(|d| !d.is_zero());
         j.retention_max_bytes = self.retention_max_bytes;
-        j
+        if let Some(c) = &self.controller {
+            c.apply(&mut j.control).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+        }
+        Ok(j)
     }
 }
 
@@ -277,8 +343,35 @@ mod tests {
             "#,
         )
         .expect("valid toml");
-        let j = f.joints.into_iter().next().expect("one joint").into_joint();
+        let j = f.joints.into_iter().next().expect("one joint").into_joint().expect("valid");
         assert_eq!(j.device, DeviceSource::Serial("/dev/serial/by-id/usb-bridge".into()));
         assert!(toml::from_str::<FileConfig>("lisen = \"x\"").is_err());
+    }
+
+    #[test]
+    fn controller_settings_come_from_the_file_and_are_validated() {
+        let f: FileConfig = toml::from_str(
+            r#"
+            [[joints]]
+            name = "joint0"
+            device = "mock"
+            [joints.controller]
+            k_d = 0.1
+            loop_period_ms = 5
+            safe_state = "hold"
+            "#,
+        )
+        .expect("valid toml");
+        let j = f.joints.into_iter().next().expect("one joint").into_joint().expect("valid");
+        assert_eq!((j.control.law.k_d, j.control.law.period_s), (0.1, 0.005));
+        assert_eq!(j.control.safe_state, crate::control::SafePolicy::Hold);
+        let mut c = Config::default_mock();
+        c.joints = vec![j];
+        c.validate().expect("valid");
+        c.joints[0].control.law.p_max_pa = 1e6;
+        assert!(c.validate().unwrap_err().to_string().contains("regulators' limit"));
+        let bad: FileConfig =
+            toml::from_str("[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[joints.controller]\ndeadman_ms = -5").expect("toml");
+        assert!(bad.joints.into_iter().next().expect("one").into_joint().unwrap_err().to_string().contains("deadman_ms"));
     }
 }

@@ -56,7 +56,7 @@ fn config(args: Args) -> Result<Config> {
             cfg.ring = std::time::Duration::from_secs_f64(r);
         }
         if !file.joints.is_empty() {
-            cfg.joints = file.joints.into_iter().map(|j| j.into_joint()).collect();
+            cfg.joints = file.joints.into_iter().map(|j| j.into_joint()).collect::<Result<_, _>>()?;
         }
         cfg.tokens = file.tokens;
         cfg.tls = file.tls;
