@@ -118,6 +118,18 @@ pub struct ListArgs {
     json: bool,
 }
 
+/// A run as JSON. ListRuns does not compute the error summaries (GetRun
+/// does), so a listed run leaves them out rather than show zeros.
+fn listed_json(r: &pb::Run) -> serde_json::Value {
+    let mut j = run_json(r);
+    if let Some(o) = j.as_object_mut() {
+        for k in ["rms_imu_error_deg", "imu_samples", "rms_tracking_error_deg", "controlled_samples"] {
+            o.remove(k);
+        }
+    }
+    j
+}
+
 fn run_json(r: &pb::Run) -> serde_json::Value {
     let state =
         pb::RunState::try_from(r.state).unwrap_or(pb::RunState::Unspecified).as_str_name().trim_start_matches("RUN_STATE_").to_lowercase();
@@ -183,7 +195,7 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 token = r.next_page_token;
             }
             if a.json {
-                println!("{}", serde_json::Value::Array(all.iter().map(run_json).collect()));
+                println!("{}", serde_json::Value::Array(all.iter().map(listed_json).collect()));
             } else {
                 println!("{:>6} {:<10} {:<20} {:<12} {:>9} {:>10}", "run", "joint", "label", "state", "samples", "duration");
                 for r in &all {
