@@ -13,6 +13,8 @@ use tonic_health::pb::health_client::HealthClient;
 
 #[path = "e2e/calibration.rs"]
 mod calibration;
+#[path = "e2e/cli.rs"]
+mod cli;
 #[path = "e2e/control.rs"]
 mod control;
 

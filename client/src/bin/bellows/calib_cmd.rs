@@ -39,6 +39,7 @@ pub enum CalibCommand {
 #[derive(Debug, Args)]
 pub struct VersionArgs {
     /// Version number.
+    #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
     /// Joint name.
     #[arg(long, default_value = "joint0")]
@@ -63,6 +64,7 @@ pub struct FileArgs {
 #[derive(Debug, Args)]
 pub struct ExportArgs {
     /// Version number.
+    #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
     /// Joint name.
     #[arg(long, default_value = "joint0")]
@@ -125,6 +127,7 @@ pub struct CaptureArgs {
 #[derive(Debug, Args)]
 pub struct PlotArgs {
     /// Version number.
+    #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
     /// The PNG to write.
     #[arg(long)]
