@@ -9,6 +9,15 @@ use thiserror::Error;
 #[derive(Debug, Clone, PartialEq, Error)]
 #[non_exhaustive]
 pub enum ModelError {
+    /// One of a calibration's polynomial fits failed.
+    #[error("{polynomials} fit failed: {source}")]
+    Fit {
+        /// Which polynomials, e.g. "TwoVariable { degree: 4 }".
+        polynomials: String,
+        /// Why.
+        #[source]
+        source: Box<ModelError>,
+    },
     /// A value that must be finite was NaN or infinite.
     #[error("{what} is not finite ({value})")]
     NotFinite {

@@ -4,11 +4,10 @@
 
 use std::sync::Arc;
 
+use bellows_model::ModelError;
 use bellows_model::document::{CalibrationDocument, Comparison, Provenance, Statistics};
 use bellows_model::estimator::JointCalibration;
-use bellows_model::experiment::calibrate::{
-    CalibrationSample, Calibrator, PolynomialKind, fit_calibration, holdout_stats, orientation_rmse_deg,
-};
+use bellows_model::experiment::calibrate::{CalibrationSample, fit_and_verify};
 use bellows_proto::v1 as pb;
 use sha2::Digest;
 use tracing::{info, warn};
@@ -179,12 +178,10 @@ pub async fn run_samples(store: &Store, run_id: i64, from_us: i64, to_us: i64) -
 }
 
 fn sample(r: &SampleRecord) -> Option<CalibrationSample> {
-    if !r.inductance_h.iter().chain(&r.imu).all(|v| v.is_finite()) {
+    if !r.inductance_h.iter().all(|v| v.is_finite()) {
         return None;
     }
-    let [x, y, z, w] = r.imu;
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-    Some(CalibrationSample { inductance_h: r.inductance_h, imu: q.to_rotation_matrix() })
+    Some(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu_rotation()? })
 }
 
 /// Fits the paper's calibration (two-variable, degree 4) on `train`, checks
@@ -203,24 +200,20 @@ pub fn fit_document(
             holdout.len()
         )));
     }
-    let h = j.config.geometry.cable_length_m;
-    let fit = |kind| fit_calibration(train, kind).map_err(|e| ServerError::FailedPrecondition(format!("the fit failed ({kind:?}): {e}")));
-    let (two, fit_stats) = fit(PolynomialKind::TwoVariable { degree: 4 })?;
-    let (three, _) = fit(PolynomialKind::TwoVariable { degree: 3 })?;
-    let (one, _) = fit(PolynomialKind::OneVariable { degree: 4 })?;
-    let Calibrator::TwoVariable(cal) = &two else {
-        return Err(ServerError::Config("a two-variable fit returned another kind".into()));
-    };
-    let rmse = |c: &Calibrator| orientation_rmse_deg(c, holdout, h).map_err(ServerError::from);
-    let comparison = Comparison { two_variable: rmse(&two)?, two_variable_degree3: rmse(&three)?, one_variable: rmse(&one)? };
-    let holdout_fit = holdout_stats(cal, holdout)?;
+    let r = fit_and_verify(train, holdout, j.config.geometry.cable_length_m).map_err(|e| match e {
+        ModelError::Fit { polynomials, source } => ServerError::FailedPrecondition(format!("the fit failed ({polynomials}): {source}")),
+        other => ServerError::from(other),
+    })?;
+    let comparison =
+        Comparison { two_variable: r.two_variable_deg, two_variable_degree3: r.two_variable_degree3_deg, one_variable: r.one_variable_deg };
+    let fit_stats = r.fit_stats;
     let statistics = Statistics {
         fit: Some(fit_stats),
-        holdout: Some(holdout_fit),
+        holdout: Some(r.holdout_stats),
         holdout_orientation_rmse_deg: Some(comparison.two_variable),
         comparison: Some(comparison),
     };
-    let doc = CalibrationDocument::new(cal, &j.config.geometry, j.config.tank_capacitance_f, provenance, statistics);
+    let doc = CalibrationDocument::new(&r.calibration, &j.config.geometry, j.config.tank_capacitance_f, provenance, statistics);
     let s = [fit_stats.distal_u, fit_stats.distal_v, fit_stats.proximal_u, fit_stats.proximal_v];
     let report = pb::FitReport {
         fit_samples: train.len() as u64,

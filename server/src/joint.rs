@@ -274,11 +274,7 @@ impl JointRuntime {
 
 /// The IMU quaternion (x, y, z, w) read as one constant-curvature section, if finite.
 fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
-    if !q.iter().all(|v| v.is_finite()) {
-        return None;
-    }
-    let [x, y, z, w] = q;
-    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).to_rotation_matrix();
+    let r = crate::store::record::imu_rotation(q)?;
     bellows_model::kinematics::bend_from_rotation(&r).ok().map(|(b, _)| b)
 }
 

@@ -115,6 +115,13 @@ pub struct Run {
     pub writer_lost: i64,
 }
 
+impl Run {
+    /// The cable length h the run was recorded with, from its configuration snapshot.
+    pub fn cable_length_m(&self) -> Option<f64> {
+        serde_json::from_str::<serde_json::Value>(&self.config_snapshot).ok()?["geometry"]["cable_length_m"].as_f64()
+    }
+}
+
 fn run_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<Run, StoreError> {
     Ok(Run {
         run_id: r.try_get("run_id")?,

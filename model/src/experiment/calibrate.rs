@@ -284,19 +284,28 @@ pub fn calibrate_rig(rig: &mut Rig, opts: &CaptureOptions, h_m: f64) -> Result<C
     let train = capture(rig, opts)?;
     let verify_opts = CaptureOptions { sequence_seed: opts.sequence_seed.wrapping_add(0x1000), ..opts.clone() };
     let verify = capture(rig, &verify_opts)?;
-    let (two, fit_stats) = fit_calibration(&train, PolynomialKind::TwoVariable { degree: 4 })?;
-    let (three, _) = fit_calibration(&train, PolynomialKind::TwoVariable { degree: 3 })?;
-    let (one, _) = fit_calibration(&train, PolynomialKind::OneVariable { degree: 4 })?;
+    fit_and_verify(&train, &verify, h_m)
+}
+
+/// Steps 3 and 4 of the procedure, shared with the server's fits: the paper's
+/// calibration (two-variable, degree 4) and Table III's alternatives fitted
+/// on `train` and checked on `verify`. A failed fit is a [`ModelError::Fit`]
+/// naming its polynomials.
+pub fn fit_and_verify(train: &[CalibrationSample], verify: &[CalibrationSample], h_m: f64) -> Result<CalibrateReport> {
+    let fit = |kind| fit_calibration(train, kind).map_err(|e| ModelError::Fit { polynomials: format!("{kind:?}"), source: Box::new(e) });
+    let (two, fit_stats) = fit(PolynomialKind::TwoVariable { degree: 4 })?;
+    let (three, _) = fit(PolynomialKind::TwoVariable { degree: 3 })?;
+    let (one, _) = fit(PolynomialKind::OneVariable { degree: 4 })?;
     let Calibrator::TwoVariable(calibration) = two.clone() else {
         return Err(ModelError::Dimension("two-variable fit returned another kind".into()));
     };
     Ok(CalibrateReport {
-        one_variable_deg: orientation_rmse_deg(&one, &verify, h_m)?,
-        two_variable_deg: orientation_rmse_deg(&two, &verify, h_m)?,
-        two_variable_degree3_deg: orientation_rmse_deg(&three, &verify, h_m)?,
+        one_variable_deg: orientation_rmse_deg(&one, verify, h_m)?,
+        two_variable_deg: orientation_rmse_deg(&two, verify, h_m)?,
+        two_variable_degree3_deg: orientation_rmse_deg(&three, verify, h_m)?,
         fit_samples: train.len(),
         verify_samples: verify.len(),
-        holdout_stats: holdout_stats(&calibration, &verify)?,
+        holdout_stats: holdout_stats(&calibration, verify)?,
         calibration,
         fit_stats,
     })

@@ -128,10 +128,7 @@ impl ControlApi {
             j.control.stop_session("server shutdown");
         }
         for j in self.joints.values() {
-            let deadline = Instant::now() + Duration::from_secs(2);
-            while j.control.holder().is_some() && Instant::now() < deadline {
-                tokio::time::sleep(Duration::from_millis(5)).await;
-            }
+            wait_released(j, Duration::from_secs(2)).await;
         }
     }
 }

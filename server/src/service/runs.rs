@@ -82,10 +82,7 @@ struct Summary {
 }
 
 async fn summarise(store: &Store, run: &Run) -> Result<Summary, ServerError> {
-    let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot)
-        .ok()
-        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
-        .unwrap_or(0.197);
+    let h = run.cable_length_m().unwrap_or(0.197);
     let (mut imu_sum, mut imu_n, mut trk_sum, mut trk_n) = (0.0, 0i64, 0.0, 0i64);
     let mut after = i64::MIN;
     loop {
@@ -105,12 +102,8 @@ async fn summarise(store: &Store, run: &Run) -> Result<Summary, ServerError> {
                     trk_sum += e * e;
                     trk_n += 1;
                 }
-                let [x, y, z, w] = r.imu;
-                if ![x, y, z, w].iter().all(|v| v.is_finite()) {
-                    continue;
-                }
-                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
-                let truth = q * nalgebra::Vector3::z();
+                let Some(imu) = r.imu_rotation() else { continue };
+                let truth = imu * nalgebra::Vector3::z();
                 let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);
                 imu_sum += e * e;
                 imu_n += 1;
@@ -355,10 +348,7 @@ impl RunService for RunApi {
             }
             (Arc::new(cal), order)
         };
-        let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot)
-            .ok()
-            .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
-            .unwrap_or(j.config.geometry.cable_length_m);
+        let h = run.cable_length_m().unwrap_or(j.config.geometry.cable_length_m);
         let z = nalgebra::Vector3::z();
         let (mut n, mut outside, mut imu_n) = (0i64, 0i64, 0i64);
         let (mut d_angle, mut d_tip, mut d_bend) = (0.0, 0.0, [0.0f64; 4]);
@@ -383,9 +373,8 @@ impl RunService for RunApi {
                     for k in 0..4 {
                         d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
                     }
-                    let [x, y, zz, w] = rec.imu;
-                    if [x, y, zz, w].iter().all(|v| v.is_finite()) {
-                        let truth = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, zz)) * z;
+                    if let Some(imu) = rec.imu_rotation() {
+                        let truth = imu * z;
                         e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
                         e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
                         imu_n += 1;

@@ -95,7 +95,22 @@ impl SampleRecord {
     }
 }
 
+/// The rotation an IMU quaternion (x, y, z, w) stands for; `None` when any
+/// component is not finite (no IMU reading).
+pub fn imu_rotation(q: [f64; 4]) -> Option<nalgebra::Rotation3<f64>> {
+    if !q.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let [x, y, z, w] = q;
+    Some(nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).to_rotation_matrix())
+}
+
 impl SampleRecord {
+    /// The IMU's tip rotation, if the sample carries a reading.
+    pub fn imu_rotation(&self) -> Option<nalgebra::Rotation3<f64>> {
+        imu_rotation(self.imu)
+    }
+
     /// The joint pose of the stored estimate (cable length `h_m`), if the sample had one.
     pub fn pose(&self, h_m: f64) -> Option<bellows_model::kinematics::JointPose> {
         let [ua, va, ub, vb] = self.bends_rad;
