@@ -2,7 +2,6 @@
 //! upload, export, import, activate, rollback, fit from runs, capture, plot.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use bellows_client::ClientError;
 use bellows_model::document::CalibrationDocument;
@@ -10,7 +9,7 @@ use bellows_proto::v1 as pb;
 use clap::{Args, Subcommand};
 use serde_json::json;
 
-use crate::server_cmd::{JointJson, ServerArgs};
+use crate::server_cmd::{JointJson, ServerArgs, proto_duration};
 
 #[derive(Debug, Subcommand)]
 pub enum CalibCommand {
@@ -135,12 +134,6 @@ pub struct PlotArgs {
     /// Joint name.
     #[arg(long, default_value = "joint0")]
     joint: String,
-}
-
-fn dur(s: f64) -> prost_types::Duration {
-    // Out-of-range values go to the server as they are, so that it names them.
-    let d = Duration::try_from_secs_f64(s).unwrap_or(Duration::MAX);
-    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
 }
 
 fn info_json(i: &pb::CalibrationInfo) -> serde_json::Value {
@@ -352,10 +345,10 @@ fn ts(us: i64) -> prost_types::Timestamp {
 async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError> {
     let req = pb::CaptureCalibrationRequest {
         joint: a.joint,
-        duration: Some(dur(a.duration)),
-        verify_duration: a.verify.map(dur),
+        duration: Some(proto_duration(a.duration)),
+        verify_duration: a.verify.map(proto_duration),
         payloads_kg: a.payloads_kg,
-        hold: a.hold.map(dur),
+        hold: a.hold.map(proto_duration),
         dp_max_pa: a.dp_max_pa,
         seed: a.seed,
         activate: a.activate,

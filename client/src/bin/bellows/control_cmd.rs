@@ -7,7 +7,7 @@ use bellows_client::ClientError;
 use bellows_proto::v1 as pb;
 use clap::{Args, Subcommand, ValueEnum};
 
-use crate::server_cmd::{JointJson, ServerArgs};
+use crate::server_cmd::{JointJson, ServerArgs, proto_duration};
 
 #[derive(Debug, Subcommand)]
 pub enum ControlCommand {
@@ -108,12 +108,6 @@ pub struct HoldArgs {
     every: u64,
 }
 
-fn duration(ms: f64) -> prost_types::Duration {
-    // Out-of-range values go to the server as they are, so that it names them.
-    let d = Duration::try_from_secs_f64(ms / 1e3).unwrap_or(Duration::MAX);
-    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
-}
-
 fn ms(d: &Option<prost_types::Duration>) -> f64 {
     d.as_ref().map_or(f64::NAN, |d| d.seconds as f64 * 1e3 + f64::from(d.nanos) * 1e-6)
 }
@@ -165,10 +159,10 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
                 cfg.p_max_pa = v;
             }
             if let Some(v) = a.period_ms {
-                cfg.loop_period = Some(duration(v));
+                cfg.loop_period = Some(proto_duration(v / 1e3));
             }
             if let Some(v) = a.deadman_ms {
-                cfg.deadman = Some(duration(v));
+                cfg.deadman = Some(proto_duration(v / 1e3));
             }
             if let Some(s) = a.safe_state {
                 cfg.safe_state = match s {

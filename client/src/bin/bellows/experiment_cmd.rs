@@ -331,7 +331,7 @@ type Row = (usize, f64, Option<f64>, Option<f64>);
 /// simulated truth is not visible over the API; the estimate's own tracking
 /// error is reported beside).
 async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
-    use bellows_model::kinematics::{Bend, JointPose, angle_between, bend_rotation};
+    use bellows_model::kinematics::{Bend, angle_between, bend_rotation};
     use bellows_proto::v1 as pb;
     use std::time::{Duration, Instant};
     let c = server.connect().await?;
@@ -392,10 +392,7 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
     // The recorded run, scored per step.
     let mut runs = c.runs();
     let run = runs.get_run(pb::GetRunRequest { run_id }).await?.into_inner().run.ok_or_else(|| anyhow::anyhow!("run {run_id} vanished"))?;
-    let h = serde_json::from_str::<Value>(&run.config_snapshot_json)
-        .ok()
-        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
-        .unwrap_or(0.197);
+    let h = crate::plot::run_cable_length_m(&run);
     let mut stream = runs.read_run(pb::ReadRunRequest { run_id, omit_raw: true, ..Default::default() }).await?.into_inner();
     let mut rows: Vec<Row> = Vec::new();
     let (mut step_k, mut step_start, mut last_sp) = (0usize, None::<i64>, None::<(f64, f64)>);
@@ -412,18 +409,8 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
             last_sp = Some(sp);
             let t0 = *step_start.get_or_insert(smp.acquired_time_us);
             let target = bend_rotation(Bend { u_rad: sp.0, v_rad: sp.1 }) * nalgebra::Vector3::z();
-            let est = JointPose::from_halves(
-                Bend { u_rad: smp.proximal_u_rad, v_rad: smp.proximal_v_rad },
-                Bend { u_rad: smp.distal_u_rad, v_rad: smp.distal_v_rad },
-                h,
-            )
-            .ok()
-            .map(|p| angle_between(&target, &p.tip_axis()).to_degrees());
-            let imu = (smp.imu_quaternion.len() == 4).then(|| {
-                let q = &smp.imu_quaternion;
-                let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]));
-                angle_between(&target, &(r * nalgebra::Vector3::z())).to_degrees()
-            });
+            let est = crate::plot::sample_pose(&smp, h).map(|p| angle_between(&target, &p.tip_axis()).to_degrees());
+            let imu = crate::plot::sample_imu(&smp).map(|r| angle_between(&target, &(r * nalgebra::Vector3::z())).to_degrees());
             rows.push((step_k, (smp.acquired_time_us - t0) as f64 * 1e-6, imu, est));
         }
     }

@@ -7,7 +7,7 @@
 use bellows_client::ClientError;
 use bellows_model::kinematics::{Bend, JointPose, bend_from_rotation};
 use bellows_proto::v1 as pb;
-use nalgebra::{Quaternion, UnitQuaternion};
+use nalgebra::{Quaternion, Rotation3, UnitQuaternion};
 use plotters::prelude::*;
 
 /// DejaVu Sans (Bitstream Vera licence, client/assets/DejaVuSans-LICENSE.txt).
@@ -23,6 +23,33 @@ const MAX_POINTS: i64 = 4000;
 
 fn err(e: impl std::fmt::Display) -> ClientError {
     ClientError::InvalidArgument(format!("plotting: {e}"))
+}
+
+/// The cable length h a run was recorded with, from its configuration
+/// snapshot (the paper's 0.197 m if the snapshot has none).
+pub fn run_cable_length_m(run: &pb::Run) -> f64 {
+    serde_json::from_str::<serde_json::Value>(&run.config_snapshot_json)
+        .ok()
+        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
+        .unwrap_or(0.197)
+}
+
+/// A stored sample's estimated joint pose (cable length `h_m`).
+pub fn sample_pose(s: &pb::RunSample, h_m: f64) -> Option<JointPose> {
+    JointPose::from_halves(
+        Bend { u_rad: s.proximal_u_rad, v_rad: s.proximal_v_rad },
+        Bend { u_rad: s.distal_u_rad, v_rad: s.distal_v_rad },
+        h_m,
+    )
+    .ok()
+}
+
+/// A stored sample's IMU rotation, if it carries a reading (x, y, z, w).
+pub fn sample_imu(s: &pb::RunSample) -> Option<Rotation3<f64>> {
+    match s.imu_quaternion.as_slice() {
+        [x, y, z, w] => Some(UnitQuaternion::from_quaternion(Quaternion::new(*w, *x, *y, *z)).to_rotation_matrix()),
+        _ => None,
+    }
 }
 
 /// Draws the plot of a run whose samples and events were read.
@@ -46,24 +73,11 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
         .map_err(err)?;
     let panels = body.split_evenly((4, 1));
     let deg = |x: f64| x.to_degrees();
-    let h = serde_json::from_str::<serde_json::Value>(&run.config_snapshot_json)
-        .ok()
-        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
-        .unwrap_or(0.197);
+    let h = run_cable_length_m(run);
     // The whole joint read as one section: composed from the halves, and the IMU's.
-    let joint = move |s: &pb::RunSample| {
-        JointPose::from_halves(
-            Bend { u_rad: s.proximal_u_rad, v_rad: s.proximal_v_rad },
-            Bend { u_rad: s.distal_u_rad, v_rad: s.distal_v_rad },
-            h,
-        )
-        .map_or(Bend { u_rad: f64::NAN, v_rad: f64::NAN }, |p| p.overall)
-    };
-    let imu = |s: &pb::RunSample| match s.imu_quaternion.as_slice() {
-        [x, y, z, w] => bend_from_rotation(&UnitQuaternion::from_quaternion(Quaternion::new(*w, *x, *y, *z)).to_rotation_matrix())
-            .map_or(Bend { u_rad: f64::NAN, v_rad: f64::NAN }, |(b, _)| b),
-        _ => Bend { u_rad: f64::NAN, v_rad: f64::NAN },
-    };
+    let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
+    let joint = move |s: &pb::RunSample| sample_pose(s, h).map_or(nan, |p| p.overall);
+    let imu = move |s: &pb::RunSample| sample_imu(s).and_then(|r| bend_from_rotation(&r).ok()).map_or(nan, |(b, _)| b);
     let kpa = |i: usize| move |s: &pb::RunSample| s.pressures_pa.get(i).copied().unwrap_or(f64::NAN) * 1e-3;
     let grey = RGBColor(150, 150, 150);
     let series: [Panel; 4] = [
@@ -186,8 +200,7 @@ pub fn draw_calibration(
     let mut rows = Vec::with_capacity(samples.len());
     for s in samples {
         let l = order.map(|c| s.inductance_h.get(c).copied().unwrap_or(f64::NAN));
-        let (Ok(e), [x, y, z, w]) = (calibration.estimate(l, h), s.imu_quaternion.as_slice()) else { continue };
-        let r = UnitQuaternion::from_quaternion(Quaternion::new(*w, *x, *y, *z)).to_rotation_matrix();
+        let (Ok(e), Some(r)) = (calibration.estimate(l, h), sample_imu(s)) else { continue };
         let Ok((imu, _)) = bend_from_rotation(&r) else { continue };
         let err_deg = angle_between(&e.pose.tip_axis(), &(r * nalgebra::Vector3::z())).to_degrees();
         rows.push((

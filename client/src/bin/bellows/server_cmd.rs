@@ -33,6 +33,14 @@ impl ServerArgs {
     }
 }
 
+/// Seconds as a protobuf Duration. A value no Duration can hold (negative,
+/// NaN, too large) becomes one the server refuses, with the field's name,
+/// rather than being clamped here into something the user did not ask for.
+pub fn proto_duration(seconds: f64) -> prost_types::Duration {
+    let d = std::time::Duration::try_from_secs_f64(seconds).unwrap_or(std::time::Duration::MAX);
+    prost_types::Duration { seconds: i64::try_from(d.as_secs()).unwrap_or(-1), nanos: d.subsec_nanos() as i32 }
+}
+
 /// A joint and whether to print JSON: the arguments of many commands.
 #[derive(Debug, Args)]
 pub struct JointJson {
