@@ -274,8 +274,9 @@ impl JointRuntime {
 
 /// The IMU quaternion (x, y, z, w) read as one constant-curvature section, if finite.
 fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
+    // Every sample: only the tip axis is needed, not the twist.
     let r = crate::store::record::imu_rotation(q)?;
-    bellows_model::kinematics::bend_from_rotation(&r).ok().map(|(b, _)| b)
+    bellows_model::kinematics::bend_from_axis(&(r * nalgebra::Vector3::z())).ok()
 }
 
 struct Pipeline {
