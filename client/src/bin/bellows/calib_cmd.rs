@@ -195,7 +195,8 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
                     i.version,
                     i.holdout_orientation_rmse_deg.map_or("—".into(), |x| format!("{x:.3}")),
                     i.author,
-                    &i.content_hash[..i.content_hash.len().min(16)],
+                    // By characters: the hash comes from the server, and a byte slice could split one.
+                    i.content_hash.chars().take(16).collect::<String>(),
                     i.method
                 );
             }
