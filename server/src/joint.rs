@@ -46,11 +46,45 @@ impl ActiveCalibration {
     }
 }
 
+/// A published pose and, made once on first use, its protobuf encoding.
+///
+/// Every subscriber sends the same bytes, so the pose is encoded once per
+/// sample rather than once per subscriber (see `service::pose_wire`).
+#[derive(Debug)]
+pub struct SharedPose {
+    pose: pb::Pose,
+    encoded: std::sync::OnceLock<tonic::codegen::Bytes>,
+}
+
+impl SharedPose {
+    /// Shares `pose`.
+    pub fn new(pose: pb::Pose) -> Self {
+        SharedPose { pose, encoded: std::sync::OnceLock::new() }
+    }
+
+    /// The pose.
+    pub fn pose(&self) -> &pb::Pose {
+        &self.pose
+    }
+
+    /// The pose's protobuf encoding (a `bellows.v1.Pose` message body).
+    pub fn encoded(&self) -> &tonic::codegen::Bytes {
+        self.encoded.get_or_init(|| prost::Message::encode_to_vec(&self.pose).into())
+    }
+}
+
+impl std::ops::Deref for SharedPose {
+    type Target = pb::Pose;
+    fn deref(&self) -> &pb::Pose {
+        &self.pose
+    }
+}
+
 /// What subscribers receive: a pose or the news that some will never come.
 #[derive(Debug, Clone)]
 pub enum PoseEvent {
     /// An estimate.
-    Pose(Arc<pb::Pose>),
+    Pose(Arc<SharedPose>),
     /// Sequence numbers that were skipped (samples lost on the link, or a reconnection).
     Gap {
         /// First missing.
@@ -83,7 +117,7 @@ pub struct JointRuntime {
     /// Raw samples with their sequence number, for StreamRaw.
     pub raw: broadcast::Sender<(u64, LinkSample)>,
     /// The latest pose.
-    pub latest: watch::Receiver<Option<Arc<pb::Pose>>>,
+    pub latest: watch::Receiver<Option<Arc<SharedPose>>>,
     /// Recent events for resuming subscribers.
     pub ring: Arc<Mutex<VecDeque<PoseEvent>>>,
     /// The calibration in use (swapped without stopping the pipeline).
@@ -289,7 +323,7 @@ struct Pipeline {
     calibration: watch::Receiver<ActiveCalibration>,
     events: broadcast::Sender<PoseEvent>,
     raw: broadcast::Sender<(u64, LinkSample)>,
-    latest: watch::Sender<Option<Arc<pb::Pose>>>,
+    latest: watch::Sender<Option<Arc<SharedPose>>>,
     ring: Arc<Mutex<VecDeque<PoseEvent>>>,
     ring_span: Duration,
     next_sequence: u64,
@@ -455,7 +489,7 @@ impl Pipeline {
             !estimate.in_range,
             held,
         );
-        let pose = Arc::new(pose);
+        let pose = Arc::new(SharedPose::new(pose));
         self.latest.send_replace(Some(Arc::clone(&pose)));
         self.publish(PoseEvent::Pose(pose));
     }

@@ -30,7 +30,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use bellows_device::link::LinkState;
-use bellows_proto::v1::joint_service_server::JointServiceServer;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tonic_health::ServingStatus;
@@ -139,7 +138,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
     let serve = builder
         .layer(auth::AuthLayer::new(auth))
-        .add_service(JointServiceServer::new(api))
+        .add_service(service::pose_wire::JointServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
         .add_service(bellows_proto::v1::control_service_server::ControlServiceServer::new(control.clone()))
         .add_service(bellows_proto::v1::calibration_service_server::CalibrationServiceServer::new(calibrations))

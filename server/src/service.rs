@@ -3,4 +3,5 @@
 pub mod calibration;
 pub mod control;
 pub mod joint;
+pub mod pose_wire;
 pub mod runs;

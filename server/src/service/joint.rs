@@ -1,8 +1,11 @@
 //! `bellows.v1.JointService`.
 
 use std::collections::BTreeMap;
+use std::future::Future;
+use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::task::{Context, Poll, ready};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use bellows_proto::v1 as pb;
@@ -13,9 +16,10 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{debug, instrument};
 
+use super::pose_wire::PoseMessage;
 use crate::convert;
 use crate::error::ServerError;
-use crate::joint::{JointRuntime, PoseEvent};
+use crate::joint::{JointRuntime, PoseEvent, SharedPose};
 
 /// The service over the server's joints.
 #[derive(Clone)]
@@ -34,6 +38,73 @@ impl JointApi {
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
         self.joints.get(name).ok_or_else(|| ServerError::UnknownJoint(name.to_string()))
+    }
+
+    /// Opens a pose stream under the request's contract, resuming from its
+    /// resume point if it has one.
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    pub(crate) async fn open_pose_stream<M: PoseMessage>(
+        &self,
+        r: Request<pb::StreamPoseRequest>,
+    ) -> Result<Response<PoseStream<M>>, Status> {
+        let req = r.into_inner();
+        let j = Arc::clone(self.joint(&req.joint)?);
+        let contract = contract(&req)?;
+        let mut early = None;
+        // Subscribe before reading the ring, so nothing falls between the two.
+        let events = j.events.subscribe();
+        let mut backlog = Vec::new();
+        let mut last_sent = 0;
+        if let Some(resume) = req.resume {
+            let newest = j.last_sequence.load(Ordering::Relaxed);
+            if resume.epoch == j.epoch && resume.last_sequence > newest {
+                return Err(ServerError::InvalidArgument(format!(
+                    "resume point {} is beyond the newest sequence {newest} of this epoch",
+                    resume.last_sequence
+                ))
+                .into());
+            }
+            if resume.epoch != j.epoch {
+                // Another server run: nothing of the old epoch can be replayed.
+                early = Some(M::gap(resume.last_sequence.saturating_add(1), u64::MAX, "server restarted (epoch changed)", 0));
+            } else {
+                let (oldest, from_ring) = {
+                    let ring = j.ring.lock().map_err(|_| Status::internal("ring lock poisoned"))?;
+                    let oldest = ring.front().map(|e| match e {
+                        PoseEvent::Pose(p) => p.sequence,
+                        PoseEvent::Gap { first, .. } => *first,
+                    });
+                    (oldest, ring.iter().filter(|e| e.last_sequence() > resume.last_sequence).cloned().collect::<Vec<_>>())
+                };
+                let from = resume.last_sequence.saturating_add(1);
+                if let Some(oldest) = oldest
+                    && oldest > from
+                {
+                    // Older than the ring: from the run log where the joint was recording, a gap elsewhere.
+                    let logged = match &self.store {
+                        Some(store) => backfill(store, &j, from, oldest - 1).await?,
+                        None => Vec::new(),
+                    };
+                    let mut next = from;
+                    for ev in logged {
+                        let seq = ev.last_sequence();
+                        if seq > next {
+                            backlog.push(PoseEvent::Gap { first: next, last: seq - 1, reason: "not in the in-memory ring or a run log" });
+                        }
+                        next = seq + 1;
+                        backlog.push(ev);
+                    }
+                    if next < oldest {
+                        backlog.push(PoseEvent::Gap { first: next, last: oldest - 1, reason: "not in the in-memory ring or a run log" });
+                    }
+                }
+                backlog.extend(from_ring);
+                last_sent = resume.last_sequence;
+            }
+        }
+        debug!(joint = %j.config.name, ?contract, resume_from = last_sent, "pose stream opened");
+        let fwd = Forwarder { contract, last_sent, missed: 0, counter: 0, next_allowed: None, drops: Arc::clone(&j.subscriber_drops) };
+        Ok(Response::new(PoseStream::new(fwd, events, early, backlog, self.shutdown.clone())))
     }
 }
 
@@ -82,35 +153,22 @@ fn contract(r: &pb::StreamPoseRequest) -> Result<Contract, ServerError> {
     })
 }
 
-fn gap(first: u64, last: u64, reason: &str, missed: u64) -> pb::StreamPoseResponse {
-    pb::StreamPoseResponse {
-        event: Some(pb::stream_pose_response::Event::Gap(pb::Gap {
-            first_sequence: first,
-            last_sequence: last,
-            reason: reason.to_string(),
-        })),
-        missed,
-    }
-}
-
-fn to_response(ev: &PoseEvent, missed: u64) -> pb::StreamPoseResponse {
+/// `ev` as a message of kind `M`.
+fn to_message<M: PoseMessage>(ev: &PoseEvent, missed: u64) -> M {
     match ev {
-        PoseEvent::Pose(p) => pb::StreamPoseResponse { event: Some(pb::stream_pose_response::Event::Pose((**p).clone())), missed },
-        PoseEvent::Gap { first, last, reason } => gap(*first, *last, reason, missed),
+        PoseEvent::Pose(p) => M::pose(p, missed),
+        PoseEvent::Gap { first, last, reason } => M::gap(*first, *last, reason, missed),
     }
 }
 
-/// Sends every event after the subscriber's point to it, under its contract.
+/// What a subscriber's contract lets through, and what it has missed.
 struct Forwarder {
-    tx: mpsc::Sender<Result<pb::StreamPoseResponse, Status>>,
-    events: broadcast::Receiver<PoseEvent>,
     contract: Contract,
     last_sent: u64,
     missed: u64,
     counter: u64,
     next_allowed: Option<Instant>,
     drops: Arc<std::sync::atomic::AtomicU64>,
-    shutdown: CancellationToken,
 }
 
 impl Forwarder {
@@ -121,12 +179,12 @@ impl Forwarder {
     }
 
     /// The next event for this subscriber, honouring latest-only and the queue bound.
-    fn take(&mut self, first: PoseEvent) -> PoseEvent {
+    fn take(&mut self, events: &mut broadcast::Receiver<PoseEvent>, first: PoseEvent) -> PoseEvent {
         let mut ev = first;
         // Anything beyond the allowed backlog is dropped, oldest first.
         let allowed = if self.contract.latest_only { 0 } else { self.contract.depth };
-        while self.events.len() > allowed {
-            match self.events.try_recv() {
+        while events.len() > allowed {
+            match events.try_recv() {
                 Ok(newer) => {
                     if let PoseEvent::Pose(_) = ev {
                         self.miss(1);
@@ -157,56 +215,106 @@ impl Forwarder {
         true
     }
 
-    async fn send(&mut self, ev: &PoseEvent) -> bool {
+    /// The message for `ev`, if this subscriber is to get it.
+    fn admit<M: PoseMessage>(&mut self, ev: &PoseEvent) -> Option<M> {
         if ev.last_sequence() <= self.last_sent {
-            return true; // already sent from the ring
+            return None; // already sent from the ring
         }
         if !self.wanted(ev) {
-            return true;
+            return None;
         }
-        let Ok(permit) = self.tx.reserve().await else { return false };
-        permit.send(Ok(to_response(ev, self.missed)));
+        let msg = to_message(ev, self.missed);
         self.missed = 0;
         self.last_sent = ev.last_sequence();
-        true
+        Some(msg)
     }
+}
 
-    async fn run(mut self, backlog: Vec<PoseEvent>) {
-        for ev in &backlog {
-            if !self.send(ev).await {
-                return;
+type Received = (Result<PoseEvent, broadcast::error::RecvError>, broadcast::Receiver<PoseEvent>);
+
+async fn receive(mut events: broadcast::Receiver<PoseEvent>) -> Received {
+    (events.recv().await, events)
+}
+
+/// One subscriber's pose stream: the backlog it resumed with, then the
+/// joint's events under its contract, until the server shuts down.
+///
+/// It is polled in place by the HTTP/2 stream's own task rather than fed by
+/// a task of its own through a channel: that would cost every pose, for
+/// every subscriber, one more wake-up, task poll and queue push and pop,
+/// which `bellows-bench stream` showed as a fifth of the server's CPU
+/// beside the socket writes. hyper polls a response body only while the
+/// stream's flow-control window has room, so a stuck client holds nothing
+/// back: its events age out of the broadcast and are counted as missed.
+pub struct PoseStream<M> {
+    fwd: Forwarder,
+    /// Sent before anything else, outside the contract: the news that a resume point is of another epoch.
+    early: Option<M>,
+    backlog: std::collections::VecDeque<PoseEvent>,
+    /// The pending receive; it owns the receiver and gives it back with each event.
+    recv: tokio_util::sync::ReusableBoxFuture<'static, Received>,
+    shutdown: Pin<Box<tokio_util::sync::WaitForCancellationFutureOwned>>,
+    done: bool,
+}
+
+impl<M: PoseMessage> PoseStream<M> {
+    fn new(
+        fwd: Forwarder,
+        events: broadcast::Receiver<PoseEvent>,
+        early: Option<M>,
+        backlog: Vec<PoseEvent>,
+        shutdown: CancellationToken,
+    ) -> Self {
+        PoseStream {
+            fwd,
+            early,
+            backlog: backlog.into(),
+            recv: tokio_util::sync::ReusableBoxFuture::new(receive(events)),
+            shutdown: Box::pin(shutdown.cancelled_owned()),
+            done: false,
+        }
+    }
+}
+
+impl<M: PoseMessage + Unpin> tokio_stream::Stream for PoseStream<M> {
+    type Item = Result<M, Status>;
+
+    fn poll_next(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let this = self.get_mut();
+        if this.done {
+            return Poll::Ready(None);
+        }
+        if this.shutdown.as_mut().poll(cx).is_ready() {
+            this.done = true;
+            return Poll::Ready(Some(Err(Status::unavailable("server shutting down"))));
+        }
+        if let Some(msg) = this.early.take() {
+            return Poll::Ready(Some(Ok(msg)));
+        }
+        while let Some(ev) = this.backlog.pop_front() {
+            if let Some(msg) = this.fwd.admit(&ev) {
+                return Poll::Ready(Some(Ok(msg)));
             }
         }
-        // Waiting for room is done on a second handle, so it does not borrow self.
-        let room_tx = self.tx.clone();
         loop {
-            // Wait for room first, so that a latest-only subscriber gets the newest pose.
-            let room = tokio::select! {
-                _ = self.shutdown.cancelled() => {
-                    let _ = self.tx.send(Err(Status::unavailable("server shutting down"))).await;
-                    return;
+            let (result, mut events) = ready!(this.recv.poll(cx));
+            let msg = match result {
+                Ok(ev) => {
+                    let ev = this.fwd.take(&mut events, ev);
+                    this.fwd.admit(&ev)
                 }
-                r = room_tx.reserve() => r,
-            };
-            let Ok(room) = room else { return }; // the client left
-            drop(room);
-            let ev = tokio::select! {
-                _ = self.shutdown.cancelled() => {
-                    let _ = self.tx.send(Err(Status::unavailable("server shutting down"))).await;
-                    return;
-                }
-                r = self.events.recv() => r,
-            };
-            let ev = match ev {
-                Ok(ev) => self.take(ev),
                 Err(broadcast::error::RecvError::Lagged(n)) => {
-                    self.miss(n);
-                    continue;
+                    this.fwd.miss(n);
+                    None
                 }
-                Err(broadcast::error::RecvError::Closed) => return,
+                Err(broadcast::error::RecvError::Closed) => {
+                    this.done = true;
+                    return Poll::Ready(None);
+                }
             };
-            if !self.send(&ev).await {
-                return;
+            this.recv.set(receive(events));
+            if let Some(msg) = msg {
+                return Poll::Ready(Some(Ok(msg)));
             }
         }
     }
@@ -230,84 +338,17 @@ impl JointService for JointApi {
         let j = self.joint(&r.get_ref().joint)?;
         let pose = j.latest.borrow().clone();
         match pose {
-            Some(p) => Ok(Response::new(pb::GetPoseResponse { pose: Some((*p).clone()) })),
+            Some(p) => Ok(Response::new(pb::GetPoseResponse { pose: Some(p.pose().clone()) })),
             None => Err(ServerError::Unavailable(format!("joint {} has no estimate yet (device {})", j.config.name, state_word(j))).into()),
         }
     }
 
-    type StreamPoseStream = ReceiverStream<Result<pb::StreamPoseResponse, Status>>;
+    type StreamPoseStream = PoseStream<pb::StreamPoseResponse>;
 
-    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    /// Over the network StreamPose is served by `pose_wire::JointServer`
+    /// from the same stream code; this is the generated trait's way in.
     async fn stream_pose(&self, r: Request<pb::StreamPoseRequest>) -> Result<Response<Self::StreamPoseStream>, Status> {
-        let req = r.into_inner();
-        let j = Arc::clone(self.joint(&req.joint)?);
-        let contract = contract(&req)?;
-        let (tx, rx) = mpsc::channel(contract.depth);
-        // Subscribe before reading the ring, so nothing falls between the two.
-        let events = j.events.subscribe();
-        let mut backlog = Vec::new();
-        let mut last_sent = 0;
-        if let Some(resume) = req.resume {
-            let newest = j.last_sequence.load(Ordering::Relaxed);
-            if resume.epoch == j.epoch && resume.last_sequence > newest {
-                return Err(ServerError::InvalidArgument(format!(
-                    "resume point {} is beyond the newest sequence {newest} of this epoch",
-                    resume.last_sequence
-                ))
-                .into());
-            }
-            if resume.epoch != j.epoch {
-                // Another server run: nothing of the old epoch can be replayed.
-                let _ = tx.try_send(Ok(gap(resume.last_sequence.saturating_add(1), u64::MAX, "server restarted (epoch changed)", 0)));
-            } else {
-                let (oldest, from_ring) = {
-                    let ring = j.ring.lock().map_err(|_| Status::internal("ring lock poisoned"))?;
-                    let oldest = ring.front().map(|e| match e {
-                        PoseEvent::Pose(p) => p.sequence,
-                        PoseEvent::Gap { first, .. } => *first,
-                    });
-                    (oldest, ring.iter().filter(|e| e.last_sequence() > resume.last_sequence).cloned().collect::<Vec<_>>())
-                };
-                let from = resume.last_sequence.saturating_add(1);
-                if let Some(oldest) = oldest
-                    && oldest > from
-                {
-                    // Older than the ring: from the run log where the joint was recording, a gap elsewhere.
-                    let logged = match &self.store {
-                        Some(store) => backfill(store, &j, from, oldest - 1).await?,
-                        None => Vec::new(),
-                    };
-                    let mut next = from;
-                    for ev in logged {
-                        let seq = ev.last_sequence();
-                        if seq > next {
-                            backlog.push(PoseEvent::Gap { first: next, last: seq - 1, reason: "not in the in-memory ring or a run log" });
-                        }
-                        next = seq + 1;
-                        backlog.push(ev);
-                    }
-                    if next < oldest {
-                        backlog.push(PoseEvent::Gap { first: next, last: oldest - 1, reason: "not in the in-memory ring or a run log" });
-                    }
-                }
-                backlog.extend(from_ring);
-                last_sent = resume.last_sequence;
-            }
-        }
-        debug!(joint = %j.config.name, ?contract, resume_from = last_sent, "pose stream opened");
-        let fwd = Forwarder {
-            tx,
-            events,
-            contract,
-            last_sent,
-            missed: 0,
-            counter: 0,
-            next_allowed: None,
-            drops: Arc::clone(&j.subscriber_drops),
-            shutdown: self.shutdown.clone(),
-        };
-        tokio::spawn(fwd.run(backlog));
-        Ok(Response::new(ReceiverStream::new(rx)))
+        self.open_pose_stream(r).await
     }
 
     type StreamRawStream = ReceiverStream<Result<pb::StreamRawResponse, Status>>;
@@ -409,7 +450,13 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
                 after = block_first;
                 for r in decode_block(&data).filter(|r| r.sequence >= first && r.sequence <= last) {
                     let Some(pose) = r.pose(h) else { continue };
-                    out.push(PoseEvent::Pose(Arc::new(convert::logged_pose(&r, j.epoch, &pose, j.config.arm_length_m, &calibration))));
+                    out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
+                        &r,
+                        j.epoch,
+                        &pose,
+                        j.config.arm_length_m,
+                        &calibration,
+                    )))));
                     if out.len() >= 100_000 {
                         return Ok(out);
                     }
@@ -434,4 +481,159 @@ fn state_word(j: &JointRuntime) -> String {
 /// A stream epoch for this server run: microseconds since 1970 at start.
 pub fn new_epoch() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use tokio_stream::StreamExt;
+
+    use super::*;
+
+    fn pose(sequence: u64) -> PoseEvent {
+        PoseEvent::Pose(Arc::new(SharedPose::new(pb::Pose { sequence, ..Default::default() })))
+    }
+
+    /// A stream under `req`'s contract, with the sender of its joint's events.
+    fn open(
+        req: pb::StreamPoseRequest,
+        capacity: usize,
+        last_sent: u64,
+        backlog: Vec<PoseEvent>,
+    ) -> (broadcast::Sender<PoseEvent>, PoseStream<pb::StreamPoseResponse>, CancellationToken, Arc<std::sync::atomic::AtomicU64>) {
+        let (tx, rx) = broadcast::channel(capacity);
+        let drops = Arc::default();
+        let fwd = Forwarder {
+            contract: contract(&req).expect("a valid contract"),
+            last_sent,
+            missed: 0,
+            counter: 0,
+            next_allowed: None,
+            drops: Arc::clone(&drops),
+        };
+        let shutdown = CancellationToken::new();
+        (tx, PoseStream::new(fwd, rx, None, backlog, shutdown.clone()), shutdown, drops)
+    }
+
+    /// The next message as (pose sequence or gap's last, missed, is a gap).
+    async fn next(s: &mut PoseStream<pb::StreamPoseResponse>) -> (u64, u64, bool) {
+        let m = tokio::time::timeout(Duration::from_secs(5), s.next()).await.expect("a message in time").expect("open").expect("ok");
+        match m.event {
+            Some(pb::stream_pose_response::Event::Pose(p)) => (p.sequence, m.missed, false),
+            Some(pb::stream_pose_response::Event::Gap(g)) => (g.last_sequence, m.missed, true),
+            None => panic!("an empty message"),
+        }
+    }
+
+    fn queue(depth: u32) -> pb::StreamPoseRequest {
+        pb::StreamPoseRequest { policy: pb::DeliveryPolicy::Queue as i32, queue_depth: depth, ..Default::default() }
+    }
+
+    #[tokio::test]
+    async fn a_full_queue_drops_the_oldest_and_says_how_many() {
+        let (tx, mut s, _stop, drops) = open(queue(3), 64, 0, Vec::new());
+        for q in 1..=10 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        assert_eq!(next(&mut s).await, (7, 6, false), "three may wait: 1 to 6 are dropped");
+        assert_eq!(next(&mut s).await, (8, 0, false));
+        assert_eq!(next(&mut s).await, (9, 0, false));
+        assert_eq!(next(&mut s).await, (10, 0, false));
+        assert_eq!(drops.load(Ordering::Relaxed), 6, "the joint's counter of subscriber drops");
+    }
+
+    #[tokio::test]
+    async fn latest_only_sends_the_newest() {
+        let req = pb::StreamPoseRequest { policy: pb::DeliveryPolicy::LatestOnly as i32, ..Default::default() };
+        let (tx, mut s, _stop, _) = open(req, 64, 0, Vec::new());
+        for q in 1..=5 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        assert_eq!(next(&mut s).await, (5, 4, false));
+        tx.send(pose(6)).expect("subscribed");
+        assert_eq!(next(&mut s).await, (6, 0, false));
+    }
+
+    #[tokio::test]
+    async fn falling_behind_the_broadcast_counts_as_missed() {
+        let (tx, mut s, _stop, _) = open(queue(1000), 4, 0, Vec::new());
+        for q in 1..=10 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        // The broadcast keeps four: 1 to 6 were overwritten before this subscriber read them.
+        assert_eq!(next(&mut s).await, (7, 6, false));
+        assert_eq!(next(&mut s).await, (8, 0, false));
+    }
+
+    #[tokio::test]
+    async fn decimation_and_rate_thin_poses_without_calling_them_missed_and_gaps_always_pass() {
+        let req = pb::StreamPoseRequest { decimation: 3, ..queue(100) };
+        let (tx, mut s, _stop, drops) = open(req, 64, 0, Vec::new());
+        for q in 1..=7 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        tx.send(PoseEvent::Gap { first: 8, last: 9, reason: "test" }).expect("subscribed");
+        assert_eq!(next(&mut s).await, (1, 0, false));
+        assert_eq!(next(&mut s).await, (4, 0, false));
+        assert_eq!(next(&mut s).await, (7, 0, false));
+        assert_eq!(next(&mut s).await, (9, 0, true));
+        assert_eq!(drops.load(Ordering::Relaxed), 0);
+
+        // At most one pose a second: a burst yields its first, and the gap still comes.
+        let req = pb::StreamPoseRequest { max_rate_hz: 1.0, ..queue(100) };
+        let (tx, mut s, _stop, _) = open(req, 64, 0, Vec::new());
+        for q in 1..=5 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        tx.send(PoseEvent::Gap { first: 6, last: 6, reason: "test" }).expect("subscribed");
+        assert_eq!(next(&mut s).await, (1, 0, false));
+        assert_eq!(next(&mut s).await, (6, 0, true));
+    }
+
+    #[tokio::test]
+    async fn a_resume_sends_the_backlog_then_live_poses_without_repeating_any() {
+        // Resumed after 2; the ring gave 3 to 5, and 4 and 5 also arrive live.
+        let (tx, mut s, _stop, _) = open(queue(100), 64, 2, vec![pose(3), pose(4), pose(5)]);
+        for q in 4..=6 {
+            tx.send(pose(q)).expect("subscribed");
+        }
+        for q in 3..=6 {
+            assert_eq!(next(&mut s).await, (q, 0, false));
+        }
+    }
+
+    #[tokio::test]
+    async fn an_epoch_gap_comes_first_and_does_not_hold_back_what_follows() {
+        let (tx, rx) = broadcast::channel(16);
+        let fwd = Forwarder {
+            contract: contract(&queue(10)).expect("valid"),
+            last_sent: 0,
+            missed: 0,
+            counter: 0,
+            next_allowed: None,
+            drops: Arc::default(),
+        };
+        let early = <pb::StreamPoseResponse as PoseMessage>::gap(41, u64::MAX, "server restarted (epoch changed)", 0);
+        let mut s = PoseStream::new(fwd, rx, Some(early), Vec::new(), CancellationToken::new());
+        tx.send(pose(1)).expect("subscribed");
+        assert_eq!(next(&mut s).await, (u64::MAX, 0, true));
+        assert_eq!(next(&mut s).await, (1, 0, false));
+    }
+
+    #[tokio::test]
+    async fn shutdown_ends_the_stream_with_unavailable() {
+        let (_tx, mut s, stop, _) = open(queue(10), 16, 0, Vec::new());
+        stop.cancel();
+        let status = s.next().await.expect("a last message").expect_err("a status");
+        assert_eq!(status.code(), tonic::Code::Unavailable);
+        assert!(s.next().await.is_none());
+    }
+
+    #[tokio::test]
+    async fn the_stream_ends_when_the_joint_goes() {
+        let (tx, mut s, _stop, _) = open(queue(10), 16, 0, Vec::new());
+        tx.send(pose(1)).expect("subscribed");
+        drop(tx);
+        assert_eq!(next(&mut s).await, (1, 0, false));
+        assert!(s.next().await.is_none());
+    }
 }
