@@ -50,6 +50,11 @@ enum Cmd {
         /// Worker threads of the bench's own client runtime (0: a single-threaded runtime).
         #[arg(long, default_value_t = 2)]
         client_threads: usize,
+        /// TCP connections the subscribers share, round robin (0: one each,
+        /// as separate client programs would have; 1: all multiplexed on
+        /// one HTTP/2 connection, as one program with one channel would).
+        #[arg(long, default_value_t = 0)]
+        connections: usize,
     },
     /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
     Ingest {
@@ -103,8 +108,9 @@ enum Cmd {
 
 fn main() -> Result<()> {
     match Args::parse().cmd {
-        Cmd::Stream { subscribers, rate, seconds, json, server_threads, client_threads } => {
-            stream(subscribers, rate, seconds, json, server_threads, client_threads)
+        Cmd::Stream { subscribers, rate, seconds, json, server_threads, client_threads, connections } => {
+            let connections = if connections == 0 { subscribers } else { connections.min(subscribers) };
+            stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections }, json)
         }
         Cmd::BaselineServer { listen, rate, threads } => baseline_server(listen, rate, threads),
         Cmd::Ingest { samples, json } => ingest(samples, json),
@@ -153,26 +159,60 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// Subscribes `n` clients and records (sequence, receive time, missed) until `until`.
-async fn subscribe_all(url: &str, n: usize, until: Instant) -> Result<Vec<Vec<(u64, SystemTime, u64, Option<SystemTime>)>>> {
+/// What the bench's subscribers read of a `StreamPoseResponse`: the pose's
+/// sequence and host time and the missed count. prost skips the other
+/// fields without building them, so the load generator, which shares the
+/// two cores with the server it measures, spends as little as it can; the
+/// baseline is read the same way.
+#[derive(Clone, PartialEq, prost::Message)]
+struct LightResponse {
+    #[prost(message, optional, tag = "1")]
+    pose: Option<LightPose>,
+    #[prost(uint64, tag = "3")]
+    missed: u64,
+}
+
+/// A `bellows.v1.Pose`'s sequence (field 1) and host time (field 4).
+#[derive(Clone, PartialEq, prost::Message)]
+struct LightPose {
+    #[prost(uint64, tag = "1")]
+    sequence: u64,
+    #[prost(message, optional, tag = "4")]
+    host_time: Option<prost_types::Timestamp>,
+}
+
+/// Subscribes `n` streams over `connections` TCP connections and records
+/// (sequence, receive time, missed, server host time) until `until`.
+async fn subscribe_all(
+    url: &str,
+    n: usize,
+    connections: usize,
+    until: Instant,
+) -> Result<Vec<Vec<(u64, SystemTime, u64, Option<SystemTime>)>>> {
+    let mut channels = Vec::new();
+    for _ in 0..connections.max(1) {
+        channels.push(Client::connect(url).await?.channel());
+    }
     let mut tasks = Vec::new();
-    for _ in 0..n {
-        let c = Client::connect(url).await?;
-        let mut raw = c.raw();
+    for i in 0..n {
+        let mut grpc = tonic::client::Grpc::new(channels[i % channels.len()].clone());
         let req = pb::StreamPoseRequest {
             joint: "joint0".into(),
             policy: pb::DeliveryPolicy::Queue as i32,
             queue_depth: 1024,
             ..Default::default()
         };
-        let mut s = raw.stream_pose(req).await?.into_inner();
+        grpc.ready().await.context("channel not ready")?;
+        let codec = tonic_prost::ProstCodec::<pb::StreamPoseRequest, LightResponse>::default();
+        let path = tonic::codegen::http::uri::PathAndQuery::from_static("/bellows.v1.JointService/StreamPose");
+        let mut s = grpc.server_streaming(tonic::Request::new(req), path, codec).await?.into_inner();
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::with_capacity(20_000);
             while Instant::now() < until {
                 match tokio::time::timeout(Duration::from_secs(2), s.message()).await {
                     Ok(Ok(Some(m))) => {
                         let now = SystemTime::now();
-                        if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event {
+                        if let Some(p) = m.pose {
                             let host = p
                                 .host_time
                                 .and_then(|t| SystemTime::UNIX_EPOCH.checked_add(Duration::new(t.seconds as u64, t.nanos as u32)));
@@ -192,7 +232,18 @@ async fn subscribe_all(url: &str, n: usize, until: Instant) -> Result<Vec<Vec<(u
     Ok(out)
 }
 
-fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_threads: u16, client_threads: usize) -> Result<()> {
+/// What `stream` measures.
+struct StreamBench {
+    subscribers: usize,
+    rate: f64,
+    seconds: f64,
+    server_threads: u16,
+    client_threads: usize,
+    connections: usize,
+}
+
+fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
+    let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections } = *b;
     let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
     if !valid {
         bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
@@ -254,7 +305,7 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
         tokio::runtime::Builder::new_multi_thread().worker_threads(client_threads).enable_all().build()?
     };
     let url = format!("http://127.0.0.1:{port}");
-    let report = rt.block_on(async {
+    let report = rt.block_on(async move {
         let c = bellows_e2e::eventually(20, || {
             let url = url.clone();
             async move { Client::connect(&url).await.ok() }
@@ -301,7 +352,7 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
         let pid = server.0.id();
         let cpu0 = cpu_seconds(pid)?;
         let w0 = Instant::now();
-        let results = subscribe_all(&url, subscribers, until).await?;
+        let results = subscribe_all(&url, subscribers, connections, until).await?;
         let wall = w0.elapsed().as_secs_f64();
         let cpu = cpu_seconds(pid)? - cpu0;
         let _ = raw_task.await;
@@ -334,7 +385,10 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
             .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
             .collect();
         after_estimate.sort_by(f64::total_cmp);
-        // The baseline, with the same client code.
+        // The baseline, with the same client code, once bellowsd has gone
+        // (so it does not share the cores with an idle pipeline; the mock
+        // goes on producing, as it did for bellowsd).
+        drop(server);
         let burl = format!("http://127.0.0.1:{base_port}");
         bellows_e2e::eventually(20, || {
             let u = burl.clone();
@@ -344,7 +398,7 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
         let buntil = Instant::now() + Duration::from_secs_f64(seconds.min(5.0));
         let bcpu0 = cpu_seconds(baseline_pid)?;
         let bw0 = Instant::now();
-        let bres = subscribe_all(&burl, subscribers, buntil).await?;
+        let bres = subscribe_all(&burl, subscribers, connections, buntil).await?;
         let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
         let mut blat: Vec<f64> = bres
             .iter()
@@ -356,6 +410,7 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
             "subscribers": subscribers,
             "server_threads": server_threads,
             "client_threads": client_threads,
+            "connections": connections,
             "rate_hz": received as f64 / subscribers as f64 / wall,
             "p50_us": percentile(&lat, 0.5),
             "p99_us": percentile(&lat, 0.99),
@@ -370,7 +425,6 @@ fn stream(subscribers: usize, rate: f64, seconds: f64, json_out: bool, server_th
             "estimate_to_client_p99_us": percentile(&after_estimate, 0.99),
         }))
     })?;
-    drop(server);
     drop(baseline);
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
@@ -496,7 +550,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
         let until = Instant::now() + Duration::from_secs_f64(seconds + 1.0);
         let subs = tokio::spawn({
             let url = url.clone();
-            async move { subscribe_all(&url, subscribers, until).await }
+            async move { subscribe_all(&url, subscribers, subscribers, until).await }
         });
         tokio::time::sleep(Duration::from_millis(500)).await;
         let mut s = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "bench control").await?;
