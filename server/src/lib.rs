@@ -22,6 +22,7 @@ pub mod control;
 pub mod convert;
 pub mod error;
 pub mod joint;
+pub mod net;
 pub mod service;
 pub mod store;
 
@@ -149,7 +150,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         // listeners tonic binds itself, and with Nagle's algorithm and delayed ACKs
         // small pose messages wait ~10 ms (measured with bellows-bench stream).
         .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            tokio_stream::StreamExt::map(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), |accepted| {
+                accepted.map(net::CoalescingIo::new)
+            }),
             shutdown.cancelled_owned(),
         );
     let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
