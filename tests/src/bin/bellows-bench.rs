@@ -208,20 +208,20 @@ async fn subscribe_all(
         let mut s = grpc.server_streaming(tonic::Request::new(req), path, codec).await?.into_inner();
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::with_capacity(20_000);
-            while Instant::now() < until {
-                match tokio::time::timeout(Duration::from_secs(2), s.message()).await {
-                    Ok(Ok(Some(m))) => {
-                        let now = SystemTime::now();
-                        if let Some(p) = m.pose {
-                            let host = p
-                                .host_time
-                                .and_then(|t| SystemTime::UNIX_EPOCH.checked_add(Duration::new(t.seconds as u64, t.nanos as u32)));
-                            got.push((p.sequence, now, m.missed, host));
-                        }
+            // One deadline for the whole stream (a timer per message would be
+            // the client's own overhead): a stalled stream ends with it.
+            let read = async {
+                while Instant::now() < until {
+                    let Ok(Some(m)) = s.message().await else { break };
+                    let now = SystemTime::now();
+                    if let Some(p) = m.pose {
+                        let host =
+                            p.host_time.and_then(|t| SystemTime::UNIX_EPOCH.checked_add(Duration::new(t.seconds as u64, t.nanos as u32)));
+                        got.push((p.sequence, now, m.missed, host));
                     }
-                    _ => break,
                 }
-            }
+            };
+            let _ = tokio::time::timeout_at((until + Duration::from_secs(2)).into(), read).await;
             got
         }));
     }
@@ -230,6 +230,15 @@ async fn subscribe_all(
         out.push(t.await?);
     }
     Ok(out)
+}
+
+/// The difference between a joint0 pose's sequence and its bridge sample number, from one raw sample.
+async fn raw_offset(c: &Client) -> Result<i64> {
+    let mut raw = c.raw().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
+    let m =
+        tokio::time::timeout(Duration::from_secs(5), raw.message()).await.context("no raw sample in 5 s")??.context("raw stream ended")?;
+    let seq = i64::try_from(m.sequence).context("a sequence beyond i64")?;
+    Ok(seq - i64::from(m.bridge_sequence))
 }
 
 /// What `stream` measures.
@@ -332,32 +341,24 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         })
         .await;
         tokio::time::sleep(Duration::from_secs(1)).await;
-        // The sequence → bridge sample map, from StreamRaw.
-        let mut raw_stream = c.raw().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
-        let seq_map: Arc<Mutex<HashMap<u64, u32>>> = Arc::default();
+        // Pose sequence → bridge sample: the host numbers every sample of a
+        // device connection, lost ones included, so the two differ by a
+        // constant. One raw sample before and one after the measurement
+        // give it (and show it did not change), so no 17th subscriber
+        // streams while the CPU is read.
+        let offset = raw_offset(&c).await?;
         let until = Instant::now() + Duration::from_secs_f64(seconds);
-        let map2 = Arc::clone(&seq_map);
-        let raw_task = tokio::spawn(async move {
-            while Instant::now() < until + Duration::from_millis(500) {
-                match tokio::time::timeout(Duration::from_secs(2), raw_stream.message()).await {
-                    Ok(Ok(Some(m))) => {
-                        if let Ok(mut mp) = map2.lock() {
-                            mp.insert(m.sequence, m.bridge_sequence);
-                        }
-                    }
-                    _ => break,
-                }
-            }
-        });
         let pid = server.0.id();
         let cpu0 = cpu_seconds(pid)?;
         let w0 = Instant::now();
         let results = subscribe_all(&url, subscribers, connections, until).await?;
         let wall = w0.elapsed().as_secs_f64();
         let cpu = cpu_seconds(pid)? - cpu0;
-        let _ = raw_task.await;
+        let offset_after = raw_offset(&c).await?;
+        if offset_after != offset {
+            bail!("the device reconnected during the run (sequence offset {offset} became {offset_after}); run again");
+        }
         // Latencies.
-        let map = seq_map.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
         let written = written.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
         let mut lat = Vec::new();
         let mut dropped = 0u64;
@@ -369,8 +370,8 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             }
             for (seq, recv, missed, _) in sub {
                 dropped += missed;
-                if let Some(bseq) = map.get(seq)
-                    && let Some(t) = written.get(bseq)
+                if let Some(bseq) = i64::try_from(*seq).ok().and_then(|q| u32::try_from(q - offset).ok())
+                    && let Some(t) = written.get(&bseq)
                     && let Ok(d) = recv.duration_since(*t)
                 {
                     lat.push(d.as_secs_f64() * 1e6);
@@ -385,6 +386,18 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
             .collect();
         after_estimate.sort_by(f64::total_cmp);
+        // And before it: the mock's write to the pose's host time (once per pose).
+        let mut to_estimate: Vec<f64> = results
+            .first()
+            .into_iter()
+            .flatten()
+            .filter_map(|(seq, _, _, host)| {
+                let bseq = u32::try_from(i64::try_from(*seq).ok()? - offset).ok()?;
+                let d = (*host)?.duration_since(*written.get(&bseq)?).ok()?;
+                Some(d.as_secs_f64() * 1e6)
+            })
+            .collect();
+        to_estimate.sort_by(f64::total_cmp);
         // The baseline, with the same client code, once bellowsd has gone
         // (so it does not share the cores with an idle pipeline; the mock
         // goes on producing, as it did for bellowsd).
@@ -417,12 +430,17 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "p999_us": percentile(&lat, 0.999),
             "dropped": dropped,
             "server_cpu_percent": cpu / wall * 100.0,
+            "server_cpu_us_per_sample": cpu / (received as f64 / subscribers as f64) * 1e6,
             "baseline_p50_us": percentile(&blat, 0.5),
             "baseline_p99_us": percentile(&blat, 0.99),
             "baseline_server_cpu_percent": baseline_cpu,
             "latency_samples": lat.len(),
+            "sample_to_estimate_p50_us": percentile(&to_estimate, 0.5),
+            "sample_to_estimate_p99_us": percentile(&to_estimate, 0.99),
+            "sample_to_estimate_p999_us": percentile(&to_estimate, 0.999),
             "estimate_to_client_p50_us": percentile(&after_estimate, 0.5),
             "estimate_to_client_p99_us": percentile(&after_estimate, 0.99),
+            "estimate_to_client_p999_us": percentile(&after_estimate, 0.999),
         }))
     })?;
     drop(baseline);
