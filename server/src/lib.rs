@@ -41,6 +41,10 @@ use crate::error::ServerError;
 use crate::joint::JointRuntime;
 use crate::service::joint::{JointApi, new_epoch};
 
+/// How long shutdown waits for clients to end their streams before it
+/// closes their connections.
+const DRAIN: Duration = Duration::from_secs(5);
+
 /// Serves `config` on `listener` until `shutdown` fires, then ends every
 /// stream with a status, puts every joint's outputs in the safe state and returns.
 pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationToken) -> Result<(), ServerError> {
@@ -153,10 +157,35 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             tokio_stream::StreamExt::map(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), |accepted| {
                 accepted.map(net::CoalescingIo::new)
             }),
-            shutdown.cancelled_owned(),
+            shutdown.clone().cancelled_owned(),
         );
-    let result = serve.await.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) });
-    // Control sessions end first: each puts its joint in the safe state and ends its run.
+    // Control sessions end as soon as shutdown fires, not once the
+    // connections have drained: HTTP/2's graceful shutdown waits for open
+    // streams, and a control client that goes on feeding the deadman would
+    // otherwise keep its joint under control. Each session puts its joint in
+    // the safe state and ends its run.
+    let stopping = {
+        let (control, shutdown) = (control.clone(), shutdown.clone());
+        tokio::spawn(async move {
+            shutdown.cancelled().await;
+            control.stop_all().await;
+        })
+    };
+    tokio::pin!(serve);
+    let result = tokio::select! {
+        r = &mut serve => r.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) }),
+        () = async {
+            shutdown.cancelled().await;
+            tokio::time::sleep(DRAIN).await;
+        } => {
+            // A client that reads nothing leaves its stream unpolled, so it never ends by itself.
+            warn!(after = ?DRAIN, "clients still connected at shutdown; closing their connections");
+            Ok(())
+        }
+    };
+    if let Err(e) = stopping.await {
+        warn!(error = %e, "the control shutdown task failed");
+    }
     control.stop_all().await;
     // Streams have ended with a status. Running runs end as completed, their samples committed.
     runs.stop_all().await;

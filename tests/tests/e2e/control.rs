@@ -268,3 +268,22 @@ async fn extreme_setpoints_stay_within_limits_and_bad_config_is_refused() {
     assert!(!stop.session_ended && stop.safe_pressures_pa == vec![0.2e6; 4], "{stop:?}");
     server.stop().await.expect("clean stop");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_during_control_makes_the_joint_safe_and_the_server_exits() {
+    let (mock, server, c) = external("shutdown-control").await;
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.3)), "shutdown").await.expect("opens");
+    // Controlled away from the base pressures, so the safe state is visible.
+    converge(&mut s, 5, 15, |t| t.pressures_pa.iter().any(|p| (p - 0.2e6).abs() > 5e3)).await;
+    // A client that stays: it goes on feeding the deadman while the server shuts down.
+    // The session ends at once (not when the connections have drained, 5 s later).
+    server.shutdown.cancel();
+    let e = until_event(&mut s, 2, true, ended).await;
+    assert_eq!(e.reason(), pb::SessionEndReason::Stopped, "{e:?}");
+    assert_eq!(e.safe_pressures_pa, vec![0.2e6; 4], "the session's safe state: the base pressures");
+    let run = tokio::time::timeout(Duration::from_secs(10), server.task).await.expect("the server exits in time");
+    run.expect("joins").expect("run returns Ok");
+    // And then the device's own safe state, as every shutdown leaves it.
+    until_snapshot(&mock, |m| m.outputs == RegulatorConfig::default().safe_counts()).await;
+    drop(mock);
+}
