@@ -1,13 +1,16 @@
 //! `bellows-bench`: end-to-end figures of the whole system.
 //!
-//! `stream [--subscribers N] [--rate HZ] [--seconds S] --json`: latency from
-//! the mock writing a sample's frame to its pty to a gRPC client receiving
-//! that sample's pose, over N concurrent pose subscribers. The mock runs in
-//! this process (it logs when each sample is written); bellowsd runs as a
-//! separate process (its CPU is read from /proc); one extra StreamRaw
-//! subscriber maps pose sequence numbers to bridge sample numbers. The
-//! baseline is the same client against a minimal tonic server that forwards
-//! a prebuilt pose at the same rate without any work (`baseline-server`).
+//! `stream [--subscribers N] [--rate HZ] [--seconds S] [--connections C] --json`:
+//! latency from the mock writing a sample's frame to its pty to a gRPC
+//! client receiving that sample's pose, over N concurrent pose subscribers
+//! (on one HTTP/2 connection by default; `--connections 0` gives each its
+//! own). The mock runs in this process (it logs when each sample is
+//! written); bellowsd runs as a separate process (its CPU is read from
+//! /proc). A raw sample read before and after the measurement maps pose
+//! sequence numbers to bridge sample numbers. The baseline is the same
+//! client against a minimal tonic server that forwards a prebuilt pose at
+//! the same rate without any work (`baseline-server`), measured after
+//! bellowsd has stopped.
 
 use std::collections::HashMap;
 use std::process::{Child, Command, Stdio};
@@ -50,10 +53,12 @@ enum Cmd {
         /// Worker threads of the bench's own client runtime (0: a single-threaded runtime).
         #[arg(long, default_value_t = 2)]
         client_threads: usize,
-        /// TCP connections the subscribers share, round robin (0: one each,
-        /// as separate client programs would have; 1: all multiplexed on
-        /// one HTTP/2 connection, as one program with one channel would).
-        #[arg(long, default_value_t = 0)]
+        /// TCP connections the subscribers' streams share, round robin. 1
+        /// (the default): all on one HTTP/2 connection, as the streams of one
+        /// tonic `Channel` are; 0: one connection each, as separate client
+        /// programs would have (each pose is then a socket write per
+        /// subscriber).
+        #[arg(long, default_value_t = 1)]
         connections: usize,
     },
     /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
