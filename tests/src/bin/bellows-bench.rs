@@ -50,8 +50,10 @@ enum Cmd {
         /// bellowsd --threads.
         #[arg(long, default_value_t = 1)]
         server_threads: u16,
-        /// Worker threads of the bench's own client runtime (0: a single-threaded runtime).
-        #[arg(long, default_value_t = 2)]
+        /// Worker threads of the bench's own client runtime (0, the default:
+        /// a single-threaded runtime, best with the streams on one
+        /// connection; with a connection per subscriber, 2 keeps up better).
+        #[arg(long, default_value_t = 0)]
         client_threads: usize,
         /// TCP connections the subscribers' streams share, round robin. 1
         /// (the default): all on one HTTP/2 connection, as the streams of one
@@ -97,6 +99,21 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The pseudo-terminal path alone: 32-byte writes to a pty master at a
+    /// rate, read from the slave as bellowsd reads its port (tokio-serial on
+    /// a single-threaded runtime), timed from write to read. The floor under
+    /// `stream`'s `sample_to_estimate_*`.
+    Pty {
+        /// Writes per second.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Seconds to measure.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
     BaselineServer {
         /// Address to listen on.
@@ -118,6 +135,7 @@ fn main() -> Result<()> {
             stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections }, json)
         }
         Cmd::BaselineServer { listen, rate, threads } => baseline_server(listen, rate, threads),
+        Cmd::Pty { rate, seconds, json } => pty(rate, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
@@ -287,7 +305,10 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
     let port = free_port()?;
     let server = Reaped(
         Command::new(&bellowsd)
-            .args(["--threads", &server_threads.to_string(), "--listen", &format!("127.0.0.1:{port}"), "--device"])
+            .args(["--threads", &server_threads.to_string(), "--listen", &format!("127.0.0.1:{port}")])
+            .arg("--db")
+            .arg(dir.join("bench.db"))
+            .arg("--device")
             .arg(mock.link_path())
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
@@ -311,8 +332,10 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             .context("starting the baseline server")?,
     );
     let baseline_pid = baseline.0.id();
-    // Two client workers by default: one thread cannot decode 64 subscribers'
-    // poses at 1 kHz here (measured: p99 8.6 ms single-threaded).
+    // One thread by default: with the streams on one connection it has no
+    // wake-ups to hand to another thread (measured at 64 subscribers: p99
+    // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
+    // connection each, one thread cannot keep up with 64 (p99 8.6 ms).
     let rt = if client_threads == 0 {
         tokio::runtime::Builder::new_current_thread().enable_all().build()?
     } else {
@@ -451,6 +474,62 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
     drop(baseline);
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
+    print_report(&report, json_out)
+}
+
+fn pty(rate: f64, seconds: f64, json_out: bool) -> Result<()> {
+    use std::io::Write;
+    use tokio::io::AsyncReadExt;
+    if !(rate > 0.0 && rate <= 10_000.0 && seconds > 0.0 && seconds <= 3600.0) {
+        bail!("--rate must be in (0, 10000] and --seconds in (0, 3600]");
+    }
+    let (mut master, slave) = serialport::TTYPort::pair().context("opening a pty")?;
+    let path = serialport::SerialPort::name(&slave).context("the pty slave has no name")?;
+    // The slave was opened exclusively; close it so it can be opened as a port.
+    drop(slave);
+    let n = (rate * seconds).round() as usize;
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let reader = std::thread::spawn(move || -> Result<Vec<f64>> {
+        rt.block_on(async move {
+            let mut port = tokio_serial::SerialStream::open(&tokio_serial::new(path, 921_600)).context("opening the slave")?;
+            let (mut lat, mut pending, mut buf) = (Vec::with_capacity(n), Vec::new(), [0u8; 4096]);
+            while lat.len() < n {
+                let got = tokio::time::timeout(Duration::from_secs(2), port.read(&mut buf)).await.context("no bytes for 2 s")??;
+                let now = SystemTime::now();
+                pending.extend_from_slice(&buf[..got]);
+                while pending.len() >= 32 {
+                    let stamp: [u8; 16] = pending[..16].try_into().context("16 bytes")?;
+                    pending.drain(..32);
+                    let sent = SystemTime::UNIX_EPOCH + Duration::from_nanos(u128::from_le_bytes(stamp) as u64);
+                    lat.push(now.duration_since(sent).map(|d| d.as_secs_f64() * 1e6).unwrap_or(0.0));
+                }
+            }
+            Ok(lat)
+        })
+    });
+    // Let the reader open the port before the first write.
+    std::thread::sleep(Duration::from_millis(200));
+    let start = Instant::now();
+    for i in 0..n {
+        let due = start + Duration::from_secs_f64(i as f64 / rate);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let mut frame = [0u8; 32];
+        let now = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH)?.as_nanos();
+        frame[..16].copy_from_slice(&now.to_le_bytes());
+        master.write_all(&frame).context("writing the pty")?;
+    }
+    let mut lat = reader.join().map_err(|_| anyhow::anyhow!("the reader panicked"))??;
+    lat.sort_by(f64::total_cmp);
+    let report = json!({
+        "rate_hz": rate,
+        "writes": n,
+        "p50_us": percentile(&lat, 0.5),
+        "p99_us": percentile(&lat, 0.99),
+        "p999_us": percentile(&lat, 0.999),
+        "max_us": lat.last().copied().unwrap_or(f64::NAN),
+    });
     print_report(&report, json_out)
 }
 
