@@ -140,6 +140,20 @@ fn run_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<Run, StoreError> {
     })
 }
 
+/// A run's error summaries over its samples (GetRun's `rms_imu_error_deg`
+/// and `rms_tracking_error_deg`, with the samples each covers).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunSummary {
+    /// RMS angle between the estimate's tip axis and the IMU's, degrees.
+    pub imu_rms_deg: Option<f64>,
+    /// Samples with a fresh IMU reading.
+    pub imu_samples: i64,
+    /// RMS angle between the setpoint's tip axis and the estimate's, degrees.
+    pub tracking_rms_deg: Option<f64>,
+    /// Samples recorded under closed-loop control.
+    pub controlled_samples: i64,
+}
+
 /// A filter for [`Store::list_runs`].
 #[derive(Debug, Clone, Default)]
 pub struct RunFilter {
@@ -281,6 +295,42 @@ impl Store {
         .fetch_all(&self.pool)
         .await?;
         rows.iter().map(run_from_row).collect()
+    }
+
+    /// The run's kept error summaries, if they cover exactly `sample_count` samples.
+    pub async fn run_summary(&self, run_id: i64, sample_count: i64) -> Result<Option<RunSummary>, StoreError> {
+        let row = sqlx::query(
+            "SELECT summary_imu_rms_deg, summary_imu_samples, summary_tracking_rms_deg, summary_controlled_samples \
+             FROM runs WHERE run_id = ? AND summary_sample_count = ?",
+        )
+        .bind(run_id)
+        .bind(sample_count)
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(r) = row else { return Ok(None) };
+        Ok(Some(RunSummary {
+            imu_rms_deg: r.try_get("summary_imu_rms_deg")?,
+            imu_samples: r.try_get::<Option<i64>, _>("summary_imu_samples")?.unwrap_or(0),
+            tracking_rms_deg: r.try_get("summary_tracking_rms_deg")?,
+            controlled_samples: r.try_get::<Option<i64>, _>("summary_controlled_samples")?.unwrap_or(0),
+        }))
+    }
+
+    /// Keeps a run's error summaries, computed over `sample_count` samples.
+    pub async fn save_run_summary(&self, run_id: i64, sample_count: i64, s: &RunSummary) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE runs SET summary_sample_count = ?, summary_imu_rms_deg = ?, summary_imu_samples = ?, \
+             summary_tracking_rms_deg = ?, summary_controlled_samples = ? WHERE run_id = ?",
+        )
+        .bind(sample_count)
+        .bind(s.imu_rms_deg)
+        .bind(s.imu_samples)
+        .bind(s.tracking_rms_deg)
+        .bind(s.controlled_samples)
+        .bind(run_id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
     }
 
     /// Deletes a run with its samples and events (not a running one).

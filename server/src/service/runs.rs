@@ -15,7 +15,7 @@ use crate::error::ServerError;
 use crate::joint::JointRuntime;
 use crate::store::record::decode_block;
 use crate::store::writer::Writer;
-use crate::store::{Run, RunFilter, RunState, Store};
+use crate::store::{Run, RunFilter, RunState, RunSummary, Store};
 
 /// The service over the run store.
 #[derive(Clone)]
@@ -71,17 +71,7 @@ pub fn run_to_proto(r: &Run) -> pb::Run {
 }
 
 /// A run's error summaries, in one pass that reads it a page at a time.
-#[derive(Debug, Default, Clone, Copy)]
-struct Summary {
-    /// RMS angle between the estimated tip axis and the IMU's (Section IV-A), degrees.
-    imu_rms_deg: Option<f64>,
-    imu_samples: i64,
-    /// RMS angle between the setpoint's tip axis and the estimate's, degrees.
-    tracking_rms_deg: Option<f64>,
-    controlled_samples: i64,
-}
-
-async fn summarise(store: &Store, run: &Run) -> Result<Summary, ServerError> {
+async fn summarise(store: &Store, run: &Run) -> Result<RunSummary, ServerError> {
     let h = run.cable_length_m().unwrap_or(0.197);
     let (mut imu_sum, mut imu_n, mut trk_sum, mut trk_n) = (0.0, 0i64, 0.0, 0i64);
     let mut after = i64::MIN;
@@ -111,7 +101,26 @@ async fn summarise(store: &Store, run: &Run) -> Result<Summary, ServerError> {
         }
     }
     let rms = |sum: f64, n: i64| (n > 0).then(|| (sum / n as f64).sqrt().to_degrees());
-    Ok(Summary { imu_rms_deg: rms(imu_sum, imu_n), imu_samples: imu_n, tracking_rms_deg: rms(trk_sum, trk_n), controlled_samples: trk_n })
+    Ok(RunSummary {
+        imu_rms_deg: rms(imu_sum, imu_n),
+        imu_samples: imu_n,
+        tracking_rms_deg: rms(trk_sum, trk_n),
+        controlled_samples: trk_n,
+    })
+}
+
+/// A run's error summaries: kept ones if they cover its samples, else
+/// computed, and kept once the run has ended (a running run grows).
+async fn summary(store: &Store, run: &Run) -> Result<RunSummary, ServerError> {
+    if run.state == RunState::Running {
+        return summarise(store, run).await;
+    }
+    if let Some(kept) = store.run_summary(run.run_id, run.sample_count).await? {
+        return Ok(kept);
+    }
+    let sum = summarise(store, run).await?;
+    store.save_run_summary(run.run_id, run.sample_count, &sum).await?;
+    Ok(sum)
 }
 
 impl RunApi {
@@ -248,7 +257,7 @@ impl RunService for RunApi {
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
         let mut p = run_to_proto(&run);
-        let sum = summarise(&self.store, &run).await?;
+        let sum = summary(&self.store, &run).await?;
         (p.rms_imu_error_deg, p.imu_samples) = (sum.imu_rms_deg, sum.imu_samples);
         (p.rms_tracking_error_deg, p.controlled_samples) = (sum.tracking_rms_deg, sum.controlled_samples);
         Ok(Response::new(pb::GetRunResponse { run: Some(p), events }))

@@ -29,7 +29,7 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 2);
+    assert_eq!(store.schema_version().await.expect("version"), 3);
     let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
     let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
@@ -103,7 +103,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 2 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 3 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -164,7 +164,7 @@ async fn migrating_an_existing_database_keeps_its_runs() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 2);
+    assert_eq!(store.schema_version().await.expect("version"), 3);
     let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
     assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
     // The new table is there, and what it stores cannot be changed.
@@ -173,4 +173,20 @@ async fn migrating_an_existing_database_keeps_its_runs() {
     let e = sqlx::query("UPDATE calibrations SET document = 'tampered' WHERE joint = 'joint0'").execute(store.pool()).await.unwrap_err();
     assert!(e.to_string().contains("immutable"), "{e}");
     assert_eq!(store.get_calibration("joint0", 1).await.expect("still there").document, "{\"v\": 1}");
+    // The old run has no kept summaries until they are computed.
+    let old = runs[0].run_id;
+    assert_eq!(store.run_summary(old, 0).await.expect("reads"), None);
+}
+
+#[tokio::test]
+async fn kept_run_summaries_hold_only_for_the_samples_they_cover() {
+    use bellows_server::store::RunSummary;
+    let store = Store::open(&temp_db("summary")).await.expect("opens");
+    let run = store.start_run("joint0", "hold", "", "ada", "model-default", "{}").await.expect("run");
+    let sum = RunSummary { imu_rms_deg: Some(1.25), imu_samples: 900, tracking_rms_deg: None, controlled_samples: 0 };
+    store.save_run_summary(run, 1000, &sum).await.expect("keeps");
+    assert_eq!(store.run_summary(run, 1000).await.expect("reads"), Some(sum));
+    // More samples committed since: the kept figures are stale and not returned.
+    assert_eq!(store.run_summary(run, 1001).await.expect("reads"), None);
+    assert_eq!(store.run_summary(run + 1, 1000).await.expect("reads"), None, "another run has none");
 }

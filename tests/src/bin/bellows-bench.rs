@@ -927,6 +927,13 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
             read += batch.samples.len() as u64;
         }
         let read_rate = read as f64 / t0.elapsed().as_secs_f64();
+        // GetRun of that run, twice: its summaries (IMU and tracking errors) cover every sample.
+        let mut get_ms = Vec::new();
+        for _ in 0..2 {
+            let t = Instant::now();
+            runs.get_run(pb::GetRunRequest { run_id: read_run }).await?;
+            get_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
         shutdown.cancel();
         let _ = server.await;
         anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
@@ -936,6 +943,8 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
             "baseline_samples_per_s": baseline,
             "read_samples_per_s": read_rate,
             "read_samples": read,
+            "get_run_first_ms": get_ms[0],
+            "get_run_again_ms": get_ms[1],
             "bytes_per_sample": bytes / stored as f64,
         }))
     })?;

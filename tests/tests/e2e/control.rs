@@ -91,6 +91,12 @@ async fn control_converges_holds_the_lease_and_records_a_run() {
     .await;
     let run = got.run.expect("run");
     assert!(run.controlled_samples > 100 && run.rms_tracking_error_deg.is_some_and(f64::is_finite), "{run:?}");
+    // Asked again, the ended run's summaries are the kept ones: the same figures.
+    let again = runs.get_run(pb::GetRunRequest { run_id }).await.expect("again").into_inner().run.expect("run");
+    assert_eq!(
+        (again.rms_tracking_error_deg, again.controlled_samples, again.rms_imu_error_deg, again.imu_samples),
+        (run.rms_tracking_error_deg, run.controlled_samples, run.rms_imu_error_deg, run.imu_samples)
+    );
     let kinds: Vec<&str> = got.events.iter().map(|e| e.kind.as_str()).collect();
     for k in ["control_start", "setpoint", "control_end"] {
         assert!(kinds.contains(&k), "{kinds:?}");
