@@ -315,23 +315,6 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             .spawn()
             .context("starting bellowsd")?,
     );
-    let base_port = free_port()?;
-    let baseline = Reaped(
-        Command::new(&me)
-            .args([
-                "baseline-server",
-                "--listen",
-                &format!("127.0.0.1:{base_port}"),
-                "--rate",
-                &rate.to_string(),
-                "--threads",
-                &server_threads.to_string(),
-            ])
-            .stdout(Stdio::null())
-            .spawn()
-            .context("starting the baseline server")?,
-    );
-    let baseline_pid = baseline.0.id();
     // One thread by default: with the streams on one connection it has no
     // wake-ups to hand to another thread (measured at 64 subscribers: p99
     // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
@@ -430,6 +413,24 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         // (so it does not share the cores with an idle pipeline; the mock
         // goes on producing, as it did for bellowsd).
         drop(server);
+        // Started only now: its 1 kHz producer would otherwise run beside bellowsd.
+        let base_port = free_port()?;
+        let baseline = Reaped(
+            Command::new(&me)
+                .args([
+                    "baseline-server",
+                    "--listen",
+                    &format!("127.0.0.1:{base_port}"),
+                    "--rate",
+                    &rate.to_string(),
+                    "--threads",
+                    &server_threads.to_string(),
+                ])
+                .stdout(Stdio::null())
+                .spawn()
+                .context("starting the baseline server")?,
+        );
+        let baseline_pid = baseline.0.id();
         let burl = format!("http://127.0.0.1:{base_port}");
         bellows_e2e::eventually(20, || {
             let u = burl.clone();
@@ -471,7 +472,6 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "estimate_to_client_p999_us": percentile(&after_estimate, 0.999),
         }))
     })?;
-    drop(baseline);
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
     print_report(&report, json_out)
