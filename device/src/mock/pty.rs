@@ -98,6 +98,30 @@ struct Pty {
     slave_path: PathBuf,
 }
 
+/// Longest the mock's loop sleeps: control messages, reconnections and the
+/// snapshot are looked at least this often.
+const MAX_WAIT_S: f64 = 2e-3;
+
+/// Sleeps up to `wait`, or until one of `ports` (masters whose slave a host
+/// has open) has bytes to read or is hung up.
+///
+/// Only ports with a host are watched: a master whose slave is closed
+/// reports a hang-up at once and would make this spin.
+fn wait_readable(ports: &[&TTYPort], wait: Duration) {
+    use nix::poll::{PollFd, PollFlags, ppoll};
+    use std::os::fd::AsRawFd;
+    if ports.is_empty() {
+        std::thread::sleep(wait);
+        return;
+    }
+    let mut fds: Vec<PollFd> = ports.iter().map(|p| PollFd::new(p.as_raw_fd(), PollFlags::POLLIN)).collect();
+    let timeout = nix::sys::time::TimeSpec::from_duration(wait);
+    if ppoll(&mut fds, Some(timeout), None).is_err() {
+        // EINTR or the like: sleep instead, the loop looks at the ports next time round.
+        std::thread::sleep(wait);
+    }
+}
+
 fn open_pty() -> std::io::Result<Pty> {
     let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
     let slave_path = slave.name().map(PathBuf::from).ok_or_else(|| std::io::Error::other("pty slave has no name"))?;
@@ -317,9 +341,16 @@ fn run(
                 s.bytes_dropped = bytes_dropped;
             }
         }
-        // Sleep until the next thing is due, but poll the ports at least every 0.5 ms.
-        let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + 5e-4);
-        let wait = (next - start.elapsed().as_secs_f64()).max(5e-5);
-        std::thread::sleep(Duration::from_secs_f64(wait));
+        // Wait until the next thing is due or a host writes, whichever comes
+        // first. Waking on the ports, not polling them on a timer, halves
+        // the wake-ups while streaming at 1 kHz, and a host's command is
+        // read as soon as it arrives.
+        let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + MAX_WAIT_S);
+        let wait = Duration::from_secs_f64((next - start.elapsed().as_secs_f64()).max(5e-5));
+        let fds: Vec<_> = [(host_connected, link.as_ref().map(|p| &p.master)), (imu_connected, Some(&imu_pty.master))]
+            .into_iter()
+            .filter_map(|(connected, port)| port.filter(|_| connected))
+            .collect();
+        wait_readable(&fds, wait);
     }
 }
