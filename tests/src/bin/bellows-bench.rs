@@ -38,15 +38,8 @@ enum Cmd {
         /// Concurrent pose subscribers.
         #[arg(long, default_value_t = 16)]
         subscribers: usize,
-        /// Sensor rate, Hz.
-        #[arg(long, default_value_t = 1000.0)]
-        rate: f64,
-        /// Seconds to measure.
-        #[arg(long, default_value_t = 10.0)]
-        seconds: f64,
-        /// Print one JSON object.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        run: RateRun,
         /// bellowsd --threads.
         #[arg(long, default_value_t = 1)]
         server_threads: u16,
@@ -104,15 +97,8 @@ enum Cmd {
     /// a single-threaded runtime), timed from write to read. The floor under
     /// `stream`'s `sample_to_estimate_*`.
     Pty {
-        /// Writes per second.
-        #[arg(long, default_value_t = 1000.0)]
-        rate: f64,
-        /// Seconds to measure.
-        #[arg(long, default_value_t = 10.0)]
-        seconds: f64,
-        /// Print one JSON object.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        run: RateRun,
     },
     /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
     BaselineServer {
@@ -128,14 +114,28 @@ enum Cmd {
     },
 }
 
+/// What the benches that produce at a rate share.
+#[derive(Debug, clap::Args)]
+struct RateRun {
+    /// Samples (stream) or writes (pty) per second.
+    #[arg(long, default_value_t = 1000.0)]
+    rate: f64,
+    /// Seconds to measure.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
 fn main() -> Result<()> {
     match Args::parse().cmd {
-        Cmd::Stream { subscribers, rate, seconds, json, server_threads, client_threads, connections } => {
+        Cmd::Stream { subscribers, run: RateRun { rate, seconds, json }, server_threads, client_threads, connections } => {
             let connections = if connections == 0 { subscribers } else { connections.min(subscribers) };
             stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections }, json)
         }
         Cmd::BaselineServer { listen, rate, threads } => baseline_server(listen, rate, threads),
-        Cmd::Pty { rate, seconds, json } => pty(rate, seconds, json),
+        Cmd::Pty { run: RateRun { rate, seconds, json } } => pty(rate, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
