@@ -163,11 +163,13 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     // connections have drained: HTTP/2's graceful shutdown waits for open
     // streams, and a control client that goes on feeding the deadman would
     // otherwise keep its joint under control. Each session puts its joint in
-    // the safe state and ends its run.
+    // the safe state and ends its run. The task's own token also fires if
+    // serving ends for another reason, so it runs exactly once either way.
+    let stop_control = shutdown.child_token();
     let stopping = {
-        let (control, shutdown) = (control.clone(), shutdown.clone());
+        let (control, stop) = (control.clone(), stop_control.clone());
         tokio::spawn(async move {
-            shutdown.cancelled().await;
+            stop.cancelled().await;
             control.stop_all().await;
         })
     };
@@ -183,10 +185,11 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             Ok(())
         }
     };
+    stop_control.cancel();
     if let Err(e) = stopping.await {
-        warn!(error = %e, "the control shutdown task failed");
+        warn!(error = %e, "the control shutdown task failed; stopping the sessions here");
+        control.stop_all().await;
     }
-    control.stop_all().await;
     // Streams have ended with a status. Running runs end as completed, their samples committed.
     runs.stop_all().await;
     if let Err(e) = writer.flush().await {
