@@ -33,9 +33,9 @@ struct Args {
     /// Allow a non-loopback listener without TLS and tokens.
     #[arg(long)]
     insecure: bool,
-    /// Runtime threads: 1 runs everything on one thread (lowest CPU and
-    /// latency up to ~16 subscribers on 2 cores); more spread many
-    /// subscribers' streams over cores.
+    /// Runtime threads: 1 runs everything on one thread (the lowest CPU and
+    /// latency measured on 2 cores, up to 64 subscribers; 2 threads about
+    /// doubled the CPU there); more spread connections over cores.
     #[arg(long, env = "BELLOWS_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
     threads: u16,
 }

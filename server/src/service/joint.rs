@@ -241,9 +241,8 @@ async fn receive(mut events: broadcast::Receiver<PoseEvent>) -> Received {
 ///
 /// It is polled in place by the HTTP/2 stream's own task rather than fed by
 /// a task of its own through a channel: that would cost every pose, for
-/// every subscriber, one more wake-up, task poll and queue push and pop,
-/// which `bellows-bench stream` showed as a fifth of the server's CPU
-/// beside the socket writes. hyper polls a response body only while the
+/// every subscriber, one more wake-up, task poll and queue push and pop.
+/// hyper polls a response body only while the
 /// stream's flow-control window has room, so a stuck client holds nothing
 /// back: its events age out of the broadcast and are counted as missed.
 pub struct PoseStream<M> {

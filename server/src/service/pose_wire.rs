@@ -2,7 +2,7 @@
 //! encoded once, instead of cloning and encoding the pose for each of them.
 //!
 //! Why: at 1 kHz with 16 subscribers, cloning the `Pose` and running prost
-//! over it per subscriber was about a sixth of bellowsd's CPU
+//! over it per subscriber was about a seventh of bellowsd's samples
 //! (`perf record` during `bellows-bench stream`), and that work grows with
 //! the subscribers while the pose is the same for all of them. A
 //! `StreamPoseResponse` is, on the wire, field 1 (the pose, length-delimited)
