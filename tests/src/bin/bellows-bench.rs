@@ -174,6 +174,22 @@ impl Drop for Reaped {
     }
 }
 
+/// bellowsd as its own process on 127.0.0.1:`port`, on the mock at `device`,
+/// with its database in `dir`, killed when dropped.
+fn spawn_bellowsd(bellowsd: &std::path::Path, threads: u16, port: u16, dir: &std::path::Path, device: &std::path::Path) -> Result<Reaped> {
+    let child = Command::new(bellowsd)
+        .args(["--threads", &threads.to_string(), "--listen", &format!("127.0.0.1:{port}")])
+        .arg("--db")
+        .arg(dir.join("bench.db"))
+        .arg("--device")
+        .arg(device)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .context("starting bellowsd")?;
+    Ok(Reaped(child))
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -303,18 +319,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         });
     }
     let port = free_port()?;
-    let server = Reaped(
-        Command::new(&bellowsd)
-            .args(["--threads", &server_threads.to_string(), "--listen", &format!("127.0.0.1:{port}")])
-            .arg("--db")
-            .arg(dir.join("bench.db"))
-            .arg("--device")
-            .arg(mock.link_path())
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .context("starting bellowsd")?,
-    );
+    let server = spawn_bellowsd(&bellowsd, server_threads, port, &dir, mock.link_path())?;
     // One thread by default: with the streams on one connection it has no
     // wake-ups to hand to another thread (measured at 64 subscribers: p99
     // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
@@ -629,17 +634,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
     let dir = bellows_e2e::temp_dir("bench-control");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })?;
     let port = free_port()?;
-    let server = Reaped(
-        Command::new(&bellowsd)
-            .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
-            .arg(dir.join("bench.db"))
-            .arg("--device")
-            .arg(mock.link_path())
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .context("starting bellowsd")?,
-    );
+    let server = spawn_bellowsd(&bellowsd, 1, port, &dir, mock.link_path())?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {
