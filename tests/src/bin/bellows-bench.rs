@@ -376,6 +376,10 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         }
         // Latencies.
         let written = written.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
+        // When the mock wrote the sample of pose `seq`.
+        let written_at = |seq: u64| u32::try_from(i64::try_from(seq).ok()? - offset).ok().and_then(|b| written.get(&b).copied());
+        // Microseconds from `a` to `b`, if `b` is not earlier.
+        let us = |a: SystemTime, b: SystemTime| b.duration_since(a).ok().map(|d| d.as_secs_f64() * 1e6);
         let mut lat = Vec::new();
         let mut dropped = 0u64;
         let mut received = 0usize;
@@ -386,37 +390,22 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             }
             for (seq, recv, missed, _) in sub {
                 dropped += missed;
-                if let Some(bseq) = i64::try_from(*seq).ok().and_then(|q| u32::try_from(q - offset).ok())
-                    && let Some(t) = written.get(&bseq)
-                    && let Ok(d) = recv.duration_since(*t)
-                {
-                    lat.push(d.as_secs_f64() * 1e6);
+                if let Some(d) = written_at(*seq).and_then(|t| us(t, *recv)) {
+                    lat.push(d);
                 }
             }
         }
         lat.sort_by(f64::total_cmp);
         // Where the time goes: before the estimate (device, link, pipeline) and after it (fan-out, gRPC).
-        let mut after_estimate: Vec<f64> = results
-            .iter()
-            .flatten()
-            .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
-            .collect();
+        let mut after_estimate: Vec<f64> = results.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect();
         after_estimate.sort_by(f64::total_cmp);
         // And before it: the mock's write to the pose's host time (once per pose).
-        let mut to_estimate: Vec<f64> = results
-            .first()
-            .into_iter()
-            .flatten()
-            .filter_map(|(seq, _, _, host)| {
-                let bseq = u32::try_from(i64::try_from(*seq).ok()? - offset).ok()?;
-                let d = (*host)?.duration_since(*written.get(&bseq)?).ok()?;
-                Some(d.as_secs_f64() * 1e6)
-            })
-            .collect();
+        let mut to_estimate: Vec<f64> =
+            results.first().into_iter().flatten().filter_map(|(seq, _, _, host)| us(written_at(*seq)?, (*host)?)).collect();
         to_estimate.sort_by(f64::total_cmp);
         // The baseline, with the same client code, once bellowsd has gone
-        // (so it does not share the cores with an idle pipeline; the mock
-        // goes on producing, as it did for bellowsd).
+        // (so it does not share the cores with an idle pipeline; the mock's
+        // thread goes on running, without a host to stream to).
         drop(server);
         // Started only now: its 1 kHz producer would otherwise run beside bellowsd.
         let base_port = free_port()?;
@@ -447,11 +436,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         let bw0 = Instant::now();
         let bres = subscribe_all(&burl, subscribers, connections, buntil).await?;
         let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
-        let mut blat: Vec<f64> = bres
-            .iter()
-            .flatten()
-            .filter_map(|(_, recv, _, host)| host.and_then(|h| recv.duration_since(h).ok()).map(|d| d.as_secs_f64() * 1e6))
-            .collect();
+        let mut blat: Vec<f64> = bres.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect();
         blat.sort_by(f64::total_cmp);
         anyhow::Ok(json!({
             "subscribers": subscribers,
