@@ -25,6 +25,18 @@ fn err(e: impl std::fmt::Display) -> ClientError {
     ClientError::InvalidArgument(format!("plotting: {e}"))
 }
 
+/// A panel's legend, the same on every panel: upper right, on a light box.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(chart: &mut ChartContext<'a, DB, CT>) -> Result<(), ClientError> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(err)
+}
+
 /// The cable length h a run was recorded with, from its configuration
 /// snapshot (the paper's 0.197 m if the snapshot has none).
 pub fn run_cable_length_m(run: &pb::Run) -> f64 {
@@ -161,14 +173,7 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
                 chart.draw_series(std::iter::once(Text::new(e.kind.clone(), (et, hi + pad * 0.5), ("sans-serif", 12)))).map_err(err)?;
             }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 13))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     root.present().map_err(err)?;
     Ok(())
@@ -249,14 +254,7 @@ pub fn draw_calibration(
                 .label(label)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 13))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     // The error distribution.
     const BINS: usize = 40;
