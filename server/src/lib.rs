@@ -131,17 +131,17 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     if !auth.enabled() {
         warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");
     }
-    let mut builder = tonic::transport::Server::builder().tcp_nodelay(true);
-    if let Some(tls) = &config.tls {
-        let read =
-            |p: &std::path::Path| std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e });
-        let identity = tonic::transport::Identity::from_pem(read(&tls.cert)?, read(&tls.key)?);
-        builder = builder
-            .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
-            .map_err(|e| ServerError::Config(format!("TLS: {e}")))?;
-    }
+    let tls = match &config.tls {
+        None => None,
+        Some(tls) => {
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
+            };
+            Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
+        }
+    };
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
-    let serve = builder
+    let serve = tonic::transport::Server::builder()
         .layer(auth::AuthLayer::new(auth))
         .add_service(service::pose_wire::JointServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
@@ -150,15 +150,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         .add_service(health)
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
-        // TCP_NODELAY on every accepted connection: `tcp_nodelay` above only applies to
-        // listeners tonic binds itself, and with Nagle's algorithm and delayed ACKs
-        // small pose messages wait ~10 ms (measured with bellows-bench stream).
-        .serve_with_incoming_shutdown(
-            tokio_stream::StreamExt::map(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), |accepted| {
-                accepted.map(net::CoalescingIo::new)
-            }),
-            shutdown.clone().cancelled_owned(),
-        );
+        // Our own accept loop (TLS, TCP_NODELAY, coalesced writes): see net::incoming.
+        .serve_with_incoming_shutdown(net::incoming(listener, tls), shutdown.clone().cancelled_owned());
     // Control sessions end as soon as shutdown fires, not once the
     // connections have drained: HTTP/2's graceful shutdown waits for open
     // streams, and a control client that goes on feeding the deadman would

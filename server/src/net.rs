@@ -1,15 +1,36 @@
-//! Accepted connections, as the HTTP/2 layer sees them.
+//! Accepted connections, as the HTTP/2 layer sees them: the accept loop,
+//! TLS, and the coalescing of small frames into one write.
 
 use std::io;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
-use tokio::net::TcpStream;
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::mpsc;
+use tokio_rustls::TlsAcceptor;
+use tokio_rustls::rustls;
+use tokio_rustls::rustls::pki_types::pem::PemObject as _;
+use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
+use tokio_rustls::server::TlsStream;
+use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::server::{Connected, TcpConnectInfo};
+use tracing::{debug, warn};
 
-/// An accepted TCP connection that tells h2 it takes no vectored writes,
-/// so that the small frames of many streams share one write.
+use crate::error::ServerError;
+
+/// How long a client has to finish its TLS handshake. Handshakes run
+/// concurrently, so a client that stalls in one only holds its own socket.
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The pause after an accept error that is not the peer's (a full file
+/// descriptor table, say), so that the loop does not spin while it lasts.
+const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
+
+/// An accepted connection, plain or TLS, that tells h2 it takes no vectored
+/// writes, so that the small frames of many streams share one write.
 ///
 /// Why: h2 sends a DATA frame of 256 bytes or more as a write of its own
 /// when the socket takes vectored writes, and a pose message is about
@@ -19,33 +40,67 @@ use tonic::transport::server::{Connected, TcpConnectInfo};
 /// trip through the TCP stack, about 6 µs of bellowsd's CPU on loopback
 /// here). A connection with one stream writes the same bytes either way;
 /// the copy costs far less than the write it saves.
+///
+/// Under TLS the same holds one layer up: tokio-rustls takes vectored
+/// writes, so with tonic's own TLS every pose of every stream became a TLS
+/// record and a socket write of its own. Here h2 hands rustls one buffer
+/// per sample, which becomes one write of a few records of up to 16 KiB.
 #[derive(Debug)]
-pub struct CoalescingIo(TcpStream);
+pub struct CoalescingIo(Transport);
+
+#[derive(Debug)]
+enum Transport {
+    Tcp(TcpStream),
+    // Boxed: a rustls connection is a few hundred bytes beside a TcpStream's few.
+    Tls(Box<TlsStream<TcpStream>>),
+}
 
 impl CoalescingIo {
-    /// Wraps an accepted connection.
+    /// Wraps an accepted plain-text connection.
     pub fn new(stream: TcpStream) -> Self {
-        CoalescingIo(stream)
+        CoalescingIo(Transport::Tcp(stream))
+    }
+
+    /// Wraps a connection whose TLS handshake has completed.
+    pub fn tls(stream: TlsStream<TcpStream>) -> Self {
+        CoalescingIo(Transport::Tls(Box::new(stream)))
+    }
+
+    /// Whether the connection is TLS.
+    pub fn is_tls(&self) -> bool {
+        matches!(self.0, Transport::Tls(_))
     }
 }
 
 impl AsyncRead for CoalescingIo {
-    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.0).poll_read(cx, buf)
+    fn poll_read(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        match &mut self.get_mut().0 {
+            Transport::Tcp(s) => Pin::new(s).poll_read(cx, buf),
+            Transport::Tls(s) => Pin::new(s.as_mut()).poll_read(cx, buf),
+        }
     }
 }
 
 impl AsyncWrite for CoalescingIo {
-    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.0).poll_write(cx, buf)
+    fn poll_write(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
+        match &mut self.get_mut().0 {
+            Transport::Tcp(s) => Pin::new(s).poll_write(cx, buf),
+            Transport::Tls(s) => Pin::new(s.as_mut()).poll_write(cx, buf),
+        }
     }
 
-    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.0).poll_flush(cx)
+    fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        match &mut self.get_mut().0 {
+            Transport::Tcp(s) => Pin::new(s).poll_flush(cx),
+            Transport::Tls(s) => Pin::new(s.as_mut()).poll_flush(cx),
+        }
     }
 
-    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.0).poll_shutdown(cx)
+    fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        match &mut self.get_mut().0 {
+            Transport::Tcp(s) => Pin::new(s).poll_shutdown(cx),
+            Transport::Tls(s) => Pin::new(s.as_mut()).poll_shutdown(cx),
+        }
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -57,8 +112,107 @@ impl Connected for CoalescingIo {
     type ConnectInfo = TcpConnectInfo;
 
     fn connect_info(&self) -> TcpConnectInfo {
-        self.0.connect_info()
+        match &self.0 {
+            Transport::Tcp(s) => s.connect_info(),
+            Transport::Tls(s) => s.get_ref().0.connect_info(),
+        }
     }
+}
+
+/// A TLS acceptor for `cert_pem` (the chain, leaf first) and `key_pem`
+/// (PKCS#8, PKCS#1 or SEC1), offering HTTP/2 only, as gRPC needs.
+///
+/// The crypto provider is named (ring, the one tonic is built with) rather
+/// than taken from the process default, which is ambiguous, and a panic,
+/// when more than one provider is compiled in.
+// rustls 0.23.48 deprecates ring's provider for its lack of post-quantum key
+// exchange; that needs aws-lc-rs, a C and CMake build, and tonic's clients
+// here speak ring's suites (X25519, P-256, P-384).
+#[allow(deprecated)]
+pub fn tls_acceptor(cert_pem: &[u8], key_pem: &[u8]) -> Result<TlsAcceptor, ServerError> {
+    let tls = |m: String| ServerError::Config(format!("TLS: {m}"));
+    let chain =
+        CertificateDer::pem_slice_iter(cert_pem).collect::<Result<Vec<_>, _>>().map_err(|e| tls(format!("the certificate file: {e}")))?;
+    if chain.is_empty() {
+        return Err(tls("the certificate file holds no PEM certificate".into()));
+    }
+    let key = PrivateKeyDer::from_pem_slice(key_pem).map_err(|e| tls(format!("the key file: {e}")))?;
+    let mut config = rustls::ServerConfig::builder_with_provider(Arc::new(rustls::crypto::ring::default_provider()))
+        .with_safe_default_protocol_versions()
+        .map_err(|e| tls(e.to_string()))?
+        .with_no_client_auth()
+        .with_single_cert(chain, key)
+        .map_err(|e| tls(format!("the certificate and key: {e}")))?;
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    Ok(TlsAcceptor::from(Arc::new(config)))
+}
+
+/// The connections accepted on `listener`, with TCP_NODELAY set and, given
+/// an acceptor, their TLS handshakes done, as a stream for tonic's
+/// `serve_with_incoming`.
+///
+/// Why not tonic's own accept loop: its connections cannot be wrapped after
+/// its TLS layer (see [`CoalescingIo`]), and it ends serving on an accept
+/// error such as a full file descriptor table, where a server should log it
+/// and go on. The stream never yields an error. The loop ends when the
+/// stream is dropped, which closes the listener.
+pub fn incoming(listener: TcpListener, tls: Option<TlsAcceptor>) -> ReceiverStream<io::Result<CoalescingIo>> {
+    let (tx, rx) = mpsc::channel(16);
+    tokio::spawn(accept_loop(listener, tls, tx));
+    ReceiverStream::new(rx)
+}
+
+async fn accept_loop(listener: TcpListener, tls: Option<TlsAcceptor>, tx: mpsc::Sender<io::Result<CoalescingIo>>) {
+    loop {
+        let accepted = tokio::select! {
+            () = tx.closed() => return,
+            a = listener.accept() => a,
+        };
+        let (tcp, peer) = match accepted {
+            Ok(a) => a,
+            Err(e) if is_the_peers(&e) => {
+                debug!(error = %e, "a connection was lost before it was accepted");
+                continue;
+            }
+            Err(e) => {
+                warn!(error = %e, "could not accept a connection; retrying");
+                tokio::select! {
+                    () = tx.closed() => return,
+                    () = tokio::time::sleep(ACCEPT_BACKOFF) => continue,
+                }
+            }
+        };
+        // TCP_NODELAY on every connection: with Nagle's algorithm and delayed
+        // ACKs small pose messages wait ~10 ms (measured with bellows-bench stream).
+        if let Err(e) = tcp.set_nodelay(true) {
+            debug!(%peer, error = %e, "could not set TCP_NODELAY");
+        }
+        let Some(acceptor) = &tls else {
+            if tx.send(Ok(CoalescingIo::new(tcp))).await.is_err() {
+                return;
+            }
+            continue;
+        };
+        let (acceptor, tx) = (acceptor.clone(), tx.clone());
+        tokio::spawn(async move {
+            match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
+                Ok(Ok(stream)) => {
+                    // A send error means serving has ended; the connection is dropped.
+                    let _ = tx.send(Ok(CoalescingIo::tls(stream))).await;
+                }
+                Ok(Err(e)) => debug!(%peer, error = %e, "TLS handshake failed"),
+                Err(_) => debug!(%peer, after = ?HANDSHAKE_TIMEOUT, "TLS handshake timed out"),
+            }
+        });
+    }
+}
+
+/// Accept errors that concern one connection only.
+fn is_the_peers(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::ConnectionAborted | io::ErrorKind::ConnectionReset | io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock
+    )
 }
 
 #[cfg(test)]
@@ -89,5 +243,99 @@ mod tests {
         let (reply, client_addr) = client.await.expect("client");
         assert_eq!(&reply, b"pong");
         assert_eq!(io.connect_info().remote_addr(), Some(client_addr));
+    }
+
+    fn certificate() -> (String, String) {
+        let c = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("self-signed certificate");
+        (c.cert.pem(), c.signing_key.serialize_pem())
+    }
+
+    #[allow(deprecated)] // ring's provider: see tls_acceptor
+    fn connector(cert_pem: &str) -> tokio_rustls::TlsConnector {
+        let mut roots = rustls::RootCertStore::empty();
+        for c in CertificateDer::pem_slice_iter(cert_pem.as_bytes()) {
+            roots.add(c.expect("certificate")).expect("root");
+        }
+        let mut config = rustls::ClientConfig::builder_with_provider(Arc::new(rustls::crypto::ring::default_provider()))
+            .with_safe_default_protocol_versions()
+            .expect("versions")
+            .with_root_certificates(roots)
+            .with_no_client_auth();
+        config.alpn_protocols = vec![b"h2".to_vec()];
+        tokio_rustls::TlsConnector::from(Arc::new(config))
+    }
+
+    #[tokio::test]
+    async fn a_stalled_tls_handshake_does_not_hold_up_the_next_client() {
+        use tokio_stream::StreamExt as _;
+        let (cert, key) = certificate();
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let mut conns = incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor")));
+        // Connects and never says a word: its handshake waits for HANDSHAKE_TIMEOUT.
+        let _stalled = TcpStream::connect(addr).await.expect("connect");
+        let client = tokio::spawn(async move {
+            let tcp = TcpStream::connect(addr).await.expect("connect");
+            let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
+            let mut tls = connector(&cert).connect(name, tcp).await.expect("handshake");
+            assert_eq!(tls.get_ref().1.alpn_protocol(), Some(&b"h2"[..]), "gRPC needs HTTP/2 negotiated");
+            tls.write_all(b"ping").await.expect("write");
+            let mut got = [0u8; 4];
+            tls.read_exact(&mut got).await.expect("read");
+            got
+        });
+        let next = tokio::time::timeout(Duration::from_secs(5), conns.next()).await.expect("the second client is not held up");
+        let mut io = next.expect("a connection").expect("no error is ever yielded");
+        assert!(io.is_tls());
+        assert!(!io.is_write_vectored(), "h2 must see no vectored writes under TLS either");
+        let mut got = [0u8; 4];
+        io.read_exact(&mut got).await.expect("read");
+        assert_eq!(&got, b"ping");
+        io.write_all(b"pong").await.expect("write");
+        io.flush().await.expect("flush");
+        assert_eq!(&client.await.expect("client"), b"pong");
+    }
+
+    #[tokio::test]
+    async fn a_failed_handshake_is_dropped_and_serving_goes_on() {
+        use tokio_stream::StreamExt as _;
+        let (cert, key) = certificate();
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let mut conns = incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor")));
+        // Plain HTTP/2 against the TLS port: the handshake fails and nothing is yielded for it.
+        let mut plain = TcpStream::connect(addr).await.expect("connect");
+        plain.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").await.expect("write");
+        let mut rest = Vec::new();
+        let _ = tokio::time::timeout(Duration::from_secs(5), plain.read_to_end(&mut rest)).await.expect("the server hangs up");
+        let tcp = TcpStream::connect(addr).await.expect("connect");
+        let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
+        let _tls = connector(&cert).connect(name, tcp).await.expect("handshake");
+        let io = tokio::time::timeout(Duration::from_secs(5), conns.next()).await.expect("served").expect("a connection").expect("ok");
+        assert!(io.is_tls());
+    }
+
+    #[tokio::test]
+    async fn the_listener_closes_when_serving_drops_the_stream() {
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        drop(incoming(listener, None));
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+        while TcpStream::connect(addr).await.is_ok() {
+            assert!(tokio::time::Instant::now() < deadline, "the listener is still open");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
+    #[test]
+    fn bad_tls_files_are_named() {
+        let (cert, key) = certificate();
+        let err = |c: &str, k: &str| tls_acceptor(c.as_bytes(), k.as_bytes()).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err("", &key).contains("holds no PEM certificate"), "{}", err("", &key));
+        assert!(err(&cert, "not a key").contains("the key file"), "{}", err(&cert, "not a key"));
+        assert!(err(&cert, &cert).contains("the key file"), "{}", err(&cert, &cert));
+        let other = certificate().1;
+        assert!(err(&cert, &other).contains("the certificate and key"), "{}", err(&cert, &other));
+        assert!(tls_acceptor(cert.as_bytes(), key.as_bytes()).is_ok());
     }
 }
