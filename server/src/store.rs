@@ -113,6 +113,9 @@ pub struct Run {
     pub samples_lost: i64,
     /// Samples the writer could not keep.
     pub writer_lost: i64,
+    /// The error summaries kept for the run, if they cover its present
+    /// sample count (see [`Store::save_run_summary`]).
+    pub summary: Option<RunSummary>,
 }
 
 impl Run {
@@ -137,12 +140,27 @@ fn run_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<Run, StoreError> {
         sample_count: r.try_get("sample_count")?,
         samples_lost: r.try_get("samples_lost")?,
         writer_lost: r.try_get("writer_lost")?,
+        summary: kept_summary(r)?,
     })
+}
+
+/// A row's kept summaries, unless samples were committed after they were computed.
+fn kept_summary(r: &sqlx::sqlite::SqliteRow) -> Result<Option<RunSummary>, StoreError> {
+    let covers: Option<i64> = r.try_get("summary_sample_count")?;
+    if covers != Some(r.try_get("sample_count")?) {
+        return Ok(None);
+    }
+    Ok(Some(RunSummary {
+        imu_rms_deg: r.try_get("summary_imu_rms_deg")?,
+        imu_samples: r.try_get::<Option<i64>, _>("summary_imu_samples")?.unwrap_or(0),
+        tracking_rms_deg: r.try_get("summary_tracking_rms_deg")?,
+        controlled_samples: r.try_get::<Option<i64>, _>("summary_controlled_samples")?.unwrap_or(0),
+    }))
 }
 
 /// A run's error summaries over its samples (GetRun's `rms_imu_error_deg`
 /// and `rms_tracking_error_deg`, with the samples each covers).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct RunSummary {
     /// RMS angle between the estimate's tip axis and the IMU's, degrees.
     pub imu_rms_deg: Option<f64>,
@@ -297,26 +315,8 @@ impl Store {
         rows.iter().map(run_from_row).collect()
     }
 
-    /// The run's kept error summaries, if they cover exactly `sample_count` samples.
-    pub async fn run_summary(&self, run_id: i64, sample_count: i64) -> Result<Option<RunSummary>, StoreError> {
-        let row = sqlx::query(
-            "SELECT summary_imu_rms_deg, summary_imu_samples, summary_tracking_rms_deg, summary_controlled_samples \
-             FROM runs WHERE run_id = ? AND summary_sample_count = ?",
-        )
-        .bind(run_id)
-        .bind(sample_count)
-        .fetch_optional(&self.pool)
-        .await?;
-        let Some(r) = row else { return Ok(None) };
-        Ok(Some(RunSummary {
-            imu_rms_deg: r.try_get("summary_imu_rms_deg")?,
-            imu_samples: r.try_get::<Option<i64>, _>("summary_imu_samples")?.unwrap_or(0),
-            tracking_rms_deg: r.try_get("summary_tracking_rms_deg")?,
-            controlled_samples: r.try_get::<Option<i64>, _>("summary_controlled_samples")?.unwrap_or(0),
-        }))
-    }
-
     /// Keeps a run's error summaries, computed over `sample_count` samples.
+    /// [`Run::summary`] has them for as long as the run has that many.
     pub async fn save_run_summary(&self, run_id: i64, sample_count: i64, s: &RunSummary) -> Result<(), StoreError> {
         sqlx::query(
             "UPDATE runs SET summary_sample_count = ?, summary_imu_rms_deg = ?, summary_imu_samples = ?, \

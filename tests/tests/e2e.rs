@@ -465,6 +465,14 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
     };
     let by_label = list(pb::ListRunsRequest { label: "first".into(), ..Default::default() }).await.expect("lists");
     assert_eq!(by_label.runs.iter().map(|r| r.run_id).collect::<Vec<_>>(), vec![a.run_id]);
+    // The first run's summaries were computed by its GetRun and kept, so the
+    // listing has them without reading a sample; the second's were never asked for.
+    let listed = list(pb::ListRunsRequest::default()).await.expect("lists");
+    let find = |id: i64| listed.runs.iter().find(|r| r.run_id == id).expect("listed");
+    let (la, lb) = (find(a.run_id), find(b.run_id));
+    assert!(la.has_error_summary, "{la:?}");
+    assert_eq!((la.rms_imu_error_deg, la.imu_samples), (summary.rms_imu_error_deg, summary.imu_samples));
+    assert!(!lb.has_error_summary && lb.rms_imu_error_deg.is_none() && lb.imu_samples == 0, "{lb:?}");
     let p1 = list(pb::ListRunsRequest { page_size: 1, ..Default::default() }).await.expect("lists");
     assert_eq!(p1.runs[0].run_id, b.run_id);
     let p2 = list(pb::ListRunsRequest { page_size: 1, page_token: p1.next_page_token.clone(), ..Default::default() }).await.expect("lists");

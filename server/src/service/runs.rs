@@ -63,10 +63,11 @@ pub fn run_to_proto(r: &Run) -> pb::Run {
         samples_lost: r.samples_lost,
         writer_lost: r.writer_lost,
         duration_s: (end - r.started_at_us) as f64 * 1e-6,
-        rms_imu_error_deg: None,
-        imu_samples: 0,
-        rms_tracking_error_deg: None,
-        controlled_samples: 0,
+        rms_imu_error_deg: r.summary.and_then(|s| s.imu_rms_deg),
+        imu_samples: r.summary.map_or(0, |s| s.imu_samples),
+        rms_tracking_error_deg: r.summary.and_then(|s| s.tracking_rms_deg),
+        controlled_samples: r.summary.map_or(0, |s| s.controlled_samples),
+        has_error_summary: r.summary.is_some(),
     }
 }
 
@@ -115,7 +116,7 @@ async fn summary(store: &Store, run: &Run) -> Result<RunSummary, ServerError> {
     if run.state == RunState::Running {
         return summarise(store, run).await;
     }
-    if let Some(kept) = store.run_summary(run.run_id, run.sample_count).await? {
+    if let Some(kept) = run.summary {
         return Ok(kept);
     }
     let sum = summarise(store, run).await?;
@@ -260,6 +261,7 @@ impl RunService for RunApi {
         let sum = summary(&self.store, &run).await?;
         (p.rms_imu_error_deg, p.imu_samples) = (sum.imu_rms_deg, sum.imu_samples);
         (p.rms_tracking_error_deg, p.controlled_samples) = (sum.tracking_rms_deg, sum.controlled_samples);
+        p.has_error_summary = true;
         Ok(Response::new(pb::GetRunResponse { run: Some(p), events }))
     }
 

@@ -175,7 +175,7 @@ async fn migrating_an_existing_database_keeps_its_runs() {
     assert_eq!(store.get_calibration("joint0", 1).await.expect("still there").document, "{\"v\": 1}");
     // The old run has no kept summaries until they are computed.
     let old = runs[0].run_id;
-    assert_eq!(store.run_summary(old, 0).await.expect("reads"), None);
+    assert_eq!(store.get_run(old).await.expect("reads").summary, None);
 }
 
 #[tokio::test]
@@ -184,9 +184,14 @@ async fn kept_run_summaries_hold_only_for_the_samples_they_cover() {
     let store = Store::open(&temp_db("summary")).await.expect("opens");
     let run = store.start_run("joint0", "hold", "", "ada", "model-default", "{}").await.expect("run");
     let sum = RunSummary { imu_rms_deg: Some(1.25), imu_samples: 900, tracking_rms_deg: None, controlled_samples: 0 };
-    store.save_run_summary(run, 1000, &sum).await.expect("keeps");
-    assert_eq!(store.run_summary(run, 1000).await.expect("reads"), Some(sum));
-    // More samples committed since: the kept figures are stale and not returned.
-    assert_eq!(store.run_summary(run, 1001).await.expect("reads"), None);
-    assert_eq!(store.run_summary(run + 1, 1000).await.expect("reads"), None, "another run has none");
+    let other = store.start_run("joint0", "other", "", "ada", "model-default", "{}").await.expect("run");
+    let present = store.get_run(run).await.expect("reads").sample_count;
+    store.save_run_summary(run, present, &sum).await.expect("keeps");
+    assert_eq!(store.get_run(run).await.expect("reads").summary, Some(sum));
+    let listed = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
+    let summaries: Vec<_> = listed.iter().map(|r| (r.run_id, r.summary)).collect();
+    assert_eq!(summaries, vec![(other, None), (run, Some(sum))], "listing has them too, and only for the run they belong to");
+    // Computed over other samples than the run has now (samples committed since): stale, not returned.
+    store.save_run_summary(run, present + 1000, &sum).await.expect("keeps");
+    assert_eq!(store.get_run(run).await.expect("reads").summary, None);
 }

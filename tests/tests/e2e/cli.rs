@@ -51,8 +51,16 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
     let runs = ok_json(&url, &["runs", "list", "--json"]);
     let run = runs.as_array().expect("array").iter().find(|r| r["label"] == "bellows control hold").expect("the session's run").clone();
     let id = run["run_id"].as_i64().expect("id").to_string();
+    assert!(run.get("controlled_samples").is_none(), "not computed yet, so left out rather than 0: {run}");
     let shown = ok_json(&url, &["runs", "show", &id, "--json"]);
     assert!(shown["controlled_samples"].as_i64().expect("count") > 0, "{shown}");
+    // `show` computed the summaries and the server kept them: the listing now has them.
+    let runs = ok_json(&url, &["runs", "list", "--json"]);
+    let run = runs.as_array().expect("array").iter().find(|r| r["run_id"] == run["run_id"]).expect("listed").clone();
+    assert_eq!(run["controlled_samples"], shown["controlled_samples"], "{run}");
+    assert_eq!(run["rms_tracking_error_deg"], shown["rms_tracking_error_deg"], "{run}");
+    let table = bellows(&url, &["runs", "list"]);
+    assert!(String::from_utf8_lossy(&table.stdout).contains("tracking"), "{}", String::from_utf8_lossy(&table.stdout));
     let re = ok_json(&url, &["runs", "reestimate", &id, "--calibration", "0", "--json"]);
     assert!(re["samples"].as_i64().expect("samples") > 0 && re["rms_difference_deg"].as_f64().is_some(), "{re}");
     let png = dir.join("run.png");

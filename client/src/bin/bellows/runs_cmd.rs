@@ -119,10 +119,13 @@ pub struct ListArgs {
 }
 
 /// A run as JSON. ListRuns does not compute the error summaries (GetRun
-/// does), so a listed run leaves them out rather than show zeros.
+/// does) but passes on those a GetRun kept, so a listed run without them
+/// leaves them out rather than show zeros.
 fn listed_json(r: &pb::Run) -> serde_json::Value {
     let mut j = run_json(r);
-    if let Some(o) = j.as_object_mut() {
+    if let Some(o) = j.as_object_mut()
+        && !r.has_error_summary
+    {
         for k in ["rms_imu_error_deg", "imu_samples", "rms_tracking_error_deg", "controlled_samples"] {
             o.remove(k);
         }
@@ -197,17 +200,28 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
             if a.json {
                 println!("{}", serde_json::Value::Array(all.iter().map(listed_json).collect()));
             } else {
-                println!("{:>6} {:<10} {:<20} {:<12} {:>9} {:>10}", "run", "joint", "label", "state", "samples", "duration");
+                println!(
+                    "{:>6} {:<10} {:<20} {:<12} {:>9} {:>10} {:>8} {:>9}",
+                    "run", "joint", "label", "state", "samples", "duration", "vs IMU", "tracking"
+                );
                 for r in &all {
                     let j = run_json(r);
+                    // Blank where ListRuns has no kept summary (`runs show` computes it); "–" where there is none to have.
+                    let deg = |v: Option<f64>| match v {
+                        Some(d) => format!("{d:.2}°"),
+                        None if r.has_error_summary => "–".to_string(),
+                        None => String::new(),
+                    };
                     println!(
-                        "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s",
+                        "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s {:>8} {:>9}",
                         r.run_id,
                         r.joint,
                         r.label,
                         j["state"].as_str().unwrap_or(""),
                         r.sample_count,
-                        r.duration_s
+                        r.duration_s,
+                        deg(r.rms_imu_error_deg),
+                        deg(r.rms_tracking_error_deg),
                     );
                 }
             }
