@@ -1,6 +1,6 @@
 //! `bellows-bench`: end-to-end figures of the whole system.
 //!
-//! `stream [--subscribers N] [--rate HZ] [--seconds S] [--connections C] --json`:
+//! `stream [--subscribers N] [--rate HZ] [--seconds S] [--connections C] [--tls] --json`:
 //! latency from the mock writing a sample's frame to its pty to a gRPC
 //! client receiving that sample's pose, over N concurrent pose subscribers
 //! (on one HTTP/2 connection by default; `--connections 0` gives each its
@@ -10,7 +10,12 @@
 //! sequence numbers to bridge sample numbers. The baseline is the same
 //! client against a minimal tonic server that forwards a prebuilt pose at
 //! the same rate without any work (`baseline-server`), measured after
-//! bellowsd has stopped.
+//! bellowsd has stopped. With `--tls` both serve TLS with a certificate made
+//! for the run, the baseline through tonic's own TLS.
+//!
+//! The floors under `stream`'s latency tail: `pty` (the pseudo-terminal
+//! path alone) and `stall` (how long the machine keeps a thread that never
+//! blocks off its CPU).
 
 use std::collections::HashMap;
 use std::process::{Child, Command, Stdio};
@@ -55,6 +60,10 @@ enum Cmd {
         /// subscriber).
         #[arg(long, default_value_t = 1)]
         connections: usize,
+        /// Serve and connect over TLS, with a certificate made for the run
+        /// (the baseline then uses tonic's own TLS).
+        #[arg(long)]
+        tls: bool,
     },
     /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
     Ingest {
@@ -100,6 +109,22 @@ enum Cmd {
         #[command(flatten)]
         run: RateRun,
     },
+    /// The machine's own stalls: threads that never block, one per CPU by
+    /// default, each timing the gaps in its own run. A gap is time the
+    /// thread was kept off its CPU, by the kernel or, on a virtual machine,
+    /// by the host. Run it with nothing else running: it is the floor under
+    /// every latency tail the other benches report.
+    Stall {
+        /// Spinning threads (0: one per CPU).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Seconds to spin.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// A minimal tonic server forwarding a prebuilt pose at a rate (the baseline; used by `stream`).
     BaselineServer {
         /// Address to listen on.
@@ -111,6 +136,12 @@ enum Cmd {
         /// Runtime worker threads, as bellowsd's --threads (1: single-threaded).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Serve TLS with this certificate (PEM; with --tls-key).
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<std::path::PathBuf>,
+        /// The certificate's key (PEM).
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<std::path::PathBuf>,
     },
 }
 
@@ -130,12 +161,16 @@ struct RateRun {
 
 fn main() -> Result<()> {
     match Args::parse().cmd {
-        Cmd::Stream { subscribers, run: RateRun { rate, seconds, json }, server_threads, client_threads, connections } => {
+        Cmd::Stream { subscribers, run: RateRun { rate, seconds, json }, server_threads, client_threads, connections, tls } => {
             let connections = if connections == 0 { subscribers } else { connections.min(subscribers) };
-            stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections }, json)
+            stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls }, json)
         }
-        Cmd::BaselineServer { listen, rate, threads } => baseline_server(listen, rate, threads),
+        Cmd::BaselineServer { listen, rate, threads, tls_cert, tls_key } => {
+            let tls = tls_cert.zip(tls_key);
+            baseline_server(listen, rate, threads, tls.as_ref().map(|(c, k)| (c.as_path(), k.as_path())))
+        }
         Cmd::Pty { run: RateRun { rate, seconds, json } } => pty(rate, seconds, json),
+        Cmd::Stall { threads, seconds, json } => stall(threads, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
@@ -176,8 +211,22 @@ impl Drop for Reaped {
 
 /// bellowsd as its own process on 127.0.0.1:`port`, on the mock at `device`,
 /// with its database in `dir`, killed when dropped.
-fn spawn_bellowsd(bellowsd: &std::path::Path, threads: u16, port: u16, dir: &std::path::Path, device: &std::path::Path) -> Result<Reaped> {
-    let child = Command::new(bellowsd)
+/// `config`, if given, is written to `dir` and passed as `--config`.
+fn spawn_bellowsd(
+    bellowsd: &std::path::Path,
+    threads: u16,
+    port: u16,
+    dir: &std::path::Path,
+    device: &std::path::Path,
+    config: Option<&str>,
+) -> Result<Reaped> {
+    let mut cmd = Command::new(bellowsd);
+    if let Some(toml) = config {
+        let path = dir.join("bellowsd.toml");
+        std::fs::write(&path, toml)?;
+        cmd.arg("--config").arg(path);
+    }
+    let child = cmd
         .args(["--threads", &threads.to_string(), "--listen", &format!("127.0.0.1:{port}")])
         .arg("--db")
         .arg(dir.join("bench.db"))
@@ -224,13 +273,14 @@ struct LightPose {
 /// (sequence, receive time, missed, server host time) until `until`.
 async fn subscribe_all(
     url: &str,
+    opts: &bellows_client::ConnectOptions,
     n: usize,
     connections: usize,
     until: Instant,
 ) -> Result<Vec<Vec<(u64, SystemTime, u64, Option<SystemTime>)>>> {
     let mut channels = Vec::new();
     for _ in 0..connections.max(1) {
-        channels.push(Client::connect(url).await?.channel());
+        channels.push(Client::connect_with(url, opts).await?.channel());
     }
     let mut tasks = Vec::new();
     for i in 0..n {
@@ -288,10 +338,11 @@ struct StreamBench {
     server_threads: u16,
     client_threads: usize,
     connections: usize,
+    tls: bool,
 }
 
 fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
-    let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections } = *b;
+    let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls } = *b;
     let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
     if !valid {
         bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
@@ -318,8 +369,26 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             }
         });
     }
+    // TLS: a certificate for "localhost", made for this run, for bellowsd and the baseline alike.
+    let tls_files = tls.then(|| (dir.join("cert.pem"), dir.join("key.pem")));
+    let (opts, config, scheme) = if let Some((cert, key)) = &tls_files {
+        let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()])?;
+        std::fs::write(cert, certified.cert.pem())?;
+        std::fs::write(key, certified.signing_key.serialize_pem())?;
+        // JSON's string escapes are TOML's.
+        let toml_str = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy());
+        let config = format!("[tls]\ncert = {}\nkey = {}\n", toml_str(cert)?, toml_str(key)?);
+        let opts = bellows_client::ConnectOptions {
+            tls_ca_pem: Some(certified.cert.pem().into_bytes()),
+            tls_domain: Some("localhost".into()),
+            ..Default::default()
+        };
+        (opts, Some(config), "https")
+    } else {
+        (bellows_client::ConnectOptions::default(), None, "http")
+    };
     let port = free_port()?;
-    let server = spawn_bellowsd(&bellowsd, server_threads, port, &dir, mock.link_path())?;
+    let server = spawn_bellowsd(&bellowsd, server_threads, port, &dir, mock.link_path(), config.as_deref())?;
     // One thread by default: with the streams on one connection it has no
     // wake-ups to hand to another thread (measured at 64 subscribers: p99
     // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
@@ -329,11 +398,11 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
     } else {
         tokio::runtime::Builder::new_multi_thread().worker_threads(client_threads).enable_all().build()?
     };
-    let url = format!("http://127.0.0.1:{port}");
+    let url = format!("{scheme}://127.0.0.1:{port}");
     let report = rt.block_on(async move {
         let c = bellows_e2e::eventually(20, || {
-            let url = url.clone();
-            async move { Client::connect(&url).await.ok() }
+            let (url, opts) = (url.clone(), opts.clone());
+            async move { Client::connect_with(&url, &opts).await.ok() }
         })
         .await;
         // Stress mode converts at every poll; the link polls at twice the set rate.
@@ -367,7 +436,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         let pid = server.0.id();
         let cpu0 = cpu_seconds(pid)?;
         let w0 = Instant::now();
-        let results = subscribe_all(&url, subscribers, connections, until).await?;
+        let results = subscribe_all(&url, &opts, subscribers, connections, until).await?;
         let wall = w0.elapsed().as_secs_f64();
         let cpu = cpu_seconds(pid)? - cpu0;
         let offset_after = raw_offset(&c).await?;
@@ -409,32 +478,31 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         drop(server);
         // Started only now: its 1 kHz producer would otherwise run beside bellowsd.
         let base_port = free_port()?;
-        let baseline = Reaped(
-            Command::new(&me)
-                .args([
-                    "baseline-server",
-                    "--listen",
-                    &format!("127.0.0.1:{base_port}"),
-                    "--rate",
-                    &rate.to_string(),
-                    "--threads",
-                    &server_threads.to_string(),
-                ])
-                .stdout(Stdio::null())
-                .spawn()
-                .context("starting the baseline server")?,
-        );
+        let mut baseline = Command::new(&me);
+        baseline.args([
+            "baseline-server",
+            "--listen",
+            &format!("127.0.0.1:{base_port}"),
+            "--rate",
+            &rate.to_string(),
+            "--threads",
+            &server_threads.to_string(),
+        ]);
+        if let Some((cert, key)) = &tls_files {
+            baseline.arg("--tls-cert").arg(cert).arg("--tls-key").arg(key);
+        }
+        let baseline = Reaped(baseline.stdout(Stdio::null()).spawn().context("starting the baseline server")?);
         let baseline_pid = baseline.0.id();
-        let burl = format!("http://127.0.0.1:{base_port}");
+        let burl = format!("{scheme}://127.0.0.1:{base_port}");
         bellows_e2e::eventually(20, || {
-            let u = burl.clone();
-            async move { Client::connect(&u).await.ok() }
+            let (u, opts) = (burl.clone(), opts.clone());
+            async move { Client::connect_with(&u, &opts).await.ok() }
         })
         .await;
         let buntil = Instant::now() + Duration::from_secs_f64(seconds.min(5.0));
         let bcpu0 = cpu_seconds(baseline_pid)?;
         let bw0 = Instant::now();
-        let bres = subscribe_all(&burl, subscribers, connections, buntil).await?;
+        let bres = subscribe_all(&burl, &opts, subscribers, connections, buntil).await?;
         let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
         let mut blat: Vec<f64> = bres.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect();
         blat.sort_by(f64::total_cmp);
@@ -443,6 +511,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "server_threads": server_threads,
             "client_threads": client_threads,
             "connections": connections,
+            "tls": tls,
             "rate_hz": received as f64 / subscribers as f64 / wall,
             "p50_us": percentile(&lat, 0.5),
             "p99_us": percentile(&lat, 0.99),
@@ -519,6 +588,51 @@ fn pty(rate: f64, seconds: f64, json_out: bool) -> Result<()> {
         "p99_us": percentile(&lat, 0.99),
         "p999_us": percentile(&lat, 0.999),
         "max_us": lat.last().copied().unwrap_or(f64::NAN),
+    });
+    print_report(&report, json_out)
+}
+
+fn stall(threads: usize, seconds: f64, json_out: bool) -> Result<()> {
+    if !(seconds > 0.0 && seconds <= 3600.0) {
+        bail!("--seconds must be in (0, 3600]");
+    }
+    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, usize::from) } else { threads };
+    let run = Duration::from_secs_f64(seconds);
+    // Gaps of 50 µs or more are kept: shorter ones are interrupts and the
+    // clock read itself, and are counted only in the total.
+    let spin = move || {
+        let start = Instant::now();
+        let (mut last, mut gaps) = (start, Vec::new());
+        loop {
+            let now = Instant::now();
+            let gap = now - last;
+            if gap >= Duration::from_micros(50) {
+                gaps.push(gap.as_secs_f64() * 1e6);
+            }
+            last = now;
+            if now - start >= run {
+                return gaps;
+            }
+        }
+    };
+    let handles: Vec<_> = (0..threads).map(|_| std::thread::spawn(spin)).collect();
+    let mut gaps = Vec::new();
+    for h in handles {
+        gaps.extend(h.join().map_err(|_| anyhow::anyhow!("a spinning thread panicked"))?);
+    }
+    gaps.sort_by(f64::total_cmp);
+    let over = |us: f64| gaps.iter().filter(|&&g| g > us).count();
+    let thread_seconds = threads as f64 * seconds;
+    let report = json!({
+        "threads": threads,
+        "seconds": seconds,
+        "gaps_over_100us_per_s": over(100.0) as f64 / thread_seconds,
+        "gaps_over_1ms_per_s": over(1000.0) as f64 / thread_seconds,
+        "gaps_over_1ms": over(1000.0),
+        "gaps_over_2ms": over(2000.0),
+        "gaps_over_5ms": over(5000.0),
+        "max_gap_us": gaps.last().copied().unwrap_or(0.0),
+        "stalled_percent": gaps.iter().sum::<f64>() / 1e6 / thread_seconds * 100.0,
     });
     print_report(&report, json_out)
 }
@@ -619,7 +733,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
     let dir = bellows_e2e::temp_dir("bench-control");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })?;
     let port = free_port()?;
-    let server = spawn_bellowsd(&bellowsd, 1, port, &dir, mock.link_path())?;
+    let server = spawn_bellowsd(&bellowsd, 1, port, &dir, mock.link_path(), None)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {
@@ -632,7 +746,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
         let until = Instant::now() + Duration::from_secs_f64(seconds + 1.0);
         let subs = tokio::spawn({
             let url = url.clone();
-            async move { subscribe_all(&url, subscribers, subscribers, until).await }
+            async move { subscribe_all(&url, &bellows_client::ConnectOptions::default(), subscribers, subscribers, until).await }
         });
         tokio::time::sleep(Duration::from_millis(500)).await;
         let mut s = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "bench control").await?;
@@ -689,7 +803,12 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
 /// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
 /// with the send time in host_time, through a broadcast and per-subscriber
 /// forwarders — the shape of a bare tonic fan-out, with no estimation.
-fn baseline_server(listen: std::net::SocketAddr, rate: f64, threads: usize) -> Result<()> {
+fn baseline_server(
+    listen: std::net::SocketAddr,
+    rate: f64,
+    threads: usize,
+    tls: Option<(&std::path::Path, &std::path::Path)>,
+) -> Result<()> {
     use bellows_proto::v1::joint_service_server::{JointService, JointServiceServer};
     use tokio::sync::broadcast;
     use tonic::{Request, Response, Status};
@@ -786,7 +905,12 @@ fn baseline_server(listen: std::net::SocketAddr, rate: f64, threads: usize) -> R
                 let _ = ticker.send(p);
             }
         });
-        tonic::transport::Server::builder().tcp_nodelay(true).add_service(JointServiceServer::new(Baseline(tx))).serve(listen).await?;
+        let mut server = tonic::transport::Server::builder().tcp_nodelay(true);
+        if let Some((cert, key)) = tls {
+            let identity = tonic::transport::Identity::from_pem(std::fs::read(cert)?, std::fs::read(key)?);
+            server = server.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+        }
+        server.add_service(JointServiceServer::new(Baseline(tx))).serve(listen).await?;
         anyhow::Ok(())
     })?;
     Ok(())
