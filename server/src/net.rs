@@ -152,10 +152,11 @@ pub fn tls_acceptor(cert_pem: &[u8], key_pem: &[u8]) -> Result<TlsAcceptor, Serv
 /// `serve_with_incoming`.
 ///
 /// Why not tonic's own accept loop: its connections cannot be wrapped after
-/// its TLS layer (see [`CoalescingIo`]), and it ends serving on an accept
-/// error such as a full file descriptor table, where a server should log it
-/// and go on. The stream never yields an error. The loop ends when the
-/// stream is dropped, which closes the listener.
+/// its TLS layer (see [`CoalescingIo`]), and on an accept error such as a
+/// full file descriptor table it retries at once, spinning for as long as
+/// the error lasts; this loop logs it and pauses. The stream never yields
+/// an error. The loop ends when the stream is dropped (tonic drops it when
+/// shutdown begins), which closes the listener.
 pub fn incoming(listener: TcpListener, tls: Option<TlsAcceptor>) -> ReceiverStream<io::Result<CoalescingIo>> {
     let (tx, rx) = mpsc::channel(16);
     tokio::spawn(accept_loop(listener, tls, tx));
