@@ -1,6 +1,8 @@
 //! The whole simulated joint: regulators → bellows pressures → rod shape →
 //! as-built coil inductances → tank frequencies, plus the IMU's view.
 
+use std::sync::Mutex;
+
 use nalgebra::{Rotation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
@@ -69,6 +71,29 @@ pub struct SimJoint {
     /// Relative inductance drop per channel from nearby metal (eddy currents), 0 = none.
     metal_bias: [f64; 4],
     time_s: f64,
+    memo: InductanceMemo,
+}
+
+/// The last circuit inductances computed, with the rod shape they are for.
+///
+/// Why: the coils' inductances (a mutual-inductance integral for every pair
+/// of loops) are what the simulator spends its time on, over half of the
+/// mock's thread at 1 kHz, and at constant pressure the rod comes to rest
+/// bit for bit (the regulators and the damped rod reach a fixed point of
+/// their floating-point updates), so they are asked again for the same
+/// shape. The shape is the whole of their input besides the as-built
+/// sensor, which never changes, so a hit returns exactly what a fresh
+/// computation would. A Mutex rather than a RefCell keeps the joint `Sync`.
+#[derive(Debug, Default)]
+struct InductanceMemo(Mutex<Option<Memoised>>);
+
+/// A rod shape (each segment's curvature) and the circuits' inductances on it.
+type Memoised = (Vec<[f64; 2]>, [f64; 4]);
+
+impl Clone for InductanceMemo {
+    fn clone(&self) -> Self {
+        InductanceMemo(Mutex::new(self.0.lock().ok().and_then(|m| m.clone())))
+    }
 }
 
 impl SimJoint {
@@ -82,7 +107,17 @@ impl SimJoint {
         let sensor = AsBuilt::build(&config.geometry, &config.tolerances, &mut rng)?;
         let imu = SimImu::new(config.imu, &mut rng);
         let reg = Regulator::new(config.regulator_time_constant_s, config.regulator_max_pa)?;
-        Ok(SimJoint { rod, regulators: [reg; 4], commands_pa: [0.0; 4], sensor, imu, rng, metal_bias: [0.0; 4], time_s: 0.0 })
+        Ok(SimJoint {
+            rod,
+            regulators: [reg; 4],
+            commands_pa: [0.0; 4],
+            sensor,
+            imu,
+            rng,
+            metal_bias: [0.0; 4],
+            time_s: 0.0,
+            memo: InductanceMemo::default(),
+        })
     }
 
     /// Simulated time since start, seconds.
@@ -150,9 +185,27 @@ impl SimJoint {
 
     /// True circuit inductances now, including any metal bias, henries.
     pub fn inductances_h(&self) -> Result<[f64; 4]> {
-        let mut l = self.sensor.inductances(&self.rod)?;
+        let mut l = self.sensor_inductances_h()?;
         for (x, b) in l.iter_mut().zip(&self.metal_bias) {
             *x *= 1.0 - b;
+        }
+        Ok(l)
+    }
+
+    /// The as-built circuits' inductances on the rod's present shape, from
+    /// the memo when the shape is the one it holds.
+    fn sensor_inductances_h(&self) -> Result<[f64; 4]> {
+        let shape = self.rod.curvature();
+        // A poisoned memo (a panic elsewhere while it was held) is only a missed shortcut.
+        if let Ok(memo) = self.memo.0.lock()
+            && let Some((at, l)) = memo.as_ref()
+            && at.as_slice() == shape
+        {
+            return Ok(*l);
+        }
+        let l = self.sensor.inductances(&self.rod)?;
+        if let Ok(mut memo) = self.memo.0.lock() {
+            *memo = Some((shape.to_vec(), l));
         }
         Ok(l)
     }
@@ -202,6 +255,46 @@ impl SimJoint {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn at_rest_the_shape_repeats_bit_for_bit_and_the_memo_gives_what_a_fresh_computation_would() {
+        let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
+        j.set_commands_pa([0.18e6, 0.2e6, 0.23e6, 0.2e6]).expect("finite");
+        let fresh = |j: &SimJoint| j.sensor.inductances(&j.rod).expect("valid");
+        // Moving: every answer is a fresh one.
+        for _ in 0..50 {
+            j.step(1e-3);
+            assert_eq!(j.inductances_h().expect("valid"), fresh(&j));
+        }
+        // The mock's physics step, at constant pressure: the shape comes to rest.
+        let mut still_from = None;
+        for i in 0..60_000 {
+            let before = j.rod.curvature().to_vec();
+            j.step(1e-3);
+            if j.rod.curvature() == before.as_slice() {
+                still_from.get_or_insert(i);
+            } else {
+                still_from = None;
+            }
+        }
+        // (Measured: still from step 5 048, about 5 s.)
+        assert!(still_from.is_some_and(|i| i < 30_000), "the rod comes to rest bit for bit: {still_from:?}");
+        let l = j.inductances_h().expect("valid");
+        assert_eq!(l, fresh(&j));
+        j.step(1e-3);
+        assert_eq!(j.inductances_h().expect("valid"), l, "the same shape, the same inductances");
+        // A new pressure moves it, and the memo does not answer for the old shape.
+        j.set_commands_pa([0.25e6, 0.2e6, 0.15e6, 0.2e6]).expect("finite");
+        j.step(1e-3);
+        let moved = j.inductances_h().expect("valid");
+        assert_eq!(moved, fresh(&j));
+        assert_ne!(moved, l);
+        // Metal bias applies on top of a memoised answer too.
+        j.set_metal_bias(0, 0.1).expect("valid");
+        assert_eq!(j.inductances_h().expect("valid")[0], moved[0] * 0.9);
+        // A clone carries the memo and answers the same.
+        assert_eq!(j.clone().inductances_h().expect("valid"), j.inductances_h().expect("valid"));
+    }
 
     #[test]
     fn pressure_step_moves_the_joint_and_the_inductances() {
