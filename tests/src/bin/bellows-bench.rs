@@ -321,6 +321,26 @@ async fn subscribe_all(
     Ok(out)
 }
 
+/// Waits until the simulated joint has come to rest (its inductances
+/// unchanged for 200 ms), at most `limit`, and returns the seconds waited.
+///
+/// Why: bellowsd's first commands inflate the joint, and while it moves the
+/// simulator computes the coils' inductances anew for every sample, a fifth
+/// of a core at 1 kHz; at rest they repeat and are memoised (3–4 %). That
+/// load is the bench's, not the system's (a real joint is hardware), and on
+/// two shared cores it would stand in bellowsd's way.
+async fn wait_at_rest(mock: &MockDevice, limit: Duration) -> f64 {
+    let t0 = Instant::now();
+    let (mut last, mut unchanged) = (mock.snapshot().inductances_h, 0);
+    while t0.elapsed() < limit && unchanged < 4 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let now = mock.snapshot().inductances_h;
+        unchanged = if now == last { unchanged + 1 } else { 0 };
+        last = now;
+    }
+    t0.elapsed().as_secs_f64()
+}
+
 /// The difference between a joint0 pose's sequence and its bridge sample number, from one raw sample.
 async fn raw_offset(c: &Client) -> Result<i64> {
     let mut raw = c.raw().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
@@ -399,6 +419,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         tokio::runtime::Builder::new_multi_thread().worker_threads(client_threads).enable_all().build()?
     };
     let url = format!("{scheme}://127.0.0.1:{port}");
+    let sim = &mock;
     let report = rt.block_on(async move {
         let c = bellows_e2e::eventually(20, || {
             let (url, opts) = (url.clone(), opts.clone());
@@ -426,6 +447,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
         })
         .await;
         tokio::time::sleep(Duration::from_secs(1)).await;
+        let settle_s = wait_at_rest(sim, Duration::from_secs(30)).await;
         // Pose sequence → bridge sample: the host numbers every sample of a
         // device connection, lost ones included, so the two differ by a
         // constant. One raw sample before and one after the measurement
@@ -523,6 +545,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "baseline_p99_us": percentile(&blat, 0.99),
             "baseline_server_cpu_percent": baseline_cpu,
             "latency_samples": lat.len(),
+            "settle_s": settle_s,
             "sample_to_estimate_p50_us": percentile(&to_estimate, 0.5),
             "sample_to_estimate_p99_us": percentile(&to_estimate, 0.99),
             "sample_to_estimate_p999_us": percentile(&to_estimate, 0.999),
