@@ -521,7 +521,8 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             async move { Client::connect_with(&u, &opts).await.ok() }
         })
         .await;
-        let buntil = Instant::now() + Duration::from_secs_f64(seconds.min(5.0));
+        // As long as bellowsd's run, so that the tails are of as many samples.
+        let buntil = Instant::now() + Duration::from_secs_f64(seconds);
         let bcpu0 = cpu_seconds(baseline_pid)?;
         let bw0 = Instant::now();
         let bres = subscribe_all(&burl, &opts, subscribers, connections, buntil).await?;
@@ -543,6 +544,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "server_cpu_us_per_sample": cpu / (received as f64 / subscribers as f64) * 1e6,
             "baseline_p50_us": percentile(&blat, 0.5),
             "baseline_p99_us": percentile(&blat, 0.99),
+            "baseline_p999_us": percentile(&blat, 0.999),
             "baseline_server_cpu_percent": baseline_cpu,
             "latency_samples": lat.len(),
             "settle_s": settle_s,
