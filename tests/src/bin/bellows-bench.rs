@@ -1,6 +1,6 @@
 //! `bellows-bench`: end-to-end figures of the whole system.
 //!
-//! `stream [--subscribers N] [--rate HZ] [--seconds S] [--connections C] [--tls] --json`:
+//! `stream [--subscribers N] [--rate HZ] [--seconds S] [--connections C] [--tls] [--cpus LIST] --json`:
 //! latency from the mock writing a sample's frame to its pty to a gRPC
 //! client receiving that sample's pose, over N concurrent pose subscribers
 //! (on one HTTP/2 connection by default; `--connections 0` gives each its
@@ -64,6 +64,11 @@ enum Cmd {
         /// (the baseline then uses tonic's own TLS).
         #[arg(long)]
         tls: bool,
+        /// Run the whole measurement on these CPUs (comma-separated): the
+        /// bench's mock and client, and the bellowsd and baseline it starts,
+        /// inherit the affinity. Default: every CPU.
+        #[arg(long, value_delimiter = ',')]
+        cpus: Vec<usize>,
     },
     /// Run-log ingest through the server's writer, beside plain batched SQLite inserts, and ReadRun throughput.
     Ingest {
@@ -161,9 +166,11 @@ struct RateRun {
 
 fn main() -> Result<()> {
     match Args::parse().cmd {
-        Cmd::Stream { subscribers, run: RateRun { rate, seconds, json }, server_threads, client_threads, connections, tls } => {
+        Cmd::Stream { subscribers, run: RateRun { rate, seconds, json }, server_threads, client_threads, connections, tls, cpus } => {
             let connections = if connections == 0 { subscribers } else { connections.min(subscribers) };
-            stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls }, json)
+            // Before any thread or child exists, so that all of them inherit it.
+            pin_to(&cpus)?;
+            stream(&StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls, cpus: &cpus }, json)
         }
         Cmd::BaselineServer { listen, rate, threads, tls_cert, tls_key } => {
             let tls = tls_cert.zip(tls_key);
@@ -175,6 +182,20 @@ fn main() -> Result<()> {
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
     }
+}
+
+/// Restricts this thread, and so every thread and process it starts
+/// later, to `cpus` (all of them if empty).
+fn pin_to(cpus: &[usize]) -> Result<()> {
+    if cpus.is_empty() {
+        return Ok(());
+    }
+    let mut set = nix::sched::CpuSet::new();
+    for &c in cpus {
+        set.set(c).with_context(|| format!("CPU {c} is beyond the affinity mask"))?;
+    }
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set).with_context(|| format!("pinning to CPUs {cpus:?}"))?;
+    Ok(())
 }
 
 /// One JSON line with --json, pretty JSON otherwise.
@@ -351,7 +372,7 @@ async fn raw_offset(c: &Client) -> Result<i64> {
 }
 
 /// What `stream` measures.
-struct StreamBench {
+struct StreamBench<'a> {
     subscribers: usize,
     rate: f64,
     seconds: f64,
@@ -359,10 +380,11 @@ struct StreamBench {
     client_threads: usize,
     connections: usize,
     tls: bool,
+    cpus: &'a [usize],
 }
 
-fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
-    let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls } = *b;
+fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
+    let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls, cpus } = *b;
     let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
     if !valid {
         bail!("--rate must be in (0, 5000], --subscribers ≥ 1, --seconds > 0");
@@ -535,6 +557,7 @@ fn stream(b: &StreamBench, json_out: bool) -> Result<()> {
             "client_threads": client_threads,
             "connections": connections,
             "tls": tls,
+            "cpus": cpus,
             "rate_hz": received as f64 / subscribers as f64 / wall,
             "p50_us": percentile(&lat, 0.5),
             "p99_us": percentile(&lat, 0.99),
