@@ -266,19 +266,29 @@ mod tests {
         tokio_rustls::TlsConnector::from(Arc::new(config))
     }
 
-    #[tokio::test]
-    async fn a_stalled_tls_handshake_does_not_hold_up_the_next_client() {
-        use tokio_stream::StreamExt as _;
+    /// A TLS accept loop on a port of its own: its certificate, address and connections.
+    async fn tls_incoming() -> (String, std::net::SocketAddr, ReceiverStream<io::Result<CoalescingIo>>) {
         let (cert, key) = certificate();
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let addr = listener.local_addr().expect("addr");
-        let mut conns = incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor")));
+        (cert.clone(), addr, incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor"))))
+    }
+
+    /// A client's completed handshake with `addr`, trusting `cert`.
+    async fn tls_connect(addr: std::net::SocketAddr, cert: &str) -> tokio_rustls::client::TlsStream<TcpStream> {
+        let tcp = TcpStream::connect(addr).await.expect("connect");
+        let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
+        connector(cert).connect(name, tcp).await.expect("handshake")
+    }
+
+    #[tokio::test]
+    async fn a_stalled_tls_handshake_does_not_hold_up_the_next_client() {
+        use tokio_stream::StreamExt as _;
+        let (cert, addr, mut conns) = tls_incoming().await;
         // Connects and never says a word: its handshake waits for HANDSHAKE_TIMEOUT.
         let _stalled = TcpStream::connect(addr).await.expect("connect");
         let client = tokio::spawn(async move {
-            let tcp = TcpStream::connect(addr).await.expect("connect");
-            let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
-            let mut tls = connector(&cert).connect(name, tcp).await.expect("handshake");
+            let mut tls = tls_connect(addr, &cert).await;
             assert_eq!(tls.get_ref().1.alpn_protocol(), Some(&b"h2"[..]), "gRPC needs HTTP/2 negotiated");
             tls.write_all(b"ping").await.expect("write");
             let mut got = [0u8; 4];
@@ -300,18 +310,13 @@ mod tests {
     #[tokio::test]
     async fn a_failed_handshake_is_dropped_and_serving_goes_on() {
         use tokio_stream::StreamExt as _;
-        let (cert, key) = certificate();
-        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let mut conns = incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor")));
+        let (cert, addr, mut conns) = tls_incoming().await;
         // Plain HTTP/2 against the TLS port: the handshake fails and nothing is yielded for it.
         let mut plain = TcpStream::connect(addr).await.expect("connect");
         plain.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").await.expect("write");
         let mut rest = Vec::new();
         let _ = tokio::time::timeout(Duration::from_secs(5), plain.read_to_end(&mut rest)).await.expect("the server hangs up");
-        let tcp = TcpStream::connect(addr).await.expect("connect");
-        let name = rustls::pki_types::ServerName::try_from("localhost").expect("name");
-        let _tls = connector(&cert).connect(name, tcp).await.expect("handshake");
+        let _tls = tls_connect(addr, &cert).await;
         let io = tokio::time::timeout(Duration::from_secs(5), conns.next()).await.expect("served").expect("a connection").expect("ok");
         assert!(io.is_tls());
     }
