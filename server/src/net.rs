@@ -222,6 +222,15 @@ mod tests {
 
     use super::*;
 
+    /// Reads the client's "ping" through `io` and answers "pong".
+    async fn answer_ping(io: &mut CoalescingIo) {
+        let mut got = [0u8; 4];
+        io.read_exact(&mut got).await.expect("read");
+        assert_eq!(&got, b"ping");
+        io.write_all(b"pong").await.expect("write");
+        io.flush().await.expect("flush");
+    }
+
     #[tokio::test]
     async fn bytes_pass_both_ways_and_the_peer_is_known() {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -236,11 +245,7 @@ mod tests {
         let (s, _) = listener.accept().await.expect("accept");
         let mut io = CoalescingIo::new(s);
         assert!(!io.is_write_vectored(), "h2 must see no vectored writes to coalesce frames");
-        let mut got = [0u8; 4];
-        io.read_exact(&mut got).await.expect("read");
-        assert_eq!(&got, b"ping");
-        io.write_all(b"pong").await.expect("write");
-        io.flush().await.expect("flush");
+        answer_ping(&mut io).await;
         let (reply, client_addr) = client.await.expect("client");
         assert_eq!(&reply, b"pong");
         assert_eq!(io.connect_info().remote_addr(), Some(client_addr));
@@ -299,11 +304,7 @@ mod tests {
         let mut io = next.expect("a connection").expect("no error is ever yielded");
         assert!(io.is_tls());
         assert!(!io.is_write_vectored(), "h2 must see no vectored writes under TLS either");
-        let mut got = [0u8; 4];
-        io.read_exact(&mut got).await.expect("read");
-        assert_eq!(&got, b"ping");
-        io.write_all(b"pong").await.expect("write");
-        io.flush().await.expect("flush");
+        answer_ping(&mut io).await;
         assert_eq!(&client.await.expect("client"), b"pong");
     }
 
