@@ -11,6 +11,8 @@ use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
+#[path = "e2e/bench.rs"]
+mod bench;
 #[path = "e2e/calibration.rs"]
 mod calibration;
 #[path = "e2e/cli.rs"]
