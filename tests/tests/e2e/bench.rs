@@ -48,6 +48,19 @@ fn stall_and_pty_measure_the_floor() {
 }
 
 #[test]
+fn control_and_calib_report_their_timing() {
+    let c = bench_json(&["control", "--seconds", "1", "--subscribers", "2"]);
+    assert!(c["ticks"].as_u64().is_some_and(|n| n > 30), "about 66 ticks of 15 ms: {c}");
+    for f in ["jitter_p50_us", "sample_to_command_p99_us"] {
+        positive(&c, f);
+    }
+    let k = bench_json(&["calib", "--samples", "5000", "--activations", "2"]);
+    assert_eq!((k["fit_samples"].as_u64(), k["activations"].as_u64()), (Some(5000), Some(2)), "{k}");
+    positive(&k, "fit_200k_ms");
+    positive(&k, "activation_max_ms");
+}
+
+#[test]
 fn bad_arguments_are_refused_with_a_message() {
     let out = Command::new(env!("CARGO_BIN_EXE_bellows-bench")).args(["stream", "--cpus", "4096"]).output().expect("runs");
     assert!(!out.status.success());
