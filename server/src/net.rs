@@ -17,7 +17,7 @@ use tokio_rustls::rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tokio_rustls::server::TlsStream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::server::{Connected, TcpConnectInfo};
-use tracing::{debug, warn};
+use tracing::{debug, info, warn};
 
 use crate::error::ServerError;
 
@@ -164,6 +164,8 @@ pub fn incoming(listener: TcpListener, tls: Option<TlsAcceptor>) -> ReceiverStre
 }
 
 async fn accept_loop(listener: TcpListener, tls: Option<TlsAcceptor>, tx: mpsc::Sender<io::Result<CoalescingIo>>) {
+    // Whether accepting is failing: warned once when it starts, not every retry.
+    let mut failing = false;
     loop {
         let accepted = tokio::select! {
             () = tx.closed() => return,
@@ -176,13 +178,19 @@ async fn accept_loop(listener: TcpListener, tls: Option<TlsAcceptor>, tx: mpsc::
                 continue;
             }
             Err(e) => {
-                warn!(error = %e, "could not accept a connection; retrying");
+                if !failing {
+                    warn!(error = %e, every = ?ACCEPT_BACKOFF, "could not accept a connection; retrying");
+                }
+                failing = true;
                 tokio::select! {
                     () = tx.closed() => return,
                     () = tokio::time::sleep(ACCEPT_BACKOFF) => continue,
                 }
             }
         };
+        if std::mem::take(&mut failing) {
+            info!(%peer, "accepting connections again");
+        }
         // TCP_NODELAY on every connection: with Nagle's algorithm and delayed
         // ACKs small pose messages wait ~10 ms (measured with bellows-bench stream).
         if let Err(e) = tcp.set_nodelay(true) {

@@ -2,22 +2,15 @@
 //! sample older than the flush interval is there, and the run is marked
 //! interrupted at the next start.
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use bellows_client::Client;
 use bellows_proto::v1 as pb;
 use bellows_proto::v1::run_service_client::RunServiceClient;
 use bellows_server::store::record::decode_block;
 use bellows_server::store::{RunState, Store};
 
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use crate::{Killed, connect};
 
 fn spawn(db: &std::path::Path, port: u16) -> Killed {
     Killed(
@@ -30,18 +23,6 @@ fn spawn(db: &std::path::Path, port: u16) -> Killed {
             .spawn()
             .expect("bellowsd starts"),
     )
-}
-
-async fn connect(port: u16) -> Client {
-    for _ in 0..300 {
-        if let Ok(mut c) = Client::connect(&format!("http://127.0.0.1:{port}")).await
-            && c.get_pose("joint0").await.is_ok()
-        {
-            return c;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("bellowsd did not come up");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
