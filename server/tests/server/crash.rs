@@ -10,7 +10,7 @@ use bellows_proto::v1::run_service_client::RunServiceClient;
 use bellows_server::store::record::decode_block;
 use bellows_server::store::{RunState, Store};
 
-use crate::{Killed, connect};
+use crate::{Killed, connect, scratch};
 
 fn spawn(db: &std::path::Path, port: u16) -> Killed {
     Killed(
@@ -27,10 +27,8 @@ fn spawn(db: &std::path::Path, port: u16) -> Killed {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
-    let dir = std::env::temp_dir().join(format!("bellows-crash-{}-{}", std::process::id(), bellows_server::store::now_us()));
-    std::fs::create_dir_all(&dir).expect("dir");
+    let (dir, port) = scratch("crash");
     let db = dir.join("bellows.db");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
     let mut server = spawn(&db, port);
     let c = connect(port).await;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());

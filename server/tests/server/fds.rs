@@ -4,14 +4,12 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use crate::{Killed, connect};
+use crate::{Killed, connect, scratch};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn running_out_of_descriptors_pauses_accepting_and_serving_goes_on() {
-    let dir = std::env::temp_dir().join(format!("bellows-fds-{}-{}", std::process::id(), bellows_server::store::now_us()));
-    std::fs::create_dir_all(&dir).expect("dir");
+    let (dir, port) = scratch("fds");
     let log = dir.join("bellowsd.log");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
     // 96 descriptors: room to start (about 25 are open once serving), not for 150 clients.
     let server = Killed(
         Command::new("sh")

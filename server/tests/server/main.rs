@@ -19,6 +19,14 @@ impl Drop for Killed {
     }
 }
 
+/// A fresh directory for one test's files, and a free port for its bellowsd.
+fn scratch(tag: &str) -> (std::path::PathBuf, u16) {
+    let dir = std::env::temp_dir().join(format!("bellows-{tag}-{}-{}", std::process::id(), bellows_server::store::now_us()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
+    (dir, port)
+}
+
 /// A client of the bellowsd on `port`, once it serves a pose (at most 15 s).
 async fn connect(port: u16) -> Client {
     for _ in 0..300 {
