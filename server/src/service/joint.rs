@@ -103,7 +103,7 @@ impl JointApi {
             }
         }
         debug!(joint = %j.config.name, ?contract, resume_from = last_sent, "pose stream opened");
-        let fwd = Forwarder { contract, last_sent, missed: 0, counter: 0, next_allowed: None, drops: Arc::clone(&j.subscriber_drops) };
+        let fwd = Forwarder::new(contract, last_sent, Arc::clone(&j.subscriber_drops));
         Ok(Response::new(PoseStream::new(fwd, events, early, backlog, self.shutdown.clone())))
     }
 }
@@ -172,6 +172,12 @@ struct Forwarder {
 }
 
 impl Forwarder {
+    /// A subscriber under `contract` that has had everything up to
+    /// `last_sent`, counting its drops into the joint's `drops`.
+    fn new(contract: Contract, last_sent: u64, drops: Arc<std::sync::atomic::AtomicU64>) -> Self {
+        Forwarder { contract, last_sent, missed: 0, counter: 0, next_allowed: None, drops }
+    }
+
     /// Counts `n` poses as missed by this subscriber.
     fn miss(&mut self, n: u64) {
         self.missed += n;
@@ -492,6 +498,18 @@ mod tests {
         PoseEvent::Pose(Arc::new(SharedPose::new(pb::Pose { sequence, ..Default::default() })))
     }
 
+    /// Publishes the poses `seqs` on the joint's events.
+    fn send(tx: &broadcast::Sender<PoseEvent>, seqs: impl IntoIterator<Item = u64>) {
+        for q in seqs {
+            tx.send(pose(q)).expect("subscribed");
+        }
+    }
+
+    /// Publishes a gap of `first..=last`.
+    fn send_gap(tx: &broadcast::Sender<PoseEvent>, first: u64, last: u64) {
+        tx.send(PoseEvent::Gap { first, last, reason: "test" }).expect("subscribed");
+    }
+
     /// A stream under `req`'s contract, with the sender of its joint's events.
     fn open(
         req: pb::StreamPoseRequest,
@@ -501,14 +519,7 @@ mod tests {
     ) -> (broadcast::Sender<PoseEvent>, PoseStream<pb::StreamPoseResponse>, CancellationToken, Arc<std::sync::atomic::AtomicU64>) {
         let (tx, rx) = broadcast::channel(capacity);
         let drops = Arc::default();
-        let fwd = Forwarder {
-            contract: contract(&req).expect("a valid contract"),
-            last_sent,
-            missed: 0,
-            counter: 0,
-            next_allowed: None,
-            drops: Arc::clone(&drops),
-        };
+        let fwd = Forwarder::new(contract(&req).expect("a valid contract"), last_sent, Arc::clone(&drops));
         let shutdown = CancellationToken::new();
         (tx, PoseStream::new(fwd, rx, None, backlog, shutdown.clone()), shutdown, drops)
     }
@@ -530,9 +541,7 @@ mod tests {
     #[tokio::test]
     async fn a_full_queue_drops_the_oldest_and_says_how_many() {
         let (tx, mut s, _stop, drops) = open(queue(3), 64, 0, Vec::new());
-        for q in 1..=10 {
-            tx.send(pose(q)).expect("subscribed");
-        }
+        send(&tx, 1..=10);
         assert_eq!(next(&mut s).await, (7, 6, false), "three may wait: 1 to 6 are dropped");
         assert_eq!(next(&mut s).await, (8, 0, false));
         assert_eq!(next(&mut s).await, (9, 0, false));
@@ -544,46 +553,41 @@ mod tests {
     async fn latest_only_sends_the_newest() {
         let req = pb::StreamPoseRequest { policy: pb::DeliveryPolicy::LatestOnly as i32, ..Default::default() };
         let (tx, mut s, _stop, _) = open(req, 64, 0, Vec::new());
-        for q in 1..=5 {
-            tx.send(pose(q)).expect("subscribed");
-        }
+        send(&tx, 1..=5);
         assert_eq!(next(&mut s).await, (5, 4, false));
-        tx.send(pose(6)).expect("subscribed");
+        send(&tx, [6]);
         assert_eq!(next(&mut s).await, (6, 0, false));
     }
 
     #[tokio::test]
     async fn falling_behind_the_broadcast_counts_as_missed() {
         let (tx, mut s, _stop, _) = open(queue(1000), 4, 0, Vec::new());
-        for q in 1..=10 {
-            tx.send(pose(q)).expect("subscribed");
-        }
+        send(&tx, 1..=10);
         // The broadcast keeps four: 1 to 6 were overwritten before this subscriber read them.
         assert_eq!(next(&mut s).await, (7, 6, false));
         assert_eq!(next(&mut s).await, (8, 0, false));
     }
 
     #[tokio::test]
-    async fn decimation_and_rate_thin_poses_without_calling_them_missed_and_gaps_always_pass() {
+    async fn decimation_thins_poses_without_calling_them_missed_and_gaps_always_pass() {
         let req = pb::StreamPoseRequest { decimation: 3, ..queue(100) };
         let (tx, mut s, _stop, drops) = open(req, 64, 0, Vec::new());
-        for q in 1..=7 {
-            tx.send(pose(q)).expect("subscribed");
-        }
-        tx.send(PoseEvent::Gap { first: 8, last: 9, reason: "test" }).expect("subscribed");
+        send(&tx, 1..=7);
+        send_gap(&tx, 8, 9);
         assert_eq!(next(&mut s).await, (1, 0, false));
         assert_eq!(next(&mut s).await, (4, 0, false));
         assert_eq!(next(&mut s).await, (7, 0, false));
         assert_eq!(next(&mut s).await, (9, 0, true));
         assert_eq!(drops.load(Ordering::Relaxed), 0);
+    }
 
-        // At most one pose a second: a burst yields its first, and the gap still comes.
+    #[tokio::test]
+    async fn a_rate_limit_lets_a_burst_yield_its_first_and_gaps_still_pass() {
+        // At most one pose a second.
         let req = pb::StreamPoseRequest { max_rate_hz: 1.0, ..queue(100) };
         let (tx, mut s, _stop, _) = open(req, 64, 0, Vec::new());
-        for q in 1..=5 {
-            tx.send(pose(q)).expect("subscribed");
-        }
-        tx.send(PoseEvent::Gap { first: 6, last: 6, reason: "test" }).expect("subscribed");
+        send(&tx, 1..=5);
+        send_gap(&tx, 6, 6);
         assert_eq!(next(&mut s).await, (1, 0, false));
         assert_eq!(next(&mut s).await, (6, 0, true));
     }
@@ -592,9 +596,7 @@ mod tests {
     async fn a_resume_sends_the_backlog_then_live_poses_without_repeating_any() {
         // Resumed after 2; the ring gave 3 to 5, and 4 and 5 also arrive live.
         let (tx, mut s, _stop, _) = open(queue(100), 64, 2, vec![pose(3), pose(4), pose(5)]);
-        for q in 4..=6 {
-            tx.send(pose(q)).expect("subscribed");
-        }
+        send(&tx, 4..=6);
         for q in 3..=6 {
             assert_eq!(next(&mut s).await, (q, 0, false));
         }
@@ -603,17 +605,10 @@ mod tests {
     #[tokio::test]
     async fn an_epoch_gap_comes_first_and_does_not_hold_back_what_follows() {
         let (tx, rx) = broadcast::channel(16);
-        let fwd = Forwarder {
-            contract: contract(&queue(10)).expect("valid"),
-            last_sent: 0,
-            missed: 0,
-            counter: 0,
-            next_allowed: None,
-            drops: Arc::default(),
-        };
+        let fwd = Forwarder::new(contract(&queue(10)).expect("valid"), 0, Arc::default());
         let early = <pb::StreamPoseResponse as PoseMessage>::gap(41, u64::MAX, "server restarted (epoch changed)", 0);
         let mut s = PoseStream::new(fwd, rx, Some(early), Vec::new(), CancellationToken::new());
-        tx.send(pose(1)).expect("subscribed");
+        send(&tx, [1]);
         assert_eq!(next(&mut s).await, (u64::MAX, 0, true));
         assert_eq!(next(&mut s).await, (1, 0, false));
     }
@@ -630,7 +625,7 @@ mod tests {
     #[tokio::test]
     async fn the_stream_ends_when_the_joint_goes() {
         let (tx, mut s, _stop, _) = open(queue(10), 16, 0, Vec::new());
-        tx.send(pose(1)).expect("subscribed");
+        send(&tx, [1]);
         drop(tx);
         assert_eq!(next(&mut s).await, (1, 0, false));
         assert!(s.next().await.is_none());
