@@ -254,15 +254,12 @@ impl RunService for RunApi {
 
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn get_run(&self, r: Request<pb::GetRunRequest>) -> Result<Response<pb::GetRunResponse>, Status> {
-        let run = self.store.get_run(r.get_ref().run_id).await.map_err(ServerError::from)?;
+        let mut run = self.store.get_run(r.get_ref().run_id).await.map_err(ServerError::from)?;
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
-        let mut p = run_to_proto(&run);
-        let sum = summary(&self.store, &run).await?;
-        (p.rms_imu_error_deg, p.imu_samples) = (sum.imu_rms_deg, sum.imu_samples);
-        (p.rms_tracking_error_deg, p.controlled_samples) = (sum.tracking_rms_deg, sum.controlled_samples);
-        p.has_error_summary = true;
-        Ok(Response::new(pb::GetRunResponse { run: Some(p), events }))
+        // GetRun always has the summaries, kept or computed now.
+        run.summary = Some(summary(&self.store, &run).await?);
+        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)), events }))
     }
 
     type ReadRunStream = ReceiverStream<Result<pb::ReadRunResponse, Status>>;
