@@ -268,6 +268,34 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
+/// The median, p99 and p99.9 of `values` (µs), as the report fields
+/// `{prefix}p50_us`, `{prefix}p99_us` and `{prefix}p999_us`.
+fn tail_fields(prefix: &str, mut values: Vec<f64>) -> serde_json::Map<String, serde_json::Value> {
+    values.sort_by(f64::total_cmp);
+    [("p50", 0.5), ("p99", 0.99), ("p999", 0.999)]
+        .into_iter()
+        .map(|(name, p)| (format!("{prefix}{name}_us"), json!(percentile(&values, p))))
+        .collect()
+}
+
+/// `report` (a JSON object) with `fields` added.
+fn with_fields(
+    mut report: serde_json::Value,
+    fields: impl IntoIterator<Item = serde_json::Map<String, serde_json::Value>>,
+) -> serde_json::Value {
+    if let Some(o) = report.as_object_mut() {
+        for f in fields {
+            o.extend(f);
+        }
+    }
+    report
+}
+
+/// A client of `url`, once the server there answers (bench servers take a moment to start).
+async fn connect_when_up(url: &str, opts: &bellows_client::ConnectOptions) -> Client {
+    bellows_e2e::eventually(20, || async move { Client::connect_with(url, opts).await.ok() }).await
+}
+
 /// What the bench's subscribers read of a `StreamPoseResponse`: the pose's
 /// sequence and host time and the missed count. prost skips the other
 /// fields without building them, so the load generator, which shares the
@@ -290,15 +318,18 @@ struct LightPose {
     host_time: Option<prost_types::Timestamp>,
 }
 
+/// One message as a subscriber received it: (sequence, receive time, missed, server host time).
+type Received = (u64, SystemTime, u64, Option<SystemTime>);
+
 /// Subscribes `n` streams over `connections` TCP connections and records
-/// (sequence, receive time, missed, server host time) until `until`.
+/// what each receives until `until`.
 async fn subscribe_all(
     url: &str,
     opts: &bellows_client::ConnectOptions,
     n: usize,
     connections: usize,
     until: Instant,
-) -> Result<Vec<Vec<(u64, SystemTime, u64, Option<SystemTime>)>>> {
+) -> Result<Vec<Vec<Received>>> {
     let mut channels = Vec::new();
     for _ in 0..connections.max(1) {
         channels.push(Client::connect_with(url, opts).await?.channel());
@@ -443,11 +474,7 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     let url = format!("{scheme}://127.0.0.1:{port}");
     let sim = &mock;
     let report = rt.block_on(async move {
-        let c = bellows_e2e::eventually(20, || {
-            let (url, opts) = (url.clone(), opts.clone());
-            async move { Client::connect_with(&url, &opts).await.ok() }
-        })
-        .await;
+        let c = connect_when_up(&url, &opts).await;
         // Stress mode converts at every poll; the link polls at twice the set rate.
         let mut cfg = c
             .raw()
@@ -508,14 +535,13 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
                 }
             }
         }
-        lat.sort_by(f64::total_cmp);
-        // Where the time goes: before the estimate (device, link, pipeline) and after it (fan-out, gRPC).
-        let mut after_estimate: Vec<f64> = results.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect();
-        after_estimate.sort_by(f64::total_cmp);
-        // And before it: the mock's write to the pose's host time (once per pose).
-        let mut to_estimate: Vec<f64> =
+        // From a pose's host time to its arrival: after the estimate (fan-out, gRPC), and the baseline's whole path.
+        let host_to_client =
+            |res: &[Vec<Received>]| -> Vec<f64> { res.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect() };
+        let after_estimate = host_to_client(&results);
+        // And before it (device, link, pipeline): the mock's write to the pose's host time (once per pose).
+        let to_estimate: Vec<f64> =
             results.first().into_iter().flatten().filter_map(|(seq, _, _, host)| us(written_at(*seq)?, (*host)?)).collect();
-        to_estimate.sort_by(f64::total_cmp);
         // The baseline, with the same client code, once bellowsd has gone
         // (so it does not share the cores with an idle pipeline; the mock's
         // thread goes on running, without a host to stream to).
@@ -538,20 +564,15 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
         let baseline = Reaped(baseline.stdout(Stdio::null()).spawn().context("starting the baseline server")?);
         let baseline_pid = baseline.0.id();
         let burl = format!("{scheme}://127.0.0.1:{base_port}");
-        bellows_e2e::eventually(20, || {
-            let (u, opts) = (burl.clone(), opts.clone());
-            async move { Client::connect_with(&u, &opts).await.ok() }
-        })
-        .await;
+        connect_when_up(&burl, &opts).await;
         // As long as bellowsd's run, so that the tails are of as many samples.
         let buntil = Instant::now() + Duration::from_secs_f64(seconds);
         let bcpu0 = cpu_seconds(baseline_pid)?;
         let bw0 = Instant::now();
         let bres = subscribe_all(&burl, &opts, subscribers, connections, buntil).await?;
         let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
-        let mut blat: Vec<f64> = bres.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect();
-        blat.sort_by(f64::total_cmp);
-        anyhow::Ok(json!({
+        let latency_samples = lat.len();
+        let report = json!({
             "subscribers": subscribers,
             "server_threads": server_threads,
             "client_threads": client_threads,
@@ -559,25 +580,22 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
             "tls": tls,
             "cpus": cpus,
             "rate_hz": received as f64 / subscribers as f64 / wall,
-            "p50_us": percentile(&lat, 0.5),
-            "p99_us": percentile(&lat, 0.99),
-            "p999_us": percentile(&lat, 0.999),
             "dropped": dropped,
             "server_cpu_percent": cpu / wall * 100.0,
             "server_cpu_us_per_sample": cpu / (received as f64 / subscribers as f64) * 1e6,
-            "baseline_p50_us": percentile(&blat, 0.5),
-            "baseline_p99_us": percentile(&blat, 0.99),
-            "baseline_p999_us": percentile(&blat, 0.999),
             "baseline_server_cpu_percent": baseline_cpu,
-            "latency_samples": lat.len(),
+            "latency_samples": latency_samples,
             "settle_s": settle_s,
-            "sample_to_estimate_p50_us": percentile(&to_estimate, 0.5),
-            "sample_to_estimate_p99_us": percentile(&to_estimate, 0.99),
-            "sample_to_estimate_p999_us": percentile(&to_estimate, 0.999),
-            "estimate_to_client_p50_us": percentile(&after_estimate, 0.5),
-            "estimate_to_client_p99_us": percentile(&after_estimate, 0.99),
-            "estimate_to_client_p999_us": percentile(&after_estimate, 0.999),
-        }))
+        });
+        anyhow::Ok(with_fields(
+            report,
+            [
+                tail_fields("", lat),
+                tail_fields("baseline_", host_to_client(&bres)),
+                tail_fields("sample_to_estimate_", to_estimate),
+                tail_fields("estimate_to_client_", after_estimate),
+            ],
+        ))
     })?;
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
@@ -627,17 +645,10 @@ fn pty(rate: f64, seconds: f64, json_out: bool) -> Result<()> {
         frame[..16].copy_from_slice(&now.to_le_bytes());
         master.write_all(&frame).context("writing the pty")?;
     }
-    let mut lat = reader.join().map_err(|_| anyhow::anyhow!("the reader panicked"))??;
-    lat.sort_by(f64::total_cmp);
-    let report = json!({
-        "rate_hz": rate,
-        "writes": n,
-        "p50_us": percentile(&lat, 0.5),
-        "p99_us": percentile(&lat, 0.99),
-        "p999_us": percentile(&lat, 0.999),
-        "max_us": lat.last().copied().unwrap_or(f64::NAN),
-    });
-    print_report(&report, json_out)
+    let lat = reader.join().map_err(|_| anyhow::anyhow!("the reader panicked"))??;
+    let max_us = lat.iter().copied().max_by(f64::total_cmp).unwrap_or(f64::NAN);
+    let report = json!({ "rate_hz": rate, "writes": n, "max_us": max_us });
+    print_report(&with_fields(report, [tail_fields("", lat)]), json_out)
 }
 
 fn stall(threads: usize, seconds: f64, json_out: bool) -> Result<()> {
@@ -1066,11 +1077,7 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
         let shutdown = tokio_util::sync::CancellationToken::new();
         let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
         let url = format!("http://{addr}");
-        let c = bellows_e2e::eventually(20, || {
-            let u = url.clone();
-            async move { Client::connect(&u).await.ok() }
-        })
-        .await;
+        let c = connect_when_up(&url, &Default::default()).await;
         let mut runs = pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor());
         let t0 = Instant::now();
         let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
