@@ -12,7 +12,7 @@ fn main() {
         HostMessage::Identify,
         HostMessage::WriteRegister { addr: 0x1A, value: 0x1601 },
         HostMessage::ReadRegister { addr: 0x7F },
-        HostMessage::StartStream { period_us: 1000 },
+        HostMessage::StartStream { period_us: 2036, dwell_ns: 509_125 },
         HostMessage::StopStream,
         HostMessage::SetOutputs { counts: [21140, 21140, 21140, 21140] },
         HostMessage::Heartbeat,
@@ -26,7 +26,7 @@ fn main() {
     }
     let bridge = [
         BridgeMessage::IdentifyReply {
-            protocol_version: 1,
+            protocol_version: 2,
             firmware: [0, 1, 0],
             capabilities: capability::LDC1614 | capability::REGULATORS | capability::OUTPUT_WATCHDOG,
             clock_hz: 1_000_000,
@@ -38,6 +38,7 @@ fn main() {
             time_us: 1_234_567,
             status: 0x004F,
             data: [0x0209_2C4C, 0x0208_F1D3, 0x0209_0A11, 0x0209_1B7E],
+            flags: 0,
         }),
         BridgeMessage::Ack { for_seq: 2, for_type: 0x02 },
         BridgeMessage::Error { for_seq: 3, for_type: 0x03, code: error_code::I2C, detail: 0x1D },

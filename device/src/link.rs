@@ -599,10 +599,14 @@ impl LinkTask {
         ldc1614::configure(conn, &cfg).await?;
         self.ldc.send_replace(cfg);
         conn.sink.ldc = cfg;
-        // Poll at twice the conversion rate so that no set waits for a poll.
-        let period_us = ((cfg.set_period_s() * 0.5e6) as u32).max(100);
+        let budget = cfg.read_budget();
+        if !budget.whole() {
+            warn!(port = %conn.path, %budget, "this configuration's sets cannot be read whole at 400 kHz: every sample will be flagged set_uncertain");
+        }
+        let period_us = ((cfg.set_period_s() * 1e6).round() as u32).max(100);
+        let dwell_ns = (cfg.min_dwell_s() * 1e9).round() as u32;
         conn.expected_bridge_seq = None;
-        conn.request(&HostMessage::StartStream { period_us }, "start stream").await?;
+        conn.request(&HostMessage::StartStream { period_us, dwell_ns }, "start stream").await?;
         conn.sink.streaming = true;
         Ok(())
     }
@@ -727,7 +731,7 @@ impl Conn {
         }
         self.expected_bridge_seq = Some(s.sample_seq.wrapping_add(1));
         let acquired_s = self.clock.observe(s.time_us, received_s);
-        let channels = ldc1614::convert(&sink.ldc, &sink.tank, s.status, &s.data);
+        let channels = ldc1614::convert(&sink.ldc, &sink.tank, s.status, &s.data, s.flags != 0);
         let sample = LinkSample {
             bridge_seq: s.sample_seq,
             link_seq: sink.link_seq,

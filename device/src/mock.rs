@@ -9,6 +9,6 @@ pub mod imu;
 pub mod pty;
 pub mod virtual_link;
 
-pub use bridge::{BridgeHardware, Faults, MockBridge};
+pub use bridge::{BridgeHardware, Faults, MockBridge, SetTruth};
 pub use faults_spec::FaultSpec;
 pub use pty::{Control, MockDevice, MockOptions, MockSnapshot};

@@ -93,7 +93,9 @@ async fn connect(mock: &MockDevice, calibrate: bool) -> (Link, CancellationToken
 async fn identify_configure_and_stream_1000_samples_without_gaps() {
     let mock = exact_mock();
     let (link, cancel, mut rx) = connect(&mock, true).await;
-    assert!(matches!(&*link.state().borrow(), LinkState::Connected(info) if info.protocol_version == 1));
+    assert!(
+        matches!(&*link.state().borrow(), LinkState::Connected(info) if info.protocol_version == bellows_device::protocol::message::PROTOCOL_VERSION)
+    );
     // Drive-current calibration ran and left IDRIVE values that give 1.2–1.8 V.
     assert!(link.ldc_config().channels.iter().all(|c| c.idrive > 0));
     let samples = next_samples(&mut rx, 1000).await;
@@ -114,7 +116,12 @@ async fn identify_configure_and_stream_1000_samples_without_gaps() {
         assert!(c.quality.is_ok(), "channel {ch}: {:?}", c.quality.names());
         let l = c.inductance_h.expect("clean channel");
         let f = c.frequency_hz.expect("clean channel");
-        let bound = 40e6 / ((1u64 << 28) as f64 * f) * 1.0001;
+        // The calibrated IDRIVE moves the amplitude off 1.5 V, and the chip's
+        // frequency with it (DS-A §8.1.5; at most 1.9× the typical coefficient,
+        // three standard deviations): δL/L is twice δf/f.
+        let vp = bellows_device::mock::chip::amplitude_v(link.ldc_config().channels[ch].idrive, 60e3);
+        let shift = 2.0 * 1.9 * bellows_device::mock::chip::SHIFT_PPM_PER_V * 1e-6 * (vp - 1.5).abs();
+        let bound = 40e6 / ((1u64 << 28) as f64 * f) * 1.0001 + shift;
         let rel = ((l - truth[ch]) / truth[ch]).abs();
         assert!(rel <= bound, "channel {ch}: {l} vs {} ({rel:e} > {bound:e})", truth[ch]);
     }
@@ -157,13 +164,76 @@ async fn error_flags_reach_the_sample_quality() {
     let mut seen = false;
     for s in next_samples(&mut rx, 200).await {
         let q: Quality = s.channels[3].quality;
-        if q.is_error() {
+        if q.rejects() {
             assert!(s.channels[3].inductance_h.is_none());
             assert!(s.channels[0].inductance_h.is_some());
             seen = true;
         }
     }
     assert!(seen, "the broken coil never showed in the quality");
+    cancel.cancel();
+}
+
+/// Over the pty, at the default configuration: every set reaches the host
+/// whole and unflagged (the mock's ground truth), and the host's mapped
+/// acquisition times follow the chip's true data-ready edges.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sets_arrive_whole_and_stamped_at_data_ready() {
+    let (truth_tx, truth_rx) = std::sync::mpsc::sync_channel(1 << 16);
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        hardware: BridgeHardware { noise: false, ..Default::default() },
+        sim: SimConfig::exact(),
+        truth_log: Some(truth_tx),
+        ..Default::default()
+    })
+    .expect("mock starts");
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.calibrate_drive_current = false;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let samples = next_samples(&mut rx, 1500).await;
+    let truth: std::collections::HashMap<u32, bellows_device::mock::SetTruth> = truth_rx.try_iter().map(|t| (t.sample_seq, t)).collect();
+    // Host time of the mock's epoch, against the link's epoch.
+    let offset = mock.started().saturating_duration_since(link.epoch()).as_secs_f64()
+        - link.epoch().saturating_duration_since(mock.started()).as_secs_f64();
+    let mut errors = Vec::new();
+    for s in &samples[500..] {
+        let t = truth.get(&s.bridge_seq).expect("the mock logged every sample it sent");
+        assert!(!t.mixed && t.flags == 0, "sample {} mixed {} flags {}", s.bridge_seq, t.mixed, t.flags);
+        assert!(s.channels.iter().all(|c| c.quality.is_ok()), "{:?}", s.channels[0].quality.names());
+        errors.push(s.acquired_s - (t.drdy_s + offset));
+    }
+    errors.sort_by(f64::total_cmp);
+    let median = errors[errors.len() / 2];
+    let spread = errors.iter().map(|e| (e - median).abs()).fold(0.0, f64::max);
+    // The fit's offset follows the fastest arrivals; around it the mapped
+    // times keep the edges' spacing to well under a set period (2 ms).
+    assert!(spread < 0.5e-3, "mapped times stray {spread} s from the edges");
+    assert!(median.abs() < 2e-3, "mapped times sit {median} s from the true edges");
+    cancel.cancel();
+}
+
+/// Faults switched at run time: a slow bridge flags its mixed sets, an
+/// amplitude warning keeps the channel's value.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_reads_are_flagged_and_amplitude_only_warns() {
+    let mock = exact_mock();
+    let (_link, cancel, mut rx) = connect(&mock, false).await;
+    mock.control(Control::SetFaults(Faults { slow_read_s: 600e-6, amplitude: Some(2), ..Default::default() }));
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    while rx.try_recv().is_ok() {}
+    let samples = next_samples(&mut rx, 200).await;
+    for s in &samples {
+        assert!(s.channels.iter().all(|c| c.quality.names().contains(&"set_uncertain")), "{:?}", s.channels[0].quality.names());
+        assert!(s.channels[2].quality.names().contains(&"amplitude"));
+        assert!(s.channels.iter().all(|c| c.inductance_h.is_some()), "warnings keep every value");
+    }
+    let snap = mock.snapshot();
+    assert_eq!(snap.counters.mixed_passed, 0, "{:?}", snap.counters);
+    assert!(snap.counters.mixed_flagged > 0 && snap.counters.overflows > 0, "{:?}", snap.counters);
     cancel.cancel();
 }
 

@@ -31,6 +31,7 @@ pub mod geometry;
 pub mod inductance;
 pub mod kinematics;
 pub mod paper;
+pub mod plausibility;
 pub mod sim;
 
 pub use error::{ModelError, Result};

@@ -79,14 +79,31 @@ pub fn info(s: &StoredCalibration, active: bool) -> pb::CalibrationInfo {
     }
 }
 
-/// Stores `doc` as the next version of `j` by `author`.
+/// Whether `cal`, wired as `order`, could drive `j` sensibly: its input
+/// ranges inside what the joint's LDC1614 configuration and tanks can
+/// produce, and its output inside the joint's range over the whole input box
+/// (`bellows_model::plausibility`). The error names the field and the bound.
+pub fn plausibility(cal: &JointCalibration, order: [usize; 4], j: &JointRuntime) -> Result<(), ServerError> {
+    let ldc = j.link.ldc_config();
+    let bounds = order.map(|ch| {
+        let c = j.config.tank_capacitance_f[ch.min(3)];
+        bellows_model::plausibility::InductanceBounds::from_frequencies(ldc.min_sensor_hz, ldc.max_sensor_hz, c)
+    });
+    bellows_model::plausibility::check_calibration(cal, &bounds)
+        .map_err(|e| ServerError::InvalidArgument(format!("calibration is not plausible for joint {}: {e}", j.config.name)))
+}
+
+/// Stores `doc` as the next version of `j` by `author`, unless it is
+/// malformed or physically absurd for the joint (upload, import and fit all
+/// come through here).
 pub async fn store_document(
     store: &Store,
     j: &JointRuntime,
     mut doc: CalibrationDocument,
     author: &str,
 ) -> Result<StoredCalibration, ServerError> {
-    doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
+    let (cal, order) = doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
+    plausibility(&cal, order, j)?;
     doc.joint = j.config.name.clone();
     if doc.provenance.author.is_empty() {
         doc.provenance.author = author.to_string();
@@ -120,6 +137,8 @@ pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str) -
         if let Some(why) = incompatibility(&doc, j) {
             return Err(ServerError::FailedPrecondition(format!("calibration {version} does not fit this joint: {why}")));
         }
+        // Stored before these checks existed, or under another LDC1614 configuration.
+        plausibility(&cal, order, j).map_err(|e| ServerError::FailedPrecondition(format!("calibration {version}: {e}")))?;
         ActiveCalibration { version: version.to_string(), model_default: false, calibration: Arc::new(cal), channel_order: order }
     };
     j.calibration.send_replace(active.clone());
@@ -141,7 +160,7 @@ pub async fn restore(store: &Store, j: &JointRuntime) {
         return;
     }
     match store.get_calibration(&j.config.name, version).await.map_err(ServerError::from).and_then(|s| parse_document(&s.document)) {
-        Ok((doc, cal, order)) => match incompatibility(&doc, j) {
+        Ok((doc, cal, order)) => match incompatibility(&doc, j).or_else(|| plausibility(&cal, order, j).err().map(|e| e.to_string())) {
             None => {
                 j.calibration.send_replace(ActiveCalibration {
                     version: version.to_string(),

@@ -114,10 +114,11 @@ pub struct Feedback {
     pub sequence: u64,
     /// When its frame arrived from the bridge.
     pub received: Instant,
-    /// The whole joint's (u, v) from the inductances, if this sample gave one.
+    /// The whole joint's (u, v) from the inductances, if this sample gave a valid one.
     pub estimate: Option<Bend>,
-    /// A channel reported an error.
-    pub sensor_error: bool,
+    /// The pose is valid (PoseQuality.valid): no channel rejected, the
+    /// estimate succeeded and is one the joint can take.
+    pub valid: bool,
     /// The inductances lay inside the calibrated range.
     pub in_range: bool,
     /// The IMU's orientation as one section, if a fresh reading exists.

@@ -70,6 +70,9 @@ pub fn ldc_to_proto(c: &LdcConfig) -> pb::LdcConfig {
         max_sensor_frequency_hz: c.max_sensor_hz,
         error_config: u32::from(c.error_config),
         set_period: Some(duration(Duration::from_secs_f64(c.set_period_s().max(0.0)))),
+        min_sensor_frequency_hz: c.min_sensor_hz,
+        sets_read_whole: c.read_budget().whole(),
+        read_slack_us: c.read_budget().slack_s * 1e6,
     }
 }
 
@@ -99,11 +102,23 @@ pub fn ldc_from_proto(p: &pb::LdcConfig) -> Result<LdcConfig, ServerError> {
         clock,
         channels,
         max_sensor_hz: p.max_sensor_frequency_hz,
+        min_sensor_hz: if p.min_sensor_frequency_hz == 0.0 { LdcConfig::default().min_sensor_hz } else { p.min_sensor_frequency_hz },
         error_config: u16::try_from(p.error_config)
             .map_err(|_| ServerError::InvalidArgument(format!("error_config {} does not fit its 16-bit register", p.error_config)))?,
     };
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// What the pipeline found about one estimate, beside the channels' flags.
+#[derive(Debug, Clone, Default)]
+pub struct PoseFlags {
+    /// An input lay outside the calibrated range (a warning).
+    pub outside_range: bool,
+    /// The pose repeats the last good one.
+    pub held: bool,
+    /// Why the pose may not be used; empty when it may.
+    pub invalid_reasons: Vec<String>,
 }
 
 /// One pose estimate as the API sends it.
@@ -117,18 +132,21 @@ pub fn pose_to_proto(
     pose: &JointPose,
     arm_tip: Option<Vector3<f64>>,
     cal: &ActiveCalibration,
-    outside_range: bool,
-    held: bool,
+    flags: PoseFlags,
 ) -> pb::Pose {
     let channel_flags: Vec<pb::ChannelFlags> =
         sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
     let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
+    let PoseFlags { outside_range, held, invalid_reasons } = flags;
+    let valid = invalid_reasons.is_empty() && !held;
     let quality = pb::PoseQuality {
-        ok: sensor_ok && !outside_range && !cal.model_default && !held,
+        ok: sensor_ok && !outside_range && !cal.model_default && valid,
         channel_flags,
         outside_calibrated_range: outside_range,
         model_default_calibration: cal.model_default,
         held,
+        valid,
+        invalid_reasons,
     };
     let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
     pose_message(sequence, epoch, acquired, host_time, inductance_h, pose, arm_tip, &cal.version, quality)
@@ -207,12 +225,23 @@ pub fn logged_pose(
         .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
         .collect();
     let model_default = calibration == "model-default";
+    let mut invalid_reasons: Vec<String> = r
+        .quality
+        .iter()
+        .enumerate()
+        .map(|(ch, q)| (ch, bellows_device::ldc1614::Quality(*q)))
+        .filter(|(_, q)| q.rejects())
+        .map(|(ch, q)| format!("channel {ch} rejected: {}", q.rejecting_names().join(",")))
+        .collect();
+    invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(pose));
     let quality = pb::PoseQuality {
-        ok: r.quality.iter().all(|q| *q == 0) && !model_default,
+        ok: r.quality.iter().all(|q| *q == 0) && !model_default && invalid_reasons.is_empty(),
         channel_flags: flags,
         outside_calibrated_range: false,
         model_default_calibration: model_default,
         held: false,
+        valid: invalid_reasons.is_empty(),
+        invalid_reasons,
     };
     pose_message(r.sequence, epoch, at, at, r.inductance_h.to_vec(), pose, arm_m.map(|a| pose.arm_tip_m(a)), calibration, quality)
 }

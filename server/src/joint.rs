@@ -411,9 +411,9 @@ impl Pipeline {
         // Sensor faults are recorded when they begin, not on every sample.
         for ch in 0..4 {
             let q = s.channels[ch].quality;
-            let bad = q.is_error();
+            let bad = q.rejects();
             if bad && !self.flagged[ch] {
-                self.event("sensor_fault", format!("channel {ch}: {}", q.names().join(",")));
+                self.event("sensor_fault", format!("channel {ch}: {}", q.rejecting_names().join(",")));
             }
             self.flagged[ch] = bad;
         }
@@ -428,17 +428,28 @@ impl Pipeline {
         let _ = self.raw.send((sequence, s));
         let cal = self.calibration.borrow().clone();
         let l = [0, 1, 2, 3].map(|c| s.channels[c].inductance_h);
+        // Why this sample's pose may not be used; empty when it may.
+        let mut invalid: Vec<String> = (0..4)
+            .filter(|&ch| s.channels[ch].quality.rejects())
+            .map(|ch| format!("channel {ch} rejected: {}", s.channels[ch].quality.rejecting_names().join(",")))
+            .collect();
         let mut held = false;
         // The estimator reads circuits; the calibration says which channel each is on.
         let circuits = cal.channel_order.map(|c| l[c.min(3)]);
         let estimate = match circuits {
             [Some(a), Some(b), Some(c), Some(d)] => match cal.calibration.estimate([a, b, c, d], self.h_m) {
                 Ok(e) => {
-                    self.last_good = Some(e.clone());
+                    // Whatever the calibration says, the pose must be one the joint can take.
+                    let implausible = bellows_model::plausibility::pose_invalid_reasons(&e.pose);
+                    if implausible.is_empty() {
+                        self.last_good = Some(e.clone());
+                    }
+                    invalid.extend(implausible);
                     Some(e)
                 }
-                Err(_) => {
+                Err(err) => {
                     held = true;
+                    invalid.push(format!("estimate failed: {err}"));
                     self.last_good.clone()
                 }
             },
@@ -447,14 +458,15 @@ impl Pipeline {
                 self.last_good.clone()
             }
         };
+        let valid = invalid.is_empty();
         let acquired = self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0));
         let imu = self.imu_now();
         let imu_bend = imu_bend(imu);
         self.feedback.send_replace(Some(Feedback {
             sequence,
             received: self.link_epoch.0 + Duration::from_secs_f64(s.received_s.max(0.0)),
-            estimate: if held { None } else { estimate.as_ref().map(|e| e.pose.overall) },
-            sensor_error: s.channels.iter().any(|c| c.quality.is_error()),
+            estimate: if valid { estimate.as_ref().map(|e| e.pose.overall) } else { None },
+            valid,
             in_range: estimate.as_ref().is_some_and(|e| e.in_range),
             imu: imu_bend,
         }));
@@ -486,8 +498,7 @@ impl Pipeline {
             &estimate.pose,
             self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
             &cal,
-            !estimate.in_range,
-            held,
+            convert::PoseFlags { outside_range: !estimate.in_range, held, invalid_reasons: invalid },
         );
         let pose = Arc::new(SharedPose::new(pose));
         self.latest.send_replace(Some(Arc::clone(&pose)));

@@ -9,6 +9,11 @@
 //!   bridge and the plant (both halves' inductances per set) sustain.
 //! - `host --rate HZ --seconds S`: host CPU per sample receiving from
 //!   `bellows-mock` (a separate process, found beside this binary).
+//! - `sets --seconds S [--json]`: whole conversion sets. The host driver reads
+//!   the mock over a pty at the default configuration, twice: with the
+//!   bridge's normal read delay, and with a delay that makes mixing certain.
+//!   Each sample the host received is checked against the mock's ground
+//!   truth (did its four channels come from one set?) and the host's flag.
 //!
 //! Every subcommand prints one JSON object.
 
@@ -57,6 +62,15 @@ enum Cmd {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
     },
+    /// Whole-set reads on data-ready, checked against the mock's ground truth.
+    Sets {
+        /// Seconds to stream in each case (10 000 sets take about 20.4 s).
+        #[arg(long, default_value_t = 21.0)]
+        seconds: f64,
+        /// Print one JSON object (the default; kept for symmetry with the other benches).
+        #[arg(long)]
+        json: bool,
+    },
     /// Host CPU per sample against a separate bellows-mock process.
     Host {
         /// Sample rate.
@@ -74,6 +88,7 @@ fn main() -> Result<()> {
         Cmd::Decode { frames } => decode(frames),
         Cmd::Mock { stress, seconds } => mock(stress, seconds),
         Cmd::Host { rate, seconds } => host(rate, seconds),
+        Cmd::Sets { seconds, json: _ } => sets(seconds),
     }
 }
 
@@ -83,7 +98,13 @@ fn random_message(rng: &mut SimRng) -> (Vec<u8>, bool) {
     let v = rng.next_u64();
     if pick < 3 {
         let m = match pick {
-            0 => BridgeMessage::Sample(Sample { sample_seq: v as u32, time_us: (v >> 32) as u32, status: v as u16, data: [v as u32; 4] }),
+            0 => BridgeMessage::Sample(Sample {
+                sample_seq: v as u32,
+                time_us: (v >> 32) as u32,
+                status: v as u16,
+                data: [v as u32; 4],
+                flags: (v >> 48) as u8,
+            }),
             1 => BridgeMessage::Ack { for_seq: v as u16, for_type: (v >> 16) as u8 },
             _ => BridgeMessage::RegisterValue { addr: v as u8, value: (v >> 8) as u16 },
         };
@@ -93,7 +114,7 @@ fn random_message(rng: &mut SimRng) -> (Vec<u8>, bool) {
         let m = match pick {
             3 => HostMessage::WriteRegister { addr: v as u8, value: (v >> 8) as u16 },
             4 => HostMessage::SetOutputs { counts: [v as u16; 4] },
-            _ => HostMessage::StartStream { period_us: v as u32 },
+            _ => HostMessage::StartStream { period_us: v as u32, dwell_ns: (v >> 32) as u32 },
         };
         encode_host(&m, v as u16, &mut out);
         (out, false)
@@ -191,7 +212,7 @@ fn fuzz(inputs: u64, seed: u64) -> Result<()> {
 fn decode(frames: usize) -> Result<()> {
     let mut wire = Vec::with_capacity(frames * 36);
     for i in 0..frames {
-        let s = Sample { sample_seq: i as u32, time_us: (i * 1000) as u32, status: 0x004F, data: [0x0200_0000 + i as u32; 4] };
+        let s = Sample { sample_seq: i as u32, time_us: (i * 1000) as u32, status: 0x004F, data: [0x0200_0000 + i as u32; 4], flags: 0 };
         encode_bridge(&BridgeMessage::Sample(s), i as u16, &mut wire);
     }
     let cfg = LdcConfig::default();
@@ -205,7 +226,7 @@ fn decode(frames: usize) -> Result<()> {
             if let Ok(f) = r
                 && let Ok(BridgeMessage::Sample(s)) = BridgeMessage::parse(&f)
             {
-                let c = ldc1614::convert(&cfg, &tank, s.status, &s.data);
+                let c = ldc1614::convert(&cfg, &tank, s.status, &s.data, s.flags != 0);
                 sum += c[0].inductance_h.unwrap_or(0.0);
                 n += 1;
             }
@@ -237,8 +258,8 @@ fn mock(stress: bool, seconds: f64) -> Result<()> {
     }
     let rt = tokio::runtime::Builder::new_current_thread().build()?;
     rt.block_on(ldc1614::configure(&mut link, &cfg))?;
-    let period_us = if stress { 200 } else { (cfg.set_period_s() * 0.5e6) as u32 };
-    link.request(&HostMessage::StartStream { period_us }, "start")?;
+    let period_us = if stress { 200 } else { (cfg.set_period_s() * 1e6) as u32 };
+    link.request(&HostMessage::StartStream { period_us, dwell_ns: (cfg.min_dwell_s() * 1e9) as u32 }, "start")?;
     link.bridge.joint_mut().set_commands_pa([0.15e6, 0.2e6, 0.25e6, 0.2e6])?;
     let start = Instant::now();
     let t0 = link.now_s;
@@ -304,8 +325,8 @@ fn host(rate: f64, seconds: f64) -> Result<()> {
         let cancel = tokio_util::sync::CancellationToken::new();
         let mut cfg = bellows_device::link::LinkConfig::new(&link_path);
         cfg.calibrate_drive_current = false;
-        // Stress mode converts at every poll; the link polls at twice the set rate.
-        let set_period = 2.0 / rate;
+        // Stress mode forces one set per chip set period.
+        let set_period = 1.0 / rate;
         let mut ldc = LdcConfig::default();
         let per_ch = set_period / 4.0 * 40e6 / 16.0;
         for ch in &mut ldc.channels {
@@ -349,5 +370,94 @@ fn host(rate: f64, seconds: f64) -> Result<()> {
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&dir);
     println!("{}", result?);
+    Ok(())
+}
+
+/// One case of `sets`: stream for `seconds` with the bridge waiting
+/// `slow_read_s` after each data-ready edge.
+async fn sets_case(seconds: f64, slow_read_s: f64) -> Result<serde_json::Value> {
+    use bellows_device::link::{Link, LinkConfig, LinkState};
+    use bellows_device::mock::{Faults, MockDevice, MockOptions};
+    let dir = std::env::temp_dir().join(format!("bellows-sets-{}-{}", std::process::id(), (slow_read_s * 1e9) as u64));
+    std::fs::create_dir_all(&dir)?;
+    let (truth_tx, truth_rx) = std::sync::mpsc::sync_channel(1 << 20);
+    let hw = BridgeHardware::default();
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(dir.join("bridge")),
+        hardware: hw.clone(),
+        faults: Faults { slow_read_s, ..Default::default() },
+        truth_log: Some(truth_tx),
+        ..Default::default()
+    })?;
+    let cancel = tokio_util::sync::CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.calibrate_drive_current = false;
+    let ldc = cfg.ldc;
+    let link = Link::spawn(cfg, cancel.clone())?;
+    let mut rx = link.subscribe();
+    let mut st = link.state();
+    tokio::time::timeout(Duration::from_secs(10), st.wait_for(|s| matches!(s, LinkState::Connected(_))))
+        .await
+        .context("no connection to the mock")??;
+    // Let the first sets settle, then count.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    while rx.try_recv().is_ok() {}
+    let mut flagged = std::collections::HashMap::new();
+    let w0 = Instant::now();
+    let mut lagged = 0u64;
+    while w0.elapsed().as_secs_f64() < seconds {
+        match tokio::time::timeout(Duration::from_secs(2), rx.recv()).await {
+            Ok(Ok(s)) => {
+                let host_flag = s.channels.iter().any(|c| c.quality.0 & ldc1614::Quality::SET_UNCERTAIN != 0);
+                flagged.insert(s.bridge_seq, host_flag);
+            }
+            Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(k))) => lagged += k,
+            _ => break,
+        }
+    }
+    let wall = w0.elapsed().as_secs_f64();
+    cancel.cancel();
+    drop(mock);
+    let _ = std::fs::remove_dir_all(&dir);
+    let (mut mixed_passed, mut mixed_flagged, mut clean_flagged, mut matched) = (0u64, 0u64, 0u64, 0u64);
+    for t in truth_rx.try_iter() {
+        let Some(&host_flag) = flagged.get(&t.sample_seq) else { continue };
+        matched += 1;
+        match (t.mixed, host_flag) {
+            (true, false) => mixed_passed += 1,
+            (true, true) => mixed_flagged += 1,
+            (false, true) => clean_flagged += 1,
+            (false, false) => {}
+        }
+    }
+    let budget = ldc.read_budget();
+    Ok(json!({
+        "sets": flagged.len(),
+        "matched_with_truth": matched,
+        "host_lagged": lagged,
+        "mixed_passed": mixed_passed,
+        "mixed_flagged": mixed_flagged,
+        "clean_flagged": clean_flagged,
+        "set_rate_hz": flagged.len() as f64 / wall,
+        "chip_set_rate_hz": 1.0 / ldc.set_period_s(),
+        "read_delay_us": (hw.isr_latency_s + slow_read_s) * 1e6,
+        "dwell_us": budget.dwell_s * 1e6,
+        "read_time_us": 9.0 * hw.i2c_register_read_s * 1e6,
+    }))
+}
+
+fn sets(seconds: f64) -> Result<()> {
+    if !(seconds.is_finite() && seconds > 0.0) {
+        bail!("--seconds must be a positive number");
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let dwell = LdcConfig::default().min_dwell_s();
+    let out = rt.block_on(async {
+        let default = sets_case(seconds, 0.0).await?;
+        // 1.5 dwells: channel 0 has always landed again before it is latched.
+        let slow = sets_case(seconds, 1.5 * dwell).await?;
+        anyhow::Ok(json!({ "default": default, "slow_reader": slow }))
+    })?;
+    println!("{out}");
     Ok(())
 }

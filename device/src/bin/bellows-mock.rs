@@ -34,7 +34,8 @@ struct Args {
     #[arg(long, default_value_t = 0.0)]
     tip_force_n: f64,
     /// Fault to inject from the start: corrupt=RATE, drop=RATE, stall, drift=PPM,
-    /// broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS. Repeatable.
+    /// broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS,
+    /// slow-read=MICROSECONDS, amplitude=CH. Repeatable.
     #[arg(long = "fault", value_name = "KIND[=VALUE]")]
     faults: Vec<FaultSpec>,
     /// Seed of the as-built errors, the IMU bias and all noise.
@@ -80,6 +81,7 @@ fn main() -> Result<()> {
         faults: faults.clone(),
         flaky_period_s: flaky,
         sample_log: None,
+        truth_log: None,
     };
     let mock = Arc::new(Mutex::new(MockDevice::spawn(opts).context("starting the mock")?));
     {
@@ -201,6 +203,9 @@ fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Resul
                 "link_device": s.link_device,
                 "samples_sent": s.counters.samples_sent,
                 "overflows": s.counters.overflows,
+                "mixed_passed": s.counters.mixed_passed,
+                "mixed_flagged": s.counters.mixed_flagged,
+                "clean_flagged": s.counters.clean_flagged,
                 "rx_errors": s.counters.rx_errors,
                 "frames_dropped": s.counters.frames_dropped,
                 "outputs": s.outputs,

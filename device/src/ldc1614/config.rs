@@ -98,10 +98,22 @@ pub struct LdcConfig {
     pub clock: ClockSource,
     /// Per-channel settings.
     pub channels: [ChannelConfig; 4],
-    /// Highest sensor frequency expected, hertz (chooses the deglitch, checks f_IN).
+    /// Highest sensor frequency expected, hertz (chooses the deglitch, checks
+    /// f_IN); a channel reading above it is rejected.
     pub max_sensor_hz: f64,
+    /// Lowest plausible sensor frequency, hertz: a channel reading below it is
+    /// rejected (a shorted or open coil, a wrong capacitor).
+    #[serde(default = "default_min_sensor_hz")]
+    pub min_sensor_hz: f64,
     /// ERROR_CONFIG: default routes every error into DATAx_MSB and DRDY to INTB.
     pub error_config: u16,
+}
+
+/// The default lowest plausible frequency: 2 MHz, below the 3.56 MHz of a
+/// 20 µH coil on 100 pF, the largest the joint's circuits reach
+/// (device-facts.md §2 worked example).
+fn default_min_sensor_hz() -> f64 {
+    2.0e6
 }
 
 impl Default for LdcConfig {
@@ -110,6 +122,7 @@ impl Default for LdcConfig {
             clock: ClockSource::External { f_clk_hz: 40e6 },
             channels: [ChannelConfig::default(); 4],
             max_sensor_hz: 7.5e6,
+            min_sensor_hz: default_min_sensor_hz(),
             error_config: error_config::UR_ERR2OUT
                 | error_config::OR_ERR2OUT
                 | error_config::WD_ERR2OUT
@@ -117,6 +130,47 @@ impl Default for LdcConfig {
                 | error_config::AL_ERR2OUT
                 | error_config::DRDY_2INT,
         }
+    }
+}
+
+/// One 16-bit register read at 400 kHz I²C: S, address + W, register, Sr,
+/// address + R, two data bytes, P: 39 bit times (DS-A §7.5.1, Fig. 12).
+pub const I2C_REGISTER_READ_S: f64 = 39.0 / 400e3;
+
+/// What a firmware adds before its first read: the interrupt's latency, with margin.
+pub const BRIDGE_LATENCY_S: f64 = 10e-6;
+
+/// The timing budget of reading one set on data-ready (docs/bridge-protocol.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReadBudget {
+    /// The shortest channel dwell, seconds.
+    pub dwell_s: f64,
+    /// Latency plus nine register reads (STATUS and DATA0..3 MSB/LSB), seconds.
+    pub read_time_s: f64,
+    /// One conversion set, seconds.
+    pub set_period_s: f64,
+    /// The smallest margin by which a channel's MSB read ends before that
+    /// channel's next result lands; negative: sets cannot be read whole.
+    pub slack_s: f64,
+}
+
+impl ReadBudget {
+    /// Whether every set can be read whole.
+    pub fn whole(&self) -> bool {
+        self.slack_s > 0.0 && self.read_time_s < self.set_period_s
+    }
+}
+
+impl std::fmt::Display for ReadBudget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "a set takes {:.1} µs to read at 400 kHz against a dwell of {:.1} µs and a set period of {:.1} µs (slack {:.1} µs)",
+            self.read_time_s * 1e6,
+            self.dwell_s * 1e6,
+            self.set_period_s * 1e6,
+            self.slack_s * 1e6
+        )
     }
 }
 
@@ -145,6 +199,24 @@ impl LdcConfig {
         (0..4).map(|ch| self.dwell_s(ch)).sum()
     }
 
+    /// The shortest channel dwell, seconds: the time the bridge has, after
+    /// the data-ready edge, to latch channel 0 before its next result lands.
+    pub fn min_dwell_s(&self) -> f64 {
+        (0..4).map(|ch| self.dwell_s(ch)).fold(f64::INFINITY, f64::min)
+    }
+
+    /// Whether a bridge reading on data-ready at 400 kHz can read each set
+    /// whole with this configuration, and by what margin.
+    pub fn read_budget(&self) -> ReadBudget {
+        let dwell_s = self.min_dwell_s();
+        let r = I2C_REGISTER_READ_S;
+        // STATUS, then channel k's MSB is the (2 + 2k)-th read; it must end
+        // within (k + 1) dwells of the edge.
+        let slack_s =
+            (0..4).map(|k| (k as f64 + 1.0) * dwell_s - (BRIDGE_LATENCY_S + (2.0 + 2.0 * k as f64) * r)).fold(f64::INFINITY, f64::min);
+        ReadBudget { dwell_s, read_time_s: BRIDGE_LATENCY_S + 9.0 * r, set_period_s: self.set_period_s(), slack_s }
+    }
+
     /// Checks every constraint of DS-A Table 43 and the register fields.
     pub fn validate(&self) -> Result<(), DeviceError> {
         let bad = |m: String| Err(DeviceError::InvalidConfig(m));
@@ -163,6 +235,12 @@ impl LdcConfig {
         }
         if !self.max_sensor_hz.is_finite() || !(1e3..=10e6).contains(&self.max_sensor_hz) {
             return bad(format!("maximum sensor frequency {} Hz is outside the LDC1614's 1 kHz–10 MHz", self.max_sensor_hz));
+        }
+        if !self.min_sensor_hz.is_finite() || self.min_sensor_hz < 1e3 || self.min_sensor_hz >= self.max_sensor_hz {
+            return bad(format!(
+                "minimum sensor frequency {} Hz must be at least 1 kHz and below the maximum {} Hz",
+                self.min_sensor_hz, self.max_sensor_hz
+            ));
         }
         let f_ref_max = match self.clock {
             ClockSource::Internal { .. } => 55e6,
@@ -267,6 +345,7 @@ mod tests {
             (Box::new(|c| c.max_sensor_hz = 9e6), "at least 2 for sensor frequencies at or above 8.75 MHz"),
             (Box::new(|c| c.channels[1].fref_divider = 8), "f_IN"),
             (Box::new(|c| c.max_sensor_hz = 20e6), "1 kHz–10 MHz"),
+            (Box::new(|c| c.min_sensor_hz = 8e6), "below the maximum"),
             (Box::new(|c| c.error_config = 0x0100), "reserved"),
         ];
         for (mutate, needle) in cases {
@@ -275,6 +354,25 @@ mod tests {
             let err = c.validate().expect_err(needle).to_string();
             assert!(err.contains(needle), "{err} should mention {needle}");
         }
+    }
+
+    #[test]
+    fn the_read_budget_of_the_default_and_of_a_fast_configuration() {
+        let b = LdcConfig::default().read_budget();
+        // Dwell (16·1238 + 4 + 16·32)/40 MHz + 0.817 µs = 508.9 µs; the MSB of
+        // channel 0 is read 10 + 2·97.5 = 205 µs after the edge.
+        assert!((b.dwell_s * 1e6 - 508.9).abs() < 0.1, "{b}");
+        assert!((b.slack_s * 1e6 - 303.9).abs() < 0.1, "{b}");
+        assert!((b.read_time_s * 1e6 - 887.5).abs() < 1e-6);
+        assert!(b.whole());
+        let mut fast = LdcConfig::default();
+        for c in &mut fast.channels {
+            c.rcount = 0x0080;
+            c.settlecount = 16;
+        }
+        let b = fast.read_budget();
+        assert!(!b.whole(), "a 66 µs dwell cannot be read whole: {b}");
+        assert!(b.to_string().contains("against a dwell of"));
     }
 
     #[test]

@@ -1,9 +1,20 @@
 //! From raw DATA words to frequencies and inductances, with a quality that
-//! says why a channel cannot be trusted.
+//! says what the chip reported about each channel.
 //!
-//! A channel whose word carries an error bit, whose code sits at a rail, or
-//! that the STATUS read attributes an error to, gets no inductance: a flagged
-//! channel is never silently turned into a number.
+//! Flags come in two kinds (device-facts.md §8, after TI's AN959):
+//!
+//! - **Rejecting** flags mean the number is not a measurement: under-range,
+//!   over-range, watchdog, zero count, code 0 or full scale, a soft
+//!   over-range (code ≥ 2²⁶, f_IN at f_REF/4), or a frequency outside the
+//!   range the configuration expects. Such a channel gets no inductance; a
+//!   rejected channel is never silently turned into a number.
+//! - **Warnings** leave the value valid: an amplitude outside 1.2–1.8 V
+//!   (ERR_AE in the data word, ERR_AHE/ERR_ALE in STATUS), which AN959
+//!   Table 2 note 4 says still comes with valid conversion data; a stale
+//!   channel (UNREADCONV clear: the previous conversion again); and a sample
+//!   the bridge could not be sure was read from one conversion set (each
+//!   channel is still a valid measurement, at most one set period older or
+//!   newer than the others).
 
 use super::config::LdcConfig;
 use super::registers::status;
@@ -27,19 +38,43 @@ impl Quality {
     pub const CODE_FULL: u16 = 1 << 5;
     /// Code above 2²⁶, where f_IN reaches f_REF/4 (Klipper's soft over-range).
     pub const SOFT_OVER_RANGE: u16 = 1 << 6;
-    /// STATUS named this channel in ERR_CHAN with an error bit set.
+    /// STATUS named this channel in ERR_CHAN with ERR_UR, ERR_OR or ERR_WD set.
     pub const STATUS_ERROR: u16 = 1 << 7;
     /// UNREADCONV was clear: the data is the previous conversion again.
     pub const STALE: u16 = 1 << 8;
+    /// STATUS named this channel in ERR_CHAN with ERR_ZC: the sensor did not oscillate.
+    pub const ZERO_COUNT: u16 = 1 << 9;
+    /// The frequency lies outside the configuration's plausible range
+    /// (`LdcConfig::min_sensor_hz` to `max_sensor_hz`).
+    pub const FREQUENCY_RANGE: u16 = 1 << 10;
+    /// STATUS named this channel in ERR_CHAN with ERR_AHE or ERR_ALE.
+    pub const STATUS_AMPLITUDE: u16 = 1 << 11;
+    /// The bridge could not be sure that this sample's four channels come
+    /// from one conversion set (a late read, a missed data-ready edge, or a
+    /// dwell shorter than a channel's read). Set on every channel of the sample.
+    pub const SET_UNCERTAIN: u16 = 1 << 12;
+
+    /// Flags that only warn: the value is still a valid measurement.
+    pub const WARNINGS: u16 = Self::AMPLITUDE | Self::STATUS_AMPLITUDE | Self::STALE | Self::SET_UNCERTAIN;
 
     /// No flag at all.
     pub fn is_ok(&self) -> bool {
         self.0 == 0
     }
 
-    /// Flags that make the value unusable (STALE alone still holds a valid, old value).
-    pub fn is_error(&self) -> bool {
-        self.0 & !Self::STALE != 0
+    /// Whether any flag rejects the value (anything but a warning).
+    pub fn rejects(&self) -> bool {
+        self.0 & !Self::WARNINGS != 0
+    }
+
+    /// Whether a warning is set.
+    pub fn warns(&self) -> bool {
+        self.0 & Self::WARNINGS != 0
+    }
+
+    /// Names of the set flags that reject the value.
+    pub fn rejecting_names(&self) -> Vec<&'static str> {
+        Quality(self.0 & !Self::WARNINGS).names()
     }
 
     /// Names of the set flags, for logs and the API.
@@ -54,6 +89,10 @@ impl Quality {
             (Self::SOFT_OVER_RANGE, "soft_over_range"),
             (Self::STATUS_ERROR, "status_error"),
             (Self::STALE, "stale"),
+            (Self::ZERO_COUNT, "zero_count"),
+            (Self::FREQUENCY_RANGE, "frequency_range"),
+            (Self::STATUS_AMPLITUDE, "status_amplitude"),
+            (Self::SET_UNCERTAIN, "set_uncertain"),
         ]
         .into_iter()
         .filter(|(bit, _)| self.0 & bit != 0)
@@ -79,9 +118,18 @@ pub struct ChannelReading {
 
 /// Converts one sample's four words with the chip configuration and each
 /// channel's total tank capacitance (capacitor + pin + parasitic), farads.
-pub fn convert(config: &LdcConfig, tank_capacitance_f: &[f64; 4], status_word: u16, data: &[u32; 4]) -> [ChannelReading; 4] {
+/// `set_uncertain` is the bridge's word that the four may come from two sets.
+pub fn convert(
+    config: &LdcConfig,
+    tank_capacitance_f: &[f64; 4],
+    status_word: u16,
+    data: &[u32; 4],
+    set_uncertain: bool,
+) -> [ChannelReading; 4] {
     let err_chan = usize::from(status_word >> status::ERR_CHAN_SHIFT);
-    let status_errors = status_word & status::ERRORS != 0;
+    let status_rejects = status_word & (status::ERR_UR | status::ERR_OR | status::ERR_WD) != 0;
+    let status_amplitude = status_word & (status::ERR_AHE | status::ERR_ALE) != 0;
+    let status_zero = status_word & status::ERR_ZC != 0;
     let mut out = [ChannelReading { raw: 0, code: 0, frequency_hz: None, inductance_h: None, quality: Quality::default() }; 4];
     for ch in 0..4 {
         let raw = data[ch];
@@ -108,17 +156,31 @@ pub fn convert(config: &LdcConfig, tank_capacitance_f: &[f64; 4], status_word: u
         } else if code > 1 << 26 {
             q |= Quality::SOFT_OVER_RANGE;
         }
-        if status_errors && err_chan == ch {
-            q |= Quality::STATUS_ERROR;
+        if err_chan == ch {
+            if status_rejects {
+                q |= Quality::STATUS_ERROR;
+            }
+            if status_amplitude {
+                q |= Quality::STATUS_AMPLITUDE;
+            }
+            if status_zero {
+                q |= Quality::ZERO_COUNT;
+            }
         }
         if status_word & status::unreadconv(ch) == 0 {
             q |= Quality::STALE;
         }
-        let quality = Quality(q);
+        if set_uncertain {
+            q |= Quality::SET_UNCERTAIN;
+        }
         let c = &config.channels[ch];
         let f = f64::from(c.fin_divider) * config.f_ref_hz(ch) * (f64::from(code) / (1u64 << 28) as f64 + f64::from(c.offset) / 65536.0);
+        if code != 0 && !(f.is_finite() && f >= config.min_sensor_hz && f <= config.max_sensor_hz) {
+            q |= Quality::FREQUENCY_RANGE;
+        }
+        let quality = Quality(q);
         let cap = tank_capacitance_f[ch];
-        let usable = !quality.is_error() && f.is_finite() && f > 0.0 && cap.is_finite() && cap > 0.0;
+        let usable = !quality.rejects() && f.is_finite() && f > 0.0 && cap.is_finite() && cap > 0.0;
         let (frequency_hz, inductance_h) = if usable {
             let w = std::f64::consts::TAU * f;
             (Some(f), Some(1.0 / (w * w * cap)))
@@ -136,6 +198,10 @@ mod tests {
 
     const ALL_FRESH: u16 = 0x000F | status::DRDY;
 
+    fn convert(config: &LdcConfig, c: &[f64; 4], st: u16, data: &[u32; 4]) -> [ChannelReading; 4] {
+        super::convert(config, c, st, data, false)
+    }
+
     #[test]
     fn clean_codes_convert_by_eq6() {
         let cfg = LdcConfig::default();
@@ -147,20 +213,43 @@ mod tests {
     }
 
     #[test]
-    fn every_flag_blocks_the_inductance() {
+    fn rejecting_flags_block_the_inductance_and_warnings_do_not() {
         let cfg = LdcConfig::default();
         let code = 33_775_362u32;
-        for bit in 28..32 {
+        // UR, OR and WD reject (AN959 §3); ERR_AE only warns (AN959 Table 2 note 4).
+        for bit in 29..32 {
             let r = convert(&cfg, &[100e-12; 4], ALL_FRESH, &[code | (1 << bit), code, code, code]);
-            assert!(r[0].inductance_h.is_none() && r[0].quality.is_error(), "bit {bit}");
+            assert!(r[0].inductance_h.is_none() && r[0].quality.rejects(), "bit {bit}");
             assert!(r[1].inductance_h.is_some());
         }
+        let r = convert(&cfg, &[100e-12; 4], ALL_FRESH, &[code | (1 << 28), code, code, code]);
+        assert_eq!(r[0].quality.names(), vec!["amplitude"]);
+        assert!(!r[0].quality.rejects() && r[0].quality.warns() && !r[0].quality.is_ok());
+        assert!(((r[0].inductance_h.expect("amplitude only warns") - 10e-6) / 10e-6).abs() < 1e-7);
         let r = convert(&cfg, &[100e-12; 4], ALL_FRESH, &[0, 0x0FFF_FFFF, code, code]);
         assert_eq!(r[0].quality.names(), vec!["code_zero"]);
-        assert_eq!(r[1].quality.names(), vec!["code_full"]);
-        // STATUS names channel 2 with an amplitude error.
+        assert_eq!(r[1].quality.names(), vec!["code_full", "frequency_range"]);
+        // STATUS names channel 2 with an amplitude error: a warning on channel 2 only.
         let r = convert(&cfg, &[100e-12; 4], ALL_FRESH | (2 << 14) | status::ERR_ALE, &[code; 4]);
-        assert!(r[2].inductance_h.is_none() && r[3].inductance_h.is_some());
+        assert_eq!(r[2].quality.names(), vec!["status_amplitude"]);
+        assert!(r[2].inductance_h.is_some() && r[3].quality.is_ok());
+        // STATUS names channel 1 with a zero count, channel 3 with a watchdog: both rejected.
+        let r = convert(&cfg, &[100e-12; 4], ALL_FRESH | (1 << 14) | status::ERR_ZC, &[code; 4]);
+        assert_eq!(r[1].quality.names(), vec!["zero_count"]);
+        assert!(r[1].inductance_h.is_none());
+        let r = convert(&cfg, &[100e-12; 4], ALL_FRESH | (3 << 14) | status::ERR_WD, &[code; 4]);
+        assert_eq!(r[3].quality.rejecting_names(), vec!["status_error"]);
+        // A code above 2²⁶ is a soft over-range.
+        let r = convert(&cfg, &[100e-12; 4], ALL_FRESH, &[(1 << 26) + 1, code, code, code]);
+        assert!(r[0].quality.names().contains(&"soft_over_range") && r[0].inductance_h.is_none());
+        // A frequency below the configured plausible range (0.5 MHz against 2 MHz).
+        let low = (0.5e6 / 40e6 * (1u64 << 28) as f64) as u32;
+        let r = convert(&cfg, &[100e-12; 4], ALL_FRESH, &[low, code, code, code]);
+        assert_eq!(r[0].quality.names(), vec!["frequency_range"]);
+        assert!(r[0].inductance_h.is_none());
+        // The bridge's doubt about the set marks every channel, as a warning.
+        let r = super::convert(&cfg, &[100e-12; 4], ALL_FRESH, &[code; 4], true);
+        assert!(r.iter().all(|c| c.quality.names() == vec!["set_uncertain"] && c.inductance_h.is_some() && !c.quality.rejects()));
         // A stale channel keeps its (old, valid) value but says so.
         let r = convert(&cfg, &[100e-12; 4], status::DRDY | 0b0111, &[code; 4]);
         assert_eq!(r[0].quality.names(), vec!["stale"]);

@@ -130,7 +130,19 @@ pub mod error_config {
     pub const AH_ERR2OUT: u16 = 1 << 12;
     /// Report low amplitude as ERR_AE.
     pub const AL_ERR2OUT: u16 = 1 << 11;
-    /// Data-ready on INTB.
+    /// Report under-range in STATUS and on INTB.
+    pub const UR_ERR2INT: u16 = 1 << 7;
+    /// Report over-range in STATUS and on INTB.
+    pub const OR_ERR2INT: u16 = 1 << 6;
+    /// Report watchdog timeouts in STATUS and on INTB.
+    pub const WD_ERR2INT: u16 = 1 << 5;
+    /// Report high amplitude in STATUS and on INTB.
+    pub const AH_ERR2INT: u16 = 1 << 4;
+    /// Report low amplitude in STATUS and on INTB.
+    pub const AL_ERR2INT: u16 = 1 << 3;
+    /// Report zero counts in STATUS and on INTB.
+    pub const ZC_ERR2INT: u16 = 1 << 2;
+    /// Data-ready in STATUS and on INTB.
     pub const DRDY_2INT: u16 = 1;
 }
 

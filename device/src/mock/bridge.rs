@@ -2,17 +2,23 @@
 //! the host's serial port, the LDC1614 on I²C and the regulators' DACs.
 //!
 //! Pure and driven by the time it is given, so that tests run it in virtual
-//! time and the pty runner in real time. Streaming works as on the real part:
-//! the firmware polls STATUS at the requested period, and when DRDY shows a
-//! new four-channel set it reads DATA0..3 MSB then LSB and sends a sample
-//! stamped with its clock at the STATUS read. Sets it never saw count as overflows.
+//! time and the pty runner in real time. Streaming works as a firmware on the
+//! real part must (docs/bridge-protocol.md, "Streaming"): it waits for the
+//! LDC1614's data-ready edge on INTB, stamps the sample with its clock at the
+//! edge, then reads STATUS and DATA0..3 MSB/LSB, channel 0 first, each
+//! register read taking its I²C time. Channel k must be latched before its
+//! next result lands, (k + 1) dwells after the edge; a read that ends later,
+//! or a read that starts more than a set period after its edge, is flagged
+//! in the sample and counted as an overflow. Every read also records, from
+//! the chip's ground truth, whether the four channels really came from one
+//! set, so that a bench can check the flags against the truth.
 
 use bellows_model::sim::rng::SimRng;
 use bellows_model::sim::{SimConfig, SimJoint};
 
 use super::chip::EmulatedLdc;
-use crate::ldc1614::registers::{self as reg, status};
-use crate::protocol::message::{PROTOCOL_VERSION, capability, error_code};
+use crate::ldc1614::registers::{self as reg};
+use crate::protocol::message::{PROTOCOL_VERSION, capability, error_code, sample_flags};
 use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, Sample, Status, encode_bridge};
 
 /// Fixed properties of the emulated bridge hardware.
@@ -26,8 +32,13 @@ pub struct BridgeHardware {
     pub dac_full_scale_pa: f64,
     /// Interval of unsolicited status frames while streaming, seconds.
     pub status_interval_s: f64,
-    /// Time the I²C reads of one sample take (STATUS + 8 data registers at 400 kHz), seconds.
-    pub i2c_read_s: f64,
+    /// Time one 16-bit register read takes on the I²C bus, seconds: at
+    /// 400 kHz, S + address + register + Sr + address + two data bytes + P
+    /// is 39 bit times, 97.5 µs. A sample is nine of them (STATUS, then
+    /// DATA0..3 MSB and LSB).
+    pub i2c_register_read_s: f64,
+    /// From the INTB edge to the first I²C read: the interrupt's latency, seconds.
+    pub isr_latency_s: f64,
     /// Ignore I²C timing and convert at whatever rate the host asks (stress testing).
     pub stress: bool,
     /// Output watchdog timeout at power-up, seconds.
@@ -45,7 +56,8 @@ impl Default for BridgeHardware {
             f_clk_hz: 40e6,
             dac_full_scale_pa: 0.62e6,
             status_interval_s: 0.1,
-            i2c_read_s: 1.1e-3,
+            i2c_register_read_s: 39.0 / 400e3,
+            isr_latency_s: 5e-6,
             stress: false,
             watchdog_timeout_s: 0.25,
             rp_ohm: [60e3; 4],
@@ -67,8 +79,13 @@ pub struct Faults {
     pub clock_drift_ppm: f64,
     /// A broken coil on this channel: its tank barely oscillates.
     pub broken_coil: Option<usize>,
-    /// This channel's frequency is driven past f_REF/4 (over-range).
+    /// This channel's frequency is driven past f_REF (a hard over-range).
     pub over_range: Option<usize>,
+    /// The bridge waits this long after data-ready before it reads, seconds.
+    pub slow_read_s: f64,
+    /// This channel's tank loses half its RP: its amplitude drops below
+    /// 1.2 V and the chip raises an amplitude flag, with the data still valid.
+    pub amplitude: Option<usize>,
 }
 
 /// Output watchdog state.
@@ -80,12 +97,14 @@ struct Watchdog {
     tripped: bool,
 }
 
-/// Counters the bridge reports in its status frames.
+/// Counters the bridge reports in its status frames, and the ground truth
+/// only the emulation knows.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct BridgeCounters {
     /// Samples sent.
     pub samples_sent: u64,
-    /// Conversion sets never read (overflows).
+    /// Sets the firmware knows it did not read whole: late reads and sets
+    /// lost while INTB was held (what a firmware can observe).
     pub overflows: u32,
     /// Host frames dropped for framing or CRC.
     pub rx_errors: u16,
@@ -93,6 +112,32 @@ pub struct BridgeCounters {
     pub i2c_errors: u16,
     /// Frames dropped by the drop fault.
     pub frames_dropped: u64,
+    /// Ground truth: samples whose channels came from two sets, unflagged.
+    pub mixed_passed: u64,
+    /// Ground truth: samples whose channels came from two sets, flagged.
+    pub mixed_flagged: u64,
+    /// Ground truth: samples of one whole set that were flagged all the same.
+    pub clean_flagged: u64,
+}
+
+/// What the emulation knows about one sample that a firmware cannot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetTruth {
+    /// The sample's `sample_seq`.
+    pub sample_seq: u32,
+    /// Whether its four channels came from more than one conversion set.
+    pub mixed: bool,
+    /// The sample's [`sample_flags`].
+    pub flags: u8,
+    /// When the set's last channel really landed (the data-ready edge), mock seconds.
+    pub drdy_s: f64,
+}
+
+/// Streaming as the host asked for it.
+#[derive(Debug, Clone, Copy)]
+struct Stream {
+    period_s: f64,
+    dwell_s: f64,
 }
 
 /// The emulated bridge with its chip and joint.
@@ -104,11 +149,17 @@ pub struct MockBridge {
     decoder: FrameDecoder,
     out: Vec<u8>,
     tx_seq: u16,
-    stream_period_s: Option<f64>,
-    next_poll_s: f64,
+    stream: Option<Stream>,
+    /// A data-ready edge not yet serviced, mock seconds.
+    pending_edge: Option<f64>,
+    /// Stress mode: when the next forced set is due.
+    next_forced_s: f64,
     next_status_s: f64,
+    /// When the last edge was seen, for the no-data-ready check.
+    last_edge_s: f64,
+    no_drdy_reported: bool,
     sample_seq: u32,
-    sets_seen: u64,
+    truth: Vec<SetTruth>,
     outputs: [u16; 4],
     watchdog: Watchdog,
     counters: BridgeCounters,
@@ -135,11 +186,14 @@ impl MockBridge {
             decoder: FrameDecoder::new(),
             out: Vec::with_capacity(4096),
             tx_seq: 0,
-            stream_period_s: None,
-            next_poll_s: 0.0,
+            stream: None,
+            pending_edge: None,
+            next_forced_s: 0.0,
             next_status_s: 0.0,
+            last_edge_s: 0.0,
+            no_drdy_reported: false,
             sample_seq: 0,
-            sets_seen: 0,
+            truth: Vec::new(),
             outputs: [0; 4],
             watchdog,
             counters: BridgeCounters::default(),
@@ -160,8 +214,13 @@ impl MockBridge {
     }
 
     /// The emulated chip.
-    pub fn chip_mut(&mut self) -> &mut EmulatedLdc {
-        &mut self.chip
+    pub fn chip(&self) -> &EmulatedLdc {
+        &self.chip
+    }
+
+    /// Takes the ground truth of the samples sent since the last call.
+    pub fn take_truth(&mut self) -> Vec<SetTruth> {
+        std::mem::take(&mut self.truth)
     }
 
     /// Faults now in force.
@@ -172,7 +231,13 @@ impl MockBridge {
     /// Replaces the faults.
     pub fn set_faults(&mut self, faults: Faults) {
         for ch in 0..4 {
-            let rp = if faults.broken_coil == Some(ch) { 500.0 } else { self.hw.rp_ohm[ch] };
+            let rp = if faults.broken_coil == Some(ch) {
+                500.0
+            } else if faults.amplitude == Some(ch) {
+                0.5 * self.hw.rp_ohm[ch]
+            } else {
+                self.hw.rp_ohm[ch]
+            };
             self.chip.set_rp_ohm(ch, rp);
         }
         self.faults = faults;
@@ -195,7 +260,7 @@ impl MockBridge {
 
     /// Whether samples are being streamed.
     pub fn streaming(&self) -> bool {
-        self.stream_period_s.is_some()
+        self.stream.is_some()
     }
 
     /// The bridge's microsecond clock at host time `now_s` (drifts with the fault).
@@ -299,20 +364,26 @@ impl MockBridge {
                     }
                 }
             }
-            HostMessage::StartStream { period_us } => {
-                if period_us < 100 {
+            HostMessage::StartStream { period_us, dwell_ns } => {
+                if period_us < 100 || dwell_ns == 0 {
                     refuse(error_code::BAD_ARGUMENT, 0)
                 } else {
                     self.advance(now_s);
-                    self.stream_period_s = Some(f64::from(period_us) * 1e-6);
-                    self.next_poll_s = now_s;
+                    // A data-ready left from before the start is of unknown age:
+                    // read STATUS once to clear it, and start at the next edge.
+                    let _ = self.chip.read(reg::STATUS);
+                    self.pending_edge = None;
+                    self.stream = Some(Stream { period_s: f64::from(period_us) * 1e-6, dwell_s: f64::from(dwell_ns) * 1e-9 });
+                    self.next_forced_s = now_s;
                     self.next_status_s = now_s;
-                    self.sets_seen = self.chip.sets_completed;
+                    self.last_edge_s = now_s;
+                    self.no_drdy_reported = false;
                     ack
                 }
             }
             HostMessage::StopStream => {
-                self.stream_period_s = None;
+                self.stream = None;
+                self.pending_edge = None;
                 ack
             }
             HostMessage::SetOutputs { counts } => {
@@ -348,8 +419,19 @@ impl MockBridge {
         }
     }
 
-    /// Steps the joint's physics to `now_s` and lets the chip convert up to it.
+    /// Steps the joint's physics to `now_s` and lets the chip convert up to
+    /// it. While streaming with no edge pending, the chip stops at the next
+    /// data-ready edge, which becomes the pending edge: the firmware reacts
+    /// there, and no later conversion may land before its reads (whoever
+    /// called, a register command or the poll).
     fn advance(&mut self, now_s: f64) {
+        self.advance_chip(now_s, true);
+    }
+
+    /// As [`Self::advance`]; with `stop_at_edge` false the chip runs through
+    /// to `now_s` and an edge on the way is only noted (during a set's reads,
+    /// which must see every result that lands before each read ends).
+    fn advance_chip(&mut self, now_s: f64, stop_at_edge: bool) {
         let commands = self.commands_pa();
         if self.joint.set_commands_pa(commands).is_err() {
             // Counts are finite by construction; keep the previous commands otherwise.
@@ -363,7 +445,15 @@ impl MockBridge {
         }
         let f_clk = self.hw.f_clk_hz;
         let frequencies = self.frequencies();
-        self.chip.advance(now_s, f_clk, |_| frequencies);
+        while let Some(edge) = self.chip.advance(now_s, f_clk, |_| frequencies) {
+            if self.stream.is_some() && self.pending_edge.is_none() {
+                self.pending_edge = Some(edge);
+                self.last_edge_s = edge;
+                if stop_at_edge {
+                    return;
+                }
+            }
+        }
     }
 
     /// The tank frequencies the chip sees now, with the over-range fault applied.
@@ -372,7 +462,7 @@ impl MockBridge {
         if let Some(ch) = self.faults.over_range
             && let Some(x) = f.get_mut(ch)
         {
-            *x = 0.3 * self.hw.f_clk_hz; // f_IN above f_REF/4
+            *x = 1.1 * self.hw.f_clk_hz; // f_IN above f_REF: a hard over-range (AN959 §3.2)
         }
         f
     }
@@ -389,71 +479,145 @@ impl MockBridge {
             self.outputs = self.watchdog.safe_counts;
             self.send(BridgeMessage::Error { for_seq: 0, for_type: 0, code: error_code::WATCHDOG, detail: 0 });
         }
-        let Some(period) = self.stream_period_s else {
+        let Some(stream) = self.stream else {
             self.advance(now_s);
             return;
         };
-        // Polls are spaced by the period, or by the I²C reads if those take longer.
-        let spacing = if self.hw.stress { period } else { period.max(self.hw.i2c_read_s) };
-        while self.next_poll_s <= now_s {
-            let t = self.next_poll_s;
-            self.advance(t);
-            if self.hw.stress {
-                let f = self.frequencies();
-                let f_clk = self.hw.f_clk_hz;
-                self.chip.force_set(t, f_clk, f);
-            }
-            let st = self.chip.read(reg::STATUS).unwrap_or(0);
-            if st & status::DRDY != 0 {
-                let mut data = [0u32; 4];
-                for (ch, d) in data.iter_mut().enumerate() {
-                    let msb = self.chip.read(reg::data_msb(ch)).unwrap_or(0);
-                    let lsb = self.chip.read(reg::data_lsb(ch)).unwrap_or(0);
-                    *d = (u32::from(msb) << 16) | u32::from(lsb);
+        if self.hw.stress {
+            self.poll_stress(now_s, stream);
+        } else {
+            loop {
+                if self.pending_edge.is_none() {
+                    self.advance(now_s);
                 }
-                let sets = self.chip.sets_completed;
-                let missed = sets.saturating_sub(self.sets_seen).saturating_sub(1);
-                if missed > 0 {
-                    self.counters.overflows = self.counters.overflows.wrapping_add(missed as u32);
-                    self.send(BridgeMessage::Error {
-                        for_seq: 0,
-                        for_type: 0,
-                        code: error_code::OVERFLOW,
-                        detail: missed.min(0xFFFF) as u16,
-                    });
+                let Some(edge) = self.pending_edge else { break };
+                let start = edge + self.hw.isr_latency_s + self.faults.slow_read_s;
+                if start + 9.0 * self.hw.i2c_register_read_s > now_s {
+                    break; // the reads of this set are still under way
                 }
-                self.sets_seen = sets;
-                let sample = Sample { sample_seq: self.sample_seq, time_us: self.clock_us(t), status: st, data };
-                self.sample_seq = self.sample_seq.wrapping_add(1);
-                self.counters.samples_sent += 1;
-                self.send(BridgeMessage::Sample(sample));
+                self.pending_edge = None;
+                self.read_set(edge, start, stream);
             }
-            if t >= self.next_status_s {
-                self.next_status_s = t + self.hw.status_interval_s;
-                let s = self.status(t);
-                self.send(BridgeMessage::Status(s));
-            }
-            self.next_poll_s += spacing;
-            // After a long pause (a stall), do not replay every missed poll.
-            if now_s - self.next_poll_s > 0.5 {
-                self.next_poll_s = now_s;
+            // INTB unwired, the chip asleep or unpowered: say so once.
+            let waited = (now_s - self.last_edge_s) / stream.period_s;
+            if waited > 4.0 && !self.no_drdy_reported {
+                self.no_drdy_reported = true;
+                self.send(BridgeMessage::Error {
+                    for_seq: 0,
+                    for_type: 0,
+                    code: error_code::NO_DATA_READY,
+                    detail: waited.min(65535.0) as u16,
+                });
             }
         }
+        if now_s >= self.next_status_s {
+            self.next_status_s = now_s + self.hw.status_interval_s;
+            let s = self.status(now_s);
+            self.send(BridgeMessage::Status(s));
+        }
+    }
+
+    /// Reads one set after the data-ready edge at `edge`, the first I²C read
+    /// starting at `start`: nine register reads, each advancing the chip to
+    /// its own end, so that results landing mid-read are what gets read.
+    fn read_set(&mut self, edge: f64, start: f64, stream: Stream) {
+        let r = self.hw.i2c_register_read_s;
+        let mut flags = 0u8;
+        // Sets that completed while INTB was held merged into this one edge.
+        let held = start - edge;
+        let lost = (held / stream.period_s).floor();
+        if lost >= 1.0 {
+            flags |= sample_flags::MISSED_EDGE;
+        }
+        self.advance_chip(start + r, false);
+        let st = self.chip.read(reg::STATUS).unwrap_or(0);
+        let mut data = [0u32; 4];
+        for (ch, d) in data.iter_mut().enumerate() {
+            let msb_end = start + (2.0 + 2.0 * ch as f64) * r;
+            self.advance_chip(msb_end, false);
+            let msb = self.chip.read(reg::data_msb(ch)).unwrap_or(0);
+            // Channel ch's next result lands (ch + 1) dwells after the edge.
+            if msb_end - edge > (ch as f64 + 1.0) * stream.dwell_s {
+                flags |= sample_flags::LATE_READ;
+            }
+            self.advance_chip(msb_end + r, false);
+            let lsb = self.chip.read(reg::data_lsb(ch)).unwrap_or(0);
+            *d = (u32::from(msb) << 16) | u32::from(lsb);
+        }
+        if flags != 0 {
+            let missed = if lost >= 1.0 { lost as u32 } else { 1 };
+            self.counters.overflows = self.counters.overflows.wrapping_add(missed);
+            if lost >= 1.0 {
+                self.send(BridgeMessage::Error { for_seq: 0, for_type: 0, code: error_code::OVERFLOW, detail: missed.min(0xFFFF) as u16 });
+            }
+        }
+        let sets = self.chip.latched_sets();
+        let mixed = sets.iter().any(|&x| x != sets[0]);
+        match (mixed, flags != 0) {
+            (true, false) => self.counters.mixed_passed += 1,
+            (true, true) => self.counters.mixed_flagged += 1,
+            (false, true) => self.counters.clean_flagged += 1,
+            (false, false) => {}
+        }
+        self.emit(edge, st, data, flags, mixed);
+    }
+
+    /// The stress mode's shortcut: a whole set is forced at every period and
+    /// read at once, ignoring conversion and I²C time (documented as such).
+    fn poll_stress(&mut self, now_s: f64, stream: Stream) {
+        while self.next_forced_s <= now_s {
+            let t = self.next_forced_s;
+            self.advance(t);
+            let f = self.frequencies();
+            let f_clk = self.hw.f_clk_hz;
+            self.chip.force_set(t, f_clk, f);
+            let st = self.chip.read(reg::STATUS).unwrap_or(0);
+            let mut data = [0u32; 4];
+            for (ch, d) in data.iter_mut().enumerate() {
+                let msb = self.chip.read(reg::data_msb(ch)).unwrap_or(0);
+                let lsb = self.chip.read(reg::data_lsb(ch)).unwrap_or(0);
+                *d = (u32::from(msb) << 16) | u32::from(lsb);
+            }
+            self.emit(t, st, data, 0, false);
+            self.next_forced_s += stream.period_s;
+            // After a long pause (a stall), do not replay every missed set.
+            if now_s - self.next_forced_s > 0.5 {
+                self.next_forced_s = now_s;
+            }
+        }
+    }
+
+    fn emit(&mut self, edge: f64, status: u16, data: [u32; 4], flags: u8, mixed: bool) {
+        // The firmware stamps the sample in its INTB interrupt.
+        let sample = Sample { sample_seq: self.sample_seq, time_us: self.clock_us(edge + self.hw.isr_latency_s), status, data, flags };
+        if self.truth.len() < 1 << 16 {
+            self.truth.push(SetTruth { sample_seq: self.sample_seq, mixed, flags, drdy_s: edge });
+        }
+        self.sample_seq = self.sample_seq.wrapping_add(1);
+        self.counters.samples_sent += 1;
+        self.send(BridgeMessage::Sample(sample));
     }
 
     /// When the firmware next has something to do, host seconds.
     pub fn next_deadline_s(&self) -> f64 {
         let watchdog = if self.watchdog.tripped { f64::INFINITY } else { self.watchdog.last_heard_s + self.watchdog.timeout_s };
-        match self.stream_period_s {
-            Some(_) => self.next_poll_s.min(watchdog),
-            None => watchdog.min(self.physics_time_s + 0.01),
-        }
+        let Some(stream) = self.stream else { return watchdog.min(self.physics_time_s + 0.01) };
+        let next = if self.hw.stress {
+            self.next_forced_s
+        } else {
+            match self.pending_edge {
+                Some(edge) => edge + self.hw.isr_latency_s + self.faults.slow_read_s + 9.0 * self.hw.i2c_register_read_s,
+                None => self.chip.next_set_end_s(self.hw.f_clk_hz).unwrap_or(self.physics_time_s + stream.period_s),
+            }
+        };
+        next.min(watchdog).min(self.next_status_s)
     }
 
     /// The host went away (the USB link dropped): streaming stops, the
     /// watchdog keeps running, queued output is discarded.
     pub fn host_lost(&mut self) {
-        self.stream_period_s = None;
+        self.stream = None;
+        self.pending_edge = None;
         self.out.clear();
     }
 }

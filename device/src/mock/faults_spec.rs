@@ -22,6 +22,10 @@ pub enum FaultSpec {
     Metal(usize, f64),
     /// `flaky=SECONDS`: the link drops for one second every SECONDS.
     Flaky(f64),
+    /// `slow-read=MICROSECONDS`: the bridge waits this long after data-ready before it reads.
+    SlowRead(f64),
+    /// `amplitude=CH`: an amplitude warning on channel CH (its RP halved), with valid data.
+    Amplitude(usize),
 }
 
 fn channel(v: &str) -> Result<usize, String> {
@@ -75,6 +79,14 @@ impl std::str::FromStr for FaultSpec {
                 }
                 FaultSpec::Metal(ch, frac)
             }
+            "slow-read" => {
+                let us = number(kind, value)?;
+                if !(0.0..=1e6).contains(&us) {
+                    return Err(format!("slow-read {us} µs must be between 0 and 1 000 000"));
+                }
+                FaultSpec::SlowRead(us)
+            }
+            "amplitude" => FaultSpec::Amplitude(channel(value.ok_or("amplitude needs a channel")?)?),
             "flaky" => {
                 let p = number(kind, value)?;
                 if p <= 1.0 {
@@ -84,7 +96,7 @@ impl std::str::FromStr for FaultSpec {
             }
             other => {
                 return Err(format!(
-                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS)"
+                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH)"
                 ));
             }
         })
@@ -101,6 +113,8 @@ impl FaultSpec {
             FaultSpec::Drift(p) => faults.clock_drift_ppm = p,
             FaultSpec::BrokenCoil(c) => faults.broken_coil = Some(c),
             FaultSpec::OverRange(c) => faults.over_range = Some(c),
+            FaultSpec::SlowRead(us) => faults.slow_read_s = us * 1e-6,
+            FaultSpec::Amplitude(c) => faults.amplitude = Some(c),
             FaultSpec::Metal(..) | FaultSpec::Flaky(_) => {}
         }
     }
@@ -119,6 +133,14 @@ mod tests {
         assert_eq!("metal=1".parse(), Ok(FaultSpec::Metal(1, 0.005)));
         assert_eq!("metal=1:0.02".parse(), Ok(FaultSpec::Metal(1, 0.02)));
         assert_eq!("flaky=5".parse(), Ok(FaultSpec::Flaky(5.0)));
+        assert_eq!("slow-read=750".parse(), Ok(FaultSpec::SlowRead(750.0)));
+        assert_eq!("amplitude=3".parse(), Ok(FaultSpec::Amplitude(3)));
+        assert!("slow-read=-1".parse::<FaultSpec>().is_err());
+        assert!("amplitude=4".parse::<FaultSpec>().is_err());
+        let mut f = Faults::default();
+        FaultSpec::SlowRead(750.0).apply(&mut f);
+        FaultSpec::Amplitude(3).apply(&mut f);
+        assert!((f.slow_read_s - 750e-6).abs() < 1e-12 && f.amplitude == Some(3));
         for bad in ["corrupt=2", "drop", "broken-coil=7", "metal=0:0.9", "flaky=0.5", "drift=nan", "gremlins"] {
             assert!(bad.parse::<FaultSpec>().is_err(), "{bad}");
         }

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use bellows_model::sim::SimConfig;
 use serialport::{SerialPort, TTYPort};
 
-use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge};
+use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge, SetTruth};
 use super::imu::MockImu;
 
 /// How to start the mock.
@@ -37,6 +37,10 @@ pub struct MockOptions {
     /// Receives (sample_seq, wall time) as each sample's frame is written to
     /// the pty, for latency benchmarks; full means dropped, never waited on.
     pub sample_log: Option<mpsc::SyncSender<(u32, std::time::SystemTime)>>,
+    /// Receives the ground truth of every sample sent (whether its set was
+    /// whole, and when its data-ready edge really came, in seconds since
+    /// [`MockDevice::started`]); full means dropped, never waited on.
+    pub truth_log: Option<mpsc::SyncSender<SetTruth>>,
 }
 
 /// A change made while the mock runs.
@@ -83,6 +87,7 @@ pub struct MockSnapshot {
 
 /// A running mock; stops when dropped.
 pub struct MockDevice {
+    started: Instant,
     control: mpsc::Sender<Option<Control>>,
     snapshot: Arc<Mutex<MockSnapshot>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -161,9 +166,16 @@ impl MockDevice {
         }));
         let (tx, rx) = mpsc::channel();
         let snap = Arc::clone(&snapshot);
-        let thread =
-            std::thread::Builder::new().name("bellows-mock".into()).spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap))?;
-        Ok(MockDevice { control: tx, snapshot, thread: Some(thread), link, imu_link, created_links })
+        let started = Instant::now();
+        let thread = std::thread::Builder::new()
+            .name("bellows-mock".into())
+            .spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap, started))?;
+        Ok(MockDevice { started, control: tx, snapshot, thread: Some(thread), link, imu_link, created_links })
+    }
+
+    /// The instant the mock's clock counts from.
+    pub fn started(&self) -> Instant {
+        self.started
     }
 
     /// Path the host opens for the bridge (the link, or the pty slave).
@@ -213,8 +225,8 @@ fn run(
     opts: MockOptions,
     rx: mpsc::Receiver<Option<Control>>,
     snapshot: Arc<Mutex<MockSnapshot>>,
+    start: Instant,
 ) {
-    let start = Instant::now();
     let mut imu = MockImu::new();
     let mut link = Some(link_pty);
     let mut imu_pty = imu_pty;
@@ -298,6 +310,12 @@ fn run(
         }
         let sent_before = bridge.counters().samples_sent;
         bridge.poll(now);
+        let truth = bridge.take_truth();
+        if let Some(log) = &opts.truth_log {
+            for t in truth {
+                let _ = log.try_send(t);
+            }
+        }
         let out = bridge.take_output();
         if let Some(p) = link.as_mut()
             && host_connected

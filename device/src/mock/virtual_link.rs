@@ -141,25 +141,94 @@ mod tests {
     fn identify_configure_and_stream_without_gaps() {
         let mut l = link(&SimConfig::default());
         let id = l.request(&HostMessage::Identify, "identify").expect("answers");
-        assert!(matches!(id, BridgeMessage::IdentifyReply { protocol_version: 1, channels: 4, .. }));
+        assert!(matches!(id, BridgeMessage::IdentifyReply { protocol_version: 2, channels: 4, .. }));
         let cfg = LdcConfig::default();
-        block_on(ldc1614::configure(&mut l, &cfg)).expect("configures");
-        let period_us = (cfg.set_period_s() * 0.5e6) as u32;
-        l.request(&HostMessage::StartStream { period_us }, "start").expect("acked");
-        for _ in 0..20 {
-            l.run_for(0.1);
-            l.request(&HostMessage::Heartbeat, "heartbeat").expect("acked");
-        }
-        let s = samples(&mut l);
-        // ~488 sets/s for 2 s, every one delivered, in order.
-        assert!(s.len() > 900, "{}", s.len());
+        let s = stream(&mut l, &cfg, 2.0);
+        // ~491 sets/s for 2 s, every one delivered, in order, each a whole set.
+        assert!(s.len() > 960, "{}", s.len());
         for w in s.windows(2) {
             assert_eq!(w[1].sample_seq, w[0].sample_seq + 1);
             assert!(w[1].time_us > w[0].time_us);
         }
-        let r = convert(&cfg, &[104e-12; 4], s[10].status, &s[10].data);
-        assert!(r.iter().all(|c| c.inductance_h.is_some()), "{r:?}");
-        assert_eq!(l.bridge.counters().overflows, 0);
+        assert!(s.iter().all(|x| x.flags == 0));
+        let r = convert(&cfg, &[104e-12; 4], s[10].status, &s[10].data, false);
+        assert!(r.iter().all(|c| c.inductance_h.is_some() && c.quality.is_ok()), "{r:?}");
+        let c = l.bridge.counters();
+        assert_eq!((c.overflows, c.mixed_passed, c.mixed_flagged, c.clean_flagged), (0, 0, 0, 0), "{c:?}");
+    }
+
+    fn stream(l: &mut VirtualLink, cfg: &LdcConfig, seconds: f64) -> Vec<crate::protocol::Sample> {
+        block_on(ldc1614::configure(l, cfg)).expect("configures");
+        let period_us = (cfg.set_period_s() * 1e6).round() as u32;
+        let dwell_ns = (cfg.min_dwell_s() * 1e9).round() as u32;
+        l.request(&HostMessage::StartStream { period_us, dwell_ns }, "start").expect("acked");
+        let end = l.now_s + seconds;
+        while l.now_s < end {
+            l.run_for(0.1);
+            l.request(&HostMessage::Heartbeat, "heartbeat").expect("acked");
+        }
+        samples(l)
+    }
+
+    /// The sample's time is the bridge clock at the data-ready edge (plus the
+    /// interrupt's latency): against the chip's true set ends, exact to the µs.
+    #[test]
+    fn samples_are_stamped_at_the_data_ready_edge() {
+        let mut l = link(&SimConfig::default());
+        let s = stream(&mut l, &LdcConfig::default(), 0.5);
+        let truth = l.bridge.take_truth();
+        assert_eq!(truth.len(), s.len());
+        let latency = BridgeHardware::default().isr_latency_s;
+        for (x, t) in s.iter().zip(&truth) {
+            assert_eq!(x.sample_seq, t.sample_seq);
+            let err_us = f64::from(x.time_us) - (t.drdy_s + latency) * 1e6;
+            assert!((-1.0..=0.0).contains(&err_us), "stamp {} µs, edge {} µs", x.time_us, t.drdy_s * 1e6);
+            assert!(!t.mixed);
+        }
+    }
+
+    /// A bridge that reads late gets mixed sets, and flags every one of them.
+    #[test]
+    fn a_slow_read_mixes_sets_and_flags_them_all() {
+        let mut l = link(&SimConfig::default());
+        let cfg = LdcConfig::default();
+        // 1.5 dwells: channel 0 has always landed again before it is read.
+        l.bridge.set_faults(Faults { slow_read_s: 1.5 * cfg.min_dwell_s(), ..Default::default() });
+        let s = stream(&mut l, &cfg, 1.0);
+        let c = l.bridge.counters();
+        assert!(s.len() > 400);
+        assert_eq!(c.mixed_passed, 0, "{c:?}");
+        assert_eq!(c.mixed_flagged, s.len() as u64, "mixing is certain: {c:?}");
+        assert!(s.iter().all(|x| x.flags & crate::protocol::message::sample_flags::LATE_READ != 0));
+        assert!(c.overflows as usize >= s.len());
+        let r = convert(&cfg, &[104e-12; 4], s[5].status, &s[5].data, s[5].flags != 0);
+        assert!(r.iter().all(|c| c.quality.names().contains(&"set_uncertain") && !c.quality.rejects()), "{r:?}");
+    }
+
+    /// A read delayed past a whole set period: sets were lost behind one edge.
+    #[test]
+    fn a_read_later_than_a_set_counts_the_sets_it_lost() {
+        let mut l = link(&SimConfig::default());
+        let cfg = LdcConfig::default();
+        l.bridge.set_faults(Faults { slow_read_s: 1.5 * cfg.set_period_s(), ..Default::default() });
+        let s = stream(&mut l, &cfg, 1.0);
+        assert!(s.iter().all(|x| x.flags & crate::protocol::message::sample_flags::MISSED_EDGE != 0));
+        assert!(!l.take(|m| matches!(m, BridgeMessage::Error { code: error_code::OVERFLOW, .. })).is_empty());
+        assert_eq!(l.bridge.counters().mixed_passed, 0);
+    }
+
+    /// An amplitude warning leaves the channel's value in use.
+    #[test]
+    fn an_amplitude_fault_warns_and_keeps_the_data() {
+        let mut l = link(&SimConfig::default());
+        let cfg = LdcConfig::default();
+        l.bridge.set_faults(Faults { amplitude: Some(1), ..Default::default() });
+        let s = stream(&mut l, &cfg, 0.2);
+        let last = s.last().expect("samples");
+        let r = convert(&cfg, &[104e-12; 4], last.status, &last.data, last.flags != 0);
+        assert_eq!(r[1].quality.names(), vec!["amplitude"]);
+        assert!(r[1].inductance_h.is_some() && !r[1].quality.rejects());
+        assert!(r[0].quality.is_ok());
     }
 
     #[test]
@@ -204,11 +273,11 @@ mod tests {
         let cfg = LdcConfig::default();
         block_on(ldc1614::configure(&mut l, &cfg)).expect("configures");
         l.bridge.set_faults(Faults { broken_coil: Some(2), over_range: Some(0), ..Default::default() });
-        l.request(&HostMessage::StartStream { period_us: 1000 }, "start").expect("acked");
-        l.run_for(0.05);
-        let s = samples(&mut l);
-        let r = convert(&cfg, &[104e-12; 4], s.last().expect("samples").status, &s.last().expect("samples").data);
-        assert!(r[2].inductance_h.is_none() && r[2].quality.names().contains(&"amplitude"), "{:?}", r[2]);
+        let s = stream(&mut l, &cfg, 0.05);
+        let last = s.last().expect("samples");
+        let r = convert(&cfg, &[104e-12; 4], last.status, &last.data, last.flags != 0);
+        // A dead coil in autoscan: code 0 with an amplitude error (AN959 §3.3).
+        assert!(r[2].inductance_h.is_none() && r[2].quality.names() == vec!["amplitude", "code_zero"], "{:?}", r[2]);
         assert!(r[0].inductance_h.is_none() && r[0].quality.names().contains(&"over_range"), "{:?}", r[0]);
         assert!(r[1].inductance_h.is_some() && r[3].inductance_h.is_some());
     }

@@ -19,8 +19,9 @@ pub const HEADER_LEN: usize = 4;
 /// Bytes of CRC after the payload.
 pub const CRC_LEN: usize = 2;
 
-/// Largest encoded block (COBS adds at most one byte per 254, plus one).
-pub const MAX_ENCODED: usize = HEADER_LEN + MAX_PAYLOAD + CRC_LEN + 2;
+/// Largest encoded block, delimiter excluded: COBS adds ⌈n/254⌉ bytes to an
+/// n-byte body, one for the largest body (206 bytes), so 207.
+pub const MAX_ENCODED: usize = HEADER_LEN + MAX_PAYLOAD + CRC_LEN + 1;
 
 /// A frame with its header fields, payload not yet interpreted.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -7,7 +7,24 @@
 use super::frame::RawFrame;
 
 /// The protocol version this implementation speaks (identify reply byte 0).
-pub const PROTOCOL_VERSION: u8 = 1;
+///
+/// Version 2 (this one) reads each set on the LDC1614's data-ready edge:
+/// StartStream carries the chip's set period and shortest channel dwell, and
+/// each Sample carries [`sample_flags`] that say whether its four channels are
+/// sure to come from one conversion set. Version 1 polled STATUS.
+pub const PROTOCOL_VERSION: u8 = 2;
+
+/// Bits of [`Sample::flags`]: why the bridge cannot be sure that a sample's
+/// four channels come from one conversion set. Any bit set flags the sample.
+pub mod sample_flags {
+    /// A channel's DATAx_MSB read ended after that channel's next result
+    /// could have landed (data-ready edge + (k + 1) shortest dwells for
+    /// channel k): the read came too late, or the dwell is shorter than a read.
+    pub const LATE_READ: u8 = 1 << 0;
+    /// A data-ready edge arrived while the previous set was still being read,
+    /// or INTB was still asserted when the read ended: sets went unread.
+    pub const MISSED_EDGE: u8 = 1 << 1;
+}
 
 /// Capability bits of the identify reply.
 pub mod capability {
@@ -72,10 +89,15 @@ pub enum HostMessage {
         /// Register address.
         addr: u8,
     },
-    /// Start streaming one sample every `period_us` microseconds.
+    /// Start reading a sample on every data-ready edge of the LDC1614.
     StartStream {
-        /// Sample period, µs (≥ 100).
+        /// The chip's conversion set period as the host computes it, µs
+        /// (≥ 100): the bridge reports Error NO_DATA_READY when no edge comes
+        /// within four periods, and the mock's stress mode converts at it.
         period_us: u32,
+        /// The shortest channel dwell (settle + conversion + switch delay),
+        /// ns: channel k's MSB must be read within (k + 1) dwells of the edge.
+        dwell_ns: u32,
     },
     /// Stop streaming.
     StopStream,
@@ -111,6 +133,9 @@ pub mod error_code {
     pub const WATCHDOG: u8 = 5;
     /// Samples were lost: the host did not keep up, or the bus did not.
     pub const OVERFLOW: u8 = 6;
+    /// No data-ready edge for four set periods while streaming (a chip that
+    /// is asleep, unpowered, or has INTB unwired); detail = periods waited.
+    pub const NO_DATA_READY: u8 = 7;
 }
 
 /// A message from the bridge to the host.
@@ -163,14 +188,16 @@ pub enum BridgeMessage {
 /// A sample as the bridge read it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Sample {
-    /// Bridge-assigned sample counter (increments per conversion set, wraps at 2³²).
+    /// Bridge-assigned sample counter (increments per sample sent, wraps at 2³²).
     pub sample_seq: u32,
-    /// Bridge clock when STATUS was read for this set, µs (wraps at 2³²).
+    /// Bridge clock at the data-ready (INTB) edge of this set, µs (wraps at 2³²).
     pub time_us: u32,
     /// The STATUS register read before the data.
     pub status: u16,
     /// (DATAx_MSB << 16) | DATAx_LSB for x = 0…3, error bits included.
     pub data: [u32; 4],
+    /// [`sample_flags`]; 0 when the four channels are sure to be one set.
+    pub flags: u8,
 }
 
 /// The bridge's periodic status.
@@ -180,7 +207,9 @@ pub struct Status {
     pub time_us: u32,
     /// Samples waiting in the bridge's transmit buffer.
     pub buffered: u16,
-    /// Samples lost since start (buffer full or conversion overwritten).
+    /// Sets the bridge knows it did not read whole since start: late reads
+    /// and missed data-ready edges (what a firmware can observe; the chip
+    /// itself counts nothing).
     pub overflows: u32,
     /// Failed I²C transactions since start.
     pub i2c_errors: u16,
@@ -261,7 +290,10 @@ impl HostMessage {
                 out.extend_from_slice(&value.to_le_bytes());
             }
             HostMessage::ReadRegister { addr } => out.push(*addr),
-            HostMessage::StartStream { period_us } => out.extend_from_slice(&period_us.to_le_bytes()),
+            HostMessage::StartStream { period_us, dwell_ns } => {
+                out.extend_from_slice(&period_us.to_le_bytes());
+                out.extend_from_slice(&dwell_ns.to_le_bytes());
+            }
             HostMessage::SetOutputs { counts } => put_u16x4(&mut out, counts),
             HostMessage::ConfigureWatchdog { timeout_ms, safe_counts } => {
                 out.extend_from_slice(&timeout_ms.to_le_bytes());
@@ -281,7 +313,10 @@ impl HostMessage {
                 HostMessage::WriteRegister { addr: r.u8(), value: r.u16() }
             }
             kind::READ_REGISTER => HostMessage::ReadRegister { addr: check(t, p, 1)?.u8() },
-            kind::START_STREAM => HostMessage::StartStream { period_us: check(t, p, 4)?.u32() },
+            kind::START_STREAM => {
+                let mut r = check(t, p, 8)?;
+                HostMessage::StartStream { period_us: r.u32(), dwell_ns: r.u32() }
+            }
             kind::STOP_STREAM => check(t, p, 0).map(|_| HostMessage::StopStream)?,
             kind::SET_OUTPUTS => HostMessage::SetOutputs { counts: check(t, p, 8)?.u16x4() },
             kind::HEARTBEAT => check(t, p, 0).map(|_| HostMessage::Heartbeat)?,
@@ -346,6 +381,7 @@ impl BridgeMessage {
                 for d in s.data {
                     out.extend_from_slice(&d.to_le_bytes());
                 }
+                out.push(s.flags);
             }
             BridgeMessage::Ack { for_seq, for_type } => {
                 out.extend_from_slice(&for_seq.to_le_bytes());
@@ -389,12 +425,13 @@ impl BridgeMessage {
                 BridgeMessage::RegisterValue { addr: r.u8(), value: r.u16() }
             }
             kind::SAMPLE => {
-                let mut r = check(t, p, 26)?;
+                let mut r = check(t, p, 27)?;
                 BridgeMessage::Sample(Sample {
                     sample_seq: r.u32(),
                     time_us: r.u32(),
                     status: r.u16(),
                     data: [r.u32(), r.u32(), r.u32(), r.u32()],
+                    flags: r.u8(),
                 })
             }
             kind::ACK => {
@@ -433,7 +470,7 @@ mod tests {
             Just(HostMessage::Identify),
             (any::<u8>(), any::<u16>()).prop_map(|(addr, value)| HostMessage::WriteRegister { addr, value }),
             any::<u8>().prop_map(|addr| HostMessage::ReadRegister { addr }),
-            any::<u32>().prop_map(|period_us| HostMessage::StartStream { period_us }),
+            (any::<u32>(), any::<u32>()).prop_map(|(period_us, dwell_ns)| HostMessage::StartStream { period_us, dwell_ns }),
             Just(HostMessage::StopStream),
             any::<[u16; 4]>().prop_map(|counts| HostMessage::SetOutputs { counts }),
             Just(HostMessage::Heartbeat),
@@ -451,8 +488,9 @@ mod tests {
                 }
             ),
             (any::<u8>(), any::<u16>()).prop_map(|(addr, value)| BridgeMessage::RegisterValue { addr, value }),
-            (any::<u32>(), any::<u32>(), any::<u16>(), any::<[u32; 4]>())
-                .prop_map(|(sample_seq, time_us, status, data)| BridgeMessage::Sample(Sample { sample_seq, time_us, status, data })),
+            (any::<u32>(), any::<u32>(), any::<u16>(), any::<[u32; 4]>(), any::<u8>()).prop_map(
+                |(sample_seq, time_us, status, data, flags)| BridgeMessage::Sample(Sample { sample_seq, time_us, status, data, flags })
+            ),
             (any::<u16>(), any::<u8>()).prop_map(|(for_seq, for_type)| BridgeMessage::Ack { for_seq, for_type }),
             (any::<u16>(), any::<u8>(), any::<u8>(), any::<u16>()).prop_map(|(for_seq, for_type, code, detail)| BridgeMessage::Error {
                 for_seq,
@@ -489,18 +527,25 @@ mod tests {
     }
 
     #[test]
-    fn sample_frame_size_fits_the_link_budget() {
-        // ~35 bytes a sample on the wire: 1 kHz is 350 kbit/s at 10 bits a byte.
+    fn frame_sizes_are_the_documented_ones() {
+        // docs/bridge-protocol.md: a sample frame is 35 bytes with its delimiter
+        // (4 header + 27 payload + 2 CRC, one COBS byte, one 0x00).
         let mut wire = Vec::new();
-        let s = BridgeMessage::Sample(Sample { sample_seq: 1, time_us: 2, status: 3, data: [0x0FFF_FFFF; 4] });
+        let s = BridgeMessage::Sample(Sample { sample_seq: 1, time_us: 2, status: 3, data: [0x0FFF_FFFF; 4], flags: 1 });
         encode_frame(s.kind(), 1, &s.payload(), &mut wire);
-        assert!(wire.len() <= 36, "{}", wire.len());
+        assert_eq!(wire.len(), 35);
+        // A 200-byte payload encodes to 207 bytes before the delimiter: 206 of
+        // body and one COBS overhead byte.
+        let mut wire = Vec::new();
+        encode_frame(0x90, 0x0101, &[0x55; 200], &mut wire);
+        assert_eq!(wire.len(), 208, "207 encoded plus the delimiter");
     }
 
     #[test]
     fn wrong_lengths_and_types_are_refused() {
-        let f = RawFrame { msg_type: kind::SAMPLE, seq: 0, payload: vec![0; 25] };
-        assert_eq!(BridgeMessage::parse(&f), Err(MessageError::BadLength { msg_type: kind::SAMPLE, len: 25 }));
+        // A version-1 sample (26 bytes) is refused as a bad length, not misread.
+        let f = RawFrame { msg_type: kind::SAMPLE, seq: 0, payload: vec![0; 26] };
+        assert_eq!(BridgeMessage::parse(&f), Err(MessageError::BadLength { msg_type: kind::SAMPLE, len: 26 }));
         let f = RawFrame { msg_type: kind::SAMPLE, seq: 0, payload: vec![] };
         assert!(HostMessage::parse(&f).is_err(), "bridge types are not host messages");
         let f = RawFrame { msg_type: 0x7F, seq: 0, payload: vec![] };

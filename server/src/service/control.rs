@@ -417,7 +417,8 @@ impl Session {
                             }
                             match self.source {
                                 Source::Inductance => {
-                                    if f.sensor_error {
+                                    // An invalid pose is a sensor fault, whatever made it so.
+                                    if !f.valid {
                                         flags.push(pb::ControlFlag::SensorError);
                                     }
                                     if f.estimate.is_some() && !f.in_range {

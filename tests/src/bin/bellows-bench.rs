@@ -483,7 +483,8 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
             .into_inner()
             .ldc_config
             .context("config")?;
-        let dwell = 2.0 / rate / 4.0;
+        // The stress bridge forces one set per chip set period.
+        let dwell = 1.0 / rate / 4.0;
         let rcount = ((dwell - 0.817e-6) * 40e6 - 4.0 - 16.0 * 16.0) / 16.0;
         for ch in &mut cfg.channels {
             ch.settlecount = 16;
@@ -948,6 +949,8 @@ fn baseline_server(
                 outside_calibrated_range: false,
                 model_default_calibration: true,
                 held: false,
+                valid: true,
+                invalid_reasons: Vec::new(),
             }),
             ..Default::default()
         };
