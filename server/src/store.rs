@@ -31,6 +31,24 @@ pub enum StoreError {
         /// Newest version embedded here.
         known: i64,
     },
+    /// Another bellowsd holds the database.
+    #[error("database {db} is in use by another bellowsd (process {holder}, lock file {lock}); stop it or give this one another database")]
+    Locked {
+        /// The database.
+        db: String,
+        /// The lock file beside it.
+        lock: String,
+        /// The PID the holder wrote into the lock file ("unknown" if unreadable).
+        holder: String,
+    },
+    /// The lock file could not be made or taken.
+    #[error("database lock file {lock}: {source}")]
+    LockFile {
+        /// The lock file.
+        lock: String,
+        /// Why.
+        source: std::io::Error,
+    },
     /// No run with that id.
     #[error("no run {0}")]
     UnknownRun(i64),
@@ -191,12 +209,49 @@ pub struct RunFilter {
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// The exclusive lock on `DB.lock`, held for as long as any clone lives
+    /// (and released by the kernel if the process dies).
+    _lock: std::sync::Arc<std::fs::File>,
+}
+
+/// Takes the exclusive lock on `DB.lock` beside the database and writes this
+/// process's PID into it. One server per database: a second one would mark
+/// the first one's live run interrupted while the first still writes into it.
+/// SQLite's exclusive locking mode is no answer, since it would lock the
+/// server's own connection pool out of the file.
+fn lock_database(db: &Path) -> Result<std::fs::File, StoreError> {
+    use std::io::{Read, Seek, Write};
+    let lock = std::path::PathBuf::from(format!("{}.lock", db.display()));
+    let name = lock.display().to_string();
+    let err = |source| StoreError::LockFile { lock: name.clone(), source };
+    let mut file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&lock).map_err(err)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut pid = String::new();
+            let _ = file.read_to_string(&mut pid);
+            let holder = pid.trim().chars().take(20).collect::<String>();
+            return Err(StoreError::Locked {
+                db: db.display().to_string(),
+                lock: name,
+                holder: if holder.is_empty() { "unknown".into() } else { holder },
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(err(e)),
+    }
+    file.set_len(0).map_err(err)?;
+    file.rewind().map_err(err)?;
+    writeln!(file, "{}", std::process::id()).map_err(err)?;
+    file.flush().map_err(err)?;
+    Ok(file)
 }
 
 impl Store {
-    /// Opens (creating if missing) and migrates the database at `path`, and
-    /// marks runs left `running` by a previous process as interrupted.
+    /// Takes the database's lock file, opens (creating if missing) and
+    /// migrates the database at `path`, and marks runs left `running` by a
+    /// previous process as interrupted.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        let lock = std::sync::Arc::new(lock_database(path)?);
         let opts = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -230,7 +285,7 @@ impl Store {
         if n > 0 {
             tracing::warn!(runs = n, "runs left running by a previous process marked interrupted");
         }
-        Ok(Store { pool })
+        Ok(Store { pool, _lock: lock })
     }
 
     /// The schema version (newest applied migration).

@@ -84,7 +84,17 @@ async fn reopening_keeps_data_and_marks_running_runs_interrupted() {
         w.flush().await.expect("commits");
         id
     };
-    let store = Store::open(&path).await.expect("reopens: migrations already applied");
+    // The writer's task holds a clone of the store, and with it the
+    // database's lock, until it sees its channel closed: wait for that.
+    let mut reopened = Store::open(&path).await;
+    for _ in 0..100 {
+        if !matches!(reopened, Err(StoreError::Locked { .. })) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        reopened = Store::open(&path).await;
+    }
+    let store = reopened.expect("reopens: migrations already applied");
     let run = store.get_run(id).await.expect("kept");
     assert_eq!(run.state, RunState::Interrupted);
     assert_eq!(run.sample_count, 10);
@@ -194,4 +204,23 @@ async fn kept_run_summaries_hold_only_for_the_samples_they_cover() {
     // Computed over other samples than the run has now (samples committed since): stale, not returned.
     store.save_run_summary(run, present + 1000, &sum).await.expect("keeps");
     assert_eq!(store.get_run(run).await.expect("reads").summary, None);
+}
+
+/// One server per database: a second open while the first lives is refused
+/// with the holder's PID, and the lock goes with the first store.
+#[tokio::test]
+async fn a_second_store_on_one_database_is_refused_with_the_holders_pid() {
+    let path = temp_db("lock");
+    let first = Store::open(&path).await.expect("opens");
+    let lock = std::path::PathBuf::from(format!("{}.lock", path.display()));
+    assert_eq!(std::fs::read_to_string(&lock).expect("lock file").trim(), std::process::id().to_string());
+    let e = Store::open(&path).await.expect_err("the database is held");
+    assert!(matches!(&e, StoreError::Locked { holder, .. } if *holder == std::process::id().to_string()), "{e}");
+    assert!(e.to_string().contains(&format!("process {}", std::process::id())), "{e}");
+    // The first store's runs are untouched by the refused second one.
+    let run = first.start_run("joint0", "live", "", "ada", "model-default", "{}").await.expect("run");
+    drop(first);
+    let again = Store::open(&path).await.expect("free once the holder is gone");
+    let r = again.get_run(run).await.expect("run");
+    assert_eq!(r.state, RunState::Interrupted, "a run left running by a dead holder is marked interrupted: {r:?}");
 }

@@ -45,6 +45,24 @@ async fn upload_validation_versions_rollback_export_and_import() {
         (|d| d.channel_map.insert("L9z".into(), 2).map_or((), |_| ()), "not a circuit"),
         (|d| d.geometry.bellows_offset_m = 0.0, "geometry"),
         (|d| d.proximal.u.input_ranges_h[0] = bellows_model::document::RangeDocument { min: 3e-5, max: 1e-5 }, "input_ranges_h[0]"),
+        // Physically absurd, though well formed (the hardening review's attack).
+        (|d| d.distal.u.coefficients[2] = 1e308, "distal.u.coefficients[2]: 1e308 rad exceeds"),
+        (|d| d.proximal.v.coefficients[0] = 25.0, "proximal: over its input range the calibration reaches a bend of"),
+        (
+            |d| {
+                for r in &mut d.distal.v.input_ranges_h {
+                    *r = bellows_model::document::RangeDocument { min: 1e-300, max: 2e-300 };
+                }
+            },
+            "distal.v.input_ranges_h[0]: 1.000000e-300 to 2.000000e-300 H lies outside",
+        ),
+        (
+            |d| {
+                let r = &mut d.proximal.u.input_ranges_h[1];
+                r.max = r.min * (1.0 + 1e-7);
+            },
+            "proximal.u.input_ranges_h[1]: width",
+        ),
     ];
     for (break_it, words) in cases {
         let mut d = model_document();
