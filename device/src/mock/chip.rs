@@ -575,8 +575,7 @@ mod tests {
     /// routes there; the *_2OUT bits gate the DATAx_MSB flags; INTB_DIS masks INTB.
     #[test]
     fn error_config_routes_status_intb_and_data_flags() {
-        let mut cfg = LdcConfig::default();
-        cfg.error_config = 0;
+        let cfg = LdcConfig { error_config: 0, ..Default::default() };
         // IDRIVE 1 on 500 Ω: no oscillation, a zero count with low amplitude.
         let mut chip = configured_with(500.0, &cfg);
         let d = chip.dwell_s(0, F_CLK);
