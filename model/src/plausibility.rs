@@ -127,17 +127,16 @@ fn check_half(name: &str, half: &HalfCalibration, bounds: [InductanceBounds; 2])
     for i in 0..GRID {
         for j in 0..GRID {
             let l = [lerp(ra, i), lerp(rb, j)];
+            // A non-finite u or v is an error of its own; θ = hypot(u, v) is then
+            // finite or +∞, and +∞ is simply the worst.
             let b = half.bend(l).map_err(|e| format!("{name}: evaluation at {l:?} H failed: {e}"))?;
             let theta = Bend::theta_rad(&b);
-            if !theta.is_finite() || theta > worst.0 {
+            if theta > worst.0 {
                 worst = (theta, l);
-            }
-            if !theta.is_finite() {
-                break;
             }
         }
     }
-    if !(worst.0.is_finite() && worst.0 <= limit) {
+    if worst.0 > limit {
         return Err(format!(
             "{name}: over its input range the calibration reaches a bend of {:.1}° (at L = [{:.6e}, {:.6e}] H), beyond the joint's ±{:.0}° by more than the {:.0}° allowed",
             worst.0.to_degrees(),

@@ -52,6 +52,7 @@ pub fn ldc_to_proto(c: &LdcConfig) -> pb::LdcConfig {
         ClockSource::External { f_clk_hz } => (f_clk_hz, true),
         ClockSource::Internal { f_clk_hz } => (f_clk_hz, false),
     };
+    let budget = c.read_budget();
     pb::LdcConfig {
         clock_hz,
         external_clock: external,
@@ -71,8 +72,8 @@ pub fn ldc_to_proto(c: &LdcConfig) -> pb::LdcConfig {
         error_config: u32::from(c.error_config),
         set_period: Some(duration(Duration::from_secs_f64(c.set_period_s().max(0.0)))),
         min_sensor_frequency_hz: c.min_sensor_hz,
-        sets_read_whole: c.read_budget().whole(),
-        read_slack_us: c.read_budget().slack_s * 1e6,
+        sets_read_whole: budget.whole(),
+        read_slack_us: budget.slack_s * 1e6,
     }
 }
 
@@ -225,14 +226,8 @@ pub fn logged_pose(
         .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
         .collect();
     let model_default = calibration == "model-default";
-    let mut invalid_reasons: Vec<String> = r
-        .quality
-        .iter()
-        .enumerate()
-        .map(|(ch, q)| (ch, bellows_device::ldc1614::Quality(*q)))
-        .filter(|(_, q)| q.rejects())
-        .map(|(ch, q)| format!("channel {ch} rejected: {}", q.rejecting_names().join(",")))
-        .collect();
+    let mut invalid_reasons: Vec<String> =
+        r.quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
     invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(pose));
     let quality = pb::PoseQuality {
         ok: r.quality.iter().all(|q| *q == 0) && !model_default && invalid_reasons.is_empty(),

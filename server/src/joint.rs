@@ -429,10 +429,7 @@ impl Pipeline {
         let cal = self.calibration.borrow().clone();
         let l = [0, 1, 2, 3].map(|c| s.channels[c].inductance_h);
         // Why this sample's pose may not be used; empty when it may.
-        let mut invalid: Vec<String> = (0..4)
-            .filter(|&ch| s.channels[ch].quality.rejects())
-            .map(|ch| format!("channel {ch} rejected: {}", s.channels[ch].quality.rejecting_names().join(",")))
-            .collect();
+        let mut invalid: Vec<String> = s.channels.iter().enumerate().filter_map(|(ch, c)| c.quality.rejection(ch)).collect();
         let mut held = false;
         // The estimator reads circuits; the calibration says which channel each is on.
         let circuits = cal.channel_order.map(|c| l[c.min(3)]);

@@ -77,6 +77,11 @@ impl Quality {
         Quality(self.0 & !Self::WARNINGS).names()
     }
 
+    /// Why channel `ch` cannot be used, if a flag rejects it: "channel 2 rejected: code_zero".
+    pub fn rejection(&self, ch: usize) -> Option<String> {
+        self.rejects().then(|| format!("channel {ch} rejected: {}", self.rejecting_names().join(",")))
+    }
+
     /// Names of the set flags, for logs and the API.
     pub fn names(&self) -> Vec<&'static str> {
         [

@@ -56,7 +56,7 @@ impl Default for BridgeHardware {
             f_clk_hz: 40e6,
             dac_full_scale_pa: 0.62e6,
             status_interval_s: 0.1,
-            i2c_register_read_s: 39.0 / 400e3,
+            i2c_register_read_s: crate::ldc1614::config::I2C_REGISTER_READ_S,
             isr_latency_s: 5e-6,
             stress: false,
             watchdog_timeout_s: 0.25,
@@ -167,6 +167,9 @@ pub struct MockBridge {
     rng: SimRng,
     last_rx_decode_errors: u64,
 }
+
+/// Register reads per sample: STATUS, then DATA0..3 MSB and LSB.
+const READS_PER_SET: f64 = 9.0;
 
 /// Physics step of the joint, seconds.
 const PHYSICS_DT_S: f64 = 1e-3;
@@ -491,8 +494,8 @@ impl MockBridge {
                     self.advance(now_s);
                 }
                 let Some(edge) = self.pending_edge else { break };
-                let start = edge + self.hw.isr_latency_s + self.faults.slow_read_s;
-                if start + 9.0 * self.hw.i2c_register_read_s > now_s {
+                let start = self.read_start(edge);
+                if start + READS_PER_SET * self.hw.i2c_register_read_s > now_s {
                     break; // the reads of this set are still under way
                 }
                 self.pending_edge = None;
@@ -515,6 +518,12 @@ impl MockBridge {
             let s = self.status(now_s);
             self.send(BridgeMessage::Status(s));
         }
+    }
+
+    /// When the firmware's first I²C read after the edge at `edge` begins:
+    /// after its interrupt latency and any slow-read fault.
+    fn read_start(&self, edge: f64) -> f64 {
+        edge + self.hw.isr_latency_s + self.faults.slow_read_s
     }
 
     /// Reads one set after the data-ready edge at `edge`, the first I²C read
@@ -606,7 +615,7 @@ impl MockBridge {
             self.next_forced_s
         } else {
             match self.pending_edge {
-                Some(edge) => edge + self.hw.isr_latency_s + self.faults.slow_read_s + 9.0 * self.hw.i2c_register_read_s,
+                Some(edge) => self.read_start(edge) + READS_PER_SET * self.hw.i2c_register_read_s,
                 None => self.chip.next_set_end_s(self.hw.f_clk_hz).unwrap_or(self.physics_time_s + stream.period_s),
             }
         };

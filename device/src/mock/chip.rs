@@ -308,7 +308,7 @@ impl EmulatedLdc {
             }
             self.next_landing_s = t + self.dwell_s(chans[self.scan_pos], f_clk_hz);
             let was = self.intb;
-            self.intb = self.regs[usize::from(reg::CONFIG)] & config::INTB_DIS == 0 && self.status & (status::DRDY | status::ERRORS) != 0;
+            self.update_intb();
             if self.intb && !was {
                 return Some(t);
             }
@@ -327,6 +327,11 @@ impl EmulatedLdc {
             self.land(ch, f[ch], f_clk_hz);
         }
         self.end_set(now_s);
+        self.update_intb();
+    }
+
+    /// INTB follows STATUS: asserted while it holds a reported condition, unless INTB_DIS.
+    fn update_intb(&mut self) {
         self.intb = self.regs[usize::from(reg::CONFIG)] & config::INTB_DIS == 0 && self.status & (status::DRDY | status::ERRORS) != 0;
     }
 
