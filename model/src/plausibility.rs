@@ -117,6 +117,13 @@ pub fn check_calibration(cal: &JointCalibration, bounds: &[InductanceBounds; 4])
 }
 
 fn check_half(name: &str, half: &HalfCalibration, bounds: [InductanceBounds; 2]) -> Result<(), String> {
+    if half.u.inputs() != 2 || half.v.inputs() != 2 {
+        return Err(format!(
+            "{name}: each polynomial must take the half's 2 inductances (u takes {}, v {})",
+            half.u.inputs(),
+            half.v.inputs()
+        ));
+    }
     for (axis, p) in [("u", &half.u), ("v", &half.v)] {
         check_polynomial(&format!("{name}.{axis}"), p, &bounds)?;
     }
@@ -213,6 +220,14 @@ mod tests {
         let lb = section_inductances(&g, Bend { u_rad: -0.1, v_rad: 0.4 }).expect("valid");
         let est = cal.estimate([la[0], la[1], lb[2], lb[3]], g.cable_length_m).expect("finite");
         assert!(pose_invalid_reasons(&est.pose).is_empty(), "{:?}", pose_invalid_reasons(&est.pose));
+    }
+
+    #[test]
+    fn a_half_with_the_wrong_number_of_inputs_is_an_error_not_a_panic() {
+        let (mut cal, _) = JointCalibration::from_model(&JointGeometry::default()).expect("default geometry");
+        cal.distal.v.ranges.pop();
+        let e = check_calibration(&cal, &default_bounds()).expect_err("one input");
+        assert!(e.contains("distal: each polynomial must take the half's 2 inductances (u takes 2, v 1)"), "{e}");
     }
 
     #[test]
