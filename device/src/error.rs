@@ -17,6 +17,21 @@ pub enum DeviceError {
         /// What DEVICE_ID read.
         device: u16,
     },
+    /// Nothing acknowledges the configured I²C address.
+    #[error("no LDC1614 answers at I²C address {address:#04x} (ADDR low is 0x2a, high is 0x2b): check the joint's ldc.i2c_address and the wiring")]
+    NoChipAt {
+        /// The address tried.
+        address: u8,
+    },
+    /// Channels 2 and 3 never converted: the chip has two channels.
+    #[error(
+        "channels 2 and 3 never converted in {sets} conversion sets: this is most likely an LDC1612, whose DEVICE_ID (0x3055) \
+         is the LDC1614's; a four-channel joint needs an LDC1614"
+    )]
+    MissingChannels {
+        /// Sets seen without a result on channel 2 or 3.
+        sets: u32,
+    },
     /// The bridge speaks another protocol version.
     #[error("bridge speaks protocol version {found}, this host speaks {expected}")]
     ProtocolVersion {

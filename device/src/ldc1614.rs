@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod convert;
+pub mod drive;
 pub mod registers;
 
 pub use config::{ChannelConfig, ClockSource, Deglitch, LdcConfig};

@@ -35,10 +35,13 @@ pub struct LinkConfig {
     pub path: PathBuf,
     /// Baud rate (a USB-CDC bridge ignores it; a UART needs ≥ 921 600 for 1 kHz).
     pub baud: u32,
-    /// Chip configuration written at every (re)connection.
+    /// Chip configuration written at every (re)connection. Its IDRIVE codes
+    /// are used as they are: drive-current calibration is a bring-up step run
+    /// only on request ([`Link::calibrate_drive`]), because changing IDRIVE
+    /// shifts the output codes (DS-A §8.1.5).
     pub ldc: LdcConfig,
-    /// Calibrate each channel's drive current at connection (DS-A §8.1.5.2).
-    pub calibrate_drive_current: bool,
+    /// The LDC1614's 7-bit I²C address: 0x2A with ADDR low, 0x2B with ADDR high.
+    pub i2c_address: u8,
     /// Total tank capacitance per channel as the host believes it, farads.
     pub tank_capacitance_f: [f64; 4],
     /// Regulator scaling and limits.
@@ -68,7 +71,7 @@ impl LinkConfig {
             path: path.into(),
             baud: 921_600,
             ldc: LdcConfig::default(),
-            calibrate_drive_current: true,
+            i2c_address: ldc1614::registers::I2C_ADDRESS_LOW,
             // 100 pF capacitor + the LDC1614's 4 pF input capacitance.
             tank_capacitance_f: [104e-12; 4],
             regulators: RegulatorConfig::default(),
@@ -87,6 +90,12 @@ impl LinkConfig {
     pub fn validate(&self) -> Result<(), DeviceError> {
         self.ldc.validate()?;
         self.regulators.validate()?;
+        if ![ldc1614::registers::I2C_ADDRESS_LOW, ldc1614::registers::I2C_ADDRESS_HIGH].contains(&self.i2c_address) {
+            return Err(DeviceError::InvalidArgument(format!(
+                "I²C address {:#04x} is not an LDC1614's (0x2a or 0x2b)",
+                self.i2c_address
+            )));
+        }
         if let Some(c) = self.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
             return Err(DeviceError::InvalidArgument(format!("tank capacitance {c} F must be positive")));
         }
@@ -249,6 +258,7 @@ enum Command {
     WriteRegister(u8, u16, oneshot::Sender<Result<(), DeviceError>>),
     ReadRegister(u8, oneshot::Sender<Result<u16, DeviceError>>),
     Reconfigure(Box<LdcConfig>, oneshot::Sender<Result<(), DeviceError>>),
+    CalibrateDrive(oneshot::Sender<Result<[u16; 4], DeviceError>>),
     Reconnect,
 }
 
@@ -364,6 +374,15 @@ impl Link {
         self.call(|tx| Command::Reconfigure(Box::new(ldc), tx)).await
     }
 
+    /// Runs the chip's drive-current calibration once (DS-A §8.1.5.2), applies
+    /// the IDRIVE codes it found, resumes streaming, and returns them. The
+    /// codes are kept across reconnects; the calibration itself is never re-run.
+    /// Make it with the coils at their farthest from their targets (the joint
+    /// straight and unpressurised): the caller's job.
+    pub async fn calibrate_drive(&self) -> Result<[u16; 4], DeviceError> {
+        self.call(Command::CalibrateDrive).await
+    }
+
     /// Drops the connection and connects again (also leaves the failed state).
     pub async fn reconnect(&self) -> Result<(), DeviceError> {
         self.commands.send(Command::Reconnect).await.map_err(|_| DeviceError::NotConnected("link stopped".into()))
@@ -393,7 +412,14 @@ enum SessionEnd {
 }
 
 fn is_permanent(e: &DeviceError) -> bool {
-    matches!(e, DeviceError::WrongDevice { .. } | DeviceError::ProtocolVersion { .. } | DeviceError::InvalidConfig(_))
+    matches!(
+        e,
+        DeviceError::WrongDevice { .. }
+            | DeviceError::ProtocolVersion { .. }
+            | DeviceError::InvalidConfig(_)
+            | DeviceError::NoChipAt { .. }
+            | DeviceError::MissingChannels { .. }
+    )
 }
 
 impl LinkTask {
@@ -492,6 +518,7 @@ impl LinkTask {
                 link_seq: self.link_seq,
                 connection: self.connection,
                 streaming: false,
+                upper_channels: UpperChannels::default(),
             },
         };
         let result = self.drive(&mut conn).await;
@@ -514,6 +541,17 @@ impl LinkTask {
             return Err(DeviceError::ProtocolVersion { found: info.protocol_version, expected: PROTOCOL_VERSION });
         }
         conn.request(&HostMessage::StopStream, "stop stream").await?;
+        let address = self.config.i2c_address;
+        conn.request(&HostMessage::SelectChip { i2c_address: address }, "select chip").await?;
+        match ldc1614::check_identity(conn).await {
+            Err(DeviceError::Refused { code: error_code::I2C, .. }) => return Err(DeviceError::NoChipAt { address }),
+            r => r?,
+        }
+        info!(
+            port = %conn.path,
+            address = format_args!("{address:#04x}"),
+            "LDC1614 identity read (an LDC1612 reads the same; channels 2 and 3 are checked once streaming)"
+        );
         let safe = self.config.regulators.safe_counts();
         let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
         conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
@@ -545,6 +583,9 @@ impl LinkTask {
                         return Err(DeviceError::Serial { path: conn.path.clone(), source: std::io::Error::from(std::io::ErrorKind::UnexpectedEof) });
                     }
                     conn.ingest(&buf[..n]);
+                    if let Some(sets) = conn.sink.upper_channels.missing() {
+                        return Err(DeviceError::MissingChannels { sets });
+                    }
                 }
                 cmd = self.commands.recv() => match cmd {
                     None => return Ok(SessionEnd::Cancelled),
@@ -577,6 +618,14 @@ impl LinkTask {
                         }
                         let _ = reply.send(r);
                     }
+                    Some(Command::CalibrateDrive(reply)) => {
+                        let r = self.calibrate_drive(conn).await;
+                        if r.is_err() {
+                            // Streaming again on the codes in force before.
+                            let _ = self.start_chip(conn).await;
+                        }
+                        let _ = reply.send(r);
+                    }
                 },
                 _ = heartbeat.tick() => {
                     conn.send(&HostMessage::Heartbeat).await?;
@@ -588,14 +637,23 @@ impl LinkTask {
         }
     }
 
-    /// Configures the chip (with drive-current calibration if asked) and starts streaming.
+    /// Runs the drive-current calibration, keeps its codes, and streams again on them.
+    async fn calibrate_drive(&mut self, conn: &mut Conn) -> Result<[u16; 4], DeviceError> {
+        conn.request(&HostMessage::StopStream, "stop stream").await?;
+        conn.sink.streaming = false;
+        let tuned = ldc1614::calibrate_drive_current(conn, &self.config.ldc).await?;
+        let codes = tuned.channels.map(|c| c.idrive);
+        info!(port = %conn.path, idrive = ?codes, "drive current calibrated");
+        self.config.ldc = tuned;
+        self.start_chip(conn).await?;
+        Ok(codes)
+    }
+
+    /// Configures the chip and starts streaming.
     async fn start_chip(&mut self, conn: &mut Conn) -> Result<(), DeviceError> {
         conn.request(&HostMessage::StopStream, "stop stream").await?;
         conn.sink.streaming = false;
-        let mut cfg = self.config.ldc;
-        if self.config.calibrate_drive_current {
-            cfg = ldc1614::calibrate_drive_current(conn, &cfg).await?;
-        }
+        let cfg = self.config.ldc;
         ldc1614::configure(conn, &cfg).await?;
         self.ldc.send_replace(cfg);
         conn.sink.ldc = cfg;
@@ -606,6 +664,7 @@ impl LinkTask {
         let period_us = ((cfg.set_period_s() * 1e6).round() as u32).max(100);
         let dwell_ns = (cfg.min_dwell_s() * 1e9).round() as u32;
         conn.expected_bridge_seq = None;
+        conn.sink.upper_channels = UpperChannels::default();
         conn.request(&HostMessage::StartStream { period_us, dwell_ns }, "start stream").await?;
         conn.sink.streaming = true;
         Ok(())
@@ -619,6 +678,9 @@ fn reject(cmd: Command, why: &str) {
             let _ = r.send(Err(e()));
         }
         Command::WriteRegister(_, _, r) | Command::Reconfigure(_, r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::CalibrateDrive(r) => {
             let _ = r.send(Err(e()));
         }
         Command::ReadRegister(_, r) => {
@@ -639,6 +701,38 @@ struct SampleSink {
     link_seq: u64,
     connection: u64,
     streaming: bool,
+    upper_channels: UpperChannels,
+}
+
+/// Whether channels 2 and 3 convert at all. DEVICE_ID cannot tell an
+/// LDC1612 from an LDC1614 (both read 0x3055); an LDC1612 asked for a
+/// four-channel autoscan converts channels 0 and 1 only, so STATUS never shows
+/// UNREADCONV2 or UNREADCONV3 and DATA2/DATA3 stay zero. A set that shows
+/// either on either channel settles it for the connection.
+#[derive(Debug, Default, Clone, Copy)]
+struct UpperChannels {
+    sets_without: u32,
+    seen: bool,
+}
+
+impl UpperChannels {
+    /// Sets without a sign of channels 2 and 3 before the chip is called two-channel
+    /// (about 0.13 s at the default 491 sets/s: long enough that a noisy start cannot trip it).
+    const LIMIT: u32 = 64;
+
+    fn observe(&mut self, status: u16, data: &[u32; 4]) {
+        use ldc1614::registers::status;
+        let unread = status & (status::unreadconv(2) | status::unreadconv(3)) != 0;
+        if unread || data[2] & 0x0FFF_FFFF != 0 || data[3] & 0x0FFF_FFFF != 0 {
+            self.seen = true;
+        } else if !self.seen {
+            self.sets_without = self.sets_without.saturating_add(1);
+        }
+    }
+
+    fn missing(&self) -> Option<u32> {
+        (!self.seen && self.sets_without >= Self::LIMIT).then_some(self.sets_without)
+    }
 }
 
 /// One open connection.
@@ -731,6 +825,7 @@ impl Conn {
         }
         self.expected_bridge_seq = Some(s.sample_seq.wrapping_add(1));
         let acquired_s = self.clock.observe(s.time_us, received_s);
+        sink.upper_channels.observe(s.status, &s.data);
         let channels = ldc1614::convert(&sink.ldc, &sink.tank, s.status, &s.data, s.flags != 0);
         let sample = LinkSample {
             bridge_seq: s.sample_seq,

@@ -82,10 +82,12 @@ async fn connect(mock: &MockDevice, calibrate: bool) -> (Link, CancellationToken
     let cancel = CancellationToken::new();
     let mut cfg = LinkConfig::new(mock.link_path());
     cfg.ldc = fast_ldc();
-    cfg.calibrate_drive_current = calibrate;
     let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
     let rx = link.subscribe();
     wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    if calibrate {
+        link.calibrate_drive().await.expect("drive-current calibration");
+    }
     (link, cancel, rx)
 }
 
@@ -189,8 +191,7 @@ async fn sets_arrive_whole_and_stamped_at_data_ready() {
     })
     .expect("mock starts");
     let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.calibrate_drive_current = false;
+    let cfg = LinkConfig::new(mock.link_path());
     let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
     let mut rx = link.subscribe();
     wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
@@ -305,8 +306,7 @@ async fn imu_answers_the_real_command_bytes_on_its_own_port() {
 async fn shutdown_leaves_the_outputs_safe() {
     let mock = exact_mock();
     let cancel = CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.calibrate_drive_current = false;
+    let cfg = LinkConfig::new(mock.link_path());
     let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
     wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
     // Far above the limit: the driver clamps to 0.41 MPa.
@@ -402,5 +402,115 @@ async fn the_imu_reader_streams_the_plates_orientation() {
     }
     let rate = f64::from(readings) / start.elapsed().as_secs_f64();
     assert!(rate > 50.0, "{rate} readings/s at a 100 Hz stream");
+    cancel.cancel();
+}
+
+fn mock_with(hardware: BridgeHardware) -> MockDevice {
+    MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        imu_link: Some(temp_link("imu")),
+        hardware: BridgeHardware { noise: false, ..hardware },
+        sim: SimConfig::exact(),
+        ..Default::default()
+    })
+    .expect("mock starts")
+}
+
+/// DS-A §8.1.5.2: drive-current calibration is a bring-up step. The link
+/// writes the IDRIVE it was given at every connection, runs the chip's
+/// amplitude control only when asked, and keeps the codes it found across a
+/// reconnect instead of calibrating again (which would shift the codes).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drive_current_is_calibrated_only_on_request_and_kept_across_reconnects() {
+    let mock = exact_mock();
+    let (link, cancel, mut rx) = connect(&mock, false).await;
+    next_samples(&mut rx, 20).await;
+    until_snapshot(&mock, "streaming on the configured IDRIVE", |s| s.idrive == [1; 4]).await;
+    assert_eq!(mock.snapshot().auto_amplitude_wakes, 0, "connecting must not run amplitude control");
+    // 60 kΩ tanks: the chip's own loop settles where 4·I·RP/π is nearest 1.5 V.
+    let expected = bellows_device::ldc1614::drive::idrive_for_rp(60e3);
+    let codes = link.calibrate_drive().await.expect("calibrates");
+    assert_eq!(codes, [expected; 4]);
+    assert_eq!(link.ldc_config().channels.map(|c| c.idrive), codes);
+    until_snapshot(&mock, "the calibrated codes written", |s| s.idrive == codes && s.auto_amplitude_wakes == 1).await;
+    // Streaming resumed on the new codes.
+    let after = next_samples(&mut rx, 20).await;
+    assert!(after.iter().all(|s| s.channels.iter().all(|c| !c.quality.rejects())));
+    mock.control(Control::Disconnect(0.3));
+    wait_state(&link, |s| matches!(s, LinkState::Reconnecting { .. }), 5).await;
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    until_snapshot(&mock, "reconnected", |s| s.reconnects == 1).await;
+    next_samples(&mut rx, 20).await;
+    let s = mock.snapshot();
+    assert_eq!(s.idrive, codes, "the reconnect wrote the kept codes");
+    assert_eq!(s.auto_amplitude_wakes, 1, "the reconnect did not calibrate again");
+    cancel.cancel();
+}
+
+/// DS-A §8.5.1: the ADDR pin puts the LDC1614 at 0x2A or 0x2B. A link
+/// configured for the other address gets NACKs, and says so with the address.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_i2c_address_is_configurable_and_a_wrong_one_fails_naming_it() {
+    let mock = mock_with(BridgeHardware { i2c_address: 0x2B, ..Default::default() });
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    let wrong = Link::spawn(cfg.clone(), cancel.clone()).expect("valid config");
+    let failed = wait_state(&wrong, |s| matches!(s, LinkState::Failed { .. }), 10).await;
+    let LinkState::Failed { reason } = failed else { unreachable!("waited for Failed") };
+    assert!(reason.contains("0x2a") && reason.contains("i2c_address"), "{reason}");
+    cancel.cancel();
+    wait_state(&wrong, |s| matches!(s, LinkState::Stopped), 5).await;
+    let cancel = CancellationToken::new();
+    cfg.i2c_address = 0x2B;
+    let right = Link::spawn(cfg.clone(), cancel.clone()).expect("valid config");
+    let mut rx = right.subscribe();
+    wait_state(&right, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    next_samples(&mut rx, 20).await;
+    cancel.cancel();
+    cfg.i2c_address = 0x48;
+    assert!(Link::spawn(cfg, CancellationToken::new()).is_err(), "only 0x2a and 0x2b are an LDC1614's");
+}
+
+/// DEVICE_ID reads 0x3055 on an LDC1612 too (DS-A register 0x7F), so the
+/// identity check passes; channels 2 and 3 then never convert, and the link
+/// fails with a message that names the likely part.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ldc1612_fails_once_channels_2_and_3_never_convert() {
+    let mock = mock_with(BridgeHardware { ldc1612: true, ..Default::default() });
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let failed = wait_state(&link, |s| matches!(s, LinkState::Failed { .. }), 10).await;
+    let LinkState::Failed { reason } = failed else { unreachable!("waited for Failed") };
+    assert!(reason.contains("LDC1612") && reason.contains("channels 2 and 3"), "{reason}");
+    cancel.cancel();
+}
+
+/// CONFIG.REF_CLK_SRC chooses CLKIN or the internal oscillator (DS-A §8.1.2).
+/// On the internal one the host converts with the nominal frequency it was
+/// given, so the frequencies it reports scale with the oscillator's error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_internal_oscillator_is_used_when_the_config_selects_it() {
+    let (nominal, actual) = (43.4e6, 43.4e6 * 1.02);
+    let mock = mock_with(BridgeHardware { internal_osc_hz: actual, ..Default::default() });
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.ldc.clock = bellows_device::ldc1614::ClockSource::Internal { f_clk_hz: nominal };
+    cfg.ldc.validate().expect("a valid internal-clock configuration");
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let mut rx = link.subscribe();
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    let s = *next_samples(&mut rx, 20).await.last().expect("20 samples");
+    let truth = mock.snapshot().inductances_h;
+    for ch in 0..4 {
+        let f = s.channels[ch].frequency_hz.expect("a clean channel");
+        let f_true = 1.0 / (std::f64::consts::TAU * (truth[ch] * 104e-12).sqrt());
+        // The chip counts against the real oscillator; the host scales by the nominal.
+        let ratio = f / f_true;
+        assert!((ratio - nominal / actual).abs() < 1e-4, "channel {ch}: f/f_true = {ratio}");
+    }
     cancel.cancel();
 }

@@ -324,7 +324,6 @@ fn host(rate: f64, seconds: f64) -> Result<()> {
         }
         let cancel = tokio_util::sync::CancellationToken::new();
         let mut cfg = bellows_device::link::LinkConfig::new(&link_path);
-        cfg.calibrate_drive_current = false;
         // Stress mode forces one set per chip set period.
         let set_period = 1.0 / rate;
         let mut ldc = LdcConfig::default();
@@ -390,8 +389,7 @@ async fn sets_case(seconds: f64, slow_read_s: f64) -> Result<serde_json::Value> 
         ..Default::default()
     })?;
     let cancel = tokio_util::sync::CancellationToken::new();
-    let mut cfg = LinkConfig::new(mock.link_path());
-    cfg.calibrate_drive_current = false;
+    let cfg = LinkConfig::new(mock.link_path());
     let ldc = cfg.ldc;
     let link = Link::spawn(cfg, cancel.clone())?;
     let mut rx = link.subscribe();

@@ -1,5 +1,10 @@
 //! LDC1614 register map (TI SNOSCY9A §7.6), names as in the datasheet.
 
+/// The 7-bit I²C address with the ADDR pin low (DS-A §8.5.1).
+pub const I2C_ADDRESS_LOW: u8 = 0x2A;
+/// The 7-bit I²C address with the ADDR pin high.
+pub const I2C_ADDRESS_HIGH: u8 = 0x2B;
+
 /// DATAx_MSB: [15] ERR_URx, [14] ERR_ORx, [13] ERR_WDx, [12] ERR_AEx, [11:0] DATAx[27:16].
 pub const DATA0_MSB: u8 = 0x00;
 /// DATA0_LSB: DATA0[15:0]; read after DATA0_MSB.

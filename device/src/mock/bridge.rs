@@ -26,8 +26,16 @@ use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, Sample, Status, 
 pub struct BridgeHardware {
     /// Firmware version reported on identify.
     pub firmware: [u8; 3],
-    /// The LDC1614's reference clock (CLKIN), hertz.
+    /// The clock on the LDC1614's CLKIN pin (a 40 MHz oscillator on TI's EVM), hertz.
     pub f_clk_hz: f64,
+    /// The LDC1614's internal oscillator, hertz: 35–55 MHz, 43.4 MHz typical
+    /// (DS-A §6.5). A host that selects it and converts with the typical
+    /// figure is off by this one's error, which calibration absorbs.
+    pub internal_osc_hz: f64,
+    /// The LDC1614's 7-bit I²C address (its ADDR pin: 0x2A low, 0x2B high).
+    pub i2c_address: u8,
+    /// The part is an LDC1612: same IDs, channels 0 and 1 only.
+    pub ldc1612: bool,
     /// Pressure a full-scale DAC count (65 535) commands, gauge, pascals.
     pub dac_full_scale_pa: f64,
     /// Interval of unsolicited status frames while streaming, seconds.
@@ -54,6 +62,9 @@ impl Default for BridgeHardware {
         BridgeHardware {
             firmware: [0, 1, 0],
             f_clk_hz: 40e6,
+            internal_osc_hz: 43.4e6,
+            i2c_address: reg::I2C_ADDRESS_LOW,
+            ldc1612: false,
             dac_full_scale_pa: 0.62e6,
             status_interval_s: 0.1,
             i2c_register_read_s: crate::ldc1614::config::I2C_REGISTER_READ_S,
@@ -166,6 +177,8 @@ pub struct MockBridge {
     physics_time_s: f64,
     rng: SimRng,
     last_rx_decode_errors: u64,
+    /// The I²C address the host selected (SelectChip); the bridge starts on 0x2A.
+    selected_address: u8,
 }
 
 /// Register reads per sample: STATUS, then DATA0..3 MSB and LSB.
@@ -180,6 +193,7 @@ impl MockBridge {
         let joint = SimJoint::new(sim)?;
         let mut chip = EmulatedLdc::new(hw.rp_ohm, sim.seed ^ 0x1DC);
         chip.noise = hw.noise;
+        chip.two_channel = hw.ldc1612;
         let watchdog = Watchdog { timeout_s: hw.watchdog_timeout_s, safe_counts: [0; 4], last_heard_s: 0.0, tripped: false };
         Ok(MockBridge {
             hw,
@@ -203,6 +217,7 @@ impl MockBridge {
             physics_time_s: 0.0,
             rng: SimRng::new(sim.seed ^ 0xFA17),
             last_rx_decode_errors: 0,
+            selected_address: reg::I2C_ADDRESS_LOW,
         })
     }
 
@@ -347,6 +362,19 @@ impl MockBridge {
                     channels: 4,
                 }
             }
+            HostMessage::SelectChip { i2c_address } => {
+                if self.stream.is_some() || ![reg::I2C_ADDRESS_LOW, reg::I2C_ADDRESS_HIGH].contains(&i2c_address) {
+                    refuse(error_code::BAD_ARGUMENT, u16::from(i2c_address))
+                } else {
+                    self.selected_address = i2c_address;
+                    ack
+                }
+            }
+            // Nothing acknowledges an address no chip has: the TWI transaction NACKs.
+            HostMessage::WriteRegister { addr, .. } | HostMessage::ReadRegister { addr } if self.selected_address != self.hw.i2c_address => {
+                self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
+                refuse(error_code::I2C, u16::from(addr))
+            }
             HostMessage::WriteRegister { addr, value } => {
                 self.advance(now_s);
                 match self.chip.write(addr, value, now_s) {
@@ -446,7 +474,7 @@ impl MockBridge {
         if self.hw.stress {
             return; // stress mode converts at the poll instead
         }
-        let f_clk = self.hw.f_clk_hz;
+        let f_clk = self.f_clk_hz();
         let frequencies = self.frequencies();
         while let Some(edge) = self.chip.advance(now_s, f_clk, |_| frequencies) {
             if self.stream.is_some() && self.pending_edge.is_none() {
@@ -459,13 +487,18 @@ impl MockBridge {
         }
     }
 
+    /// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz.
+    fn f_clk_hz(&self) -> f64 {
+        if self.chip.external_clock() { self.hw.f_clk_hz } else { self.hw.internal_osc_hz }
+    }
+
     /// The tank frequencies the chip sees now, with the over-range fault applied.
     fn frequencies(&self) -> [f64; 4] {
         let mut f = self.joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
         if let Some(ch) = self.faults.over_range
             && let Some(x) = f.get_mut(ch)
         {
-            *x = 1.1 * self.hw.f_clk_hz; // f_IN above f_REF: a hard over-range (AN959 §3.2)
+            *x = 1.1 * self.f_clk_hz(); // f_IN above f_REF: a hard over-range (AN959 §3.2)
         }
         f
     }
@@ -578,7 +611,7 @@ impl MockBridge {
             let t = self.next_forced_s;
             self.advance(t);
             let f = self.frequencies();
-            let f_clk = self.hw.f_clk_hz;
+            let f_clk = self.f_clk_hz();
             self.chip.force_set(t, f_clk, f);
             let st = self.chip.read(reg::STATUS).unwrap_or(0);
             let mut data = [0u32; 4];
@@ -616,7 +649,7 @@ impl MockBridge {
         } else {
             match self.pending_edge {
                 Some(edge) => self.read_start(edge) + READS_PER_SET * self.hw.i2c_register_read_s,
-                None => self.chip.next_set_end_s(self.hw.f_clk_hz).unwrap_or(self.physics_time_s + stream.period_s),
+                None => self.chip.next_set_end_s(self.f_clk_hz()).unwrap_or(self.physics_time_s + stream.period_s),
             }
         };
         next.min(watchdog).min(self.next_status_s)

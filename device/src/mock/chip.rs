@@ -58,19 +58,7 @@ pub const SHIFT_REFERENCE_V: f64 = 1.5;
 /// this times (1 + 0.3·N(0, 1)), drawn from the chip's seed.
 pub const SHIFT_PPM_PER_V: f64 = 20.0;
 
-/// IDRIVE code → drive current, amperes. Codes 0, 18 and 31 are the
-/// datasheet's (16 µA, 212 µA, 1563 µA; device-facts.md §2); the codes in
-/// between are interpolated geometrically between those anchors.
-pub fn idrive_current_a(code: u16) -> f64 {
-    let c = f64::from(code.min(31));
-    let (lo, hi, c0, c1): (f64, f64, f64, f64) = if c <= 18.0 { (16e-6, 212e-6, 0.0, 18.0) } else { (212e-6, 1563e-6, 18.0, 31.0) };
-    lo * (hi / lo).powf((c - c0) / (c1 - c0))
-}
-
-/// Sensor amplitude for an IDRIVE code on a tank of parallel resistance `rp_ohm` (DS-A eq. 12), volts.
-pub fn amplitude_v(code: u16, rp_ohm: f64) -> f64 {
-    4.0 * idrive_current_a(code) * rp_ohm / std::f64::consts::PI
-}
+pub use crate::ldc1614::drive::{amplitude_v, idrive_current_a};
 
 /// One channel's latest conversion, before it is read.
 #[derive(Debug, Clone, Copy, Default)]
@@ -113,6 +101,15 @@ pub struct EmulatedLdc {
     shift_per_v: [f64; 4],
     /// Whether conversion noise is added.
     pub noise: bool,
+    /// Emulate an LDC1612: the same IDs, but only channels 0 and 1 exist.
+    /// DS-A's MUX_CONFIG table marks RR_SEQUENCE b01 and b10 "LDC1614 only"
+    /// and does not say what an LDC1612 does with them; the emulation assumes
+    /// it scans the two channels it has, so DATA2/DATA3 never change.
+    pub two_channel: bool,
+    /// Times the chip woke with automatic amplitude control (RP_OVERRIDE_EN
+    /// off): each is a drive-current calibration, whose code shift a host must
+    /// not cause on a reconnect.
+    pub auto_amplitude_wakes: u64,
     rng: SimRng,
     /// Conversion sets completed since start.
     pub sets_completed: u64,
@@ -142,6 +139,8 @@ impl EmulatedLdc {
             rp_ohm,
             shift_per_v,
             noise: true,
+            two_channel: false,
+            auto_amplitude_wakes: 0,
             rng,
             sets_completed: 0,
         };
@@ -201,9 +200,22 @@ impl EmulatedLdc {
         self.regs[usize::from(reg::MUX_CONFIG)] & mux_config::AUTOSCAN_EN != 0
     }
 
+    /// IDRIVE of each channel as written to DRIVE_CURRENTx [15:11].
+    pub fn idrive(&self) -> [u16; 4] {
+        std::array::from_fn(|ch| self.regs[usize::from(reg::drive_current(ch))] >> 11)
+    }
+
+    /// Whether CONFIG selects CLKIN (REF_CLK_SRC = 1) rather than the internal oscillator.
+    pub fn external_clock(&self) -> bool {
+        self.regs[usize::from(reg::CONFIG)] & config::REF_CLK_SRC != 0
+    }
+
     fn active_channels(&self) -> &'static [usize] {
         let mux = self.regs[usize::from(reg::MUX_CONFIG)];
         if self.autoscan() {
+            if self.two_channel {
+                return &[0, 1];
+            }
             match (mux >> mux_config::RR_SEQUENCE_SHIFT) & 0b11 {
                 0b01 => &[0, 1, 2],
                 0b10 => &[0, 1, 2, 3],
@@ -242,8 +254,7 @@ impl EmulatedLdc {
 
     /// The code automatic amplitude control settles on: closest to 1.5 V.
     fn auto_idrive(&self, ch: usize) -> u16 {
-        let rp = self.rp_ohm[ch];
-        (0..32u16).min_by(|&a, &b| (amplitude_v(a, rp) - 1.5).abs().total_cmp(&(amplitude_v(b, rp) - 1.5).abs())).unwrap_or(0)
+        crate::ldc1614::drive::idrive_for_rp(self.rp_ohm[ch])
     }
 
     /// Whether INTB is asserted (low) now.
@@ -415,6 +426,9 @@ impl EmulatedLdc {
                 self.regs[usize::from(addr)] = value;
                 let sleeping = self.sleeping();
                 if was_sleeping && !sleeping {
+                    if value & config::RP_OVERRIDE_EN == 0 {
+                        self.auto_amplitude_wakes += 1;
+                    }
                     self.active_from_s = Some(now_s + 16_384.0 / F_INT_HZ);
                     self.next_landing_s = f64::NAN;
                 } else if !was_sleeping && sleeping {
@@ -731,13 +745,5 @@ mod tests {
         let init = (chip.read(reg::drive_current(0)).expect("exists") >> 6) & 0x1F;
         let vp = amplitude_v(init, 60e3);
         assert!((1.2..=1.8).contains(&vp), "INIT_IDRIVE {init} gives {vp} V");
-    }
-
-    #[test]
-    fn idrive_table_anchors() {
-        assert!((idrive_current_a(0) - 16e-6).abs() < 1e-12);
-        assert!((idrive_current_a(18) - 212e-6).abs() < 1e-12);
-        assert!((idrive_current_a(31) - 1563e-6).abs() < 1e-12);
-        assert!(idrive_current_a(10) > idrive_current_a(9));
     }
 }

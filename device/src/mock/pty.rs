@@ -83,6 +83,10 @@ pub struct MockSnapshot {
     pub reconnects: u64,
     /// Bytes the host did not read in time and were dropped.
     pub bytes_dropped: u64,
+    /// IDRIVE of each channel as the chip's DRIVE_CURRENT registers hold it.
+    pub idrive: [u16; 4],
+    /// Times the chip woke with automatic amplitude control (drive-current calibrations).
+    pub auto_amplitude_wakes: u64,
 }
 
 /// A running mock; stops when dropped.
@@ -351,6 +355,8 @@ fn run(
                 s.host_connected = host_connected;
                 s.counters = bridge.counters();
                 s.outputs = bridge.outputs();
+                s.idrive = bridge.chip().idrive();
+                s.auto_amplitude_wakes = bridge.chip().auto_amplitude_wakes;
                 s.pressures_pa = bridge.joint().pressures_pa();
                 s.watchdog_tripped = bridge.watchdog_tripped();
                 s.inductances_h = bridge.joint().inductances_h().unwrap_or_default();

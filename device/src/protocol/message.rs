@@ -58,6 +58,8 @@ pub mod kind {
     pub const CONFIGURE_WATCHDOG: u8 = 0x08;
     /// Host: ask for a status report now.
     pub const GET_STATUS: u8 = 0x09;
+    /// Host → bridge: which I²C address the LDC1614 is at.
+    pub const SELECT_CHIP: u8 = 0x0A;
     /// Bridge: identify reply.
     pub const IDENTIFY_REPLY: u8 = 0x81;
     /// Bridge: a register's value.
@@ -117,6 +119,13 @@ pub enum HostMessage {
     },
     /// Ask for [`BridgeMessage::Status`] now.
     GetStatus,
+    /// Address the LDC1614 at `i2c_address` from now on (0x2A or 0x2B; the
+    /// bridge starts on 0x2A). Refused with BAD_ARGUMENT for any other address
+    /// and while streaming; it does not probe the bus: the next register access does.
+    SelectChip {
+        /// The chip's 7-bit I²C address.
+        i2c_address: u8,
+    },
 }
 
 /// Error codes of [`BridgeMessage::Error`].
@@ -277,6 +286,7 @@ impl HostMessage {
             HostMessage::Heartbeat => kind::HEARTBEAT,
             HostMessage::ConfigureWatchdog { .. } => kind::CONFIGURE_WATCHDOG,
             HostMessage::GetStatus => kind::GET_STATUS,
+            HostMessage::SelectChip { .. } => kind::SELECT_CHIP,
         }
     }
 
@@ -290,6 +300,7 @@ impl HostMessage {
                 out.extend_from_slice(&value.to_le_bytes());
             }
             HostMessage::ReadRegister { addr } => out.push(*addr),
+            HostMessage::SelectChip { i2c_address } => out.push(*i2c_address),
             HostMessage::StartStream { period_us, dwell_ns } => {
                 out.extend_from_slice(&period_us.to_le_bytes());
                 out.extend_from_slice(&dwell_ns.to_le_bytes());
@@ -325,6 +336,7 @@ impl HostMessage {
                 HostMessage::ConfigureWatchdog { timeout_ms: r.u16(), safe_counts: r.u16x4() }
             }
             kind::GET_STATUS => check(t, p, 0).map(|_| HostMessage::GetStatus)?,
+            kind::SELECT_CHIP => HostMessage::SelectChip { i2c_address: check(t, p, 1)?.u8() },
             other => return Err(MessageError::UnknownType(other)),
         })
     }
@@ -477,6 +489,7 @@ mod tests {
             (any::<u16>(), any::<[u16; 4]>())
                 .prop_map(|(timeout_ms, safe_counts)| HostMessage::ConfigureWatchdog { timeout_ms, safe_counts }),
             Just(HostMessage::GetStatus),
+            any::<u8>().prop_map(|i2c_address| HostMessage::SelectChip { i2c_address }),
         ]
     }
 
