@@ -115,9 +115,16 @@ pub struct Pose {
     pub arm_tip_position_m: Option<[f64; 3]>,
     /// Calibration version used.
     pub calibration_version: String,
-    /// Nothing is wrong with the estimate.
+    /// No flag is set at all (warnings included).
     pub quality_ok: bool,
-    /// What is wrong, in words (empty when nothing is).
+    /// The pose may be used: no channel rejected, and the estimate is one the
+    /// joint can take. Warnings (amplitude, stale, …) leave it true. Decide on this.
+    pub valid: bool,
+    /// Why it may not be used, when `valid` is false.
+    pub invalid_reasons: Vec<String>,
+    /// Each channel's quality flags by name.
+    pub channel_flags: Vec<Vec<String>>,
+    /// What is flagged, in words (empty when nothing is).
     pub quality_notes: Vec<String>,
 }
 
@@ -159,6 +166,9 @@ impl From<pb::Pose> for Pose {
             arm_tip_position_m: p.arm_tip_position_m.map(|v| [v.x, v.y, v.z]),
             calibration_version: p.calibration_version,
             quality_ok: q.ok,
+            valid: q.valid,
+            invalid_reasons: q.invalid_reasons,
+            channel_flags: q.channel_flags.into_iter().map(|f| f.flags).collect(),
             quality_notes: notes,
         }
     }

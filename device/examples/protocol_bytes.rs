@@ -18,6 +18,7 @@ fn main() {
         HostMessage::Heartbeat,
         HostMessage::ConfigureWatchdog { timeout_ms: 250, safe_counts: [0; 4] },
         HostMessage::GetStatus,
+        HostMessage::SelectChip { i2c_address: 0x2A },
     ];
     for (seq, m) in host.iter().enumerate() {
         let mut out = Vec::new();

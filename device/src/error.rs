@@ -18,7 +18,9 @@ pub enum DeviceError {
         device: u16,
     },
     /// Nothing acknowledges the configured I²C address.
-    #[error("no LDC1614 answers at I²C address {address:#04x} (ADDR low is 0x2a, high is 0x2b): check the joint's ldc.i2c_address and the wiring")]
+    #[error(
+        "no LDC1614 answers at I²C address {address:#04x} (ADDR low is 0x2a, high is 0x2b): check the joint's ldc.i2c_address and the wiring"
+    )]
     NoChipAt {
         /// The address tried.
         address: u8,

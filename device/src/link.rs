@@ -91,10 +91,7 @@ impl LinkConfig {
         self.ldc.validate()?;
         self.regulators.validate()?;
         if ![ldc1614::registers::I2C_ADDRESS_LOW, ldc1614::registers::I2C_ADDRESS_HIGH].contains(&self.i2c_address) {
-            return Err(DeviceError::InvalidArgument(format!(
-                "I²C address {:#04x} is not an LDC1614's (0x2a or 0x2b)",
-                self.i2c_address
-            )));
+            return Err(DeviceError::InvalidArgument(format!("I²C address {:#04x} is not an LDC1614's (0x2a or 0x2b)", self.i2c_address)));
         }
         if let Some(c) = self.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
             return Err(DeviceError::InvalidArgument(format!("tank capacitance {c} F must be positive")));

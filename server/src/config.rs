@@ -39,8 +39,11 @@ pub struct JointConfig {
     pub geometry: JointGeometry,
     /// Total tank capacitance per channel as the host believes it, farads.
     pub tank_capacitance_f: [f64; 4],
-    /// LDC1614 configuration.
+    /// LDC1614 configuration. Its IDRIVE codes are replaced at start by the
+    /// stored drive calibration, or by the model's (crate::drive).
     pub ldc: LdcConfig,
+    /// The LDC1614's 7-bit I²C address: 0x2A (ADDR low) or 0x2B (ADDR high).
+    pub i2c_address: u8,
     /// Regulator scaling and limits.
     pub regulators: RegulatorConfig,
     /// End-effector arm length on the distal plate, metres (the paper's 38 cm).
@@ -71,6 +74,7 @@ impl JointConfig {
             geometry: JointGeometry::default(),
             tank_capacitance_f: [104e-12; 4],
             ldc: LdcConfig::default(),
+            i2c_address: bellows_device::ldc1614::registers::I2C_ADDRESS_LOW,
             regulators: RegulatorConfig::default(),
             arm_length_m: Some(0.38),
             retention_max_age: None,
@@ -140,6 +144,12 @@ impl Config {
             }
             j.geometry.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.ldc.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            if !(0x2A..=0x2B).contains(&j.i2c_address) {
+                return Err(ServerError::Config(format!(
+                    "joint {}: ldc.i2c_address {:#04x} is not an LDC1614's (0x2a with ADDR low, 0x2b with ADDR high)",
+                    j.name, j.i2c_address
+                )));
+            }
             j.regulators.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.control.validate(j.pressure_limit_pa()).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
@@ -219,6 +229,52 @@ pub struct FileJoint {
     pub retention_max_bytes: Option<u64>,
     /// The controller; fields left out keep their defaults (docs/control.md).
     pub controller: Option<FileController>,
+    /// How the LDC1614 is wired on this joint's board.
+    pub ldc: Option<FileLdc>,
+}
+
+/// A joint's LDC1614 board wiring in the TOML file.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileLdc {
+    /// The chip's 7-bit I²C address: 0x2A (ADDR low, the default) or 0x2B (ADDR high).
+    pub i2c_address: Option<u8>,
+    /// The reference clock: "internal" for the chip's oscillator, or the
+    /// frequency of the clock on CLKIN in hertz (TI's EVM: 40e6, the default).
+    pub clock: Option<FileClock>,
+}
+
+/// The reference clock in the TOML file: `clock = "internal"` or `clock = 40e6`.
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+pub enum FileClock {
+    /// A CLKIN frequency, hertz.
+    ClkinHz(f64),
+    /// A name: only "internal" is one.
+    Named(String),
+}
+
+impl FileLdc {
+    /// Applies the given fields to `j`.
+    fn apply(&self, j: &mut JointConfig) -> Result<(), ServerError> {
+        if let Some(a) = self.i2c_address {
+            j.i2c_address = a;
+        }
+        use bellows_device::ldc1614::ClockSource;
+        match &self.clock {
+            None => {}
+            Some(FileClock::ClkinHz(f)) => j.ldc.clock = ClockSource::External { f_clk_hz: *f },
+            // DS-A §6.5: 35–55 MHz, 43.4 MHz typical. The host converts with the typical figure;
+            // the part's own error is a scale on every frequency, which calibration absorbs.
+            Some(FileClock::Named(n)) if n == "internal" => j.ldc.clock = ClockSource::Internal { f_clk_hz: 43.4e6 },
+            Some(FileClock::Named(n)) => {
+                return Err(ServerError::Config(format!(
+                    "ldc.clock = {n:?}: write \"internal\" or the CLKIN frequency in hertz (e.g. 40e6)"
+                )));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A joint's controller in the TOML file (SI, with times in milliseconds).
@@ -310,6 +366,9 @@ impl FileJoint {
         if let Some(c) = &self.controller {
             c.apply(&mut j.control).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
         }
+        if let Some(l) = &self.ldc {
+            l.apply(&mut j).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+        }
         Ok(j)
     }
 }
@@ -346,6 +405,26 @@ mod tests {
         let j = f.joints.into_iter().next().expect("one joint").into_joint().expect("valid");
         assert_eq!(j.device, DeviceSource::Serial("/dev/serial/by-id/usb-bridge".into()));
         assert!(toml::from_str::<FileConfig>("lisen = \"x\"").is_err());
+    }
+
+    #[test]
+    fn the_ldc_address_and_clock_come_from_the_file_and_are_validated() {
+        use bellows_device::ldc1614::ClockSource;
+        let parse = |ldc: &str| -> Result<JointConfig, ServerError> {
+            let f: FileConfig = toml::from_str(&format!("[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[joints.ldc]\n{ldc}"))
+                .map_err(|e| ServerError::Config(e.to_string()))?;
+            f.joints.into_iter().next().expect("one joint").into_joint()
+        };
+        let j = parse("i2c_address = 0x2B\nclock = \"internal\"").expect("valid");
+        assert_eq!((j.i2c_address, j.ldc.clock), (0x2B, ClockSource::Internal { f_clk_hz: 43.4e6 }));
+        let j = parse("clock = 24e6").expect("valid");
+        assert_eq!((j.i2c_address, j.ldc.clock), (0x2A, ClockSource::External { f_clk_hz: 24e6 }));
+        assert!(parse("clock = \"crystal\"").unwrap_err().to_string().contains("internal"));
+        let mut c = Config::default_mock();
+        c.joints = vec![parse("i2c_address = 0x2C").expect("parses")];
+        assert!(c.validate().unwrap_err().to_string().contains("0x2c"));
+        c.joints = vec![parse("clock = 80e6").expect("parses")];
+        assert!(c.validate().unwrap_err().to_string().contains("CLKIN"));
     }
 
     #[test]

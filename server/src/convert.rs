@@ -18,6 +18,11 @@ pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
     prost_types::Timestamp { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
 }
 
+/// A protobuf timestamp for microseconds since 1970 (the store's times).
+pub fn timestamp_from_us(us: i64) -> prost_types::Timestamp {
+    prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 }
+}
+
 fn duration(d: Duration) -> prost_types::Duration {
     prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
 }
@@ -205,6 +210,7 @@ pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSam
                 frequency_hz: c.frequency_hz,
                 inductance_h: c.inductance_h,
                 flags: c.quality.names().into_iter().map(String::from).collect(),
+                rejected: c.quality.rejects(),
             })
             .collect(),
         missed,
@@ -255,8 +261,20 @@ pub fn timing_to_proto(t: &crate::control::TimingSummary) -> pb::ControlTiming {
     }
 }
 
-fn duration_to_proto(d: std::time::Duration) -> prost_types::Duration {
-    prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+/// A request's optional duration: `default` when unset, an error naming
+/// `what` when outside `range` (seconds).
+pub fn bounded_duration(
+    d: &Option<prost_types::Duration>,
+    what: &str,
+    default: Duration,
+    range: (f64, f64),
+) -> Result<Duration, ServerError> {
+    let Some(d) = d else { return Ok(default) };
+    let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
+    if !(range.0..=range.1).contains(&s) {
+        return Err(ServerError::InvalidArgument(format!("{what} {s} s must be {} to {} s", range.0, range.1)));
+    }
+    Ok(Duration::from_secs_f64(s))
 }
 
 fn duration_from_proto(what: &str, d: &Option<prost_types::Duration>) -> Result<std::time::Duration, ServerError> {
@@ -274,16 +292,16 @@ pub fn control_to_proto(c: &crate::control::ControlSettings) -> pb::ControllerCo
         p_base_pa: c.law.p_base_pa,
         k_p_per_s: c.law.k_p_per_s,
         k_d: c.law.k_d,
-        loop_period: Some(duration_to_proto(std::time::Duration::from_secs_f64(c.law.period_s))),
+        loop_period: Some(duration(std::time::Duration::from_secs_f64(c.law.period_s))),
         p_max_pa: c.law.p_max_pa,
         derivative_ticks: c.law.derivative_ticks as u32,
-        deadman: Some(duration_to_proto(c.deadman)),
+        deadman: Some(duration(c.deadman)),
         safe_state: match c.safe_state {
             crate::control::SafePolicy::Base => pb::SafeStatePolicy::Base,
             crate::control::SafePolicy::Hold => pb::SafeStatePolicy::Hold,
         } as i32,
-        max_sample_age: Some(duration_to_proto(c.max_sample_age)),
-        fault_hold: Some(duration_to_proto(c.fault_hold)),
+        max_sample_age: Some(duration(c.max_sample_age)),
+        fault_hold: Some(duration(c.fault_hold)),
     }
 }
 

@@ -140,6 +140,8 @@ pub struct JointRuntime {
     pub feedback: watch::Receiver<Option<Feedback>>,
     /// The calibration generated from the joint's model (version 0).
     pub model_default: ActiveCalibration,
+    /// The stored drive calibration in force, if one was ever made.
+    drive_calibration: Mutex<Option<crate::store::DriveCalibration>>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -147,9 +149,12 @@ pub struct JointRuntime {
 const EVENT_BUFFER: usize = 4096;
 
 impl JointRuntime {
-    /// Starts the joint's device link (and mock) and its pipeline.
+    /// Starts the joint's device link (and mock) and its pipeline. The chip
+    /// gets the IDRIVE codes of `drive`, the joint's stored drive calibration,
+    /// or without one the codes its coils' expected RP needs ([`crate::drive::expected`]).
     pub fn start(
-        config: JointConfig,
+        mut config: JointConfig,
+        drive: Option<crate::store::DriveCalibration>,
         epoch: u64,
         ring: Duration,
         writer: Option<crate::store::writer::Writer>,
@@ -178,8 +183,17 @@ impl JointRuntime {
             }
             DeviceSource::Serial(p) => (None, p.clone()),
         };
+        let codes = match &drive {
+            Some(d) => d.idrive,
+            None => crate::drive::expected(&config)?.map(|(code, _)| code),
+        };
+        for (c, code) in config.ldc.channels.iter_mut().zip(codes) {
+            c.idrive = code;
+        }
+        info!(joint = %config.name, idrive = ?codes, stored = drive.is_some(), "drive current");
         let mut link_cfg = LinkConfig::new(path);
         link_cfg.baud = config.baud;
+        link_cfg.i2c_address = config.i2c_address;
         link_cfg.ldc = config.ldc;
         link_cfg.tank_capacitance_f = config.tank_capacitance_f;
         link_cfg.regulators = config.regulators;
@@ -221,6 +235,7 @@ impl JointRuntime {
             control: Arc::clone(&control),
             feedback,
             model_default,
+            drive_calibration: Mutex::new(drive),
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -248,6 +263,16 @@ impl JointRuntime {
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
+    }
+
+    /// The stored drive calibration in force, if any.
+    pub fn drive_calibration(&self) -> Option<crate::store::DriveCalibration> {
+        *self.drive_calibration.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Records the drive calibration now in force.
+    pub fn set_drive_calibration(&self, d: Option<crate::store::DriveCalibration>) {
+        *self.drive_calibration.lock().unwrap_or_else(|p| p.into_inner()) = d;
     }
 
     /// The joint's state as the API reports it.

@@ -20,6 +20,7 @@ pub mod calibration;
 pub mod config;
 pub mod control;
 pub mod convert;
+pub mod drive;
 pub mod error;
 pub mod joint;
 pub mod net;
@@ -79,7 +80,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let devices = CancellationToken::new();
     let mut joints = BTreeMap::new();
     for j in &config.joints {
-        let rt = JointRuntime::start(j.clone(), epoch, config.ring, Some(writer.clone()), devices.clone())?;
+        let drive = store.drive_calibration(&j.name).await?;
+        let rt = JointRuntime::start(j.clone(), drive, epoch, config.ring, Some(writer.clone()), devices.clone())?;
         joints.insert(j.name.clone(), rt);
     }
     let joints = Arc::new(joints);
@@ -199,6 +201,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     }
     // Give the mock threads a moment to see the last frames before they are dropped.
     tokio::time::sleep(Duration::from_millis(20)).await;
+    // Everything that writes has stopped: release the database now rather
+    // than when the last background task happens to drop its handle.
+    store.close().await;
     info!("bellowsd stopped");
     result
 }

@@ -209,9 +209,9 @@ pub struct RunFilter {
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
-    /// The exclusive lock on `DB.lock`, held for as long as any clone lives
-    /// (and released by the kernel if the process dies).
-    _lock: std::sync::Arc<std::fs::File>,
+    /// The exclusive lock on `DB.lock`, held until [`Store::close`] or until
+    /// the last clone is dropped (and released by the kernel if the process dies).
+    lock: std::sync::Arc<std::sync::Mutex<Option<std::fs::File>>>,
 }
 
 /// Takes the exclusive lock on `DB.lock` beside the database and writes this
@@ -251,7 +251,7 @@ impl Store {
     /// migrates the database at `path`, and marks runs left `running` by a
     /// previous process as interrupted.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
-        let lock = std::sync::Arc::new(lock_database(path)?);
+        let lock = lock_database(path)?;
         let opts = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -285,7 +285,15 @@ impl Store {
         if n > 0 {
             tracing::warn!(runs = n, "runs left running by a previous process marked interrupted");
         }
-        Ok(Store { pool, _lock: lock })
+        Ok(Store { pool, lock: std::sync::Arc::new(std::sync::Mutex::new(Some(lock))) })
+    }
+
+    /// Closes the database for every clone: waits for the connections in use,
+    /// then releases the lock, so that another server may open it at once
+    /// (tasks still holding a clone get errors from then on).
+    pub async fn close(&self) {
+        self.pool.close().await;
+        self.lock.lock().unwrap_or_else(|p| p.into_inner()).take();
     }
 
     /// The schema version (newest applied migration).
@@ -557,6 +565,50 @@ impl Store {
         Ok(())
     }
 
+    /// Stores a drive calibration of `joint`; from now on it is the one in force.
+    pub async fn save_drive_calibration(&self, joint: &str, d: &DriveCalibration, by: &str) -> Result<(), StoreError> {
+        let mut q = sqlx::query(
+            "INSERT INTO drive_calibrations (joint, made_at_us, method, made_by, idrive0, idrive1, idrive2, idrive3, \
+             rp0_ohm, rp1_ohm, rp2_ohm, rp3_ohm) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(joint)
+        .bind(d.made_at_us)
+        .bind(d.method.as_str())
+        .bind(by);
+        for code in d.idrive {
+            q = q.bind(i64::from(code));
+        }
+        for rp in d.rp_ohm {
+            q = q.bind(rp);
+        }
+        q.execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// The drive calibration in force on `joint` (its newest), if one was ever made.
+    pub async fn drive_calibration(&self, joint: &str) -> Result<Option<DriveCalibration>, StoreError> {
+        let Some(r) = sqlx::query("SELECT * FROM drive_calibrations WHERE joint = ? ORDER BY drive_calibration_id DESC LIMIT 1")
+            .bind(joint)
+            .fetch_optional(&self.pool)
+            .await?
+        else {
+            return Ok(None);
+        };
+        let mut idrive = [0u16; 4];
+        let mut rp_ohm = [0f64; 4];
+        for ch in 0..4 {
+            let code: i64 = r.try_get(format!("idrive{ch}").as_str())?;
+            // The table's CHECK keeps codes in 0–31.
+            idrive[ch] = u16::try_from(code).map_err(|_| StoreError::InvalidArgument(format!("stored IDRIVE {code} is out of range")))?;
+            rp_ohm[ch] = r.try_get(format!("rp{ch}_ohm").as_str())?;
+        }
+        let method = match r.try_get::<String, _>("method")?.as_str() {
+            "manual" => DriveMethod::Manual,
+            _ => DriveMethod::Auto,
+        };
+        Ok(Some(DriveCalibration { idrive, rp_ohm, made_at_us: r.try_get("made_at_us")?, method }))
+    }
+
     /// The activation history of `joint`, newest first: (version, time µs, by).
     pub async fn activations(&self, joint: &str) -> Result<Vec<(u32, i64, String)>, StoreError> {
         let rows = sqlx::query(
@@ -571,6 +623,38 @@ impl Store {
                 Ok((u32::try_from(v).unwrap_or(0), r.try_get("activated_at_us")?, r.try_get("activated_by")?))
             })
             .collect()
+    }
+}
+
+/// A joint's drive-current calibration as stored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveCalibration {
+    /// IDRIVE per channel (0–31).
+    pub idrive: [u16; 4],
+    /// The parallel resistance each code implies, ohms.
+    pub rp_ohm: [f64; 4],
+    /// When it was made, µs since 1970.
+    pub made_at_us: i64,
+    /// How.
+    pub method: DriveMethod,
+}
+
+/// How a drive calibration was made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DriveMethod {
+    /// The chip's amplitude control found the codes (`bellows device calibrate-drive`).
+    Auto,
+    /// Someone set them (`bellows device config --idrive`).
+    Manual,
+}
+
+impl DriveMethod {
+    /// The name stored and shown: "auto" or "manual".
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DriveMethod::Auto => "auto",
+            DriveMethod::Manual => "manual",
+        }
     }
 }
 

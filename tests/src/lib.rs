@@ -58,12 +58,17 @@ impl TestServer {
     }
 }
 
-/// Starts `bellows_server::run` with `config` on a port-0 listener.
-pub async fn spawn_server(mut config: Config) -> TestServer {
+/// Starts `bellows_server::run` with `config` on a port-0 listener and a new database.
+pub async fn spawn_server(config: Config) -> TestServer {
+    spawn_server_on(config, temp_dir("db").join("bellows.db")).await
+}
+
+/// Starts `bellows_server::run` with `config` on a port-0 listener and the database `db`.
+pub async fn spawn_server_on(mut config: Config, db: PathBuf) -> TestServer {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind port 0");
     let addr = listener.local_addr().expect("local addr");
     config.listen = addr;
-    config.db = temp_dir("db").join("bellows.db");
+    config.db = db;
     let shutdown = CancellationToken::new();
     let task = tokio::spawn(bellows_server::run(listener, config, shutdown.clone()));
     TestServer { addr, shutdown, task }

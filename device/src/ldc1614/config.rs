@@ -83,9 +83,11 @@ pub struct ChannelConfig {
 }
 
 impl Default for ChannelConfig {
-    /// Full resolution for 3.5–7 MHz tanks with a 40 MHz clock: RCOUNT 0x04D6
-    /// (TI's example, ~500 four-channel sets/s), SETTLECOUNT 32 (above Q·f_REF/(16 f)
-    /// = 26 for Q = 36 at 3.56 MHz), dividers 1, IDRIVE 1 (≈ 19 µA for 1.5 V on ~60 kΩ).
+    /// For 3.5–7 MHz tanks with a 40 MHz clock: RCOUNT 0x04D6 (TI's example
+    /// value, about 491 four-channel sets/s; full resolution would need 0xFFFF),
+    /// SETTLECOUNT 32 (above Q·f_REF/(16 f) = 26 for Q = 36 at 3.56 MHz),
+    /// dividers 1, IDRIVE 1 (≈ 18 µA, 1.4 V on ~60 kΩ; a server replaces it
+    /// with the joint's stored or model-derived code).
     fn default() -> Self {
         ChannelConfig { rcount: 0x04D6, settlecount: 32, offset: 0, fin_divider: 1, fref_divider: 1, idrive: 1 }
     }

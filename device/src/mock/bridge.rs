@@ -371,7 +371,9 @@ impl MockBridge {
                 }
             }
             // Nothing acknowledges an address no chip has: the TWI transaction NACKs.
-            HostMessage::WriteRegister { addr, .. } | HostMessage::ReadRegister { addr } if self.selected_address != self.hw.i2c_address => {
+            HostMessage::WriteRegister { addr, .. } | HostMessage::ReadRegister { addr }
+                if self.selected_address != self.hw.i2c_address =>
+            {
                 self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
                 refuse(error_code::I2C, u16::from(addr))
             }

@@ -29,14 +29,7 @@ pub struct CalibrationApi {
     writer: Writer,
 }
 
-fn duration(d: &Option<prost_types::Duration>, what: &str, default: Duration, range: (f64, f64)) -> Result<Duration, ServerError> {
-    let Some(d) = d else { return Ok(default) };
-    let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
-    if !(range.0..=range.1).contains(&s) {
-        return Err(ServerError::InvalidArgument(format!("{what} {s} s must be {} to {} s", range.0, range.1)));
-    }
-    Ok(Duration::from_secs_f64(s))
-}
+use crate::convert::bounded_duration as duration;
 
 impl CalibrationApi {
     /// The service over `store`.

@@ -407,18 +407,53 @@ impl JointService for JointApi {
         Ok(Response::new(pb::GetDeviceConfigResponse {
             ldc_config: Some(convert::ldc_to_proto(&j.link.ldc_config())),
             tank_capacitance_f: j.config.tank_capacitance_f.to_vec(),
+            drive_calibration: j.drive_calibration().as_ref().map(crate::drive::to_proto),
+            i2c_address: u32::from(j.config.i2c_address),
         }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
     async fn set_device_config(&self, r: Request<pb::SetDeviceConfigRequest>) -> Result<Response<pb::SetDeviceConfigResponse>, Status> {
+        let caller = crate::auth::caller_name(&r);
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
         let p = req.ldc_config.ok_or_else(|| ServerError::InvalidArgument("ldc_config is required".into()))?;
         let cfg = convert::ldc_from_proto(&p)?;
+        let before = j.link.ldc_config().channels.map(|c| c.idrive);
+        let idrive = cfg.channels.map(|c| c.idrive);
+        // A new IDRIVE is a drive calibration made by hand: stored before it is
+        // applied, so that the codes in force are always the stored ones.
+        let manual = (idrive != before).then(|| crate::drive::record(idrive, crate::store::DriveMethod::Manual));
+        if let Some(d) = &manual {
+            let store = self.store.as_ref().ok_or_else(|| ServerError::Unavailable("this server has no store to keep IDRIVE in".into()))?;
+            store.save_drive_calibration(&j.config.name, d, &caller).await.map_err(ServerError::from)?;
+        }
         j.link.reconfigure(cfg).await.map_err(ServerError::from)?;
+        if manual.is_some() {
+            j.set_drive_calibration(manual);
+        }
         j.record_event("config_change", &format!("LDC1614 reconfigured: {}", serde_json::to_string(&cfg).unwrap_or_default())).await;
         Ok(Response::new(pb::SetDeviceConfigResponse { ldc_config: Some(convert::ldc_to_proto(&j.link.ldc_config())) }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn calibrate_drive(&self, r: Request<pb::CalibrateDriveRequest>) -> Result<Response<pb::CalibrateDriveResponse>, Status> {
+        let caller = crate::auth::caller_name(&r);
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let store = self.store.as_ref().ok_or_else(|| ServerError::Unavailable("this server has no store to keep IDRIVE in".into()))?;
+        let timeout = convert::bounded_duration(
+            &req.straight_timeout,
+            "straight_timeout",
+            crate::drive::DEFAULT_STRAIGHT_TIMEOUT,
+            (0.0, crate::drive::MAX_STRAIGHT_TIMEOUT.as_secs_f64()),
+        )?;
+        let (d, straight) = crate::drive::calibrate(j, store, &caller, timeout).await?;
+        Ok(Response::new(pb::CalibrateDriveResponse {
+            drive_calibration: Some(crate::drive::to_proto(&d)),
+            bend_deg: straight.bend_rad().map(f64::to_degrees),
+            straight_by: straight.source().to_string(),
+        }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]

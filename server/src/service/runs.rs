@@ -29,7 +29,7 @@ pub struct RunApi {
 const READ_BATCH: usize = 500;
 
 fn ts(us: Option<i64>) -> Option<prost_types::Timestamp> {
-    us.map(|u| prost_types::Timestamp { seconds: u.div_euclid(1_000_000), nanos: (u.rem_euclid(1_000_000) * 1000) as i32 })
+    us.map(crate::convert::timestamp_from_us)
 }
 
 fn us(t: &Option<prost_types::Timestamp>) -> Option<i64> {

@@ -29,7 +29,7 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 3);
+    assert_eq!(store.schema_version().await.expect("version"), 4);
     let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
     let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
@@ -113,7 +113,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 3 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 4 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -174,7 +174,7 @@ async fn migrating_an_existing_database_keeps_its_runs() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 3);
+    assert_eq!(store.schema_version().await.expect("version"), 4);
     let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
     assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
     // The new table is there, and what it stores cannot be changed.
@@ -223,4 +223,32 @@ async fn a_second_store_on_one_database_is_refused_with_the_holders_pid() {
     let again = Store::open(&path).await.expect("free once the holder is gone");
     let r = again.get_run(run).await.expect("run");
     assert_eq!(r.state, RunState::Interrupted, "a run left running by a dead holder is marked interrupted: {r:?}");
+    // close() frees the database for the next server whatever clones remain (bellowsd's last step).
+    let clone = again.clone();
+    again.close().await;
+    let third = Store::open(&path).await.expect("free once closed");
+    assert!(clone.get_run(run).await.is_err(), "a closed store's clones refuse work");
+    assert_eq!(third.get_run(run).await.expect("run").run_id, run);
+}
+
+#[tokio::test]
+async fn drive_calibrations_are_kept_per_joint_and_the_newest_is_in_force() {
+    use bellows_server::store::{DriveCalibration, DriveMethod};
+    let path = temp_db("drive");
+    let store = Store::open(&path).await.expect("opens");
+    assert_eq!(store.drive_calibration("joint0").await.expect("reads"), None);
+    let auto = DriveCalibration { idrive: [3, 3, 4, 3], rp_ohm: [6e4, 6e4, 5e4, 6e4], made_at_us: 10, method: DriveMethod::Auto };
+    store.save_drive_calibration("joint0", &auto, "ada").await.expect("stores");
+    let manual = DriveCalibration { idrive: [5; 4], rp_ohm: [4e4; 4], made_at_us: 20, method: DriveMethod::Manual };
+    store.save_drive_calibration("joint0", &manual, "ada").await.expect("stores");
+    store.save_drive_calibration("joint1", &auto, "otto").await.expect("stores");
+    assert_eq!(store.drive_calibration("joint0").await.expect("reads"), Some(manual));
+    assert_eq!(store.drive_calibration("joint1").await.expect("reads"), Some(auto));
+    // A code the chip cannot take never reaches the table.
+    let bad = DriveCalibration { idrive: [32, 0, 0, 0], ..auto };
+    assert!(store.save_drive_calibration("joint0", &bad, "ada").await.is_err());
+    drop(store);
+    // Kept across a restart of the server.
+    let store = Store::open(&path).await.expect("reopens");
+    assert_eq!(store.drive_calibration("joint0").await.expect("reads"), Some(manual));
 }

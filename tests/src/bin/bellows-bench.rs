@@ -917,6 +917,9 @@ fn baseline_server(
         async fn reconnect_device(&self, _: Request<pb::ReconnectDeviceRequest>) -> Result<Response<pb::ReconnectDeviceResponse>, Status> {
             Err(Status::unimplemented("baseline"))
         }
+        async fn calibrate_drive(&self, _: Request<pb::CalibrateDriveRequest>) -> Result<Response<pb::CalibrateDriveResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
     }
 
     let rt = if threads <= 1 {

@@ -70,3 +70,75 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
     assert_eq!(bellows(&url, &["control", "config", "--joint", "elbow"]).status.code(), Some(6));
     server.stop().await.expect("clean stop");
 }
+
+/// The drive current as a bring-up step, as a user runs it: none stored at
+/// first (the model's codes), refused under a control lease, made by the
+/// chip's amplitude control on a vented joint, overridden by hand, and kept
+/// in the database for the next server.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_server() {
+    let db = temp_dir("drive").join("bellows.db");
+    let server = bellows_e2e::spawn_server_on(Config::default_mock(), db.clone()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let url = server.url();
+    let cfg = ok_json(&url, &["device", "config", "--json"]);
+    assert_eq!(cfg["drive_calibration"], serde_json::Value::Null, "{cfg}");
+    assert_eq!(cfg["i2c_address"], 0x2A);
+    // The model's coils: RP = L/(R·C) ≈ 60 kΩ, for which code 1 gives 1.4 V.
+    let expected = bellows_server::drive::expected(&JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 })).expect("model");
+    let model_codes: Vec<u64> = expected.iter().map(|(code, _)| u64::from(*code)).collect();
+    let shown: Vec<u64> = cfg["channels"].as_array().expect("channels").iter().map(|ch| ch["idrive"].as_u64().expect("idrive")).collect();
+    assert_eq!(shown, model_codes);
+    // Refused while a control session holds the joint.
+    let s = c.open_control("joint0", pb::FeedbackSource::Inductance, None, "hold").await.expect("opens");
+    let refused = bellows(&url, &["device", "calibrate-drive", "--json"]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("controlled by"), "{}", String::from_utf8_lossy(&refused.stderr));
+    drop(s);
+    // Once the lease is free (the dropped session ends), it runs.
+    eventually(10, || {
+        let mut c = c.clone();
+        async move { c.get_joint("joint0").await.ok().filter(|j| j.control_holder.is_empty()) }
+    })
+    .await;
+    let made = ok_json(&url, &["device", "calibrate-drive", "--json", "--timeout", "20"]);
+    let d = &made["drive_calibration"];
+    assert_eq!(d["method"], "auto", "{made}");
+    // The joint runs on the model calibration and has an IMU: the IMU says when it is straight.
+    assert_eq!(made["straight_by"], "imu", "{made}");
+    assert!(made["bend_deg"].as_f64().expect("bend") <= 2.0, "{made}");
+    let codes: Vec<u16> = d["idrive"].as_array().expect("idrive").iter().map(|v| v.as_u64().expect("code") as u16).collect();
+    for (ch, code) in codes.iter().enumerate() {
+        let rp = d["rp_ohm"][ch].as_f64().expect("rp");
+        assert!((rp - bellows_device::ldc1614::drive::rp_for_idrive(*code)).abs() < 1e-6 * rp, "{made}");
+    }
+    assert!(d["made_at"].as_str().is_some_and(|t| t.ends_with('Z')), "{made}");
+    let cfg = ok_json(&url, &["device", "config", "--json"]);
+    assert_eq!(cfg["drive_calibration"], *d);
+    // A manual code is stored the same way.
+    let manual = ok_json(&url, &["device", "config", "--idrive", "3", "--json"]);
+    assert_eq!(manual["drive_calibration"]["method"], "manual", "{manual}");
+    assert_eq!(manual["drive_calibration"]["idrive"], serde_json::json!([3, 3, 3, 3]));
+    // On a measured calibration the pose decides. The model's polynomials,
+    // uploaded as if measured, read the mock's as-built coils as a bend of
+    // several degrees at rest: the calibration times out and says so.
+    let g = bellows_model::geometry::JointGeometry::default();
+    let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
+    let doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], Default::default(), Default::default());
+    let file = temp_dir("drive-cal").join("cal.json");
+    std::fs::write(&file, serde_json::to_string(&doc).expect("json")).expect("write");
+    assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8"), "--activate"]).status.success());
+    let late = bellows(&url, &["device", "calibrate-drive", "--timeout", "1"]);
+    let err = String::from_utf8_lossy(&late.stderr);
+    assert!(!late.status.success() && err.contains("within 2° of straight") && err.contains("proximal"), "{err}");
+    server.stop().await.expect("clean stop");
+    // The next server on the same database applies it at connection.
+    let server = bellows_e2e::spawn_server_on(Config::default_mock(), db).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let cfg = ok_json(&server.url(), &["device", "config", "--json"]);
+    assert_eq!(cfg["drive_calibration"]["method"], "manual", "{cfg}");
+    assert!(cfg["channels"].as_array().expect("channels").iter().all(|ch| ch["idrive"] == 3), "{cfg}");
+    server.stop().await.expect("clean stop");
+}

@@ -293,3 +293,45 @@ async fn shutdown_during_control_makes_the_joint_safe_and_the_server_exits() {
     until_snapshot(&mock, |m| m.outputs == RegulatorConfig::default().safe_counts()).await;
     drop(mock);
 }
+
+/// Reads StreamRaw until a message satisfies `f`, for at most 5 s.
+async fn raw_until(c: &Client, joint: &str, f: impl Fn(&pb::StreamRawResponse) -> bool) -> pb::StreamRawResponse {
+    let mut raw = c.raw();
+    let mut stream = raw.stream_raw(pb::StreamRawRequest { joint: joint.into(), decimation: 1 }).await.expect("streams").into_inner();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let m = tokio::time::timeout(left, stream.message()).await.expect("in time").expect("stream ok").expect("not ended");
+        if f(&m) {
+            return m;
+        }
+    }
+}
+
+/// An amplitude flag only warns: the channel keeps its inductance and the pose
+/// stays valid. A dead coil rejects its channel, and the pose says why.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn raw_marks_rejecting_flags_and_warnings_and_the_pose_follows() {
+    let (mock, server, c) = external("raw-flags").await;
+    mock.control(Control::SetFaults(Faults { amplitude: Some(2), ..Default::default() }));
+    let m = raw_until(&c, "arm", |m| m.channels[2].flags.iter().any(|f| f == "amplitude")).await;
+    let ch = &m.channels[2];
+    assert!(!ch.rejected && ch.inductance_h.is_some(), "{ch:?}");
+    let p = eventually(5, || {
+        let mut c = c.clone();
+        async move { c.get_pose("arm").await.ok().filter(|p| p.channel_flags[2].iter().any(|f| f == "amplitude")) }
+    })
+    .await;
+    assert!(p.valid, "a warning must not invalidate the pose: {:?}", p.quality_notes);
+    mock.control(Control::SetFaults(Faults { broken_coil: Some(1), ..Default::default() }));
+    let m = raw_until(&c, "arm", |m| m.channels[1].rejected).await;
+    let ch = &m.channels[1];
+    assert!(ch.inductance_h.is_none() && ch.flags.iter().any(|f| f == "code_zero" || f == "zero_count"), "{ch:?}");
+    let p = eventually(5, || {
+        let mut c = c.clone();
+        async move { c.get_pose("arm").await.ok().filter(|p| !p.valid) }
+    })
+    .await;
+    assert!(p.invalid_reasons.iter().any(|r| r.contains("channel 1")), "{:?}", p.invalid_reasons);
+    server.stop().await.expect("clean stop");
+}

@@ -141,7 +141,11 @@ fn print_pose(p: &bellows_client::Pose, missed: u64, json: bool) {
         p.tip_position_m[0] * 1e3,
         p.tip_position_m[1] * 1e3,
         p.tip_position_m[2] * 1e3,
-        if p.quality_notes.is_empty() { String::from("ok") } else { p.quality_notes.join("; ") }
+        match (p.valid, p.quality_notes.is_empty()) {
+            (false, _) => format!("INVALID: {}", p.invalid_reasons.join("; ")),
+            (true, true) => String::from("ok"),
+            (true, false) => p.quality_notes.join("; "),
+        }
     );
 }
 
@@ -216,6 +220,7 @@ pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
     let mut stream = raw.stream_raw(req).await?.into_inner();
     if !a.json {
         println!("{:>8} {:>8}  {:>6}  channel: code  frequency (MHz)  inductance (µH)  flags", "sequence", "bridge", "status");
+        println!("(REJECTED: the channel is not used for the pose; warn: it is, with the flag noted)");
     }
     for _ in 0..a.count {
         let Some(m) = stream.message().await? else { break };
@@ -223,7 +228,7 @@ pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
             let ch: Vec<_> = m
                 .channels
                 .iter()
-                .map(|c| serde_json::json!({"raw": c.raw, "code": c.code, "frequency_hz": c.frequency_hz, "inductance_h": c.inductance_h, "flags": c.flags}))
+                .map(|c| serde_json::json!({"raw": c.raw, "code": c.code, "frequency_hz": c.frequency_hz, "inductance_h": c.inductance_h, "flags": c.flags, "rejected": c.rejected}))
                 .collect();
             println!(
                 "{}",
@@ -241,7 +246,11 @@ pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
                     c.code,
                     c.frequency_hz.map_or(f64::NAN, |f| f * 1e-6),
                     c.inductance_h.map_or(f64::NAN, |l| l * 1e6),
-                    if c.flags.is_empty() { "ok".to_string() } else { c.flags.join(",") }
+                    match (c.flags.is_empty(), c.rejected) {
+                        (true, _) => "ok".to_string(),
+                        (false, true) => format!("REJECTED {}", c.flags.join(",")),
+                        (false, false) => format!("warn {}", c.flags.join(",")),
+                    }
                 )
             })
             .collect();
@@ -254,6 +263,21 @@ pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
 pub enum DeviceCommand {
     /// Show (or change) the LDC1614 configuration; changed fields apply to all four channels.
     Config(DeviceConfigArgs),
+    /// Calibrate the LDC1614's drive current once (admin): vents the
+    /// regulators, waits for the joint to read straight, runs the chip's
+    /// amplitude control and stores the IDRIVE codes, which every later
+    /// connection applies. Refused while a control session holds the joint.
+    CalibrateDrive {
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+        /// Seconds to wait for the vented joint to read within 2° of straight.
+        #[arg(long, default_value_t = 30.0)]
+        timeout: f64,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Drop the device connection and connect again.
     Reconnect {
         /// Joint name.
@@ -273,7 +297,8 @@ pub struct DeviceConfigArgs {
     /// New SETTLECOUNT.
     #[arg(long)]
     settlecount: Option<u32>,
-    /// New IDRIVE (drive current code).
+    /// New IDRIVE (drive current code, 0–31), stored as a manual drive
+    /// calibration and applied at every connection.
     #[arg(long)]
     idrive: Option<u32>,
     /// New FIN_DIVIDER.
@@ -287,7 +312,24 @@ pub struct DeviceConfigArgs {
     json: bool,
 }
 
-fn print_config(cfg: &bellows_proto::v1::LdcConfig, tank: &[f64], json: bool) {
+/// A drive calibration as JSON: `{idrive: [4], rp_ohm: [4], made_at, method}`.
+fn drive_json(d: &bellows_proto::v1::DriveCalibration) -> serde_json::Value {
+    serde_json::json!({
+        "idrive": d.idrive,
+        "rp_ohm": d.rp_ohm,
+        "made_at": d.made_at.as_ref().map(ToString::to_string),
+        "method": d.method,
+    })
+}
+
+fn print_drive(d: &bellows_proto::v1::DriveCalibration) {
+    let made = d.made_at.as_ref().map_or_else(|| "?".to_string(), ToString::to_string);
+    let rp: Vec<String> = d.rp_ohm.iter().map(|r| format!("{:.1}", r * 1e-3)).collect();
+    println!("drive calibration ({}, {made}): IDRIVE {:?}, implied RP [{}] kΩ", d.method, d.idrive, rp.join(", "));
+}
+
+fn print_config(got: &bellows_proto::v1::GetDeviceConfigResponse, cfg: &bellows_proto::v1::LdcConfig, json: bool) {
+    let tank = &got.tank_capacitance_f;
     let period = cfg.set_period.as_ref().map_or(f64::NAN, |d| d.seconds as f64 + f64::from(d.nanos) * 1e-9);
     if json {
         let ch: Vec<_> = cfg
@@ -298,9 +340,15 @@ fn print_config(cfg: &bellows_proto::v1::LdcConfig, tank: &[f64], json: bool) {
         println!(
             "{}",
             serde_json::json!({"clock_hz": cfg.clock_hz, "external_clock": cfg.external_clock, "max_sensor_frequency_hz": cfg.max_sensor_frequency_hz,
-                "error_config": cfg.error_config, "set_period_s": period, "channels": ch, "tank_capacitance_f": tank})
+                "error_config": cfg.error_config, "set_period_s": period, "channels": ch, "tank_capacitance_f": tank,
+                "i2c_address": got.i2c_address, "drive_calibration": got.drive_calibration.as_ref().map(drive_json)})
         );
         return;
+    }
+    println!("LDC1614 at I²C address {:#04x}", got.i2c_address);
+    match &got.drive_calibration {
+        Some(d) => print_drive(d),
+        None => println!("drive calibration: none stored (IDRIVE from the coils' expected RP; `bellows device calibrate-drive` makes one)"),
     }
     println!(
         "clock {:.3} MHz ({}), max sensor frequency {:.2} MHz, ERROR_CONFIG {:#06x}",
@@ -333,6 +381,34 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
     let c = s.connect().await?;
     let mut raw = c.raw();
     match cmd {
+        DeviceCommand::CalibrateDrive { joint, timeout, json } => {
+            let straight_timeout = prost_types::Duration::try_from(
+                std::time::Duration::try_from_secs_f64(timeout)
+                    .map_err(|_| ClientError::InvalidArgument(format!("--timeout {timeout} is not a number of seconds")))?,
+            )
+            .map_err(|e| ClientError::InvalidArgument(format!("--timeout: {e}")))?;
+            if !json {
+                eprintln!("venting {joint} and waiting for it to read straight (up to {timeout:.0} s)…");
+            }
+            let r = raw
+                .calibrate_drive(bellows_proto::v1::CalibrateDriveRequest { joint, straight_timeout: Some(straight_timeout) })
+                .await?
+                .into_inner();
+            let d = r.drive_calibration.unwrap_or_default();
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"drive_calibration": drive_json(&d), "bend_deg": r.bend_deg, "straight_by": r.straight_by})
+                );
+            } else {
+                print_drive(&d);
+                match r.bend_deg {
+                    Some(b) => println!("made {b:.2}° from straight (read by the {}); applied now and at every connection", r.straight_by),
+                    None => println!("made once the vented joint came to rest; applied now and at every connection"),
+                }
+            }
+            Ok(())
+        }
         DeviceCommand::Reconnect { joint } => {
             raw.reconnect_device(bellows_proto::v1::ReconnectDeviceRequest { joint }).await?;
             println!("reconnecting");
@@ -340,7 +416,7 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
         }
         DeviceCommand::Config(a) => {
             let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner();
-            let mut cfg = got.ldc_config.unwrap_or_default();
+            let mut cfg = got.ldc_config.clone().unwrap_or_default();
             let changes = [a.rcount, a.settlecount, a.idrive, a.fin_divider, a.fref_divider];
             if changes.iter().any(Option::is_some) {
                 for ch in &mut cfg.channels {
@@ -360,10 +436,16 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
                         ch.fref_divider = v;
                     }
                 }
-                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint, ldc_config: Some(cfg) };
+                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint.clone(), ldc_config: Some(cfg) };
                 cfg = raw.set_device_config(req).await?.into_inner().ldc_config.unwrap_or_default();
             }
-            print_config(&cfg, &got.tank_capacitance_f, a.json);
+            // Show the stored drive calibration as it is after the change.
+            let got = if changes.iter().any(Option::is_some) {
+                raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner()
+            } else {
+                got
+            };
+            print_config(&got, &cfg, a.json);
             Ok(())
         }
     }
