@@ -64,6 +64,15 @@ impl ControllerConfig {
         if self.k_p_per_s < 0.0 || self.k_d < 0.0 {
             return Err(ModelError::Geometry(format!("gains must not be negative (k_p {}, k_d {})", self.k_p_per_s, self.k_d)));
         }
+        // Upper bounds an order of magnitude or more above the paper's
+        // (k_p 2 /s, k_d ≤ 0.1, a_p 0.084 MPa/rad): room to tune, none to
+        // slam the regulators from rail to rail every tick.
+        let bounded = |what: &'static str, value: f64, max: f64| {
+            if value > max { Err(ModelError::OutOfRange { what, value, min: 0.0, max }) } else { Ok(()) }
+        };
+        bounded("k_p (1/s)", self.k_p_per_s, Self::K_P_MAX_PER_S)?;
+        bounded("k_d", self.k_d, Self::K_D_MAX)?;
+        bounded("a_p (Pa/rad)", self.a_p_pa_per_rad, Self::A_P_MAX_PA_PER_RAD)?;
         if !(0.0..=self.p_max_pa).contains(&self.p_base_pa) {
             return Err(ModelError::OutOfRange { what: "P_base (Pa)", value: self.p_base_pa, min: 0.0, max: self.p_max_pa });
         }
@@ -75,6 +84,13 @@ impl ControllerConfig {
         }
         Ok(())
     }
+
+    /// Highest k_p accepted, 1/s.
+    pub const K_P_MAX_PER_S: f64 = 50.0;
+    /// Highest k_d accepted.
+    pub const K_D_MAX: f64 = 5.0;
+    /// Highest a_p accepted, Pa/rad.
+    pub const A_P_MAX_PA_PER_RAD: f64 = 1.0e6;
 
     /// The largest |ΔP| the pressure range can realise around P_base.
     pub fn dp_limit_pa(&self) -> f64 {
@@ -206,6 +222,25 @@ impl Controller {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn gains_are_bounded_above_and_the_error_names_the_bound() {
+        for (set, says) in [
+            (
+                Box::new(|c: &mut ControllerConfig| c.k_p_per_s = 1e6) as Box<dyn Fn(&mut ControllerConfig)>,
+                "k_p (1/s) is out of range: 1000000 (allowed 0 to 50)",
+            ),
+            (Box::new(|c: &mut ControllerConfig| c.k_d = 6.0), "k_d is out of range: 6 (allowed 0 to 5)"),
+            (Box::new(|c: &mut ControllerConfig| c.a_p_pa_per_rad = 2e6), "a_p (Pa/rad) is out of range: 2000000 (allowed 0 to 1000000)"),
+        ] {
+            let mut c = ControllerConfig::default();
+            set(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert_eq!(e, says);
+        }
+        let c = ControllerConfig { k_p_per_s: ControllerConfig::K_P_MAX_PER_S, ..Default::default() };
+        c.validate().expect("the bound itself is allowed");
+    }
 
     #[test]
     fn eq16_integrates_the_rate() {

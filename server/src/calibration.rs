@@ -104,11 +104,21 @@ pub async fn store_document(
 ) -> Result<StoredCalibration, ServerError> {
     let (cal, order) = doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
     plausibility(&cal, order, j)?;
+    let p = &doc.provenance;
+    crate::limits::bytes("provenance.notes", &p.notes, crate::limits::NOTES_MAX_BYTES)?;
+    crate::limits::chars("provenance.method", &p.method, crate::limits::LABEL_MAX_CHARS)?;
+    crate::limits::chars("provenance.author", &p.author, crate::limits::LABEL_MAX_CHARS)?;
     doc.joint = j.config.name.clone();
     if doc.provenance.author.is_empty() {
         doc.provenance.author = author.to_string();
     }
     let hash = content_hash(&doc);
+    // The same content again is the same calibration: one version, however
+    // often it is uploaded (934 copies were once stored in 1.3 s).
+    if let Some(existing) = store.calibration_by_hash(&j.config.name, &hash).await? {
+        info!(joint = %j.config.name, version = existing.version, by = author, "identical calibration uploaded again; keeping the stored version");
+        return Ok(existing);
+    }
     let method = doc.provenance.method.clone();
     let stored = store
         .insert_calibration(&j.config.name, author, &method, &hash, |version, created| {
@@ -126,7 +136,10 @@ pub async fn store_document(
 /// Makes `version` (0: the model default) the one `j`'s pipeline uses. The
 /// swap is one `watch` send: the pipeline picks it up at its next sample, and
 /// no stream is touched.
-pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str) -> Result<ActiveCalibration, ServerError> {
+/// Activates `version` on `j`. A calibration whose holdout RMSE is above the
+/// joint's limit (`max_holdout_rmse_deg`, 5° by default) needs `force`: its
+/// fit may be sound and still describe another joint, or a joint that moved.
+pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str, force: bool) -> Result<ActiveCalibration, ServerError> {
     let active = if version == 0 {
         j.model_default.clone()
     } else {
@@ -139,6 +152,19 @@ pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str) -
         }
         // Stored before these checks existed, or under another LDC1614 configuration.
         plausibility(&cal, order, j).map_err(|e| ServerError::FailedPrecondition(format!("calibration {version}: {e}")))?;
+        let limit = j.config.max_holdout_rmse_deg;
+        if let Some(rmse) = doc.statistics.holdout_orientation_rmse_deg
+            && rmse > limit
+        {
+            if !force {
+                return Err(ServerError::FailedPrecondition(format!(
+                    "calibration {version} of {} verified at {rmse:.2}° RMSE on its holdout data, above this joint's limit of \
+                     {limit}° (max_holdout_rmse_deg); activate it with force (`bellows calib activate {version} --force`) if you mean to",
+                    j.config.name
+                )));
+            }
+            warn!(joint = %j.config.name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
+        }
         ActiveCalibration { version: version.to_string(), model_default: false, calibration: Arc::new(cal), channel_order: order }
     };
     j.calibration.send_replace(active.clone());

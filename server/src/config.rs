@@ -54,6 +54,9 @@ pub struct JointConfig {
     pub retention_max_bytes: Option<u64>,
     /// The controller (changed at run time by SetControllerConfig).
     pub control: crate::control::ControlSettings,
+    /// Highest holdout RMSE a calibration may verify at and be activated
+    /// without force, degrees (the paper's fit verified at 1.11°).
+    pub max_holdout_rmse_deg: f64,
 }
 
 impl JointConfig {
@@ -80,6 +83,7 @@ impl JointConfig {
             retention_max_age: None,
             retention_max_bytes: None,
             control: crate::control::ControlSettings::default(),
+            max_holdout_rmse_deg: 5.0,
         }
     }
 }
@@ -137,8 +141,13 @@ impl Config {
         }
         for (i, j) in self.joints.iter().enumerate() {
             if j.name.is_empty() || !j.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-                return Err(ServerError::Config(format!("joint name {:?} must be non-empty letters, digits, '-' or '_'", j.name)));
+                return Err(ServerError::Config(format!(
+                    "joint name {:?} must be non-empty letters, digits, '-' or '_'",
+                    crate::limits::clip(&j.name)
+                )));
             }
+            crate::limits::chars(&format!("joint name {:?}", crate::limits::clip(&j.name)), &j.name, crate::limits::JOINT_NAME_MAX_CHARS)
+                .map_err(|e| ServerError::Config(e.to_string()))?;
             if self.joints[..i].iter().any(|k| k.name == j.name) {
                 return Err(ServerError::Config(format!("joint name {:?} is used twice", j.name)));
             }
@@ -154,6 +163,12 @@ impl Config {
             j.control.validate(j.pressure_limit_pa()).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
                 return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
+            }
+            if !j.max_holdout_rmse_deg.is_finite() || j.max_holdout_rmse_deg <= 0.0 {
+                return Err(ServerError::Config(format!(
+                    "joint {}: max_holdout_rmse_deg {} must be a positive number of degrees",
+                    j.name, j.max_holdout_rmse_deg
+                )));
             }
             if let Some(a) = j.arm_length_m
                 && (!a.is_finite() || a < 0.0)
@@ -172,7 +187,10 @@ impl Config {
             )));
         }
         for (i, t) in self.tokens.iter().enumerate() {
-            if t.token.len() < 16 || t.name.is_empty() {
+            if t.token.trim().is_empty() {
+                return Err(ServerError::Config(format!("token of {:?} is blank", crate::limits::clip(&t.name))));
+            }
+            if t.token.chars().count() < 16 || t.name.trim().is_empty() {
                 return Err(ServerError::Config(format!("token {:?} needs a name and at least 16 characters of secret", t.name)));
             }
             if self.tokens[..i].iter().any(|u| u.token == t.token) {
@@ -231,6 +249,8 @@ pub struct FileJoint {
     pub controller: Option<FileController>,
     /// How the LDC1614 is wired on this joint's board.
     pub ldc: Option<FileLdc>,
+    /// Highest holdout RMSE of a calibration activated without force, degrees (5).
+    pub max_holdout_rmse_deg: Option<f64>,
 }
 
 /// A joint's LDC1614 board wiring in the TOML file.
@@ -366,6 +386,9 @@ impl FileJoint {
         if let Some(c) = &self.controller {
             c.apply(&mut j.control).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
         }
+        if let Some(r) = self.max_holdout_rmse_deg {
+            j.max_holdout_rmse_deg = r;
+        }
         if let Some(l) = &self.ldc {
             l.apply(&mut j).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
         }
@@ -405,6 +428,21 @@ mod tests {
         let j = f.joints.into_iter().next().expect("one joint").into_joint().expect("valid");
         assert_eq!(j.device, DeviceSource::Serial("/dev/serial/by-id/usb-bridge".into()));
         assert!(toml::from_str::<FileConfig>("lisen = \"x\"").is_err());
+    }
+
+    #[test]
+    fn tokens_are_counted_in_characters_and_blank_ones_refused() {
+        let mut c = Config::default_mock();
+        let entry = |token: &str| crate::auth::TokenEntry { name: "ada".into(), token: token.into(), role: crate::auth::Role::Admin };
+        c.tokens = vec![entry(&" ".repeat(20))];
+        assert!(c.validate().unwrap_err().to_string().contains("blank"));
+        // 15 characters of two bytes each: 30 bytes, still too short.
+        c.tokens = vec![entry(&"é".repeat(15))];
+        assert!(c.validate().unwrap_err().to_string().contains("16 characters"));
+        c.tokens = vec![entry(&"é".repeat(16))];
+        c.validate().expect("16 characters");
+        c.joints[0].name = "j".repeat(65);
+        assert!(c.validate().unwrap_err().to_string().contains("limit is 64"));
     }
 
     #[test]

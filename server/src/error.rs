@@ -8,7 +8,7 @@ use tonic::{Code, Status};
 #[non_exhaustive]
 pub enum ServerError {
     /// A joint name that is not configured.
-    #[error("no joint named {0:?}")]
+    #[error("no joint named {:?}", crate::limits::clip(.0))]
     UnknownJoint(String),
     /// A request field is out of range or malformed.
     #[error("{0}")]

@@ -23,6 +23,7 @@ pub mod convert;
 pub mod drive;
 pub mod error;
 pub mod joint;
+pub mod limits;
 pub mod net;
 pub mod service;
 pub mod store;
@@ -130,8 +131,15 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let auth = auth::Auth::new(config.tokens.clone());
-    if !auth.enabled() {
-        warn!(%addr, "no tokens configured: every caller is an admin named anonymous (loopback only)");
+    match (auth.enabled(), addr.ip().is_loopback(), config.tls.is_some()) {
+        (false, true, _) => warn!(%addr, "no tokens configured: every caller on this machine is an admin named anonymous"),
+        (false, false, _) => {
+            warn!(%addr, "no tokens configured on a non-loopback address (--insecure): anyone who can reach this port is an admin and may drive the joint")
+        }
+        (true, false, false) => {
+            warn!(%addr, "tokens over plain TCP on a non-loopback address (--insecure, no TLS): they travel in clear text; configure [tls]")
+        }
+        (true, _, _) => {}
     }
     let tls = match &config.tls {
         None => None,

@@ -547,6 +547,16 @@ impl Store {
         row.as_ref().map(calibration_from_row).transpose()?.ok_or_else(|| StoreError::UnknownCalibration(joint.into(), version))
     }
 
+    /// The version of `joint` whose content hash is `hash`, if one was stored.
+    pub async fn calibration_by_hash(&self, joint: &str, hash: &str) -> Result<Option<StoredCalibration>, StoreError> {
+        let row = sqlx::query("SELECT * FROM calibrations WHERE joint = ? AND content_hash = ? ORDER BY version LIMIT 1")
+            .bind(joint)
+            .bind(hash)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(calibration_from_row).transpose()
+    }
+
     /// Every version of `joint`'s calibrations, oldest first.
     pub async fn list_calibrations(&self, joint: &str) -> Result<Vec<StoredCalibration>, StoreError> {
         let rows = sqlx::query("SELECT * FROM calibrations WHERE joint = ? ORDER BY version").bind(joint).fetch_all(&self.pool).await?;

@@ -107,7 +107,7 @@ impl CalibrationService for CalibrationApi {
         let who = caller(&r);
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
-        activate(&self.store, j, req.version, &who).await?;
+        activate(&self.store, j, req.version, &who, req.force).await?;
         let info = if req.version == 0 { None } else { Some(self.info_of(j, req.version).await?) };
         Ok(Response::new(pb::ActivateCalibrationResponse { info }))
     }
@@ -131,7 +131,7 @@ impl CalibrationService for CalibrationApi {
                 );
             }
         };
-        activate(&self.store, j, previous, &who).await?;
+        activate(&self.store, j, previous, &who, false).await?;
         Ok(Response::new(pb::RollbackCalibrationResponse { active_version: previous }))
     }
 
@@ -176,6 +176,12 @@ impl CalibrationService for CalibrationApi {
             }
             train.extend(run_samples(&self.store, id, i64::MIN, i64::MAX).await?);
         }
+        if let Some(id) = req.holdout_run_ids.iter().find(|id| req.run_ids.contains(id)) {
+            return Err(ServerError::InvalidArgument(format!(
+                "run {id} is both a training run and a holdout run: a holdout must be data the fit has not seen"
+            ))
+            .into());
+        }
         let holdout = if req.holdout_run_ids.is_empty() {
             let cut = ((train.len() as f64) * (1.0 - fraction)).round() as usize;
             train.split_off(cut.min(train.len()))
@@ -202,7 +208,7 @@ impl CalibrationService for CalibrationApi {
         let (doc, report) = fit_document(j, &train, &holdout, provenance)?;
         let stored = store_document(&self.store, j, doc, &who).await?;
         if req.activate {
-            activate(&self.store, j, stored.version, &who).await?;
+            activate(&self.store, j, stored.version, &who, req.force).await?;
         }
         Ok(Response::new(pb::FitCalibrationResponse { info: Some(info(&stored, req.activate)), report: Some(report) }))
     }
@@ -277,6 +283,7 @@ impl CalibrationService for CalibrationApi {
             payloads: req.payloads_kg,
             seed: req.seed,
             activate: req.activate,
+            force: req.force,
             tx,
         };
         tokio::spawn(task.run());
@@ -301,6 +308,7 @@ struct Capture {
     payloads: Vec<f64>,
     seed: u64,
     activate: bool,
+    force: bool,
     tx: mpsc::Sender<Result<pb::CaptureCalibrationResponse, Status>>,
 }
 
@@ -445,7 +453,7 @@ impl Capture {
         let (doc, report) = fit_document(&self.j, &train, &verify, provenance)?;
         let stored = store_document(&self.store, &self.j, doc, &self.who).await?;
         if self.activate {
-            activate(&self.store, &self.j, stored.version, &self.who).await?;
+            activate(&self.store, &self.j, stored.version, &self.who, self.force).await?;
         }
         info!(joint = %self.j.config.name, version = stored.version, rmse_deg = report.two_variable_rmse_deg, "calibration captured");
         Ok(pb::CaptureResult { info: Some(info(&stored, self.activate)), report: Some(report), run_id: self.run_id })

@@ -160,6 +160,8 @@ fn snapshot(j: &JointRuntime) -> String {
 
 /// Starts recording a run on `j`; FAILED_PRECONDITION if it already records one.
 pub async fn start_recording(store: &Store, j: &JointRuntime, label: &str, notes: &str, who: &str) -> Result<i64, ServerError> {
+    crate::limits::chars("the run label", label, crate::limits::LABEL_MAX_CHARS)?;
+    crate::limits::bytes("the run notes", notes, crate::limits::NOTES_MAX_BYTES)?;
     if let Some(active) = *j.recording.borrow() {
         return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config.name)));
     }

@@ -29,8 +29,52 @@ async fn upload(c: &Client, doc: &CalibrationDocument) -> Result<pb::Calibration
 }
 
 async fn activate(c: &Client, version: u32) -> Result<(), ClientError> {
-    c.calibrations().activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version }).await?;
+    c.calibrations().activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version, force: false }).await?;
     Ok(())
+}
+
+/// A calibration that verified badly needs force to drive the joint, an
+/// identical upload is the stored version again, and oversized free text is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_poorly_verified_calibration_needs_force_and_duplicates_are_one_version() {
+    let (server, c) = serving(Config::default_mock()).await;
+    let mut doc = model_document();
+    doc.statistics.holdout_orientation_rmse_deg = Some(7.5);
+    let v = upload(&c, &doc).await.expect("stores").version;
+    let e = activate(&c, v).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("7.50° RMSE") && message.contains("limit of 5°") && message.contains("--force")),
+        "{e}"
+    );
+    assert_eq!(
+        c.calibrations()
+            .list_calibrations(pb::ListCalibrationsRequest { joint: "joint0".into() })
+            .await
+            .expect("lists")
+            .into_inner()
+            .active_version,
+        0
+    );
+    c.calibrations()
+        .activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version: v, force: true })
+        .await
+        .expect("force activates");
+    // The same document again, a hundred times: one version.
+    for _ in 0..100 {
+        assert_eq!(upload(&c, &doc).await.expect("accepted").version, v);
+    }
+    let all = c.calibrations().list_calibrations(pb::ListCalibrationsRequest { joint: "joint0".into() }).await.expect("lists").into_inner();
+    assert_eq!(all.calibrations.len(), 1);
+    // Free text is bounded, and a long joint name is not echoed whole.
+    doc.provenance.notes = "x".repeat(16 * 1024 + 1);
+    let e = upload(&c, &doc).await.unwrap_err();
+    assert!(matches!(&e, ClientError::InvalidArgument(m) if m.contains("provenance.notes")), "{e}");
+    let mut runs = c.runs();
+    let e = runs.start_run(pb::StartRunRequest { joint: "joint0".into(), label: "l".repeat(257), ..Default::default() }).await.unwrap_err();
+    assert!(e.code() == Code::InvalidArgument && e.message().contains("the run label is 257 characters"), "{e}");
+    let e = runs.start_run(pb::StartRunRequest { joint: "j".repeat(100_000), label: "x".into(), ..Default::default() }).await.unwrap_err();
+    assert!(e.code() == Code::NotFound && e.message().len() < 200, "{} bytes echoed", e.message().len());
+    server.stop().await.expect("clean stop");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -231,6 +275,18 @@ async fn capture_fit_activate_and_reestimate_against_the_mock() {
         .into_inner();
     assert_eq!(fit.info.expect("info").version, info.version + 1);
     assert!(fit.report.expect("report").two_variable_rmse_deg.is_finite());
+    // A holdout that is also a training run verifies nothing.
+    let e = c
+        .calibrations()
+        .fit_calibration(pb::FitCalibrationRequest {
+            joint: "joint0".into(),
+            run_ids: vec![r.run_id],
+            holdout_run_ids: vec![r.run_id],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert!(e.code() == Code::InvalidArgument && e.message().contains("both a training run and a holdout"), "{e}");
     let e = c.runs().re_estimate(pb::ReEstimateRequest { run_id: r.run_id, calibration_version: 77 }).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
     server.stop().await.expect("clean stop");

@@ -24,7 +24,7 @@ pub enum CalibCommand {
     /// Store a document exported from another joint or server as a new version (admin).
     Import(FileArgs),
     /// Make a version the one the pipeline uses (0: the model default) (admin).
-    Activate(VersionArgs),
+    Activate(ActivateArgs),
     /// Go back to the version active before this one (admin).
     Rollback(JointJson),
     /// Fit a new version on recorded runs (admin).
@@ -49,6 +49,19 @@ pub struct VersionArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct ActivateArgs {
+    /// Version number.
+    #[arg(id = "calibration_version", value_name = "VERSION")]
+    version: u32,
+    /// Joint name.
+    #[arg(long, default_value = "joint0")]
+    joint: String,
+    /// Activate even if its holdout RMSE is above the joint's limit (max_holdout_rmse_deg, 5°).
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Debug, Args)]
 pub struct FileArgs {
     /// The JSON document.
     file: PathBuf,
@@ -58,6 +71,9 @@ pub struct FileArgs {
     /// Activate it at once.
     #[arg(long)]
     activate: bool,
+    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -87,6 +103,9 @@ pub struct FitArgs {
     /// Activate the new version.
     #[arg(long)]
     activate: bool,
+    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
+    #[arg(long)]
+    force: bool,
     /// JSON output.
     #[arg(long)]
     json: bool,
@@ -118,6 +137,9 @@ pub struct CaptureArgs {
     /// Activate the new version.
     #[arg(long)]
     activate: bool,
+    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
+    #[arg(long)]
+    force: bool,
     /// JSON output (no progress bar).
     #[arg(long)]
     json: bool,
@@ -249,7 +271,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
             }
         }
         CalibCommand::Activate(a) => {
-            cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?;
+            cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.clone(), version: a.version, force: a.force }).await?;
             println!("joint {}: version {} active", a.joint, a.version);
         }
         CalibCommand::Rollback(a) => {
@@ -268,6 +290,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
                     holdout_run_ids: a.holdout,
                     holdout_fraction: 0.0,
                     activate: a.activate,
+                    force: a.force,
                 })
                 .await?
                 .into_inner();
@@ -333,7 +356,7 @@ async fn store(cal: &mut CalClient, a: FileArgs, import: bool) -> Result<(), Cli
     .unwrap_or_default();
     println!("{} as version {} (hash {})", if import { "imported" } else { "stored" }, info.version, info.content_hash);
     if a.activate {
-        cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: info.version }).await?;
+        cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: info.version, force: a.force }).await?;
         println!("version {} active", info.version);
     }
     Ok(())
@@ -353,6 +376,7 @@ async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError>
         dp_max_pa: a.dp_max_pa,
         seed: a.seed,
         activate: a.activate,
+        force: a.force,
     };
     let mut s = cal.capture_calibration(req).await?.into_inner();
     let bar = (!a.json).then(|| {
