@@ -735,17 +735,18 @@ fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> {
         let mut c = bellows_e2e::connect_streaming(&server.url(), "joint0").await;
         let g = JointGeometry::default();
         let (cal, _) = JointCalibration::from_model(&g)?;
-        let doc = CalibrationDocument::new(
-            &cal,
-            &g,
-            [104e-12; 4],
-            Provenance { method: "bench".into(), ..Default::default() },
-            Statistics::default(),
-        );
-        let json = serde_json::to_string(&doc)?;
         let mut cals = c.calibrations();
-        for _ in 0..2 {
-            cals.upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: json.clone() }).await?;
+        // Two versions to swap between; identical documents would be one version.
+        for k in 0..2 {
+            let doc = CalibrationDocument::new(
+                &cal,
+                &g,
+                [104e-12; 4],
+                Provenance { method: format!("bench {k}"), ..Default::default() },
+                Statistics::default(),
+            );
+            let json = serde_json::to_string(&doc)?;
+            cals.upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: json }).await?;
         }
         let mut s = c.stream_pose("joint0", bellows_client::StreamOptions::default(), None).await?;
         let mut lat = Vec::new();
