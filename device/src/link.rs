@@ -269,6 +269,7 @@ pub struct Link {
     ldc: watch::Receiver<LdcConfig>,
     counters: Arc<LinkCounters>,
     epoch: Instant,
+    watchdog_timeout: Duration,
 }
 
 impl Link {
@@ -283,6 +284,7 @@ impl Link {
         let (ldc_tx, ldc) = watch::channel(config.ldc);
         let counters = Arc::new(LinkCounters::default());
         let epoch = Instant::now();
+        let watchdog_timeout = config.watchdog_timeout;
         let task = LinkTask {
             config,
             commands: cmd_rx,
@@ -298,7 +300,7 @@ impl Link {
             tx_seq: 0,
         };
         tokio::spawn(task.run());
-        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch })
+        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout })
     }
 
     /// A receiver of every sample from now on.
@@ -324,6 +326,11 @@ impl Link {
     /// Counters.
     pub fn counters(&self) -> CountersSnapshot {
         self.counters.snapshot()
+    }
+
+    /// The bridge's output watchdog timeout this link configures.
+    pub fn watchdog_timeout(&self) -> Duration {
+        self.watchdog_timeout
     }
 
     /// The instant that sample times count from.

@@ -126,6 +126,12 @@ impl RegulatorConfig {
     pub fn safe_counts(&self) -> [u16; 4] {
         self.counts(self.safe_pa)
     }
+
+    /// The pressures four DAC counts command, pascals (the inverse of [`Self::counts`]
+    /// up to a count's resolution).
+    pub fn pressures_pa(&self, counts: [u16; 4]) -> [f64; 4] {
+        [0, 1, 2, 3].map(|i| self.channels[i].pressure_pa(counts[i]))
+    }
 }
 
 #[cfg(test)]

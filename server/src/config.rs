@@ -117,6 +117,8 @@ pub struct Config {
     pub tls: Option<TlsFiles>,
     /// Time allowed for a graceful shutdown.
     pub shutdown_grace: Duration,
+    /// Connections open at once on the gRPC port; more are closed at accept.
+    pub max_connections: usize,
 }
 
 impl Config {
@@ -131,6 +133,7 @@ impl Config {
             tokens: Vec::new(),
             tls: None,
             shutdown_grace: Duration::from_secs(5),
+            max_connections: crate::net::ConnectionLimits::default().max_connections,
         }
     }
 
@@ -176,6 +179,9 @@ impl Config {
                 return Err(ServerError::Config(format!("joint {}: arm length {a} m must be non-negative", j.name)));
             }
         }
+        if !(1..=65_536).contains(&self.max_connections) {
+            return Err(ServerError::Config(format!("max_connections {} must be 1 to 65536", self.max_connections)));
+        }
         if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
             return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
         }
@@ -219,6 +225,8 @@ pub struct FileConfig {
     pub tokens: Vec<crate::auth::TokenEntry>,
     /// TLS files.
     pub tls: Option<TlsFiles>,
+    /// Connections open at once on the gRPC port (256).
+    pub max_connections: Option<usize>,
 }
 
 /// One joint in the TOML file.

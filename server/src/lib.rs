@@ -51,6 +51,17 @@ const DRAIN: Duration = Duration::from_secs(5);
 /// stream with a status, puts every joint's outputs in the safe state and returns.
 pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationToken) -> Result<(), ServerError> {
     config.validate()?;
+    // Everything that can be checked is checked before the database is
+    // opened or a device started: a bad TLS file must not leave either behind.
+    let tls = match &config.tls {
+        None => None,
+        Some(tls) => {
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
+            };
+            Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
+        }
+    };
     let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
     let epoch = new_epoch();
     let store = store::Store::open(&config.db).await?;
@@ -89,6 +100,26 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
 
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_service_status("", ServingStatus::Serving).await;
+    {
+        // The server as a whole is NOT_SERVING while the store fails to write.
+        let (reporter, mut failure, stop) = (reporter.clone(), store.failure(), shutdown.clone());
+        tokio::spawn(async move {
+            loop {
+                let why = failure.borrow_and_update().clone();
+                match &why {
+                    Some(e) => {
+                        warn!(error = %e, "the run store is failing: health NOT_SERVING");
+                        reporter.set_service_status("", ServingStatus::NotServing).await;
+                    }
+                    None => reporter.set_service_status("", ServingStatus::Serving).await,
+                }
+                tokio::select! {
+                    () = stop.cancelled() => return,
+                    r = failure.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
     for (name, j) in joints.iter() {
         // Health follows the device: SERVING only while samples stream.
         let mut state = j.link.state();
@@ -141,17 +172,13 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         }
         (true, _, _) => {}
     }
-    let tls = match &config.tls {
-        None => None,
-        Some(tls) => {
-            let read = |p: &std::path::Path| {
-                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
-            };
-            Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
-        }
-    };
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
+    let limits = net::ConnectionLimits { max_connections: config.max_connections, ..Default::default() };
     let serve = tonic::transport::Server::builder()
+        // Dead peers are found: a PING every 20 s, and a connection whose peer
+        // does not answer one in 10 s is closed.
+        .http2_keepalive_interval(Some(Duration::from_secs(20)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .layer(auth::AuthLayer::new(auth))
         .add_service(service::pose_wire::JointServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))
@@ -161,7 +188,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         .add_service(refl_v1)
         .add_service(refl_v1alpha)
         // Our own accept loop (TLS, TCP_NODELAY, coalesced writes): see net::incoming.
-        .serve_with_incoming_shutdown(net::incoming(listener, tls), shutdown.clone().cancelled_owned());
+        .serve_with_incoming_shutdown(net::incoming(listener, tls, limits), shutdown.clone().cancelled_owned());
     // Control sessions end as soon as shutdown fires, not once the
     // connections have drained: HTTP/2's graceful shutdown waits for open
     // streams, and a control client that goes on feeding the deadman would

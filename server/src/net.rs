@@ -21,9 +21,29 @@ use tracing::{debug, info, warn};
 
 use crate::error::ServerError;
 
-/// How long a client has to finish its TLS handshake. Handshakes run
-/// concurrently, so a client that stalls in one only holds its own socket.
-pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long a plain-text client has to send the HTTP/2 connection preface.
+/// Until it does, the connection is not handed to the HTTP/2 layer: 400
+/// silent connections once held their sockets forever, before any
+/// authentication could run, and starved the server of file descriptors.
+pub const PREFACE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The HTTP/2 client connection preface (RFC 9113 §3.4).
+const PREFACE: &[u8; 24] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+
+/// Bounds on the connections one listener holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConnectionLimits {
+    /// Connections open at once (being set up or served); one more is closed at accept.
+    pub max_connections: usize,
+    /// Time to complete the TLS handshake, or to send the HTTP/2 preface in plain text.
+    pub setup_timeout: Duration,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        ConnectionLimits { max_connections: 256, setup_timeout: PREFACE_TIMEOUT }
+    }
+}
 
 /// The pause after an accept error that is not the peer's (a full file
 /// descriptor table, say), so that the loop does not spin while it lasts.
@@ -46,7 +66,7 @@ const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
 /// record and a socket write of its own. Here h2 hands rustls one buffer
 /// per sample, which becomes one write of a few records of up to 16 KiB.
 #[derive(Debug)]
-pub struct CoalescingIo(Transport);
+pub struct CoalescingIo(Transport, Option<tokio::sync::OwnedSemaphorePermit>);
 
 #[derive(Debug)]
 enum Transport {
@@ -58,12 +78,18 @@ enum Transport {
 impl CoalescingIo {
     /// Wraps an accepted plain-text connection.
     pub fn new(stream: TcpStream) -> Self {
-        CoalescingIo(Transport::Tcp(stream))
+        CoalescingIo(Transport::Tcp(stream), None)
     }
 
     /// Wraps a connection whose TLS handshake has completed.
     pub fn tls(stream: TlsStream<TcpStream>) -> Self {
-        CoalescingIo(Transport::Tls(Box::new(stream)))
+        CoalescingIo(Transport::Tls(Box::new(stream)), None)
+    }
+
+    /// Holds `permit` for as long as the connection lives (the connection cap).
+    fn holding(mut self, permit: tokio::sync::OwnedSemaphorePermit) -> Self {
+        self.1 = Some(permit);
+        self
     }
 
     /// Whether the connection is TLS.
@@ -157,15 +183,45 @@ pub fn tls_acceptor(cert_pem: &[u8], key_pem: &[u8]) -> Result<TlsAcceptor, Serv
 /// the error lasts; this loop logs it and pauses. The stream never yields
 /// an error. The loop ends when the stream is dropped (tonic drops it when
 /// shutdown begins), which closes the listener.
-pub fn incoming(listener: TcpListener, tls: Option<TlsAcceptor>) -> ReceiverStream<io::Result<CoalescingIo>> {
+///
+/// Every connection counts against `limits.max_connections` from its accept
+/// until it closes; one over the cap is closed at once. A connection is handed
+/// on only once it has set itself up within `limits.setup_timeout`: the TLS
+/// handshake, or in plain text the HTTP/2 preface (anything else is closed).
+pub fn incoming(listener: TcpListener, tls: Option<TlsAcceptor>, limits: ConnectionLimits) -> ReceiverStream<io::Result<CoalescingIo>> {
     let (tx, rx) = mpsc::channel(16);
-    tokio::spawn(accept_loop(listener, tls, tx));
+    tokio::spawn(accept_loop(listener, tls, limits, tx));
     ReceiverStream::new(rx)
 }
 
-async fn accept_loop(listener: TcpListener, tls: Option<TlsAcceptor>, tx: mpsc::Sender<io::Result<CoalescingIo>>) {
+/// Waits until the first bytes of `tcp` are the HTTP/2 preface, without consuming them.
+async fn preface(tcp: &TcpStream) -> io::Result<bool> {
+    let mut buf = [0u8; PREFACE.len()];
+    loop {
+        let n = tcp.peek(&mut buf).await?;
+        if n == 0 || buf[..n] != PREFACE[..n] {
+            return Ok(false);
+        }
+        if n == PREFACE.len() {
+            return Ok(true);
+        }
+        // A partial preface: wait for more to arrive, not for the same bytes again.
+        tcp.readable().await?;
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+async fn accept_loop(
+    listener: TcpListener,
+    tls: Option<TlsAcceptor>,
+    limits: ConnectionLimits,
+    tx: mpsc::Sender<io::Result<CoalescingIo>>,
+) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections));
     // Whether accepting is failing: warned once when it starts, not every retry.
     let mut failing = false;
+    // Whether connections are being refused at the cap: warned once per episode.
+    let mut full = false;
     loop {
         let accepted = tokio::select! {
             () = tx.closed() => return,
@@ -196,22 +252,31 @@ async fn accept_loop(listener: TcpListener, tls: Option<TlsAcceptor>, tx: mpsc::
         if let Err(e) = tcp.set_nodelay(true) {
             debug!(%peer, error = %e, "could not set TCP_NODELAY");
         }
-        let Some(acceptor) = &tls else {
-            if tx.send(Ok(CoalescingIo::new(tcp))).await.is_err() {
-                return;
+        let Ok(permit) = Arc::clone(&slots).try_acquire_owned() else {
+            if !std::mem::replace(&mut full, true) {
+                warn!(%peer, max = limits.max_connections, "connection cap reached: closing new connections until one ends");
             }
+            drop(tcp);
             continue;
         };
-        let (acceptor, tx) = (acceptor.clone(), tx.clone());
+        full = false;
+        let (tls, tx, timeout) = (tls.clone(), tx.clone(), limits.setup_timeout);
         tokio::spawn(async move {
-            match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
-                Ok(Ok(stream)) => {
-                    // A send error means serving has ended; the connection is dropped.
-                    let _ = tx.send(Ok(CoalescingIo::tls(stream))).await;
-                }
-                Ok(Err(e)) => debug!(%peer, error = %e, "TLS handshake failed"),
-                Err(_) => debug!(%peer, after = ?HANDSHAKE_TIMEOUT, "TLS handshake timed out"),
-            }
+            let io = match tls {
+                None => match tokio::time::timeout(timeout, preface(&tcp)).await {
+                    Ok(Ok(true)) => CoalescingIo::new(tcp),
+                    Ok(Ok(false)) => return debug!(%peer, "not an HTTP/2 client: closed"),
+                    Ok(Err(e)) => return debug!(%peer, error = %e, "connection lost before its preface"),
+                    Err(_) => return debug!(%peer, after = ?timeout, "no HTTP/2 preface in time: closed"),
+                },
+                Some(acceptor) => match tokio::time::timeout(timeout, acceptor.accept(tcp)).await {
+                    Ok(Ok(stream)) => CoalescingIo::tls(stream),
+                    Ok(Err(e)) => return debug!(%peer, error = %e, "TLS handshake failed"),
+                    Err(_) => return debug!(%peer, after = ?timeout, "TLS handshake timed out"),
+                },
+            };
+            // A send error means serving has ended; the connection is dropped.
+            let _ = tx.send(Ok(io.holding(permit))).await;
         });
     }
 }
@@ -284,7 +349,8 @@ mod tests {
         let (cert, key) = certificate();
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let addr = listener.local_addr().expect("addr");
-        (cert.clone(), addr, incoming(listener, Some(tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor"))))
+        let acceptor = tls_acceptor(cert.as_bytes(), key.as_bytes()).expect("acceptor");
+        (cert.clone(), addr, incoming(listener, Some(acceptor), ConnectionLimits::default()))
     }
 
     /// A client's completed handshake with `addr`, trusting `cert`.
@@ -298,7 +364,7 @@ mod tests {
     async fn a_stalled_tls_handshake_does_not_hold_up_the_next_client() {
         use tokio_stream::StreamExt as _;
         let (cert, addr, mut conns) = tls_incoming().await;
-        // Connects and never says a word: its handshake waits for HANDSHAKE_TIMEOUT.
+        // Connects and never says a word: its handshake waits for the setup timeout.
         let _stalled = TcpStream::connect(addr).await.expect("connect");
         let client = tokio::spawn(async move {
             let mut tls = tls_connect(addr, &cert).await;
@@ -334,12 +400,68 @@ mod tests {
     async fn the_listener_closes_when_serving_drops_the_stream() {
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let addr = listener.local_addr().expect("addr");
-        drop(incoming(listener, None));
+        drop(incoming(listener, None, ConnectionLimits::default()));
         let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
         while TcpStream::connect(addr).await.is_ok() {
             assert!(tokio::time::Instant::now() < deadline, "the listener is still open");
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
+    }
+
+    /// Connects, sends `bytes`, and says whether the server closed the connection within `secs`.
+    async fn closed_after(addr: std::net::SocketAddr, bytes: &[u8], secs: f64) -> (TcpStream, bool) {
+        let mut c = TcpStream::connect(addr).await.expect("connect");
+        c.write_all(bytes).await.expect("write");
+        let mut buf = [0u8; 64];
+        let closed = matches!(tokio::time::timeout(Duration::from_secs_f64(secs), c.read(&mut buf)).await, Ok(Ok(0)) | Ok(Err(_)));
+        (c, closed)
+    }
+
+    #[tokio::test]
+    async fn plain_text_connections_are_handed_on_only_after_the_http2_preface() {
+        use tokio_stream::StreamExt as _;
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let limits = ConnectionLimits { max_connections: 8, setup_timeout: Duration::from_millis(300) };
+        let mut conns = incoming(listener, None, limits);
+        // Silent: closed at the timeout, never handed to HTTP/2.
+        let (_silent, closed) = closed_after(addr, b"", 2.0).await;
+        assert!(closed, "a silent connection must be closed at the setup timeout");
+        // Half a preface, then nothing: the same.
+        let (_half, closed) = closed_after(addr, &PREFACE[..10], 2.0).await;
+        assert!(closed);
+        // Not HTTP/2 at all: closed at once.
+        let (_http1, closed) = closed_after(addr, b"GET / HTTP/1.1\r\n\r\n", 2.0).await;
+        assert!(closed);
+        // The preface in two pieces: handed on, with its bytes unread.
+        let mut ok = TcpStream::connect(addr).await.expect("connect");
+        ok.write_all(&PREFACE[..7]).await.expect("write");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        ok.write_all(&PREFACE[7..]).await.expect("write");
+        let mut io = tokio::time::timeout(Duration::from_secs(2), conns.next()).await.expect("handed on").expect("one").expect("ok");
+        let mut got = [0u8; 24];
+        io.read_exact(&mut got).await.expect("the preface is still there for h2");
+        assert_eq!(&got, PREFACE);
+    }
+
+    #[tokio::test]
+    async fn connections_over_the_cap_are_closed_and_a_slot_frees_when_one_ends() {
+        use tokio_stream::StreamExt as _;
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let mut conns = incoming(listener, None, ConnectionLimits { max_connections: 2, setup_timeout: Duration::from_secs(5) });
+        let mut held = Vec::new();
+        for _ in 0..2 {
+            let mut c = TcpStream::connect(addr).await.expect("connect");
+            c.write_all(PREFACE).await.expect("write");
+            held.push(tokio::time::timeout(Duration::from_secs(2), conns.next()).await.expect("served").expect("one").expect("ok"));
+        }
+        let (_third, closed) = closed_after(addr, PREFACE, 2.0).await;
+        assert!(closed, "a third connection over a cap of two must be closed");
+        drop(held.pop());
+        let mut fourth = TcpStream::connect(addr).await.expect("connect");
+        fourth.write_all(PREFACE).await.expect("write");
+        tokio::time::timeout(Duration::from_secs(2), conns.next()).await.expect("a freed slot is used").expect("one").expect("ok");
     }
 
     #[test]

@@ -20,6 +20,16 @@ pub enum StoreError {
     /// SQLite or the pool failed.
     #[error("database: {0}")]
     Sql(#[from] sqlx::Error),
+    /// The file failed SQLite's integrity check.
+    #[error(
+        "database {db} failed its integrity check (PRAGMA quick_check: {findings}); bellowsd will not use it: restore it from a backup, or move it aside to start a new one"
+    )]
+    Corrupt {
+        /// The database.
+        db: String,
+        /// What the check found (its first five findings).
+        findings: String,
+    },
     /// A migration failed.
     #[error("database migration: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
@@ -212,6 +222,8 @@ pub struct Store {
     /// The exclusive lock on `DB.lock`, held until [`Store::close`] or until
     /// the last clone is dropped (and released by the kernel if the process dies).
     lock: std::sync::Arc<std::sync::Mutex<Option<std::fs::File>>>,
+    /// The last write's outcome: `None` while writes succeed, or why the last one failed.
+    failure: std::sync::Arc<tokio::sync::watch::Sender<Option<String>>>,
 }
 
 /// Takes the exclusive lock on `DB.lock` beside the database and writes this
@@ -262,6 +274,15 @@ impl Store {
             .foreign_keys(true)
             .busy_timeout(std::time::Duration::from_secs(5));
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(opts).await?;
+        // A damaged file must not start a server that then fails every run
+        // call with a bare "internal error": check it first, and say so.
+        let check: Vec<String> = match sqlx::query_scalar("PRAGMA quick_check(5)").fetch_all(&pool).await {
+            Ok(rows) => rows,
+            Err(e) => vec![e.to_string()],
+        };
+        if check != ["ok"] {
+            return Err(StoreError::Corrupt { db: path.display().to_string(), findings: check.join("; ") });
+        }
         let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
         let has_table: bool =
             sqlx::query_scalar("SELECT COUNT(*) > 0 FROM sqlite_master WHERE type = 'table' AND name = '_sqlx_migrations'")
@@ -276,16 +297,39 @@ impl Store {
             }
         }
         MIGRATOR.run(&pool).await?;
-        let now = now_us();
-        let n = sqlx::query("UPDATE runs SET state = 'interrupted', ended_at_us = COALESCE(ended_at_us, ?) WHERE state = 'running'")
-            .bind(now)
-            .execute(&pool)
-            .await?
-            .rows_affected();
+        // A run left running ended with its last committed sample (or, with
+        // none, where it started), not now: the process may have died long ago.
+        let n = sqlx::query(
+            "UPDATE runs SET state = 'interrupted', ended_at_us = COALESCE(ended_at_us, \
+             (SELECT MAX(t_last_us) FROM sample_blocks b WHERE b.run_id = runs.run_id), started_at_us) WHERE state = 'running'",
+        )
+        .execute(&pool)
+        .await?
+        .rows_affected();
         if n > 0 {
             tracing::warn!(runs = n, "runs left running by a previous process marked interrupted");
         }
-        Ok(Store { pool, lock: std::sync::Arc::new(std::sync::Mutex::new(Some(lock))) })
+        Ok(Store {
+            pool,
+            lock: std::sync::Arc::new(std::sync::Mutex::new(Some(lock))),
+            failure: std::sync::Arc::new(tokio::sync::watch::channel(None).0),
+        })
+    }
+
+    /// Records the outcome of a write the server depends on (the run
+    /// writer's commits): health follows it.
+    pub fn report_write<T>(&self, r: &Result<T, StoreError>) {
+        let now = r.as_ref().err().map(ToString::to_string);
+        self.failure.send_if_modified(|f| {
+            let changed = *f != now;
+            *f = now;
+            changed
+        });
+    }
+
+    /// Why the store is failing, if it is: `None` while writes succeed.
+    pub fn failure(&self) -> tokio::sync::watch::Receiver<Option<String>> {
+        self.failure.subscribe()
     }
 
     /// Closes the database for every clone: waits for the connections in use,

@@ -543,3 +543,55 @@ async fn a_resume_older_than_the_ring_is_backfilled_from_the_run_log() {
     }
     server.stop().await.expect("clean shutdown");
 }
+
+/// The store failing at run time turns the server's overall health to
+/// NOT_SERVING, and back once writes succeed again. The failure is made
+/// real: a trigger, added through a second connection to the same file,
+/// makes SQLite refuse every sample block the writer commits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_follows_the_store_when_writes_fail_at_run_time() {
+    let db = temp_dir("store-health").join("bellows.db");
+    let server = bellows_e2e::spawn_server_on(Config::default_mock(), db.clone()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let channel = tonic::transport::Endpoint::from_shared(server.url()).expect("url").connect().await.expect("connect");
+    let health = HealthClient::new(channel);
+    let overall = |want: ServingStatus| {
+        let h = health.clone();
+        eventually(10, move || {
+            let mut h = h.clone();
+            async move {
+                let s = h.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.ok()?.into_inner().status();
+                (s == want).then_some(())
+            }
+        })
+    };
+    overall(ServingStatus::Serving).await;
+    c.runs().start_run(pb::StartRunRequest { joint: "joint0".into(), label: "doomed".into(), ..Default::default() }).await.expect("runs");
+    let side = sqlx::SqlitePool::connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(&db)).await.expect("a second connection");
+    sqlx::query("CREATE TRIGGER fail_writes BEFORE INSERT ON sample_blocks BEGIN SELECT RAISE(ABORT, 'injected write failure'); END")
+        .execute(&side)
+        .await
+        .expect("trigger");
+    overall(ServingStatus::NotServing).await;
+    sqlx::query("DROP TRIGGER fail_writes").execute(&side).await.expect("dropped");
+    overall(ServingStatus::Serving).await;
+    side.close().await;
+    server.stop().await.expect("clean stop");
+}
+
+/// A bad TLS file stops the server before it opens (or creates) its
+/// database or starts a device, with the file named.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_tls_files_are_reported_before_the_database_is_opened() {
+    let dir = temp_dir("bad-tls");
+    std::fs::write(dir.join("cert.pem"), "not a certificate").expect("write");
+    std::fs::write(dir.join("key.pem"), "not a key").expect("write");
+    let mut cfg = Config::default_mock();
+    cfg.tls = Some(bellows_server::config::TlsFiles { cert: dir.join("cert.pem"), key: dir.join("key.pem") });
+    let db = dir.join("bellows.db");
+    let server = bellows_e2e::spawn_server_on(cfg, db.clone()).await;
+    let e = tokio::time::timeout(Duration::from_secs(10), server.task).await.expect("returns").expect("no panic").unwrap_err();
+    assert!(e.to_string().contains("TLS") && e.to_string().contains("certificate"), "{e}");
+    assert!(!db.exists() && !dir.join("bellows.db.lock").exists(), "the database was touched before TLS was checked");
+}

@@ -33,6 +33,9 @@ struct Args {
     /// Allow a non-loopback listener without TLS and tokens.
     #[arg(long)]
     insecure: bool,
+    /// Connections open at once on the gRPC port; more are closed at accept (default 256).
+    #[arg(long, env = "BELLOWS_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
     /// Runtime threads: 1 runs everything on one thread (the lowest CPU and
     /// latency measured on 2 cores, up to 64 subscribers; 2 threads about
     /// doubled the CPU there); more spread connections over cores.
@@ -60,6 +63,9 @@ fn config(args: Args) -> Result<Config> {
         }
         cfg.tokens = file.tokens;
         cfg.tls = file.tls;
+        if let Some(m) = file.max_connections {
+            cfg.max_connections = m;
+        }
     }
     if let Some(l) = args.listen {
         cfg.listen = l;
@@ -80,6 +86,9 @@ fn config(args: Args) -> Result<Config> {
         j.imu = Some(imu);
     }
     cfg.insecure = args.insecure;
+    if let Some(m) = args.max_connections {
+        cfg.max_connections = m;
+    }
     cfg.validate()?;
     Ok(cfg)
 }

@@ -276,13 +276,17 @@ impl ControlService for ControlApi {
         }
         let settings = j.control.settings();
         let safe = settings.safe_pressures(j.control.commanded());
-        if !ended || j.control.holder().is_none() {
-            j.link.set_pressures_pa(safe).await.map_err(ServerError::from)?;
-            j.control.set_commanded(safe);
-        }
-        j.record_event("stop", &format!("safe state {safe:?} Pa by {who}")).await;
-        info!(joint = %j.config.name, by = %who, session_ended = ended, "stop");
-        Ok(Response::new(pb::StopResponse { safe_pressures_pa: safe.to_vec(), session_ended: ended }))
+        // Commanded again even after a session applied it: the answer is then
+        // what the bridge acknowledges now, not what the session meant to set.
+        let outcome = crate::control::apply_safe_state(j, safe).await;
+        j.record_event("stop", &format!("safe state by {who}: {}", outcome.detail)).await;
+        info!(joint = %j.config.name, by = %who, session_ended = ended, acknowledged = outcome.acknowledged_pa.is_some(), "stop");
+        Ok(Response::new(pb::StopResponse {
+            safe_pressures_pa: outcome.acknowledged_pa.map(|p| p.to_vec()).unwrap_or_default(),
+            session_ended: ended,
+            safe_state_acknowledged: outcome.acknowledged_pa.is_some(),
+            safe_state_detail: outcome.detail,
+        }))
     }
 
     async fn get_controller_config(
@@ -526,10 +530,7 @@ impl Session {
     async fn finish(self, (reason, detail): End, stats: Stats) {
         let j = &self.joint;
         let safe = self.settings.safe_pressures(j.control.commanded());
-        match j.link.set_pressures_pa(safe).await {
-            Ok(_) => j.control.set_commanded(safe),
-            Err(e) => warn!(joint = %j.config.name, error = %e, "could not command the safe state; the bridge watchdog will"),
-        }
+        let outcome = crate::control::apply_safe_state(j, safe).await;
         j.control.record.send_replace(None);
         let summary = stats.summary();
         *j.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);
@@ -539,7 +540,7 @@ impl Session {
         j.control.release(self.lease.session);
         info!(joint = %j.config.name, session = self.lease.session, reason = reason.as_str_name(), %detail, "control session ended");
         let timing = serde_json::to_string(&summary).unwrap_or_default();
-        self.event("control_end", &format!("{}: {detail}; safe state {safe:?} Pa; timing {timing}", reason.as_str_name())).await;
+        self.event("control_end", &format!("{}: {detail}; safe state {}; timing {timing}", reason.as_str_name(), outcome.detail)).await;
         if self.own_run {
             let state = match reason {
                 pb::SessionEndReason::Finished | pb::SessionEndReason::Stopped => RunState::Completed,
@@ -554,8 +555,10 @@ impl Session {
             event: Some(pb::control_response::Event::Ended(pb::SessionEnded {
                 reason: reason as i32,
                 detail: detail.clone(),
-                safe_pressures_pa: safe.to_vec(),
+                safe_pressures_pa: outcome.acknowledged_pa.map(|p| p.to_vec()).unwrap_or_default(),
                 timing: Some(convert::timing_to_proto(&summary)),
+                safe_state_acknowledged: outcome.acknowledged_pa.is_some(),
+                safe_state_detail: outcome.detail.clone(),
             })),
         };
         let send = |m| tokio::time::timeout(Duration::from_millis(500), self.tx.send(m));

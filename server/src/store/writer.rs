@@ -112,12 +112,15 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
                 }
                 Some(Msg::Event(run, t, k, d)) => p.events.push((run, t, k, d)),
                 Some(Msg::Flush(reply)) => {
-                    let r = commit(&store, &mut p, &stats, &lost, true).await.map_err(|e| e.to_string());
-                    let _ = reply.send(r);
+                    let r = commit(&store, &mut p, &stats, &lost, true).await;
+                    store.report_write(&r);
+                    let _ = reply.send(r.map_err(|e| e.to_string()));
                 }
             },
             _ = tick.tick() => {
-                if let Err(e) = commit(&store, &mut p, &stats, &lost, true).await {
+                let r = commit(&store, &mut p, &stats, &lost, true).await;
+                store.report_write(&r);
+                if let Err(e) = r {
                     tracing::error!(error = %e, "run writer could not commit; retrying at the next flush");
                 }
             }

@@ -98,6 +98,8 @@ async fn reopening_keeps_data_and_marks_running_runs_interrupted() {
     let run = store.get_run(id).await.expect("kept");
     assert_eq!(run.state, RunState::Interrupted);
     assert_eq!(run.sample_count, 10);
+    // It ended with its last committed sample (1 010 000 µs), not at the reopening.
+    assert_eq!(run.ended_at_us, Some(record(10).acquired_us));
     let integrity: String = sqlx::query_scalar("PRAGMA integrity_check").fetch_one(store.pool()).await.expect("pragma");
     assert_eq!(integrity, "ok");
 }
@@ -251,4 +253,32 @@ async fn drive_calibrations_are_kept_per_joint_and_the_newest_is_in_force() {
     // Kept across a restart of the server.
     let store = Store::open(&path).await.expect("reopens");
     assert_eq!(store.drive_calibration("joint0").await.expect("reads"), Some(manual));
+}
+
+#[tokio::test]
+async fn a_database_with_damaged_pages_is_refused_at_open_with_a_clear_message() {
+    let path = temp_db("corrupt");
+    {
+        let store = Store::open(&path).await.expect("opens");
+        let id = store.start_run("joint0", "big", "", "ada", "v1", "{}").await.expect("run");
+        let (w, _) = Writer::spawn(store.clone());
+        for s in 1..=5000 {
+            w.sample(id, record(s), 0);
+        }
+        w.flush().await.expect("commits");
+        // Checkpoints the WAL into the file and releases the lock.
+        store.close().await;
+    }
+    let mut bytes = std::fs::read(&path).expect("the file");
+    let page = 4096;
+    assert!(bytes.len() > 40 * page, "{} bytes: too few pages to damage inner ones", bytes.len());
+    // Inner pages only: the header and the schema on page 1 stay intact, so the file still opens.
+    for b in &mut bytes[20 * page..30 * page] {
+        *b = 0xA5;
+    }
+    std::fs::write(&path, &bytes).expect("damaged");
+    let e = Store::open(&path).await.expect_err("a damaged database must not open");
+    assert!(matches!(e, StoreError::Corrupt { .. }), "{e}");
+    let m = e.to_string();
+    assert!(m.contains("integrity check") && m.contains("restore it from a backup"), "{m}");
 }

@@ -7,6 +7,11 @@ use bellows_device::mock::bridge::Faults;
 use bellows_device::regulator::RegulatorConfig;
 use pb::control_response::Event;
 
+/// The safe state was acknowledged at `pa` on all four (to a DAC count, 0.62 MPa/65 535).
+fn assert_acknowledged(p: &[f64], acknowledged: bool, pa: f64) {
+    assert!(acknowledged && p.len() == 4 && p.iter().all(|x| (x - pa).abs() <= 10.0), "{p:?}, acknowledged {acknowledged}");
+}
+
 /// Reads session messages until `f` says stop, for at most `secs`; with
 /// `beat`, feeds the deadman every 100 ms meanwhile.
 async fn until_event<T>(s: &mut ControlSession, secs: u64, beat: bool, mut f: impl FnMut(&Event) -> Option<T>) -> T {
@@ -77,7 +82,7 @@ async fn control_converges_holds_the_lease_and_records_a_run() {
     s.finish().await.expect("finish");
     let e = until_event(&mut s, 5, false, ended).await;
     assert_eq!(e.reason(), pb::SessionEndReason::Finished);
-    assert_eq!(e.safe_pressures_pa, vec![0.2e6; 4]);
+    assert_acknowledged(&e.safe_pressures_pa, e.safe_state_acknowledged, 0.2e6);
     assert!(e.timing.as_ref().is_some_and(|t| t.ticks > 100), "{e:?}");
     // The session was a run, with setpoints and pressures per sample.
     let mut runs = c.runs();
@@ -271,7 +276,8 @@ async fn extreme_setpoints_stay_within_limits_and_bad_config_is_refused() {
     assert!(matches!(err, ClientError::InvalidArgument(_)), "{err}");
     // Stop with no session still puts the joint in its safe state.
     let stop = c.stop_control("joint0").await.expect("stop");
-    assert!(!stop.session_ended && stop.safe_pressures_pa == vec![0.2e6; 4], "{stop:?}");
+    assert!(!stop.session_ended, "{stop:?}");
+    assert_acknowledged(&stop.safe_pressures_pa, stop.safe_state_acknowledged, 0.2e6);
     server.stop().await.expect("clean stop");
 }
 
@@ -286,7 +292,8 @@ async fn shutdown_during_control_makes_the_joint_safe_and_the_server_exits() {
     server.shutdown.cancel();
     let e = until_event(&mut s, 2, true, ended).await;
     assert_eq!(e.reason(), pb::SessionEndReason::Stopped, "{e:?}");
-    assert_eq!(e.safe_pressures_pa, vec![0.2e6; 4], "the session's safe state: the base pressures");
+    // The session's safe state: the base pressures.
+    assert_acknowledged(&e.safe_pressures_pa, e.safe_state_acknowledged, 0.2e6);
     let run = tokio::time::timeout(Duration::from_secs(10), server.task).await.expect("the server exits in time");
     run.expect("joins").expect("run returns Ok");
     // And then the device's own safe state, as every shutdown leaves it.
@@ -333,5 +340,39 @@ async fn raw_marks_rejecting_flags_and_warnings_and_the_pose_follows() {
     })
     .await;
     assert!(p.invalid_reasons.iter().any(|r| r.contains("channel 1")), "{:?}", p.invalid_reasons);
+    server.stop().await.expect("clean stop");
+}
+
+/// SessionEnded reports the safe state the bridge acknowledged, or says it is
+/// unknown and why: the reviewer saw 200 kPa ×4 reported while the bridge's
+/// watchdog had set 0 Pa (after a disconnect) or kept the old pressures (after a stall).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnect_and_a_stall() {
+    let (mock, server, c) = external("safe-as-is").await;
+    // A disconnect: the session ends, the bridge cannot be told, its watchdog goes safe.
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "unplug").await.expect("opens");
+    converge(&mut s, 5, 15, |t| !t.held).await;
+    mock.control(Control::Disconnect(1.5));
+    let e = until_event(&mut s, 10, true, ended).await;
+    assert!(!e.safe_state_acknowledged && e.safe_pressures_pa.is_empty(), "{e:?}");
+    assert!(e.safe_state_detail.starts_with("unknown") && e.safe_state_detail.contains("watchdog"), "{e:?}");
+    // What the bridge really did: the watchdog's safe outputs (0 Pa).
+    until_snapshot(&mock, |m| m.watchdog_tripped && m.outputs == [0; 4]).await;
+    // Back again; a stall: the bridge answers nothing, and keeps its outputs.
+    eventually(15, || {
+        let mut c = c.clone();
+        async move { c.get_pose("arm").await.ok() }
+    })
+    .await;
+    let mut s = eventually(10, || {
+        let c = c.clone();
+        async move { c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "stall").await.ok() }
+    })
+    .await;
+    converge(&mut s, 5, 15, |t| !t.held).await;
+    mock.control(Control::SetFaults(Faults { stalled: true, ..Default::default() }));
+    let e = until_event(&mut s, 10, true, ended).await;
+    assert!(!e.safe_state_acknowledged && e.safe_state_detail.contains("stalled one keeps"), "{e:?}");
+    mock.control(Control::SetFaults(Faults::default()));
     server.stop().await.expect("clean stop");
 }

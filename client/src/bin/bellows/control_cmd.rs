@@ -181,7 +181,10 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
         }
         ControlCommand::Stop(a) => {
             let r = c.stop_control(&a.joint).await?;
-            println!("{} safe state {:?} Pa", if r.session_ended { "session ended;" } else { "no session;" }, r.safe_pressures_pa);
+            let kpa: Vec<String> = r.safe_pressures_pa.iter().map(|p| format!("{:.1}", p / 1e3)).collect();
+            let state =
+                if r.safe_state_acknowledged { format!("[{}] kPa, acknowledged", kpa.join(", ")) } else { r.safe_state_detail.clone() };
+            println!("{} safe state {state}", if r.session_ended { "session ended;" } else { "no session;" });
             Ok(())
         }
         ControlCommand::Hold(a) => {
@@ -230,7 +233,13 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
                         );
                     }
                     Ok(Ok(Some(pb::control_response::Event::Ended(e)))) => {
-                        println!("ended: {} ({}); safe state {:?} Pa", e.reason().as_str_name(), e.detail, e.safe_pressures_pa);
+                        let state = if e.safe_state_acknowledged {
+                            let kpa: Vec<String> = e.safe_pressures_pa.iter().map(|p| format!("{:.1}", p / 1e3)).collect();
+                            format!("[{}] kPa, acknowledged", kpa.join(", "))
+                        } else {
+                            e.safe_state_detail.clone()
+                        };
+                        println!("ended: {} ({}); safe state {state}", e.reason().as_str_name(), e.detail);
                         if let Some(t) = e.timing {
                             println!(
                                 "timing: {} ticks, {} overruns, jitter p50 {} µs p99 {} µs, sample→command p50 {} µs p99 {} µs",
