@@ -57,9 +57,60 @@ pub enum ClientError {
     },
 }
 
+/// Every message down an error's source chain, joined: tonic's own Display
+/// of a transport error is only "transport error".
+fn chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut src = e.source();
+    while let Some(s) = src {
+        let m = s.to_string();
+        if !out.ends_with(&m) {
+            out.push_str(": ");
+            out.push_str(&m);
+        }
+        src = s.source();
+    }
+    out
+}
+
+/// A connection failure in words: what failed, and what to do.
+fn explain_transport(e: &(dyn std::error::Error + 'static), with_ca: bool) -> String {
+    let c = chain(e);
+    let hint = if c.contains("HTTPS without TLS enabled") {
+        "an https:// address needs --tls-ca, the CA that signed the server's certificate"
+    } else if c.contains("UnknownIssuer") || c.contains("unknown issuer") || c.contains("BadSignature") {
+        if with_ca {
+            "the server's TLS certificate is not signed by the CA given with --tls-ca"
+        } else {
+            "the server's TLS certificate is not signed by a CA this machine trusts: pass its CA with --tls-ca"
+        }
+    } else if c.contains("NotValidForName") || c.contains("not valid for name") {
+        "the server's TLS certificate is not issued for the name in the address: connect by the name it was issued for"
+    } else if c.contains("Expired") || c.contains("expired") {
+        "the server's TLS certificate has expired"
+    } else if c.contains("InvalidContentType") || c.contains("corrupt message") || c.contains("wrong version number") {
+        "the server does not speak TLS here: use an http:// address"
+    } else if c.contains("onnection refused") {
+        "nothing listens there: is bellowsd running?"
+    } else if c.contains("h2 protocol error") || c.contains("connection closed") || c.contains("broken pipe") || c.contains("reset") {
+        "the server closed the connection: if it serves TLS, use an https:// address (with --tls-ca)"
+    } else {
+        ""
+    };
+    if hint.is_empty() { c } else { format!("{hint} ({c})") }
+}
+
 impl From<Status> for ClientError {
     fn from(s: Status) -> Self {
         let m = s.message().to_string();
+        // A call whose connection failed (plain text to a TLS port, a server
+        // that died mid-stream) is the server being unavailable, not "Unknown".
+        // Statuses from the server carry no source; these were made here from a local error.
+        if matches!(s.code(), Code::Unknown | Code::Internal)
+            && let Some(src) = std::error::Error::source(&s)
+        {
+            return ClientError::Unavailable(explain_transport(src, false));
+        }
         match s.code() {
             Code::Unavailable => ClientError::Unavailable(m),
             Code::Unauthenticated => ClientError::Unauthenticated(m),
@@ -353,7 +404,7 @@ impl Client {
             .tcp_nodelay(true)
             .connect()
             .await
-            .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {e}")))?;
+            .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {}", explain_transport(&e, opts.tls_ca_pem.is_some()))))?;
         let interceptor = TokenInterceptor { header };
         let joints = JointServiceClient::with_interceptor(channel.clone(), interceptor.clone());
         Ok(Client { joints, channel, interceptor })

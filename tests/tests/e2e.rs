@@ -424,6 +424,28 @@ async fn tls_with_a_certificate_made_in_the_test() {
         Err(_) => {}
         Ok(mut pc) => assert!(pc.list_joints().await.is_err(), "plaintext must not work against TLS"),
     }
+    // The CLI: plain text to the TLS port is "unavailable" (exit 3), and a
+    // TLS failure says what failed.
+    let bin = bellows_e2e::workspace_bin("bellows").expect("the bellows binary is built beside the tests");
+    let cli = |args: &[&str]| std::process::Command::new(&bin).args(args).output().expect("runs");
+    let plain = cli(&["--server", &server.url(), "joints"]);
+    let says = |o: &std::process::Output, what: &str| {
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert_eq!(o.status.code(), Some(3), "{err}");
+        assert!(err.contains(what), "expected {what:?} in: {err}");
+    };
+    says(&plain, "use an https:// address");
+    let other = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("another certificate");
+    std::fs::write(dir.join("other.pem"), other.cert.pem()).expect("write");
+    let ca = dir.join("cert.pem");
+    let other_ca = dir.join("other.pem");
+    let wrong_ca = cli(&["--server", &url, "--tls-ca", other_ca.to_str().expect("utf-8"), "joints"]);
+    says(&wrong_ca, "not signed by the CA given with --tls-ca");
+    let ip_url = format!("https://127.0.0.1:{}", server.addr.port());
+    let wrong_name = cli(&["--server", &ip_url, "--tls-ca", ca.to_str().expect("utf-8"), "joints"]);
+    says(&wrong_name, "not issued for the name in the address");
+    let no_ca = cli(&["--server", &url, "joints"]);
+    says(&no_ca, "needs --tls-ca");
     server.stop().await.expect("clean shutdown");
 }
 
@@ -594,4 +616,42 @@ async fn bad_tls_files_are_reported_before_the_database_is_opened() {
     let e = tokio::time::timeout(Duration::from_secs(10), server.task).await.expect("returns").expect("no panic").unwrap_err();
     assert!(e.to_string().contains("TLS") && e.to_string().contains("certificate"), "{e}");
     assert!(!db.exists() && !dir.join("bellows.db.lock").exists(), "the database was touched before TLS was checked");
+}
+
+/// ListRuns stays under the message limit however large its runs are: 300
+/// runs of the longest label and notes allowed (about 6 MB in all) come back
+/// in pages cut by size, each of which a default client decodes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn list_runs_pages_by_bytes_so_maximal_runs_never_exceed_the_message_limit() {
+    let (server, c) = serving(Config::default_mock()).await;
+    let mut runs = c.runs();
+    // Four-byte characters: 256 of them is the longest label, 1 KiB.
+    let label = "𝄞".repeat(bellows_server::limits::LABEL_MAX_CHARS);
+    let notes = "n".repeat(bellows_server::limits::NOTES_MAX_BYTES);
+    for _ in 0..300 {
+        let r = runs
+            .start_run(pb::StartRunRequest { joint: "joint0".into(), label: label.clone(), notes: notes.clone() })
+            .await
+            .expect("a maximal run starts")
+            .into_inner();
+        runs.stop_run(pb::StopRunRequest { run_id: r.run.expect("run").run_id }).await.expect("stops");
+    }
+    let (mut seen, mut pages, mut token) = (0, 0, String::new());
+    loop {
+        let page = runs
+            .list_runs(pb::ListRunsRequest { page_size: 1000, page_token: token.clone(), ..Default::default() })
+            .await
+            .expect("every page decodes under the default 4 MiB limit")
+            .into_inner();
+        assert!(prost::Message::encoded_len(&page) < 4 * 1024 * 1024);
+        seen += page.runs.len();
+        pages += 1;
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(seen, 300);
+    assert!(pages >= 2, "300 runs of ~17 KiB cannot fit one 3 MiB page");
+    server.stop().await.expect("clean stop");
 }

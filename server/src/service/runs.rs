@@ -25,6 +25,12 @@ pub struct RunApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
 }
 
+/// Most bytes of runs in one ListRuns response: under gRPC's default 4 MiB
+/// message limit with room to spare, whatever the page size. A run is at most
+/// about 20 KiB (label 256 characters, notes 16 KiB, the configuration
+/// snapshot), so a page is never empty.
+const LIST_BYTES: usize = 3 * 1024 * 1024;
+
 /// Samples per ReadRun message.
 const READ_BATCH: usize = 500;
 
@@ -249,9 +255,26 @@ impl RunService for RunApi {
             to_us: us(&req.start_before),
         };
         let runs = self.store.list_runs(&filter, size, before).await.map_err(ServerError::from)?;
-        let next =
-            if runs.len() as i64 == size { runs.last().map(|r| format!("before:{}", r.run_id)).unwrap_or_default() } else { String::new() };
-        Ok(Response::new(pb::ListRunsResponse { runs: runs.iter().map(run_to_proto).collect(), next_page_token: next }))
+        // Bounded in bytes as well as in count: a page stops before the run
+        // that would take it past LIST_BYTES, and the next page starts there.
+        let mut out = Vec::with_capacity(runs.len());
+        let mut bytes = 0usize;
+        for r in &runs {
+            let p = run_to_proto(r);
+            let len = prost::Message::encoded_len(&p) + 8;
+            if !out.is_empty() && bytes + len > LIST_BYTES {
+                break;
+            }
+            bytes += len;
+            out.push(p);
+        }
+        let cut = out.len() < runs.len();
+        let next = if cut || runs.len() as i64 == size {
+            out.last().map(|r| format!("before:{}", r.run_id)).unwrap_or_default()
+        } else {
+            String::new()
+        };
+        Ok(Response::new(pb::ListRunsResponse { runs: out, next_page_token: next }))
     }
 
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]

@@ -78,3 +78,36 @@ async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
     let r = runs.get_run(pb::GetRunRequest { run_id: run.run_id }).await.expect("exists").into_inner().run.expect("run");
     assert_eq!(r.state, pb::RunState::Interrupted as i32);
 }
+
+/// Two bellowsd processes on one database: the second exits at once with an
+/// error that names the first's PID, and the first's live run is untouched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_bellowsd_on_the_same_database_exits_naming_the_first() {
+    let (dir, port) = scratch("two-servers");
+    let db = dir.join("bellows.db");
+    let first = spawn(&db, port);
+    let c = connect(port).await;
+    let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+    let run = runs
+        .start_run(pb::StartRunRequest { joint: "joint0".into(), label: "live".into(), notes: String::new() })
+        .await
+        .expect("starts")
+        .into_inner()
+        .run
+        .expect("run");
+    let (_, other_port) = scratch("two-servers-b");
+    let second = Command::new(env!("CARGO_BIN_EXE_bellowsd"))
+        .args(["--listen", &format!("127.0.0.1:{other_port}"), "--db"])
+        .arg(&db)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("runs");
+    assert!(!second.status.success(), "a second server on one database must not start");
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(err.contains(&format!("process {}", first.0.id())) && err.contains("in use by another bellowsd"), "{err}");
+    // The first server's run is still live and stops normally.
+    let got = runs.get_run(pb::GetRunRequest { run_id: run.run_id }).await.expect("reads").into_inner().run.expect("run");
+    assert_eq!(got.state(), pb::RunState::Running);
+    runs.stop_run(pb::StopRunRequest { run_id: run.run_id }).await.expect("stops");
+    drop(first);
+}

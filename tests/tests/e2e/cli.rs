@@ -142,3 +142,34 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
     assert!(cfg["channels"].as_array().expect("channels").iter().all(|ch| ch["idrive"] == 3), "{cfg}");
     server.stop().await.expect("clean stop");
 }
+
+/// A server that dies in the middle of a capture: the CLI exits 3
+/// (unavailable), as for any server it cannot reach, not 1.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_dying_mid_capture_exits_3() {
+    let dir = temp_dir("dies");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
+    let bellowsd = bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests");
+    let mut server = Command::new(bellowsd)
+        .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
+        .arg(dir.join("bellows.db"))
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("bellowsd starts");
+    let url = format!("http://127.0.0.1:{port}");
+    let mut c = client(&url).await;
+    first_pose(&mut c, "joint0").await;
+    let capture = Command::new(bellows_e2e::workspace_bin("bellows").expect("bellows"))
+        .args(["--server", &url, "calib", "capture", "--duration", "60", "--json"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("capture starts");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    server.kill().expect("SIGKILL");
+    let _ = server.wait();
+    let out = tokio::task::spawn_blocking(move || capture.wait_with_output()).await.expect("joins").expect("waits");
+    assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
+}
