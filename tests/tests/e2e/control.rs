@@ -376,3 +376,53 @@ async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnec
     mock.control(Control::SetFaults(Faults::default()));
     server.stop().await.expect("clean stop");
 }
+
+/// A pose the joint cannot take is a sensor fault to the controller, whatever
+/// the calibration: this one passes the upload checks (over its own input
+/// range it is the model's), but its range lies above what the joint's coils
+/// give, so at run time it extrapolates to bends past the joint's ±90° + 5°.
+/// The session holds, then goes safe.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_controller() {
+    let (mock, server, mut c) = external("invalid-pose").await;
+    let g = bellows_model::geometry::JointGeometry::default();
+    let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
+    let mut doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], Default::default(), Default::default());
+    for p in [&mut doc.proximal.u, &mut doc.proximal.v] {
+        for r in &mut p.input_ranges_h {
+            (r.min, r.max) = (r.min * 1.5, r.max * 1.5);
+        }
+    }
+    let json = serde_json::to_string(&doc).expect("json");
+    let info = c
+        .calibrations()
+        .upload_calibration(pb::UploadCalibrationRequest { joint: "arm".into(), document_json: json })
+        .await
+        .expect("plausible enough to store")
+        .into_inner()
+        .info
+        .expect("info");
+    c.calibrations()
+        .activate_calibration(pb::ActivateCalibrationRequest { joint: "arm".into(), version: info.version, force: false })
+        .await
+        .expect("activates");
+    let p = eventually(5, || {
+        let mut c = c.clone();
+        async move { c.get_pose("arm").await.ok().filter(|p| p.calibration_version == "1") }
+    })
+    .await;
+    assert!(!p.valid && p.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.1)), "invalid").await.expect("opens");
+    let mut held = false;
+    let e = until_event(&mut s, 5, true, |ev| {
+        if let Some(t) = tick(ev) {
+            held |= t.held && t.flags.contains(&(pb::ControlFlag::SensorError as i32));
+        }
+        ended(ev)
+    })
+    .await;
+    assert!(held, "the controller must hold on an invalid pose, not act on it");
+    assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");
+    until_snapshot(&mock, |m| m.outputs == base_counts()).await;
+    server.stop().await.expect("clean stop");
+}
