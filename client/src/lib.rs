@@ -399,12 +399,10 @@ impl Client {
             ),
             None => None,
         };
-        let channel = endpoint
-            .connect_timeout(Duration::from_secs(3))
-            .tcp_nodelay(true)
-            .connect()
-            .await
-            .map_err(|e| ClientError::Unavailable(format!("cannot reach {addr}: {}", explain_transport(&e, opts.tls_ca_pem.is_some()))))?;
+        let channel =
+            endpoint.connect_timeout(Duration::from_secs(3)).tcp_nodelay(true).connect().await.map_err(|e| {
+                ClientError::Unavailable(format!("cannot reach {addr}: {}", explain_transport(&e, opts.tls_ca_pem.is_some())))
+            })?;
         let interceptor = TokenInterceptor { header };
         let joints = JointServiceClient::with_interceptor(channel.clone(), interceptor.clone());
         Ok(Client { joints, channel, interceptor })
