@@ -384,7 +384,7 @@ async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnec
 /// The session holds, then goes safe.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_controller() {
-    let (mock, server, mut c) = external("invalid-pose").await;
+    let (mock, server, c) = external("invalid-pose").await;
     let g = bellows_model::geometry::JointGeometry::default();
     let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
     let mut doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], Default::default(), Default::default());
