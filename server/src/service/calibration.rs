@@ -52,15 +52,16 @@ impl CalibrationApi {
         if import {
             let note = format!(
                 "imported from joint {:?} version {} (hash {})",
-                doc.joint,
+                crate::limits::clip(&doc.joint),
                 doc.version,
-                if doc.content_hash.is_empty() { "none" } else { &doc.content_hash }
+                if doc.content_hash.is_empty() { "none".to_string() } else { crate::limits::clip(&doc.content_hash) }
             );
             doc.provenance.notes = if doc.provenance.notes.is_empty() { note } else { format!("{}; {note}", doc.provenance.notes) };
         } else if !doc.joint.is_empty() && doc.joint != j.config.name {
             return Err(ServerError::InvalidArgument(format!(
                 "the document is for joint {:?}, not {:?}; use ImportCalibration to bring a calibration from another joint",
-                doc.joint, j.config.name
+                crate::limits::clip(&doc.joint),
+                j.config.name
             )));
         }
         let stored = store_document(&self.store, j, doc, who).await?;

@@ -236,7 +236,7 @@ impl RunService for RunApi {
                 None
             } else {
                 Some(req.page_token.strip_prefix("before:").and_then(|t| t.parse::<i64>().ok()).ok_or_else(|| {
-                    ServerError::InvalidArgument(format!("page_token {:?} is not one this server issued", req.page_token))
+                    ServerError::InvalidArgument(format!("page_token {:?} is not one this server issued", crate::limits::clip(&req.page_token)))
                 })?)
             };
         let state = match pb::RunState::try_from(req.state) {
