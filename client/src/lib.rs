@@ -17,6 +17,8 @@
 //! # Ok(()) }
 //! ```
 
+pub mod export;
+
 use std::time::{Duration, SystemTime};
 
 use bellows_proto::v1 as pb;

@@ -270,6 +270,7 @@ pub struct Link {
     counters: Arc<LinkCounters>,
     epoch: Instant,
     watchdog_timeout: Duration,
+    acknowledged: watch::Receiver<Option<[u16; 4]>>,
 }
 
 impl Link {
@@ -285,7 +286,9 @@ impl Link {
         let counters = Arc::new(LinkCounters::default());
         let epoch = Instant::now();
         let watchdog_timeout = config.watchdog_timeout;
+        let (ack_tx, acknowledged) = watch::channel(None);
         let task = LinkTask {
+            acknowledged: ack_tx,
             config,
             commands: cmd_rx,
             samples: sample_tx.clone(),
@@ -300,7 +303,7 @@ impl Link {
             tx_seq: 0,
         };
         tokio::spawn(task.run());
-        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout })
+        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout, acknowledged })
     }
 
     /// A receiver of every sample from now on.
@@ -326,6 +329,13 @@ impl Link {
     /// Counters.
     pub fn counters(&self) -> CountersSnapshot {
         self.counters.snapshot()
+    }
+
+    /// The DAC counts the bridge last acknowledged on this connection; `None`
+    /// before the first acknowledgement, and from the moment a connection is
+    /// lost (the bridge's watchdog may have acted since).
+    pub fn acknowledged_counts(&self) -> Option<[u16; 4]> {
+        *self.acknowledged.borrow()
     }
 
     /// The bridge's output watchdog timeout this link configures.
@@ -407,6 +417,8 @@ struct LinkTask {
     connection: u64,
     /// The next frame sequence number, carried across connections.
     tx_seq: u16,
+    /// DAC counts the bridge acknowledged on this connection.
+    acknowledged: watch::Sender<Option<[u16; 4]>>,
 }
 
 /// How a session ended without an error.
@@ -526,6 +538,8 @@ impl LinkTask {
             },
         };
         let result = self.drive(&mut conn).await;
+        // Whatever the outputs were, they are unknown once the connection is gone.
+        self.acknowledged.send_replace(None);
         self.link_seq = conn.sink.link_seq;
         self.tx_seq = conn.tx_seq.wrapping_add(1000);
         if result.is_err() {
@@ -575,8 +589,11 @@ impl LinkTask {
                     // Leave the joint safe: outputs to the safe state, streaming off. Wait for
                     // the acknowledgement: bytes still in the pty or USB buffer when the port
                     // closes can be discarded, and this command must not be.
-                    if let Err(e) = conn.request(&HostMessage::SetOutputs { counts: safe }, "safe outputs").await {
-                        warn!(port = %conn.path, error = %e, "could not confirm the safe state; the bridge watchdog will apply it");
+                    match conn.request(&HostMessage::SetOutputs { counts: safe }, "safe outputs").await {
+                        Ok(_) => {
+                            self.acknowledged.send_replace(Some(safe));
+                        }
+                        Err(e) => warn!(port = %conn.path, error = %e, "could not confirm the safe state; the bridge watchdog will apply it"),
                     }
                     let _ = conn.request(&HostMessage::StopStream, "stop stream").await;
                     return Ok(SessionEnd::Cancelled);
@@ -600,6 +617,9 @@ impl LinkTask {
                             .request(&HostMessage::SetOutputs { counts }, "set outputs")
                             .await
                             .map(|_| OutputsWritten { counts, written: conn.last_write });
+                        if r.is_ok() {
+                            self.acknowledged.send_replace(Some(counts));
+                        }
                         let failed = r.is_err();
                         let _ = reply.send(r);
                         if failed {

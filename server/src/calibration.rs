@@ -214,9 +214,11 @@ pub async fn run_samples(store: &Store, run_id: i64, from_us: i64, to_us: i64) -
         if blocks.is_empty() {
             break;
         }
-        for (first, data) in blocks {
+        for (first, format, data) in blocks {
             after = first;
-            out.extend(decode_block(&data).filter(|r| r.acquired_us >= from_us && r.acquired_us < to_us).filter_map(|r| sample(&r)));
+            out.extend(
+                decode_block(&data, format).filter(|r| r.acquired_us >= from_us && r.acquired_us < to_us).filter_map(|r| sample(&r)),
+            );
         }
     }
     Ok(out)

@@ -231,17 +231,29 @@ pub fn logged_pose(
         .iter()
         .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
         .collect();
-    let model_default = calibration == "model-default";
+    use crate::store::record::pose_flags as pf;
+    // Format 2 records say how the pipeline judged them; older ones are judged again here.
+    let known = r.pose_flags & pf::UNKNOWN == 0;
+    let recorded_version;
+    let (calibration, model_default) = if known {
+        recorded_version = if r.calibration_version == 0 { "model-default".to_string() } else { r.calibration_version.to_string() };
+        (recorded_version.as_str(), r.pose_flags & pf::MODEL_DEFAULT_CALIBRATION != 0)
+    } else {
+        (calibration, calibration == "model-default")
+    };
+    let held = known && r.pose_flags & pf::HELD != 0;
+    let outside = known && r.pose_flags & pf::OUTSIDE_CALIBRATED_RANGE != 0;
     let mut invalid_reasons: Vec<String> =
         r.quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
     invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(pose));
+    let valid = invalid_reasons.is_empty() && !held;
     let quality = pb::PoseQuality {
-        ok: r.quality.iter().all(|q| *q == 0) && !model_default && invalid_reasons.is_empty(),
+        ok: r.quality.iter().all(|q| *q == 0) && !model_default && !outside && valid,
         channel_flags: flags,
-        outside_calibrated_range: false,
+        outside_calibrated_range: outside,
         model_default_calibration: model_default,
-        held: false,
-        valid: invalid_reasons.is_empty(),
+        held,
+        valid,
         invalid_reasons,
     };
     pose_message(r.sequence, epoch, at, at, r.inductance_h.to_vec(), pose, arm_m.map(|a| pose.arm_tip_m(a)), calibration, quality)
@@ -329,4 +341,86 @@ pub fn control_from_proto(p: &pb::ControllerConfig, limit_pa: f64) -> Result<cra
     };
     s.validate(limit_pa)?;
     Ok(s)
+}
+
+/// What a run's samples need from the run to be turned into RunSamples.
+#[derive(Debug, Clone, Copy)]
+pub struct RunContext {
+    /// The run's start, µs since 1970 (for `t_s`).
+    pub started_us: i64,
+    /// The joint's cable length when it was recorded, metres.
+    pub h_m: f64,
+    /// The calibration version to name for records that do not carry one (format 1).
+    pub fallback_calibration: u32,
+}
+
+impl RunContext {
+    /// The context of `run`, with the geometry of its configuration snapshot
+    /// (the default geometry if the snapshot cannot be read).
+    pub fn of(run: &crate::store::Run) -> Self {
+        #[derive(serde::Deserialize)]
+        struct Snapshot {
+            geometry: bellows_model::geometry::JointGeometry,
+        }
+        let geometry = serde_json::from_str::<Snapshot>(&run.config_snapshot).map(|s| s.geometry).unwrap_or_default();
+        let fallback = serde_json::from_str::<Vec<String>>(&run.calibration_versions)
+            .ok()
+            .and_then(|v| v.last().and_then(|s| s.parse().ok()))
+            .unwrap_or(0);
+        RunContext { started_us: run.started_at_us, h_m: geometry.cable_length_m, fallback_calibration: fallback }
+    }
+}
+
+fn finite_or_empty<const N: usize>(v: [f64; N]) -> Vec<f64> {
+    if v.iter().all(|x| x.is_finite()) { v.to_vec() } else { vec![] }
+}
+
+/// Every column of a stored sample, computed once, here: the halves, the
+/// whole joint, the tip, the IMU's reading as a bend, the flags by name.
+pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> pb::RunSample {
+    use crate::store::record::pose_flags as pf;
+    let known = rec.pose_flags & pf::UNKNOWN == 0;
+    let pose = rec.pose(ctx.h_m);
+    let nan = f64::NAN;
+    let version = if known { rec.calibration_version } else { ctx.fallback_calibration };
+    let mut invalid_reasons: Vec<String> =
+        rec.quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
+    match &pose {
+        Some(p) => invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(p)),
+        None => invalid_reasons.push("no estimate".into()),
+    }
+    let flag = |bit: u16| known.then_some(rec.pose_flags & bit != 0);
+    let held = flag(pf::HELD);
+    pb::RunSample {
+        sequence: rec.sequence,
+        acquired_time_us: rec.acquired_us,
+        inductance_h: rec.inductance_h.to_vec(),
+        distal_u_rad: rec.bends_rad[0],
+        distal_v_rad: rec.bends_rad[1],
+        proximal_u_rad: rec.bends_rad[2],
+        proximal_v_rad: rec.bends_rad[3],
+        raw: if omit_raw { vec![] } else { rec.raw.to_vec() },
+        quality: if omit_raw { vec![] } else { rec.quality.iter().map(|q| u32::from(*q)).collect() },
+        status: u32::from(rec.status),
+        setpoint_u_rad: rec.setpoint_rad[0],
+        setpoint_v_rad: rec.setpoint_rad[1],
+        pressures_pa: finite_or_empty(rec.pressures_pa),
+        imu_quaternion: finite_or_empty(rec.imu),
+        t_s: (rec.acquired_us - ctx.started_us) as f64 * 1e-6,
+        frequency_hz: rec.frequency_hz.to_vec(),
+        overall_u_rad: pose.as_ref().map_or(nan, |p| p.overall.u_rad),
+        overall_v_rad: pose.as_ref().map_or(nan, |p| p.overall.v_rad),
+        tip_position_m: pose.as_ref().map(|p| p.tip_position_m().iter().copied().collect()).unwrap_or_default(),
+        lateral_displacement_x_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[0]),
+        lateral_displacement_y_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[1]),
+        calibration_version: if version == 0 { "model-default".into() } else { version.to_string() },
+        imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| vec![b.u_rad, b.v_rad]).unwrap_or_default(),
+        pressures_ack_pa: finite_or_empty(rec.pressures_ack_pa),
+        channel_flags: rec.quality.iter().map(|q| bellows_device::ldc1614::Quality(*q).names().join("|")).collect(),
+        valid: invalid_reasons.is_empty() && held != Some(true),
+        invalid_reasons,
+        held,
+        outside_calibrated_range: flag(pf::OUTSIDE_CALIBRATED_RANGE),
+        model_default_calibration: if known { Some(rec.pose_flags & pf::MODEL_DEFAULT_CALIBRATION != 0) } else { Some(version == 0) },
+    }
 }

@@ -260,6 +260,9 @@ impl JointRuntime {
             imu,
             feedback: feedback_tx,
             control_record: control.record.subscribe(),
+            control: Arc::clone(&control),
+            link: link.clone(),
+            regulators: config.regulators,
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -332,7 +335,8 @@ impl JointRuntime {
 }
 
 /// The IMU quaternion (x, y, z, w) read as one constant-curvature section, if finite.
-fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
+/// The IMU's orientation (x, y, z, w) read as one section, if it is a reading.
+pub fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
     // Every sample: only the tip axis is needed, not the twist.
     let r = crate::store::record::imu_rotation(q)?;
     bellows_model::kinematics::bend_from_axis(&(r * nalgebra::Vector3::z())).ok()
@@ -365,6 +369,12 @@ struct Pipeline {
     feedback: watch::Sender<Option<Feedback>>,
     /// Setpoint and pressures while controlled.
     control_record: watch::Receiver<Option<ControlRecord>>,
+    /// What was last commanded through this server, from any source.
+    control: Arc<JointControl>,
+    /// The link, for the outputs the bridge acknowledged.
+    link: Link,
+    /// Regulator scaling, to turn acknowledged DAC counts back into pascals.
+    regulators: bellows_device::regulator::RegulatorConfig,
 }
 
 impl Pipeline {
@@ -496,6 +506,23 @@ impl Pipeline {
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
             let control = *self.control_record.borrow();
             let b = estimate.as_ref().map(|e| [e.pose.distal.u_rad, e.pose.distal.v_rad, e.pose.proximal.u_rad, e.pose.proximal.v_rad]);
+            use crate::store::record::pose_flags as pf;
+            let any_flag = s.channels.iter().any(|c| !c.quality.is_ok());
+            let outside = estimate.as_ref().is_some_and(|e| !e.in_range);
+            let mut flags = 0;
+            for (on, bit) in [
+                (valid && !any_flag && !outside && !held && !cal.model_default, pf::OK),
+                // As PoseQuality.valid: nothing rejected, and not a held estimate.
+                (valid && !held, pf::VALID),
+                (held, pf::HELD),
+                (outside, pf::OUTSIDE_CALIBRATED_RANGE),
+                (cal.model_default, pf::MODEL_DEFAULT_CALIBRATION),
+                (estimate.is_some(), pf::ESTIMATED),
+            ] {
+                if on {
+                    flags |= bit;
+                }
+            }
             let rec = crate::store::record::SampleRecord {
                 sequence,
                 acquired_us: acquired.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0),
@@ -505,8 +532,14 @@ impl Pipeline {
                 inductance_h: l.map(|x| x.unwrap_or(f64::NAN)),
                 bends_rad: b.unwrap_or([f64::NAN; 4]),
                 setpoint_rad: control.map_or([f64::NAN; 2], |c| c.setpoint_rad),
-                pressures_pa: control.map_or([f64::NAN; 4], |c| c.pressures_pa),
+                // Commanded from any source (a session, open-loop pressures, a
+                // capture, the safe state), held until the next command.
+                pressures_pa: control.map(|c| c.pressures_pa).or_else(|| self.control.commanded()).unwrap_or([f64::NAN; 4]),
                 imu,
+                frequency_hz: [0, 1, 2, 3].map(|c| s.channels[c].frequency_hz.unwrap_or(f64::NAN)),
+                pressures_ack_pa: self.link.acknowledged_counts().map_or([f64::NAN; 4], |c| self.regulators.pressures_pa(c)),
+                calibration_version: cal.version_number(),
+                pose_flags: flags,
             };
             w.sample(run, rec, s.lost_before);
         }

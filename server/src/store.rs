@@ -451,7 +451,8 @@ impl Store {
     }
 
     /// Sample blocks of a run overlapping [from, to) µs, in order, a page at a time
-    /// (after `after_sequence`), so that a long run never sits in memory whole.
+    /// (after `after_sequence`), so that a long run never sits in memory whole:
+    /// (first sequence, record format, data).
     pub async fn read_blocks(
         &self,
         run_id: i64,
@@ -459,9 +460,9 @@ impl Store {
         to_us: i64,
         after_sequence: i64,
         limit: i64,
-    ) -> Result<Vec<(i64, Vec<u8>)>, StoreError> {
+    ) -> Result<Vec<(i64, i64, Vec<u8>)>, StoreError> {
         let rows = sqlx::query(
-            "SELECT first_sequence, data FROM sample_blocks WHERE run_id = ? AND t_last_us >= ? AND t_first_us < ? AND first_sequence > ? \
+            "SELECT first_sequence, format, data FROM sample_blocks WHERE run_id = ? AND t_last_us >= ? AND t_first_us < ? AND first_sequence > ? \
              ORDER BY first_sequence LIMIT ?",
         )
         .bind(run_id)
@@ -471,7 +472,7 @@ impl Store {
         .bind(limit)
         .fetch_all(&self.pool)
         .await?;
-        rows.iter().map(|r| Ok((r.try_get("first_sequence")?, r.try_get("data")?))).collect()
+        rows.iter().map(|r| Ok((r.try_get("first_sequence")?, r.try_get("format")?, r.try_get("data")?))).collect()
     }
 
     /// Retention for one joint: deletes its runs (never a running one) that

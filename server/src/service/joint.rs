@@ -486,9 +486,9 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
             if blocks.is_empty() {
                 break;
             }
-            for (block_first, data) in blocks {
+            for (block_first, format, data) in blocks {
                 after = block_first;
-                for r in decode_block(&data).filter(|r| r.sequence >= first && r.sequence <= last) {
+                for r in decode_block(&data, format).filter(|r| r.sequence >= first && r.sequence <= last) {
                     let Some(pose) = r.pose(h) else { continue };
                     out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
                         &r,

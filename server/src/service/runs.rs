@@ -87,9 +87,9 @@ async fn summarise(store: &Store, run: &Run) -> Result<RunSummary, ServerError> 
         if blocks.is_empty() {
             break;
         }
-        for (first, data) in blocks {
+        for (first, format, data) in blocks {
             after = first;
-            for r in decode_block(&data) {
+            for r in decode_block(&data, format) {
                 let Some(pose) = r.pose(h) else { continue };
                 let [u, v] = r.setpoint_rad;
                 if u.is_finite() && v.is_finite() {
@@ -231,14 +231,13 @@ impl RunService for RunApi {
             n @ 1..=1000 => i64::from(n),
             n => return Err(ServerError::InvalidArgument(format!("page_size {n} must be 1 to 1000")).into()),
         };
-        let before =
-            if req.page_token.is_empty() {
-                None
-            } else {
-                Some(req.page_token.strip_prefix("before:").and_then(|t| t.parse::<i64>().ok()).ok_or_else(|| {
-                    ServerError::InvalidArgument(format!("page_token {:?} is not one this server issued", crate::limits::clip(&req.page_token)))
-                })?)
-            };
+        let before = if req.page_token.is_empty() {
+            None
+        } else {
+            Some(req.page_token.strip_prefix("before:").and_then(|t| t.parse::<i64>().ok()).ok_or_else(|| {
+                ServerError::InvalidArgument(format!("page_token {:?} is not one this server issued", crate::limits::clip(&req.page_token)))
+            })?)
+        };
         let state = match pb::RunState::try_from(req.state) {
             Ok(pb::RunState::Unspecified) => None,
             Ok(pb::RunState::Running) => Some(RunState::Running),
@@ -292,7 +291,8 @@ impl RunService for RunApi {
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn read_run(&self, r: Request<pb::ReadRunRequest>) -> Result<Response<Self::ReadRunStream>, Status> {
         let req = r.into_inner();
-        self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
+        let run = self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
+        let ctx = crate::convert::RunContext::of(&run);
         let from = us(&req.from_time).unwrap_or(i64::MIN);
         let to = us(&req.to_time).unwrap_or(i64::MAX);
         if from > to {
@@ -316,29 +316,14 @@ impl RunService for RunApi {
                 if blocks.is_empty() {
                     break;
                 }
-                for (first, data) in blocks {
+                for (first, format, data) in blocks {
                     after = first;
-                    for rec in decode_block(&data).filter(|r| r.acquired_us >= from && r.acquired_us < to) {
+                    for rec in decode_block(&data, format).filter(|r| r.acquired_us >= from && r.acquired_us < to) {
                         n += 1;
                         if !(n - 1).is_multiple_of(every) {
                             continue;
                         }
-                        batch.push(pb::RunSample {
-                            sequence: rec.sequence,
-                            acquired_time_us: rec.acquired_us,
-                            inductance_h: rec.inductance_h.to_vec(),
-                            distal_u_rad: rec.bends_rad[0],
-                            distal_v_rad: rec.bends_rad[1],
-                            proximal_u_rad: rec.bends_rad[2],
-                            proximal_v_rad: rec.bends_rad[3],
-                            raw: if req.omit_raw { vec![] } else { rec.raw.to_vec() },
-                            quality: if req.omit_raw { vec![] } else { rec.quality.iter().map(|q| u32::from(*q)).collect() },
-                            status: u32::from(rec.status),
-                            setpoint_u_rad: rec.setpoint_rad[0],
-                            setpoint_v_rad: rec.setpoint_rad[1],
-                            pressures_pa: if rec.pressures_pa.iter().all(|p| p.is_finite()) { rec.pressures_pa.to_vec() } else { vec![] },
-                            imu_quaternion: if rec.imu.iter().all(|q| q.is_finite()) { rec.imu.to_vec() } else { vec![] },
-                        });
+                        batch.push(crate::convert::run_sample(&rec, &ctx, req.omit_raw));
                         if batch.len() == READ_BATCH
                             && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()
                         {
@@ -392,9 +377,9 @@ impl RunService for RunApi {
             if blocks.is_empty() {
                 break;
             }
-            for (first, data) in blocks {
+            for (first, format, data) in blocks {
                 after = first;
-                for rec in decode_block(&data) {
+                for rec in decode_block(&data, format) {
                     let l = order.map(|c| rec.inductance_h[c.min(3)]);
                     let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
                     n += 1;

@@ -1,16 +1,60 @@
-//! The packed form of one sample in a block (format 1).
+//! The packed form of one sample in a block.
 //!
-//! Fixed 186 bytes, little-endian, in this order:
+//! **Format 2** (written now), fixed 256 bytes, little-endian, in this order:
 //! sequence u64, acquired_us i64, status u16, raw u32×4, quality u16×4,
 //! inductance_h f64×4, bends f64×4 (u_a, v_a, u_b, v_b), setpoint f64×2
-//! (u, v), pressures_pa f64×4, imu f64×4 (quaternion x, y, z, w).
-//! A value that does not exist (a flagged channel, no controller, no IMU)
-//! is NaN. Raw data is always kept, so any run can be re-estimated.
+//! (u, v), pressures_pa f64×4 (commanded), imu f64×4 (quaternion x, y, z, w),
+//! then frequency_hz f64×4, pressures_ack_pa f64×4 (acknowledged by the
+//! bridge), calibration_version u32 (0: the model default), pose_flags u16
+//! ([`pose_flags`]).
+//!
+//! **Format 1** (older runs) is the first 186 bytes of that; read, its new
+//! fields are absent (NaN, and [`pose_flags::UNKNOWN`]).
+//!
+//! A value that does not exist (a rejected channel, no command, no IMU) is
+//! NaN. Raw data is always kept, so any run can be re-estimated.
 
-/// Format number stored with each block.
-pub const FORMAT: i64 = 1;
-/// Bytes per record.
-pub const LEN: usize = 8 + 8 + 2 + 16 + 8 + 32 + 32 + 16 + 32 + 32;
+/// Format number written with each block.
+pub const FORMAT: i64 = 2;
+/// Bytes per record of format 1.
+pub const LEN_V1: usize = 8 + 8 + 2 + 16 + 8 + 32 + 32 + 16 + 32 + 32;
+/// Bytes per record of the format written now.
+pub const LEN: usize = LEN_V1 + 32 + 32 + 4 + 2;
+
+/// Bits of [`SampleRecord::pose_flags`]: the pose's quality as the pipeline judged it.
+pub mod pose_flags {
+    /// No flag of any kind (PoseQuality.ok).
+    pub const OK: u16 = 1 << 0;
+    /// The pose may be used (PoseQuality.valid).
+    pub const VALID: u16 = 1 << 1;
+    /// The estimate repeats the last good one (a channel could not be used).
+    pub const HELD: u16 = 1 << 2;
+    /// An input lay outside the calibrated range.
+    pub const OUTSIDE_CALIBRATED_RANGE: u16 = 1 << 3;
+    /// The joint ran on the model-generated calibration.
+    pub const MODEL_DEFAULT_CALIBRATION: u16 = 1 << 4;
+    /// The sample has an estimate at all (bends are meaningful).
+    pub const ESTIMATED: u16 = 1 << 5;
+    /// Recorded before the flags were (format 1): nothing is known.
+    pub const UNKNOWN: u16 = 1 << 15;
+
+    /// Names of the set flags, in bit order.
+    pub fn names(flags: u16) -> Vec<&'static str> {
+        [
+            (OK, "ok"),
+            (VALID, "valid"),
+            (HELD, "held"),
+            (OUTSIDE_CALIBRATED_RANGE, "outside_calibrated_range"),
+            (MODEL_DEFAULT_CALIBRATION, "model_default_calibration"),
+            (ESTIMATED, "estimated"),
+            (UNKNOWN, "unknown"),
+        ]
+        .into_iter()
+        .filter(|(bit, _)| flags & bit != 0)
+        .map(|(_, n)| n)
+        .collect()
+    }
+}
 
 /// One sample as stored.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,6 +79,14 @@ pub struct SampleRecord {
     pub pressures_pa: [f64; 4],
     /// IMU quaternion (x, y, z, w), when an IMU is attached.
     pub imu: [f64; 4],
+    /// Sensor frequencies, hertz (NaN when rejected).
+    pub frequency_hz: [f64; 4],
+    /// Pressures the bridge acknowledged, pascals (NaN when unknown).
+    pub pressures_ack_pa: [f64; 4],
+    /// The calibration version the estimate was made with (0: the model default).
+    pub calibration_version: u32,
+    /// [`pose_flags`].
+    pub pose_flags: u16,
 }
 
 impl SampleRecord {
@@ -45,14 +97,34 @@ impl SampleRecord {
         out.extend_from_slice(&self.status.to_le_bytes());
         self.raw.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes()));
         self.quality.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes()));
-        for group in [&self.inductance_h[..], &self.bends_rad[..], &self.setpoint_rad[..], &self.pressures_pa[..], &self.imu[..]] {
+        for group in [
+            &self.inductance_h[..],
+            &self.bends_rad[..],
+            &self.setpoint_rad[..],
+            &self.pressures_pa[..],
+            &self.imu[..],
+            &self.frequency_hz[..],
+            &self.pressures_ack_pa[..],
+        ] {
             group.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes()));
         }
+        out.extend_from_slice(&self.calibration_version.to_le_bytes());
+        out.extend_from_slice(&self.pose_flags.to_le_bytes());
     }
 
-    /// Decodes one record; `None` if `b` is not exactly [`LEN`] bytes.
+    /// Decodes one record of the format written now; `None` if `b` is not exactly [`LEN`] bytes.
     pub fn decode(b: &[u8]) -> Option<Self> {
-        if b.len() != LEN {
+        Self::decode_format(b, FORMAT)
+    }
+
+    /// Decodes one record of `format`; `None` for an unknown format or a wrong length.
+    pub fn decode_format(b: &[u8], format: i64) -> Option<Self> {
+        let expected = match format {
+            1 => LEN_V1,
+            2 => LEN,
+            _ => return None,
+        };
+        if b.len() != expected {
             return None;
         }
         let mut at = 0;
@@ -80,6 +152,12 @@ impl SampleRecord {
         let sp = f(2);
         let p = f(4);
         let imu = f(4);
+        let (freq, ack) = if format >= 2 { (f(4), f(4)) } else { (vec![f64::NAN; 4], vec![f64::NAN; 4]) };
+        let (calibration_version, pose_flags) = if format >= 2 {
+            (u32::from_le_bytes(take(4).try_into().unwrap_or([0; 4])), u16::from_le_bytes(take(2).try_into().unwrap_or([0; 2])))
+        } else {
+            (0, pose_flags::UNKNOWN)
+        };
         Some(SampleRecord {
             sequence,
             acquired_us,
@@ -91,6 +169,10 @@ impl SampleRecord {
             setpoint_rad: [sp[0], sp[1]],
             pressures_pa: [p[0], p[1], p[2], p[3]],
             imu: [imu[0], imu[1], imu[2], imu[3]],
+            frequency_hz: [freq[0], freq[1], freq[2], freq[3]],
+            pressures_ack_pa: [ack[0], ack[1], ack[2], ack[3]],
+            calibration_version,
+            pose_flags,
         })
     }
 }
@@ -123,9 +205,11 @@ impl SampleRecord {
     }
 }
 
-/// Splits a block's blob into records; a blob of the wrong size yields nothing past the damage.
-pub fn decode_block(data: &[u8]) -> impl Iterator<Item = SampleRecord> + '_ {
-    data.chunks_exact(LEN).filter_map(SampleRecord::decode)
+/// Splits a block's blob of `format` into records; a blob of the wrong size
+/// yields nothing past the damage, and an unknown format nothing at all.
+pub fn decode_block(data: &[u8], format: i64) -> impl Iterator<Item = SampleRecord> + '_ {
+    let len = if format == 1 { LEN_V1 } else { LEN };
+    data.chunks_exact(len).filter_map(move |b| SampleRecord::decode_format(b, format))
 }
 
 #[cfg(test)]
@@ -136,7 +220,11 @@ mod tests {
     proptest! {
         #[test]
         fn records_round_trip(seq in any::<u64>(), t in any::<i64>(), st in any::<u16>(), raw in any::<[u32; 4]>(), q in any::<[u16; 4]>(), l in any::<[f64; 4]>()) {
-            let r = SampleRecord { sequence: seq, acquired_us: t, status: st, raw, quality: q, inductance_h: l, bends_rad: [0.1, -0.2, f64::NAN, 0.0], setpoint_rad: [f64::NAN; 2], pressures_pa: [2e5; 4], imu: [0.0, 0.0, 0.0, 1.0] };
+            let r = SampleRecord {
+                sequence: seq, acquired_us: t, status: st, raw, quality: q, inductance_h: l, bends_rad: [0.1, -0.2, f64::NAN, 0.0],
+                setpoint_rad: [f64::NAN; 2], pressures_pa: [2e5; 4], imu: [0.0, 0.0, 0.0, 1.0], frequency_hz: [4.6e6, f64::NAN, 4.5e6, 4.4e6],
+                pressures_ack_pa: [f64::NAN; 4], calibration_version: 7, pose_flags: pose_flags::VALID | pose_flags::ESTIMATED,
+            };
             let mut b = Vec::new();
             r.encode(&mut b);
             prop_assert_eq!(b.len(), LEN);
@@ -148,8 +236,38 @@ mod tests {
     }
 
     #[test]
-    fn wrong_lengths_decode_to_nothing() {
+    fn wrong_lengths_and_unknown_formats_decode_to_nothing() {
         assert!(SampleRecord::decode(&[0u8; LEN - 1]).is_none());
-        assert_eq!(decode_block(&[0u8; LEN * 2 + 5]).count(), 2);
+        assert_eq!(decode_block(&[0u8; LEN * 2 + 5], FORMAT).count(), 2);
+        assert_eq!(decode_block(&[0u8; LEN * 2], 9).count(), 0);
+    }
+
+    #[test]
+    fn a_format_1_record_reads_with_its_new_fields_absent() {
+        let r = SampleRecord {
+            sequence: 5,
+            acquired_us: 10,
+            status: 0x4F,
+            raw: [1, 2, 3, 4],
+            quality: [0; 4],
+            inductance_h: [1.2e-5; 4],
+            bends_rad: [0.1; 4],
+            setpoint_rad: [f64::NAN; 2],
+            pressures_pa: [f64::NAN; 4],
+            imu: [f64::NAN; 4],
+            frequency_hz: [4.6e6; 4],
+            pressures_ack_pa: [2e5; 4],
+            calibration_version: 3,
+            pose_flags: pose_flags::OK,
+        };
+        let mut b = Vec::new();
+        r.encode(&mut b);
+        // A format-1 record is the first 186 bytes of a format-2 one.
+        let old: Vec<u8> = b[..LEN_V1].iter().chain(&b[..LEN_V1]).copied().collect();
+        let back: Vec<SampleRecord> = decode_block(&old, 1).collect();
+        assert_eq!(back.len(), 2);
+        assert_eq!((back[0].sequence, back[0].inductance_h), (5, [1.2e-5; 4]));
+        assert!(back[0].frequency_hz.iter().chain(&back[0].pressures_ack_pa).all(|x| x.is_nan()));
+        assert_eq!((back[0].calibration_version, back[0].pose_flags), (0, pose_flags::UNKNOWN));
     }
 }

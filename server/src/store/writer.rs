@@ -24,6 +24,9 @@ pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
 /// Records the writer may hold before the pipeline's hand-over fails.
 pub const QUEUE: usize = 65_536;
 
+// Samples are nearly every message: boxing them would allocate once per
+// sample to shrink the rare events and flushes.
+#[allow(clippy::large_enum_variant)]
 enum Msg {
     Sample(i64, SampleRecord, u64),
     Event(i64, i64, String, String),

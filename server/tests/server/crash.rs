@@ -59,9 +59,9 @@ async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
         if blocks.is_empty() {
             break;
         }
-        for (first, data) in blocks {
+        for (first, format, data) in blocks {
             after = first;
-            seqs.extend(decode_block(&data).map(|r| r.sequence));
+            seqs.extend(decode_block(&data, format).map(|r| r.sequence));
         }
     }
     let last = *seqs.last().expect("samples were committed");

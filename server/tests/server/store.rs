@@ -22,6 +22,10 @@ fn record(seq: u64) -> SampleRecord {
         setpoint_rad: [f64::NAN; 2],
         pressures_pa: [f64::NAN; 4],
         imu: [f64::NAN; 4],
+        frequency_hz: [4.6e6; 4],
+        pressures_ack_pa: [f64::NAN; 4],
+        calibration_version: 0,
+        pose_flags: bellows_server::store::record::pose_flags::VALID,
     }
 }
 
@@ -48,9 +52,9 @@ async fn record_flush_read_and_filter() {
         if blocks.is_empty() {
             break;
         }
-        for (first, data) in blocks {
+        for (first, format, data) in blocks {
             after = first;
-            seqs.extend(decode_block(&data).map(|r| r.sequence));
+            seqs.extend(decode_block(&data, format).map(|r| r.sequence));
         }
     }
     assert_eq!(seqs, (1..=1000).collect::<Vec<u64>>());

@@ -79,6 +79,16 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Run exports: a run built through the store's writer, exported through
+    /// bellowsd's ReadRun as CSV, JSON lines and Parquet, beside ReadRun alone.
+    Export {
+        /// Samples in the run.
+        #[arg(long, default_value_t = 600_000)]
+        samples: u64,
+        /// One JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Control loop timing through bellowsd: tick jitter, overruns, sample-to-command latency, with pose subscribers active.
     Control {
         /// Loop period, milliseconds (1 to 1000).
@@ -179,6 +189,7 @@ fn main() -> Result<()> {
         Cmd::Pty { run: RateRun { rate, seconds, json } } => pty(rate, seconds, json),
         Cmd::Stall { threads, seconds, json } => stall(threads, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
+        Cmd::Export { samples, json } => export(samples, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
     }
@@ -994,6 +1005,10 @@ fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
         setpoint_rad: [f64::NAN; 2],
         pressures_pa: [f64::NAN; 4],
         imu: [f64::NAN; 4],
+        frequency_hz: [4.42e6, 4.37e6, 4.50e6, 4.44e6],
+        pressures_ack_pa: [f64::NAN; 4],
+        calibration_version: 0,
+        pose_flags: bellows_server::store::record::pose_flags::VALID | bellows_server::store::record::pose_flags::ESTIMATED,
     }
 }
 
@@ -1019,6 +1034,70 @@ async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> 
     let r = store.get_run(run).await?;
     store.end_run(run, bellows_server::store::RunState::Completed).await?;
     Ok((r.sample_count as f64 / wall, r.writer_lost))
+}
+
+fn export(samples: u64, json_out: bool) -> Result<()> {
+    use bellows_client::export::{Exporter, Format};
+    use bellows_server::store::Store;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let dir = bellows_e2e::temp_dir("export-bench");
+    let report = rt.block_on(async {
+        let db = dir.join("export.db");
+        let store = Store::open(&db).await?;
+        // 100 000 samples/s: well inside what the writer sustains without loss on 2 cores.
+        let (_, lost) = feed(&store, 100_000f64.min(samples as f64), (samples as f64 / 100_000.0).max(1.0)).await?;
+        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the run");
+        let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
+        let stored = store.get_run(run).await?.sample_count as u64;
+        store.close().await;
+        let mut cfg = bellows_server::config::Config::default_mock();
+        cfg.db = db.clone();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        cfg.listen = addr;
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
+        let url = format!("http://{addr}");
+        let c = connect_when_up(&url, &Default::default()).await;
+        let mut runs = pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+        let mut rates = serde_json::Map::new();
+        let mut sizes = serde_json::Map::new();
+        for (name, format) in
+            [("read_only", None), ("csv", Some(Format::Csv)), ("parquet", Some(Format::Parquet)), ("jsonl", Some(Format::Jsonl))]
+        {
+            let path = dir.join(format!("run.{name}"));
+            let t0 = Instant::now();
+            let mut s = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
+            let mut n = 0u64;
+            let mut e = match format {
+                Some(f) => Some(Exporter::new(f, std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&path)?))?),
+                None => None,
+            };
+            while let Some(batch) = s.message().await? {
+                n += batch.samples.len() as u64;
+                if let Some(e) = e.as_mut() {
+                    for x in &batch.samples {
+                        e.push(x)?;
+                    }
+                }
+            }
+            if let Some(e) = e {
+                e.finish()?;
+                sizes.insert(format!("{name}_bytes_per_sample"), json!(std::fs::metadata(&path)?.len() as f64 / n as f64));
+            }
+            anyhow::ensure!(n == stored, "{name}: {n} of {stored} samples");
+            rates.insert(format!("{name}_samples_per_s"), json!(n as f64 / t0.elapsed().as_secs_f64()));
+        }
+        shutdown.cancel();
+        let _ = server.await;
+        let mut out = serde_json::Map::new();
+        out.insert("samples".into(), json!(stored));
+        out.extend(rates);
+        out.extend(sizes);
+        anyhow::Ok(serde_json::Value::Object(out))
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    print_report(&report, json_out)
 }
 
 fn ingest(samples: u64, json_out: bool) -> Result<()> {
@@ -1053,7 +1132,7 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
                     seq += 1;
                     sample(seq).encode(&mut data);
                 }
-                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, 1, ?)")
+                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, 2, ?)")
                     .bind(run)
                     .bind(first as i64)
                     .bind(seq as i64)

@@ -68,3 +68,19 @@ fn bad_arguments_are_refused_with_a_message() {
     let out = Command::new(env!("CARGO_BIN_EXE_bellows-bench")).args(["stall", "--seconds", "0"]).output().expect("runs");
     assert!(!out.status.success());
 }
+
+#[test]
+fn export_reports_each_format_beside_read_run_alone() {
+    let j = bench_json(&["export", "--samples", "20000"]);
+    assert!(j["samples"].as_u64().is_some_and(|n| n >= 19_000), "{j}");
+    for f in [
+        "read_only_samples_per_s",
+        "csv_samples_per_s",
+        "parquet_samples_per_s",
+        "jsonl_samples_per_s",
+        "csv_bytes_per_sample",
+        "parquet_bytes_per_sample",
+    ] {
+        positive(&j, f);
+    }
+}

@@ -173,3 +173,97 @@ async fn a_server_dying_mid_capture_exits_3() {
     let out = tokio::task::spawn_blocking(move || capture.wait_with_output()).await.expect("joins").expect("waits");
     assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// A Python with pyarrow, for reading the Parquet export as a user's pandas
+/// would: `BELLOWS_PYTHON` (CI makes a venv with pyarrow and sets it), or
+/// `python3` if it has pyarrow. Without one the check is skipped with a
+/// message, except under `CI=true`, where nothing may skip.
+fn python_with_pyarrow() -> Option<String> {
+    let candidates = std::env::var("BELLOWS_PYTHON").ok().into_iter().chain(["python3".to_string()]);
+    for py in candidates {
+        let ok = Command::new(&py).args(["-c", "import pyarrow"]).output().is_ok_and(|o| o.status.success());
+        if ok {
+            return Some(py);
+        }
+    }
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "CI=true: a Python with pyarrow is required (set BELLOWS_PYTHON; .ci/run makes one)"
+    );
+    eprintln!("skipping the pyarrow check: no Python with pyarrow (set BELLOWS_PYTHON to one, e.g. a venv with `pip install pyarrow`)");
+    None
+}
+
+/// A controlled run exported as CSV, JSON lines and Parquet: every column,
+/// the same rows in each, values where they exist and nothing (never 0)
+/// where they do not, and Parquet types that pyarrow reads without options.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_controlled_run_exports_every_column_in_csv_jsonl_and_parquet() {
+    let (server, _c) = serving(Config::default_mock()).await;
+    let url = server.url();
+    let hold = bellows(&url, &["control", "hold", "--v-deg", "5", "--seconds", "1"]);
+    assert!(hold.status.success(), "{}", String::from_utf8_lossy(&hold.stderr));
+    let runs = ok_json(&url, &["runs", "list", "--json"]);
+    let id = runs.as_array().expect("array").iter().find(|r| r["label"] == "bellows control hold").expect("the run")["run_id"]
+        .as_i64()
+        .expect("id")
+        .to_string();
+    let dir = temp_dir("export");
+    let path = |ext: &str| dir.join(format!("run.{ext}")).to_str().expect("utf-8").to_string();
+    for (format, ext) in [("csv", "csv"), ("jsonl", "jsonl"), ("parquet", "parquet")] {
+        let out = bellows(&url, &["runs", "export", &id, "--format", format, "--out", &path(ext)]);
+        assert!(out.status.success(), "{format}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let names: Vec<String> = bellows_client::export::columns().into_iter().map(|c| c.name).collect();
+    // CSV.
+    let csv = std::fs::read_to_string(path("csv")).expect("csv");
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    assert_eq!(header, names);
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.len() > 100, "{} rows", rows.len());
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let filled = |name: &str| rows.iter().filter(|r| !r[col(name)].is_empty()).count();
+    for name in
+        ["u_setpoint_rad", "p1_cmd_pa", "p4_ack_pa", "imu_qw", "u_imu_rad", "u_overall_rad", "tip_z_m", "ch0_frequency_hz", "t_s", "valid"]
+    {
+        assert!(filled(name) * 10 >= rows.len() * 9, "{name} is filled in only {} of {} rows", filled(name), rows.len());
+    }
+    assert!(rows.iter().all(|r| r[col("calibration_version")] == "model-default"));
+    assert!(rows.iter().all(|r| r[col("time")].ends_with('Z')));
+    // Commanded pressures are the controller's, not zeros.
+    assert!(rows.iter().any(|r| r[col("p1_cmd_pa")].parse::<f64>().is_ok_and(|p| p > 1e5)));
+    // JSON lines: the same rows and keys, null where the CSV is empty.
+    let jsonl = std::fs::read_to_string(path("jsonl")).expect("jsonl");
+    let objs: Vec<serde_json::Value> = jsonl.lines().map(|l| serde_json::from_str(l).expect("a JSON object")).collect();
+    assert_eq!(objs.len(), rows.len());
+    for (o, r) in objs.iter().zip(&rows) {
+        assert_eq!(o.as_object().expect("object").len(), names.len());
+        assert_eq!(o["held"].is_null(), r[col("held")].is_empty());
+    }
+    // Parquet, read as pandas would.
+    if let Some(py) = python_with_pyarrow() {
+        let script = "import json, sys, pyarrow.parquet as pq\nt = pq.read_table(sys.argv[1])\nprint(json.dumps({'rows': t.num_rows, 'types': {f.name: str(f.type) for f in t.schema}, 'null_setpoints': t.column('u_setpoint_rad').null_count}))";
+        let out = Command::new(&py).args(["-c", script, &path("parquet")]).output().expect("python runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let got: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON from python");
+        assert_eq!(got["rows"], rows.len());
+        let types = &got["types"];
+        assert_eq!(types.as_object().expect("types").len(), names.len());
+        for (name, ty) in [
+            ("time", "timestamp[us, tz=UTC]"),
+            ("t_s", "double"),
+            ("sequence", "uint64"),
+            ("ch0_quality", "uint16"),
+            ("ch0_raw", "uint32"),
+            ("ch0_flags", "string"),
+            ("valid", "bool"),
+            ("p1_ack_pa", "double"),
+        ] {
+            assert_eq!(types[name], ty, "{name}");
+        }
+        let empty_setpoints = rows.iter().filter(|r| r[col("u_setpoint_rad")].is_empty()).count();
+        assert_eq!(got["null_setpoints"], empty_setpoints, "absent values are null in Parquet as they are empty in CSV");
+    }
+    server.stop().await.expect("clean stop");
+}

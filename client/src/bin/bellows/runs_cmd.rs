@@ -100,6 +100,8 @@ pub enum ExportFormat {
     Csv,
     /// One JSON object per line.
     Jsonl,
+    /// Apache Parquet: typed columns, `time` as timestamp[us, UTC], nulls where absent.
+    Parquet,
 }
 
 #[derive(Debug, Args)]
@@ -256,80 +258,51 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 omit_raw: false,
             };
             let mut stream = runs.read_run(req).await?.into_inner();
-            if !json {
-                println!("{:>8} {:>18}  {:>9} {:>9} {:>9} {:>9}", "sequence", "acquired (µs)", "u_a (°)", "v_a (°)", "u_b (°)", "v_b (°)");
+            if json {
+                // The export's columns, one JSON object per line.
+                let mut e = bellows_client::export::Exporter::new(
+                    bellows_client::export::Format::Jsonl,
+                    std::io::BufWriter::new(std::io::stdout()),
+                )?;
+                while let Some(batch) = stream.message().await? {
+                    for s in &batch.samples {
+                        e.push(s)?;
+                    }
+                }
+                e.finish()?;
+                return Ok(());
             }
+            println!("{:>8} {:>18}  {:>9} {:>9} {:>9} {:>9}", "sequence", "acquired (µs)", "u_a (°)", "v_a (°)", "u_b (°)", "v_b (°)");
             while let Some(batch) = stream.message().await? {
                 for s in batch.samples {
-                    if json {
-                        println!(
-                            "{}",
-                            json!({"sequence": s.sequence, "acquired_time_us": s.acquired_time_us, "inductance_h": s.inductance_h,
-                                "distal_u_rad": s.distal_u_rad, "distal_v_rad": s.distal_v_rad, "proximal_u_rad": s.proximal_u_rad, "proximal_v_rad": s.proximal_v_rad,
-                                "raw": s.raw, "quality": s.quality, "status": s.status})
-                        );
-                    } else {
-                        println!(
-                            "{:>8} {:>18}  {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
-                            s.sequence,
-                            s.acquired_time_us,
-                            s.distal_u_rad.to_degrees(),
-                            s.distal_v_rad.to_degrees(),
-                            s.proximal_u_rad.to_degrees(),
-                            s.proximal_v_rad.to_degrees()
-                        );
-                    }
+                    println!(
+                        "{:>8} {:>18}  {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+                        s.sequence,
+                        s.acquired_time_us,
+                        s.distal_u_rad.to_degrees(),
+                        s.distal_v_rad.to_degrees(),
+                        s.proximal_u_rad.to_degrees(),
+                        s.proximal_v_rad.to_degrees()
+                    );
                 }
             }
         }
         RunsCommand::Export { run, format, out } => {
-            use std::io::Write;
+            use bellows_client::export::{Exporter, Format};
+            let format = match format {
+                ExportFormat::Csv => Format::Csv,
+                ExportFormat::Jsonl => Format::Jsonl,
+                ExportFormat::Parquet => Format::Parquet,
+            };
             let file = std::fs::File::create(&out).map_err(|e| ClientError::InvalidArgument(format!("{}: {e}", out.display())))?;
-            let mut w = std::io::BufWriter::new(file);
-            let io = |e: std::io::Error| ClientError::InvalidArgument(format!("writing {}: {e}", out.display()));
-            if matches!(format, ExportFormat::Csv) {
-                writeln!(
-                    w,
-                    "sequence,acquired_time_us,l1a_h,l2a_h,l3b_h,l4b_h,distal_u_rad,distal_v_rad,proximal_u_rad,proximal_v_rad,status,raw0,raw1,raw2,raw3,quality0,quality1,quality2,quality3"
-                )
-                .map_err(io)?;
-            }
+            let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
             let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
-            let mut n = 0u64;
             while let Some(batch) = stream.message().await? {
-                for s in batch.samples {
-                    n += 1;
-                    match format {
-                        ExportFormat::Csv => {
-                            let l: Vec<String> = s.inductance_h.iter().map(|x| x.to_string()).collect();
-                            let raw: Vec<String> = s.raw.iter().map(|x| x.to_string()).collect();
-                            let q: Vec<String> = s.quality.iter().map(|x| x.to_string()).collect();
-                            writeln!(
-                                w,
-                                "{},{},{},{},{},{},{},{},{},{}",
-                                s.sequence,
-                                s.acquired_time_us,
-                                l.join(","),
-                                s.distal_u_rad,
-                                s.distal_v_rad,
-                                s.proximal_u_rad,
-                                s.proximal_v_rad,
-                                s.status,
-                                raw.join(","),
-                                q.join(",")
-                            )
-                            .map_err(io)?;
-                        }
-                        ExportFormat::Jsonl => {
-                            let line = json!({"sequence": s.sequence, "acquired_time_us": s.acquired_time_us, "inductance_h": s.inductance_h,
-                                "distal_u_rad": s.distal_u_rad, "distal_v_rad": s.distal_v_rad, "proximal_u_rad": s.proximal_u_rad,
-                                "proximal_v_rad": s.proximal_v_rad, "status": s.status, "raw": s.raw, "quality": s.quality});
-                            writeln!(w, "{line}").map_err(io)?;
-                        }
-                    }
+                for s in &batch.samples {
+                    e.push(s)?;
                 }
             }
-            w.flush().map_err(io)?;
+            let n = e.finish()?;
             println!("{n} samples written to {}", out.display());
         }
         RunsCommand::Plot { run, out } => {
