@@ -307,7 +307,7 @@ mod tests {
     proptest! {
         #[test]
         fn no_setpoint_or_gain_ever_leaves_the_pressure_limits(
-            kp in 0.0f64..1e4, kd in 0.0f64..1e3, base in 0.0f64..0.41e6, pmax in 0.05e6f64..1e6,
+            kp in 0.0f64..=ControllerConfig::K_P_MAX_PER_S, kd in 0.0f64..=ControllerConfig::K_D_MAX, base in 0.0f64..0.41e6, pmax in 0.05e6f64..1e6,
             sp in proptest::collection::vec((-1e3f64..1e3, -1e3f64..1e3), 1..50),
             est in proptest::collection::vec(prop_oneof![any::<f64>(), -10.0f64..10.0], 100),
         ) {

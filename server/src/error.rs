@@ -59,7 +59,9 @@ impl From<ServerError> for Status {
                 Code::NotFound
             }
             ServerError::Store(crate::store::StoreError::InvalidArgument(_)) => Code::InvalidArgument,
-            ServerError::Store(crate::store::StoreError::NewerSchema { .. }) => Code::FailedPrecondition,
+            ServerError::Store(crate::store::StoreError::NewerSchema { .. } | crate::store::StoreError::Referenced { .. }) => {
+                Code::FailedPrecondition
+            }
             ServerError::Store(_) => Code::Internal,
         };
         if code == Code::Internal {

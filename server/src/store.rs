@@ -62,6 +62,16 @@ pub enum StoreError {
     /// No run with that id.
     #[error("no run {0}")]
     UnknownRun(i64),
+    /// A run that stored calibrations were made from.
+    #[error(
+        "run {run} is the data of {by}; deleting it would leave their provenance naming a run that is gone (force to delete it anyway)"
+    )]
+    Referenced {
+        /// The run.
+        run: i64,
+        /// The calibrations, in words.
+        by: String,
+    },
     /// A query argument is wrong.
     #[error("{0}")]
     InvalidArgument(String),
@@ -361,8 +371,10 @@ impl Store {
         config: &str,
     ) -> Result<i64, StoreError> {
         let versions = serde_json::to_string(&[calibration]).unwrap_or_else(|_| "[]".into());
+        // The id after the highest ever given, never a deleted run's (migration 5).
         let id = sqlx::query(
-            "INSERT INTO runs (joint, label, notes, started_by, started_at_us, state, calibration_versions, config_snapshot) VALUES (?, ?, ?, ?, ?, 'running', ?, ?)",
+            "INSERT INTO runs (run_id, joint, label, notes, started_by, started_at_us, state, calibration_versions, config_snapshot) \
+             VALUES ((SELECT id + 1 FROM run_id_high_water), ?, ?, ?, ?, ?, 'running', ?, ?)",
         )
         .bind(joint)
         .bind(label)
@@ -441,13 +453,42 @@ impl Store {
     }
 
     /// Deletes a run with its samples and events (not a running one).
-    pub async fn delete_run(&self, run_id: i64) -> Result<(), StoreError> {
+    pub async fn delete_run(&self, run_id: i64, force: bool) -> Result<(), StoreError> {
         let run = self.get_run(run_id).await?;
         if run.state == RunState::Running {
             return Err(StoreError::InvalidArgument(format!("run {run_id} is still running; stop it first")));
         }
+        let refs = self.calibrations_of_run(run_id).await?;
+        if !refs.is_empty() && !force {
+            let named: Vec<String> = refs
+                .iter()
+                .map(|(joint, v, role)| {
+                    format!("{joint} version {v} ({})", if role == "source" { "fitted on it" } else { "verified on it" })
+                })
+                .collect();
+            return Err(StoreError::Referenced { run: run_id, by: named.join(", ") });
+        }
         sqlx::query("DELETE FROM runs WHERE run_id = ?").bind(run_id).execute(&self.pool).await?;
         Ok(())
+    }
+
+    /// The calibrations whose provenance names `run_id`: (joint, version, "source" or "holdout").
+    pub async fn calibrations_of_run(&self, run_id: i64) -> Result<Vec<(String, u32, String)>, StoreError> {
+        let rows = sqlx::query("SELECT joint, version, role FROM calibration_runs WHERE run_id = ? ORDER BY joint, version, role")
+            .bind(run_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                let v: i64 = r.try_get("version")?;
+                Ok((r.try_get("joint")?, u32::try_from(v).unwrap_or(0), r.try_get("role")?))
+            })
+            .collect()
+    }
+
+    /// Whether run `run_id` exists.
+    pub async fn run_exists(&self, run_id: i64) -> Result<bool, StoreError> {
+        Ok(sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM runs WHERE run_id = ?").bind(run_id).fetch_one(&self.pool).await? > 0)
     }
 
     /// Sample blocks of a run overlapping [from, to) µs, in order, a page at a time
@@ -482,12 +523,14 @@ impl Store {
         let mut deleted = Vec::new();
         if let Some(age) = max_age_us {
             let cutoff = now_us() - age;
-            let ids: Vec<i64> =
-                sqlx::query_scalar("SELECT run_id FROM runs WHERE joint = ? AND state != 'running' AND started_at_us < ? ORDER BY run_id")
-                    .bind(joint)
-                    .bind(cutoff)
-                    .fetch_all(&self.pool)
-                    .await?;
+            let ids: Vec<i64> = sqlx::query_scalar(
+                "SELECT run_id FROM runs WHERE joint = ? AND state != 'running' AND started_at_us < ? \
+                     AND run_id NOT IN (SELECT run_id FROM calibration_runs) ORDER BY run_id",
+            )
+            .bind(joint)
+            .bind(cutoff)
+            .fetch_all(&self.pool)
+            .await?;
             for id in ids {
                 sqlx::query("DELETE FROM runs WHERE run_id = ? AND state != 'running'").bind(id).execute(&self.pool).await?;
                 deleted.push(id);
@@ -504,12 +547,14 @@ impl Store {
                 if used <= limit {
                     break;
                 }
-                let oldest: Option<i64> =
-                    sqlx::query_scalar("SELECT run_id FROM runs WHERE joint = ? AND state != 'running' ORDER BY run_id LIMIT 1")
-                        .bind(joint)
-                        .fetch_optional(&self.pool)
-                        .await?;
-                let Some(id) = oldest else { break }; // only a running run is left: keep it
+                let oldest: Option<i64> = sqlx::query_scalar(
+                    "SELECT run_id FROM runs WHERE joint = ? AND state != 'running' \
+                         AND run_id NOT IN (SELECT run_id FROM calibration_runs) ORDER BY run_id LIMIT 1",
+                )
+                .bind(joint)
+                .fetch_optional(&self.pool)
+                .await?;
+                let Some(id) = oldest else { break }; // only a running run, or runs calibrations need, are left: keep them
                 sqlx::query("DELETE FROM runs WHERE run_id = ?").bind(id).execute(&self.pool).await?;
                 deleted.push(id);
             }
@@ -570,6 +615,20 @@ impl Store {
         .bind(&doc)
         .execute(&mut *tx)
         .await?;
+        // The runs its provenance names, so that they are kept while it is.
+        for (role, path) in [("source", "$.provenance.source_runs"), ("holdout", "$.provenance.holdout_runs")] {
+            sqlx::query(
+                "INSERT OR IGNORE INTO calibration_runs (joint, version, run_id, role) \
+                 SELECT ?, ?, r.value, ? FROM json_each(?, ?) r WHERE r.type = 'integer'",
+            )
+            .bind(joint)
+            .bind(next)
+            .bind(role)
+            .bind(&doc)
+            .bind(path)
+            .execute(&mut *tx)
+            .await?;
+        }
         tx.commit().await?;
         Ok(StoredCalibration {
             joint: joint.into(),

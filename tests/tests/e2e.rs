@@ -527,7 +527,7 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
         .await
         .expect_err("reversed");
     assert_eq!(e.code(), Code::InvalidArgument);
-    runs.delete_run(pb::DeleteRunRequest { run_id: a.run_id }).await.expect("deletes");
+    runs.delete_run(pb::DeleteRunRequest { run_id: a.run_id, force: false }).await.expect("deletes");
     assert_eq!(runs.get_run(pb::GetRunRequest { run_id: a.run_id }).await.expect_err("gone").code(), Code::NotFound);
     server.stop().await.expect("clean shutdown");
 }

@@ -418,8 +418,8 @@ impl RunService for RunApi {
 
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn delete_run(&self, r: Request<pb::DeleteRunRequest>) -> Result<Response<pb::DeleteRunResponse>, Status> {
-        let id = r.get_ref().run_id;
-        self.store.delete_run(id).await.map_err(|e| match e {
+        let (id, force) = (r.get_ref().run_id, r.get_ref().force);
+        self.store.delete_run(id, force).await.map_err(|e| match e {
             crate::store::StoreError::InvalidArgument(m) => ServerError::FailedPrecondition(m),
             other => ServerError::from(other),
         })?;

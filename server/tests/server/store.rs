@@ -33,7 +33,7 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 4);
+    assert_eq!(store.schema_version().await.expect("version"), 5);
     let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
     let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
@@ -70,8 +70,8 @@ async fn record_flush_read_and_filter() {
     let bad = store.list_runs(&RunFilter { from_us: Some(10), to_us: Some(5), ..Default::default() }, 10, None).await;
     assert!(matches!(bad, Err(StoreError::InvalidArgument(m)) if m.contains("reversed")));
     assert!(matches!(store.get_run(999).await, Err(StoreError::UnknownRun(999))));
-    assert!(store.delete_run(a).await.is_err(), "a running run cannot be deleted");
-    store.delete_run(b).await.expect("deletes");
+    assert!(store.delete_run(a, false).await.is_err(), "a running run cannot be deleted");
+    store.delete_run(b, false).await.expect("deletes");
     assert!(matches!(store.get_run(b).await, Err(StoreError::UnknownRun(_))));
 }
 
@@ -119,7 +119,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 4 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 5 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -180,7 +180,7 @@ async fn migrating_an_existing_database_keeps_its_runs() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 4);
+    assert_eq!(store.schema_version().await.expect("version"), 5);
     let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
     assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
     // The new table is there, and what it stores cannot be changed.
@@ -285,4 +285,86 @@ async fn a_database_with_damaged_pages_is_refused_at_open_with_a_clear_message()
     assert!(matches!(e, StoreError::Corrupt { .. }), "{e}");
     let m = e.to_string();
     assert!(m.contains("integrity check") && m.contains("restore it from a backup"), "{m}");
+}
+
+/// Run ids are never reused, on a new database and on one migrated from
+/// schema 4 with data in it; and a run that a calibration was made from is
+/// kept (by delete unless forced, and by retention).
+#[tokio::test]
+async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
+    use bellows_server::store::MIGRATOR;
+    let path = temp_db("ids");
+    {
+        // A populated database as schema 4 left it: three runs with samples
+        // and an event, and a calibration fitted on run 2 and verified on run 3.
+        let opts = sqlx::sqlite::SqliteConnectOptions::new().filename(&path).create_if_missing(true).foreign_keys(true);
+        let pool = sqlx::SqlitePool::connect_with(opts).await.expect("pool");
+        let four = sqlx::migrate::Migrator {
+            migrations: std::borrow::Cow::Owned(MIGRATOR.migrations[..4].to_vec()),
+            ..sqlx::migrate::Migrator::DEFAULT
+        };
+        four.run(&pool).await.expect("schema 4");
+        for label in ["a", "b", "c"] {
+            sqlx::query("INSERT INTO runs (joint, label, started_by, started_at_us, ended_at_us, state, calibration_versions, config_snapshot) VALUES ('joint0', ?, 'ada', 5, 6, 'completed', '[]', '{}')")
+                .bind(label)
+                .execute(&pool)
+                .await
+                .expect("a run");
+        }
+        for run in 1..=3 {
+            let mut data = Vec::new();
+            record(1).encode(&mut data);
+            sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, 1, 1, 5, 5, 1, 2, ?)")
+                .bind(run)
+                .bind(data)
+                .execute(&pool)
+                .await
+                .expect("a block");
+            sqlx::query("INSERT INTO events (run_id, t_us, kind, detail) VALUES (?, 5, 'note', 'x')")
+                .bind(run)
+                .execute(&pool)
+                .await
+                .expect("event");
+        }
+        let doc = r#"{"provenance": {"source_runs": [2], "holdout_runs": [3]}}"#;
+        sqlx::query("INSERT INTO calibrations (joint, version, created_at_us, author, method, content_hash, document) VALUES ('joint0', 1, 5, 'ada', 'fit', 'h', ?)")
+            .bind(doc)
+            .execute(&pool)
+            .await
+            .expect("a calibration");
+        pool.close().await;
+    }
+    let store = Store::open(&path).await.expect("migrates");
+    assert_eq!(store.schema_version().await.expect("version"), 5);
+    // Nothing was lost in the migration.
+    let count = |sql: &'static str| {
+        let pool = store.pool().clone();
+        async move { sqlx::query_scalar::<_, i64>(sql).fetch_one(&pool).await.expect("count") }
+    };
+    assert_eq!(
+        (
+            count("SELECT COUNT(*) FROM runs").await,
+            count("SELECT COUNT(*) FROM sample_blocks").await,
+            count("SELECT COUNT(*) FROM events").await
+        ),
+        (3, 3, 3)
+    );
+    // Run 3 is the newest; a calibration was verified on it, so it is kept unless forced.
+    let e = store.delete_run(3, false).await.expect_err("a calibration's run");
+    assert!(matches!(&e, StoreError::Referenced { run: 3, by } if by.contains("joint0 version 1 (verified on it)")), "{e}");
+    store.delete_run(3, true).await.expect("forced");
+    // Its id is not given again.
+    let next = store.start_run("joint0", "d", "", "ada", "v", "{}").await.expect("run");
+    assert_eq!(next, 4, "the id of a deleted run must never be reused");
+    store.end_run(next, RunState::Completed).await.expect("ends");
+    store.delete_run(next, false).await.expect("an unreferenced run deletes");
+    assert_eq!(store.start_run("joint0", "e", "", "ada", "v", "{}").await.expect("run"), 5);
+    // A calibration stored now records its runs too.
+    let doc = r#"{"provenance": {"source_runs": [1], "holdout_runs": []}}"#.to_string();
+    store.insert_calibration("joint0", "ada", "fit", "h2", |_, _| doc.clone()).await.expect("stores");
+    assert_eq!(store.calibrations_of_run(1).await.expect("refs"), vec![("joint0".to_string(), 2, "source".to_string())]);
+    // Retention by age deletes what it may (nothing running, nothing a calibration needs).
+    let gone = store.apply_retention("joint0", Some(0), None).await.expect("retention");
+    assert!(!gone.contains(&1) && !gone.contains(&2), "retention deleted a calibration's run: {gone:?}");
+    assert!(store.run_exists(1).await.expect("exists") && store.run_exists(2).await.expect("exists"));
 }

@@ -267,3 +267,41 @@ async fn a_controlled_run_exports_every_column_in_csv_jsonl_and_parquet() {
     }
     server.stop().await.expect("clean stop");
 }
+
+/// A run a calibration was made from is not deleted unless forced; once it
+/// is, the calibration's provenance says "deleted run N" (the document is not
+/// rewritten, and the id is never given to another run). Version 0 is
+/// explained, not "not found".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn provenance_never_names_another_run_and_version_0_is_explained() {
+    let (server, _c) = serving(Config::default_mock()).await;
+    let url = server.url();
+    let run = ok_json(&url, &["runs", "start", "--joint", "joint0", "--label", "capture", "--json"])["run_id"].as_i64().expect("id");
+    assert!(bellows(&url, &["runs", "stop", &run.to_string()]).status.success());
+    let g = bellows_model::geometry::JointGeometry::default();
+    let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
+    let provenance = bellows_model::document::Provenance { method: "test".into(), source_runs: vec![run], ..Default::default() };
+    let doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], provenance, Default::default());
+    let file = temp_dir("provenance").join("cal.json");
+    std::fs::write(&file, serde_json::to_string(&doc).expect("json")).expect("write");
+    assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8")]).status.success());
+    let refused = bellows(&url, &["runs", "delete", &run.to_string()]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("joint0 version 1 (fitted on it)"), "{err}");
+    assert!(bellows(&url, &["runs", "delete", &run.to_string(), "--force"]).status.success());
+    let show = bellows(&url, &["calib", "show", "1"]);
+    assert!(
+        String::from_utf8_lossy(&show.stdout).contains(&format!("fitted on deleted run {run}")),
+        "{}",
+        String::from_utf8_lossy(&show.stdout)
+    );
+    let next = ok_json(&url, &["runs", "start", "--joint", "joint0", "--label", "after", "--json"])["run_id"].as_i64().expect("id");
+    assert!(next > run, "run {next} reuses an id");
+    for args in [&["calib", "show", "0"][..], &["calib", "plot", "0", "--out", "x.png"], &["calib", "export", "0"]] {
+        let cmd = args[1];
+        let out = bellows(&url, args);
+        assert_eq!(out.status.code(), Some(2), "calib {cmd} 0");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("generated from the joint's model"), "calib {cmd} 0");
+    }
+    server.stop().await.expect("clean stop");
+}

@@ -188,6 +188,31 @@ fn read(path: &PathBuf) -> Result<String, ClientError> {
     std::fs::read_to_string(path).map_err(|e| ClientError::InvalidArgument(format!("reading {}: {e}", path.display())))
 }
 
+/// Runs as a calibration's provenance names them: "run 6", or "deleted run 6"
+/// for one deleted since (documents are never rewritten).
+async fn runs_named(c: &bellows_client::Client, ids: &[i64]) -> Result<String, ClientError> {
+    let mut out = Vec::new();
+    for &id in ids {
+        match c.runs().get_run(pb::GetRunRequest { run_id: id }).await {
+            Ok(_) => out.push(format!("run {id}")),
+            Err(s) if s.code() == tonic::Code::NotFound => out.push(format!("deleted run {id}")),
+            Err(s) => return Err(s.into()),
+        }
+    }
+    Ok(if out.is_empty() { "none".into() } else { out.join(", ") })
+}
+
+/// Version 0 is not a stored document: say so rather than "no calibration version 0".
+fn stored_version(version: u32, what: &str) -> Result<(), ClientError> {
+    if version == 0 {
+        return Err(ClientError::InvalidArgument(format!(
+            "version 0 is the calibration generated from the joint's model, which has no stored document to {what}; \
+             {what} takes a stored version (1, 2, …: `bellows calib list`)"
+        )));
+    }
+    Ok(())
+}
+
 pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientError> {
     let c = server.connect().await?;
     let mut cal = c.calibrations();
@@ -203,7 +228,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
             }
             println!("{:>3} {:>7} {:>10} {:<12} {:<16} method", "", "version", "RMSE (°)", "author", "hash");
             println!(
-                "{:>3} {:>7} {:>10} {:<12} {:<16} generated from the joint's model",
+                "{:>3} {:>7} {:>10} {:<12} {:<16} generated from the joint's model (not stored: show, export and plot take 1, 2, …)",
                 if r.active_version == 0 { "*" } else { "" },
                 0,
                 "—",
@@ -224,6 +249,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
             }
         }
         CalibCommand::Show(a) => {
+            stored_version(a.version, "show")?;
             let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner();
             let i = r.info.unwrap_or_default();
             let doc: Option<CalibrationDocument> = serde_json::from_str(&r.document_json).ok();
@@ -238,7 +264,11 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
             println!("  hash     {}", i.content_hash);
             println!("  author   {}", i.author);
             println!("  method   {}", i.method);
-            println!("  runs     fitted on {:?}, verified on {:?}", i.source_runs, i.holdout_runs);
+            println!(
+                "  runs     fitted on {}; verified on {}",
+                runs_named(&c, &i.source_runs).await?,
+                runs_named(&c, &i.holdout_runs).await?
+            );
             if let Some(r) = i.holdout_orientation_rmse_deg {
                 println!("  RMSE     {r:.3}° on the verification data");
             }
@@ -257,6 +287,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
         CalibCommand::Upload(a) => store(&mut cal, a, false).await?,
         CalibCommand::Import(a) => store(&mut cal, a, true).await?,
         CalibCommand::Export(a) => {
+            stored_version(a.version, "export")?;
             let doc = cal
                 .export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version })
                 .await?
@@ -304,6 +335,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
         }
         CalibCommand::Capture(a) => capture(&mut cal, a).await?,
         CalibCommand::Plot(a) => {
+            stored_version(a.version, "plot")?;
             let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?.into_inner();
             let doc: CalibrationDocument = serde_json::from_str(&r.document_json).map_err(|e| ClientError::Other {
                 code: tonic::Code::Internal,

@@ -86,10 +86,14 @@ pub enum RunsCommand {
         #[arg(long)]
         out: std::path::PathBuf,
     },
-    /// Delete a run (admin).
+    /// Delete a run (admin). A run that stored calibrations were fitted or
+    /// verified on needs --force.
     Delete {
         /// Run id.
         run: i64,
+        /// Delete it even though calibrations were made from it.
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -349,8 +353,8 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 }
             }
         }
-        RunsCommand::Delete { run } => {
-            runs.delete_run(pb::DeleteRunRequest { run_id: run }).await?;
+        RunsCommand::Delete { run, force } => {
+            runs.delete_run(pb::DeleteRunRequest { run_id: run, force }).await?;
             println!("run {run} deleted");
         }
     }
