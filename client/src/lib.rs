@@ -383,7 +383,9 @@ impl Client {
     }
 
     /// Connects to `addr` with a token and/or TLS.
+    /// An address without a scheme (`localhost:50051`) is taken as `http://`.
     pub async fn connect_with(addr: &str, opts: &ConnectOptions) -> Result<Client, ClientError> {
+        let addr = &if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
         let mut endpoint =
             Endpoint::from_shared(addr.to_string()).map_err(|e| ClientError::InvalidArgument(format!("server address {addr:?}: {e}")))?;
         if let Some(ca) = &opts.tls_ca_pem {
@@ -650,13 +652,23 @@ impl ResumingStream {
 
     /// The next item, reconnecting as often as needed (up to `patience` of trying).
     pub async fn next(&mut self, patience: Duration) -> Result<StreamItem, ClientError> {
+        self.next_reporting(patience, &mut |_| {}).await
+    }
+
+    /// As [`ResumingStream::next`], telling `retrying` why each time a
+    /// connection attempt fails, so that a user sees it is retrying.
+    pub async fn next_reporting(
+        &mut self,
+        patience: Duration,
+        retrying: &mut (dyn FnMut(&ClientError) + Send),
+    ) -> Result<StreamItem, ClientError> {
         let deadline = tokio::time::Instant::now() + patience;
         let mut backoff = Duration::from_millis(50);
         loop {
             if self.inner.is_none() {
                 // A server that is down is retried; a request it refuses is final.
-                if let Ok(mut c) = Client::connect_with(&self.addr, &self.connect).await {
-                    match c.stream_pose(&self.joint, self.opts, self.last).await {
+                match Client::connect_with(&self.addr, &self.connect).await {
+                    Ok(mut c) => match c.stream_pose(&self.joint, self.opts, self.last).await {
                         Ok(s) => self.inner = Some(s),
                         Err(
                             e @ (ClientError::NotFound(_)
@@ -664,8 +676,9 @@ impl ResumingStream {
                             | ClientError::Unauthenticated(_)
                             | ClientError::PermissionDenied(_)),
                         ) => return Err(e),
-                        Err(_) => {}
-                    }
+                        Err(e) => retrying(&e),
+                    },
+                    Err(e) => retrying(&e),
                 }
             }
             if let Some(s) = self.inner.as_mut() {

@@ -61,14 +61,11 @@ impl ControllerConfig {
         finite("k_p", self.k_p_per_s)?;
         finite("k_d", self.k_d)?;
         finite("P_base", self.p_base_pa)?;
-        if self.k_p_per_s < 0.0 || self.k_d < 0.0 {
-            return Err(ModelError::Geometry(format!("gains must not be negative (k_p {}, k_d {})", self.k_p_per_s, self.k_d)));
-        }
         // Upper bounds an order of magnitude or more above the paper's
         // (k_p 2 /s, k_d ≤ 0.1, a_p 0.084 MPa/rad): room to tune, none to
         // slam the regulators from rail to rail every tick.
         let bounded = |what: &'static str, value: f64, max: f64| {
-            if value > max { Err(ModelError::OutOfRange { what, value, min: 0.0, max }) } else { Ok(()) }
+            if (0.0..=max).contains(&value) { Ok(()) } else { Err(ModelError::OutOfRange { what, value, min: 0.0, max }) }
         };
         bounded("k_p (1/s)", self.k_p_per_s, Self::K_P_MAX_PER_S)?;
         bounded("k_d", self.k_d, Self::K_D_MAX)?;

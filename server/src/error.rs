@@ -8,8 +8,8 @@ use tonic::{Code, Status};
 #[non_exhaustive]
 pub enum ServerError {
     /// A joint name that is not configured.
-    #[error("no joint named {:?}", crate::limits::clip(.0))]
-    UnknownJoint(String),
+    #[error("no joint named {:?}; this server has {}", crate::limits::clip(.0), .1)]
+    UnknownJoint(String, String),
     /// A request field is out of range or malformed.
     #[error("{0}")]
     InvalidArgument(String),
@@ -46,7 +46,7 @@ impl From<ServerError> for Status {
     fn from(e: ServerError) -> Status {
         use bellows_device::DeviceError as D;
         let code = match &e {
-            ServerError::UnknownJoint(_) => Code::NotFound,
+            ServerError::UnknownJoint(..) => Code::NotFound,
             ServerError::InvalidArgument(_) | ServerError::Config(_) => Code::InvalidArgument,
             ServerError::Unavailable(_) => Code::Unavailable,
             ServerError::Device(D::InvalidConfig(_) | D::InvalidArgument(_)) => Code::InvalidArgument,

@@ -38,7 +38,7 @@ impl CalibrationApi {
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
-        self.joints.get(name).ok_or_else(|| ServerError::UnknownJoint(name.to_string()))
+        super::find_joint(&self.joints, name)
     }
 
     async fn info_of(&self, j: &JointRuntime, version: u32) -> Result<pb::CalibrationInfo, ServerError> {

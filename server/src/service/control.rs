@@ -118,7 +118,7 @@ impl ControlApi {
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
-        self.joints.get(name).ok_or_else(|| ServerError::UnknownJoint(name.to_string()))
+        super::find_joint(&self.joints, name)
     }
 
     /// Ends every session (server shutdown): each puts its joint in the safe
@@ -257,8 +257,17 @@ impl ControlService for ControlApi {
                 ServerError::FailedPrecondition(format!("joint {} is controlled by {holder}; Stop the session first", req.joint)).into()
             );
         }
+        // Refused, not clamped: a command the joint will not follow must not look accepted.
         let limit = j.control.settings().law.p_max_pa.min(j.config.pressure_limit_pa());
-        let clamped = p.map(|v| v.clamp(0.0, limit));
+        if let Some(i) = p.iter().position(|v| !(0.0..=limit).contains(v)) {
+            return Err(ServerError::InvalidArgument(format!(
+                "P{} = {} Pa is outside 0 to {limit} Pa (the lower of P_max and the regulators' limit)",
+                i + 1,
+                p[i]
+            ))
+            .into());
+        }
+        let clamped = p;
         j.link.set_pressures_pa(clamped).await.map_err(ServerError::from)?;
         j.control.set_commanded(clamped);
         j.record_event("set_pressures", &format!("{clamped:?} Pa by {who}")).await;

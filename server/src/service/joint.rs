@@ -37,7 +37,7 @@ impl JointApi {
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
-        self.joints.get(name).ok_or_else(|| ServerError::UnknownJoint(name.to_string()))
+        super::find_joint(&self.joints, name)
     }
 
     /// Opens a pose stream under the request's contract, resuming from its

@@ -196,7 +196,7 @@ impl RunService for RunApi {
     async fn start_run(&self, r: Request<pb::StartRunRequest>) -> Result<Response<pb::StartRunResponse>, Status> {
         let who = caller(&r);
         let req = r.into_inner();
-        let j = self.joints.get(&req.joint).ok_or_else(|| ServerError::UnknownJoint(req.joint.clone()))?;
+        let j = super::find_joint(&self.joints, &req.joint)?;
         if req.label.trim().is_empty() {
             return Err(ServerError::InvalidArgument("a run needs a label".into()).into());
         }

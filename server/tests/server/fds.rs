@@ -37,7 +37,11 @@ async fn running_out_of_descriptors_pauses_accepting_and_serving_goes_on() {
     assert!(fresh.list_joints().await.is_ok());
     drop(server);
     let text = std::fs::read_to_string(&log).expect("log");
-    assert_eq!(text.matches("could not accept a connection").count(), 1, "warned once, not per retry:\n{text}");
+    // Once per episode of failing, not per retry (every 50 ms over a second
+    // would be about 20): the backlog draining after the flood may make one more.
+    let episodes = text.matches("could not accept a connection").count();
+    assert!((1..=3).contains(&episodes), "warned {episodes} times, not once per episode:\n{text}");
+    assert_eq!(text.matches("accepting connections again").count(), episodes, "{text}");
     assert!(text.contains("Too many open files"), "{text}");
     assert!(text.contains("accepting connections again"), "{text}");
     let _ = std::fs::remove_dir_all(&dir);

@@ -305,3 +305,50 @@ async fn provenance_never_names_another_run_and_version_0_is_explained() {
     }
     server.stop().await.expect("clean stop");
 }
+
+/// Reads one line of `bellows ARGS`' stdout, closes it, and returns how the command ended.
+fn first_line_then_close(args: &[&str]) -> (String, std::process::Output) {
+    use std::io::BufRead;
+    let mut child = Command::new(bellows_e2e::workspace_bin("bellows").expect("bellows"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("starts");
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().expect("stdout")).read_line(&mut line).expect("a line");
+    // The reader is dropped here: the pipe is closed, as `| head -1` closes it.
+    (line, child.wait_with_output().expect("ends"))
+}
+
+/// The CLI as a researcher pipes and types it: a closed stdout ends a command
+/// quietly, an address without a scheme works, and an unknown joint's error
+/// names the joints there are.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pipes_bare_addresses_and_unknown_joints_behave() {
+    let (server, _c) = serving(Config::default_mock()).await;
+    let url = server.url();
+    let run = ok_json(&url, &["runs", "start", "--joint", "joint0", "--label", "pipe", "--json"])["run_id"].as_i64().expect("id");
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    assert!(bellows(&url, &["runs", "stop", &run.to_string()]).status.success());
+    for args in [
+        vec!["--server", &url, "runs", "read", &run.to_string(), "--json"],
+        vec!["--server", &url, "pose", "--follow", "--json", "--rate", "100"],
+    ] {
+        let (line, out) = tokio::task::spawn_blocking({
+            let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+            move || first_line_then_close(&args.iter().map(String::as_str).collect::<Vec<_>>())
+        })
+        .await
+        .expect("joins");
+        assert!(line.starts_with('{'), "{args:?}: {line}");
+        assert_eq!(out.status.code(), Some(0), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(out.stderr.is_empty(), "{args:?} complained: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let bare = url.trim_start_matches("http://");
+    assert!(bellows(bare, &["joints"]).status.success(), "an address without a scheme");
+    let unknown = bellows(&url, &["pose", "--joint", "elbow"]);
+    assert_eq!(unknown.status.code(), Some(6));
+    assert!(String::from_utf8_lossy(&unknown.stderr).contains("this server has joint0"), "{}", String::from_utf8_lossy(&unknown.stderr));
+    server.stop().await.expect("clean stop");
+}

@@ -139,6 +139,9 @@ async fn the_deadman_and_a_dropped_client_make_the_joint_safe() {
     let (mock, server, c) = external("deadman").await;
     // Leave the joint somewhere else first, so the safe state is visible.
     c.set_pressures("arm", [0.15e6, 0.25e6, 0.25e6, 0.15e6]).await.expect("open loop");
+    // Out of range is refused with the limit named, not silently clamped.
+    let e = c.set_pressures("arm", [0.9e6, 0.2e6, 0.2e6, 0.2e6]).await.unwrap_err();
+    assert!(matches!(&e, ClientError::InvalidArgument(m) if m.contains("P1 = 900000 Pa is outside 0 to")), "{e}");
     // IMU feedback, and then silence: the deadman (250 ms) must act within a loop period of it.
     let mut s = c.open_control("arm", pb::FeedbackSource::Imu, None, "deadman").await.expect("opens");
     let opened = Instant::now();

@@ -310,10 +310,9 @@ pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result
             print_track(&imu);
             for (name, t) in [("first 5 s", c.first_5s), ("last 5 s", c.last_5s)] {
                 if let Some(t) = t {
-                    println!(
-                        "paired t-test, {name}: inductance − IMU = {:+.3}°, t = {:.2}, df = {}, p = {:.3}",
-                        t.mean_difference, t.t, t.df, t.p
-                    );
+                    // A p-value under the printed precision is "p < 0.001", not "p = 0.000".
+                    let p = if t.p < 0.001 { "p < 0.001".to_string() } else { format!("p = {:.3}", t.p) };
+                    println!("paired t-test, {name}: inductance − IMU = {:+.3}°, t = {:.2}, df = {}, {p}", t.mean_difference, t.t, t.df);
                 }
             }
         });

@@ -16,7 +16,7 @@ mod server_cmd;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 /// Shape sensing for bellows-driven continuum joints.
 #[derive(Debug, Parser)]
@@ -53,7 +53,7 @@ enum Command {
     /// The paper's experiments on the simulated joint, in virtual time.
     #[command(subcommand)]
     Experiment(experiment_cmd::ExperimentCommand),
-    /// Run logs: start, stop, list, show, read, delete.
+    /// Run logs: start, stop, list, show, read, export, plot, reestimate, delete.
     #[command(subcommand)]
     Runs(runs_cmd::RunsCommand),
 }
@@ -61,8 +61,44 @@ enum Command {
 /// Exit code for a command that ran but failed (bad input, numerical failure).
 const EXIT_FAILED: u8 = 1;
 
+/// Every command takes negative numbers as values (`--duration -5` gets a
+/// range error, not "unexpected argument"), and every list-valued flag a
+/// leading minus (`--c1 -0.01,0,0`).
+fn signed_values(mut cmd: clap::Command) -> clap::Command {
+    cmd = cmd.allow_negative_numbers(true);
+    let lists: Vec<String> = cmd.get_arguments().filter(|a| a.get_value_delimiter().is_some()).map(|a| a.get_id().to_string()).collect();
+    for id in lists {
+        cmd = cmd.mut_arg(id, |a| a.allow_hyphen_values(true));
+    }
+    let subs: Vec<String> = cmd.get_subcommands().map(|c| c.get_name().to_string()).collect();
+    for name in subs {
+        cmd = cmd.mut_subcommand(name, signed_values);
+    }
+    cmd
+}
+
+/// Whether a failure is only that stdout was closed (`bellows runs read 5 | head`).
+fn is_broken_pipe(message: &str) -> bool {
+    message.contains("Broken pipe") || message.contains("os error 32")
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    // A closed stdout ends the command quietly, as ripgrep does, rather than
+    // with println!'s panic (exit 101).
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let msg = payload.downcast_ref::<String>().map(String::as_str).or_else(|| payload.downcast_ref::<&str>().copied()).unwrap_or("");
+        if is_broken_pipe(msg) {
+            std::process::exit(0);
+        }
+        default_hook(info)
+    }));
+    let matches = signed_values(Cli::command()).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     let result = match cli.command {
         Command::Model(cmd) => model_cmd::run(cmd).map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
         Command::Experiment(c) => match c {
@@ -82,6 +118,7 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err((_, message)) if is_broken_pipe(&message) => ExitCode::SUCCESS,
         Err((code, message)) => {
             eprintln!("bellows: {message}");
             ExitCode::from(code)
@@ -96,6 +133,19 @@ mod tests {
     /// clap checks a command's definition only when it is parsed; this checks all of them.
     #[test]
     fn every_command_is_well_formed() {
-        super::Cli::command().debug_assert();
+        super::signed_values(super::Cli::command()).debug_assert();
+    }
+
+    #[test]
+    fn negative_numbers_and_vectors_parse_as_values() {
+        use clap::FromArgMatches;
+        let parse = |args: &[&str]| {
+            let m = super::signed_values(super::Cli::command()).try_get_matches_from(args).map_err(|e| e.to_string())?;
+            super::Cli::from_arg_matches(&m).map(|_| ()).map_err(|e| e.to_string())
+        };
+        let mutual = ["bellows", "model", "mutual", "--c1", "-0.01,0,0", "--n1", "0,0,-1", "--r1", "0.01"];
+        parse(&[&mutual[..], &["--c2", "0,-0.02,0", "--n2", "0,0,1", "--r2", "0.01"]].concat()).expect("negative vectors");
+        parse(&["bellows", "calib", "capture", "--duration", "-5"]).expect("a negative duration reaches the range check");
+        parse(&["bellows", "control", "hold", "--u-deg", "-10", "--seconds", "1"]).expect("a negative angle");
     }
 }

@@ -109,7 +109,7 @@ impl GeometryArgs {
             tank_capacitance_f: self.tank_capacitance_f,
             wire_resistance_ohm_per_m: self.wire_ohm_per_m,
         };
-        g.validate().context("invalid geometry")?;
+        g.validate()?;
         Ok(g)
     }
 }
@@ -125,19 +125,19 @@ enum Method {
 #[derive(Debug, Args)]
 pub struct MutualArgs {
     /// Centre of loop 1, metres: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3)]
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     c1: Vector3<f64>,
     /// Unit normal of loop 1: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3)]
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     n1: Vector3<f64>,
     /// Radius of loop 1, metres.
     #[arg(long)]
     r1: f64,
     /// Centre of loop 2, metres: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3)]
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     c2: Vector3<f64>,
     /// Unit normal of loop 2: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3)]
+    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     n2: Vector3<f64>,
     /// Radius of loop 2, metres.
     #[arg(long)]
@@ -258,6 +258,13 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             let g = a.geometry.to_geometry()?;
             let hs = a.hs.unwrap_or_else(|| g.half_length_m());
             let bend = Bend::new(a.u, a.v)?;
+            // Past 180° the coils pass through each other and the integrals cannot converge: say
+            // what is wrong rather than "did not converge".
+            anyhow::ensure!(
+                bend.theta_rad() <= std::f64::consts::PI,
+                "the bend θ = {:.1}° is out of range: a section bends at most 180° (--u and --v are radians)",
+                bend.theta_rad().to_degrees()
+            );
             let l = inductance::section_inductances_with(&g, &g.circuit, bend, hs)?;
             let mut f = [0.0; 4];
             for (fi, li) in f.iter_mut().zip(l) {

@@ -210,6 +210,10 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                     "{:>6} {:<10} {:<20} {:<12} {:>9} {:>10} {:>8} {:>9}",
                     "run", "joint", "label", "state", "samples", "duration", "vs IMU", "tracking"
                 );
+                // Columns stay aligned: long labels and joint names are cut with an ellipsis.
+                let fit = |s: &str, n: usize| {
+                    if s.chars().count() <= n { s.to_string() } else { format!("{}…", s.chars().take(n - 1).collect::<String>()) }
+                };
                 for r in &all {
                     let j = run_json(r);
                     // Blank where ListRuns has no kept summary (`runs show` computes it); "–" where there is none to have.
@@ -221,8 +225,8 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                     println!(
                         "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s {:>8} {:>9}",
                         r.run_id,
-                        r.joint,
-                        r.label,
+                        fit(&r.joint, 10),
+                        fit(&r.label, 20),
                         j["state"].as_str().unwrap_or(""),
                         r.sample_count,
                         r.duration_s,

@@ -162,8 +162,17 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
     let opts = StreamOptions { max_rate_hz: a.rate, latest_only: true, ..Default::default() };
     let mut stream = ResumingStream::new(&s.server, s.options()?, &a.joint, opts);
     let mut n = 0u64;
+    // Said once per distinct reason, not at every retry.
+    let mut said = String::new();
+    let mut retrying = |e: &ClientError| {
+        let why = e.to_string();
+        if why != said {
+            eprintln!("bellows: {why}; retrying (for up to 30 s)…");
+            said = why;
+        }
+    };
     loop {
-        match stream.next(Duration::from_secs(30)).await? {
+        match stream.next_reporting(Duration::from_secs(30), &mut retrying).await? {
             StreamItem::Pose(p, missed) => {
                 print_pose(&p, missed, a.json);
                 n += 1;
@@ -173,7 +182,12 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
             }
             StreamItem::Gap { first, last, reason } => {
                 if !a.json {
-                    eprintln!("gap: sequences {first}..{last} will not arrive ({reason})");
+                    if last == u64::MAX {
+                        // The server restarted: what it had after `first` is gone, and its sequences start again.
+                        eprintln!("gap: sequences from {first} on will not arrive ({reason})");
+                    } else {
+                        eprintln!("gap: sequences {first}..{last} will not arrive ({reason})");
+                    }
                 }
             }
         }
