@@ -97,16 +97,30 @@ fn mutual_rejects_a_non_unit_normal_with_a_clear_message() {
 
 #[test]
 fn section_reports_four_inductances_and_frequencies() {
-    let v = json(&["model", "section", "--u", "0", "--v", "-0.3", "--json"]);
+    let v = json(&["model", "section", "--u-rad", "0", "--v-rad", "-0.3", "--json"]);
     let l: Vec<f64> = v["inductance_h"].as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect();
     let f: Vec<f64> = v["frequency_hz"].as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect();
     assert_eq!((l.len(), f.len()), (4, 4));
     // v < 0 bends towards bellows 3: its coils close up.
     assert!(l[2] > l[0] && f[2] < f[0]);
     // Custom coil positions and turns.
-    let v = json(&["model", "section", "--u", "0.1", "--v", "0", "--hs", "0.05", "--s", "0.01,0.02,0.03", "--turns", "1,3,1", "--json"]);
+    let v = json(&[
+        "model",
+        "section",
+        "--u-rad",
+        "0.1",
+        "--v-rad",
+        "0",
+        "--hs",
+        "0.05",
+        "--s",
+        "0.01,0.02,0.03",
+        "--turns",
+        "1,3,1",
+        "--json",
+    ]);
     assert_eq!(v["inductance_h"].as_array().map(Vec::len), Some(4));
-    let out = bellows(&["model", "section", "--u", "0", "--v", "0", "--s", "0.01,0.02", "--turns", "1,2,1"]);
+    let out = bellows(&["model", "section", "--u-deg", "0", "--v-deg", "0", "--s", "0.01,0.02", "--turns", "1,2,1"]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("2 coil positions but 3 turn counts"));
 }

@@ -162,7 +162,7 @@ async fn a_server_dying_mid_capture_exits_3() {
     let mut c = client(&url).await;
     first_pose(&mut c, "joint0").await;
     let capture = Command::new(bellows_e2e::workspace_bin("bellows").expect("bellows"))
-        .args(["--server", &url, "calib", "capture", "--duration", "60", "--json"])
+        .args(["--server", &url, "calib", "capture", "--duration-s", "60", "--json"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()

@@ -252,7 +252,9 @@ async fn extreme_setpoints_stay_within_limits_and_bad_config_is_refused() {
         b
     };
     for (cfg, words) in [
-        (bad(|b| b.k_p_per_s = -1.0), "gains"),
+        (bad(|b| b.k_p_per_s = -1.0), "k_p (1/s) is out of range: -1 (allowed 0 to 50)"),
+        (bad(|b| b.k_p_per_s = 1e6), "allowed 0 to 50"),
+        (bad(|b| b.k_d = 6.0), "k_d is out of range"),
         (bad(|b| b.p_max_pa = 0.6e6), "regulators' limit"),
         (bad(|b| b.deadman = Some(prost_types::Duration { seconds: 0, nanos: 5_000_000 })), "deadman"),
         (bad(|b| b.loop_period = None), "loop_period is missing"),

@@ -114,20 +114,23 @@ pub struct FitArgs {
 #[derive(Debug, Args)]
 pub struct CaptureArgs {
     /// Seconds of pseudo-random ΔP sequence per payload.
-    #[arg(long)]
-    duration: f64,
-    /// Seconds of the separate verification sequence per payload (default: a quarter of --duration).
-    #[arg(long)]
-    verify: Option<f64>,
+    #[arg(long, alias = "duration")]
+    duration_s: f64,
+    /// Seconds of the separate verification sequence per payload (default: a quarter of --duration-s).
+    #[arg(long, alias = "verify")]
+    verify_s: Option<f64>,
     /// Payloads to repeat at, kg, comma-separated (simulated joints only).
     #[arg(long, value_delimiter = ',')]
     payloads_kg: Vec<f64>,
     /// Seconds each ΔP pair is held.
+    #[arg(long, alias = "hold")]
+    hold_s: Option<f64>,
+    /// Largest |ΔP|, kPa (default 90).
+    #[arg(long, conflicts_with = "dp_max_pa")]
+    dp_max_kpa: Option<f64>,
+    /// Largest |ΔP|, Pa.
     #[arg(long)]
-    hold: Option<f64>,
-    /// Largest |ΔP|, pascals.
-    #[arg(long, default_value_t = 0.0)]
-    dp_max_pa: f64,
+    dp_max_pa: Option<f64>,
     /// Seed of the sequence.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -401,11 +404,12 @@ fn ts(us: i64) -> prost_types::Timestamp {
 async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError> {
     let req = pb::CaptureCalibrationRequest {
         joint: a.joint,
-        duration: Some(proto_duration(a.duration)),
-        verify_duration: a.verify.map(proto_duration),
+        duration: Some(proto_duration(a.duration_s)),
+        verify_duration: a.verify_s.map(proto_duration),
         payloads_kg: a.payloads_kg,
-        hold: a.hold.map(proto_duration),
-        dp_max_pa: a.dp_max_pa,
+        hold: a.hold_s.map(proto_duration),
+        // 0 asks the server for its default (90 kPa).
+        dp_max_pa: a.dp_max_pa.or(a.dp_max_kpa.map(|k| k * 1e3)).unwrap_or(0.0),
         seed: a.seed,
         activate: a.activate,
         force: a.force,

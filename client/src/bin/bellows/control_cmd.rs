@@ -45,17 +45,26 @@ pub struct SetConfigArgs {
     #[arg(long, default_value = "joint0")]
     joint: String,
     /// k_p, 1/s.
-    #[arg(long)]
-    k_p: Option<f64>,
-    /// k_d.
+    #[arg(long, alias = "k-p")]
+    k_p_per_s: Option<f64>,
+    /// k_d (dimensionless).
     #[arg(long)]
     k_d: Option<f64>,
+    /// a_p, kPa/rad (the paper's 84).
+    #[arg(long, conflicts_with = "a_p_pa_per_rad")]
+    a_p_kpa_per_rad: Option<f64>,
     /// a_p, Pa/rad.
     #[arg(long)]
     a_p_pa_per_rad: Option<f64>,
+    /// P_base, kPa.
+    #[arg(long, conflicts_with = "p_base_pa")]
+    p_base_kpa: Option<f64>,
     /// P_base, Pa.
     #[arg(long)]
     p_base_pa: Option<f64>,
+    /// P_max, kPa.
+    #[arg(long, conflicts_with = "p_max_pa")]
+    p_max_kpa: Option<f64>,
     /// P_max, Pa.
     #[arg(long)]
     p_max_pa: Option<f64>,
@@ -75,8 +84,11 @@ pub struct PressuresArgs {
     /// Joint name.
     #[arg(long, default_value = "joint0")]
     joint: String,
-    /// P1 P2 P3 P4, pascals.
-    #[arg(num_args = 4, required = true)]
+    /// P1,P2,P3,P4, kPa.
+    #[arg(long, value_delimiter = ',', num_args = 1.., required_unless_present = "pressures_pa", conflicts_with = "pressures_pa")]
+    pressures_kpa: Vec<f64>,
+    /// P1,P2,P3,P4, Pa.
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
     pressures_pa: Vec<f64>,
 }
 
@@ -92,11 +104,17 @@ pub struct HoldArgs {
     #[arg(long, default_value = "joint0")]
     joint: String,
     /// u of the whole joint, degrees.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, conflicts_with = "u_rad")]
     u_deg: f64,
     /// v of the whole joint, degrees.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, conflicts_with = "v_rad")]
     v_deg: f64,
+    /// u of the whole joint, radians.
+    #[arg(long)]
+    u_rad: Option<f64>,
+    /// v of the whole joint, radians.
+    #[arg(long)]
+    v_rad: Option<f64>,
     /// Seconds to hold.
     #[arg(long, default_value_t = 5.0)]
     seconds: f64,
@@ -123,9 +141,9 @@ fn print_config(c: &pb::ControllerConfig, json: bool) -> Result<(), ClientError>
         println!("{v}");
         return Ok(());
     }
-    println!("a_p            {:.0} Pa/rad", c.a_p_pa_per_rad);
-    println!("P_base         {:.0} Pa", c.p_base_pa);
-    println!("P_max          {:.0} Pa", c.p_max_pa);
+    println!("a_p            {:.1} kPa/rad", c.a_p_pa_per_rad / 1e3);
+    println!("P_base         {:.1} kPa", c.p_base_pa / 1e3);
+    println!("P_max          {:.1} kPa", c.p_max_pa / 1e3);
     println!("k_p            {} 1/s", c.k_p_per_s);
     println!("k_d            {}", c.k_d);
     println!("loop period    {} ms", ms(&c.loop_period));
@@ -143,19 +161,19 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
         ControlCommand::Config(a) => print_config(&c.controller_config(&a.joint).await?, a.json),
         ControlCommand::SetConfig(a) => {
             let mut cfg = c.controller_config(&a.joint).await?;
-            if let Some(v) = a.k_p {
+            if let Some(v) = a.k_p_per_s {
                 cfg.k_p_per_s = v;
             }
             if let Some(v) = a.k_d {
                 cfg.k_d = v;
             }
-            if let Some(v) = a.a_p_pa_per_rad {
+            if let Some(v) = a.a_p_pa_per_rad.or(a.a_p_kpa_per_rad.map(|k| k * 1e3)) {
                 cfg.a_p_pa_per_rad = v;
             }
-            if let Some(v) = a.p_base_pa {
+            if let Some(v) = a.p_base_pa.or(a.p_base_kpa.map(|k| k * 1e3)) {
                 cfg.p_base_pa = v;
             }
-            if let Some(v) = a.p_max_pa {
+            if let Some(v) = a.p_max_pa.or(a.p_max_kpa.map(|k| k * 1e3)) {
                 cfg.p_max_pa = v;
             }
             if let Some(v) = a.period_ms {
@@ -173,10 +191,14 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
             print_config(&c.set_controller_config(&a.joint, cfg).await?, false)
         }
         ControlCommand::Pressures(a) => {
-            let p: [f64; 4] =
-                a.pressures_pa.as_slice().try_into().map_err(|_| ClientError::InvalidArgument("give four pressures".into()))?;
+            let pa: Vec<f64> = if a.pressures_pa.is_empty() { a.pressures_kpa.iter().map(|k| k * 1e3).collect() } else { a.pressures_pa };
+            let p: [f64; 4] = pa
+                .as_slice()
+                .try_into()
+                .map_err(|_| ClientError::InvalidArgument(format!("give four pressures, P1,P2,P3,P4 (got {})", pa.len())))?;
             let got = c.set_pressures(&a.joint, p).await?;
-            println!("commanded {got:?} Pa");
+            let kpa: Vec<String> = got.iter().map(|p| format!("{:.1}", p / 1e3)).collect();
+            println!("commanded P1…P4 = [{}] kPa", kpa.join(", "));
             Ok(())
         }
         ControlCommand::Stop(a) => {
@@ -192,7 +214,8 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
                 FeedbackArg::Inductance => pb::FeedbackSource::Inductance,
                 FeedbackArg::Imu => pb::FeedbackSource::Imu,
             };
-            let mut s = c.open_control(&a.joint, fb, Some((a.u_deg.to_radians(), a.v_deg.to_radians())), "bellows control hold").await?;
+            let setpoint = (a.u_rad.unwrap_or(a.u_deg.to_radians()), a.v_rad.unwrap_or(a.v_deg.to_radians()));
+            let mut s = c.open_control(&a.joint, fb, Some(setpoint), "bellows control hold").await?;
             println!("session open, recording run {}", s.opened.run_id);
             println!("{:>7} {:>9} {:>9} {:>9} {:>9} {:>44}  flags", "tick", "u (°)", "v (°)", "e_u (°)", "e_v (°)", "P1…P4 (kPa)");
             let hold = Duration::try_from_secs_f64(a.seconds)

@@ -106,9 +106,29 @@ fn sim(c: &CommonArgs) -> SimConfig {
 }
 
 /// Calibrates a fresh simulated joint as Section IV-A does.
+/// A spinner on stderr with what is being done and for how long: the
+/// experiments run for a minute in virtual time and must not look hung.
+/// Hidden when stderr is not a terminal (scripts, `--json` pipelines).
+fn phase(what: String) -> indicatif::ProgressBar {
+    let p = indicatif::ProgressBar::new_spinner();
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {msg}") {
+        p.set_style(style);
+    }
+    p.set_message(what);
+    p.enable_steady_tick(std::time::Duration::from_millis(120));
+    p
+}
+
 fn calibrated_rig(c: &CommonArgs) -> Result<(Rig, CalibrateReport, f64)> {
     let s = sim(c);
-    let (rig, report) = calibrate::run(&s, &capture_options(c))?;
+    let opts = capture_options(c);
+    let p = phase(format!(
+        "simulating the calibration capture ({} s of sequence at each of {} payloads) and fitting it",
+        c.calibration_seconds,
+        calibrate::PAPER_PAYLOADS_KG.len()
+    ));
+    let (rig, report) = calibrate::run(&s, &opts)?;
+    p.finish_and_clear();
     Ok((rig, report, s.geometry.cable_length_m))
 }
 
@@ -145,7 +165,9 @@ pub fn run_calibrate(a: CalibrateArgs) -> Result<()> {
 pub fn run_lateral(a: LateralArgs) -> Result<()> {
     let (mut rig, cal, h) = calibrated_rig(&a.common)?;
     let opts = LateralOptions { force_n: a.force_n, repeats: a.repeats, ..Default::default() };
+    let p = phase(format!("the lateral-force test ({} repeats)", a.repeats));
     let r = lateral::lateral(&mut rig, &Calibrator::TwoVariable(cal.calibration), h, &opts)?;
+    p.finish_and_clear();
     let m = |f: fn(&lateral::LateralRun) -> f64| r.mean_sd(f).0;
     let s = |f: fn(&lateral::LateralRun) -> f64| r.mean_sd(f).1;
     let v = json!({
@@ -301,8 +323,10 @@ pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result
     let cal = Calibrator::TwoVariable(cal.calibration);
     let opts = |fb| TrackOptions { steps: a.steps, repeats: a.repeats, ..TrackOptions::paper(a.payload_kg, fb) };
     if a.compare {
+        let p = phase("tracking the steps with inductance feedback, then with IMU feedback".into());
         let ind = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Inductance))?;
         let imu = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Imu))?;
+        p.finish_and_clear();
         let c = track::compare(&ind, &imu);
         let v = json!({"inductance": track_json(&ind), "imu": track_json(&imu), "paired_t": c});
         return print(a.common.json, &v, || {
@@ -317,7 +341,9 @@ pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result
             }
         });
     }
+    let p = phase("tracking the steps".into());
     let r = track::track(&mut rig.clone(), &cal, h, &opts(a.feedback.feedback()))?;
+    p.finish_and_clear();
     print(a.common.json, &track_json(&r), || print_track(&r))
 }
 

@@ -145,7 +145,10 @@ mod tests {
         };
         let mutual = ["bellows", "model", "mutual", "--c1", "-0.01,0,0", "--n1", "0,0,-1", "--r1", "0.01"];
         parse(&[&mutual[..], &["--c2", "0,-0.02,0", "--n2", "0,0,1", "--r2", "0.01"]].concat()).expect("negative vectors");
-        parse(&["bellows", "calib", "capture", "--duration", "-5"]).expect("a negative duration reaches the range check");
+        parse(&["bellows", "calib", "capture", "--duration-s", "-5"]).expect("a negative duration reaches the range check");
+        parse(&["bellows", "model", "section", "--u-deg", "-10", "--v-rad", "-0.1"]).expect("negative angles");
+        parse(&["bellows", "control", "pressures", "--pressures-kpa", "-1,200,200,200"])
+            .expect("a negative pressure reaches the server's check");
         parse(&["bellows", "control", "hold", "--u-deg", "-10", "--seconds", "1"]).expect("a negative angle");
     }
 }

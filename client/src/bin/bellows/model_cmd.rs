@@ -152,12 +152,18 @@ pub struct MutualArgs {
 
 #[derive(Debug, Args)]
 pub struct SectionArgs {
+    /// u of the section, degrees.
+    #[arg(long, required_unless_present = "u_rad", conflicts_with = "u_rad")]
+    u_deg: Option<f64>,
+    /// v of the section, degrees.
+    #[arg(long, required_unless_present = "v_rad", conflicts_with = "v_rad")]
+    v_deg: Option<f64>,
     /// u of the section, radians.
     #[arg(long)]
-    u: f64,
+    u_rad: Option<f64>,
     /// v of the section, radians.
     #[arg(long)]
-    v: f64,
+    v_rad: Option<f64>,
     /// Section length, metres (default h/2).
     #[arg(long)]
     hs: Option<f64>,
@@ -170,9 +176,12 @@ pub struct SectionArgs {
 
 #[derive(Debug, Args)]
 pub struct DesignArgs {
-    /// Bend of the half towards bellows 1 at which to evaluate, radians.
-    #[arg(long, default_value_t = 0.0)]
-    v: f64,
+    /// Bend of the half towards bellows 1 at which to evaluate, degrees.
+    #[arg(long, default_value_t = 0.0, conflicts_with = "v_rad")]
+    v_deg: f64,
+    /// The same in radians.
+    #[arg(long)]
+    v_rad: Option<f64>,
     /// Excitation frequency for Q, hertz (default: the LC resonance).
     #[arg(long)]
     excitation_hz: Option<f64>,
@@ -257,12 +266,13 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
         ModelCommand::Section(a) => {
             let g = a.geometry.to_geometry()?;
             let hs = a.hs.unwrap_or_else(|| g.half_length_m());
-            let bend = Bend::new(a.u, a.v)?;
+            let rad = |deg: Option<f64>, rad: Option<f64>| rad.or(deg.map(f64::to_radians)).unwrap_or(0.0);
+            let bend = Bend::new(rad(a.u_deg, a.u_rad), rad(a.v_deg, a.v_rad))?;
             // Past 180° the coils pass through each other and the integrals cannot converge: say
             // what is wrong rather than "did not converge".
             anyhow::ensure!(
                 bend.theta_rad() <= std::f64::consts::PI,
-                "the bend θ = {:.1}° is out of range: a section bends at most 180° (--u and --v are radians)",
+                "the bend θ = {:.1}° is out of range: a section bends at most 180°",
                 bend.theta_rad().to_degrees()
             );
             let l = inductance::section_inductances_with(&g, &g.circuit, bend, hs)?;
@@ -281,7 +291,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
         }
         ModelCommand::Design(a) => {
             let g = a.geometry.to_geometry()?;
-            let d = design(&g, a.v, a.excitation_hz)?;
+            let d = design(&g, a.v_rad.unwrap_or(a.v_deg.to_radians()), a.excitation_hz)?;
             if a.json {
                 return print_json(&d);
             }

@@ -152,6 +152,55 @@ fn run_json(r: &pb::Run) -> serde_json::Value {
     })
 }
 
+/// `runs show` for a person: what the run is, how long and how good, and its events.
+fn print_run(r: &pb::Run, j: &serde_json::Value, events: &[pb::RunEvent]) {
+    let start_us = r.start_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000);
+    println!("run {} on {}: {:?}", r.run_id, r.joint, r.label);
+    if !r.notes.is_empty() {
+        println!("  notes        {:?}", r.notes);
+    }
+    println!("  state        {}, started by {:?}", j["state"].as_str().unwrap_or(""), r.started_by);
+    if let Some(t) = &r.start_time {
+        println!("  started      {t}");
+    }
+    println!(
+        "  duration     {:.1} s, {} samples ({} lost on the link, {} by the writer)",
+        r.duration_s, r.sample_count, r.samples_lost, r.writer_lost
+    );
+    println!("  calibrations {}", if r.calibration_versions.is_empty() { "none".to_string() } else { r.calibration_versions.join(", ") });
+    match r.rms_imu_error_deg {
+        Some(e) => println!("  vs IMU       {e:.2}° RMS over {} samples", r.imu_samples),
+        None => println!("  vs IMU       no IMU readings"),
+    }
+    match r.rms_tracking_error_deg {
+        Some(e) => println!("  tracking     {e:.2}° RMS over {} controlled samples", r.controlled_samples),
+        None => println!("  tracking     not controlled"),
+    }
+    if events.is_empty() {
+        return;
+    }
+    println!("  events:");
+    for e in events {
+        let at = e.time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000);
+        let rel = match (at, start_us) {
+            (Some(a), Some(s)) => format!("{:>9.3} s", (a - s) as f64 * 1e-6),
+            _ => "        ?".into(),
+        };
+        // A control session's end carries its loop timing as JSON: shown as a table.
+        match e.detail.split_once("; timing ") {
+            Some((head, timing)) => {
+                println!("    {rel}  {:<20} {head}", e.kind);
+                if let Ok(serde_json::Value::Object(t)) = serde_json::from_str::<serde_json::Value>(timing) {
+                    for (k, v) in &t {
+                        println!("    {:>11}  {:<20}   {k:<28} {v}", "", "");
+                    }
+                }
+            }
+            None => println!("    {rel}  {:<20} {}", e.kind, e.detail),
+        }
+    }
+}
+
 fn parse_time(s: &str) -> Result<prost_types::Timestamp, ClientError> {
     if let Ok(us) = s.parse::<i64>() {
         return Ok(prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 });
@@ -249,12 +298,7 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 j["events"] = serde_json::Value::Array(events);
                 println!("{j}");
             } else {
-                for (k, v) in j.as_object().into_iter().flatten() {
-                    println!("{k:<22} {v}");
-                }
-                for e in &resp.events {
-                    println!("event {:<16} {}", e.kind, e.detail);
-                }
+                print_run(&r, &j, &resp.events);
             }
         }
         RunsCommand::Read { run, from, to, every, json } => {
