@@ -347,6 +347,11 @@ async fn pipes_bare_addresses_and_unknown_joints_behave() {
     }
     let bare = url.trim_start_matches("http://");
     assert!(bellows(bare, &["joints"]).status.success(), "an address without a scheme");
+    // Nothing listening: exit 3, and the hint says what to start.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
+    let dead = bellows(&format!("127.0.0.1:{port}"), &["joints"]);
+    assert_eq!(dead.status.code(), Some(3));
+    assert!(String::from_utf8_lossy(&dead.stderr).contains("is bellowsd running?"), "{}", String::from_utf8_lossy(&dead.stderr));
     let unknown = bellows(&url, &["pose", "--joint", "elbow"]);
     assert_eq!(unknown.status.code(), Some(6));
     assert!(String::from_utf8_lossy(&unknown.stderr).contains("this server has joint0"), "{}", String::from_utf8_lossy(&unknown.stderr));

@@ -13,11 +13,6 @@ use plotters::prelude::*;
 /// DejaVu Sans (Bitstream Vera licence, client/assets/DejaVuSans-LICENSE.txt).
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
-/// One line of a panel: its legend, colour, and the value it draws from a sample.
-type Line = (&'static str, RGBColor, Box<dyn Fn(&pb::RunSample) -> f64>);
-/// One panel: its y-axis label and its lines.
-type Panel = (&'static str, Vec<Line>);
-
 /// At most this many points per series; longer runs are decimated.
 const MAX_POINTS: i64 = 4000;
 
@@ -64,7 +59,39 @@ pub fn sample_imu(s: &pb::RunSample) -> Option<Rotation3<f64>> {
     }
 }
 
-/// Draws the plot of a run whose samples and events were read.
+/// A y-range for a panel: all the data when it is of one scale; when a few
+/// values lie far outside the bulk (beyond half the bulk's span again, e.g.
+/// a bad calibration's ±200°), the 0.5th to 99.5th percentiles, with the
+/// rest drawn at the edge (clipped) and said so, so that they can neither
+/// squash the panel nor run over the next one.
+fn robust_range(mut ys: Vec<f64>) -> (f64, f64, bool) {
+    ys.retain(|y| y.is_finite());
+    if ys.is_empty() {
+        return (-1.0, 1.0, false);
+    }
+    ys.sort_by(f64::total_cmp);
+    let at = |q: f64| ys[((ys.len() - 1) as f64 * q).round() as usize];
+    let (lo, hi) = (at(0.005), at(0.995));
+    let (min, max) = (ys[0], ys[ys.len() - 1]);
+    let span = (hi - lo).max(1e-9);
+    let far = min < lo - 0.5 * span || max > hi + 0.5 * span;
+    let (lo, hi) = if far { (lo, hi) } else { (min, max) };
+    let pad = ((hi - lo) * 0.08).max(1e-3);
+    (lo - pad, hi + pad, far)
+}
+
+/// How a line is drawn: solid or dashed, and its width.
+#[derive(Clone, Copy)]
+enum Stroke {
+    Solid(u32),
+    Dashed(u32),
+}
+
+/// One line of a panel: its legend, colour, stroke, and the value it draws from a sample.
+type StyledLine = (&'static str, RGBColor, Stroke, Box<dyn Fn(&pb::RunSample) -> f64>);
+
+/// Draws the plot of a run whose samples and events were read: each value as
+/// the server computed it (RunSample), none recomputed here.
 pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], events: &[pb::RunEvent]) -> Result<(), ClientError> {
     if samples.is_empty() {
         return Err(ClientError::InvalidArgument(format!("run {} has no samples to plot", run.run_id)));
@@ -73,104 +100,148 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
     let t0 = samples[0].acquired_time_us;
     let t = |us: i64| (us - t0) as f64 * 1e-6;
     let t_end = t(samples[samples.len() - 1].acquired_time_us).max(1e-3);
-    let root = BitMapBackend::new(out, (1400, 1300)).into_drawing_area();
+    let root = BitMapBackend::new(out, (1400, 1500)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let (title, body) = root.split_vertically(40);
+    let (title, body) = root.split_vertically(60);
     title
         .draw(&Text::new(
             format!("run {} · {} · {} · {} samples", run.run_id, run.joint, run.label, run.sample_count),
-            (20, 10),
+            (20, 8),
             ("sans-serif", 22),
         ))
         .map_err(err)?;
-    let panels = body.split_evenly((4, 1));
+    let model_default = samples.iter().any(|s| s.calibration_version == "model-default");
+    if model_default {
+        title
+            .draw(&Text::new(
+                "estimates made under the model-default calibration (not a measured one): expect errors of several degrees",
+                (20, 36),
+                ("sans-serif", 15).into_font().color(&RGBColor(170, 60, 0)),
+            ))
+            .map_err(err)?;
+    }
+    let panels = body.split_evenly((5, 1));
     let deg = |x: f64| x.to_degrees();
-    let h = run_cable_length_m(run);
-    // The whole joint read as one section: composed from the halves, and the IMU's.
-    let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
-    let joint = move |s: &pb::RunSample| sample_pose(s, h).map_or(nan, |p| p.overall);
-    let imu = move |s: &pb::RunSample| sample_imu(s).and_then(|r| bend_from_rotation(&r).ok()).map_or(nan, |(b, _)| b);
-    let kpa = |i: usize| move |s: &pb::RunSample| s.pressures_pa.get(i).copied().unwrap_or(f64::NAN) * 1e-3;
-    let grey = RGBColor(150, 150, 150);
-    let series: [Panel; 4] = [
+    let at = |v: &[f64], i: usize| v.get(i).copied().unwrap_or(f64::NAN);
+    let kpa = |i: usize| move |s: &pb::RunSample| at(&s.pressures_pa, i) * 1e-3;
+    // The angle between two tip axes, each the z-axis of a one-section bend.
+    let tip_angle = |a: (f64, f64), b: (f64, f64)| -> f64 {
+        let axis = |(u, v): (f64, f64)| Bend::new(u, v).ok().map(|b| bellows_model::kinematics::bend_rotation(b) * nalgebra::Vector3::z());
+        match (axis(a), axis(b)) {
+            (Some(x), Some(y)) => bellows_model::kinematics::angle_between(&x, &y).to_degrees(),
+            _ => f64::NAN,
+        }
+    };
+    let orange = RGBColor(230, 120, 0);
+    let panels_lines: [(&str, Vec<StyledLine>); 5] = [
         (
             "u (°)",
             vec![
-                ("distal u_a", BLUE, Box::new(move |s: &pb::RunSample| deg(s.distal_u_rad))),
-                ("proximal u_b", RED, Box::new(move |s: &pb::RunSample| deg(s.proximal_u_rad))),
-                ("joint u (inductance)", BLACK, Box::new(move |s: &pb::RunSample| deg(joint(s).u_rad))),
-                ("IMU û", GREEN, Box::new(move |s: &pb::RunSample| deg(imu(s).u_rad))),
-                ("setpoint u", grey, Box::new(move |s: &pb::RunSample| deg(s.setpoint_u_rad))),
+                // The setpoint wide and pale first: the estimate that tracks it stays visible on top.
+                ("setpoint u", RGBColor(190, 190, 190), Stroke::Solid(6), Box::new(move |s: &pb::RunSample| deg(s.setpoint_u_rad))),
+                ("IMU û", GREEN, Stroke::Solid(4), Box::new(move |s: &pb::RunSample| deg(at(&s.imu_bend_rad, 0)))),
+                ("joint u (inductance)", BLACK, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| deg(s.overall_u_rad))),
+                ("distal u_a", BLUE, Stroke::Solid(1), Box::new(move |s: &pb::RunSample| deg(s.distal_u_rad))),
+                ("proximal u_b", RED, Stroke::Dashed(2), Box::new(move |s: &pb::RunSample| deg(s.proximal_u_rad))),
             ],
         ),
         (
             "v (°)",
             vec![
-                ("distal v_a", BLUE, Box::new(move |s: &pb::RunSample| deg(s.distal_v_rad))),
-                ("proximal v_b", RED, Box::new(move |s: &pb::RunSample| deg(s.proximal_v_rad))),
-                ("joint v (inductance)", BLACK, Box::new(move |s: &pb::RunSample| deg(joint(s).v_rad))),
-                ("IMU v̂", GREEN, Box::new(move |s: &pb::RunSample| deg(imu(s).v_rad))),
-                ("setpoint v", grey, Box::new(move |s: &pb::RunSample| deg(s.setpoint_v_rad))),
+                ("setpoint v", RGBColor(190, 190, 190), Stroke::Solid(6), Box::new(move |s: &pb::RunSample| deg(s.setpoint_v_rad))),
+                ("IMU v̂", GREEN, Stroke::Solid(4), Box::new(move |s: &pb::RunSample| deg(at(&s.imu_bend_rad, 1)))),
+                ("joint v (inductance)", BLACK, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| deg(s.overall_v_rad))),
+                ("distal v_a", BLUE, Stroke::Solid(1), Box::new(move |s: &pb::RunSample| deg(s.distal_v_rad))),
+                ("proximal v_b", RED, Stroke::Dashed(2), Box::new(move |s: &pb::RunSample| deg(s.proximal_v_rad))),
+            ],
+        ),
+        (
+            "error (°)",
+            vec![
+                (
+                    "tracking: setpoint vs estimate",
+                    BLACK,
+                    Stroke::Solid(2),
+                    Box::new(move |s: &pb::RunSample| tip_angle((s.setpoint_u_rad, s.setpoint_v_rad), (s.overall_u_rad, s.overall_v_rad))),
+                ),
+                (
+                    "estimate vs IMU",
+                    orange,
+                    Stroke::Solid(1),
+                    Box::new(move |s: &pb::RunSample| {
+                        tip_angle((s.overall_u_rad, s.overall_v_rad), (at(&s.imu_bend_rad, 0), at(&s.imu_bend_rad, 1)))
+                    }),
+                ),
             ],
         ),
         (
             "inductance (µH)",
             vec![
-                ("L1a", BLUE, Box::new(|s: &pb::RunSample| s.inductance_h.first().copied().unwrap_or(f64::NAN) * 1e6)),
-                ("L2a", GREEN, Box::new(|s: &pb::RunSample| s.inductance_h.get(1).copied().unwrap_or(f64::NAN) * 1e6)),
-                ("L3b", RED, Box::new(|s: &pb::RunSample| s.inductance_h.get(2).copied().unwrap_or(f64::NAN) * 1e6)),
-                ("L4b", MAGENTA, Box::new(|s: &pb::RunSample| s.inductance_h.get(3).copied().unwrap_or(f64::NAN) * 1e6)),
+                ("ch0", BLUE, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| at(&s.inductance_h, 0) * 1e6)),
+                ("ch1", GREEN, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| at(&s.inductance_h, 1) * 1e6)),
+                ("ch2", RED, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| at(&s.inductance_h, 2) * 1e6)),
+                ("ch3", MAGENTA, Stroke::Solid(2), Box::new(move |s: &pb::RunSample| at(&s.inductance_h, 3) * 1e6)),
             ],
         ),
         (
             "commanded pressure (kPa)",
             vec![
-                ("P1", BLUE, Box::new(kpa(0))),
-                ("P2", GREEN, Box::new(kpa(1))),
-                ("P3", RED, Box::new(kpa(2))),
-                ("P4", MAGENTA, Box::new(kpa(3))),
+                ("P1", BLUE, Stroke::Solid(2), Box::new(kpa(0))),
+                ("P2", GREEN, Stroke::Dashed(2), Box::new(kpa(1))),
+                ("P3", RED, Stroke::Solid(2), Box::new(kpa(2))),
+                ("P4", MAGENTA, Stroke::Dashed(2), Box::new(kpa(3))),
             ],
         ),
     ];
-    for (area, (ylabel, lines)) in panels.iter().zip(series.iter()) {
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for (_, _, f) in lines {
-            for s in samples {
-                let y = f(s);
-                if y.is_finite() {
-                    lo = lo.min(y);
-                    hi = hi.max(y);
-                }
-            }
-        }
-        if !lo.is_finite() {
-            (lo, hi) = (-1.0, 1.0);
-        }
-        let pad = ((hi - lo) * 0.08).max(1e-3);
+    for (k, (area, (ylabel, lines))) in panels.iter().zip(panels_lines.iter()).enumerate() {
+        let (lo, hi, clipped) = robust_range(lines.iter().flat_map(|(_, _, _, f)| samples.iter().map(f)).collect());
+        let ydesc = if clipped { format!("{ylabel}, clipped") } else { ylabel.to_string() };
         let mut chart = ChartBuilder::on(area)
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(70)
-            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+            .build_cartesian_2d(0.0..t_end, lo..hi)
             .map_err(err)?;
-        chart.configure_mesh().x_desc("time since start (s)").y_desc(*ylabel).label_style(("sans-serif", 14)).draw().map_err(err)?;
-        for (name, color, f) in lines {
-            let pts = samples.iter().map(|s| (t(s.acquired_time_us), f(s))).filter(|(_, y)| y.is_finite());
+        chart.configure_mesh().x_desc("time since start (s)").y_desc(ydesc).label_style(("sans-serif", 14)).draw().map_err(err)?;
+        for (name, color, stroke, f) in lines {
+            // Clipped to the panel: a value outside its range is drawn at the edge.
+            let pts: Vec<(f64, f64)> = samples
+                .iter()
+                .map(|s| (t(s.acquired_time_us), f(s)))
+                .filter(|(_, y)| y.is_finite())
+                .map(|(x, y)| (x, y.clamp(lo, hi)))
+                .collect();
+            if pts.is_empty() {
+                continue;
+            }
             let color = *color;
-            chart
-                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
-                .map_err(err)?
-                .label(*name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            let (style, w) = match *stroke {
+                Stroke::Solid(w) | Stroke::Dashed(w) => (color.stroke_width(w), w),
+            };
+            let drawn = match stroke {
+                Stroke::Solid(_) => chart.draw_series(LineSeries::new(pts, style)).map_err(err)?,
+                Stroke::Dashed(_) => chart.draw_series(DashedLineSeries::new(pts, 8, 5, style)).map_err(err)?,
+            };
+            drawn.label(*name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(w)));
         }
-        // Events on the time axis.
-        for e in events {
+        // Events: a line on every panel; labels on the top one only, on three
+        // staggered rows, skipping one that would touch the last on its row.
+        let px_per_s = 1200.0 / t_end;
+        let mut row_end = [f64::NEG_INFINITY; 3];
+        for (i, e) in events.iter().enumerate() {
             let et = e.time.as_ref().map(|ts| t(ts.seconds * 1_000_000 + i64::from(ts.nanos) / 1000)).unwrap_or(f64::NAN);
-            if (0.0..=t_end).contains(&et) {
-                chart
-                    .draw_series(std::iter::once(PathElement::new(vec![(et, lo - pad), (et, hi + pad)], RGBColor(120, 120, 120))))
-                    .map_err(err)?;
-                chart.draw_series(std::iter::once(Text::new(e.kind.clone(), (et, hi + pad * 0.5), ("sans-serif", 12)))).map_err(err)?;
+            if !(0.0..=t_end).contains(&et) {
+                continue;
+            }
+            chart.draw_series(std::iter::once(PathElement::new(vec![(et, lo), (et, hi)], RGBColor(170, 170, 170)))).map_err(err)?;
+            if k == 0 {
+                let row = i % 3;
+                let width_s = (e.kind.chars().count() as f64 * 7.0 + 6.0) / px_per_s;
+                if et > row_end[row] {
+                    let y = hi - (hi - lo) * (0.06 + 0.09 * row as f64);
+                    chart.draw_series(std::iter::once(Text::new(e.kind.clone(), (et, y), ("sans-serif", 12)))).map_err(err)?;
+                    row_end[row] = et + width_s;
+                }
             }
         }
         draw_legend(&mut chart)?;
@@ -201,13 +272,16 @@ pub fn draw_calibration(
 ) -> Result<(), ClientError> {
     use bellows_model::kinematics::angle_between;
     let h = doc.geometry.cable_length_m;
-    // (index, estimate u, v, IMU u, v, error), degrees.
+    // (estimate u, v, IMU u, v, error), degrees, and each sample's time in seconds.
     let mut rows = Vec::with_capacity(samples.len());
+    let mut times = Vec::with_capacity(samples.len());
+    let t0 = samples.first().map_or(0, |s| s.acquired_time_us);
     for s in samples {
         let l = order.map(|c| s.inductance_h.get(c).copied().unwrap_or(f64::NAN));
         let (Ok(e), Some(r)) = (calibration.estimate(l, h), sample_imu(s)) else { continue };
         let Ok((imu, _)) = bend_from_rotation(&r) else { continue };
         let err_deg = angle_between(&e.pose.tip_axis(), &(r * nalgebra::Vector3::z())).to_degrees();
+        times.push((s.acquired_time_us - t0) as f64 * 1e-6);
         rows.push((
             e.pose.overall.u_rad.to_degrees(),
             e.pose.overall.v_rad.to_degrees(),
@@ -236,34 +310,49 @@ pub fn draw_calibration(
     let halves = top.split_evenly((2, 1));
     for (k, area) in halves.iter().enumerate() {
         let (name, est, imu): (&str, Pick, Pick) = if k == 0 { ("u (°)", |r| r.0, |r| r.2) } else { ("v (°)", |r| r.1, |r| r.3) };
-        let (lo, hi) =
-            rows.iter().flat_map(|r| [est(r), imu(r)]).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
-        let pad = ((hi - lo) * 0.08).max(0.5);
+        let (lo, hi, _) = robust_range(rows.iter().flat_map(|r| [est(r), imu(r)]).collect());
+        let t_end = times.last().copied().unwrap_or(1.0).max(1e-3);
         let mut chart = ChartBuilder::on(area)
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(70)
-            .build_cartesian_2d(0.0..rows.len() as f64, (lo - pad)..(hi + pad))
+            .build_cartesian_2d(0.0..t_end, lo..hi)
             .map_err(err)?;
-        chart.configure_mesh().x_desc("verification sample").y_desc(name).label_style(("sans-serif", 14)).draw().map_err(err)?;
-        for (label, color, f) in [("IMU", RED, imu), ("inductance estimate", BLUE, est)] {
-            let pts = rows.iter().enumerate().step_by(stride).map(|(i, r)| (i as f64, f(r)));
+        chart
+            .configure_mesh()
+            .x_desc("time in the verification data (s)")
+            .y_desc(name)
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(err)?;
+        // The IMU wide and pale underneath, the estimate thin on top: both stay visible where they agree.
+        for (label, color, w, f) in [("IMU", RGBColor(240, 110, 110), 5, imu), ("inductance estimate", BLUE, 1, est)] {
+            let pts = rows.iter().zip(&times).step_by(stride).map(|(r, &t)| (t, f(r).clamp(lo, hi)));
             chart
-                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                .draw_series(LineSeries::new(pts, color.stroke_width(w)))
                 .map_err(err)?
                 .label(label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(w)));
         }
         draw_legend(&mut chart)?;
     }
-    // The error distribution.
+    // The error distribution, its range fitted to the data: up to the 99.5th
+    // percentile, with the few beyond counted in the last bin and said so.
     const BINS: usize = 40;
-    let top_err = rows.iter().map(|r| r.4).fold(0.0f64, f64::max).max(1e-3);
+    let mut errs: Vec<f64> = rows.iter().map(|r| r.4).collect();
+    errs.sort_by(f64::total_cmp);
+    let top_err = errs[((errs.len() - 1) as f64 * 0.995).round() as usize].max(1e-3) * 1.02;
+    let beyond = errs.iter().filter(|e| **e > top_err).count();
     let width = top_err / BINS as f64;
     let mut counts = [0u32; BINS];
     for r in &rows {
         counts[((r.4 / width) as usize).min(BINS - 1)] += 1;
     }
+    let xdesc = if beyond > 0 {
+        format!("orientation error (°); {beyond} samples above {top_err:.2}° counted in the last bin")
+    } else {
+        "orientation error (°)".into()
+    };
     let peak = counts.iter().copied().max().unwrap_or(1).max(1);
     let mut chart = ChartBuilder::on(&bottom)
         .margin(12)
@@ -271,7 +360,7 @@ pub fn draw_calibration(
         .y_label_area_size(70)
         .build_cartesian_2d(0.0..top_err, 0u32..peak + peak / 10 + 1)
         .map_err(err)?;
-    chart.configure_mesh().x_desc("orientation error (°)").y_desc("samples").label_style(("sans-serif", 14)).draw().map_err(err)?;
+    chart.configure_mesh().x_desc(xdesc).y_desc("samples").label_style(("sans-serif", 14)).draw().map_err(err)?;
     chart
         .draw_series(
             counts
@@ -282,4 +371,22 @@ pub fn draw_calibration(
         .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::robust_range;
+
+    #[test]
+    fn a_panel_of_one_scale_shows_everything_and_far_outliers_are_clipped() {
+        let ys: Vec<f64> = (0..1000).map(|i| (i as f64 * 0.01).sin() * 10.0).collect();
+        let (lo, hi, clipped) = robust_range(ys.clone());
+        assert!(!clipped && lo < -9.9 && hi > 9.9);
+        // A bad calibration's ±200° in a few samples: cut to the bulk, and said so.
+        let mut wild = ys;
+        wild.extend([200.0, -200.0, 180.0]);
+        let (lo, hi, clipped) = robust_range(wild);
+        assert!(clipped && lo > -15.0 && hi < 15.0, "{lo}..{hi}");
+        assert_eq!(robust_range(vec![f64::NAN]), (-1.0, 1.0, false));
+    }
 }
