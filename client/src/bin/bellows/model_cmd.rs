@@ -78,7 +78,7 @@ pub struct GeometryArgs {
     #[arg(long, default_value_t = 12)]
     coils: usize,
     /// Coil arc positions from the section base, metres (default k·pitch).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long = "s-m", alias = "s", value_delimiter = ',')]
     s: Option<Vec<f64>>,
     /// Turns of each coil (default 1, 2, …, 2, 1).
     #[arg(long, value_delimiter = ',')]
@@ -125,22 +125,22 @@ enum Method {
 #[derive(Debug, Args)]
 pub struct MutualArgs {
     /// Centre of loop 1, metres: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+    #[arg(long = "c1-m", alias = "c1", value_parser = parse_vec3, allow_hyphen_values = true)]
     c1: Vector3<f64>,
     /// Unit normal of loop 1: X,Y,Z.
     #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     n1: Vector3<f64>,
     /// Radius of loop 1, metres.
-    #[arg(long)]
+    #[arg(long = "r1-m", alias = "r1")]
     r1: f64,
     /// Centre of loop 2, metres: X,Y,Z.
-    #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+    #[arg(long = "c2-m", alias = "c2", value_parser = parse_vec3, allow_hyphen_values = true)]
     c2: Vector3<f64>,
     /// Unit normal of loop 2: X,Y,Z.
     #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
     n2: Vector3<f64>,
     /// Radius of loop 2, metres.
-    #[arg(long)]
+    #[arg(long = "r2-m", alias = "r2")]
     r2: f64,
     /// Integration method.
     #[arg(long, value_enum, default_value_t = Method::Fast)]
@@ -165,7 +165,7 @@ pub struct SectionArgs {
     #[arg(long)]
     v_rad: Option<f64>,
     /// Section length, metres (default h/2).
-    #[arg(long)]
+    #[arg(long = "hs-m", alias = "hs")]
     hs: Option<f64>,
     #[command(flatten)]
     geometry: GeometryArgs,

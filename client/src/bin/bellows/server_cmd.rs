@@ -77,7 +77,7 @@ pub struct PoseArgs {
     #[arg(long)]
     follow: bool,
     /// Highest rate when following, Hz.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long = "rate-hz", alias = "rate", default_value_t = 10.0)]
     rate: f64,
     /// Stop after this many poses when following.
     #[arg(long)]
@@ -151,7 +151,7 @@ fn print_pose(p: &bellows_client::Pose, missed: u64, json: bool) {
 
 pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
     if !a.rate.is_finite() || a.rate <= 0.0 {
-        return Err(ClientError::InvalidArgument(format!("--rate {} must be a positive number", a.rate)));
+        return Err(ClientError::InvalidArgument(format!("--rate-hz {} must be a positive number", a.rate)));
     }
     if !a.follow {
         let mut c = s.connect().await?;
@@ -286,7 +286,7 @@ pub enum DeviceCommand {
         #[arg(long, default_value = "joint0")]
         joint: String,
         /// Seconds to wait for the vented joint to read within 2° of straight.
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(long = "timeout-s", alias = "timeout", default_value_t = 30.0)]
         timeout: f64,
         /// One JSON object instead of text.
         #[arg(long)]
