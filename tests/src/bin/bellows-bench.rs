@@ -1036,6 +1036,28 @@ async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> 
     Ok((r.sample_count as f64 / wall, r.writer_lost))
 }
 
+/// The run service of a bellowsd (simulated joint) serving the database `db`
+/// on a port-0 listener, with what stops it.
+async fn serve_database(
+    db: &std::path::Path,
+) -> Result<(
+    pb::run_service_client::RunServiceClient<
+        tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
+    >,
+    tokio_util::sync::CancellationToken,
+    tokio::task::JoinHandle<Result<(), bellows_server::error::ServerError>>,
+)> {
+    let mut cfg = bellows_server::config::Config::default_mock();
+    cfg.db = db.to_path_buf();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    cfg.listen = addr;
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
+    let c = connect_when_up(&format!("http://{addr}"), &Default::default()).await;
+    Ok((pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor()), shutdown, server))
+}
+
 fn export(samples: u64, json_out: bool) -> Result<()> {
     use bellows_client::export::{Exporter, Format};
     use bellows_server::store::Store;
@@ -1050,16 +1072,7 @@ fn export(samples: u64, json_out: bool) -> Result<()> {
         let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
         let stored = store.get_run(run).await?.sample_count as u64;
         store.close().await;
-        let mut cfg = bellows_server::config::Config::default_mock();
-        cfg.db = db.clone();
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
-        cfg.listen = addr;
-        let shutdown = tokio_util::sync::CancellationToken::new();
-        let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
-        let url = format!("http://{addr}");
-        let c = connect_when_up(&url, &Default::default()).await;
-        let mut runs = pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+        let (mut runs, shutdown, server) = serve_database(&db).await?;
         let mut rates = serde_json::Map::new();
         let mut sizes = serde_json::Map::new();
         for (name, format) in
@@ -1155,16 +1168,7 @@ fn ingest(samples: u64, json_out: bool) -> Result<()> {
         sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(rstore.pool()).await?;
         let bytes = std::fs::metadata(&db)?.len() as f64;
         drop(rstore);
-        let mut cfg = bellows_server::config::Config::default_mock();
-        cfg.db = db.clone();
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
-        cfg.listen = addr;
-        let shutdown = tokio_util::sync::CancellationToken::new();
-        let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
-        let url = format!("http://{addr}");
-        let c = connect_when_up(&url, &Default::default()).await;
-        let mut runs = pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor());
+        let (mut runs, shutdown, server) = serve_database(&db).await?;
         let t0 = Instant::now();
         let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
         let mut read = 0u64;

@@ -31,6 +31,20 @@ async fn until_event<T>(s: &mut ControlSession, secs: u64, beat: bool, mut f: im
     }
 }
 
+/// Reads a session to its end (at most 5 s, feeding the deadman); whether a
+/// tick held on a sensor error before it ended, and how it ended.
+async fn held_until_ended(s: &mut ControlSession) -> (bool, pb::SessionEnded) {
+    let mut held = false;
+    let e = until_event(s, 5, true, |ev| {
+        if let Some(t) = tick(ev) {
+            held |= t.held && t.flags.contains(&(pb::ControlFlag::SensorError as i32));
+        }
+        ended(ev)
+    })
+    .await;
+    (held, e)
+}
+
 fn tick(ev: &Event) -> Option<&pb::ControllerTick> {
     if let Event::Tick(t) = ev { Some(t) } else { None }
 }
@@ -204,14 +218,7 @@ async fn a_sensor_fault_during_control_goes_safe_and_is_recorded() {
     converge(&mut s, 10, 10, |t| !t.held).await;
     mock.control(Control::SetFaults(Faults { broken_coil: Some(1), ..Default::default() }));
     // The controller holds at once, then gives up after fault_hold (200 ms).
-    let mut held = false;
-    let e = until_event(&mut s, 5, true, |ev| {
-        if let Some(t) = tick(ev) {
-            held |= t.held && t.flags.contains(&(pb::ControlFlag::SensorError as i32));
-        }
-        ended(ev)
-    })
-    .await;
+    let (held, e) = held_until_ended(&mut s).await;
     assert!(held, "the controller acted on garbage instead of holding");
     assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");
     assert!(e.detail.contains("SENSOR_ERROR"), "{e:?}");
@@ -418,14 +425,7 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
     .await;
     assert!(!p.valid && p.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");
     let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.1)), "invalid").await.expect("opens");
-    let mut held = false;
-    let e = until_event(&mut s, 5, true, |ev| {
-        if let Some(t) = tick(ev) {
-            held |= t.held && t.flags.contains(&(pb::ControlFlag::SensorError as i32));
-        }
-        ended(ev)
-    })
-    .await;
+    let (held, e) = held_until_ended(&mut s).await;
     assert!(held, "the controller must hold on an invalid pose, not act on it");
     assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");
     until_snapshot(&mock, |m| m.outputs == base_counts()).await;
