@@ -191,3 +191,28 @@ fn experiment_lateral_json_has_table4s_keys() {
     }
     assert!(num(&v["x_err_mm"], "inductance_final") <= num(&v["x_err_mm"], "imu_final") / 5.0, "{v}");
 }
+
+#[test]
+fn a_section_s_coils_are_checked_against_its_own_length() {
+    // A whole-cable section (hs = h) may have coils beyond h/2.
+    let v = json(&[
+        "model",
+        "section",
+        "--u-deg",
+        "0",
+        "--v-deg",
+        "0",
+        "--hs-m",
+        "0.197",
+        "--s-m",
+        "0.02,0.1,0.18",
+        "--turns",
+        "1,1,1",
+        "--json",
+    ]);
+    assert_eq!(v["inductance_h"].as_array().expect("four").len(), 4);
+    // Beyond the section's own length is still refused, naming it.
+    let out = bellows(&["model", "section", "--u-deg", "0", "--v-deg", "0", "--hs-m", "0.05", "--s-m", "0.01,0.06", "--turns", "1,1"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("0.05"), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -110,6 +110,12 @@ impl JointGeometry {
 
     /// Checks every field; the error names the first that is wrong.
     pub fn validate(&self) -> Result<()> {
+        self.validate_for_section(self.half_length_m())
+    }
+
+    /// As [`JointGeometry::validate`], with the circuit checked against a
+    /// section of length `hs_m` rather than half the cable (one section alone).
+    pub fn validate_for_section(&self, hs_m: f64) -> Result<()> {
         positive("bellows offset b", self.bellows_offset_m)?;
         positive("cable length h", self.cable_length_m)?;
         positive("loop radius", self.loop_radius_m)?;
@@ -125,6 +131,6 @@ impl JointGeometry {
                 self.wire_radius_m, self.loop_radius_m
             )));
         }
-        self.circuit.validate(self.half_length_m())
+        self.circuit.validate(hs_m)
     }
 }

@@ -142,6 +142,8 @@ pub struct JointRuntime {
     pub model_default: ActiveCalibration,
     /// The stored drive calibration in force, if one was ever made.
     drive_calibration: Mutex<Option<crate::store::DriveCalibration>>,
+    /// The simulated joint's directory of pty links, removed at shutdown.
+    mock_dir: Option<std::path::PathBuf>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -160,6 +162,7 @@ impl JointRuntime {
         writer: Option<crate::store::writer::Writer>,
         cancel: CancellationToken,
     ) -> Result<Arc<JointRuntime>, ServerError> {
+        let mut mock_dir = None;
         let (mock, path) = match &config.device {
             DeviceSource::Mock { payload_kg } => {
                 // Unique per joint runtime: two servers in one process (tests) may share an epoch.
@@ -168,6 +171,7 @@ impl JointRuntime {
                 let dir = std::env::temp_dir().join(format!("bellowsd-{}-{epoch}-{n}", std::process::id()));
                 std::fs::create_dir_all(&dir)
                     .map_err(|e| ServerError::Io { context: "creating the mock's directory".into(), source: e })?;
+                mock_dir = Some(dir.clone());
                 let mut opts = MockOptions {
                     link: Some(dir.join(&config.name)),
                     imu_link: Some(dir.join(format!("{}-imu", config.name))),
@@ -236,6 +240,7 @@ impl JointRuntime {
             feedback,
             model_default,
             drive_calibration: Mutex::new(drive),
+            mock_dir,
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -266,6 +271,32 @@ impl JointRuntime {
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
+    }
+
+    /// Removes the simulated joint's directory of pty links (at shutdown,
+    /// once its mock has stopped and removed its links).
+    pub fn remove_mock_dir(&self) {
+        if let Some(d) = &self.mock_dir
+            && let Err(e) = std::fs::remove_dir_all(d)
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            warn!(dir = %d.display(), error = %e, "could not remove the simulated joint's directory");
+        }
+    }
+
+    /// Removes the directories that simulated joints of bellowsd processes no
+    /// longer running left in the temp folder (a killed server cannot clean up).
+    pub fn remove_stale_mock_dirs() {
+        let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else { return };
+        for e in entries.flatten() {
+            let name = e.file_name();
+            let Some(rest) = name.to_str().and_then(|n| n.strip_prefix("bellowsd-")) else { continue };
+            let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else { continue };
+            // Linux: a live process has /proc/PID.
+            if pid != std::process::id() && !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
     }
 
     /// The stored drive calibration in force, if any.

@@ -90,6 +90,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     // Devices get their own token: they must outlive the gRPC server's
     // shutdown long enough to acknowledge the safe state.
     let devices = CancellationToken::new();
+    JointRuntime::remove_stale_mock_dirs();
     let mut joints = BTreeMap::new();
     for j in &config.joints {
         let drive = store.drive_calibration(&j.name).await?;
@@ -236,6 +237,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     }
     // Give the mock threads a moment to see the last frames before they are dropped.
     tokio::time::sleep(Duration::from_millis(20)).await;
+    for j in joints.values() {
+        j.remove_mock_dir();
+    }
     // Everything that writes has stopped: release the database now rather
     // than when the last background task happens to drop its handle.
     store.close().await;

@@ -655,3 +655,19 @@ async fn list_runs_pages_by_bytes_so_maximal_runs_never_exceed_the_message_limit
     assert!(pages >= 2, "300 runs of ~17 KiB cannot fit one 3 MiB page");
     server.stop().await.expect("clean stop");
 }
+
+/// A simulated joint's directory of pty links is removed at shutdown, and
+/// those that dead bellowsd processes left behind are removed at start.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn simulated_joints_leave_no_directories_behind() {
+    // A process id above Linux's pid_max: never alive.
+    let stale = std::env::temp_dir().join("bellowsd-999999999-1-0");
+    std::fs::create_dir_all(&stale).expect("a stale directory");
+    let (server, mut c) = serving(Config::default_mock()).await;
+    assert!(!stale.exists(), "a dead process's directory must be removed at start");
+    let path = std::path::PathBuf::from(c.get_joint("joint0").await.expect("joint").device_path);
+    let dir = path.parent().expect("the link's directory").to_path_buf();
+    assert!(dir.exists(), "{}", dir.display());
+    server.stop().await.expect("clean stop");
+    assert!(!dir.exists(), "{} left behind", dir.display());
+}

@@ -183,10 +183,15 @@ fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Resul
             Ok("ok".into())
         }
         Some("metal") => {
-            let ch = num(words.next())? as usize;
+            let word = words.next().unwrap_or_default();
+            // A channel is a whole number 0–3, not a float cast down (−1 → 0, 1.7 → 1).
+            let ch = match word.parse::<usize>() {
+                Ok(c) if c <= 3 => c,
+                _ => return Err(format!("metal CH FRACTION: channel {word:?} must be 0, 1, 2 or 3")),
+            };
             let x = num(words.next())?;
-            if ch > 3 || !(0.0..0.5).contains(&x) {
-                return Err("metal CH FRACTION needs a channel 0–3 and a fraction in [0, 0.5)".into());
+            if !(0.0..0.5).contains(&x) {
+                return Err("metal CH FRACTION needs a fraction in [0, 0.5)".into());
             }
             m.control(Control::SetMetalBias(ch, x));
             Ok("ok".into())
@@ -218,5 +223,22 @@ fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Resul
         }
         Some(other) => Err(format!("unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, status)")),
         None => Err("empty command".into()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metal_takes_only_a_whole_channel_0_to_3() {
+        let mock = Mutex::new(MockDevice::spawn(MockOptions::default()).expect("a mock"));
+        let faults = Mutex::new(Faults::default());
+        assert_eq!(handle("metal 2 0.1", &mock, &faults), Ok("ok".into()));
+        for bad in ["metal -1 0.1", "metal 1.7 0.1", "metal 4 0.1", "metal x 0.1"] {
+            let e = handle(bad, &mock, &faults).expect_err(bad);
+            assert!(e.contains("must be 0, 1, 2 or 3"), "{bad}: {e}");
+        }
+        assert!(handle("metal 1 0.7", &mock, &faults).expect_err("fraction").contains("fraction"));
     }
 }

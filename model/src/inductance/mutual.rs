@@ -384,7 +384,7 @@ mod tests {
     }
 
     /// Offset, tilted and close configurations: the fast method against the
-    /// converged Neumann integral, ≤ 1e-9 relative (issue #2).
+    /// converged Neumann integral, ≤ 1e-9 relative (docs/model.md).
     #[test]
     fn general_poses_fast_matches_neumann() {
         let cases = [

@@ -351,7 +351,7 @@ impl RunService for RunApi {
         } else {
             let stored = self.store.get_calibration(&run.joint, req.calibration_version).await.map_err(ServerError::from)?;
             let (doc, cal, order) = crate::calibration::parse_document(&stored.document)?;
-            // The run's own configuration, not today's, decides whether the calibration applies.
+            // The run's own configuration, not the joint's present one, decides whether the calibration applies.
             let snap: serde_json::Value = serde_json::from_str(&run.config_snapshot).unwrap_or_default();
             if let Some(tanks) = snap["tank_capacitance_f"].as_array() {
                 for (i, (a, b)) in doc.tank_capacitance_f.iter().zip(tanks.iter().filter_map(|t| t.as_f64())).enumerate() {

@@ -18,7 +18,7 @@ fn positive(j: &serde_json::Value, field: &str) -> f64 {
 }
 
 #[test]
-fn stream_reports_the_issues_fields_with_the_baseline_beside_them() {
+fn stream_reports_its_latency_fields_with_the_baseline_beside_them() {
     // Two subscribers for a second, on CPU 0 like a pinned run, over TLS:
     // the options the README's table uses all work together.
     let j = bench_json(&["stream", "--subscribers", "2", "--seconds", "1", "--tls", "--cpus", "0"]);

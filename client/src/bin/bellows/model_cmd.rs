@@ -87,6 +87,11 @@ pub struct GeometryArgs {
 
 impl GeometryArgs {
     fn to_geometry(&self) -> Result<JointGeometry> {
+        self.to_geometry_for_section(None)
+    }
+
+    /// The geometry, its coils checked against a section of `hs_m` (half the cable if `None`).
+    fn to_geometry_for_section(&self, hs_m: Option<f64>) -> Result<JointGeometry> {
         if self.convolutions == 0 {
             bail!("--convolutions must be at least 1");
         }
@@ -109,7 +114,7 @@ impl GeometryArgs {
             tank_capacitance_f: self.tank_capacitance_f,
             wire_resistance_ohm_per_m: self.wire_ohm_per_m,
         };
-        g.validate()?;
+        g.validate_for_section(hs_m.unwrap_or_else(|| g.half_length_m()))?;
         Ok(g)
     }
 }
@@ -264,7 +269,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             Ok(())
         }
         ModelCommand::Section(a) => {
-            let g = a.geometry.to_geometry()?;
+            let g = a.geometry.to_geometry_for_section(a.hs)?;
             let hs = a.hs.unwrap_or_else(|| g.half_length_m());
             let rad = |deg: Option<f64>, rad: Option<f64>| rad.or(deg.map(f64::to_radians)).unwrap_or(0.0);
             let bend = Bend::new(rad(a.u_deg, a.u_rad), rad(a.v_deg, a.v_rad))?;
@@ -336,7 +341,7 @@ fn median_secs(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(t[t.len() / 2])
 }
 
-/// The worst case the targets name: a 45° half bend, in any direction.
+/// The worst case the model's speed targets are set for: a 45° half bend, in any direction.
 fn bench() -> Result<BenchFigures> {
     let g = JointGeometry::default();
     let hs = g.half_length_m();
