@@ -119,6 +119,10 @@ pub struct Config {
     pub shutdown_grace: Duration,
     /// Connections open at once on the gRPC port; more are closed at accept.
     pub max_connections: usize,
+    /// Written atomically once every listener is bound and the store is open:
+    /// `{"grpc": "ADDR", "foxglove": null, "pid": N}`, so that a caller that
+    /// asked for port 0 learns the port without racing for it.
+    pub ready_file: Option<PathBuf>,
 }
 
 impl Config {
@@ -134,6 +138,7 @@ impl Config {
             tls: None,
             shutdown_grace: Duration::from_secs(5),
             max_connections: crate::net::ConnectionLimits::default().max_connections,
+            ready_file: None,
         }
     }
 

@@ -47,6 +47,16 @@ use crate::service::joint::{JointApi, new_epoch};
 /// closes their connections.
 const DRAIN: Duration = Duration::from_secs(5);
 
+/// Writes the ready file: to a temporary name beside it, then renamed, so
+/// that a reader never sees half of it.
+fn write_ready_file(path: &std::path::Path, grpc: std::net::SocketAddr) -> Result<(), ServerError> {
+    let body = serde_json::json!({"grpc": grpc.to_string(), "foxglove": null, "pid": std::process::id()}).to_string();
+    let tmp = path.with_extension("tmp");
+    let io = |e| ServerError::Io { context: format!("writing the ready file {}", path.display()), source: e };
+    std::fs::write(&tmp, body).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
 /// Serves `config` on `listener` until `shutdown` fires, then ends every
 /// stream with a status, puts every joint's outputs in the safe state and returns.
 pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationToken) -> Result<(), ServerError> {
@@ -174,6 +184,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         (true, _, _) => {}
     }
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
+    if let Some(path) = &config.ready_file {
+        write_ready_file(path, addr)?;
+    }
     let limits = net::ConnectionLimits { max_connections: config.max_connections, ..Default::default() };
     let serve = tonic::transport::Server::builder()
         // Dead peers are found: a PING every 20 s, and a connection whose peer

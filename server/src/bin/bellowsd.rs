@@ -33,6 +33,10 @@ struct Args {
     /// Allow a non-loopback listener without TLS and tokens.
     #[arg(long)]
     insecure: bool,
+    /// Once serving, write `{"grpc": ADDR, "foxglove": …, "pid": N}` here
+    /// (atomically): how a caller of `--listen 127.0.0.1:0` learns the port.
+    #[arg(long)]
+    ready_file: Option<std::path::PathBuf>,
     /// Connections open at once on the gRPC port; more are closed at accept (default 256).
     #[arg(long, env = "BELLOWS_MAX_CONNECTIONS")]
     max_connections: Option<usize>,
@@ -89,6 +93,7 @@ fn config(args: Args) -> Result<Config> {
     if let Some(m) = args.max_connections {
         cfg.max_connections = m;
     }
+    cfg.ready_file = args.ready_file;
     cfg.validate()?;
     Ok(cfg)
 }

@@ -10,26 +10,30 @@ use bellows_proto::v1::run_service_client::RunServiceClient;
 use bellows_server::store::record::decode_block;
 use bellows_server::store::{RunState, Store};
 
-use crate::{Killed, connect, scratch};
+use crate::{Killed, connect, listen_anywhere, ready_port, scratch};
 
-fn spawn(db: &std::path::Path, port: u16) -> Killed {
-    Killed(
+/// A bellowsd on `dir/bellows.db`, on a port of its choosing, and that port.
+async fn spawn(dir: &std::path::Path) -> (Killed, u16) {
+    let server = Killed(
         Command::new(env!("CARGO_BIN_EXE_bellowsd"))
-            .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
-            .arg(db)
+            .args(listen_anywhere(dir))
+            .arg("--db")
+            .arg(dir.join("bellows.db"))
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .expect("bellowsd starts"),
-    )
+    );
+    let port = ready_port(dir).await;
+    (server, port)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
-    let (dir, port) = scratch("crash");
+    let dir = scratch("crash");
     let db = dir.join("bellows.db");
-    let mut server = spawn(&db, port);
+    let (mut server, port) = spawn(&dir).await;
     let c = connect(port).await;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
     let run = runs
@@ -72,7 +76,7 @@ async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
     assert_eq!(stored.sample_count as usize, seqs.len(), "counters agree with the blocks");
     drop(store);
     // A restarted server reports the run as interrupted too.
-    let _server = spawn(&db, port);
+    let (_server, port) = spawn(&dir).await;
     let c = connect(port).await;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
     let r = runs.get_run(pb::GetRunRequest { run_id: run.run_id }).await.expect("exists").into_inner().run.expect("run");
@@ -83,9 +87,9 @@ async fn sigkill_mid_run_loses_nothing_older_than_the_flush_interval() {
 /// error that names the first's PID, and the first's live run is untouched.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_second_bellowsd_on_the_same_database_exits_naming_the_first() {
-    let (dir, port) = scratch("two-servers");
+    let dir = scratch("two-servers");
     let db = dir.join("bellows.db");
-    let first = spawn(&db, port);
+    let (first, port) = spawn(&dir).await;
     let c = connect(port).await;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
     let run = runs
@@ -95,9 +99,8 @@ async fn a_second_bellowsd_on_the_same_database_exits_naming_the_first() {
         .into_inner()
         .run
         .expect("run");
-    let (_, other_port) = scratch("two-servers-b");
     let second = Command::new(env!("CARGO_BIN_EXE_bellowsd"))
-        .args(["--listen", &format!("127.0.0.1:{other_port}"), "--db"])
+        .args(["--listen", "127.0.0.1:0", "--db"])
         .arg(&db)
         .env("RUST_LOG", "warn")
         .output()

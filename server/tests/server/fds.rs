@@ -4,18 +4,19 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use crate::{Killed, connect, scratch};
+use crate::{Killed, connect, listen_anywhere, ready_port, scratch};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn running_out_of_descriptors_pauses_accepting_and_serving_goes_on() {
-    let (dir, port) = scratch("fds");
+    let dir = scratch("fds");
     let log = dir.join("bellowsd.log");
     // 96 descriptors: room to start (about 25 are open once serving), not for 150 clients.
     let server = Killed(
         Command::new("sh")
             .args(["-c", "ulimit -n 96 && exec \"$0\" \"$@\""])
             .arg(env!("CARGO_BIN_EXE_bellowsd"))
-            .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
+            .args(listen_anywhere(&dir))
+            .arg("--db")
             .arg(dir.join("bellows.db"))
             .env("RUST_LOG", "bellows_server::net=info,warn")
             .env("NO_COLOR", "1")
@@ -24,6 +25,7 @@ async fn running_out_of_descriptors_pauses_accepting_and_serving_goes_on() {
             .spawn()
             .expect("bellowsd starts"),
     );
+    let port = ready_port(&dir).await;
     let mut c = connect(port).await;
     // The kernel completes these handshakes into the listen backlog; bellowsd
     // runs out of descriptors accepting them.

@@ -241,17 +241,19 @@ impl Drop for Reaped {
     }
 }
 
-/// bellowsd as its own process on 127.0.0.1:`port`, on the mock at `device`,
-/// with its database in `dir`, killed when dropped.
+/// bellowsd as its own process on a port of its choosing (its ready file
+/// says which; returned beside it), on the mock at `device`, with its
+/// database in `dir`, killed when dropped.
 /// `config`, if given, is written to `dir` and passed as `--config`.
 fn spawn_bellowsd(
     bellowsd: &std::path::Path,
     threads: u16,
-    port: u16,
     dir: &std::path::Path,
     device: &std::path::Path,
     config: Option<&str>,
-) -> Result<Reaped> {
+) -> Result<(Reaped, u16)> {
+    let ready = dir.join("ready.json");
+    let _ = std::fs::remove_file(&ready);
     let mut cmd = Command::new(bellowsd);
     if let Some(toml) = config {
         let path = dir.join("bellowsd.toml");
@@ -259,7 +261,8 @@ fn spawn_bellowsd(
         cmd.arg("--config").arg(path);
     }
     let child = cmd
-        .args(["--threads", &threads.to_string(), "--listen", &format!("127.0.0.1:{port}")])
+        .args(["--threads", &threads.to_string(), "--listen", "127.0.0.1:0", "--ready-file"])
+        .arg(&ready)
         .arg("--db")
         .arg(dir.join("bench.db"))
         .arg("--device")
@@ -268,7 +271,17 @@ fn spawn_bellowsd(
         .stdout(Stdio::null())
         .spawn()
         .context("starting bellowsd")?;
-    Ok(Reaped(child))
+    let child = Reaped(child);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(text) = std::fs::read_to_string(&ready) {
+            let v: serde_json::Value = serde_json::from_str(&text)?;
+            let addr: std::net::SocketAddr = v["grpc"].as_str().context("the ready file names no gRPC address")?.parse()?;
+            return Ok((child, addr.port()));
+        }
+        anyhow::ensure!(Instant::now() < deadline, "bellowsd wrote no ready file in 30 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -471,8 +484,7 @@ fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     } else {
         (bellows_client::ConnectOptions::default(), None, "http")
     };
-    let port = free_port()?;
-    let server = spawn_bellowsd(&bellowsd, server_threads, port, &dir, mock.link_path(), config.as_deref())?;
+    let (server, port) = spawn_bellowsd(&bellowsd, server_threads, &dir, mock.link_path(), config.as_deref())?;
     // One thread by default: with the streams on one connection it has no
     // wake-ups to hand to another thread (measured at 64 subscribers: p99
     // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
@@ -804,8 +816,7 @@ fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out: bool) -> 
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let dir = bellows_e2e::temp_dir("bench-control");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })?;
-    let port = free_port()?;
-    let server = spawn_bellowsd(&bellowsd, 1, port, &dir, mock.link_path(), None)?;
+    let (server, port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), None)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {

@@ -148,17 +148,28 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_dying_mid_capture_exits_3() {
     let dir = temp_dir("dies");
-    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
     let bellowsd = bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests");
+    let ready = dir.join("ready.json");
     let mut server = Command::new(bellowsd)
-        .args(["--listen", &format!("127.0.0.1:{port}"), "--db"])
+        .args(["--listen", "127.0.0.1:0", "--ready-file"])
+        .arg(&ready)
+        .arg("--db")
         .arg(dir.join("bellows.db"))
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("bellowsd starts");
-    let url = format!("http://127.0.0.1:{port}");
+    // The port bellowsd chose, from its ready file (written once it serves).
+    let grpc = eventually(15, || {
+        let ready = ready.clone();
+        async move {
+            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ready).ok()?).ok()?;
+            v["grpc"].as_str().map(String::from)
+        }
+    })
+    .await;
+    let url = format!("http://{grpc}");
     let mut c = client(&url).await;
     first_pose(&mut c, "joint0").await;
     let capture = Command::new(bellows_e2e::workspace_bin("bellows").expect("bellows"))
