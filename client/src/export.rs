@@ -199,7 +199,7 @@ fn data_type(kind: Kind) -> DataType {
 }
 
 fn io_err(e: impl std::fmt::Display) -> ClientError {
-    ClientError::InvalidArgument(format!("writing the export: {e}"))
+    ClientError::Local(format!("writing the export: {e}"))
 }
 
 impl<W: Write + Send> Exporter<W> {

@@ -49,6 +49,10 @@ pub enum ClientError {
     /// The request was malformed or out of range.
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    /// Something failed here rather than at the server: a file that cannot
+    /// be written, a plot that cannot be drawn.
+    #[error("{0}")]
+    Local(String),
     /// Anything else the server said.
     #[error("{code:?}: {message}")]
     Other {

@@ -368,3 +368,21 @@ async fn pipes_bare_addresses_and_unknown_joints_behave() {
     assert!(String::from_utf8_lossy(&unknown.stderr).contains("this server has joint0"), "{}", String::from_utf8_lossy(&unknown.stderr));
     server.stop().await.expect("clean stop");
 }
+
+/// The documented exit codes: 3 for a server that is down, from the
+/// experiment commands too; 1, not 2, for a file that cannot be written.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn exit_codes_say_what_failed() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("port").local_addr().expect("addr").port();
+    let down = bellows(&format!("127.0.0.1:{port}"), &["experiment", "track", "--realtime", "--json"]);
+    assert_eq!(down.status.code(), Some(3), "{}", String::from_utf8_lossy(&down.stderr));
+    let (server, _c) = serving(Config::default_mock()).await;
+    let url = server.url();
+    let run = ok_json(&url, &["runs", "start", "--joint", "joint0", "--label", "x", "--json"])["run_id"].as_i64().expect("id").to_string();
+    assert!(bellows(&url, &["runs", "stop", &run]).status.success());
+    let unwritable = bellows(&url, &["runs", "export", &run, "--format", "csv", "--out", "/nonexistent-dir/run.csv"]);
+    assert_eq!(unwritable.status.code(), Some(1), "{}", String::from_utf8_lossy(&unwritable.stderr));
+    assert_eq!(bellows(&url, &["runs", "show", "999999"]).status.code(), Some(6));
+    assert_eq!(bellows(&url, &["calib", "show", "0"]).status.code(), Some(2));
+    server.stop().await.expect("clean stop");
+}

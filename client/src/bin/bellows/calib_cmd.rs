@@ -298,7 +298,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
                 .document_json;
             match a.out {
                 Some(p) => {
-                    std::fs::write(&p, doc).map_err(|e| ClientError::InvalidArgument(format!("writing {}: {e}", p.display())))?;
+                    std::fs::write(&p, doc).map_err(|e| ClientError::Local(format!("writing {}: {e}", p.display())))?;
                     println!("wrote {}", p.display());
                 }
                 None => println!("{doc}"),

@@ -106,7 +106,8 @@ fn main() -> ExitCode {
             experiment_cmd::ExperimentCommand::Lateral(a) => experiment_cmd::run_lateral(a),
             experiment_cmd::ExperimentCommand::Track(a) => experiment_cmd::run_track(a, &cli.server),
         }
-        .map_err(|e| (EXIT_FAILED, format!("{e:#}"))),
+        // A server call's failure keeps its code (a server that is down is 3, not 1).
+        .map_err(|e| (e.downcast_ref::<bellows_client::ClientError>().map_or(EXIT_FAILED, server_cmd::exit_code), format!("{e:#}"))),
         Command::Joints(a) => server_cmd::run(server_cmd::joints(&cli.server, a)),
         Command::Joint(a) => server_cmd::run(server_cmd::joint(&cli.server, a)),
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),

@@ -17,7 +17,7 @@ const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 const MAX_POINTS: i64 = 4000;
 
 fn err(e: impl std::fmt::Display) -> ClientError {
-    ClientError::InvalidArgument(format!("plotting: {e}"))
+    ClientError::Local(format!("plotting: {e}"))
 }
 
 /// A panel's legend, the same on every panel: upper right, on a light box.

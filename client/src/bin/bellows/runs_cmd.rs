@@ -346,7 +346,7 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 ExportFormat::Jsonl => Format::Jsonl,
                 ExportFormat::Parquet => Format::Parquet,
             };
-            let file = std::fs::File::create(&out).map_err(|e| ClientError::InvalidArgument(format!("{}: {e}", out.display())))?;
+            let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
             let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
             let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
             while let Some(batch) = stream.message().await? {

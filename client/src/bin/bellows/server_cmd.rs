@@ -202,6 +202,7 @@ pub fn exit_code(e: &ClientError) -> u8 {
         ClientError::PermissionDenied(_) => 5,
         ClientError::NotFound(_) => 6,
         ClientError::InvalidArgument(_) => 2,
+        // A local failure (a file that cannot be written), or anything else the server said.
         _ => 1,
     }
 }
