@@ -113,12 +113,6 @@ impl ClockSync {
         self.mean_y + self.slope() * (x - self.mean_x)
     }
 
-    /// Maps a bridge timestamp (unwrapped µs) to host time with the present fit.
-    pub fn map_us(&self, us: u64) -> f64 {
-        let x = self.origin_us.map_or(0.0, |o| us.wrapping_sub(o) as f64 * 1e-6);
-        self.line(x) + self.floor()
-    }
-
     /// The bridge clock's rate relative to the host's, minus one, in ppm.
     pub fn drift_ppm(&self) -> f64 {
         (1.0 / self.slope() - 1.0) * 1e6

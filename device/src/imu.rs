@@ -92,11 +92,13 @@ async fn session(
             return Err(std::io::ErrorKind::UnexpectedEof.into());
         }
         buf.extend_from_slice(&chunk[..n]);
-        while buf.len() >= 16 {
-            match yost::quaternion_from_bytes(&buf[..16]) {
+        // The reply to the streamed command: four big-endian floats.
+        let len = yost::reply_len(yost::cmd::TARED_QUATERNION);
+        while buf.len() >= len {
+            match yost::quaternion_from_bytes(&buf[..len]) {
                 Some(q) => {
                     tx.send_replace(Some(ImuReading { orientation: q, received: SystemTime::now() }));
-                    buf.drain(..16);
+                    buf.drain(..len);
                 }
                 None => {
                     buf.remove(0);

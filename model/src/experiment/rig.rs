@@ -71,11 +71,6 @@ impl Rig {
         Ok(Rig { joint, host_capacitance_f: [c; 4], noise: true })
     }
 
-    /// Turns the LDC1614's conversion noise off (or on).
-    pub fn set_noise(&mut self, on: bool) {
-        self.noise = on;
-    }
-
     /// The plant.
     pub fn joint(&self) -> &SimJoint {
         &self.joint

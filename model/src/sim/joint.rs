@@ -215,11 +215,6 @@ impl SimJoint {
         self.sensor.frequencies(self.inductances_h()?)
     }
 
-    /// The as-built sensor (what the host does not know).
-    pub fn as_built(&self) -> &AsBuilt {
-        &self.sensor
-    }
-
     /// Mechanics.
     pub fn rod(&self) -> &Rod {
         &self.rod

@@ -161,11 +161,6 @@ impl Rod {
         self.stiffness
     }
 
-    /// Natural frequency of the first bending mode, hertz.
-    pub fn natural_frequency_hz(&self) -> f64 {
-        self.omega_n / std::f64::consts::TAU
-    }
-
     /// Changes the payload (kg) while running.
     pub fn set_payload_kg(&mut self, kg: f64) -> Result<()> {
         finite("payload", kg)?;

@@ -101,7 +101,7 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
         tokio::select! {
             m = rx.recv() => match m {
                 None => {
-                    let _ = commit(&store, &mut p, &stats, &lost, true).await;
+                    let _ = commit(&store, &mut p, &stats, &lost).await;
                     return;
                 }
                 Some(Msg::Sample(run, r, l)) => {
@@ -115,13 +115,13 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
                 }
                 Some(Msg::Event(run, t, k, d)) => p.events.push((run, t, k, d)),
                 Some(Msg::Flush(reply)) => {
-                    let r = commit(&store, &mut p, &stats, &lost, true).await;
+                    let r = commit(&store, &mut p, &stats, &lost).await;
                     store.report_write(&r);
                     let _ = reply.send(r.map_err(|e| e.to_string()));
                 }
             },
             _ = tick.tick() => {
-                let r = commit(&store, &mut p, &stats, &lost, true).await;
+                let r = commit(&store, &mut p, &stats, &lost).await;
                 store.report_write(&r);
                 if let Err(e) = r {
                     tracing::error!(error = %e, "run writer could not commit; retrying at the next flush");
@@ -131,13 +131,11 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
     }
 }
 
-/// Writes the pending blocks (and, with `partial`, the open ones) in one transaction.
-async fn commit(store: &Store, p: &mut Pending, stats: &WriterStats, lost: &Refused, partial: bool) -> Result<(), StoreError> {
-    if partial {
-        for (run, open) in p.open.iter_mut() {
-            if !open.is_empty() {
-                p.blocks.push((*run, std::mem::take(open)));
-            }
+/// Writes the pending blocks, the open ones too, in one transaction.
+async fn commit(store: &Store, p: &mut Pending, stats: &WriterStats, lost: &Refused) -> Result<(), StoreError> {
+    for (run, open) in p.open.iter_mut() {
+        if !open.is_empty() {
+            p.blocks.push((*run, std::mem::take(open)));
         }
     }
     let refused: HashMap<i64, u64> = lost.0.lock().map(|mut m| std::mem::take(&mut *m)).unwrap_or_default();
