@@ -264,6 +264,8 @@ pub struct JointControl {
     /// Timing of the running or last session.
     pub timing: Mutex<Option<TimingSummary>>,
     sessions: AtomicU64,
+    /// Whether the lease is held, for waiting on its release without polling.
+    held: watch::Sender<bool>,
 }
 
 impl JointControl {
@@ -276,6 +278,7 @@ impl JointControl {
             record: watch::channel(None).0,
             timing: Mutex::new(None),
             sessions: AtomicU64::new(0),
+            held: watch::channel(false).0,
         }
     }
 
@@ -305,7 +308,14 @@ impl JointControl {
             stopped_by: Default::default(),
         };
         *slot = Some(lease.clone());
+        self.held.send_replace(true);
         Ok(lease)
+    }
+
+    /// Waits until no session holds the lease, for at most `limit`; whether it is free.
+    pub async fn released(&self, limit: Duration) -> bool {
+        let mut held = self.held.subscribe();
+        tokio::time::timeout(limit, held.wait_for(|h| !*h)).await.is_ok_and(|r| r.is_ok())
     }
 
     /// Releases the lease if `session` still holds it.
@@ -313,6 +323,7 @@ impl JointControl {
         let mut slot = self.lease.lock().unwrap_or_else(|p| p.into_inner());
         if slot.as_ref().is_some_and(|l| l.session == session) {
             *slot = None;
+            self.held.send_replace(false);
         }
     }
 
@@ -356,6 +367,21 @@ mod tests {
         assert!(a.cancel.is_cancelled());
         c.release(a.session);
         assert!(c.acquire("joint0", "bob").is_ok());
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn waiting_for_the_lease_ends_when_it_is_released_or_at_the_limit() {
+        let c = std::sync::Arc::new(JointControl::new(ControlSettings::default()));
+        assert!(c.released(Duration::from_secs(1)).await, "free from the start");
+        let a = c.acquire("joint0", "alice").expect("free");
+        assert!(!c.released(Duration::from_millis(100)).await, "held: the wait runs out");
+        let c2 = std::sync::Arc::clone(&c);
+        let release = tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(30)).await;
+            c2.release(a.session);
+        });
+        assert!(c.released(Duration::from_secs(5)).await, "released after 30 ms");
+        release.await.expect("joins");
     }
 
     #[test]

@@ -248,8 +248,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             warn!(joint = %name, "device did not stop in time; the bridge watchdog will make it safe");
         }
     }
-    // Give the mock threads a moment to see the last frames before they are dropped.
-    tokio::time::sleep(Duration::from_millis(20)).await;
+    // Nothing to wait for here: each link stopped only once the bridge had
+    // acknowledged the safe outputs and the end of streaming.
     for j in joints.values() {
         j.remove_mock_dir();
     }

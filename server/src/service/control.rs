@@ -135,10 +135,7 @@ impl ControlApi {
 
 /// Waits until `j`'s lease is free, at most `limit`.
 async fn wait_released(j: &JointRuntime, limit: Duration) {
-    let deadline = Instant::now() + limit;
-    while j.control.holder().is_some() && Instant::now() < deadline {
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    j.control.released(limit).await;
 }
 
 #[tonic::async_trait]

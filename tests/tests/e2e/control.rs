@@ -365,7 +365,9 @@ async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnec
     let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "unplug").await.expect("opens");
     converge(&mut s, 5, 15, |t| !t.held).await;
     mock.control(Control::Disconnect(1.5));
-    let e = until_event(&mut s, 10, true, ended).await;
+    let e = tokio::time::timeout(Duration::from_secs(20), until_event(&mut s, 30, true, ended))
+        .await
+        .expect("after the disconnect the session must end within 20 s");
     assert!(!e.safe_state_acknowledged && e.safe_pressures_pa.is_empty(), "{e:?}");
     assert!(e.safe_state_detail.starts_with("unknown") && e.safe_state_detail.contains("watchdog"), "{e:?}");
     // What the bridge really did: the watchdog's safe outputs (0 Pa).
@@ -383,7 +385,9 @@ async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnec
     .await;
     converge(&mut s, 5, 15, |t| !t.held).await;
     mock.control(Control::SetFaults(Faults { stalled: true, ..Default::default() }));
-    let e = until_event(&mut s, 10, true, ended).await;
+    let e = tokio::time::timeout(Duration::from_secs(20), until_event(&mut s, 30, true, ended))
+        .await
+        .expect("after the stall the session must end within 20 s");
     assert!(!e.safe_state_acknowledged && e.safe_state_detail.contains("stalled one keeps"), "{e:?}");
     mock.control(Control::SetFaults(Faults::default()));
     server.stop().await.expect("clean stop");
