@@ -671,3 +671,93 @@ async fn simulated_joints_leave_no_directories_behind() {
     server.stop().await.expect("clean stop");
     assert!(!dir.exists(), "{} left behind", dir.display());
 }
+
+/// A TCP proxy on 127.0.0.1:`port` (0: any) to the address in `target`,
+/// whose connections all close when `stop` fires: a network that drops.
+async fn proxy(
+    port: u16,
+    target: std::sync::Arc<std::sync::Mutex<std::net::SocketAddr>>,
+    stop: tokio_util::sync::CancellationToken,
+) -> u16 {
+    let listener = tokio::net::TcpListener::bind(("127.0.0.1", port)).await.expect("the proxy's port");
+    let port = listener.local_addr().expect("addr").port();
+    tokio::spawn(async move {
+        loop {
+            let (mut inbound, _) = tokio::select! {
+                () = stop.cancelled() => return,
+                a = listener.accept() => match a { Ok(a) => a, Err(_) => continue },
+            };
+            let to = *target.lock().expect("target");
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                let Ok(mut outbound) = tokio::net::TcpStream::connect(to).await else { return };
+                tokio::select! {
+                    () = stop.cancelled() => {}
+                    _ = tokio::io::copy_bidirectional(&mut inbound, &mut outbound) => {}
+                }
+            });
+        }
+    });
+    port
+}
+
+/// The next pose of `s`, or `None` for a gap.
+async fn next_pose(s: &mut bellows_client::ResumingStream) -> Option<bellows_client::Pose> {
+    match s.next(Duration::from_secs(20)).await.expect("an item") {
+        StreamItem::Pose(p, _) => Some(*p),
+        StreamItem::Gap { .. } => None,
+    }
+}
+
+/// `pose --follow`'s stream: across a dropped connection it resumes where
+/// it left off, every pose once and in order; across a server restart it
+/// says that the old epoch's poses are gone and goes on with the new one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_resuming_stream_resumes_after_a_drop_and_reports_a_restart() {
+    use bellows_client::ResumingStream;
+    let server = spawn_server(Config::default_mock()).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "joint0").await;
+    let target = std::sync::Arc::new(std::sync::Mutex::new(server.addr));
+    let stop = tokio_util::sync::CancellationToken::new();
+    let port = proxy(0, std::sync::Arc::clone(&target), stop.clone()).await;
+    let opts = StreamOptions { queue_depth: 4096, ..Default::default() };
+    let mut s = ResumingStream::new(&format!("http://127.0.0.1:{port}"), Default::default(), "joint0", opts);
+    let mut last = None;
+    for _ in 0..50 {
+        if let Some(p) = next_pose(&mut s).await {
+            last = Some((p.epoch, p.sequence));
+        }
+    }
+    let (epoch, mut seq) = last.expect("poses before the drop");
+    // The network drops for half a second; poses go on being made meanwhile.
+    stop.cancel();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let stop = tokio_util::sync::CancellationToken::new();
+    proxy(port, std::sync::Arc::clone(&target), stop.clone()).await;
+    for _ in 0..400 {
+        let p = next_pose(&mut s).await.expect("no gap: the ring holds what the drop missed");
+        assert_eq!((p.epoch, p.sequence), (epoch, seq + 1), "every pose once, in order");
+        seq = p.sequence;
+    }
+    // A restart: a new server (a new epoch) behind the same proxy.
+    server.stop().await.expect("clean stop");
+    let second = spawn_server(Config::default_mock()).await;
+    *target.lock().expect("target") = second.addr;
+    let gap = loop {
+        match s.next(Duration::from_secs(20)).await.expect("an item") {
+            StreamItem::Gap { first, last, reason } => break (first, last, reason),
+            // The old server's last poses, still in flight when it stopped.
+            StreamItem::Pose(p, _) => {
+                assert_eq!((p.epoch, p.sequence), (epoch, seq + 1), "a new epoch's pose before the gap");
+                seq = p.sequence;
+            }
+        }
+    };
+    assert_eq!((gap.0, gap.1), (seq + 1, u64::MAX), "{}", gap.2);
+    assert!(gap.2.contains("restarted"), "{}", gap.2);
+    let p = next_pose(&mut s).await.expect("the new server's poses");
+    assert_ne!(p.epoch, epoch);
+    stop.cancel();
+    second.stop().await.expect("clean stop");
+}
