@@ -386,3 +386,23 @@ async fn exit_codes_say_what_failed() {
     assert_eq!(bellows(&url, &["calib", "show", "0"]).status.code(), Some(2));
     server.stop().await.expect("clean stop");
 }
+
+/// `experiment track --realtime` sets the server's k_d for its payload and
+/// puts it back on every path: here its session cannot open (another holds
+/// the joint), and k_d is as it was.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_realtime_experiment_restores_k_d_when_it_fails() {
+    let (server, c) = serving(Config::default_mock()).await;
+    let url = server.url();
+    let before = ok_json(&url, &["control", "config", "--json"])["k_d"].as_f64().expect("k_d");
+    let holder = c.open_control("joint0", pb::FeedbackSource::Inductance, None, "in the way").await.expect("opens");
+    let out = bellows(&url, &["experiment", "track", "--realtime", "--payload-kg", "9", "--json"]);
+    assert!(!out.status.success(), "the session cannot open while another holds the joint");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("controlled by"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(ok_json(&url, &["control", "config", "--json"])["k_d"].as_f64(), Some(before), "k_d restored");
+    drop(holder);
+    // Steps too short to score are refused before anything changes.
+    let short = bellows(&url, &["experiment", "track", "--realtime", "--realtime-step-s", "6"]);
+    assert!(String::from_utf8_lossy(&short.stderr).contains("must be 10 to 600"), "{}", String::from_utf8_lossy(&short.stderr));
+    server.stop().await.expect("clean stop");
+}

@@ -80,8 +80,8 @@ pub struct TrackArgs {
     /// Run a shortened version on a live bellowsd over gRPC instead (the global --server).
     #[arg(long)]
     realtime: bool,
-    /// With --realtime: seconds per step.
-    #[arg(long, default_value_t = 6.0)]
+    /// With --realtime: seconds per step (10 to 600: the first and last 5 s are scored).
+    #[arg(long, default_value_t = 10.0)]
     realtime_step_s: f64,
     /// With --realtime: the joint.
     #[arg(long, default_value = "joint0")]
@@ -355,30 +355,21 @@ type Row = (usize, f64, Option<f64>, Option<f64>);
 /// setpoint change, and scored against the IMU the run logged (the server's
 /// simulated truth is not visible over the API; the estimate's own tracking
 /// error is reported beside).
-async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
-    use bellows_model::kinematics::{Bend, angle_between, bend_rotation};
+/// The live session of `experiment track --realtime`: the steps of `seq`,
+/// `step` each; returns the id of the run it recorded.
+async fn realtime_session(
+    c: &bellows_client::Client,
+    a: &TrackArgs,
+    fb: bellows_proto::v1::FeedbackSource,
+    seq: &[bellows_model::kinematics::Bend],
+    step: std::time::Duration,
+) -> Result<i64> {
     use bellows_proto::v1 as pb;
     use std::time::{Duration, Instant};
-    let c = server.connect().await?;
-    let fb = match a.feedback {
-        FeedbackArg::Inductance => pb::FeedbackSource::Inductance,
-        FeedbackArg::Imu => pb::FeedbackSource::Imu,
-    };
-    let prior = c.controller_config(&a.joint).await?;
-    let k_d = if a.payload_kg > 0.0 { 0.1 } else { 0.0 };
-    if prior.k_d != k_d {
-        c.set_controller_config(&a.joint, pb::ControllerConfig { k_d, ..prior }).await?;
-    }
-    let seq = track::step_sequence(a.payload_kg, a.steps);
-    let step = Duration::try_from_secs_f64(a.realtime_step_s)
-        .ok()
-        .filter(|d| (Duration::from_secs(1)..=Duration::from_secs(600)).contains(d))
-        .ok_or_else(|| anyhow::anyhow!("--realtime-step-s {} must be 1 to 600", a.realtime_step_s))?;
     let mut s = c.open_control(&a.joint, fb, Some((seq[0].u_rad, seq[0].v_rad)), "experiment track (realtime)").await?;
     let run_id = s.opened.run_id;
     let t0 = Instant::now();
-    let mut result = Ok(());
-    'steps: for (k, sp) in seq.iter().enumerate() {
+    for (k, sp) in seq.iter().enumerate() {
         if k > 0 {
             s.set(sp.u_rad, sp.v_rad).await?;
         }
@@ -391,29 +382,56 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
             }
             match tokio::time::timeout(Duration::from_millis(50), s.next()).await {
                 Ok(Ok(Some(pb::control_response::Event::Ended(e)))) => {
-                    result = Err(anyhow::anyhow!("the session ended early: {:?}: {}", e.reason(), e.detail));
-                    break 'steps;
+                    bail!("the session ended early: {:?}: {}", e.reason(), e.detail)
                 }
-                Ok(Err(e)) => {
-                    result = Err(e.into());
-                    break 'steps;
-                }
+                Ok(Err(e)) => return Err(e.into()),
                 _ => {}
             }
         }
     }
-    if result.is_ok() {
-        s.finish().await?;
-        while let Ok(Ok(Some(ev))) = tokio::time::timeout(Duration::from_secs(5), s.next()).await {
-            if matches!(ev, pb::control_response::Event::Ended(_)) {
-                break;
-            }
+    s.finish().await?;
+    while let Ok(Ok(Some(ev))) = tokio::time::timeout(Duration::from_secs(5), s.next()).await {
+        if matches!(ev, pb::control_response::Event::Ended(_)) {
+            break;
         }
     }
+    Ok(run_id)
+}
+
+async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
+    use bellows_model::kinematics::{Bend, angle_between, bend_rotation};
+    use bellows_proto::v1 as pb;
+    use std::time::Duration;
+    let c = server.connect().await?;
+    let fb = match a.feedback {
+        FeedbackArg::Inductance => pb::FeedbackSource::Inductance,
+        FeedbackArg::Imu => pb::FeedbackSource::Imu,
+    };
+    let seq = track::step_sequence(a.payload_kg, a.steps);
+    // The first and the last 5 s of each step are scored (Table V), so a step is at least 10 s.
+    let step = Duration::try_from_secs_f64(a.realtime_step_s)
+        .ok()
+        .filter(|d| (Duration::from_secs(10)..=Duration::from_secs(600)).contains(d))
+        .ok_or_else(|| {
+            anyhow::anyhow!("--realtime-step-s {} must be 10 to 600: the first and the last 5 s of each step are scored", a.realtime_step_s)
+        })?;
+    let prior = c.controller_config(&a.joint).await?;
+    let k_d = if a.payload_kg > 0.0 { 0.1 } else { 0.0 };
     if prior.k_d != k_d {
-        c.set_controller_config(&a.joint, prior).await?;
+        c.set_controller_config(&a.joint, pb::ControllerConfig { k_d, ..prior }).await?;
     }
-    result?;
+    // The server's k_d is restored on every path out of the session, error or not.
+    let outcome = realtime_session(&c, a, fb, &seq, step).await;
+    if prior.k_d != k_d
+        && let Err(e) = c.set_controller_config(&a.joint, prior).await
+    {
+        // The session's own error, if any, is the one to report; this one is said too.
+        eprintln!("bellows: could not restore the controller's k_d to {}: {e}", prior.k_d);
+        if outcome.is_ok() {
+            return Err(e.into());
+        }
+    }
+    let run_id = outcome?;
     // The recorded run, scored per step.
     let mut runs = c.runs();
     let run = runs.get_run(pb::GetRunRequest { run_id }).await?.into_inner().run.ok_or_else(|| anyhow::anyhow!("run {run_id} vanished"))?;
@@ -439,7 +457,8 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
             rows.push((step_k, (smp.acquired_time_us - t0) as f64 * 1e-6, imu, est));
         }
     }
-    let window = (a.realtime_step_s / 2.0).min(5.0);
+    // Table V's windows: the first and the last 5 s of each step (steps are at least 10 s).
+    let window = 5.0;
     let steps = step_k + 1;
     let score = |pick: fn(&Row) -> Option<f64>, first: bool| {
         let per_step: Vec<f64> = (0..steps)
