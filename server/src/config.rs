@@ -443,6 +443,22 @@ mod tests {
         assert!(toml::from_str::<FileConfig>("lisen = \"x\"").is_err());
     }
 
+    /// The README's annotated example is a configuration bellowsd accepts.
+    #[test]
+    fn the_annotated_example_loads_and_validates() {
+        let f: FileConfig = toml::from_str(include_str!("../../examples/bellowsd.toml")).expect("the example parses");
+        assert_eq!(f.listen, Some("127.0.0.1:50051".parse().expect("addr")));
+        assert_eq!(f.max_connections, Some(256));
+        let joints: Vec<JointConfig> = f.joints.into_iter().map(|j| j.into_joint().expect("a valid joint")).collect();
+        assert_eq!(joints.len(), 1);
+        let j = &joints[0];
+        assert_eq!((j.name.as_str(), j.i2c_address, j.max_holdout_rmse_deg), ("joint0", 0x2A, 5.0));
+        assert_eq!(j.control.law.a_p_pa_per_rad, 84_000.0);
+        let mut c = Config::default_mock();
+        c.joints = joints;
+        c.validate().expect("the example validates");
+    }
+
     #[test]
     fn tokens_are_counted_in_characters_and_blank_ones_refused() {
         let mut c = Config::default_mock();

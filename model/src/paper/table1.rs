@@ -107,7 +107,7 @@ mod tests {
         assert_eq!(t.rows.iter().map(|r| r.terms).collect::<Vec<_>>(), vec![5, 5, 15, 15]);
     }
 
-    /// Why row 4 does worse than row 3 (README): the mirror symmetries of a
+    /// Why row 4 does worse than row 3 (docs/model.md): the mirror symmetries of a
     /// section give L3(u, v) = L1(u, −v) and L4(u, v) = L2(−u, v), so d13 = L1 − L3
     /// is odd in v and even in u, d24 odd in u and even in v, and v must be odd
     /// in d13 and even in d24. Of the 15 degree-4 terms only d13, d13³ and

@@ -1,6 +1,6 @@
 //! Table II: estimating a pure lateral displacement with 1, 2 or 3 circuits.
 //!
-//! Modelling choices (also in the README):
+//! Modelling choices (also in docs/model.md):
 //! - The cable follows the guided cantilever of Eq. 13 with d = 2 cm; coils on
 //!   bellows 1 sit in its normal planes at arc lengths k·h/26, k = 1…25.
 //! - Circuits: 1 → coils 1–25; 2 → 1–12 and 14–25; 3 → 1–8, 9–17, 18–25, each

@@ -1,6 +1,6 @@
-//! `bellows-bench`, the source of the README's performance figures, run
+//! `bellows-bench`, the source of docs/performance.md's figures, run
 //! briefly through the binary: each subcommand prints the JSON fields the
-//! README and other tools read, with values it measured.
+//! docs and other tools read, with values it measured.
 
 use std::process::Command;
 
@@ -20,7 +20,7 @@ fn positive(j: &serde_json::Value, field: &str) -> f64 {
 #[test]
 fn stream_reports_its_latency_fields_with_the_baseline_beside_them() {
     // Two subscribers for a second, on CPU 0 like a pinned run, over TLS:
-    // the options the README's table uses all work together.
+    // the options docs/performance.md's table uses all work together.
     let j = bench_json(&["stream", "--subscribers", "2", "--seconds", "1", "--tls", "--cpus", "0"]);
     assert_eq!(j["subscribers"], 2);
     assert_eq!(j["tls"], true);
