@@ -216,3 +216,15 @@ fn a_section_s_coils_are_checked_against_its_own_length() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("0.05"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+#[test]
+fn model_draw_writes_a_figure_of_the_joint() {
+    let out = std::env::temp_dir().join(format!("bellows-draw-{}.png", std::process::id()));
+    let r = bellows(&["model", "draw", "--v-deg-proximal", "20", "--v-deg-distal", "-20", "--out", out.to_str().expect("utf-8")]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let png = std::fs::read(&out).expect("written");
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 20_000, "{} bytes", png.len());
+    let _ = std::fs::remove_file(&out);
+    let bad = bellows(&["model", "draw", "--arm-m", "-1", "--out", "x.png"]);
+    assert!(!bad.status.success());
+}

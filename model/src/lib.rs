@@ -23,6 +23,7 @@ pub mod cantilever;
 pub mod control;
 pub mod design;
 pub mod document;
+pub mod drawing;
 pub mod error;
 pub mod estimator;
 pub mod experiment;

@@ -32,6 +32,32 @@ pub enum ModelCommand {
     Design(DesignArgs),
     /// Time the hot paths (medians): mutual inductance, a section, a 200k-sample fit.
     Bench(JsonArg),
+    /// Draw the joint of the model at a pose: cable, bellows, coils, plates, arm and frames (PNG).
+    Draw(DrawArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct DrawArgs {
+    /// u of the proximal half, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    u_deg_proximal: f64,
+    /// v of the proximal half, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    v_deg_proximal: f64,
+    /// u of the distal half, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    u_deg_distal: f64,
+    /// v of the distal half, degrees.
+    #[arg(long, default_value_t = 0.0)]
+    v_deg_distal: f64,
+    /// Arm on the top plate, metres (0: none; the paper's 0.38).
+    #[arg(long, default_value_t = 0.38)]
+    arm_m: f64,
+    /// The PNG to write.
+    #[arg(long)]
+    out: std::path::PathBuf,
+    #[command(flatten)]
+    geometry: GeometryArgs,
 }
 
 #[derive(Debug, Args)]
@@ -292,6 +318,25 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             for k in 0..4 {
                 println!("{:>8} {:>14.6} {:>14.6}", k + 1, l[k] * 1e6, f[k] * 1e-6);
             }
+            Ok(())
+        }
+        ModelCommand::Draw(a) => {
+            let g = a.geometry.to_geometry()?;
+            anyhow::ensure!(a.arm_m.is_finite() && a.arm_m >= 0.0, "--arm-m {} must be 0 or more", a.arm_m);
+            let bend = |u: f64, v: f64| Bend::new(u.to_radians(), v.to_radians());
+            let (p, d) = (bend(a.u_deg_proximal, a.v_deg_proximal)?, bend(a.u_deg_distal, a.v_deg_distal)?);
+            let drawing = bellows_model::drawing::draw(&g, p, d, a.arm_m)?;
+            let title = format!(
+                "proximal (u, v) = ({:.0}°, {:.0}°), distal ({:.0}°, {:.0}°); b = {:.1} cm, h = {:.1} cm",
+                a.u_deg_proximal,
+                a.v_deg_proximal,
+                a.u_deg_distal,
+                a.v_deg_distal,
+                g.bellows_offset_m * 100.0,
+                g.cable_length_m * 100.0
+            );
+            crate::plot::draw_joint(&a.out, &drawing, &title).map_err(|e| anyhow::anyhow!("{e}"))?;
+            println!("drew the joint to {}", a.out.display());
             Ok(())
         }
         ModelCommand::Design(a) => {

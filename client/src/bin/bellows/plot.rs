@@ -390,3 +390,101 @@ mod tests {
         assert_eq!(robust_range(vec![f64::NAN]), (-1.0, 1.0, false));
     }
 }
+
+/// `bellows model draw`: the joint of the model at a pose, in 3-D: the cable,
+/// the bellows, every coil, the plates, the arm and the frames at the plates.
+pub fn draw_joint(out: &std::path::Path, d: &bellows_model::drawing::JointDrawing, title: &str) -> Result<(), ClientError> {
+    use plotters::coord::ranged3d::ProjectionMatrixBuilder;
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| err("the embedded font did not load"))?;
+    // Equal scales on the three axes, about the joint itself; the arm, which
+    // would shrink the joint to a corner, is cut where it leaves the box.
+    let all = d.cable.iter().chain(d.plates.iter().flatten()).chain(d.coils.iter().flatten());
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in all {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let half = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f64, f64::max) * 0.75 + 1e-3;
+    let mid = |k: usize| 0.5 * (lo[k] + hi[k]);
+    let range = |k: usize| (mid(k) - half)..(mid(k) + half);
+    let arm: Vec<nalgebra::Point3<f64>> = match d.arm.as_slice() {
+        [a, b] => {
+            // The largest t in [0, 1] with a + t·(b − a) inside the box.
+            let t = (0..3)
+                .map(|k| {
+                    let dk = b[k] - a[k];
+                    let edge = if dk > 0.0 { mid(k) + half } else { mid(k) - half };
+                    if dk.abs() < 1e-12 { 1.0 } else { ((edge - a[k]) / dk).clamp(0.0, 1.0) }
+                })
+                .fold(1.0f64, f64::min);
+            vec![*a, a + (b - a) * t]
+        }
+        _ => Vec::new(),
+    };
+    let root = BitMapBackend::new(out, (1000, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    // Plotters' vertical axis is its second: the model's z (along the straight cable) goes there.
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{title} · axes in cm"), ("sans-serif", 20))
+        .margin(20)
+        .build_cartesian_3d(range(0), range(2), range(1))
+        .map_err(err)?;
+    chart.with_projection(|mut p: ProjectionMatrixBuilder| {
+        p.yaw = 0.7;
+        p.pitch = 0.35;
+        p.scale = 0.85;
+        p.into_matrix()
+    });
+    chart
+        .configure_axes()
+        .x_formatter(&|v| format!("{:.0}", v * 100.0))
+        .y_formatter(&|v| format!("{:.0}", v * 100.0))
+        .z_formatter(&|v| format!("{:.0}", v * 100.0))
+        .light_grid_style(RGBColor(235, 235, 235))
+        .max_light_lines(4)
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    let pt = |p: &nalgebra::Point3<f64>| (p.x, p.z, p.y);
+    let line = |pts: &[nalgebra::Point3<f64>]| pts.iter().map(pt).collect::<Vec<_>>();
+    for c in &d.coils {
+        chart.draw_series(LineSeries::new(line(c), RGBColor(210, 120, 30).stroke_width(1))).map_err(err)?;
+    }
+    for b in &d.bellows {
+        chart.draw_series(LineSeries::new(line(b), RGBColor(140, 140, 140).stroke_width(1))).map_err(err)?;
+    }
+    for p in &d.plates {
+        chart.draw_series(LineSeries::new(line(p), RGBColor(40, 80, 200).stroke_width(3))).map_err(err)?;
+    }
+    chart
+        .draw_series(LineSeries::new(line(&d.cable), BLACK.stroke_width(3)))
+        .map_err(err)?
+        .label("cable")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(3)));
+    if !arm.is_empty() {
+        chart
+            .draw_series(LineSeries::new(line(&arm), RGBColor(90, 40, 120).stroke_width(4)))
+            .map_err(err)?
+            .label("arm (cut at the box)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(90, 40, 120).stroke_width(4)));
+    }
+    // Each plate's frame: x red, y green, z blue, 3 cm.
+    for f in &d.frames {
+        for (axis, color) in [(nalgebra::Vector3::x(), RED), (nalgebra::Vector3::y(), GREEN), (nalgebra::Vector3::z(), BLUE)] {
+            let o = f * nalgebra::Point3::origin();
+            let e = f * nalgebra::Point3::from(axis * 0.03);
+            chart.draw_series(LineSeries::new(vec![pt(&o), pt(&e)], color.stroke_width(3))).map_err(err)?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
