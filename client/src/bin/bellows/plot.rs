@@ -373,24 +373,6 @@ pub fn draw_calibration(
     Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::robust_range;
-
-    #[test]
-    fn a_panel_of_one_scale_shows_everything_and_far_outliers_are_clipped() {
-        let ys: Vec<f64> = (0..1000).map(|i| (i as f64 * 0.01).sin() * 10.0).collect();
-        let (lo, hi, clipped) = robust_range(ys.clone());
-        assert!(!clipped && lo < -9.9 && hi > 9.9);
-        // A bad calibration's ±200° in a few samples: cut to the bulk, and said so.
-        let mut wild = ys;
-        wild.extend([200.0, -200.0, 180.0]);
-        let (lo, hi, clipped) = robust_range(wild);
-        assert!(clipped && lo > -15.0 && hi < 15.0, "{lo}..{hi}");
-        assert_eq!(robust_range(vec![f64::NAN]), (-1.0, 1.0, false));
-    }
-}
-
 /// `bellows model draw`: the joint of the model at a pose, in 3-D: the cable,
 /// the bellows, every coil, the plates, the arm and the frames at the plates.
 pub fn draw_joint(out: &std::path::Path, d: &bellows_model::drawing::JointDrawing, title: &str) -> Result<(), ClientError> {
@@ -487,4 +469,22 @@ pub fn draw_joint(out: &std::path::Path, d: &bellows_model::drawing::JointDrawin
         .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::robust_range;
+
+    #[test]
+    fn a_panel_of_one_scale_shows_everything_and_far_outliers_are_clipped() {
+        let ys: Vec<f64> = (0..1000).map(|i| (i as f64 * 0.01).sin() * 10.0).collect();
+        let (lo, hi, clipped) = robust_range(ys.clone());
+        assert!(!clipped && lo < -9.9 && hi > 9.9);
+        // A bad calibration's ±200° in a few samples: cut to the bulk, and said so.
+        let mut wild = ys;
+        wild.extend([200.0, -200.0, 180.0]);
+        let (lo, hi, clipped) = robust_range(wild);
+        assert!(clipped && lo > -15.0 && hi < 15.0, "{lo}..{hi}");
+        assert_eq!(robust_range(vec![f64::NAN]), (-1.0, 1.0, false));
+    }
 }
