@@ -57,28 +57,6 @@ fn first_difference(path: &str, a: &serde_json::Value, b: &serde_json::Value) ->
     }
 }
 
-/// The API's summary of a stored version.
-pub fn info(s: &StoredCalibration, active: bool) -> pb::CalibrationInfo {
-    let doc: Option<CalibrationDocument> = serde_json::from_str(&s.document).ok();
-    let ranges = doc.as_ref().map(|d| d.inductance_range_h());
-    pb::CalibrationInfo {
-        joint: s.joint.clone(),
-        version: s.version,
-        content_hash: s.content_hash.clone(),
-        create_time: Some(crate::convert::timestamp(
-            std::time::UNIX_EPOCH + std::time::Duration::from_micros(u64::try_from(s.created_at_us).unwrap_or(0)),
-        )),
-        author: s.author.clone(),
-        method: s.method.clone(),
-        source_runs: doc.as_ref().map(|d| d.provenance.source_runs.clone()).unwrap_or_default(),
-        holdout_runs: doc.as_ref().map(|d| d.provenance.holdout_runs.clone()).unwrap_or_default(),
-        active,
-        holdout_orientation_rmse_deg: doc.as_ref().and_then(|d| d.statistics.holdout_orientation_rmse_deg),
-        inductance_min_h: ranges.map(|r| r.iter().map(|x| x.min).collect()).unwrap_or_default(),
-        inductance_max_h: ranges.map(|r| r.iter().map(|x| x.max).collect()).unwrap_or_default(),
-    }
-}
-
 /// Whether `cal`, wired as `order`, could drive `j` sensibly: its input
 /// ranges inside what the joint's LDC1614 configuration and tanks can
 /// produce, and its output inside the joint's range over the whole input box

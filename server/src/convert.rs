@@ -127,19 +127,27 @@ pub struct PoseFlags {
     pub invalid_reasons: Vec<String>,
 }
 
-/// One pose estimate as the API sends it.
-#[allow(clippy::too_many_arguments)]
-pub fn pose_to_proto(
-    sequence: u64,
-    epoch: u64,
-    acquired: SystemTime,
-    host_time: SystemTime,
-    sample: &LinkSample,
-    pose: &JointPose,
-    arm_tip: Option<Vector3<f64>>,
-    cal: &ActiveCalibration,
-    flags: PoseFlags,
-) -> pb::Pose {
+/// What every pose message is made of, whichever source made the estimate
+/// (the live pipeline, or a run log replayed for a resume).
+#[derive(Debug, Clone, Copy)]
+pub struct PoseParts<'a> {
+    /// The joint's sequence number.
+    pub sequence: u64,
+    /// The stream epoch.
+    pub epoch: u64,
+    /// When the sample was acquired.
+    pub acquired: SystemTime,
+    /// When the estimate was made.
+    pub host_time: SystemTime,
+    /// The estimated pose.
+    pub pose: &'a JointPose,
+    /// The end of the arm, if the joint has one.
+    pub arm_tip: Option<Vector3<f64>>,
+}
+
+/// One live pose estimate as the API sends it: `parts` with the sample's
+/// channels, the calibration it was made with and what the pipeline found.
+pub fn pose_to_proto(parts: PoseParts<'_>, sample: &LinkSample, cal: &ActiveCalibration, flags: PoseFlags) -> pb::Pose {
     let channel_flags: Vec<pb::ChannelFlags> =
         sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
     let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
@@ -155,22 +163,12 @@ pub fn pose_to_proto(
         invalid_reasons,
     };
     let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
-    pose_message(sequence, epoch, acquired, host_time, inductance_h, pose, arm_tip, &cal.version, quality)
+    pose_message(parts, inductance_h, &cal.version, quality)
 }
 
-/// The parts of a pose message every source of estimates shares.
-#[allow(clippy::too_many_arguments)]
-fn pose_message(
-    sequence: u64,
-    epoch: u64,
-    acquired: SystemTime,
-    host_time: SystemTime,
-    inductance_h: Vec<f64>,
-    pose: &JointPose,
-    arm_tip: Option<Vector3<f64>>,
-    calibration_version: &str,
-    quality: pb::PoseQuality,
-) -> pb::Pose {
+/// A pose message from its parts, inductances, calibration version and quality.
+fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration_version: &str, quality: pb::PoseQuality) -> pb::Pose {
+    let PoseParts { sequence, epoch, acquired, host_time, pose, arm_tip } = parts;
     let q = pose.quaternion();
     let tip = pose.tip_position_m();
     pb::Pose {
@@ -256,7 +254,8 @@ pub fn logged_pose(
         valid,
         invalid_reasons,
     };
-    pose_message(r.sequence, epoch, at, at, r.inductance_h.to_vec(), pose, arm_m.map(|a| pose.arm_tip_m(a)), calibration, quality)
+    let parts = PoseParts { sequence: r.sequence, epoch, acquired: at, host_time: at, pose, arm_tip: arm_m.map(|a| pose.arm_tip_m(a)) };
+    pose_message(parts, r.inductance_h.to_vec(), calibration, quality)
 }
 
 /// Loop timing for the API.
@@ -422,5 +421,96 @@ pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, om
         held,
         outside_calibrated_range: flag(pf::OUTSIDE_CALIBRATED_RANGE),
         model_default_calibration: if known { Some(rec.pose_flags & pf::MODEL_DEFAULT_CALIBRATION != 0) } else { Some(version == 0) },
+    }
+}
+
+fn run_state_to_proto(s: crate::store::RunState) -> pb::RunState {
+    match s {
+        crate::store::RunState::Running => pb::RunState::Running,
+        crate::store::RunState::Completed => pb::RunState::Completed,
+        crate::store::RunState::Interrupted => pb::RunState::Interrupted,
+        crate::store::RunState::Failed => pb::RunState::Failed,
+    }
+}
+
+/// A run as the API shows it.
+pub fn run_to_proto(r: &crate::store::Run) -> pb::Run {
+    let end = r.ended_at_us.unwrap_or_else(crate::store::now_us);
+    pb::Run {
+        run_id: r.run_id,
+        joint: r.joint.clone(),
+        label: r.label.clone(),
+        notes: r.notes.clone(),
+        started_by: r.started_by.clone(),
+        start_time: Some(timestamp_from_us(r.started_at_us)),
+        end_time: r.ended_at_us.map(timestamp_from_us),
+        state: run_state_to_proto(r.state) as i32,
+        calibration_versions: serde_json::from_str(&r.calibration_versions).unwrap_or_default(),
+        config_snapshot_json: r.config_snapshot.clone(),
+        sample_count: r.sample_count,
+        samples_lost: r.samples_lost,
+        writer_lost: r.writer_lost,
+        duration_s: (end - r.started_at_us) as f64 * 1e-6,
+        rms_imu_error_deg: r.summary.and_then(|s| s.imu_rms_deg),
+        imu_samples: r.summary.map_or(0, |s| s.imu_samples),
+        rms_tracking_error_deg: r.summary.and_then(|s| s.tracking_rms_deg),
+        controlled_samples: r.summary.map_or(0, |s| s.controlled_samples),
+        has_error_summary: r.summary.is_some(),
+    }
+}
+
+/// The API's summary of a stored version.
+pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb::CalibrationInfo {
+    let doc: Option<bellows_model::document::CalibrationDocument> = serde_json::from_str(&s.document).ok();
+    let ranges = doc.as_ref().map(|d| d.inductance_range_h());
+    pb::CalibrationInfo {
+        joint: s.joint.clone(),
+        version: s.version,
+        content_hash: s.content_hash.clone(),
+        create_time: Some(timestamp(std::time::UNIX_EPOCH + std::time::Duration::from_micros(u64::try_from(s.created_at_us).unwrap_or(0)))),
+        author: s.author.clone(),
+        method: s.method.clone(),
+        source_runs: doc.as_ref().map(|d| d.provenance.source_runs.clone()).unwrap_or_default(),
+        holdout_runs: doc.as_ref().map(|d| d.provenance.holdout_runs.clone()).unwrap_or_default(),
+        active,
+        holdout_orientation_rmse_deg: doc.as_ref().and_then(|d| d.statistics.holdout_orientation_rmse_deg),
+        inductance_min_h: ranges.map(|r| r.iter().map(|x| x.min).collect()).unwrap_or_default(),
+        inductance_max_h: ranges.map(|r| r.iter().map(|x| x.max).collect()).unwrap_or_default(),
+    }
+}
+
+/// A joint's state as the API reports it.
+pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
+    let state = j.link.state().borrow().clone();
+    let (device_state, reason, firmware) = device_state(&state);
+    let c = j.link.counters();
+    let cal = j.calibration.borrow().clone();
+    pb::Joint {
+        name: j.config.name.clone(),
+        device_state: device_state as i32,
+        device_state_reason: reason,
+        bridge_firmware: firmware,
+        ldc_config: Some(ldc_to_proto(&j.link.ldc_config())),
+        calibration_version: cal.version,
+        calibration_is_model_default: cal.model_default,
+        counters: Some(pb::JointCounters {
+            samples: c.samples,
+            crc_errors: c.crc_errors,
+            malformed_frames: c.malformed,
+            sequence_gaps: c.sequence_gaps,
+            samples_lost: c.samples_lost,
+            bridge_overflows: c.bridge_overflows,
+            reconnects: c.reconnects,
+            subscriber_drops: j.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed),
+            watchdog_trips: c.watchdog_trips,
+        }),
+        device_path: match &j.config.device {
+            crate::config::DeviceSource::Serial(p) => p.display().to_string(),
+            crate::config::DeviceSource::Mock { .. } => j.mock.as_ref().map(|m| m.link_path().display().to_string()).unwrap_or_default(),
+        },
+        epoch: j.epoch,
+        last_sequence: j.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
+        control_holder: j.control.holder().unwrap_or_default(),
+        control_timing: j.control.timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| timing_to_proto(&t)),
     }
 }

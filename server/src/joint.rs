@@ -309,42 +309,6 @@ impl JointRuntime {
         *self.drive_calibration.lock().unwrap_or_else(|p| p.into_inner()) = d;
     }
 
-    /// The joint's state as the API reports it.
-    pub fn to_proto(&self) -> pb::Joint {
-        let state = self.link.state().borrow().clone();
-        let (device_state, reason, firmware) = convert::device_state(&state);
-        let c = self.link.counters();
-        let cal = self.calibration.borrow().clone();
-        pb::Joint {
-            name: self.config.name.clone(),
-            device_state: device_state as i32,
-            device_state_reason: reason,
-            bridge_firmware: firmware,
-            ldc_config: Some(convert::ldc_to_proto(&self.link.ldc_config())),
-            calibration_version: cal.version,
-            calibration_is_model_default: cal.model_default,
-            counters: Some(pb::JointCounters {
-                samples: c.samples,
-                crc_errors: c.crc_errors,
-                malformed_frames: c.malformed,
-                sequence_gaps: c.sequence_gaps,
-                samples_lost: c.samples_lost,
-                bridge_overflows: c.bridge_overflows,
-                reconnects: c.reconnects,
-                subscriber_drops: self.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed),
-                watchdog_trips: c.watchdog_trips,
-            }),
-            device_path: match &self.config.device {
-                DeviceSource::Serial(p) => p.display().to_string(),
-                DeviceSource::Mock { .. } => self.mock.as_ref().map(|m| m.link_path().display().to_string()).unwrap_or_default(),
-            },
-            epoch: self.epoch,
-            last_sequence: self.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
-            control_holder: self.control.holder().unwrap_or_default(),
-            control_timing: self.control.timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| convert::timing_to_proto(&t)),
-        }
-    }
-
     /// Records an event on the joint's active run, if one is recording.
     pub async fn record_event(&self, kind: &str, detail: &str) {
         // Copy the id out: the watch guard must not live across the await.
@@ -575,17 +539,16 @@ impl Pipeline {
             w.sample(run, rec, s.lost_before);
         }
         let Some(estimate) = estimate else { return };
-        let pose = convert::pose_to_proto(
+        let parts = convert::PoseParts {
             sequence,
-            self.epoch,
+            epoch: self.epoch,
             acquired,
-            SystemTime::now(),
-            &s,
-            &estimate.pose,
-            self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
-            &cal,
-            convert::PoseFlags { outside_range: !estimate.in_range, held, invalid_reasons: invalid },
-        );
+            host_time: SystemTime::now(),
+            pose: &estimate.pose,
+            arm_tip: self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
+        };
+        let flags = convert::PoseFlags { outside_range: !estimate.in_range, held, invalid_reasons: invalid };
+        let pose = convert::pose_to_proto(parts, &s, &cal, flags);
         let pose = Arc::new(SharedPose::new(pose));
         self.latest.send_replace(Some(Arc::clone(&pose)));
         self.publish(PoseEvent::Pose(pose));

@@ -25,6 +25,7 @@ pub mod error;
 pub mod joint;
 pub mod limits;
 pub mod net;
+pub mod recording;
 pub mod service;
 pub mod store;
 

@@ -14,10 +14,11 @@ use tonic::{Request, Response, Status};
 use tracing::{info, instrument, warn};
 
 use crate::auth::caller_name as caller;
-use crate::calibration::{activate, fit_document, info, parse_document, run_samples, store_document};
+use crate::calibration::{activate, fit_document, parse_document, run_samples, store_document};
+use crate::convert::calibration_info as info;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
-use crate::service::runs::{start_recording, stop_recording};
+use crate::recording::{start_recording, stop_recording};
 use crate::store::writer::Writer;
 use crate::store::{RunState, Store, now_us};
 

@@ -27,7 +27,7 @@ use crate::control::{ControlRecord, ControlSettings, Lease, MicrosHistogram, Tim
 use crate::convert::{self, timestamp};
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
-use crate::service::runs::{start_recording, stop_recording};
+use crate::recording::{start_recording, stop_recording};
 use crate::store::writer::Writer;
 use crate::store::{RunState, Store};
 

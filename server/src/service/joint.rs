@@ -329,13 +329,13 @@ impl<M: PoseMessage + Unpin> tokio_stream::Stream for PoseStream<M> {
 impl JointService for JointApi {
     #[instrument(skip_all)]
     async fn list_joints(&self, _r: Request<pb::ListJointsRequest>) -> Result<Response<pb::ListJointsResponse>, Status> {
-        Ok(Response::new(pb::ListJointsResponse { joints: self.joints.values().map(|j| j.to_proto()).collect() }))
+        Ok(Response::new(pb::ListJointsResponse { joints: self.joints.values().map(|j| convert::joint_to_proto(j)).collect() }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
     async fn get_joint(&self, r: Request<pb::GetJointRequest>) -> Result<Response<pb::GetJointResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        Ok(Response::new(pb::GetJointResponse { joint: Some(j.to_proto()) }))
+        Ok(Response::new(pb::GetJointResponse { joint: Some(convert::joint_to_proto(j)) }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]

@@ -13,6 +13,7 @@ use tracing::{info, instrument};
 use crate::auth::caller_name as caller;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
+use crate::recording::{start_recording, stop_recording};
 use crate::store::record::decode_block;
 use crate::store::writer::Writer;
 use crate::store::{Run, RunFilter, RunState, RunSummary, Store};
@@ -38,43 +39,10 @@ fn ts(us: Option<i64>) -> Option<prost_types::Timestamp> {
     us.map(crate::convert::timestamp_from_us)
 }
 
+use crate::convert::run_to_proto;
+
 fn us(t: &Option<prost_types::Timestamp>) -> Option<i64> {
     t.as_ref().map(|t| t.seconds.saturating_mul(1_000_000).saturating_add(i64::from(t.nanos) / 1000))
-}
-
-fn state_to_proto(s: RunState) -> pb::RunState {
-    match s {
-        RunState::Running => pb::RunState::Running,
-        RunState::Completed => pb::RunState::Completed,
-        RunState::Interrupted => pb::RunState::Interrupted,
-        RunState::Failed => pb::RunState::Failed,
-    }
-}
-
-/// A run as the API shows it.
-pub fn run_to_proto(r: &Run) -> pb::Run {
-    let end = r.ended_at_us.unwrap_or_else(crate::store::now_us);
-    pb::Run {
-        run_id: r.run_id,
-        joint: r.joint.clone(),
-        label: r.label.clone(),
-        notes: r.notes.clone(),
-        started_by: r.started_by.clone(),
-        start_time: ts(Some(r.started_at_us)),
-        end_time: ts(r.ended_at_us),
-        state: state_to_proto(r.state) as i32,
-        calibration_versions: serde_json::from_str(&r.calibration_versions).unwrap_or_default(),
-        config_snapshot_json: r.config_snapshot.clone(),
-        sample_count: r.sample_count,
-        samples_lost: r.samples_lost,
-        writer_lost: r.writer_lost,
-        duration_s: (end - r.started_at_us) as f64 * 1e-6,
-        rms_imu_error_deg: r.summary.and_then(|s| s.imu_rms_deg),
-        imu_samples: r.summary.map_or(0, |s| s.imu_samples),
-        rms_tracking_error_deg: r.summary.and_then(|s| s.tracking_rms_deg),
-        controlled_samples: r.summary.map_or(0, |s| s.controlled_samples),
-        has_error_summary: r.summary.is_some(),
-    }
 }
 
 /// A run's error summaries, in one pass that reads it a page at a time.
@@ -148,46 +116,6 @@ impl RunApi {
             }
         }
     }
-}
-
-fn snapshot(j: &JointRuntime) -> String {
-    serde_json::json!({
-        "name": j.config.name,
-        "device": format!("{:?}", j.config.device),
-        "baud": j.config.baud,
-        "geometry": j.config.geometry,
-        "tank_capacitance_f": j.config.tank_capacitance_f,
-        "ldc": j.link.ldc_config(),
-        "regulators": j.config.regulators,
-        "arm_length_m": j.config.arm_length_m,
-    })
-    .to_string()
-}
-
-/// Starts recording a run on `j`; FAILED_PRECONDITION if it already records one.
-pub async fn start_recording(store: &Store, j: &JointRuntime, label: &str, notes: &str, who: &str) -> Result<i64, ServerError> {
-    crate::limits::chars("the run label", label, crate::limits::LABEL_MAX_CHARS)?;
-    crate::limits::bytes("the run notes", notes, crate::limits::NOTES_MAX_BYTES)?;
-    if let Some(active) = *j.recording.borrow() {
-        return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config.name)));
-    }
-    let cal = j.calibration.borrow().version.clone();
-    let id = store.start_run(&j.config.name, label, notes, who, &cal, &snapshot(j)).await?;
-    j.recording.send_replace(Some(id));
-    info!(run = id, joint = %j.config.name, by = %who, label, "run started");
-    Ok(id)
-}
-
-/// Stops recording run `id` on `j`: no new samples, the recorded ones
-/// committed, the run ended in `state`.
-pub async fn stop_recording(store: &Store, writer: &Writer, j: &JointRuntime, id: i64, state: RunState) -> Result<(), ServerError> {
-    if *j.recording.borrow() == Some(id) {
-        j.recording.send_replace(None);
-    }
-    writer.flush().await?;
-    store.end_run(id, state).await?;
-    info!(run = id, joint = %j.config.name, state = state.as_str(), "run ended");
-    Ok(())
 }
 
 #[tonic::async_trait]
