@@ -127,6 +127,47 @@ pub struct PoseFlags {
     pub invalid_reasons: Vec<String>,
 }
 
+impl PoseFlags {
+    /// PoseQuality.valid: nothing rejected, the estimate one the joint can take, and not a held one.
+    pub fn valid(&self) -> bool {
+        self.invalid_reasons.is_empty() && !self.held
+    }
+
+    /// PoseQuality.ok: valid, and no flag of any kind (sensor warnings, the
+    /// calibrated range, the model-default calibration).
+    pub fn ok(&self, sensor_ok: bool, model_default: bool) -> bool {
+        sensor_ok && !self.outside_range && !model_default && self.valid()
+    }
+
+    /// The run log's [`pose_flags`](crate::store::record::pose_flags) of this judgement.
+    pub fn record_bits(&self, sensor_ok: bool, model_default: bool, estimated: bool) -> u16 {
+        use crate::store::record::pose_flags as pf;
+        [
+            (self.ok(sensor_ok, model_default), pf::OK),
+            (self.valid(), pf::VALID),
+            (self.held, pf::HELD),
+            (self.outside_range, pf::OUTSIDE_CALIBRATED_RANGE),
+            (model_default, pf::MODEL_DEFAULT_CALIBRATION),
+            (estimated, pf::ESTIMATED),
+        ]
+        .into_iter()
+        .filter(|(on, _)| *on)
+        .fold(0, |bits, (_, bit)| bits | bit)
+    }
+}
+
+/// Why a stored sample's pose may not be used: its rejected channels and,
+/// with an estimate, what makes the pose one the joint cannot take.
+fn recorded_invalid_reasons(quality: &[u16; 4], pose: Option<&JointPose>) -> Vec<String> {
+    let mut reasons: Vec<String> =
+        quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
+    match pose {
+        Some(p) => reasons.extend(bellows_model::plausibility::pose_invalid_reasons(p)),
+        None => reasons.push("no estimate".into()),
+    }
+    reasons
+}
+
 /// What every pose message is made of, whichever source made the estimate
 /// (the live pipeline, or a run log replayed for a resume).
 #[derive(Debug, Clone, Copy)]
@@ -151,16 +192,14 @@ pub fn pose_to_proto(parts: PoseParts<'_>, sample: &LinkSample, cal: &ActiveCali
     let channel_flags: Vec<pb::ChannelFlags> =
         sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
     let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
-    let PoseFlags { outside_range, held, invalid_reasons } = flags;
-    let valid = invalid_reasons.is_empty() && !held;
     let quality = pb::PoseQuality {
-        ok: sensor_ok && !outside_range && !cal.model_default && valid,
+        ok: flags.ok(sensor_ok, cal.model_default),
         channel_flags,
-        outside_calibrated_range: outside_range,
+        outside_calibrated_range: flags.outside_range,
         model_default_calibration: cal.model_default,
-        held,
-        valid,
-        invalid_reasons,
+        held: flags.held,
+        valid: flags.valid(),
+        invalid_reasons: flags.invalid_reasons,
     };
     let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
     pose_message(parts, inductance_h, &cal.version, quality)
@@ -231,31 +270,26 @@ pub fn logged_pose(
         .collect();
     use crate::store::record::pose_flags as pf;
     // Format 2 records say how the pipeline judged them; older ones are judged again here.
-    let known = r.pose_flags & pf::UNKNOWN == 0;
-    let recorded_version;
-    let (calibration, model_default) = if known {
-        recorded_version = if r.calibration_version == 0 { "model-default".to_string() } else { r.calibration_version.to_string() };
-        (recorded_version.as_str(), r.pose_flags & pf::MODEL_DEFAULT_CALIBRATION != 0)
-    } else {
-        (calibration, calibration == "model-default")
+    let (calibration, model_default) = match r.pose_flag(pf::MODEL_DEFAULT_CALIBRATION) {
+        Some(m) => (ActiveCalibration::label(r.calibration_version), m),
+        None => (calibration.to_string(), calibration == ActiveCalibration::MODEL_DEFAULT),
     };
-    let held = known && r.pose_flags & pf::HELD != 0;
-    let outside = known && r.pose_flags & pf::OUTSIDE_CALIBRATED_RANGE != 0;
-    let mut invalid_reasons: Vec<String> =
-        r.quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
-    invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(pose));
-    let valid = invalid_reasons.is_empty() && !held;
+    let judged = PoseFlags {
+        outside_range: r.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE).unwrap_or(false),
+        held: r.pose_flag(pf::HELD).unwrap_or(false),
+        invalid_reasons: recorded_invalid_reasons(&r.quality, Some(pose)),
+    };
     let quality = pb::PoseQuality {
-        ok: r.quality.iter().all(|q| *q == 0) && !model_default && !outside && valid,
+        ok: judged.ok(r.quality.iter().all(|q| *q == 0), model_default),
         channel_flags: flags,
-        outside_calibrated_range: outside,
+        outside_calibrated_range: judged.outside_range,
         model_default_calibration: model_default,
-        held,
-        valid,
-        invalid_reasons,
+        held: judged.held,
+        valid: judged.valid(),
+        invalid_reasons: judged.invalid_reasons,
     };
     let parts = PoseParts { sequence: r.sequence, epoch, acquired: at, host_time: at, pose, arm_tip: arm_m.map(|a| pose.arm_tip_m(a)) };
-    pose_message(parts, r.inductance_h.to_vec(), calibration, quality)
+    pose_message(parts, r.inductance_h.to_vec(), &calibration, quality)
 }
 
 /// Loop timing for the API.
@@ -357,16 +391,12 @@ impl RunContext {
     /// The context of `run`, with the geometry of its configuration snapshot
     /// (the default geometry if the snapshot cannot be read).
     pub fn of(run: &crate::store::Run) -> Self {
-        #[derive(serde::Deserialize)]
-        struct Snapshot {
-            geometry: bellows_model::geometry::JointGeometry,
-        }
-        let geometry = serde_json::from_str::<Snapshot>(&run.config_snapshot).map(|s| s.geometry).unwrap_or_default();
+        let h_m = run.cable_length_m().unwrap_or_else(|| bellows_model::geometry::JointGeometry::default().cable_length_m);
         let fallback = serde_json::from_str::<Vec<String>>(&run.calibration_versions)
             .ok()
             .and_then(|v| v.last().and_then(|s| s.parse().ok()))
             .unwrap_or(0);
-        RunContext { started_us: run.started_at_us, h_m: geometry.cable_length_m, fallback_calibration: fallback }
+        RunContext { started_us: run.started_at_us, h_m, fallback_calibration: fallback }
     }
 }
 
@@ -378,18 +408,16 @@ fn finite_or_empty<const N: usize>(v: [f64; N]) -> Vec<f64> {
 /// whole joint, the tip, the IMU's reading as a bend, the flags by name.
 pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> pb::RunSample {
     use crate::store::record::pose_flags as pf;
-    let known = rec.pose_flags & pf::UNKNOWN == 0;
     let pose = rec.pose(ctx.h_m);
     let nan = f64::NAN;
-    let version = if known { rec.calibration_version } else { ctx.fallback_calibration };
-    let mut invalid_reasons: Vec<String> =
-        rec.quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
-    match &pose {
-        Some(p) => invalid_reasons.extend(bellows_model::plausibility::pose_invalid_reasons(p)),
-        None => invalid_reasons.push("no estimate".into()),
-    }
-    let flag = |bit: u16| known.then_some(rec.pose_flags & bit != 0);
-    let held = flag(pf::HELD);
+    let model_default = rec.pose_flag(pf::MODEL_DEFAULT_CALIBRATION);
+    let version = if model_default.is_some() { rec.calibration_version } else { ctx.fallback_calibration };
+    let held = rec.pose_flag(pf::HELD);
+    let judged = PoseFlags {
+        outside_range: false,
+        held: held == Some(true),
+        invalid_reasons: recorded_invalid_reasons(&rec.quality, pose.as_ref()),
+    };
     pb::RunSample {
         sequence: rec.sequence,
         acquired_time_us: rec.acquired_us,
@@ -412,15 +440,15 @@ pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, om
         tip_position_m: pose.as_ref().map(|p| p.tip_position_m().iter().copied().collect()).unwrap_or_default(),
         lateral_displacement_x_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[0]),
         lateral_displacement_y_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[1]),
-        calibration_version: if version == 0 { "model-default".into() } else { version.to_string() },
+        calibration_version: ActiveCalibration::label(version),
         imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| vec![b.u_rad, b.v_rad]).unwrap_or_default(),
         pressures_ack_pa: finite_or_empty(rec.pressures_ack_pa),
         channel_flags: rec.quality.iter().map(|q| bellows_device::ldc1614::Quality(*q).names().join("|")).collect(),
-        valid: invalid_reasons.is_empty() && held != Some(true),
-        invalid_reasons,
+        valid: judged.valid(),
+        invalid_reasons: judged.invalid_reasons,
         held,
-        outside_calibrated_range: flag(pf::OUTSIDE_CALIBRATED_RANGE),
-        model_default_calibration: if known { Some(rec.pose_flags & pf::MODEL_DEFAULT_CALIBRATION != 0) } else { Some(version == 0) },
+        outside_calibrated_range: rec.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE),
+        model_default_calibration: Some(model_default.unwrap_or(version == 0)),
     }
 }
 
@@ -467,7 +495,7 @@ pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb
         joint: s.joint.clone(),
         version: s.version,
         content_hash: s.content_hash.clone(),
-        create_time: Some(timestamp(std::time::UNIX_EPOCH + std::time::Duration::from_micros(u64::try_from(s.created_at_us).unwrap_or(0)))),
+        create_time: Some(timestamp_from_us(s.created_at_us)),
         author: s.author.clone(),
         method: s.method.clone(),
         source_runs: doc.as_ref().map(|d| d.provenance.source_runs.clone()).unwrap_or_default(),

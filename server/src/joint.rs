@@ -44,6 +44,11 @@ impl ActiveCalibration {
     pub fn version_number(&self) -> u32 {
         if self.model_default { 0 } else { self.version.parse().unwrap_or(0) }
     }
+
+    /// The label of version number `v` (0: [`Self::MODEL_DEFAULT`]).
+    pub fn label(v: u32) -> String {
+        if v == 0 { Self::MODEL_DEFAULT.to_string() } else { v.to_string() }
+    }
 }
 
 /// A published pose and, made once on first use, its protobuf encoding.
@@ -497,27 +502,13 @@ impl Pipeline {
             in_range: estimate.as_ref().is_some_and(|e| e.in_range),
             imu: imu_bend,
         }));
+        // One judgement of the estimate, for the run log and the pose message alike.
+        let flags = convert::PoseFlags { outside_range: estimate.as_ref().is_some_and(|e| !e.in_range), held, invalid_reasons: invalid };
+        let sensor_ok = s.channels.iter().all(|c| c.quality.is_ok());
         // Raw data is always recorded, estimate or not, so a run can be re-estimated later.
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
             let control = *self.control_record.borrow();
             let b = estimate.as_ref().map(|e| [e.pose.distal.u_rad, e.pose.distal.v_rad, e.pose.proximal.u_rad, e.pose.proximal.v_rad]);
-            use crate::store::record::pose_flags as pf;
-            let any_flag = s.channels.iter().any(|c| !c.quality.is_ok());
-            let outside = estimate.as_ref().is_some_and(|e| !e.in_range);
-            let mut flags = 0;
-            for (on, bit) in [
-                (valid && !any_flag && !outside && !held && !cal.model_default, pf::OK),
-                // As PoseQuality.valid: nothing rejected, and not a held estimate.
-                (valid && !held, pf::VALID),
-                (held, pf::HELD),
-                (outside, pf::OUTSIDE_CALIBRATED_RANGE),
-                (cal.model_default, pf::MODEL_DEFAULT_CALIBRATION),
-                (estimate.is_some(), pf::ESTIMATED),
-            ] {
-                if on {
-                    flags |= bit;
-                }
-            }
             let rec = crate::store::record::SampleRecord {
                 sequence,
                 acquired_us: acquired.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0),
@@ -534,7 +525,7 @@ impl Pipeline {
                 frequency_hz: [0, 1, 2, 3].map(|c| s.channels[c].frequency_hz.unwrap_or(f64::NAN)),
                 pressures_ack_pa: self.link.acknowledged_counts().map_or([f64::NAN; 4], |c| self.regulators.pressures_pa(c)),
                 calibration_version: cal.version_number(),
-                pose_flags: flags,
+                pose_flags: flags.record_bits(sensor_ok, cal.model_default, estimate.is_some()),
             };
             w.sample(run, rec, s.lost_before);
         }
@@ -547,7 +538,6 @@ impl Pipeline {
             pose: &estimate.pose,
             arm_tip: self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
         };
-        let flags = convert::PoseFlags { outside_range: !estimate.in_range, held, invalid_reasons: invalid };
         let pose = convert::pose_to_proto(parts, &s, &cal, flags);
         let pose = Arc::new(SharedPose::new(pose));
         self.latest.send_replace(Some(Arc::clone(&pose)));

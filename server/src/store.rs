@@ -486,11 +486,6 @@ impl Store {
             .collect()
     }
 
-    /// Whether run `run_id` exists.
-    pub async fn run_exists(&self, run_id: i64) -> Result<bool, StoreError> {
-        Ok(sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM runs WHERE run_id = ?").bind(run_id).fetch_one(&self.pool).await? > 0)
-    }
-
     /// Sample blocks of a run overlapping [from, to) µs, in order, a page at a time
     /// (after `after_sequence`), so that a long run never sits in memory whole:
     /// (first sequence, record format, data).

@@ -40,6 +40,11 @@ impl JointApi {
         super::find_joint(&self.joints, name)
     }
 
+    /// The store drive calibrations are kept in (a server without one cannot keep them).
+    fn drive_store(&self) -> Result<&crate::store::Store, ServerError> {
+        self.store.as_ref().ok_or_else(|| ServerError::Unavailable("this server has no store to keep IDRIVE in".into()))
+    }
+
     /// Opens a pose stream under the request's contract, resuming from its
     /// resume point if it has one.
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
@@ -425,8 +430,7 @@ impl JointService for JointApi {
         // applied, so that the codes in force are always the stored ones.
         let manual = (idrive != before).then(|| crate::drive::record(idrive, crate::store::DriveMethod::Manual));
         if let Some(d) = &manual {
-            let store = self.store.as_ref().ok_or_else(|| ServerError::Unavailable("this server has no store to keep IDRIVE in".into()))?;
-            store.save_drive_calibration(&j.config.name, d, &caller).await.map_err(ServerError::from)?;
+            self.drive_store()?.save_drive_calibration(&j.config.name, d, &caller).await.map_err(ServerError::from)?;
         }
         j.link.reconfigure(cfg).await.map_err(ServerError::from)?;
         if manual.is_some() {
@@ -441,7 +445,7 @@ impl JointService for JointApi {
         let caller = crate::auth::caller_name(&r);
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
-        let store = self.store.as_ref().ok_or_else(|| ServerError::Unavailable("this server has no store to keep IDRIVE in".into()))?;
+        let store = self.drive_store()?;
         let timeout = convert::bounded_duration(
             &req.straight_timeout,
             "straight_timeout",

@@ -11,6 +11,7 @@ use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 
 use crate::auth::caller_name as caller;
+use crate::convert::run_to_proto;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
 use crate::recording::{start_recording, stop_recording};
@@ -38,8 +39,6 @@ const READ_BATCH: usize = 500;
 fn ts(us: Option<i64>) -> Option<prost_types::Timestamp> {
     us.map(crate::convert::timestamp_from_us)
 }
-
-use crate::convert::run_to_proto;
 
 fn us(t: &Option<prost_types::Timestamp>) -> Option<i64> {
     t.as_ref().map(|t| t.seconds.saturating_mul(1_000_000).saturating_add(i64::from(t.nanos) / 1000))

@@ -37,23 +37,6 @@ pub mod pose_flags {
     pub const ESTIMATED: u16 = 1 << 5;
     /// Recorded before the flags were (format 1): nothing is known.
     pub const UNKNOWN: u16 = 1 << 15;
-
-    /// Names of the set flags, in bit order.
-    pub fn names(flags: u16) -> Vec<&'static str> {
-        [
-            (OK, "ok"),
-            (VALID, "valid"),
-            (HELD, "held"),
-            (OUTSIDE_CALIBRATED_RANGE, "outside_calibrated_range"),
-            (MODEL_DEFAULT_CALIBRATION, "model_default_calibration"),
-            (ESTIMATED, "estimated"),
-            (UNKNOWN, "unknown"),
-        ]
-        .into_iter()
-        .filter(|(bit, _)| flags & bit != 0)
-        .map(|(_, n)| n)
-        .collect()
-    }
 }
 
 /// One sample as stored.
@@ -188,6 +171,12 @@ pub fn imu_rotation(q: [f64; 4]) -> Option<nalgebra::Rotation3<f64>> {
 }
 
 impl SampleRecord {
+    /// One of the [`pose_flags`] as the pipeline recorded it; `None` for a
+    /// format-1 record, which kept none.
+    pub fn pose_flag(&self, bit: u16) -> Option<bool> {
+        (self.pose_flags & pose_flags::UNKNOWN == 0).then_some(self.pose_flags & bit != 0)
+    }
+
     /// The IMU's tip rotation, if the sample carries a reading.
     pub fn imu_rotation(&self) -> Option<nalgebra::Rotation3<f64>> {
         imu_rotation(self.imu)

@@ -366,5 +366,5 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
     // Retention by age deletes what it may (nothing running, nothing a calibration needs).
     let gone = store.apply_retention("joint0", Some(0), None).await.expect("retention");
     assert!(!gone.contains(&1) && !gone.contains(&2), "retention deleted a calibration's run: {gone:?}");
-    assert!(store.run_exists(1).await.expect("exists") && store.run_exists(2).await.expect("exists"));
+    assert!(store.get_run(1).await.is_ok() && store.get_run(2).await.is_ok(), "the calibration's runs are kept");
 }
