@@ -399,7 +399,6 @@ async fn realtime_session(
 }
 
 async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
-    use bellows_model::kinematics::{Bend, angle_between, bend_rotation};
     use bellows_proto::v1 as pb;
     use std::time::Duration;
     let c = server.connect().await?;
@@ -434,8 +433,6 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
     let run_id = outcome?;
     // The recorded run, scored per step.
     let mut runs = c.runs();
-    let run = runs.get_run(pb::GetRunRequest { run_id }).await?.into_inner().run.ok_or_else(|| anyhow::anyhow!("run {run_id} vanished"))?;
-    let h = crate::plot::run_cable_length_m(&run);
     let mut stream = runs.read_run(pb::ReadRunRequest { run_id, omit_raw: true, ..Default::default() }).await?.into_inner();
     let mut rows: Vec<Row> = Vec::new();
     let (mut step_k, mut step_start, mut last_sp) = (0usize, None::<i64>, None::<(f64, f64)>);
@@ -451,9 +448,12 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
             }
             last_sp = Some(sp);
             let t0 = *step_start.get_or_insert(smp.acquired_time_us);
-            let target = bend_rotation(Bend { u_rad: sp.0, v_rad: sp.1 }) * nalgebra::Vector3::z();
-            let est = crate::plot::sample_pose(&smp, h).map(|p| angle_between(&target, &p.tip_axis()).to_degrees());
-            let imu = crate::plot::sample_imu(&smp).map(|r| angle_between(&target, &(r * nalgebra::Vector3::z())).to_degrees());
+            // The server's whole-joint bend and IMU bend: how far each tip points from the setpoint's.
+            let est = crate::plot::tip_angle_deg(sp, (smp.overall_u_rad, smp.overall_v_rad));
+            let imu = match smp.imu_bend_rad.as_slice() {
+                [u, v] => crate::plot::tip_angle_deg(sp, (*u, *v)),
+                _ => None,
+            };
             rows.push((step_k, (smp.acquired_time_us - t0) as f64 * 1e-6, imu, est));
         }
     }

@@ -5,7 +5,7 @@
 //! embedded (DejaVu Sans, client/assets/), so no system fonts are needed.
 
 use bellows_client::ClientError;
-use bellows_model::kinematics::{Bend, JointPose, bend_from_rotation};
+use bellows_model::kinematics::{Bend, bend_from_rotation};
 use bellows_proto::v1 as pb;
 use nalgebra::{Quaternion, Rotation3, UnitQuaternion};
 use plotters::prelude::*;
@@ -32,23 +32,13 @@ fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(chart: &mut Char
         .map_err(err)
 }
 
-/// The cable length h a run was recorded with, from its configuration
-/// snapshot (the paper's 0.197 m if the snapshot has none).
-pub fn run_cable_length_m(run: &pb::Run) -> f64 {
-    serde_json::from_str::<serde_json::Value>(&run.config_snapshot_json)
-        .ok()
-        .and_then(|v| v["geometry"]["cable_length_m"].as_f64())
-        .unwrap_or(0.197)
-}
-
-/// A stored sample's estimated joint pose (cable length `h_m`).
-pub fn sample_pose(s: &pb::RunSample, h_m: f64) -> Option<JointPose> {
-    JointPose::from_halves(
-        Bend { u_rad: s.proximal_u_rad, v_rad: s.proximal_v_rad },
-        Bend { u_rad: s.distal_u_rad, v_rad: s.distal_v_rad },
-        h_m,
-    )
-    .ok()
+/// The angle between the tip axes of two bends read as one section each
+/// ((u, v), radians), in degrees; `None` where either is not a bend (NaN: no
+/// estimate, no reading). RunSample's whole-joint bend and IMU bend are such
+/// readings, so this is how far apart two tips point.
+pub fn tip_angle_deg(a: (f64, f64), b: (f64, f64)) -> Option<f64> {
+    let axis = |(u, v): (f64, f64)| Bend::new(u, v).ok().map(|b| bellows_model::kinematics::bend_rotation(b) * nalgebra::Vector3::z());
+    Some(bellows_model::kinematics::angle_between(&axis(a)?, &axis(b)?).to_degrees())
 }
 
 /// A stored sample's IMU rotation, if it carries a reading (x, y, z, w).
@@ -124,14 +114,7 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
     let deg = |x: f64| x.to_degrees();
     let at = |v: &[f64], i: usize| v.get(i).copied().unwrap_or(f64::NAN);
     let kpa = |i: usize| move |s: &pb::RunSample| at(&s.pressures_pa, i) * 1e-3;
-    // The angle between two tip axes, each the z-axis of a one-section bend.
-    let tip_angle = |a: (f64, f64), b: (f64, f64)| -> f64 {
-        let axis = |(u, v): (f64, f64)| Bend::new(u, v).ok().map(|b| bellows_model::kinematics::bend_rotation(b) * nalgebra::Vector3::z());
-        match (axis(a), axis(b)) {
-            (Some(x), Some(y)) => bellows_model::kinematics::angle_between(&x, &y).to_degrees(),
-            _ => f64::NAN,
-        }
-    };
+    let tip_angle = |a: (f64, f64), b: (f64, f64)| tip_angle_deg(a, b).unwrap_or(f64::NAN);
     let orange = RGBColor(230, 120, 0);
     let panels_lines: [(&str, Vec<StyledLine>); 5] = [
         (

@@ -397,11 +397,8 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
     let mut raw = c.raw();
     match cmd {
         DeviceCommand::CalibrateDrive { joint, timeout, json } => {
-            let straight_timeout = prost_types::Duration::try_from(
-                std::time::Duration::try_from_secs_f64(timeout)
-                    .map_err(|_| ClientError::InvalidArgument(format!("--timeout {timeout} is not a number of seconds")))?,
-            )
-            .map_err(|e| ClientError::InvalidArgument(format!("--timeout: {e}")))?;
+            // One the server cannot hold (negative, NaN) it refuses, naming straight_timeout.
+            let straight_timeout = proto_duration(timeout);
             if !json {
                 eprintln!("venting {joint} and waiting for it to read straight (up to {timeout:.0} s)…");
             }
