@@ -149,7 +149,7 @@ async fn wait_straight(
     let deadline = started + timeout;
     let mut latest = j.latest.clone();
     let mut last_seen = "no valid pose arrived".to_string();
-    let mut window: std::collections::VecDeque<(Instant, Vec<f64>)> = std::collections::VecDeque::new();
+    let mut window: std::collections::VecDeque<(Instant, [f64; 4])> = std::collections::VecDeque::new();
     loop {
         let pose = latest.borrow_and_update().as_ref().map(|p| p.pose().clone());
         let measured = !j.calibration.borrow().model_default;
@@ -169,12 +169,13 @@ async fn wait_straight(
                 if bend <= STRAIGHT_TOLERANCE_RAD {
                     return Ok(Straightness::Imu(bend));
                 }
-            } else {
-                window.push_back((now, p.inductance_h.clone()));
+            } else if let Ok(l) = <[f64; 4]>::try_from(p.inductance_h.as_slice()) {
+                // Four channels, so that every entry of the window has each one.
+                window.push_back((now, l));
                 while window.front().is_some_and(|(t, _)| now.duration_since(*t) > SETTLE_WINDOW) {
                     window.pop_front();
                 }
-                let spread = (0..p.inductance_h.len())
+                let spread = (0..4)
                     .map(|ch| {
                         let (lo, hi) =
                             window.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), (_, l)| (lo.min(l[ch]), hi.max(l[ch])));
