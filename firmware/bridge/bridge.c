@@ -1,0 +1,429 @@
+#include "bridge.h"
+
+#include <avr/interrupt.h>
+#include <avr/io.h>
+
+#include "clock.h"
+#include "config.h"
+#include "protocol.h"
+#include "twi.h"
+#include "uart.h"
+
+/* LDC1614 registers the bridge itself reads (the host owns the rest). */
+#define LDC_STATUS 0x18
+#define LDC_DATA_MSB(ch) ((uint8_t)(2 * (ch)))
+#define LDC_DATA_LSB(ch) ((uint8_t)(2 * (ch) + 1))
+
+/* INTB on PD2 (INT0). */
+#define INTB_LOW() (!(PIND & _BV(PD2)))
+
+/* --- state --------------------------------------------------------------- */
+
+static uint8_t chip_address = LDC_ADDRESS_LOW;
+
+static uint8_t streaming;
+static uint32_t period_us;
+static uint32_t dwell_ns;
+
+/* The data-ready edge, stamped in the INT0 interrupt. */
+static volatile uint8_t edge_pending;
+static volatile uint32_t edge_us;
+static uint32_t last_edge_us;
+static uint8_t no_drdy_reported;
+static uint32_t sample_seq;
+
+static uint16_t outputs[4];
+static uint16_t wd_timeout_ms = WATCHDOG_DEFAULT_MS;
+static uint16_t wd_safe[4];
+static uint32_t wd_last_heard_ms;
+static uint8_t wd_tripped;
+
+static uint32_t overflows;
+static uint16_t i2c_errors;
+static uint16_t rx_errors;
+static uint16_t reported_recoveries;
+static uint32_t next_status_ms;
+static uint32_t last_i2c_report_ms;
+
+/* The frame being received, COBS-encoded, up to its 0x00. */
+static uint8_t rx_buf[RX_FRAME_MAX];
+static uint8_t rx_len;
+static uint8_t rx_overlong;
+
+/* --- outputs ------------------------------------------------------------- */
+
+/* MCP4728 Fast Write: two bytes a channel, 0 0 PD1 PD0 D11..D8 then D7..D0,
+ * channels A..D in order (MCP4728 datasheet §5.6.1). The protocol's 16-bit
+ * counts (65 535 = full scale) become 12-bit codes by their top 12 bits. */
+static uint8_t dac_write(const uint16_t counts[4])
+{
+	uint8_t b[8];
+	for (uint8_t ch = 0; ch < 4; ch++) {
+		uint16_t code = counts[ch] >> 4;
+		b[2 * ch] = (uint8_t)((code >> 8) & 0x0F);
+		b[2 * ch + 1] = (uint8_t)code;
+	}
+	return twi_write(DAC_ADDRESS, b, sizeof b);
+}
+
+/* --- sending ------------------------------------------------------------- */
+
+static void send_ack(uint16_t seq, uint8_t type)
+{
+	uint8_t p[3];
+	put_u16(p, seq);
+	p[2] = type;
+	uart_send(MSG_ACK, p, sizeof p);
+}
+
+static void send_error(uint16_t seq, uint8_t type, uint8_t code, uint16_t detail)
+{
+	uint8_t p[6];
+	put_u16(p, seq);
+	p[2] = type;
+	p[3] = code;
+	put_u16(p + 4, detail);
+	uart_send(MSG_ERROR, p, sizeof p);
+}
+
+static void send_status(void)
+{
+	uint8_t p[23];
+	uint8_t *q = put_u32(p, clock_us());
+	q = put_u16(q, uart_tx_pending());
+	q = put_u32(q, overflows);
+	q = put_u16(q, i2c_errors);
+	q = put_u16(q, (uint16_t)(rx_errors + uart_rx_overruns));
+	*q++ = wd_tripped;
+	for (uint8_t ch = 0; ch < 4; ch++)
+		q = put_u16(q, outputs[ch]);
+	uart_send(MSG_STATUS, p, sizeof p);
+}
+
+/* A failed transfer: counted, and for the bridge's own reads (seq 0)
+ * reported at most once per status interval so that a dead bus does not
+ * flood the link. */
+static void i2c_failed(uint16_t seq, uint8_t type, uint16_t detail)
+{
+	i2c_errors++;
+	if (seq != 0 || type != 0) {
+		send_error(seq, type, ERR_I2C, detail);
+	} else if (clock_ms() - last_i2c_report_ms >= STATUS_INTERVAL_MS) {
+		last_i2c_report_ms = clock_ms();
+		send_error(0, 0, ERR_I2C, detail);
+	}
+}
+
+/* Every bus recovery is said once, asynchronously, with their count. */
+static void report_recoveries(void)
+{
+	if (twi_recoveries != reported_recoveries) {
+		reported_recoveries = twi_recoveries;
+		send_error(0, 0, ERR_I2C_BUS_RECOVERED, twi_recoveries);
+	}
+}
+
+/* --- streaming ----------------------------------------------------------- */
+
+ISR(INT0_vect)
+{
+	if (!streaming || edge_pending)
+		return;
+	edge_us = clock_us();
+	edge_pending = 1;
+}
+
+/* STATUS, then DATA0..3 MSB and LSB, channel 0 first, each MSB's end judged
+ * against when that channel's next result can land (docs/bridge-protocol.md,
+ * "Streaming", steps 3-5). */
+static void read_set(void)
+{
+	uint32_t edge;
+	cli();
+	edge = edge_us;
+	edge_pending = 0;
+	sei();
+	last_edge_us = edge;
+	no_drdy_reported = 0;
+	uint8_t flags = 0;
+	uint32_t start = clock_us();
+	uint32_t lost = (start - edge) / period_us;
+	if (lost >= 1)
+		flags |= FLAG_MISSED_EDGE;
+	uint16_t status;
+	uint16_t msb[4], lsb[4];
+	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
+	uint8_t failed_at = LDC_STATUS;
+	for (uint8_t ch = 0; r == TWI_OK && ch < 4; ch++) {
+		failed_at = LDC_DATA_MSB(ch);
+		r = twi_read_reg16(chip_address, LDC_DATA_MSB(ch), &msb[ch]);
+		uint32_t end_ns = (clock_us() - edge) * 1000UL;
+		uint32_t lands_ns = dwell_ns * (uint32_t)(ch + 1);
+		if (lands_ns < dwell_ns) /* a dwell over a second: never late */
+			lands_ns = 0xFFFFFFFFUL;
+		if (end_ns > lands_ns)
+			flags |= FLAG_LATE_READ;
+		if (r == TWI_OK) {
+			failed_at = LDC_DATA_LSB(ch);
+			r = twi_read_reg16(chip_address, LDC_DATA_LSB(ch), &lsb[ch]);
+		}
+	}
+	if (r != TWI_OK) {
+		i2c_failed(0, 0, failed_at);
+		return;
+	}
+	if (flags) {
+		uint32_t missed = lost >= 1 ? lost : 1;
+		overflows += missed;
+		if (lost >= 1)
+			send_error(0, 0, ERR_OVERFLOW, missed > 0xFFFF ? 0xFFFF : (uint16_t)missed);
+	}
+	uint8_t p[27];
+	uint8_t *q = put_u32(p, sample_seq++);
+	q = put_u32(q, edge);
+	q = put_u16(q, status);
+	for (uint8_t ch = 0; ch < 4; ch++)
+		q = put_u32(q, (uint32_t)msb[ch] << 16 | lsb[ch]);
+	*q = flags;
+	uart_send(MSG_SAMPLE, p, sizeof p);
+}
+
+/* A data-ready from before the start is of unknown age: read STATUS to
+ * clear it (which releases INTB) and wait for the next falling edge. If INTB
+ * is low again already, that edge fell between the read and the flag being
+ * cleared: take it now rather than wait for an edge that cannot come. */
+static uint8_t start_stream(void)
+{
+	uint16_t status;
+	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
+	cli();
+	EIFR = _BV(INTF0);
+	edge_pending = 0;
+	streaming = 1;
+	if (INTB_LOW()) {
+		edge_us = clock_us();
+		edge_pending = 1;
+	}
+	sei();
+	last_edge_us = clock_us();
+	no_drdy_reported = 0;
+	next_status_ms = clock_ms();
+	return r;
+}
+
+/* --- commands ------------------------------------------------------------ */
+
+static void handle(const struct frame *f)
+{
+	const uint8_t *p = f->payload;
+	static const uint8_t want_len[] = {
+		[MSG_IDENTIFY] = 0,        [MSG_WRITE_REGISTER] = 3, [MSG_READ_REGISTER] = 1,
+		[MSG_START_STREAM] = 8,    [MSG_STOP_STREAM] = 0,    [MSG_SET_OUTPUTS] = 8,
+		[MSG_HEARTBEAT] = 0,       [MSG_CONFIGURE_WATCHDOG] = 10,
+		[MSG_GET_STATUS] = 0,      [MSG_SELECT_CHIP] = 1,
+	};
+	wd_last_heard_ms = clock_ms(); /* any valid frame feeds the watchdog */
+	if (f->type == 0 || f->type >= sizeof want_len) {
+		send_error(f->seq, f->type, ERR_UNKNOWN_TYPE, 0);
+		return;
+	}
+	if (f->len != want_len[f->type]) {
+		send_error(f->seq, f->type, ERR_BAD_LENGTH, f->len);
+		return;
+	}
+	switch (f->type) {
+	case MSG_IDENTIFY: {
+		uint8_t r[13];
+		r[0] = PROTOCOL_VERSION;
+		r[1] = FIRMWARE_MAJOR;
+		r[2] = FIRMWARE_MINOR;
+		r[3] = FIRMWARE_PATCH;
+		put_u32(r + 4, CAP_LDC1614 | CAP_REGULATORS | CAP_OUTPUT_WATCHDOG);
+		put_u32(r + 8, 1000000UL);
+		r[12] = 4;
+		uart_send(MSG_IDENTIFY_REPLY, r, sizeof r);
+		break;
+	}
+	case MSG_WRITE_REGISTER:
+		if (twi_write_reg16(chip_address, p[0], get_u16(p + 1)) == TWI_OK)
+			send_ack(f->seq, f->type);
+		else
+			i2c_failed(f->seq, f->type, p[0]);
+		break;
+	case MSG_READ_REGISTER: {
+		uint16_t v;
+		if (twi_read_reg16(chip_address, p[0], &v) == TWI_OK) {
+			uint8_t r[3];
+			r[0] = p[0];
+			put_u16(r + 1, v);
+			uart_send(MSG_REGISTER_VALUE, r, sizeof r);
+		} else {
+			i2c_failed(f->seq, f->type, p[0]);
+		}
+		break;
+	}
+	case MSG_START_STREAM: {
+		uint32_t period = get_u32(p), dwell = get_u32(p + 4);
+		if (period < 100 || dwell == 0) {
+			send_error(f->seq, f->type, ERR_BAD_ARGUMENT, 0);
+			break;
+		}
+		period_us = period;
+		dwell_ns = dwell;
+		if (start_stream() == TWI_OK)
+			send_ack(f->seq, f->type);
+		else
+			i2c_failed(f->seq, f->type, LDC_STATUS);
+		break;
+	}
+	case MSG_STOP_STREAM:
+		streaming = 0;
+		edge_pending = 0;
+		send_ack(f->seq, f->type);
+		break;
+	case MSG_SET_OUTPUTS: {
+		uint16_t c[4];
+		for (uint8_t ch = 0; ch < 4; ch++)
+			c[ch] = get_u16(p + 2 * ch);
+		if (dac_write(c) == TWI_OK) {
+			for (uint8_t ch = 0; ch < 4; ch++)
+				outputs[ch] = c[ch];
+			wd_tripped = 0;
+			send_ack(f->seq, f->type);
+		} else {
+			/* The DAC has no registers: its detail is 0x100 + its address. */
+			i2c_failed(f->seq, f->type, 0x100 | DAC_ADDRESS);
+		}
+		break;
+	}
+	case MSG_HEARTBEAT:
+		send_ack(f->seq, f->type);
+		break;
+	case MSG_CONFIGURE_WATCHDOG: {
+		uint16_t t = get_u16(p);
+		if (t < 10) {
+			send_error(f->seq, f->type, ERR_BAD_ARGUMENT, t);
+			break;
+		}
+		wd_timeout_ms = t;
+		for (uint8_t ch = 0; ch < 4; ch++)
+			wd_safe[ch] = get_u16(p + 2 + 2 * ch);
+		send_ack(f->seq, f->type);
+		break;
+	}
+	case MSG_GET_STATUS:
+		send_status();
+		break;
+	case MSG_SELECT_CHIP:
+		if (streaming || (p[0] != LDC_ADDRESS_LOW && p[0] != LDC_ADDRESS_HIGH)) {
+			send_error(f->seq, f->type, ERR_BAD_ARGUMENT, p[0]);
+		} else {
+			chip_address = p[0];
+			send_ack(f->seq, f->type);
+		}
+		break;
+	default: /* a gap in the table: not a host message */
+		send_error(f->seq, f->type, ERR_UNKNOWN_TYPE, 0);
+		break;
+	}
+}
+
+static void receive(void)
+{
+	int16_t c;
+	while ((c = uart_getc()) >= 0) {
+		if (c != 0) {
+			if (rx_len < RX_FRAME_MAX)
+				rx_buf[rx_len++] = (uint8_t)c;
+			else
+				rx_overlong = 1;
+			continue;
+		}
+		if (rx_overlong) {
+			rx_errors++;
+		} else if (rx_len > 0) {
+			uint8_t body[RX_FRAME_MAX];
+			struct frame f;
+			if (frame_decode(rx_buf, rx_len, body, &f) == 0)
+				handle(&f);
+			else
+				rx_errors++;
+		}
+		rx_len = 0;
+		rx_overlong = 0;
+	}
+}
+
+/* --- timers -------------------------------------------------------------- */
+
+static void timers(void)
+{
+	uint32_t now_ms = clock_ms();
+	/* The output watchdog: silence from the host puts the outputs safe. */
+	if (!wd_tripped && now_ms - wd_last_heard_ms > wd_timeout_ms) {
+		wd_tripped = 1;
+		for (uint8_t ch = 0; ch < 4; ch++)
+			outputs[ch] = wd_safe[ch];
+		if (dac_write(outputs) != TWI_OK)
+			i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
+		send_error(0, 0, ERR_WATCHDOG, 0);
+	}
+	if (!streaming)
+		return;
+	/* INTB low with no edge taken: an edge was lost (or INTB was low when
+	 * streaming began). Read it as an edge now; its lateness is judged as
+	 * any other's. */
+	uint32_t now_us = clock_us();
+	if (!edge_pending && INTB_LOW() && now_us - last_edge_us > period_us) {
+		cli();
+		edge_us = now_us;
+		edge_pending = 1;
+		sei();
+	}
+	/* No edge for four set periods: INTB unwired, the chip asleep or
+	 * unpowered. Said once until an edge comes. */
+	uint32_t waited = (now_us - last_edge_us) / period_us;
+	if (!edge_pending && waited > 4 && !no_drdy_reported) {
+		no_drdy_reported = 1;
+		send_error(0, 0, ERR_NO_DATA_READY, waited > 0xFFFF ? 0xFFFF : (uint16_t)waited);
+	}
+	if ((int32_t)(now_ms - next_status_ms) >= 0) {
+		next_status_ms = now_ms + STATUS_INTERVAL_MS;
+		send_status();
+	}
+}
+
+/* --- entry points -------------------------------------------------------- */
+
+void bridge_init(void)
+{
+	clock_init();
+	twi_init();
+	sei();
+	/* After any reset the regulators start vented: the DAC may hold what it
+	 * was last told, or its EEPROM's power-up values. */
+	if (dac_write(wd_safe) != TWI_OK)
+		i2c_errors++;
+	uart_init();
+	/* INTB: open drain, pulled up; INT0 on the falling edge. */
+	DDRD &= (uint8_t)~_BV(PD2);
+	PORTD |= _BV(PD2);
+	EICRA = _BV(ISC01);
+	EIFR = _BV(INTF0);
+	EIMSK = _BV(INT0);
+	wd_last_heard_ms = clock_ms();
+}
+
+void bridge_poll(void)
+{
+	if (streaming && edge_pending)
+		read_set();
+	receive();
+	timers();
+	report_recoveries();
+}
+
+uint8_t bridge_busy(void)
+{
+	return (streaming && edge_pending) || uart_rx_available();
+}

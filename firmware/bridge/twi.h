@@ -1,0 +1,31 @@
+/*
+ * The I2C master: hardware TWI at 400 kHz, polled, with a timeout on every
+ * step so that a stuck bus cannot hang the bridge, and the bus recovery of
+ * the I2C specification (UM10204 §3.1.16): nine clocks on SCL, then STOP.
+ */
+#ifndef BRIDGE_TWI_H
+#define BRIDGE_TWI_H
+
+#include <stdint.h>
+
+#define TWI_OK 0
+#define TWI_NACK 1    /* the address or a byte was not acknowledged */
+#define TWI_TIMEOUT 2 /* a step did not finish: the bus was recovered */
+
+void twi_init(void);
+
+/* A 16-bit register, MSB first: S addr+W reg D[15:8] D[7:0] P. */
+uint8_t twi_write_reg16(uint8_t addr, uint8_t reg, uint16_t value);
+
+/* S addr+W reg Sr addr+R D[15:8] D[7:0] P. */
+uint8_t twi_read_reg16(uint8_t addr, uint8_t reg, uint16_t *value);
+
+/* S addr+W data... P. */
+uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n);
+
+/* Bus recoveries so far (each nine clocks and a STOP), after a step timed
+ * out or when SDA was held low before a START. The bridge reports every new
+ * one in an Error I2C_BUS_RECOVERED frame. */
+extern uint16_t twi_recoveries;
+
+#endif
