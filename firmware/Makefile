@@ -54,8 +54,9 @@ flash: $(BUILD)/bridge.hex
 	avrdude -p $(MCU) -c $(PROGRAMMER) -P $(PORT) -b $(BAUD) -D -U flash:w:$<:i
 
 # The harness links libsimavr (GPL-3): see sim/LICENSE-NOTE. Nothing else does.
-HARNESS_CFLAGS = -std=gnu11 -O2 -g -Wall -Wextra -Werror $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
-HARNESS_LIBS   = $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr) -lelf -lpthread -lutil
+# (Debian's simavr.pc names libelf, whose -dev package the harness does not need.)
+HARNESS_CFLAGS = -std=gnu11 -O2 -g -Wall -Wextra -Werror -I/usr/include/simavr
+HARNESS_LIBS   = -lsimavr -lm
 
 harness: $(BUILD)/harness
 

@@ -210,6 +210,10 @@ pub struct LinkCounters {
     pub reconnects: AtomicU64,
     /// Times the bridge's output watchdog fired.
     pub watchdog_trips: AtomicU64,
+    /// I²C failures the bridge reported on its own reads (Error I2C, seq 0).
+    pub i2c_errors: AtomicU64,
+    /// I²C bus recoveries the bridge reported (Error I2C_BUS_RECOVERED).
+    pub bus_recoveries: AtomicU64,
 }
 
 /// A snapshot of [`LinkCounters`].
@@ -231,6 +235,10 @@ pub struct CountersSnapshot {
     pub reconnects: u64,
     /// Watchdog trips.
     pub watchdog_trips: u64,
+    /// I²C failures on the bridge's own reads.
+    pub i2c_errors: u64,
+    /// I²C bus recoveries.
+    pub bus_recoveries: u64,
 }
 
 impl LinkCounters {
@@ -246,6 +254,8 @@ impl LinkCounters {
             bridge_overflows: r(&self.bridge_overflows),
             reconnects: r(&self.reconnects),
             watchdog_trips: r(&self.watchdog_trips),
+            i2c_errors: r(&self.i2c_errors),
+            bus_recoveries: r(&self.bus_recoveries),
         }
     }
 }
@@ -816,6 +826,14 @@ impl Conn {
                     }
                     error_code::OVERFLOW => {
                         c.bridge_overflows.fetch_add(u64::from(detail), Ordering::Relaxed);
+                    }
+                    error_code::I2C => {
+                        c.i2c_errors.fetch_add(1, Ordering::Relaxed);
+                        warn!(port = %self.path, register = detail, "the bridge could not read the LDC1614 over I²C");
+                    }
+                    error_code::I2C_BUS_RECOVERED => {
+                        c.bus_recoveries.fetch_add(1, Ordering::Relaxed);
+                        warn!(port = %self.path, recoveries = detail, "the bridge found the I²C bus stuck and recovered it (nine SCL clocks, then STOP)");
                     }
                     other => warn!(port = %self.path, code = other, detail, "bridge reported a fault"),
                 },

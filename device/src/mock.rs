@@ -5,10 +5,12 @@
 pub mod bridge;
 pub mod chip;
 pub mod faults_spec;
+pub mod firmware;
 pub mod imu;
 pub mod pty;
 pub mod virtual_link;
 
 pub use bridge::{BridgeHardware, Faults, MockBridge, SetTruth};
 pub use faults_spec::FaultSpec;
+pub use firmware::{FirmwareMock, FirmwareOptions, FirmwareStats};
 pub use pty::{Control, MockDevice, MockOptions, MockSnapshot};

@@ -28,6 +28,9 @@ static uint32_t dwell_ns;
 /* The data-ready edge, stamped in the INT0 interrupt. */
 static volatile uint8_t edge_pending;
 static volatile uint32_t edge_us;
+/* The pending edge was found by INTB's level, not stamped in the interrupt:
+ * its set is of unknown age, and the sample is flagged MISSED_EDGE. */
+static uint8_t edge_unstamped;
 static uint32_t last_edge_us;
 static uint8_t no_drdy_reported;
 static uint32_t sample_seq;
@@ -147,9 +150,12 @@ static void read_set(void)
 	no_drdy_reported = 0;
 	uint8_t flags = 0;
 	uint32_t start = clock_us();
-	uint32_t lost = (start - edge) / period_us;
-	if (lost >= 1)
+	/* A 32-bit division costs about 40 us here: only when a set was lost. */
+	uint32_t held = start - edge;
+	uint32_t lost = held >= period_us ? held / period_us : 0;
+	if (lost >= 1 || edge_unstamped)
 		flags |= FLAG_MISSED_EDGE;
+	edge_unstamped = 0;
 	uint16_t status;
 	uint16_t msb[4], lsb[4];
 	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
@@ -190,21 +196,24 @@ static void read_set(void)
 
 /* A data-ready from before the start is of unknown age: read STATUS to
  * clear it (which releases INTB) and wait for the next falling edge. If INTB
- * is low again already, that edge fell between the read and the flag being
- * cleared: take it now rather than wait for an edge that cannot come. */
+ * is low again already, a set landed between the read and the flag being
+ * cleared; its edge was not stamped, so it is released the same way and
+ * dropped rather than sent with a guessed time. */
 static uint8_t start_stream(void)
 {
 	uint16_t status;
-	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
-	cli();
-	EIFR = _BV(INTF0);
-	edge_pending = 0;
-	streaming = 1;
-	if (INTB_LOW()) {
-		edge_us = clock_us();
-		edge_pending = 1;
+	uint8_t r = TWI_OK;
+	for (uint8_t tries = 0; tries < 3; tries++) {
+		r = twi_read_reg16(chip_address, LDC_STATUS, &status);
+		cli();
+		EIFR = _BV(INTF0);
+		edge_pending = 0;
+		streaming = 1;
+		uint8_t low = INTB_LOW();
+		sei();
+		if (r != TWI_OK || !low)
+			break;
 	}
-	sei();
 	last_edge_us = clock_us();
 	no_drdy_reported = 0;
 	next_status_ms = clock_ms();
@@ -378,6 +387,7 @@ static void timers(void)
 		cli();
 		edge_us = now_us;
 		edge_pending = 1;
+		edge_unstamped = 1;
 		sei();
 	}
 	/* No edge for four set periods: INTB unwired, the chip asleep or
@@ -418,9 +428,18 @@ void bridge_poll(void)
 {
 	if (streaming && edge_pending)
 		read_set();
-	receive();
-	timers();
-	report_recoveries();
+	if (uart_rx_available())
+		receive();
+	/* The timers once a millisecond: the loop also wakes for every byte the
+	 * UART sends, and the timers' 32-bit divisions would cost more than a
+	 * byte takes to send. */
+	static uint32_t last_ms;
+	uint32_t ms = clock_ms();
+	if (ms != last_ms) {
+		last_ms = ms;
+		timers();
+		report_recoveries();
+	}
 }
 
 uint8_t bridge_busy(void)

@@ -2,11 +2,20 @@
  * COBS-encodes straight into the TX ring. */
 #include "protocol.h"
 
+#include <avr/pgmspace.h>
+
+/* Four bits at a time from a 16-entry table (32 bytes of flash): about a
+ * quarter of the cycles of the bitwise loop, which matters at 33 bytes a
+ * sample and 491 samples a second. Entry n is the CRC of the nibble n. */
+static const uint16_t crc_nibble[16] PROGMEM = {
+	0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50A5, 0x60C6, 0x70E7,
+	0x8108, 0x9129, 0xA14A, 0xB16B, 0xC18C, 0xD1AD, 0xE1CE, 0xF1EF,
+};
+
 uint16_t crc16_update(uint16_t crc, uint8_t byte)
 {
-	crc ^= (uint16_t)byte << 8;
-	for (uint8_t i = 0; i < 8; i++)
-		crc = (crc & 0x8000) ? (uint16_t)((crc << 1) ^ 0x1021) : (uint16_t)(crc << 1);
+	crc = (uint16_t)((crc << 4) ^ pgm_read_word(&crc_nibble[((crc >> 12) ^ (byte >> 4)) & 0x0F]));
+	crc = (uint16_t)((crc << 4) ^ pgm_read_word(&crc_nibble[((crc >> 12) ^ (byte & 0x0F)) & 0x0F]));
 	return crc;
 }
 

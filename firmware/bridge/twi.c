@@ -4,7 +4,6 @@
 #include <util/delay.h>
 #include <util/twi.h>
 
-#include "clock.h"
 #include "config.h"
 
 uint16_t twi_recoveries;
@@ -53,12 +52,17 @@ static void recover(void)
 	twi_init();
 }
 
+/* Timeouts read Timer1 directly (0.5 us a tick, see clock.c): a 16-bit
+ * difference wraps correctly, and costs a few cycles a poll, where the full
+ * 32-bit clock_us() would add microseconds to every byte. */
+#define TIMEOUT_TICKS ((uint16_t)(TWI_STEP_TIMEOUT_US * 2))
+
 /* Waits for TWINT; returns the status bits, or 0xFF after a timeout. */
 static uint8_t wait(void)
 {
-	uint32_t t0 = clock_us();
+	uint16_t t0 = TCNT1;
 	while (!(TWCR & _BV(TWINT))) {
-		if (clock_us() - t0 > TWI_STEP_TIMEOUT_US)
+		if ((uint16_t)(TCNT1 - t0) > TIMEOUT_TICKS)
 			return 0xFF;
 	}
 	return TW_STATUS;
@@ -67,10 +71,8 @@ static uint8_t wait(void)
 static void stop(void)
 {
 	TWCR = _BV(TWINT) | _BV(TWEN) | _BV(TWSTO);
-	uint32_t t0 = clock_us();
-	while (TWCR & _BV(TWSTO)) {
-		if (clock_us() - t0 > TWI_STEP_TIMEOUT_US)
-			break;
+	uint16_t t0 = TCNT1;
+	while ((TWCR & _BV(TWSTO)) && (uint16_t)(TCNT1 - t0) <= TIMEOUT_TICKS) {
 	}
 }
 

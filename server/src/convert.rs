@@ -531,6 +531,8 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
             reconnects: c.reconnects,
             subscriber_drops: j.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed),
             watchdog_trips: c.watchdog_trips,
+            i2c_errors: c.i2c_errors,
+            bus_recoveries: c.bus_recoveries,
         }),
         device_path: match &j.config.device {
             crate::config::DeviceSource::Serial(p) => p.display().to_string(),

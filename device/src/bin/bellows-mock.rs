@@ -6,6 +6,12 @@
 //! command per line; each gets one reply line:
 //! `fault KIND[=VALUE]`, `clear`, `payload KG`, `tip-force NEWTONS`,
 //! `metal CH FRACTION`, `disconnect SECONDS`, `status` (a JSON object).
+//!
+//! With `--firmware build/bridge.elf` the bridge is the real firmware, run in
+//! simavr by `firmware/build/harness` against the same chip and joint (see
+//! docs/firmware.md); the faults of the chip, the plant and the I²C bus
+//! apply, and those the firmware decides for itself (slow-read, stall,
+//! corrupt, drop, drift) are refused.
 
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixListener;
@@ -13,7 +19,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
-use bellows_device::mock::{BridgeHardware, Control, FaultSpec, Faults, MockDevice, MockOptions};
+use bellows_device::mock::{BridgeHardware, Control, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions, MockSnapshot};
 use bellows_model::sim::SimConfig;
 use clap::Parser;
 
@@ -53,6 +59,59 @@ struct Args {
     /// Unix socket for runtime control.
     #[arg(long)]
     control: Option<PathBuf>,
+    /// Run this firmware ELF in simavr as the bridge, instead of the emulated firmware.
+    #[arg(long, value_name = "PATH.elf")]
+    firmware: Option<PathBuf>,
+    /// The simavr harness for --firmware (default: `harness` beside the ELF).
+    #[arg(long, requires = "firmware")]
+    harness: Option<PathBuf>,
+}
+
+/// The mock that runs: the emulated firmware, or the real one in simavr.
+enum Running {
+    Emulated(MockDevice),
+    Firmware(FirmwareMock),
+}
+
+impl Running {
+    fn control(&self, c: Control) {
+        match self {
+            Running::Emulated(m) => m.control(c),
+            Running::Firmware(m) => m.control(c),
+        }
+    }
+
+    fn snapshot(&mut self) -> MockSnapshot {
+        match self {
+            Running::Emulated(m) => m.snapshot(),
+            Running::Firmware(m) => m.snapshot(),
+        }
+    }
+
+    fn link_path(&self) -> &std::path::Path {
+        match self {
+            Running::Emulated(m) => m.link_path(),
+            Running::Firmware(m) => m.link_path(),
+        }
+    }
+
+    fn imu_path(&self) -> &std::path::Path {
+        match self {
+            Running::Emulated(m) => m.imu_path(),
+            Running::Firmware(m) => m.imu_path(),
+        }
+    }
+
+    fn stop(&mut self) {
+        match self {
+            Running::Emulated(m) => m.stop(),
+            Running::Firmware(m) => m.stop(),
+        }
+    }
+
+    fn is_firmware(&self) -> bool {
+        matches!(self, Running::Firmware(_))
+    }
 }
 
 fn main() -> Result<()> {
@@ -73,19 +132,40 @@ fn main() -> Result<()> {
     sim.seed = args.seed;
     sim.rod.payload_kg = args.payload_kg;
     sim.rod.tip_force_n = [args.tip_force_n, 0.0, 0.0];
-    let opts = MockOptions {
-        link: args.link.clone(),
-        imu_link: args.imu_link.clone(),
-        hardware: BridgeHardware { stress: args.stress, noise: !args.no_noise, ..Default::default() },
-        sim,
-        faults: faults.clone(),
-        flaky_period_s: flaky,
-        sample_log: None,
-        truth_log: None,
+    let hardware = BridgeHardware { stress: args.stress, noise: !args.no_noise, ..Default::default() };
+    let running = match &args.firmware {
+        Some(elf) => {
+            if flaky.is_some() || args.stress {
+                anyhow::bail!("flaky and --stress are refused with --firmware: the firmware owns its UART and its timing");
+            }
+            let opts = FirmwareOptions {
+                harness: args.harness.clone(),
+                link: args.link.clone(),
+                imu_link: args.imu_link.clone(),
+                hardware,
+                sim,
+                faults: faults.clone(),
+                ..FirmwareOptions::new(elf)
+            };
+            Running::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)
+        }
+        None => {
+            let opts = MockOptions {
+                link: args.link.clone(),
+                imu_link: args.imu_link.clone(),
+                hardware,
+                sim,
+                faults: faults.clone(),
+                flaky_period_s: flaky,
+                sample_log: None,
+                truth_log: None,
+            };
+            Running::Emulated(MockDevice::spawn(opts).context("starting the mock")?)
+        }
     };
-    let mock = Arc::new(Mutex::new(MockDevice::spawn(opts).context("starting the mock")?));
+    let mock = Arc::new(Mutex::new(running));
     {
-        let m = mock.lock().map_err(|_| anyhow::anyhow!("mock lock poisoned"))?;
+        let mut m = mock.lock().map_err(|_| anyhow::anyhow!("mock lock poisoned"))?;
         for (ch, x) in metal {
             m.control(Control::SetMetalBias(ch, x));
         }
@@ -126,7 +206,7 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-fn serve_control(stream: std::os::unix::net::UnixStream, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) {
+fn serve_control(stream: std::os::unix::net::UnixStream, mock: &Mutex<Running>, faults: &Mutex<Faults>) {
     let Ok(mut writer) = stream.try_clone() else { return };
     for line in BufReader::new(stream).lines().map_while(Result::ok) {
         let reply = match handle(line.trim(), mock, faults) {
@@ -139,8 +219,8 @@ fn serve_control(stream: std::os::unix::net::UnixStream, mock: &Mutex<MockDevice
     }
 }
 
-fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Result<String, String> {
-    let m = mock.lock().map_err(|_| "mock lock poisoned".to_string())?;
+fn handle(line: &str, mock: &Mutex<Running>, faults: &Mutex<Faults>) -> Result<String, String> {
+    let mut m = mock.lock().map_err(|_| "mock lock poisoned".to_string())?;
     let mut words = line.split_whitespace();
     let num = |w: Option<&str>| -> Result<f64, String> {
         let w = w.ok_or("missing value")?;
@@ -155,7 +235,14 @@ fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Resul
                 FaultSpec::Metal(ch, x) => m.control(Control::SetMetalBias(ch, x)),
                 FaultSpec::Flaky(_) => return Err("flaky is a start-up option; use disconnect SECONDS".into()),
                 _ => {
-                    spec.apply(&mut f);
+                    let mut next = f.clone();
+                    spec.apply(&mut next);
+                    if m.is_firmware()
+                        && let Some(why) = bellows_device::mock::firmware::refused_fault(&next)
+                    {
+                        return Err(why.into());
+                    }
+                    *f = next;
                     m.control(Control::SetFaults(f.clone()));
                 }
             }
@@ -218,6 +305,20 @@ fn handle(line: &str, mock: &Mutex<MockDevice>, faults: &Mutex<Faults>) -> Resul
                 "watchdog_tripped": s.watchdog_tripped,
                 "inductances_h": s.inductances_h,
                 "reconnects": s.reconnects,
+                "firmware": s.firmware.as_ref().map(|f| serde_json::json!({
+                    "sim_time_s": f.sim_time_s,
+                    "sets_sent": f.sets_sent,
+                    "mixed_sets": f.mixed_sets,
+                    "whole_sets": f.whole_sets,
+                    "stack_used_bytes": f.stack_used_bytes,
+                    "idle_permille": f.idle_permille,
+                    "idle_cycles_per_set": f.idle_cycles_per_set,
+                    "latency_max_us": f.latency_max_us,
+                    "latency_mean_us": f.latency_mean_us,
+                    "scl_falls": f.scl_falls,
+                    "resets": f.resets,
+                    "harness_running": f.harness_running,
+                })),
             })
             .to_string())
         }
@@ -232,7 +333,7 @@ mod tests {
 
     #[test]
     fn metal_takes_only_a_whole_channel_0_to_3() {
-        let mock = Mutex::new(MockDevice::spawn(MockOptions::default()).expect("a mock"));
+        let mock = Mutex::new(Running::Emulated(MockDevice::spawn(MockOptions::default()).expect("a mock")));
         let faults = Mutex::new(Faults::default());
         assert_eq!(handle("metal 2 0.1", &mock, &faults), Ok("ok".into()));
         for bad in ["metal -1 0.1", "metal 1.7 0.1", "metal 4 0.1", "metal x 0.1"] {

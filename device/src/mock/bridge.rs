@@ -97,6 +97,12 @@ pub struct Faults {
     /// This channel's tank loses half its RP: its amplitude drops below
     /// 1.2 V and the chip raises an amplitude flag, with the data still valid.
     pub amplitude: Option<usize>,
+    /// No I²C device answers its address: every register access fails (Error I2C).
+    pub i2c_silent: bool,
+    /// A device holds SDA low: the bridge's next I²C access finds the bus
+    /// stuck, recovers it (nine SCL clocks, then STOP) and reports Error
+    /// I2C_BUS_RECOVERED; the fault then clears itself, as a real slave lets go.
+    pub i2c_stuck: bool,
 }
 
 /// Output watchdog state.
@@ -179,6 +185,8 @@ pub struct MockBridge {
     last_rx_decode_errors: u64,
     /// The I²C address the host selected (SelectChip); the bridge starts on 0x2A.
     selected_address: u8,
+    /// Stuck buses recovered since power-up.
+    bus_recoveries: u16,
 }
 
 /// Register reads per sample: STATUS, then DATA0..3 MSB and LSB.
@@ -218,6 +226,7 @@ impl MockBridge {
             rng: SimRng::new(sim.seed ^ 0xFA17),
             last_rx_decode_errors: 0,
             selected_address: reg::I2C_ADDRESS_LOW,
+            bus_recoveries: 0,
         })
     }
 
@@ -346,6 +355,9 @@ impl MockBridge {
 
     fn handle(&mut self, msg: HostMessage, seq: u16, now_s: f64) {
         let t = msg.kind();
+        if self.faults.i2c_stuck && matches!(msg, HostMessage::WriteRegister { .. } | HostMessage::ReadRegister { .. } | HostMessage::SetOutputs { .. }) {
+            self.recover_bus();
+        }
         let ack = BridgeMessage::Ack { for_seq: seq, for_type: t };
         let refuse = |code: u8, detail: u16| BridgeMessage::Error { for_seq: seq, for_type: t, code, detail };
         let reply = match msg {
@@ -372,7 +384,7 @@ impl MockBridge {
             }
             // Nothing acknowledges an address no chip has: the TWI transaction NACKs.
             HostMessage::WriteRegister { addr, .. } | HostMessage::ReadRegister { addr }
-                if self.selected_address != self.hw.i2c_address =>
+                if self.selected_address != self.hw.i2c_address || self.faults.i2c_silent =>
             {
                 self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
                 refuse(error_code::I2C, u16::from(addr))
@@ -438,6 +450,15 @@ impl MockBridge {
             HostMessage::GetStatus => BridgeMessage::Status(self.status(now_s)),
         };
         self.send(reply);
+    }
+
+    /// What the firmware does on finding SDA held low: nine clocks, a STOP,
+    /// and one asynchronous report.
+    fn recover_bus(&mut self) {
+        self.faults.i2c_stuck = false;
+        self.bus_recoveries = self.bus_recoveries.wrapping_add(1);
+        let detail = self.bus_recoveries;
+        self.send(BridgeMessage::Error { for_seq: 0, for_type: 0, code: error_code::I2C_BUS_RECOVERED, detail });
     }
 
     fn status(&self, now_s: f64) -> Status {
@@ -565,6 +586,14 @@ impl MockBridge {
     /// starting at `start`: nine register reads, each advancing the chip to
     /// its own end, so that results landing mid-read are what gets read.
     fn read_set(&mut self, edge: f64, start: f64, stream: Stream) {
+        if self.faults.i2c_stuck {
+            self.recover_bus();
+        }
+        if self.faults.i2c_silent {
+            self.counters.i2c_errors = self.counters.i2c_errors.wrapping_add(1);
+            self.send(BridgeMessage::Error { for_seq: 0, for_type: 0, code: error_code::I2C, detail: u16::from(reg::STATUS) });
+            return;
+        }
         let r = self.hw.i2c_register_read_s;
         let mut flags = 0u8;
         // Sets that completed while INTB was held merged into this one edge.

@@ -26,6 +26,10 @@ pub enum FaultSpec {
     SlowRead(f64),
     /// `amplitude=CH`: an amplitude warning on channel CH (its RP halved), with valid data.
     Amplitude(usize),
+    /// `i2c-silent`: no device on the I²C bus answers its address (unpowered, unplugged).
+    I2cSilent,
+    /// `i2c-stuck`: a device holds SDA low until the master clocks it out (one recovery).
+    I2cStuck,
 }
 
 fn channel(v: &str) -> Result<usize, String> {
@@ -87,6 +91,8 @@ impl std::str::FromStr for FaultSpec {
                 FaultSpec::SlowRead(us)
             }
             "amplitude" => FaultSpec::Amplitude(channel(value.ok_or("amplitude needs a channel")?)?),
+            "i2c-silent" => FaultSpec::I2cSilent,
+            "i2c-stuck" => FaultSpec::I2cStuck,
             "flaky" => {
                 let p = number(kind, value)?;
                 if p <= 1.0 {
@@ -96,7 +102,7 @@ impl std::str::FromStr for FaultSpec {
             }
             other => {
                 return Err(format!(
-                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH)"
+                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH, i2c-silent, i2c-stuck)"
                 ));
             }
         })
@@ -115,6 +121,8 @@ impl FaultSpec {
             FaultSpec::OverRange(c) => faults.over_range = Some(c),
             FaultSpec::SlowRead(us) => faults.slow_read_s = us * 1e-6,
             FaultSpec::Amplitude(c) => faults.amplitude = Some(c),
+            FaultSpec::I2cSilent => faults.i2c_silent = true,
+            FaultSpec::I2cStuck => faults.i2c_stuck = true,
             FaultSpec::Metal(..) | FaultSpec::Flaky(_) => {}
         }
     }
@@ -135,6 +143,8 @@ mod tests {
         assert_eq!("flaky=5".parse(), Ok(FaultSpec::Flaky(5.0)));
         assert_eq!("slow-read=750".parse(), Ok(FaultSpec::SlowRead(750.0)));
         assert_eq!("amplitude=3".parse(), Ok(FaultSpec::Amplitude(3)));
+        assert_eq!("i2c-silent".parse(), Ok(FaultSpec::I2cSilent));
+        assert_eq!("i2c-stuck".parse(), Ok(FaultSpec::I2cStuck));
         assert!("slow-read=-1".parse::<FaultSpec>().is_err());
         assert!("amplitude=4".parse::<FaultSpec>().is_err());
         let mut f = Faults::default();

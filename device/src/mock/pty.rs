@@ -87,6 +87,9 @@ pub struct MockSnapshot {
     pub idrive: [u16; 4],
     /// Times the chip woke with automatic amplitude control (drive-current calibrations).
     pub auto_amplitude_wakes: u64,
+    /// With the real firmware in simavr ([`super::FirmwareMock`]): what its
+    /// harness measured. `None` for the emulated firmware.
+    pub firmware: Option<super::firmware::FirmwareStats>,
 }
 
 /// A running mock; stops when dropped.
@@ -102,9 +105,9 @@ pub struct MockDevice {
 }
 
 /// A pty whose slave the host opens; we keep only the master.
-struct Pty {
-    master: TTYPort,
-    slave_path: PathBuf,
+pub(crate) struct Pty {
+    pub(crate) master: TTYPort,
+    pub(crate) slave_path: PathBuf,
 }
 
 /// Longest the mock's loop sleeps: control messages, reconnections and the
@@ -131,7 +134,7 @@ fn wait_readable(ports: &[&TTYPort], wait: Duration) {
     }
 }
 
-fn open_pty() -> std::io::Result<Pty> {
+pub(crate) fn open_pty() -> std::io::Result<Pty> {
     let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
     let slave_path = slave.name().map(PathBuf::from).ok_or_else(|| std::io::Error::other("pty slave has no name"))?;
     // The slave was opened exclusively (TIOCEXCL); close it so the host can open it.
@@ -140,7 +143,7 @@ fn open_pty() -> std::io::Result<Pty> {
     Ok(Pty { master, slave_path })
 }
 
-fn relink(link: Option<&Path>, target: &Path) -> std::io::Result<()> {
+pub(crate) fn relink(link: Option<&Path>, target: &Path) -> std::io::Result<()> {
     if let Some(link) = link {
         let tmp = link.with_extension("tmp-link");
         let _ = std::fs::remove_file(&tmp);

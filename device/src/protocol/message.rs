@@ -145,6 +145,10 @@ pub mod error_code {
     /// No data-ready edge for four set periods while streaming (a chip that
     /// is asleep, unpowered, or has INTB unwired); detail = periods waited.
     pub const NO_DATA_READY: u8 = 7;
+    /// The bridge found the I²C bus stuck (SDA held low before a START, or a
+    /// transfer step that never finished) and recovered it with nine SCL
+    /// clocks and a STOP; detail = recoveries since reset. Asynchronous.
+    pub const I2C_BUS_RECOVERED: u8 = 8;
 }
 
 /// A message from the bridge to the host.

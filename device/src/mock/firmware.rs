@@ -1,0 +1,687 @@
+//! The real bridge firmware in the loop: its ELF runs in simavr (the C
+//! harness in `firmware/sim/`), and this module is everything on its I²C
+//! bus and at its INTB pin — the same emulated LDC1614 ([`EmulatedLdc`])
+//! and simulated joint the pure mock uses, plus an MCP4728 DAC whose
+//! outputs command the joint's regulators.
+//!
+//! The harness connects to a Unix socket and sends each TWI step stamped
+//! with simavr's time; every pointer byte and every read is answered from
+//! here, synchronously, and every written byte arrives before the next read.
+//! Each answer carries INTB's level and when the next data-ready edge is due,
+//! so the harness can wake this side then. Nothing of the chip is modelled
+//! in C. The byte layout is in docs/firmware.md, "The harness socket".
+//!
+//! The host's side of the firmware (the UART) is a pty the harness owns;
+//! this module links it where the user asked, as the pure mock does.
+
+use std::io::{Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bellows_model::sim::{SimConfig, SimJoint};
+
+use super::bridge::{BridgeHardware, Faults};
+use super::chip::EmulatedLdc;
+use super::imu::MockImu;
+use super::pty::{Control, MockSnapshot, open_pty, relink};
+use crate::ldc1614::registers as reg;
+
+/// The MCP4728's 7-bit address with its address bits at the factory default.
+pub const MCP4728_ADDRESS: u8 = 0x60;
+
+/// What the firmware in the loop reports beyond the pure mock's snapshot.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FirmwareStats {
+    /// simavr's time: seconds the AVR has run.
+    pub sim_time_s: f64,
+    /// Sample frames the firmware has sent.
+    pub sets_sent: u64,
+    /// Sets whose four channels the chip's ground truth says came from more
+    /// than one conversion set (whatever the sample's flags say).
+    pub mixed_sets: u64,
+    /// Sets the firmware read whole (DATA3_LSB read with all four latched from one set).
+    pub whole_sets: u64,
+    /// The stack's high-water mark, bytes.
+    pub stack_used_bytes: u32,
+    /// Share of AVR cycles spent asleep over the last second, per thousand.
+    pub idle_permille: u32,
+    /// Idle AVR cycles per sample frame over the last second.
+    pub idle_cycles_per_set: u32,
+    /// INTB edge to the last byte of its sample frame on the wire, over the
+    /// last second: the largest and the mean, µs.
+    pub latency_max_us: f64,
+    /// See `latency_max_us`.
+    pub latency_mean_us: f64,
+    /// Falling SCL edges counted while the stuck fault held SDA low (the
+    /// firmware's recovery clocks); 0 until a recovery.
+    pub scl_falls: u32,
+    /// Bus recoveries the harness saw complete.
+    pub recoveries_seen: u32,
+    /// Times the MCU was reset after power-up (the AVR watchdog).
+    pub resets: u32,
+    /// simavr time of the last byte the host sent, seconds.
+    pub last_host_byte_s: f64,
+    /// The DAC's writes, simavr seconds and the four 12-bit codes, newest
+    /// last; the last 256 are kept.
+    pub dac_writes: Vec<(f64, [u16; 4])>,
+    /// Whether the harness process is running.
+    pub harness_running: bool,
+}
+
+/// How to start the firmware in the loop.
+#[derive(Debug, Clone)]
+pub struct FirmwareOptions {
+    /// The firmware's ELF file (`firmware/build/bridge.elf`).
+    pub elf: PathBuf,
+    /// The harness binary; by default `harness` beside the ELF.
+    pub harness: Option<PathBuf>,
+    /// Symlink to create for the bridge's port.
+    pub link: Option<PathBuf>,
+    /// Symlink to create for the IMU's port.
+    pub imu_link: Option<PathBuf>,
+    /// The chip's and regulators' hardware (the bridge's own timing fields
+    /// are the firmware's now, and unused).
+    pub hardware: BridgeHardware,
+    /// The simulated joint.
+    pub sim: SimConfig,
+    /// Faults of the chip, the plant and the bus from the start.
+    pub faults: Faults,
+}
+
+impl FirmwareOptions {
+    /// The defaults for `elf`.
+    pub fn new(elf: impl Into<PathBuf>) -> Self {
+        FirmwareOptions {
+            elf: elf.into(),
+            harness: None,
+            link: None,
+            imu_link: None,
+            hardware: BridgeHardware::default(),
+            sim: SimConfig::default(),
+            faults: Faults::default(),
+        }
+    }
+}
+
+/// Faults that belong to the pure mock's emulated firmware and cannot apply
+/// to the real one, which decides its own timing and owns its UART.
+pub fn refused_fault(f: &Faults) -> Option<&'static str> {
+    if f.slow_read_s > 0.0 {
+        Some("slow-read is refused with --firmware: the firmware decides its own read timing")
+    } else if f.stalled {
+        Some("stall is refused with --firmware: the firmware decides its own timing (stop the harness instead)")
+    } else if f.corrupt_rate > 0.0 || f.drop_rate > 0.0 {
+        Some("corrupt and drop are refused with --firmware: the firmware's UART goes straight to the pty")
+    } else if f.clock_drift_ppm != 0.0 {
+        Some("drift is refused with --firmware: the bridge clock is simavr's, throttled to the host's")
+    } else {
+        None
+    }
+}
+
+/// The firmware running in simavr against the chip model; stops when dropped.
+pub struct FirmwareMock {
+    control: mpsc::Sender<Option<Control>>,
+    snapshot: Arc<Mutex<MockSnapshot>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    child: Option<Child>,
+    link: PathBuf,
+    imu_link: PathBuf,
+    created: Vec<PathBuf>,
+    dir: PathBuf,
+}
+
+/// The requests of the harness (docs/firmware.md).
+mod op {
+    pub const HELLO: u8 = 1;
+    pub const POINTER: u8 = 2;
+    pub const DATA: u8 = 3;
+    pub const READ: u8 = 4;
+    pub const TICK: u8 = 5;
+    pub const EVENT: u8 = 6;
+    pub const PTY: u8 = 7;
+    pub const RX: u8 = 8;
+}
+
+/// The harness's events.
+mod event {
+    pub const SCL_FALLS: u8 = 1;
+    pub const STACK_USED: u8 = 2;
+    pub const IDLE_PERMILLE: u8 = 3;
+    pub const SETS: u8 = 4;
+    pub const LATENCY_MAX_NS: u8 = 5;
+    pub const LATENCY_SUM_US: u8 = 6;
+    pub const LATENCY_N: u8 = 7;
+    pub const IDLE_CYCLES_PER_SET: u8 = 8;
+    pub const RESET: u8 = 9;
+}
+
+const FAULT_NONE: u8 = 0;
+const FAULT_SILENT: u8 = 1;
+const FAULT_STUCK: u8 = 2;
+const CMD_REOPEN_PTY: u8 = 1;
+const NO_EDGE: u64 = u64::MAX;
+
+/// Physics step of the joint, seconds (as the pure mock's).
+const PHYSICS_DT_S: f64 = 1e-3;
+
+impl FirmwareMock {
+    /// Starts the harness on `opts.elf` and serves its bus.
+    pub fn spawn(opts: FirmwareOptions) -> std::io::Result<FirmwareMock> {
+        if let Some(why) = refused_fault(&opts.faults) {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, why));
+        }
+        let harness = opts.harness.clone().unwrap_or_else(|| opts.elf.with_file_name("harness"));
+        for (what, p) in [("firmware ELF", &opts.elf), ("harness", &harness)] {
+            if !p.is_file() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    format!("no {what} at {} (make -C firmware all harness builds both)", p.display()),
+                ));
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("bellows-fw-{}-{}", std::process::id(), next_id()));
+        std::fs::create_dir_all(&dir)?;
+        let socket = dir.join("bus.sock");
+        let listener = UnixListener::bind(&socket)?;
+        let mut child = Command::new(&harness)
+            .arg("--elf")
+            .arg(&opts.elf)
+            .arg("--socket")
+            .arg(&socket)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| std::io::Error::new(e.kind(), format!("starting {}: {e}", harness.display())))?;
+        listener.set_nonblocking(true)?;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let stream = loop {
+            match listener.accept() {
+                Ok((s, _)) => break s,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    if let Some(status) = child.try_wait()? {
+                        return Err(std::io::Error::other(format!("the harness exited before connecting: {status}")));
+                    }
+                    if Instant::now() > deadline {
+                        let _ = child.kill();
+                        return Err(std::io::Error::other("the harness did not connect within 10 s"));
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                Err(e) => return Err(e),
+            }
+        };
+        stream.set_nonblocking(false)?;
+        let imu_pty = open_pty()?;
+        relink(opts.imu_link.as_deref(), &imu_pty.slave_path)?;
+        let mut bus = Bus::new(&opts)?;
+        // The harness sends HELLO with its pty first: serve it here, so that
+        // spawn returns with the link in place.
+        let mut stream = stream;
+        stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+        bus.serve_one(&mut stream)?;
+        stream.set_read_timeout(None)?;
+        let link_device = bus.link_device.clone().ok_or_else(|| std::io::Error::other("the harness sent no pty"))?;
+        relink(opts.link.as_deref(), &link_device)?;
+        let snapshot = Arc::new(Mutex::new(MockSnapshot {
+            link_device: link_device.clone(),
+            imu_device: imu_pty.slave_path.clone(),
+            firmware: Some(FirmwareStats { harness_running: true, ..Default::default() }),
+            ..Default::default()
+        }));
+        let (tx, rx) = mpsc::channel();
+        let snap = Arc::clone(&snapshot);
+        let link = opts.link.clone().unwrap_or_else(|| link_device.clone());
+        let imu_link = opts.imu_link.clone().unwrap_or_else(|| imu_pty.slave_path.clone());
+        let created = [opts.link.clone(), opts.imu_link.clone()].into_iter().flatten().collect();
+        let link_opt = opts.link.clone();
+        let thread = std::thread::Builder::new()
+            .name("bellows-fw-bus".into())
+            .spawn(move || bus.run(stream, imu_pty, link_opt, rx, snap))?;
+        Ok(FirmwareMock { control: tx, snapshot, thread: Some(thread), child: Some(child), link, imu_link, created, dir })
+    }
+
+    /// Path the host opens for the bridge.
+    pub fn link_path(&self) -> &Path {
+        &self.link
+    }
+
+    /// Path the host opens for the IMU.
+    pub fn imu_path(&self) -> &Path {
+        &self.imu_link
+    }
+
+    /// Sends a change to the running model.
+    pub fn control(&self, c: Control) {
+        let _ = self.control.send(Some(c));
+    }
+
+    /// The latest state, with [`MockSnapshot::firmware`] filled in.
+    pub fn snapshot(&mut self) -> MockSnapshot {
+        let running = self.child.as_mut().is_some_and(|c| matches!(c.try_wait(), Ok(None)));
+        let mut s = self.snapshot.lock().map(|s| s.clone()).unwrap_or_default();
+        if let Some(f) = s.firmware.as_mut() {
+            f.harness_running = running;
+        }
+        s
+    }
+
+    /// Stops the harness and the model, and removes the links.
+    pub fn stop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            // SIGKILL: the harness holds nothing that needs an orderly end.
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let _ = self.control.send(None);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        for l in self.created.drain(..) {
+            let _ = std::fs::remove_file(l);
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+impl Drop for FirmwareMock {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn next_id() -> u32 {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    N.fetch_add(1, Ordering::Relaxed)
+}
+
+/// One request from the harness.
+struct Request {
+    op: u8,
+    addr: u8,
+    t_s: f64,
+    data: Vec<u8>,
+}
+
+fn read_request(s: &mut UnixStream) -> std::io::Result<Request> {
+    let mut h = [0u8; 16];
+    s.read_exact(&mut h)?;
+    let mut data = vec![0u8; usize::from(h[2])];
+    s.read_exact(&mut data)?;
+    let t_ns = u64::from_le_bytes([h[8], h[9], h[10], h[11], h[12], h[13], h[14], h[15]]);
+    Ok(Request { op: h[0], addr: h[1], t_s: t_ns as f64 * 1e-9, data })
+}
+
+/// The MCP4728: Fast Write (two bytes per channel, first byte's top two bits
+/// 00) and Multi-Write (0b01000 DAC1 DAC0 UDAC, then three bytes per channel)
+/// (MCP4728 datasheet §5.6). Other commands are acknowledged and ignored.
+#[derive(Debug, Default)]
+struct Mcp4728 {
+    codes: [u16; 4],
+    first: u8,
+}
+
+impl Mcp4728 {
+    fn write(&mut self, bytes: &[u8]) -> bool {
+        let all: Vec<u8> = std::iter::once(self.first).chain(bytes.iter().copied()).collect();
+        match all.first().map(|b| b >> 6) {
+            Some(0b00) => {
+                for (ch, pair) in all.chunks_exact(2).take(4).enumerate() {
+                    self.codes[ch] = (u16::from(pair[0] & 0x0F) << 8) | u16::from(pair[1]);
+                }
+                true
+            }
+            Some(0b01) if all[0] >> 3 == 0b01000 => {
+                for cmd in all.chunks_exact(3) {
+                    let ch = usize::from((cmd[0] >> 1) & 0b11);
+                    self.codes[ch] = (u16::from(cmd[1] & 0x0F) << 8) | u16::from(cmd[2]);
+                }
+                true
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Everything on the firmware's bus, and the joint.
+struct Bus {
+    hw: BridgeHardware,
+    chip: EmulatedLdc,
+    joint: SimJoint,
+    dac: Mcp4728,
+    faults: Faults,
+    pointer: u8,
+    physics_time_s: f64,
+    now_s: f64,
+    link_device: Option<PathBuf>,
+    stats: FirmwareStats,
+    reopen_ms: Option<u32>,
+    latency_sum_us: f64,
+}
+
+impl Bus {
+    fn new(opts: &FirmwareOptions) -> std::io::Result<Bus> {
+        let joint = SimJoint::new(&opts.sim).map_err(std::io::Error::other)?;
+        let mut chip = EmulatedLdc::new(opts.hardware.rp_ohm, opts.sim.seed ^ 0x1DC);
+        chip.noise = opts.hardware.noise;
+        chip.two_channel = opts.hardware.ldc1612;
+        let mut bus = Bus {
+            hw: opts.hardware.clone(),
+            chip,
+            joint,
+            dac: Mcp4728::default(),
+            faults: Faults::default(),
+            pointer: 0,
+            physics_time_s: 0.0,
+            now_s: 0.0,
+            link_device: None,
+            stats: FirmwareStats::default(),
+            reopen_ms: None,
+            latency_sum_us: 0.0,
+        };
+        bus.set_faults(opts.faults.clone());
+        Ok(bus)
+    }
+
+    fn set_faults(&mut self, faults: Faults) {
+        for ch in 0..4 {
+            let rp = if faults.broken_coil == Some(ch) {
+                500.0
+            } else if faults.amplitude == Some(ch) {
+                0.5 * self.hw.rp_ohm[ch]
+            } else {
+                self.hw.rp_ohm[ch]
+            };
+            self.chip.set_rp_ohm(ch, rp);
+        }
+        self.faults = faults;
+    }
+
+    fn f_clk_hz(&self) -> f64 {
+        if self.chip.external_clock() { self.hw.f_clk_hz } else { self.hw.internal_osc_hz }
+    }
+
+    fn frequencies(&self) -> [f64; 4] {
+        let mut f = self.joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
+        if let Some(ch) = self.faults.over_range
+            && let Some(x) = f.get_mut(ch)
+        {
+            *x = 1.1 * self.f_clk_hz();
+        }
+        f
+    }
+
+    /// Steps the joint and lets the chip convert up to `t_s` (simavr time).
+    fn advance(&mut self, t_s: f64) {
+        if t_s < self.now_s {
+            return; // simavr's time only moves forward; equal stamps are common
+        }
+        self.now_s = t_s;
+        let full = self.hw.dac_full_scale_pa;
+        let commands = self.dac.codes.map(|c| f64::from(c) / 4095.0 * full);
+        let _ = self.joint.set_commands_pa(commands);
+        while self.physics_time_s + PHYSICS_DT_S <= t_s {
+            self.joint.step(PHYSICS_DT_S);
+            self.physics_time_s += PHYSICS_DT_S;
+        }
+        let f_clk = self.f_clk_hz();
+        let f = self.frequencies();
+        while self.chip.advance(t_s, f_clk, |_| f).is_some() {}
+    }
+
+    fn chip_present(&self) -> bool {
+        !self.faults.i2c_silent
+    }
+
+    /// Answers one request; replies to those that want one.
+    fn serve_one(&mut self, s: &mut UnixStream) -> std::io::Result<()> {
+        let req = read_request(s)?;
+        self.stats.sim_time_s = self.stats.sim_time_s.max(req.t_s);
+        let mut status = 0u8;
+        let mut data = Vec::new();
+        let reply = match req.op {
+            op::HELLO => {
+                self.link_device = Some(PathBuf::from(String::from_utf8_lossy(&req.data).into_owned()));
+                data = vec![self.hw.i2c_address, MCP4728_ADDRESS];
+                true
+            }
+            op::PTY => {
+                self.link_device = Some(PathBuf::from(String::from_utf8_lossy(&req.data).into_owned()));
+                false
+            }
+            op::POINTER => {
+                self.advance(req.t_s);
+                let b = req.data.first().copied().unwrap_or(0);
+                if req.addr == self.hw.i2c_address {
+                    self.pointer = b;
+                    status = u8::from(!reg::exists(b));
+                } else if req.addr == MCP4728_ADDRESS {
+                    self.dac.first = b;
+                } else {
+                    status = 1;
+                }
+                true
+            }
+            op::DATA => {
+                self.advance(req.t_s);
+                if req.addr == self.hw.i2c_address && req.data.len() == 2 {
+                    let v = u16::from_be_bytes([req.data[0], req.data[1]]);
+                    let _ = self.chip.write(self.pointer, v, req.t_s);
+                } else if req.addr == MCP4728_ADDRESS && self.dac.write(&req.data) {
+                    self.stats.dac_writes.push((req.t_s, self.dac.codes));
+                    if self.stats.dac_writes.len() > 256 {
+                        self.stats.dac_writes.remove(0);
+                    }
+                }
+                false
+            }
+            op::READ => {
+                self.advance(req.t_s);
+                if req.addr == self.hw.i2c_address {
+                    let v = self.chip.read(self.pointer).unwrap_or(0xFFFF);
+                    if self.pointer == reg::data_lsb(3) {
+                        let sets = self.chip.latched_sets();
+                        if sets.iter().any(|&x| x != sets[0]) {
+                            self.stats.mixed_sets += 1;
+                        } else {
+                            self.stats.whole_sets += 1;
+                        }
+                    }
+                    data = v.to_be_bytes().to_vec();
+                } else {
+                    data = vec![0; 2];
+                }
+                true
+            }
+            op::TICK => {
+                self.advance(req.t_s);
+                true
+            }
+            op::EVENT => {
+                if let [kind, a, b, c, d] = req.data[..] {
+                    self.on_event(kind, u32::from_le_bytes([a, b, c, d]));
+                }
+                false
+            }
+            op::RX => {
+                self.stats.last_host_byte_s = req.t_s;
+                false
+            }
+            other => return Err(std::io::Error::other(format!("the harness sent an unknown request {other}"))),
+        };
+        if reply {
+            let mut h = [0u8; 16];
+            h[0] = status;
+            h[1] = u8::from(!self.chip.intb_asserted());
+            h[2] = if self.faults.i2c_stuck {
+                FAULT_STUCK
+            } else if !self.chip_present() {
+                FAULT_SILENT
+            } else {
+                FAULT_NONE
+            };
+            h[3] = data.len() as u8;
+            if let Some(ms) = self.reopen_ms.take() {
+                h[4] = CMD_REOPEN_PTY;
+                h[5..8].copy_from_slice(&ms.min(0xFF_FFFF).to_le_bytes()[..3]);
+            }
+            let next = if self.chip.intb_asserted() { None } else { self.chip.next_set_end_s(self.f_clk_hz()) };
+            let next_ns = next.map_or(NO_EDGE, |t| (t.max(0.0) * 1e9).ceil() as u64);
+            h[8..16].copy_from_slice(&next_ns.to_le_bytes());
+            s.write_all(&h)?;
+            s.write_all(&data)?;
+        }
+        Ok(())
+    }
+
+    fn on_event(&mut self, kind: u8, v: u32) {
+        let s = &mut self.stats;
+        match kind {
+            event::SCL_FALLS => {
+                s.scl_falls = v;
+                s.recoveries_seen += 1;
+                // The stuck slave has let go: the fault has played out.
+                self.faults.i2c_stuck = false;
+            }
+            event::STACK_USED => s.stack_used_bytes = v,
+            event::IDLE_PERMILLE => s.idle_permille = v,
+            event::IDLE_CYCLES_PER_SET => s.idle_cycles_per_set = v,
+            event::SETS => s.sets_sent = u64::from(v),
+            event::LATENCY_MAX_NS => s.latency_max_us = f64::from(v) * 1e-3,
+            event::LATENCY_SUM_US => self.latency_sum_us = f64::from(v),
+            event::LATENCY_N => s.latency_mean_us = if v > 0 { self.latency_sum_us / f64::from(v) } else { 0.0 },
+            event::RESET => s.resets = v,
+            _ => {}
+        }
+    }
+
+    fn run(
+        mut self,
+        mut stream: UnixStream,
+        imu_pty: super::pty::Pty,
+        link: Option<PathBuf>,
+        rx: mpsc::Receiver<Option<Control>>,
+        snapshot: Arc<Mutex<MockSnapshot>>,
+    ) {
+        let mut imu = MockImu::new();
+        let mut imu_pty = imu_pty;
+        let mut imu_connected = false;
+        let mut buf = [0u8; 1024];
+        let mut last_link = self.link_device.clone();
+        let mut reconnects = 0u64;
+        let mut last_snapshot = Instant::now();
+        loop {
+            loop {
+                match rx.try_recv() {
+                    Ok(None) | Err(mpsc::TryRecvError::Disconnected) => return,
+                    Ok(Some(c)) => match c {
+                        Control::SetFaults(f) => self.set_faults(f),
+                        Control::SetPayloadKg(kg) => {
+                            let _ = self.joint.set_payload_kg(kg);
+                        }
+                        Control::SetTipForceN(f) => {
+                            let _ = self.joint.set_tip_force_n(f);
+                        }
+                        Control::SetMetalBias(ch, x) => {
+                            let _ = self.joint.set_metal_bias(ch, x);
+                        }
+                        Control::Disconnect(secs) => self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32),
+                    },
+                    Err(mpsc::TryRecvError::Empty) => break,
+                }
+            }
+            if self.serve_one(&mut stream).is_err() {
+                // The harness exited (or was killed): nothing more will come.
+                if let Ok(mut s) = snapshot.lock()
+                    && let Some(f) = s.firmware.as_mut()
+                {
+                    f.harness_running = false;
+                }
+                return;
+            }
+            if self.link_device != last_link
+                && let Some(dev) = &self.link_device
+            {
+                if relink(link.as_deref(), dev).is_ok() {
+                    reconnects += 1;
+                }
+                last_link = self.link_device.clone();
+            }
+            // The IMU on its own pty, in simavr's time like the joint.
+            let now = self.now_s;
+            let reading = self.joint.imu_reading();
+            match imu_pty.master.read(&mut buf) {
+                Ok(n) if n > 0 => {
+                    imu_connected = true;
+                    imu.receive(&buf[..n], now, reading);
+                }
+                Err(e) if e.kind() != std::io::ErrorKind::TimedOut => imu_connected = false,
+                _ => {}
+            }
+            imu.poll(now, reading);
+            let out = imu.take_output();
+            if imu_connected && !out.is_empty() {
+                let _ = imu_pty.master.write_all(&out);
+            }
+            if last_snapshot.elapsed() > Duration::from_millis(20) {
+                last_snapshot = Instant::now();
+                if let Ok(mut s) = snapshot.lock() {
+                    if let Some(dev) = &self.link_device {
+                        s.link_device = dev.clone();
+                    }
+                    s.outputs = self.dac.codes.map(|c| c << 4);
+                    s.pressures_pa = self.joint.pressures_pa();
+                    s.inductances_h = self.joint.inductances_h().unwrap_or_default();
+                    s.idrive = self.chip.idrive();
+                    s.auto_amplitude_wakes = self.chip.auto_amplitude_wakes;
+                    s.time_s = self.now_s;
+                    s.reconnects = reconnects;
+                    s.counters.samples_sent = self.stats.sets_sent;
+                    s.counters.mixed_passed = self.stats.mixed_sets;
+                    let running = s.firmware.as_ref().is_none_or(|f| f.harness_running);
+                    s.firmware = Some(FirmwareStats { harness_running: running, ..self.stats.clone() });
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_dac_model_takes_fast_and_multi_writes() {
+        let mut d = Mcp4728::default();
+        // Fast write: A = 0x123, B = 0xFFF, C = 0, D = 0x800.
+        d.first = 0x01;
+        assert!(d.write(&[0x23, 0x0F, 0xFF, 0x00, 0x00, 0x08, 0x00]));
+        assert_eq!(d.codes, [0x123, 0xFFF, 0, 0x800]);
+        // Multi-write to channel C: 0b01000 10 0, then VREF/PD/gain and the code.
+        d.first = 0b0100_0100;
+        assert!(d.write(&[0x0A, 0xBC]));
+        assert_eq!(d.codes, [0x123, 0xFFF, 0xABC, 0x800]);
+        // Another command (a sequential write to EEPROM) is ignored.
+        d.first = 0b0101_0000;
+        assert!(!d.write(&[0, 0]));
+        assert_eq!(d.codes[2], 0xABC);
+    }
+
+    #[test]
+    fn faults_the_firmware_decides_for_itself_are_refused() {
+        for f in [
+            Faults { slow_read_s: 1e-4, ..Default::default() },
+            Faults { stalled: true, ..Default::default() },
+            Faults { corrupt_rate: 0.1, ..Default::default() },
+        ] {
+            assert!(refused_fault(&f).is_some(), "{f:?}");
+        }
+        assert!(refused_fault(&Faults { broken_coil: Some(1), i2c_stuck: true, ..Default::default() }).is_none());
+    }
+}
