@@ -27,7 +27,7 @@ DEPS = $(OBJ:.o=.d)
 
 CFLAGS  = -std=c11 -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -g \
           -Wall -Wextra -Wshadow -Wstrict-prototypes -Wconversion -Werror \
-          -ffunction-sections -fdata-sections -MMD -MP
+          -ffunction-sections -fdata-sections -MMD -MP $(EXTRA_CFLAGS)
 LDFLAGS = -mmcu=$(MCU) -Wl,--gc-sections
 
 .PHONY: all flash harness sketch clean size

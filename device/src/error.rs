@@ -35,7 +35,9 @@ pub enum DeviceError {
         sets: u32,
     },
     /// The bridge speaks another protocol version.
-    #[error("bridge speaks protocol version {found}, this host speaks {expected}")]
+    #[error(
+        "bridge speaks protocol version {found}, this host speaks {expected}: flash the firmware built from this bellows (make -C firmware flash PORT=…), or run the bellowsd that matches the board"
+    )]
     ProtocolVersion {
         /// The bridge's version.
         found: u8,

@@ -9,7 +9,10 @@
 
 #include <stdint.h>
 
+/* Overridable only so that a test can build a firmware the host must refuse. */
+#ifndef PROTOCOL_VERSION
 #define PROTOCOL_VERSION 2
+#endif
 
 /* host -> bridge */
 #define MSG_IDENTIFY 0x01

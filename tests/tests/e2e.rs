@@ -19,6 +19,8 @@ mod calibration;
 mod cli;
 #[path = "e2e/control.rs"]
 mod control;
+#[path = "e2e/firmware.rs"]
+mod firmware;
 
 async fn client(url: &str) -> Client {
     eventually(10, || async { Client::connect(url).await.ok() }).await

@@ -19,7 +19,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
-use bellows_device::mock::{BridgeHardware, Control, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions, MockSnapshot};
+use bellows_device::mock::{
+    BridgeHardware, Control, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions, MockSnapshot,
+};
 use bellows_model::sim::SimConfig;
 use clap::Parser;
 

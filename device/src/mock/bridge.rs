@@ -355,7 +355,9 @@ impl MockBridge {
 
     fn handle(&mut self, msg: HostMessage, seq: u16, now_s: f64) {
         let t = msg.kind();
-        if self.faults.i2c_stuck && matches!(msg, HostMessage::WriteRegister { .. } | HostMessage::ReadRegister { .. } | HostMessage::SetOutputs { .. }) {
+        if self.faults.i2c_stuck
+            && matches!(msg, HostMessage::WriteRegister { .. } | HostMessage::ReadRegister { .. } | HostMessage::SetOutputs { .. })
+        {
             self.recover_bus();
         }
         let ack = BridgeMessage::Ack { for_seq: seq, for_type: t };

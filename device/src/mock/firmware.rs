@@ -240,9 +240,8 @@ impl FirmwareMock {
         let imu_link = opts.imu_link.clone().unwrap_or_else(|| imu_pty.slave_path.clone());
         let created = [opts.link.clone(), opts.imu_link.clone()].into_iter().flatten().collect();
         let link_opt = opts.link.clone();
-        let thread = std::thread::Builder::new()
-            .name("bellows-fw-bus".into())
-            .spawn(move || bus.run(stream, imu_pty, link_opt, rx, snap))?;
+        let thread =
+            std::thread::Builder::new().name("bellows-fw-bus".into()).spawn(move || bus.run(stream, imu_pty, link_opt, rx, snap))?;
         Ok(FirmwareMock { control: tx, snapshot, thread: Some(thread), child: Some(child), link, imu_link, created, dir })
     }
 

@@ -1,0 +1,496 @@
+//! The real bridge firmware in the loop: bellowsd ↔ pty ↔ the firmware's ELF
+//! in simavr ↔ the chip model ↔ the simulated joint.
+//!
+//! These need Debian's gcc-avr, avr-libc, simavr and libsimavr-dev (and make
+//! and a C compiler). Without them each test says so and skips; with
+//! `CI=true` a missing package fails the test instead.
+
+use super::*;
+use bellows_device::mock::{FaultSpec, FirmwareMock, FirmwareOptions, FirmwareStats, MockSnapshot};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// The packages the firmware tests need.
+const NEEDS: &str = "gcc-avr avr-libc simavr libsimavr-dev make";
+
+fn firmware_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware")
+}
+
+/// Runs `make` in firmware/ with `args`; its output on failure.
+fn make(args: &[&str]) -> Result<(), String> {
+    let out = std::process::Command::new("make").arg("-C").arg(firmware_dir()).args(args).output().map_err(|e| format!("make: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!("make {args:?} failed:\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+    }
+}
+
+fn tools_present() -> Result<(), String> {
+    let has = |cmd: &str| std::process::Command::new(cmd).arg("--version").output().is_ok_and(|o| o.status.success());
+    let missing: Vec<&str> = [("avr-gcc", has("avr-gcc")), ("make", has("make")), ("cc", has("cc"))]
+        .into_iter()
+        .chain([("simavr headers", Path::new("/usr/include/simavr/sim_avr.h").exists())])
+        .filter_map(|(n, ok)| (!ok).then_some(n))
+        .collect();
+    if missing.is_empty() { Ok(()) } else { Err(format!("missing {}", missing.join(", "))) }
+}
+
+/// The firmware's ELF, with the harness beside it, built once per test
+/// binary from the sources; `None` (the test skips) where the tools are
+/// missing, unless `CI=true`.
+fn firmware_elf() -> Option<PathBuf> {
+    static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let built = BUILT.get_or_init(|| {
+        tools_present().map_err(|e| format!("the firmware tests need Debian's {NEEDS}: {e}"))?;
+        make(&["all", "harness"])?;
+        Ok(firmware_dir().join("build/bridge.elf"))
+    });
+    match built {
+        Ok(p) => Some(p.clone()),
+        Err(e) if std::env::var("CI").is_ok_and(|v| v == "true") || !e.starts_with("the firmware tests need") => panic!("{e}"),
+        Err(e) => {
+            eprintln!("skipped: {e}");
+            None
+        }
+    }
+}
+
+/// The firmware in simavr with its link in a fresh directory.
+fn spawn_firmware(tag: &str, elf: &Path, faults: &[FaultSpec]) -> FirmwareMock {
+    let dir = temp_dir(tag);
+    let mut opts = FirmwareOptions::new(elf);
+    opts.harness = Some(firmware_dir().join("build/harness"));
+    opts.link = Some(dir.join("bridge"));
+    opts.imu_link = Some(dir.join("imu"));
+    for f in faults {
+        f.apply(&mut opts.faults);
+    }
+    FirmwareMock::spawn(opts).expect("the firmware starts in simavr")
+}
+
+fn serial_config(fw: &FirmwareMock) -> Config {
+    let mut cfg = Config::default_mock();
+    let mut j = JointConfig::new("arm", DeviceSource::Serial(fw.link_path().to_path_buf()));
+    j.imu = Some(fw.imu_path().to_path_buf());
+    cfg.joints = vec![j];
+    cfg
+}
+
+/// The firmware, a server on it, and a client that has seen a pose.
+async fn rig(tag: &str) -> Option<(FirmwareMock, bellows_e2e::TestServer, Client)> {
+    let elf = firmware_elf()?;
+    let fw = spawn_firmware(tag, &elf, &[]);
+    let server = spawn_server(serial_config(&fw)).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    Some((fw, server, c))
+}
+
+fn stats(fw: &mut FirmwareMock) -> FirmwareStats {
+    fw.snapshot().firmware.expect("the firmware reports its stats")
+}
+
+async fn until_fw(fw: &mut FirmwareMock, secs: u64, f: impl Fn(&MockSnapshot) -> bool) -> MockSnapshot {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        let s = fw.snapshot();
+        if f(&s) {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "the firmware's state did not come within {secs} s: {s:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
+    let mut raw = c.raw();
+    raw.get_joint(pb::GetJointRequest { joint: joint.into() })
+        .await
+        .expect("joint")
+        .into_inner()
+        .joint
+        .expect("joint")
+        .counters
+        .expect("counters")
+}
+
+/// 10 s of poses at the default configuration: every set read whole, none
+/// lost, no CRC error, and the host's rate within 1 % of the chip's set rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
+    let Some((mut fw, server, mut c)) = rig("fw-stream").await else { return };
+    // Past the connection's set-up, then 10 s by simavr's clock.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (c0, s0) = (counters(&c, "arm").await, stats(&mut fw));
+    let (ldc, _) = c.get_device_config("arm").await.expect("config");
+    let period = ldc.set_period.expect("the set period");
+    let set_rate_hz = 1.0 / (period.seconds as f64 + f64::from(period.nanos) * 1e-9);
+    until_fw(&mut fw, 30, |s| s.firmware.as_ref().is_some_and(|f| f.sim_time_s >= s0.sim_time_s + 10.0)).await;
+    let (c1, s1) = (counters(&c, "arm").await, stats(&mut fw));
+    let seconds = s1.sim_time_s - s0.sim_time_s;
+    let samples = c1.samples - c0.samples;
+    let rate = samples as f64 / seconds;
+    assert_eq!(c1.crc_errors - c0.crc_errors, 0, "CRC errors");
+    assert_eq!(c1.malformed_frames - c0.malformed_frames, 0, "malformed frames");
+    assert_eq!(c1.samples_lost - c0.samples_lost, 0, "samples lost");
+    assert_eq!(s1.mixed_sets - s0.mixed_sets, 0, "sets read across two conversions");
+    assert!((rate / set_rate_hz - 1.0).abs() < 0.01, "host rate {rate:.2} Hz against the chip's {set_rate_hz:.2} Hz over {seconds:.2} s");
+    assert_eq!(c1.bridge_overflows - c0.bridge_overflows, 0);
+    // The poses are the model's: valid, from the firmware's samples.
+    let p = c.get_pose("arm").await.expect("pose");
+    assert!(p.valid, "{p:?}");
+    eprintln!(
+        "firmware: {rate:.2} sets/s against {set_rate_hz:.2}; idle {} ‰, {} idle cycles a set; INTB to last byte {:.0} µs mean, {:.0} µs max; stack {} B",
+        s1.idle_permille, s1.idle_cycles_per_set, s1.latency_mean_us, s1.latency_max_us, s1.stack_used_bytes
+    );
+    assert!(s1.stack_used_bytes > 0 && s1.stack_used_bytes < 1024, "{s1:?}");
+    server.stop().await.expect("clean stop");
+}
+
+/// Identify reports the firmware's version, and a firmware speaking another
+/// protocol version is refused with a message that says what to do.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn identify_reports_the_firmware_and_another_protocol_is_refused() {
+    let Some((fw, server, mut c)) = rig("fw-identify").await else { return };
+    let j = c.get_joint("arm").await.expect("joint");
+    assert_eq!(j.bridge_firmware, "0.1.0");
+    assert_eq!(j.device_state, "connected");
+    server.stop().await.expect("clean stop");
+    drop(fw);
+    // The same sources built to speak protocol 9.
+    make(&["BUILD=build/proto9", "EXTRA_CFLAGS=-DPROTOCOL_VERSION=9", "build/proto9/bridge.elf"]).expect("builds");
+    let fw = spawn_firmware("fw-proto9", &firmware_dir().join("build/proto9/bridge.elf"), &[]);
+    let server = spawn_server(serial_config(&fw)).await;
+    let mut c = client(&server.url()).await;
+    let j = eventually(15, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "failed") }
+    })
+    .await;
+    assert!(j.device_state_reason.contains("protocol version 9") && j.device_state_reason.contains("flash"), "{}", j.device_state_reason);
+    assert!(c.get_pose("arm").await.is_err(), "no pose from a refused bridge");
+    server.stop().await.expect("clean stop");
+}
+
+/// A control session holds a setpoint through the DAC: the firmware writes
+/// the MCP4728, the simulated regulators follow, and the run log has the
+/// pressures the controller commanded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_control_session_holds_a_setpoint_through_the_dac() {
+    let Some((mut fw, server, c)) = rig("fw-control").await else { return };
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "firmware").await.expect("opens");
+    let run_id = s.opened.run_id;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut last_beat = Instant::now();
+    let mut held = 0;
+    let mut last = None;
+    while held < 30 {
+        assert!(Instant::now() < deadline, "did not converge: {last:?}");
+        if last_beat.elapsed() > Duration::from_millis(100) {
+            s.heartbeat().await.expect("heartbeat");
+            last_beat = Instant::now();
+        }
+        let ev = tokio::time::timeout(Duration::from_secs(2), s.next()).await.expect("a tick").expect("ok").expect("open");
+        if let pb::control_response::Event::Tick(t) = ev {
+            held = if t.error_u_rad.hypot(t.error_v_rad).to_degrees() < 1.0 { held + 1 } else { 0 };
+            last = Some(t);
+        }
+    }
+    let t = last.expect("ticks");
+    // What the DAC holds is what the controller commanded, to a 12-bit code.
+    let snap = fw.snapshot();
+    let reg = bellows_device::regulator::RegulatorConfig::default();
+    for ch in 0..4 {
+        let commanded = reg.channels[ch].counts(t.pressures_pa[ch]) >> 4;
+        let held = snap.outputs[ch] >> 4;
+        assert!(commanded.abs_diff(held) <= 40, "channel {ch}: DAC {held}, commanded {commanded} ({:?})", t.pressures_pa);
+    }
+    // The plant followed: its bellows pressures are near the commands.
+    assert!(
+        snap.pressures_pa.iter().zip(&t.pressures_pa).all(|(p, q)| (p - q).abs() < 0.03e6),
+        "{:?} vs {:?}",
+        snap.pressures_pa,
+        t.pressures_pa
+    );
+    assert!(t.pressures_pa.iter().any(|p| *p > 0.05e6), "{t:?}");
+    s.finish().await.expect("finish");
+    let mut runs = c.runs();
+    eventually(10, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id }).await.ok()?.into_inner();
+            (r.run?.state() == pb::RunState::Completed).then_some(())
+        }
+    })
+    .await;
+    let mut read = runs.read_run(pb::ReadRunRequest { run_id, ..Default::default() }).await.expect("read").into_inner();
+    let batch = read.message().await.expect("ok").expect("a batch");
+    let commanded = batch.samples.iter().filter(|s| s.pressures_pa.len() == 4 && s.pressures_pa.iter().any(|p| *p > 0.05e6)).count();
+    assert!(commanded > 50, "the run log shows the commanded pressures in {commanded} samples");
+    server.stop().await.expect("clean stop");
+}
+
+/// SIGKILL bellowsd in a control session: the firmware's output watchdog
+/// puts every output at its safe value within its configured time, by
+/// simavr's clock from the last byte the host sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
+    let Some(elf) = firmware_elf() else { return };
+    let mut fw = spawn_firmware("fw-kill", &elf, &[]);
+    let dir = temp_dir("fw-kill-server");
+    let config = dir.join("bellowsd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[[joints]]\nname = \"arm\"\ndevice = {:?}\nimu = {:?}\n",
+            fw.link_path().display().to_string(),
+            fw.imu_path().display().to_string()
+        ),
+    )
+    .expect("config");
+    let ready = dir.join("ready.json");
+    let mut bellowsd = std::process::Command::new(bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests"))
+        .args(["--listen", "127.0.0.1:0", "--config"])
+        .arg(&config)
+        .arg("--ready-file")
+        .arg(&ready)
+        .arg("--db")
+        .arg(dir.join("bellows.db"))
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("bellowsd starts");
+    let grpc = eventually(20, || {
+        let ready = ready.clone();
+        async move {
+            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ready).ok()?).ok()?;
+            v["grpc"].as_str().map(String::from)
+        }
+    })
+    .await;
+    let mut c = client(&format!("http://{grpc}")).await;
+    first_pose(&mut c, "arm").await;
+    let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "killed").await.expect("opens");
+    // Wait for the joint to be pressurised through the DAC.
+    until_fw(&mut fw, 10, |m| m.outputs.iter().all(|&o| o > 0x1000)).await;
+    let _ = s.heartbeat().await;
+    bellowsd.kill().expect("SIGKILL");
+    let _ = bellowsd.wait();
+    let snap = until_fw(&mut fw, 5, |m| m.outputs == [0; 4]).await;
+    let f = snap.firmware.expect("stats");
+    let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == [0; 4]).expect("the safe write");
+    let silent_for = at - f.last_host_byte_s;
+    // bellowsd configures the bridge's watchdog to 250 ms; the firmware
+    // checks it every 1 ms tick, and the DAC write takes under 0.2 ms.
+    assert!((0.250..0.2535).contains(&silent_for), "outputs went safe {:.2} ms after the host's last byte", silent_for * 1e3);
+    eprintln!("firmware watchdog: outputs safe {:.3} ms after the host fell silent (simavr time)", silent_for * 1e3);
+    drop(s);
+}
+
+/// Closing the link (the USB-serial port going away and coming back): bellowsd reconnects.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bellowsd_reconnects_when_the_link_closes_and_reopens() {
+    let Some((fw, server, mut c)) = rig("fw-reconnect").await else { return };
+    fw.control(Control::Disconnect(1.0));
+    eventually(10, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "reconnecting").map(|_| ()) }
+    })
+    .await;
+    let j = eventually(15, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "connected" && j.reconnects >= 1) }
+    })
+    .await;
+    let before = j.samples;
+    eventually(5, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.samples > before + 100).map(|_| ()) }
+    })
+    .await;
+    assert!(c.get_pose("arm").await.expect("pose").valid);
+    server.stop().await.expect("clean stop");
+}
+
+/// A stuck bus (SDA held low) is recovered with nine clocks on SCL, which
+/// the harness counts on PC5, and reported; a silent one is reported as I²C
+/// errors, and streaming resumes when the devices answer again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stuck_or_silent_bus_is_recovered_and_reported() {
+    let Some((mut fw, server, mut c)) = rig("fw-bus").await else { return };
+    let mut faults = bellows_device::mock::Faults::default();
+    FaultSpec::I2cStuck.apply(&mut faults);
+    fw.control(Control::SetFaults(faults));
+    let snap = until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.recoveries_seen >= 1)).await;
+    assert_eq!(snap.firmware.expect("stats").scl_falls, 9, "nine recovery clocks on SCL");
+    let cs = eventually(5, || {
+        let c = c.clone();
+        async move { Some(counters(&c, "arm").await).filter(|k| k.bus_recoveries >= 1) }
+    })
+    .await;
+    assert_eq!(cs.bus_recoveries, 1);
+    let before = c.get_joint("arm").await.expect("joint").samples;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(c.get_joint("arm").await.expect("joint").samples > before + 50, "streaming goes on after the recovery");
+    // Silent: the bridge's reads fail and say so; nothing hangs.
+    let mut faults = bellows_device::mock::Faults::default();
+    FaultSpec::I2cSilent.apply(&mut faults);
+    fw.control(Control::SetFaults(faults));
+    eventually(5, || {
+        let c = c.clone();
+        async move { Some(counters(&c, "arm").await).filter(|k| k.i2c_errors >= 3) }
+    })
+    .await;
+    fw.control(Control::SetFaults(Default::default()));
+    let resumed = eventually(10, || {
+        let mut c = c.clone();
+        async move {
+            let a = c.get_joint("arm").await.ok()?.samples;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let b = c.get_joint("arm").await.ok()?.samples;
+            (b > a + 50).then_some(b)
+        }
+    })
+    .await;
+    assert!(resumed > 0);
+    server.stop().await.expect("clean stop");
+}
+
+/// One row of docs/bridge-protocol.md's "Every message on the wire".
+struct WireRow {
+    host: bool,
+    message: String,
+    payload: Vec<u8>,
+    frame: Vec<u8>,
+}
+
+fn hex(s: &str) -> Vec<u8> {
+    s.split_whitespace().map(|b| u8::from_str_radix(b, 16).expect("hex byte")).collect()
+}
+
+fn wire_rows() -> Vec<WireRow> {
+    let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/bridge-protocol.md")).expect("the protocol doc");
+    doc.lines()
+        .filter(|l| l.starts_with("| host |") || l.starts_with("| bridge |"))
+        .map(|l| {
+            let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+            let code = |c: &str| c.trim_matches('`').to_string();
+            WireRow { host: cells[1] == "host", message: cells[2].to_string(), payload: hex(&code(cells[4])), frame: hex(&code(cells[5])) }
+        })
+        .collect()
+}
+
+/// Reads frames from `port` until one arrives (2 s).
+fn next_frame(port: &mut dyn serialport::SerialPort, pending: &mut Vec<u8>) -> Vec<u8> {
+    let deadline = Instant::now() + Duration::from_secs(2);
+    loop {
+        if let Some(end) = pending.iter().position(|&b| b == 0) {
+            let frame: Vec<u8> = pending.drain(..=end).collect();
+            if frame.len() > 1 {
+                return frame;
+            }
+            continue;
+        }
+        assert!(Instant::now() < deadline, "no frame from the firmware");
+        let mut buf = [0u8; 256];
+        match port.read(&mut buf) {
+            Ok(n) => pending.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(e) => panic!("reading the pty: {e}"),
+        }
+    }
+}
+
+/// The decoded type, seq and payload of one frame.
+fn decode(frame: &[u8]) -> bellows_device::protocol::RawFrame {
+    let mut d = bellows_device::protocol::FrameDecoder::new();
+    let mut got = None;
+    d.push(frame, |r| got = Some(r.expect("a valid frame")));
+    got.expect("one frame")
+}
+
+/// The byte examples of docs/bridge-protocol.md, replayed to the firmware:
+/// every host frame is sent as the page prints it, and every reply the page
+/// shows comes back byte for byte (re-framed with the firmware's own seq).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
+    use bellows_device::protocol::{BridgeMessage, encode_bridge};
+    let Some(elf) = firmware_elf() else { return };
+    let mut fw = spawn_firmware("fw-bytes", &elf, &[]);
+    let rows = wire_rows();
+    assert!(rows.iter().filter(|r| r.host).count() >= 10, "the page's host rows");
+    let expected = |name: &str| rows.iter().find(|r| !r.host && r.message.starts_with(name)).expect("a bridge row");
+    let mut port = serialport::new(fw.link_path().to_string_lossy(), 1_000_000).timeout(Duration::from_millis(50)).open().expect("opens");
+    let mut pending = Vec::new();
+    // The power-up watchdog (250 ms of silence) has likely fired already: say
+    // nothing until it has, so that its Error does not interleave.
+    until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.sim_time_s > 0.4)).await;
+    std::thread::sleep(Duration::from_millis(50));
+    let mut scratch = [0u8; 4096];
+    while port.read(&mut scratch).is_ok_and(|n| n > 0) {}
+    let mut checked = 0;
+    for row in rows.iter().filter(|r| r.host) {
+        port.write_all(&row.frame).expect("writes");
+        let reply = loop {
+            let f = next_frame(port.as_mut(), &mut pending);
+            let raw = decode(&f);
+            if raw.msg_type != bellows_device::protocol::message::kind::STATUS || row.message.starts_with("GetStatus") {
+                break (f, raw);
+            }
+        };
+        let (bytes, raw) = reply;
+        let want = if row.message.starts_with("Identify") {
+            Some(expected("IdentifyReply"))
+        } else if row.message.starts_with("ReadRegister { addr: 127 }") {
+            Some(expected("RegisterValue"))
+        } else if row.message.starts_with("WriteRegister") {
+            Some(expected("Ack"))
+        } else {
+            None
+        };
+        let msg = BridgeMessage::parse(&raw).expect("the reply parses");
+        if let Some(w) = want {
+            assert_eq!(raw.payload, w.payload, "{}: payload", row.message);
+            // The page's frame was printed with another seq: frame it with the firmware's.
+            let mut framed = Vec::new();
+            encode_bridge(&msg, raw.seq, &mut framed);
+            assert_eq!(bytes, framed, "{}: frame", row.message);
+            checked += 1;
+        }
+        match (&row.message[..], &msg) {
+            (m, BridgeMessage::Ack { for_seq, .. })
+                if m.starts_with("StartStream") || m.starts_with("StopStream") || m.starts_with("Heartbeat") =>
+            {
+                assert_eq!(*for_seq, decode(&row.frame).seq)
+            }
+            (m, BridgeMessage::Status(_)) if m.starts_with("GetStatus") => {}
+            (m, BridgeMessage::Ack { for_type, .. })
+                if m.starts_with("SetOutputs") || m.starts_with("ConfigureWatchdog") || m.starts_with("SelectChip") =>
+            {
+                assert_eq!(*for_type, decode(&row.frame).msg_type)
+            }
+            (_, BridgeMessage::Ack { .. } | BridgeMessage::IdentifyReply { .. } | BridgeMessage::RegisterValue { .. }) => {}
+            (m, other) => panic!("{m}: unexpected reply {other:?}"),
+        }
+        // Stop the stream again at once, so samples do not crowd the replies.
+        if row.message.starts_with("StartStream") {
+            let mut stop = Vec::new();
+            bellows_device::protocol::encode_host(&bellows_device::protocol::HostMessage::StopStream, 200, &mut stop);
+            port.write_all(&stop).expect("writes");
+            std::thread::sleep(Duration::from_millis(20));
+            while port.read(&mut scratch).is_ok_and(|n| n > 0) {}
+            pending.clear();
+        }
+    }
+    assert_eq!(checked, 3, "IdentifyReply, RegisterValue and Ack checked byte for byte");
+    // The page's Error row: a register the chip does not have (0x1D), asked with seq 3.
+    let mut frame = Vec::new();
+    bellows_device::protocol::encode_host(&bellows_device::protocol::HostMessage::ReadRegister { addr: 0x1D }, 3, &mut frame);
+    port.write_all(&frame).expect("writes");
+    let got = next_frame(port.as_mut(), &mut pending);
+    let raw = decode(&got);
+    assert_eq!(raw.payload, expected("Error").payload, "Error I2C for 0x1D");
+}
