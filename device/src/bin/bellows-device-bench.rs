@@ -14,6 +14,12 @@
 //!   bridge's normal read delay, and with a delay that makes mixing certain.
 //!   Each sample the host received is checked against the mock's ground
 //!   truth (did its four channels come from one set?) and the host's flag.
+//! - `firmware --elf firmware/build/bridge.elf --seconds S`: the real
+//!   firmware in simavr (docs/firmware.md) read by the host driver at the
+//!   default configuration: sustained sets/s against the chip's set rate,
+//!   the AVR's idle cycles per set, and the latency from the INTB edge to the
+//!   last byte of the sample on the wire, as simavr times it and as a real
+//!   400 kHz bus would.
 //!
 //! Every subcommand prints one JSON object.
 
@@ -71,6 +77,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The real firmware in simavr: sets/s, idle cycles per set, INTB-to-wire latency.
+    Firmware {
+        /// The firmware's ELF; the harness is the `harness` beside it.
+        #[arg(long, default_value = "firmware/build/bridge.elf")]
+        elf: std::path::PathBuf,
+        /// Seconds to stream (simavr's, which the harness keeps at the wall clock's rate).
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Print one JSON object (the default; kept for symmetry with the other benches).
+        #[arg(long)]
+        json: bool,
+    },
     /// Host CPU per sample against a separate bellows-mock process.
     Host {
         /// Sample rate.
@@ -89,6 +107,7 @@ fn main() -> Result<()> {
         Cmd::Mock { stress, seconds } => mock(stress, seconds),
         Cmd::Host { rate, seconds } => host(rate, seconds),
         Cmd::Sets { seconds, json: _ } => sets(seconds),
+        Cmd::Firmware { elf, seconds, json: _ } => firmware(&elf, seconds),
     }
 }
 
@@ -456,6 +475,91 @@ fn sets(seconds: f64) -> Result<()> {
         let slow = sets_case(seconds, 1.5 * dwell).await?;
         anyhow::Ok(json!({ "default": default, "slow_reader": slow }))
     })?;
+    println!("{out}");
+    Ok(())
+}
+
+/// A 16-bit register read in simavr 1.6: five TWI steps (address, pointer,
+/// address, two data bytes) of 9 µs each, its model's "one TWI cycle = 1 µs".
+const SIMAVR_REGISTER_READ_S: f64 = 5.0 * 9e-6;
+
+fn firmware(elf: &std::path::Path, seconds: f64) -> Result<()> {
+    use bellows_device::link::{Link, LinkConfig, LinkState};
+    use bellows_device::mock::{FirmwareMock, FirmwareOptions};
+    if !(seconds.is_finite() && seconds > 0.0) {
+        bail!("--seconds must be a positive number");
+    }
+    let dir = std::env::temp_dir().join(format!("bellows-fw-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let mut fw = FirmwareMock::spawn(FirmwareOptions { link: Some(dir.join("bridge")), ..FirmwareOptions::new(elf) })
+        .context("starting the firmware in simavr (make -C firmware all harness builds it)")?;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let out = rt.block_on(async {
+        let cancel = tokio_util::sync::CancellationToken::new();
+        let cfg = LinkConfig::new(fw.link_path());
+        let ldc = cfg.ldc;
+        let link = Link::spawn(cfg, cancel.clone())?;
+        let mut rx = link.subscribe();
+        let mut st = link.state();
+        tokio::time::timeout(Duration::from_secs(15), st.wait_for(|s| matches!(s, LinkState::Connected(_))))
+            .await
+            .context("no connection to the firmware")??;
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        while rx.try_recv().is_ok() {}
+        let s0 = fw.snapshot().firmware.context("no firmware stats")?;
+        let (mut samples, mut flagged, mut lagged) = (0u64, 0u64, 0u64);
+        let (mut lat_mean, mut lat_max, mut idle_per_set, mut idle_permille) = (Vec::new(), 0f64, Vec::new(), Vec::new());
+        let mut next_report = s0.sim_time_s + 1.2;
+        let s1 = loop {
+            match tokio::time::timeout(Duration::from_millis(100), rx.recv()).await {
+                Ok(Ok(s)) => {
+                    samples += 1;
+                    flagged += u64::from(s.channels.iter().any(|c| c.quality.0 & ldc1614::Quality::SET_UNCERTAIN != 0));
+                }
+                Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(k))) => lagged += k,
+                Ok(Err(_)) => bail!("the link closed"),
+                Err(_) => {}
+            }
+            let now = fw.snapshot().firmware.context("no firmware stats")?;
+            // The harness reports once a simulated second; take each report once.
+            if now.sim_time_s >= next_report {
+                next_report += 1.0;
+                lat_mean.push(now.latency_mean_us);
+                lat_max = lat_max.max(now.latency_max_us);
+                idle_per_set.push(f64::from(now.idle_cycles_per_set));
+                idle_permille.push(f64::from(now.idle_permille));
+            }
+            if now.sim_time_s - s0.sim_time_s >= seconds {
+                break now;
+            }
+        };
+        cancel.cancel();
+        let sim = s1.sim_time_s - s0.sim_time_s;
+        let mean = |v: &[f64]| if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 };
+        let hw = BridgeHardware::default();
+        let latency_mean_us = mean(&lat_mean);
+        let real_bus_extra_us = 9.0 * (hw.i2c_register_read_s - SIMAVR_REGISTER_READ_S) * 1e6;
+        anyhow::Ok(json!({
+            "seconds_simavr": sim,
+            "sets_sent": s1.sets_sent - s0.sets_sent,
+            "samples_received": samples,
+            "samples_flagged": flagged,
+            "host_lagged": lagged,
+            "mixed_sets": s1.mixed_sets - s0.mixed_sets,
+            // The host's count: the harness reports the firmware's own once a simulated second.
+            "sets_per_s": samples as f64 / sim,
+            "chip_set_rate_hz": 1.0 / ldc.set_period_s(),
+            "idle_cycles_per_set": mean(&idle_per_set),
+            "cycles_per_set": 16e6 * ldc.set_period_s(),
+            "idle_permille": mean(&idle_permille),
+            "latency_mean_us": latency_mean_us,
+            "latency_max_us": lat_max,
+            "latency_mean_real_bus_us": latency_mean_us + real_bus_extra_us,
+            "stack_used_bytes": s1.stack_used_bytes,
+        }))
+    })?;
+    fw.stop();
+    let _ = std::fs::remove_dir_all(&dir);
     println!("{out}");
     Ok(())
 }
