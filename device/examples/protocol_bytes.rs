@@ -51,6 +51,8 @@ fn main() {
             rx_errors: 1,
             watchdog_tripped: 0,
             outputs: [21140; 4],
+            // 0.2 MPa read back through each regulator's monitor: 330 of 1023, scaled to 16 bits.
+            monitors: [330 << 6; 4],
         }),
     ];
     for (seq, m) in bridge.iter().enumerate() {

@@ -33,7 +33,8 @@ use crate::regulator::RegulatorConfig;
 pub struct LinkConfig {
     /// Serial device path (a symlink or /dev/serial/by-id/… name is fine).
     pub path: PathBuf,
-    /// Baud rate (a USB-CDC bridge ignores it; a UART needs ≥ 921 600 for 1 kHz).
+    /// Baud rate: the reference firmware's 1 000 000 (an exact divisor at 16 MHz;
+    /// docs/hardware.md). A USB-CDC bridge ignores it; 1 kHz needs ≥ 350 000.
     pub baud: u32,
     /// Chip configuration written at every (re)connection. Its IDRIVE codes
     /// are used as they are: drive-current calibration is a bring-up step run
@@ -69,7 +70,7 @@ impl LinkConfig {
     pub fn new(path: impl Into<PathBuf>) -> Self {
         LinkConfig {
             path: path.into(),
-            baud: 921_600,
+            baud: 1_000_000,
             ldc: LdcConfig::default(),
             i2c_address: ldc1614::registers::I2C_ADDRESS_LOW,
             // 100 pF capacitor + the LDC1614's 4 pF input capacitance.
@@ -281,6 +282,7 @@ pub struct Link {
     epoch: Instant,
     watchdog_timeout: Duration,
     acknowledged: watch::Receiver<Option<[u16; 4]>>,
+    monitors: watch::Receiver<Option<[u16; 4]>>,
 }
 
 impl Link {
@@ -297,8 +299,10 @@ impl Link {
         let epoch = Instant::now();
         let watchdog_timeout = config.watchdog_timeout;
         let (ack_tx, acknowledged) = watch::channel(None);
+        let (monitors_tx, monitors) = watch::channel(None);
         let task = LinkTask {
             acknowledged: ack_tx,
+            monitors: Arc::new(monitors_tx),
             config,
             commands: cmd_rx,
             samples: sample_tx.clone(),
@@ -313,7 +317,7 @@ impl Link {
             tx_seq: 0,
         };
         tokio::spawn(task.run());
-        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout, acknowledged })
+        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout, acknowledged, monitors })
     }
 
     /// A receiver of every sample from now on.
@@ -346,6 +350,13 @@ impl Link {
     /// lost (the bridge's watchdog may have acted since).
     pub fn acknowledged_counts(&self) -> Option<[u16; 4]> {
         *self.acknowledged.borrow()
+    }
+
+    /// The regulators' monitor readings (16-bit ADC counts) from the
+    /// bridge's last status frame on this connection; `None` before one, and
+    /// from the moment a connection is lost.
+    pub fn monitor_counts(&self) -> Option<[u16; 4]> {
+        *self.monitors.borrow()
     }
 
     /// The bridge's output watchdog timeout this link configures.
@@ -429,6 +440,8 @@ struct LinkTask {
     tx_seq: u16,
     /// DAC counts the bridge acknowledged on this connection.
     acknowledged: watch::Sender<Option<[u16; 4]>>,
+    /// The monitor readings of the bridge's last status frame on this connection.
+    monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
 }
 
 /// How a session ended without an error.
@@ -545,11 +558,13 @@ impl LinkTask {
                 connection: self.connection,
                 streaming: false,
                 upper_channels: UpperChannels::default(),
+                monitors: Arc::clone(&self.monitors),
             },
         };
         let result = self.drive(&mut conn).await;
         // Whatever the outputs were, they are unknown once the connection is gone.
         self.acknowledged.send_replace(None);
+        self.monitors.send_replace(None);
         self.link_seq = conn.sink.link_seq;
         self.tx_seq = conn.tx_seq.wrapping_add(1000);
         if result.is_err() {
@@ -736,6 +751,7 @@ struct SampleSink {
     connection: u64,
     streaming: bool,
     upper_channels: UpperChannels,
+    monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
 }
 
 /// Whether channels 2 and 3 convert at all. DEVICE_ID cannot tell an
@@ -837,7 +853,16 @@ impl Conn {
                     }
                     other => warn!(port = %self.path, code = other, detail, "bridge reported a fault"),
                 },
-                Ok(BridgeMessage::Status(_)) if self.replies.len() > 64 => {}
+                Ok(BridgeMessage::Status(st)) if self.replies.len() > 64 => {
+                    self.sink.monitors.send_replace(Some(st.monitors));
+                }
+                Ok(BridgeMessage::Status(st)) => {
+                    self.sink.monitors.send_replace(Some(st.monitors));
+                    self.replies.push((frame.seq, BridgeMessage::Status(st)));
+                    if self.replies.len() > 128 {
+                        self.replies.remove(0);
+                    }
+                }
                 Ok(m) => {
                     self.replies.push((frame.seq, m));
                     // Unclaimed replies (answers to timed-out requests, periodic status) are bounded.

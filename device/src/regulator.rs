@@ -24,6 +24,12 @@ pub struct RegulatorChannel {
     pub pressure_max_pa: f64,
     /// Highest pressure this output may ever command, pascals (the paper's 0.41 MPa).
     pub limit_pa: f64,
+    /// The regulator's monitor output, if it has one wired to the bridge's
+    /// ADC: the monitor voltage that reads as the ADC's full scale (10 V for
+    /// a 0–10 V monitor through the reference board's 2:1 divider). The
+    /// monitor follows the command's scaling (signal range to pressure range).
+    #[serde(default)]
+    pub monitor_full_scale_v: Option<f64>,
 }
 
 impl Default for RegulatorChannel {
@@ -36,6 +42,7 @@ impl Default for RegulatorChannel {
             pressure_min_pa: 0.0,
             pressure_max_pa: 0.62e6,
             limit_pa: 0.41e6,
+            monitor_full_scale_v: None,
         }
     }
 }
@@ -58,6 +65,11 @@ impl RegulatorChannel {
                 "regulator signal maximum {} V exceeds the DAC's full scale {} V",
                 self.signal_max_v, self.dac_full_scale_v
             )));
+        }
+        if let Some(m) = self.monitor_full_scale_v
+            && !(m.is_finite() && m > 0.0)
+        {
+            return Err(DeviceError::InvalidArgument(format!("regulator monitor_full_scale_v {m} must be a positive number of volts")));
         }
         if self.pressure_max_pa <= self.pressure_min_pa {
             return Err(DeviceError::InvalidArgument("regulator pressure range must be increasing".into()));
@@ -83,6 +95,17 @@ impl RegulatorChannel {
         let frac = (p - self.pressure_min_pa) / (self.pressure_max_pa - self.pressure_min_pa);
         let v = self.signal_min_v + frac * (self.signal_max_v - self.signal_min_v);
         (v / self.dac_full_scale_v * 65535.0).round().clamp(0.0, 65535.0) as u16
+    }
+
+    /// The pressure a monitor reading of `counts` (16-bit, 65 535 = the
+    /// ADC's full scale) stands for; `None` without a monitor.
+    pub fn monitor_pa(&self, counts: u16) -> Option<f64> {
+        let full = self.monitor_full_scale_v?;
+        let v = f64::from(counts) / 65535.0 * full;
+        Some(
+            self.pressure_min_pa
+                + (v - self.signal_min_v) / (self.signal_max_v - self.signal_min_v) * (self.pressure_max_pa - self.pressure_min_pa),
+        )
     }
 
     /// Pressure commanded by `counts`.
@@ -113,6 +136,15 @@ impl RegulatorConfig {
     pub fn validate(&self) -> Result<(), DeviceError> {
         for (i, c) in self.channels.iter().enumerate() {
             c.validate().map_err(|e| DeviceError::InvalidArgument(format!("regulator {}: {e}", i + 1)))?;
+            let safe = self.safe_pa[i];
+            if !(safe.is_finite() && (c.pressure_min_pa..=c.limit_pa).contains(&safe)) {
+                return Err(DeviceError::InvalidArgument(format!(
+                    "regulator {}: safe pressure {safe} Pa lies outside {}–{} Pa (its minimum and limit)",
+                    i + 1,
+                    c.pressure_min_pa,
+                    c.limit_pa
+                )));
+            }
         }
         Ok(())
     }
@@ -154,6 +186,11 @@ mod tests {
     #[test]
     fn a_4_to_20_ma_style_offset_range() {
         // 2–10 V signal (a 0–10 V DAC into a live-zero input).
+        // A 0–10 V monitor through a 2:1 divider: half the ADC's scale is 5 V, 0.31 MPa.
+        let m = RegulatorChannel { monitor_full_scale_v: Some(10.0), ..Default::default() };
+        assert!((m.monitor_pa(32768).expect("a monitor") - 0.31e6).abs() < 10.0);
+        assert_eq!(RegulatorChannel::default().monitor_pa(32768), None);
+        assert!(RegulatorChannel { monitor_full_scale_v: Some(-1.0), ..Default::default() }.validate().is_err());
         let c = RegulatorChannel { signal_min_v: 2.0, ..Default::default() };
         c.validate().expect("valid");
         assert_eq!(c.counts(0.0), (2.0 / 10.0 * 65535.0_f64).round() as u16);

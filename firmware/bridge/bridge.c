@@ -46,6 +46,12 @@ static uint16_t i2c_errors;
 static uint16_t rx_errors;
 static uint16_t reported_recoveries;
 static uint32_t next_status_ms;
+
+/* The regulators' monitor outputs on ADC0..ADC3, scaled to 16 bits, one
+ * channel converted per millisecond (a conversion takes 104 us at the ADC's
+ * 125 kHz clock). */
+static uint16_t monitors[4];
+static uint8_t adc_channel;
 static uint32_t last_i2c_report_ms;
 
 /* The frame being received, COBS-encoded, up to its 0x00. */
@@ -91,7 +97,7 @@ static void send_error(uint16_t seq, uint8_t type, uint8_t code, uint16_t detail
 
 static void send_status(void)
 {
-	uint8_t p[23];
+	uint8_t p[31];
 	uint8_t *q = put_u32(p, clock_us());
 	q = put_u16(q, uart_tx_pending());
 	q = put_u32(q, overflows);
@@ -100,6 +106,8 @@ static void send_status(void)
 	*q++ = wd_tripped;
 	for (uint8_t ch = 0; ch < 4; ch++)
 		q = put_u16(q, outputs[ch]);
+	for (uint8_t ch = 0; ch < 4; ch++)
+		q = put_u16(q, monitors[ch]);
 	uart_send(MSG_STATUS, p, sizeof p);
 }
 
@@ -337,7 +345,11 @@ static void handle(const struct frame *f)
 	}
 }
 
-static void receive(void)
+/* Takes received bytes up to and including the next complete frame, and
+ * handles it. Returns 1 when a frame ended (another may follow), 0 when the
+ * ring ran dry. One frame at a time, so that the main loop can read a pending
+ * set between commands: a burst of host frames must not hold up a set. */
+static uint8_t receive(void)
 {
 	int16_t c;
 	while ((c = uart_getc()) >= 0) {
@@ -360,14 +372,33 @@ static void receive(void)
 		}
 		rx_len = 0;
 		rx_overlong = 0;
+		return 1;
 	}
+	return 0;
 }
 
 /* --- timers -------------------------------------------------------------- */
 
+static void adc_start(void)
+{
+	ADMUX = (uint8_t)(_BV(REFS0) | adc_channel); /* AVcc reference */
+	ADCSRA = _BV(ADEN) | _BV(ADSC) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);
+}
+
+/* Takes the finished conversion and starts the next channel's. */
+static void adc_poll(void)
+{
+	if (ADCSRA & _BV(ADSC))
+		return;
+	monitors[adc_channel] = (uint16_t)(ADC << 6);
+	adc_channel = (uint8_t)((adc_channel + 1) & 3);
+	adc_start();
+}
+
 static void timers(void)
 {
 	uint32_t now_ms = clock_ms();
+	adc_poll();
 	/* The output watchdog: silence from the host puts the outputs safe. */
 	if (!wd_tripped && now_ms - wd_last_heard_ms > wd_timeout_ms) {
 		wd_tripped = 1;
@@ -421,15 +452,18 @@ void bridge_init(void)
 	EICRA = _BV(ISC01);
 	EIFR = _BV(INTF0);
 	EIMSK = _BV(INT0);
+	/* The monitor inputs: digital input buffers off on ADC0..3. */
+	DIDR0 = _BV(ADC0D) | _BV(ADC1D) | _BV(ADC2D) | _BV(ADC3D);
+	adc_start();
 	wd_last_heard_ms = clock_ms();
 }
 
 void bridge_poll(void)
 {
-	if (streaming && edge_pending)
-		read_set();
-	if (uart_rx_available())
-		receive();
+	do {
+		if (streaming && edge_pending)
+			read_set();
+	} while (uart_rx_available() && receive());
 	/* The timers once a millisecond: the loop also wakes for every byte the
 	 * UART sends, and the timers' 32-bit divisions would cost more than a
 	 * byte takes to send. */

@@ -55,6 +55,7 @@
 /* Pins (ATmega328P port/bit, Arduino Uno pin in brackets):
  *   INTB of the LDC1614  PD2 / INT0 [D2], falling edge, internal pull-up on
  *   SDA                  PC4 [A4], SCL PC5 [A5], 4.7 k pull-ups to 3.3 V
- *   regulator monitors   ADC0..ADC3 [A0..A3] (optional) */
+ *   regulator monitors   ADC0..ADC3 [A0..A3] (optional), 0-5 V: a 0-10 V
+ *                        monitor through a 2:1 divider */
 
 #endif

@@ -54,7 +54,7 @@
 #define FLAG_MISSED_EDGE (1 << 1)
 
 /* The largest payload the protocol allows, and the largest the firmware sends
- * (Status: 23 bytes). */
+ * (Status: 31 bytes). */
 #define PAYLOAD_MAX 200
 #define TX_PAYLOAD_MAX 32
 

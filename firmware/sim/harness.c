@@ -43,6 +43,7 @@
 #include <time.h>
 #include <unistd.h>
 
+#include <avr_adc.h>
 #include <avr_ioport.h>
 #include <avr_twi.h>
 #include <avr_uart.h>
@@ -56,7 +57,8 @@ enum {
 	OP_POINTER = 2, /* first byte written after SLA+W; reply status: ACK or NACK */
 	OP_DATA = 3,    /* the bytes written after it, at STOP or Sr; no reply */
 	OP_READ = 4,    /* two bytes read after SLA+R; reply data: the bytes */
-	OP_TICK = 5,    /* time only; reply: the INTB level and the next edge */
+	OP_TICK = 5,    /* time only; reply: the INTB level, the next edge, and data:
+	                 * the four monitor voltages at ADC0..3, mV, u16 each */
 	OP_EVENT = 6,   /* data: kind u8, value u32; no reply */
 	OP_PTY = 7,     /* data: a new pty slave's path; no reply */
 	OP_RX = 8,      /* data: count u32 of host bytes fed to the UART now; no reply */
@@ -255,13 +257,24 @@ static void scl_changed(struct avr_irq_t *irq, uint32_t value, void *param)
 
 /* --- INTB: wake the model when its next edge is due ---------------------- */
 
+static avr_irq_t *adc_pins[4];
+
+/* A TICK's reply carries the regulators' monitor voltages. */
+static void tick(void)
+{
+	struct reply r;
+	transact(OP_TICK, 0, NULL, 0, &r);
+	if (r.len == 8)
+		for (int ch = 0; ch < 4; ch++)
+			avr_raise_irq(adc_pins[ch], (uint32_t)r.data[2 * ch] | (uint32_t)r.data[2 * ch + 1] << 8);
+}
+
 static avr_cycle_count_t edge_due(struct avr_t *a, avr_cycle_count_t when, void *param)
 {
 	(void)a;
 	(void)when;
 	(void)param;
-	struct reply r;
-	transact(OP_TICK, 0, NULL, 0, &r);
+	tick();
 	return 0;
 }
 
@@ -384,7 +397,9 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 static avr_irq_t *uart_in;
 static uint8_t uart_xon = 1;
 static uint8_t host_present;
-static uint8_t out_buf[4096];
+/* 64 KiB: a host that stalls for half a second (a loaded CI machine) loses
+ * nothing; a USB-serial chip has far less, but its host reads in the kernel. */
+static uint8_t out_buf[65536];
 static size_t out_len;
 static uint8_t in_buf[4096];
 static size_t in_len, in_pos;
@@ -498,6 +513,8 @@ static void pump_pty(void)
 		avr_raise_irq(uart_in, in_buf[in_pos++]);
 		fed++;
 	}
+	if (fed && trace)
+		fprintf(stderr, "%llu rx %u bytes\n", (unsigned long long)sim_ns() / 1000, fed);
 	if (fed) {
 		uint8_t d[4] = { (uint8_t)fed, (uint8_t)(fed >> 8), (uint8_t)(fed >> 16), (uint8_t)(fed >> 24) };
 		send_req(OP_RX, 0, d, sizeof d);
@@ -590,6 +607,8 @@ int main(int argc, char **argv)
 	avr->frequency = 16000000;
 	avr_load_firmware(avr, &f);
 	freq = avr->frequency;
+	/* A 5 V board: the ADC's reference is AVcc. */
+	avr->vcc = avr->avcc = avr->aref = 5000;
 	avr->sleep = sleep_hook;
 	avr->log = LOG_ERROR;
 
@@ -622,6 +641,8 @@ int main(int argc, char **argv)
 	avr_raise_irq(intb_pin, 1);
 	avr_raise_irq(sda_pin, 1);
 	avr_irq_register_notify(scl_pin, scl_changed, NULL);
+	for (int ch = 0; ch < 4; ch++)
+		adc_pins[ch] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + ch);
 
 	open_pty();
 	struct reply r;
@@ -660,7 +681,7 @@ int main(int argc, char **argv)
 		if (t >= next_tick) {
 			/* Time moves on for the plant even when the bus is quiet. */
 			next_tick = t + 5000000;
-			transact(OP_TICK, 0, NULL, 0, &r);
+			tick();
 		}
 		if (t >= next_report) {
 			next_report = t + 1000000000ULL;

@@ -72,7 +72,7 @@ impl JointConfig {
         JointConfig {
             name: name.into(),
             device,
-            baud: 921_600,
+            baud: 1_000_000,
             imu: None,
             geometry: JointGeometry::default(),
             tank_capacitance_f: [104e-12; 4],
@@ -264,6 +264,83 @@ pub struct FileJoint {
     pub ldc: Option<FileLdc>,
     /// Highest holdout RMSE of a calibration activated without force, degrees (5).
     pub max_holdout_rmse_deg: Option<f64>,
+    /// The regulators' scaling, per channel (docs/hardware.md, "Regulators").
+    pub regulators: Option<FileRegulators>,
+}
+
+/// The regulators in the TOML file: `all` sets every channel, `channels`
+/// (exactly four tables, regulators 1…4) sets each; a field left out keeps
+/// the value before it (the default, or `all`'s).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileRegulators {
+    /// Fields for all four channels.
+    pub all: Option<FileRegulatorChannel>,
+    /// Fields per channel, regulators 1…4.
+    pub channels: Option<Vec<FileRegulatorChannel>>,
+    /// Pressures of the safe state (and of the bridge's watchdog), pascals.
+    pub safe_pa: Option<[f64; 4]>,
+}
+
+/// One regulator's scaling in the TOML file (fields as in `RegulatorChannel`).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileRegulatorChannel {
+    /// Voltage the DAC stage puts out at full scale (10 V behind the board's ×2 stage).
+    pub dac_full_scale_v: Option<f64>,
+    /// Command signal at the regulator's lowest pressure, volts (the signal range's start).
+    pub signal_min_v: Option<f64>,
+    /// Command signal at its highest pressure, volts.
+    pub signal_max_v: Option<f64>,
+    /// Gauge pressure at the lowest signal, pascals (the offset).
+    pub pressure_min_pa: Option<f64>,
+    /// Gauge pressure at the highest signal, pascals (offset + span).
+    pub pressure_max_pa: Option<f64>,
+    /// Highest pressure this output may command, pascals.
+    pub limit_pa: Option<f64>,
+    /// The monitor voltage that reads as the ADC's full scale; leave out without a monitor.
+    pub monitor_full_scale_v: Option<f64>,
+}
+
+impl FileRegulatorChannel {
+    fn apply(&self, c: &mut bellows_device::regulator::RegulatorChannel) {
+        let set = |dst: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        };
+        set(&mut c.dac_full_scale_v, self.dac_full_scale_v);
+        set(&mut c.signal_min_v, self.signal_min_v);
+        set(&mut c.signal_max_v, self.signal_max_v);
+        set(&mut c.pressure_min_pa, self.pressure_min_pa);
+        set(&mut c.pressure_max_pa, self.pressure_max_pa);
+        set(&mut c.limit_pa, self.limit_pa);
+        if self.monitor_full_scale_v.is_some() {
+            c.monitor_full_scale_v = self.monitor_full_scale_v;
+        }
+    }
+}
+
+impl FileRegulators {
+    fn apply(&self, r: &mut RegulatorConfig) -> Result<(), String> {
+        if let Some(all) = &self.all {
+            for c in &mut r.channels {
+                all.apply(c);
+            }
+        }
+        if let Some(chs) = &self.channels {
+            if chs.len() != 4 {
+                return Err(format!("regulators.channels has {} tables; it needs four, regulators 1…4 in order", chs.len()));
+            }
+            for (c, f) in r.channels.iter_mut().zip(chs) {
+                f.apply(c);
+            }
+        }
+        if let Some(s) = self.safe_pa {
+            r.safe_pa = s;
+        }
+        Ok(())
+    }
 }
 
 /// A joint's LDC1614 board wiring in the TOML file.
@@ -405,6 +482,9 @@ impl FileJoint {
         if let Some(l) = &self.ldc {
             l.apply(&mut j).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
         }
+        if let Some(r) = &self.regulators {
+            r.apply(&mut j.regulators).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+        }
         Ok(j)
     }
 }
@@ -424,6 +504,28 @@ mod tests {
         c.validate().expect("explicitly insecure");
         c.joints.push(c.joints[0].clone());
         assert!(c.validate().unwrap_err().to_string().contains("used twice"));
+    }
+
+    #[test]
+    fn regulators_are_scaled_per_channel_in_toml() {
+        let text = "[[joints]]\nname = \"j\"\ndevice = \"/dev/ttyACM0\"\n\
+            [joints.regulators]\nsafe_pa = [0, 0, 10000, 0]\n\
+            [joints.regulators.all]\nmonitor_full_scale_v = 10.0\n\
+            [[joints.regulators.channels]]\n[[joints.regulators.channels]]\nsignal_min_v = 2.0\n\
+            [[joints.regulators.channels]]\npressure_max_pa = 1.0e6\nlimit_pa = 0.5e6\n[[joints.regulators.channels]]\n";
+        let f: FileConfig = toml::from_str(text).expect("parses");
+        let j = f.joints.into_iter().next().expect("a joint").into_joint().expect("valid");
+        let r = &j.regulators;
+        assert!(r.channels.iter().all(|c| c.monitor_full_scale_v == Some(10.0)));
+        assert_eq!((r.channels[1].signal_min_v, r.channels[0].signal_min_v), (2.0, 0.0));
+        assert_eq!((r.channels[2].pressure_max_pa, r.channels[2].limit_pa), (1.0e6, 0.5e6));
+        assert_eq!(r.safe_pa[2], 10000.0);
+        r.validate().expect("valid");
+        let three = "[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[[joints.regulators.channels]]\n[[joints.regulators.channels]]\n[[joints.regulators.channels]]\n";
+        let f: FileConfig = toml::from_str(three).expect("parses");
+        let e = f.joints.into_iter().next().expect("a joint").into_joint().unwrap_err();
+        assert!(e.to_string().contains("needs four"), "{e}");
+        assert!(toml::from_str::<FileConfig>("[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[joints.regulators.all]\nspan = 1").is_err());
     }
 
     #[test]

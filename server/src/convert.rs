@@ -542,5 +542,22 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
         last_sequence: j.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
         control_holder: j.control.holder().unwrap_or_default(),
         control_timing: j.control.timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| timing_to_proto(&t)),
+        commanded_pressure_pa: j
+            .link
+            .acknowledged_counts()
+            .map(|c| (0..4).map(|ch| j.config.regulators.channels[ch].pressure_pa(c[ch])).collect())
+            .unwrap_or_default(),
+        measured_pressure_pa: measured_pressures(j),
     }
+}
+
+/// P1…P4 from the regulators' monitors in the bridge's last status frame:
+/// NaN for a channel with no monitor configured; empty when none has one or
+/// no status frame came on this connection.
+pub fn measured_pressures(j: &crate::joint::JointRuntime) -> Vec<f64> {
+    let channels = &j.config.regulators.channels;
+    if channels.iter().all(|c| c.monitor_full_scale_v.is_none()) {
+        return Vec::new();
+    }
+    j.link.monitor_counts().map(|m| (0..4).map(|ch| channels[ch].monitor_pa(m[ch]).unwrap_or(f64::NAN)).collect()).unwrap_or_default()
 }

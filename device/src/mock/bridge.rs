@@ -189,6 +189,13 @@ pub struct MockBridge {
     bus_recoveries: u16,
 }
 
+/// A regulator's monitor reading for pressure `p_pa` on a regulator whose
+/// full scale is `full_scale_pa`, as a 10-bit ADC's code scaled to 16 bits.
+pub fn monitor_counts(p_pa: f64, full_scale_pa: f64) -> u16 {
+    let code10 = (p_pa / full_scale_pa * 1023.0).round().clamp(0.0, 1023.0) as u16;
+    code10 << 6
+}
+
 /// Register reads per sample: STATUS, then DATA0..3 MSB and LSB.
 const READS_PER_SET: f64 = 9.0;
 
@@ -454,6 +461,13 @@ impl MockBridge {
         self.send(reply);
     }
 
+    /// The regulators' monitor outputs as the bridge's ADC reads them: a
+    /// 0–10 V monitor (0 to the full-scale pressure) through a 2:1 divider
+    /// onto the 5 V, 10-bit ADC, scaled to 16 bits.
+    fn monitors(&self) -> [u16; 4] {
+        self.joint.pressures_pa().map(|p| monitor_counts(p, self.hw.dac_full_scale_pa))
+    }
+
     /// What the firmware does on finding SDA held low: nine clocks, a STOP,
     /// and one asynchronous report.
     fn recover_bus(&mut self) {
@@ -472,6 +486,7 @@ impl MockBridge {
             rx_errors: self.counters.rx_errors,
             watchdog_tripped: u8::from(self.watchdog.tripped),
             outputs: self.outputs,
+            monitors: self.monitors(),
         }
     }
 

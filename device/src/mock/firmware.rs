@@ -500,6 +500,13 @@ impl Bus {
             }
             op::TICK => {
                 self.advance(req.t_s);
+                // The regulators' monitor outputs at ADC0..3, mV: a 0–10 V
+                // monitor through the board's 2:1 divider (docs/hardware.md).
+                let full = self.hw.dac_full_scale_pa;
+                for p in self.joint.pressures_pa() {
+                    let mv = (p / full * 5000.0).round().clamp(0.0, 5000.0) as u16;
+                    data.extend_from_slice(&mv.to_le_bytes());
+                }
                 true
             }
             op::EVENT => {

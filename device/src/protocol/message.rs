@@ -232,6 +232,11 @@ pub struct Status {
     pub watchdog_tripped: u8,
     /// DAC counts now on the outputs.
     pub outputs: [u16; 4],
+    /// Each regulator's monitor output as the bridge's ADC reads it, scaled
+    /// to 16 bits (65 535 = the ADC's full scale). A channel with no monitor
+    /// wired reads whatever its pin floats to; the host uses only the
+    /// channels its configuration says have one.
+    pub monitors: [u16; 4],
 }
 
 /// Why a well-framed payload is not a valid message.
@@ -417,6 +422,7 @@ impl BridgeMessage {
                 out.extend_from_slice(&s.rx_errors.to_le_bytes());
                 out.push(s.watchdog_tripped);
                 put_u16x4(&mut out, &s.outputs);
+                put_u16x4(&mut out, &s.monitors);
             }
         }
         out
@@ -459,7 +465,7 @@ impl BridgeMessage {
                 BridgeMessage::Error { for_seq: r.u16(), for_type: r.u8(), code: r.u8(), detail: r.u16() }
             }
             kind::STATUS => {
-                let mut r = check(t, p, 23)?;
+                let mut r = check(t, p, 31)?;
                 BridgeMessage::Status(Status {
                     time_us: r.u32(),
                     buffered: r.u16(),
@@ -468,6 +474,7 @@ impl BridgeMessage {
                     rx_errors: r.u16(),
                     watchdog_tripped: r.u8(),
                     outputs: r.u16x4(),
+                    monitors: r.u16x4(),
                 })
             }
             other => return Err(MessageError::UnknownType(other)),
@@ -515,11 +522,19 @@ mod tests {
                 code,
                 detail
             }),
-            (any::<u32>(), any::<u16>(), any::<u32>(), any::<u16>(), any::<u16>(), any::<u8>(), any::<[u16; 4]>()).prop_map(
-                |(time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs)| {
-                    BridgeMessage::Status(Status { time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs })
-                }
-            ),
+            (any::<u32>(), any::<u16>(), any::<u32>(), any::<u16>(), any::<u16>(), any::<u8>(), any::<[u16; 4]>(), any::<[u16; 4]>())
+                .prop_map(|(time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs, monitors)| {
+                    BridgeMessage::Status(Status {
+                        time_us,
+                        buffered,
+                        overflows,
+                        i2c_errors,
+                        rx_errors,
+                        watchdog_tripped,
+                        outputs,
+                        monitors,
+                    })
+                }),
         ]
     }
 

@@ -516,6 +516,7 @@ impl Session {
                         flags: flags.iter().map(|f| *f as i32).collect(),
                         sample_to_command_us: latency.map_or(f64::NAN, |l| l.as_secs_f64() * 1e6),
                         jitter_us: late.as_secs_f64() * 1e6,
+                        measured_pressure_pa: crate::convert::measured_pressures(&self.joint),
                     };
                     match self.tx.try_send(Ok(pb::ControlResponse { event: Some(pb::control_response::Event::Tick(tick)) })) {
                         Ok(()) => {}

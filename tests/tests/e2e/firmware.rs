@@ -74,6 +74,10 @@ fn serial_config(fw: &FirmwareMock) -> Config {
     let mut cfg = Config::default_mock();
     let mut j = JointConfig::new("arm", DeviceSource::Serial(fw.link_path().to_path_buf()));
     j.imu = Some(fw.imu_path().to_path_buf());
+    // Each regulator's 0–10 V monitor on the bridge's ADC through the board's 2:1 divider.
+    for c in &mut j.regulators.channels {
+        c.monitor_full_scale_v = Some(10.0);
+    }
     cfg.joints = vec![j];
     cfg
 }
@@ -215,6 +219,19 @@ async fn a_control_session_holds_a_setpoint_through_the_dac() {
         t.pressures_pa
     );
     assert!(t.pressures_pa.iter().any(|p| *p > 0.05e6), "{t:?}");
+    // The monitors read back what the regulators hold: the ADC's 10 bits are 0.6 kPa.
+    assert_eq!(t.measured_pressure_pa.len(), 4, "{t:?}");
+    let plant = fw.snapshot().pressures_pa;
+    for ch in 0..4 {
+        assert!(
+            (t.measured_pressure_pa[ch] - plant[ch]).abs() < 5e3,
+            "channel {ch}: measured {:?}, plant {plant:?}",
+            t.measured_pressure_pa
+        );
+    }
+    let mut raw = c.raw();
+    let j = raw.get_joint(pb::GetJointRequest { joint: "arm".into() }).await.expect("joint").into_inner().joint.expect("joint");
+    assert_eq!((j.commanded_pressure_pa.len(), j.measured_pressure_pa.len()), (4, 4), "{j:?}");
     s.finish().await.expect("finish");
     let mut runs = c.runs();
     eventually(10, || {
