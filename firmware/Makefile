@@ -49,8 +49,14 @@ $(BUILD)/bridge.hex: $(BUILD)/bridge.elf
 size: $(BUILD)/bridge.elf
 	$(SIZE) --format=avr --mcu=$(MCU) $< 2>/dev/null || $(SIZE) $<
 
+# Said before anything is built.
+ifneq ($(filter flash,$(MAKECMDGOALS)),)
+ifeq ($(PORT),)
+$(error make flash needs PORT=/dev/ttyACM0 (or /dev/ttyUSB0, the board's serial port))
+endif
+endif
+
 flash: $(BUILD)/bridge.hex
-	@test -n "$(PORT)" || { echo "make flash needs PORT=/dev/ttyACM0 (or /dev/ttyUSB0)" >&2; exit 2; }
 	avrdude -p $(MCU) -c $(PROGRAMMER) -P $(PORT) -b $(BAUD) -D -U flash:w:$<:i
 
 # The harness links libsimavr (GPL-3): see sim/LICENSE-NOTE. Nothing else does.

@@ -234,6 +234,9 @@ static void handle(const struct frame *f)
 {
 	const uint8_t *p = f->payload;
 	static const uint8_t want_len[] = {
+#ifdef BRIDGE_TEST_HOOKS
+		[0x7F] = 0,
+#endif
 		[MSG_IDENTIFY] = 0,        [MSG_WRITE_REGISTER] = 3, [MSG_READ_REGISTER] = 1,
 		[MSG_START_STREAM] = 8,    [MSG_STOP_STREAM] = 0,    [MSG_SET_OUTPUTS] = 8,
 		[MSG_HEARTBEAT] = 0,       [MSG_CONFIGURE_WATCHDOG] = 10,
@@ -339,6 +342,14 @@ static void handle(const struct frame *f)
 			send_ack(f->seq, f->type);
 		}
 		break;
+#ifdef BRIDGE_TEST_HOOKS
+	/* Built only for the in-the-loop tests (make EXTRA_CFLAGS=-DBRIDGE_TEST_HOOKS):
+	 * 0x7F stalls the main loop, so that the AVR watchdog must reset the MCU. */
+	case 0x7F:
+		send_ack(f->seq, f->type);
+		for (;;) {
+		}
+#endif
 	default: /* a gap in the table: not a host message */
 		send_error(f->seq, f->type, ERR_UNKNOWN_TYPE, 0);
 		break;

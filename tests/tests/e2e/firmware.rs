@@ -511,3 +511,73 @@ async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
     let raw = decode(&got);
     assert_eq!(raw.payload, expected("Error").payload, "Error I2C for 0x1D");
 }
+
+/// A main loop that stalls is reset by the AVR watchdog (120 ms), and the
+/// firmware's first act after the reset is to put the outputs in their safe
+/// state. The stall comes from a test-only command (`BRIDGE_TEST_HOOKS`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_main_loop_is_reset_by_the_avr_watchdog_and_starts_safe() {
+    use bellows_device::protocol::{HostMessage, encode_frame, encode_host};
+    if firmware_elf().is_none() {
+        return;
+    }
+    make(&["BUILD=build/hooks", "EXTRA_CFLAGS=-DBRIDGE_TEST_HOOKS", "build/hooks/bridge.elf"]).expect("builds");
+    let mut fw = spawn_firmware("fw-wdt", &firmware_dir().join("build/hooks/bridge.elf"), &[]);
+    let mut port = serialport::new(fw.link_path().to_string_lossy(), 1_000_000).timeout(Duration::from_millis(50)).open().expect("opens");
+    // Bytes sent before the firmware has enabled its UART are lost, as on a board.
+    until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.sim_time_s > 0.3)).await;
+    let mut frame = Vec::new();
+    encode_host(&HostMessage::SetOutputs { counts: [40_000; 4] }, 1, &mut frame);
+    port.write_all(&frame).expect("writes");
+    until_fw(&mut fw, 5, |m| m.outputs.iter().all(|&o| o >> 4 == 40_000 >> 4)).await;
+    let mut stall = Vec::new();
+    encode_frame(0x7F, 2, &[], &mut stall);
+    port.write_all(&stall).expect("writes");
+    let snap = until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.resets >= 1) && m.outputs == [0; 4]).await;
+    let f = snap.firmware.expect("stats");
+    let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == [0; 4]).expect("the safe write after the reset");
+    let after = at - f.last_host_byte_s;
+    // WDTO_120MS is 16K cycles of the 128 kHz watchdog oscillator, 125 ms, and
+    // the restart and the DAC write take well under a millisecond; the output
+    // watchdog (250 ms) cannot have done it, the loop being stalled.
+    assert!((0.100..0.2).contains(&after), "outputs safe {:.1} ms after the stall", after * 1e3);
+    assert_eq!(f.resets, 1);
+    eprintln!("AVR watchdog: reset and outputs safe {:.1} ms after the stall (simavr time)", after * 1e3);
+}
+
+/// `make flash` flashes the hex with avrdude over the board's bootloader;
+/// `make -n` shows the command without a board.
+#[test]
+fn make_flash_prints_the_avrdude_command() {
+    let out = std::process::Command::new("make").arg("-n").arg("-C").arg(firmware_dir()).args(["flash", "PORT=/dev/null"]).output();
+    let Ok(out) = out else {
+        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true: make is missing");
+        eprintln!("skipped: make is missing");
+        return;
+    };
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("avrdude -p atmega328p -c arduino -P /dev/null -b 115200 -D -U flash:w:build/bridge.hex:i"), "{text}");
+    // Without a port it says what to give.
+    let out = std::process::Command::new("make").arg("-C").arg(firmware_dir()).args(["flash", "PORT="]).output().expect("make runs");
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("PORT="), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The firmware's folder compiles as an Arduino sketch with Debian's
+/// arduino-builder and arduino-core-avr, for the Uno, as the IDE would.
+#[test]
+fn the_sources_compile_as_an_arduino_sketch() {
+    let has = std::process::Command::new("arduino-builder").arg("-version").output().is_ok_and(|o| o.status.success());
+    if !has || !Path::new("/usr/share/arduino/hardware/arduino/avr/boards.txt").exists() {
+        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true: the sketch check needs Debian's arduino-builder and arduino-core-avr");
+        eprintln!("skipped: the sketch check needs Debian's arduino-builder and arduino-core-avr");
+        return;
+    }
+    let out = std::process::Command::new("make").arg("-C").arg(firmware_dir()).arg("sketch").output().expect("make runs");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("Sketch uses") && text.contains("of program storage space"), "{text}");
+    // The sketch's own sources compile without a warning (the core's are Arduino's).
+    let ours: Vec<&str> = text.lines().filter(|l| l.contains("warning") && l.contains("/bridge/")).collect();
+    assert!(ours.is_empty(), "{ours:#?}");
+}
