@@ -664,9 +664,8 @@ mod tests {
 
     #[test]
     fn the_dac_model_takes_fast_and_multi_writes() {
-        let mut d = Mcp4728::default();
         // Fast write: A = 0x123, B = 0xFFF, C = 0, D = 0x800.
-        d.first = 0x01;
+        let mut d = Mcp4728 { first: 0x01, ..Default::default() };
         assert!(d.write(&[0x23, 0x0F, 0xFF, 0x00, 0x00, 0x08, 0x00]));
         assert_eq!(d.codes, [0x123, 0xFFF, 0, 0x800]);
         // Multi-write to channel C: 0b01000 10 0, then VREF/PD/gain and the code.

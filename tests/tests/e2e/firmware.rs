@@ -569,7 +569,10 @@ fn make_flash_prints_the_avrdude_command() {
 fn the_sources_compile_as_an_arduino_sketch() {
     let has = std::process::Command::new("arduino-builder").arg("-version").output().is_ok_and(|o| o.status.success());
     if !has || !Path::new("/usr/share/arduino/hardware/arduino/avr/boards.txt").exists() {
-        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true: the sketch check needs Debian's arduino-builder and arduino-core-avr");
+        assert!(
+            std::env::var("CI").map_or(true, |v| v != "true"),
+            "CI=true: the sketch check needs Debian's arduino-builder and arduino-core-avr"
+        );
         eprintln!("skipped: the sketch check needs Debian's arduino-builder and arduino-core-avr");
         return;
     }
