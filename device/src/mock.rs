@@ -4,6 +4,7 @@
 
 pub mod bridge;
 pub mod chip;
+pub mod control;
 pub mod faults_spec;
 pub mod firmware;
 pub mod imu;

@@ -157,6 +157,27 @@ async fn reconnects_after_the_mock_recreates_its_pty() {
     cancel.cancel();
 }
 
+/// A flaky cable set at run time (`fault flaky=SECONDS` on the control
+/// socket): the link drops for a second every period, and the host comes back
+/// each time; cleared, it stops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flaky_link_set_at_run_time_drops_and_comes_back() {
+    use bellows_device::mock::FaultSpec;
+    let mock = exact_mock();
+    let (link, cancel, _rx) = connect(&mock, false).await;
+    let mut faults = Faults::default();
+    FaultSpec::Flaky(1.5).apply(&mut faults);
+    mock.control(Control::SetFaults(faults));
+    wait_state(&link, |s| matches!(s, LinkState::Reconnecting { .. }), 5).await;
+    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
+    until_snapshot(&mock, "a flake", |s| s.reconnects >= 1).await;
+    mock.control(Control::SetFaults(Faults::default()));
+    let flakes = mock.snapshot().reconnects;
+    tokio::time::sleep(Duration::from_millis(3500)).await;
+    assert!(mock.snapshot().reconnects <= flakes + 1, "cleared, the flakes stop");
+    cancel.cancel();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn error_flags_reach_the_sample_quality() {
     let mock = exact_mock();

@@ -103,6 +103,10 @@ pub struct Faults {
     /// stuck, recovers it (nine SCL clocks, then STOP) and reports Error
     /// I2C_BUS_RECOVERED; the fault then clears itself, as a real slave lets go.
     pub i2c_stuck: bool,
+    /// Metal near each channel's bellows: its inductance drops by this fraction (0 = none).
+    pub metal_bias: [f64; 4],
+    /// The link drops for one second every this many seconds (a flaky cable), from when it is set.
+    pub flaky_period_s: Option<f64>,
 }
 
 /// Output watchdog state.
@@ -264,6 +268,10 @@ impl MockBridge {
 
     /// Replaces the faults.
     pub fn set_faults(&mut self, faults: Faults) {
+        for (ch, &x) in faults.metal_bias.iter().enumerate() {
+            // Bounded by FaultSpec's parser; an out-of-range value keeps the last bias.
+            let _ = self.joint.set_metal_bias(ch, x);
+        }
         for ch in 0..4 {
             let rp = if faults.broken_coil == Some(ch) {
                 500.0

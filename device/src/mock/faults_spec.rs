@@ -110,7 +110,7 @@ impl std::str::FromStr for FaultSpec {
 }
 
 impl FaultSpec {
-    /// Applies the bridge-level part of the fault to `faults`.
+    /// Applies the fault to `faults`; every kind is a field of [`Faults`].
     pub fn apply(&self, faults: &mut Faults) {
         match *self {
             FaultSpec::Corrupt(r) => faults.corrupt_rate = r,
@@ -123,7 +123,8 @@ impl FaultSpec {
             FaultSpec::Amplitude(c) => faults.amplitude = Some(c),
             FaultSpec::I2cSilent => faults.i2c_silent = true,
             FaultSpec::I2cStuck => faults.i2c_stuck = true,
-            FaultSpec::Metal(..) | FaultSpec::Flaky(_) => {}
+            FaultSpec::Metal(ch, x) => faults.metal_bias[ch] = x,
+            FaultSpec::Flaky(p) => faults.flaky_period_s = Some(p),
         }
     }
 }
@@ -157,5 +158,8 @@ mod tests {
         let mut f = Faults::default();
         FaultSpec::BrokenCoil(1).apply(&mut f);
         assert_eq!(f.broken_coil, Some(1));
+        FaultSpec::Metal(2, 0.02).apply(&mut f);
+        FaultSpec::Flaky(5.0).apply(&mut f);
+        assert_eq!((f.metal_bias, f.flaky_period_s), ([0.0, 0.0, 0.02, 0.0], Some(5.0)));
     }
 }

@@ -116,6 +116,8 @@ pub fn refused_fault(f: &Faults) -> Option<&'static str> {
         Some("stall is refused with --firmware: the firmware decides its own timing (stop the harness instead)")
     } else if f.corrupt_rate > 0.0 || f.drop_rate > 0.0 {
         Some("corrupt and drop are refused with --firmware: the firmware's UART goes straight to the pty")
+    } else if f.flaky_period_s.is_some() {
+        Some("flaky is refused with --firmware: use disconnect SECONDS, which the harness plays on its pty")
     } else if f.clock_drift_ppm != 0.0 {
         Some("drift is refused with --firmware: the bridge clock is simavr's, throttled to the host's")
     } else {
@@ -389,6 +391,9 @@ impl Bus {
     }
 
     fn set_faults(&mut self, faults: Faults) {
+        for (ch, &x) in faults.metal_bias.iter().enumerate() {
+            let _ = self.joint.set_metal_bias(ch, x);
+        }
         for ch in 0..4 {
             let rp = if faults.broken_coil == Some(ch) {
                 500.0
@@ -595,7 +600,11 @@ impl Bus {
                             let _ = self.joint.set_tip_force_n(f);
                         }
                         Control::SetMetalBias(ch, x) => {
-                            let _ = self.joint.set_metal_bias(ch, x);
+                            let mut f = self.faults.clone();
+                            if let Some(m) = f.metal_bias.get_mut(ch) {
+                                *m = x;
+                                self.set_faults(f);
+                            }
                         }
                         Control::Disconnect(secs) => self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32),
                     },

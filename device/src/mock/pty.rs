@@ -30,10 +30,8 @@ pub struct MockOptions {
     pub hardware: BridgeHardware,
     /// The simulated joint.
     pub sim: SimConfig,
-    /// Faults from the start.
+    /// Faults from the start (a flaky link among them).
     pub faults: Faults,
-    /// Drop the link for one second every this many seconds (a flaky cable).
-    pub flaky_period_s: Option<f64>,
     /// Receives (sample_seq, wall time) as each sample's frame is written to
     /// the pty, for latency benchmarks; full means dropped, never waited on.
     pub sample_log: Option<mpsc::SyncSender<(u32, std::time::SystemTime)>>,
@@ -242,7 +240,7 @@ fn run(
     let mut imu_connected = false;
     let mut reconnects = 0u64;
     let mut bytes_dropped = 0u64;
-    let mut next_flake = opts.flaky_period_s;
+    let mut next_flake: Option<f64> = None;
     let mut buf = [0u8; 4096];
     let mut last_snapshot = -1.0;
     loop {
@@ -260,7 +258,11 @@ fn run(
                         let _ = bridge.joint_mut().set_tip_force_n(f);
                     }
                     Control::SetMetalBias(ch, x) => {
-                        let _ = bridge.joint_mut().set_metal_bias(ch, x);
+                        let mut f = bridge.faults().clone();
+                        if let Some(m) = f.metal_bias.get_mut(ch) {
+                            *m = x;
+                            bridge.set_faults(f);
+                        }
                     }
                     Control::Disconnect(secs) => {
                         link = None;
@@ -272,7 +274,14 @@ fn run(
                 Err(mpsc::TryRecvError::Empty) => break,
             }
         }
-        if let Some(p) = opts.flaky_period_s
+        // A flaky cable, set at start-up or at run time: the first outage one
+        // period after it is set.
+        match (bridge.faults().flaky_period_s, next_flake) {
+            (Some(p), None) => next_flake = Some(now + p),
+            (None, Some(_)) => next_flake = None,
+            _ => {}
+        }
+        if let Some(p) = bridge.faults().flaky_period_s
             && let Some(t) = next_flake
             && now >= t
         {
