@@ -139,14 +139,6 @@ fn design_reports_the_sensor_figures() {
 }
 
 #[test]
-fn bench_prints_its_figures() {
-    let v = json(&["model", "bench", "--json"]);
-    for key in ["mutual_us", "section_us", "fit_200k_ms"] {
-        assert!(num(&v, key) > 0.0);
-    }
-}
-
-#[test]
 fn experiment_calibrate_json_has_table3s_keys_and_two_variable_wins() {
     let v = json(&["experiment", "calibrate", "--calibration-seconds", "30", "--json"]);
     for key in ["one_variable", "two_variable", "two_variable_degree3"] {

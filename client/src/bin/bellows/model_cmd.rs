@@ -1,13 +1,10 @@
 //! `bellows model …`: the paper's model results and design figures, offline.
 
-use std::time::Instant;
-
 use anyhow::{Context, Result, bail};
 use bellows_model::design::design;
-use bellows_model::fit::fit;
 use bellows_model::geometry::{CircuitLayout, JointGeometry};
 use bellows_model::inductance::{self, Loop, mutual::NeumannOptions};
-use bellows_model::kinematics::{Bend, section_frame};
+use bellows_model::kinematics::Bend;
 use bellows_model::paper::{fig6_ratio, table1::table1, table2::table2};
 use clap::{Args, Subcommand, ValueEnum};
 use nalgebra::Vector3;
@@ -30,8 +27,6 @@ pub enum ModelCommand {
     /// Sensor-design figures (Section III-C) for a geometry.
     #[command(allow_negative_numbers = true)]
     Design(DesignArgs),
-    /// Time the hot paths (medians): mutual inductance, a section, a 200k-sample fit.
-    Bench(JsonArg),
     /// Draw the joint of the model at a pose: cable, bellows, coils, plates, arm and frames (PNG).
     Draw(DrawArgs),
 }
@@ -354,71 +349,5 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             println!("Q (Eq. 8)         {:>12.1}", d.q_factor);
             Ok(())
         }
-        ModelCommand::Bench(a) => {
-            let b = bench()?;
-            if a.json {
-                return print_json(&b);
-            }
-            println!("mutual inductance (adjacent coils, 45° half bend): {:.2} µs", b.mutual_us);
-            println!("one section, four circuits (45° half bend):        {:.2} µs", b.section_us);
-            println!("200 000-sample two-variable degree-4 fit:          {:.2} ms", b.fit_200k_ms);
-            Ok(())
-        }
     }
-}
-
-#[derive(Debug, serde::Serialize)]
-struct BenchFigures {
-    mutual_us: f64,
-    section_us: f64,
-    fit_200k_ms: f64,
-}
-
-/// Median of `runs` timings of `f`, in seconds.
-fn median_secs(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    let mut t = Vec::with_capacity(runs);
-    for _ in 0..runs {
-        let start = Instant::now();
-        f()?;
-        t.push(start.elapsed().as_secs_f64());
-    }
-    t.sort_by(f64::total_cmp);
-    Ok(t[t.len() / 2])
-}
-
-/// The worst case the model's speed targets are set for: a 45° half bend, in any direction.
-fn bench() -> Result<BenchFigures> {
-    let g = JointGeometry::default();
-    let hs = g.half_length_m();
-    let bend = Bend::from_theta_phi(std::f64::consts::FRAC_PI_4, 0.3);
-    let p = g.pitch_m();
-    let a = inductance::coil_loop(&bellows_model::kinematics::Frame::identity(), g.bellows_offset_m, 1, g.loop_radius_m)?;
-    let b = inductance::coil_loop(&section_frame(bend.scaled(p / hs), p), g.bellows_offset_m, 1, g.loop_radius_m)?;
-    // Batches of 100 calls so each timing is well above the clock's resolution.
-    let mutual = median_secs(51, || {
-        for _ in 0..100 {
-            std::hint::black_box(inductance::mutual_fast(std::hint::black_box(&a), &b)?);
-        }
-        Ok(())
-    })? / 100.0;
-    let section = median_secs(201, || {
-        std::hint::black_box(inductance::section_inductances(&g, std::hint::black_box(bend))?);
-        Ok(())
-    })?;
-    let n = 200_000;
-    let mut state = 0x9E37_79B9_7F4A_7C15u64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let x: Vec<f64> = (0..n).map(|_| 14e-6 + 2e-6 * next()).collect();
-    let y: Vec<f64> = (0..n).map(|_| 14e-6 + 2e-6 * next()).collect();
-    let t: Vec<f64> = x.iter().zip(&y).map(|(a, b)| (a - 15e-6) * 1e5 + (b - 15e-6).powi(2) * 1e10).collect();
-    let fit_s = median_secs(7, || {
-        std::hint::black_box(fit(&[&x, &y], &t, 4)?);
-        Ok(())
-    })?;
-    Ok(BenchFigures { mutual_us: mutual * 1e6, section_us: section * 1e6, fit_200k_ms: fit_s * 1e3 })
 }
