@@ -1,0 +1,211 @@
+//! `ingest` and `export`: the run log's writer, reads and exports.
+
+use super::*;
+
+fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
+    bellows_server::store::record::SampleRecord {
+        sequence: seq,
+        acquired_us: 1_800_000_000_000_000 + seq as i64 * 1000,
+        status: 0x004F,
+        raw: [0x0209_2C4C + seq as u32; 4],
+        quality: [0; 4],
+        inductance_h: [1.24e-5, 1.27e-5, 1.20e-5, 1.23e-5],
+        bends_rad: [-0.24, 0.17, 0.15, -0.07],
+        setpoint_rad: [f64::NAN; 2],
+        pressures_pa: [f64::NAN; 4],
+        imu: [f64::NAN; 4],
+        frequency_hz: [4.42e6, 4.37e6, 4.50e6, 4.44e6],
+        pressures_ack_pa: [f64::NAN; 4],
+        calibration_version: 0,
+        pose_flags: bellows_server::store::record::pose_flags::VALID | bellows_server::store::record::pose_flags::ESTIMATED,
+    }
+}
+
+/// Feeds the writer at `rate` samples/s for `seconds`; returns (committed per second, lost).
+async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
+    use bellows_server::store::writer::Writer;
+    let run = store.start_run("bench", "ingest", "", "bench", "v", "{}").await?;
+    let (w, _) = Writer::spawn(store.clone());
+    let per_ms = (rate / 1000.0).ceil() as u64;
+    let start = Instant::now();
+    let mut seq = 0u64;
+    let mut iv = tokio::time::interval(Duration::from_millis(1));
+    while start.elapsed().as_secs_f64() < seconds {
+        iv.tick().await;
+        let due = (start.elapsed().as_secs_f64() * rate) as u64;
+        while seq < due.min(seq + per_ms * 20) {
+            seq += 1;
+            w.sample(run, sample(seq), 0);
+        }
+    }
+    w.flush().await?;
+    let wall = start.elapsed().as_secs_f64();
+    let r = store.get_run(run).await?;
+    store.end_run(run, bellows_server::store::RunState::Completed).await?;
+    Ok((r.sample_count as f64 / wall, r.writer_lost))
+}
+
+/// The run service of a bellowsd (simulated joint) serving the database `db`
+/// on a port-0 listener, with what stops it.
+async fn serve_database(
+    db: &std::path::Path,
+) -> Result<(
+    pb::run_service_client::RunServiceClient<
+        tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
+    >,
+    tokio_util::sync::CancellationToken,
+    tokio::task::JoinHandle<Result<(), bellows_server::error::ServerError>>,
+)> {
+    let mut cfg = bellows_server::config::Config::default_mock();
+    cfg.db = db.to_path_buf();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    cfg.listen = addr;
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
+    let c = connect_when_up(&format!("http://{addr}"), &Default::default()).await;
+    Ok((pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor()), shutdown, server))
+}
+
+pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
+    use bellows_client::export::{Exporter, Format};
+    use bellows_server::store::Store;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let dir = bellows_e2e::temp_dir("export-bench");
+    let report = rt.block_on(async {
+        let db = dir.join("export.db");
+        let store = Store::open(&db).await?;
+        // 100 000 samples/s: well inside what the writer sustains without loss on 2 cores.
+        let (_, lost) = feed(&store, 100_000f64.min(samples as f64), (samples as f64 / 100_000.0).max(1.0)).await?;
+        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the run");
+        let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
+        let stored = store.get_run(run).await?.sample_count as u64;
+        store.close().await;
+        let (mut runs, shutdown, server) = serve_database(&db).await?;
+        let mut rates = serde_json::Map::new();
+        let mut sizes = serde_json::Map::new();
+        for (name, format) in
+            [("read_only", None), ("csv", Some(Format::Csv)), ("parquet", Some(Format::Parquet)), ("jsonl", Some(Format::Jsonl))]
+        {
+            let path = dir.join(format!("run.{name}"));
+            let t0 = Instant::now();
+            let mut s = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
+            let mut n = 0u64;
+            let mut e = match format {
+                Some(f) => Some(Exporter::new(f, std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&path)?))?),
+                None => None,
+            };
+            while let Some(batch) = s.message().await? {
+                n += batch.samples.len() as u64;
+                if let Some(e) = e.as_mut() {
+                    for x in &batch.samples {
+                        e.push(x)?;
+                    }
+                }
+            }
+            if let Some(e) = e {
+                e.finish()?;
+                sizes.insert(format!("{name}_bytes_per_sample"), json!(std::fs::metadata(&path)?.len() as f64 / n as f64));
+            }
+            anyhow::ensure!(n == stored, "{name}: {n} of {stored} samples");
+            rates.insert(format!("{name}_samples_per_s"), json!(n as f64 / t0.elapsed().as_secs_f64()));
+        }
+        shutdown.cancel();
+        let _ = server.await;
+        let mut out = serde_json::Map::new();
+        out.insert("samples".into(), json!(stored));
+        out.extend(rates);
+        out.extend(sizes);
+        anyhow::Ok(serde_json::Value::Object(out))
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    print_report(&report, json_out)
+}
+
+pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
+    use bellows_server::store::Store;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let dir = bellows_e2e::temp_dir("ingest");
+    let report = rt.block_on(async {
+        // 1. The highest rate the writer sustains with zero loss (doubling until it loses).
+        let store = Store::open(&dir.join("writer.db")).await?;
+        let mut best = (0.0, 0i64);
+        let mut rate = 20_000.0;
+        while rate <= 1_280_000.0 {
+            let (achieved, lost) = feed(&store, rate, 2.0).await?;
+            if lost > 0 || achieved < rate * 0.95 {
+                break;
+            }
+            best = (achieved, lost);
+            rate *= 2.0;
+        }
+        // 2. The same rows as plain batched inserts: blocks of 256 in transactions of 100 blocks.
+        let base = Store::open(&dir.join("baseline.db")).await?;
+        let run = base.start_run("bench", "baseline", "", "bench", "v", "{}").await?;
+        let n = 400_000u64;
+        let t0 = Instant::now();
+        let mut seq = 0;
+        while seq < n {
+            let mut tx = base.pool().begin().await?;
+            for _ in 0..100 {
+                let mut data = Vec::with_capacity(256 * bellows_server::store::record::LEN);
+                let first = seq + 1;
+                for _ in 0..256 {
+                    seq += 1;
+                    sample(seq).encode(&mut data);
+                }
+                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, 2, ?)")
+                    .bind(run)
+                    .bind(first as i64)
+                    .bind(seq as i64)
+                    .bind(sample(first).acquired_us)
+                    .bind(sample(seq).acquired_us)
+                    .bind(data)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+        }
+        let baseline = seq as f64 / t0.elapsed().as_secs_f64();
+        // 3. A run of `samples` read back through bellowsd's ReadRun over gRPC.
+        let db = dir.join("read.db");
+        let rstore = Store::open(&db).await?;
+        let (_, lost) = feed(&rstore, (samples as f64 / 2.0).max(1000.0), 2.0).await?;
+        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the read test");
+        let read_run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(rstore.pool()).await?;
+        let stored: i64 = rstore.get_run(read_run).await?.sample_count;
+        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(rstore.pool()).await?;
+        let bytes = std::fs::metadata(&db)?.len() as f64;
+        drop(rstore);
+        let (mut runs, shutdown, server) = serve_database(&db).await?;
+        let t0 = Instant::now();
+        let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
+        let mut read = 0u64;
+        while let Some(batch) = s.message().await? {
+            read += batch.samples.len() as u64;
+        }
+        let read_rate = read as f64 / t0.elapsed().as_secs_f64();
+        // GetRun of that run, twice: its summaries (IMU and tracking errors) cover every sample.
+        let mut get_ms = Vec::new();
+        for _ in 0..2 {
+            let t = Instant::now();
+            runs.get_run(pb::GetRunRequest { run_id: read_run }).await?;
+            get_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        shutdown.cancel();
+        let _ = server.await;
+        anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
+        anyhow::Ok(json!({
+            "samples_per_s": best.0,
+            "lost": best.1,
+            "baseline_samples_per_s": baseline,
+            "read_samples_per_s": read_rate,
+            "read_samples": read,
+            "get_run_first_ms": get_ms[0],
+            "get_run_again_ms": get_ms[1],
+            "bytes_per_sample": bytes / stored as f64,
+        }))
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    print_report(&report, json_out)
+}
