@@ -1,8 +1,13 @@
 //! # bellows-client
 //!
-//! A typed async client for the `bellows.v1` gRPC API with plain Rust types
-//! (no prost types needed), and the `bellows` command-line tool
-//! (`src/bin/bellows`). The CLI's `model` commands run the joint model
+//! An async client for the `bellows.v1` gRPC API, and the `bellows`
+//! command-line tool (`src/bin/bellows`). Joints, poses and their streams
+//! come as plain Rust types ([`JointInfo`], [`Pose`], [`StreamItem`], with
+//! resume in [`ResumingStream`]); runs, calibrations, device configuration
+//! and control use the generated `bellows.v1` messages, re-exported as
+//! [`pb`], through the service clients [`Client::runs`],
+//! [`Client::calibrations`], [`Client::control`] and
+//! [`Client::joint_service`], which carry the connection's token. The CLI's `model` commands run the joint model
 //! offline through `bellows-model`; the client never depends on the server
 //! or device crates.
 //!
@@ -19,9 +24,12 @@
 
 pub mod export;
 
+/// The generated `bellows.v1` messages and service clients, so that a caller
+/// needs no direct dependency on `bellows-proto`.
+pub use bellows_proto::v1 as pb;
+
 use std::time::{Duration, SystemTime};
 
-use bellows_proto::v1 as pb;
 use bellows_proto::v1::joint_service_client::JointServiceClient;
 use thiserror::Error;
 use tonic::metadata::{Ascii, MetadataValue};
@@ -522,8 +530,9 @@ impl Client {
         Ok(())
     }
 
-    /// The generated gRPC client (with the token), for calls this wrapper does not cover.
-    pub fn raw(&self) -> JointClient {
+    /// The JointService client (with the token), for the calls the methods
+    /// above do not wrap, as [`Client::runs`] is for RunService.
+    pub fn joint_service(&self) -> JointClient {
         self.joints.clone()
     }
 

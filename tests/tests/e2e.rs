@@ -232,7 +232,7 @@ async fn bad_requests_say_what_is_wrong() {
         Err(ClientError::NotFound(m)) => assert!(m.contains("elbow"), "{m}"),
         other => panic!("{other:?}"),
     }
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let bad_rate = pb::StreamPoseRequest { joint: "joint0".into(), max_rate_hz: -5.0, ..Default::default() };
     let e = raw.stream_pose(bad_rate).await.expect_err("negative rate");
     assert_eq!(e.code(), Code::InvalidArgument);
@@ -268,7 +268,7 @@ async fn bad_requests_say_what_is_wrong() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_valid_device_config_is_applied_and_streaming_resumes() {
     let (server, mut c) = serving(Config::default_mock()).await;
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let mut cfg = raw
         .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
         .await
@@ -367,7 +367,7 @@ async fn tokens_and_roles_are_enforced() {
     assert!(matches!(as_user(&url, Some("guess-guess-guess-guess")).await.list_joints().await, Err(ClientError::Unauthenticated(_))));
     // The viewer reads but may not configure or reconnect.
     let cfg_req = |c: &Client| {
-        let mut raw = c.raw();
+        let mut raw = c.joint_service();
         async move {
             let cfg = raw.get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() }).await?.into_inner().ldc_config;
             raw.set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: cfg }).await.map(|_| ())
@@ -377,7 +377,7 @@ async fn tokens_and_roles_are_enforced() {
     assert_eq!(e.code(), Code::PermissionDenied);
     assert!(e.message().contains("vera") && e.message().contains("Admin"), "{}", e.message());
     let reconnect = |c: &Client| {
-        let mut raw = c.raw();
+        let mut raw = c.joint_service();
         async move { raw.reconnect_device(pb::ReconnectDeviceRequest { joint: "joint0".into() }).await.map(|_| ()) }
     };
     assert_eq!(reconnect(&viewer).await.expect_err("viewer").code(), Code::PermissionDenied);
@@ -465,7 +465,7 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
     assert!(e.message().contains(&a.run_id.to_string()), "{}", e.message());
     tokio::time::sleep(Duration::from_millis(500)).await;
     // A configuration change during the run is recorded as an event.
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let cfg = raw.get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() }).await.expect("config").into_inner().ldc_config;
     raw.set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: cfg }).await.expect("applies");
     tokio::time::sleep(Duration::from_millis(500)).await;

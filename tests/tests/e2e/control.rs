@@ -315,7 +315,7 @@ async fn shutdown_during_control_makes_the_joint_safe_and_the_server_exits() {
 
 /// Reads StreamRaw until a message satisfies `f`, for at most 5 s.
 async fn raw_until(c: &Client, joint: &str, f: impl Fn(&pb::StreamRawResponse) -> bool) -> pb::StreamRawResponse {
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let mut stream = raw.stream_raw(pb::StreamRawRequest { joint: joint.into(), decimation: 1 }).await.expect("streams").into_inner();
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {

@@ -109,7 +109,7 @@ async fn until_fw(fw: &mut FirmwareMock, secs: u64, f: impl Fn(&MockSnapshot) ->
 }
 
 async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     raw.get_joint(pb::GetJointRequest { joint: joint.into() })
         .await
         .expect("joint")
@@ -229,7 +229,7 @@ async fn a_control_session_holds_a_setpoint_through_the_dac() {
             t.measured_pressure_pa
         );
     }
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let j = raw.get_joint(pb::GetJointRequest { joint: "arm".into() }).await.expect("joint").into_inner().joint.expect("joint");
     assert_eq!((j.commanded_pressure_pa.len(), j.measured_pressure_pa.len()), (4, 4), "{j:?}");
     s.finish().await.expect("finish");

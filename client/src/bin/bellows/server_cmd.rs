@@ -230,7 +230,7 @@ pub struct RawArgs {
 
 pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
     let c = s.connect().await?;
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     let req = bellows_proto::v1::StreamRawRequest { joint: a.joint.clone(), decimation: a.every };
     let mut stream = raw.stream_raw(req).await?.into_inner();
     if !a.json {
@@ -394,7 +394,7 @@ fn print_config(got: &bellows_proto::v1::GetDeviceConfigResponse, cfg: &bellows_
 
 pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientError> {
     let c = s.connect().await?;
-    let mut raw = c.raw();
+    let mut raw = c.joint_service();
     match cmd {
         DeviceCommand::CalibrateDrive { joint, timeout, json } => {
             // One the server cannot hold (negative, NaN) it refuses, naming straight_timeout.

@@ -101,7 +101,7 @@ async fn wait_at_rest(mock: &MockDevice, limit: Duration) -> f64 {
 
 /// The difference between a joint0 pose's sequence and its bridge sample number, from one raw sample.
 async fn raw_offset(c: &Client) -> Result<i64> {
-    let mut raw = c.raw().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
+    let mut raw = c.joint_service().stream_raw(pb::StreamRawRequest { joint: "joint0".into(), decimation: 1 }).await?.into_inner();
     let m =
         tokio::time::timeout(Duration::from_secs(5), raw.message()).await.context("no raw sample in 5 s")??.context("raw stream ended")?;
     let seq = i64::try_from(m.sequence).context("a sequence beyond i64")?;
@@ -182,7 +182,7 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
         let c = connect_when_up(&url, &opts).await;
         // Stress mode converts at every poll; the link polls at twice the set rate.
         let mut cfg = c
-            .raw()
+            .joint_service()
             .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
             .await?
             .into_inner()
@@ -195,7 +195,7 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
             ch.settlecount = 16;
             ch.rcount = rcount.clamp(16.0, 65535.0) as u32;
         }
-        c.raw().set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await?;
+        c.joint_service().set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await?;
         bellows_e2e::eventually(20, || {
             let mut c = c.clone();
             async move { c.get_pose("joint0").await.ok() }
