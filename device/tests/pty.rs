@@ -3,7 +3,6 @@
 
 use std::io::{Read, Write};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
 use bellows_device::ldc1614::{LdcConfig, Quality};
@@ -16,10 +15,7 @@ use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
 fn temp_link(name: &str) -> PathBuf {
-    static N: AtomicU32 = AtomicU32::new(0);
-    let dir = std::env::temp_dir().join(format!("bellows-test-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir.join(name)
+    bellows_test_support::scratch_dir("pty").join(name)
 }
 
 /// An exact mock (no build errors, no noise) behind a symlink.
@@ -58,13 +54,7 @@ async fn next_samples(rx: &mut broadcast::Receiver<LinkSample>, n: usize) -> Vec
 
 /// Polls the mock's snapshot (published every 20 ms) until `pred` holds, for at most 2 s.
 async fn until_snapshot(mock: &MockDevice, what: &str, pred: impl Fn(&bellows_device::mock::MockSnapshot) -> bool) {
-    for _ in 0..100 {
-        if pred(&mock.snapshot()) {
-            return;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    panic!("{what}: not reached in 2 s; snapshot {:?}", mock.snapshot());
+    bellows_test_support::until(2, what, || pred(&mock.snapshot()).then_some(())).await;
 }
 
 fn fast_ldc() -> LdcConfig {

@@ -7,10 +7,9 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::time::Duration;
 
 use bellows_server::config::Config;
+pub use bellows_test_support::{Killed, eventually, ready_grpc, ready_grpc_async, scratch_dir, until};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -25,14 +24,6 @@ pub fn workspace_bin(name: &str) -> Option<PathBuf> {
     // A binary lives in target/<profile>/, a test in target/<profile>/deps/.
     let here = exe.parent()?;
     [Some(here), here.parent()].into_iter().flatten().map(|d| d.join(&file)).find(|p| p.is_file())
-}
-
-/// A fresh temporary directory for one test.
-pub fn temp_dir(tag: &str) -> PathBuf {
-    static N: AtomicU32 = AtomicU32::new(0);
-    let dir = std::env::temp_dir().join(format!("bellows-e2e-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
-    let _ = std::fs::create_dir_all(&dir);
-    dir
 }
 
 /// A server running in-process on 127.0.0.1, port 0.
@@ -60,7 +51,7 @@ impl TestServer {
 
 /// Starts `bellows_server::run` with `config` on a port-0 listener and a new database.
 pub async fn spawn_server(config: Config) -> TestServer {
-    spawn_server_on(config, temp_dir("db").join("bellows.db")).await
+    spawn_server_on(config, scratch_dir("db").join("bellows.db")).await
 }
 
 /// Starts `bellows_server::run` with `config` on a port-0 listener and the database `db`.
@@ -72,22 +63,6 @@ pub async fn spawn_server_on(mut config: Config, db: PathBuf) -> TestServer {
     let shutdown = CancellationToken::new();
     let task = tokio::spawn(bellows_server::run(listener, config, shutdown.clone()));
     TestServer { addr, shutdown, task }
-}
-
-/// Waits until `f` returns `Some`, polling every 20 ms, for at most `secs`.
-pub async fn eventually<T, F, Fut>(secs: u64, mut f: F) -> T
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Option<T>>,
-{
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(v) = f().await {
-            return v;
-        }
-        assert!(tokio::time::Instant::now() < deadline, "condition not met within {secs} s");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 /// Connects to `url` and waits until `joint` has a pose (20 s at most).

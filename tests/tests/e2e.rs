@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use bellows_client::{Client, ClientError, StreamItem, StreamOptions, stream_item};
 use bellows_device::mock::{Control, MockDevice, MockOptions};
-use bellows_e2e::{eventually, spawn_server, temp_dir};
+use bellows_e2e::{eventually, scratch_dir, spawn_server};
 use bellows_proto::v1 as pb;
 use bellows_server::config::{Config, DeviceSource, JointConfig};
 use tonic::Code;
@@ -173,7 +173,7 @@ async fn a_subscriber_resumes_from_the_ring_without_loss() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
     // The mock runs here, so the test can pull its plug.
-    let dir = temp_dir("unplug");
+    let dir = scratch_dir("unplug");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() }).expect("mock");
     let mut cfg = Config::default_mock();
     cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
@@ -398,7 +398,7 @@ async fn tokens_and_roles_are_enforced() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_with_a_certificate_made_in_the_test() {
-    let dir = temp_dir("tls");
+    let dir = scratch_dir("tls");
     let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("self-signed certificate");
     let cert_pem = certified.cert.pem();
     std::fs::write(dir.join("cert.pem"), &cert_pem).expect("write");
@@ -574,7 +574,7 @@ async fn a_resume_older_than_the_ring_is_backfilled_from_the_run_log() {
 /// makes SQLite refuse every sample block the writer commits.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_follows_the_store_when_writes_fail_at_run_time() {
-    let db = temp_dir("store-health").join("bellows.db");
+    let db = scratch_dir("store-health").join("bellows.db");
     let server = bellows_e2e::spawn_server_on(Config::default_mock(), db.clone()).await;
     let mut c = client(&server.url()).await;
     first_pose(&mut c, "joint0").await;
@@ -608,7 +608,7 @@ async fn health_follows_the_store_when_writes_fail_at_run_time() {
 /// database or starts a device, with the file named.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_tls_files_are_reported_before_the_database_is_opened() {
-    let dir = temp_dir("bad-tls");
+    let dir = scratch_dir("bad-tls");
     std::fs::write(dir.join("cert.pem"), "not a certificate").expect("write");
     std::fs::write(dir.join("key.pem"), "not a key").expect("write");
     let mut cfg = Config::default_mock();

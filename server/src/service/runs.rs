@@ -353,3 +353,60 @@ impl RunService for RunApi {
         Ok(Response::new(pb::DeleteRunResponse {}))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! RunService alone, in memory: a server and a client joined by
+    //! `tokio::io::duplex`, with no socket and no joint.
+    use super::*;
+    use bellows_proto::v1::run_service_client::RunServiceClient;
+    use bellows_proto::v1::run_service_server::RunServiceServer;
+    use tonic::Code;
+
+    /// A RunService on a fresh database, and a client of it over a duplex pipe.
+    async fn service() -> (RunServiceClient<tonic::transport::Channel>, crate::store::Store) {
+        let dir = bellows_test_support::scratch_dir("runs-duplex");
+        let store = crate::store::Store::open(&dir.join("bellows.db")).await.expect("opens");
+        let (writer, _) = crate::store::writer::Writer::spawn(store.clone());
+        let api = RunApi::new(store.clone(), writer, Arc::new(BTreeMap::new()));
+        let (client_io, server_io) = tokio::io::duplex(64 * 1024);
+        tokio::spawn(
+            tonic::transport::Server::builder().add_service(RunServiceServer::new(api)).serve_with_incoming(tokio_stream::once(Ok::<
+                _,
+                std::io::Error,
+            >(
+                server_io,
+            ))),
+        );
+        let mut io = Some(client_io);
+        let channel = tonic::transport::Endpoint::from_static("http://duplex")
+            .connect_with_connector(tower::service_fn(move |_: tonic::transport::Uri| {
+                let io = io.take();
+                async move { io.map(hyper_util::rt::TokioIo::new).ok_or_else(|| std::io::Error::other("one connection only")) }
+            }))
+            .await
+            .expect("connects");
+        (RunServiceClient::new(channel), store)
+    }
+
+    #[tokio::test]
+    async fn runs_are_listed_read_and_refused_in_memory() {
+        let (mut c, store) = service().await;
+        let page = c.list_runs(pb::ListRunsRequest::default()).await.expect("lists").into_inner();
+        assert!(page.runs.is_empty() && page.next_page_token.is_empty());
+        // A joint this server does not have.
+        let e = c.start_run(pb::StartRunRequest { joint: "elbow".into(), ..Default::default() }).await.expect_err("no such joint");
+        assert_eq!(e.code(), Code::NotFound);
+        assert!(e.message().contains("elbow"), "{}", e.message());
+        // A run made through the store is what the service lists and returns.
+        let run = store.start_run("arm", "sweep", "notes", "anonymous", "v", "{}").await.expect("a run");
+        let got = c.get_run(pb::GetRunRequest { run_id: run }).await.expect("gets").into_inner().run.expect("the run");
+        assert_eq!((got.label.as_str(), got.joint.as_str()), ("sweep", "arm"));
+        let page = c.list_runs(pb::ListRunsRequest::default()).await.expect("lists").into_inner();
+        assert_eq!(page.runs.len(), 1);
+        let e = c.get_run(pb::GetRunRequest { run_id: run + 1 }).await.expect_err("unknown");
+        assert_eq!(e.code(), Code::NotFound);
+        let e = c.list_runs(pb::ListRunsRequest { page_token: "garbage".into(), ..Default::default() }).await.expect_err("bad token");
+        assert_eq!(e.code(), Code::InvalidArgument);
+    }
+}

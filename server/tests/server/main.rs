@@ -5,26 +5,10 @@ mod fds;
 mod pipeline;
 mod store;
 
-use std::process::Child;
 use std::time::Duration;
 
 use bellows_client::Client;
-
-/// A bellowsd process, killed when dropped.
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// A fresh directory for one test's files.
-fn scratch(tag: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("bellows-{tag}-{}-{}", std::process::id(), bellows_server::store::now_us()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    dir
-}
+use bellows_test_support::{Killed, scratch_dir as scratch};
 
 /// The arguments that make bellowsd pick its own port and say which in `dir/ready.json`
 /// (no test races another for a port it closed and handed on).
@@ -35,16 +19,13 @@ fn listen_anywhere(dir: &std::path::Path) -> Vec<std::ffi::OsString> {
 
 /// The gRPC port bellowsd wrote into `dir/ready.json` (waits up to 15 s for it).
 async fn ready_port(dir: &std::path::Path) -> u16 {
-    for _ in 0..300 {
-        if let Ok(text) = std::fs::read_to_string(dir.join("ready.json")) {
-            let v: serde_json::Value = serde_json::from_str(&text).expect("the ready file is whole JSON");
-            let addr: std::net::SocketAddr = v["grpc"].as_str().expect("grpc").parse().expect("an address");
-            assert!(v["pid"].as_u64().is_some() && v["foxglove"].is_null(), "{v}");
-            return addr.port();
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("bellowsd wrote no ready file");
+    let addr =
+        bellows_test_support::ready_grpc_async(&dir.join("ready.json"), Duration::from_secs(15)).await.expect("bellowsd's ready file");
+    // The rest of the file: the process, and no Foxglove view yet.
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("ready.json")).expect("read")).expect("the ready file is whole JSON");
+    assert!(v["pid"].as_u64().is_some() && v["foxglove"].is_null(), "{v}");
+    addr.port()
 }
 
 /// A client of the bellowsd on `port`, once it serves a pose (at most 15 s).

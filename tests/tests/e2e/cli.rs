@@ -20,7 +20,7 @@ fn ok_json(url: &str, args: &[&str]) -> serde_json::Value {
 async fn calib_control_and_runs_commands_work_against_a_server() {
     let (server, _c) = serving(Config::default_mock()).await;
     let url = server.url();
-    let dir = temp_dir("cli");
+    let dir = scratch_dir("cli");
     // A document to upload: the model's own calibration.
     let g = bellows_model::geometry::JointGeometry::default();
     let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
@@ -77,7 +77,7 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
 /// in the database for the next server.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_server() {
-    let db = temp_dir("drive").join("bellows.db");
+    let db = scratch_dir("drive").join("bellows.db");
     let server = bellows_e2e::spawn_server_on(Config::default_mock(), db.clone()).await;
     let mut c = client(&server.url()).await;
     first_pose(&mut c, "joint0").await;
@@ -126,7 +126,7 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
     let g = bellows_model::geometry::JointGeometry::default();
     let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
     let doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], Default::default(), Default::default());
-    let file = temp_dir("drive-cal").join("cal.json");
+    let file = scratch_dir("drive-cal").join("cal.json");
     std::fs::write(&file, serde_json::to_string(&doc).expect("json")).expect("write");
     assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8"), "--activate"]).status.success());
     let late = bellows(&url, &["device", "calibrate-drive", "--timeout", "1"]);
@@ -147,7 +147,7 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
 /// (unavailable), as for any server it cannot reach, not 1.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_dying_mid_capture_exits_3() {
-    let dir = temp_dir("dies");
+    let dir = scratch_dir("dies");
     let bellowsd = bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests");
     let ready = dir.join("ready.json");
     let mut server = Command::new(bellowsd)
@@ -161,14 +161,7 @@ async fn a_server_dying_mid_capture_exits_3() {
         .spawn()
         .expect("bellowsd starts");
     // The port bellowsd chose, from its ready file (written once it serves).
-    let grpc = eventually(15, || {
-        let ready = ready.clone();
-        async move {
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ready).ok()?).ok()?;
-            v["grpc"].as_str().map(String::from)
-        }
-    })
-    .await;
+    let grpc = bellows_e2e::ready_grpc_async(&ready, Duration::from_secs(15)).await.expect("bellowsd's ready file");
     let url = format!("http://{grpc}");
     let mut c = client(&url).await;
     first_pose(&mut c, "joint0").await;
@@ -219,7 +212,7 @@ async fn a_controlled_run_exports_every_column_in_csv_jsonl_and_parquet() {
         .as_i64()
         .expect("id")
         .to_string();
-    let dir = temp_dir("export");
+    let dir = scratch_dir("export");
     let path = |ext: &str| dir.join(format!("run.{ext}")).to_str().expect("utf-8").to_string();
     for (format, ext) in [("csv", "csv"), ("jsonl", "jsonl"), ("parquet", "parquet")] {
         let out = bellows(&url, &["runs", "export", &id, "--format", format, "--out", &path(ext)]);
@@ -293,7 +286,7 @@ async fn provenance_never_names_another_run_and_version_0_is_explained() {
     let (cal, _) = bellows_model::estimator::JointCalibration::from_model(&g).expect("model");
     let provenance = bellows_model::document::Provenance { method: "test".into(), source_runs: vec![run], ..Default::default() };
     let doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], provenance, Default::default());
-    let file = temp_dir("provenance").join("cal.json");
+    let file = scratch_dir("provenance").join("cal.json");
     std::fs::write(&file, serde_json::to_string(&doc).expect("json")).expect("write");
     assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8")]).status.success());
     let refused = bellows(&url, &["runs", "delete", &run.to_string()]);

@@ -131,7 +131,7 @@ async fn control_converges_holds_the_lease_and_records_a_run() {
 
 /// The mock outside the server, so a test can read its outputs and inject faults.
 async fn external(tag: &str) -> (MockDevice, bellows_e2e::TestServer, Client) {
-    let dir = temp_dir(tag);
+    let dir = scratch_dir(tag);
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })
         .expect("mock");
     let mut cfg = Config::default_mock();
@@ -199,15 +199,7 @@ async fn the_deadman_and_a_dropped_client_make_the_joint_safe() {
 
 /// Polls the mock's snapshot until `f` holds (5 s).
 async fn until_snapshot(mock: &MockDevice, f: impl Fn(&bellows_device::mock::MockSnapshot) -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let snap = mock.snapshot();
-        if f(&snap) {
-            return;
-        }
-        assert!(Instant::now() < deadline, "mock never reached the state: {:?}", snap.outputs);
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    bellows_e2e::until(5, "the mock's outputs", || f(&mock.snapshot()).then_some(())).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

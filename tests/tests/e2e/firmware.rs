@@ -59,7 +59,7 @@ fn firmware_elf() -> Option<PathBuf> {
 
 /// The firmware in simavr with its link in a fresh directory.
 fn spawn_firmware(tag: &str, elf: &Path, faults: &[FaultSpec]) -> FirmwareMock {
-    let dir = temp_dir(tag);
+    let dir = scratch_dir(tag);
     let mut opts = FirmwareOptions::new(elf);
     opts.harness = Some(firmware_dir().join("build/harness"));
     opts.link = Some(dir.join("bridge"));
@@ -97,15 +97,7 @@ fn stats(fw: &mut FirmwareMock) -> FirmwareStats {
 }
 
 async fn until_fw(fw: &mut FirmwareMock, secs: u64, f: impl Fn(&MockSnapshot) -> bool) -> MockSnapshot {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        let s = fw.snapshot();
-        if f(&s) {
-            return s;
-        }
-        assert!(Instant::now() < deadline, "the firmware's state did not come within {secs} s: {s:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    bellows_e2e::until(secs, "the firmware's state", || Some(fw.snapshot()).filter(|s| f(s))).await
 }
 
 async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
@@ -256,7 +248,7 @@ async fn a_control_session_holds_a_setpoint_through_the_dac() {
 async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
     let Some(elf) = firmware_elf() else { return };
     let mut fw = spawn_firmware("fw-kill", &elf, &[]);
-    let dir = temp_dir("fw-kill-server");
+    let dir = scratch_dir("fw-kill-server");
     let config = dir.join("bellowsd.toml");
     std::fs::write(
         &config,
@@ -280,14 +272,7 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("bellowsd starts");
-    let grpc = eventually(20, || {
-        let ready = ready.clone();
-        async move {
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ready).ok()?).ok()?;
-            v["grpc"].as_str().map(String::from)
-        }
-    })
-    .await;
+    let grpc = bellows_e2e::ready_grpc_async(&ready, Duration::from_secs(20)).await.expect("bellowsd's ready file");
     let mut c = client(&format!("http://{grpc}")).await;
     first_pose(&mut c, "arm").await;
     let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "killed").await.expect("opens");

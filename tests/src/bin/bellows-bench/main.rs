@@ -18,7 +18,7 @@
 //! blocks off its CPU).
 
 use std::collections::HashMap;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -241,13 +241,7 @@ fn cpu_seconds(pid: u32) -> Result<f64> {
     Ok((u + s) / 100.0)
 }
 
-struct Reaped(Child);
-impl Drop for Reaped {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use bellows_e2e::Killed as Reaped;
 
 /// bellowsd as its own process on a port of its choosing (its ready file
 /// says which; returned beside it), on the mock at `device`, with its
@@ -280,16 +274,8 @@ fn spawn_bellowsd(
         .spawn()
         .context("starting bellowsd")?;
     let child = Reaped(child);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(text) = std::fs::read_to_string(&ready) {
-            let v: serde_json::Value = serde_json::from_str(&text)?;
-            let addr: std::net::SocketAddr = v["grpc"].as_str().context("the ready file names no gRPC address")?.parse()?;
-            return Ok((child, addr.port()));
-        }
-        anyhow::ensure!(Instant::now() < deadline, "bellowsd wrote no ready file in 30 s");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let addr = bellows_e2e::ready_grpc(&ready, Duration::from_secs(30)).map_err(anyhow::Error::msg)?;
+    Ok((child, addr.port()))
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {

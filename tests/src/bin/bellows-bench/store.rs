@@ -71,7 +71,7 @@ pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
     use bellows_client::export::{Exporter, Format};
     use bellows_server::store::Store;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let dir = bellows_e2e::temp_dir("export-bench");
+    let dir = bellows_e2e::scratch_dir("export-bench");
     let report = rt.block_on(async {
         let db = dir.join("export.db");
         let store = Store::open(&db).await?;
@@ -125,7 +125,7 @@ pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
 pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
     use bellows_server::store::Store;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let dir = bellows_e2e::temp_dir("ingest");
+    let dir = bellows_e2e::scratch_dir("ingest");
     let report = rt.block_on(async {
         // 1. The highest rate the writer sustains with zero loss (doubling until it loses).
         let store = Store::open(&dir.join("writer.db")).await?;

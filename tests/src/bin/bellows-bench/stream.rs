@@ -129,7 +129,7 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     let bellowsd =
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let me = std::env::current_exe()?;
-    let dir = bellows_e2e::temp_dir("bench");
+    let dir = bellows_e2e::scratch_dir("bench");
     let (log_tx, log_rx) = std::sync::mpsc::sync_channel(1 << 20);
     let mock = MockDevice::spawn(MockOptions {
         link: Some(dir.join("bridge")),
