@@ -119,7 +119,7 @@ pub fn columns() -> Vec<Column> {
         col("tip_z_m", Kind::F64, |s| at(&s.tip_position_m, 2)),
         col("lateral_x_m", Kind::F64, |s| Value::F64(s.lateral_displacement_x_m)),
         col("lateral_y_m", Kind::F64, |s| Value::F64(s.lateral_displacement_y_m)),
-        col("calibration_version", Kind::Str, |s| Value::Str(Some(s.calibration_version.clone()).filter(|v| !v.is_empty()))),
+        col("calibration_version", Kind::U32, |s| Value::U32(s.calibration)),
         col("valid", Kind::Bool, |s| Value::Bool(Some(s.valid))),
         col("held", Kind::Bool, |s| Value::Bool(s.held)),
         col("outside_calibrated_range", Kind::Bool, |s| Value::Bool(s.outside_calibrated_range)),
@@ -356,7 +356,7 @@ mod tests {
             overall_u_rad: 0.3,
             overall_v_rad: 0.0,
             tip_position_m: vec![0.01, 0.02, 0.19],
-            calibration_version: "3".into(),
+            calibration: 3,
             valid: false,
             invalid_reasons: vec!["channel 1 rejected: code_zero".into()],
             held: Some(true),
@@ -416,7 +416,7 @@ mod tests {
         let v: serde_json::Value = serde_json::from_slice(&bytes).expect("one JSON object");
         assert_eq!(v["ch1_frequency_hz"], serde_json::Value::Null);
         assert_eq!(v["ch0_frequency_hz"], 4.42e6);
-        assert_eq!(v["calibration_version"], "3");
+        assert_eq!(v["calibration_version"], 3);
         assert_eq!(v["valid"], false);
     }
 

@@ -38,6 +38,12 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Code, Status};
 
+/// How a calibration version reads to a person: "model default" for 0, the
+/// number otherwise.
+pub fn calibration_label(version: u32) -> String {
+    if version == 0 { "model default".into() } else { version.to_string() }
+}
+
 /// Why a call failed, sorted so that a program (or the CLI's exit code) can react.
 #[derive(Debug, Error)]
 #[non_exhaustive]
@@ -178,8 +184,8 @@ pub struct Pose {
     pub tip_position_m: [f64; 3],
     /// End of the arm, metres, if configured.
     pub arm_tip_position_m: Option<[f64; 3]>,
-    /// Calibration version used.
-    pub calibration_version: String,
+    /// The calibration version the estimate was made with (0: the model-generated default).
+    pub calibration: u32,
     /// No flag is set at all (warnings included).
     pub quality_ok: bool,
     /// The pose may be used: no channel rejected, and the estimate is one the
@@ -229,7 +235,7 @@ impl From<pb::Pose> for Pose {
             orientation: p.orientation.map(|q| [q.x, q.y, q.z, q.w]).unwrap_or([0.0, 0.0, 0.0, 1.0]),
             tip_position_m: v3(p.tip_position_m),
             arm_tip_position_m: p.arm_tip_position_m.map(|v| [v.x, v.y, v.z]),
-            calibration_version: p.calibration_version,
+            calibration: p.calibration,
             quality_ok: q.ok,
             valid: q.valid,
             invalid_reasons: q.invalid_reasons,
@@ -250,8 +256,8 @@ pub struct JointInfo {
     pub device_state_reason: String,
     /// Bridge firmware.
     pub bridge_firmware: String,
-    /// Calibration in use.
-    pub calibration_version: String,
+    /// The calibration version in use (0: the model-generated default).
+    pub active_calibration: u32,
     /// Samples received.
     pub samples: u64,
     /// CRC errors.
@@ -300,7 +306,7 @@ impl From<pb::Joint> for JointInfo {
             device_state: state.as_str_name().trim_start_matches("DEVICE_STATE_").to_lowercase(),
             device_state_reason: j.device_state_reason,
             bridge_firmware: j.bridge_firmware,
-            calibration_version: j.calibration_version,
+            active_calibration: j.active_calibration,
             samples: c.samples,
             crc_errors: c.crc_errors,
             samples_lost: c.samples_lost,

@@ -143,13 +143,13 @@ pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str, f
             }
             warn!(joint = %j.config.name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
         }
-        ActiveCalibration { version: version.to_string(), model_default: false, calibration: Arc::new(cal), channel_order: order }
+        ActiveCalibration { version, model_default: false, calibration: Arc::new(cal), channel_order: order }
     };
     j.calibration.send_replace(active.clone());
     store.record_activation(&j.config.name, version, by).await?;
     let run = *j.recording.borrow();
     if let Some(run) = run {
-        store.add_run_calibration(run, &active.version).await?;
+        store.add_run_calibration(run, active.version).await?;
     }
     j.record_event("calibration_activated", &format!("version {} by {by}", active.version)).await;
     info!(joint = %j.config.name, version = %active.version, by, "calibration activated");
@@ -167,7 +167,7 @@ pub async fn restore(store: &Store, j: &JointRuntime) {
         Ok((doc, cal, order)) => match incompatibility(&doc, j).or_else(|| plausibility(&cal, order, j).err().map(|e| e.to_string())) {
             None => {
                 j.calibration.send_replace(ActiveCalibration {
-                    version: version.to_string(),
+                    version,
                     model_default: false,
                     calibration: Arc::new(cal),
                     channel_order: order,

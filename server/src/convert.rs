@@ -202,11 +202,11 @@ pub fn pose_to_proto(parts: PoseParts<'_>, sample: &LinkSample, cal: &ActiveCali
         invalid_reasons: flags.invalid_reasons,
     };
     let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
-    pose_message(parts, inductance_h, &cal.version, quality)
+    pose_message(parts, inductance_h, cal.version, quality)
 }
 
 /// A pose message from its parts, inductances, calibration version and quality.
-fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration_version: &str, quality: pb::PoseQuality) -> pb::Pose {
+fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration: u32, quality: pb::PoseQuality) -> pb::Pose {
     let PoseParts { sequence, epoch, acquired, host_time, pose, arm_tip } = parts;
     let q = pose.quaternion();
     let tip = pose.tip_position_m();
@@ -225,7 +225,7 @@ fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration_versio
         lateral_displacement_x_m: tip.x,
         lateral_displacement_y_m: tip.y,
         arm_tip_position_m: arm_tip.as_ref().map(vec3),
-        calibration_version: calibration_version.to_string(),
+        calibration,
         quality: Some(quality),
     }
 }
@@ -255,13 +255,7 @@ pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSam
 }
 
 /// A pose rebuilt from a run log record (for resuming streams older than the ring).
-pub fn logged_pose(
-    r: &crate::store::record::SampleRecord,
-    epoch: u64,
-    pose: &JointPose,
-    arm_m: Option<f64>,
-    calibration: &str,
-) -> pb::Pose {
+pub fn logged_pose(r: &crate::store::record::SampleRecord, epoch: u64, pose: &JointPose, arm_m: Option<f64>, calibration: u32) -> pb::Pose {
     let at = UNIX_EPOCH + Duration::from_micros(r.acquired_us.max(0) as u64);
     let flags: Vec<pb::ChannelFlags> = r
         .quality
@@ -271,8 +265,8 @@ pub fn logged_pose(
     use crate::store::record::pose_flags as pf;
     // Format 2 records say how the pipeline judged them; older ones are judged again here.
     let (calibration, model_default) = match r.pose_flag(pf::MODEL_DEFAULT_CALIBRATION) {
-        Some(m) => (ActiveCalibration::label(r.calibration_version), m),
-        None => (calibration.to_string(), calibration == ActiveCalibration::MODEL_DEFAULT),
+        Some(m) => (r.calibration_version, m),
+        None => (calibration, calibration == 0),
     };
     let judged = PoseFlags {
         outside_range: r.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE).unwrap_or(false),
@@ -289,7 +283,7 @@ pub fn logged_pose(
         invalid_reasons: judged.invalid_reasons,
     };
     let parts = PoseParts { sequence: r.sequence, epoch, acquired: at, host_time: at, pose, arm_tip: arm_m.map(|a| pose.arm_tip_m(a)) };
-    pose_message(parts, r.inductance_h.to_vec(), &calibration, quality)
+    pose_message(parts, r.inductance_h.to_vec(), calibration, quality)
 }
 
 /// Loop timing for the API.
@@ -392,10 +386,7 @@ impl RunContext {
     /// (the default geometry if the snapshot cannot be read).
     pub fn of(run: &crate::store::Run) -> Self {
         let h_m = run.cable_length_m().unwrap_or_else(|| bellows_model::geometry::JointGeometry::default().cable_length_m);
-        let fallback = serde_json::from_str::<Vec<String>>(&run.calibration_versions)
-            .ok()
-            .and_then(|v| v.last().and_then(|s| s.parse().ok()))
-            .unwrap_or(0);
+        let fallback = run.calibrations().last().copied().unwrap_or(0);
         RunContext { started_us: run.started_at_us, h_m, fallback_calibration: fallback }
     }
 }
@@ -440,7 +431,7 @@ pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, om
         tip_position_m: pose.as_ref().map(|p| p.tip_position_m().iter().copied().collect()).unwrap_or_default(),
         lateral_displacement_x_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[0]),
         lateral_displacement_y_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[1]),
-        calibration_version: ActiveCalibration::label(version),
+        calibration: version,
         imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| vec![b.u_rad, b.v_rad]).unwrap_or_default(),
         pressures_ack_pa: finite_or_empty(rec.pressures_ack_pa),
         channel_flags: rec.quality.iter().map(|q| bellows_device::ldc1614::Quality(*q).names().join("|")).collect(),
@@ -473,7 +464,7 @@ pub fn run_to_proto(r: &crate::store::Run) -> pb::Run {
         start_time: Some(timestamp_from_us(r.started_at_us)),
         end_time: r.ended_at_us.map(timestamp_from_us),
         state: run_state_to_proto(r.state) as i32,
-        calibration_versions: serde_json::from_str(&r.calibration_versions).unwrap_or_default(),
+        calibrations: r.calibrations(),
         config_snapshot_json: r.config_snapshot.clone(),
         sample_count: r.sample_count,
         samples_lost: r.samples_lost,
@@ -519,7 +510,7 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
         device_state_reason: reason,
         bridge_firmware: firmware,
         ldc_config: Some(ldc_to_proto(&j.link.ldc_config())),
-        calibration_version: cal.version,
+        active_calibration: cal.version,
         calibration_is_model_default: cal.model_default,
         counters: Some(pb::JointCounters {
             samples: c.samples,

@@ -26,29 +26,14 @@ use crate::error::ServerError;
 /// A calibration in use, with its version.
 #[derive(Debug, Clone)]
 pub struct ActiveCalibration {
-    /// Version label.
-    pub version: String,
+    /// Version: 0 for the model-generated default, else the stored version.
+    pub version: u32,
     /// True for the calibration generated from the model.
     pub model_default: bool,
     /// The polynomials.
     pub calibration: Arc<JointCalibration>,
     /// LDC1614 channel of each circuit, in the estimator's order [L1a, L2a, L3b, L4b].
     pub channel_order: [usize; 4],
-}
-
-impl ActiveCalibration {
-    /// The model-generated default's version label.
-    pub const MODEL_DEFAULT: &'static str = "model-default";
-
-    /// The stored version number (0 for the model default).
-    pub fn version_number(&self) -> u32 {
-        if self.model_default { 0 } else { self.version.parse().unwrap_or(0) }
-    }
-
-    /// The label of version number `v` (0: [`Self::MODEL_DEFAULT`]).
-    pub fn label(v: u32) -> String {
-        if v == 0 { Self::MODEL_DEFAULT.to_string() } else { v.to_string() }
-    }
 }
 
 /// A published pose and, made once on first use, its protobuf encoding.
@@ -212,12 +197,7 @@ impl JointRuntime {
         let imu = imu_path.map(|p| bellows_device::imu::spawn(p, 115_200, cancel.child_token()));
         let (cal, stats) = JointCalibration::from_model(&config.geometry)?;
         info!(joint = %config.name, rmse_v_deg = stats.distal_v.rmse.to_degrees(), "model-generated default calibration");
-        let model_default = ActiveCalibration {
-            version: ActiveCalibration::MODEL_DEFAULT.into(),
-            model_default: true,
-            calibration: Arc::new(cal),
-            channel_order: [0, 1, 2, 3],
-        };
+        let model_default = ActiveCalibration { version: 0, model_default: true, calibration: Arc::new(cal), channel_order: [0, 1, 2, 3] };
         let (cal_tx, cal_rx) = watch::channel(model_default.clone());
         let (events, _) = broadcast::channel(EVENT_BUFFER);
         let (raw, _) = broadcast::channel(EVENT_BUFFER);
@@ -524,7 +504,7 @@ impl Pipeline {
                 imu,
                 frequency_hz: [0, 1, 2, 3].map(|c| s.channels[c].frequency_hz.unwrap_or(f64::NAN)),
                 pressures_ack_pa: self.link.acknowledged_counts().map_or([f64::NAN; 4], |c| self.regulators.pressures_pa(c)),
-                calibration_version: cal.version_number(),
+                calibration_version: cal.version,
                 pose_flags: flags.record_bits(sensor_ok, cal.model_default, estimate.is_some()),
             };
             w.sample(run, rec, s.lost_before);

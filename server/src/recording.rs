@@ -30,8 +30,8 @@ pub async fn start_recording(store: &Store, j: &JointRuntime, label: &str, notes
     if let Some(active) = *j.recording.borrow() {
         return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config.name)));
     }
-    let cal = j.calibration.borrow().version.clone();
-    let id = store.start_run(&j.config.name, label, notes, who, &cal, &snapshot(j)).await?;
+    let cal = j.calibration.borrow().version;
+    let id = store.start_run(&j.config.name, label, notes, who, cal, &snapshot(j)).await?;
     j.recording.send_replace(Some(id));
     info!(run = id, joint = %j.config.name, by = %who, label, "run started");
     Ok(id)

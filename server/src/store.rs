@@ -141,7 +141,7 @@ pub struct Run {
     pub ended_at_us: Option<i64>,
     /// State.
     pub state: RunState,
-    /// Calibration versions in effect (JSON array).
+    /// Calibration versions in effect (a JSON array of numbers; read with [`Run::calibrations`]).
     pub calibration_versions: String,
     /// Configuration snapshot (JSON).
     pub config_snapshot: String,
@@ -154,6 +154,14 @@ pub struct Run {
     /// The error summaries kept for the run, if they cover its present
     /// sample count (see [`Store::save_run_summary`]).
     pub summary: Option<RunSummary>,
+}
+
+impl Run {
+    /// The calibration versions in effect during the run, in order (0: the
+    /// model default); a list that does not parse reads as none.
+    pub fn calibrations(&self) -> Vec<u32> {
+        serde_json::from_str(&self.calibration_versions).unwrap_or_default()
+    }
 }
 
 impl Run {
@@ -367,7 +375,7 @@ impl Store {
         label: &str,
         notes: &str,
         started_by: &str,
-        calibration: &str,
+        calibration: u32,
         config: &str,
     ) -> Result<i64, StoreError> {
         let versions = serde_json::to_string(&[calibration]).unwrap_or_else(|_| "[]".into());
@@ -565,11 +573,11 @@ impl Store {
     }
 
     /// Adds a calibration version to a running run's list of versions in effect.
-    pub async fn add_run_calibration(&self, run_id: i64, version: &str) -> Result<(), StoreError> {
+    pub async fn add_run_calibration(&self, run_id: i64, version: u32) -> Result<(), StoreError> {
         let run = self.get_run(run_id).await?;
-        let mut v: Vec<String> = serde_json::from_str(&run.calibration_versions).unwrap_or_default();
-        if !v.iter().any(|x| x == version) {
-            v.push(version.to_string());
+        let mut v = run.calibrations();
+        if !v.contains(&version) {
+            v.push(version);
         }
         sqlx::query("UPDATE runs SET calibration_versions = ? WHERE run_id = ?")
             .bind(serde_json::to_string(&v).unwrap_or_else(|_| "[]".into()))

@@ -77,7 +77,7 @@ async fn pose_stream_has_continuous_sequence_numbers() {
     }
     let j = c.get_joint("joint0").await.expect("joint");
     assert_eq!(j.device_state, "connected");
-    assert_eq!(j.calibration_version, "model-default");
+    assert_eq!(j.active_calibration, 0, "the model default");
     server.stop().await.expect("clean shutdown");
 }
 

@@ -44,7 +44,7 @@ impl CalibrationApi {
 
     async fn info_of(&self, j: &JointRuntime, version: u32) -> Result<pb::CalibrationInfo, ServerError> {
         let s = self.store.get_calibration(&j.config.name, version).await?;
-        Ok(info(&s, j.calibration.borrow().version_number() == version))
+        Ok(info(&s, j.calibration.borrow().version == version))
     }
 
     async fn upload(&self, joint: &str, json: &str, who: &str, import: bool) -> Result<pb::CalibrationInfo, ServerError> {
@@ -74,7 +74,7 @@ impl CalibrationApi {
 impl CalibrationService for CalibrationApi {
     async fn list_calibrations(&self, r: Request<pb::ListCalibrationsRequest>) -> Result<Response<pb::ListCalibrationsResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        let active = j.calibration.borrow().version_number();
+        let active = j.calibration.borrow().version;
         let all = self.store.list_calibrations(&j.config.name).await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ListCalibrationsResponse {
             calibrations: all.iter().map(|s| info(s, s.version == active)).collect(),
@@ -86,7 +86,7 @@ impl CalibrationService for CalibrationApi {
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
         let s = self.store.get_calibration(&j.config.name, req.version).await.map_err(ServerError::from)?;
-        let active = j.calibration.borrow().version_number() == s.version;
+        let active = j.calibration.borrow().version == s.version;
         Ok(Response::new(pb::GetCalibrationResponse { info: Some(info(&s, active)), document_json: s.document }))
     }
 
@@ -121,7 +121,7 @@ impl CalibrationService for CalibrationApi {
     ) -> Result<Response<pb::RollbackCalibrationResponse>, Status> {
         let who = caller(&r);
         let j = self.joint(&r.get_ref().joint)?;
-        let current = j.calibration.borrow().version_number();
+        let current = j.calibration.borrow().version;
         let history = self.store.activations(&j.config.name).await.map_err(ServerError::from)?;
         // The newest activation of another version; before any, the model default.
         let previous = match history.iter().map(|(v, _, _)| *v).find(|v| *v != current) {

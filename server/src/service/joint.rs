@@ -481,8 +481,7 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
         if run.started_at_us < (j.epoch as i64) {
             continue;
         }
-        let calibration =
-            serde_json::from_str::<Vec<String>>(&run.calibration_versions).ok().and_then(|v| v.into_iter().last()).unwrap_or_default();
+        let calibration = run.calibrations().last().copied().unwrap_or(0);
         // The block holding `first` may start up to 255 sequences before it.
         let mut after = i64::try_from(first).unwrap_or(i64::MAX).saturating_sub(257);
         loop {
@@ -499,7 +498,7 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
                         j.epoch,
                         &pose,
                         j.config.arm_length_m,
-                        &calibration,
+                        calibration,
                     )))));
                     if out.len() >= 100_000 {
                         return Ok(out);

@@ -220,7 +220,7 @@ mod tests {
             distal: bend,
             overall: bend,
             orientation: Some(pb::Quaternion { x: 0.1, y: 0.1, z: 0.0, w: 0.99 }),
-            calibration_version: "model-default".into(),
+            calibration: 0,
             quality: Some(pb::PoseQuality { channel_flags: vec![pb::ChannelFlags::default(); 4], ..Default::default() }),
             ..Default::default()
         }))

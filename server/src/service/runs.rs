@@ -331,7 +331,7 @@ impl RunService for RunApi {
         Ok(Response::new(pb::ReEstimateResponse {
             run_id: run.run_id,
             calibration_version: req.calibration_version,
-            recorded_calibration_versions: serde_json::from_str(&run.calibration_versions).unwrap_or_default(),
+            recorded_calibrations: run.calibrations(),
             samples: n,
             rms_difference_deg: rms(d_angle, n).to_degrees(),
             rms_bend_difference_rad: d_bend.iter().map(|s| rms(*s, n)).collect(),
@@ -399,7 +399,7 @@ mod tests {
         assert_eq!(e.code(), Code::NotFound);
         assert!(e.message().contains("elbow"), "{}", e.message());
         // A run made through the store is what the service lists and returns.
-        let run = store.start_run("arm", "sweep", "notes", "anonymous", "v", "{}").await.expect("a run");
+        let run = store.start_run("arm", "sweep", "notes", "anonymous", 0, "{}").await.expect("a run");
         let got = c.get_run(pb::GetRunRequest { run_id: run }).await.expect("gets").into_inner().run.expect("the run");
         assert_eq!((got.label.as_str(), got.joint.as_str()), ("sweep", "arm"));
         let page = c.list_runs(pb::ListRunsRequest::default()).await.expect("lists").into_inner();

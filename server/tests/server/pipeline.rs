@@ -23,7 +23,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
     };
     let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
     rt.calibration.send_replace(ActiveCalibration {
-        version: "joint0-v2".into(),
+        version: 2,
         model_default: false,
         calibration: std::sync::Arc::new(cal),
         channel_order: [0, 1, 2, 3],
@@ -35,7 +35,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
             PoseEvent::Pose(p) => {
                 assert_eq!(p.sequence, last + 1, "no pose lost across the swap");
                 last = p.sequence;
-                if p.calibration_version == "joint0-v2" {
+                if p.calibration == 2 {
                     swapped_at.get_or_insert(p.sequence);
                     assert!(!p.quality.as_ref().expect("quality").model_default_calibration);
                 } else {

@@ -33,9 +33,9 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 5);
-    let a = store.start_run("joint0", "sweep", "", "ada", "model-default", "{}").await.expect("run");
-    let b = store.start_run("joint1", "hold", "", "otto", "model-default", "{}").await.expect("run");
+    assert_eq!(store.schema_version().await.expect("version"), 6);
+    let a = store.start_run("joint0", "sweep", "", "ada", 0, "{}").await.expect("run");
+    let b = store.start_run("joint1", "hold", "", "otto", 0, "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
     for s in 1..=1000 {
         w.sample(a, record(s), if s == 500 { 3 } else { 0 });
@@ -80,7 +80,7 @@ async fn reopening_keeps_data_and_marks_running_runs_interrupted() {
     let path = temp_db("reopen");
     let id = {
         let store = Store::open(&path).await.expect("opens");
-        let id = store.start_run("joint0", "crash", "", "ada", "v1", "{}").await.expect("run");
+        let id = store.start_run("joint0", "crash", "", "ada", 1, "{}").await.expect("run");
         let (w, _) = Writer::spawn(store.clone());
         for s in 1..=10 {
             w.sample(id, record(s), 0);
@@ -119,7 +119,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 5 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 6 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -131,7 +131,7 @@ async fn retention_removes_old_and_oversized_runs_but_never_a_running_one() {
     let (w, _) = Writer::spawn(store.clone());
     let mut ids = Vec::new();
     for i in 0..4 {
-        let id = store.start_run("joint0", &format!("r{i}"), "", "ada", "v1", "{}").await.expect("run");
+        let id = store.start_run("joint0", &format!("r{i}"), "", "ada", 1, "{}").await.expect("run");
         for s in 1..=300 {
             w.sample(id, record(s + 1000 * i), 0);
         }
@@ -141,7 +141,7 @@ async fn retention_removes_old_and_oversized_runs_but_never_a_running_one() {
         }
         ids.push(id);
     }
-    let other = store.start_run("joint1", "keep", "", "ada", "v1", "{}").await.expect("run");
+    let other = store.start_run("joint1", "keep", "", "ada", 1, "{}").await.expect("run");
     store.end_run(other, RunState::Completed).await.expect("ends");
     // Make the first two look two days old.
     for id in &ids[..2] {
@@ -173,16 +173,18 @@ async fn migrating_an_existing_database_keeps_its_runs() {
             ..sqlx::migrate::Migrator::DEFAULT
         };
         first.run(&pool).await.expect("schema 1");
-        sqlx::query("INSERT INTO runs (joint, label, started_by, started_at_us, state, calibration_versions, config_snapshot) VALUES ('joint0', 'old', 'ada', 5, 'completed', '[]', '{}')")
+        sqlx::query("INSERT INTO runs (joint, label, started_by, started_at_us, state, calibration_versions, config_snapshot) VALUES ('joint0', 'old', 'ada', 5, 'completed', '[\"model-default\",\"3\"]', '{}')")
             .execute(&pool)
             .await
             .expect("a run");
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 5);
+    assert_eq!(store.schema_version().await.expect("version"), 6);
     let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
     assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
+    // Migration 6: the versions in effect, once strings, are numbers, 0 the model default.
+    assert_eq!(runs[0].calibrations(), vec![0, 3]);
     // The new table is there, and what it stores cannot be changed.
     let c = store.insert_calibration("joint0", "ada", "test", "abc", |v, _| format!("{{\"v\": {v}}}")).await.expect("stores");
     assert_eq!(c.version, 1);
@@ -198,9 +200,9 @@ async fn migrating_an_existing_database_keeps_its_runs() {
 async fn kept_run_summaries_hold_only_for_the_samples_they_cover() {
     use bellows_server::store::RunSummary;
     let store = Store::open(&temp_db("summary")).await.expect("opens");
-    let run = store.start_run("joint0", "hold", "", "ada", "model-default", "{}").await.expect("run");
+    let run = store.start_run("joint0", "hold", "", "ada", 0, "{}").await.expect("run");
     let sum = RunSummary { imu_rms_deg: Some(1.25), imu_samples: 900, tracking_rms_deg: None, controlled_samples: 0 };
-    let other = store.start_run("joint0", "other", "", "ada", "model-default", "{}").await.expect("run");
+    let other = store.start_run("joint0", "other", "", "ada", 0, "{}").await.expect("run");
     let present = store.get_run(run).await.expect("reads").sample_count;
     store.save_run_summary(run, present, &sum).await.expect("keeps");
     assert_eq!(store.get_run(run).await.expect("reads").summary, Some(sum));
@@ -224,7 +226,7 @@ async fn a_second_store_on_one_database_is_refused_with_the_holders_pid() {
     assert!(matches!(&e, StoreError::Locked { holder, .. } if *holder == std::process::id().to_string()), "{e}");
     assert!(e.to_string().contains(&format!("process {}", std::process::id())), "{e}");
     // The first store's runs are untouched by the refused second one.
-    let run = first.start_run("joint0", "live", "", "ada", "model-default", "{}").await.expect("run");
+    let run = first.start_run("joint0", "live", "", "ada", 0, "{}").await.expect("run");
     drop(first);
     let again = Store::open(&path).await.expect("free once the holder is gone");
     let r = again.get_run(run).await.expect("run");
@@ -264,7 +266,7 @@ async fn a_database_with_damaged_pages_is_refused_at_open_with_a_clear_message()
     let path = temp_db("corrupt");
     {
         let store = Store::open(&path).await.expect("opens");
-        let id = store.start_run("joint0", "big", "", "ada", "v1", "{}").await.expect("run");
+        let id = store.start_run("joint0", "big", "", "ada", 1, "{}").await.expect("run");
         let (w, _) = Writer::spawn(store.clone());
         for s in 1..=5000 {
             w.sample(id, record(s), 0);
@@ -335,7 +337,7 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 5);
+    assert_eq!(store.schema_version().await.expect("version"), 6);
     // Nothing was lost in the migration.
     let count = |sql: &'static str| {
         let pool = store.pool().clone();
@@ -354,11 +356,11 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
     assert!(matches!(&e, StoreError::Referenced { run: 3, by } if by.contains("joint0 version 1 (verified on it)")), "{e}");
     store.delete_run(3, true).await.expect("forced");
     // Its id is not given again.
-    let next = store.start_run("joint0", "d", "", "ada", "v", "{}").await.expect("run");
+    let next = store.start_run("joint0", "d", "", "ada", 1, "{}").await.expect("run");
     assert_eq!(next, 4, "the id of a deleted run must never be reused");
     store.end_run(next, RunState::Completed).await.expect("ends");
     store.delete_run(next, false).await.expect("an unreferenced run deletes");
-    assert_eq!(store.start_run("joint0", "e", "", "ada", "v", "{}").await.expect("run"), 5);
+    assert_eq!(store.start_run("joint0", "e", "", "ada", 1, "{}").await.expect("run"), 5);
     // A calibration stored now records its runs too.
     let doc = r#"{"provenance": {"source_runs": [1], "holdout_runs": []}}"#.to_string();
     store.insert_calibration("joint0", "ada", "fit", "h2", |_, _| doc.clone()).await.expect("stores");

@@ -132,10 +132,10 @@ async fn upload_validation_versions_rollback_export_and_import() {
     assert_eq!(v1.inductance_min_h.len(), 4);
     activate(&c, 1).await.expect("activates");
     activate(&c, 2).await.expect("activates");
-    assert_eq!(c.get_joint("joint0").await.expect("joint").calibration_version, "2");
+    assert_eq!(c.get_joint("joint0").await.expect("joint").active_calibration, 2);
     let r = c.calibrations().rollback_calibration(pb::RollbackCalibrationRequest { joint: "joint0".into() }).await.expect("rolls back");
     assert_eq!(r.into_inner().active_version, 1);
-    assert_eq!(c.get_joint("joint0").await.expect("joint").calibration_version, "1");
+    assert_eq!(c.get_joint("joint0").await.expect("joint").active_calibration, 1);
     // A calibration fitted with other capacitors does not fit this joint.
     let mut other = model_document();
     other.tank_capacitance_f[2] = 110e-12;
@@ -198,14 +198,14 @@ async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
             assert_eq!(p.sequence, l + 1, "sequence jumped");
         }
         last = Some(p.sequence);
-        if versions.last() != Some(&p.calibration_version) {
-            versions.push(p.calibration_version.clone());
+        if versions.last() != Some(&p.calibration) {
+            versions.push(p.calibration);
         }
     }
-    assert_eq!(versions, vec!["model-default".to_string(), v.to_string()]);
+    assert_eq!(versions, vec![0, v]);
     // The running run knows both versions and when the swap happened.
     let run = c.runs().stop_run(pb::StopRunRequest { run_id }).await.expect("stops").into_inner().run.expect("run");
-    assert_eq!(run.calibration_versions, vec!["model-default".to_string(), v.to_string()]);
+    assert_eq!(run.calibrations, vec![0, v]);
     let got = c.runs().get_run(pb::GetRunRequest { run_id }).await.expect("get").into_inner();
     assert!(got.events.iter().any(|e| e.kind == "calibration_activated" && e.detail.contains(&format!("version {v}"))), "{:?}", got.events);
     server.stop().await.expect("clean stop");
@@ -251,7 +251,7 @@ async fn capture_fit_activate_and_reestimate_against_the_mock() {
     // 100 Hz IMU readings.
     assert!(report.two_variable_rmse_deg < 5.0, "{report:?}");
     let j = c.get_joint("joint0").await.expect("joint");
-    assert_eq!(j.calibration_version, info.version.to_string());
+    assert_eq!(j.active_calibration, info.version);
     assert_eq!(j.control_holder, "");
     // The capture run was recorded under the model default; re-estimated under
     // the new calibration it agrees far better with the IMU.
@@ -262,7 +262,7 @@ async fn capture_fit_activate_and_reestimate_against_the_mock() {
         .expect("re-estimates")
         .into_inner();
     assert!(re.samples > 1000 && re.imu_samples > 1000, "{re:?}");
-    assert_eq!(re.recorded_calibration_versions, vec!["model-default".to_string()]);
+    assert_eq!(re.recorded_calibrations, vec![0]);
     let (recorded, new) = (re.recorded_rms_imu_error_deg.expect("imu"), re.reestimated_rms_imu_error_deg.expect("imu"));
     assert!(new < recorded - 2.0, "recorded under the model default {recorded}°, re-estimated {new}°");
     assert!(re.rms_difference_deg > 2.0, "{re:?}");

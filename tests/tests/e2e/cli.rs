@@ -233,7 +233,7 @@ async fn a_controlled_run_exports_every_column_in_csv_jsonl_and_parquet() {
     {
         assert!(filled(name) * 10 >= rows.len() * 9, "{name} is filled in only {} of {} rows", filled(name), rows.len());
     }
-    assert!(rows.iter().all(|r| r[col("calibration_version")] == "model-default"));
+    assert!(rows.iter().all(|r| r[col("calibration_version")] == "0"), "the model default is version 0");
     assert!(rows.iter().all(|r| r[col("time")].ends_with('Z')));
     // Commanded pressures are the controller's, not zeros.
     assert!(rows.iter().any(|r| r[col("p1_cmd_pa")].parse::<f64>().is_ok_and(|p| p > 1e5)));

@@ -416,7 +416,7 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
         .expect("activates");
     let p = eventually(5, || {
         let mut c = c.clone();
-        async move { c.get_pose("arm").await.ok().filter(|p| p.calibration_version == "1") }
+        async move { c.get_pose("arm").await.ok().filter(|p| p.calibration == 1) }
     })
     .await;
     assert!(!p.valid && p.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");

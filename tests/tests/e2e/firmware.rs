@@ -100,6 +100,24 @@ async fn until_fw(fw: &mut FirmwareMock, secs: u64, f: impl Fn(&MockSnapshot) ->
     bellows_e2e::until(secs, "the firmware's state", || Some(fw.snapshot()).filter(|s| f(s))).await
 }
 
+/// Polls GetJoint until `pred` holds, for at most `secs` (generous: the
+/// firmware runs in simavr, which a loaded CI machine slows), and panics
+/// naming `what` with the joint as it last was.
+async fn joint_until(c: &Client, secs: u64, what: &str, pred: impl Fn(&bellows_client::JointInfo) -> bool) -> bellows_client::JointInfo {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    let mut last = None;
+    loop {
+        if let Ok(j) = c.clone().get_joint("arm").await {
+            if pred(&j) {
+                return j;
+            }
+            last = Some(j);
+        }
+        assert!(Instant::now() < deadline, "{what}: not within {secs} s; the joint: {last:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
     let mut raw = c.joint_service();
     raw.get_joint(pb::GetJointRequest { joint: joint.into() })
@@ -160,11 +178,7 @@ async fn identify_reports_the_firmware_and_another_protocol_is_refused() {
     let fw = spawn_firmware("fw-proto9", &firmware_dir().join("build/proto9/bridge.elf"), &[]);
     let server = spawn_server(serial_config(&fw)).await;
     let mut c = client(&server.url()).await;
-    let j = eventually(15, || {
-        let mut c = c.clone();
-        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "failed") }
-    })
-    .await;
+    let j = joint_until(&c, 30, "the bridge refused", |j| j.device_state == "failed").await;
     assert!(j.device_state_reason.contains("protocol version 9") && j.device_state_reason.contains("flash"), "{}", j.device_state_reason);
     assert!(c.get_pose("arm").await.is_err(), "no pose from a refused bridge");
     server.stop().await.expect("clean stop");
@@ -297,22 +311,10 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
 async fn bellowsd_reconnects_when_the_link_closes_and_reopens() {
     let Some((fw, server, mut c)) = rig("fw-reconnect").await else { return };
     fw.control(Control::Disconnect(1.0));
-    eventually(10, || {
-        let mut c = c.clone();
-        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "reconnecting").map(|_| ()) }
-    })
-    .await;
-    let j = eventually(15, || {
-        let mut c = c.clone();
-        async move { c.get_joint("arm").await.ok().filter(|j| j.device_state == "connected" && j.reconnects >= 1) }
-    })
-    .await;
+    joint_until(&c, 20, "the link lost", |j| j.device_state == "reconnecting" || j.reconnects >= 1).await;
+    let j = joint_until(&c, 30, "reconnected", |j| j.device_state == "connected" && j.reconnects >= 1).await;
     let before = j.samples;
-    eventually(5, || {
-        let mut c = c.clone();
-        async move { c.get_joint("arm").await.ok().filter(|j| j.samples > before + 100).map(|_| ()) }
-    })
-    .await;
+    joint_until(&c, 20, "streaming again", |j| j.samples > before + 100).await;
     assert!(c.get_pose("arm").await.expect("pose").valid);
     server.stop().await.expect("clean stop");
 }

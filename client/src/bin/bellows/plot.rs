@@ -100,7 +100,7 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
             ("sans-serif", 22),
         ))
         .map_err(err)?;
-    let model_default = samples.iter().any(|s| s.calibration_version == "model-default");
+    let model_default = samples.iter().any(|s| s.calibration == 0);
     if model_default {
         title
             .draw(&Text::new(

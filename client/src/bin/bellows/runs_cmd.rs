@@ -146,7 +146,7 @@ fn run_json(r: &pb::Run) -> serde_json::Value {
         "run_id": r.run_id, "joint": r.joint, "label": r.label, "notes": r.notes, "state": state,
         "started_by": r.started_by, "start_time_us": r.start_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
         "duration_s": r.duration_s, "sample_count": r.sample_count, "samples_lost": r.samples_lost, "writer_lost": r.writer_lost,
-        "calibration_versions": r.calibration_versions,
+        "calibrations": r.calibrations,
         "rms_imu_error_deg": r.rms_imu_error_deg, "imu_samples": r.imu_samples,
         "rms_tracking_error_deg": r.rms_tracking_error_deg, "controlled_samples": r.controlled_samples,
     })
@@ -167,7 +167,8 @@ fn print_run(r: &pb::Run, j: &serde_json::Value, events: &[pb::RunEvent]) {
         "  duration     {:.1} s, {} samples ({} lost on the link, {} by the writer)",
         r.duration_s, r.sample_count, r.samples_lost, r.writer_lost
     );
-    println!("  calibrations {}", if r.calibration_versions.is_empty() { "none".to_string() } else { r.calibration_versions.join(", ") });
+    let versions: Vec<String> = r.calibrations.iter().map(|&v| bellows_client::calibration_label(v)).collect();
+    println!("  calibrations {}", if versions.is_empty() { "none".to_string() } else { versions.join(", ") });
     match r.rms_imu_error_deg {
         Some(e) => println!("  vs IMU       {e:.2}° RMS over {} samples", r.imu_samples),
         None => println!("  vs IMU       no IMU readings"),
@@ -377,7 +378,7 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                     "{}",
                     serde_json::json!({
                         "run_id": r.run_id, "calibration_version": r.calibration_version,
-                        "recorded_calibration_versions": r.recorded_calibration_versions, "samples": r.samples,
+                        "recorded_calibrations": r.recorded_calibrations, "samples": r.samples,
                         "rms_difference_deg": r.rms_difference_deg, "rms_bend_difference_rad": r.rms_bend_difference_rad,
                         "rms_tip_difference_m": r.rms_tip_difference_m, "imu_samples": r.imu_samples,
                         "recorded_rms_imu_error_deg": r.recorded_rms_imu_error_deg,
@@ -388,7 +389,9 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
             } else {
                 println!(
                     "run {} re-estimated under calibration {} (recorded under {:?})",
-                    r.run_id, r.calibration_version, r.recorded_calibration_versions
+                    r.run_id,
+                    bellows_client::calibration_label(r.calibration_version),
+                    r.recorded_calibrations.iter().map(|&v| bellows_client::calibration_label(v)).collect::<Vec<_>>()
                 );
                 println!("  samples                 {} ({} outside the calibrated range)", r.samples, r.outside_range_samples);
                 println!("  RMS orientation change  {:.3}°", r.rms_difference_deg);

@@ -98,7 +98,13 @@ pub async fn joints(s: &ServerArgs, a: JointsArgs) -> Result<(), ClientError> {
     for j in js {
         println!(
             "{:<12} {:<14} {:>10} {:>8} {:>8} {:<16} {}",
-            j.name, j.device_state, j.samples, j.samples_lost, j.crc_errors, j.calibration_version, j.device_path
+            j.name,
+            j.device_state,
+            j.samples,
+            j.samples_lost,
+            j.crc_errors,
+            bellows_client::calibration_label(j.active_calibration),
+            j.device_path
         );
     }
     Ok(())
@@ -115,7 +121,7 @@ pub async fn joint(s: &ServerArgs, a: JointArgs) -> Result<(), ClientError> {
     println!("device           {} ({})", j.device_state, if j.device_state_reason.is_empty() { "ok" } else { &j.device_state_reason });
     println!("device path      {}", j.device_path);
     println!("bridge firmware  {}", j.bridge_firmware);
-    println!("calibration      {}", j.calibration_version);
+    println!("calibration      {}", bellows_client::calibration_label(j.active_calibration));
     println!("samples          {} (lost {}, CRC errors {}, reconnects {})", j.samples, j.samples_lost, j.crc_errors, j.reconnects);
     println!("subscriber drops {}", j.subscriber_drops);
     println!("epoch, sequence  {} {}", j.epoch, j.last_sequence);

@@ -62,7 +62,7 @@ pub(crate) fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> 
             loop {
                 let m = tokio::time::timeout(Duration::from_secs(5), s.message()).await??.context("stream ended")?;
                 if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event
-                    && p.calibration_version == version.to_string()
+                    && p.calibration == version
                 {
                     lat.push(t.elapsed().as_secs_f64() * 1e3);
                     break;

@@ -24,7 +24,7 @@ fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
 /// Feeds the writer at `rate` samples/s for `seconds`; returns (committed per second, lost).
 async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
     use bellows_server::store::writer::Writer;
-    let run = store.start_run("bench", "ingest", "", "bench", "v", "{}").await?;
+    let run = store.start_run("bench", "ingest", "", "bench", 1, "{}").await?;
     let (w, _) = Writer::spawn(store.clone());
     let per_ms = (rate / 1000.0).ceil() as u64;
     let start = Instant::now();
@@ -141,7 +141,7 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
         }
         // 2. The same rows as plain batched inserts: blocks of 256 in transactions of 100 blocks.
         let base = Store::open(&dir.join("baseline.db")).await?;
-        let run = base.start_run("bench", "baseline", "", "bench", "v", "{}").await?;
+        let run = base.start_run("bench", "baseline", "", "bench", 1, "{}").await?;
         let n = 400_000u64;
         let t0 = Instant::now();
         let mut seq = 0;

@@ -408,7 +408,7 @@ pub(crate) fn baseline_server(
             lateral_displacement_x_m: 0.01,
             lateral_displacement_y_m: -0.02,
             arm_tip_position_m: v,
-            calibration_version: "model-default".into(),
+            calibration: 0,
             quality: Some(pb::PoseQuality {
                 ok: false,
                 channel_flags: vec![pb::ChannelFlags::default(); 4],
