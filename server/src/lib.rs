@@ -64,95 +64,22 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     config.validate()?;
     // Everything that can be checked is checked before the database is
     // opened or a device started: a bad TLS file must not leave either behind.
-    let tls = match &config.tls {
-        None => None,
-        Some(tls) => {
-            let read = |p: &std::path::Path| {
-                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
-            };
-            Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
-        }
-    };
+    let tls = load_tls(&config)?;
     let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
     let epoch = new_epoch();
     let store = store::Store::open(&config.db).await?;
     let schema = store.schema_version().await?;
     info!(db = %config.db.display(), schema, "run store open");
     let (writer, _writer_stats) = store::writer::Writer::spawn(store.clone());
-    // Retention runs in the background, once at start and then every minute.
-    for j in config.joints.iter().filter(|j| j.retention_max_age.is_some() || j.retention_max_bytes.is_some()) {
-        let (store, name, stop) = (store.clone(), j.name.clone(), shutdown.clone());
-        let age = j.retention_max_age.map(|d| d.as_micros() as i64);
-        let bytes = j.retention_max_bytes.map(|b| b.min(i64::MAX as u64) as i64);
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs(60));
-            loop {
-                tokio::select! {
-                    _ = stop.cancelled() => return,
-                    _ = tick.tick() => match store.apply_retention(&name, age, bytes).await {
-                        Ok(ids) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
-                        Ok(_) => {}
-                        Err(e) => warn!(joint = %name, error = %e, "retention failed"),
-                    },
-                }
-            }
-        });
-    }
+    spawn_retention(&config, &store, &shutdown);
     // Devices get their own token: they must outlive the gRPC server's
     // shutdown long enough to acknowledge the safe state.
     let devices = CancellationToken::new();
-    JointRuntime::remove_stale_mock_dirs();
-    let mut joints = BTreeMap::new();
-    for j in &config.joints {
-        let drive = store.drive_calibration(&j.name).await?;
-        let rt = JointRuntime::start(j.clone(), drive, epoch, config.ring, Some(writer.clone()), devices.clone())?;
-        joints.insert(j.name.clone(), rt);
-    }
-    let joints = Arc::new(joints);
+    let joints = start_joints(&config, &store, &writer, epoch, &devices).await?;
 
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_service_status("", ServingStatus::Serving).await;
-    {
-        // The server as a whole is NOT_SERVING while the store fails to write.
-        let (reporter, mut failure, stop) = (reporter.clone(), store.failure(), shutdown.clone());
-        tokio::spawn(async move {
-            loop {
-                let why = failure.borrow_and_update().clone();
-                match &why {
-                    Some(e) => {
-                        warn!(error = %e, "the run store is failing: health NOT_SERVING");
-                        reporter.set_service_status("", ServingStatus::NotServing).await;
-                    }
-                    None => reporter.set_service_status("", ServingStatus::Serving).await,
-                }
-                tokio::select! {
-                    () = stop.cancelled() => return,
-                    r = failure.changed() => if r.is_err() { return },
-                }
-            }
-        });
-    }
-    for (name, j) in joints.iter() {
-        // Health follows the device: SERVING only while samples stream.
-        let mut state = j.link.state();
-        let reporter = reporter.clone();
-        let name = name.clone();
-        let stop = shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                let serving = matches!(*state.borrow_and_update(), LinkState::Connected(_));
-                let status = if serving { ServingStatus::Serving } else { ServingStatus::NotServing };
-                reporter.set_service_status(&name, status).await;
-                tokio::select! {
-                    _ = stop.cancelled() => {
-                        reporter.set_service_status(&name, ServingStatus::NotServing).await;
-                        return;
-                    }
-                    r = state.changed() => if r.is_err() { return },
-                }
-            }
-        });
-    }
+    spawn_health(&reporter, &store, &joints, &shutdown);
     let reflection = |v1: bool| {
         let b = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(bellows_proto::v1::FILE_DESCRIPTOR_SET)
@@ -174,16 +101,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone());
     let auth = auth::Auth::new(config.tokens.clone());
-    match (auth.enabled(), addr.ip().is_loopback(), config.tls.is_some()) {
-        (false, true, _) => warn!(%addr, "no tokens configured: every caller on this machine is an admin named anonymous"),
-        (false, false, _) => {
-            warn!(%addr, "no tokens configured on a non-loopback address (--insecure): anyone who can reach this port is an admin and may drive the joint")
-        }
-        (true, false, false) => {
-            warn!(%addr, "tokens over plain TCP on a non-loopback address (--insecure, no TLS): they travel in clear text; configure [tls]")
-        }
-        (true, _, _) => {}
-    }
+    warn_about_access(&auth, addr, config.tls.is_some());
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
     if let Some(path) = &config.ready_file {
         write_ready_file(path, addr)?;
@@ -235,6 +153,147 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         warn!(error = %e, "the control shutdown task failed; stopping the sessions here");
         control.stop_all().await;
     }
+    wind_down(&config, &runs, &writer, &devices, &joints, &store).await;
+    info!("bellowsd stopped");
+    result
+}
+
+/// The TLS acceptor of `config`'s certificate and key, read and checked
+/// before anything else starts: a bad file must not leave a database or a
+/// started device behind.
+fn load_tls(config: &Config) -> Result<Option<tokio_rustls::TlsAcceptor>, ServerError> {
+    let tls = match &config.tls {
+        None => None,
+        Some(tls) => {
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
+            };
+            Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
+        }
+    };
+    Ok(tls)
+}
+
+/// Retention in the background for each joint that has a limit: once at
+/// start and then every minute, until `shutdown`.
+fn spawn_retention(config: &Config, store: &store::Store, shutdown: &CancellationToken) {
+    // Retention runs in the background, once at start and then every minute.
+    for j in config.joints.iter().filter(|j| j.retention_max_age.is_some() || j.retention_max_bytes.is_some()) {
+        let (store, name, stop) = (store.clone(), j.name.clone(), shutdown.clone());
+        let age = j.retention_max_age.map(|d| d.as_micros() as i64);
+        let bytes = j.retention_max_bytes.map(|b| b.min(i64::MAX as u64) as i64);
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(60));
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => return,
+                    _ = tick.tick() => match store.apply_retention(&name, age, bytes).await {
+                        Ok(ids) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
+                        Ok(_) => {}
+                        Err(e) => warn!(joint = %name, error = %e, "retention failed"),
+                    },
+                }
+            }
+        });
+    }
+}
+
+/// Every joint's runtime, its link started on `devices`' token, with its
+/// stored drive calibration; stale mock directories of dead servers first.
+async fn start_joints(
+    config: &Config,
+    store: &store::Store,
+    writer: &store::writer::Writer,
+    epoch: u64,
+    devices: &CancellationToken,
+) -> Result<Arc<BTreeMap<String, Arc<JointRuntime>>>, ServerError> {
+    JointRuntime::remove_stale_mock_dirs();
+    let mut joints = BTreeMap::new();
+    for j in &config.joints {
+        let drive = store.drive_calibration(&j.name).await?;
+        let rt = JointRuntime::start(j.clone(), drive, epoch, config.ring, Some(writer.clone()), devices.clone())?;
+        joints.insert(j.name.clone(), rt);
+    }
+    Ok(Arc::new(joints))
+}
+
+/// Health: the server as a whole follows the store's writes, and each joint
+/// follows its device link, until `shutdown`.
+fn spawn_health(
+    reporter: &tonic_health::server::HealthReporter,
+    store: &store::Store,
+    joints: &Arc<BTreeMap<String, Arc<JointRuntime>>>,
+    shutdown: &CancellationToken,
+) {
+    {
+        // The server as a whole is NOT_SERVING while the store fails to write.
+        let (reporter, mut failure, stop) = (reporter.clone(), store.failure(), shutdown.clone());
+        tokio::spawn(async move {
+            loop {
+                let why = failure.borrow_and_update().clone();
+                match &why {
+                    Some(e) => {
+                        warn!(error = %e, "the run store is failing: health NOT_SERVING");
+                        reporter.set_service_status("", ServingStatus::NotServing).await;
+                    }
+                    None => reporter.set_service_status("", ServingStatus::Serving).await,
+                }
+                tokio::select! {
+                    () = stop.cancelled() => return,
+                    r = failure.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
+    for (name, j) in joints.iter() {
+        // Health follows the device: SERVING only while samples stream.
+        let mut state = j.link.state();
+        let reporter = reporter.clone();
+        let name = name.clone();
+        let stop = shutdown.clone();
+        tokio::spawn(async move {
+            loop {
+                let serving = matches!(*state.borrow_and_update(), LinkState::Connected(_));
+                let status = if serving { ServingStatus::Serving } else { ServingStatus::NotServing };
+                reporter.set_service_status(&name, status).await;
+                tokio::select! {
+                    _ = stop.cancelled() => {
+                        reporter.set_service_status(&name, ServingStatus::NotServing).await;
+                        return;
+                    }
+                    r = state.changed() => if r.is_err() { return },
+                }
+            }
+        });
+    }
+}
+
+/// Says at start who may do what: without tokens every caller is an admin,
+/// and tokens without TLS off loopback travel in clear text.
+fn warn_about_access(auth: &auth::Auth, addr: std::net::SocketAddr, tls: bool) {
+    match (auth.enabled(), addr.ip().is_loopback(), tls) {
+        (false, true, _) => warn!(%addr, "no tokens configured: every caller on this machine is an admin named anonymous"),
+        (false, false, _) => {
+            warn!(%addr, "no tokens configured on a non-loopback address (--insecure): anyone who can reach this port is an admin and may drive the joint")
+        }
+        (true, false, false) => {
+            warn!(%addr, "tokens over plain TCP on a non-loopback address (--insecure, no TLS): they travel in clear text; configure [tls]")
+        }
+        (true, _, _) => {}
+    }
+}
+
+/// After serving: running runs end completed with their samples committed,
+/// the writer flushes, every joint goes to its safe state (each link stops
+/// only once the bridge acknowledged it), and the database is released.
+async fn wind_down(
+    config: &Config,
+    runs: &service::runs::RunApi,
+    writer: &store::writer::Writer,
+    devices: &CancellationToken,
+    joints: &Arc<BTreeMap<String, Arc<JointRuntime>>>,
+    store: &store::Store,
+) {
     // Streams have ended with a status. Running runs end as completed, their samples committed.
     runs.stop_all().await;
     if let Err(e) = writer.flush().await {
@@ -257,6 +316,4 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     // Everything that writes has stopped: release the database now rather
     // than when the last background task happens to drop its handle.
     store.close().await;
-    info!("bellowsd stopped");
-    result
 }

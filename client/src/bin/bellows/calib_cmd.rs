@@ -220,90 +220,11 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
     let c = server.connect().await?;
     let mut cal = c.calibrations();
     match cmd {
-        CalibCommand::List(a) => {
-            let r = cal.list_calibrations(pb::ListCalibrationsRequest { joint: a.joint.clone() }).await?.into_inner();
-            if a.json {
-                println!(
-                    "{}",
-                    json!({"active_version": r.active_version, "calibrations": r.calibrations.iter().map(info_json).collect::<Vec<_>>()})
-                );
-                return Ok(());
-            }
-            println!("{:>3} {:>7} {:>10} {:<12} {:<16} method", "", "version", "RMSE (°)", "author", "hash");
-            println!(
-                "{:>3} {:>7} {:>10} {:<12} {:<16} generated from the joint's model (not stored: show, export and plot take 1, 2, …)",
-                if r.active_version == 0 { "*" } else { "" },
-                0,
-                "—",
-                "—",
-                "—"
-            );
-            for i in &r.calibrations {
-                println!(
-                    "{:>3} {:>7} {:>10} {:<12} {:<16} {}",
-                    if i.active { "*" } else { "" },
-                    i.version,
-                    i.holdout_orientation_rmse_deg.map_or("—".into(), |x| format!("{x:.3}")),
-                    i.author,
-                    // By characters: the hash comes from the server, and a byte slice could split one.
-                    i.content_hash.chars().take(16).collect::<String>(),
-                    i.method
-                );
-            }
-        }
-        CalibCommand::Show(a) => {
-            stored_version(a.version, "show")?;
-            let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner();
-            let i = r.info.unwrap_or_default();
-            let doc: Option<CalibrationDocument> = serde_json::from_str(&r.document_json).ok();
-            if a.json {
-                println!(
-                    "{}",
-                    json!({"info": info_json(&i), "provenance": doc.as_ref().map(|d| &d.provenance), "statistics": doc.as_ref().map(|d| &d.statistics)})
-                );
-                return Ok(());
-            }
-            println!("joint {} calibration {}{}", i.joint, i.version, if i.active { " (active)" } else { "" });
-            println!("  hash     {}", i.content_hash);
-            println!("  author   {}", i.author);
-            println!("  method   {}", i.method);
-            println!(
-                "  runs     fitted on {}; verified on {}",
-                runs_named(&c, &i.source_runs).await?,
-                runs_named(&c, &i.holdout_runs).await?
-            );
-            if let Some(r) = i.holdout_orientation_rmse_deg {
-                println!("  RMSE     {r:.3}° on the verification data");
-            }
-            for (k, name) in ["L1a", "L2a", "L3b", "L4b"].iter().enumerate() {
-                if let (Some(lo), Some(hi)) = (i.inductance_min_h.get(k), i.inductance_max_h.get(k)) {
-                    println!("  {name}      {:.4} to {:.4} µH", lo * 1e6, hi * 1e6);
-                }
-            }
-            if let Some(c) = doc.as_ref().and_then(|d| d.statistics.comparison) {
-                println!(
-                    "  compared two-variable deg 4 {:.3}°, deg 3 {:.3}°, one-variable {:.3}°",
-                    c.two_variable, c.two_variable_degree3, c.one_variable
-                );
-            }
-        }
+        CalibCommand::List(a) => list(&mut cal, a).await?,
+        CalibCommand::Show(a) => show(&c, &mut cal, a).await?,
         CalibCommand::Upload(a) => store(&mut cal, a, false).await?,
         CalibCommand::Import(a) => store(&mut cal, a, true).await?,
-        CalibCommand::Export(a) => {
-            stored_version(a.version, "export")?;
-            let doc = cal
-                .export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version })
-                .await?
-                .into_inner()
-                .document_json;
-            match a.out {
-                Some(p) => {
-                    std::fs::write(&p, doc).map_err(|e| ClientError::Local(format!("writing {}: {e}", p.display())))?;
-                    println!("wrote {}", p.display());
-                }
-                None => println!("{doc}"),
-            }
-        }
+        CalibCommand::Export(a) => export(&mut cal, a).await?,
         CalibCommand::Activate(a) => {
             cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.clone(), version: a.version, force: a.force }).await?;
             println!("joint {}: version {} active", a.joint, a.version);
@@ -316,66 +237,154 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
                 println!("joint {}: rolled back to version {}", a.joint, r.active_version);
             }
         }
-        CalibCommand::Fit(a) => {
-            let r = cal
-                .fit_calibration(pb::FitCalibrationRequest {
-                    joint: a.joint,
-                    run_ids: a.runs,
-                    holdout_run_ids: a.holdout,
-                    holdout_fraction: 0.0,
-                    activate: a.activate,
-                    force: a.force,
-                })
-                .await?
-                .into_inner();
-            let (i, rep) = (r.info.unwrap_or_default(), r.report.unwrap_or_default());
-            if a.json {
-                println!("{}", json!({"info": info_json(&i), "report": report_json(&rep)}));
-            } else {
-                println!("stored as version {}{}", i.version, if i.active { ", active" } else { "" });
-                print_report(&rep);
-            }
-        }
+        CalibCommand::Fit(a) => fit(&mut cal, a).await?,
         CalibCommand::Capture(a) => capture(&mut cal, a).await?,
-        CalibCommand::Plot(a) => {
-            stored_version(a.version, "plot")?;
-            let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?.into_inner();
-            let doc: CalibrationDocument = serde_json::from_str(&r.document_json).map_err(|e| ClientError::Other {
-                code: tonic::Code::Internal,
-                message: format!("the server sent a document this client cannot read: {e}"),
-            })?;
-            let (calibration, order) = doc.validate().map_err(|e| ClientError::InvalidArgument(e.to_string()))?;
-            let runs: Vec<i64> = if doc.provenance.holdout_runs.is_empty() {
-                doc.provenance.source_runs.clone()
-            } else {
-                doc.provenance.holdout_runs.clone()
-            };
-            if runs.is_empty() {
-                return Err(ClientError::InvalidArgument(format!("version {} names no runs to plot against", a.version)));
-            }
-            let ranges: Vec<(Option<prost_types::Timestamp>, Option<prost_types::Timestamp>)> =
-                if doc.provenance.holdout_time_ranges_us.is_empty() {
-                    vec![(None, None)]
-                } else {
-                    doc.provenance.holdout_time_ranges_us.iter().map(|[a, b]| (Some(ts(*a)), Some(ts(*b)))).collect()
-                };
-            let mut samples = Vec::new();
-            let mut rr = c.runs();
-            for run in runs {
-                for (from, to) in &ranges {
-                    let mut s = rr
-                        .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true })
-                        .await?
-                        .into_inner();
-                    while let Some(b) = s.message().await? {
-                        samples.extend(b.samples.into_iter().filter(|s| s.imu_quaternion.len() == 4 && s.inductance_h.len() == 4));
-                    }
-                }
-            }
-            crate::plot::draw_calibration(&a.out, &doc, &calibration, order, &samples)?;
-            println!("wrote {} ({} verification samples)", a.out.display(), samples.len());
+        CalibCommand::Plot(a) => plot(&c, &mut cal, a).await?,
+    }
+    Ok(())
+}
+
+/// `calib list`: the stored versions and the active one.
+async fn list(cal: &mut CalClient, a: JointJson) -> Result<(), ClientError> {
+    let r = cal.list_calibrations(pb::ListCalibrationsRequest { joint: a.joint.clone() }).await?.into_inner();
+    if a.json {
+        println!(
+            "{}",
+            json!({"active_version": r.active_version, "calibrations": r.calibrations.iter().map(info_json).collect::<Vec<_>>()})
+        );
+        return Ok(());
+    }
+    println!("{:>3} {:>7} {:>10} {:<12} {:<16} method", "", "version", "RMSE (°)", "author", "hash");
+    println!(
+        "{:>3} {:>7} {:>10} {:<12} {:<16} generated from the joint's model (not stored: show, export and plot take 1, 2, …)",
+        if r.active_version == 0 { "*" } else { "" },
+        0,
+        "—",
+        "—",
+        "—"
+    );
+    for i in &r.calibrations {
+        println!(
+            "{:>3} {:>7} {:>10} {:<12} {:<16} {}",
+            if i.active { "*" } else { "" },
+            i.version,
+            i.holdout_orientation_rmse_deg.map_or("—".into(), |x| format!("{x:.3}")),
+            i.author,
+            // By characters: the hash comes from the server, and a byte slice could split one.
+            i.content_hash.chars().take(16).collect::<String>(),
+            i.method
+        );
+    }
+    Ok(())
+}
+
+/// `calib show`: one version's document and fit report.
+async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -> Result<(), ClientError> {
+    stored_version(a.version, "show")?;
+    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner();
+    let i = r.info.unwrap_or_default();
+    let doc: Option<CalibrationDocument> = serde_json::from_str(&r.document_json).ok();
+    if a.json {
+        println!(
+            "{}",
+            json!({"info": info_json(&i), "provenance": doc.as_ref().map(|d| &d.provenance), "statistics": doc.as_ref().map(|d| &d.statistics)})
+        );
+        return Ok(());
+    }
+    println!("joint {} calibration {}{}", i.joint, i.version, if i.active { " (active)" } else { "" });
+    println!("  hash     {}", i.content_hash);
+    println!("  author   {}", i.author);
+    println!("  method   {}", i.method);
+    println!("  runs     fitted on {}; verified on {}", runs_named(&c, &i.source_runs).await?, runs_named(&c, &i.holdout_runs).await?);
+    if let Some(r) = i.holdout_orientation_rmse_deg {
+        println!("  RMSE     {r:.3}° on the verification data");
+    }
+    for (k, name) in ["L1a", "L2a", "L3b", "L4b"].iter().enumerate() {
+        if let (Some(lo), Some(hi)) = (i.inductance_min_h.get(k), i.inductance_max_h.get(k)) {
+            println!("  {name}      {:.4} to {:.4} µH", lo * 1e6, hi * 1e6);
         }
     }
+    if let Some(c) = doc.as_ref().and_then(|d| d.statistics.comparison) {
+        println!(
+            "  compared two-variable deg 4 {:.3}°, deg 3 {:.3}°, one-variable {:.3}°",
+            c.two_variable, c.two_variable_degree3, c.one_variable
+        );
+    }
+    Ok(())
+}
+
+/// `calib export`: one version's document, to a file or stdout.
+async fn export(cal: &mut CalClient, a: ExportArgs) -> Result<(), ClientError> {
+    stored_version(a.version, "export")?;
+    let doc = cal.export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner().document_json;
+    match a.out {
+        Some(p) => {
+            std::fs::write(&p, doc).map_err(|e| ClientError::Local(format!("writing {}: {e}", p.display())))?;
+            println!("wrote {}", p.display());
+        }
+        None => println!("{doc}"),
+    }
+    Ok(())
+}
+
+/// `calib fit`: a calibration fitted on recorded runs.
+async fn fit(cal: &mut CalClient, a: FitArgs) -> Result<(), ClientError> {
+    let r = cal
+        .fit_calibration(pb::FitCalibrationRequest {
+            joint: a.joint,
+            run_ids: a.runs,
+            holdout_run_ids: a.holdout,
+            holdout_fraction: 0.0,
+            activate: a.activate,
+            force: a.force,
+        })
+        .await?
+        .into_inner();
+    let (i, rep) = (r.info.unwrap_or_default(), r.report.unwrap_or_default());
+    if a.json {
+        println!("{}", json!({"info": info_json(&i), "report": report_json(&rep)}));
+    } else {
+        println!("stored as version {}{}", i.version, if i.active { ", active" } else { "" });
+        print_report(&rep);
+    }
+    Ok(())
+}
+
+/// `calib plot`: a version's fit against its data.
+async fn plot(c: &bellows_client::Client, cal: &mut CalClient, a: PlotArgs) -> Result<(), ClientError> {
+    stored_version(a.version, "plot")?;
+    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?.into_inner();
+    let doc: CalibrationDocument = serde_json::from_str(&r.document_json).map_err(|e| ClientError::Other {
+        code: tonic::Code::Internal,
+        message: format!("the server sent a document this client cannot read: {e}"),
+    })?;
+    let (calibration, order) = doc.validate().map_err(|e| ClientError::InvalidArgument(e.to_string()))?;
+    let runs: Vec<i64> =
+        if doc.provenance.holdout_runs.is_empty() { doc.provenance.source_runs.clone() } else { doc.provenance.holdout_runs.clone() };
+    if runs.is_empty() {
+        return Err(ClientError::InvalidArgument(format!("version {} names no runs to plot against", a.version)));
+    }
+    let ranges: Vec<(Option<prost_types::Timestamp>, Option<prost_types::Timestamp>)> = if doc.provenance.holdout_time_ranges_us.is_empty()
+    {
+        vec![(None, None)]
+    } else {
+        doc.provenance.holdout_time_ranges_us.iter().map(|[a, b]| (Some(ts(*a)), Some(ts(*b)))).collect()
+    };
+    let mut samples = Vec::new();
+    let mut rr = c.runs();
+    for run in runs {
+        for (from, to) in &ranges {
+            let mut s = rr
+                .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true })
+                .await?
+                .into_inner();
+            while let Some(b) = s.message().await? {
+                samples.extend(b.samples.into_iter().filter(|s| s.imu_quaternion.len() == 4 && s.inductance_h.len() == 4));
+            }
+        }
+    }
+    crate::plot::draw_calibration(&a.out, &doc, &calibration, order, &samples)?;
+    println!("wrote {} ({} verification samples)", a.out.display(), samples.len());
     Ok(())
 }
 

@@ -210,6 +210,11 @@ fn parse_time(s: &str) -> Result<prost_types::Timestamp, ClientError> {
         .map_err(|e| ClientError::InvalidArgument(format!("time {s:?}: {e} (use RFC 3339 or µs since 1970)")))
 }
 
+/// RunService with the connection's token, as `Client::runs` gives it.
+type Runs = bellows_proto::v1::run_service_client::RunServiceClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
+>;
+
 pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
     let c = s.connect().await?;
     let mut runs = c.runs();
@@ -229,184 +234,205 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
                 r.run_id, r.sample_count, r.samples_lost, r.writer_lost
             );
         }
-        RunsCommand::List(a) => {
-            let state = match a.state.as_deref() {
-                None => pb::RunState::Unspecified,
-                Some(s) => pb::RunState::from_str_name(&format!("RUN_STATE_{}", s.to_uppercase()))
-                    .ok_or_else(|| ClientError::InvalidArgument(format!("--state {s:?}: use running, completed, interrupted or failed")))?,
-            };
-            let mut all = Vec::new();
-            let mut token = String::new();
-            loop {
-                let req = pb::ListRunsRequest {
-                    joint: a.joint.clone().unwrap_or_default(),
-                    label: a.label.clone().unwrap_or_default(),
-                    state: state as i32,
-                    page_size: 200,
-                    page_token: token.clone(),
-                    ..Default::default()
-                };
-                let r = runs.list_runs(req).await?.into_inner();
-                all.extend(r.runs);
-                if r.next_page_token.is_empty() {
-                    break;
-                }
-                token = r.next_page_token;
-            }
-            if a.json {
-                println!("{}", serde_json::Value::Array(all.iter().map(listed_json).collect()));
-            } else {
-                println!(
-                    "{:>6} {:<10} {:<20} {:<12} {:>9} {:>10} {:>8} {:>9}",
-                    "run", "joint", "label", "state", "samples", "duration", "vs IMU", "tracking"
-                );
-                // Columns stay aligned: long labels and joint names are cut with an ellipsis.
-                let fit = |s: &str, n: usize| {
-                    if s.chars().count() <= n { s.to_string() } else { format!("{}…", s.chars().take(n - 1).collect::<String>()) }
-                };
-                for r in &all {
-                    let j = run_json(r);
-                    // Blank where ListRuns has no kept summary (`runs show` computes it); "–" where there is none to have.
-                    let deg = |v: Option<f64>| match v {
-                        Some(d) => format!("{d:.2}°"),
-                        None if r.has_error_summary => "–".to_string(),
-                        None => String::new(),
-                    };
-                    println!(
-                        "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s {:>8} {:>9}",
-                        r.run_id,
-                        fit(&r.joint, 10),
-                        fit(&r.label, 20),
-                        j["state"].as_str().unwrap_or(""),
-                        r.sample_count,
-                        r.duration_s,
-                        deg(r.rms_imu_error_deg),
-                        deg(r.rms_tracking_error_deg),
-                    );
-                }
-            }
-        }
-        RunsCommand::Show { run, json } => {
-            let resp = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
-            let r = resp.run.unwrap_or_default();
-            let mut j = run_json(&r);
-            let events: Vec<_> = resp
-                .events
-                .iter()
-                .map(|e| json!({"time_us": e.time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000), "kind": e.kind, "detail": e.detail}))
-                .collect();
-            if json {
-                j["events"] = serde_json::Value::Array(events);
-                println!("{j}");
-            } else {
-                print_run(&r, &j, &resp.events);
-            }
-        }
-        RunsCommand::Read { run, from, to, every, json } => {
-            let req = pb::ReadRunRequest {
-                run_id: run,
-                from_time: from.as_deref().map(parse_time).transpose()?,
-                to_time: to.as_deref().map(parse_time).transpose()?,
-                every,
-                omit_raw: false,
-            };
-            let mut stream = runs.read_run(req).await?.into_inner();
-            if json {
-                // The export's columns, one JSON object per line.
-                let mut e = bellows_client::export::Exporter::new(
-                    bellows_client::export::Format::Jsonl,
-                    std::io::BufWriter::new(std::io::stdout()),
-                )?;
-                while let Some(batch) = stream.message().await? {
-                    for s in &batch.samples {
-                        e.push(s)?;
-                    }
-                }
-                e.finish()?;
-                return Ok(());
-            }
-            println!("{:>8} {:>18}  {:>9} {:>9} {:>9} {:>9}", "sequence", "acquired (µs)", "u_a (°)", "v_a (°)", "u_b (°)", "v_b (°)");
-            while let Some(batch) = stream.message().await? {
-                for s in batch.samples {
-                    println!(
-                        "{:>8} {:>18}  {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
-                        s.sequence,
-                        s.acquired_time_us,
-                        s.distal_u_rad.to_degrees(),
-                        s.distal_v_rad.to_degrees(),
-                        s.proximal_u_rad.to_degrees(),
-                        s.proximal_v_rad.to_degrees()
-                    );
-                }
-            }
-        }
-        RunsCommand::Export { run, format, out } => {
-            use bellows_client::export::{Exporter, Format};
-            let format = match format {
-                ExportFormat::Csv => Format::Csv,
-                ExportFormat::Jsonl => Format::Jsonl,
-                ExportFormat::Parquet => Format::Parquet,
-            };
-            let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
-            let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
-            let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
-            while let Some(batch) = stream.message().await? {
-                for s in &batch.samples {
-                    e.push(s)?;
-                }
-            }
-            let n = e.finish()?;
-            println!("{n} samples written to {}", out.display());
-        }
-        RunsCommand::Plot { run, out } => {
-            let got = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
-            let r = got.run.unwrap_or_default();
-            let every = crate::plot::every_for(r.sample_count);
-            let mut stream =
-                runs.read_run(pb::ReadRunRequest { run_id: run, every, omit_raw: true, ..Default::default() }).await?.into_inner();
-            let mut samples = Vec::new();
-            while let Some(batch) = stream.message().await? {
-                samples.extend(batch.samples);
-            }
-            crate::plot::draw(&out, &r, &samples, &got.events)?;
-            println!("{} samples of run {run} plotted to {}", samples.len(), out.display());
-        }
-        RunsCommand::Reestimate { run, calibration, json } => {
-            let r = runs.re_estimate(pb::ReEstimateRequest { run_id: run, calibration_version: calibration }).await?.into_inner();
-            if json {
-                println!(
-                    "{}",
-                    serde_json::json!({
-                        "run_id": r.run_id, "calibration_version": r.calibration_version,
-                        "recorded_calibrations": r.recorded_calibrations, "samples": r.samples,
-                        "rms_difference_deg": r.rms_difference_deg, "rms_bend_difference_rad": r.rms_bend_difference_rad,
-                        "rms_tip_difference_m": r.rms_tip_difference_m, "imu_samples": r.imu_samples,
-                        "recorded_rms_imu_error_deg": r.recorded_rms_imu_error_deg,
-                        "reestimated_rms_imu_error_deg": r.reestimated_rms_imu_error_deg,
-                        "outside_range_samples": r.outside_range_samples,
-                    })
-                );
-            } else {
-                println!(
-                    "run {} re-estimated under calibration {} (recorded under {:?})",
-                    r.run_id,
-                    bellows_client::calibration_label(r.calibration_version),
-                    r.recorded_calibrations.iter().map(|&v| bellows_client::calibration_label(v)).collect::<Vec<_>>()
-                );
-                println!("  samples                 {} ({} outside the calibrated range)", r.samples, r.outside_range_samples);
-                println!("  RMS orientation change  {:.3}°", r.rms_difference_deg);
-                println!("  RMS tip position change {:.2} mm", r.rms_tip_difference_m * 1e3);
-                let b: Vec<String> = r.rms_bend_difference_rad.iter().map(|x| format!("{:.3}°", x.to_degrees())).collect();
-                println!("  RMS bend change         distal u/v, proximal u/v: {}", b.join(", "));
-                match (r.recorded_rms_imu_error_deg, r.reestimated_rms_imu_error_deg) {
-                    (Some(a), Some(b)) => println!("  vs IMU ({} samples)     recorded {a:.3}°, re-estimated {b:.3}°", r.imu_samples),
-                    _ => println!("  no IMU readings in the run"),
-                }
-            }
-        }
+        RunsCommand::List(a) => list(&mut runs, a).await?,
+        RunsCommand::Show { run, json } => show(&mut runs, run, json).await?,
+        RunsCommand::Read { run, from, to, every, json } => read(&mut runs, run, from, to, every, json).await?,
+        RunsCommand::Export { run, format, out } => export(&mut runs, run, format, out).await?,
+        RunsCommand::Plot { run, out } => plot(&mut runs, run, out).await?,
+        RunsCommand::Reestimate { run, calibration, json } => reestimate(&mut runs, run, calibration, json).await?,
         RunsCommand::Delete { run, force } => {
             runs.delete_run(pb::DeleteRunRequest { run_id: run, force }).await?;
             println!("run {run} deleted");
+        }
+    }
+    Ok(())
+}
+
+/// `runs list`: every page of ListRuns, as a table or JSON.
+async fn list(runs: &mut Runs, a: ListArgs) -> Result<(), ClientError> {
+    let state = match a.state.as_deref() {
+        None => pb::RunState::Unspecified,
+        Some(s) => pb::RunState::from_str_name(&format!("RUN_STATE_{}", s.to_uppercase()))
+            .ok_or_else(|| ClientError::InvalidArgument(format!("--state {s:?}: use running, completed, interrupted or failed")))?,
+    };
+    let mut all = Vec::new();
+    let mut token = String::new();
+    loop {
+        let req = pb::ListRunsRequest {
+            joint: a.joint.clone().unwrap_or_default(),
+            label: a.label.clone().unwrap_or_default(),
+            state: state as i32,
+            page_size: 200,
+            page_token: token.clone(),
+            ..Default::default()
+        };
+        let r = runs.list_runs(req).await?.into_inner();
+        all.extend(r.runs);
+        if r.next_page_token.is_empty() {
+            break;
+        }
+        token = r.next_page_token;
+    }
+    if a.json {
+        println!("{}", serde_json::Value::Array(all.iter().map(listed_json).collect()));
+    } else {
+        println!(
+            "{:>6} {:<10} {:<20} {:<12} {:>9} {:>10} {:>8} {:>9}",
+            "run", "joint", "label", "state", "samples", "duration", "vs IMU", "tracking"
+        );
+        // Columns stay aligned: long labels and joint names are cut with an ellipsis.
+        let fit = |s: &str, n: usize| {
+            if s.chars().count() <= n { s.to_string() } else { format!("{}…", s.chars().take(n - 1).collect::<String>()) }
+        };
+        for r in &all {
+            let j = run_json(r);
+            // Blank where ListRuns has no kept summary (`runs show` computes it); "–" where there is none to have.
+            let deg = |v: Option<f64>| match v {
+                Some(d) => format!("{d:.2}°"),
+                None if r.has_error_summary => "–".to_string(),
+                None => String::new(),
+            };
+            println!(
+                "{:>6} {:<10} {:<20} {:<12} {:>9} {:>9.1}s {:>8} {:>9}",
+                r.run_id,
+                fit(&r.joint, 10),
+                fit(&r.label, 20),
+                j["state"].as_str().unwrap_or(""),
+                r.sample_count,
+                r.duration_s,
+                deg(r.rms_imu_error_deg),
+                deg(r.rms_tracking_error_deg),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `runs show`: one run, its summaries and events.
+async fn show(runs: &mut Runs, run: i64, json: bool) -> Result<(), ClientError> {
+    let resp = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
+    let r = resp.run.unwrap_or_default();
+    let mut j = run_json(&r);
+    let events: Vec<_> = resp
+        .events
+        .iter()
+        .map(|e| json!({"time_us": e.time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000), "kind": e.kind, "detail": e.detail}))
+        .collect();
+    if json {
+        j["events"] = serde_json::Value::Array(events);
+        println!("{j}");
+    } else {
+        print_run(&r, &j, &resp.events);
+    }
+    Ok(())
+}
+
+/// `runs read`: the samples as a table, or as the export's JSON lines.
+async fn read(runs: &mut Runs, run: i64, from: Option<String>, to: Option<String>, every: u32, json: bool) -> Result<(), ClientError> {
+    let req = pb::ReadRunRequest {
+        run_id: run,
+        from_time: from.as_deref().map(parse_time).transpose()?,
+        to_time: to.as_deref().map(parse_time).transpose()?,
+        every,
+        omit_raw: false,
+    };
+    let mut stream = runs.read_run(req).await?.into_inner();
+    if json {
+        // The export's columns, one JSON object per line.
+        let mut e =
+            bellows_client::export::Exporter::new(bellows_client::export::Format::Jsonl, std::io::BufWriter::new(std::io::stdout()))?;
+        while let Some(batch) = stream.message().await? {
+            for s in &batch.samples {
+                e.push(s)?;
+            }
+        }
+        e.finish()?;
+        return Ok(());
+    }
+    println!("{:>8} {:>18}  {:>9} {:>9} {:>9} {:>9}", "sequence", "acquired (µs)", "u_a (°)", "v_a (°)", "u_b (°)", "v_b (°)");
+    while let Some(batch) = stream.message().await? {
+        for s in batch.samples {
+            println!(
+                "{:>8} {:>18}  {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+                s.sequence,
+                s.acquired_time_us,
+                s.distal_u_rad.to_degrees(),
+                s.distal_v_rad.to_degrees(),
+                s.proximal_u_rad.to_degrees(),
+                s.proximal_v_rad.to_degrees()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `runs export`: every column to a file.
+async fn export(runs: &mut Runs, run: i64, format: ExportFormat, out: std::path::PathBuf) -> Result<(), ClientError> {
+    use bellows_client::export::{Exporter, Format};
+    let format = match format {
+        ExportFormat::Csv => Format::Csv,
+        ExportFormat::Jsonl => Format::Jsonl,
+        ExportFormat::Parquet => Format::Parquet,
+    };
+    let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
+    let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
+    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
+    while let Some(batch) = stream.message().await? {
+        for s in &batch.samples {
+            e.push(s)?;
+        }
+    }
+    let n = e.finish()?;
+    println!("{n} samples written to {}", out.display());
+    Ok(())
+}
+
+/// `runs plot`: the run over time, decimated to what a figure can show.
+async fn plot(runs: &mut Runs, run: i64, out: std::path::PathBuf) -> Result<(), ClientError> {
+    let got = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
+    let r = got.run.unwrap_or_default();
+    let every = crate::plot::every_for(r.sample_count);
+    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, every, omit_raw: true, ..Default::default() }).await?.into_inner();
+    let mut samples = Vec::new();
+    while let Some(batch) = stream.message().await? {
+        samples.extend(batch.samples);
+    }
+    crate::plot::draw(&out, &r, &samples, &got.events)?;
+    println!("{} samples of run {run} plotted to {}", samples.len(), out.display());
+    Ok(())
+}
+
+/// `runs reestimate`: the run under another calibration, against the one it was recorded under.
+async fn reestimate(runs: &mut Runs, run: i64, calibration: u32, json: bool) -> Result<(), ClientError> {
+    let r = runs.re_estimate(pb::ReEstimateRequest { run_id: run, calibration_version: calibration }).await?.into_inner();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "run_id": r.run_id, "calibration_version": r.calibration_version,
+                "recorded_calibrations": r.recorded_calibrations, "samples": r.samples,
+                "rms_difference_deg": r.rms_difference_deg, "rms_bend_difference_rad": r.rms_bend_difference_rad,
+                "rms_tip_difference_m": r.rms_tip_difference_m, "imu_samples": r.imu_samples,
+                "recorded_rms_imu_error_deg": r.recorded_rms_imu_error_deg,
+                "reestimated_rms_imu_error_deg": r.reestimated_rms_imu_error_deg,
+                "outside_range_samples": r.outside_range_samples,
+            })
+        );
+    } else {
+        println!(
+            "run {} re-estimated under calibration {} (recorded under {:?})",
+            r.run_id,
+            bellows_client::calibration_label(r.calibration_version),
+            r.recorded_calibrations.iter().map(|&v| bellows_client::calibration_label(v)).collect::<Vec<_>>()
+        );
+        println!("  samples                 {} ({} outside the calibrated range)", r.samples, r.outside_range_samples);
+        println!("  RMS orientation change  {:.3}°", r.rms_difference_deg);
+        println!("  RMS tip position change {:.2} mm", r.rms_tip_difference_m * 1e3);
+        let b: Vec<String> = r.rms_bend_difference_rad.iter().map(|x| format!("{:.3}°", x.to_degrees())).collect();
+        println!("  RMS bend change         distal u/v, proximal u/v: {}", b.join(", "));
+        match (r.recorded_rms_imu_error_deg, r.reestimated_rms_imu_error_deg) {
+            (Some(a), Some(b)) => println!("  vs IMU ({} samples)     recorded {a:.3}°, re-estimated {b:.3}°", r.imu_samples),
+            _ => println!("  no IMU readings in the run"),
         }
     }
     Ok(())
