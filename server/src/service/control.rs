@@ -338,6 +338,38 @@ struct Session {
 /// Why a session ended, with the words for the client.
 type End = (pb::SessionEndReason, String);
 
+/// What a session's loop carries from tick to tick.
+struct Loop {
+    ctrl: Controller,
+    start: Instant,
+    /// Since when the feedback has been faulted, if it is.
+    fault_since: Option<Instant>,
+    stats: Stats,
+    /// The command in flight, with the arrival time of the sample it answers.
+    pending: Option<(bellows_device::link::PendingOutputs, Option<Instant>)>,
+    last_summary: Instant,
+}
+
+/// Waits out the last part of a tick on the session's own thread (the async
+/// timer has wakened it `COARSE_MARGIN` early) and schedules the next, skipping
+/// the ticks already missed rather than bursting to catch up. Returns now and
+/// how late the tick is.
+fn tick_time(next: &mut Instant, period: Duration) -> (Instant, Duration) {
+    let wait = next.saturating_duration_since(Instant::now());
+    if !wait.is_zero() {
+        // This thread is the session's own: blocking it delays nothing else.
+        std::thread::sleep(wait);
+    }
+    let now = Instant::now();
+    let late = now.saturating_duration_since(*next);
+    *next += period;
+    if *next <= now {
+        let behind = now.saturating_duration_since(*next).as_nanos() / period.as_nanos().max(1) + 1;
+        *next += period * behind as u32;
+    }
+    (now, late)
+}
+
 impl Session {
     async fn event(&self, kind: &str, detail: &str) {
         self.writer.event(self.run_id, crate::store::now_us(), kind, detail).await;
@@ -353,13 +385,9 @@ impl Session {
         ctrl.start_from(self.joint.control.commanded().unwrap_or([cfg.p_base_pa; 4]));
         let period = Duration::from_secs_f64(cfg.period_s);
         let start = Instant::now();
+        let mut st = Loop { ctrl, start, fault_since: None, stats: Stats::default(), pending: None, last_summary: start };
         let mut next = start + period;
         let mut last_heard = Instant::now();
-        let mut fault_since: Option<Instant> = None;
-        let mut stats = Stats::default();
-        // The command in flight, with the arrival time of the sample it answers.
-        let mut pending: Option<(bellows_device::link::PendingOutputs, Option<Instant>)> = None;
-        let mut last_summary = Instant::now();
         let end: End = loop {
             tokio::select! {
                 biased;
@@ -370,167 +398,197 @@ impl Session {
                 msg = self.inbound.next() => match msg {
                     Some(Ok(m)) => {
                         last_heard = Instant::now();
-                        match m.command {
-                            Some(pb::control_request::Command::Setpoint(s)) => match setpoint(&s) {
-                                Ok(b) => {
-                                    self.target = Target::Fixed(b);
-                                    self.event("setpoint", &format!("({:.4}, {:.4}) rad", b.u_rad, b.v_rad)).await;
-                                }
-                                Err(e) => break (pb::SessionEndReason::InvalidRequest, e.to_string()),
-                            },
-                            Some(pb::control_request::Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now()) {
-                                Ok(target) => {
-                                    self.target = target;
-                                    self.event("setpoint", &format!("trajectory of {} points", t.points.len())).await;
-                                }
-                                Err(e) => break (pb::SessionEndReason::InvalidRequest, e.to_string()),
-                            },
-                            Some(pb::control_request::Command::Finish(_)) => break (pb::SessionEndReason::Finished, "finished by the client".into()),
-                            Some(pb::control_request::Command::Open(_)) => {
-                                break (pb::SessionEndReason::InvalidRequest, "this stream already has a session".into())
-                            }
-                            Some(pb::control_request::Command::Heartbeat(_)) | None => {}
+                        if let Some(end) = self.on_command(m.command).await {
+                            break end;
                         }
                     }
                     Some(Err(s)) => break (pb::SessionEndReason::ClientGone, format!("the client's stream broke: {}", s.message())),
                     None => break (pb::SessionEndReason::ClientGone, "the client closed its stream".into()),
                 },
                 _ = tokio::time::sleep_until(tokio::time::Instant::from_std(next.checked_sub(COARSE_MARGIN).unwrap_or(next))) => {
-                    let wait = next.saturating_duration_since(Instant::now());
-                    if !wait.is_zero() {
-                        // This thread is the session's own: blocking it delays nothing else.
-                        std::thread::sleep(wait);
-                    }
-                    let now = Instant::now();
-                    let late = now.saturating_duration_since(next);
-                    next += period;
-                    if next <= now {
-                        // Skip the ticks already missed rather than bursting to catch up.
-                        let behind = now.saturating_duration_since(next).as_nanos() / period.as_nanos().max(1) + 1;
-                        next += period * behind as u32;
-                    }
-                    let silent = now.saturating_duration_since(last_heard);
-                    if silent > self.settings.deadman {
-                        break (pb::SessionEndReason::Deadman, format!(
-                            "no message for {} ms (deadman {} ms)", silent.as_millis(), self.settings.deadman.as_millis()));
-                    }
-                    if !self.joint.connected() {
-                        break (pb::SessionEndReason::DeviceDisconnected, "the device disconnected".into());
-                    }
-                    let mut flags = Vec::new();
-                    let fb = *self.joint.feedback.borrow();
-                    let estimate = match fb {
-                        None => None,
-                        Some(f) => {
-                            if now.saturating_duration_since(f.received) > self.settings.max_sample_age {
-                                flags.push(pb::ControlFlag::StaleSample);
-                            }
-                            match self.source {
-                                Source::Inductance => {
-                                    // An invalid pose is a sensor fault, whatever made it so.
-                                    if !f.valid {
-                                        flags.push(pb::ControlFlag::SensorError);
-                                    }
-                                    if f.estimate.is_some() && !f.in_range {
-                                        flags.push(pb::ControlFlag::OutsideCalibratedRange);
-                                    }
-                                    f.estimate
-                                }
-                                Source::Imu => f.imu,
-                            }
-                        }
-                    };
-                    if estimate.is_none() {
-                        flags.push(pb::ControlFlag::NoEstimate);
-                    }
-                    let faulted = !flags.is_empty();
-                    if faulted {
-                        let first = fault_since.is_none();
-                        let since = *fault_since.get_or_insert(now);
-                        if first {
-                            let names: Vec<&str> = flags.iter().map(|f| f.as_str_name()).collect();
-                            self.event("control_hold", &names.join(",")).await;
-                        }
-                        if now.saturating_duration_since(since) > self.settings.fault_hold {
-                            let names: Vec<&str> = flags.iter().map(|f| f.as_str_name()).collect();
-                            break (pb::SessionEndReason::SensorFault, format!(
-                                "sensor fault for more than {} ms: {}", self.settings.fault_hold.as_millis(), names.join(", ")));
-                        }
-                    } else {
-                        fault_since = None;
-                    }
-                    if late > period {
-                        stats.overruns += 1;
-                        flags.push(pb::ControlFlag::Overrun);
-                    }
-                    stats.jitter.record(late);
-                    let sp = self.target.at(now);
-                    let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
-                    let used = if faulted { nan } else { estimate.unwrap_or(nan) };
-                    let out = ctrl.step(now.saturating_duration_since(start).as_secs_f64(), sp, used);
-                    // Collect the previous command's acknowledgement without waiting for it.
-                    let mut latency = None;
-                    if let Some((p, received)) = pending.as_mut() {
-                        match p.try_take() {
-                            Some(Ok(w)) => {
-                                latency = received.map(|r| w.written.saturating_duration_since(r));
-                                pending = None;
-                            }
-                            Some(Err(e)) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
-                            None => {}
-                        }
-                    }
-                    if let Some(l) = latency {
-                        stats.latency.record(l);
-                    }
-                    if pending.is_none() {
-                        match self.joint.link.try_set_pressures_pa(out.pressures_pa) {
-                            Ok(p) => pending = Some((p, fb.filter(|_| !faulted).map(|f| f.received))),
-                            Err(e) => break (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}")),
-                        }
-                    } else {
-                        // The bridge has not yet acknowledged the last command: this
-                        // tick's pressures are superseded by the next tick's.
-                        stats.coalesced += 1;
-                    }
-                    self.joint.control.set_commanded(out.pressures_pa);
-                    self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
-                    if out.saturated.iter().any(|s| *s) {
-                        flags.push(pb::ControlFlag::Saturated);
-                    }
-                    stats.ticks += 1;
-                    let tick = pb::ControllerTick {
-                        tick: stats.ticks,
-                        time: Some(timestamp(std::time::SystemTime::now())),
-                        sample_sequence: fb.map_or(0, |f| f.sequence),
-                        setpoint: Some(pb::Setpoint { u_rad: sp.u_rad, v_rad: sp.v_rad }),
-                        estimate: Some(pb::Setpoint { u_rad: used.u_rad, v_rad: used.v_rad }),
-                        error_u_rad: out.error_rad[0],
-                        error_v_rad: out.error_rad[1],
-                        dp2_pa: out.dp2_pa,
-                        dp3_pa: out.dp3_pa,
-                        pressures_pa: out.pressures_pa.to_vec(),
-                        saturated_u: out.saturated[0],
-                        saturated_v: out.saturated[1],
-                        held: out.held,
-                        flags: flags.iter().map(|f| *f as i32).collect(),
-                        sample_to_command_us: latency.map_or(f64::NAN, |l| l.as_secs_f64() * 1e6),
-                        jitter_us: late.as_secs_f64() * 1e6,
-                        measured_pressure_pa: crate::convert::measured_pressures(&self.joint),
-                    };
-                    match self.tx.try_send(Ok(pb::ControlResponse { event: Some(pb::control_response::Event::Tick(tick)) })) {
-                        Ok(()) => {}
-                        Err(mpsc::error::TrySendError::Full(_)) => stats.dropped += 1,
-                        Err(mpsc::error::TrySendError::Closed(_)) => break (pb::SessionEndReason::ClientGone, "the client stopped listening".into()),
-                    }
-                    if last_summary.elapsed() >= Duration::from_secs(1) {
-                        last_summary = Instant::now();
-                        *self.joint.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(stats.summary());
+                    let (now, late) = tick_time(&mut next, period);
+                    if let Err(end) = self.tick(&mut st, now, late, last_heard).await {
+                        break end;
                     }
                 }
             }
         };
-        self.finish(end, stats).await
+        self.finish(end, st.stats).await
+    }
+
+    /// A message from the client: a new target, the end, or nothing (a
+    /// heartbeat). `Some` ends the session.
+    async fn on_command(&mut self, command: Option<pb::control_request::Command>) -> Option<End> {
+        use pb::control_request::Command;
+        match command {
+            Some(Command::Setpoint(s)) => match setpoint(&s) {
+                Ok(b) => {
+                    self.target = Target::Fixed(b);
+                    self.event("setpoint", &format!("({:.4}, {:.4}) rad", b.u_rad, b.v_rad)).await;
+                    None
+                }
+                Err(e) => Some((pb::SessionEndReason::InvalidRequest, e.to_string())),
+            },
+            Some(Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now()) {
+                Ok(target) => {
+                    self.target = target;
+                    self.event("setpoint", &format!("trajectory of {} points", t.points.len())).await;
+                    None
+                }
+                Err(e) => Some((pb::SessionEndReason::InvalidRequest, e.to_string())),
+            },
+            Some(Command::Finish(_)) => Some((pb::SessionEndReason::Finished, "finished by the client".into())),
+            Some(Command::Open(_)) => Some((pb::SessionEndReason::InvalidRequest, "this stream already has a session".into())),
+            Some(Command::Heartbeat(_)) | None => None,
+        }
+    }
+
+    /// One controller tick at `now`, `late` behind its schedule: the
+    /// deadman and the device, the feedback and its faults, the step, the
+    /// command to the regulators, the run log's record and the client's tick.
+    async fn tick(&mut self, st: &mut Loop, now: Instant, late: Duration, last_heard: Instant) -> Result<(), End> {
+        let silent = now.saturating_duration_since(last_heard);
+        if silent > self.settings.deadman {
+            return Err((
+                pb::SessionEndReason::Deadman,
+                format!("no message for {} ms (deadman {} ms)", silent.as_millis(), self.settings.deadman.as_millis()),
+            ));
+        }
+        if !self.joint.connected() {
+            return Err((pb::SessionEndReason::DeviceDisconnected, "the device disconnected".into()));
+        }
+        let fb = *self.joint.feedback.borrow();
+        let (estimate, mut flags) = self.judge(fb, now);
+        let faulted = !flags.is_empty();
+        self.hold_on_fault(st, now, &flags).await?;
+        let period = Duration::from_secs_f64(self.settings.law.period_s);
+        if late > period {
+            st.stats.overruns += 1;
+            flags.push(pb::ControlFlag::Overrun);
+        }
+        st.stats.jitter.record(late);
+        let sp = self.target.at(now);
+        let nan = Bend { u_rad: f64::NAN, v_rad: f64::NAN };
+        let used = if faulted { nan } else { estimate.unwrap_or(nan) };
+        let out = st.ctrl.step(now.saturating_duration_since(st.start).as_secs_f64(), sp, used);
+        let latency = self.command(st, out.pressures_pa, fb.filter(|_| !faulted).map(|f| f.received))?;
+        self.joint.control.set_commanded(out.pressures_pa);
+        self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
+        if out.saturated.iter().any(|s| *s) {
+            flags.push(pb::ControlFlag::Saturated);
+        }
+        st.stats.ticks += 1;
+        let tick = pb::ControllerTick {
+            tick: st.stats.ticks,
+            time: Some(timestamp(std::time::SystemTime::now())),
+            sample_sequence: fb.map_or(0, |f| f.sequence),
+            setpoint: Some(pb::Setpoint { u_rad: sp.u_rad, v_rad: sp.v_rad }),
+            estimate: Some(pb::Setpoint { u_rad: used.u_rad, v_rad: used.v_rad }),
+            error_u_rad: out.error_rad[0],
+            error_v_rad: out.error_rad[1],
+            dp2_pa: out.dp2_pa,
+            dp3_pa: out.dp3_pa,
+            pressures_pa: out.pressures_pa.to_vec(),
+            saturated_u: out.saturated[0],
+            saturated_v: out.saturated[1],
+            held: out.held,
+            flags: flags.iter().map(|f| *f as i32).collect(),
+            sample_to_command_us: latency.map_or(f64::NAN, |l| l.as_secs_f64() * 1e6),
+            jitter_us: late.as_secs_f64() * 1e6,
+            measured_pressure_pa: crate::convert::measured_pressures(&self.joint),
+        };
+        match self.tx.try_send(Ok(pb::ControlResponse { event: Some(pb::control_response::Event::Tick(tick)) })) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => st.stats.dropped += 1,
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                return Err((pb::SessionEndReason::ClientGone, "the client stopped listening".into()));
+            }
+        }
+        if st.last_summary.elapsed() >= Duration::from_secs(1) {
+            st.last_summary = Instant::now();
+            *self.joint.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(st.stats.summary());
+        }
+        Ok(())
+    }
+
+    /// The estimate the controller may use from `fb`, and what is wrong with
+    /// it: stale, an invalid pose, outside the calibrated range, none at all.
+    fn judge(&self, fb: Option<crate::control::Feedback>, now: Instant) -> (Option<Bend>, Vec<pb::ControlFlag>) {
+        let mut flags = Vec::new();
+        let estimate = fb.and_then(|f| {
+            if now.saturating_duration_since(f.received) > self.settings.max_sample_age {
+                flags.push(pb::ControlFlag::StaleSample);
+            }
+            match self.source {
+                Source::Inductance => {
+                    // An invalid pose is a sensor fault, whatever made it so.
+                    if !f.valid {
+                        flags.push(pb::ControlFlag::SensorError);
+                    }
+                    if f.estimate.is_some() && !f.in_range {
+                        flags.push(pb::ControlFlag::OutsideCalibratedRange);
+                    }
+                    f.estimate
+                }
+                Source::Imu => f.imu,
+            }
+        });
+        if estimate.is_none() {
+            flags.push(pb::ControlFlag::NoEstimate);
+        }
+        (estimate, flags)
+    }
+
+    /// The controller holds while `flags` say the feedback is faulted, and
+    /// the session ends once that has lasted longer than `fault_hold`.
+    async fn hold_on_fault(&self, st: &mut Loop, now: Instant, flags: &[pb::ControlFlag]) -> Result<(), End> {
+        if flags.is_empty() {
+            st.fault_since = None;
+            return Ok(());
+        }
+        let names = || flags.iter().map(|f| f.as_str_name()).collect::<Vec<&str>>().join(", ");
+        let first = st.fault_since.is_none();
+        let since = *st.fault_since.get_or_insert(now);
+        if first {
+            self.event("control_hold", &names().replace(", ", ",")).await;
+        }
+        if now.saturating_duration_since(since) > self.settings.fault_hold {
+            return Err((
+                pb::SessionEndReason::SensorFault,
+                format!("sensor fault for more than {} ms: {}", self.settings.fault_hold.as_millis(), names()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Collects the previous command's acknowledgement without waiting for
+    /// it (its latency from the sample it answered), and sends this tick's
+    /// pressures unless the last command is still in flight, in which case
+    /// the next tick's supersede them.
+    fn command(&self, st: &mut Loop, pressures_pa: [f64; 4], received: Option<Instant>) -> Result<Option<Duration>, End> {
+        let failed =
+            |e: bellows_device::error::DeviceError| (pb::SessionEndReason::CommandFailed, format!("regulator command failed: {e}"));
+        let mut latency = None;
+        if let Some((p, at)) = st.pending.as_mut() {
+            match p.try_take() {
+                Some(Ok(w)) => {
+                    latency = at.map(|r| w.written.saturating_duration_since(r));
+                    st.pending = None;
+                }
+                Some(Err(e)) => return Err(failed(e)),
+                None => {}
+            }
+        }
+        if let Some(l) = latency {
+            st.stats.latency.record(l);
+        }
+        if st.pending.is_none() {
+            let p = self.joint.link.try_set_pressures_pa(pressures_pa).map_err(failed)?;
+            st.pending = Some((p, received));
+        } else {
+            st.stats.coalesced += 1;
+        }
+        Ok(latency)
     }
 
     /// Safe state, lease released, run ended, client told.
