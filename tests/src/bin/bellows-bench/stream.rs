@@ -148,24 +148,7 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
             }
         });
     }
-    // TLS: a certificate for "localhost", made for this run, for bellowsd and the baseline alike.
-    let tls_files = tls.then(|| (dir.join("cert.pem"), dir.join("key.pem")));
-    let (opts, config, scheme) = if let Some((cert, key)) = &tls_files {
-        let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()])?;
-        std::fs::write(cert, certified.cert.pem())?;
-        std::fs::write(key, certified.signing_key.serialize_pem())?;
-        // JSON's string escapes are TOML's.
-        let toml_str = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy());
-        let config = format!("[tls]\ncert = {}\nkey = {}\n", toml_str(cert)?, toml_str(key)?);
-        let opts = bellows_client::ConnectOptions {
-            tls_ca_pem: Some(certified.cert.pem().into_bytes()),
-            tls_domain: Some("localhost".into()),
-            ..Default::default()
-        };
-        (opts, Some(config), "https")
-    } else {
-        (bellows_client::ConnectOptions::default(), None, "http")
-    };
+    let (tls_files, opts, config, scheme) = tls_setup(&dir, tls)?;
     let (server, port) = spawn_bellowsd(&bellowsd, server_threads, &dir, mock.link_path(), config.as_deref())?;
     // One thread by default: with the streams on one connection it has no
     // wake-ups to hand to another thread (measured at 64 subscribers: p99
@@ -180,27 +163,7 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     let sim = &mock;
     let report = rt.block_on(async move {
         let c = connect_when_up(&url, &opts).await;
-        // Stress mode converts at every poll; the link polls at twice the set rate.
-        let mut cfg = c
-            .joint_service()
-            .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
-            .await?
-            .into_inner()
-            .ldc_config
-            .context("config")?;
-        // The stress bridge forces one set per chip set period.
-        let dwell = 1.0 / rate / 4.0;
-        let rcount = ((dwell - 0.817e-6) * 40e6 - 4.0 - 16.0 * 16.0) / 16.0;
-        for ch in &mut cfg.channels {
-            ch.settlecount = 16;
-            ch.rcount = rcount.clamp(16.0, 65535.0) as u32;
-        }
-        c.joint_service().set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await?;
-        bellows_e2e::eventually(20, || {
-            let mut c = c.clone();
-            async move { c.get_pose("joint0").await.ok() }
-        })
-        .await;
+        configure_rate(&c, rate).await?;
         tokio::time::sleep(Duration::from_secs(1)).await;
         let settle_s = wait_at_rest(sim, Duration::from_secs(30)).await;
         // Pose sequence → bridge sample: the host numbers every sample of a
@@ -220,72 +183,14 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
         if offset_after != offset {
             bail!("the device reconnected during the run (sequence offset {offset} became {offset_after}); run again");
         }
-        // Latencies.
         let written = written.lock().map_err(|_| anyhow::anyhow!("poisoned"))?.clone();
-        // When the mock wrote the sample of pose `seq`.
-        let written_at = |seq: u64| u32::try_from(i64::try_from(seq).ok()? - offset).ok().and_then(|b| written.get(&b).copied());
-        // Microseconds from `a` to `b`, if `b` is not earlier.
-        let us = |a: SystemTime, b: SystemTime| b.duration_since(a).ok().map(|d| d.as_secs_f64() * 1e6);
-        let mut lat = Vec::new();
-        let mut dropped = 0u64;
-        let mut received = 0usize;
-        for sub in &results {
-            received += sub.len();
-            for w in sub.windows(2) {
-                dropped += w[1].0.saturating_sub(w[0].0 + 1);
-            }
-            for (seq, recv, missed, _) in sub {
-                dropped += missed;
-                if let Some(d) = written_at(*seq).and_then(|t| us(t, *recv)) {
-                    lat.push(d);
-                }
-            }
-        }
-        // From a pose's host time to its arrival: after the estimate (fan-out, gRPC), and the baseline's whole path.
-        let host_to_client =
-            |res: &[Vec<Received>]| -> Vec<f64> { res.iter().flatten().filter_map(|(_, recv, _, host)| us((*host)?, *recv)).collect() };
-        let after_estimate = host_to_client(&results);
-        // And before it (device, link, pipeline): the mock's write to the pose's host time (once per pose).
-        let to_estimate: Vec<f64> =
-            results.first().into_iter().flatten().filter_map(|(seq, _, _, host)| us(written_at(*seq)?, (*host)?)).collect();
+        let l = latencies(&results, &written, offset);
         // The baseline, with the same client code, once bellowsd has gone
         // (so it does not share the cores with an idle pipeline; the mock's
         // thread goes on running, without a host to stream to).
         drop(server);
-        // Started only now: its 1 kHz producer would otherwise run beside bellowsd.
-        let mut baseline = Command::new(&me);
-        baseline.args([
-            "baseline-server",
-            "--listen",
-            "127.0.0.1:0",
-            "--rate",
-            &rate.to_string(),
-            "--threads",
-            &server_threads.to_string(),
-        ]);
-        if let Some((cert, key)) = &tls_files {
-            baseline.arg("--tls-cert").arg(cert).arg("--tls-key").arg(key);
-        }
-        let mut baseline = Reaped(baseline.stdout(Stdio::piped()).spawn().context("starting the baseline server")?);
-        let baseline_pid = baseline.0.id();
-        // The baseline binds port 0 itself and says which it got: no port is
-        // picked here and handed over, which another process could take first.
-        let base_addr = {
-            use std::io::BufRead;
-            let out = baseline.0.stdout.take().context("the baseline's stdout")?;
-            let mut line = String::new();
-            std::io::BufReader::new(out).read_line(&mut line)?;
-            line.trim().strip_prefix("listening ").context("the baseline said where it listens")?.to_string()
-        };
-        let burl = format!("{scheme}://{base_addr}");
-        connect_when_up(&burl, &opts).await;
-        // As long as bellowsd's run, so that the tails are of as many samples.
-        let buntil = Instant::now() + Duration::from_secs_f64(seconds);
-        let bcpu0 = cpu_seconds(baseline_pid)?;
-        let bw0 = Instant::now();
-        let bres = subscribe_all(&burl, &opts, subscribers, connections, buntil).await?;
-        let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
-        let latency_samples = lat.len();
+        let (bres, baseline_cpu) = baseline(&me, b, tls_files.as_ref(), scheme, &opts).await?;
+        let latency_samples = l.client.len();
         let report = json!({
             "subscribers": subscribers,
             "server_threads": server_threads,
@@ -293,10 +198,10 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
             "connections": connections,
             "tls": tls,
             "cpus": cpus,
-            "rate_hz": received as f64 / subscribers as f64 / wall,
-            "dropped": dropped,
+            "rate_hz": l.received as f64 / subscribers as f64 / wall,
+            "dropped": l.dropped,
             "server_cpu_percent": cpu / wall * 100.0,
-            "server_cpu_us_per_sample": cpu / (received as f64 / subscribers as f64) * 1e6,
+            "server_cpu_us_per_sample": cpu / (l.received as f64 / subscribers as f64) * 1e6,
             "baseline_server_cpu_percent": baseline_cpu,
             "latency_samples": latency_samples,
             "settle_s": settle_s,
@@ -304,16 +209,156 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
         anyhow::Ok(with_fields(
             report,
             [
-                tail_fields("", lat),
+                tail_fields("", l.client),
                 tail_fields("baseline_", host_to_client(&bres)),
-                tail_fields("sample_to_estimate_", to_estimate),
-                tail_fields("estimate_to_client_", after_estimate),
+                tail_fields("sample_to_estimate_", l.to_estimate),
+                tail_fields("estimate_to_client_", l.after_estimate),
             ],
         ))
     })?;
     drop(mock);
     let _ = std::fs::remove_dir_all(&dir);
     print_report(&report, json_out)
+}
+
+/// With `tls`, a certificate for "localhost" made for this run, for bellowsd
+/// and the baseline alike: the files, the client's options, bellowsd's
+/// `[tls]` configuration and the URL scheme.
+#[allow(clippy::type_complexity)]
+fn tls_setup(
+    dir: &std::path::Path,
+    tls: bool,
+) -> Result<(Option<(std::path::PathBuf, std::path::PathBuf)>, bellows_client::ConnectOptions, Option<String>, &'static str)> {
+    let tls_files = tls.then(|| (dir.join("cert.pem"), dir.join("key.pem")));
+    let (opts, config, scheme) = if let Some((cert, key)) = &tls_files {
+        let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()])?;
+        std::fs::write(cert, certified.cert.pem())?;
+        std::fs::write(key, certified.signing_key.serialize_pem())?;
+        // JSON's string escapes are TOML's.
+        let toml_str = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy());
+        let config = format!("[tls]\ncert = {}\nkey = {}\n", toml_str(cert)?, toml_str(key)?);
+        let opts = bellows_client::ConnectOptions {
+            tls_ca_pem: Some(certified.cert.pem().into_bytes()),
+            tls_domain: Some("localhost".into()),
+            ..Default::default()
+        };
+        (opts, Some(config), "https")
+    } else {
+        (bellows_client::ConnectOptions::default(), None, "http")
+    };
+    Ok((tls_files, opts, config, scheme))
+}
+
+/// Sets the chip's RCOUNT so that the stress bridge, which forces one set
+/// per set period, streams at `rate`.
+async fn configure_rate(c: &Client, rate: f64) -> Result<()> {
+    // Stress mode converts at every poll; the link polls at twice the set rate.
+    let mut cfg = c
+        .joint_service()
+        .get_device_config(pb::GetDeviceConfigRequest { joint: "joint0".into() })
+        .await?
+        .into_inner()
+        .ldc_config
+        .context("config")?;
+    // The stress bridge forces one set per chip set period.
+    let dwell = 1.0 / rate / 4.0;
+    let rcount = ((dwell - 0.817e-6) * 40e6 - 4.0 - 16.0 * 16.0) / 16.0;
+    for ch in &mut cfg.channels {
+        ch.settlecount = 16;
+        ch.rcount = rcount.clamp(16.0, 65535.0) as u32;
+    }
+    c.joint_service().set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg) }).await?;
+    bellows_e2e::eventually(20, || {
+        let mut c = c.clone();
+        async move { c.get_pose("joint0").await.ok() }
+    })
+    .await;
+    Ok(())
+}
+
+/// What the subscribers received, against when the mock wrote each sample.
+struct Latencies {
+    /// Mock write to client receipt, µs, every pose of every subscriber.
+    client: Vec<f64>,
+    /// Mock write to the pose's host time (the device path), once per pose.
+    to_estimate: Vec<f64>,
+    /// The pose's host time to client receipt (the fan-out), µs.
+    after_estimate: Vec<f64>,
+    /// Poses missing from a subscriber's sequence, or counted as missed.
+    dropped: u64,
+    /// Poses received in all.
+    received: usize,
+}
+
+/// The latencies of `results`: `written` holds when the mock wrote each
+/// bridge sample, and a pose's sequence minus `offset` is its bridge sample.
+fn latencies(results: &[Vec<Received>], written: &HashMap<u32, SystemTime>, offset: i64) -> Latencies {
+    // When the mock wrote the sample of pose `seq`.
+    let written_at = |seq: u64| u32::try_from(i64::try_from(seq).ok()? - offset).ok().and_then(|b| written.get(&b).copied());
+    // Microseconds from `a` to `b`, if `b` is not earlier.
+    let us = |a: SystemTime, b: SystemTime| b.duration_since(a).ok().map(|d| d.as_secs_f64() * 1e6);
+    let mut client = Vec::new();
+    let mut dropped = 0u64;
+    let mut received = 0usize;
+    for sub in results {
+        received += sub.len();
+        for w in sub.windows(2) {
+            dropped += w[1].0.saturating_sub(w[0].0 + 1);
+        }
+        for (seq, recv, missed, _) in sub {
+            dropped += missed;
+            if let Some(d) = written_at(*seq).and_then(|t| us(t, *recv)) {
+                client.push(d);
+            }
+        }
+    }
+    let after_estimate = host_to_client(results);
+    let to_estimate = results.first().into_iter().flatten().filter_map(|(seq, _, _, host)| us(written_at(*seq)?, (*host)?)).collect();
+    Latencies { client, to_estimate, after_estimate, dropped, received }
+}
+
+/// From a pose's host time to its arrival, µs: after the estimate (fan-out,
+/// gRPC) for bellowsd, the whole path for the baseline.
+fn host_to_client(res: &[Vec<Received>]) -> Vec<f64> {
+    res.iter().flatten().filter_map(|(_, recv, _, host)| recv.duration_since((*host)?).ok().map(|d| d.as_secs_f64() * 1e6)).collect()
+}
+
+/// The baseline server as its own process, measured with the same client
+/// code for as long as bellowsd was: what its subscribers received, and its CPU, percent.
+async fn baseline(
+    me: &std::path::Path,
+    b: &StreamBench<'_>,
+    tls_files: Option<&(std::path::PathBuf, std::path::PathBuf)>,
+    scheme: &str,
+    opts: &bellows_client::ConnectOptions,
+) -> Result<(Vec<Vec<Received>>, f64)> {
+    let StreamBench { subscribers, rate, seconds, server_threads, connections, .. } = *b;
+    // Started only now: its 1 kHz producer would otherwise run beside bellowsd.
+    let mut baseline = Command::new(me);
+    baseline.args(["baseline-server", "--listen", "127.0.0.1:0", "--rate", &rate.to_string(), "--threads", &server_threads.to_string()]);
+    if let Some((cert, key)) = tls_files {
+        baseline.arg("--tls-cert").arg(cert).arg("--tls-key").arg(key);
+    }
+    let mut baseline = Reaped(baseline.stdout(Stdio::piped()).spawn().context("starting the baseline server")?);
+    let baseline_pid = baseline.0.id();
+    // The baseline binds port 0 itself and says which it got: no port is
+    // picked here and handed over, which another process could take first.
+    let base_addr = {
+        use std::io::BufRead;
+        let out = baseline.0.stdout.take().context("the baseline's stdout")?;
+        let mut line = String::new();
+        std::io::BufReader::new(out).read_line(&mut line)?;
+        line.trim().strip_prefix("listening ").context("the baseline said where it listens")?.to_string()
+    };
+    let burl = format!("{scheme}://{base_addr}");
+    connect_when_up(&burl, opts).await;
+    // As long as bellowsd's run, so that the tails are of as many samples.
+    let buntil = Instant::now() + Duration::from_secs_f64(seconds);
+    let bcpu0 = cpu_seconds(baseline_pid)?;
+    let bw0 = Instant::now();
+    let bres = subscribe_all(&burl, opts, subscribers, connections, buntil).await?;
+    let baseline_cpu = (cpu_seconds(baseline_pid)? - bcpu0) / bw0.elapsed().as_secs_f64() * 100.0;
+    Ok((bres, baseline_cpu))
 }
 
 /// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
