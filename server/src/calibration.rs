@@ -37,14 +37,17 @@ pub fn parse_document(json: &str) -> Result<(CalibrationDocument, JointCalibrati
 /// Why a calibration cannot be used on `j`, if it cannot: the tank
 /// capacitances and geometry it was fitted with must be the joint's.
 pub fn incompatibility(doc: &CalibrationDocument, j: &JointRuntime) -> Option<String> {
-    for (i, (a, b)) in doc.tank_capacitance_f.iter().zip(&j.config.tank_capacitance_f).enumerate() {
+    for (i, (a, b)) in doc.tank_capacitance_f.iter().zip(&j.config().tank_capacitance_f).enumerate() {
         if (a - b).abs() > 1e-9 * b.abs() {
-            return Some(format!("tank_capacitance_f[{i}]: the calibration was fitted with {a:e} F, joint {} has {b:e} F", j.config.name));
+            return Some(format!(
+                "tank_capacitance_f[{i}]: the calibration was fitted with {a:e} F, joint {} has {b:e} F",
+                j.config().name
+            ));
         }
     }
-    let (a, b) = (serde_json::to_value(&doc.geometry).ok()?, serde_json::to_value(&j.config.geometry).ok()?);
+    let (a, b) = (serde_json::to_value(&doc.geometry).ok()?, serde_json::to_value(&j.config().geometry).ok()?);
     first_difference("geometry", &a, &b)
-        .map(|(path, x, y)| format!("{path}: the calibration was fitted with {x}, joint {} has {y}", j.config.name))
+        .map(|(path, x, y)| format!("{path}: the calibration was fitted with {x}, joint {} has {y}", j.config().name))
 }
 
 fn first_difference(path: &str, a: &serde_json::Value, b: &serde_json::Value) -> Option<(String, String, String)> {
@@ -62,13 +65,13 @@ fn first_difference(path: &str, a: &serde_json::Value, b: &serde_json::Value) ->
 /// produce, and its output inside the joint's range over the whole input box
 /// (`bellows_model::plausibility`). The error names the field and the bound.
 pub fn plausibility(cal: &JointCalibration, order: [usize; 4], j: &JointRuntime) -> Result<(), ServerError> {
-    let ldc = j.link.ldc_config();
+    let ldc = j.link().ldc_config();
     let bounds = order.map(|ch| {
-        let c = j.config.tank_capacitance_f[ch.min(3)];
+        let c = j.config().tank_capacitance_f[ch.min(3)];
         bellows_model::plausibility::InductanceBounds::from_frequencies(ldc.min_sensor_hz, ldc.max_sensor_hz, c)
     });
     bellows_model::plausibility::check_calibration(cal, &bounds)
-        .map_err(|e| ServerError::InvalidArgument(format!("calibration is not plausible for joint {}: {e}", j.config.name)))
+        .map_err(|e| ServerError::InvalidArgument(format!("calibration is not plausible for joint {}: {e}", j.config().name)))
 }
 
 /// Stores `doc` as the next version of `j` by `author`, unless it is
@@ -86,20 +89,20 @@ pub async fn store_document(
     crate::limits::bytes("provenance.notes", &p.notes, crate::limits::NOTES_MAX_BYTES)?;
     crate::limits::chars("provenance.method", &p.method, crate::limits::LABEL_MAX_CHARS)?;
     crate::limits::chars("provenance.author", &p.author, crate::limits::LABEL_MAX_CHARS)?;
-    doc.joint = j.config.name.clone();
+    doc.joint = j.config().name.clone();
     if doc.provenance.author.is_empty() {
         doc.provenance.author = author.to_string();
     }
     let hash = content_hash(&doc);
     // The same content again is the same calibration: one version, however
     // often it is uploaded (934 copies were once stored in 1.3 s).
-    if let Some(existing) = store.calibration_by_hash(&j.config.name, &hash).await? {
-        info!(joint = %j.config.name, version = existing.version, by = author, "identical calibration uploaded again; keeping the stored version");
+    if let Some(existing) = store.calibration_by_hash(&j.config().name, &hash).await? {
+        info!(joint = %j.config().name, version = existing.version, by = author, "identical calibration uploaded again; keeping the stored version");
         return Ok(existing);
     }
     let method = doc.provenance.method.clone();
     let stored = store
-        .insert_calibration(&j.config.name, author, &method, &hash, |version, created| {
+        .insert_calibration(&j.config().name, author, &method, &hash, |version, created| {
             let mut d = doc.clone();
             d.version = version;
             d.created_at_us = created;
@@ -107,7 +110,7 @@ pub async fn store_document(
             serde_json::to_string_pretty(&d).unwrap_or_default()
         })
         .await?;
-    info!(joint = %j.config.name, version = stored.version, hash = %stored.content_hash, by = author, "calibration stored");
+    info!(joint = %j.config().name, version = stored.version, hash = %stored.content_hash, by = author, "calibration stored");
     Ok(stored)
 }
 
@@ -119,18 +122,18 @@ pub async fn store_document(
 /// fit may be sound and still describe another joint, or a joint that moved.
 pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str, force: bool) -> Result<ActiveCalibration, ServerError> {
     let active = if version == 0 {
-        j.model_default.clone()
+        j.model_default().clone()
     } else {
-        let stored = store.get_calibration(&j.config.name, version).await?;
+        let stored = store.get_calibration(&j.config().name, version).await?;
         let (doc, cal, order) = parse_document(&stored.document).map_err(|e| {
-            ServerError::FailedPrecondition(format!("stored calibration {version} of {} no longer validates: {e}", j.config.name))
+            ServerError::FailedPrecondition(format!("stored calibration {version} of {} no longer validates: {e}", j.config().name))
         })?;
         if let Some(why) = incompatibility(&doc, j) {
             return Err(ServerError::FailedPrecondition(format!("calibration {version} does not fit this joint: {why}")));
         }
         // Stored before these checks existed, or under another LDC1614 configuration.
         plausibility(&cal, order, j).map_err(|e| ServerError::FailedPrecondition(format!("calibration {version}: {e}")))?;
-        let limit = j.config.max_holdout_rmse_deg;
+        let limit = j.config().max_holdout_rmse_deg;
         if let Some(rmse) = doc.statistics.holdout_orientation_rmse_deg
             && rmse > limit
         {
@@ -138,47 +141,44 @@ pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str, f
                 return Err(ServerError::FailedPrecondition(format!(
                     "calibration {version} of {} verified at {rmse:.2}° RMSE on its holdout data, above this joint's limit of \
                      {limit}° (max_holdout_rmse_deg); activate it with force (`bellows calib activate {version} --force`) if you mean to",
-                    j.config.name
+                    j.config().name
                 )));
             }
-            warn!(joint = %j.config.name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
+            warn!(joint = %j.config().name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
         }
         ActiveCalibration { version, model_default: false, calibration: Arc::new(cal), channel_order: order }
     };
-    j.calibration.send_replace(active.clone());
-    store.record_activation(&j.config.name, version, by).await?;
-    let run = *j.recording.borrow();
+    j.set_calibration(active.clone());
+    store.record_activation(&j.config().name, version, by).await?;
+    let run = j.recording();
     if let Some(run) = run {
         store.add_run_calibration(run, active.version).await?;
     }
     j.record_event("calibration_activated", &format!("version {} by {by}", active.version)).await;
-    info!(joint = %j.config.name, version = %active.version, by, "calibration activated");
+    info!(joint = %j.config().name, version = %active.version, by, "calibration activated");
     Ok(active)
 }
 
 /// At start: the joint's last active calibration, if it still fits the joint.
 pub async fn restore(store: &Store, j: &JointRuntime) {
-    let Ok(history) = store.activations(&j.config.name).await else { return };
+    let Ok(history) = store.activations(&j.config().name).await else { return };
     let Some(&(version, _, _)) = history.first() else { return };
     if version == 0 {
         return;
     }
-    match store.get_calibration(&j.config.name, version).await.map_err(ServerError::from).and_then(|s| parse_document(&s.document)) {
+    match store.get_calibration(&j.config().name, version).await.map_err(ServerError::from).and_then(|s| parse_document(&s.document)) {
         Ok((doc, cal, order)) => match incompatibility(&doc, j).or_else(|| plausibility(&cal, order, j).err().map(|e| e.to_string())) {
             None => {
-                j.calibration.send_replace(ActiveCalibration {
-                    version,
-                    model_default: false,
-                    calibration: Arc::new(cal),
-                    channel_order: order,
-                });
-                info!(joint = %j.config.name, version, "calibration restored");
+                j.set_calibration(ActiveCalibration { version, model_default: false, calibration: Arc::new(cal), channel_order: order });
+                info!(joint = %j.config().name, version, "calibration restored");
             }
             Some(why) => {
-                warn!(joint = %j.config.name, version, %why, "the last active calibration no longer fits; using the model default")
+                warn!(joint = %j.config().name, version, %why, "the last active calibration no longer fits; using the model default")
             }
         },
-        Err(e) => warn!(joint = %j.config.name, version, error = %e, "the last active calibration cannot be read; using the model default"),
+        Err(e) => {
+            warn!(joint = %j.config().name, version, error = %e, "the last active calibration cannot be read; using the model default")
+        }
     }
 }
 
@@ -225,7 +225,7 @@ pub fn fit_document(
             holdout.len()
         )));
     }
-    let r = fit_and_verify(train, holdout, j.config.geometry.cable_length_m).map_err(|e| match e {
+    let r = fit_and_verify(train, holdout, j.config().geometry.cable_length_m).map_err(|e| match e {
         ModelError::Fit { polynomials, source } => ServerError::FailedPrecondition(format!("the fit failed ({polynomials}): {source}")),
         other => ServerError::from(other),
     })?;
@@ -238,7 +238,7 @@ pub fn fit_document(
         holdout_orientation_rmse_deg: Some(comparison.two_variable),
         comparison: Some(comparison),
     };
-    let doc = CalibrationDocument::new(&r.calibration, &j.config.geometry, j.config.tank_capacitance_f, provenance, statistics);
+    let doc = CalibrationDocument::new(&r.calibration, &j.config().geometry, j.config().tank_capacitance_f, provenance, statistics);
     let s = [fit_stats.distal_u, fit_stats.distal_v, fit_stats.proximal_u, fit_stats.proximal_v];
     let report = pb::FitReport {
         fit_samples: train.len() as u64,

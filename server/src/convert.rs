@@ -500,16 +500,16 @@ pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb
 
 /// A joint's state as the API reports it.
 pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
-    let state = j.link.state().borrow().clone();
+    let state = j.link().state().borrow().clone();
     let (device_state, reason, firmware) = device_state(&state);
-    let c = j.link.counters();
-    let cal = j.calibration.borrow().clone();
+    let c = j.link().counters();
+    let cal = j.calibration().clone();
     pb::Joint {
-        name: j.config.name.clone(),
+        name: j.config().name.clone(),
         device_state: device_state as i32,
         device_state_reason: reason,
         bridge_firmware: firmware,
-        ldc_config: Some(ldc_to_proto(&j.link.ldc_config())),
+        ldc_config: Some(ldc_to_proto(&j.link().ldc_config())),
         active_calibration: cal.version,
         calibration_is_model_default: cal.model_default,
         counters: Some(pb::JointCounters {
@@ -520,23 +520,23 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
             samples_lost: c.samples_lost,
             bridge_overflows: c.bridge_overflows,
             reconnects: c.reconnects,
-            subscriber_drops: j.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed),
+            subscriber_drops: j.subscriber_drops(),
             watchdog_trips: c.watchdog_trips,
             i2c_errors: c.i2c_errors,
             bus_recoveries: c.bus_recoveries,
         }),
-        device_path: match &j.config.device {
+        device_path: match &j.config().device {
             crate::config::DeviceSource::Serial(p) => p.display().to_string(),
-            crate::config::DeviceSource::Mock { .. } => j.mock.as_ref().map(|m| m.link_path().display().to_string()).unwrap_or_default(),
+            crate::config::DeviceSource::Mock { .. } => j.mock().as_ref().map(|m| m.link_path().display().to_string()).unwrap_or_default(),
         },
-        epoch: j.epoch,
-        last_sequence: j.last_sequence.load(std::sync::atomic::Ordering::Relaxed),
-        control_holder: j.control.holder().unwrap_or_default(),
-        control_timing: j.control.timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| timing_to_proto(&t)),
+        epoch: j.epoch(),
+        last_sequence: j.last_sequence(),
+        control_holder: j.control().holder().unwrap_or_default(),
+        control_timing: j.control().timing.lock().unwrap_or_else(|p| p.into_inner()).map(|t| timing_to_proto(&t)),
         commanded_pressure_pa: j
-            .link
+            .link()
             .acknowledged_counts()
-            .map(|c| (0..4).map(|ch| j.config.regulators.channels[ch].pressure_pa(c[ch])).collect())
+            .map(|c| (0..4).map(|ch| j.config().regulators.channels[ch].pressure_pa(c[ch])).collect())
             .unwrap_or_default(),
         measured_pressure_pa: measured_pressures(j),
     }
@@ -546,9 +546,9 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
 /// NaN for a channel with no monitor configured; empty when none has one or
 /// no status frame came on this connection.
 pub fn measured_pressures(j: &crate::joint::JointRuntime) -> Vec<f64> {
-    let channels = &j.config.regulators.channels;
+    let channels = &j.config().regulators.channels;
     if channels.iter().all(|c| c.monitor_full_scale_v.is_none()) {
         return Vec::new();
     }
-    j.link.monitor_counts().map(|m| (0..4).map(|ch| channels[ch].monitor_pa(m[ch]).unwrap_or(f64::NAN)).collect()).unwrap_or_default()
+    j.link().monitor_counts().map(|m| (0..4).map(|ch| channels[ch].monitor_pa(m[ch]).unwrap_or(f64::NAN)).collect()).unwrap_or_default()
 }

@@ -65,7 +65,7 @@ struct LeaseGuard<'a> {
 
 impl Drop for LeaseGuard<'_> {
     fn drop(&mut self) {
-        self.j.control.release(self.session);
+        self.j.control().release(self.session);
     }
 }
 
@@ -80,15 +80,15 @@ pub async fn calibrate(
     by: &str,
     timeout: Duration,
 ) -> Result<(DriveCalibration, Straightness), ServerError> {
-    let name = &j.config.name;
-    let lease = j.control.acquire(name, &format!("drive calibration by {by}"))?;
+    let name = &j.config().name;
+    let lease = j.control().acquire(name, &format!("drive calibration by {by}"))?;
     let _guard = LeaseGuard { j, session: lease.session };
-    j.link.set_pressures_pa([0.0; 4]).await?;
-    j.control.set_commanded([0.0; 4]);
+    j.link().set_pressures_pa([0.0; 4]).await?;
+    j.control().set_commanded([0.0; 4]);
     info!(joint = %name, "drive calibration: regulators vented, waiting for the joint to read straight");
     let straight = wait_straight(j, timeout, &lease.cancel).await?;
     let codes = tokio::select! {
-        r = j.link.calibrate_drive() => r?,
+        r = j.link().calibrate_drive() => r?,
         () = lease.cancel.cancelled() => return Err(ServerError::FailedPrecondition("drive calibration stopped".into())),
     };
     let d = record(codes, DriveMethod::Auto);
@@ -147,13 +147,13 @@ async fn wait_straight(
 ) -> Result<Straightness, ServerError> {
     let started = Instant::now();
     let deadline = started + timeout;
-    let mut latest = j.latest.clone();
+    let mut latest = j.latest();
     let mut last_seen = "no valid pose arrived".to_string();
     let mut window: std::collections::VecDeque<(Instant, [f64; 4])> = std::collections::VecDeque::new();
     loop {
         let pose = latest.borrow_and_update().as_ref().map(|p| p.pose().clone());
-        let measured = !j.calibration.borrow().model_default;
-        let imu = j.feedback.borrow().as_ref().and_then(|f| f.imu);
+        let measured = !j.calibration().model_default;
+        let imu = j.feedback().as_ref().and_then(|f| f.imu);
         if let Some(p) = pose.filter(|p| p.quality.as_ref().is_some_and(|q| q.valid)) {
             let now = Instant::now();
             if measured {
@@ -195,14 +195,14 @@ async fn wait_straight(
             return Err(ServerError::FailedPrecondition(format!(
                 "joint {} did not read within {:.0}° of straight in {:.0} s with the regulators vented ({last_seen}); \
                  unload it, check the regulators, and try again",
-                j.config.name,
+                j.config().name,
                 STRAIGHT_TOLERANCE_RAD.to_degrees(),
                 timeout.as_secs_f64()
             )));
         }
         tokio::select! {
             r = latest.changed() => if r.is_err() {
-                return Err(ServerError::Unavailable(format!("joint {} stopped", j.config.name)));
+                return Err(ServerError::Unavailable(format!("joint {} stopped", j.config().name)));
             },
             () = tokio::time::sleep(left) => {}
             () = cancel.cancelled() => return Err(ServerError::FailedPrecondition("drive calibration stopped".into())),

@@ -99,37 +99,37 @@ impl PoseEvent {
 /// A joint being served.
 pub struct JointRuntime {
     /// Configuration.
-    pub config: JointConfig,
+    config: JointConfig,
     /// The device link.
-    pub link: Link,
+    link: Link,
     /// Poses (and gaps) as they are made.
-    pub events: broadcast::Sender<PoseEvent>,
+    events: broadcast::Sender<PoseEvent>,
     /// Raw samples with their sequence number, for StreamRaw.
-    pub raw: broadcast::Sender<(u64, LinkSample)>,
+    raw: broadcast::Sender<(u64, LinkSample)>,
     /// The latest pose.
-    pub latest: watch::Receiver<Option<Arc<SharedPose>>>,
+    latest: watch::Receiver<Option<Arc<SharedPose>>>,
     /// Recent events for resuming subscribers.
-    pub ring: Arc<Mutex<VecDeque<PoseEvent>>>,
+    ring: Arc<Mutex<VecDeque<PoseEvent>>>,
     /// The calibration in use (swapped without stopping the pipeline).
-    pub calibration: watch::Sender<ActiveCalibration>,
+    calibration: watch::Sender<ActiveCalibration>,
     /// Stream epoch of this server run.
-    pub epoch: u64,
+    epoch: u64,
     /// Poses not delivered to slow subscribers.
-    pub subscriber_drops: Arc<std::sync::atomic::AtomicU64>,
+    subscriber_drops: Arc<std::sync::atomic::AtomicU64>,
     /// Last sequence number assigned.
-    pub last_sequence: Arc<std::sync::atomic::AtomicU64>,
+    last_sequence: Arc<std::sync::atomic::AtomicU64>,
     /// The in-process mock, if this joint is simulated (kept alive here).
-    pub mock: Option<MockDevice>,
+    mock: Option<MockDevice>,
     /// The run being recorded, if any.
-    pub recording: watch::Sender<Option<i64>>,
+    recording: watch::Sender<Option<i64>>,
     /// The run writer, if the server has a store.
-    pub writer: Option<crate::store::writer::Writer>,
+    writer: Option<crate::store::writer::Writer>,
     /// Control: lease, settings, timing, what the run log records.
-    pub control: Arc<JointControl>,
+    control: Arc<JointControl>,
     /// The newest sample's estimate as the controller sees it.
-    pub feedback: watch::Receiver<Option<Feedback>>,
+    feedback: watch::Receiver<Option<Feedback>>,
     /// The calibration generated from the joint's model (version 0).
-    pub model_default: ActiveCalibration,
+    model_default: ActiveCalibration,
     /// The stored drive calibration in force, if one was ever made.
     drive_calibration: Mutex<Option<crate::store::DriveCalibration>>,
     /// The simulated joint's directory of pty links, removed at shutdown.
@@ -141,6 +141,110 @@ pub struct JointRuntime {
 const EVENT_BUFFER: usize = 4096;
 
 impl JointRuntime {
+    /// The joint's configuration, as loaded.
+    pub fn config(&self) -> &JointConfig {
+        &self.config
+    }
+
+    /// The joint's name.
+    pub fn name(&self) -> &str {
+        &self.config.name
+    }
+
+    /// The device link: its state, counters, configuration and commands.
+    pub fn link(&self) -> &Link {
+        &self.link
+    }
+
+    /// Poses (and gaps) from now on, as they are made.
+    pub fn subscribe(&self) -> broadcast::Receiver<PoseEvent> {
+        self.events.subscribe()
+    }
+
+    /// Raw samples from now on, with their sequence numbers (StreamRaw).
+    pub fn subscribe_raw(&self) -> broadcast::Receiver<(u64, LinkSample)> {
+        self.raw.subscribe()
+    }
+
+    /// The latest pose, watched.
+    pub fn latest(&self) -> watch::Receiver<Option<Arc<SharedPose>>> {
+        self.latest.clone()
+    }
+
+    /// The recent poses and gaps a resuming subscriber is served from.
+    pub fn ring(&self) -> std::sync::MutexGuard<'_, VecDeque<PoseEvent>> {
+        self.ring.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The calibration in use, watched; swapped with [`Self::set_calibration`].
+    pub fn calibration(&self) -> watch::Ref<'_, ActiveCalibration> {
+        self.calibration.borrow()
+    }
+
+    /// Swaps the calibration the pipeline estimates with, at its next sample.
+    pub fn set_calibration(&self, cal: ActiveCalibration) {
+        self.calibration.send_replace(cal);
+    }
+
+    /// The calibration generated from the joint's model (version 0).
+    pub fn model_default(&self) -> &ActiveCalibration {
+        &self.model_default
+    }
+
+    /// This server run's stream epoch.
+    pub fn epoch(&self) -> u64 {
+        self.epoch
+    }
+
+    /// Counts a pose a slow subscriber was not sent.
+    pub fn count_subscriber_drops(&self, n: u64) {
+        self.subscriber_drops.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// The counter a subscriber's forwarder adds the poses it dropped to.
+    pub fn subscriber_drop_counter(&self) -> Arc<std::sync::atomic::AtomicU64> {
+        Arc::clone(&self.subscriber_drops)
+    }
+
+    /// Poses not delivered to slow subscribers, so far.
+    pub fn subscriber_drops(&self) -> u64 {
+        self.subscriber_drops.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The last sequence number given to a pose.
+    pub fn last_sequence(&self) -> u64 {
+        self.last_sequence.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The in-process simulated joint, if this joint is one.
+    pub fn mock(&self) -> Option<&MockDevice> {
+        self.mock.as_ref()
+    }
+
+    /// The run being recorded, if any.
+    pub fn recording(&self) -> Option<i64> {
+        *self.recording.borrow()
+    }
+
+    /// Sets (or clears) the run being recorded; the pipeline writes to it from its next sample.
+    pub fn set_recording(&self, run: Option<i64>) {
+        self.recording.send_replace(run);
+    }
+
+    /// The run writer, if the server has a store.
+    pub fn writer(&self) -> Option<&crate::store::writer::Writer> {
+        self.writer.as_ref()
+    }
+
+    /// Control: the lease, the settings, the timing, what the run log records.
+    pub fn control(&self) -> &JointControl {
+        &self.control
+    }
+
+    /// The newest sample's estimate as the controller sees it.
+    pub fn feedback(&self) -> Option<Feedback> {
+        *self.feedback.borrow()
+    }
     /// Starts the joint's device link (and mock) and its pipeline. The chip
     /// gets the IDRIVE codes of `drive`, the joint's stored drive calibration,
     /// or without one the codes its coils' expected RP needs ([`crate::drive::expected`]).

@@ -247,7 +247,7 @@ fn spawn_health(
     }
     for (name, j) in joints.iter() {
         // Health follows the device: SERVING only while samples stream.
-        let mut state = j.link.state();
+        let mut state = j.link().state();
         let reporter = reporter.clone();
         let name = name.clone();
         let stop = shutdown.clone();
@@ -303,7 +303,7 @@ async fn wind_down(
     devices.cancel();
     let grace = config.shutdown_grace;
     for (name, j) in joints.iter() {
-        let mut state = j.link.state();
+        let mut state = j.link().state();
         if tokio::time::timeout(grace, state.wait_for(|s| matches!(s, LinkState::Stopped))).await.is_err() {
             warn!(joint = %name, "device did not stop in time; the bridge watchdog will make it safe");
         }

@@ -11,14 +11,14 @@ use crate::store::{RunState, Store};
 /// The joint's configuration as a run keeps it (JSON): what the run was recorded with.
 pub fn snapshot(j: &JointRuntime) -> String {
     serde_json::json!({
-        "name": j.config.name,
-        "device": format!("{:?}", j.config.device),
-        "baud": j.config.baud,
-        "geometry": j.config.geometry,
-        "tank_capacitance_f": j.config.tank_capacitance_f,
-        "ldc": j.link.ldc_config(),
-        "regulators": j.config.regulators,
-        "arm_length_m": j.config.arm_length_m,
+        "name": j.config().name,
+        "device": format!("{:?}", j.config().device),
+        "baud": j.config().baud,
+        "geometry": j.config().geometry,
+        "tank_capacitance_f": j.config().tank_capacitance_f,
+        "ldc": j.link().ldc_config(),
+        "regulators": j.config().regulators,
+        "arm_length_m": j.config().arm_length_m,
     })
     .to_string()
 }
@@ -27,24 +27,24 @@ pub fn snapshot(j: &JointRuntime) -> String {
 pub async fn start_recording(store: &Store, j: &JointRuntime, label: &str, notes: &str, who: &str) -> Result<i64, ServerError> {
     crate::limits::chars("the run label", label, crate::limits::LABEL_MAX_CHARS)?;
     crate::limits::bytes("the run notes", notes, crate::limits::NOTES_MAX_BYTES)?;
-    if let Some(active) = *j.recording.borrow() {
-        return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config.name)));
+    if let Some(active) = j.recording() {
+        return Err(ServerError::FailedPrecondition(format!("joint {} is already recording run {active}", j.config().name)));
     }
-    let cal = j.calibration.borrow().version;
-    let id = store.start_run(&j.config.name, label, notes, who, cal, &snapshot(j)).await?;
-    j.recording.send_replace(Some(id));
-    info!(run = id, joint = %j.config.name, by = %who, label, "run started");
+    let cal = j.calibration().version;
+    let id = store.start_run(&j.config().name, label, notes, who, cal, &snapshot(j)).await?;
+    j.set_recording(Some(id));
+    info!(run = id, joint = %j.config().name, by = %who, label, "run started");
     Ok(id)
 }
 
 /// Stops recording run `id` on `j`: no new samples, the recorded ones
 /// committed, the run ended in `state`.
 pub async fn stop_recording(store: &Store, writer: &Writer, j: &JointRuntime, id: i64, state: RunState) -> Result<(), ServerError> {
-    if *j.recording.borrow() == Some(id) {
-        j.recording.send_replace(None);
+    if j.recording() == Some(id) {
+        j.set_recording(None);
     }
     writer.flush().await?;
     store.end_run(id, state).await?;
-    info!(run = id, joint = %j.config.name, state = state.as_str(), "run ended");
+    info!(run = id, joint = %j.config().name, state = state.as_str(), "run ended");
     Ok(())
 }

@@ -43,8 +43,8 @@ impl CalibrationApi {
     }
 
     async fn info_of(&self, j: &JointRuntime, version: u32) -> Result<pb::CalibrationInfo, ServerError> {
-        let s = self.store.get_calibration(&j.config.name, version).await?;
-        Ok(info(&s, j.calibration.borrow().version == version))
+        let s = self.store.get_calibration(&j.config().name, version).await?;
+        Ok(info(&s, j.calibration().version == version))
     }
 
     async fn upload(&self, joint: &str, json: &str, who: &str, import: bool) -> Result<pb::CalibrationInfo, ServerError> {
@@ -58,11 +58,11 @@ impl CalibrationApi {
                 if doc.content_hash.is_empty() { "none".to_string() } else { crate::limits::clip(&doc.content_hash) }
             );
             doc.provenance.notes = if doc.provenance.notes.is_empty() { note } else { format!("{}; {note}", doc.provenance.notes) };
-        } else if !doc.joint.is_empty() && doc.joint != j.config.name {
+        } else if !doc.joint.is_empty() && doc.joint != j.config().name {
             return Err(ServerError::InvalidArgument(format!(
                 "the document is for joint {:?}, not {:?}; use ImportCalibration to bring a calibration from another joint",
                 crate::limits::clip(&doc.joint),
-                j.config.name
+                j.config().name
             )));
         }
         let stored = store_document(&self.store, j, doc, who).await?;
@@ -74,8 +74,8 @@ impl CalibrationApi {
 impl CalibrationService for CalibrationApi {
     async fn list_calibrations(&self, r: Request<pb::ListCalibrationsRequest>) -> Result<Response<pb::ListCalibrationsResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        let active = j.calibration.borrow().version;
-        let all = self.store.list_calibrations(&j.config.name).await.map_err(ServerError::from)?;
+        let active = j.calibration().version;
+        let all = self.store.list_calibrations(&j.config().name).await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ListCalibrationsResponse {
             calibrations: all.iter().map(|s| info(s, s.version == active)).collect(),
             active_version: active,
@@ -85,8 +85,8 @@ impl CalibrationService for CalibrationApi {
     async fn get_calibration(&self, r: Request<pb::GetCalibrationRequest>) -> Result<Response<pb::GetCalibrationResponse>, Status> {
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
-        let s = self.store.get_calibration(&j.config.name, req.version).await.map_err(ServerError::from)?;
-        let active = j.calibration.borrow().version == s.version;
+        let s = self.store.get_calibration(&j.config().name, req.version).await.map_err(ServerError::from)?;
+        let active = j.calibration().version == s.version;
         Ok(Response::new(pb::GetCalibrationResponse { info: Some(info(&s, active)), document_json: s.document }))
     }
 
@@ -121,16 +121,18 @@ impl CalibrationService for CalibrationApi {
     ) -> Result<Response<pb::RollbackCalibrationResponse>, Status> {
         let who = caller(&r);
         let j = self.joint(&r.get_ref().joint)?;
-        let current = j.calibration.borrow().version;
-        let history = self.store.activations(&j.config.name).await.map_err(ServerError::from)?;
+        let current = j.calibration().version;
+        let history = self.store.activations(&j.config().name).await.map_err(ServerError::from)?;
         // The newest activation of another version; before any, the model default.
         let previous = match history.iter().map(|(v, _, _)| *v).find(|v| *v != current) {
             Some(v) => v,
             None if current != 0 => 0,
             None => {
-                return Err(
-                    ServerError::FailedPrecondition(format!("joint {} has no earlier calibration to roll back to", j.config.name)).into()
-                );
+                return Err(ServerError::FailedPrecondition(format!(
+                    "joint {} has no earlier calibration to roll back to",
+                    j.config().name
+                ))
+                .into());
             }
         };
         activate(&self.store, j, previous, &who, false).await?;
@@ -143,7 +145,7 @@ impl CalibrationService for CalibrationApi {
     ) -> Result<Response<pb::ExportCalibrationResponse>, Status> {
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
-        let s = self.store.get_calibration(&j.config.name, req.version).await.map_err(ServerError::from)?;
+        let s = self.store.get_calibration(&j.config().name, req.version).await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ExportCalibrationResponse { document_json: s.document }))
     }
 
@@ -173,8 +175,8 @@ impl CalibrationService for CalibrationApi {
         let mut train = Vec::new();
         for &id in &req.run_ids {
             let run = self.store.get_run(id).await.map_err(ServerError::from)?;
-            if run.joint != j.config.name {
-                return Err(ServerError::InvalidArgument(format!("run {id} is of joint {}, not {}", run.joint, j.config.name)).into());
+            if run.joint != j.config().name {
+                return Err(ServerError::InvalidArgument(format!("run {id} is of joint {}, not {}", run.joint, j.config().name)).into());
             }
             train.extend(run_samples(&self.store, id, i64::MIN, i64::MAX).await?);
         }
@@ -225,7 +227,7 @@ impl CalibrationService for CalibrationApi {
         let who = caller(&r);
         let req = r.into_inner();
         let j = Arc::clone(self.joint(&req.joint)?);
-        let settings = j.control.settings();
+        let settings = j.control().settings();
         let length = duration(&req.duration, "duration", Duration::ZERO, (1.0, 3600.0))?;
         if length.is_zero() {
             return Err(ServerError::InvalidArgument("duration is required (1 s to 1 h)".into()).into());
@@ -240,7 +242,7 @@ impl CalibrationService for CalibrationApi {
             ))
             .into());
         }
-        if !req.payloads_kg.is_empty() && j.mock.is_none() {
+        if !req.payloads_kg.is_empty() && j.mock().is_none() {
             return Err(ServerError::FailedPrecondition(
                 "only a simulated joint can change its own payload; capture once per payload and fit from the runs".into(),
             )
@@ -250,21 +252,21 @@ impl CalibrationService for CalibrationApi {
             return Err(ServerError::InvalidArgument(format!("payload {p} kg must be 0 to 50 kg")).into());
         }
         if !j.connected() {
-            return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config.name)).into());
+            return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config().name)).into());
         }
-        if j.feedback.borrow().is_none_or(|f| f.imu.is_none()) {
+        if j.feedback().is_none_or(|f| f.imu.is_none()) {
             return Err(ServerError::FailedPrecondition(format!(
                 "joint {} has no IMU reading: the capture needs the IMU as ground truth",
-                j.config.name
+                j.config().name
             ))
             .into());
         }
-        let lease = j.control.acquire(&j.config.name, &format!("calibration capture by {who}"))?;
+        let lease = j.control().acquire(&j.config().name, &format!("calibration capture by {who}"))?;
         let run_id =
             match start_recording(&self.store, &j, "calibration capture", &format!("{} s per payload", length.as_secs_f64()), &who).await {
                 Ok(id) => id,
                 Err(e) => {
-                    j.control.release(lease.session);
+                    j.control().release(lease.session);
                     return Err(e.into());
                 }
             };
@@ -325,15 +327,15 @@ impl Capture {
         let outcome = self.drive().await;
         // Whatever happened: the joint to its safe state, the lease back, the run ended.
         let safe = [self.p_base; 4];
-        if let Err(e) = self.j.link.set_pressures_pa(safe).await {
-            warn!(joint = %self.j.config.name, error = %e, "could not command the safe state after the capture");
+        if let Err(e) = self.j.link().set_pressures_pa(safe).await {
+            warn!(joint = %self.j.config().name, error = %e, "could not command the safe state after the capture");
         } else {
-            self.j.control.set_commanded(safe);
+            self.j.control().set_commanded(safe);
         }
-        if let (Some(m), crate::config::DeviceSource::Mock { payload_kg }) = (&self.j.mock, &self.j.config.device) {
+        if let (Some(m), crate::config::DeviceSource::Mock { payload_kg }) = (&self.j.mock(), &self.j.config().device) {
             m.control(bellows_device::mock::Control::SetPayloadKg(*payload_kg));
         }
-        self.j.control.release(self.session);
+        self.j.control().release(self.session);
         let state = if outcome.is_ok() { RunState::Completed } else { RunState::Interrupted };
         if let Err(e) = stop_recording(&self.store, &self.writer, &self.j, self.run_id, state).await {
             warn!(run = self.run_id, error = %e, "could not end the capture's run");
@@ -350,7 +352,7 @@ impl Capture {
                     .await;
             }
             Err(e) => {
-                warn!(joint = %self.j.config.name, run = self.run_id, error = %e, "calibration capture failed");
+                warn!(joint = %self.j.config().name, run = self.run_id, error = %e, "calibration capture failed");
                 let _ = self.tx.send(Err(e.into())).await;
             }
         }
@@ -365,7 +367,7 @@ impl Capture {
         let started = std::time::Instant::now();
         let (mut train, mut verify) = (Vec::new(), Vec::new());
         for (k, payload) in payloads.iter().enumerate() {
-            if let (Some(p), Some(m)) = (payload, &self.j.mock) {
+            if let (Some(p), Some(m)) = (payload, &self.j.mock()) {
                 m.control(bellows_device::mock::Control::SetPayloadKg(*p));
             }
             self.command([0.0, 0.0]).await?;
@@ -406,8 +408,8 @@ impl Capture {
             return Err(ServerError::Unavailable("the device disconnected during the capture".into()));
         }
         let p = pressures_from_differences(self.p_base, dp);
-        self.j.link.set_pressures_pa(p).await?;
-        self.j.control.set_commanded(p);
+        self.j.link().set_pressures_pa(p).await?;
+        self.j.control().set_commanded(p);
         Ok(())
     }
 
@@ -457,7 +459,7 @@ impl Capture {
         if self.activate {
             activate(&self.store, &self.j, stored.version, &self.who, self.force).await?;
         }
-        info!(joint = %self.j.config.name, version = stored.version, rmse_deg = report.two_variable_rmse_deg, "calibration captured");
+        info!(joint = %self.j.config().name, version = stored.version, rmse_deg = report.two_variable_rmse_deg, "calibration captured");
         Ok(pb::CaptureResult { info: Some(info(&stored, self.activate)), report: Some(report), run_id: self.run_id })
     }
 }

@@ -125,7 +125,7 @@ impl ControlApi {
     /// state and ends its run.
     pub async fn stop_all(&self) {
         for j in self.joints.values() {
-            j.control.stop_session("server shutdown");
+            j.control().stop_session("server shutdown");
         }
         for j in self.joints.values() {
             wait_released(j, Duration::from_secs(2)).await;
@@ -135,7 +135,7 @@ impl ControlApi {
 
 /// Waits until `j`'s lease is free, at most `limit`.
 async fn wait_released(j: &JointRuntime, limit: Duration) {
-    j.control.released(limit).await;
+    j.control().released(limit).await;
 }
 
 #[tonic::async_trait]
@@ -160,20 +160,21 @@ impl ControlService for ControlApi {
             Err(_) => return Err(ServerError::InvalidArgument(format!("feedback {} is not a FeedbackSource", open.feedback)).into()),
         };
         if !j.connected() {
-            return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config.name)).into());
+            return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config().name)).into());
         }
         let target = match &open.setpoint {
             Some(s) => setpoint(s)?,
             // Bumpless: without a setpoint the joint holds where it is.
             None => {
-                let fb = *j.feedback.borrow();
-                fb.and_then(|f| if source == Source::Imu { f.imu } else { f.estimate })
-                    .ok_or_else(|| ServerError::Unavailable(format!("joint {} has no estimate to hold; give a setpoint", j.config.name)))?
+                let fb = j.feedback();
+                fb.and_then(|f| if source == Source::Imu { f.imu } else { f.estimate }).ok_or_else(|| {
+                    ServerError::Unavailable(format!("joint {} has no estimate to hold; give a setpoint", j.config().name))
+                })?
             }
         };
-        let settings = j.control.settings();
-        let lease = j.control.acquire(&j.config.name, &who)?;
-        let existing = *j.recording.borrow();
+        let settings = j.control().settings();
+        let lease = j.control().acquire(&j.config().name, &who)?;
+        let existing = j.recording();
         let (run_id, own_run) = match existing {
             Some(id) => (id, false),
             None => {
@@ -181,13 +182,13 @@ impl ControlService for ControlApi {
                 match start_recording(&self.store, &j, &label, &format!("feedback: {source:?}"), &who).await {
                     Ok(id) => (id, true),
                     Err(e) => {
-                        j.control.release(lease.session);
+                        j.control().release(lease.session);
                         return Err(e.into());
                     }
                 }
             }
         };
-        if let Some(w) = &j.writer {
+        if let Some(w) = j.writer() {
             let detail =
                 format!("session {} by {who}, feedback {source:?}, setpoint ({:.4}, {:.4}) rad", lease.session, target.u_rad, target.v_rad);
             w.event(run_id, crate::store::now_us(), "control_start", &detail).await;
@@ -195,7 +196,7 @@ impl ControlService for ControlApi {
         let (tx, rx) = mpsc::channel(TICK_BUFFER);
         let opened = pb::ControlResponse {
             event: Some(pb::control_response::Event::Opened(pb::SessionOpened {
-                joint: j.config.name.clone(),
+                joint: j.config().name.clone(),
                 run_id,
                 config: Some(convert::control_to_proto(&settings)),
                 feedback: match source {
@@ -205,7 +206,7 @@ impl ControlService for ControlApi {
             })),
         };
         let _ = tx.try_send(Ok(opened));
-        info!(joint = %j.config.name, by = %who, session = lease.session, run = run_id, "control session opened");
+        info!(joint = %j.config().name, by = %who, session = lease.session, run = run_id, "control session opened");
         let session = Session {
             joint: j,
             settings,
@@ -219,7 +220,7 @@ impl ControlService for ControlApi {
             writer: self.writer.clone(),
             target: Target::Fixed(target),
         };
-        let name = format!("control-{}", session.joint.config.name);
+        let name = format!("control-{}", session.joint.config().name);
         let session_no = session.lease.session;
         let joint = Arc::clone(&session.joint);
         // Each session has a thread of its own: its ticks wait for nothing else.
@@ -230,7 +231,7 @@ impl ControlService for ControlApi {
             }
         });
         if let Err(e) = spawned {
-            joint.control.release(session_no);
+            joint.control().release(session_no);
             return Err(ServerError::Io { context: "starting a control thread".into(), source: e }.into());
         }
         Ok(Response::new(ReceiverStream::new(rx)))
@@ -249,13 +250,13 @@ impl ControlService for ControlApi {
         if let Some(i) = p.iter().position(|v| !v.is_finite()) {
             return Err(ServerError::InvalidArgument(format!("pressures_pa[{i}] is not finite")).into());
         }
-        if let Some(holder) = j.control.holder() {
+        if let Some(holder) = j.control().holder() {
             return Err(
                 ServerError::FailedPrecondition(format!("joint {} is controlled by {holder}; Stop the session first", req.joint)).into()
             );
         }
         // Refused, not clamped: a command the joint will not follow must not look accepted.
-        let limit = j.control.settings().law.p_max_pa.min(j.config.pressure_limit_pa());
+        let limit = j.control().settings().law.p_max_pa.min(j.config().pressure_limit_pa());
         if let Some(i) = p.iter().position(|v| !(0.0..=limit).contains(v)) {
             return Err(ServerError::InvalidArgument(format!(
                 "P{} = {} Pa is outside 0 to {limit} Pa (the lower of P_max and the regulators' limit)",
@@ -265,8 +266,8 @@ impl ControlService for ControlApi {
             .into());
         }
         let clamped = p;
-        j.link.set_pressures_pa(clamped).await.map_err(ServerError::from)?;
-        j.control.set_commanded(clamped);
+        j.link().set_pressures_pa(clamped).await.map_err(ServerError::from)?;
+        j.control().set_commanded(clamped);
         j.record_event("set_pressures", &format!("{clamped:?} Pa by {who}")).await;
         Ok(Response::new(pb::SetPressuresResponse { pressures_pa: clamped.to_vec() }))
     }
@@ -275,18 +276,18 @@ impl ControlService for ControlApi {
     async fn stop(&self, r: Request<pb::StopRequest>) -> Result<Response<pb::StopResponse>, Status> {
         let who = caller(&r);
         let j = self.joint(&r.get_ref().joint)?;
-        let ended = j.control.stop_session(&who);
+        let ended = j.control().stop_session(&who);
         if ended {
             // The session applies the safe state itself; wait for it (a few loop periods).
             wait_released(j, Duration::from_secs(2)).await;
         }
-        let settings = j.control.settings();
-        let safe = settings.safe_pressures(j.control.commanded());
+        let settings = j.control().settings();
+        let safe = settings.safe_pressures(j.control().commanded());
         // Commanded again even after a session applied it: the answer is then
         // what the bridge acknowledges now, not what the session meant to set.
         let outcome = crate::control::apply_safe_state(j, safe).await;
         j.record_event("stop", &format!("safe state by {who}: {}", outcome.detail)).await;
-        info!(joint = %j.config.name, by = %who, session_ended = ended, acknowledged = outcome.acknowledged_pa.is_some(), "stop");
+        info!(joint = %j.config().name, by = %who, session_ended = ended, acknowledged = outcome.acknowledged_pa.is_some(), "stop");
         Ok(Response::new(pb::StopResponse {
             safe_pressures_pa: outcome.acknowledged_pa.map(|p| p.to_vec()).unwrap_or_default(),
             session_ended: ended,
@@ -300,7 +301,7 @@ impl ControlService for ControlApi {
         r: Request<pb::GetControllerConfigRequest>,
     ) -> Result<Response<pb::GetControllerConfigResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        Ok(Response::new(pb::GetControllerConfigResponse { config: Some(convert::control_to_proto(&j.control.settings())) }))
+        Ok(Response::new(pb::GetControllerConfigResponse { config: Some(convert::control_to_proto(&j.control().settings())) }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
@@ -312,10 +313,10 @@ impl ControlService for ControlApi {
         let req = r.into_inner();
         let j = self.joint(&req.joint)?;
         let p = req.config.ok_or_else(|| ServerError::InvalidArgument("config is missing".into()))?;
-        let s = convert::control_from_proto(&p, j.config.pressure_limit_pa())?;
-        *j.control.settings.lock().unwrap_or_else(|p| p.into_inner()) = s;
+        let s = convert::control_from_proto(&p, j.config().pressure_limit_pa())?;
+        *j.control().settings.lock().unwrap_or_else(|p| p.into_inner()) = s;
         j.record_event("config_change", &format!("controller by {who}: {}", serde_json::to_string(&s).unwrap_or_default())).await;
-        info!(joint = %j.config.name, by = %who, "controller configuration changed");
+        info!(joint = %j.config().name, by = %who, "controller configuration changed");
         Ok(Response::new(pb::SetControllerConfigResponse { config: Some(convert::control_to_proto(&s)) }))
     }
 }
@@ -382,7 +383,7 @@ impl Session {
             Err(e) => return self.finish((pb::SessionEndReason::InvalidRequest, format!("controller: {e}")), Stats::default()).await,
         };
         // Bumpless: the integrator starts from what the regulators were last told.
-        ctrl.start_from(self.joint.control.commanded().unwrap_or([cfg.p_base_pa; 4]));
+        ctrl.start_from(self.joint.control().commanded().unwrap_or([cfg.p_base_pa; 4]));
         let period = Duration::from_secs_f64(cfg.period_s);
         let start = Instant::now();
         let mut st = Loop { ctrl, start, fault_since: None, stats: Stats::default(), pending: None, last_summary: start };
@@ -457,7 +458,7 @@ impl Session {
         if !self.joint.connected() {
             return Err((pb::SessionEndReason::DeviceDisconnected, "the device disconnected".into()));
         }
-        let fb = *self.joint.feedback.borrow();
+        let fb = self.joint.feedback();
         let (estimate, mut flags) = self.judge(fb, now);
         let faulted = !flags.is_empty();
         self.hold_on_fault(st, now, &flags).await?;
@@ -472,8 +473,11 @@ impl Session {
         let used = if faulted { nan } else { estimate.unwrap_or(nan) };
         let out = st.ctrl.step(now.saturating_duration_since(st.start).as_secs_f64(), sp, used);
         let latency = self.command(st, out.pressures_pa, fb.filter(|_| !faulted).map(|f| f.received))?;
-        self.joint.control.set_commanded(out.pressures_pa);
-        self.joint.control.record.send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
+        self.joint.control().set_commanded(out.pressures_pa);
+        self.joint
+            .control()
+            .record
+            .send_replace(Some(ControlRecord { setpoint_rad: [sp.u_rad, sp.v_rad], pressures_pa: out.pressures_pa }));
         if out.saturated.iter().any(|s| *s) {
             flags.push(pb::ControlFlag::Saturated);
         }
@@ -506,7 +510,7 @@ impl Session {
         }
         if st.last_summary.elapsed() >= Duration::from_secs(1) {
             st.last_summary = Instant::now();
-            *self.joint.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(st.stats.summary());
+            *self.joint.control().timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(st.stats.summary());
         }
         Ok(())
     }
@@ -583,7 +587,7 @@ impl Session {
             st.stats.latency.record(l);
         }
         if st.pending.is_none() {
-            let p = self.joint.link.try_set_pressures_pa(pressures_pa).map_err(failed)?;
+            let p = self.joint.link().try_set_pressures_pa(pressures_pa).map_err(failed)?;
             st.pending = Some((p, received));
         } else {
             st.stats.coalesced += 1;
@@ -594,16 +598,16 @@ impl Session {
     /// Safe state, lease released, run ended, client told.
     async fn finish(self, (reason, detail): End, stats: Stats) {
         let j = &self.joint;
-        let safe = self.settings.safe_pressures(j.control.commanded());
+        let safe = self.settings.safe_pressures(j.control().commanded());
         let outcome = crate::control::apply_safe_state(j, safe).await;
-        j.control.record.send_replace(None);
+        j.control().record.send_replace(None);
         let summary = stats.summary();
-        *j.control.timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);
-        if self.own_run && *j.recording.borrow() == Some(self.run_id) {
-            j.recording.send_replace(None);
+        *j.control().timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);
+        if self.own_run && j.recording() == Some(self.run_id) {
+            j.set_recording(None);
         }
-        j.control.release(self.lease.session);
-        info!(joint = %j.config.name, session = self.lease.session, reason = reason.as_str_name(), %detail, "control session ended");
+        j.control().release(self.lease.session);
+        info!(joint = %j.config().name, session = self.lease.session, reason = reason.as_str_name(), %detail, "control session ended");
         let timing = serde_json::to_string(&summary).unwrap_or_default();
         self.event("control_end", &format!("{}: {detail}; safe state {}; timing {timing}", reason.as_str_name(), outcome.detail)).await;
         if self.own_run {

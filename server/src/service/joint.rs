@@ -57,24 +57,24 @@ impl JointApi {
         let contract = contract(&req)?;
         let mut early = None;
         // Subscribe before reading the ring, so nothing falls between the two.
-        let events = j.events.subscribe();
+        let events = j.subscribe();
         let mut backlog = Vec::new();
         let mut last_sent = 0;
         if let Some(resume) = req.resume {
-            let newest = j.last_sequence.load(Ordering::Relaxed);
-            if resume.epoch == j.epoch && resume.last_sequence > newest {
+            let newest = j.last_sequence();
+            if resume.epoch == j.epoch() && resume.last_sequence > newest {
                 return Err(ServerError::InvalidArgument(format!(
                     "resume point {} is beyond the newest sequence {newest} of this epoch",
                     resume.last_sequence
                 ))
                 .into());
             }
-            if resume.epoch != j.epoch {
+            if resume.epoch != j.epoch() {
                 // Another server run: nothing of the old epoch can be replayed.
                 early = Some(M::gap(resume.last_sequence.saturating_add(1), u64::MAX, "server restarted (epoch changed)", 0));
             } else {
                 let (oldest, from_ring) = {
-                    let ring = j.ring.lock().map_err(|_| Status::internal("ring lock poisoned"))?;
+                    let ring = j.ring();
                     let oldest = ring.front().map(|e| match e {
                         PoseEvent::Pose(p) => p.sequence,
                         PoseEvent::Gap { first, .. } => *first,
@@ -107,8 +107,8 @@ impl JointApi {
                 last_sent = resume.last_sequence;
             }
         }
-        debug!(joint = %j.config.name, ?contract, resume_from = last_sent, "pose stream opened");
-        let fwd = Forwarder::new(contract, last_sent, Arc::clone(&j.subscriber_drops));
+        debug!(joint = %j.config().name, ?contract, resume_from = last_sent, "pose stream opened");
+        let fwd = Forwarder::new(contract, last_sent, j.subscriber_drop_counter());
         Ok(Response::new(PoseStream::new(fwd, events, early, backlog, self.shutdown.clone())))
     }
 }
@@ -346,10 +346,12 @@ impl JointService for JointApi {
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
     async fn get_pose(&self, r: Request<pb::GetPoseRequest>) -> Result<Response<pb::GetPoseResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        let pose = j.latest.borrow().clone();
+        let pose = j.latest().borrow().clone();
         match pose {
             Some(p) => Ok(Response::new(pb::GetPoseResponse { pose: Some(p.pose().clone()) })),
-            None => Err(ServerError::Unavailable(format!("joint {} has no estimate yet (device {})", j.config.name, state_word(j))).into()),
+            None => {
+                Err(ServerError::Unavailable(format!("joint {} has no estimate yet (device {})", j.config().name, state_word(j))).into())
+            }
         }
     }
 
@@ -369,11 +371,11 @@ impl JointService for JointApi {
         let j = Arc::clone(self.joint(&req.joint)?);
         let decimation = u64::from(req.decimation.max(1));
         let (tx, rx) = mpsc::channel(DEFAULT_QUEUE_DEPTH as usize);
-        let mut raw = j.raw.subscribe();
+        let mut raw = j.subscribe_raw();
         let shutdown = self.shutdown.clone();
         // Wall time at the link's epoch, which sample times count from.
-        let base = SystemTime::now() - j.link.epoch().elapsed();
-        let epoch = j.epoch;
+        let base = SystemTime::now() - j.link().epoch().elapsed();
+        let epoch = j.epoch();
         tokio::spawn(async move {
             let (mut missed, mut n) = (0u64, 0u64);
             loop {
@@ -410,10 +412,10 @@ impl JointService for JointApi {
     async fn get_device_config(&self, r: Request<pb::GetDeviceConfigRequest>) -> Result<Response<pb::GetDeviceConfigResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
         Ok(Response::new(pb::GetDeviceConfigResponse {
-            ldc_config: Some(convert::ldc_to_proto(&j.link.ldc_config())),
-            tank_capacitance_f: j.config.tank_capacitance_f.to_vec(),
+            ldc_config: Some(convert::ldc_to_proto(&j.link().ldc_config())),
+            tank_capacitance_f: j.config().tank_capacitance_f.to_vec(),
             drive_calibration: j.drive_calibration().as_ref().map(crate::drive::to_proto),
-            i2c_address: u32::from(j.config.i2c_address),
+            i2c_address: u32::from(j.config().i2c_address),
         }))
     }
 
@@ -424,20 +426,20 @@ impl JointService for JointApi {
         let j = self.joint(&req.joint)?;
         let p = req.ldc_config.ok_or_else(|| ServerError::InvalidArgument("ldc_config is required".into()))?;
         let cfg = convert::ldc_from_proto(&p)?;
-        let before = j.link.ldc_config().channels.map(|c| c.idrive);
+        let before = j.link().ldc_config().channels.map(|c| c.idrive);
         let idrive = cfg.channels.map(|c| c.idrive);
         // A new IDRIVE is a drive calibration made by hand: stored before it is
         // applied, so that the codes in force are always the stored ones.
         let manual = (idrive != before).then(|| crate::drive::record(idrive, crate::store::DriveMethod::Manual));
         if let Some(d) = &manual {
-            self.drive_store()?.save_drive_calibration(&j.config.name, d, &caller).await.map_err(ServerError::from)?;
+            self.drive_store()?.save_drive_calibration(&j.config().name, d, &caller).await.map_err(ServerError::from)?;
         }
-        j.link.reconfigure(cfg).await.map_err(ServerError::from)?;
+        j.link().reconfigure(cfg).await.map_err(ServerError::from)?;
         if manual.is_some() {
             j.set_drive_calibration(manual);
         }
         j.record_event("config_change", &format!("LDC1614 reconfigured: {}", serde_json::to_string(&cfg).unwrap_or_default())).await;
-        Ok(Response::new(pb::SetDeviceConfigResponse { ldc_config: Some(convert::ldc_to_proto(&j.link.ldc_config())) }))
+        Ok(Response::new(pb::SetDeviceConfigResponse { ldc_config: Some(convert::ldc_to_proto(&j.link().ldc_config())) }))
     }
 
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
@@ -463,7 +465,7 @@ impl JointService for JointApi {
     #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
     async fn reconnect_device(&self, r: Request<pb::ReconnectDeviceRequest>) -> Result<Response<pb::ReconnectDeviceResponse>, Status> {
         let j = self.joint(&r.get_ref().joint)?;
-        j.link.reconnect().await.map_err(ServerError::from)?;
+        j.link().reconnect().await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ReconnectDeviceResponse {}))
     }
 }
@@ -472,13 +474,13 @@ impl JointService for JointApi {
 /// logs of this epoch (at most 100 000, to bound the memory of one resume).
 async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, last: u64) -> Result<Vec<PoseEvent>, ServerError> {
     use crate::store::record::decode_block;
-    let filter = crate::store::RunFilter { joint: Some(j.config.name.clone()), ..Default::default() };
+    let filter = crate::store::RunFilter { joint: Some(j.config().name.clone()), ..Default::default() };
     let runs = store.list_runs(&filter, 50, None).await?;
     let mut out = Vec::new();
-    let h = j.config.geometry.cable_length_m;
+    let h = j.config().geometry.cable_length_m;
     // Newest runs first; sequences only mean something within this server run.
     for run in runs.iter().rev() {
-        if run.started_at_us < (j.epoch as i64) {
+        if run.started_at_us < (j.epoch() as i64) {
             continue;
         }
         let calibration = run.calibrations().last().copied().unwrap_or(0);
@@ -495,9 +497,9 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
                     let Some(pose) = r.pose(h) else { continue };
                     out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
                         &r,
-                        j.epoch,
+                        j.epoch(),
                         &pose,
-                        j.config.arm_length_m,
+                        j.config().arm_length_m,
                         calibration,
                     )))));
                     if out.len() >= 100_000 {
@@ -516,7 +518,7 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
 }
 
 fn state_word(j: &JointRuntime) -> String {
-    let (s, reason, _) = convert::device_state(&j.link.state().borrow());
+    let (s, reason, _) = convert::device_state(&j.link().state().borrow());
     let name = s.as_str_name().trim_start_matches("DEVICE_STATE_").to_lowercase();
     if reason.is_empty() { name } else { format!("{name}: {reason}") }
 }

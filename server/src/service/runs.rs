@@ -106,12 +106,12 @@ impl RunApi {
     /// Ends every running run (server shutdown), committing what was recorded.
     pub async fn stop_all(&self) {
         for j in self.joints.values() {
-            let active = *j.recording.borrow();
+            let active = j.recording();
             if let Some(id) = active {
-                j.recording.send_replace(None);
+                j.set_recording(None);
                 let _ = self.writer.flush().await;
                 let _ = self.store.end_run(id, RunState::Completed).await;
-                info!(run = id, joint = %j.config.name, "run completed at shutdown");
+                info!(run = id, joint = %j.config().name, "run completed at shutdown");
             }
         }
     }
@@ -274,7 +274,7 @@ impl RunService for RunApi {
             ServerError::FailedPrecondition(format!("run {}'s joint {} is not configured on this server", run.run_id, run.joint))
         })?;
         let (cal, order) = if req.calibration_version == 0 {
-            (Arc::clone(&j.model_default.calibration), j.model_default.channel_order)
+            (Arc::clone(&j.model_default().calibration), j.model_default().channel_order)
         } else {
             let stored = self.store.get_calibration(&run.joint, req.calibration_version).await.map_err(ServerError::from)?;
             let (doc, cal, order) = crate::calibration::parse_document(&stored.document)?;
@@ -293,7 +293,7 @@ impl RunService for RunApi {
             }
             (Arc::new(cal), order)
         };
-        let h = run.cable_length_m().unwrap_or(j.config.geometry.cable_length_m);
+        let h = run.cable_length_m().unwrap_or(j.config().geometry.cable_length_m);
         let z = nalgebra::Vector3::z();
         let (mut n, mut outside, mut imu_n) = (0i64, 0i64, 0i64);
         let (mut d_angle, mut d_tip, mut d_bend) = (0.0, 0.0, [0.0f64; 4]);

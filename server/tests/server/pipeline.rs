@@ -13,7 +13,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
     let cancel = CancellationToken::new();
     let cfg = JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 });
     let rt = JointRuntime::start(cfg.clone(), None, 1, Duration::from_secs(5), None, cancel.clone()).expect("starts");
-    let mut events = rt.events.subscribe();
+    let mut events = rt.subscribe();
     // Wait for poses.
     let first = loop {
         match tokio::time::timeout(Duration::from_secs(15), events.recv()).await.expect("poses arrive").expect("open") {
@@ -22,7 +22,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
         }
     };
     let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
-    rt.calibration.send_replace(ActiveCalibration {
+    rt.set_calibration(ActiveCalibration {
         version: 2,
         model_default: false,
         calibration: std::sync::Arc::new(cal),

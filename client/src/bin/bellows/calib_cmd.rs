@@ -295,7 +295,7 @@ async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -
     println!("  hash     {}", i.content_hash);
     println!("  author   {}", i.author);
     println!("  method   {}", i.method);
-    println!("  runs     fitted on {}; verified on {}", runs_named(&c, &i.source_runs).await?, runs_named(&c, &i.holdout_runs).await?);
+    println!("  runs     fitted on {}; verified on {}", runs_named(c, &i.source_runs).await?, runs_named(c, &i.holdout_runs).await?);
     if let Some(r) = i.holdout_orientation_rmse_deg {
         println!("  RMSE     {r:.3}° on the verification data");
     }
