@@ -7,6 +7,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use bellows_server::config::Config;
 pub use bellows_test_support::{Killed, eventually, ready_grpc, ready_grpc_async, scratch_dir, until};
@@ -75,4 +76,28 @@ pub async fn connect_streaming(url: &str, joint: &str) -> bellows_client::Client
     })
     .await;
     c
+}
+
+/// bellowsd as its own process (to SIGKILL it, say), on a port of its
+/// choosing and a database in `dir`, with `args` added (`--config FILE`):
+/// the process, killed when dropped, and its `http://` address once its
+/// ready file says it serves.
+pub async fn spawn_bellowsd(dir: &std::path::Path, args: &[&std::ffi::OsStr]) -> (Killed, String) {
+    let bellowsd = workspace_bin("bellowsd").expect("bellowsd is built beside the tests");
+    let ready = dir.join("ready.json");
+    let _ = std::fs::remove_file(&ready);
+    let child = std::process::Command::new(bellowsd)
+        .args(["--listen", "127.0.0.1:0", "--ready-file"])
+        .arg(&ready)
+        .arg("--db")
+        .arg(dir.join("bellows.db"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("bellowsd starts");
+    let child = Killed(child);
+    let grpc = ready_grpc_async(&ready, Duration::from_secs(30)).await.expect("bellowsd's ready file");
+    (child, format!("http://{grpc}"))
 }

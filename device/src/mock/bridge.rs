@@ -193,6 +193,38 @@ pub struct MockBridge {
     bus_recoveries: u16,
 }
 
+/// The faults of the chip and the plant, applied to them: metal near a
+/// bellows shifts its inductance; a broken coil or a weak tank changes its
+/// RP. The emulated firmware and the real one in simavr share this, so that a
+/// fault means the same whichever bridge runs.
+pub(crate) fn apply_plant_faults(faults: &Faults, hw: &BridgeHardware, chip: &mut EmulatedLdc, joint: &mut SimJoint) {
+    for (ch, &x) in faults.metal_bias.iter().enumerate() {
+        // Bounded by FaultSpec's parser; an out-of-range value keeps the last bias.
+        let _ = joint.set_metal_bias(ch, x);
+    }
+    for ch in 0..4 {
+        let rp = if faults.broken_coil == Some(ch) {
+            500.0
+        } else if faults.amplitude == Some(ch) {
+            0.5 * hw.rp_ohm[ch]
+        } else {
+            hw.rp_ohm[ch]
+        };
+        chip.set_rp_ohm(ch, rp);
+    }
+}
+
+/// The tank frequencies the chip sees now, with the over-range fault applied.
+pub(crate) fn tank_frequencies(joint: &SimJoint, faults: &Faults, f_clk_hz: f64) -> [f64; 4] {
+    let mut f = joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
+    if let Some(ch) = faults.over_range
+        && let Some(x) = f.get_mut(ch)
+    {
+        *x = 1.1 * f_clk_hz; // f_IN above f_REF: a hard over-range (AN959 §3.2)
+    }
+    f
+}
+
 /// A regulator's monitor reading for pressure `p_pa` on a regulator whose
 /// full scale is `full_scale_pa`, as a 10-bit ADC's code scaled to 16 bits.
 pub fn monitor_counts(p_pa: f64, full_scale_pa: f64) -> u16 {
@@ -268,20 +300,7 @@ impl MockBridge {
 
     /// Replaces the faults.
     pub fn set_faults(&mut self, faults: Faults) {
-        for (ch, &x) in faults.metal_bias.iter().enumerate() {
-            // Bounded by FaultSpec's parser; an out-of-range value keeps the last bias.
-            let _ = self.joint.set_metal_bias(ch, x);
-        }
-        for ch in 0..4 {
-            let rp = if faults.broken_coil == Some(ch) {
-                500.0
-            } else if faults.amplitude == Some(ch) {
-                0.5 * self.hw.rp_ohm[ch]
-            } else {
-                self.hw.rp_ohm[ch]
-            };
-            self.chip.set_rp_ohm(ch, rp);
-        }
+        apply_plant_faults(&faults, &self.hw, &mut self.chip, &mut self.joint);
         self.faults = faults;
     }
 
@@ -542,13 +561,7 @@ impl MockBridge {
 
     /// The tank frequencies the chip sees now, with the over-range fault applied.
     fn frequencies(&self) -> [f64; 4] {
-        let mut f = self.joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
-        if let Some(ch) = self.faults.over_range
-            && let Some(x) = f.get_mut(ch)
-        {
-            *x = 1.1 * self.f_clk_hz(); // f_IN above f_REF: a hard over-range (AN959 §3.2)
-        }
-        f
+        tank_frequencies(&self.joint, &self.faults, self.f_clk_hz())
     }
 
     /// Runs the firmware's loop up to `now_s`: watchdog, streaming, status.

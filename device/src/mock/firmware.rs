@@ -391,19 +391,7 @@ impl Bus {
     }
 
     fn set_faults(&mut self, faults: Faults) {
-        for (ch, &x) in faults.metal_bias.iter().enumerate() {
-            let _ = self.joint.set_metal_bias(ch, x);
-        }
-        for ch in 0..4 {
-            let rp = if faults.broken_coil == Some(ch) {
-                500.0
-            } else if faults.amplitude == Some(ch) {
-                0.5 * self.hw.rp_ohm[ch]
-            } else {
-                self.hw.rp_ohm[ch]
-            };
-            self.chip.set_rp_ohm(ch, rp);
-        }
+        super::bridge::apply_plant_faults(&faults, &self.hw, &mut self.chip, &mut self.joint);
         self.faults = faults;
     }
 
@@ -412,13 +400,7 @@ impl Bus {
     }
 
     fn frequencies(&self) -> [f64; 4] {
-        let mut f = self.joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
-        if let Some(ch) = self.faults.over_range
-            && let Some(x) = f.get_mut(ch)
-        {
-            *x = 1.1 * self.f_clk_hz();
-        }
-        f
+        super::bridge::tank_frequencies(&self.joint, &self.faults, self.f_clk_hz())
     }
 
     /// Steps the joint and lets the chip convert up to `t_s` (simavr time).

@@ -148,21 +148,7 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_dying_mid_capture_exits_3() {
     let dir = scratch_dir("dies");
-    let bellowsd = bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests");
-    let ready = dir.join("ready.json");
-    let mut server = Command::new(bellowsd)
-        .args(["--listen", "127.0.0.1:0", "--ready-file"])
-        .arg(&ready)
-        .arg("--db")
-        .arg(dir.join("bellows.db"))
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("bellowsd starts");
-    // The port bellowsd chose, from its ready file (written once it serves).
-    let grpc = bellows_e2e::ready_grpc_async(&ready, Duration::from_secs(15)).await.expect("bellowsd's ready file");
-    let url = format!("http://{grpc}");
+    let (mut server, url) = bellows_e2e::spawn_bellowsd(&dir, &[]).await;
     let mut c = client(&url).await;
     first_pose(&mut c, "joint0").await;
     let capture = Command::new(bellows_e2e::workspace_bin("bellows").expect("bellows"))
@@ -172,8 +158,8 @@ async fn a_server_dying_mid_capture_exits_3() {
         .spawn()
         .expect("capture starts");
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    server.kill().expect("SIGKILL");
-    let _ = server.wait();
+    server.0.kill().expect("SIGKILL");
+    let _ = server.0.wait();
     let out = tokio::task::spawn_blocking(move || capture.wait_with_output()).await.expect("joins").expect("waits");
     assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
 }

@@ -273,28 +273,15 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
         ),
     )
     .expect("config");
-    let ready = dir.join("ready.json");
-    let mut bellowsd = std::process::Command::new(bellows_e2e::workspace_bin("bellowsd").expect("bellowsd is built beside the tests"))
-        .args(["--listen", "127.0.0.1:0", "--config"])
-        .arg(&config)
-        .arg("--ready-file")
-        .arg(&ready)
-        .arg("--db")
-        .arg(dir.join("bellows.db"))
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("bellowsd starts");
-    let grpc = bellows_e2e::ready_grpc_async(&ready, Duration::from_secs(20)).await.expect("bellowsd's ready file");
-    let mut c = client(&format!("http://{grpc}")).await;
+    let (mut bellowsd, url) = bellows_e2e::spawn_bellowsd(&dir, &[std::ffi::OsStr::new("--config"), config.as_os_str()]).await;
+    let mut c = client(&url).await;
     first_pose(&mut c, "arm").await;
     let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "killed").await.expect("opens");
     // Wait for the joint to be pressurised through the DAC.
     until_fw(&mut fw, 10, |m| m.outputs.iter().all(|&o| o > 0x1000)).await;
     let _ = s.heartbeat().await;
-    bellowsd.kill().expect("SIGKILL");
-    let _ = bellowsd.wait();
+    bellowsd.0.kill().expect("SIGKILL");
+    let _ = bellowsd.0.wait();
     let snap = until_fw(&mut fw, 5, |m| m.outputs == [0; 4]).await;
     let f = snap.firmware.expect("stats");
     let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == [0; 4]).expect("the safe write");
