@@ -558,3 +558,44 @@ fn the_sources_compile_as_an_arduino_sketch() {
     let ours: Vec<&str> = text.lines().filter(|l| l.contains("warning") && l.contains("/bridge/")).collect();
     assert!(ours.is_empty(), "{ours:#?}");
 }
+
+/// `bellows-mock --firmware`: the binary a user runs. It starts the ELF in
+/// simavr, answers `status` with the firmware's figures, refuses at run time
+/// and at start the faults the firmware decides for itself, and takes those
+/// of the bus.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bellows_mock_runs_the_firmware_and_refuses_what_it_decides_itself() {
+    use std::io::{BufRead, BufReader, Write};
+    let Some(elf) = firmware_elf() else { return };
+    let mock_bin = bellows_e2e::workspace_bin("bellows-mock").expect("bellows-mock is built beside the tests");
+    let dir = scratch_dir("fw-bin");
+    let refused = std::process::Command::new(&mock_bin).arg("--firmware").arg(&elf).args(["--fault", "stall"]).output().expect("runs");
+    assert!(!refused.status.success(), "a stalled firmware is not the firmware's to fake");
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("refused with --firmware"), "{}", String::from_utf8_lossy(&refused.stderr));
+    let control = dir.join("ctl");
+    let _mock = bellows_e2e::Killed(
+        std::process::Command::new(&mock_bin)
+            .arg("--firmware")
+            .arg(&elf)
+            .arg("--link")
+            .arg(dir.join("bridge"))
+            .arg("--control")
+            .arg(&control)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("bellows-mock starts"),
+    );
+    let ask = |line: &str| -> String {
+        let mut s = std::os::unix::net::UnixStream::connect(&control).expect("the control socket");
+        writeln!(s, "{line}").expect("writes");
+        let mut reply = String::new();
+        BufReader::new(s).read_line(&mut reply).expect("a reply");
+        reply
+    };
+    bellows_e2e::until(20, "the control socket", || control.exists().then_some(())).await;
+    let status: serde_json::Value = serde_json::from_str(&ask("status")).expect("status is JSON");
+    assert!(status["firmware"]["harness_running"].as_bool() == Some(true), "{status}");
+    assert!(ask("fault slow-read=500").contains("refused with --firmware"));
+    assert_eq!(ask("fault i2c-stuck").trim(), "ok");
+    assert!(dir.join("bridge").exists(), "the link to the firmware's pty");
+}
