@@ -19,8 +19,6 @@ mod calibration;
 mod cli;
 #[path = "e2e/control.rs"]
 mod control;
-#[path = "e2e/firmware.rs"]
-mod firmware;
 
 async fn client(url: &str) -> Client {
     eventually(10, || async { Client::connect(url).await.ok() }).await
@@ -191,7 +189,7 @@ async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
     let mut s = c.stream_pose("arm", StreamOptions::default(), None).await.expect("stream");
     collect(&mut s, 20).await;
     mock.control(Control::Disconnect(1.0));
-    eventually(5, || {
+    eventually(15, || {
         let mut h = health.clone();
         async move {
             (h.check(tonic_health::pb::HealthCheckRequest { service: "arm".into() }).await.ok()?.into_inner().status()

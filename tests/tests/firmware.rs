@@ -4,8 +4,34 @@
 //! These need Debian's gcc-avr, avr-libc, simavr and libsimavr-dev (and make
 //! and a C compiler). Without them each test says so and skips; with
 //! `CI=true` a missing package fails the test instead.
+//!
+//! A test binary of their own: cargo runs test binaries one after another,
+//! so the harnesses (each keeps a core busy) never share the machine with
+//! the timing-sensitive tests of the main end-to-end suite.
 
-use super::*;
+use std::time::{Duration, Instant};
+
+use bellows_client::Client;
+use bellows_device::mock::Control;
+use bellows_e2e::{eventually, scratch_dir, spawn_server};
+use bellows_proto::v1 as pb;
+use bellows_server::config::{Config, DeviceSource, JointConfig};
+
+async fn client(url: &str) -> Client {
+    eventually(10, || async { Client::connect(url).await.ok() }).await
+}
+
+/// Waits for the first pose so that the joint is known to be streaming.
+async fn first_pose(c: &mut Client, joint: &str) -> bellows_client::Pose {
+    let c = c.clone();
+    let joint = joint.to_string();
+    eventually(30, move || {
+        let mut c = c.clone();
+        let joint = joint.clone();
+        async move { c.get_pose(&joint).await.ok() }
+    })
+    .await
+}
 use bellows_device::mock::{FaultSpec, FirmwareMock, FirmwareOptions, FirmwareStats, MockSnapshot};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -55,6 +81,14 @@ fn firmware_elf() -> Option<PathBuf> {
             None
         }
     }
+}
+
+/// One simavr at a time: a harness keeps a core busy while it keeps up with
+/// the wall clock, and eleven of them beside the rest of the suite would slow
+/// every timing-sensitive test on a two-core machine.
+async fn simavr_slot() -> tokio::sync::SemaphorePermit<'static> {
+    static SLOT: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(1);
+    SLOT.acquire().await.expect("the semaphore is never closed")
 }
 
 /// The firmware in simavr with its link in a fresh directory.
@@ -134,6 +168,7 @@ async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
 /// lost, no CRC error, and the host's rate within 1 % of the chip's set rate.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
+    let _simavr = simavr_slot().await;
     let Some((mut fw, server, mut c)) = rig("fw-stream").await else { return };
     // Past the connection's set-up, then 10 s by simavr's clock.
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -167,6 +202,7 @@ async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
 /// protocol version is refused with a message that says what to do.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn identify_reports_the_firmware_and_another_protocol_is_refused() {
+    let _simavr = simavr_slot().await;
     let Some((fw, server, mut c)) = rig("fw-identify").await else { return };
     let j = c.get_joint("arm").await.expect("joint");
     assert_eq!(j.bridge_firmware, "0.1.0");
@@ -189,6 +225,7 @@ async fn identify_reports_the_firmware_and_another_protocol_is_refused() {
 /// pressures the controller commanded.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_control_session_holds_a_setpoint_through_the_dac() {
+    let _simavr = simavr_slot().await;
     let Some((mut fw, server, c)) = rig("fw-control").await else { return };
     let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "firmware").await.expect("opens");
     let run_id = s.opened.run_id;
@@ -260,6 +297,7 @@ async fn a_control_session_holds_a_setpoint_through_the_dac() {
 /// simavr's clock from the last byte the host sent.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
+    let _simavr = simavr_slot().await;
     let Some(elf) = firmware_elf() else { return };
     let mut fw = spawn_firmware("fw-kill", &elf, &[]);
     let dir = scratch_dir("fw-kill-server");
@@ -296,6 +334,7 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
 /// Closing the link (the USB-serial port going away and coming back): bellowsd reconnects.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bellowsd_reconnects_when_the_link_closes_and_reopens() {
+    let _simavr = simavr_slot().await;
     let Some((fw, server, mut c)) = rig("fw-reconnect").await else { return };
     fw.control(Control::Disconnect(1.0));
     joint_until(&c, 20, "the link lost", |j| j.device_state == "reconnecting" || j.reconnects >= 1).await;
@@ -311,6 +350,7 @@ async fn bellowsd_reconnects_when_the_link_closes_and_reopens() {
 /// errors, and streaming resumes when the devices answer again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stuck_or_silent_bus_is_recovered_and_reported() {
+    let _simavr = simavr_slot().await;
     let Some((mut fw, server, mut c)) = rig("fw-bus").await else { return };
     let mut faults = bellows_device::mock::Faults::default();
     FaultSpec::I2cStuck.apply(&mut faults);
@@ -408,6 +448,7 @@ fn decode(frame: &[u8]) -> bellows_device::protocol::RawFrame {
 /// shows comes back byte for byte (re-framed with the firmware's own seq).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
+    let _simavr = simavr_slot().await;
     use bellows_device::protocol::{BridgeMessage, encode_bridge};
     let Some(elf) = firmware_elf() else { return };
     let mut fw = spawn_firmware("fw-bytes", &elf, &[]);
@@ -491,6 +532,7 @@ async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
 /// state. The stall comes from a test-only command (`BRIDGE_TEST_HOOKS`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_main_loop_is_reset_by_the_avr_watchdog_and_starts_safe() {
+    let _simavr = simavr_slot().await;
     use bellows_device::protocol::{HostMessage, encode_frame, encode_host};
     if firmware_elf().is_none() {
         return;
@@ -565,6 +607,7 @@ fn the_sources_compile_as_an_arduino_sketch() {
 /// of the bus.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bellows_mock_runs_the_firmware_and_refuses_what_it_decides_itself() {
+    let _simavr = simavr_slot().await;
     use std::io::{BufRead, BufReader, Write};
     let Some(elf) = firmware_elf() else { return };
     let mock_bin = bellows_e2e::workspace_bin("bellows-mock").expect("bellows-mock is built beside the tests");
