@@ -27,7 +27,7 @@ use bellows_model::sim::{SimConfig, SimJoint};
 use super::bridge::{BridgeHardware, Faults};
 use super::chip::EmulatedLdc;
 use super::imu::MockImu;
-use super::pty::{Control, MockSnapshot, open_pty, relink};
+use super::pty::{Control, MockSnapshot, open_pty, relink, unplug};
 use crate::ldc1614::registers as reg;
 
 /// The MCP4728's 7-bit address with its address bits at the factory default.
@@ -588,7 +588,12 @@ impl Bus {
                                 self.set_faults(f);
                             }
                         }
-                        Control::Disconnect(secs) => self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32),
+                        Control::Disconnect(secs) => {
+                            unplug(link.as_deref());
+                            // Relinked when the harness says where its new pty is, even at the same path.
+                            last_link = None;
+                            self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32);
+                        }
                     },
                     Err(mpsc::TryRecvError::Empty) => break,
                 }

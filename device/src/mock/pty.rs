@@ -141,6 +141,16 @@ pub(crate) fn open_pty() -> std::io::Result<Pty> {
     Ok(Pty { master, slave_path })
 }
 
+/// The link goes away with the pty, as /dev/serial/by-id/… does when a USB
+/// device is unplugged. Left in place it would point at a pts number the
+/// kernel may give the next pty opened on the machine (another mock's), and a
+/// host reconnecting through it would talk to the wrong device.
+pub(crate) fn unplug(link: Option<&Path>) {
+    if let Some(l) = link {
+        let _ = std::fs::remove_file(l);
+    }
+}
+
 pub(crate) fn relink(link: Option<&Path>, target: &Path) -> std::io::Result<()> {
     if let Some(link) = link {
         let tmp = link.with_extension("tmp-link");
@@ -265,6 +275,7 @@ fn run(
                         }
                     }
                     Control::Disconnect(secs) => {
+                        unplug(opts.link.as_deref());
                         link = None;
                         host_connected = false;
                         bridge.host_lost();
@@ -285,6 +296,7 @@ fn run(
             && let Some(t) = next_flake
             && now >= t
         {
+            unplug(opts.link.as_deref());
             link = None;
             host_connected = false;
             bridge.host_lost();
