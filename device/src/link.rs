@@ -833,7 +833,12 @@ impl Conn {
                 debug!(expected = last.wrapping_add(1), got = frame.seq, "bridge frame sequence gap");
             }
             self.last_frame_seq = Some(frame.seq);
-            match BridgeMessage::parse(&frame) {
+            let parsed = BridgeMessage::parse(&frame);
+            // Every status frame carries the regulators' monitor readings.
+            if let Ok(BridgeMessage::Status(st)) = &parsed {
+                self.sink.monitors.send_replace(Some(st.monitors));
+            }
+            match parsed {
                 Ok(BridgeMessage::Sample(s)) => self.on_sample(s, received_s),
                 Ok(BridgeMessage::Error { for_seq: 0, for_type: 0, code, detail }) => match code {
                     error_code::WATCHDOG => {
@@ -853,16 +858,7 @@ impl Conn {
                     }
                     other => warn!(port = %self.path, code = other, detail, "bridge reported a fault"),
                 },
-                Ok(BridgeMessage::Status(st)) if self.replies.len() > 64 => {
-                    self.sink.monitors.send_replace(Some(st.monitors));
-                }
-                Ok(BridgeMessage::Status(st)) => {
-                    self.sink.monitors.send_replace(Some(st.monitors));
-                    self.replies.push((frame.seq, BridgeMessage::Status(st)));
-                    if self.replies.len() > 128 {
-                        self.replies.remove(0);
-                    }
-                }
+                Ok(BridgeMessage::Status(_)) if self.replies.len() > 64 => {}
                 Ok(m) => {
                     self.replies.push((frame.seq, m));
                     // Unclaimed replies (answers to timed-out requests, periodic status) are bounded.

@@ -66,15 +66,24 @@ pub async fn spawn_server_on(mut config: Config, db: PathBuf) -> TestServer {
     TestServer { addr, shutdown, task }
 }
 
+/// A client of `url`, once it connects (10 s at most).
+pub async fn client(url: &str) -> bellows_client::Client {
+    eventually(10, || async { bellows_client::Client::connect(url).await.ok() }).await
+}
+
+/// Waits at most `secs` for `joint`'s first pose, so that it is known to be streaming.
+pub async fn first_pose(c: &bellows_client::Client, joint: &str, secs: u64) -> bellows_client::Pose {
+    eventually(secs, || {
+        let mut c = c.clone();
+        async move { c.get_pose(joint).await.ok() }
+    })
+    .await
+}
+
 /// Connects to `url` and waits until `joint` has a pose (20 s at most).
 pub async fn connect_streaming(url: &str, joint: &str) -> bellows_client::Client {
     let c = eventually(20, || async { bellows_client::Client::connect(url).await.ok() }).await;
-    eventually(20, || {
-        let mut c = c.clone();
-        let joint = joint.to_string();
-        async move { c.get_pose(&joint).await.ok() }
-    })
-    .await;
+    first_pose(&c, joint, 20).await;
     c
 }
 

@@ -20,20 +20,11 @@ mod cli;
 #[path = "e2e/control.rs"]
 mod control;
 
-async fn client(url: &str) -> Client {
-    eventually(10, || async { Client::connect(url).await.ok() }).await
-}
+use bellows_e2e::client;
 
 /// Waits for the first pose so that the joint is known to be streaming.
 async fn first_pose(c: &mut Client, joint: &str) -> bellows_client::Pose {
-    let c = c.clone();
-    let joint = joint.to_string();
-    eventually(15, move || {
-        let mut c = c.clone();
-        let joint = joint.clone();
-        async move { c.get_pose(&joint).await.ok() }
-    })
-    .await
+    bellows_e2e::first_pose(c, joint, 15).await
 }
 
 /// A server on `cfg` with joint0 streaming, and a client.

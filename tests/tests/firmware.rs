@@ -9,32 +9,21 @@
 //! so the harnesses (each keeps a core busy) never share the machine with
 //! the timing-sensitive tests of the main end-to-end suite.
 
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use bellows_client::Client;
-use bellows_device::mock::Control;
-use bellows_e2e::{eventually, scratch_dir, spawn_server};
+use bellows_device::mock::{Control, FaultSpec, FirmwareMock, FirmwareOptions, FirmwareStats, MockSnapshot};
+use bellows_e2e::{client, eventually, scratch_dir, spawn_server};
 use bellows_proto::v1 as pb;
 use bellows_server::config::{Config, DeviceSource, JointConfig};
 
-async fn client(url: &str) -> Client {
-    eventually(10, || async { Client::connect(url).await.ok() }).await
-}
-
-/// Waits for the first pose so that the joint is known to be streaming.
+/// Waits for the first pose so that the joint is known to be streaming (30 s:
+/// simavr on a loaded machine starts slower than the emulated bridge).
 async fn first_pose(c: &mut Client, joint: &str) -> bellows_client::Pose {
-    let c = c.clone();
-    let joint = joint.to_string();
-    eventually(30, move || {
-        let mut c = c.clone();
-        let joint = joint.clone();
-        async move { c.get_pose(&joint).await.ok() }
-    })
-    .await
+    bellows_e2e::first_pose(c, joint, 30).await
 }
-use bellows_device::mock::{FaultSpec, FirmwareMock, FirmwareOptions, FirmwareStats, MockSnapshot};
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 /// The packages the firmware tests need.
 const NEEDS: &str = "gcc-avr avr-libc simavr libsimavr-dev make";

@@ -214,6 +214,19 @@ pub(crate) fn apply_plant_faults(faults: &Faults, hw: &BridgeHardware, chip: &mu
     }
 }
 
+/// Steps the joint's physics in fixed steps from `*physics_time_s` up to `now_s`.
+pub(crate) fn step_joint(joint: &mut SimJoint, physics_time_s: &mut f64, now_s: f64) {
+    while *physics_time_s + PHYSICS_DT_S <= now_s {
+        joint.step(PHYSICS_DT_S);
+        *physics_time_s += PHYSICS_DT_S;
+    }
+}
+
+/// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz.
+pub(crate) fn reference_clock_hz(chip: &EmulatedLdc, hw: &BridgeHardware) -> f64 {
+    if chip.external_clock() { hw.f_clk_hz } else { hw.internal_osc_hz }
+}
+
 /// The tank frequencies the chip sees now, with the over-range fault applied.
 pub(crate) fn tank_frequencies(joint: &SimJoint, faults: &Faults, f_clk_hz: f64) -> [f64; 4] {
     let mut f = joint.frequencies_hz().unwrap_or([f64::NAN; 4]);
@@ -534,10 +547,7 @@ impl MockBridge {
         if self.joint.set_commands_pa(commands).is_err() {
             // Counts are finite by construction; keep the previous commands otherwise.
         }
-        while self.physics_time_s + PHYSICS_DT_S <= now_s {
-            self.joint.step(PHYSICS_DT_S);
-            self.physics_time_s += PHYSICS_DT_S;
-        }
+        step_joint(&mut self.joint, &mut self.physics_time_s, now_s);
         if self.hw.stress {
             return; // stress mode converts at the poll instead
         }
@@ -556,7 +566,7 @@ impl MockBridge {
 
     /// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz.
     fn f_clk_hz(&self) -> f64 {
-        if self.chip.external_clock() { self.hw.f_clk_hz } else { self.hw.internal_osc_hz }
+        reference_clock_hz(&self.chip, &self.hw)
     }
 
     /// The tank frequencies the chip sees now, with the over-range fault applied.

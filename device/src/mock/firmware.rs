@@ -168,9 +168,6 @@ const FAULT_STUCK: u8 = 2;
 const CMD_REOPEN_PTY: u8 = 1;
 const NO_EDGE: u64 = u64::MAX;
 
-/// Physics step of the joint, seconds (as the pure mock's).
-const PHYSICS_DT_S: f64 = 1e-3;
-
 impl FirmwareMock {
     /// Starts the harness on `opts.elf` and serves its bus.
     pub fn spawn(opts: FirmwareOptions) -> std::io::Result<FirmwareMock> {
@@ -396,7 +393,7 @@ impl Bus {
     }
 
     fn f_clk_hz(&self) -> f64 {
-        if self.chip.external_clock() { self.hw.f_clk_hz } else { self.hw.internal_osc_hz }
+        super::bridge::reference_clock_hz(&self.chip, &self.hw)
     }
 
     fn frequencies(&self) -> [f64; 4] {
@@ -412,10 +409,7 @@ impl Bus {
         let full = self.hw.dac_full_scale_pa;
         let commands = self.dac.codes.map(|c| f64::from(c) / 4095.0 * full);
         let _ = self.joint.set_commands_pa(commands);
-        while self.physics_time_s + PHYSICS_DT_S <= t_s {
-            self.joint.step(PHYSICS_DT_S);
-            self.physics_time_s += PHYSICS_DT_S;
-        }
+        super::bridge::step_joint(&mut self.joint, &mut self.physics_time_s, t_s);
         let f_clk = self.f_clk_hz();
         let f = self.frequencies();
         while self.chip.advance(t_s, f_clk, |_| f).is_some() {}
@@ -644,8 +638,9 @@ impl Bus {
                     s.auto_amplitude_wakes = self.chip.auto_amplitude_wakes;
                     s.time_s = self.now_s;
                     s.reconnects = reconnects;
+                    // The emulated bridge's other counters (flags against the truth) have
+                    // no meaning here: the firmware's own figures are in `firmware`.
                     s.counters.samples_sent = self.stats.sets_sent;
-                    s.counters.mixed_passed = self.stats.mixed_sets;
                     let running = s.firmware.as_ref().is_none_or(|f| f.harness_running);
                     s.firmware = Some(FirmwareStats { harness_running: running, ..self.stats.clone() });
                 }
