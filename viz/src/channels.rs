@@ -1,0 +1,125 @@
+//! A joint's topics and their schemas: one list for the live view and the
+//! MCAP export, so that a layout made on one opens the other.
+//!
+//! Foxglove's own schemas where one fits (the 3D panel draws them without
+//! configuration); bellows.v1 messages where the data is bellows' own (the
+//! Plot and Raw Messages panels read any protobuf). Every schema is a
+//! protobuf FileDescriptorSet that carries all its imports, as the Foxglove
+//! WebSocket protocol and MCAP's protobuf profile require.
+
+use foxglove::Encode;
+use foxglove::Schema;
+use foxglove::messages::{FrameTransforms, Log, PoseInFrame, SceneUpdate};
+
+/// Every topic of a joint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Topic {
+    /// `foxglove.FrameTransforms`: base → middle plate → top plate → arm tip. Decimated.
+    Tf,
+    /// `foxglove.SceneUpdate`: the joint drawn from the pose. Decimated.
+    Scene,
+    /// `bellows.v1.Pose`: every pose, as GetPose and StreamPose give it.
+    Pose,
+    /// `bellows.v1.StreamRawResponse`: every sample's codes, frequencies, inductances and flags.
+    Raw,
+    /// `bellows.v1.ControllerTick`: every controller tick while the joint is controlled.
+    Control,
+    /// `foxglove.PoseInFrame`: the IMU's orientation, where one is read.
+    Imu,
+    /// `foxglove.Log`: the run's events (MCAP export only: live, events are gRPC's).
+    Events,
+}
+
+impl Topic {
+    /// The topics bellowsd's live view serves, in the order it advertises them.
+    pub const LIVE: [Topic; 6] = [Topic::Tf, Topic::Scene, Topic::Pose, Topic::Raw, Topic::Control, Topic::Imu];
+
+    /// Every topic an MCAP export may hold.
+    pub const ALL: [Topic; 7] = [Topic::Tf, Topic::Scene, Topic::Pose, Topic::Raw, Topic::Control, Topic::Imu, Topic::Events];
+
+    /// The topic's last part, e.g. `scene`.
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Topic::Tf => "tf",
+            Topic::Scene => "scene",
+            Topic::Pose => "pose",
+            Topic::Raw => "raw",
+            Topic::Control => "control",
+            Topic::Imu => "imu",
+            Topic::Events => "events",
+        }
+    }
+
+    /// The topic of joint `joint`, e.g. `/joint0/scene`.
+    pub fn name(self, joint: &str) -> String {
+        format!("/{joint}/{}", self.suffix())
+    }
+
+    /// The fully qualified protobuf message name of the topic's schema.
+    pub fn schema_name(self) -> &'static str {
+        match self {
+            Topic::Tf => "foxglove.FrameTransforms",
+            Topic::Scene => "foxglove.SceneUpdate",
+            Topic::Pose => "bellows.v1.Pose",
+            Topic::Raw => "bellows.v1.StreamRawResponse",
+            Topic::Control => "bellows.v1.ControllerTick",
+            Topic::Imu => "foxglove.PoseInFrame",
+            Topic::Events => "foxglove.Log",
+        }
+    }
+
+    /// Whether the topic is thinned to the scene rate ([`crate::Decimator`]).
+    pub fn decimated(self) -> bool {
+        matches!(self, Topic::Tf | Topic::Scene)
+    }
+}
+
+/// The schema of `topic`'s messages (encoding `protobuf`).
+pub fn schema(topic: Topic) -> Schema {
+    let foxglove = match topic {
+        Topic::Tf => FrameTransforms::get_schema(),
+        Topic::Scene => SceneUpdate::get_schema(),
+        Topic::Imu => PoseInFrame::get_schema(),
+        Topic::Events => Log::get_schema(),
+        Topic::Pose | Topic::Raw | Topic::Control => None,
+    };
+    // foxglove's generated messages always carry their schema; the fallback
+    // keeps the function total without an unwrap.
+    foxglove.unwrap_or_else(|| Schema::new(topic.schema_name(), "protobuf", bellows_proto::v1::FILE_DESCRIPTOR_SET))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    #[test]
+    fn every_schema_is_a_descriptor_set_that_holds_its_message() {
+        for t in Topic::ALL {
+            let s = schema(t);
+            assert_eq!(s.name, t.schema_name());
+            assert_eq!(s.encoding, "protobuf");
+            let fds = prost_types::FileDescriptorSet::decode(&s.data[..]).expect("a FileDescriptorSet");
+            let (package, message) = t.schema_name().rsplit_once('.').expect("qualified");
+            let found = fds
+                .file
+                .iter()
+                .any(|f| f.package() == package && f.message_type.iter().any(|m| m.name() == message));
+            assert!(found, "{} is not in its own schema", t.schema_name());
+            // Every import is in the set: a viewer has nothing else to resolve them with.
+            let names: Vec<&str> = fds.file.iter().map(|f| f.name()).collect();
+            for f in &fds.file {
+                for dep in &f.dependency {
+                    assert!(names.contains(&dep.as_str()), "{} imports {dep}, which is not in the set", f.name());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn topics_are_under_the_joint() {
+        assert_eq!(Topic::Scene.name("joint0"), "/joint0/scene");
+        assert_eq!(Topic::LIVE.len(), 6);
+        assert!(Topic::ALL.iter().filter(|t| t.decimated()).count() == 2);
+    }
+}

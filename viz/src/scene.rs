@@ -1,0 +1,407 @@
+//! The joint drawn from a pose, in Foxglove's scene primitives.
+//!
+//! Everything is placed with the model's own kinematics (Eq. 2,
+//! `frame_along`): a section is a constant-curvature arc, and a bellows is
+//! the same arc at its offset b. A tube along an arc is a chain of short
+//! cylinders, each on the chord between two points of the arc and turned
+//! with the arc's frame at its middle. A triangle mesh would be smoother and
+//! some ten times the bytes at 60 Hz for every viewer.
+//!
+//! Entities, all in `JOINT/base` and replaced by id on every update:
+//! - `sections`: the proximal (blue) and distal (orange) backbones;
+//! - `bellows`: the four bellows of each half, translucent, at their minor radius;
+//! - `coils`: each sensing coil as a loop, coloured by its channel's quality;
+//! - `plates`: base, middle and top plate;
+//! - `arm`: the arm on the top plate and, with a payload, a steel ball at its tip;
+//! - `setpoint`: while controlled, the backbone and top plate of the joint at
+//!   its setpoint (both halves bent by half of it), as a translucent ghost;
+//!   deleted when the joint is not controlled.
+
+use bellows_model::kinematics::{Bend, Frame, frame_along};
+use foxglove::messages::{
+    Color, CylinderPrimitive, FrameTransform, FrameTransforms, KeyValuePair, LinePrimitive, Point3, Pose, PoseInFrame, Quaternion,
+    SceneEntity, SceneEntityDeletion, SceneUpdate, SpherePrimitive, Timestamp, Vector3, line_primitive, scene_entity_deletion,
+};
+use nalgebra::{Point3 as P3, UnitQuaternion, Vector3 as V3};
+
+use crate::{ChannelQuality, FrameId, JointLook, Snapshot};
+
+/// Cylinders per half-section of a tube.
+const SEGMENTS: usize = 8;
+/// Points on a coil's loop.
+const COIL_POINTS: usize = 16;
+/// The backbone tube's radius, metres (drawn, not measured).
+const BACKBONE_RADIUS_M: f64 = 0.004;
+/// The plates' thickness, metres (drawn).
+const PLATE_THICKNESS_M: f64 = 0.004;
+/// The arm's radius, metres (drawn).
+const ARM_RADIUS_M: f64 = 0.005;
+/// Density of the payload ball (steel), kg/m³: its size shows its mass.
+const STEEL_KG_PER_M3: f64 = 7850.0;
+/// Channel c's coils: bellows (0-based, at +x, +y, −x, −y) and half (true: distal),
+/// as in the paper's Fig. 3 and the estimator's order [L1a, L2a, L3b, L4b].
+const CHANNEL_COILS: [(usize, bool); 4] = [(0, true), (1, true), (2, false), (3, false)];
+
+const PROXIMAL: Color = Color { r: 0.20, g: 0.45, b: 0.85, a: 1.0 };
+const DISTAL: Color = Color { r: 0.95, g: 0.55, b: 0.15, a: 1.0 };
+const BELLOWS: Color = Color { r: 0.80, g: 0.80, b: 0.82, a: 0.35 };
+const PLATE: Color = Color { r: 0.35, g: 0.35, b: 0.38, a: 1.0 };
+const ARM: Color = Color { r: 0.15, g: 0.15, b: 0.15, a: 1.0 };
+const PAYLOAD: Color = Color { r: 0.55, g: 0.57, b: 0.60, a: 1.0 };
+const GHOST: Color = Color { r: 0.30, g: 0.85, b: 0.40, a: 0.30 };
+
+/// A channel's colour: green, amber, red; grey when not known.
+pub fn quality_color(q: ChannelQuality) -> Color {
+    match q {
+        ChannelQuality::Good => Color { r: 0.15, g: 0.75, b: 0.25, a: 1.0 },
+        ChannelQuality::Flagged => Color { r: 0.95, g: 0.70, b: 0.10, a: 1.0 },
+        ChannelQuality::Rejected => Color { r: 0.90, g: 0.15, b: 0.15, a: 1.0 },
+        ChannelQuality::Unknown => Color { r: 0.55, g: 0.55, b: 0.55, a: 1.0 },
+    }
+}
+
+/// A time in nanoseconds since 1970 as foxglove's timestamp (saturating in 2106).
+pub fn timestamp(t_ns: u64) -> Timestamp {
+    let sec = u32::try_from(t_ns / 1_000_000_000).unwrap_or(u32::MAX);
+    Timestamp::new(sec, (t_ns % 1_000_000_000) as u32)
+}
+
+fn point(p: &P3<f64>) -> Point3 {
+    Point3 { x: p.x, y: p.y, z: p.z }
+}
+
+fn quaternion(q: &UnitQuaternion<f64>) -> Quaternion {
+    Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }
+}
+
+fn pose_of(f: &Frame) -> Pose {
+    let t = f.translation.vector;
+    Pose {
+        position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
+        orientation: Some(quaternion(&UnitQuaternion::from_rotation_matrix(&f.rotation))),
+    }
+}
+
+/// The joint's frames at a pose: the arc length along the backbone to a frame.
+struct Backbone {
+    proximal: Bend,
+    distal: Bend,
+    hs_m: f64,
+    middle: Frame,
+}
+
+impl Backbone {
+    fn new(proximal: Bend, distal: Bend, hs_m: f64) -> Self {
+        Backbone { proximal, distal, hs_m, middle: frame_along(proximal, hs_m, hs_m) }
+    }
+
+    fn top(&self) -> Frame {
+        self.middle * frame_along(self.distal, self.hs_m, self.hs_m)
+    }
+
+    /// The frame at arc length `s_m` from the base (0 … 2·hs).
+    fn at(&self, s_m: f64) -> Frame {
+        if s_m <= self.hs_m {
+            frame_along(self.proximal, self.hs_m, s_m)
+        } else {
+            self.middle * frame_along(self.distal, self.hs_m, s_m - self.hs_m)
+        }
+    }
+
+    /// A tube of `radius_m` at `offset` from the backbone, from arc length
+    /// `from` to `to`, as a chain of cylinders.
+    fn tube(&self, offset: V3<f64>, from: f64, to: f64, radius_m: f64, color: Color, out: &mut Vec<CylinderPrimitive>) {
+        let o = P3::from(offset);
+        for k in 0..SEGMENTS {
+            let (s0, s1) = (from + (to - from) * k as f64 / SEGMENTS as f64, from + (to - from) * (k + 1) as f64 / SEGMENTS as f64);
+            let (p0, p1) = (self.at(s0) * o, self.at(s1) * o);
+            let mid = self.at(0.5 * (s0 + s1));
+            let centre = P3::from((p0.coords + p1.coords) * 0.5);
+            out.push(CylinderPrimitive {
+                pose: Some(Pose {
+                    position: Some(Vector3 { x: centre.x, y: centre.y, z: centre.z }),
+                    orientation: Some(quaternion(&UnitQuaternion::from_rotation_matrix(&mid.rotation))),
+                }),
+                size: Some(Vector3 { x: 2.0 * radius_m, y: 2.0 * radius_m, z: (p1 - p0).norm() }),
+                bottom_scale: 1.0,
+                top_scale: 1.0,
+                color: Some(color),
+            });
+        }
+    }
+}
+
+/// The four bellows' offsets from the backbone: bellows 1…4 at +x, +y, −x, −y (Eq. 3).
+fn offsets(b_m: f64) -> [V3<f64>; 4] {
+    [V3::new(b_m, 0.0, 0.0), V3::new(0.0, b_m, 0.0), V3::new(-b_m, 0.0, 0.0), V3::new(0.0, -b_m, 0.0)]
+}
+
+fn entity(look: &JointLook, t: &Timestamp, id: &str) -> SceneEntity {
+    SceneEntity {
+        timestamp: Some(*t),
+        frame_id: look.frame(FrameId::Base),
+        id: format!("{}/{id}", look.joint),
+        ..Default::default()
+    }
+}
+
+/// The scene of `look` at `s`.
+pub fn scene_update(look: &JointLook, s: &Snapshot) -> SceneUpdate {
+    let g = &look.geometry;
+    let hs = g.half_length_m();
+    let t = timestamp(s.time_ns);
+    let bb = Backbone::new(s.proximal, s.distal, hs);
+    let zero = V3::zeros();
+    let mut entities = Vec::with_capacity(6);
+
+    let mut sections = entity(look, &t, "sections");
+    bb.tube(zero, 0.0, hs, BACKBONE_RADIUS_M, PROXIMAL, &mut sections.cylinders);
+    bb.tube(zero, hs, 2.0 * hs, BACKBONE_RADIUS_M, DISTAL, &mut sections.cylinders);
+    entities.push(sections);
+
+    let mut bellows = entity(look, &t, "bellows");
+    for (from, to) in [(0.0, hs), (hs, 2.0 * hs)] {
+        for o in offsets(g.bellows_offset_m) {
+            bb.tube(o, from, to, g.loop_radius_m, BELLOWS, &mut bellows.cylinders);
+        }
+    }
+    entities.push(bellows);
+
+    let mut coils = entity(look, &t, "coils");
+    for (channel, &(bellows, distal)) in CHANNEL_COILS.iter().enumerate() {
+        let start = if distal { hs } else { 0.0 };
+        let centre = offsets(g.bellows_offset_m)[bellows];
+        let color = quality_color(s.channels[channel]);
+        for &arc in &g.circuit.arc_positions_m {
+            let f = bb.at(start + arc);
+            let points = (0..COIL_POINTS)
+                .map(|k| {
+                    let a = std::f64::consts::TAU * k as f64 / COIL_POINTS as f64;
+                    point(&(f * P3::from(centre + V3::new(g.loop_radius_m * a.cos(), g.loop_radius_m * a.sin(), 0.0))))
+                })
+                .collect();
+            coils.lines.push(LinePrimitive {
+                r#type: line_primitive::Type::LineLoop as i32,
+                pose: Some(pose_of(&Frame::identity())),
+                thickness: 0.0015,
+                scale_invariant: false,
+                points,
+                color: Some(color),
+                ..Default::default()
+            });
+        }
+    }
+    coils.metadata = s
+        .channels
+        .iter()
+        .enumerate()
+        .map(|(c, q)| KeyValuePair { key: format!("channel{c}"), value: format!("{q:?}").to_lowercase() })
+        .collect();
+    entities.push(coils);
+
+    let plate_d = 2.0 * (g.bellows_offset_m + g.loop_radius_m);
+    let mut plates = entity(look, &t, "plates");
+    for f in [Frame::identity(), bb.middle, bb.top()] {
+        plates.cylinders.push(CylinderPrimitive {
+            pose: Some(pose_of(&f)),
+            size: Some(Vector3 { x: plate_d, y: plate_d, z: PLATE_THICKNESS_M }),
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: Some(PLATE),
+        });
+    }
+    entities.push(plates);
+
+    let top = bb.top();
+    let mut arm = entity(look, &t, "arm");
+    if look.arm_length_m > 0.0 {
+        let centre = top * nalgebra::Translation3::new(0.0, 0.0, 0.5 * look.arm_length_m);
+        arm.cylinders.push(CylinderPrimitive {
+            pose: Some(pose_of(&centre)),
+            size: Some(Vector3 { x: 2.0 * ARM_RADIUS_M, y: 2.0 * ARM_RADIUS_M, z: look.arm_length_m }),
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: Some(ARM),
+        });
+        if look.payload_kg > 0.0 {
+            let d = 2.0 * (3.0 * look.payload_kg / (4.0 * std::f64::consts::PI * STEEL_KG_PER_M3)).cbrt();
+            let tip = top * nalgebra::Translation3::new(0.0, 0.0, look.arm_length_m);
+            arm.spheres.push(SpherePrimitive { pose: Some(pose_of(&tip)), size: Some(Vector3 { x: d, y: d, z: d }), color: Some(PAYLOAD) });
+        }
+    }
+    entities.push(arm);
+
+    let mut deletions = Vec::new();
+    match s.setpoint {
+        Some(sp) => {
+            let half = sp.scaled(0.5);
+            let ghost = Backbone::new(half, half, hs);
+            let mut e = entity(look, &t, "setpoint");
+            ghost.tube(zero, 0.0, 2.0 * hs, 2.0 * BACKBONE_RADIUS_M, GHOST, &mut e.cylinders);
+            e.cylinders.push(CylinderPrimitive {
+                pose: Some(pose_of(&ghost.top())),
+                size: Some(Vector3 { x: plate_d, y: plate_d, z: PLATE_THICKNESS_M }),
+                bottom_scale: 1.0,
+                top_scale: 1.0,
+                color: Some(GHOST),
+            });
+            entities.push(e);
+        }
+        None => deletions.push(SceneEntityDeletion {
+            timestamp: Some(t),
+            r#type: scene_entity_deletion::Type::MatchingId as i32,
+            id: format!("{}/setpoint", look.joint),
+        }),
+    }
+    SceneUpdate { deletions, entities }
+}
+
+/// The transforms base → middle → top → arm tip at `s`.
+pub fn frame_transforms(look: &JointLook, s: &Snapshot) -> FrameTransforms {
+    let hs = look.geometry.half_length_m();
+    let t = timestamp(s.time_ns);
+    let arm = Frame::from_parts(nalgebra::Translation3::new(0.0, 0.0, look.arm_length_m.max(0.0)), nalgebra::Rotation3::identity());
+    let steps = [
+        (FrameId::Base, FrameId::Middle, frame_along(s.proximal, hs, hs)),
+        (FrameId::Middle, FrameId::Top, frame_along(s.distal, hs, hs)),
+        (FrameId::Top, FrameId::ArmTip, arm),
+    ];
+    FrameTransforms {
+        transforms: steps
+            .iter()
+            .map(|(parent, child, f)| {
+                let p = pose_of(f);
+                FrameTransform {
+                    timestamp: Some(t),
+                    parent_frame_id: look.frame(*parent),
+                    child_frame_id: look.frame(*child),
+                    translation: p.position,
+                    rotation: p.orientation,
+                }
+            })
+            .collect(),
+    }
+}
+
+/// The IMU's reading at `t_ns` as a pose in the base frame: its orientation
+/// (x, y, z, w, tared to the base) placed at the estimated top plate, where
+/// the IMU is mounted, so that the 3D panel shows it beside the estimate.
+/// Only the orientation is the IMU's; `None` without a finite reading.
+pub fn imu_pose(look: &JointLook, t_ns: u64, top_position_m: [f64; 3], q: [f64; 4]) -> Option<PoseInFrame> {
+    if !q.iter().chain(top_position_m.iter()).all(|v| v.is_finite()) {
+        return None;
+    }
+    let [x, y, z, w] = q;
+    let unit = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    let [px, py, pz] = top_position_m;
+    Some(PoseInFrame {
+        timestamp: Some(timestamp(t_ns)),
+        frame_id: look.frame(FrameId::Base),
+        pose: Some(Pose { position: Some(Vector3 { x: px, y: py, z: pz }), orientation: Some(quaternion(&unit)) }),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bellows_model::geometry::JointGeometry;
+    use bellows_model::kinematics::JointPose;
+
+    fn look() -> JointLook {
+        JointLook { joint: "joint0".into(), geometry: JointGeometry::default(), arm_length_m: 0.38, payload_kg: 2.0 }
+    }
+
+    fn snap(setpoint: Option<Bend>) -> Snapshot {
+        Snapshot {
+            time_ns: 1_700_000_000_123_456_789,
+            proximal: Bend { u_rad: 0.3, v_rad: -0.2 },
+            distal: Bend { u_rad: -0.1, v_rad: 0.5 },
+            channels: [ChannelQuality::Good, ChannelQuality::Flagged, ChannelQuality::Rejected, ChannelQuality::Unknown],
+            setpoint,
+        }
+    }
+
+    fn position(p: &Option<Pose>) -> V3<f64> {
+        let v = p.as_ref().and_then(|p| p.position.as_ref()).expect("a position");
+        V3::new(v.x, v.y, v.z)
+    }
+
+    #[test]
+    fn the_transforms_compose_to_the_kinematics_tip() {
+        let (l, s) = (look(), snap(None));
+        let tf = frame_transforms(&l, &s);
+        assert_eq!(tf.transforms.len(), 3);
+        assert_eq!(tf.transforms[0].parent_frame_id, "joint0/base");
+        assert_eq!(tf.transforms[2].child_frame_id, "joint0/arm_tip");
+        let mut f = Frame::identity();
+        for t in &tf.transforms[..2] {
+            let (v, q) = (t.translation.as_ref().expect("t"), t.rotation.as_ref().expect("r"));
+            let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+            f = f * Frame::from_parts(nalgebra::Translation3::new(v.x, v.y, v.z), q.to_rotation_matrix());
+        }
+        let pose = JointPose::from_halves(s.proximal, s.distal, l.geometry.cable_length_m).expect("pose");
+        assert!((f.translation.vector - pose.tip_position_m()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_scene_follows_the_arcs_and_colours_each_channel() {
+        let (l, s) = (look(), snap(None));
+        let u = scene_update(&l, &s);
+        let ids: Vec<&str> = u.entities.iter().map(|e| e.id.as_str()).collect();
+        assert_eq!(ids, ["joint0/sections", "joint0/bellows", "joint0/coils", "joint0/plates", "joint0/arm"]);
+        // Not controlled: the ghost is deleted, not left standing.
+        assert_eq!(u.deletions.len(), 1);
+        assert_eq!(u.deletions[0].id, "joint0/setpoint");
+        let sections = &u.entities[0].cylinders;
+        assert_eq!(sections.len(), 2 * SEGMENTS);
+        // The last backbone cylinder ends at the tip: its centre is within half
+        // a segment's chord of it, and the whole chain is as long as the cable.
+        let pose = JointPose::from_halves(s.proximal, s.distal, l.geometry.cable_length_m).expect("pose");
+        let last = sections.last().expect("cylinders");
+        let half_chord = last.size.as_ref().expect("size").z / 2.0;
+        assert!(((position(&last.pose) - pose.tip_position_m()).norm() - half_chord).abs() < 1e-4);
+        let length: f64 = sections.iter().map(|c| c.size.as_ref().expect("size").z).sum();
+        assert!((length - l.geometry.cable_length_m).abs() < 1e-3, "{length}");
+        // Every bellows of both halves; a coil per position per sensed bellows, in its channel's colour.
+        assert_eq!(u.entities[1].cylinders.len(), 8 * SEGMENTS);
+        let coils = &u.entities[2].lines;
+        let n = l.geometry.circuit.arc_positions_m.len();
+        assert_eq!(coils.len(), 4 * n);
+        for c in 0..4 {
+            assert_eq!(coils[c * n].color, Some(quality_color(s.channels[c])));
+        }
+        // A coil of channel 0 (bellows 1, distal) is a circle of the coil's radius about bellows 1.
+        let first = &coils[0].points;
+        let f = Backbone::new(s.proximal, s.distal, l.geometry.half_length_m()).at(l.geometry.half_length_m() + l.geometry.circuit.arc_positions_m[0]);
+        let centre = f * P3::new(l.geometry.bellows_offset_m, 0.0, 0.0);
+        for p in first {
+            assert!(((P3::new(p.x, p.y, p.z) - centre).norm() - l.geometry.loop_radius_m).abs() < 1e-12);
+        }
+        // The payload ball at the arm tip, sized by its mass.
+        let ball = &u.entities[4].spheres[0];
+        assert!((position(&ball.pose) - pose.arm_tip_m(l.arm_length_m)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn while_controlled_the_ghost_stands_at_the_setpoint() {
+        let l = look();
+        let sp = Bend { u_rad: 0.4, v_rad: 0.2 };
+        let u = scene_update(&l, &snap(Some(sp)));
+        assert!(u.deletions.is_empty());
+        let ghost = u.entities.iter().find(|e| e.id == "joint0/setpoint").expect("a ghost");
+        let plate = ghost.cylinders.last().expect("the ghost's top plate");
+        let want = JointPose::from_halves(sp.scaled(0.5), sp.scaled(0.5), l.geometry.cable_length_m).expect("pose");
+        assert!((position(&plate.pose) - want.tip_position_m()).norm() < 1e-12);
+        // Two equal halves make the whole joint's bend the setpoint.
+        assert!((want.overall.u_rad - sp.u_rad).abs() < 1e-9 && (want.overall.v_rad - sp.v_rad).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_imu_pose_needs_a_reading() {
+        let l = look();
+        assert!(imu_pose(&l, 0, [0.0, 0.0, 0.197], [f64::NAN; 4]).is_none());
+        let p = imu_pose(&l, 5, [0.0, 0.0, 0.197], [0.0, 0.0, 0.0, 1.0]).expect("a reading");
+        assert_eq!(p.frame_id, "joint0/base");
+        assert_eq!(timestamp(1_500_000_000), Timestamp::new(1, 500_000_000));
+    }
+}
