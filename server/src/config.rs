@@ -98,6 +98,82 @@ pub struct TlsFiles {
     pub key: PathBuf,
 }
 
+/// Where the Foxglove live view listens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FoxgloveListen {
+    /// 127.0.0.1:8765, Foxglove's usual port, if it is free; if another
+    /// program holds it (another bellowsd, ROS's foxglove_bridge), bellowsd
+    /// warns and serves without the view.
+    Default,
+    /// This address; a failure to bind it is an error. Port 0 picks a free one.
+    At(SocketAddr),
+    /// No live view.
+    Off,
+}
+
+impl FoxgloveListen {
+    /// The address Foxglove users expect.
+    pub const DEFAULT_ADDR: SocketAddr = SocketAddr::new(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST), 8765);
+}
+
+impl std::str::FromStr for FoxgloveListen {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "off" => Ok(FoxgloveListen::Off),
+            "default" => Ok(FoxgloveListen::Default),
+            a => a
+                .parse()
+                .map(FoxgloveListen::At)
+                .map_err(|_| format!("{:?} is not an address (HOST:PORT), \"default\" or \"off\"", crate::limits::clip(a))),
+        }
+    }
+}
+
+/// The Foxglove live view's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FoxgloveSettings {
+    /// Where it listens.
+    pub listen: FoxgloveListen,
+    /// The scene's and transforms' rate, Hz (pose and raw go at the sample rate).
+    pub scene_hz: f64,
+    /// Viewers connected at once; more are closed at accept.
+    pub max_viewers: usize,
+    /// Messages queued per viewer; a viewer further behind loses the oldest.
+    pub viewer_queue: usize,
+}
+
+impl Default for FoxgloveSettings {
+    fn default() -> Self {
+        FoxgloveSettings { listen: FoxgloveListen::Default, scene_hz: 60.0, max_viewers: 16, viewer_queue: 1024 }
+    }
+}
+
+impl FoxgloveSettings {
+    /// Checks the numbers, and that a non-loopback address was asked for
+    /// with `insecure`: the view carries no token and no TLS.
+    pub fn validate(&self, insecure: bool) -> Result<(), ServerError> {
+        if !(self.scene_hz.is_finite() && self.scene_hz > 0.0 && self.scene_hz <= 1000.0) {
+            return Err(ServerError::Config(format!("foxglove_scene_hz {} must be above 0 and at most 1000", self.scene_hz)));
+        }
+        if !(1..=1024).contains(&self.max_viewers) {
+            return Err(ServerError::Config(format!("foxglove_max_viewers {} must be 1 to 1024", self.max_viewers)));
+        }
+        if !(16..=1_000_000).contains(&self.viewer_queue) {
+            return Err(ServerError::Config(format!("foxglove_viewer_queue {} must be 16 to 1000000 messages", self.viewer_queue)));
+        }
+        if let FoxgloveListen::At(a) = self.listen
+            && !a.ip().is_loopback()
+            && !insecure
+        {
+            return Err(ServerError::Config(format!(
+                "refusing to serve the Foxglove view on {a}: the Foxglove WebSocket protocol carries no token and bellowsd serves it without TLS, so anyone who reaches the port sees every joint; pass --insecure to do it anyway"
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// The validated server configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -120,9 +196,11 @@ pub struct Config {
     /// Connections open at once on the gRPC port; more are closed at accept.
     pub max_connections: usize,
     /// Written atomically once every listener is bound and the store is open:
-    /// `{"grpc": "ADDR", "foxglove": null, "pid": N}`, so that a caller that
-    /// asked for port 0 learns the port without racing for it.
+    /// `{"grpc": "ADDR", "foxglove": "ADDR" or null, "pid": N}`, so that a
+    /// caller that asked for port 0 learns the port without racing for it.
     pub ready_file: Option<PathBuf>,
+    /// The Foxglove live view.
+    pub foxglove: FoxgloveSettings,
 }
 
 impl Config {
@@ -139,6 +217,7 @@ impl Config {
             shutdown_grace: Duration::from_secs(5),
             max_connections: crate::net::ConnectionLimits::default().max_connections,
             ready_file: None,
+            foxglove: FoxgloveSettings::default(),
         }
     }
 
@@ -187,6 +266,7 @@ impl Config {
         if !(1..=65_536).contains(&self.max_connections) {
             return Err(ServerError::Config(format!("max_connections {} must be 1 to 65536", self.max_connections)));
         }
+        self.foxglove.validate(self.insecure)?;
         if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
             return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
         }
@@ -232,6 +312,14 @@ pub struct FileConfig {
     pub tls: Option<TlsFiles>,
     /// Connections open at once on the gRPC port (256).
     pub max_connections: Option<usize>,
+    /// The Foxglove live view's address: HOST:PORT, "default" (127.0.0.1:8765 if free) or "off".
+    pub foxglove_listen: Option<String>,
+    /// The live view's scene and transform rate, Hz (60).
+    pub foxglove_scene_hz: Option<f64>,
+    /// Viewers connected at once (16).
+    pub foxglove_max_viewers: Option<usize>,
+    /// Messages queued per viewer (1024).
+    pub foxglove_viewer_queue: Option<usize>,
 }
 
 /// One joint in the TOML file.

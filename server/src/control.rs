@@ -17,7 +17,7 @@
 //! persistent sensor fault, disconnect or Stop. Faults shorter than
 //! `fault_hold` make the controller hold its pressures without integrating.
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -250,6 +250,10 @@ pub struct TimingSummary {
     pub commands_coalesced: u64,
 }
 
+/// Ticks a tick subscriber may fall behind before it is told it missed some
+/// (about 4 s at the paper's 15 ms).
+const TICK_BUFFER: usize = 256;
+
 /// A joint's control state, shared by the service, the session and the pipeline.
 #[derive(Debug)]
 pub struct JointControl {
@@ -266,6 +270,10 @@ pub struct JointControl {
     sessions: AtomicU64,
     /// Whether the lease is held, for waiting on its release without polling.
     held: watch::Sender<bool>,
+    /// Every controller tick, for the Foxglove live view (`/JOINT/control`):
+    /// a broadcast, so a viewer that falls behind loses ticks and never holds
+    /// up the controller.
+    ticks: tokio::sync::broadcast::Sender<Arc<bellows_proto::v1::ControllerTick>>,
 }
 
 impl JointControl {
@@ -279,6 +287,19 @@ impl JointControl {
             timing: Mutex::new(None),
             sessions: AtomicU64::new(0),
             held: watch::channel(false).0,
+            ticks: tokio::sync::broadcast::channel(TICK_BUFFER).0,
+        }
+    }
+
+    /// Ticks as the controller makes them.
+    pub fn subscribe_ticks(&self) -> tokio::sync::broadcast::Receiver<Arc<bellows_proto::v1::ControllerTick>> {
+        self.ticks.subscribe()
+    }
+
+    /// Shares a tick with the tick subscribers, if there are any (never waits).
+    pub fn publish_tick(&self, tick: &bellows_proto::v1::ControllerTick) {
+        if self.ticks.receiver_count() > 0 {
+            let _ = self.ticks.send(Arc::new(tick.clone()));
         }
     }
 

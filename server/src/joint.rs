@@ -134,6 +134,8 @@ pub struct JointRuntime {
     drive_calibration: Mutex<Option<crate::store::DriveCalibration>>,
     /// The simulated joint's directory of pty links, removed at shutdown.
     mock_dir: Option<std::path::PathBuf>,
+    /// The IMU's latest reading, if the joint has an IMU.
+    imu: Option<watch::Receiver<Option<bellows_device::imu::ImuReading>>>,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -330,6 +332,7 @@ impl JointRuntime {
             model_default,
             drive_calibration: Mutex::new(drive),
             mock_dir,
+            imu: imu.clone(),
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
@@ -360,6 +363,11 @@ impl JointRuntime {
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
+    }
+
+    /// The IMU's readings as they come, if the joint has an IMU.
+    pub fn imu(&self) -> Option<watch::Receiver<Option<bellows_device::imu::ImuReading>>> {
+        self.imu.clone()
     }
 
     /// Removes the simulated joint's directory of pty links (at shutdown,

@@ -28,6 +28,7 @@ pub mod net;
 pub mod recording;
 pub mod service;
 pub mod store;
+pub mod viewer;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -50,8 +51,9 @@ const DRAIN: Duration = Duration::from_secs(5);
 
 /// Writes the ready file: to a temporary name beside it, then renamed, so
 /// that a reader never sees half of it.
-fn write_ready_file(path: &std::path::Path, grpc: std::net::SocketAddr) -> Result<(), ServerError> {
-    let body = serde_json::json!({"grpc": grpc.to_string(), "foxglove": null, "pid": std::process::id()}).to_string();
+fn write_ready_file(path: &std::path::Path, grpc: std::net::SocketAddr, foxglove: Option<std::net::SocketAddr>) -> Result<(), ServerError> {
+    let foxglove = foxglove.map(|a| a.to_string());
+    let body = serde_json::json!({"grpc": grpc.to_string(), "foxglove": foxglove, "pid": std::process::id()}).to_string();
     let tmp = path.with_extension("tmp");
     let io = |e| ServerError::Io { context: format!("writing the ready file {}", path.display()), source: e };
     std::fs::write(&tmp, body).map_err(io)?;
@@ -65,6 +67,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     // Everything that can be checked is checked before the database is
     // opened or a device started: a bad TLS file must not leave either behind.
     let tls = load_tls(&config)?;
+    let view_listener = viewer::bind(&config.foxglove).await?;
     let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
     let epoch = new_epoch();
     let store = store::Store::open(&config.db).await?;
@@ -103,8 +106,15 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let auth = auth::Auth::new(config.tokens.clone());
     warn_about_access(&auth, addr, config.tls.is_some());
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
+    let view = match view_listener {
+        Some(l) => viewer::start(l, &config.foxglove, &joints, &shutdown).await,
+        None => None,
+    };
+    if let Some(v) = &view {
+        info!(foxglove = %v.addr(), "open ws://{} in Foxglove or Lichtblick", v.addr());
+    }
     if let Some(path) = &config.ready_file {
-        write_ready_file(path, addr)?;
+        write_ready_file(path, addr, view.as_ref().map(viewer::LiveView::addr))?;
     }
     let limits = net::ConnectionLimits { max_connections: config.max_connections, ..Default::default() };
     let serve = tonic::transport::Server::builder()
@@ -148,6 +158,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
             Ok(())
         }
     };
+    if let Some(v) = view {
+        v.stop();
+    }
     stop_control.cancel();
     if let Err(e) = stopping.await {
         warn!(error = %e, "the control shutdown task failed; stopping the sessions here");

@@ -61,6 +61,10 @@ pub async fn spawn_server_on(mut config: Config, db: PathBuf) -> TestServer {
     let addr = listener.local_addr().expect("local addr");
     config.listen = addr;
     config.db = db;
+    // Tests never take the user's 8765: a test that wants the view asks for port 0.
+    if config.foxglove.listen == bellows_server::config::FoxgloveListen::Default {
+        config.foxglove.listen = bellows_server::config::FoxgloveListen::Off;
+    }
     let shutdown = CancellationToken::new();
     let task = tokio::spawn(bellows_server::run(listener, config, shutdown.clone()));
     TestServer { addr, shutdown, task }
@@ -100,6 +104,8 @@ pub async fn spawn_bellowsd(dir: &std::path::Path, args: &[&std::ffi::OsStr]) ->
         .arg(&ready)
         .arg("--db")
         .arg(dir.join("bellows.db"))
+        // Tests never take the user's 8765: a test that wants the view passes --foxglove.
+        .args(if args.iter().any(|a| *a == "--foxglove") { &[][..] } else { &["--foxglove", "off"][..] })
         .args(args)
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::null())

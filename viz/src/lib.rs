@@ -16,6 +16,7 @@
 //! quaternions too, so nothing converts here.
 
 pub mod channels;
+pub mod proto;
 pub mod scene;
 
 use bellows_model::geometry::JointGeometry;

@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use bellows_server::config::{Config, DeviceSource, FileConfig, JointConfig};
+use bellows_server::config::{Config, DeviceSource, FileConfig, FoxgloveListen, JointConfig};
 use clap::Parser;
 use tokio_util::sync::CancellationToken;
 
@@ -40,6 +40,11 @@ struct Args {
     /// Connections open at once on the gRPC port; more are closed at accept (default 256).
     #[arg(long, env = "BELLOWS_MAX_CONNECTIONS")]
     max_connections: Option<usize>,
+    /// The Foxglove live view: HOST:PORT (port 0 picks one; a failure to bind
+    /// is an error), "off", or "default": 127.0.0.1:8765 if it is free, else
+    /// a warning and no view.
+    #[arg(long, env = "BELLOWS_FOXGLOVE", value_name = "ADDR|off|default")]
+    foxglove: Option<FoxgloveListen>,
     /// Runtime threads: 1 runs everything on one thread (the lowest CPU and
     /// latency measured on 2 cores, up to 64 subscribers; 2 threads about
     /// doubled the CPU there); more spread connections over cores.
@@ -70,6 +75,18 @@ fn config(args: Args) -> Result<Config> {
         if let Some(m) = file.max_connections {
             cfg.max_connections = m;
         }
+        if let Some(l) = &file.foxglove_listen {
+            cfg.foxglove.listen = l.parse().map_err(|e| anyhow::anyhow!("{}: foxglove_listen: {e}", path.display()))?;
+        }
+        if let Some(hz) = file.foxglove_scene_hz {
+            cfg.foxglove.scene_hz = hz;
+        }
+        if let Some(n) = file.foxglove_max_viewers {
+            cfg.foxglove.max_viewers = n;
+        }
+        if let Some(n) = file.foxglove_viewer_queue {
+            cfg.foxglove.viewer_queue = n;
+        }
     }
     if let Some(l) = args.listen {
         cfg.listen = l;
@@ -94,6 +111,9 @@ fn config(args: Args) -> Result<Config> {
         cfg.max_connections = m;
     }
     cfg.ready_file = args.ready_file;
+    if let Some(f) = args.foxglove {
+        cfg.foxglove.listen = f;
+    }
     cfg.validate()?;
     Ok(cfg)
 }

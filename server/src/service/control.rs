@@ -501,6 +501,7 @@ impl Session {
             jitter_us: late.as_secs_f64() * 1e6,
             measured_pressure_pa: crate::convert::measured_pressures(&self.joint),
         };
+        self.joint.control().publish_tick(&tick);
         match self.tx.try_send(Ok(pb::ControlResponse { event: Some(pb::control_response::Event::Tick(tick)) })) {
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(_)) => st.stats.dropped += 1,

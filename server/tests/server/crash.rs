@@ -100,7 +100,7 @@ async fn a_second_bellowsd_on_the_same_database_exits_naming_the_first() {
         .run
         .expect("run");
     let second = Command::new(env!("CARGO_BIN_EXE_bellowsd"))
-        .args(["--listen", "127.0.0.1:0", "--db"])
+        .args(["--listen", "127.0.0.1:0", "--foxglove", "off", "--db"])
         .arg(&db)
         .env("RUST_LOG", "warn")
         .output()

@@ -14,7 +14,8 @@ use bellows_test_support::{Killed, scratch_dir as scratch};
 /// (no test races another for a port it closed and handed on).
 fn listen_anywhere(dir: &std::path::Path) -> Vec<std::ffi::OsString> {
     let _ = std::fs::remove_file(dir.join("ready.json"));
-    vec!["--listen".into(), "127.0.0.1:0".into(), "--ready-file".into(), dir.join("ready.json").into()]
+    // No live view: tests never take the user's 8765.
+    vec!["--listen".into(), "127.0.0.1:0".into(), "--foxglove".into(), "off".into(), "--ready-file".into(), dir.join("ready.json").into()]
 }
 
 /// The gRPC port bellowsd wrote into `dir/ready.json` (waits up to 15 s for it).

@@ -87,6 +87,18 @@ pub fn ready_grpc(ready_file: &Path, timeout: Duration) -> Result<SocketAddr, St
     }
 }
 
+/// The Foxglove live view's address in a ready file that exists (`None`
+/// when the view is off or its default port was taken).
+pub fn ready_foxglove(ready_file: &Path) -> Result<Option<SocketAddr>, String> {
+    let text = std::fs::read_to_string(ready_file).map_err(|e| format!("reading the ready file: {e}"))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("the ready file is not JSON: {e}"))?;
+    match &v["foxglove"] {
+        serde_json::Value::Null => Ok(None),
+        serde_json::Value::String(a) => a.parse().map(Some).map_err(|e| format!("the ready file's view address {a:?}: {e}")),
+        other => Err(format!("the ready file's foxglove is {other}, not an address or null")),
+    }
+}
+
 /// [`ready_grpc`] without blocking the runtime.
 pub async fn ready_grpc_async(ready_file: &Path, timeout: Duration) -> Result<SocketAddr, String> {
     let path = ready_file.to_path_buf();
@@ -107,6 +119,9 @@ mod tests {
         assert_eq!(ready_grpc(&ready, Duration::ZERO), Ok("127.0.0.1:5005".parse().expect("addr")));
         std::fs::write(&ready, r#"{"foxglove": null}"#).expect("write");
         assert!(ready_grpc(&ready, Duration::ZERO).unwrap_err().contains("no gRPC address"));
+        assert_eq!(ready_foxglove(&ready), Ok(None));
+        std::fs::write(&ready, r#"{"grpc": "127.0.0.1:5005", "foxglove": "127.0.0.1:8765"}"#).expect("write");
+        assert_eq!(ready_foxglove(&ready), Ok(Some("127.0.0.1:8765".parse().expect("addr"))));
         let _ = std::fs::remove_dir_all(a);
         let _ = std::fs::remove_dir_all(b);
     }

@@ -16,7 +16,7 @@ pub(crate) fn control(period_ms: f64, subscribers: usize, seconds: f64, json_out
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let dir = bellows_e2e::scratch_dir("bench-control");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), imu_link: Some(dir.join("imu")), ..Default::default() })?;
-    let (server, port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), None)?;
+    let (server, port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), None, "off")?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let url = format!("http://127.0.0.1:{port}");
     let report = rt.block_on(async {

@@ -246,13 +246,15 @@ use bellows_e2e::Killed as Reaped;
 /// bellowsd as its own process on a port of its choosing (its ready file
 /// says which; returned beside it), on the mock at `device`, with its
 /// database in `dir`, killed when dropped.
-/// `config`, if given, is written to `dir` and passed as `--config`.
+/// `config`, if given, is written to `dir` and passed as `--config`;
+/// `foxglove` is the live view's `--foxglove` ("off", or "127.0.0.1:0").
 fn spawn_bellowsd(
     bellowsd: &std::path::Path,
     threads: u16,
     dir: &std::path::Path,
     device: &std::path::Path,
     config: Option<&str>,
+    foxglove: &str,
 ) -> Result<(Reaped, u16)> {
     let ready = dir.join("ready.json");
     let _ = std::fs::remove_file(&ready);
@@ -263,7 +265,7 @@ fn spawn_bellowsd(
         cmd.arg("--config").arg(path);
     }
     let child = cmd
-        .args(["--threads", &threads.to_string(), "--listen", "127.0.0.1:0", "--ready-file"])
+        .args(["--threads", &threads.to_string(), "--listen", "127.0.0.1:0", "--foxglove", foxglove, "--ready-file"])
         .arg(&ready)
         .arg("--db")
         .arg(dir.join("bench.db"))
