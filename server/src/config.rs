@@ -141,11 +141,19 @@ pub struct FoxgloveSettings {
     pub max_viewers: usize,
     /// Messages queued per viewer; a viewer further behind loses the oldest.
     pub viewer_queue: usize,
+    /// Time a viewer has to send its whole WebSocket upgrade request.
+    pub handshake_timeout: Duration,
 }
 
 impl Default for FoxgloveSettings {
     fn default() -> Self {
-        FoxgloveSettings { listen: FoxgloveListen::Default, scene_hz: 60.0, max_viewers: 16, viewer_queue: 1024 }
+        FoxgloveSettings {
+            listen: FoxgloveListen::Default,
+            scene_hz: 60.0,
+            max_viewers: 16,
+            viewer_queue: 1024,
+            handshake_timeout: Duration::from_secs(10),
+        }
     }
 }
 
@@ -161,6 +169,9 @@ impl FoxgloveSettings {
         }
         if !(16..=1_000_000).contains(&self.viewer_queue) {
             return Err(ServerError::Config(format!("foxglove_viewer_queue {} must be 16 to 1000000 messages", self.viewer_queue)));
+        }
+        if self.handshake_timeout.is_zero() || self.handshake_timeout > Duration::from_secs(300) {
+            return Err(ServerError::Config("the Foxglove handshake timeout must be above 0 and at most 300 s".into()));
         }
         if let FoxgloveListen::At(a) = self.listen
             && !a.ip().is_loopback()
@@ -580,6 +591,29 @@ impl FileJoint {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_foxglove_view_is_loopback_only_unless_insecure() {
+        assert_eq!("off".parse::<FoxgloveListen>(), Ok(FoxgloveListen::Off));
+        assert_eq!("default".parse::<FoxgloveListen>(), Ok(FoxgloveListen::Default));
+        assert_eq!("127.0.0.1:0".parse::<FoxgloveListen>(), Ok(FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"))));
+        assert!("8765".parse::<FoxgloveListen>().unwrap_err().contains("not an address"));
+        let mut c = Config::default_mock();
+        c.foxglove.listen = "0.0.0.0:8765".parse().expect("an address");
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("refusing to serve the Foxglove view on 0.0.0.0:8765") && e.contains("--insecure"), "{e}");
+        // Tokens and TLS protect gRPC, not the view: it is still refused.
+        c.tls = Some(TlsFiles { cert: "c.pem".into(), key: "k.pem".into() });
+        assert!(c.validate().is_err());
+        c.tls = None;
+        c.insecure = true;
+        c.listen = "0.0.0.0:50051".parse().expect("addr");
+        assert!(c.validate().is_ok());
+        c.foxglove.scene_hz = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("foxglove_scene_hz"));
+        c.foxglove = FoxgloveSettings { max_viewers: 0, ..FoxgloveSettings::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("foxglove_max_viewers"));
+    }
 
     #[test]
     fn default_is_valid_and_refuses_unsafe_listeners() {

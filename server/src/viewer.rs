@@ -43,9 +43,6 @@ use crate::config::{DeviceSource, FoxgloveListen, FoxgloveSettings};
 use crate::error::ServerError;
 use crate::joint::{JointRuntime, PoseEvent};
 
-/// Time a viewer has to send its whole WebSocket upgrade request.
-pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
-
 /// The longest upgrade request accepted (a browser's is under 2 KiB).
 const MAX_REQUEST_BYTES: usize = 16 * 1024;
 
@@ -129,7 +126,7 @@ pub async fn start(
     };
     let inner = SocketAddr::from(([127, 0, 0, 1], server.port()));
     let stop = shutdown.child_token();
-    tokio::spawn(front(listener, inner, settings.max_viewers, stop.clone()));
+    tokio::spawn(front(listener, inner, settings.max_viewers, settings.handshake_timeout, stop.clone()));
     for j in joints.values() {
         match JointChannels::new(&ctx, j) {
             Ok(c) => c.spawn(Arc::clone(j), settings.scene_hz, &stop),
@@ -142,7 +139,7 @@ pub async fn start(
 
 /// The front port: caps viewers, gives each a deadline for its upgrade
 /// request, then relays it to the SDK's server.
-async fn front(listener: TcpListener, inner: SocketAddr, max_viewers: usize, stop: CancellationToken) {
+async fn front(listener: TcpListener, inner: SocketAddr, max_viewers: usize, deadline: Duration, stop: CancellationToken) {
     let viewers = Arc::new(Semaphore::new(max_viewers));
     loop {
         let accepted = tokio::select! {
@@ -166,7 +163,7 @@ async fn front(listener: TcpListener, inner: SocketAddr, max_viewers: usize, sto
         let stop = stop.clone();
         tokio::spawn(async move {
             let _permit = permit;
-            match relay(stream, inner, stop).await {
+            match relay(stream, inner, deadline, stop).await {
                 Ok(()) => debug!(%peer, "Foxglove viewer gone"),
                 Err(e) => debug!(%peer, error = %e, "Foxglove viewer closed"),
             }
@@ -184,13 +181,13 @@ const SDK_SUBPROTOCOL: &str = "foxglove.sdk.v1";
 pub const LEGACY_SUBPROTOCOL: &str = "foxglove.websocket.v1";
 
 /// Reads the upgrade request (at most [`MAX_REQUEST_BYTES`], within
-/// [`HANDSHAKE_TIMEOUT`]), then relays both ways until either side closes.
+/// `deadline`), then relays both ways until either side closes.
 /// A viewer that offers only `foxglove.websocket.v1` is offered to the SDK
 /// as `foxglove.sdk.v1`, and the answer is named back, so both kinds of
 /// viewer connect.
-async fn relay(mut viewer: TcpStream, inner: SocketAddr, stop: CancellationToken) -> std::io::Result<()> {
+async fn relay(mut viewer: TcpStream, inner: SocketAddr, deadline: Duration, stop: CancellationToken) -> std::io::Result<()> {
     viewer.set_nodelay(true)?;
-    let head = tokio::time::timeout(HANDSHAKE_TIMEOUT, read_head(&mut viewer))
+    let head = tokio::time::timeout(deadline, read_head(&mut viewer))
         .await
         .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "no WebSocket upgrade request in time"))??;
     let renamed = rename_offer(&head);
@@ -198,7 +195,7 @@ async fn relay(mut viewer: TcpStream, inner: SocketAddr, stop: CancellationToken
     server.set_nodelay(true)?;
     server.write_all(renamed.as_deref().unwrap_or(&head)).await?;
     if renamed.is_some() {
-        let answer = tokio::time::timeout(HANDSHAKE_TIMEOUT, read_head(&mut server))
+        let answer = tokio::time::timeout(deadline, read_head(&mut server))
             .await
             .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "the SDK did not answer the upgrade"))??;
         viewer.write_all(&rename_answer(&answer)).await?;

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use bellows_server::config::Config;
-pub use bellows_test_support::{Killed, eventually, ready_grpc, ready_grpc_async, scratch_dir, until};
+pub use bellows_test_support::{Killed, eventually, ready_foxglove, ready_grpc, ready_grpc_async, scratch_dir, until};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -115,4 +115,85 @@ pub async fn spawn_bellowsd(dir: &std::path::Path, args: &[&std::ffi::OsStr]) ->
     let child = Killed(child);
     let grpc = ready_grpc_async(&ready, Duration::from_secs(30)).await.expect("bellowsd's ready file");
     (child, format!("http://{grpc}"))
+}
+
+/// The repository's root.
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Whether `CI=true`, where a test may not skip.
+pub fn in_ci() -> bool {
+    std::env::var("CI").as_deref() == Ok("true")
+}
+
+/// Skips a test that needs `what` (returns `None`), or fails it under
+/// `CI=true`, where nothing may skip.
+fn skip<T>(what: &str, why: &str) -> Option<T> {
+    assert!(!in_ci(), "CI=true: {what} is required ({why})");
+    eprintln!("skipping: {what} is missing ({why})");
+    None
+}
+
+/// The npm packages of tests/viz/package.json, installed with its lockfile
+/// into target/viz-node on first use: the `node_modules` folder, or `None`
+/// (the test skips) on a machine without Node.js and npm.
+pub fn node_modules() -> Option<PathBuf> {
+    static INSTALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = INSTALL.lock().unwrap_or_else(|p| p.into_inner());
+    let has = |cmd: &str| std::process::Command::new(cmd).arg("--version").output().is_ok_and(|o| o.status.success());
+    if !has("node") || !has("npm") {
+        return skip("Node.js with npm", "Debian's nodejs and npm");
+    }
+    let src = repo_root().join("tests/viz");
+    let dir = repo_root().join("target/viz-node");
+    let lock = std::fs::read(src.join("package-lock.json")).ok()?;
+    // Installed already, from this very lockfile.
+    if std::fs::read(dir.join("package-lock.json")).ok().as_ref() == Some(&lock) && dir.join("node_modules").is_dir() {
+        return Some(dir.join("node_modules"));
+    }
+    std::fs::create_dir_all(&dir).ok()?;
+    for f in ["package.json", "package-lock.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).ok()?;
+    }
+    let out = std::process::Command::new("npm")
+        .args(["ci", "--no-audit", "--no-fund", "--loglevel=error"])
+        .current_dir(&dir)
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        // A failed install must not look installed next time.
+        let _ = std::fs::remove_file(dir.join("package-lock.json"));
+        return skip("the npm packages of tests/viz", &format!("npm ci failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    Some(dir.join("node_modules"))
+}
+
+/// A Python with the packages of tests/viz/requirements.txt (the MCAP
+/// readers), in a venv the test set-up makes at target/viz-venv on first
+/// use; `None` (the test skips) on a machine without Python's venv.
+pub fn viz_python() -> Option<PathBuf> {
+    static INSTALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = INSTALL.lock().unwrap_or_else(|p| p.into_inner());
+    let venv = repo_root().join("target/viz-venv");
+    let python = venv.join("bin/python");
+    let requirements = std::fs::read(repo_root().join("tests/viz/requirements.txt")).ok()?;
+    let stamp = venv.join("requirements.txt");
+    if std::fs::read(&stamp).ok().as_ref() == Some(&requirements) && python.is_file() {
+        return Some(python);
+    }
+    let made = std::process::Command::new("python3").args(["-m", "venv"]).arg(&venv).output();
+    if !made.as_ref().is_ok_and(|o| o.status.success()) {
+        return skip("Python 3 with venv", "python3 -m venv failed or there is no python3");
+    }
+    let out = std::process::Command::new(&python)
+        .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
+        .arg(repo_root().join("tests/viz/requirements.txt"))
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return skip("the PyPI packages of tests/viz/requirements.txt", &format!("pip failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    std::fs::write(&stamp, requirements).ok()?;
+    Some(python)
 }

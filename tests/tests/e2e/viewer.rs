@@ -1,0 +1,256 @@
+//! The Foxglove live view, seen by a client bellows did not write
+//! (@foxglove/ws-protocol on Node), and its limits, seen byte by byte.
+
+use std::collections::HashMap;
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use bellows_client::StreamOptions;
+use bellows_e2e::{connect_streaming, scratch_dir, spawn_bellowsd, spawn_server};
+use bellows_proto::v1 as pb;
+use bellows_server::config::{Config, FoxgloveListen};
+use bellows_viz::Topic;
+
+/// Keeps a control session alive (heartbeats, its events read) until dropped.
+struct Held(tokio::task::JoinHandle<()>);
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+fn hold(mut s: bellows_client::ControlSession) -> Held {
+    Held(tokio::spawn(async move {
+        let mut beat = tokio::time::interval(Duration::from_millis(50));
+        loop {
+            tokio::select! {
+                _ = beat.tick() => if s.heartbeat().await.is_err() { return },
+                e = s.next() => if !matches!(e, Ok(Some(_))) { return },
+            }
+        }
+    }))
+}
+
+fn ns(t: Option<&prost_types::Timestamp>) -> u64 {
+    bellows_viz::proto::time_ns(t)
+}
+
+/// The viewer subscribes to every channel of joint0 while a setpoint is
+/// held with the mock's IMU, decodes at least 100 messages of each with the
+/// schemas the server advertised, and every pose it got is the pose gRPC's
+/// StreamPose sent under the same sequence number.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_foxglove_client_decodes_every_channel_and_its_poses_are_grpcs() {
+    let Some(modules) = bellows_e2e::node_modules() else { return };
+    let dir = scratch_dir("viewer");
+    let (_server, url) = spawn_bellowsd(&dir, &["--foxglove".as_ref(), "127.0.0.1:0".as_ref()]).await;
+    let view = bellows_e2e::ready_foxglove(&dir.join("ready.json")).expect("ready file").expect("the view serves");
+    let mut c = connect_streaming(&url, "joint0").await;
+    let session = c.open_control("joint0", pb::FeedbackSource::Imu, Some((0.15, -0.1)), "viewer").await.expect("control opens");
+    let _held = hold(session);
+
+    // Every pose gRPC streams meanwhile, by sequence number.
+    let opts = StreamOptions { latest_only: false, queue_depth: 4096, ..Default::default() };
+    let mut stream = c.stream_pose("joint0", opts, None).await.expect("StreamPose");
+    let (done, mut stop) = tokio::sync::oneshot::channel::<()>();
+    let grpc = tokio::spawn(async move {
+        let mut by_seq = HashMap::new();
+        loop {
+            let m = tokio::select! {
+                _ = &mut stop => break,
+                m = tokio::time::timeout(Duration::from_secs(2), stream.message()) => m,
+            };
+            match m {
+                Ok(Ok(Some(m))) => {
+                    if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event {
+                        by_seq.insert(p.sequence, p);
+                    }
+                }
+                _ => break,
+            }
+        }
+        by_seq
+    });
+
+    let out = dir.join("viewer.json");
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("viz/live-client.cjs");
+    let mut node = std::process::Command::new("node");
+    node.arg(&script).args([format!("ws://{view}"), "joint0".into(), "100".into(), "30".into()]).arg(&out).env("NODE_PATH", &modules);
+    let status = tokio::task::spawn_blocking(move || node.status()).await.expect("joins").expect("node runs");
+    assert!(status.success(), "the Node client failed: {status}");
+    let latest = c.get_pose("joint0").await.expect("GetPose");
+    let seen: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).expect("the client's report")).expect("JSON");
+    let _ = done.send(());
+    let by_seq = grpc.await.expect("the gRPC collector joins");
+
+    assert_eq!(seen["subprotocol"], "foxglove.websocket.v1", "{}", seen["subprotocol"]);
+    assert_eq!(seen["decodeErrors"], serde_json::json!([]), "decode errors: {}", seen["decodeErrors"]);
+    assert_eq!(seen["finished"], "enough", "not every channel reached 100 messages: {}", seen["counts"]);
+    // The six channels, each with the schema the table in docs/foxglove.md gives.
+    let mut advertised: Vec<(String, String)> = seen["channels"]
+        .as_array()
+        .expect("channels")
+        .iter()
+        .map(|c| (c["topic"].as_str().unwrap_or("").to_string(), c["schemaName"].as_str().unwrap_or("").to_string()))
+        .collect();
+    advertised.sort();
+    let mut want: Vec<(String, String)> = Topic::LIVE.iter().map(|t| (t.name("joint0"), t.schema_name().to_string())).collect();
+    want.sort();
+    assert_eq!(advertised, want);
+    for t in Topic::LIVE {
+        let n = seen["counts"][t.name("joint0")].as_u64().unwrap_or(0);
+        assert!(n >= 100, "{}: {n} messages", t.name("joint0"));
+    }
+
+    // Pose frames are gRPC's poses: same sequence, same values, log time = acquired time.
+    let poses = seen["poses"].as_array().expect("poses");
+    let (mut matched, mut last) = (0, 0u64);
+    for p in poses {
+        let seq: u64 = p["sequence"].as_str().and_then(|s| s.parse().ok()).expect("a sequence number");
+        last = last.max(seq);
+        let Some(g) = by_seq.get(&seq) else { continue };
+        matched += 1;
+        let bend = |b: &Option<pb::Bend>| b.as_ref().map(|b| (b.u_rad, b.v_rad)).expect("a bend");
+        let get = |k: &str| (p[k]["u_rad"].as_f64().expect("u"), p[k]["v_rad"].as_f64().expect("v"));
+        assert_eq!(get("distal"), bend(&g.distal), "sequence {seq}");
+        assert_eq!(get("proximal"), bend(&g.proximal), "sequence {seq}");
+        assert_eq!(get("overall"), bend(&g.overall), "sequence {seq}");
+        assert_eq!(p["lateral_displacement_x_m"].as_f64(), Some(g.lateral_displacement_x_m));
+        let log_time: u64 = p["log_time_ns"].as_str().and_then(|s| s.parse().ok()).expect("a log time");
+        assert_eq!(log_time, ns(g.acquired_time.as_ref()), "sequence {seq}: log time is the acquired time");
+    }
+    assert!(matched >= 100, "{matched} of {} viewer poses matched a StreamPose pose by sequence", poses.len());
+    assert!(latest.sequence >= last, "GetPose's {} is behind the viewer's {last}", latest.sequence);
+
+    // While controlled, the scene has the setpoint's ghost, and the control
+    // channel carries the held setpoint; the IMU is drawn in the base frame.
+    let scene = &seen["first"]["/joint0/scene"];
+    let ids: Vec<&str> = scene["entities"].as_array().expect("entities").iter().filter_map(|e| e["id"].as_str()).collect();
+    for id in ["joint0/sections", "joint0/bellows", "joint0/coils", "joint0/plates", "joint0/setpoint"] {
+        assert!(ids.contains(&id), "the scene lacks {id}: {ids:?}");
+    }
+    let tick = &seen["first"]["/joint0/control"];
+    assert_eq!(tick["setpoint"]["uRad"].as_f64().or(tick["setpoint"]["u_rad"].as_f64()), Some(0.15), "{tick}");
+    assert_eq!(seen["first"]["/joint0/imu"]["frameId"].as_str().or(seen["first"]["/joint0/imu"]["frame_id"].as_str()), Some("joint0/base"));
+    let tf = &seen["first"]["/joint0/tf"]["transforms"];
+    assert_eq!(tf.as_array().map(Vec::len), Some(3), "{tf}");
+}
+
+/// Reads what the server sends until it closes (or `within` passes).
+fn read_until_closed(s: &mut TcpStream, within: Duration) -> (Vec<u8>, Option<Duration>) {
+    s.set_read_timeout(Some(Duration::from_millis(100))).expect("timeout");
+    let (start, mut got, mut buf) = (Instant::now(), Vec::new(), [0u8; 4096]);
+    while start.elapsed() < within {
+        match s.read(&mut buf) {
+            Ok(0) => return (got, Some(start.elapsed())),
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+            Err(_) => return (got, Some(start.elapsed())),
+        }
+    }
+    (got, None)
+}
+
+fn upgrade(protocols: Option<&str>) -> String {
+    let offer = protocols.map(|p| format!("Sec-WebSocket-Protocol: {p}\r\n")).unwrap_or_default();
+    format!(
+        "GET / HTTP/1.1\r\nHost: localhost\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{offer}\r\n"
+    )
+}
+
+/// The answer's status line and header, up to the blank line.
+fn answer_head(s: &mut TcpStream) -> String {
+    s.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
+    let (mut got, mut buf) = (Vec::new(), [0u8; 4096]);
+    while !got.windows(4).any(|w| w == b"\r\n\r\n") {
+        match s.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+        }
+    }
+    let text = String::from_utf8_lossy(&got).to_string();
+    text.split("\r\n\r\n").next().unwrap_or("").to_string()
+}
+
+/// The view's port has gRPC's limits: a cap on viewers (more are closed at
+/// accept), a deadline for the upgrade request and a bound on its size; and
+/// it answers both names of the protocol, and nothing else.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_views_port_caps_viewers_and_times_out_silent_ones() {
+    let dir = scratch_dir("view-limits");
+    let mut cfg = Config::default_mock();
+    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
+    cfg.foxglove.max_viewers = 2;
+    cfg.foxglove.handshake_timeout = Duration::from_millis(800);
+    cfg.ready_file = Some(dir.join("ready.json"));
+    let server = spawn_server(cfg).await;
+    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+
+    let checks = tokio::task::spawn_blocking(move || {
+        // Two silent connections hold the two places; a third is closed at once.
+        let opened = Instant::now();
+        let mut a = TcpStream::connect(view).expect("connects");
+        let mut b = TcpStream::connect(view).expect("connects");
+        std::thread::sleep(Duration::from_millis(100));
+        let mut c = TcpStream::connect(view).expect("connects");
+        let (_, closed) = read_until_closed(&mut c, Duration::from_millis(600));
+        assert!(closed.is_some_and(|t| t < Duration::from_millis(500)), "the third viewer was not refused: {closed:?}");
+        // The silent ones are closed at the handshake deadline, not before.
+        for s in [&mut a, &mut b] {
+            let (_, closed) = read_until_closed(s, Duration::from_secs(3));
+            assert!(closed.is_some(), "a silent viewer is closed");
+            let t = opened.elapsed();
+            assert!(t >= Duration::from_millis(700) && t < Duration::from_millis(2500), "closed {t:?} after it connected");
+        }
+        // Their places are free again: an upgrade offering the protocol's first name
+        // is answered under that name, one offering the SDK's under the SDK's.
+        for (offer, answer) in [("foxglove.websocket.v1", "foxglove.websocket.v1"), ("foxglove.sdk.v1", "foxglove.sdk.v1")] {
+            let mut s = TcpStream::connect(view).expect("connects");
+            s.write_all(upgrade(Some(offer)).as_bytes()).expect("writes");
+            let head = answer_head(&mut s);
+            assert!(head.starts_with("HTTP/1.1 101"), "{offer}: {head}");
+            let protocol = head.lines().find(|l| l.to_ascii_lowercase().starts_with("sec-websocket-protocol:")).unwrap_or("");
+            assert!(protocol.ends_with(answer), "{offer}: {head}");
+        }
+        // No subprotocol: the SDK refuses the upgrade.
+        let mut s = TcpStream::connect(view).expect("connects");
+        s.write_all(upgrade(None).as_bytes()).expect("writes");
+        assert!(answer_head(&mut s).starts_with("HTTP/1.1 400"));
+        // A header that never ends is cut off at 16 KiB, well before the deadline.
+        let mut s = TcpStream::connect(view).expect("connects");
+        let _ = s.write_all(&[b'a'; 17 * 1024]);
+        let (_, closed) = read_until_closed(&mut s, Duration::from_millis(700));
+        assert!(closed.is_some(), "an endless header was not cut off");
+    });
+    checks.await.expect("the checks pass");
+    server.stop().await.expect("stops");
+}
+
+/// An explicit address that cannot be bound is an error; the default one,
+/// taken, is a warning and a server without the view.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_taken_port_stops_an_explicit_view_and_skips_the_default_one() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let mut cfg = Config::default_mock();
+    cfg.foxglove.listen = FoxgloveListen::At(taken.local_addr().expect("addr"));
+    let err = spawn_server(cfg).await.task.await.expect("joins").expect_err("a taken explicit port is an error");
+    assert!(err.to_string().contains("binding the Foxglove live view"), "{err}");
+
+    // 8765 held here (or by something else on this machine: the same case).
+    let _default = std::net::TcpListener::bind(FoxgloveListen::DEFAULT_ADDR);
+    let dir = scratch_dir("view-default");
+    let mut cfg = Config::default_mock();
+    cfg.ready_file = Some(dir.join("ready.json"));
+    let lis = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    cfg.listen = lis.local_addr().expect("addr");
+    cfg.db = dir.join("bellows.db");
+    // Through run itself: the test helpers turn the default view off.
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let task = tokio::spawn(bellows_server::run(lis, cfg, shutdown.clone()));
+    bellows_e2e::ready_grpc_async(&dir.join("ready.json"), Duration::from_secs(20)).await.expect("serves without the view");
+    assert_eq!(bellows_e2e::ready_foxglove(&dir.join("ready.json")), Ok(None));
+    shutdown.cancel();
+    task.await.expect("joins").expect("stops cleanly");
+}
