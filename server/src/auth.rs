@@ -62,6 +62,7 @@ pub fn required_role(path: &str) -> Option<Role> {
         | "/bellows.v1.RunService/ListRuns"
         | "/bellows.v1.RunService/GetRun"
         | "/bellows.v1.RunService/ReadRun"
+        | "/bellows.v1.RunService/ExportRun"
         | "/bellows.v1.RunService/ReEstimate"
         | "/bellows.v1.ControlService/GetControllerConfig"
         | "/bellows.v1.CalibrationService/ListCalibrations"

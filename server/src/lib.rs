@@ -24,6 +24,7 @@ pub mod drive;
 pub mod error;
 pub mod joint;
 pub mod limits;
+pub mod mcap_export;
 pub mod net;
 pub mod recording;
 pub mod service;

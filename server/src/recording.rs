@@ -19,6 +19,11 @@ pub fn snapshot(j: &JointRuntime) -> String {
         "ldc": j.link().ldc_config(),
         "regulators": j.config().regulators,
         "arm_length_m": j.config().arm_length_m,
+        // The simulated joint's payload (none known for a real one): the MCAP export draws it.
+        "payload_kg": match j.config().device {
+            crate::config::DeviceSource::Mock { payload_kg } => Some(payload_kg),
+            crate::config::DeviceSource::Serial(_) => None,
+        },
     })
     .to_string()
 }

@@ -79,10 +79,7 @@ mod tests {
             ..Default::default()
         };
         let snap = from_run_sample(&s).expect("an estimate");
-        assert_eq!(
-            snap.channels,
-            [ChannelQuality::Good, ChannelQuality::Flagged, ChannelQuality::Rejected, ChannelQuality::Unknown]
-        );
+        assert_eq!(snap.channels, [ChannelQuality::Good, ChannelQuality::Flagged, ChannelQuality::Rejected, ChannelQuality::Unknown]);
         assert_eq!(snap.time_ns, 1_000_000_000);
         assert!(snap.setpoint.is_none());
         let no_estimate = pb::RunSample { distal_u_rad: f64::NAN, ..s };

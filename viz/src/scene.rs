@@ -10,7 +10,7 @@
 //! Entities, all in `JOINT/base` and replaced by id on every update:
 //! - `sections`: the proximal (blue) and distal (orange) backbones;
 //! - `bellows`: the four bellows of each half, translucent, at their minor radius;
-//! - `coils`: each sensing coil as a loop, coloured by its channel's quality;
+//! - `coils`: each sensing coil as a band round its bellows, coloured by its channel's quality;
 //! - `plates`: base, middle and top plate;
 //! - `arm`: the arm on the top plate and, with a payload, a steel ball at its tip;
 //! - `setpoint`: while controlled, the backbone and top plate of the joint at
@@ -19,17 +19,23 @@
 
 use bellows_model::kinematics::{Bend, Frame, frame_along};
 use foxglove::messages::{
-    Color, CylinderPrimitive, FrameTransform, FrameTransforms, KeyValuePair, LinePrimitive, Point3, Pose, PoseInFrame, Quaternion,
-    SceneEntity, SceneEntityDeletion, SceneUpdate, SpherePrimitive, Timestamp, Vector3, line_primitive, scene_entity_deletion,
+    Color, CylinderPrimitive, FrameTransform, FrameTransforms, KeyValuePair, Pose, PoseInFrame, Quaternion, SceneEntity,
+    SceneEntityDeletion, SceneUpdate, SpherePrimitive, Timestamp, Vector3, scene_entity_deletion,
 };
 use nalgebra::{Point3 as P3, UnitQuaternion, Vector3 as V3};
 
 use crate::{ChannelQuality, FrameId, JointLook, Snapshot};
 
-/// Cylinders per half-section of a tube.
+/// Cylinders per half-section of the backbone's tube.
 const SEGMENTS: usize = 8;
-/// Points on a coil's loop.
-const COIL_POINTS: usize = 16;
+/// A bellows' cylinders are this many backbone segments long: half the
+/// primitives (a bellows is wide, and its coil bands hide the joins), for a
+/// scene of about 14 kB rather than 20 kB at 60 Hz for every viewer.
+const BELLOWS_MERGE: usize = 2;
+/// A coil's band: its width along the bellows, and how far it stands out
+/// of the bellows' surface, metres (drawn: a few turns of 0.57 mm wire).
+const COIL_BAND_M: f64 = 0.002;
+const COIL_PROUD_M: f64 = 0.001;
 /// The backbone tube's radius, metres (drawn, not measured).
 const BACKBONE_RADIUS_M: f64 = 0.004;
 /// The plates' thickness, metres (drawn).
@@ -53,9 +59,10 @@ const GHOST: Color = Color { r: 0.30, g: 0.85, b: 0.40, a: 0.30 };
 /// A channel's colour: green, amber, red; grey when not known.
 pub fn quality_color(q: ChannelQuality) -> Color {
     match q {
-        ChannelQuality::Good => Color { r: 0.15, g: 0.75, b: 0.25, a: 1.0 },
-        ChannelQuality::Flagged => Color { r: 0.95, g: 0.70, b: 0.10, a: 1.0 },
-        ChannelQuality::Rejected => Color { r: 0.90, g: 0.15, b: 0.15, a: 1.0 },
+        // Components of exactly 0 are not sent: 48 coils a scene, 60 scenes a second.
+        ChannelQuality::Good => Color { r: 0.0, g: 0.75, b: 0.0, a: 1.0 },
+        ChannelQuality::Flagged => Color { r: 1.0, g: 0.70, b: 0.0, a: 1.0 },
+        ChannelQuality::Rejected => Color { r: 0.90, g: 0.0, b: 0.0, a: 1.0 },
         ChannelQuality::Unknown => Color { r: 0.55, g: 0.55, b: 0.55, a: 1.0 },
     }
 }
@@ -64,10 +71,6 @@ pub fn quality_color(q: ChannelQuality) -> Color {
 pub fn timestamp(t_ns: u64) -> Timestamp {
     let sec = u32::try_from(t_ns / 1_000_000_000).unwrap_or(u32::MAX);
     Timestamp::new(sec, (t_ns % 1_000_000_000) as u32)
-}
-
-fn point(p: &P3<f64>) -> Point3 {
-    Point3 { x: p.x, y: p.y, z: p.z }
 }
 
 fn quaternion(q: &UnitQuaternion<f64>) -> Quaternion {
@@ -90,6 +93,16 @@ struct Backbone {
     middle: Frame,
 }
 
+/// A section's frames at the ends and middles of its tube segments, computed
+/// once and shared by the backbone and the four bellows (a bellows is the
+/// backbone's arc at an offset).
+struct Segments {
+    /// 2·SEGMENTS + 1 frames: segment k runs from frame 2k to 2k + 2, its middle is 2k + 1.
+    frames: Vec<Frame>,
+    /// Each frame's orientation, as a message.
+    turns: Vec<Quaternion>,
+}
+
 impl Backbone {
     fn new(proximal: Bend, distal: Bend, hs_m: f64) -> Self {
         Backbone { proximal, distal, hs_m, middle: frame_along(proximal, hs_m, hs_m) }
@@ -108,19 +121,38 @@ impl Backbone {
         }
     }
 
-    /// A tube of `radius_m` at `offset` from the backbone, from arc length
-    /// `from` to `to`, as a chain of cylinders.
-    fn tube(&self, offset: V3<f64>, from: f64, to: f64, radius_m: f64, color: Color, out: &mut Vec<CylinderPrimitive>) {
+    /// The orientation at arc length `s_m`, straight from the rotation
+    /// vector: along a constant-curvature section it is (u, v, 0)·s/hs
+    /// (Eq. 2's rotation), composed with the middle plate's on the distal
+    /// half. The same as converting `at(s).rotation`, at a fraction of the cost.
+    fn turn_at(&self, s_m: f64) -> UnitQuaternion<f64> {
+        let local = |b: Bend, s: f64| UnitQuaternion::from_scaled_axis(V3::new(b.u_rad, b.v_rad, 0.0) * (s / self.hs_m));
+        if s_m <= self.hs_m { local(self.proximal, s_m) } else { local(self.proximal, self.hs_m) * local(self.distal, s_m - self.hs_m) }
+    }
+
+    /// The segments from arc length `from` to `to`.
+    fn segments(&self, from: f64, to: f64) -> Segments {
+        let s = |k: usize| from + (to - from) * k as f64 / (2 * SEGMENTS) as f64;
+        let frames: Vec<Frame> = (0..=2 * SEGMENTS).map(|k| self.at(s(k))).collect();
+        let turns = (0..=2 * SEGMENTS).map(|k| quaternion(&self.turn_at(s(k)))).collect();
+        Segments { frames, turns }
+    }
+}
+
+impl Segments {
+    /// A tube of `radius_m` at `offset` from the backbone, as a chain of
+    /// `SEGMENTS / merge` cylinders, each on the chord of its stretch of
+    /// arc, turned as the arc at its middle.
+    fn tube(&self, offset: V3<f64>, radius_m: f64, color: Color, merge: usize, out: &mut Vec<CylinderPrimitive>) {
         let o = P3::from(offset);
-        for k in 0..SEGMENTS {
-            let (s0, s1) = (from + (to - from) * k as f64 / SEGMENTS as f64, from + (to - from) * (k + 1) as f64 / SEGMENTS as f64);
-            let (p0, p1) = (self.at(s0) * o, self.at(s1) * o);
-            let mid = self.at(0.5 * (s0 + s1));
-            let centre = P3::from((p0.coords + p1.coords) * 0.5);
+        for k in 0..SEGMENTS / merge {
+            let (a, b) = (2 * k * merge, 2 * (k + 1) * merge);
+            let (p0, p1) = (self.frames[a] * o, self.frames[b] * o);
+            let centre = (p0.coords + p1.coords) * 0.5;
             out.push(CylinderPrimitive {
                 pose: Some(Pose {
                     position: Some(Vector3 { x: centre.x, y: centre.y, z: centre.z }),
-                    orientation: Some(quaternion(&UnitQuaternion::from_rotation_matrix(&mid.rotation))),
+                    orientation: Some(self.turns[a + merge]),
                 }),
                 size: Some(Vector3 { x: 2.0 * radius_m, y: 2.0 * radius_m, z: (p1 - p0).norm() }),
                 bottom_scale: 1.0,
@@ -137,12 +169,7 @@ fn offsets(b_m: f64) -> [V3<f64>; 4] {
 }
 
 fn entity(look: &JointLook, t: &Timestamp, id: &str) -> SceneEntity {
-    SceneEntity {
-        timestamp: Some(*t),
-        frame_id: look.frame(FrameId::Base),
-        id: format!("{}/{id}", look.joint),
-        ..Default::default()
-    }
+    SceneEntity { timestamp: Some(*t), frame_id: look.frame(FrameId::Base), id: format!("{}/{id}", look.joint), ..Default::default() }
 }
 
 /// The scene of `look` at `s`.
@@ -154,41 +181,43 @@ pub fn scene_update(look: &JointLook, s: &Snapshot) -> SceneUpdate {
     let zero = V3::zeros();
     let mut entities = Vec::with_capacity(6);
 
+    let halves = [bb.segments(0.0, hs), bb.segments(hs, 2.0 * hs)];
     let mut sections = entity(look, &t, "sections");
-    bb.tube(zero, 0.0, hs, BACKBONE_RADIUS_M, PROXIMAL, &mut sections.cylinders);
-    bb.tube(zero, hs, 2.0 * hs, BACKBONE_RADIUS_M, DISTAL, &mut sections.cylinders);
+    halves[0].tube(zero, BACKBONE_RADIUS_M, PROXIMAL, 1, &mut sections.cylinders);
+    halves[1].tube(zero, BACKBONE_RADIUS_M, DISTAL, 1, &mut sections.cylinders);
     entities.push(sections);
 
     let mut bellows = entity(look, &t, "bellows");
-    for (from, to) in [(0.0, hs), (hs, 2.0 * hs)] {
+    for half in &halves {
         for o in offsets(g.bellows_offset_m) {
-            bb.tube(o, from, to, g.loop_radius_m, BELLOWS, &mut bellows.cylinders);
+            half.tube(o, g.loop_radius_m, BELLOWS, BELLOWS_MERGE, &mut bellows.cylinders);
         }
     }
     entities.push(bellows);
 
+    // Each coil as a band round its bellows: a short cylinder just wider
+    // than the bellows, at the coil's place, in its channel's colour. The
+    // frames at the coils' arc lengths are the same for both bellows of a half.
     let mut coils = entity(look, &t, "coils");
-    for (channel, &(bellows, distal)) in CHANNEL_COILS.iter().enumerate() {
+    let band = Vector3 { x: 2.0 * (g.loop_radius_m + COIL_PROUD_M), y: 2.0 * (g.loop_radius_m + COIL_PROUD_M), z: COIL_BAND_M };
+    for distal in [false, true] {
         let start = if distal { hs } else { 0.0 };
-        let centre = offsets(g.bellows_offset_m)[bellows];
-        let color = quality_color(s.channels[channel]);
         for &arc in &g.circuit.arc_positions_m {
             let f = bb.at(start + arc);
-            let points = (0..COIL_POINTS)
-                .map(|k| {
-                    let a = std::f64::consts::TAU * k as f64 / COIL_POINTS as f64;
-                    point(&(f * P3::from(centre + V3::new(g.loop_radius_m * a.cos(), g.loop_radius_m * a.sin(), 0.0))))
-                })
-                .collect();
-            coils.lines.push(LinePrimitive {
-                r#type: line_primitive::Type::LineLoop as i32,
-                pose: Some(pose_of(&Frame::identity())),
-                thickness: 0.0015,
-                scale_invariant: false,
-                points,
-                color: Some(color),
-                ..Default::default()
-            });
+            let turn = quaternion(&bb.turn_at(start + arc));
+            for (channel, &(bellows, on_distal)) in CHANNEL_COILS.iter().enumerate() {
+                if on_distal != distal {
+                    continue;
+                }
+                let c = f * P3::from(offsets(g.bellows_offset_m)[bellows]);
+                coils.cylinders.push(CylinderPrimitive {
+                    pose: Some(Pose { position: Some(Vector3 { x: c.x, y: c.y, z: c.z }), orientation: Some(turn) }),
+                    size: Some(band),
+                    bottom_scale: 1.0,
+                    top_scale: 1.0,
+                    color: Some(quality_color(s.channels[channel])),
+                });
+            }
         }
     }
     coils.metadata = s
@@ -237,7 +266,9 @@ pub fn scene_update(look: &JointLook, s: &Snapshot) -> SceneUpdate {
             let half = sp.scaled(0.5);
             let ghost = Backbone::new(half, half, hs);
             let mut e = entity(look, &t, "setpoint");
-            ghost.tube(zero, 0.0, 2.0 * hs, 2.0 * BACKBONE_RADIUS_M, GHOST, &mut e.cylinders);
+            for seg in [ghost.segments(0.0, hs), ghost.segments(hs, 2.0 * hs)] {
+                seg.tube(zero, 2.0 * BACKBONE_RADIUS_M, GHOST, 1, &mut e.cylinders);
+            }
             e.cylinders.push(CylinderPrimitive {
                 pose: Some(pose_of(&ghost.top())),
                 size: Some(Vector3 { x: plate_d, y: plate_d, z: PLATE_THICKNESS_M }),
@@ -327,6 +358,17 @@ mod tests {
     }
 
     #[test]
+    fn the_rotation_vector_turns_are_the_frames_rotations() {
+        let s = snap(None);
+        let bb = Backbone::new(s.proximal, s.distal, 0.0985);
+        for k in 0..=20 {
+            let at = 0.197 * k as f64 / 20.0;
+            let q = UnitQuaternion::from_rotation_matrix(&bb.at(at).rotation);
+            assert!(q.angle_to(&bb.turn_at(at)) < 1e-12, "at {at}: {q:?} against {:?}", bb.turn_at(at));
+        }
+    }
+
+    #[test]
     fn the_transforms_compose_to_the_kinematics_tip() {
         let (l, s) = (look(), snap(None));
         let tf = frame_transforms(&l, &s);
@@ -363,20 +405,27 @@ mod tests {
         let length: f64 = sections.iter().map(|c| c.size.as_ref().expect("size").z).sum();
         assert!((length - l.geometry.cable_length_m).abs() < 1e-3, "{length}");
         // Every bellows of both halves; a coil per position per sensed bellows, in its channel's colour.
-        assert_eq!(u.entities[1].cylinders.len(), 8 * SEGMENTS);
-        let coils = &u.entities[2].lines;
+        assert_eq!(u.entities[1].cylinders.len(), 8 * SEGMENTS / BELLOWS_MERGE);
+        let bellows_length: f64 =
+            u.entities[1].cylinders[..SEGMENTS / BELLOWS_MERGE].iter().map(|c| c.size.as_ref().expect("size").z).sum();
+        // Bellows 1 of the proximal half, as long as Eq. 3 says (to the chords' shortfall).
+        let want = bellows_model::kinematics::bellows_lengths(s.proximal, l.geometry.half_length_m(), l.geometry.bellows_offset_m)[0];
+        assert!((bellows_length - want).abs() < 1e-3 * want, "{bellows_length} against {want}");
+        let coils = &u.entities[2].cylinders;
         let n = l.geometry.circuit.arc_positions_m.len();
         assert_eq!(coils.len(), 4 * n);
-        for c in 0..4 {
-            assert_eq!(coils[c * n].color, Some(quality_color(s.channels[c])));
-        }
-        // A coil of channel 0 (bellows 1, distal) is a circle of the coil's radius about bellows 1.
-        let first = &coils[0].points;
-        let f = Backbone::new(s.proximal, s.distal, l.geometry.half_length_m()).at(l.geometry.half_length_m() + l.geometry.circuit.arc_positions_m[0]);
+        // Proximal half first, its coils in arc order, channels 2 and 3 at each; then the distal.
+        let colour = |c: &CylinderPrimitive| c.color.expect("a colour");
+        assert_eq!(colour(&coils[0]), quality_color(s.channels[2]));
+        assert_eq!(colour(&coils[1]), quality_color(s.channels[3]));
+        assert_eq!(colour(&coils[2 * n]), quality_color(s.channels[0]));
+        assert_eq!(colour(&coils[2 * n + 1]), quality_color(s.channels[1]));
+        // The first distal band of channel 0 sits on bellows 1 at the first coil's arc length.
+        let hs = l.geometry.half_length_m();
+        let f = Backbone::new(s.proximal, s.distal, hs).at(hs + l.geometry.circuit.arc_positions_m[0]);
         let centre = f * P3::new(l.geometry.bellows_offset_m, 0.0, 0.0);
-        for p in first {
-            assert!(((P3::new(p.x, p.y, p.z) - centre).norm() - l.geometry.loop_radius_m).abs() < 1e-12);
-        }
+        assert!((position(&coils[2 * n].pose) - centre.coords).norm() < 1e-12);
+        assert!(coils.iter().all(|c| c.size.as_ref().is_some_and(|z| z.x > 2.0 * l.geometry.loop_radius_m)));
         // The payload ball at the arm tip, sized by its mass.
         let ball = &u.entities[4].spheres[0];
         assert!((position(&ball.pose) - pose.arm_tip_m(l.arm_length_m)).norm() < 1e-12);

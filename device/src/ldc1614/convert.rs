@@ -84,6 +84,10 @@ impl Quality {
 
     /// Names of the set flags, for logs and the API.
     pub fn names(&self) -> Vec<&'static str> {
+        if self.0 == 0 {
+            // Nearly every sample: no table walk.
+            return Vec::new();
+        }
         [
             (Self::UNDER_RANGE, "under_range"),
             (Self::OVER_RANGE, "over_range"),

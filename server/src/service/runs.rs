@@ -266,6 +266,86 @@ impl RunService for RunApi {
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
+    type ExportRunStream = ReceiverStream<Result<pb::ExportRunResponse, Status>>;
+
+    /// The run as a file, made in three stages so that both cores work: a
+    /// task reads and decodes the log's blocks, a blocking thread builds each
+    /// sample's messages, another writes the file and sends it on in pieces
+    /// of [`EXPORT_PIECE`] bytes.
+    #[instrument(skip_all, fields(run = r.get_ref().run_id))]
+    async fn export_run(&self, r: Request<pb::ExportRunRequest>) -> Result<Response<Self::ExportRunStream>, Status> {
+        let req = r.into_inner();
+        if pb::ExportFormat::try_from(req.format) != Ok(pb::ExportFormat::Mcap) {
+            return Err(ServerError::InvalidArgument(format!("format {}: ExportRun writes EXPORT_FORMAT_MCAP only", req.format)).into());
+        }
+        let scene_hz = if req.scene_hz == 0.0 { crate::mcap_export::DEFAULT_SCENE_HZ } else { req.scene_hz };
+        if !(scene_hz.is_finite() && scene_hz > 0.0 && scene_hz <= 1000.0) {
+            return Err(ServerError::InvalidArgument(format!("scene_hz {} must be above 0 and at most 1000", req.scene_hz)).into());
+        }
+        let run = self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
+        let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
+        let (tx, rx) = mpsc::channel(8);
+        let (records_tx, mut records) = mpsc::channel::<Vec<crate::store::record::SampleRecord>>(4);
+        let store = self.store.clone();
+        let run_id = run.run_id;
+        let reader_tx = tx.clone();
+        tokio::spawn(async move {
+            let mut after = i64::MIN;
+            loop {
+                let blocks = match store.read_blocks(run_id, i64::MIN, i64::MAX, after, 8).await {
+                    Ok(b) => b,
+                    Err(e) => {
+                        let _ = reader_tx.send(Err(Status::from(ServerError::from(e)))).await;
+                        return;
+                    }
+                };
+                if blocks.is_empty() {
+                    return;
+                }
+                let mut batch = Vec::with_capacity(READ_BATCH);
+                for (first, format, data) in blocks {
+                    after = first;
+                    batch.extend(decode_block(&data, format));
+                }
+                if records_tx.send(batch).await.is_err() {
+                    return; // the writer stopped
+                }
+            }
+        });
+        // Messages are built on one thread and written (and compressed) on
+        // another: the writer alone is half the work.
+        let (encoded_tx, mut encoded) = mpsc::channel::<crate::mcap_export::Encoded>(4);
+        let mut messages = crate::mcap_export::Messages::new(&run, scene_hz);
+        tokio::task::spawn_blocking(move || {
+            while let Some(batch) = records.blocking_recv() {
+                let mut out = crate::mcap_export::Encoded::default();
+                for r in &batch {
+                    messages.sample(r, &mut out);
+                }
+                if encoded_tx.blocking_send(out).is_err() {
+                    return; // the writer stopped
+                }
+            }
+        });
+        tokio::task::spawn_blocking(move || {
+            let sink = PieceSink { tx: tx.clone(), piece: Vec::with_capacity(EXPORT_PIECE), bytes: 0 };
+            let written = (|| {
+                let mut w = crate::mcap_export::McapRun::new(sink, &run, events)?;
+                while let Some(batch) = encoded.blocking_recv() {
+                    w.write_samples(&batch)?;
+                }
+                w.finish()
+            })();
+            match written.and_then(|(samples, per_topic, sink)| sink.end(samples, per_topic)) {
+                Ok(bytes) => info!(run = run.run_id, bytes, "run exported as MCAP"),
+                Err(e) => {
+                    let _ = tx.blocking_send(Err(Status::from(e)));
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
     #[instrument(skip_all, fields(run = r.get_ref().run_id, version = r.get_ref().calibration_version))]
     async fn re_estimate(&self, r: Request<pb::ReEstimateRequest>) -> Result<Response<pb::ReEstimateResponse>, Status> {
         let req = r.into_inner();
@@ -408,5 +488,53 @@ mod tests {
         assert_eq!(e.code(), Code::NotFound);
         let e = c.list_runs(pb::ListRunsRequest { page_token: "garbage".into(), ..Default::default() }).await.expect_err("bad token");
         assert_eq!(e.code(), Code::InvalidArgument);
+    }
+}
+
+/// Bytes per ExportRun message: large enough that the stream costs little,
+/// small enough for gRPC's default 4 MiB message limit.
+const EXPORT_PIECE: usize = 1 << 20;
+
+/// Where an export's writer writes: pieces sent on the response stream.
+struct PieceSink {
+    tx: mpsc::Sender<Result<pb::ExportRunResponse, Status>>,
+    piece: Vec<u8>,
+    bytes: u64,
+}
+
+impl PieceSink {
+    fn send_piece(&mut self) -> std::io::Result<()> {
+        let data = std::mem::replace(&mut self.piece, Vec::with_capacity(EXPORT_PIECE));
+        self.tx
+            .blocking_send(Ok(pb::ExportRunResponse { data, summary: None }))
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left"))
+    }
+
+    /// Sends the last piece and the summary; returns the file's size.
+    fn end(mut self, samples: u64, per_topic: BTreeMap<String, u64>) -> Result<u64, ServerError> {
+        let io = |e| ServerError::Io { context: "sending the export".into(), source: e };
+        if !self.piece.is_empty() {
+            self.send_piece().map_err(io)?;
+        }
+        let summary = pb::ExportSummary { samples, messages_per_topic: per_topic.into_iter().collect(), bytes: self.bytes };
+        self.tx
+            .blocking_send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) }))
+            .map_err(|_| io(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left")))?;
+        Ok(self.bytes)
+    }
+}
+
+impl std::io::Write for PieceSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.piece.extend_from_slice(buf);
+        self.bytes += buf.len() as u64;
+        if self.piece.len() >= EXPORT_PIECE {
+            self.send_piece()?;
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
     }
 }

@@ -77,6 +77,9 @@ pub enum RunsCommand {
         /// Output file.
         #[arg(long)]
         out: std::path::PathBuf,
+        /// MCAP only: the rate of the scene and tf topics, Hz (default 30, half the live view's 60).
+        #[arg(long)]
+        scene_hz: Option<f64>,
     },
     /// Draw a run to a PNG: rotation components of each half, inductances, events.
     Plot {
@@ -106,6 +109,8 @@ pub enum ExportFormat {
     Jsonl,
     /// Apache Parquet: typed columns, `time` as timestamp[us, UTC], nulls where absent.
     Parquet,
+    /// MCAP for Foxglove and Lichtblick: the live view's channels, made by the server.
+    Mcap,
 }
 
 #[derive(Debug, Args)]
@@ -237,7 +242,11 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
         RunsCommand::List(a) => list(&mut runs, a).await?,
         RunsCommand::Show { run, json } => show(&mut runs, run, json).await?,
         RunsCommand::Read { run, from, to, every, json } => read(&mut runs, run, from, to, every, json).await?,
-        RunsCommand::Export { run, format, out } => export(&mut runs, run, format, out).await?,
+        RunsCommand::Export { run, format: ExportFormat::Mcap, out, scene_hz } => export_mcap(&mut runs, run, scene_hz, &out).await?,
+        RunsCommand::Export { scene_hz: Some(_), .. } => {
+            return Err(ClientError::Local("--scene-hz is for --format mcap".into()));
+        }
+        RunsCommand::Export { run, format, out, scene_hz: None } => export(&mut runs, run, format, out).await?,
         RunsCommand::Plot { run, out } => plot(&mut runs, run, out).await?,
         RunsCommand::Reestimate { run, calibration, json } => reestimate(&mut runs, run, calibration, json).await?,
         RunsCommand::Delete { run, force } => {
@@ -366,6 +375,40 @@ async fn read(runs: &mut Runs, run: i64, from: Option<String>, to: Option<String
     Ok(())
 }
 
+/// `runs export --format mcap`: the server makes the file; it arrives in
+/// pieces, written to `OUT.partial` and renamed once whole, so a failed
+/// export leaves no file that looks complete.
+async fn export_mcap(runs: &mut Runs, run: i64, scene_hz: Option<f64>, out: &std::path::Path) -> Result<(), ClientError> {
+    use std::io::Write;
+    let req = pb::ExportRunRequest { run_id: run, format: pb::ExportFormat::Mcap as i32, scene_hz: scene_hz.unwrap_or(0.0) };
+    let mut stream = runs.export_run(req).await?.into_inner();
+    let partial = out.with_extension("partial");
+    let local = |what: &str, e: std::io::Error| ClientError::Local(format!("{what} {}: {e}", partial.display()));
+    let mut file = std::io::BufWriter::new(std::fs::File::create(&partial).map_err(|e| local("creating", e))?);
+    let mut summary = None;
+    let result = async {
+        while let Some(m) = stream.message().await? {
+            file.write_all(&m.data).map_err(|e| local("writing", e))?;
+            if m.summary.is_some() {
+                summary = m.summary;
+            }
+        }
+        file.flush().map_err(|e| local("writing", e))
+    }
+    .await;
+    let Some(summary) = summary.filter(|_| result.is_ok()) else {
+        let _ = std::fs::remove_file(&partial);
+        return Err(result.err().unwrap_or_else(|| ClientError::Local("the export ended without its summary".into())));
+    };
+    drop(file);
+    std::fs::rename(&partial, out).map_err(|e| ClientError::Local(format!("renaming {} to {}: {e}", partial.display(), out.display())))?;
+    println!("{} samples written to {} ({} bytes)", summary.samples, out.display(), summary.bytes);
+    for (topic, n) in &summary.messages_per_topic {
+        println!("  {topic}: {n} messages");
+    }
+    Ok(())
+}
+
 /// `runs export`: every column to a file.
 async fn export(runs: &mut Runs, run: i64, format: ExportFormat, out: std::path::PathBuf) -> Result<(), ClientError> {
     use bellows_client::export::{Exporter, Format};
@@ -373,6 +416,7 @@ async fn export(runs: &mut Runs, run: i64, format: ExportFormat, out: std::path:
         ExportFormat::Csv => Format::Csv,
         ExportFormat::Jsonl => Format::Jsonl,
         ExportFormat::Parquet => Format::Parquet,
+        ExportFormat::Mcap => return Err(ClientError::Local("MCAP is written by export_mcap".into())),
     };
     let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
     let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;

@@ -110,6 +110,26 @@ pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
             anyhow::ensure!(n == stored, "{name}: {n} of {stored} samples");
             rates.insert(format!("{name}_samples_per_s"), json!(n as f64 / t0.elapsed().as_secs_f64()));
         }
+        // MCAP: made by the server (ExportRun), written here as the CLI does.
+        let path = dir.join("run.mcap");
+        let t0 = Instant::now();
+        let req = pb::ExportRunRequest { run_id: run, format: pb::ExportFormat::Mcap as i32, scene_hz: 0.0 };
+        let mut s = runs.export_run(req).await?.into_inner();
+        let mut file = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&path)?);
+        let mut summary = None;
+        while let Some(m) = s.message().await? {
+            std::io::Write::write_all(&mut file, &m.data)?;
+            summary = m.summary.or(summary);
+        }
+        std::io::Write::flush(&mut file)?;
+        let elapsed = t0.elapsed().as_secs_f64();
+        let summary = summary.context("the MCAP export sent no summary")?;
+        anyhow::ensure!(summary.samples == stored, "mcap: {} of {stored} samples", summary.samples);
+        rates.insert("mcap_samples_per_s".into(), json!(summary.samples as f64 / elapsed));
+        sizes.insert("mcap_bytes_per_sample".into(), json!(std::fs::metadata(&path)?.len() as f64 / summary.samples as f64));
+        for (topic, n) in &summary.messages_per_topic {
+            sizes.insert(format!("mcap_messages{}", topic.replace('/', "_")), json!(n));
+        }
         shutdown.cancel();
         let _ = server.await;
         let mut out = serde_json::Map::new();
