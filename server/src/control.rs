@@ -17,8 +17,8 @@
 //! persistent sensor fault, disconnect or Stop. Faults shorter than
 //! `fault_hold` make the controller hold its pressures without integrating.
 
-use std::sync::{Arc, Mutex};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bellows_model::control::ControllerConfig;

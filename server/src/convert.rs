@@ -184,6 +184,8 @@ pub struct PoseParts<'a> {
     pub pose: &'a JointPose,
     /// The end of the arm, if the joint has one.
     pub arm_tip: Option<Vector3<f64>>,
+    /// The IMU read as one section, where a fresh reading exists.
+    pub imu: Option<bellows_model::kinematics::Bend>,
 }
 
 /// One live pose estimate as the API sends it: `parts` with the sample's
@@ -207,7 +209,7 @@ pub fn pose_to_proto(parts: PoseParts<'_>, sample: &LinkSample, cal: &ActiveCali
 
 /// A pose message from its parts, inductances, calibration version and quality.
 fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration: u32, quality: pb::PoseQuality) -> pb::Pose {
-    let PoseParts { sequence, epoch, acquired, host_time, pose, arm_tip } = parts;
+    let PoseParts { sequence, epoch, acquired, host_time, pose, arm_tip, imu } = parts;
     let q = pose.quaternion();
     let tip = pose.tip_position_m();
     pb::Pose {
@@ -227,6 +229,7 @@ fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration: u32, 
         arm_tip_position_m: arm_tip.as_ref().map(vec3),
         calibration,
         quality: Some(quality),
+        imu: imu.as_ref().map(bend),
     }
 }
 
@@ -282,7 +285,15 @@ pub fn logged_pose(r: &crate::store::record::SampleRecord, epoch: u64, pose: &Jo
         valid: judged.valid(),
         invalid_reasons: judged.invalid_reasons,
     };
-    let parts = PoseParts { sequence: r.sequence, epoch, acquired: at, host_time: at, pose, arm_tip: arm_m.map(|a| pose.arm_tip_m(a)) };
+    let parts = PoseParts {
+        sequence: r.sequence,
+        epoch,
+        acquired: at,
+        host_time: at,
+        pose,
+        arm_tip: arm_m.map(|a| pose.arm_tip_m(a)),
+        imu: crate::joint::imu_bend(r.imu),
+    };
     pose_message(parts, r.inductance_h.to_vec(), calibration, quality)
 }
 

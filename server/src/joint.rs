@@ -629,6 +629,7 @@ impl Pipeline {
             host_time: SystemTime::now(),
             pose: &estimate.pose,
             arm_tip: self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
+            imu: imu_bend,
         };
         let pose = convert::pose_to_proto(parts, &s, &cal, flags);
         let pose = Arc::new(SharedPose::new(pose));

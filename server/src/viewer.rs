@@ -430,11 +430,11 @@ impl JointChannels {
                 continue;
             }
             // The IMU sits on the top plate: its arrow is drawn at the estimate's.
-            let top = latest
-                .borrow()
-                .as_ref()
-                .and_then(|p| p.tip_position_m.as_ref().map(|v| [v.x, v.y, v.z]))
-                .unwrap_or([0.0, 0.0, j.config().geometry.cable_length_m]);
+            let top = latest.borrow().as_ref().and_then(|p| p.tip_position_m.as_ref().map(|v| [v.x, v.y, v.z])).unwrap_or([
+                0.0,
+                0.0,
+                j.config().geometry.cable_length_m,
+            ]);
             let q = reading.orientation;
             let t = ns(reading.received);
             if let Some(msg) = bellows_viz::imu_pose(&self.look, t, top, [q.i, q.j, q.k, q.w]) {

@@ -156,11 +156,8 @@ pub fn node_modules() -> Option<PathBuf> {
     for f in ["package.json", "package-lock.json"] {
         std::fs::copy(src.join(f), dir.join(f)).ok()?;
     }
-    let out = std::process::Command::new("npm")
-        .args(["ci", "--no-audit", "--no-fund", "--loglevel=error"])
-        .current_dir(&dir)
-        .output()
-        .ok()?;
+    let out =
+        std::process::Command::new("npm").args(["ci", "--no-audit", "--no-fund", "--loglevel=error"]).current_dir(&dir).output().ok()?;
     if !out.status.success() {
         // A failed install must not look installed next time.
         let _ = std::fs::remove_file(dir.join("package-lock.json"));
@@ -192,7 +189,10 @@ pub fn viz_python() -> Option<PathBuf> {
         .output()
         .ok()?;
     if !out.status.success() {
-        return skip("the PyPI packages of tests/viz/requirements.txt", &format!("pip failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+        return skip(
+            "the PyPI packages of tests/viz/requirements.txt",
+            &format!("pip failed: {}", String::from_utf8_lossy(&out.stderr).trim()),
+        );
     }
     std::fs::write(&stamp, requirements).ok()?;
     Some(python)

@@ -101,10 +101,7 @@ mod tests {
             assert_eq!(s.encoding, "protobuf");
             let fds = prost_types::FileDescriptorSet::decode(&s.data[..]).expect("a FileDescriptorSet");
             let (package, message) = t.schema_name().rsplit_once('.').expect("qualified");
-            let found = fds
-                .file
-                .iter()
-                .any(|f| f.package() == package && f.message_type.iter().any(|m| m.name() == message));
+            let found = fds.file.iter().any(|f| f.package() == package && f.message_type.iter().any(|m| m.name() == message));
             assert!(found, "{} is not in its own schema", t.schema_name());
             // Every import is in the set: a viewer has nothing else to resolve them with.
             let names: Vec<&str> = fds.file.iter().map(|f| f.name()).collect();
@@ -121,5 +118,56 @@ mod tests {
         assert_eq!(Topic::Scene.name("joint0"), "/joint0/scene");
         assert_eq!(Topic::LIVE.len(), 6);
         assert!(Topic::ALL.iter().filter(|t| t.decimated()).count() == 2);
+    }
+}
+
+#[cfg(test)]
+mod layout_tests {
+    use super::*;
+    use prost::Message;
+
+    /// The message type named `name` (e.g. `bellows.v1.Pose`) in `fds`.
+    fn message<'a>(fds: &'a prost_types::FileDescriptorSet, name: &str) -> Option<&'a prost_types::DescriptorProto> {
+        let (package, short) = name.rsplit_once('.')?;
+        fds.file.iter().filter(|f| f.package() == package).flat_map(|f| &f.message_type).find(|m| m.name() == short)
+    }
+
+    /// Whether `path` (e.g. `overall.u_rad`) names a field chain of `name`'s messages.
+    fn resolves(fds: &prost_types::FileDescriptorSet, name: &str, path: &str) -> bool {
+        let mut m = match message(fds, name) {
+            Some(m) => m,
+            None => return false,
+        };
+        let mut parts = path.split('.').peekable();
+        while let Some(part) = parts.next() {
+            let Some(f) = m.field.iter().find(|f| f.name() == part) else { return false };
+            if parts.peek().is_none() {
+                return true;
+            }
+            let Some(next) = message(fds, f.type_name().trim_start_matches('.')) else { return false };
+            m = next;
+        }
+        true
+    }
+
+    /// docs/foxglove-layout.json names only topics the view serves and
+    /// fields their schemas have: a renamed field fails here, not in a
+    /// user's empty plot.
+    #[test]
+    fn the_documented_layout_reads_fields_that_exist() {
+        let text = include_str!("../../docs/foxglove-layout.json");
+        let mut checked = 0;
+        for chunk in text.split('"').filter(|s| s.starts_with("/joint0/")) {
+            let rest = &chunk["/joint0/".len()..];
+            let (suffix, path) = rest.split_once('.').unwrap_or((rest, ""));
+            let topic = Topic::ALL.iter().find(|t| t.suffix() == suffix).unwrap_or_else(|| panic!("{chunk}: no such topic"));
+            if !path.is_empty() {
+                let s = schema(*topic);
+                let fds = prost_types::FileDescriptorSet::decode(&s.data[..]).expect("a FileDescriptorSet");
+                assert!(resolves(&fds, topic.schema_name(), path), "{chunk}: {} has no field {path}", topic.schema_name());
+            }
+            checked += 1;
+        }
+        assert!(checked >= 8, "only {checked} topic paths in the layout");
     }
 }

@@ -254,3 +254,101 @@ async fn a_taken_port_stops_an_explicit_view_and_skips_the_default_one() {
     shutdown.cancel();
     task.await.expect("joins").expect("stops cleanly");
 }
+
+fn bellows(url: &str, args: &[&str]) -> std::process::Output {
+    let bin = bellows_e2e::workspace_bin("bellows").expect("the bellows binary is built beside the tests");
+    let out = std::process::Command::new(bin).arg("--server").arg(url).args(args).output().expect("runs");
+    assert!(out.status.success(), "bellows {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// A controlled run exported as MCAP, read by readers bellows did not write
+/// (PyPI's mcap and mcap-protobuf-support): every topic's count is what the
+/// run's samples say (the CSV export of the same run), log times never
+/// decrease, every message decodes, and the summary has its chunk index.
+/// Then a scene from the file is drawn by three.js in headless Chromium and
+/// saved as target/viz-shots/scene.png.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_exported_run_reads_in_python_and_its_scene_draws_in_a_browser() {
+    let Some(python) = bellows_e2e::viz_python() else { return };
+    let server = spawn_server(Config::default_mock()).await;
+    let url = server.url();
+    connect_streaming(&url, "joint0").await;
+    bellows(&url, &["control", "hold", "--u-deg", "14", "--v-deg", "-8", "--seconds", "2", "--feedback", "imu"]);
+    let c = bellows_e2e::client(&url).await;
+    let runs = c.runs().list_runs(pb::ListRunsRequest::default()).await.expect("ListRuns").into_inner().runs;
+    let run = runs.iter().find(|r| r.label == "bellows control hold").expect("the hold's run");
+    let got = c.runs().get_run(pb::GetRunRequest { run_id: run.run_id }).await.expect("GetRun").into_inner();
+    let dir = scratch_dir("mcap");
+    let file = |name: &str| dir.join(name).to_str().expect("utf-8").to_string();
+    let id = run.run_id.to_string();
+    bellows(&url, &["runs", "export", &id, "--format", "csv", "--out", &file("run.csv")]);
+    let said = bellows(&url, &["runs", "export", &id, "--format", "mcap", "--out", &file("run.mcap")]);
+    assert!(String::from_utf8_lossy(&said.stdout).contains("/joint0/scene:"), "{}", String::from_utf8_lossy(&said.stdout));
+    assert!(!dir.join("run.partial").exists(), "the partial file is renamed");
+    server.stop().await.expect("stops");
+
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("viz/read_mcap.py");
+    let out = std::process::Command::new(&python)
+        .arg(&script)
+        // The export's default scene rate (docs/foxglove.md).
+        .args([file("run.mcap"), file("run.csv"), "joint0".into(), "30".into(), file("report.json"), file("scene.json")])
+        .output()
+        .expect("python runs");
+    assert!(out.status.success(), "read_mcap.py: {}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(file("report.json")).expect("report")).expect("JSON");
+    assert_eq!(r["decode_errors"], serde_json::json!([]), "{}", r["decode_errors"]);
+    assert_eq!(r["decreasing_log_times"], 0);
+    for (topic, want) in r["expected"].as_object().expect("expected counts") {
+        assert_eq!(r["counts"][topic].as_u64().unwrap_or(0), want.as_u64().expect("a count"), "{topic}: {}", r["counts"]);
+    }
+    let samples = r["expected"]["/joint0/raw"].as_u64().expect("samples");
+    assert!(samples > 500 && r["expected"]["/joint0/control"].as_u64() > Some(500), "{}", r["expected"]);
+    assert!(r["expected"]["/joint0/imu"].as_u64() > Some(500), "the hold ran on the IMU: {}", r["expected"]);
+    assert_eq!(r["counts"]["/joint0/events"].as_u64(), Some(got.events.len() as u64));
+    let s = &r["summary"];
+    assert_eq!(s["present"], true);
+    assert!(s["chunk_indexes"].as_u64() >= Some(1), "{s}");
+    assert_eq!(s["compression"], serde_json::json!(["lz4"]));
+    let mut topics: Vec<String> = Topic::ALL.iter().map(|t| t.name("joint0")).collect();
+    topics.sort();
+    assert_eq!(s["channels"], serde_json::json!(topics));
+    let meta = &r["metadata"]["bellows.run"];
+    assert_eq!(meta["run_id"], id.as_str());
+    assert_eq!(meta["label"], "bellows control hold");
+    assert!(meta["config_snapshot_json"].as_str().is_some_and(|j| j.contains("geometry")));
+
+    // The picture, drawn from the exported messages alone.
+    let Some(modules) = bellows_e2e::node_modules() else { return };
+    let chromium = std::path::Path::new("/usr/bin/chromium");
+    if !chromium.exists() {
+        assert!(!bellows_e2e::in_ci(), "CI=true: Debian's chromium is required (.ci/run installs it)");
+        eprintln!("skipping the screenshot: no /usr/bin/chromium (Debian's chromium package)");
+        return;
+    }
+    let shots = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/viz-shots");
+    std::fs::create_dir_all(&shots).expect("a folder for the picture");
+    let png = shots.join("scene.png");
+    let _ = std::fs::remove_file(&png);
+    let shot = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("viz/screenshot.cjs");
+    let out = std::process::Command::new("node")
+        .arg(&shot)
+        .arg(file("scene.json"))
+        .arg(&png)
+        .arg(chromium)
+        .env("NODE_PATH", &modules)
+        .output()
+        .expect("node runs");
+    assert!(out.status.success(), "screenshot.cjs: {}", String::from_utf8_lossy(&out.stderr));
+    let drawn: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the page's counts");
+    assert_eq!(drawn["errors"], serde_json::json!([]), "{drawn}");
+    let scene: serde_json::Value = serde_json::from_slice(&std::fs::read(file("scene.json")).expect("scene")).expect("JSON");
+    let cylinders: usize =
+        scene["scene"]["entities"].as_array().expect("entities").iter().map(|e| e["cylinders"].as_array().map_or(0, Vec::len)).sum();
+    assert_eq!(drawn["stats"]["cylinders"].as_u64(), Some(cylinders as u64), "every cylinder in the message is drawn");
+    let ids = drawn["stats"]["ids"].as_array().expect("ids");
+    assert!(ids.iter().any(|i| i == "joint0/setpoint"), "the ghost of the setpoint is in the controlled scene: {ids:?}");
+    let size = std::fs::metadata(&png).expect("the screenshot").len();
+    assert!(size > 20_000, "the screenshot is {size} bytes: blank?");
+    eprintln!("the scene from the MCAP export is drawn in {}", png.display());
+}

@@ -13,6 +13,9 @@
 //! bellowsd has stopped. With `--tls` both serve TLS with a certificate made
 //! for the run, the baseline through tonic's own TLS.
 //!
+//! `viewer`: bellowsd's CPU with one Foxglove viewer and without, and the
+//! cost per message the viewer receives.
+//!
 //! The floors under `stream`'s latency tail: `pty` (the pseudo-terminal
 //! path alone) and `stall` (how long the machine keeps a thread that never
 //! blocks off its CPU).
@@ -34,12 +37,14 @@ mod control;
 mod machine;
 mod store;
 mod stream;
+mod viewer;
 
 use calib::calib;
 use control::control;
 use machine::{pty, stall};
 use store::{export, ingest};
 use stream::{StreamBench, baseline_server, stream};
+use viewer::viewer;
 
 #[derive(Debug, Parser)]
 #[command(name = "bellows-bench", version)]
@@ -92,11 +97,26 @@ enum Cmd {
         json: bool,
     },
     /// Run exports: a run built through the store's writer, exported through
-    /// bellowsd's ReadRun as CSV, JSON lines and Parquet, beside ReadRun alone.
+    /// bellowsd's ReadRun as CSV, JSON lines and Parquet, beside ReadRun
+    /// alone, and as MCAP through ExportRun.
     Export {
         /// Samples in the run.
         #[arg(long, default_value_t = 600_000)]
         samples: u64,
+        /// One JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// What one Foxglove viewer costs bellowsd: its CPU without a viewer and
+    /// with one subscribed to every channel, in alternating windows, against
+    /// a simulated joint in this process.
+    Viewer {
+        /// Seconds per window.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Windows of each kind.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
         /// One JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -202,6 +222,7 @@ fn main() -> Result<()> {
         Cmd::Stall { threads, seconds, json } => stall(threads, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Export { samples, json } => export(samples, json),
+        Cmd::Viewer { seconds, rounds, json } => viewer(seconds, rounds, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
     }

@@ -1,0 +1,116 @@
+//! `viewer`: what one Foxglove viewer costs bellowsd.
+//!
+//! bellowsd runs as its own process on a simulated joint that runs in this
+//! process (so that the simulator's share of a core is not bellowsd's), with
+//! its live view on a port of its own. Its CPU (utime + stime from /proc) is
+//! read over alternating windows without a viewer and with one viewer
+//! subscribed to every channel at the default rates; the viewer is a
+//! minimal Foxglove WebSocket client here, counting what it receives.
+
+use super::*;
+use futures_util::{SinkExt, StreamExt};
+use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
+
+/// A viewer subscribed to every channel; counts the messages it receives.
+async fn view(
+    addr: std::net::SocketAddr,
+    received: Arc<std::sync::atomic::AtomicU64>,
+    stop: tokio_util::sync::CancellationToken,
+) -> Result<()> {
+    let mut req = format!("ws://{addr}").into_client_request()?;
+    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let mut next_id = 1u32;
+    loop {
+        let msg = tokio::select! {
+            _ = stop.cancelled() => return Ok(()),
+            m = ws.next() => m,
+        };
+        match msg {
+            Some(Ok(Message::Text(t))) => {
+                let v: serde_json::Value = serde_json::from_str(&t)?;
+                if v["op"] == "advertise" {
+                    let subs: Vec<serde_json::Value> = v["channels"]
+                        .as_array()
+                        .into_iter()
+                        .flatten()
+                        .map(|c| {
+                            next_id += 1;
+                            json!({"id": next_id, "channelId": c["id"]})
+                        })
+                        .collect();
+                    ws.send(Message::Text(json!({"op": "subscribe", "subscriptions": subs}).to_string().into())).await?;
+                }
+            }
+            Some(Ok(Message::Binary(_))) => {
+                received.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+            Some(Ok(_)) => {}
+            Some(Err(e)) => return Err(e.into()),
+            None => return Ok(()),
+        }
+    }
+}
+
+pub(crate) fn viewer(seconds: f64, rounds: usize, json_out: bool) -> Result<()> {
+    anyhow::ensure!(seconds > 0.0 && rounds > 0, "--seconds must be positive and --rounds at least 1");
+    let bellowsd =
+        bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
+    let dir = bellows_e2e::scratch_dir("viewer-bench");
+    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() })?;
+    let (server, _port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), None, "127.0.0.1:0")?;
+    let view_addr =
+        bellows_e2e::ready_foxglove(&dir.join("ready.json")).map_err(anyhow::Error::msg)?.context("the live view did not start")?;
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let pid = server.id();
+    let report = rt.block_on(async {
+        // Settle: the pipeline and the simulator up to speed.
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let (mut without, mut with, mut messages, mut viewed) = (Vec::new(), Vec::new(), 0u64, 0.0);
+        let window = |pid| async move {
+            let c0 = cpu_seconds(pid)?;
+            let t0 = Instant::now();
+            tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+            anyhow::Ok((cpu_seconds(pid)? - c0) / t0.elapsed().as_secs_f64())
+        };
+        for _ in 0..rounds {
+            without.push(window(pid).await?);
+            let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
+            let stop = tokio_util::sync::CancellationToken::new();
+            let task = tokio::spawn(view(view_addr, Arc::clone(&received), stop.clone()));
+            // Connected and subscribed before the window opens.
+            let t = Instant::now();
+            while received.load(std::sync::atomic::Ordering::Relaxed) == 0 && t.elapsed() < Duration::from_secs(10) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            anyhow::ensure!(received.load(std::sync::atomic::Ordering::Relaxed) > 0, "the viewer received nothing");
+            let before = received.load(std::sync::atomic::Ordering::Relaxed);
+            let t0 = Instant::now();
+            with.push(window(pid).await?);
+            viewed += t0.elapsed().as_secs_f64();
+            messages += received.load(std::sync::atomic::Ordering::Relaxed) - before;
+            stop.cancel();
+            task.await??;
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let ratios: Vec<f64> = with.iter().zip(&without).map(|(w, o)| w / o).collect();
+        let rate = messages as f64 / viewed;
+        let extra_cpu = mean(&with) - mean(&without);
+        anyhow::Ok(json!({
+            "rounds": rounds,
+            "window_s": seconds,
+            "cpu_without_viewer_pct": 100.0 * mean(&without),
+            "cpu_with_viewer_pct": 100.0 * mean(&with),
+            "cpu_ratio": mean(&with) / mean(&without),
+            "cpu_ratio_min": ratios.iter().copied().fold(f64::INFINITY, f64::min),
+            "cpu_ratio_max": ratios.iter().copied().fold(0.0, f64::max),
+            "viewer_messages_per_s": rate,
+            "us_per_message": 1e6 * extra_cpu / rate,
+        }))
+    })?;
+    drop(server);
+    drop(mock);
+    let _ = std::fs::remove_dir_all(&dir);
+    print_report(&report, json_out)
+}
