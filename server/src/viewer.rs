@@ -10,9 +10,9 @@
 //! connection. The SDK's queue per viewer is bounded and drops the oldest
 //! message when full.
 //!
-//! The channels of each joint are fed by tasks of their own from the
-//! joint's broadcasts (poses, raw samples, controller ticks, IMU readings),
-//! as a StreamPose subscriber is: a viewer that falls behind loses messages
+//! The channels of each joint are fed by a task of its own from the joint's
+//! broadcasts (poses, raw samples, controller ticks, IMU readings), as a
+//! StreamPose subscriber is, in a burst every 10 ms: a viewer that falls behind loses messages
 //! and never holds up the sensor, the controller or a gRPC stream. Nothing
 //! is encoded for a channel no viewer subscribes to. Poses are sent in the
 //! bytes already encoded for gRPC.
@@ -42,6 +42,11 @@ use tracing::{debug, info, warn};
 use crate::config::{DeviceSource, FoxgloveListen, FoxgloveSettings};
 use crate::error::ServerError;
 use crate::joint::{JointRuntime, PoseEvent};
+
+/// How often a joint's messages go to the SDK, in one burst: a display
+/// frame at 60 Hz is 16.7 ms, so the view is at most this much later than
+/// gRPC's streams.
+const BATCH: Duration = Duration::from_millis(10);
 
 /// The longest upgrade request accepted (a browser's is under 2 KiB).
 const MAX_REQUEST_BYTES: usize = 16 * 1024;
@@ -328,118 +333,111 @@ impl JointChannels {
         Arc::clone(self.channels.get(&t).expect("every live topic has a channel"))
     }
 
-    /// One task per source of the joint: poses (pose, scene, tf), raw
-    /// samples, controller ticks and, with an IMU, its readings.
+    /// One task per joint: every [`BATCH`] it takes what its sources
+    /// (poses, raw samples, controller ticks, the IMU) produced meanwhile and
+    /// hands it to the SDK at once. A burst wakes the SDK's sender and the
+    /// front port's relay once rather than once per message:
+    /// bellows-bench viewer measures what a viewer costs.
     fn spawn(self, j: Arc<JointRuntime>, scene_hz: f64, stop: &CancellationToken) {
-        let this = Arc::new(self);
-        tokio::spawn(Arc::clone(&this).poses(Arc::clone(&j), Decimator::new(scene_hz), stop.clone()));
-        tokio::spawn(Arc::clone(&this).raw(Arc::clone(&j), stop.clone()));
-        tokio::spawn(Arc::clone(&this).ticks(Arc::clone(&j), stop.clone()));
-        tokio::spawn(this.imu(j, stop.clone()));
+        tokio::spawn(self.run(j, Decimator::new(scene_hz), stop.clone()));
     }
 
-    async fn poses(self: Arc<Self>, j: Arc<JointRuntime>, mut decimate: Decimator, stop: CancellationToken) {
-        let (pose, scene, tf) = (self.channel(Topic::Pose), self.channel(Topic::Scene), self.channel(Topic::Tf));
-        let mut rx = j.subscribe();
-        loop {
-            let ev = tokio::select! {
-                _ = stop.cancelled() => return,
-                e = rx.recv() => e,
-            };
-            let p = match ev {
-                Ok(PoseEvent::Pose(p)) => p,
-                Ok(PoseEvent::Gap { .. }) => continue,
-                Err(broadcast::error::RecvError::Lagged(n)) => {
-                    j.count_subscriber_drops(n);
-                    continue;
-                }
-                Err(broadcast::error::RecvError::Closed) => return,
-            };
-            let t = bellows_viz::proto::time_ns(p.acquired_time.as_ref());
-            if pose.has_sinks() {
-                pose.log_with_meta(p.encoded(), at(t));
-            }
-            if !decimate.pass(t) || !(scene.has_sinks() || tf.has_sinks()) {
-                continue;
-            }
-            let setpoint = (*j.control().record.borrow())
-                .map(|r| bellows_model::kinematics::Bend { u_rad: r.setpoint_rad[0], v_rad: r.setpoint_rad[1] });
-            let Some(snap) = bellows_viz::proto::from_pose(&p, setpoint) else { continue };
-            if scene.has_sinks() {
-                scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap).encode_to_vec(), at(t));
-            }
-            if tf.has_sinks() {
-                tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap).encode_to_vec(), at(t));
-            }
-        }
-    }
-
-    async fn raw(self: Arc<Self>, j: Arc<JointRuntime>, stop: CancellationToken) {
-        let raw = self.channel(Topic::Raw);
-        let mut rx = j.subscribe_raw();
-        // Wall time at the link's epoch, which sample times count from (as StreamRaw).
+    async fn run(self, j: Arc<JointRuntime>, mut decimate: Decimator, stop: CancellationToken) {
+        let mut poses = j.subscribe();
+        let mut raws = j.subscribe_raw();
+        let mut ticks = j.control().subscribe_ticks();
+        let mut imu = j.imu();
+        // Wall time at the link's epoch, which raw sample times count from (as StreamRaw).
         let base = SystemTime::now() - j.link().epoch().elapsed();
-        let mut missed = 0u64;
-        loop {
-            let item = tokio::select! {
-                _ = stop.cancelled() => return,
-                r = rx.recv() => r,
-            };
-            match item {
-                Ok((seq, s)) if raw.has_sinks() => {
-                    let acquired = base + Duration::from_secs_f64(s.acquired_s.max(0.0));
-                    let msg = crate::convert::raw_to_proto(seq, j.epoch(), acquired, &s, missed);
-                    raw.log_with_meta(&msg.encode_to_vec(), at(ns(acquired)));
-                }
-                Ok(_) => {}
-                Err(broadcast::error::RecvError::Lagged(n)) => missed += n,
-                Err(broadcast::error::RecvError::Closed) => return,
-            }
-        }
-    }
-
-    async fn ticks(self: Arc<Self>, j: Arc<JointRuntime>, stop: CancellationToken) {
-        let control = self.channel(Topic::Control);
-        let mut rx = j.control().subscribe_ticks();
-        loop {
-            let item = tokio::select! {
-                _ = stop.cancelled() => return,
-                r = rx.recv() => r,
-            };
-            match item {
-                Ok(tick) if control.has_sinks() => {
-                    control.log_with_meta(&tick.encode_to_vec(), at(bellows_viz::proto::time_ns(tick.time.as_ref())));
-                }
-                Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
-                Err(broadcast::error::RecvError::Closed) => return,
-            }
-        }
-    }
-
-    async fn imu(self: Arc<Self>, j: Arc<JointRuntime>, stop: CancellationToken) {
-        let Some(mut rx) = j.imu() else { return };
-        let imu = self.channel(Topic::Imu);
-        let latest = j.latest();
+        let mut raw_missed = 0u64;
+        let mut every = tokio::time::interval(BATCH);
+        every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         loop {
             tokio::select! {
                 _ = stop.cancelled() => return,
-                r = rx.changed() => if r.is_err() { return },
+                _ = every.tick() => {}
             }
-            let Some(reading) = *rx.borrow_and_update() else { continue };
-            if !imu.has_sinks() {
-                continue;
+            loop {
+                match poses.try_recv() {
+                    Ok(PoseEvent::Pose(p)) => self.pose(&j, &p, &mut decimate),
+                    Ok(PoseEvent::Gap { .. }) => {}
+                    Err(broadcast::error::TryRecvError::Lagged(n)) => j.count_subscriber_drops(n),
+                    Err(broadcast::error::TryRecvError::Empty) => break,
+                    Err(broadcast::error::TryRecvError::Closed) => return,
+                }
             }
-            // The IMU sits on the top plate: its arrow is drawn at the estimate's.
-            let top = latest.borrow().as_ref().and_then(|p| p.tip_position_m.as_ref().map(|v| [v.x, v.y, v.z])).unwrap_or([
-                0.0,
-                0.0,
-                j.config().geometry.cable_length_m,
-            ]);
-            let q = reading.orientation;
-            let t = ns(reading.received);
-            if let Some(msg) = bellows_viz::imu_pose(&self.look, t, top, [q.i, q.j, q.k, q.w]) {
-                imu.log_with_meta(&msg.encode_to_vec(), at(t));
+            let raw = self.channel(Topic::Raw);
+            loop {
+                match raws.try_recv() {
+                    Ok((seq, s)) if raw.has_sinks() => {
+                        let acquired = base + Duration::from_secs_f64(s.acquired_s.max(0.0));
+                        let msg = crate::convert::raw_to_proto(seq, j.epoch(), acquired, &s, raw_missed);
+                        raw.log_with_meta(&msg.encode_to_vec(), at(ns(acquired)));
+                    }
+                    Ok(_) => {}
+                    Err(broadcast::error::TryRecvError::Lagged(n)) => raw_missed += n,
+                    Err(broadcast::error::TryRecvError::Empty) => break,
+                    Err(broadcast::error::TryRecvError::Closed) => return,
+                }
             }
+            let control = self.channel(Topic::Control);
+            loop {
+                match ticks.try_recv() {
+                    Ok(tick) if control.has_sinks() => {
+                        control.log_with_meta(&tick.encode_to_vec(), at(bellows_viz::proto::time_ns(tick.time.as_ref())));
+                    }
+                    Ok(_) | Err(broadcast::error::TryRecvError::Lagged(_)) => {}
+                    Err(broadcast::error::TryRecvError::Empty | broadcast::error::TryRecvError::Closed) => break,
+                }
+            }
+            if let Some(rx) = imu.as_mut()
+                && rx.has_changed().unwrap_or(false)
+            {
+                let reading = *rx.borrow_and_update();
+                if let Some(r) = reading {
+                    self.imu(&j, r);
+                }
+            }
+        }
+    }
+
+    /// A pose on `/JOINT/pose` and, when the scene is due, its scene and transforms.
+    fn pose(&self, j: &JointRuntime, p: &crate::joint::SharedPose, decimate: &mut Decimator) {
+        let (pose, scene, tf) = (self.channel(Topic::Pose), self.channel(Topic::Scene), self.channel(Topic::Tf));
+        let t = bellows_viz::proto::time_ns(p.acquired_time.as_ref());
+        if pose.has_sinks() {
+            pose.log_with_meta(p.encoded(), at(t));
+        }
+        if !decimate.pass(t) || !(scene.has_sinks() || tf.has_sinks()) {
+            return;
+        }
+        let setpoint =
+            (*j.control().record.borrow()).map(|r| bellows_model::kinematics::Bend { u_rad: r.setpoint_rad[0], v_rad: r.setpoint_rad[1] });
+        let Some(snap) = bellows_viz::proto::from_pose(p, setpoint) else { return };
+        if scene.has_sinks() {
+            scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap).encode_to_vec(), at(t));
+        }
+        if tf.has_sinks() {
+            tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap).encode_to_vec(), at(t));
+        }
+    }
+
+    /// An IMU reading on `/JOINT/imu`, drawn at the estimate's top plate,
+    /// where the IMU sits.
+    fn imu(&self, j: &JointRuntime, reading: bellows_device::imu::ImuReading) {
+        let imu = self.channel(Topic::Imu);
+        if !imu.has_sinks() {
+            return;
+        }
+        let top = j.latest().borrow().as_ref().and_then(|p| p.tip_position_m.as_ref().map(|v| [v.x, v.y, v.z])).unwrap_or([
+            0.0,
+            0.0,
+            j.config().geometry.cable_length_m,
+        ]);
+        let q = reading.orientation;
+        let t = ns(reading.received);
+        if let Some(msg) = bellows_viz::imu_pose(&self.look, t, top, [q.i, q.j, q.k, q.w]) {
+            imu.log_with_meta(&msg.encode_to_vec(), at(t));
         }
     }
 }

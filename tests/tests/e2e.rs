@@ -19,8 +19,6 @@ mod calibration;
 mod cli;
 #[path = "e2e/control.rs"]
 mod control;
-#[path = "e2e/viewer.rs"]
-mod viewer;
 
 use bellows_e2e::client;
 

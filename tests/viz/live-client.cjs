@@ -22,7 +22,8 @@ const [url, joint, minText, secondsText, out] = process.argv.slice(2);
 const min = Number(minText);
 const seconds = Number(secondsText);
 
-const ws = new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
+// BELLOWS_SUBPROTOCOL: offer another name (foxglove.sdk.v1, the SDK's own).
+const ws = new WebSocket(url, [process.env.BELLOWS_SUBPROTOCOL || FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
 const client = new FoxgloveClient({ ws });
 const subscriptions = new Map();
 const result = {

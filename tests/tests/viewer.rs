@@ -1,5 +1,10 @@
 //! The Foxglove live view, seen by a client bellows did not write
-//! (@foxglove/ws-protocol on Node), and its limits, seen byte by byte.
+//! (@foxglove/ws-protocol on Node), and its limits, seen byte by byte; runs
+//! exported as MCAP, read by PyPI's mcap and drawn in headless Chromium.
+//!
+//! A test binary of its own: cargo runs test binaries one after another, so
+//! Node, Python and Chromium never share the two cores with the main
+//! suite's timing-sensitive tests.
 
 use std::collections::HashMap;
 use std::io::{Read, Write};
@@ -351,4 +356,63 @@ async fn an_exported_run_reads_in_python_and_its_scene_draws_in_a_browser() {
     let size = std::fs::metadata(&png).expect("the screenshot").len();
     assert!(size > 20_000, "the screenshot is {size} bytes: blank?");
     eprintln!("the scene from the MCAP export is drawn in {}", png.display());
+}
+
+/// A viewer that subscribes to everything and then reads nothing fills its
+/// own queue and loses messages; the sensor and a gRPC stream beside it
+/// keep their rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
+    let dir = scratch_dir("view-stall");
+    let mut cfg = Config::default_mock();
+    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
+    cfg.ready_file = Some(dir.join("ready.json"));
+    let server = spawn_server(cfg).await;
+    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+    let mut c = connect_streaming(&server.url(), "joint0").await;
+
+    // The viewer: subscribed to every channel, then never read again.
+    let mut req = format!("ws://{view}").into_client_request().expect("a request");
+    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.expect("the viewer connects");
+    let mut subscribed = 0;
+    while subscribed == 0 {
+        let Some(Ok(Message::Text(t))) = ws.next().await else { continue };
+        let v: serde_json::Value = serde_json::from_str(&t).expect("JSON");
+        if v["op"] == "advertise" {
+            let subs: Vec<serde_json::Value> = v["channels"]
+                .as_array()
+                .expect("channels")
+                .iter()
+                .enumerate()
+                .map(|(i, ch)| serde_json::json!({"id": i + 1, "channelId": ch["id"]}))
+                .collect();
+            subscribed = subs.len();
+            ws.send(Message::Text(serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string().into()))
+                .await
+                .expect("subscribes");
+        }
+    }
+
+    // Meanwhile: the sensor's rate and a gRPC stream's, over 6 s.
+    let before = c.get_joint("joint0").await.expect("joint").samples;
+    let opts = StreamOptions { latest_only: false, queue_depth: 4096, ..Default::default() };
+    let mut stream = c.stream_pose("joint0", opts, None).await.expect("StreamPose");
+    let t0 = Instant::now();
+    let mut got = 0u64;
+    while t0.elapsed() < Duration::from_secs(6) {
+        if let Ok(Ok(Some(_))) = tokio::time::timeout(Duration::from_secs(1), stream.message()).await {
+            got += 1;
+        }
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let after = c.get_joint("joint0").await.expect("joint").samples;
+    let sensor_hz = (after - before) as f64 / secs;
+    let grpc_hz = got as f64 / secs;
+    assert!(sensor_hz > 400.0, "the sensor slowed to {sensor_hz:.0} Hz");
+    assert!(grpc_hz > 0.95 * sensor_hz, "the gRPC stream got {grpc_hz:.0} of {sensor_hz:.0} poses a second");
+    drop(ws);
+    server.stop().await.expect("stops");
 }
