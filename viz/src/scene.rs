@@ -379,7 +379,7 @@ mod tests {
         for t in &tf.transforms[..2] {
             let (v, q) = (t.translation.as_ref().expect("t"), t.rotation.as_ref().expect("r"));
             let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
-            f = f * Frame::from_parts(nalgebra::Translation3::new(v.x, v.y, v.z), q.to_rotation_matrix());
+            f *= Frame::from_parts(nalgebra::Translation3::new(v.x, v.y, v.z), q.to_rotation_matrix());
         }
         let pose = JointPose::from_halves(s.proximal, s.distal, l.geometry.cable_length_m).expect("pose");
         assert!((f.translation.vector - pose.tip_position_m()).norm() < 1e-12);

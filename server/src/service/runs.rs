@@ -434,6 +434,54 @@ impl RunService for RunApi {
     }
 }
 
+/// Bytes per ExportRun message: large enough that the stream costs little,
+/// small enough for gRPC's default 4 MiB message limit.
+const EXPORT_PIECE: usize = 1 << 20;
+
+/// Where an export's writer writes: pieces sent on the response stream.
+struct PieceSink {
+    tx: mpsc::Sender<Result<pb::ExportRunResponse, Status>>,
+    piece: Vec<u8>,
+    bytes: u64,
+}
+
+impl PieceSink {
+    fn send_piece(&mut self) -> std::io::Result<()> {
+        let data = std::mem::replace(&mut self.piece, Vec::with_capacity(EXPORT_PIECE));
+        self.tx
+            .blocking_send(Ok(pb::ExportRunResponse { data, summary: None }))
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left"))
+    }
+
+    /// Sends the last piece and the summary; returns the file's size.
+    fn end(mut self, samples: u64, per_topic: BTreeMap<String, u64>) -> Result<u64, ServerError> {
+        let io = |e| ServerError::Io { context: "sending the export".into(), source: e };
+        if !self.piece.is_empty() {
+            self.send_piece().map_err(io)?;
+        }
+        let summary = pb::ExportSummary { samples, messages_per_topic: per_topic.into_iter().collect(), bytes: self.bytes };
+        self.tx
+            .blocking_send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) }))
+            .map_err(|_| io(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left")))?;
+        Ok(self.bytes)
+    }
+}
+
+impl std::io::Write for PieceSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.piece.extend_from_slice(buf);
+        self.bytes += buf.len() as u64;
+        if self.piece.len() >= EXPORT_PIECE {
+            self.send_piece()?;
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     //! RunService alone, in memory: a server and a client joined by
@@ -488,53 +536,5 @@ mod tests {
         assert_eq!(e.code(), Code::NotFound);
         let e = c.list_runs(pb::ListRunsRequest { page_token: "garbage".into(), ..Default::default() }).await.expect_err("bad token");
         assert_eq!(e.code(), Code::InvalidArgument);
-    }
-}
-
-/// Bytes per ExportRun message: large enough that the stream costs little,
-/// small enough for gRPC's default 4 MiB message limit.
-const EXPORT_PIECE: usize = 1 << 20;
-
-/// Where an export's writer writes: pieces sent on the response stream.
-struct PieceSink {
-    tx: mpsc::Sender<Result<pb::ExportRunResponse, Status>>,
-    piece: Vec<u8>,
-    bytes: u64,
-}
-
-impl PieceSink {
-    fn send_piece(&mut self) -> std::io::Result<()> {
-        let data = std::mem::replace(&mut self.piece, Vec::with_capacity(EXPORT_PIECE));
-        self.tx
-            .blocking_send(Ok(pb::ExportRunResponse { data, summary: None }))
-            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left"))
-    }
-
-    /// Sends the last piece and the summary; returns the file's size.
-    fn end(mut self, samples: u64, per_topic: BTreeMap<String, u64>) -> Result<u64, ServerError> {
-        let io = |e| ServerError::Io { context: "sending the export".into(), source: e };
-        if !self.piece.is_empty() {
-            self.send_piece().map_err(io)?;
-        }
-        let summary = pb::ExportSummary { samples, messages_per_topic: per_topic.into_iter().collect(), bytes: self.bytes };
-        self.tx
-            .blocking_send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) }))
-            .map_err(|_| io(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left")))?;
-        Ok(self.bytes)
-    }
-}
-
-impl std::io::Write for PieceSink {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.piece.extend_from_slice(buf);
-        self.bytes += buf.len() as u64;
-        if self.piece.len() >= EXPORT_PIECE {
-            self.send_piece()?;
-        }
-        Ok(buf.len())
-    }
-
-    fn flush(&mut self) -> std::io::Result<()> {
-        Ok(())
     }
 }
