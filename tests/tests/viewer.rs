@@ -416,3 +416,33 @@ async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
     drop(ws);
     server.stop().await.expect("stops");
 }
+
+/// ExportRun refuses what it cannot do with the gRPC code a client can act on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_run_refuses_unknown_runs_formats_and_rates() {
+    let server = spawn_server(Config::default_mock()).await;
+    let c = bellows_e2e::client(&server.url()).await;
+    let export = |run_id: i64, format: pb::ExportFormat, scene_hz: f64| {
+        let mut runs = c.runs();
+        async move {
+            match runs.export_run(pb::ExportRunRequest { run_id, format: format as i32, scene_hz }).await {
+                Ok(s) => {
+                    // An error may come as the stream's first item.
+                    let mut s = s.into_inner();
+                    s.message().await.map(|_| ())
+                }
+                Err(e) => Err(e),
+            }
+        }
+    };
+    let e = export(424_242, pb::ExportFormat::Mcap, 0.0).await.expect_err("no such run");
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e}");
+    let e = export(1, pb::ExportFormat::Unspecified, 0.0).await.expect_err("no format");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+    for hz in [-1.0, f64::NAN, 1e6] {
+        let e = export(1, pb::ExportFormat::Mcap, hz).await.expect_err("a bad rate");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{hz}: {e}");
+        assert!(e.message().contains("scene_hz"), "{e}");
+    }
+    server.stop().await.expect("stops");
+}
