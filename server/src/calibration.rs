@@ -14,7 +14,7 @@ use tracing::{info, warn};
 
 use crate::error::ServerError;
 use crate::joint::{ActiveCalibration, JointRuntime};
-use crate::store::record::{SampleRecord, decode_block};
+use crate::store::record::SampleRecord;
 use crate::store::{Store, StoredCalibration};
 
 /// SHA-256 of a document's content, hex.
@@ -187,17 +187,8 @@ pub async fn restore(store: &Store, j: &JointRuntime) {
 pub async fn run_samples(store: &Store, run_id: i64, from_us: i64, to_us: i64) -> Result<Vec<CalibrationSample>, ServerError> {
     let mut out = Vec::new();
     let mut after = i64::MIN;
-    loop {
-        let blocks = store.read_blocks(run_id, from_us, to_us, after, 32).await?;
-        if blocks.is_empty() {
-            break;
-        }
-        for (first, format, data) in blocks {
-            after = first;
-            out.extend(
-                decode_block(&data, format).filter(|r| r.acquired_us >= from_us && r.acquired_us < to_us).filter_map(|r| sample(&r)),
-            );
-        }
+    while let Some(records) = store.read_records(run_id, from_us, to_us, &mut after, 32).await? {
+        out.extend(records.iter().filter(|r| r.acquired_us >= from_us && r.acquired_us < to_us).filter_map(sample));
     }
     Ok(out)
 }

@@ -519,6 +519,24 @@ impl Store {
         rows.iter().map(|r| Ok((r.try_get("first_sequence")?, r.try_get("format")?, r.try_get("data")?))).collect()
     }
 
+    /// The next page of a run's samples: the records of up to `blocks` blocks
+    /// overlapping [from, to) µs after `after_sequence`, which it advances;
+    /// `None` once no block is left. Records are not filtered by time: a
+    /// block's records may lie either side of the range.
+    pub async fn read_records(
+        &self,
+        run_id: i64,
+        from_us: i64,
+        to_us: i64,
+        after_sequence: &mut i64,
+        blocks: i64,
+    ) -> Result<Option<Vec<record::SampleRecord>>, StoreError> {
+        let page = self.read_blocks(run_id, from_us, to_us, *after_sequence, blocks).await?;
+        let Some((last, _, _)) = page.last() else { return Ok(None) };
+        *after_sequence = *last;
+        Ok(Some(page.iter().flat_map(|(_, format, data)| record::decode_block(data, *format)).collect()))
+    }
+
     /// Retention for one joint: deletes its runs (never a running one) that
     /// started before `max_age_us` ago, then its oldest runs while its samples
     /// take more than `max_bytes`. Returns the ids deleted.

@@ -473,7 +473,6 @@ impl JointService for JointApi {
 /// Poses with sequence numbers in [first, last] rebuilt from the joint's run
 /// logs of this epoch (at most 100 000, to bound the memory of one resume).
 async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, last: u64) -> Result<Vec<PoseEvent>, ServerError> {
-    use crate::store::record::decode_block;
     let filter = crate::store::RunFilter { joint: Some(j.config().name.clone()), ..Default::default() };
     let runs = store.list_runs(&filter, 50, None).await?;
     let mut out = Vec::new();
@@ -486,29 +485,23 @@ async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, las
         let calibration = run.calibrations().last().copied().unwrap_or(0);
         // The block holding `first` may start up to 255 sequences before it.
         let mut after = i64::try_from(first).unwrap_or(i64::MAX).saturating_sub(257);
-        loop {
-            let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
-            if blocks.is_empty() {
-                break;
+        while let Some(records) = store.read_records(run.run_id, i64::MIN, i64::MAX, &mut after, 16).await? {
+            for r in records.iter().filter(|r| r.sequence >= first && r.sequence <= last) {
+                let Some(pose) = r.pose(h) else { continue };
+                out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
+                    r,
+                    j.epoch(),
+                    &pose,
+                    j.config().arm_length_m,
+                    calibration,
+                )))));
+                if out.len() >= 100_000 {
+                    return Ok(out);
+                }
             }
-            for (block_first, format, data) in blocks {
-                after = block_first;
-                for r in decode_block(&data, format).filter(|r| r.sequence >= first && r.sequence <= last) {
-                    let Some(pose) = r.pose(h) else { continue };
-                    out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
-                        &r,
-                        j.epoch(),
-                        &pose,
-                        j.config().arm_length_m,
-                        calibration,
-                    )))));
-                    if out.len() >= 100_000 {
-                        return Ok(out);
-                    }
-                }
-                if block_first as u64 > last {
-                    break;
-                }
+            // The page's last block starts past `last`: no later block holds one of them.
+            if after as u64 > last {
+                break;
             }
         }
     }

@@ -15,7 +15,6 @@ use crate::convert::run_to_proto;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
 use crate::recording::{start_recording, stop_recording};
-use crate::store::record::decode_block;
 use crate::store::writer::Writer;
 use crate::store::{Run, RunFilter, RunState, RunSummary, Store};
 
@@ -49,29 +48,22 @@ async fn summarise(store: &Store, run: &Run) -> Result<RunSummary, ServerError> 
     let h = run.cable_length_m().unwrap_or(0.197);
     let (mut imu_sum, mut imu_n, mut trk_sum, mut trk_n) = (0.0, 0i64, 0.0, 0i64);
     let mut after = i64::MIN;
-    loop {
-        let blocks = store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await?;
-        if blocks.is_empty() {
-            break;
-        }
-        for (first, format, data) in blocks {
-            after = first;
-            for r in decode_block(&data, format) {
-                let Some(pose) = r.pose(h) else { continue };
-                let [u, v] = r.setpoint_rad;
-                if u.is_finite() && v.is_finite() {
-                    let target = bellows_model::kinematics::bend_rotation(bellows_model::kinematics::Bend { u_rad: u, v_rad: v })
-                        * nalgebra::Vector3::z();
-                    let e = bellows_model::estimator::orientation_error_rad(&pose, &target);
-                    trk_sum += e * e;
-                    trk_n += 1;
-                }
-                let Some(imu) = r.imu_rotation() else { continue };
-                let truth = imu * nalgebra::Vector3::z();
-                let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);
-                imu_sum += e * e;
-                imu_n += 1;
+    while let Some(records) = store.read_records(run.run_id, i64::MIN, i64::MAX, &mut after, 16).await? {
+        for r in records {
+            let Some(pose) = r.pose(h) else { continue };
+            let [u, v] = r.setpoint_rad;
+            if u.is_finite() && v.is_finite() {
+                let target = bellows_model::kinematics::bend_rotation(bellows_model::kinematics::Bend { u_rad: u, v_rad: v })
+                    * nalgebra::Vector3::z();
+                let e = bellows_model::estimator::orientation_error_rad(&pose, &target);
+                trk_sum += e * e;
+                trk_n += 1;
             }
+            let Some(imu) = r.imu_rotation() else { continue };
+            let truth = imu * nalgebra::Vector3::z();
+            let e = bellows_model::estimator::orientation_error_rad(&pose, &truth);
+            imu_sum += e * e;
+            imu_n += 1;
         }
     }
     let rms = |sum: f64, n: i64| (n > 0).then(|| (sum / n as f64).sqrt().to_degrees());
@@ -233,29 +225,23 @@ impl RunService for RunApi {
             let mut batch = Vec::with_capacity(READ_BATCH);
             loop {
                 // Eight blocks (~2 000 samples) at a time: a long run never sits in memory whole.
-                let blocks = match store.read_blocks(req.run_id, from, to, after, 8).await {
-                    Ok(b) => b,
+                let records = match store.read_records(req.run_id, from, to, &mut after, 8).await {
+                    Ok(Some(r)) => r,
+                    Ok(None) => break,
                     Err(e) => {
                         let _ = tx.send(Err(Status::from(ServerError::from(e)))).await;
                         return;
                     }
                 };
-                if blocks.is_empty() {
-                    break;
-                }
-                for (first, format, data) in blocks {
-                    after = first;
-                    for rec in decode_block(&data, format).filter(|r| r.acquired_us >= from && r.acquired_us < to) {
-                        n += 1;
-                        if !(n - 1).is_multiple_of(every) {
-                            continue;
-                        }
-                        batch.push(crate::convert::run_sample(&rec, &ctx, req.omit_raw));
-                        if batch.len() == READ_BATCH
-                            && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()
-                        {
-                            return; // the client left
-                        }
+                for rec in records.iter().filter(|r| r.acquired_us >= from && r.acquired_us < to) {
+                    n += 1;
+                    if !(n - 1).is_multiple_of(every) {
+                        continue;
+                    }
+                    batch.push(crate::convert::run_sample(rec, &ctx, req.omit_raw));
+                    if batch.len() == READ_BATCH && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()
+                    {
+                        return; // the client left
                     }
                 }
             }
@@ -292,21 +278,14 @@ impl RunService for RunApi {
         tokio::spawn(async move {
             let mut after = i64::MIN;
             loop {
-                let blocks = match store.read_blocks(run_id, i64::MIN, i64::MAX, after, 8).await {
-                    Ok(b) => b,
+                let batch = match store.read_records(run_id, i64::MIN, i64::MAX, &mut after, 8).await {
+                    Ok(Some(r)) => r,
+                    Ok(None) => return,
                     Err(e) => {
                         let _ = reader_tx.send(Err(Status::from(ServerError::from(e)))).await;
                         return;
                     }
                 };
-                if blocks.is_empty() {
-                    return;
-                }
-                let mut batch = Vec::with_capacity(READ_BATCH);
-                for (first, format, data) in blocks {
-                    after = first;
-                    batch.extend(decode_block(&data, format));
-                }
                 if records_tx.send(batch).await.is_err() {
                     return; // the writer stopped
                 }
@@ -379,31 +358,26 @@ impl RunService for RunApi {
         let (mut d_angle, mut d_tip, mut d_bend) = (0.0, 0.0, [0.0f64; 4]);
         let (mut e_old, mut e_new) = (0.0, 0.0);
         let mut after = i64::MIN;
-        loop {
-            let blocks = self.store.read_blocks(run.run_id, i64::MIN, i64::MAX, after, 16).await.map_err(ServerError::from)?;
-            if blocks.is_empty() {
-                break;
-            }
-            for (first, format, data) in blocks {
-                after = first;
-                for rec in decode_block(&data, format) {
-                    let l = order.map(|c| rec.inductance_h[c.min(3)]);
-                    let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
-                    n += 1;
-                    outside += i64::from(!new.in_range);
-                    let p = &new.pose;
-                    d_angle += bellows_model::kinematics::angle_between(&old.tip_axis(), &p.tip_axis()).powi(2);
-                    d_tip += (old.tip_position_m() - p.tip_position_m()).norm_squared();
-                    let nb = [p.distal.u_rad, p.distal.v_rad, p.proximal.u_rad, p.proximal.v_rad];
-                    for k in 0..4 {
-                        d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
-                    }
-                    if let Some(imu) = rec.imu_rotation() {
-                        let truth = imu * z;
-                        e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
-                        e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
-                        imu_n += 1;
-                    }
+        while let Some(records) =
+            self.store.read_records(run.run_id, i64::MIN, i64::MAX, &mut after, 16).await.map_err(ServerError::from)?
+        {
+            for rec in records {
+                let l = order.map(|c| rec.inductance_h[c.min(3)]);
+                let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
+                n += 1;
+                outside += i64::from(!new.in_range);
+                let p = &new.pose;
+                d_angle += bellows_model::kinematics::angle_between(&old.tip_axis(), &p.tip_axis()).powi(2);
+                d_tip += (old.tip_position_m() - p.tip_position_m()).norm_squared();
+                let nb = [p.distal.u_rad, p.distal.v_rad, p.proximal.u_rad, p.proximal.v_rad];
+                for k in 0..4 {
+                    d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
+                }
+                if let Some(imu) = rec.imu_rotation() {
+                    let truth = imu * z;
+                    e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
+                    e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
+                    imu_n += 1;
                 }
             }
         }
