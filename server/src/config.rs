@@ -60,6 +60,15 @@ pub struct JointConfig {
 }
 
 impl JointConfig {
+    /// The simulated joint's payload, kilograms; `None` for a real joint,
+    /// whose payload bellowsd is not told.
+    pub fn payload_kg(&self) -> Option<f64> {
+        match self.device {
+            DeviceSource::Mock { payload_kg } => Some(payload_kg),
+            DeviceSource::Serial(_) => None,
+        }
+    }
+
     /// The lowest regulator limit of the joint's four outputs, pascals.
     pub fn pressure_limit_pa(&self) -> f64 {
         self.regulators.channels.iter().map(|c| c.limit_pa).fold(f64::INFINITY, f64::min)

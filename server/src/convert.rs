@@ -241,19 +241,27 @@ pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSam
         bridge_sequence: s.bridge_seq,
         acquired_time: Some(timestamp(acquired)),
         status: u32::from(s.status),
-        channels: s
-            .channels
-            .iter()
-            .map(|c| pb::RawChannel {
-                raw: c.raw,
-                code: c.code,
-                frequency_hz: c.frequency_hz,
-                inductance_h: c.inductance_h,
-                flags: c.quality.names().into_iter().map(String::from).collect(),
-                rejected: c.quality.rejects(),
-            })
-            .collect(),
+        channels: s.channels.iter().map(|c| raw_channel(c.raw, c.code, c.frequency_hz, c.inductance_h, c.quality)).collect(),
         missed,
+    }
+}
+
+/// One channel of a raw sample, as StreamRaw and the MCAP export's
+/// `/JOINT/raw` send it: the flags by name, and whether they reject the value.
+pub fn raw_channel(
+    raw: u32,
+    code: u32,
+    frequency_hz: Option<f64>,
+    inductance_h: Option<f64>,
+    quality: bellows_device::ldc1614::Quality,
+) -> pb::RawChannel {
+    pb::RawChannel {
+        raw,
+        code,
+        frequency_hz,
+        inductance_h,
+        flags: quality.names().into_iter().map(String::from).collect(),
+        rejected: quality.rejects(),
     }
 }
 

@@ -79,16 +79,6 @@ pub struct Encoded {
 }
 
 impl Encoded {
-    /// The number of samples held.
-    pub fn len(&self) -> usize {
-        self.samples.len()
-    }
-
-    /// Whether none is held.
-    pub fn is_empty(&self) -> bool {
-        self.samples.is_empty()
-    }
-
     fn push<M: Message>(&mut self, topic: Topic, m: &M) {
         // Encoding into a Vec cannot fail: it grows as needed.
         let _ = m.encode(&mut self.bytes);
@@ -311,15 +301,9 @@ fn raw_message(rec: &SampleRecord) -> pb::StreamRawResponse {
         status: u32::from(rec.status),
         channels: (0..4)
             .map(|c| {
+                let code = rec.raw[c] & 0x0FFF_FFFF;
                 let q = Quality(rec.quality[c]);
-                pb::RawChannel {
-                    raw: rec.raw[c],
-                    code: rec.raw[c] & 0x0FFF_FFFF,
-                    frequency_hz: finite(rec.frequency_hz[c]),
-                    inductance_h: finite(rec.inductance_h[c]),
-                    flags: q.names().into_iter().map(String::from).collect(),
-                    rejected: q.rejects(),
-                }
+                crate::convert::raw_channel(rec.raw[c], code, finite(rec.frequency_hz[c]), finite(rec.inductance_h[c]), q)
             })
             .collect(),
         missed: 0,

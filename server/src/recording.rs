@@ -20,10 +20,7 @@ pub fn snapshot(j: &JointRuntime) -> String {
         "regulators": j.config().regulators,
         "arm_length_m": j.config().arm_length_m,
         // The simulated joint's payload (none known for a real one): the MCAP export draws it.
-        "payload_kg": match j.config().device {
-            crate::config::DeviceSource::Mock { payload_kg } => Some(payload_kg),
-            crate::config::DeviceSource::Serial(_) => None,
-        },
+        "payload_kg": j.config().payload_kg(),
     })
     .to_string()
 }

@@ -39,7 +39,7 @@ use tokio::sync::{Semaphore, broadcast};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use crate::config::{DeviceSource, FoxgloveListen, FoxgloveSettings};
+use crate::config::{FoxgloveListen, FoxgloveSettings};
 use crate::error::ServerError;
 use crate::joint::{JointRuntime, PoseEvent};
 
@@ -296,11 +296,12 @@ struct JointChannels {
 /// How a joint is drawn, from its configuration.
 pub fn look(j: &JointRuntime) -> JointLook {
     let c = j.config();
-    let payload_kg = match c.device {
-        DeviceSource::Mock { payload_kg } => payload_kg,
-        DeviceSource::Serial(_) => 0.0,
-    };
-    JointLook { joint: c.name.clone(), geometry: c.geometry.clone(), arm_length_m: c.arm_length_m.unwrap_or(0.0), payload_kg }
+    JointLook {
+        joint: c.name.clone(),
+        geometry: c.geometry.clone(),
+        arm_length_m: c.arm_length_m.unwrap_or(0.0),
+        payload_kg: c.payload_kg().unwrap_or(0.0),
+    }
 }
 
 fn ns(t: SystemTime) -> u64 {

@@ -197,3 +197,35 @@ pub fn viz_python() -> Option<PathBuf> {
     std::fs::write(&stamp, requirements).ok()?;
     Some(python)
 }
+
+/// A Foxglove WebSocket viewer of the live view at `addr`, offering the
+/// protocol's first name (`foxglove.websocket.v1`, as ws-protocol's client
+/// does), subscribed to every channel of the first advertisement; returns
+/// the connection and how many channels it subscribed to.
+pub async fn foxglove_viewer(
+    addr: SocketAddr,
+) -> anyhow::Result<(tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, usize)> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
+    let mut req = format!("ws://{addr}").into_client_request()?;
+    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    loop {
+        let msg = ws.next().await.ok_or_else(|| anyhow::anyhow!("the view closed before advertising its channels"))??;
+        let Message::Text(t) = msg else { continue };
+        let v: serde_json::Value = serde_json::from_str(&t)?;
+        if v["op"] != "advertise" {
+            continue;
+        }
+        let subs: Vec<serde_json::Value> = v["channels"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .enumerate()
+            .map(|(i, ch)| serde_json::json!({"id": i + 1, "channelId": ch["id"]}))
+            .collect();
+        let n = subs.len();
+        ws.send(Message::Text(serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string().into())).await?;
+        return Ok((ws, n));
+    }
+}

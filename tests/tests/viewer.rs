@@ -363,8 +363,6 @@ async fn an_exported_run_reads_in_python_and_its_scene_draws_in_a_browser() {
 /// keep their rate.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
-    use futures_util::{SinkExt, StreamExt};
-    use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
     let dir = scratch_dir("view-stall");
     let mut cfg = Config::default_mock();
     cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
@@ -374,27 +372,8 @@ async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
     let mut c = connect_streaming(&server.url(), "joint0").await;
 
     // The viewer: subscribed to every channel, then never read again.
-    let mut req = format!("ws://{view}").into_client_request().expect("a request");
-    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.expect("the viewer connects");
-    let mut subscribed = 0;
-    while subscribed == 0 {
-        let Some(Ok(Message::Text(t))) = ws.next().await else { continue };
-        let v: serde_json::Value = serde_json::from_str(&t).expect("JSON");
-        if v["op"] == "advertise" {
-            let subs: Vec<serde_json::Value> = v["channels"]
-                .as_array()
-                .expect("channels")
-                .iter()
-                .enumerate()
-                .map(|(i, ch)| serde_json::json!({"id": i + 1, "channelId": ch["id"]}))
-                .collect();
-            subscribed = subs.len();
-            ws.send(Message::Text(serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string().into()))
-                .await
-                .expect("subscribes");
-        }
-    }
+    let (ws, subscribed) = bellows_e2e::foxglove_viewer(view).await.expect("the viewer connects and subscribes");
+    assert_eq!(subscribed, Topic::LIVE.len());
 
     // Meanwhile: the sensor's rate and a gRPC stream's, over 6 s.
     let before = c.get_joint("joint0").await.expect("joint").samples;

@@ -1,6 +1,6 @@
-//! Snapshots from the bellows.v1 messages the viewer's data comes in: a
-//! live `Pose`, or a run's `RunSample` in an export. One reading of the
-//! flags for both, so a run's file colours its coils as the live view did.
+//! Snapshots from the bellows.v1 `Pose` the live view's data comes in.
+//! (An export reads the run log's records, where the flags are bits:
+//! `server/src/mcap_export.rs`.)
 
 use bellows_model::kinematics::Bend;
 use bellows_proto::v1 as pb;
@@ -42,48 +42,30 @@ pub fn from_pose(p: &pb::Pose, setpoint: Option<Bend>) -> Option<Snapshot> {
     Some(Snapshot { time_ns: time_ns(p.acquired_time.as_ref()), proximal, distal, channels, setpoint })
 }
 
-/// The snapshot of a run's sample; `None` where the sample has no estimate.
-/// The setpoint is the recorded one, where the sample was controlled.
-pub fn from_run_sample(s: &pb::RunSample) -> Option<Snapshot> {
-    let proximal = Bend { u_rad: s.proximal_u_rad, v_rad: s.proximal_v_rad };
-    let distal = Bend { u_rad: s.distal_u_rad, v_rad: s.distal_v_rad };
-    if ![proximal.u_rad, proximal.v_rad, distal.u_rad, distal.v_rad].iter().all(|v| v.is_finite()) {
-        return None;
-    }
-    let setpoint = Some(Bend { u_rad: s.setpoint_u_rad, v_rad: s.setpoint_v_rad }).filter(|b| b.u_rad.is_finite() && b.v_rad.is_finite());
-    let channels = std::array::from_fn(|c| quality(c, s.channel_flags.get(c).map(|f| !f.is_empty()), &s.invalid_reasons));
-    Some(Snapshot { time_ns: sample_time_ns(s), proximal, distal, channels, setpoint })
-}
-
-/// A run sample's acquired time, nanoseconds since 1970.
-pub fn sample_time_ns(s: &pb::RunSample) -> u64 {
-    u64::try_from(s.acquired_time_us).unwrap_or(0).saturating_mul(1000)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn flags_and_rejections_colour_the_channels() {
-        let s = pb::RunSample {
-            acquired_time_us: 1_000_000,
-            proximal_u_rad: 0.1,
-            proximal_v_rad: 0.0,
-            distal_u_rad: 0.0,
-            distal_v_rad: 0.2,
-            setpoint_u_rad: f64::NAN,
-            setpoint_v_rad: f64::NAN,
-            channel_flags: vec!["".into(), "amplitude".into(), "code_zero".into()],
-            invalid_reasons: vec!["channel 2 rejected: code_zero".into()],
+        let flags = |f: &[&str]| pb::ChannelFlags { flags: f.iter().map(|s| s.to_string()).collect() };
+        let p = pb::Pose {
+            acquired_time: Some(prost_types::Timestamp { seconds: 1, nanos: 0 }),
+            proximal: Some(pb::Bend { u_rad: 0.1, ..Default::default() }),
+            distal: Some(pb::Bend { v_rad: 0.2, ..Default::default() }),
+            quality: Some(pb::PoseQuality {
+                channel_flags: vec![flags(&[]), flags(&["amplitude"]), flags(&["code_zero"])],
+                invalid_reasons: vec!["channel 2 rejected: code_zero".into()],
+                ..Default::default()
+            }),
             ..Default::default()
         };
-        let snap = from_run_sample(&s).expect("an estimate");
+        let snap = from_pose(&p, None).expect("an estimate");
         assert_eq!(snap.channels, [ChannelQuality::Good, ChannelQuality::Flagged, ChannelQuality::Rejected, ChannelQuality::Unknown]);
         assert_eq!(snap.time_ns, 1_000_000_000);
         assert!(snap.setpoint.is_none());
-        let no_estimate = pb::RunSample { distal_u_rad: f64::NAN, ..s };
-        assert!(from_run_sample(&no_estimate).is_none());
+        let no_estimate = pb::Pose { distal: Some(pb::Bend { u_rad: f64::NAN, ..Default::default() }), ..p };
+        assert!(from_pose(&no_estimate, None).is_none());
     }
 
     #[test]

@@ -8,8 +8,8 @@
 //! minimal Foxglove WebSocket client here, counting what it receives.
 
 use super::*;
-use futures_util::{SinkExt, StreamExt};
-use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
+use futures_util::StreamExt;
+use tokio_tungstenite::tungstenite::Message;
 
 /// A viewer subscribed to every channel; counts the messages it receives.
 async fn view(
@@ -17,31 +17,13 @@ async fn view(
     received: Arc<std::sync::atomic::AtomicU64>,
     stop: tokio_util::sync::CancellationToken,
 ) -> Result<()> {
-    let mut req = format!("ws://{addr}").into_client_request()?;
-    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
-    let mut next_id = 1u32;
+    let (mut ws, _) = bellows_e2e::foxglove_viewer(addr).await?;
     loop {
         let msg = tokio::select! {
             _ = stop.cancelled() => return Ok(()),
             m = ws.next() => m,
         };
         match msg {
-            Some(Ok(Message::Text(t))) => {
-                let v: serde_json::Value = serde_json::from_str(&t)?;
-                if v["op"] == "advertise" {
-                    let subs: Vec<serde_json::Value> = v["channels"]
-                        .as_array()
-                        .into_iter()
-                        .flatten()
-                        .map(|c| {
-                            next_id += 1;
-                            json!({"id": next_id, "channelId": c["id"]})
-                        })
-                        .collect();
-                    ws.send(Message::Text(json!({"op": "subscribe", "subscriptions": subs}).to_string().into())).await?;
-                }
-            }
             Some(Ok(Message::Binary(_))) => {
                 received.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             }
