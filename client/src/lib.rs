@@ -38,6 +38,15 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Code, Status};
 
+/// The samples of one ReadRun message, whether it came as rows or, for a
+/// columnar request, as [`pb::RunColumns`].
+pub fn batch_samples(batch: pb::ReadRunResponse) -> Result<Vec<pb::RunSample>, ClientError> {
+    match batch.columns {
+        Some(c) => bellows_proto::columns::rows(&c).map_err(|e| ClientError::Local(e.to_string())),
+        None => Ok(batch.samples),
+    }
+}
+
 /// How a calibration version reads to a person: "model default" for 0, the
 /// number otherwise.
 pub fn calibration_label(version: u32) -> String {

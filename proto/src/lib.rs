@@ -2,7 +2,10 @@
 //!
 //! The `bellows.v1` gRPC API: the `.proto` files under `proto/proto/` and the
 //! code tonic generates from them (compiled with `protox`, so no `protoc` is
-//! needed). Nothing else lives here.
+//! needed), and the columnar layout of a run's samples ([`columns`]), which
+//! the server writes and clients read.
+
+pub mod columns;
 
 /// Package `bellows.v1`.
 #[allow(missing_docs, clippy::all)]

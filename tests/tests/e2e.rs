@@ -503,6 +503,18 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
         assert_eq!(w[1].sequence, w[0].sequence + 10);
     }
     assert!(got.iter().all(|x| x.raw.len() == 4 && x.inductance_h.len() == 4));
+    // The columnar form carries the very same samples, byte for byte once decoded.
+    let columnar = pb::ReadRunRequest { run_id: a.run_id, every: 10, columnar: true, ..Default::default() };
+    let mut s = runs.read_run(columnar).await.expect("reads").into_inner();
+    let mut cols = Vec::new();
+    while let Some(batch) = s.message().await.expect("ok") {
+        assert!(batch.samples.is_empty() && batch.columns.is_some(), "a columnar read sends columns only");
+        cols.extend(bellows_client::batch_samples(batch).expect("well-formed columns"));
+    }
+    assert_eq!(cols.len(), got.len());
+    for (c, r) in cols.iter().zip(&got) {
+        assert_eq!(prost::Message::encode_to_vec(c), prost::Message::encode_to_vec(r), "sample {}", r.sequence);
+    }
     // Bad queries.
     let t = |s: i64| Some(prost_types::Timestamp { seconds: s, nanos: 0 });
     let e = list(pb::ListRunsRequest { start_after: t(200), start_before: t(100), ..Default::default() }).await.expect_err("reversed");

@@ -34,6 +34,17 @@ const LIST_BYTES: usize = 3 * 1024 * 1024;
 
 /// Samples per ReadRun message.
 const READ_BATCH: usize = 500;
+/// Samples per columnar ReadRun message: about 0.8 MB, under the 4 MB that
+/// gRPC clients (grpcio's default among them) accept in one message.
+const COLUMNS_BATCH: usize = 2048;
+
+/// The next ReadRun message: the row batch, or the columns when reading columnar.
+fn read_response(batch: &mut Vec<pb::RunSample>, columns: Option<&mut bellows_proto::columns::ColumnsBuilder>) -> pb::ReadRunResponse {
+    match columns {
+        Some(c) => pb::ReadRunResponse { samples: vec![], columns: Some(c.take()) },
+        None => pb::ReadRunResponse { samples: std::mem::take(batch), columns: None },
+    }
+}
 
 fn ts(us: Option<i64>) -> Option<prost_types::Timestamp> {
     us.map(crate::convert::timestamp_from_us)
@@ -223,6 +234,7 @@ impl RunService for RunApi {
         tokio::spawn(async move {
             let (mut after, mut n) = (i64::MIN, 0u64);
             let mut batch = Vec::with_capacity(READ_BATCH);
+            let mut columns = req.columnar.then(bellows_proto::columns::ColumnsBuilder::new);
             loop {
                 // Eight blocks (~2 000 samples) at a time: a long run never sits in memory whole.
                 let records = match store.read_records(req.run_id, from, to, &mut after, 8).await {
@@ -238,15 +250,24 @@ impl RunService for RunApi {
                     if !(n - 1).is_multiple_of(every) {
                         continue;
                     }
-                    batch.push(crate::convert::run_sample(rec, &ctx, req.omit_raw));
-                    if batch.len() == READ_BATCH && tx.send(Ok(pb::ReadRunResponse { samples: std::mem::take(&mut batch) })).await.is_err()
-                    {
+                    let sample = crate::convert::run_sample(rec, &ctx, req.omit_raw);
+                    let full = match columns.as_mut() {
+                        Some(c) => {
+                            c.push(&sample);
+                            c.rows() == COLUMNS_BATCH
+                        }
+                        None => {
+                            batch.push(sample);
+                            batch.len() == READ_BATCH
+                        }
+                    };
+                    if full && tx.send(Ok(read_response(&mut batch, columns.as_mut()))).await.is_err() {
                         return; // the client left
                     }
                 }
             }
-            if !batch.is_empty() {
-                let _ = tx.send(Ok(pb::ReadRunResponse { samples: batch })).await;
+            if !batch.is_empty() || columns.as_ref().is_some_and(|c| c.rows() > 0) {
+                let _ = tx.send(Ok(read_response(&mut batch, columns.as_mut()))).await;
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))

@@ -375,7 +375,7 @@ async fn plot(c: &bellows_client::Client, cal: &mut CalClient, a: PlotArgs) -> R
     for run in runs {
         for (from, to) in &ranges {
             let mut s = rr
-                .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true })
+                .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true, columnar: false })
                 .await?
                 .into_inner();
             while let Some(b) = s.message().await? {

@@ -344,6 +344,7 @@ async fn read(runs: &mut Runs, run: i64, from: Option<String>, to: Option<String
         to_time: to.as_deref().map(parse_time).transpose()?,
         every,
         omit_raw: false,
+        columnar: false,
     };
     let mut stream = runs.read_run(req).await?.into_inner();
     if json {
@@ -420,9 +421,10 @@ async fn export(runs: &mut Runs, run: i64, format: ExportFormat, out: std::path:
     };
     let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
     let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
-    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, ..Default::default() }).await?.into_inner();
+    // Columnar: fewer, larger messages to decode (bellows_proto::columns).
+    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, columnar: true, ..Default::default() }).await?.into_inner();
     while let Some(batch) = stream.message().await? {
-        for s in &batch.samples {
+        for s in &bellows_client::batch_samples(batch)? {
             e.push(s)?;
         }
     }
