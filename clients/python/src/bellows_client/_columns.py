@@ -1,0 +1,166 @@
+"""A run's samples from columnar ReadRun batches into arrays named as the
+CSV export's columns (docs/runs.md, "Export columns"), with their units.
+
+Values that do not exist are NaN in float columns, None in text columns
+and masked (numpy) or <NA> (pandas) in the optional truth columns; never 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ._proto.bellows.v1 import runs_pb2
+
+# RunColumns fields read as one value a sample, and their export column names.
+_SCALARS: list[tuple[str, str]] = [
+    ("proximal_u_rad", "u_proximal_rad"),
+    ("proximal_v_rad", "v_proximal_rad"),
+    ("distal_u_rad", "u_distal_rad"),
+    ("distal_v_rad", "v_distal_rad"),
+    ("overall_u_rad", "u_overall_rad"),
+    ("overall_v_rad", "v_overall_rad"),
+]
+# Fields of several values a sample: (field, values per sample, dtype).
+_WIDE: dict[str, tuple[int, Any]] = {
+    "raw": (4, np.uint32),
+    "frequency_hz": (4, np.float64),
+    "inductance_h": (4, np.float64),
+    "quality": (4, np.uint32),
+    "tip_position_m": (3, np.float64),
+    "imu_quaternion": (4, np.float64),
+    "imu_bend_rad": (2, np.float64),
+    "pressures_pa": (4, np.float64),
+    "pressures_ack_pa": (4, np.float64),
+}
+_ONE: dict[str, Any] = {
+    "sequence": np.uint64,
+    "acquired_time_us": np.int64,
+    "t_s": np.float64,
+    "status": np.uint32,
+    "lateral_displacement_x_m": np.float64,
+    "lateral_displacement_y_m": np.float64,
+    "calibration": np.uint32,
+    "valid": np.bool_,
+    "held": np.int8,
+    "outside_calibrated_range": np.int8,
+    "setpoint_u_rad": np.float64,
+    "setpoint_v_rad": np.float64,
+    **{f: np.float64 for f, _ in _SCALARS},
+}
+
+
+def column_names() -> list[str]:
+    """Every column, in the CSV export's order."""
+    names = ["sequence", "time", "t_s", "status"]
+    for c in range(4):
+        names += [f"ch{c}_raw", f"ch{c}_frequency_hz", f"ch{c}_inductance_h", f"ch{c}_quality", f"ch{c}_flags"]
+    names += [n for _, n in _SCALARS]
+    names += ["tip_x_m", "tip_y_m", "tip_z_m", "lateral_x_m", "lateral_y_m", "calibration_version"]
+    names += ["valid", "held", "outside_calibrated_range", "invalid_reasons"]
+    names += ["imu_qx", "imu_qy", "imu_qz", "imu_qw", "u_imu_rad", "v_imu_rad", "u_setpoint_rad", "v_setpoint_rad"]
+    names += [f"p{p}_cmd_pa" for p in range(1, 5)] + [f"p{p}_ack_pa" for p in range(1, 5)]
+    return names
+
+
+class Accumulator:
+    """Collects columnar ReadRun batches; ``arrays()`` joins them."""
+
+    def __init__(self) -> None:
+        self._parts: dict[str, list[npt.NDArray[Any]]] = {f: [] for f in [*_ONE, *_WIDE, "flags", "reasons"]}
+        self.rows = 0
+
+    def add(self, c: runs_pb2.RunColumns) -> None:
+        n = c.rows
+        for f, dtype in _ONE.items():
+            a = np.array(getattr(c, f), dtype=dtype)
+            if len(a) != n:
+                raise ValueError(f"RunColumns.{f} has {len(a)} values for {n} rows")
+            self._parts[f].append(a)
+        for f, (width, dtype) in _WIDE.items():
+            a = np.array(getattr(c, f), dtype=dtype)
+            if f in ("raw", "quality") and len(a) == 0:
+                # Read with omit_raw: the export writes 0 for both.
+                a = np.zeros(n * width, dtype=dtype)
+            if len(a) != n * width:
+                raise ValueError(f"RunColumns.{f} has {len(a)} values for {n} rows of {width}")
+            self._parts[f].append(a.reshape(n, width))
+        texts = np.array(list(c.strings), dtype=object)
+        flags = np.array(c.channel_flags, dtype=np.intp)
+        reasons = np.array(c.invalid_reasons, dtype=np.intp)
+        if len(flags) != 4 * n or len(reasons) != n:
+            raise ValueError(f"RunColumns text indices do not match {n} rows")
+        if n and (max(flags.max(initial=0), reasons.max(initial=0)) >= len(texts)):
+            raise ValueError("RunColumns text index beyond its strings")
+        self._parts["flags"].append(texts[flags].reshape(n, 4) if n else np.empty((0, 4), dtype=object))
+        self._parts["reasons"].append(texts[reasons] if n else np.empty(0, dtype=object))
+        self.rows += n
+
+    def _joined(self, f: str) -> npt.NDArray[Any]:
+        parts = self._parts[f]
+        if parts:
+            return np.concatenate(parts)
+        width, dtype = _WIDE.get(f, (0, _ONE.get(f, object)))
+        return np.empty((0, width) if width else 0, dtype=dtype)
+
+    def arrays(self) -> dict[str, npt.NDArray[Any]]:
+        """Every column as a numpy array, in the CSV export's order. ``time``
+        is datetime64[us] (UTC); ``held`` and ``outside_calibrated_range``
+        are masked boolean arrays, masked where unknown."""
+        j = {f: self._joined(f) for f in self._parts}
+        if not self._parts["flags"]:
+            j["flags"] = np.empty((0, 4), dtype=object)
+        out: dict[str, npt.NDArray[Any]] = {
+            "sequence": j["sequence"],
+            "time": j["acquired_time_us"].astype("datetime64[us]"),
+            "t_s": j["t_s"],
+            "status": np.minimum(j["status"], 0xFFFF).astype(np.uint16),
+        }
+        for c in range(4):
+            out[f"ch{c}_raw"] = j["raw"][:, c]
+            out[f"ch{c}_frequency_hz"] = j["frequency_hz"][:, c]
+            out[f"ch{c}_inductance_h"] = j["inductance_h"][:, c]
+            out[f"ch{c}_quality"] = np.minimum(j["quality"][:, c], 0xFFFF).astype(np.uint16)
+            out[f"ch{c}_flags"] = j["flags"][:, c]
+        for f, name in _SCALARS:
+            out[name] = j[f]
+        for i, axis in enumerate("xyz"):
+            out[f"tip_{axis}_m"] = j["tip_position_m"][:, i]
+        out["lateral_x_m"] = j["lateral_displacement_x_m"]
+        out["lateral_y_m"] = j["lateral_displacement_y_m"]
+        out["calibration_version"] = j["calibration"]
+        out["valid"] = j["valid"]
+        for f in ("held", "outside_calibrated_range"):
+            out[f] = np.ma.masked_array(j[f] == 1, mask=j[f] < 0)
+        reasons = j["reasons"].copy()
+        reasons[reasons == ""] = None
+        out["invalid_reasons"] = reasons
+        for i, q in enumerate(("qx", "qy", "qz", "qw")):
+            out[f"imu_{q}"] = j["imu_quaternion"][:, i]
+        out["u_imu_rad"] = j["imu_bend_rad"][:, 0]
+        out["v_imu_rad"] = j["imu_bend_rad"][:, 1]
+        out["u_setpoint_rad"] = j["setpoint_u_rad"]
+        out["v_setpoint_rad"] = j["setpoint_v_rad"]
+        for p in range(4):
+            out[f"p{p + 1}_cmd_pa"] = j["pressures_pa"][:, p]
+        for p in range(4):
+            out[f"p{p + 1}_ack_pa"] = j["pressures_ack_pa"][:, p]
+        return out
+
+
+def to_frame(arrays: dict[str, npt.NDArray[Any]]) -> Any:
+    """The arrays as a pandas DataFrame: ``time`` as datetime64[us, UTC],
+    the optional truths as the nullable "boolean" dtype."""
+    import pandas as pd
+
+    cols: dict[str, Any] = {}
+    for name, a in arrays.items():
+        if name == "time":
+            cols[name] = pd.DatetimeIndex(a).tz_localize("UTC")
+        elif isinstance(a, np.ma.MaskedArray):
+            cols[name] = pd.arrays.BooleanArray(np.asarray(a.data, dtype=bool), np.ma.getmaskarray(a))
+        else:
+            cols[name] = a
+    return pd.DataFrame(cols, copy=False)
