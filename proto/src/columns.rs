@@ -13,6 +13,134 @@ use crate::v1;
 /// Values per sample of the per-channel fields.
 const CHANNELS: usize = 4;
 
+/// One stored sample's values, before they are laid out as a
+/// [`v1::RunSample`] (a row read) or into a [`v1::RunColumns`] batch (a
+/// columnar read): the server computes a sample once, into this, and both
+/// layouts come from it. `None` where RunSample leaves a list empty.
+// Each field is RunSample's of the same name, documented in runs.proto.
+#[allow(missing_docs)]
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Row {
+    pub sequence: u64,
+    pub acquired_time_us: i64,
+    pub t_s: f64,
+    pub status: u32,
+    /// `None` under omit_raw.
+    pub raw: Option<[u32; CHANNELS]>,
+    pub quality: Option<[u32; CHANNELS]>,
+    pub frequency_hz: [f64; CHANNELS],
+    pub inductance_h: [f64; CHANNELS],
+    pub channel_flags: [String; CHANNELS],
+    pub distal_u_rad: f64,
+    pub distal_v_rad: f64,
+    pub proximal_u_rad: f64,
+    pub proximal_v_rad: f64,
+    pub overall_u_rad: f64,
+    pub overall_v_rad: f64,
+    pub tip_position_m: Option<[f64; 3]>,
+    pub lateral_displacement_x_m: f64,
+    pub lateral_displacement_y_m: f64,
+    pub calibration: u32,
+    pub valid: bool,
+    pub invalid_reasons: Vec<String>,
+    pub held: Option<bool>,
+    pub outside_calibrated_range: Option<bool>,
+    pub model_default_calibration: Option<bool>,
+    pub imu_quaternion: Option<[f64; 4]>,
+    pub imu_bend_rad: Option<[f64; 2]>,
+    pub setpoint_u_rad: f64,
+    pub setpoint_v_rad: f64,
+    pub pressures_pa: Option<[f64; 4]>,
+    pub pressures_ack_pa: Option<[f64; 4]>,
+}
+
+fn opt_vec<T: Copy, const N: usize>(v: Option<[T; N]>) -> Vec<T> {
+    v.map(|a| a.to_vec()).unwrap_or_default()
+}
+
+/// The first `N` values of `v`, NaN-padded.
+fn pad<const N: usize>(v: &[f64]) -> [f64; N] {
+    std::array::from_fn(|i| v.get(i).copied().unwrap_or(f64::NAN))
+}
+
+fn exact<T: Copy, const N: usize>(v: &[T]) -> Option<[T; N]> {
+    v.try_into().ok()
+}
+
+impl Row {
+    /// The sample as a row read sends it.
+    pub fn into_sample(self) -> v1::RunSample {
+        v1::RunSample {
+            sequence: self.sequence,
+            acquired_time_us: self.acquired_time_us,
+            inductance_h: self.inductance_h.to_vec(),
+            distal_u_rad: self.distal_u_rad,
+            distal_v_rad: self.distal_v_rad,
+            proximal_u_rad: self.proximal_u_rad,
+            proximal_v_rad: self.proximal_v_rad,
+            raw: opt_vec(self.raw),
+            quality: opt_vec(self.quality),
+            status: self.status,
+            setpoint_u_rad: self.setpoint_u_rad,
+            setpoint_v_rad: self.setpoint_v_rad,
+            pressures_pa: opt_vec(self.pressures_pa),
+            imu_quaternion: opt_vec(self.imu_quaternion),
+            t_s: self.t_s,
+            frequency_hz: self.frequency_hz.to_vec(),
+            overall_u_rad: self.overall_u_rad,
+            overall_v_rad: self.overall_v_rad,
+            tip_position_m: opt_vec(self.tip_position_m),
+            lateral_displacement_x_m: self.lateral_displacement_x_m,
+            lateral_displacement_y_m: self.lateral_displacement_y_m,
+            calibration: self.calibration,
+            imu_bend_rad: opt_vec(self.imu_bend_rad),
+            pressures_ack_pa: opt_vec(self.pressures_ack_pa),
+            channel_flags: self.channel_flags.into(),
+            valid: self.valid,
+            invalid_reasons: self.invalid_reasons,
+            held: self.held,
+            outside_calibrated_range: self.outside_calibrated_range,
+            model_default_calibration: self.model_default_calibration,
+        }
+    }
+
+    /// The values of a row read's sample (the inverse of [`Row::into_sample`]).
+    pub fn of_sample(s: &v1::RunSample) -> Row {
+        Row {
+            sequence: s.sequence,
+            acquired_time_us: s.acquired_time_us,
+            t_s: s.t_s,
+            status: s.status,
+            raw: exact(&s.raw),
+            quality: exact(&s.quality),
+            frequency_hz: pad(&s.frequency_hz),
+            inductance_h: pad(&s.inductance_h),
+            channel_flags: std::array::from_fn(|c| s.channel_flags.get(c).cloned().unwrap_or_default()),
+            distal_u_rad: s.distal_u_rad,
+            distal_v_rad: s.distal_v_rad,
+            proximal_u_rad: s.proximal_u_rad,
+            proximal_v_rad: s.proximal_v_rad,
+            overall_u_rad: s.overall_u_rad,
+            overall_v_rad: s.overall_v_rad,
+            tip_position_m: exact(&s.tip_position_m),
+            lateral_displacement_x_m: s.lateral_displacement_x_m,
+            lateral_displacement_y_m: s.lateral_displacement_y_m,
+            calibration: s.calibration,
+            valid: s.valid,
+            invalid_reasons: s.invalid_reasons.clone(),
+            held: s.held,
+            outside_calibrated_range: s.outside_calibrated_range,
+            model_default_calibration: s.model_default_calibration,
+            imu_quaternion: exact(&s.imu_quaternion),
+            imu_bend_rad: exact(&s.imu_bend_rad),
+            setpoint_u_rad: s.setpoint_u_rad,
+            setpoint_v_rad: s.setpoint_v_rad,
+            pressures_pa: exact(&s.pressures_pa),
+            pressures_ack_pa: exact(&s.pressures_ack_pa),
+        }
+    }
+}
+
 /// Lays samples out as [`v1::RunColumns`], one batch at a time.
 #[derive(Debug, Default)]
 pub struct ColumnsBuilder {
@@ -36,12 +164,6 @@ fn untri(x: i32) -> Option<bool> {
     }
 }
 
-/// `n` values from `v`, NaN-padded: RunSample leaves a list empty where no
-/// value exists, and a column needs a cell anyway.
-fn fixed(out: &mut Vec<f64>, v: &[f64], n: usize) {
-    out.extend((0..n).map(|i| v.get(i).copied().unwrap_or(f64::NAN)));
-}
-
 /// A list of `n` values, or empty when they are all NaN (RunSample's "no value").
 fn list(v: &[f64]) -> Vec<f64> {
     if v.iter().all(|x| x.is_nan()) { vec![] } else { v.to_vec() }
@@ -51,11 +173,15 @@ impl ColumnsBuilder {
     /// An empty batch.
     pub fn new() -> Self {
         let mut b = Self::default();
-        b.text("");
+        b.cols.strings.push(String::new());
         b
     }
 
     fn text(&mut self, s: &str) -> u32 {
+        // Most samples are clean: no flags, no reasons.
+        if s.is_empty() {
+            return 0;
+        }
         if let Some(&i) = self.index.get(s) {
             return i;
         }
@@ -71,50 +197,56 @@ impl ColumnsBuilder {
         self.cols.rows as usize
     }
 
-    /// Adds one sample.
+    /// Adds one sample of a row read.
     pub fn push(&mut self, s: &v1::RunSample) {
-        let flags: Vec<u32> = (0..CHANNELS).map(|c| self.text(s.channel_flags.get(c).map_or("", String::as_str))).collect();
-        let reasons = self.text(&s.invalid_reasons.join("|"));
+        self.push_row(&Row::of_sample(s));
+    }
+
+    /// Adds one sample.
+    pub fn push_row(&mut self, r: &Row) {
+        let flags = [0, 1, 2, 3].map(|c| self.text(&r.channel_flags[c]));
+        let reasons = if r.invalid_reasons.is_empty() { 0 } else { self.text(&r.invalid_reasons.join("|")) };
+        let nan4 = [f64::NAN; 4];
         let c = &mut self.cols;
         c.rows += 1;
-        c.sequence.push(s.sequence);
-        c.acquired_time_us.push(s.acquired_time_us);
-        c.t_s.push(s.t_s);
-        c.status.push(s.status);
-        // Under omit_raw every sample's raw and quality are empty, and so are the columns.
-        c.raw.extend_from_slice(&s.raw);
-        c.quality.extend_from_slice(&s.quality);
-        fixed(&mut c.frequency_hz, &s.frequency_hz, CHANNELS);
-        fixed(&mut c.inductance_h, &s.inductance_h, CHANNELS);
-        c.channel_flags.extend(flags);
-        c.distal_u_rad.push(s.distal_u_rad);
-        c.distal_v_rad.push(s.distal_v_rad);
-        c.proximal_u_rad.push(s.proximal_u_rad);
-        c.proximal_v_rad.push(s.proximal_v_rad);
-        c.overall_u_rad.push(s.overall_u_rad);
-        c.overall_v_rad.push(s.overall_v_rad);
-        fixed(&mut c.tip_position_m, &s.tip_position_m, 3);
-        c.lateral_displacement_x_m.push(s.lateral_displacement_x_m);
-        c.lateral_displacement_y_m.push(s.lateral_displacement_y_m);
-        c.calibration.push(s.calibration);
-        c.valid.push(s.valid);
+        c.sequence.push(r.sequence);
+        c.acquired_time_us.push(r.acquired_time_us);
+        c.t_s.push(r.t_s);
+        c.status.push(r.status);
+        // Under omit_raw every sample's raw and quality are absent, and so are the columns.
+        c.raw.extend_from_slice(r.raw.as_ref().map_or(&[][..], |v| &v[..]));
+        c.quality.extend_from_slice(r.quality.as_ref().map_or(&[][..], |v| &v[..]));
+        c.frequency_hz.extend_from_slice(&r.frequency_hz);
+        c.inductance_h.extend_from_slice(&r.inductance_h);
+        c.channel_flags.extend_from_slice(&flags);
+        c.distal_u_rad.push(r.distal_u_rad);
+        c.distal_v_rad.push(r.distal_v_rad);
+        c.proximal_u_rad.push(r.proximal_u_rad);
+        c.proximal_v_rad.push(r.proximal_v_rad);
+        c.overall_u_rad.push(r.overall_u_rad);
+        c.overall_v_rad.push(r.overall_v_rad);
+        c.tip_position_m.extend_from_slice(&r.tip_position_m.unwrap_or([f64::NAN; 3]));
+        c.lateral_displacement_x_m.push(r.lateral_displacement_x_m);
+        c.lateral_displacement_y_m.push(r.lateral_displacement_y_m);
+        c.calibration.push(r.calibration);
+        c.valid.push(r.valid);
         c.invalid_reasons.push(reasons);
-        c.held.push(tri(s.held));
-        c.outside_calibrated_range.push(tri(s.outside_calibrated_range));
-        c.model_default_calibration.push(tri(s.model_default_calibration));
-        fixed(&mut c.imu_quaternion, &s.imu_quaternion, 4);
-        fixed(&mut c.imu_bend_rad, &s.imu_bend_rad, 2);
-        c.setpoint_u_rad.push(s.setpoint_u_rad);
-        c.setpoint_v_rad.push(s.setpoint_v_rad);
-        fixed(&mut c.pressures_pa, &s.pressures_pa, 4);
-        fixed(&mut c.pressures_ack_pa, &s.pressures_ack_pa, 4);
+        c.held.push(tri(r.held));
+        c.outside_calibrated_range.push(tri(r.outside_calibrated_range));
+        c.model_default_calibration.push(tri(r.model_default_calibration));
+        c.imu_quaternion.extend_from_slice(&r.imu_quaternion.unwrap_or(nan4));
+        c.imu_bend_rad.extend_from_slice(&r.imu_bend_rad.unwrap_or([f64::NAN; 2]));
+        c.setpoint_u_rad.push(r.setpoint_u_rad);
+        c.setpoint_v_rad.push(r.setpoint_v_rad);
+        c.pressures_pa.extend_from_slice(&r.pressures_pa.unwrap_or(nan4));
+        c.pressures_ack_pa.extend_from_slice(&r.pressures_ack_pa.unwrap_or(nan4));
     }
 
     /// The batch, leaving this builder empty for the next.
     pub fn take(&mut self) -> v1::RunColumns {
         let cols = std::mem::take(&mut self.cols);
         self.index.clear();
-        self.text("");
+        self.cols.strings.push(String::new());
         cols
     }
 }

@@ -410,13 +410,19 @@ impl RunContext {
     }
 }
 
-fn finite_or_empty<const N: usize>(v: [f64; N]) -> Vec<f64> {
-    if v.iter().all(|x| x.is_finite()) { v.to_vec() } else { vec![] }
+fn finite<const N: usize>(v: [f64; N]) -> Option<[f64; N]> {
+    v.iter().all(|x| x.is_finite()).then_some(v)
 }
 
 /// Every column of a stored sample, computed once, here: the halves, the
 /// whole joint, the tip, the IMU's reading as a bend, the flags by name.
 pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> pb::RunSample {
+    run_row(rec, ctx, omit_raw).into_sample()
+}
+
+/// A stored sample's values, for a row read ([`run_sample`]) or a columnar
+/// one (`bellows_proto::columns::ColumnsBuilder::push_row`) alike.
+pub fn run_row(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> bellows_proto::columns::Row {
     use crate::store::record::pose_flags as pf;
     let pose = rec.pose(ctx.h_m);
     let nan = f64::NAN;
@@ -428,37 +434,41 @@ pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, om
         held: held == Some(true),
         invalid_reasons: recorded_invalid_reasons(&rec.quality, pose.as_ref()),
     };
-    pb::RunSample {
+    bellows_proto::columns::Row {
         sequence: rec.sequence,
         acquired_time_us: rec.acquired_us,
-        inductance_h: rec.inductance_h.to_vec(),
+        t_s: (rec.acquired_us - ctx.started_us) as f64 * 1e-6,
+        status: u32::from(rec.status),
+        raw: (!omit_raw).then_some(rec.raw),
+        quality: (!omit_raw).then(|| rec.quality.map(u32::from)),
+        frequency_hz: rec.frequency_hz,
+        inductance_h: rec.inductance_h,
+        // A clean channel's "" allocates nothing.
+        channel_flags: rec.quality.map(|q| bellows_device::ldc1614::Quality(q).names().join("|")),
         distal_u_rad: rec.bends_rad[0],
         distal_v_rad: rec.bends_rad[1],
         proximal_u_rad: rec.bends_rad[2],
         proximal_v_rad: rec.bends_rad[3],
-        raw: if omit_raw { vec![] } else { rec.raw.to_vec() },
-        quality: if omit_raw { vec![] } else { rec.quality.iter().map(|q| u32::from(*q)).collect() },
-        status: u32::from(rec.status),
-        setpoint_u_rad: rec.setpoint_rad[0],
-        setpoint_v_rad: rec.setpoint_rad[1],
-        pressures_pa: finite_or_empty(rec.pressures_pa),
-        imu_quaternion: finite_or_empty(rec.imu),
-        t_s: (rec.acquired_us - ctx.started_us) as f64 * 1e-6,
-        frequency_hz: rec.frequency_hz.to_vec(),
         overall_u_rad: pose.as_ref().map_or(nan, |p| p.overall.u_rad),
         overall_v_rad: pose.as_ref().map_or(nan, |p| p.overall.v_rad),
-        tip_position_m: pose.as_ref().map(|p| p.tip_position_m().iter().copied().collect()).unwrap_or_default(),
+        tip_position_m: pose.as_ref().map(|p| {
+            let t = p.tip_position_m();
+            [t[0], t[1], t[2]]
+        }),
         lateral_displacement_x_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[0]),
         lateral_displacement_y_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[1]),
         calibration: version,
-        imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| vec![b.u_rad, b.v_rad]).unwrap_or_default(),
-        pressures_ack_pa: finite_or_empty(rec.pressures_ack_pa),
-        channel_flags: rec.quality.iter().map(|q| bellows_device::ldc1614::Quality(*q).names().join("|")).collect(),
         valid: judged.valid(),
         invalid_reasons: judged.invalid_reasons,
         held,
         outside_calibrated_range: rec.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE),
         model_default_calibration: Some(model_default.unwrap_or(version == 0)),
+        imu_quaternion: finite(rec.imu),
+        imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| [b.u_rad, b.v_rad]),
+        setpoint_u_rad: rec.setpoint_rad[0],
+        setpoint_v_rad: rec.setpoint_rad[1],
+        pressures_pa: finite(rec.pressures_pa),
+        pressures_ack_pa: finite(rec.pressures_ack_pa),
     }
 }
 

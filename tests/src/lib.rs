@@ -118,7 +118,7 @@ pub async fn spawn_bellowsd(dir: &std::path::Path, args: &[&std::ffi::OsStr]) ->
 }
 
 /// The repository's root.
-fn repo_root() -> PathBuf {
+pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
@@ -195,6 +195,47 @@ pub fn viz_python() -> Option<PathBuf> {
         );
     }
     std::fs::write(&stamp, requirements).ok()?;
+    Some(python)
+}
+
+/// A Python with bellows-client and its test tools (clients/python's
+/// requirements-dev.txt): `BELLOWS_PY_CLIENT_PYTHON` when set (.ci/run makes
+/// that venv and installs the package into it as a user would), otherwise a
+/// venv the test set-up makes at target/py-client-venv on first use, with the
+/// package installed editable so that the tests see the working tree;
+/// `None` (the test skips) on a machine without Python's venv.
+pub fn python_client() -> Option<PathBuf> {
+    static INSTALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = INSTALL.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(p) = std::env::var_os("BELLOWS_PY_CLIENT_PYTHON") {
+        return Some(PathBuf::from(p));
+    }
+    let pkg = repo_root().join("clients/python");
+    let venv = repo_root().join("target/py-client-venv");
+    let python = venv.join("bin/python");
+    let mut wanted = std::fs::read(pkg.join("requirements-dev.txt")).ok()?;
+    wanted.extend(std::fs::read(pkg.join("pyproject.toml")).ok()?);
+    let stamp = venv.join("installed.txt");
+    if std::fs::read(&stamp).ok().as_ref() == Some(&wanted) && python.is_file() {
+        return Some(python);
+    }
+    let made = std::process::Command::new("python3").args(["-m", "venv"]).arg(&venv).output();
+    if !made.as_ref().is_ok_and(|o| o.status.success()) {
+        return skip("Python 3 with venv", "python3 -m venv failed or there is no python3");
+    }
+    let pip = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(&python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+    };
+    let editable = format!("{}[pandas]", pkg.display());
+    if pip(&["-r".as_ref(), pkg.join("requirements-dev.txt").as_os_str()]).is_none() || pip(&["-e".as_ref(), editable.as_ref()]).is_none() {
+        return skip("bellows-client and clients/python/requirements-dev.txt", "pip install failed");
+    }
+    std::fs::write(&stamp, wanted).ok()?;
     Some(python)
 }
 

@@ -11,7 +11,7 @@ import pytest
 
 import bellows_client as bc
 from bellows_client import _address, _calls
-from bellows_client._columns import Accumulator, column_names, to_frame
+from bellows_client._columns import Accumulator, column_names
 from bellows_client._errors import from_rpc
 from bellows_client._proto.bellows.v1 import joint_pb2, runs_pb2
 
@@ -100,10 +100,16 @@ def _columns(rows: int, start: int = 0) -> runs_pb2.RunColumns:
 
 
 def test_columnar_batches_join_into_the_csv_exports_columns() -> None:
-    acc = Accumulator()
-    acc.add(_columns(3))
-    acc.add(_columns(2, start=3))
+    def accumulated() -> Accumulator:
+        acc = Accumulator()
+        acc.add(_columns(3))
+        acc.add(_columns(2, start=3))
+        return acc
+
+    acc = accumulated()
     a = acc.arrays()
+    with pytest.raises(RuntimeError, match="once"):
+        acc.frame()
     assert list(a) == column_names() and len(column_names()) == 56
     assert a["sequence"].tolist() == [0, 1, 2, 3, 4]
     assert a["ch2_raw"].tolist() == [2, 3, 4, 5, 6]
@@ -119,7 +125,7 @@ def test_columnar_batches_join_into_the_csv_exports_columns() -> None:
     assert np.ma.getmaskarray(a["held"]).tolist() == [True, False, False, False, False]
     assert a["p2_cmd_pa"].tolist() == [2.1e5] * 5 and np.isnan(a["p1_ack_pa"]).all()
     assert str(a["time"][1]) == "2027-01-15T08:00:00.001000"
-    frame: Any = to_frame(a)
+    frame: Any = accumulated().frame()
     assert list(frame.columns) == column_names()
     assert str(frame["time"].dtype) == "datetime64[us, UTC]"
     assert frame["held"].isna().tolist() == [True, False, False, False, False]
@@ -133,8 +139,11 @@ def test_a_malformed_batch_is_refused_not_misread() -> None:
         Accumulator().add(c)
     c = _columns(2)
     c.channel_flags[0] = 9
+    acc = Accumulator()
+    acc.add(_columns(1))
     with pytest.raises(ValueError, match="text index"):
-        Accumulator().add(c)
+        acc.add(c)
+    assert acc.rows == 1 and len(acc.arrays()["sequence"]) == 1, "a refused batch leaves nothing behind"
 
 
 def test_an_empty_read_has_every_column() -> None:
@@ -189,3 +198,13 @@ def test_a_raw_stream_reports_what_a_reconnection_lost() -> None:
     s.reconnected = True
     got = s.items(joint_pb2.StreamRawResponse(sequence=1, epoch=2))
     assert got[0] == bc.Gap(10, 2**64 - 1, "server restarted")
+
+
+def test_the_installed_package_ships_its_types() -> None:
+    from pathlib import Path
+
+    root = Path(bc.__file__).parent
+    assert (root / "py.typed").is_file()
+    for f in ("joint", "runs", "control", "calibration"):
+        assert (root / "_proto" / "bellows" / "v1" / f"{f}_pb2.pyi").is_file()
+        assert (root / "_proto" / "bellows" / "v1" / f"{f}_pb2_grpc.pyi").is_file()

@@ -38,6 +38,37 @@ const READ_BATCH: usize = 500;
 /// gRPC clients (grpcio's default among them) accept in one message.
 const COLUMNS_BATCH: usize = 2048;
 
+/// Reads a run's samples acquired in [from, to) (by whole blocks: the
+/// consumer filters the edges) on a task of its own, eight blocks (about
+/// 2 000 samples) a page, so that a long run never sits in memory whole. A
+/// store error goes to `errors`, the consumer's response stream.
+fn spawn_records<R: Send + 'static>(
+    store: Store,
+    run_id: i64,
+    from: i64,
+    to: i64,
+    errors: mpsc::Sender<Result<R, Status>>,
+) -> mpsc::Receiver<Vec<crate::store::record::SampleRecord>> {
+    let (records_tx, records) = mpsc::channel(4);
+    tokio::spawn(async move {
+        let mut after = i64::MIN;
+        loop {
+            let page = match store.read_records(run_id, from, to, &mut after, 8).await {
+                Ok(Some(r)) => r,
+                Ok(None) => return,
+                Err(e) => {
+                    let _ = errors.send(Err(Status::from(ServerError::from(e)))).await;
+                    return;
+                }
+            };
+            if records_tx.send(page).await.is_err() {
+                return; // the consumer stopped
+            }
+        }
+    });
+    records
+}
+
 /// The next ReadRun message: the row batch, or the columns when reading columnar.
 fn read_response(batch: &mut Vec<pb::RunSample>, columns: Option<&mut bellows_proto::columns::ColumnsBuilder>) -> pb::ReadRunResponse {
     match columns {
@@ -230,44 +261,38 @@ impl RunService for RunApi {
         }
         let every = u64::from(req.every.max(1));
         let (tx, rx) = mpsc::channel(8);
-        let store = self.store.clone();
-        tokio::spawn(async move {
-            let (mut after, mut n) = (i64::MIN, 0u64);
+        // The log is read on one thread and the messages built on another,
+        // so that a long read uses both cores (and the runtime's thread is
+        // left to encoding and the socket).
+        let mut records = spawn_records(self.store.clone(), req.run_id, from, to, tx.clone());
+        tokio::task::spawn_blocking(move || {
+            let mut n = 0u64;
             let mut batch = Vec::with_capacity(READ_BATCH);
             let mut columns = req.columnar.then(bellows_proto::columns::ColumnsBuilder::new);
-            loop {
-                // Eight blocks (~2 000 samples) at a time: a long run never sits in memory whole.
-                let records = match store.read_records(req.run_id, from, to, &mut after, 8).await {
-                    Ok(Some(r)) => r,
-                    Ok(None) => break,
-                    Err(e) => {
-                        let _ = tx.send(Err(Status::from(ServerError::from(e)))).await;
-                        return;
-                    }
-                };
-                for rec in records.iter().filter(|r| r.acquired_us >= from && r.acquired_us < to) {
+            while let Some(page) = records.blocking_recv() {
+                for rec in page.iter().filter(|r| r.acquired_us >= from && r.acquired_us < to) {
                     n += 1;
                     if !(n - 1).is_multiple_of(every) {
                         continue;
                     }
-                    let sample = crate::convert::run_sample(rec, &ctx, req.omit_raw);
+                    let row = crate::convert::run_row(rec, &ctx, req.omit_raw);
                     let full = match columns.as_mut() {
                         Some(c) => {
-                            c.push(&sample);
+                            c.push_row(&row);
                             c.rows() == COLUMNS_BATCH
                         }
                         None => {
-                            batch.push(sample);
+                            batch.push(row.into_sample());
                             batch.len() == READ_BATCH
                         }
                     };
-                    if full && tx.send(Ok(read_response(&mut batch, columns.as_mut()))).await.is_err() {
+                    if full && tx.blocking_send(Ok(read_response(&mut batch, columns.as_mut()))).is_err() {
                         return; // the client left
                     }
                 }
             }
             if !batch.is_empty() || columns.as_ref().is_some_and(|c| c.rows() > 0) {
-                let _ = tx.send(Ok(read_response(&mut batch, columns.as_mut()))).await;
+                let _ = tx.blocking_send(Ok(read_response(&mut batch, columns.as_mut())));
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
@@ -292,26 +317,7 @@ impl RunService for RunApi {
         let run = self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let (tx, rx) = mpsc::channel(8);
-        let (records_tx, mut records) = mpsc::channel::<Vec<crate::store::record::SampleRecord>>(4);
-        let store = self.store.clone();
-        let run_id = run.run_id;
-        let reader_tx = tx.clone();
-        tokio::spawn(async move {
-            let mut after = i64::MIN;
-            loop {
-                let batch = match store.read_records(run_id, i64::MIN, i64::MAX, &mut after, 8).await {
-                    Ok(Some(r)) => r,
-                    Ok(None) => return,
-                    Err(e) => {
-                        let _ = reader_tx.send(Err(Status::from(ServerError::from(e)))).await;
-                        return;
-                    }
-                };
-                if records_tx.send(batch).await.is_err() {
-                    return; // the writer stopped
-                }
-            }
-        });
+        let mut records = spawn_records(self.store.clone(), run.run_id, i64::MIN, i64::MAX, tx.clone());
         // Messages are built on one thread and written (and compressed) on
         // another: the writer alone is half the work.
         let (encoded_tx, mut encoded) = mpsc::channel::<crate::mcap_export::Encoded>(4);

@@ -66,19 +66,34 @@ def column_names() -> list[str]:
 
 
 class Accumulator:
-    """Collects columnar ReadRun batches; ``arrays()`` joins them."""
+    """Collects columnar ReadRun batches; ``arrays()`` or ``frame()`` joins
+    them, once: each field's batches are freed as they are joined, so a read
+    holds its data about once, not twice."""
 
     def __init__(self) -> None:
         self._parts: dict[str, list[npt.NDArray[Any]]] = {f: [] for f in [*_ONE, *_WIDE, "flags", "reasons"]}
+        # Texts across batches: each batch indexes its own table, remapped here.
+        self._texts: list[str] = [""]
+        self._text_index: dict[str, int] = {"": 0}
         self.rows = 0
+
+    def _remap(self, strings: Any) -> npt.NDArray[np.intp]:
+        out = np.empty(len(strings), dtype=np.intp)
+        for i, t in enumerate(strings):
+            j = self._text_index.get(t)
+            if j is None:
+                j = self._text_index[t] = len(self._texts)
+                self._texts.append(t)
+            out[i] = j
+        return out
 
     def add(self, c: runs_pb2.RunColumns) -> None:
         n = c.rows
+        got: dict[str, npt.NDArray[Any]] = {}
         for f, dtype in _ONE.items():
-            a = np.array(getattr(c, f), dtype=dtype)
-            if len(a) != n:
-                raise ValueError(f"RunColumns.{f} has {len(a)} values for {n} rows")
-            self._parts[f].append(a)
+            got[f] = np.array(getattr(c, f), dtype=dtype)
+            if len(got[f]) != n:
+                raise ValueError(f"RunColumns.{f} has {len(got[f])} values for {n} rows")
         for f, (width, dtype) in _WIDE.items():
             a = np.array(getattr(c, f), dtype=dtype)
             if f in ("raw", "quality") and len(a) == 0:
@@ -86,33 +101,39 @@ class Accumulator:
                 a = np.zeros(n * width, dtype=dtype)
             if len(a) != n * width:
                 raise ValueError(f"RunColumns.{f} has {len(a)} values for {n} rows of {width}")
-            self._parts[f].append(a.reshape(n, width))
-        texts = np.array(list(c.strings), dtype=object)
+            got[f] = a.reshape(n, width)
         flags = np.array(c.channel_flags, dtype=np.intp)
         reasons = np.array(c.invalid_reasons, dtype=np.intp)
         if len(flags) != 4 * n or len(reasons) != n:
             raise ValueError(f"RunColumns text indices do not match {n} rows")
-        if n and (max(flags.max(initial=0), reasons.max(initial=0)) >= len(texts)):
+        if n and max(flags.max(initial=0), reasons.max(initial=0)) >= len(c.strings):
             raise ValueError("RunColumns text index beyond its strings")
-        self._parts["flags"].append(texts[flags].reshape(n, 4) if n else np.empty((0, 4), dtype=object))
-        self._parts["reasons"].append(texts[reasons] if n else np.empty(0, dtype=object))
+        remap = self._remap(c.strings)
+        got["flags"] = remap[flags].reshape(n, 4)
+        got["reasons"] = remap[reasons]
+        # Kept only once the whole batch is known good: a malformed one changes nothing.
+        for f, a in got.items():
+            self._parts[f].append(a)
         self.rows += n
 
     def _joined(self, f: str) -> npt.NDArray[Any]:
-        parts = self._parts[f]
+        parts = self._parts.pop(f, [])
         if parts:
             return np.concatenate(parts)
-        width, dtype = _WIDE.get(f, (0, _ONE.get(f, object)))
+        if f == "flags":
+            return np.empty((0, 4), dtype=np.intp)
+        width, dtype = _WIDE.get(f, (0, _ONE.get(f, np.intp)))
         return np.empty((0, width) if width else 0, dtype=dtype)
 
-    def arrays(self) -> dict[str, npt.NDArray[Any]]:
-        """Every column as a numpy array, in the CSV export's order. ``time``
-        is datetime64[us] (UTC); ``held`` and ``outside_calibrated_range``
-        are masked boolean arrays, masked where unknown."""
-        j = {f: self._joined(f) for f in self._parts}
-        if not self._parts["flags"]:
-            j["flags"] = np.empty((0, 4), dtype=object)
-        out: dict[str, npt.NDArray[Any]] = {
+    def _columns(self, text: Any, truth: Any) -> dict[str, Any]:
+        """Every column in the CSV export's order; ``text(codes, absent_empty)``
+        makes a text column from indices into the texts, ``truth(codes)`` an
+        optional truth column from -1/0/1."""
+        if not self._parts:
+            raise RuntimeError("the batches were joined already: arrays() or frame(), once")
+        j = {f: self._joined(f) for f in list(self._parts)}
+        self._parts = {}
+        out: dict[str, Any] = {
             "sequence": j["sequence"],
             "time": j["acquired_time_us"].astype("datetime64[us]"),
             "t_s": j["t_s"],
@@ -123,7 +144,7 @@ class Accumulator:
             out[f"ch{c}_frequency_hz"] = j["frequency_hz"][:, c]
             out[f"ch{c}_inductance_h"] = j["inductance_h"][:, c]
             out[f"ch{c}_quality"] = np.minimum(j["quality"][:, c], 0xFFFF).astype(np.uint16)
-            out[f"ch{c}_flags"] = j["flags"][:, c]
+            out[f"ch{c}_flags"] = text(j["flags"][:, c], False)
         for f, name in _SCALARS:
             out[name] = j[f]
         for i, axis in enumerate("xyz"):
@@ -133,10 +154,8 @@ class Accumulator:
         out["calibration_version"] = j["calibration"]
         out["valid"] = j["valid"]
         for f in ("held", "outside_calibrated_range"):
-            out[f] = np.ma.masked_array(j[f] == 1, mask=j[f] < 0)
-        reasons = j["reasons"].copy()
-        reasons[reasons == ""] = None
-        out["invalid_reasons"] = reasons
+            out[f] = truth(j[f])
+        out["invalid_reasons"] = text(j["reasons"], True)
         for i, q in enumerate(("qx", "qy", "qz", "qw")):
             out[f"imu_{q}"] = j["imu_quaternion"][:, i]
         out["u_imu_rad"] = j["imu_bend_rad"][:, 0]
@@ -149,18 +168,40 @@ class Accumulator:
             out[f"p{p + 1}_ack_pa"] = j["pressures_ack_pa"][:, p]
         return out
 
+    def arrays(self) -> dict[str, npt.NDArray[Any]]:
+        """Every column as a numpy array, in the CSV export's order. ``time``
+        is datetime64[us] (UTC); text columns are object arrays (None where
+        absent); ``held`` and ``outside_calibrated_range`` are masked
+        boolean arrays, masked where unknown."""
+        texts = np.array(self._texts, dtype=object)
 
-def to_frame(arrays: dict[str, npt.NDArray[Any]]) -> Any:
-    """The arrays as a pandas DataFrame: ``time`` as datetime64[us, UTC],
-    the optional truths as the nullable "boolean" dtype."""
-    import pandas as pd
+        def text(codes: npt.NDArray[np.intp], absent_empty: bool) -> npt.NDArray[Any]:
+            out = texts[codes]
+            if absent_empty:
+                out[codes == 0] = None
+            return out
 
-    cols: dict[str, Any] = {}
-    for name, a in arrays.items():
-        if name == "time":
-            cols[name] = pd.DatetimeIndex(a).tz_localize("UTC")
-        elif isinstance(a, np.ma.MaskedArray):
-            cols[name] = pd.arrays.BooleanArray(np.asarray(a.data, dtype=bool), np.ma.getmaskarray(a))
-        else:
-            cols[name] = a
-    return pd.DataFrame(cols, copy=False)
+        def truth(codes: npt.NDArray[np.int8]) -> npt.NDArray[Any]:
+            return np.ma.masked_array(codes == 1, mask=codes < 0)
+
+        return self._columns(text, truth)
+
+    def frame(self) -> Any:
+        """The columns as a pandas DataFrame: ``time`` as datetime64[us, UTC],
+        text as categoricals (a run has few distinct flags), the optional
+        truths as the nullable "boolean" dtype."""
+        import pandas as pd
+
+        texts = pd.Index(self._texts, dtype=object)
+
+        def text(codes: npt.NDArray[np.intp], absent_empty: bool) -> Any:
+            if absent_empty:
+                codes = np.where(codes == 0, -1, codes)
+            return pd.Categorical.from_codes(codes, categories=texts)
+
+        def truth(codes: npt.NDArray[np.int8]) -> Any:
+            return pd.arrays.BooleanArray(codes == 1, codes < 0)
+
+        cols = self._columns(text, truth)
+        cols["time"] = pd.DatetimeIndex(cols["time"]).tz_localize("UTC")
+        return pd.DataFrame(cols, copy=False)

@@ -24,7 +24,7 @@ from google.protobuf import json_format
 
 from . import _calls as calls
 from ._address import CHANNEL_OPTIONS, metadata, resolve
-from ._columns import Accumulator, to_frame
+from ._columns import Accumulator
 from ._errors import BellowsError, FailedPrecondition, Unavailable, from_rpc
 from ._proto.bellows.v1 import (
     calibration_pb2,
@@ -212,11 +212,12 @@ class Runs:
         r = await self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
         return [RunEvent.of(e) for e in r.events]
 
-    async def arrays(
+    async def _accumulate(
         self, run_id: int, *, start: datetime | None = None, end: datetime | None = None, every: int = 1
     ) -> Accumulator:
+        req = calls.read_request(run_id, start, end, every)
         acc = Accumulator()
-        async for m in self._c._stream(self._c._runs.ReadRun, calls.read_request(run_id, start, end, every)):
+        async for m in self._c._stream(self._c._runs.ReadRun, req):
             if not m.HasField("columns"):
                 raise BellowsError(
                     "the server sent rows to a columnar read: is it older than this client?", "UNIMPLEMENTED"
@@ -233,9 +234,9 @@ class Runs:
         every: int = 1,
         as_frame: bool | None = None,
     ) -> Any:
-        arrays = (await self.arrays(run_id, start=start, end=end, every=every)).arrays()
+        acc = await self._accumulate(run_id, start=start, end=end, every=every)
         frame = _pandas_available() if as_frame is None else as_frame
-        return to_frame(arrays) if frame else arrays
+        return acc.frame() if frame else acc.arrays()
 
     async def delete(self, run_id: int, force: bool = False) -> None:
         await self._c._unary(self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force))
@@ -260,7 +261,7 @@ class Runs:
                     raise BellowsError("the export ended without its summary", "DATA_LOSS")
                 os.replace(tmp, final)
                 return ExportSummary(str(final), fmt, summary.samples, summary.bytes, dict(summary.messages_per_topic))
-            frame = to_frame((await self.arrays(run_id)).arrays())
+            frame = (await self._accumulate(run_id)).frame()
             if fmt == "csv":
                 frame.to_csv(tmp, index=False)
             else:

@@ -17,7 +17,7 @@ from google.protobuf import json_format
 
 from . import _calls as calls
 from ._address import CHANNEL_OPTIONS, metadata, resolve
-from ._columns import Accumulator, to_frame
+from ._columns import Accumulator
 from ._errors import BellowsError, FailedPrecondition, Unavailable, from_rpc
 from ._proto.bellows.v1 import (
     calibration_pb2,
@@ -116,10 +116,15 @@ class Client:
             raise from_rpc(e) from None
 
     def _stream(self, method: Any, request: Any) -> Iterator[Any]:
+        call = method(request, metadata=self._metadata)
         try:
-            yield from method(request, metadata=self._metadata)
+            yield from call
         except grpc.RpcError as e:
             raise from_rpc(e) from None
+        finally:
+            # A reader that stops early (a break, an exception) ends the call
+            # now, not when the garbage collector gets to it.
+            call.cancel()
 
     # Joints and poses.
 
@@ -243,11 +248,12 @@ class Runs:
         r = self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
         return [RunEvent.of(e) for e in r.events]
 
-    def arrays(
+    def _accumulate(
         self, run_id: int, *, start: datetime | None = None, end: datetime | None = None, every: int = 1
     ) -> Accumulator:
+        req = calls.read_request(run_id, start, end, every)
         acc = Accumulator()
-        for m in self._c._stream(self._c._runs.ReadRun, calls.read_request(run_id, start, end, every)):
+        for m in self._c._stream(self._c._runs.ReadRun, req):
             if not m.HasField("columns"):
                 raise BellowsError(
                     "the server sent rows to a columnar read: is it older than this client?", "UNIMPLEMENTED"
@@ -268,9 +274,9 @@ class Runs:
         (exclusive), every ``every``-th: a pandas DataFrame whose columns are
         the CSV export's, with the same names and units (docs/runs.md), or,
         without pandas (or with ``as_frame=False``), a dict of numpy arrays."""
-        arrays = self.arrays(run_id, start=start, end=end, every=every).arrays()
+        acc = self._accumulate(run_id, start=start, end=end, every=every)
         frame = _pandas_available() if as_frame is None else as_frame
-        return to_frame(arrays) if frame else arrays
+        return acc.frame() if frame else acc.arrays()
 
     def delete(self, run_id: int, force: bool = False) -> None:
         """Deletes a run (admin); ``force`` even if calibrations were fitted on it."""
@@ -300,7 +306,7 @@ class Runs:
                     raise BellowsError("the export ended without its summary", "DATA_LOSS")
                 os.replace(tmp, final)
                 return ExportSummary(str(final), fmt, summary.samples, summary.bytes, dict(summary.messages_per_topic))
-            frame = to_frame(self.arrays(run_id).arrays())
+            frame = self._accumulate(run_id).frame()
             if fmt == "csv":
                 frame.to_csv(tmp, index=False)
             else:

@@ -16,6 +16,9 @@
 //! `viewer`: bellowsd's CPU with one Foxglove viewer and without, and the
 //! cost per message the viewer receives.
 //!
+//! `python`: the Python client reading a run into a DataFrame, beside Rust's
+//! ReadRun of it, and following the pose stream with its CPU measured.
+//!
 //! The floors under `stream`'s latency tail: `pty` (the pseudo-terminal
 //! path alone) and `stall` (how long the machine keeps a thread that never
 //! blocks off its CPU).
@@ -35,6 +38,7 @@ use serde_json::json;
 mod calib;
 mod control;
 mod machine;
+mod python;
 mod store;
 mod stream;
 mod viewer;
@@ -42,6 +46,7 @@ mod viewer;
 use calib::calib;
 use control::control;
 use machine::{pty, stall};
+use python::python;
 use store::{export, ingest};
 use stream::{StreamBench, baseline_server, stream};
 use viewer::viewer;
@@ -115,6 +120,26 @@ enum Cmd {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
         /// Windows of each kind.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// One JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The Python client (clients/python): a run of `--samples` read into a
+    /// DataFrame, beside Rust's ReadRun of it and a row-by-row decode, and
+    /// the pose stream followed at `--rate` with the client's CPU measured.
+    Python {
+        /// Samples in the run.
+        #[arg(long, default_value_t = 600_000)]
+        samples: u64,
+        /// The simulated joint's sample rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Seconds of pose stream measured.
+        #[arg(long, default_value_t = 10.0)]
+        stream_s: f64,
+        /// Reads of the run (each timed).
         #[arg(long, default_value_t = 3)]
         rounds: usize,
         /// One JSON object instead of a table.
@@ -223,6 +248,7 @@ fn main() -> Result<()> {
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Export { samples, json } => export(samples, json),
         Cmd::Viewer { seconds, rounds, json } => viewer(seconds, rounds, json),
+        Cmd::Python { samples, rate, stream_s, rounds, json } => python(samples, rate, stream_s, rounds, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
     }

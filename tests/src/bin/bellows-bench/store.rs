@@ -22,7 +22,7 @@ fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
 }
 
 /// Feeds the writer at `rate` samples/s for `seconds`; returns (committed per second, lost).
-async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
+pub(crate) async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
     use bellows_server::store::writer::Writer;
     let run = store.start_run("bench", "ingest", "", "bench", 1, "{}").await?;
     let (w, _) = Writer::spawn(store.clone());

@@ -251,7 +251,7 @@ fn tls_setup(
 
 /// Sets the chip's RCOUNT so that the stress bridge, which forces one set
 /// per set period, streams at `rate`.
-async fn configure_rate(c: &Client, rate: f64) -> Result<()> {
+pub(crate) async fn configure_rate(c: &Client, rate: f64) -> Result<()> {
     // Stress mode converts at every poll; the link polls at twice the set rate.
     let mut cfg = c
         .joint_service()
