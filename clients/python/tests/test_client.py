@@ -87,6 +87,20 @@ def test_a_pose_stream_resumes_across_a_server_restart(own_server: Bellowsd) -> 
         assert after.index(gaps[0]) < after.index(poses[0]), "the gap comes before the new epoch's poses"
 
 
+def test_a_raw_stream_reconnects_across_a_server_restart_and_reports_the_loss(own_server: Bellowsd) -> None:
+    with bc.Client(own_server.address) as c:
+        stream = c.stream_raw("joint0", patience_s=60)
+        before = [next(stream) for _ in range(50)]
+        last = before[-1]
+        assert isinstance(last, bc.RawSample)
+        own_server.stop()
+        own_server.start()
+        after = list(itertools.islice(stream, 50))
+        assert isinstance(after[0], bc.Gap) and after[0].reason == "server restarted", after[0]
+        assert after[0].first_sequence == last.sequence + 1
+        assert all(isinstance(x, bc.RawSample) and x.epoch != last.epoch for x in after[1:])
+
+
 def test_errors_are_one_family_with_the_servers_message(server: Bellowsd) -> None:
     with bc.Client(server.address) as c:
         with pytest.raises(bc.NotFound, match="nope"):
