@@ -166,36 +166,44 @@ pub fn node_modules() -> Option<PathBuf> {
     Some(dir.join("node_modules"))
 }
 
+/// A venv at `dir` with what `installs` (each a list of `pip install`
+/// arguments) put there, made on first use and again whenever `wanted` (the
+/// files that say what it holds) changes; its Python, or `None` (the test
+/// skips naming `what`) on a machine without Python's venv or when pip fails.
+fn venv(dir: &std::path::Path, wanted: Vec<u8>, installs: &[&[&std::ffi::OsStr]], what: &str) -> Option<PathBuf> {
+    let python = dir.join("bin/python");
+    let stamp = dir.join("installed.txt");
+    if std::fs::read(&stamp).ok().as_ref() == Some(&wanted) && python.is_file() {
+        return Some(python);
+    }
+    let made = std::process::Command::new("python3").args(["-m", "venv"]).arg(dir).output();
+    if !made.as_ref().is_ok_and(|o| o.status.success()) {
+        return skip("Python 3 with venv", "python3 -m venv failed or there is no python3");
+    }
+    for args in installs {
+        let out = std::process::Command::new(&python)
+            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args(*args)
+            .output()
+            .ok()?;
+        if !out.status.success() {
+            return skip(what, &format!("pip failed: {}", String::from_utf8_lossy(&out.stderr).trim()));
+        }
+    }
+    std::fs::write(&stamp, wanted).ok()?;
+    Some(python)
+}
+
 /// A Python with the packages of tests/viz/requirements.txt (the MCAP
 /// readers), in a venv the test set-up makes at target/viz-venv on first
 /// use; `None` (the test skips) on a machine without Python's venv.
 pub fn viz_python() -> Option<PathBuf> {
     static INSTALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _one_at_a_time = INSTALL.lock().unwrap_or_else(|p| p.into_inner());
-    let venv = repo_root().join("target/viz-venv");
-    let python = venv.join("bin/python");
-    let requirements = std::fs::read(repo_root().join("tests/viz/requirements.txt")).ok()?;
-    let stamp = venv.join("requirements.txt");
-    if std::fs::read(&stamp).ok().as_ref() == Some(&requirements) && python.is_file() {
-        return Some(python);
-    }
-    let made = std::process::Command::new("python3").args(["-m", "venv"]).arg(&venv).output();
-    if !made.as_ref().is_ok_and(|o| o.status.success()) {
-        return skip("Python 3 with venv", "python3 -m venv failed or there is no python3");
-    }
-    let out = std::process::Command::new(&python)
-        .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
-        .arg(repo_root().join("tests/viz/requirements.txt"))
-        .output()
-        .ok()?;
-    if !out.status.success() {
-        return skip(
-            "the PyPI packages of tests/viz/requirements.txt",
-            &format!("pip failed: {}", String::from_utf8_lossy(&out.stderr).trim()),
-        );
-    }
-    std::fs::write(&stamp, requirements).ok()?;
-    Some(python)
+    let requirements = repo_root().join("tests/viz/requirements.txt");
+    let wanted = std::fs::read(&requirements).ok()?;
+    let install: &[&std::ffi::OsStr] = &["-r".as_ref(), requirements.as_os_str()];
+    venv(&repo_root().join("target/viz-venv"), wanted, &[install], "the PyPI packages of tests/viz/requirements.txt")
 }
 
 /// A Python with bellows-client and its test tools (clients/python's
@@ -211,32 +219,13 @@ pub fn python_client() -> Option<PathBuf> {
         return Some(PathBuf::from(p));
     }
     let pkg = repo_root().join("clients/python");
-    let venv = repo_root().join("target/py-client-venv");
-    let python = venv.join("bin/python");
-    let mut wanted = std::fs::read(pkg.join("requirements-dev.txt")).ok()?;
+    let requirements = pkg.join("requirements-dev.txt");
+    let mut wanted = std::fs::read(&requirements).ok()?;
     wanted.extend(std::fs::read(pkg.join("pyproject.toml")).ok()?);
-    let stamp = venv.join("installed.txt");
-    if std::fs::read(&stamp).ok().as_ref() == Some(&wanted) && python.is_file() {
-        return Some(python);
-    }
-    let made = std::process::Command::new("python3").args(["-m", "venv"]).arg(&venv).output();
-    if !made.as_ref().is_ok_and(|o| o.status.success()) {
-        return skip("Python 3 with venv", "python3 -m venv failed or there is no python3");
-    }
-    let pip = |args: &[&std::ffi::OsStr]| {
-        std::process::Command::new(&python)
-            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
-            .args(args)
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-    };
     let editable = format!("{}[pandas]", pkg.display());
-    if pip(&["-r".as_ref(), pkg.join("requirements-dev.txt").as_os_str()]).is_none() || pip(&["-e".as_ref(), editable.as_ref()]).is_none() {
-        return skip("bellows-client and clients/python/requirements-dev.txt", "pip install failed");
-    }
-    std::fs::write(&stamp, wanted).ok()?;
-    Some(python)
+    let tools: &[&std::ffi::OsStr] = &["-r".as_ref(), requirements.as_os_str()];
+    let package: &[&std::ffi::OsStr] = &["-e".as_ref(), editable.as_ref()];
+    venv(&repo_root().join("target/py-client-venv"), wanted, &[tools, package], "bellows-client and its requirements-dev.txt")
 }
 
 /// A Foxglove WebSocket viewer of the live view at `addr`, offering the
