@@ -150,6 +150,63 @@ fn experiment_calibrate_json_has_table3s_keys_and_two_variable_wins() {
 }
 
 #[test]
+fn experiment_calibrate_over_seeds_reports_each_results_spread_and_the_true_pose_error() {
+    let v = json(&["experiment", "calibrate", "--calibration-seconds", "20", "--seeds", "2", "--json"]);
+    // The first seed's report keeps its fields, and gains the error against the true pose.
+    for key in ["one_variable", "two_variable", "two_variable_degree3"] {
+        num(&v["rmse_deg"], key);
+        let t = num(&v["rmse_true_deg"], key);
+        assert!(t > 0.0 && t < 10.0, "{v}");
+    }
+    let o = &v["over_seeds"];
+    assert_eq!(o["n"], 2);
+    let seeds: Vec<u64> = o["seeds"].as_array().expect("seeds").iter().filter_map(|s| s.as_u64()).collect();
+    assert_eq!(seeds.len(), 2);
+    assert_eq!(seeds[1], seeds[0] + 1);
+    for path in [&o["rmse_deg"]["two_variable"], &o["rmse_true_deg"]["two_variable"]] {
+        let (mean, sd, min, max) = (num(path, "mean"), num(path, "sd"), num(path, "min"), num(path, "max"));
+        assert!(min <= mean && mean <= max && sd >= 0.0 && min < max, "{o}");
+    }
+    // The first seed's value is one of the two the spread is made of.
+    let first = num(&v["rmse_deg"], "two_variable");
+    let spread = &o["rmse_deg"]["two_variable"];
+    assert!(first == num(spread, "min") || first == num(spread, "max"), "{o}");
+    // The paper's numbers and the echoed configuration are not averaged.
+    assert!(o.get("paper_rmse_deg").is_none() && o.get("payloads_kg").is_none() && o.get("fit_samples").is_none(), "{o}");
+}
+
+#[test]
+fn experiment_calibrate_sweeps_the_imu_noise_and_the_imu_referenced_error_grows_with_it() {
+    let v = json(&["experiment", "calibrate", "--calibration-seconds", "20", "--imu-noise-deg", "0,1", "--json"]);
+    let sweep = v["imu_noise_sweep"].as_array().expect("a sweep");
+    assert_eq!(sweep.len(), 2);
+    assert_eq!(num(&sweep[0], "imu_noise_deg"), 0.0);
+    assert_eq!(num(&v, "imu_noise_deg"), 0.0, "the report in full is the first noise's");
+    let at = |i: usize| num(&sweep[i]["rmse_deg"], "two_variable");
+    // 1° per axis adds about 1.4° to the angle between two axes, however good the estimate.
+    assert!(at(1) > at(0) + 0.5, "{v}");
+    for bad in [
+        &["experiment", "lateral", "--imu-noise-deg", "0,1"][..],
+        &["experiment", "calibrate", "--imu-noise-deg", "-1"],
+        &["experiment", "track", "--realtime", "--seeds", "2"],
+        &["experiment", "calibrate", "--seeds", "0"],
+    ] {
+        let out = bellows(bad);
+        assert_ne!(out.status.code(), Some(0), "{bad:?} should be refused");
+    }
+}
+
+#[test]
+fn experiment_track_reads_the_levels_unsigned_when_asked() {
+    let v =
+        json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--levels", "unsigned", "--json"]);
+    assert_eq!(v["levels"], "unsigned");
+    num(&v, "first_5s_rms_deg");
+    // Unsigned steps move between 0°, 30° and 60° only: at most 60° in u and v together.
+    assert!(num(&v, "mean_step_deg") <= 60f64.hypot(60.0) + 1e-9, "{v}");
+}
+
+#[test]
 fn experiment_track_json_has_table5s_keys_and_converges() {
     let v = json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--json"]);
     for key in [

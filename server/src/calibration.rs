@@ -197,7 +197,7 @@ fn sample(r: &SampleRecord) -> Option<CalibrationSample> {
     if !r.inductance_h.iter().all(|v| v.is_finite()) {
         return None;
     }
-    Some(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu_rotation()? })
+    Some(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu_rotation()?, truth: None })
 }
 
 /// Fits the paper's calibration (two-variable, degree 4) on `train`, checks

@@ -28,6 +28,9 @@ pub struct CalibrationSample {
     pub inductance_h: [f64; 4],
     /// The IMU's tip rotation relative to the base.
     pub imu: Rotation3<f64>,
+    /// The tip's true rotation, where it is known (a simulated joint): the
+    /// reference that the IMU's noise does not blur (Table III's `rmse_true_deg`).
+    pub truth: Option<Rotation3<f64>>,
 }
 
 /// The pseudo-random (ΔP₂, ΔP₃) sequence, pascals: `count` pairs drawn
@@ -116,7 +119,7 @@ pub fn capture(rig: &mut Rig, opts: &CaptureOptions) -> Result<Vec<CalibrationSa
             for _ in 0..per_hold {
                 rig.run_for(opts.sample_period_s);
                 let r = rig.read()?;
-                out.push(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu });
+                out.push(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu, truth: Some(r.true_rotation) });
             }
         }
     }
@@ -254,6 +257,18 @@ pub fn orientation_rmse_deg(cal: &Calibrator, samples: &[CalibrationSample], h_m
     Ok(super::stats::rms(&orientation_errors_rad(cal, samples, h_m)?).to_degrees())
 }
 
+/// The same against the true tip rotation, where every sample has it
+/// (`None` otherwise): the estimator's own error, without the IMU's.
+pub fn orientation_rmse_true_deg(cal: &Calibrator, samples: &[CalibrationSample], h_m: f64) -> Result<Option<f64>> {
+    let Some(truths) = samples.iter().map(|s| s.truth).collect::<Option<Vec<_>>>() else { return Ok(None) };
+    let errors = samples
+        .iter()
+        .zip(&truths)
+        .map(|(s, t)| Ok(angle_between(&cal.pose(s.inductance_h, h_m)?.tip_axis(), &(t * nalgebra::Vector3::z()))))
+        .collect::<Result<Vec<f64>>>()?;
+    Ok(Some(super::stats::rms(&errors).to_degrees()))
+}
+
 /// Table III on the simulated joint.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CalibrateReport {
@@ -263,6 +278,9 @@ pub struct CalibrateReport {
     pub two_variable_deg: f64,
     /// Two-variable, 3rd order.
     pub two_variable_degree3_deg: f64,
+    /// The three against the true pose, where the samples carry it (a
+    /// simulated joint): (one-variable, two-variable, two-variable 3rd order).
+    pub true_deg: Option<(f64, f64, f64)>,
     /// Samples fitted.
     pub fit_samples: usize,
     /// Samples verified.
@@ -303,6 +321,14 @@ pub fn fit_and_verify(train: &[CalibrationSample], verify: &[CalibrationSample],
         one_variable_deg: orientation_rmse_deg(&one, verify, h_m)?,
         two_variable_deg: orientation_rmse_deg(&two, verify, h_m)?,
         two_variable_degree3_deg: orientation_rmse_deg(&three, verify, h_m)?,
+        true_deg: match (
+            orientation_rmse_true_deg(&one, verify, h_m)?,
+            orientation_rmse_true_deg(&two, verify, h_m)?,
+            orientation_rmse_true_deg(&three, verify, h_m)?,
+        ) {
+            (Some(a), Some(b), Some(c)) => Some((a, b, c)),
+            _ => None,
+        },
         fit_samples: train.len(),
         verify_samples: verify.len(),
         holdout_stats: holdout_stats(&calibration, verify)?,
@@ -347,7 +373,7 @@ mod tests {
                 let (a, b) = (rng.uniform_in(10e-6, 16e-6), rng.uniform_in(10e-6, 16e-6));
                 let (u, v) = f(a, b);
                 let imu = crate::kinematics::bend_rotation(Bend { u_rad: 2.0 * u, v_rad: 2.0 * v });
-                CalibrationSample { inductance_h: [a, b, a, b], imu }
+                CalibrationSample { inductance_h: [a, b, a, b], imu, truth: None }
             })
             .collect();
         let (cal, stats) = fit_calibration(&samples, PolynomialKind::TwoVariable { degree: 4 }).expect("well posed");

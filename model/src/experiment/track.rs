@@ -61,13 +61,27 @@ pub struct TrackOptions {
     pub repeats: usize,
     /// Window at the start and at the end of each step, seconds (5).
     pub window_s: f64,
+    /// How the paper's step levels are read (docs/experiments.md).
+    pub levels: Levels,
+}
+
+/// The paper gives the step levels as "60°, 30° and 0° for 0 kg" without a
+/// sign. Read as signed, u and v each take ±60°, ±30° or 0°; read as
+/// unsigned, only 0°, 30° or 60°, and a step moves about half as far.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Levels {
+    /// ±top, ±top/2, 0 (the default, as before the choice existed).
+    #[default]
+    Signed,
+    /// 0, top/2, top.
+    Unsigned,
 }
 
 impl TrackOptions {
     /// The paper's protocol for a payload: k_d = 0 unloaded, 0.1 with load.
     pub fn paper(payload_kg: f64, feedback: Feedback) -> Self {
         let controller = ControllerConfig { k_d: if payload_kg > 0.0 { 0.1 } else { 0.0 }, ..ControllerConfig::default() };
-        TrackOptions { payload_kg, feedback, controller, step_s: 10.0, steps: 10, repeats: 3, window_s: 5.0 }
+        TrackOptions { payload_kg, feedback, controller, step_s: 10.0, steps: 10, repeats: 3, window_s: 5.0, levels: Levels::Signed }
     }
 
     /// Checks the protocol.
@@ -81,20 +95,24 @@ impl TrackOptions {
 }
 
 /// The step levels for a payload: ±60°, ±30°, 0° unloaded; ±25°, ±12.5°, 0°
-/// from 4.5 kg up (what the joint can reach against the load).
-pub fn step_levels_rad(payload_kg: f64) -> [f64; 5] {
+/// from 4.5 kg up (what the joint can reach against the load); unsigned,
+/// only the non-negative ones.
+pub fn step_levels_rad(payload_kg: f64, levels: Levels) -> Vec<f64> {
     let top = if payload_kg >= 4.5 { 25f64 } else { 60f64 }.to_radians();
-    [-top, -top / 2.0, 0.0, top / 2.0, top]
+    match levels {
+        Levels::Signed => vec![-top, -top / 2.0, 0.0, top / 2.0, top],
+        Levels::Unsigned => vec![0.0, top / 2.0, top],
+    }
 }
 
 /// The fixed pseudo-random sequence of `steps` setpoints: each a combination
 /// of a u and a v level, never the same as the one before.
-pub fn step_sequence(payload_kg: f64, steps: usize) -> Vec<Bend> {
-    let levels = step_levels_rad(payload_kg);
+pub fn step_sequence(payload_kg: f64, steps: usize, levels: Levels) -> Vec<Bend> {
+    let levels = step_levels_rad(payload_kg, levels);
     let mut rng = SimRng::new(STEP_SEQUENCE_SEED);
     let mut out: Vec<Bend> = Vec::with_capacity(steps);
     while out.len() < steps {
-        let pick = |rng: &mut SimRng| levels[(rng.next_u64() % 5) as usize];
+        let pick = |rng: &mut SimRng| levels[(rng.next_u64() % levels.len() as u64) as usize];
         let b = Bend { u_rad: pick(&mut rng), v_rad: pick(&mut rng) };
         if out.last() != Some(&b) && !(out.is_empty() && b == Bend::STRAIGHT) {
             out.push(b);
@@ -193,7 +211,7 @@ pub fn track(rig: &mut Rig, calibration: &Calibrator, h_m: f64, opts: &TrackOpti
     let mut ctrl = Controller::new(cfg)?;
     ctrl.start_from(rig.joint().pressures_pa());
     let ticks_per_step = (opts.step_s / cfg.period_s).round() as usize;
-    let sequence = step_sequence(opts.payload_kg, opts.steps);
+    let sequence = step_sequence(opts.payload_kg, opts.steps, opts.levels);
     let mut steps = Vec::with_capacity(opts.steps * opts.repeats);
     let mut ticks = Vec::with_capacity(ticks_per_step * opts.steps * opts.repeats);
     let (mut held_ticks, mut saturated_ticks) = (0, 0);
@@ -292,11 +310,16 @@ mod tests {
 
     #[test]
     fn the_sequence_is_fixed_and_feasible() {
-        let a = step_sequence(0.0, 10);
-        assert_eq!(a, step_sequence(0.0, 10));
+        let a = step_sequence(0.0, 10, Levels::Signed);
+        assert_eq!(a, step_sequence(0.0, 10, Levels::Signed));
+        // Unsigned: every component 0, 30 or 60 degrees, both used.
+        let u = step_sequence(0.0, 10, Levels::Unsigned);
+        let allowed = [0.0, 30f64.to_radians(), 60f64.to_radians()];
+        assert!(u.iter().all(|b| [b.u_rad, b.v_rad].iter().all(|x| allowed.iter().any(|a| (a - x).abs() < 1e-12))));
+        assert!(u.iter().any(|b| b.u_rad > 1.0) && u.iter().any(|b| (b.v_rad - allowed[1]).abs() < 1e-12));
         assert!(a.windows(2).all(|w| w[0] != w[1]));
         assert!(a.iter().all(|b| b.u_rad.abs() <= 60f64.to_radians() + 1e-12 && b.theta_rad() < 90f64.to_radians()));
-        assert!(step_sequence(9.0, 10).iter().all(|b| b.u_rad.abs() <= 25f64.to_radians() + 1e-12));
+        assert!(step_sequence(9.0, 10, Levels::Signed).iter().all(|b| b.u_rad.abs() <= 25f64.to_radians() + 1e-12));
         assert!(TrackOptions { window_s: 20.0, ..TrackOptions::paper(0.0, Feedback::Imu) }.validate().is_err());
     }
 

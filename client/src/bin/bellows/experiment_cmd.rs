@@ -29,6 +29,16 @@ pub struct CommonArgs {
     /// Seconds of calibration sequence per payload (the paper's 11 minutes over five payloads: 132).
     #[arg(long, default_value_t = 132.0)]
     calibration_seconds: f64,
+    /// The simulated IMU's white noise, 1σ per axis, degrees (default: the
+    /// simulator's 0.25°). `calibrate` takes a list (0,0.1,0.25,0.5) and
+    /// reports Table III at each, so a reader can see how much of it is the
+    /// reference's noise.
+    #[arg(long, value_delimiter = ',')]
+    imu_noise_deg: Vec<f64>,
+    /// Run at this many seeds (--seed and the ones after it) and report
+    /// each result's spread over them (`over_seeds`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100))]
+    seeds: u64,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -77,6 +87,11 @@ pub struct TrackArgs {
     /// Times the sequence runs.
     #[arg(long, default_value_t = 3)]
     repeats: usize,
+    /// The paper's step levels (60°, 30°, 0°) read as signed (±60°, ±30°,
+    /// 0°) or unsigned (0°, 30°, 60°): docs/experiments.md says which it
+    /// most likely meant.
+    #[arg(long, value_enum, default_value_t = LevelsArg::Signed)]
+    levels: LevelsArg,
     /// Run a shortened version on a live bellowsd over gRPC instead (the global --server).
     #[arg(long)]
     realtime: bool,
@@ -86,6 +101,28 @@ pub struct TrackArgs {
     /// With --realtime: the joint.
     #[arg(long, default_value = "joint0")]
     joint: String,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum LevelsArg {
+    Signed,
+    Unsigned,
+}
+
+impl LevelsArg {
+    fn name(self) -> &'static str {
+        match self {
+            LevelsArg::Signed => "signed",
+            LevelsArg::Unsigned => "unsigned",
+        }
+    }
+
+    fn levels(self) -> track::Levels {
+        match self {
+            LevelsArg::Signed => track::Levels::Signed,
+            LevelsArg::Unsigned => track::Levels::Unsigned,
+        }
+    }
 }
 
 impl FeedbackArg {
@@ -102,7 +139,26 @@ fn capture_options(c: &CommonArgs) -> CaptureOptions {
 }
 
 fn sim(c: &CommonArgs) -> SimConfig {
-    SimConfig { seed: c.seed, ..Default::default() }
+    let mut s = SimConfig { seed: c.seed, ..Default::default() };
+    if let Some(deg) = c.imu_noise_deg.first() {
+        s.imu.noise_rad = deg.to_radians();
+    }
+    s
+}
+
+/// The one IMU noise an experiment other than calibrate runs at.
+fn single_noise(c: &CommonArgs) -> Result<()> {
+    if c.imu_noise_deg.len() > 1 {
+        bail!("a list of --imu-noise-deg is a sweep, which `experiment calibrate` runs; give one value here");
+    }
+    check_noise(c)
+}
+
+fn check_noise(c: &CommonArgs) -> Result<()> {
+    if let Some(bad) = c.imu_noise_deg.iter().find(|d| !(d.is_finite() && (0.0..=10.0).contains(*d))) {
+        bail!("--imu-noise-deg {bad}: between 0 and 10 degrees");
+    }
+    Ok(())
 }
 
 /// Calibrates a fresh simulated joint as Section IV-A does.
@@ -132,6 +188,41 @@ fn calibrated_rig(c: &CommonArgs) -> Result<(Rig, CalibrateReport, f64)> {
     Ok((rig, report, s.geometry.cable_length_m))
 }
 
+/// Appends a line to a report's text.
+macro_rules! say {
+    ($t:expr, $($arg:tt)*) => {{
+        use std::fmt::Write as _;
+        // Writing into a String cannot fail.
+        let _ = writeln!($t, $($arg)*);
+    }};
+}
+
+/// Runs an experiment at `--seed` and, with `--seeds N`, at the N−1 seeds
+/// after it; prints the first seed's report, with `over_seeds` (JSON) or a
+/// summary of the spread (text) when there are more (bellows_client::seeds).
+fn seeded(c: &CommonArgs, report: impl Fn(&CommonArgs) -> Result<(Value, String)>) -> Result<()> {
+    let (mut v, mut text) = report(c)?;
+    if c.seeds > 1 {
+        let seeds: Vec<u64> = (0..c.seeds).map(|i| c.seed.wrapping_add(i)).collect();
+        let mut all = vec![v.clone()];
+        for &seed in &seeds[1..] {
+            all.push(report(&CommonArgs { seed, ..c.clone() })?.0);
+        }
+        let over = bellows_client::seeds::over_seeds(&all, &seeds);
+        say!(text, "over {} seeds ({} to {}): mean ± SD [min, max]", seeds.len(), seeds[0], seeds[seeds.len() - 1]);
+        for line in bellows_client::seeds::summary_lines(&over) {
+            say!(text, "  {line}");
+        }
+        v["over_seeds"] = over;
+    }
+    if c.json {
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        print!("{text}");
+    }
+    Ok(())
+}
+
 fn print(json: bool, value: &Value, text: impl FnOnce()) -> Result<()> {
     if json {
         println!("{}", serde_json::to_string(value)?);
@@ -141,29 +232,60 @@ fn print(json: bool, value: &Value, text: impl FnOnce()) -> Result<()> {
     Ok(())
 }
 
-pub fn run_calibrate(a: CalibrateArgs) -> Result<()> {
-    let (_, r, _) = calibrated_rig(&a.common)?;
+fn calibrate_report(c: &CommonArgs) -> Result<(Value, String)> {
+    let (_, r, _) = calibrated_rig(c)?;
     let (p1, p2, p3) = PAPER_RMSE_DEG;
     let v = json!({
         "rmse_deg": {"one_variable": r.one_variable_deg, "two_variable": r.two_variable_deg, "two_variable_degree3": r.two_variable_degree3_deg},
+        // The same fits against the simulated true pose: the estimator's own error, without the IMU's noise.
+        "rmse_true_deg": r.true_deg.map(|(a, b, c)| json!({"one_variable": a, "two_variable": b, "two_variable_degree3": c})),
         "paper_rmse_deg": {"one_variable": p1, "two_variable": p2, "two_variable_degree3": p3},
         "fit_samples": r.fit_samples,
         "verify_samples": r.verify_samples,
         "payloads_kg": calibrate::PAPER_PAYLOADS_KG,
         "sample_rate_hz": 1.0 / CaptureOptions::default().sample_period_s,
+        "imu_noise_deg": sim(c).imu.noise_rad.to_degrees(),
     });
-    print(a.common.json, &v, || {
-        println!("Table III on the simulated joint: orientation RMSE on separate verification data");
-        println!("  ({} fit samples, {} verification samples, payloads 0/2.3/4.5/6.8/9 kg, 20 Hz)", r.fit_samples, r.verify_samples);
-        println!("{:<40} {:>10} {:>10}", "polynomials", "RMSE (°)", "paper");
-        println!("{:<40} {:>10.3} {:>10.2}", "one-variable, 4th order", r.one_variable_deg, p1);
-        println!("{:<40} {:>10.3} {:>10.2}", "two-variable, 4th order", r.two_variable_deg, p2);
-        println!("{:<40} {:>10.3} {:>10.2}", "two-variable, 3rd order", r.two_variable_degree3_deg, p3);
+    let mut t = String::new();
+    say!(t, "Table III on the simulated joint: orientation RMSE on separate verification data");
+    say!(t, "  ({} fit samples, {} verification samples, payloads 0/2.3/4.5/6.8/9 kg, 20 Hz)", r.fit_samples, r.verify_samples);
+    let (t1, t2, t3) = r.true_deg.unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+    say!(t, "{:<40} {:>10} {:>14} {:>10}", "polynomials", "vs IMU (°)", "vs true (°)", "paper");
+    say!(t, "{:<40} {:>10.3} {:>14.3} {:>10.2}", "one-variable, 4th order", r.one_variable_deg, t1, p1);
+    say!(t, "{:<40} {:>10.3} {:>14.3} {:>10.2}", "two-variable, 4th order", r.two_variable_deg, t2, p2);
+    say!(t, "{:<40} {:>10.3} {:>14.3} {:>10.2}", "two-variable, 3rd order", r.two_variable_degree3_deg, t3, p3);
+    Ok((v, t))
+}
+
+pub fn run_calibrate(a: CalibrateArgs) -> Result<()> {
+    check_noise(&a.common)?;
+    if a.common.imu_noise_deg.len() < 2 {
+        return seeded(&a.common, calibrate_report);
+    }
+    // A sweep: Table III at each IMU noise, the first one's report in full.
+    seeded(&a.common, |c| {
+        let mut sweep = Vec::new();
+        let mut first: Option<(Value, String)> = None;
+        let mut text = String::new();
+        for &deg in &c.imu_noise_deg {
+            let (v, t) = calibrate_report(&CommonArgs { imu_noise_deg: vec![deg], ..c.clone() })?;
+            say!(
+                text,
+                "IMU noise {deg:.2}°: two-variable {:.3}° vs IMU, {:.3}° vs true",
+                v["rmse_deg"]["two_variable"].as_f64().unwrap_or(f64::NAN),
+                v["rmse_true_deg"]["two_variable"].as_f64().unwrap_or(f64::NAN)
+            );
+            sweep.push(json!({"imu_noise_deg": deg, "rmse_deg": v["rmse_deg"], "rmse_true_deg": v["rmse_true_deg"]}));
+            first.get_or_insert((v, t));
+        }
+        let (mut v, t) = first.ok_or_else(|| anyhow::anyhow!("an empty sweep"))?;
+        v["imu_noise_sweep"] = Value::Array(sweep);
+        Ok((v, t + &text))
     })
 }
 
-pub fn run_lateral(a: LateralArgs) -> Result<()> {
-    let (mut rig, cal, h) = calibrated_rig(&a.common)?;
+fn lateral_report(a: &LateralArgs, c: &CommonArgs) -> Result<(Value, String)> {
+    let (mut rig, cal, h) = calibrated_rig(c)?;
     let opts = LateralOptions { force_n: a.force_n, repeats: a.repeats, ..Default::default() };
     let p = phase(format!("the lateral-force test ({} repeats)", a.repeats));
     let r = lateral::lateral(&mut rig, &Calibrator::TwoVariable(cal.calibration), h, &opts)?;
@@ -195,54 +317,63 @@ pub fn run_lateral(a: LateralArgs) -> Result<()> {
         "force_n": a.force_n,
         "repeats": a.repeats,
     });
-    print(a.common.json, &v, || {
-        println!(
-            "Table IV on the simulated joint: {:.1} N towards bellows 1, levelled to {:.2}°, {:.1} mm displaced ({} repetitions)",
-            a.force_n,
-            m(|r| r.final_tilt_deg),
-            m(|r| r.final_displacement_mm),
-            a.repeats
-        );
-        println!("{:<30} {:>16} {:>16} {:>10} {:>10}", "estimate (RMS error)", "IMU only", "inductance", "paper IMU", "paper ind.");
-        let row = |name: &str, imu: (f64, f64), ind: (f64, f64), p: (f64, f64)| {
-            println!("{:<30} {:>8.2} (SD {:.2}) {:>8.2} (SD {:.2}) {:>10.2} {:>10.2}", name, imu.0, imu.1, ind.0, ind.1, p.0, p.1)
-        };
-        row(
-            "x (mm), entire test",
-            r.mean_sd(|r| r.x_imu_entire_mm),
-            r.mean_sd(|r| r.x_inductance_entire_mm),
-            (PAPER_X_ERR_MM[0], PAPER_X_ERR_MM[2]),
-        );
-        row(
-            "x (mm), final condition",
-            r.mean_sd(|r| r.x_imu_final_mm),
-            r.mean_sd(|r| r.x_inductance_final_mm),
-            (PAPER_X_ERR_MM[1], PAPER_X_ERR_MM[3]),
-        );
-        println!(
-            "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
-            "v (°), entire test",
-            "truth",
-            m(|r| r.v_inductance_entire_deg),
-            s(|r| r.v_inductance_entire_deg),
-            "truth",
-            PAPER_V_ERR_DEG[0]
-        );
-        println!(
-            "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
-            "v (°), final condition",
-            "truth",
-            m(|r| r.v_inductance_final_deg),
-            s(|r| r.v_inductance_final_deg),
-            "truth",
-            PAPER_V_ERR_DEG[1]
-        );
-        println!(
-            "signed mean x error, final: inductance {:.2} mm (paper −1.27), IMU {:.2} mm (paper −14.1)",
-            m(|r| r.x_mean_mm[1]),
-            m(|r| r.x_mean_mm[3])
-        );
-    })
+    let mut t = String::new();
+    say!(
+        t,
+        "Table IV on the simulated joint: {:.1} N towards bellows 1, levelled to {:.2}°, {:.1} mm displaced ({} repetitions)",
+        a.force_n,
+        m(|r| r.final_tilt_deg),
+        m(|r| r.final_displacement_mm),
+        a.repeats
+    );
+    say!(t, "{:<30} {:>16} {:>16} {:>10} {:>10}", "estimate (RMS error)", "IMU only", "inductance", "paper IMU", "paper ind.");
+    let mut row = |name: &str, imu: (f64, f64), ind: (f64, f64), p: (f64, f64)| {
+        say!(t, "{:<30} {:>8.2} (SD {:.2}) {:>8.2} (SD {:.2}) {:>10.2} {:>10.2}", name, imu.0, imu.1, ind.0, ind.1, p.0, p.1)
+    };
+    row(
+        "x (mm), entire test",
+        r.mean_sd(|r| r.x_imu_entire_mm),
+        r.mean_sd(|r| r.x_inductance_entire_mm),
+        (PAPER_X_ERR_MM[0], PAPER_X_ERR_MM[2]),
+    );
+    row(
+        "x (mm), final condition",
+        r.mean_sd(|r| r.x_imu_final_mm),
+        r.mean_sd(|r| r.x_inductance_final_mm),
+        (PAPER_X_ERR_MM[1], PAPER_X_ERR_MM[3]),
+    );
+    say!(
+        t,
+        "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
+        "v (°), entire test",
+        "truth",
+        m(|r| r.v_inductance_entire_deg),
+        s(|r| r.v_inductance_entire_deg),
+        "truth",
+        PAPER_V_ERR_DEG[0]
+    );
+    say!(
+        t,
+        "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
+        "v (°), final condition",
+        "truth",
+        m(|r| r.v_inductance_final_deg),
+        s(|r| r.v_inductance_final_deg),
+        "truth",
+        PAPER_V_ERR_DEG[1]
+    );
+    say!(
+        t,
+        "signed mean x error, final: inductance {:.2} mm (paper −1.27), IMU {:.2} mm (paper −14.1)",
+        m(|r| r.x_mean_mm[1]),
+        m(|r| r.x_mean_mm[3])
+    );
+    Ok((v, t))
+}
+
+pub fn run_lateral(a: LateralArgs) -> Result<()> {
+    single_noise(&a.common)?;
+    seeded(&a.common, |c| lateral_report(&a, c))
 }
 
 fn track_json(r: &TrackReport) -> Value {
@@ -267,12 +398,13 @@ fn track_json(r: &TrackReport) -> Value {
     })
 }
 
-fn print_track(r: &TrackReport) {
+fn print_track(t: &mut String, r: &TrackReport) {
     let paper = track::paper_table5(r.payload_kg, r.feedback);
     let p = |k: usize| paper.map_or("—".to_string(), |p| format!("{:.2}", if k == 0 { p.0 } else { p.1 }));
-    println!("Table V, {} kg, {} feedback ({} steps): RMS tracking error per step (°)", r.payload_kg, r.feedback.name(), r.steps.len());
-    println!("{:<18} {:>18} {:>14} {:>8}", "period", "vs IMU", "vs true pose", "paper");
-    println!(
+    say!(t, "Table V, {} kg, {} feedback ({} steps): RMS tracking error per step (°)", r.payload_kg, r.feedback.name(), r.steps.len());
+    say!(t, "{:<18} {:>18} {:>14} {:>8}", "period", "vs IMU", "vs true pose", "paper");
+    say!(
+        t,
         "{:<18} {:>8.2} (SD {:>5.2}) {:>14.2} {:>8}",
         "first 5 seconds",
         r.first_5s_rms_deg,
@@ -280,7 +412,8 @@ fn print_track(r: &TrackReport) {
         r.first_5s_true_rms_deg,
         p(0)
     );
-    println!(
+    say!(
+        t,
         "{:<18} {:>8.2} (SD {:>5.2}) {:>14.2} {:>8}",
         "last 5 seconds",
         r.last_5s_rms_deg,
@@ -294,6 +427,9 @@ pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result
     if a.realtime {
         if a.compare {
             bail!("--compare runs in virtual time only");
+        }
+        if a.common.seeds > 1 {
+            bail!("--seeds runs simulated joints in virtual time; --realtime runs one live server");
         }
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let v = rt.block_on(realtime(server, &a))?;
@@ -319,32 +455,46 @@ pub fn run_track(a: TrackArgs, server: &crate::server_cmd::ServerArgs) -> Result
             );
         });
     }
-    let (rig, cal, h) = calibrated_rig(&a.common)?;
+    single_noise(&a.common)?;
+    seeded(&a.common, |c| track_report(&a, c))
+}
+
+fn track_report(a: &TrackArgs, c: &CommonArgs) -> Result<(Value, String)> {
+    let (rig, cal, h) = calibrated_rig(c)?;
     let cal = Calibrator::TwoVariable(cal.calibration);
-    let opts = |fb| TrackOptions { steps: a.steps, repeats: a.repeats, ..TrackOptions::paper(a.payload_kg, fb) };
+    let opts = |fb| TrackOptions { steps: a.steps, repeats: a.repeats, levels: a.levels.levels(), ..TrackOptions::paper(a.payload_kg, fb) };
+    let mut t = String::new();
     if a.compare {
         let p = phase("tracking the steps with inductance feedback, then with IMU feedback".into());
         let ind = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Inductance))?;
         let imu = track::track(&mut rig.clone(), &cal, h, &opts(Feedback::Imu))?;
         p.finish_and_clear();
         let c = track::compare(&ind, &imu);
-        let v = json!({"inductance": track_json(&ind), "imu": track_json(&imu), "paired_t": c});
-        return print(a.common.json, &v, || {
-            print_track(&ind);
-            print_track(&imu);
-            for (name, t) in [("first 5 s", c.first_5s), ("last 5 s", c.last_5s)] {
-                if let Some(t) = t {
-                    // A p-value under the printed precision is "p < 0.001", not "p = 0.000".
-                    let p = if t.p < 0.001 { "p < 0.001".to_string() } else { format!("p = {:.3}", t.p) };
-                    println!("paired t-test, {name}: inductance − IMU = {:+.3}°, t = {:.2}, df = {}, {p}", t.mean_difference, t.t, t.df);
-                }
+        let v = json!({"inductance": track_json(&ind), "imu": track_json(&imu), "paired_t": c, "levels": a.levels.name()});
+        print_track(&mut t, &ind);
+        print_track(&mut t, &imu);
+        for (name, test) in [("first 5 s", c.first_5s), ("last 5 s", c.last_5s)] {
+            if let Some(test) = test {
+                // A p-value under the printed precision is "p < 0.001", not "p = 0.000".
+                let p = if test.p < 0.001 { "p < 0.001".to_string() } else { format!("p = {:.3}", test.p) };
+                say!(
+                    t,
+                    "paired t-test, {name}: inductance − IMU = {:+.3}°, t = {:.2}, df = {}, {p}",
+                    test.mean_difference,
+                    test.t,
+                    test.df
+                );
             }
-        });
+        }
+        return Ok((v, t));
     }
     let p = phase("tracking the steps".into());
     let r = track::track(&mut rig.clone(), &cal, h, &opts(a.feedback.feedback()))?;
     p.finish_and_clear();
-    print(a.common.json, &track_json(&r), || print_track(&r))
+    print_track(&mut t, &r);
+    let mut v = track_json(&r);
+    v["levels"] = json!(a.levels.name());
+    Ok((v, t))
 }
 
 /// One recorded sample: (step index, seconds into the step, error vs IMU, error vs estimate), degrees.
@@ -406,7 +556,7 @@ async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Resu
         FeedbackArg::Inductance => pb::FeedbackSource::Inductance,
         FeedbackArg::Imu => pb::FeedbackSource::Imu,
     };
-    let seq = track::step_sequence(a.payload_kg, a.steps);
+    let seq = track::step_sequence(a.payload_kg, a.steps, a.levels.levels());
     // The first and the last 5 s of each step are scored (Table V), so a step is at least 10 s.
     let step = Duration::try_from_secs_f64(a.realtime_step_s)
         .ok()

@@ -22,7 +22,11 @@ pub(crate) fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> 
             let l: [f64; 4] = std::array::from_fn(|_| rng.uniform_in(10e-6, 16e-6));
             let u = 0.8 * (l[1] - 13e-6) / 3e-6 + 0.05 * ((l[0] - 13e-6) / 3e-6).powi(2);
             let v = 0.8 * (l[0] - 13e-6) / 3e-6 - 0.05 * ((l[1] - 13e-6) / 3e-6).powi(2);
-            CalibrationSample { inductance_h: [l[0], l[1], l[0] * 0.98, l[1] * 1.01], imu: bend_rotation(Bend { u_rad: u, v_rad: v }) }
+            CalibrationSample {
+                inductance_h: [l[0], l[1], l[0] * 0.98, l[1] * 1.01],
+                imu: bend_rotation(Bend { u_rad: u, v_rad: v }),
+                truth: None,
+            }
         })
         .collect();
     let mut times = Vec::new();
