@@ -37,6 +37,12 @@ fn table1_json_has_the_papers_rows() {
         let (ours, paper) = (num(row, "rmse_deg"), num(row, "paper_rmse_deg"));
         assert!((ours - paper).abs() <= 0.25 * paper, "{row}");
     }
+    // Rows 3 and 4 again with the 25-term tensor basis: better, row 4 still behind row 3.
+    let tensor = v["tensor_rows"].as_array().expect("tensor_rows array");
+    assert_eq!(tensor.len(), 2);
+    assert_eq!(tensor[1]["terms"], 25);
+    assert!(num(&tensor[1], "rmse_deg") < num(&rows[3], "rmse_deg"));
+    assert!(num(&tensor[1], "rmse_deg") > num(&tensor[0], "rmse_deg"));
 }
 
 #[test]

@@ -35,6 +35,31 @@ pub struct Table1Row {
 pub struct Table1 {
     /// Rows 1–4.
     pub rows: Vec<Table1Row>,
+    /// Rows 3 and 4 again with the 25-term tensor-product basis (every
+    /// x^i y^j with i, j ≤ 4) instead of the 15 terms of total degree ≤ 4:
+    /// the paper does not say which "4th-order" it meant (docs/model.md).
+    pub tensor_rows: Vec<Table1Row>,
+}
+
+/// Least squares of `target` on every x^i y^j, i, j ≤ `degree`, the inputs
+/// scaled to [−1, 1]: in-sample (RMSE, R²).
+fn tensor_fit(x: &[f64], y: &[f64], target: &[f64], degree: u32) -> Result<(f64, f64)> {
+    let scale = |c: &[f64]| {
+        let (lo, hi) = c.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        let (mid, half) = ((hi + lo) / 2.0, ((hi - lo) / 2.0).max(f64::MIN_POSITIVE));
+        c.iter().map(|v| (v - mid) / half).collect::<Vec<f64>>()
+    };
+    let (xs, ys) = (scale(x), scale(y));
+    let k = (degree + 1) as usize;
+    let a = nalgebra::DMatrix::from_fn(target.len(), k * k, |r, c| xs[r].powi((c / k) as i32) * ys[r].powi((c % k) as i32));
+    let b = nalgebra::DVector::from_column_slice(target);
+    let coef =
+        a.clone().svd(true, true).solve(&b, 1e-13).map_err(|e| crate::error::ModelError::Dimension(format!("tensor-product fit: {e}")))?;
+    let resid = a * coef - &b;
+    let n = target.len() as f64;
+    let mean = target.iter().sum::<f64>() / n;
+    let var = target.iter().map(|t| (t - mean).powi(2)).sum::<f64>();
+    Ok(((resid.norm_squared() / n).sqrt(), 1.0 - resid.norm_squared() / var))
 }
 
 /// The model's view of one half over the Table I grid.
@@ -76,6 +101,18 @@ pub fn table1(geometry: &JointGeometry) -> Result<Table1> {
         ("v_a = f(L1a - L3a, L2a - L4a)", vec![&d13, &d24], 0.020, 0.999_999_0),
     ];
     let mut rows = Vec::with_capacity(4);
+    let mut tensor_rows = Vec::with_capacity(2);
+    for (regression, inputs, paper_rmse_deg, paper_r2) in specs.iter().skip(2) {
+        let (rmse, r2) = tensor_fit(inputs[0], inputs[1], &v, 4)?;
+        tensor_rows.push(Table1Row {
+            regression,
+            rmse_deg: rmse.to_degrees(),
+            r2,
+            paper_rmse_deg: *paper_rmse_deg,
+            paper_r2: *paper_r2,
+            terms: 25,
+        });
+    }
     for (regression, inputs, paper_rmse_deg, paper_r2) in specs {
         let f = fit(&inputs, &v, 4)?;
         rows.push(Table1Row {
@@ -87,7 +124,7 @@ pub fn table1(geometry: &JointGeometry) -> Result<Table1> {
             terms: term_count(inputs.len(), 4),
         });
     }
-    Ok(Table1 { rows })
+    Ok(Table1 { rows, tensor_rows })
 }
 
 #[cfg(test)]
@@ -114,7 +151,7 @@ mod tests {
     /// d13·d24² have that parity: the other 12 can only fit nothing. A
     /// least-squares fit on those three alone leaves the same residual.
     #[test]
-    fn row4_only_has_three_usable_terms() {
+    fn row4_is_held_back_by_parity_in_either_basis() {
         let g = JointGeometry::default();
         let GridSamples { inductances_h: l, v_rad: v, .. } = grid_samples(&g).expect("valid");
         let n = l.len();
@@ -130,6 +167,19 @@ mod tests {
         let t = table1(&g).expect("valid");
         let rmse15 = t.rows[3].rmse_deg;
         assert!(((rmse3 - rmse15) / rmse15).abs() < 1e-3, "3 odd terms {rmse3} vs 15 terms {rmse15}");
+        // The 25-term tensor basis has six terms of that parity (d13 and d13³
+        // times 1, d24², d24⁴): it does better than the 15, and exactly as
+        // well as those six alone.
+        let six = |x: &[f64; 4]| {
+            let (a, b) = ((x[0] - x[2]) / scale, (x[1] - x[3]) / scale);
+            [a, a.powi(3), a * b * b, a.powi(3) * b * b, a * b.powi(4), a.powi(3) * b.powi(4)]
+        };
+        let a6 = nalgebra::DMatrix::from_fn(n, 6, |i, j| six(&l[i])[j]);
+        let c6 = a6.clone().svd(true, true).solve(&y, 1e-14).expect("full rank");
+        let rmse6 = ((a6 * c6 - &y).norm_squared() / n as f64).sqrt().to_degrees();
+        let rmse25 = t.tensor_rows[1].rmse_deg;
+        assert!(rmse25 < rmse15, "25 tensor terms {rmse25} vs 15 terms {rmse15}");
+        assert!(((rmse6 - rmse25) / rmse25).abs() < 1e-3, "6 odd terms {rmse6} vs 25 tensor terms {rmse25}");
         // And the symmetry itself holds in the model.
         let b = crate::kinematics::Bend { u_rad: 0.17, v_rad: 0.29 };
         let p = section_inductances(&g, b).expect("valid");

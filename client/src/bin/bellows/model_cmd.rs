@@ -250,6 +250,13 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                     r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms
                 );
             }
+            println!("rows 3 and 4 with the tensor-product basis (every x^i y^j, i, j ≤ 4):");
+            for r in &t.tensor_rows {
+                println!(
+                    "{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}",
+                    r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms
+                );
+            }
             Ok(())
         }
         ModelCommand::Table2(a) => {
