@@ -342,26 +342,14 @@ fn lateral_report(a: &LateralArgs, c: &CommonArgs) -> Result<(Value, String)> {
         r.mean_sd(|r| r.x_inductance_final_mm),
         (PAPER_X_ERR_MM[1], PAPER_X_ERR_MM[3]),
     );
-    say!(
-        t,
-        "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
-        "v (°), entire test",
-        "truth",
-        m(|r| r.v_inductance_entire_deg),
-        s(|r| r.v_inductance_entire_deg),
-        "truth",
-        PAPER_V_ERR_DEG[0]
-    );
-    say!(
-        t,
-        "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}",
-        "v (°), final condition",
-        "truth",
-        m(|r| r.v_inductance_final_deg),
-        s(|r| r.v_inductance_final_deg),
-        "truth",
-        PAPER_V_ERR_DEG[1]
-    );
+    type Of = fn(&lateral::LateralRun) -> f64;
+    let v_rows: [(&str, Of, f64); 2] = [
+        ("v (°), entire test", |r| r.v_inductance_entire_deg, PAPER_V_ERR_DEG[0]),
+        ("v (°), final condition", |r| r.v_inductance_final_deg, PAPER_V_ERR_DEG[1]),
+    ];
+    for (name, f, paper) in v_rows {
+        say!(t, "{:<30} {:>16} {:>8.2} (SD {:.2}) {:>10} {:>10.2}", name, "truth", m(f), s(f), "truth", paper);
+    }
     say!(
         t,
         "signed mean x error, final: inductance {:.2} mm (paper −1.27), IMU {:.2} mm (paper −14.1)",
