@@ -396,6 +396,9 @@ pub struct ConnectOptions {
 /// The typed gRPC client with the token interceptor.
 pub type JointClient = JointServiceClient<InterceptedService<Channel, TokenInterceptor>>;
 
+/// The typed RunService client with the token interceptor, as [`Client::runs`] gives it.
+pub type RunClient = bellows_proto::v1::run_service_client::RunServiceClient<InterceptedService<Channel, TokenInterceptor>>;
+
 /// A connection to a bellows server.
 #[derive(Clone)]
 pub struct Client {
@@ -446,7 +449,7 @@ impl Client {
     }
 
     /// A typed RunService client on the same connection and token.
-    pub fn runs(&self) -> bellows_proto::v1::run_service_client::RunServiceClient<InterceptedService<Channel, TokenInterceptor>> {
+    pub fn runs(&self) -> RunClient {
         bellows_proto::v1::run_service_client::RunServiceClient::with_interceptor(self.channel.clone(), self.interceptor.clone())
     }
 

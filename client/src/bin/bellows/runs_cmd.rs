@@ -216,9 +216,7 @@ fn parse_time(s: &str) -> Result<prost_types::Timestamp, ClientError> {
 }
 
 /// RunService with the connection's token, as `Client::runs` gives it.
-type Runs = bellows_proto::v1::run_service_client::RunServiceClient<
-    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
->;
+type Runs = bellows_client::RunClient;
 
 pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
     let c = s.connect().await?;

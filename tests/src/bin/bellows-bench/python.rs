@@ -11,13 +11,7 @@
 
 use super::*;
 
-async fn read_alone(
-    runs: &mut pb::run_service_client::RunServiceClient<
-        tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
-    >,
-    run: i64,
-    columnar: bool,
-) -> Result<f64> {
+async fn read_alone(runs: &mut bellows_client::RunClient, run: i64, columnar: bool) -> Result<f64> {
     let t0 = Instant::now();
     let mut s = runs.read_run(pb::ReadRunRequest { run_id: run, columnar, ..Default::default() }).await?.into_inner();
     let mut n = 0u64;
@@ -28,21 +22,12 @@ async fn read_alone(
 }
 
 pub(crate) fn python(samples: u64, rate: f64, stream_s: f64, rounds: usize, json_out: bool) -> Result<()> {
-    use bellows_server::store::Store;
     let bellowsd =
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let python = bellows_e2e::python_client().context("no Python with bellows-client (python3 -m venv failed?)")?;
     let dir = bellows_e2e::scratch_dir("python-bench");
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let run = rt.block_on(async {
-        let store = Store::open(&dir.join("bench.db")).await?;
-        // 100 000 samples/s: well inside what the writer sustains without loss on 2 cores.
-        let (_, lost) = super::store::feed(&store, 100_000f64.min(samples as f64), (samples as f64 / 100_000.0).max(1.0)).await?;
-        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the run");
-        let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
-        store.close().await;
-        anyhow::Ok(run)
-    })?;
+    let (run, _) = rt.block_on(super::store::build_run(&dir.join("bench.db"), samples))?;
     let mock = MockDevice::spawn(MockOptions {
         link: Some(dir.join("bridge")),
         hardware: BridgeHardware { stress: true, ..Default::default() },

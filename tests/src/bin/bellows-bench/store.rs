@@ -22,7 +22,7 @@ fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
 }
 
 /// Feeds the writer at `rate` samples/s for `seconds`; returns (committed per second, lost).
-pub(crate) async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
+async fn feed(store: &bellows_server::store::Store, rate: f64, seconds: f64) -> Result<(f64, i64)> {
     use bellows_server::store::writer::Writer;
     let run = store.start_run("bench", "ingest", "", "bench", 1, "{}").await?;
     let (w, _) = Writer::spawn(store.clone());
@@ -50,9 +50,7 @@ pub(crate) async fn feed(store: &bellows_server::store::Store, rate: f64, second
 async fn serve_database(
     db: &std::path::Path,
 ) -> Result<(
-    pb::run_service_client::RunServiceClient<
-        tonic::service::interceptor::InterceptedService<tonic::transport::Channel, bellows_client::TokenInterceptor>,
-    >,
+    bellows_client::RunClient,
     tokio_util::sync::CancellationToken,
     tokio::task::JoinHandle<Result<(), bellows_server::error::ServerError>>,
 )> {
@@ -64,23 +62,29 @@ async fn serve_database(
     let shutdown = tokio_util::sync::CancellationToken::new();
     let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
     let c = connect_when_up(&format!("http://{addr}"), &Default::default()).await;
-    Ok((pb::run_service_client::RunServiceClient::with_interceptor(c.channel(), c.interceptor()), shutdown, server))
+    Ok((c.runs(), shutdown, server))
+}
+
+/// A run of about `samples` written through the store's writer into a new
+/// database at `db` (at 100 000 samples/s: well inside what the writer
+/// sustains without loss on 2 cores): its id and how many samples it holds.
+pub(crate) async fn build_run(db: &std::path::Path, samples: u64) -> Result<(i64, u64)> {
+    let store = bellows_server::store::Store::open(db).await?;
+    let (_, lost) = feed(&store, 100_000f64.min(samples as f64), (samples as f64 / 100_000.0).max(1.0)).await?;
+    anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the run");
+    let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
+    let stored = store.get_run(run).await?.sample_count as u64;
+    store.close().await;
+    Ok((run, stored))
 }
 
 pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
     use bellows_client::export::{Exporter, Format};
-    use bellows_server::store::Store;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let dir = bellows_e2e::scratch_dir("export-bench");
     let report = rt.block_on(async {
         let db = dir.join("export.db");
-        let store = Store::open(&db).await?;
-        // 100 000 samples/s: well inside what the writer sustains without loss on 2 cores.
-        let (_, lost) = feed(&store, 100_000f64.min(samples as f64), (samples as f64 / 100_000.0).max(1.0)).await?;
-        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the run");
-        let run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(store.pool()).await?;
-        let stored = store.get_run(run).await?.sample_count as u64;
-        store.close().await;
+        let (run, stored) = build_run(&db, samples).await?;
         let (mut runs, shutdown, server) = serve_database(&db).await?;
         let mut rates = serde_json::Map::new();
         let mut sizes = serde_json::Map::new();
