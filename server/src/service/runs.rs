@@ -69,11 +69,49 @@ fn spawn_records<R: Send + 'static>(
     records
 }
 
-/// The next ReadRun message: the row batch, or the columns when reading columnar.
-fn read_response(batch: &mut Vec<pb::RunSample>, columns: Option<&mut bellows_proto::columns::ColumnsBuilder>) -> pb::ReadRunResponse {
-    match columns {
-        Some(c) => pb::ReadRunResponse { samples: vec![], columns: Some(c.take()) },
-        None => pb::ReadRunResponse { samples: std::mem::take(batch), columns: None },
+/// The ReadRun message being filled: rows, or columns for a columnar read.
+enum ReadBatch {
+    Rows(Vec<pb::RunSample>),
+    // Boxed: a builder is 800 bytes of arrays' headers, made once a read.
+    Columns(Box<bellows_proto::columns::ColumnsBuilder>),
+}
+
+impl ReadBatch {
+    fn new(columnar: bool) -> Self {
+        if columnar {
+            ReadBatch::Columns(Box::new(bellows_proto::columns::ColumnsBuilder::new()))
+        } else {
+            ReadBatch::Rows(Vec::with_capacity(READ_BATCH))
+        }
+    }
+
+    /// Adds a sample; true once the message is full.
+    fn push(&mut self, row: bellows_proto::columns::Row) -> bool {
+        match self {
+            ReadBatch::Rows(b) => {
+                b.push(row.into_sample());
+                b.len() == READ_BATCH
+            }
+            ReadBatch::Columns(c) => {
+                c.push_row(&row);
+                c.rows() == COLUMNS_BATCH
+            }
+        }
+    }
+
+    fn is_empty(&self) -> bool {
+        match self {
+            ReadBatch::Rows(b) => b.is_empty(),
+            ReadBatch::Columns(c) => c.rows() == 0,
+        }
+    }
+
+    /// The message, leaving this batch empty for the next.
+    fn take(&mut self) -> pb::ReadRunResponse {
+        match self {
+            ReadBatch::Rows(b) => pb::ReadRunResponse { samples: std::mem::take(b), columns: None },
+            ReadBatch::Columns(c) => pb::ReadRunResponse { samples: vec![], columns: Some(c.take()) },
+        }
     }
 }
 
@@ -267,32 +305,20 @@ impl RunService for RunApi {
         let mut records = spawn_records(self.store.clone(), req.run_id, from, to, tx.clone());
         tokio::task::spawn_blocking(move || {
             let mut n = 0u64;
-            let mut batch = Vec::with_capacity(READ_BATCH);
-            let mut columns = req.columnar.then(bellows_proto::columns::ColumnsBuilder::new);
+            let mut batch = ReadBatch::new(req.columnar);
             while let Some(page) = records.blocking_recv() {
                 for rec in page.iter().filter(|r| r.acquired_us >= from && r.acquired_us < to) {
                     n += 1;
                     if !(n - 1).is_multiple_of(every) {
                         continue;
                     }
-                    let row = crate::convert::run_row(rec, &ctx, req.omit_raw);
-                    let full = match columns.as_mut() {
-                        Some(c) => {
-                            c.push_row(&row);
-                            c.rows() == COLUMNS_BATCH
-                        }
-                        None => {
-                            batch.push(row.into_sample());
-                            batch.len() == READ_BATCH
-                        }
-                    };
-                    if full && tx.blocking_send(Ok(read_response(&mut batch, columns.as_mut()))).is_err() {
+                    if batch.push(crate::convert::run_row(rec, &ctx, req.omit_raw)) && tx.blocking_send(Ok(batch.take())).is_err() {
                         return; // the client left
                     }
                 }
             }
-            if !batch.is_empty() || columns.as_ref().is_some_and(|c| c.rows() > 0) {
-                let _ = tx.blocking_send(Ok(read_response(&mut batch, columns.as_mut())));
+            if !batch.is_empty() {
+                let _ = tx.blocking_send(Ok(batch.take()));
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
