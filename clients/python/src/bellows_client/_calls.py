@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections.abc import Sequence
 from datetime import datetime
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any, Union
 
 import grpc
 
-from ._errors import BellowsError, InvalidArgument, NotFound, PermissionDenied, Unauthenticated
+from ._errors import BellowsError, InvalidArgument, NotFound, PermissionDenied, Unauthenticated, Unavailable
 from ._proto.bellows.v1 import calibration_pb2, control_pb2, joint_pb2, runs_pb2
 from ._types import Gap, Pose, RawSample, to_duration, to_timestamp
 
@@ -85,15 +86,28 @@ class PoseResume:
     def point(self) -> tuple[int, int] | None:
         return self.last if self.resume else None
 
+    def items(self, m: joint_pb2.StreamPoseResponse) -> list[Pose | Gap]:
+        item = self.item(m)
+        return [] if item is None else [item]
+
 
 class RawResume:
     """StreamRaw has no resume point: after a reconnection, what was lost
     is reported as a Gap computed from the sequence numbers."""
 
-    def __init__(self, decimation: int) -> None:
+    def __init__(self, decimation: int, joint: str = "joint0") -> None:
+        self.joint = joint
+        self.decimation = decimation
         self.step = max(decimation, 1)
         self.last: tuple[int, int] | None = None
         self.reconnected = False
+        self._opened = False
+
+    def request(self) -> joint_pb2.StreamRawRequest:
+        """The request of the next call; every call after the first is a reconnection."""
+        self.reconnected = self.reconnected or self._opened
+        self._opened = True
+        return joint_pb2.StreamRawRequest(joint=self.joint, decimation=self.decimation)
 
     def items(self, r: joint_pb2.StreamRawResponse) -> list[RawSample | Gap]:
         out: list[RawSample | Gap] = []
@@ -107,6 +121,36 @@ class RawResume:
         self.last = (r.epoch, r.sequence)
         out.append(RawSample.of(r))
         return out
+
+
+class Follow:
+    """When a stream that ended or broke is opened again (the server
+    restarting, the network): with backoff from 50 ms to 1 s, for as long as
+    `patience_s` passes without a message; never after a refusal, and not at
+    all when `reconnects` is false."""
+
+    def __init__(self, what: str, address: str, patience_s: float, reconnects: bool) -> None:
+        self.what, self.address, self.patience_s, self.reconnects = what, address, patience_s, reconnects
+        self.progressed()
+
+    def progressed(self) -> None:
+        """A message arrived: patience and backoff start again."""
+        self._backoff = 0.05
+        self._deadline = time.monotonic() + self.patience_s
+
+    def after(self, error: BellowsError | None) -> float | None:
+        """Seconds to wait before opening the stream again, or None when it is
+        over; raises `error` (or Unavailable, once patience runs out) when the
+        stream is given up."""
+        expired = time.monotonic() >= self._deadline
+        if error is not None and (not self.reconnects or not retryable(error) or expired):
+            raise error
+        if not self.reconnects:
+            return None
+        if expired:
+            raise Unavailable(f"no {self.what} stream from {self.address} for {self.patience_s} s", "UNAVAILABLE")
+        delay, self._backoff = self._backoff, min(self._backoff * 2, 1.0)
+        return delay
 
 
 def read_request(run_id: int, start: datetime | None, end: datetime | None, every: int) -> runs_pb2.ReadRunRequest:

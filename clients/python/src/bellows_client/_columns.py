@@ -52,19 +52,6 @@ _ONE: dict[str, Any] = {
 }
 
 
-def column_names() -> list[str]:
-    """Every column, in the CSV export's order."""
-    names = ["sequence", "time", "t_s", "status"]
-    for c in range(4):
-        names += [f"ch{c}_raw", f"ch{c}_frequency_hz", f"ch{c}_inductance_h", f"ch{c}_quality", f"ch{c}_flags"]
-    names += [n for _, n in _SCALARS]
-    names += ["tip_x_m", "tip_y_m", "tip_z_m", "lateral_x_m", "lateral_y_m", "calibration_version"]
-    names += ["valid", "held", "outside_calibrated_range", "invalid_reasons"]
-    names += ["imu_qx", "imu_qy", "imu_qz", "imu_qw", "u_imu_rad", "v_imu_rad", "u_setpoint_rad", "v_setpoint_rad"]
-    names += [f"p{p}_cmd_pa" for p in range(1, 5)] + [f"p{p}_ack_pa" for p in range(1, 5)]
-    return names
-
-
 class Accumulator:
     """Collects columnar ReadRun batches; ``arrays()`` or ``frame()`` joins
     them, once: each field's batches are freed as they are joined, so a read
@@ -205,3 +192,8 @@ class Accumulator:
         cols = self._columns(text, truth)
         cols["time"] = pd.DatetimeIndex(cols["time"]).tz_localize("UTC")
         return pd.DataFrame(cols, copy=False)
+
+
+def column_names() -> list[str]:
+    """Every column, in the CSV export's order: those an empty read has."""
+    return list(Accumulator().arrays())

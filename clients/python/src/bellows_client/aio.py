@@ -12,11 +12,10 @@ import builtins
 import contextlib
 import math
 import os
-import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from datetime import datetime
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import grpc.aio
@@ -56,6 +55,8 @@ from ._types import (
 from .client import _pandas_available, _parquet
 
 __all__ = ["Client", "ControlSession"]
+
+T = TypeVar("T")
 
 
 class Client:
@@ -132,47 +133,39 @@ class Client:
         patience_s: float = 30.0,
     ) -> AsyncIterator[Pose | Gap]:
         state = calls.PoseResume(resume)
-        backoff = 0.05
-        deadline = time.monotonic() + patience_s
-        while True:
-            req = calls.stream_pose_request(joint, max_rate_hz, policy, queue_depth, state.point())
-            try:
-                async for m in self._stream(self._joints.StreamPose, req):
-                    item = state.item(m)
-                    if item is not None:
-                        yield item
-                        backoff, deadline = 0.05, time.monotonic() + patience_s
-            except BellowsError as e:
-                if not calls.retryable(e) or time.monotonic() >= deadline:
-                    raise
-            if time.monotonic() >= deadline:
-                raise Unavailable(f"no pose stream from {self.address} for {patience_s} s", "UNAVAILABLE")
-            await asyncio.sleep(backoff)
-            backoff = min(backoff * 2, 1.0)
+        follow = calls.Follow("pose", self.address, patience_s, reconnects=True)
+
+        def request() -> joint_pb2.StreamPoseRequest:
+            return calls.stream_pose_request(joint, max_rate_hz, policy, queue_depth, state.point())
+
+        async for item in self._follow(self._joints.StreamPose, request, state.items, follow):
+            yield item
 
     async def stream_raw(
         self, joint: str = "joint0", *, decimation: int = 1, resume: bool = True, patience_s: float = 30.0
     ) -> AsyncIterator[RawSample | Gap]:
-        state = calls.RawResume(decimation)
-        backoff = 0.05
-        deadline = time.monotonic() + patience_s
+        state = calls.RawResume(decimation, joint)
+        follow = calls.Follow("raw", self.address, patience_s, reconnects=resume)
+        async for item in self._follow(self._joints.StreamRaw, state.request, state.items, follow):
+            yield item
+
+    async def _follow(
+        self, method: Any, request: Callable[[], Any], items: Callable[[Any], list[T]], follow: calls.Follow
+    ) -> AsyncIterator[T]:
+        """A server stream opened again after it ends or breaks, as ``follow`` says."""
         while True:
-            req = joint_pb2.StreamRawRequest(joint=joint, decimation=decimation)
+            error = None
             try:
-                async for m in self._stream(self._joints.StreamRaw, req):
-                    for item in state.items(m):
+                async for m in self._stream(method, request()):
+                    for item in items(m):
                         yield item
-                    backoff, deadline = 0.05, time.monotonic() + patience_s
+                    follow.progressed()
             except BellowsError as e:
-                if not resume or not calls.retryable(e) or time.monotonic() >= deadline:
-                    raise
-            if not resume:
+                error = e
+            delay = follow.after(error)
+            if delay is None:
                 return
-            if time.monotonic() >= deadline:
-                raise Unavailable(f"no raw stream from {self.address} for {patience_s} s", "UNAVAILABLE")
-            state.reconnected = True
-            await asyncio.sleep(backoff)
-            backoff = min(backoff * 2, 1.0)
+            await asyncio.sleep(delay)
 
 
 class Runs:

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from datetime import datetime
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 from google.protobuf import json_format
@@ -46,6 +46,8 @@ from ._types import (
     SafeState,
     Tick,
 )
+
+T = TypeVar("T")
 
 
 def _pandas_available() -> bool:
@@ -158,49 +160,40 @@ class Client:
         ``patience_s`` and, with ``resume``, continues after the last pose it
         yielded; a ``Gap`` stands where poses were lost."""
         state = calls.PoseResume(resume)
-        backoff = 0.05
-        deadline = time.monotonic() + patience_s
-        while True:
-            req = calls.stream_pose_request(joint, max_rate_hz, policy, queue_depth, state.point())
-            try:
-                for m in self._stream(self._joints.StreamPose, req):
-                    item = state.item(m)
-                    if item is not None:
-                        yield item
-                        backoff, deadline = 0.05, time.monotonic() + patience_s
-            except BellowsError as e:
-                if not calls.retryable(e) or time.monotonic() >= deadline:
-                    raise
-            if time.monotonic() >= deadline:
-                raise Unavailable(f"no pose stream from {self.address} for {patience_s} s", "UNAVAILABLE")
-            time.sleep(backoff)
-            backoff = min(backoff * 2, 1.0)
+        follow = calls.Follow("pose", self.address, patience_s, reconnects=True)
+
+        def request() -> joint_pb2.StreamPoseRequest:
+            return calls.stream_pose_request(joint, max_rate_hz, policy, queue_depth, state.point())
+
+        yield from self._follow(self._joints.StreamPose, request, state.items, follow)
 
     def stream_raw(
         self, joint: str = "joint0", *, decimation: int = 1, resume: bool = True, patience_s: float = 30.0
     ) -> Iterator[RawSample | Gap]:
         """Raw samples (codes, frequencies, inductances, flags) as they are
         read; reconnects as ``stream_poses`` does, with a ``Gap`` for the
-        samples lost meanwhile (StreamRaw itself has no resume point)."""
-        state = calls.RawResume(decimation)
-        backoff = 0.05
-        deadline = time.monotonic() + patience_s
+        samples lost meanwhile (StreamRaw itself has no resume point).
+        Without ``resume`` it ends when the stream does."""
+        state = calls.RawResume(decimation, joint)
+        follow = calls.Follow("raw", self.address, patience_s, reconnects=resume)
+        yield from self._follow(self._joints.StreamRaw, state.request, state.items, follow)
+
+    def _follow(
+        self, method: Any, request: Callable[[], Any], items: Callable[[Any], list[T]], follow: calls.Follow
+    ) -> Iterator[T]:
+        """A server stream opened again after it ends or breaks, as ``follow`` says."""
         while True:
-            req = joint_pb2.StreamRawRequest(joint=joint, decimation=decimation)
+            error = None
             try:
-                for m in self._stream(self._joints.StreamRaw, req):
-                    yield from state.items(m)
-                    backoff, deadline = 0.05, time.monotonic() + patience_s
+                for m in self._stream(method, request()):
+                    yield from items(m)
+                    follow.progressed()
             except BellowsError as e:
-                if not resume or not calls.retryable(e) or time.monotonic() >= deadline:
-                    raise
-            if not resume:
+                error = e
+            delay = follow.after(error)
+            if delay is None:
                 return
-            if time.monotonic() >= deadline:
-                raise Unavailable(f"no raw stream from {self.address} for {patience_s} s", "UNAVAILABLE")
-            state.reconnected = True
-            time.sleep(backoff)
-            backoff = min(backoff * 2, 1.0)
+            time.sleep(delay)
 
 
 class Runs:
