@@ -215,12 +215,7 @@ fn seeded(c: &CommonArgs, report: impl Fn(&CommonArgs) -> Result<(Value, String)
         }
         v["over_seeds"] = over;
     }
-    if c.json {
-        println!("{}", serde_json::to_string(&v)?);
-    } else {
-        print!("{text}");
-    }
-    Ok(())
+    print(c.json, &v, || print!("{text}"))
 }
 
 fn print(json: bool, value: &Value, text: impl FnOnce()) -> Result<()> {
