@@ -8,12 +8,15 @@
 //! given, so the same code runs in real time inside the mock and in virtual
 //! time in the experiments.
 
+pub mod coupling;
 pub mod imu;
 pub mod joint;
 pub mod ldc;
+pub mod memory;
 pub mod regulator;
 pub mod rng;
 pub mod rod;
 pub mod sensor;
+pub mod thermal;
 
 pub use joint::{SimConfig, SimJoint};

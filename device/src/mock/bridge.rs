@@ -202,13 +202,20 @@ pub(crate) fn apply_plant_faults(faults: &Faults, hw: &BridgeHardware, chip: &mu
         // Bounded by FaultSpec's parser; an out-of-range value keeps the last bias.
         let _ = joint.set_metal_bias(ch, x);
     }
+    refresh_tanks(faults, hw, chip, joint);
+}
+
+/// Each tank's R_P as the faults and the coils' temperature make it (the
+/// copper's resistance rises 0.39 %/K, and R_P = L/(R·C) falls with it).
+pub(crate) fn refresh_tanks(faults: &Faults, hw: &BridgeHardware, chip: &mut EmulatedLdc, joint: &SimJoint) {
+    let thermal = joint.coil_rp_scale();
     for ch in 0..4 {
         let rp = if faults.broken_coil == Some(ch) {
             500.0
         } else if faults.amplitude == Some(ch) {
-            0.5 * hw.rp_ohm[ch]
+            0.5 * hw.rp_ohm[ch] * thermal
         } else {
-            hw.rp_ohm[ch]
+            hw.rp_ohm[ch] * thermal
         };
         chip.set_rp_ohm(ch, rp);
     }
@@ -222,9 +229,12 @@ pub(crate) fn step_joint(joint: &mut SimJoint, physics_time_s: &mut f64, now_s: 
     }
 }
 
-/// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz.
-pub(crate) fn reference_clock_hz(chip: &EmulatedLdc, hw: &BridgeHardware) -> f64 {
-    if chip.external_clock() { hw.f_clk_hz } else { hw.internal_osc_hz }
+/// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz, at
+/// the joint's temperature (the internal oscillator drifts −13 ppm/K, DS-A §6.5).
+pub(crate) fn reference_clock_hz(chip: &EmulatedLdc, hw: &BridgeHardware, joint: &SimJoint) -> f64 {
+    let external = chip.external_clock();
+    let nominal = if external { hw.f_clk_hz } else { hw.internal_osc_hz };
+    nominal * joint.reference_clock_scale(!external)
 }
 
 /// The tank frequencies the chip sees now, with the over-range fault applied.
@@ -548,6 +558,7 @@ impl MockBridge {
             // Counts are finite by construction; keep the previous commands otherwise.
         }
         step_joint(&mut self.joint, &mut self.physics_time_s, now_s);
+        refresh_tanks(&self.faults, &self.hw, &mut self.chip, &self.joint);
         if self.hw.stress {
             return; // stress mode converts at the poll instead
         }
@@ -566,7 +577,7 @@ impl MockBridge {
 
     /// The chip's reference clock as CONFIG.REF_CLK_SRC selects it, hertz.
     fn f_clk_hz(&self) -> f64 {
-        reference_clock_hz(&self.chip, &self.hw)
+        reference_clock_hz(&self.chip, &self.hw, &self.joint)
     }
 
     /// The tank frequencies the chip sees now, with the over-range fault applied.

@@ -393,7 +393,7 @@ impl Bus {
     }
 
     fn f_clk_hz(&self) -> f64 {
-        super::bridge::reference_clock_hz(&self.chip, &self.hw)
+        super::bridge::reference_clock_hz(&self.chip, &self.hw, &self.joint)
     }
 
     fn frequencies(&self) -> [f64; 4] {
@@ -410,6 +410,7 @@ impl Bus {
         let commands = self.dac.codes.map(|c| f64::from(c) / 4095.0 * full);
         let _ = self.joint.set_commands_pa(commands);
         super::bridge::step_joint(&mut self.joint, &mut self.physics_time_s, t_s);
+        super::bridge::refresh_tanks(&self.faults, &self.hw, &mut self.chip, &self.joint);
         let f_clk = self.f_clk_hz();
         let f = self.frequencies();
         while self.chip.advance(t_s, f_clk, |_| f).is_some() {}

@@ -353,12 +353,20 @@ mod tests {
     }
 
     #[test]
-    fn two_variable_beats_one_variable_on_a_short_capture() {
-        let (_, r) = run(&SimConfig::default(), &short()).expect("runs");
-        assert!(r.two_variable_deg < r.one_variable_deg, "{r:?}");
-        // The as-built errors are calibrated away: well under the model default's ~8° bias.
-        assert!(r.two_variable_deg < 2.0, "{}", r.two_variable_deg);
-        assert!(r.fit_samples == 3 * 20 * 60 && r.verify_samples == r.fit_samples);
+    fn a_short_capture_calibrates_every_seed_to_about_a_degree() {
+        // Over two seeds (the experiment tests run at most three): the
+        // ordering one- against two-variable does not hold over seeds on this
+        // plant (docs/experiments.md), so only the sizes are bounded.
+        for seed in [crate::sim::joint::DEFAULT_SEED, crate::sim::joint::DEFAULT_SEED + 1] {
+            let (_, r) = run(&SimConfig { seed, ..Default::default() }, &short()).expect("runs");
+            // The as-built errors are calibrated away: well under the model default's ~8° bias.
+            assert!(r.two_variable_deg < 1.5 && r.one_variable_deg < 1.5, "seed {seed}: {r:?}");
+            let (one, two, three) = r.true_deg.expect("a simulated joint knows its truth");
+            assert!(one < 1.2 && two < 1.2 && three < 1.2, "seed {seed}: {:?}", r.true_deg);
+            // Against the truth the IMU's noise is gone: the error is smaller.
+            assert!(two < r.two_variable_deg, "seed {seed}: {two} against the truth, {} against the IMU", r.two_variable_deg);
+            assert!(r.fit_samples == 3 * 20 * 60 && r.verify_samples == r.fit_samples);
+        }
     }
 
     #[test]

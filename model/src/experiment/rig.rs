@@ -91,7 +91,10 @@ impl Rig {
 
     /// Reads the sensor, the IMU and the truth now.
     pub fn read(&mut self) -> Result<Reading> {
-        let f = self.joint.frequencies_hz()?;
+        // A code counts f against the reference clock as it runs now; the
+        // host divides by the nominal one.
+        let clock = self.joint.reference_clock_scale(false);
+        let f = self.joint.frequencies_hz()?.map(|f| f / clock);
         let mut inductance_h = [0.0; 4];
         for c in 0..4 {
             let code = if self.noise { noisy_code(&READOUT, f[c], self.joint.rng()) } else { ideal_code(&READOUT, f[c]) };

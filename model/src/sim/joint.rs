@@ -1,16 +1,19 @@
 //! The whole simulated joint: regulators → bellows pressures → rod shape →
 //! as-built coil inductances → tank frequencies, plus the IMU's view.
 
-use std::sync::Mutex;
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
 
 use nalgebra::{Rotation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
+use super::coupling::{CouplingTables, reflected};
 use super::imu::{ImuParams, SimImu};
-use super::regulator::Regulator;
+use super::regulator::{PneumaticParams, Regulator};
 use super::rng::SimRng;
 use super::rod::{Rod, RodParams};
-use super::sensor::{AsBuilt, BuildTolerances};
+use super::sensor::{AsBuilt, BuildTolerances, SensorParams};
+use super::thermal::{PartCoefficients, REFERENCE_C, ThermalParams, copper_resistance_scale};
 use crate::error::{ModelError, Result, finite};
 use crate::geometry::JointGeometry;
 use crate::kinematics::{Bend, Frame};
@@ -29,10 +32,15 @@ pub struct SimConfig {
     pub tolerances: BuildTolerances,
     /// IMU error model.
     pub imu: ImuParams,
-    /// Regulator first-order lag, seconds.
-    pub regulator_time_constant_s: f64,
-    /// Regulator output ceiling (gauge), pascals.
-    pub regulator_max_pa: f64,
+    /// Regulators, tubes and bellows volumes.
+    #[serde(default)]
+    pub pneumatics: PneumaticParams,
+    /// How the sensor changes in use: coils growing with pressure, coupling between circuits.
+    #[serde(default)]
+    pub sensor: SensorParams,
+    /// Ambient temperature and the parts that follow it.
+    #[serde(default)]
+    pub thermal: ThermalParams,
     /// Seed of the build errors, the IMU bias and all noise.
     pub seed: u64,
 }
@@ -44,8 +52,9 @@ impl Default for SimConfig {
             rod: RodParams::default(),
             tolerances: BuildTolerances::default(),
             imu: ImuParams::default(),
-            regulator_time_constant_s: 0.05,
-            regulator_max_pa: 0.62e6,
+            pneumatics: PneumaticParams::default(),
+            sensor: SensorParams::default(),
+            thermal: ThermalParams::default(),
             seed: DEFAULT_SEED,
         }
     }
@@ -55,7 +64,30 @@ impl SimConfig {
     /// A joint built exactly to drawing with a perfect IMU: for tests that
     /// compare against the model to the last digit.
     pub fn exact() -> Self {
-        SimConfig { tolerances: BuildTolerances::EXACT, imu: ImuParams { noise_rad: 0.0, bias_rad: 0.0 }, ..Default::default() }
+        SimConfig { tolerances: BuildTolerances::EXACT, imu: ImuParams::PERFECT, ..Default::default() }
+    }
+
+    /// The joint of the simulator before it had a material memory, a growing
+    /// coil, coupled circuits, an orifice and a drifting IMU: the pure
+    /// first-order-lag plant the effects are measured against (and the
+    /// robustness experiment's base, which then adds one effect at a time).
+    pub fn without_effects(self) -> Self {
+        SimConfig {
+            rod: self.rod.elastic(),
+            sensor: SensorParams::RIGID,
+            pneumatics: PneumaticParams { dead_band_pa: 0.0, ..self.pneumatics },
+            imu: ImuParams { latency_s: 0.0, heading_drift_rad_per_s: 0.0, ..self.imu },
+            thermal: ThermalParams { ramp_k_per_s: 0.0, start_c: REFERENCE_C, ..self.thermal },
+            ..self
+        }
+    }
+
+    /// Checks the parts a [`SimJoint`] does not check as it builds them.
+    pub fn validate(&self) -> Result<()> {
+        self.sensor.validate()?;
+        self.thermal.validate()?;
+        self.imu.validate()?;
+        self.pneumatics.validate()
     }
 }
 
@@ -72,6 +104,17 @@ pub struct SimJoint {
     metal_bias: [f64; 4],
     time_s: f64,
     memo: InductanceMemo,
+    sensor_params: SensorParams,
+    /// The mutual inductances between circuits, when they couple.
+    coupling: Option<Arc<CouplingTables>>,
+    /// Each circuit's wire resistance at 25 °C, ohms.
+    wire_ohm: [f64; 4],
+    thermal: ThermalParams,
+    /// When the present thermal profile started, seconds of joint time.
+    thermal_origin_s: f64,
+    parts: PartCoefficients,
+    /// The plate's true rotation at past steps, for the IMU's latency.
+    history: VecDeque<(f64, Rotation3<f64>)>,
 }
 
 /// The last circuit inductances computed, with the rod shape they are for.
@@ -87,8 +130,9 @@ pub struct SimJoint {
 #[derive(Debug, Default)]
 struct InductanceMemo(Mutex<Option<Memoised>>);
 
-/// A rod shape (each segment's curvature) and the circuits' inductances on it.
-type Memoised = (Vec<[f64; 2]>, [f64; 4]);
+/// A rod shape (each segment's curvature), the bellows' pressures (which
+/// grow the coils) and the circuits' inductances for them.
+type Memoised = (Vec<[f64; 2]>, [f64; 4], [f64; 4]);
 
 impl Clone for InductanceMemo {
     fn clone(&self) -> Self {
@@ -99,6 +143,7 @@ impl Clone for InductanceMemo {
 impl SimJoint {
     /// Builds the joint (draws its as-built errors) and lets it hang at rest.
     pub fn new(config: &SimConfig) -> Result<Self> {
+        config.validate()?;
         let mut rng = SimRng::new(config.seed);
         let mut rod_params = config.rod.clone();
         rod_params.length_m = config.geometry.cable_length_m;
@@ -106,7 +151,9 @@ impl SimJoint {
         let rod = Rod::new(rod_params)?;
         let sensor = AsBuilt::build(&config.geometry, &config.tolerances, &mut rng)?;
         let imu = SimImu::new(config.imu, &mut rng);
-        let reg = Regulator::new(config.regulator_time_constant_s, config.regulator_max_pa)?;
+        let reg = Regulator::new(config.pneumatics)?;
+        let coupling = if config.sensor.coupling.enabled { Some(CouplingTables::shared(&config.geometry)?) } else { None };
+        let wire_ohm = sensor.wire_resistance_ohm(config.geometry.wire_resistance_ohm_per_m);
         Ok(SimJoint {
             rod,
             regulators: [reg; 4],
@@ -117,6 +164,13 @@ impl SimJoint {
             metal_bias: [0.0; 4],
             time_s: 0.0,
             memo: InductanceMemo::default(),
+            sensor_params: config.sensor,
+            coupling,
+            wire_ohm,
+            thermal: config.thermal,
+            thermal_origin_s: 0.0,
+            parts: PartCoefficients::draw(config.thermal.dielectric, config.seed),
+            history: VecDeque::new(),
         })
     }
 
@@ -139,9 +193,9 @@ impl SimJoint {
         self.commands_pa
     }
 
-    /// Bellows pressures now (regulator outputs), Pa.
+    /// Bellows pressures now, Pa.
     pub fn pressures_pa(&self) -> [f64; 4] {
-        self.regulators.map(|r| r.output_pa)
+        self.regulators.map(|r| r.bellows_pa())
     }
 
     /// Advances the joint by `dt_s` seconds.
@@ -151,15 +205,63 @@ impl SimJoint {
         }
         self.rod.step(dt_s, self.pressures_pa());
         self.time_s += dt_s;
+        self.remember_rotation();
+    }
+
+    /// Keeps the plate's rotation for as long as the IMU's latency needs it.
+    fn remember_rotation(&mut self) {
+        let latency = self.imu.params().latency_s;
+        if latency <= 0.0 {
+            return;
+        }
+        let now = self.time_s;
+        self.history.push_back((now, self.tip_rotation()));
+        // Keep the newest entry at least `latency` old, drop the older ones.
+        while self.history.len() > 1 && self.history.get(1).is_some_and(|(t, _)| *t <= now - latency) {
+            self.history.pop_front();
+        }
     }
 
     /// Sets the regulators to their commands at once and lets the rod settle
     /// (a joint left long enough at constant pressure).
     pub fn settle(&mut self) -> Result<()> {
         for (r, &c) in self.regulators.iter_mut().zip(&self.commands_pa) {
-            r.output_pa = c.clamp(0.0, r.max_output_pa);
+            r.settle(c);
         }
-        self.rod.settle(self.pressures_pa())
+        self.rod.settle(self.pressures_pa())?;
+        self.history.clear();
+        Ok(())
+    }
+
+    /// The ambient temperature now, °C.
+    pub fn temperature_c(&self) -> f64 {
+        self.thermal.temperature_c(self.time_s - self.thermal_origin_s)
+    }
+
+    /// Starts a new thermal profile now (its ramp counts from this moment).
+    /// The parts keep the coefficients they were built with.
+    pub fn set_thermal(&mut self, thermal: ThermalParams) -> Result<()> {
+        thermal.validate()?;
+        self.thermal = ThermalParams { dielectric: self.thermal.dielectric, ..thermal };
+        self.thermal_origin_s = self.time_s;
+        Ok(())
+    }
+
+    /// The tank capacitances at the present temperature, farads.
+    pub fn tank_capacitance_f(&self) -> [f64; 4] {
+        self.parts.capacitance_f(self.sensor.tank_capacitance_f, self.temperature_c())
+    }
+
+    /// The reference clock's frequency relative to its nominal one at the
+    /// present temperature: the chip's internal oscillator or an external one.
+    pub fn reference_clock_scale(&self, internal: bool) -> f64 {
+        let per_k = if internal { self.thermal.internal_clock_per_k } else { self.thermal.external_clock_per_k };
+        1.0 + per_k * (self.temperature_c() - REFERENCE_C)
+    }
+
+    /// Each tank's R_P relative to its value at 25 °C: R_P = L/(R·C) falls as the copper warms.
+    pub fn coil_rp_scale(&self) -> f64 {
+        1.0 / copper_resistance_scale(self.temperature_c())
     }
 
     /// Changes the payload.
@@ -183,36 +285,68 @@ impl SimJoint {
         Ok(())
     }
 
-    /// True circuit inductances now, including any metal bias, henries.
+    /// Changes how the sensor behaves in use (the coupling's tables are
+    /// integrated on first use).
+    pub fn set_sensor_params(&mut self, params: SensorParams, geometry: &JointGeometry) -> Result<()> {
+        params.validate()?;
+        self.coupling = if params.coupling.enabled { Some(CouplingTables::shared(geometry)?) } else { None };
+        self.sensor_params = params;
+        Ok(())
+    }
+
+    /// True circuit inductances now, as the driven channel sees them: its
+    /// coils on the rod's shape, any metal bias, and the other circuits
+    /// reflected into it when they couple, henries.
     pub fn inductances_h(&self) -> Result<[f64; 4]> {
         let mut l = self.sensor_inductances_h()?;
         for (x, b) in l.iter_mut().zip(&self.metal_bias) {
             *x *= 1.0 - b;
         }
-        Ok(l)
+        match &self.coupling {
+            None => Ok(l),
+            Some(tables) => {
+                let (proximal, distal) = self.rod.half_bends()?;
+                let f = self.sensor.frequencies(l, self.tank_capacitance_f())?;
+                let copper = copper_resistance_scale(self.temperature_c());
+                let r_loop = self.wire_ohm.map(|r| r * copper + 2.0 * self.sensor_params.coupling.ground_resistance_ohm);
+                Ok(reflected(l, f, &tables.mutuals(proximal, distal), r_loop))
+            }
+        }
+    }
+
+    /// The drop of each channel's inductance from the coupling alone, relative (0 when off).
+    pub fn coupling_drop(&self) -> Result<[f64; 4]> {
+        let coupled = self.inductances_h()?;
+        let mut l = self.sensor_inductances_h()?;
+        for (x, b) in l.iter_mut().zip(&self.metal_bias) {
+            *x *= 1.0 - b;
+        }
+        Ok([0, 1, 2, 3].map(|c| 1.0 - coupled[c] / l[c]))
     }
 
     /// The as-built circuits' inductances on the rod's present shape, from
     /// the memo when the shape is the one it holds.
     fn sensor_inductances_h(&self) -> Result<[f64; 4]> {
         let shape = self.rod.curvature();
+        let pressures = self.pressures_pa();
         // A poisoned memo (a panic elsewhere while it was held) is only a missed shortcut.
         if let Ok(memo) = self.memo.0.lock()
-            && let Some((at, l)) = memo.as_ref()
+            && let Some((at, p, l)) = memo.as_ref()
             && at.as_slice() == shape
+            && *p == pressures
         {
             return Ok(*l);
         }
-        let l = self.sensor.inductances(&self.rod)?;
+        let l = self.sensor.inductances(&self.rod, pressures, self.sensor_params.radius_growth_per_pa)?;
         if let Ok(mut memo) = self.memo.0.lock() {
-            *memo = Some((shape.to_vec(), l));
+            *memo = Some((shape.to_vec(), pressures, l));
         }
         Ok(l)
     }
 
     /// True tank frequencies now, hertz.
     pub fn frequencies_hz(&self) -> Result<[f64; 4]> {
-        self.sensor.frequencies(self.inductances_h()?)
+        self.sensor.frequencies(self.inductances_h()?, self.tank_capacitance_f())
     }
 
     /// Mechanics.
@@ -230,10 +364,14 @@ impl SimJoint {
         self.tip_frame().rotation
     }
 
-    /// What the IMU reads now (draws noise).
+    /// What the IMU reports now (draws noise): the plate as it was one
+    /// latency ago, or as far back as the joint has moved since it settled.
     pub fn imu_reading(&mut self) -> UnitQuaternion<f64> {
-        let truth = self.tip_rotation();
-        self.imu.read(&truth, &mut self.rng)
+        let truth = match self.history.front() {
+            Some((_, r)) => *r,
+            None => self.tip_rotation(),
+        };
+        self.imu.read(&truth, self.time_s, &mut self.rng)
     }
 
     /// True (proximal, distal) halves read as constant-curvature sections.
@@ -255,7 +393,16 @@ mod tests {
     fn at_rest_the_shape_repeats_bit_for_bit_and_the_memo_gives_what_a_fresh_computation_would() {
         let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
         j.set_commands_pa([0.18e6, 0.2e6, 0.23e6, 0.2e6]).expect("finite");
-        let fresh = |j: &SimJoint| j.sensor.inductances(&j.rod).expect("valid");
+        let fresh = |j: &SimJoint| {
+            let mut l = j.sensor.inductances(&j.rod, j.pressures_pa(), j.sensor_params.radius_growth_per_pa).expect("valid");
+            if let Some(t) = &j.coupling {
+                let (p, d) = j.rod.half_bends().expect("valid");
+                let f = j.sensor.frequencies(l, j.tank_capacitance_f()).expect("valid");
+                let r = j.wire_ohm.map(|r| r + 20.0);
+                l = reflected(l, f, &t.mutuals(p, d), r);
+            }
+            l
+        };
         // Moving: every answer is a fresh one.
         for _ in 0..50 {
             j.step(1e-3);
@@ -263,7 +410,7 @@ mod tests {
         }
         // The mock's physics step, at constant pressure: the shape comes to rest.
         let mut still_from = None;
-        for i in 0..60_000 {
+        for i in 0..180_000 {
             let before = j.rod.curvature().to_vec();
             j.step(1e-3);
             if j.rod.curvature() == before.as_slice() {
@@ -272,8 +419,10 @@ mod tests {
                 still_from = None;
             }
         }
-        // (Measured: still from step 5 048, about 5 s.)
-        assert!(still_from.is_some_and(|i| i < 30_000), "the rod comes to rest bit for bit: {still_from:?}");
+        // (Measured: still from step 5 048, about 5 s, before the bellows
+        // crept; with the default creep (τ = 5 s), from step 73 457: the
+        // creep's last 2e-7 rad takes about 11 τ.)
+        assert!(still_from.is_some_and(|i| i < 90_000), "the rod comes to rest bit for bit: {still_from:?}");
         let l = j.inductances_h().expect("valid");
         assert_eq!(l, fresh(&j));
         j.step(1e-3);
@@ -286,7 +435,11 @@ mod tests {
         assert_ne!(moved, l);
         // Metal bias applies on top of a memoised answer too.
         j.set_metal_bias(0, 0.1).expect("valid");
-        assert_eq!(j.inductances_h().expect("valid")[0], moved[0] * 0.9);
+        let mut no_metal = j.clone();
+        no_metal.set_metal_bias(0, 0.0).expect("valid");
+        let unbiased = no_metal.sensor_inductances_h().expect("valid")[0];
+        assert_eq!(j.sensor_inductances_h().expect("valid")[0], unbiased, "the memo holds the coils, not the bias");
+        assert!(j.inductances_h().expect("valid")[0] < moved[0] * 0.9001);
         // A clone carries the memo and answers the same.
         assert_eq!(j.clone().inductances_h().expect("valid"), j.inductances_h().expect("valid"));
     }
@@ -306,13 +459,16 @@ mod tests {
         assert!(l1[0] > l0[0] && l1[2] < l0[2], "{l0:?} → {l1:?}");
         let (prox, dist) = j.half_bends().expect("valid");
         assert!(prox.v_rad > 0.25 && dist.v_rad > 0.25, "{prox:?} {dist:?}");
-        assert!((j.pressures_pa()[2] - 0.25e6).abs() < 1.0);
+        // Reached from below: short by the regulator's dead band.
+        assert!((j.pressures_pa()[2] - (0.25e6 - PneumaticParams::default().dead_band_pa)).abs() < 1.0);
         assert!(j.set_commands_pa([f64::NAN, 0.0, 0.0, 0.0]).is_err());
     }
 
     #[test]
     fn metal_lowers_one_channel() {
-        let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
+        // Uncoupled, so that the other channels see nothing of it.
+        let config = SimConfig { sensor: SensorParams::RIGID, ..Default::default() };
+        let mut j = SimJoint::new(&config).expect("valid");
         let l0 = j.inductances_h().expect("valid");
         j.set_metal_bias(1, 0.01).expect("in range");
         let l1 = j.inductances_h().expect("valid");

@@ -20,6 +20,7 @@
 
 use nalgebra::{Point3, Vector3};
 
+use super::memory::{Memory, MemoryParams};
 use crate::error::{ModelError, Result, finite, positive};
 use crate::kinematics::{Bend, Frame, section_frame};
 
@@ -56,6 +57,9 @@ pub struct RodParams {
     pub tip_force_n: [f64; 3],
     /// Range of the whole joint's bend, radians.
     pub max_bend_rad: f64,
+    /// The material's hysteresis and creep ([`super::memory`]).
+    #[serde(default)]
+    pub memory: MemoryParams,
 }
 
 impl Default for RodParams {
@@ -76,6 +80,7 @@ impl Default for RodParams {
             gravity_m_s2: 9.81,
             tip_force_n: [0.0; 3],
             max_bend_rad: std::f64::consts::FRAC_PI_2,
+            memory: MemoryParams::default(),
         }
     }
 }
@@ -111,7 +116,12 @@ impl RodParams {
         if self.segments < 2 {
             return Err(ModelError::Geometry("the rod needs at least 2 segments".into()));
         }
-        Ok(())
+        self.memory.validate()
+    }
+
+    /// The rod of a perfectly elastic material: no hysteresis, no creep.
+    pub fn elastic(self) -> Self {
+        RodParams { memory: MemoryParams::NONE, ..self }
     }
 }
 
@@ -127,6 +137,8 @@ pub struct Rod {
     kappa_rate: Vec<[f64; 2]>,
     /// Natural angular frequency of the first bending mode, rad/s.
     omega_n: f64,
+    /// The material's hysteresis and creep state, per segment.
+    memory: Memory,
 }
 
 /// A point load: where it acts (in the tip frame, or per segment) and its force.
@@ -142,7 +154,8 @@ impl Rod {
     pub fn new(params: RodParams) -> Result<Self> {
         params.validate()?;
         let n = params.segments;
-        let mut rod = Rod { stiffness: 1.0, kappa: vec![[0.0; 2]; n], kappa_rate: vec![[0.0; 2]; n], omega_n: 1.0, params };
+        let memory = Memory::new(params.memory, n, params.length_m)?;
+        let mut rod = Rod { stiffness: 1.0, kappa: vec![[0.0; 2]; n], kappa_rate: vec![[0.0; 2]; n], omega_n: 1.0, params, memory };
         rod.stiffness = match rod.params.bending_stiffness_n_m2 {
             Some(ei) => ei,
             None => rod.solve_stiffness()?,
@@ -280,7 +293,8 @@ impl Rod {
 
     /// Advances the rod by `dt_s` under the given bellows pressures (gauge, Pa).
     pub fn step(&mut self, dt_s: f64, pressures_pa: [f64; 4]) {
-        let target = self.static_curvature(pressures_pa);
+        let elastic = self.static_curvature(pressures_pa);
+        let target = self.memory.apply(&elastic, Some(dt_s));
         let (w, z) = (self.omega_n, self.params.damping_ratio);
         // Semi-implicit Euler, sub-stepped to keep ω_n·dt ≤ 0.05.
         let steps = ((w * dt_s / 0.05).ceil() as usize).max(1);
@@ -311,10 +325,13 @@ impl Rod {
         }
     }
 
-    /// Solves the static shape under constant pressures (fixed-point iteration).
+    /// Solves the static shape under constant pressures (fixed-point
+    /// iteration), as a joint left long enough: its creep has arrived, and its
+    /// hysteresis remembers where it came from.
     pub fn settle(&mut self, pressures_pa: [f64; 4]) -> Result<()> {
         for _ in 0..500 {
-            let target = self.static_curvature(pressures_pa);
+            let elastic = self.static_curvature(pressures_pa);
+            let target = self.memory.peek(&elastic, None);
             let mut change: f64 = 0.0;
             for (k, t) in self.kappa.iter_mut().zip(&target) {
                 for c in 0..2 {
@@ -326,6 +343,8 @@ impl Rod {
             self.enforce_range();
             if change < 1e-12 {
                 self.kappa_rate.iter_mut().for_each(|r| *r = [0.0, 0.0]);
+                let elastic = self.static_curvature(pressures_pa);
+                self.memory.apply(&elastic, None);
                 return Ok(());
             }
         }
@@ -336,6 +355,9 @@ impl Rod {
     /// per pascal of ΔP near straight. The response is linear in 1/EI plus a
     /// gravity term, so a few secant steps converge.
     fn solve_stiffness(&mut self) -> Result<f64> {
+        // a_p is the slope of large moves, which the memory does not change
+        // (the plays follow at their radius, the creep arrives): solve without it.
+        let saved_memory = std::mem::replace(&mut self.memory, Memory::new(MemoryParams::NONE, self.kappa.len(), self.params.length_m)?);
         let saved_payload = self.params.payload_kg;
         let saved_force = self.params.tip_force_n;
         self.params.payload_kg = 0.0;
@@ -370,6 +392,7 @@ impl Rod {
         }
         self.params.payload_kg = saved_payload;
         self.params.tip_force_n = saved_force;
+        self.memory = saved_memory;
         self.kappa.iter_mut().for_each(|k| *k = [0.0, 0.0]);
         Ok(ei)
     }
@@ -403,10 +426,14 @@ mod tests {
 
     #[test]
     fn unloaded_joint_bends_one_radian_per_a_p() {
+        // The slope of a large move: both points approached from below, so
+        // the hysteresis offsets them alike.
         let mut rod = Rod::new(RodParams::default()).expect("defaults");
         let dp = 0.02e6;
         rod.settle([0.2e6 - dp, 0.2e6, 0.2e6 + dp, 0.2e6]).expect("settles");
-        let per_a_p = whole_bend(&rod) / dp * 0.084e6;
+        let first = whole_bend(&rod);
+        rod.settle([0.2e6 - 2.0 * dp, 0.2e6, 0.2e6 + 2.0 * dp, 0.2e6]).expect("settles");
+        let per_a_p = (whole_bend(&rod) - first) / dp * 0.084e6;
         assert!((per_a_p - 1.0).abs() < 0.02, "{per_a_p} rad per 0.084 MPa");
         assert!(rod.stiffness_n_m2() > 1.0 && rod.stiffness_n_m2() < 20.0, "{}", rod.stiffness_n_m2());
     }
@@ -442,7 +469,7 @@ mod tests {
 
     #[test]
     fn step_response_settles_to_the_static_shape() {
-        let mut rod = Rod::new(RodParams::default()).expect("defaults");
+        let mut rod = Rod::new(RodParams::default().elastic()).expect("defaults");
         let pressures = [0.15e6, 0.2e6, 0.25e6, 0.2e6];
         let mut stat = rod.clone();
         stat.settle(pressures).expect("settles");
@@ -454,6 +481,41 @@ mod tests {
         assert!((whole_bend(&rod) - whole_bend(&stat)).abs() < 1e-6);
         // Underdamped (ζ = 0.35): it overshoots.
         assert!(peak > whole_bend(&stat) * 1.05);
+    }
+
+    #[test]
+    fn the_joint_lands_apart_from_above_and_below_by_the_hysteresis_width() {
+        let settle_via = |gravity: f64, via_pa: f64| {
+            let mut rod = Rod::new(RodParams { gravity_m_s2: gravity, ..Default::default() }).expect("valid");
+            rod.settle([0.2e6 - via_pa, 0.2e6, 0.2e6 + via_pa, 0.2e6]).expect("settles");
+            rod.settle([0.2e6 - 0.03e6, 0.2e6, 0.2e6 + 0.03e6, 0.2e6]).expect("settles");
+            whole_bend(&rod)
+        };
+        let width = MemoryParams::default().hysteresis_width_rad;
+        // Without gravity the gap is exactly the width (the plays saturate both ways).
+        let gap = settle_via(0.0, 0.08e6) - settle_via(0.0, -0.02e6);
+        assert!((gap - width).abs() < 1e-3 * width, "gap {}° against {}°", gap.to_degrees(), width.to_degrees());
+        // Hanging loads add a stiffness the memory does not act on: narrower.
+        let hanging = settle_via(9.81, 0.08e6) - settle_via(9.81, -0.02e6);
+        assert!(hanging > 0.5 * width && hanging < width, "{}°", hanging.to_degrees());
+        // Creep (alone: an overshoot would drag the plays past the target):
+        // after a step the joint is short of its static bend by up to the
+        // creep share, and arrives.
+        let creep_only = MemoryParams { hysteresis_width_rad: 0.0, hysteresis_share: 0.0, ..Default::default() };
+        let mut rod = Rod::new(RodParams { memory: creep_only, ..Default::default() }).expect("valid");
+        let p = [0.17e6, 0.2e6, 0.23e6, 0.2e6];
+        let mut stat = rod.clone();
+        stat.settle(p).expect("settles");
+        for _ in 0..2000 {
+            rod.step(1e-3, p);
+        }
+        let short = 1.0 - whole_bend(&rod) / whole_bend(&stat);
+        let c = MemoryParams::default().creep_share;
+        assert!(short > 0.5 * c && short < c, "2 s after the step: {short} short against a creep share of {c}");
+        for _ in 0..60_000 {
+            rod.step(1e-3, p);
+        }
+        assert!((whole_bend(&rod) / whole_bend(&stat) - 1.0).abs() < 1e-4);
     }
 
     #[test]

@@ -41,6 +41,45 @@ impl BuildTolerances {
         BuildTolerances { loop_radius_rel: 0.0, position_m: 0.0, capacitor_rel: 0.0, parasitic_f: (0.0, 0.0) };
 }
 
+/// How the sensor changes in use, beyond its build (defaults: docs/simulator.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SensorParams {
+    /// Relative growth of a bellows' minor radius, which is its coils'
+    /// radius, per pascal of its gauge pressure.
+    pub radius_growth_per_pa: f64,
+    /// Coupling between the circuits through the inactive channels.
+    pub coupling: super::coupling::CouplingParams,
+}
+
+impl Default for SensorParams {
+    fn default() -> Self {
+        SensorParams { radius_growth_per_pa: 0.002 / 0.1e6, coupling: super::coupling::CouplingParams::default() }
+    }
+}
+
+impl SensorParams {
+    /// Neither growth nor coupling: the coils as built, whatever the pressure.
+    pub const RIGID: SensorParams = SensorParams {
+        radius_growth_per_pa: 0.0,
+        coupling: super::coupling::CouplingParams { enabled: false, ground_resistance_ohm: 10.0 },
+    };
+
+    /// Checks every field.
+    pub fn validate(&self) -> Result<()> {
+        crate::error::finite("radius growth", self.radius_growth_per_pa)?;
+        if !(0.0..=1e-6).contains(&self.radius_growth_per_pa) {
+            return Err(crate::error::ModelError::OutOfRange {
+                what: "radius growth (1/Pa)",
+                value: self.radius_growth_per_pa,
+                min: 0.0,
+                max: 1e-6,
+            });
+        }
+        positive("ground resistance", self.coupling.ground_resistance_ohm)?;
+        Ok(())
+    }
+}
+
 /// The sensor as built.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AsBuilt {
@@ -89,30 +128,41 @@ impl AsBuilt {
         })
     }
 
-    /// Inductance of each channel's circuit on the rod's present shape, henries.
-    pub fn inductances(&self, rod: &Rod) -> Result<[f64; 4]> {
+    /// Inductance of each channel's circuit on the rod's present shape, henries,
+    /// each coil's radius grown by `growth_per_pa` × its bellows' pressure.
+    pub fn inductances(&self, rod: &Rod, pressures_pa: [f64; 4], growth_per_pa: f64) -> Result<[f64; 4]> {
         let nodes = rod.node_frames();
         let half = 0.5 * rod.params().length_m;
         let mut out = [0.0; 4];
         for (c, &(bellows, distal)) in CHANNELS.iter().enumerate() {
             let start = if distal { half } else { 0.0 };
+            let grow = 1.0 + growth_per_pa * pressures_pa[bellows - 1].max(0.0);
             let loops = self.positions_m[c]
                 .iter()
                 .zip(&self.radii_m[c])
-                .map(|(&s, &r)| coil_loop(&rod.frame_at(&nodes, start + s), self.bellows_offset_m, bellows, r))
+                .map(|(&s, &r)| coil_loop(&rod.frame_at(&nodes, start + s), self.bellows_offset_m, bellows, r * grow))
                 .collect::<Result<Vec<_>>>()?;
             out[c] = circuit_inductance(&loops, &self.turns, self.wire_radius_m)?;
         }
         Ok(out)
     }
 
-    /// Resonant frequency of each tank for the given inductances, hertz.
-    pub fn frequencies(&self, inductances_h: [f64; 4]) -> Result<[f64; 4]> {
+    /// Resonant frequency of each tank for the given inductances and tank
+    /// capacitances (the as-built ones at a temperature), hertz.
+    pub fn frequencies(&self, inductances_h: [f64; 4], capacitances_f: [f64; 4]) -> Result<[f64; 4]> {
         let mut f = [0.0; 4];
         for c in 0..4 {
-            f[c] = resonant_frequency(inductances_h[c], self.tank_capacitance_f[c])?;
+            f[c] = resonant_frequency(inductances_h[c], capacitances_f[c])?;
         }
         Ok(f)
+    }
+
+    /// Each circuit's wire resistance at 25 °C (DC; the tinsel's skin effect
+    /// is not modelled), ohms.
+    pub fn wire_resistance_ohm(&self, ohm_per_m: f64) -> [f64; 4] {
+        [0, 1, 2, 3].map(|c| {
+            self.radii_m[c].iter().zip(&self.turns).map(|(r, &n)| std::f64::consts::TAU * r * f64::from(n)).sum::<f64>() * ohm_per_m
+        })
     }
 }
 
@@ -134,7 +184,7 @@ mod tests {
         let (prox, dist) = rod.half_bends().expect("valid");
         assert!((prox.u_rad - dist.u_rad).abs() < 1e-9 && (prox.v_rad - dist.v_rad).abs() < 1e-9, "uniform curvature");
         let built = AsBuilt::build(&g, &BuildTolerances::EXACT, &mut SimRng::new(1)).expect("valid");
-        let l = built.inductances(&rod).expect("valid");
+        let l = built.inductances(&rod, [0.2e6; 4], 0.0).expect("valid");
         let model_a = section_inductances(&g, Bend { ..dist }).expect("valid");
         let model_b = section_inductances(&g, prox).expect("valid");
         let expect = [model_a[0], model_a[1], model_b[2], model_b[3]];
@@ -153,11 +203,35 @@ mod tests {
             assert!(c > 100e-12 * 0.99 + 4e-12 + 2e-12 - 1e-18 && c < 101e-12 + 4e-12 + 10e-12);
         }
         let rod = Rod::new(RodParams::default()).expect("valid");
-        let l = a.inductances(&rod).expect("valid");
+        let l = a.inductances(&rod, [0.0; 4], 0.0).expect("valid");
         let nominal = section_inductances(&g, Bend::STRAIGHT).expect("valid")[0];
         for x in l {
             let rel = (x - nominal) / nominal;
             assert!(rel.abs() > 1e-6 && rel.abs() < 0.05, "as-built error {rel}");
         }
+    }
+
+    #[test]
+    fn pressure_grows_the_coils_and_their_inductance_by_the_modelled_amount() {
+        // Growing every loop of a circuit by 2 % moves its L a little more than
+        // 2 % (Eq. 4 scales with length, and the self terms' log grows too).
+        let g = JointGeometry::default();
+        let built = AsBuilt::build(&g, &BuildTolerances::EXACT, &mut SimRng::new(1)).expect("valid");
+        let rod = Rod::new(RodParams { gravity_m_s2: 0.0, ..Default::default() }).expect("valid");
+        let growth = 1e-7; // 1 % per 0.1 MPa: five times the default, to see it
+        let l0 = built.inductances(&rod, [0.0; 4], growth).expect("valid");
+        let l1 = built.inductances(&rod, [0.2e6, 0.0, 0.0, 0.1e6], growth).expect("valid");
+        // Channel 0 is bellows 1 at 0.2 MPa: radius +2 %; channel 3 bellows 4 at 0.1 MPa: +1 %.
+        let direct = |scale: f64, c: usize| {
+            let mut b = built.clone();
+            b.radii_m[c].iter_mut().for_each(|r| *r *= scale);
+            b.inductances(&rod, [0.0; 4], 0.0).expect("valid")[c]
+        };
+        assert!((l1[0] - direct(1.02, 0)).abs() < 1e-12 * l1[0]);
+        assert!((l1[3] - direct(1.01, 3)).abs() < 1e-12 * l1[3]);
+        assert_eq!(l1[1], l0[1]);
+        let rel = l1[0] / l0[0] - 1.0;
+        // (Measured: 3.5 %: the mutual terms grow faster, the coils' spacing being fixed.)
+        assert!(rel > 0.02 && rel < 0.05, "2 % of radius moves L by {rel}");
     }
 }
