@@ -67,7 +67,14 @@ impl Bend {
 
     /// The bend angle θ = |ω|.
     pub fn theta_rad(&self) -> f64 {
-        self.u_rad.hypot(self.v_rad)
+        // libm's hypot guards against overflow at a cost larger than the rest
+        // of a section frame; a bend's components are nearly always far from
+        // overflowing, and an absurd one (a wild calibration) still gets hypot.
+        if self.u_rad.abs() < 1e150 && self.v_rad.abs() < 1e150 {
+            (self.u_rad * self.u_rad + self.v_rad * self.v_rad).sqrt()
+        } else {
+            self.u_rad.hypot(self.v_rad)
+        }
     }
 
     /// The bend direction φ of Eq. 1 (0 when straight).
@@ -89,14 +96,21 @@ impl Bend {
 
 /// The rotation part of Eq. 2 for a rotation vector [u, v, 0].
 pub fn bend_rotation(bend: Bend) -> Rotation3<f64> {
-    let Bend { u_rad: u, v_rad: v } = bend;
     let theta = bend.theta_rad();
-    let (z, g) = (zeta(theta), gamma(theta));
+    rotation_with(bend, theta, zeta(theta), gamma(theta))
+}
+
+/// [`bend_rotation`] given θ, ζ(θ) and γ(θ): cos θ = 1 + γθ² exactly, so
+/// a frame costs two sines (ζ's and γ's) and no cosine. The simulator
+/// composes a hundred frames per physics step, and the trigonometry was
+/// most of it.
+fn rotation_with(bend: Bend, theta: f64, z: f64, g: f64) -> Rotation3<f64> {
+    let Bend { u_rad: u, v_rad: v } = bend;
     #[rustfmt::skip]
     let m = Matrix3::new(
         g * v * v + 1.0, -g * u * v,       z * v,
         -g * u * v,      g * u * u + 1.0, -z * u,
-        -z * v,          z * u,            theta.cos(),
+        -z * v,          z * u,            1.0 + g * theta * theta,
     );
     Rotation3::from_matrix_unchecked(m)
 }
@@ -108,7 +122,7 @@ pub fn section_frame(bend: Bend, s_m: f64) -> Frame {
     let theta = bend.theta_rad();
     let (z, g) = (zeta(theta), gamma(theta));
     let t = Vector3::new(-g * s_m * v, g * s_m * u, z * s_m);
-    Frame::from_parts(t.into(), bend_rotation(bend))
+    Frame::from_parts(t.into(), rotation_with(bend, theta, z, g))
 }
 
 /// The frame at arc length `s_m` along a section of length `hs_m` bent by `bend`:

@@ -13,7 +13,7 @@
 use nalgebra::Rotation3;
 use serde::{Deserialize, Serialize};
 
-use super::rig::Rig;
+use super::rig::{Reading, Rig};
 use crate::error::{ModelError, Result};
 use crate::estimator::{HalfCalibration, JointCalibration};
 use crate::fit::{FitStats, Polynomial, evaluate, fit, fit_many};
@@ -106,10 +106,23 @@ impl CaptureOptions {
 
 /// Runs a capture on the rig; returns the samples and leaves the payload at the last one.
 pub fn capture(rig: &mut Rig, opts: &CaptureOptions) -> Result<Vec<CalibrationSample>> {
+    capture_with(rig, opts, |_, r| Ok(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu, truth: Some(r.true_rotation) }))
+}
+
+/// The samples a capture of `opts` would take: payloads × holds × samples per hold.
+pub fn capture_len(opts: &CaptureOptions) -> usize {
+    let holds = (opts.seconds_per_payload / opts.hold_s).round().max(1.0) as usize;
+    let per_hold = (opts.hold_s / opts.sample_period_s).round().max(1.0) as usize;
+    opts.payloads_kg.len() * holds * per_hold
+}
+
+/// [`capture`], each sample made by `record` from the rig and its reading
+/// (an experiment that reads more than the four coils reads it there).
+pub fn capture_with<T>(rig: &mut Rig, opts: &CaptureOptions, mut record: impl FnMut(&mut Rig, Reading) -> Result<T>) -> Result<Vec<T>> {
     opts.validate()?;
     let holds = (opts.seconds_per_payload / opts.hold_s).round().max(1.0) as usize;
     let per_hold = (opts.hold_s / opts.sample_period_s).round().max(1.0) as usize;
-    let mut out = Vec::with_capacity(opts.payloads_kg.len() * holds * per_hold);
+    let mut out = Vec::with_capacity(capture_len(opts));
     for (k, &payload) in opts.payloads_kg.iter().enumerate() {
         rig.joint_mut().set_payload_kg(payload)?;
         rig.joint_mut().set_commands_pa([opts.p_base_pa; 4])?;
@@ -119,7 +132,7 @@ pub fn capture(rig: &mut Rig, opts: &CaptureOptions) -> Result<Vec<CalibrationSa
             for _ in 0..per_hold {
                 rig.run_for(opts.sample_period_s);
                 let r = rig.read()?;
-                out.push(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu, truth: Some(r.true_rotation) });
+                out.push(record(rig, r)?);
             }
         }
     }

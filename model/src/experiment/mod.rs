@@ -10,10 +10,12 @@
 //! - [`calibrate`]: Section IV-A, Table III.
 //! - [`track`]: Section IV-C, Table V.
 //! - [`lateral`]: Section IV-B, Table IV.
+//! - [`robustness`]: beyond the paper, which error source matters.
 
 pub mod calibrate;
 pub mod lateral;
 mod rig;
+pub mod robustness;
 pub mod stats;
 pub mod track;
 

@@ -89,17 +89,32 @@ impl Rig {
         }
     }
 
-    /// Reads the sensor, the IMU and the truth now.
-    pub fn read(&mut self) -> Result<Reading> {
-        // A code counts f against the reference clock as it runs now; the
-        // host divides by the nominal one.
+    /// The inductances the host computes from tanks at `f_hz`: a code
+    /// counts f against the reference clock as it runs now, and the host
+    /// divides by the nominal clock and assumes the nominal capacitance.
+    fn host_inductances(&mut self, f_hz: [f64; 4]) -> Result<[f64; 4]> {
         let clock = self.joint.reference_clock_scale(false);
-        let f = self.joint.frequencies_hz()?.map(|f| f / clock);
         let mut inductance_h = [0.0; 4];
         for c in 0..4 {
-            let code = if self.noise { noisy_code(&READOUT, f[c], self.joint.rng()) } else { ideal_code(&READOUT, f[c]) };
+            let f = f_hz[c] / clock;
+            let code = if self.noise { noisy_code(&READOUT, f, self.joint.rng()) } else { ideal_code(&READOUT, f) };
             inductance_h[c] = inductance_from_frequency(code_to_frequency(&READOUT, code), self.host_capacitance_f[c])?;
         }
+        Ok(inductance_h)
+    }
+
+    /// Reads the coils on the opposite bellows ([`crate::sim::sensor::OPPOSITE_CHANNELS`]:
+    /// L3a, L4a, L1b, L2b) as the host would through a second LDC1614 on
+    /// the same clock, henries.
+    pub fn read_opposite(&mut self) -> Result<[f64; 4]> {
+        let f = self.joint.opposite_frequencies_hz()?;
+        self.host_inductances(f)
+    }
+
+    /// Reads the sensor, the IMU and the truth now.
+    pub fn read(&mut self) -> Result<Reading> {
+        let f = self.joint.frequencies_hz()?;
+        let inductance_h = self.host_inductances(f)?;
         let imu = self.joint.imu_reading().to_rotation_matrix();
         let tip = self.joint.tip_frame();
         Ok(Reading {

@@ -12,7 +12,7 @@ use super::imu::{ImuParams, SimImu};
 use super::regulator::{PneumaticParams, Regulator};
 use super::rng::SimRng;
 use super::rod::{Rod, RodParams};
-use super::sensor::{AsBuilt, BuildTolerances, SensorParams};
+use super::sensor::{AsBuilt, BuildTolerances, OPPOSITE_CHANNELS, SensorParams};
 use super::thermal::{PartCoefficients, REFERENCE_C, ThermalParams, copper_resistance_scale};
 use crate::error::{ModelError, Result, finite};
 use crate::geometry::JointGeometry;
@@ -115,6 +115,11 @@ pub struct SimJoint {
     parts: PartCoefficients,
     /// The plate's true rotation at past steps, for the IMU's latency.
     history: VecDeque<(f64, Rotation3<f64>)>,
+    /// The coils on the opposite bellows (a second LDC1614's), for the
+    /// antagonist-difference comparison; its own build errors and parts.
+    opposite: AsBuilt,
+    opposite_parts: PartCoefficients,
+    opposite_wire_ohm: [f64; 4],
 }
 
 /// The last circuit inductances computed, with the rod shape they are for.
@@ -154,6 +159,9 @@ impl SimJoint {
         let reg = Regulator::new(config.pneumatics)?;
         let coupling = if config.sensor.coupling.enabled { Some(CouplingTables::shared(&config.geometry)?) } else { None };
         let wire_ohm = sensor.wire_resistance_ohm(config.geometry.wire_resistance_ohm_per_m);
+        // Drawn apart from the main build, so that it stays the same with or without these.
+        let opposite =
+            AsBuilt::build_on(&config.geometry, &config.tolerances, &mut SimRng::new(config.seed ^ 0x0990_5173), OPPOSITE_CHANNELS)?;
         Ok(SimJoint {
             rod,
             regulators: [reg; 4],
@@ -171,6 +179,9 @@ impl SimJoint {
             thermal_origin_s: 0.0,
             parts: PartCoefficients::draw(config.thermal.dielectric, config.seed),
             history: VecDeque::new(),
+            opposite_wire_ohm: opposite.wire_resistance_ohm(config.geometry.wire_resistance_ohm_per_m),
+            opposite,
+            opposite_parts: PartCoefficients::draw(config.thermal.dielectric, config.seed ^ 0x0990_5174),
         })
     }
 
@@ -204,20 +215,23 @@ impl SimJoint {
             r.step(dt_s, c);
         }
         self.rod.step(dt_s, self.pressures_pa());
+        self.remember_rotation(dt_s);
         self.time_s += dt_s;
-        self.remember_rotation();
     }
 
-    /// Keeps the plate's rotation for as long as the IMU's latency needs it.
-    fn remember_rotation(&mut self) {
+    /// Keeps the plate's rotation, as it was when the step began, for as
+    /// long as the IMU's latency needs it (so the latency counts in whole
+    /// physics steps, and is at least one).
+    fn remember_rotation(&mut self, dt_s: f64) {
         let latency = self.imu.params().latency_s;
         if latency <= 0.0 {
             return;
         }
         let now = self.time_s;
-        self.history.push_back((now, self.tip_rotation()));
-        // Keep the newest entry at least `latency` old, drop the older ones.
-        while self.history.len() > 1 && self.history.get(1).is_some_and(|(t, _)| *t <= now - latency) {
+        self.history.push_back((now, self.rod.start_tip_frame().rotation));
+        // Keep the newest entry at least `latency` older than the step's end, drop the older ones.
+        let cutoff = now + dt_s - latency + 1e-9;
+        while self.history.len() > 1 && self.history.get(1).is_some_and(|(t, _)| *t <= cutoff) {
             self.history.pop_front();
         }
     }
@@ -312,6 +326,36 @@ impl SimJoint {
                 Ok(reflected(l, f, &tables.mutuals(proximal, distal), r_loop))
             }
         }
+    }
+
+    /// The opposite coils' circuits ([`OPPOSITE_CHANNELS`]: L3a, L4a, L1b,
+    /// L2b) as their own driven channels see them, henries. Metal near a
+    /// channel's bellows is near its coil only. When the circuits couple,
+    /// each set of four couples within itself (the opposite set is the main
+    /// one turned by 180°, so the same tables serve with the bends negated);
+    /// the couplings between the two sets are not modelled.
+    pub fn opposite_inductances_h(&self) -> Result<[f64; 4]> {
+        let l = self.opposite.inductances(&self.rod, self.pressures_pa(), self.sensor_params.radius_growth_per_pa)?;
+        match &self.coupling {
+            None => Ok(l),
+            Some(tables) => {
+                let (proximal, distal) = self.rod.half_bends()?;
+                let f = self.opposite.frequencies(l, self.opposite_tank_capacitance_f())?;
+                let copper = copper_resistance_scale(self.temperature_c());
+                let r_loop = self.opposite_wire_ohm.map(|r| r * copper + 2.0 * self.sensor_params.coupling.ground_resistance_ohm);
+                Ok(reflected(l, f, &tables.mutuals(proximal.scaled(-1.0), distal.scaled(-1.0)), r_loop))
+            }
+        }
+    }
+
+    /// The opposite set's tank capacitances at the present temperature, farads.
+    pub fn opposite_tank_capacitance_f(&self) -> [f64; 4] {
+        self.opposite_parts.capacitance_f(self.opposite.tank_capacitance_f, self.temperature_c())
+    }
+
+    /// The opposite set's tank frequencies now, hertz.
+    pub fn opposite_frequencies_hz(&self) -> Result<[f64; 4]> {
+        self.opposite.frequencies(self.opposite_inductances_h()?, self.opposite_tank_capacitance_f())
     }
 
     /// The drop of each channel's inductance from the coupling alone, relative (0 when off).
@@ -474,6 +518,69 @@ mod tests {
         let l1 = j.inductances_h().expect("valid");
         assert!((l1[1] / l0[1] - 0.99).abs() < 1e-12 && l1[0] == l0[0]);
         assert!(j.set_metal_bias(7, 0.01).is_err());
+    }
+
+    #[test]
+    fn the_imu_reports_the_plate_as_it_was_one_latency_ago() {
+        let imu = ImuParams { latency_s: 0.005, ..ImuParams::PERFECT };
+        let mut j = SimJoint::new(&SimConfig { imu, ..Default::default() }).expect("valid");
+        j.set_commands_pa([0.15e6, 0.2e6, 0.25e6, 0.2e6]).expect("finite");
+        let mut past = Vec::new();
+        // (All four bellows fill at the flow limit at first: the bend starts after about 0.25 s.)
+        for _ in 0..400 {
+            past.push(j.tip_rotation());
+            j.step(1e-3);
+        }
+        past.push(j.tip_rotation());
+        let reading = j.imu_reading().to_rotation_matrix();
+        // Five steps of 1 ms back; the joint moves several degrees per 5 ms here.
+        let apart = |r: &Rotation3<f64>| (reading.matrix() - r.matrix()).norm();
+        assert!(apart(&past[past.len() - 6]) < 1e-9, "{}", apart(&past[past.len() - 6]));
+        assert!(apart(&past[past.len() - 1]) > 1e-4, "{}", apart(&past[past.len() - 1]));
+    }
+
+    #[test]
+    fn temperature_moves_the_tanks_by_their_coefficients_and_the_clock_by_its_own() {
+        use crate::sim::thermal::Dielectric;
+        for dielectric in [Dielectric::C0G, Dielectric::X7R] {
+            // Uncoupled: the reflected term depends on ω through R a little (1e-8).
+            let thermal = ThermalParams { dielectric, ..Default::default() };
+            let config = SimConfig { thermal, sensor: SensorParams::RIGID, ..Default::default() };
+            let mut j = SimJoint::new(&config).expect("valid");
+            let f25 = j.frequencies_hz().expect("valid");
+            let alpha = PartCoefficients::draw(dielectric, config.seed).capacitor_per_k;
+            j.set_thermal(ThermalParams { start_c: 35.0, ..Default::default() }).expect("valid");
+            let f35 = j.frequencies_hz().expect("valid");
+            for c in 0..4 {
+                // f ∝ C^−½: the frequency moves by (1 + α·ΔT)^−½.
+                let expect = (1.0 + alpha[c] * 10.0).powf(-0.5);
+                assert!((f35[c] / f25[c] - expect).abs() < 1e-12, "{dielectric:?} ch{c}: {} against {expect}", f35[c] / f25[c]);
+            }
+            assert!((j.reference_clock_scale(true) - (1.0 - 130e-6)).abs() < 1e-15, "the internal oscillator's −13 ppm/K");
+            assert!((j.reference_clock_scale(false) - (1.0 + 4e-6)).abs() < 1e-15);
+            assert!((j.coil_rp_scale() - 1.0 / 1.039).abs() < 1e-12, "R_P falls as the copper's resistance rises 3.9 %");
+        }
+    }
+
+    #[test]
+    fn coupling_lowers_each_channel_by_the_reflected_amount() {
+        let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
+        j.set_commands_pa([0.17e6, 0.22e6, 0.23e6, 0.18e6]).expect("finite");
+        j.settle().expect("settles");
+        let drop = j.coupling_drop().expect("valid");
+        let l = j.sensor_inductances_h().expect("valid");
+        let (p, d) = j.half_bends().expect("valid");
+        let m = CouplingTables::shared(&SimConfig::default().geometry).expect("valid").mutuals(p, d);
+        for c in 0..4 {
+            // ≈ Σ k² (ωL ≫ R): 6e-4 from the neighbour on its half, a little from the others.
+            let k2: f64 = (0..4).filter(|&o| o != c).map(|o| m[c][o].powi(2) / (l[c] * l[o])).sum();
+            assert!((drop[c] - k2).abs() < 0.01 * k2, "ch{c}: drop {} against Σk² {k2}", drop[c]);
+            assert!((4e-4..9e-4).contains(&drop[c]), "ch{c}: {}", drop[c]);
+        }
+        let rigid =
+            SensorParams { coupling: crate::sim::coupling::CouplingParams { enabled: false, ..Default::default() }, ..SensorParams::RIGID };
+        j.set_sensor_params(rigid, &SimConfig::default().geometry).expect("valid");
+        assert_eq!(j.coupling_drop().expect("valid"), [0.0; 4]);
     }
 
     #[test]

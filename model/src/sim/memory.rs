@@ -155,8 +155,9 @@ fn hysteretic(x: &[f64; 2], plays: &mut [[f64; 2]; PLAYS], radius: f64, share: f
     for (k, y) in plays.iter_mut().enumerate() {
         let r = radius * (k + 1) as f64 / PLAYS as f64;
         let d = [x[0] - y[0], x[1] - y[1]];
-        let dist = d[0].hypot(d[1]);
-        if dist > r {
+        let dist2 = d[0] * d[0] + d[1] * d[1];
+        if dist2 > r * r {
+            let dist = dist2.sqrt();
             let s = (dist - r) / dist;
             *y = [y[0] + s * d[0], y[1] + s * d[1]];
         }

@@ -139,6 +139,9 @@ pub struct Rod {
     omega_n: f64,
     /// The material's hysteresis and creep state, per segment.
     memory: Memory,
+    /// The plate's frame on the shape the last step started from (computed
+    /// by the step anyway, and what an IMU's history needs).
+    start_tip: Frame,
 }
 
 /// A point load: where it acts (in the tip frame, or per segment) and its force.
@@ -155,7 +158,15 @@ impl Rod {
         params.validate()?;
         let n = params.segments;
         let memory = Memory::new(params.memory, n, params.length_m)?;
-        let mut rod = Rod { stiffness: 1.0, kappa: vec![[0.0; 2]; n], kappa_rate: vec![[0.0; 2]; n], omega_n: 1.0, params, memory };
+        let mut rod = Rod {
+            stiffness: 1.0,
+            kappa: vec![[0.0; 2]; n],
+            kappa_rate: vec![[0.0; 2]; n],
+            omega_n: 1.0,
+            params,
+            memory,
+            start_tip: Frame::identity(),
+        };
         rod.stiffness = match rod.params.bending_stiffness_n_m2 {
             Some(ei) => ei,
             None => rod.solve_stiffness()?,
@@ -226,12 +237,28 @@ impl Rod {
         nodes[i] * section_frame(self.segment_bend(i).scaled(t / ds), t)
     }
 
+    /// The plate's frame on the shape the last step started from.
+    pub fn start_tip_frame(&self) -> Frame {
+        self.start_tip
+    }
+
     /// Frame of the distal plate.
     pub fn tip_frame(&self) -> Frame {
         self.node_frames().last().copied().unwrap_or_else(Frame::identity)
     }
 
-    fn loads(&self, tip: &Frame, nodes: &[Frame]) -> Vec<Load> {
+    /// The frame at each segment's midpoint, given the node frames.
+    fn mid_frames(&self, nodes: &[Frame]) -> Vec<Frame> {
+        let half = 0.5 * self.ds();
+        nodes
+            .iter()
+            .take(self.kappa.len())
+            .enumerate()
+            .map(|(i, node)| node * section_frame(self.segment_bend(i).scaled(0.5), half))
+            .collect()
+    }
+
+    fn loads(&self, tip: &Frame, mids: &[Frame]) -> Vec<Load> {
         let p = &self.params;
         let g = Vector3::new(0.0, 0.0, p.gravity_m_s2);
         let mut loads = vec![
@@ -240,40 +267,46 @@ impl Rod {
             Load { point: tip * Point3::new(0.0, 0.0, p.arm_length_m), force: p.payload_kg * g },
         ];
         let seg_mass = p.rod_mass_kg / self.kappa.len() as f64;
-        let half = 0.5 * self.ds();
-        for (i, node) in nodes.iter().take(self.kappa.len()).enumerate() {
-            let mid = node * section_frame(self.segment_bend(i).scaled(0.5), half);
+        for mid in mids {
             loads.push(Load { point: mid * Point3::origin(), force: seg_mass * g });
         }
         loads
     }
 
     /// The static curvature of every segment for the present shape.
-    fn static_curvature(&self, pressures_pa: [f64; 4]) -> Vec<[f64; 2]> {
+    /// The static curvature of every segment for the present shape, and the
+    /// plate's frame on that shape.
+    fn static_curvature(&self, pressures_pa: [f64; 4]) -> (Vec<[f64; 2]>, Frame) {
         let p = &self.params;
         let nodes = self.node_frames();
         let tip = *nodes.last().unwrap_or(&Frame::identity());
-        let loads = self.loads(&tip, &nodes);
+        let mids = self.mid_frames(&nodes);
+        let loads = self.loads(&tip, &mids);
         let ab = p.bellows_area_m2 * p.bellows_offset_m;
         let m_pressure = [ab * (pressures_pa[1] - pressures_pa[3]), ab * (pressures_pa[2] - pressures_pa[0])];
         let n = self.kappa.len();
-        let half = 0.5 * self.ds();
+        // The moment about a point q of loads (p_k, F_k) is Σ p_k × F_k − q × Σ F_k,
+        // so running sums from the tip make every segment's moment O(1).
+        // Beyond segment i's midpoint: the three tip loads and segments i+1….
+        let mut beyond_pxf = vec![Vector3::zeros(); n];
+        let mut beyond_f = vec![Vector3::zeros(); n];
+        let (mut pxf, mut f) =
+            loads.iter().take(3).fold((Vector3::zeros(), Vector3::zeros()), |(a, b), l| (a + l.point.coords.cross(&l.force), b + l.force));
+        for i in (0..n).rev() {
+            beyond_pxf[i] = pxf;
+            beyond_f[i] = f;
+            let own = &loads[3 + i];
+            pxf += own.point.coords.cross(&own.force);
+            f += own.force;
+        }
         let mut out = vec![[0.0; 2]; n];
-        for i in 0..n {
-            let mid = nodes[i] * section_frame(self.segment_bend(i).scaled(0.5), half);
+        for (i, mid) in mids.iter().enumerate() {
             let here = mid * Point3::origin();
-            // Loads beyond the midpoint: the tip loads and the later segments' weights.
-            let mut m = Vector3::zeros();
-            for (k, load) in loads.iter().enumerate() {
-                let beyond = k < 3 || k - 3 > i;
-                if beyond {
-                    m += (load.point - here).cross(&load.force);
-                }
-            }
+            let m = beyond_pxf[i] - here.coords.cross(&beyond_f[i]);
             let local = mid.rotation.inverse() * m;
             out[i] = [(m_pressure[0] + local.x) / self.stiffness, (m_pressure[1] + local.y) / self.stiffness];
         }
-        out
+        (out, tip)
     }
 
     fn update_modal(&mut self) {
@@ -293,7 +326,8 @@ impl Rod {
 
     /// Advances the rod by `dt_s` under the given bellows pressures (gauge, Pa).
     pub fn step(&mut self, dt_s: f64, pressures_pa: [f64; 4]) {
-        let elastic = self.static_curvature(pressures_pa);
+        let (elastic, tip) = self.static_curvature(pressures_pa);
+        self.start_tip = tip;
         let target = self.memory.apply(&elastic, Some(dt_s));
         let (w, z) = (self.omega_n, self.params.damping_ratio);
         // Semi-implicit Euler, sub-stepped to keep ω_n·dt ≤ 0.05.
@@ -330,7 +364,7 @@ impl Rod {
     /// hysteresis remembers where it came from.
     pub fn settle(&mut self, pressures_pa: [f64; 4]) -> Result<()> {
         for _ in 0..500 {
-            let elastic = self.static_curvature(pressures_pa);
+            let (elastic, _) = self.static_curvature(pressures_pa);
             let target = self.memory.peek(&elastic, None);
             let mut change: f64 = 0.0;
             for (k, t) in self.kappa.iter_mut().zip(&target) {
@@ -343,8 +377,9 @@ impl Rod {
             self.enforce_range();
             if change < 1e-12 {
                 self.kappa_rate.iter_mut().for_each(|r| *r = [0.0, 0.0]);
-                let elastic = self.static_curvature(pressures_pa);
+                let (elastic, tip) = self.static_curvature(pressures_pa);
                 self.memory.apply(&elastic, None);
+                self.start_tip = tip;
                 return Ok(());
             }
         }

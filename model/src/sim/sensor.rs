@@ -16,6 +16,15 @@ use crate::inductance::{circuit_inductance, coil_loop, resonant_frequency};
 /// Bellows and half of each channel: (bellows 1…4, distal?).
 pub const CHANNELS: [(usize, bool); 4] = [(1, true), (2, true), (3, false), (4, false)];
 
+/// The coils on the opposite bellows of each channel's half: the four more
+/// that the paper's antagonist-difference regression (Table I, rows 2 and 4)
+/// needs (L3a, L4a, L1b, L2b), on a second LDC1614.
+pub const OPPOSITE_CHANNELS: [(usize, bool); 4] = [(3, true), (4, true), (1, false), (2, false)];
+
+fn default_channels() -> [(usize, bool); 4] {
+    CHANNELS
+}
+
 /// Tolerances of the build, each a 1σ (normal) or a half-width (uniform).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BuildTolerances {
@@ -95,6 +104,9 @@ pub struct AsBuilt {
     pub wire_radius_m: f64,
     /// Bellows offset b, metres.
     pub bellows_offset_m: f64,
+    /// Bellows and half of each channel ([`CHANNELS`] or [`OPPOSITE_CHANNELS`]).
+    #[serde(default = "default_channels")]
+    pub channels: [(usize, bool); 4],
 }
 
 /// The LDC1614's input capacitance per pin (Electrical Characteristics), farads.
@@ -103,6 +115,11 @@ pub const PIN_CAPACITANCE_F: f64 = 4e-12;
 impl AsBuilt {
     /// The sensor of `geometry` built with errors drawn from `tol` by `rng`.
     pub fn build(geometry: &JointGeometry, tol: &BuildTolerances, rng: &mut SimRng) -> Result<Self> {
+        Self::build_on(geometry, tol, rng, CHANNELS)
+    }
+
+    /// As [`AsBuilt::build`], the circuits on `channels`.
+    pub fn build_on(geometry: &JointGeometry, tol: &BuildTolerances, rng: &mut SimRng, channels: [(usize, bool); 4]) -> Result<Self> {
         geometry.validate()?;
         let layout = &geometry.circuit;
         let mut positions_m: [Vec<f64>; 4] = Default::default();
@@ -125,6 +142,7 @@ impl AsBuilt {
             tank_capacitance_f: tank,
             wire_radius_m: geometry.wire_radius_m,
             bellows_offset_m: geometry.bellows_offset_m,
+            channels,
         })
     }
 
@@ -134,7 +152,7 @@ impl AsBuilt {
         let nodes = rod.node_frames();
         let half = 0.5 * rod.params().length_m;
         let mut out = [0.0; 4];
-        for (c, &(bellows, distal)) in CHANNELS.iter().enumerate() {
+        for (c, &(bellows, distal)) in self.channels.iter().enumerate() {
             let start = if distal { half } else { 0.0 };
             let grow = 1.0 + growth_per_pa * pressures_pa[bellows - 1].max(0.0);
             let loops = self.positions_m[c]

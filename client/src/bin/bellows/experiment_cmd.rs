@@ -5,9 +5,11 @@
 use anyhow::{Result, bail};
 use bellows_model::experiment::calibrate::{self, Calibrator, CaptureOptions, PAPER_RMSE_DEG};
 use bellows_model::experiment::lateral::{self, LateralOptions, PAPER_V_ERR_DEG, PAPER_X_ERR_MM};
+use bellows_model::experiment::robustness::{self, RobustnessOptions};
 use bellows_model::experiment::track::{self, Feedback, TrackOptions, TrackReport};
 use bellows_model::experiment::{Rig, calibrate::CalibrateReport};
 use bellows_model::sim::joint::{DEFAULT_SEED, SimConfig};
+use bellows_model::sim::thermal::{Dielectric, ThermalParams};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{Value, json};
 
@@ -19,6 +21,10 @@ pub enum ExperimentCommand {
     Lateral(LateralArgs),
     /// Table V: step tracking with inductance or IMU feedback.
     Track(TrackArgs),
+    /// Beyond the paper: a calibrated joint exposed to each of a real
+    /// joint's error sources alone (temperature, hysteresis, coupling,
+    /// metal, an uncalibrated payload, growing coils).
+    Robustness(RobustnessArgs),
 }
 
 #[derive(Debug, Args, Clone)]
@@ -26,9 +32,26 @@ pub struct CommonArgs {
     /// Seed of the simulated joint (its build errors and all noise).
     #[arg(long, default_value_t = DEFAULT_SEED)]
     seed: u64,
-    /// Seconds of calibration sequence per payload (the paper's 11 minutes over five payloads: 132).
-    #[arg(long, default_value_t = 132.0)]
-    calibration_seconds: f64,
+    /// Seconds of calibration sequence per payload (default: the paper's 11
+    /// minutes over five payloads, 132; `robustness` 60).
+    #[arg(long)]
+    calibration_seconds: Option<f64>,
+    /// Ambient temperature of the simulated joint at start, °C.
+    #[arg(long, default_value_t = 25.0)]
+    temperature_c: f64,
+    /// Ambient ramp from the start, kelvin per minute (stops after --temperature-span-k).
+    #[arg(long, default_value_t = 0.0)]
+    temperature_ramp_k_per_min: f64,
+    /// How far the ramp goes, kelvin.
+    #[arg(long, default_value_t = 10.0)]
+    temperature_span_k: f64,
+    /// The tank capacitors' dielectric: c0g (the paper's NP0) or x7r.
+    #[arg(long, value_enum, default_value_t = CapacitorsArg::C0g)]
+    capacitors: CapacitorsArg,
+    /// The plant without a real joint's error sources (docs/simulator.md):
+    /// the first-order-lag joint the experiments ran on before them.
+    #[arg(long)]
+    no_effects: bool,
     /// The simulated IMU's white noise, 1σ per axis, degrees (default: the
     /// simulator's 0.25°). `calibrate` takes a list (0,0.1,0.25,0.5) and
     /// reports Table III at each, so a reader can see how much of it is the
@@ -42,6 +65,24 @@ pub struct CommonArgs {
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum CapacitorsArg {
+    C0g,
+    X7r,
+}
+
+#[derive(Debug, Args)]
+pub struct RobustnessArgs {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// The temperature rows' ramp over each capture, kelvin.
+    #[arg(long, default_value_t = 10.0)]
+    ramp_k: f64,
+    /// How much the metal lowers L1a, percent.
+    #[arg(long, default_value_t = 0.5)]
+    metal_percent: f64,
 }
 
 #[derive(Debug, Args)]
@@ -134,16 +175,41 @@ impl FeedbackArg {
     }
 }
 
+/// The paper's calibration: 11 minutes over five payloads.
+const PAPER_SECONDS_PER_PAYLOAD: f64 = 132.0;
+
 fn capture_options(c: &CommonArgs) -> CaptureOptions {
-    CaptureOptions { seconds_per_payload: c.calibration_seconds, ..Default::default() }
+    CaptureOptions { seconds_per_payload: c.calibration_seconds.unwrap_or(PAPER_SECONDS_PER_PAYLOAD), ..Default::default() }
 }
 
 fn sim(c: &CommonArgs) -> SimConfig {
     let mut s = SimConfig { seed: c.seed, ..Default::default() };
+    if c.no_effects {
+        s = s.without_effects();
+    }
     if let Some(deg) = c.imu_noise_deg.first() {
         s.imu.noise_rad = deg.to_radians();
     }
+    s.thermal = ThermalParams {
+        start_c: c.temperature_c,
+        ramp_k_per_s: c.temperature_ramp_k_per_min / 60.0,
+        ramp_span_k: c.temperature_span_k,
+        dielectric: match c.capacitors {
+            CapacitorsArg::C0g => Dielectric::C0G,
+            CapacitorsArg::X7r => Dielectric::X7R,
+        },
+        ..s.thermal
+    };
     s
+}
+
+/// Checks what `sim` builds from the arguments, so a bad value is named before any run.
+fn check_sim(c: &CommonArgs) -> Result<()> {
+    sim(c).validate().map_err(|e| anyhow::anyhow!("the simulated joint: {e}"))?;
+    if c.calibration_seconds.is_some_and(|s| !(s.is_finite() && (1.5..=3600.0).contains(&s))) {
+        bail!("--calibration-seconds must be 1.5 to 3600 (one hold at least)");
+    }
+    Ok(())
 }
 
 /// The one IMU noise an experiment other than calibrate runs at.
@@ -155,6 +221,7 @@ fn single_noise(c: &CommonArgs) -> Result<()> {
 }
 
 fn check_noise(c: &CommonArgs) -> Result<()> {
+    check_sim(c)?;
     if let Some(bad) = c.imu_noise_deg.iter().find(|d| !(d.is_finite() && (0.0..=10.0).contains(*d))) {
         bail!("--imu-noise-deg {bad}: between 0 and 10 degrees");
     }
@@ -180,7 +247,7 @@ fn calibrated_rig(c: &CommonArgs) -> Result<(Rig, CalibrateReport, f64)> {
     let opts = capture_options(c);
     let p = phase(format!(
         "simulating the calibration capture ({} s of sequence at each of {} payloads) and fitting it",
-        c.calibration_seconds,
+        opts.seconds_per_payload,
         calibrate::PAPER_PAYLOADS_KG.len()
     ));
     let (rig, report) = calibrate::run(&s, &opts)?;
@@ -357,6 +424,49 @@ fn lateral_report(a: &LateralArgs, c: &CommonArgs) -> Result<(Value, String)> {
 pub fn run_lateral(a: LateralArgs) -> Result<()> {
     single_noise(&a.common)?;
     seeded(&a.common, |c| lateral_report(&a, c))
+}
+
+fn robustness_report(a: &RobustnessArgs, c: &CommonArgs) -> Result<(Value, String)> {
+    let defaults = RobustnessOptions::default();
+    let capture = CaptureOptions {
+        seconds_per_payload: c.calibration_seconds.unwrap_or(defaults.capture.seconds_per_payload),
+        ..defaults.capture.clone()
+    };
+    let opts = RobustnessOptions { capture, ramp_k: a.ramp_k, metal_fraction: a.metal_percent / 100.0 };
+    let p = phase(format!(
+        "calibrating, then exposing the joint to each effect ({} s of sequence per payload per capture)",
+        opts.capture.seconds_per_payload
+    ));
+    let r = robustness::robustness(&sim(c), &opts)?;
+    p.finish_and_clear();
+    let v = json!({
+        "effects": r.effects,
+        "seconds_per_payload": opts.capture.seconds_per_payload,
+        "payloads_kg": opts.capture.payloads_kg,
+        "verify_dp_share": robustness::VERIFY_RANGE,
+    });
+    let mut t = String::new();
+    say!(t, "Robustness: a calibrated joint exposed to each effect alone; orientation error against the true pose (°)");
+    say!(t, "{:<42} {:>8} {:>8} {:>13} {:>11}", "effect", "RMS", "worst", "recalibrated", "antagonist");
+    for e in &r.effects {
+        say!(t, "{:<42} {:>8.3} {:>8.3} {:>13.3} {:>11.3}", e.name, e.rms_deg, e.worst_deg, e.recalibrated_rms_deg, e.antagonist_rms_deg);
+    }
+    say!(t, "sizes:");
+    for e in &r.effects {
+        say!(t, "  {}: {}", e.name, e.size);
+    }
+    Ok((v, t))
+}
+
+pub fn run_robustness(a: RobustnessArgs) -> Result<()> {
+    single_noise(&a.common)?;
+    if !(a.ramp_k.is_finite() && (0.0..=50.0).contains(&a.ramp_k)) {
+        bail!("--ramp-k {}: 0 to 50 kelvin", a.ramp_k);
+    }
+    if !(a.metal_percent.is_finite() && (0.0..50.0).contains(&a.metal_percent)) {
+        bail!("--metal-percent {}: 0 to 50", a.metal_percent);
+    }
+    seeded(&a.common, |c| robustness_report(&a, c))
 }
 
 fn track_json(r: &TrackReport) -> Value {

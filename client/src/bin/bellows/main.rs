@@ -105,6 +105,7 @@ fn main() -> ExitCode {
             experiment_cmd::ExperimentCommand::Calibrate(a) => experiment_cmd::run_calibrate(a),
             experiment_cmd::ExperimentCommand::Lateral(a) => experiment_cmd::run_lateral(a),
             experiment_cmd::ExperimentCommand::Track(a) => experiment_cmd::run_track(a, &cli.server),
+            experiment_cmd::ExperimentCommand::Robustness(a) => experiment_cmd::run_robustness(a),
         }
         // A server call's failure keeps its code (a server that is down is 3, not 1).
         .map_err(|e| (e.downcast_ref::<bellows_client::ClientError>().map_or(EXIT_FAILED, server_cmd::exit_code), format!("{e:#}"))),
