@@ -136,8 +136,10 @@ pub struct SimJoint {
 struct InductanceMemo(Mutex<Option<Memoised>>);
 
 /// A rod shape (each segment's curvature), the bellows' pressures (which
-/// grow the coils) and the circuits' inductances for them.
-type Memoised = (Vec<[f64; 2]>, [f64; 4], [f64; 4]);
+/// grow the coils), the circuits' inductances for them, and the halves'
+/// bends on that shape once asked for (the coupling's tables need them at
+/// every reading, and the mock reads many times per set).
+type Memoised = (Vec<[f64; 2]>, [f64; 4], [f64; 4], Option<(Bend, Bend)>);
 
 impl Clone for InductanceMemo {
     fn clone(&self) -> Self {
@@ -319,7 +321,7 @@ impl SimJoint {
         match &self.coupling {
             None => Ok(l),
             Some(tables) => {
-                let (proximal, distal) = self.rod.half_bends()?;
+                let (proximal, distal) = self.memo_half_bends()?;
                 let f = self.sensor.frequencies(l, self.tank_capacitance_f())?;
                 let copper = copper_resistance_scale(self.temperature_c());
                 let r_loop = self.wire_ohm.map(|r| r * copper + 2.0 * self.sensor_params.coupling.ground_resistance_ohm);
@@ -375,7 +377,7 @@ impl SimJoint {
         let pressures = self.pressures_pa();
         // A poisoned memo (a panic elsewhere while it was held) is only a missed shortcut.
         if let Ok(memo) = self.memo.0.lock()
-            && let Some((at, p, l)) = memo.as_ref()
+            && let Some((at, p, l, _)) = memo.as_ref()
             && at.as_slice() == shape
             && *p == pressures
         {
@@ -383,9 +385,28 @@ impl SimJoint {
         }
         let l = self.sensor.inductances(&self.rod, pressures, self.sensor_params.radius_growth_per_pa)?;
         if let Ok(mut memo) = self.memo.0.lock() {
-            *memo = Some((shape.to_vec(), pressures, l));
+            *memo = Some((shape.to_vec(), pressures, l, None));
         }
         Ok(l)
+    }
+
+    /// The halves' bends on the present shape, from the memo when it holds them.
+    fn memo_half_bends(&self) -> Result<(Bend, Bend)> {
+        let shape = self.rod.curvature();
+        if let Ok(memo) = self.memo.0.lock()
+            && let Some((at, _, _, Some(b))) = memo.as_ref()
+            && at.as_slice() == shape
+        {
+            return Ok(*b);
+        }
+        let b = self.rod.half_bends()?;
+        if let Ok(mut memo) = self.memo.0.lock()
+            && let Some((at, _, _, slot)) = memo.as_mut()
+            && at.as_slice() == shape
+        {
+            *slot = Some(b);
+        }
+        Ok(b)
     }
 
     /// True tank frequencies now, hertz.
