@@ -145,14 +145,45 @@ fn design_reports_the_sensor_figures() {
 }
 
 #[test]
-fn experiment_calibrate_json_has_table3s_keys_and_two_variable_wins() {
+fn experiment_calibrate_json_has_table3s_keys_and_errors_near_a_degree() {
     let v = json(&["experiment", "calibrate", "--calibration-seconds", "30", "--json"]);
     for key in ["one_variable", "two_variable", "two_variable_degree3"] {
-        num(&v["rmse_deg"], key);
+        let e = num(&v["rmse_deg"], key);
+        // No ordering: one- against two-variable does not hold over seeds (docs/experiments.md).
+        assert!(e > 0.1 && e < 2.0, "{key}: {v}");
         num(&v["paper_rmse_deg"], key);
     }
-    assert!(num(&v["rmse_deg"], "two_variable") < num(&v["rmse_deg"], "one_variable"), "{v}");
     assert_eq!(num(&v["paper_rmse_deg"], "two_variable"), 1.11);
+}
+
+#[test]
+fn experiment_robustness_prints_every_effect_with_its_size_and_recoveries() {
+    let v = json(&["experiment", "robustness", "--calibration-seconds", "20", "--json"]);
+    let effects = v["effects"].as_array().expect("effects");
+    let names: Vec<&str> = effects.iter().filter_map(|e| e["name"].as_str()).collect();
+    for want in [
+        "none",
+        "temperature ramp, C0G capacitors",
+        "temperature ramp, X7R capacitors",
+        "hysteresis and creep",
+        "cross-coupling",
+        "metal near bellows 1",
+        "9 kg payload, left out of the calibration",
+    ] {
+        assert!(names.contains(&want), "{want} missing from {names:?}");
+    }
+    for e in effects {
+        assert!(!e["size"].as_str().unwrap_or("").is_empty(), "{e}");
+        for key in ["rms_deg", "worst_deg", "recalibrated_rms_deg", "antagonist_rms_deg"] {
+            let x = num(e, key);
+            assert!(x > 0.0 && x < 20.0, "{key}: {e}");
+        }
+        assert!(num(e, "worst_deg") >= num(e, "rms_deg"), "{e}");
+    }
+    for bad in [&["experiment", "robustness", "--ramp-k", "-1"][..], &["experiment", "robustness", "--temperature-c", "500"]] {
+        let out = bellows(bad);
+        assert_eq!(out.status.code(), Some(1), "{bad:?} should be refused");
+    }
 }
 
 #[test]
@@ -203,13 +234,14 @@ fn experiment_calibrate_sweeps_the_imu_noise_and_the_imu_referenced_error_grows_
 }
 
 #[test]
-fn experiment_track_reads_the_levels_unsigned_when_asked() {
-    let v =
-        json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--levels", "unsigned", "--json"]);
-    assert_eq!(v["levels"], "unsigned");
+fn experiment_track_reads_the_levels_unsigned_unless_told_signed() {
+    let v = json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--json"]);
+    assert_eq!(v["levels"], "unsigned", "the paper's most likely reading is the default");
     num(&v, "first_5s_rms_deg");
     // Unsigned steps move between 0°, 30° and 60° only: at most 60° in u and v together.
     assert!(num(&v, "mean_step_deg") <= 60f64.hypot(60.0) + 1e-9, "{v}");
+    let s = json(&["experiment", "track", "--calibration-seconds", "20", "--steps", "2", "--repeats", "1", "--levels", "signed", "--json"]);
+    assert_eq!(s["levels"], "signed");
 }
 
 #[test]

@@ -217,6 +217,31 @@ mod tests {
         assert_eq!(l.bridge.counters().mixed_passed, 0);
     }
 
+    /// A hot joint: the copper's resistance rises 0.39 %/K, R_P falls with
+    /// it, and at 75 °C the default drive's 1.41 V falls to 1.18 V, under
+    /// the 1.2 V of ERR_ALE, on every channel; at 25 °C none warns.
+    #[test]
+    fn a_hot_joint_lowers_every_tanks_amplitude_into_a_warning() {
+        let cfg = LdcConfig::default();
+        for (celsius, warns) in [(25.0, false), (75.0, true)] {
+            let sim = SimConfig {
+                thermal: bellows_model::sim::thermal::ThermalParams { start_c: celsius, ..Default::default() },
+                ..Default::default()
+            };
+            let mut l = link(&sim);
+            let s = stream(&mut l, &cfg, 0.2);
+            let last = s.last().expect("samples");
+            let r = convert(&cfg, &[104e-12; 4], last.status, &last.data, last.flags != 0);
+            for (ch, c) in r.iter().enumerate() {
+                assert_eq!(c.quality.names().contains(&"amplitude"), warns, "{celsius} °C ch{ch}: {:?}", c.quality.names());
+                assert!(c.inductance_h.is_some() && !c.quality.rejects());
+            }
+        }
+        let rp_75 = 60e3 / bellows_model::sim::thermal::copper_resistance_scale(75.0);
+        let vp = crate::ldc1614::drive::amplitude_v(cfg.channels[0].idrive, rp_75);
+        assert!(vp < 1.2 && vp > 1.1, "{vp} V");
+    }
+
     /// An amplitude warning leaves the channel's value in use.
     #[test]
     fn an_amplitude_fault_warns_and_keeps_the_data() {

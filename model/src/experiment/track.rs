@@ -70,10 +70,10 @@ pub struct TrackOptions {
 /// unsigned, only 0°, 30° or 60°, and a step moves about half as far.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum Levels {
-    /// ±top, ±top/2, 0 (the default, as before the choice existed).
-    #[default]
+    /// ±top, ±top/2, 0.
     Signed,
-    /// 0, top/2, top.
+    /// 0, top/2, top: what the paper most likely meant (docs/experiments.md).
+    #[default]
     Unsigned,
 }
 
@@ -81,7 +81,7 @@ impl TrackOptions {
     /// The paper's protocol for a payload: k_d = 0 unloaded, 0.1 with load.
     pub fn paper(payload_kg: f64, feedback: Feedback) -> Self {
         let controller = ControllerConfig { k_d: if payload_kg > 0.0 { 0.1 } else { 0.0 }, ..ControllerConfig::default() };
-        TrackOptions { payload_kg, feedback, controller, step_s: 10.0, steps: 10, repeats: 3, window_s: 5.0, levels: Levels::Signed }
+        TrackOptions { payload_kg, feedback, controller, step_s: 10.0, steps: 10, repeats: 3, window_s: 5.0, levels: Levels::Unsigned }
     }
 
     /// Checks the protocol.

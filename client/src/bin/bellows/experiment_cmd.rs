@@ -128,10 +128,10 @@ pub struct TrackArgs {
     /// Times the sequence runs.
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    /// The paper's step levels (60°, 30°, 0°) read as signed (±60°, ±30°,
-    /// 0°) or unsigned (0°, 30°, 60°): docs/experiments.md says which it
-    /// most likely meant.
-    #[arg(long, value_enum, default_value_t = LevelsArg::Signed)]
+    /// The paper's step levels (60°, 30°, 0°) read as unsigned (0°, 30°,
+    /// 60°: what it most likely meant, docs/experiments.md) or signed (±60°,
+    /// ±30°, 0°).
+    #[arg(long, value_enum, default_value_t = LevelsArg::Unsigned)]
     levels: LevelsArg,
     /// Run a shortened version on a live bellowsd over gRPC instead (the global --server).
     #[arg(long)]
