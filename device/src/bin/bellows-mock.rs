@@ -53,7 +53,7 @@ struct Args {
     exact: bool,
     /// The plant without a real joint's error sources (no hysteresis or
     /// creep, no dead band, rigid and uncoupled coils, no IMU latency or
-    /// drift): the first-order-lag joint, for comparison (docs/simulator.md).
+    /// drift, 25 °C), for comparison (docs/simulator.md).
     #[arg(long)]
     no_effects: bool,
     /// Ambient temperature at start, °C.

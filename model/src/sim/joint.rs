@@ -67,10 +67,11 @@ impl SimConfig {
         SimConfig { tolerances: BuildTolerances::EXACT, imu: ImuParams::PERFECT, ..Default::default() }
     }
 
-    /// The joint of the simulator before it had a material memory, a growing
-    /// coil, coupled circuits, an orifice and a drifting IMU: the pure
-    /// first-order-lag plant the effects are measured against (and the
-    /// robustness experiment's base, which then adds one effect at a time).
+    /// The joint without the error sources of the estimate: no material
+    /// memory, rigid and uncoupled coils, no regulator dead band, a prompt
+    /// IMU whose tare holds, 25 °C. The orifice and the flow limit stay:
+    /// they are the plant's dynamics, not an error of what the sensor reads.
+    /// The robustness experiment's base, which then adds one effect at a time.
     pub fn without_effects(self) -> Self {
         SimConfig {
             rod: self.rod.elastic(),

@@ -49,7 +49,8 @@ pub struct CommonArgs {
     #[arg(long, value_enum, default_value_t = CapacitorsArg::C0g)]
     capacitors: CapacitorsArg,
     /// The plant without a real joint's error sources (docs/simulator.md):
-    /// the first-order-lag joint the experiments ran on before them.
+    /// no hysteresis or creep, no dead band, rigid uncoupled coils, a prompt
+    /// IMU whose tare holds, 25 °C.
     #[arg(long)]
     no_effects: bool,
     /// The simulated IMU's white noise, 1σ per axis, degrees (default: the
