@@ -122,7 +122,16 @@ fn explain_transport(e: &(dyn std::error::Error + 'static), with_ca: bool) -> St
         "the server does not speak TLS here: use an http:// address"
     } else if c.contains("onnection refused") {
         "nothing listens there: is bellowsd running?"
-    } else if c.contains("h2 protocol error") || c.contains("connection closed") || c.contains("broken pipe") || c.contains("reset") {
+    } else if c.contains("h2 protocol error")
+        || c.contains("connection closed")
+        || c.contains("broken pipe")
+        || c.contains("reset")
+        // A TLS server answers plain text with an alert record, 15 03 03 …,
+        // which read as an HTTP/2 frame header declares 0x150303 bytes, past
+        // the 16 KiB frame limit: how the same mistake shows when the alert
+        // wins the race against the close.
+        || c.contains("frame with invalid size")
+    {
         "the server closed the connection: if it serves TLS, use an https:// address (with --tls-ca)"
     } else {
         ""
@@ -738,5 +747,26 @@ impl ResumingStream {
             tokio::time::sleep(backoff).await;
             backoff = (backoff * 2).min(Duration::from_secs(1));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plain_text_to_a_tls_port_is_explained_however_h2_reports_it() {
+        // The three ways the same mistake has shown: the close first, a reset, or the TLS alert read as a frame.
+        for m in [
+            "transport error: http2 error: connection error detected: frame with invalid size",
+            "transport error: h2 protocol error: error reading a body from connection",
+            "transport error: connection closed before message completed",
+        ] {
+            let said = explain_transport(&std::io::Error::other(m), false);
+            assert!(said.starts_with("the server closed the connection: if it serves TLS, use an https:// address"), "{said}");
+            assert!(said.contains(m), "the cause is kept: {said}");
+        }
+        let refused = explain_transport(&std::io::Error::other("Connection refused (os error 111)"), false);
+        assert!(refused.starts_with("nothing listens there"), "{refused}");
     }
 }
