@@ -98,7 +98,8 @@ pub struct SimJoint {
     rod: Rod,
     regulators: [Regulator; 4],
     commands_pa: [f64; 4],
-    sensor: AsBuilt,
+    /// The four circuits the host reads.
+    sensor: Circuits,
     imu: SimImu,
     rng: SimRng,
     /// Relative inductance drop per channel from nearby metal (eddy currents), 0 = none.
@@ -108,19 +109,46 @@ pub struct SimJoint {
     sensor_params: SensorParams,
     /// The mutual inductances between circuits, when they couple.
     coupling: Option<Arc<CouplingTables>>,
-    /// Each circuit's wire resistance at 25 °C, ohms.
-    wire_ohm: [f64; 4],
     thermal: ThermalParams,
     /// When the present thermal profile started, seconds of joint time.
     thermal_origin_s: f64,
-    parts: PartCoefficients,
     /// The plate's true rotation at past steps, for the IMU's latency.
     history: VecDeque<(f64, Rotation3<f64>)>,
     /// The coils on the opposite bellows (a second LDC1614's), for the
     /// antagonist-difference comparison; its own build errors and parts.
-    opposite: AsBuilt,
-    opposite_parts: PartCoefficients,
-    opposite_wire_ohm: [f64; 4],
+    opposite: Circuits,
+}
+
+/// One set of four circuits: the coils and tanks as built, and what moves
+/// them in use (their capacitors' temperature coefficients, their wire).
+#[derive(Debug, Clone)]
+struct Circuits {
+    built: AsBuilt,
+    parts: PartCoefficients,
+    /// Each circuit's wire resistance at 25 °C, ohms.
+    wire_ohm: [f64; 4],
+}
+
+impl Circuits {
+    fn new(built: AsBuilt, parts: PartCoefficients, geometry: &JointGeometry) -> Self {
+        let wire_ohm = built.wire_resistance_ohm(geometry.wire_resistance_ohm_per_m);
+        Circuits { built, parts, wire_ohm }
+    }
+
+    /// The tank capacitances at `temperature_c`, farads.
+    fn capacitance_f(&self, temperature_c: f64) -> [f64; 4] {
+        self.parts.capacitance_f(self.built.tank_capacitance_f, temperature_c)
+    }
+
+    /// The inductances `l_h` as each driven channel sees them with the other
+    /// three circuits of the set shorted through `ground_ohm` per pin and
+    /// coupled by `mutuals_h` ([`reflected`]), at `temperature_c`.
+    fn coupled(&self, l_h: [f64; 4], temperature_c: f64, ground_ohm: f64, mutuals_h: &[[f64; 4]; 4]) -> Result<[f64; 4]> {
+        let f = self.built.frequencies(l_h, self.capacitance_f(temperature_c))?;
+        let copper = copper_resistance_scale(temperature_c);
+        let r_loop = self.wire_ohm.map(|r| r * copper + 2.0 * ground_ohm);
+        Ok(reflected(l_h, f, mutuals_h, r_loop))
+    }
 }
 
 /// The last circuit inductances computed, with the rod shape they are for.
@@ -161,10 +189,13 @@ impl SimJoint {
         let imu = SimImu::new(config.imu, &mut rng);
         let reg = Regulator::new(config.pneumatics)?;
         let coupling = if config.sensor.coupling.enabled { Some(CouplingTables::shared(&config.geometry)?) } else { None };
-        let wire_ohm = sensor.wire_resistance_ohm(config.geometry.wire_resistance_ohm_per_m);
+        let sensor = Circuits::new(sensor, PartCoefficients::draw(config.thermal.dielectric, config.seed), &config.geometry);
         // Drawn apart from the main build, so that it stays the same with or without these.
-        let opposite =
-            AsBuilt::build_on(&config.geometry, &config.tolerances, &mut SimRng::new(config.seed ^ 0x0990_5173), OPPOSITE_CHANNELS)?;
+        let opposite = Circuits::new(
+            AsBuilt::build_on(&config.geometry, &config.tolerances, &mut SimRng::new(config.seed ^ 0x0990_5173), OPPOSITE_CHANNELS)?,
+            PartCoefficients::draw(config.thermal.dielectric, config.seed ^ 0x0990_5174),
+            &config.geometry,
+        );
         Ok(SimJoint {
             rod,
             regulators: [reg; 4],
@@ -177,14 +208,10 @@ impl SimJoint {
             memo: InductanceMemo::default(),
             sensor_params: config.sensor,
             coupling,
-            wire_ohm,
             thermal: config.thermal,
             thermal_origin_s: 0.0,
-            parts: PartCoefficients::draw(config.thermal.dielectric, config.seed),
             history: VecDeque::new(),
-            opposite_wire_ohm: opposite.wire_resistance_ohm(config.geometry.wire_resistance_ohm_per_m),
             opposite,
-            opposite_parts: PartCoefficients::draw(config.thermal.dielectric, config.seed ^ 0x0990_5174),
         })
     }
 
@@ -266,7 +293,7 @@ impl SimJoint {
 
     /// The tank capacitances at the present temperature, farads.
     pub fn tank_capacitance_f(&self) -> [f64; 4] {
-        self.parts.capacitance_f(self.sensor.tank_capacitance_f, self.temperature_c())
+        self.sensor.capacitance_f(self.temperature_c())
     }
 
     /// The reference clock's frequency relative to its nominal one at the
@@ -315,20 +342,24 @@ impl SimJoint {
     /// coils on the rod's shape, any metal bias, and the other circuits
     /// reflected into it when they couple, henries.
     pub fn inductances_h(&self) -> Result<[f64; 4]> {
-        let mut l = self.sensor_inductances_h()?;
-        for (x, b) in l.iter_mut().zip(&self.metal_bias) {
-            *x *= 1.0 - b;
-        }
+        let l = self.biased_inductances_h()?;
         match &self.coupling {
             None => Ok(l),
             Some(tables) => {
                 let (proximal, distal) = self.memo_half_bends()?;
-                let f = self.sensor.frequencies(l, self.tank_capacitance_f())?;
-                let copper = copper_resistance_scale(self.temperature_c());
-                let r_loop = self.wire_ohm.map(|r| r * copper + 2.0 * self.sensor_params.coupling.ground_resistance_ohm);
-                Ok(reflected(l, f, &tables.mutuals(proximal, distal), r_loop))
+                let ground = self.sensor_params.coupling.ground_resistance_ohm;
+                self.sensor.coupled(l, self.temperature_c(), ground, &tables.mutuals(proximal, distal))
             }
         }
+    }
+
+    /// The circuits' own inductances on the present shape with any metal's bias, uncoupled.
+    fn biased_inductances_h(&self) -> Result<[f64; 4]> {
+        let mut l = self.sensor_inductances_h()?;
+        for (x, b) in l.iter_mut().zip(&self.metal_bias) {
+            *x *= 1.0 - b;
+        }
+        Ok(l)
     }
 
     /// The opposite coils' circuits ([`OPPOSITE_CHANNELS`]: L3a, L4a, L1b,
@@ -338,36 +369,26 @@ impl SimJoint {
     /// one turned by 180°, so the same tables serve with the bends negated);
     /// the couplings between the two sets are not modelled.
     pub fn opposite_inductances_h(&self) -> Result<[f64; 4]> {
-        let l = self.opposite.inductances(&self.rod, self.pressures_pa(), self.sensor_params.radius_growth_per_pa)?;
+        let l = self.opposite.built.inductances(&self.rod, self.pressures_pa(), self.sensor_params.radius_growth_per_pa)?;
         match &self.coupling {
             None => Ok(l),
             Some(tables) => {
-                let (proximal, distal) = self.rod.half_bends()?;
-                let f = self.opposite.frequencies(l, self.opposite_tank_capacitance_f())?;
-                let copper = copper_resistance_scale(self.temperature_c());
-                let r_loop = self.opposite_wire_ohm.map(|r| r * copper + 2.0 * self.sensor_params.coupling.ground_resistance_ohm);
-                Ok(reflected(l, f, &tables.mutuals(proximal.scaled(-1.0), distal.scaled(-1.0)), r_loop))
+                let (proximal, distal) = self.memo_half_bends()?;
+                let ground = self.sensor_params.coupling.ground_resistance_ohm;
+                self.opposite.coupled(l, self.temperature_c(), ground, &tables.mutuals(proximal.scaled(-1.0), distal.scaled(-1.0)))
             }
         }
     }
 
-    /// The opposite set's tank capacitances at the present temperature, farads.
-    pub fn opposite_tank_capacitance_f(&self) -> [f64; 4] {
-        self.opposite_parts.capacitance_f(self.opposite.tank_capacitance_f, self.temperature_c())
-    }
-
     /// The opposite set's tank frequencies now, hertz.
     pub fn opposite_frequencies_hz(&self) -> Result<[f64; 4]> {
-        self.opposite.frequencies(self.opposite_inductances_h()?, self.opposite_tank_capacitance_f())
+        self.opposite.built.frequencies(self.opposite_inductances_h()?, self.opposite.capacitance_f(self.temperature_c()))
     }
 
     /// The drop of each channel's inductance from the coupling alone, relative (0 when off).
     pub fn coupling_drop(&self) -> Result<[f64; 4]> {
         let coupled = self.inductances_h()?;
-        let mut l = self.sensor_inductances_h()?;
-        for (x, b) in l.iter_mut().zip(&self.metal_bias) {
-            *x *= 1.0 - b;
-        }
+        let l = self.biased_inductances_h()?;
         Ok([0, 1, 2, 3].map(|c| 1.0 - coupled[c] / l[c]))
     }
 
@@ -384,7 +405,7 @@ impl SimJoint {
         {
             return Ok(*l);
         }
-        let l = self.sensor.inductances(&self.rod, pressures, self.sensor_params.radius_growth_per_pa)?;
+        let l = self.sensor.built.inductances(&self.rod, pressures, self.sensor_params.radius_growth_per_pa)?;
         if let Ok(mut memo) = self.memo.0.lock() {
             *memo = Some((shape.to_vec(), pressures, l, None));
         }
@@ -412,7 +433,7 @@ impl SimJoint {
 
     /// True tank frequencies now, hertz.
     pub fn frequencies_hz(&self) -> Result<[f64; 4]> {
-        self.sensor.frequencies(self.inductances_h()?, self.tank_capacitance_f())
+        self.sensor.built.frequencies(self.inductances_h()?, self.tank_capacitance_f())
     }
 
     /// Mechanics.
@@ -460,11 +481,11 @@ mod tests {
         let mut j = SimJoint::new(&SimConfig::default()).expect("defaults");
         j.set_commands_pa([0.18e6, 0.2e6, 0.23e6, 0.2e6]).expect("finite");
         let fresh = |j: &SimJoint| {
-            let mut l = j.sensor.inductances(&j.rod, j.pressures_pa(), j.sensor_params.radius_growth_per_pa).expect("valid");
+            let mut l = j.sensor.built.inductances(&j.rod, j.pressures_pa(), j.sensor_params.radius_growth_per_pa).expect("valid");
             if let Some(t) = &j.coupling {
                 let (p, d) = j.rod.half_bends().expect("valid");
-                let f = j.sensor.frequencies(l, j.tank_capacitance_f()).expect("valid");
-                let r = j.wire_ohm.map(|r| r + 20.0);
+                let f = j.sensor.built.frequencies(l, j.tank_capacitance_f()).expect("valid");
+                let r = j.sensor.wire_ohm.map(|r| r + 20.0);
                 l = reflected(l, f, &t.mutuals(p, d), r);
             }
             l
