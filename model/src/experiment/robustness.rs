@@ -18,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::calibrate::{CalibrationSample, Calibrator, CaptureOptions, PAPER_PAYLOADS_KG, PolynomialKind, capture_with, fit_calibration};
+use super::calibrate::{CalibrationSample, Calibrator, CaptureOptions, PolynomialKind, capture_with, fit_calibration};
 use super::rig::Rig;
 use super::stats::rms;
 use crate::error::Result;
@@ -118,7 +118,7 @@ fn two_variable(samples: &[CalibrationSample]) -> Result<Calibrator> {
 
 /// One effect: how the joint's configuration changes, and what it does to the capture.
 struct Effect {
-    name: &'static str,
+    name: String,
     size: String,
     config: SimConfig,
     /// The temperature ramp across each capture, if any.
@@ -130,9 +130,18 @@ struct Effect {
     metal: f64,
 }
 
+/// "0, 2.3, 4.5 and 6.8": payloads in words.
+fn listed(kg: &[f64]) -> String {
+    let words: Vec<String> = kg.iter().map(|m| m.to_string()).collect();
+    match words.split_last() {
+        Some((last, rest)) if !rest.is_empty() => format!("{} and {last}", rest.join(", ")),
+        _ => words.concat(),
+    }
+}
+
 fn effects(base: &SimConfig, opts: &RobustnessOptions, capture_s: f64) -> Vec<Effect> {
-    let plain = |name, size: String, config: SimConfig| Effect {
-        name,
+    let plain = |name: &str, size: String, config: SimConfig| Effect {
+        name: name.to_string(),
         size,
         config,
         ramp: None,
@@ -149,6 +158,9 @@ fn effects(base: &SimConfig, opts: &RobustnessOptions, capture_s: f64) -> Vec<Ef
     let with_dielectric = |d: Dielectric| SimConfig { thermal: ThermalParams { dielectric: d, ..base.thermal }, ..base.clone() };
     let memory = MemoryParams::default();
     let defaults = SimConfig::default();
+    // The payload row: the heaviest of the capture's payloads, left out.
+    let heaviest = opts.capture.payloads_kg.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let lighter: Vec<f64> = opts.capture.payloads_kg.iter().copied().filter(|&m| m < heaviest).collect();
     let k = opts.ramp_k;
     vec![
         plain("none", "the calibrated joint on fresh data".into(), base.clone()),
@@ -189,9 +201,13 @@ fn effects(base: &SimConfig, opts: &RobustnessOptions, capture_s: f64) -> Vec<Ef
             ..plain("metal near bellows 1", format!("L1a lowered by {:.1} % (eddy currents)", 100.0 * opts.metal_fraction), base.clone())
         },
         Effect {
-            calibration_payloads: Some(PAPER_PAYLOADS_KG.iter().copied().filter(|&m| m < 9.0).collect()),
-            verify_payloads: Some(vec![9.0]),
-            ..plain("9 kg payload, left out of the calibration", "calibrated at 0, 2.3, 4.5 and 6.8 kg; used at 9 kg".into(), base.clone())
+            calibration_payloads: Some(lighter.clone()),
+            verify_payloads: Some(vec![heaviest]),
+            ..plain(
+                &format!("{heaviest} kg payload, left out of the calibration"),
+                format!("calibrated at {} kg; used at {heaviest} kg", listed(&lighter)),
+                base.clone(),
+            )
         },
         plain(
             "coils growing with pressure",
@@ -256,7 +272,7 @@ fn row(effect: &Effect, base: &Calibrations, opts: &RobustnessOptions, h_m: f64)
     let verify = exposed_capture(&mut rig, effect, &CaptureOptions { dp_max_pa: VERIFY_RANGE * cap.dp_max_pa, ..capture(0x1000) })?;
     let errors = true_errors(&base.direct, &verify.direct, h_m)?;
     Ok(EffectRow {
-        name: effect.name.to_string(),
+        name: effect.name.clone(),
         size: effect.size.clone(),
         rms_deg: rms(&errors).to_degrees(),
         worst_deg: errors.iter().copied().fold(0.0, f64::max).to_degrees(),
@@ -274,11 +290,11 @@ pub fn robustness(sim: &SimConfig, opts: &RobustnessOptions) -> Result<Robustnes
     let h = sim.geometry.cable_length_m;
     let capture_s = opts.capture.seconds_per_payload * opts.capture.payloads_kg.len() as f64;
     let list = effects(&base, opts, capture_s);
-    let all_payloads = opts.capture.payloads_kg.clone();
-    let without_heaviest: Vec<f64> = all_payloads.iter().copied().filter(|&m| m < 9.0).collect();
+    // The payload row's calibration leaves out what it names; every other row shares the full one.
+    let lighter = list.iter().find_map(|e| e.calibration_payloads.clone()).unwrap_or_else(|| opts.capture.payloads_kg.clone());
     let (full, partial) = std::thread::scope(|sc| {
-        let partial = sc.spawn(|| calibrate_base(&base, &opts.capture, without_heaviest));
-        let full = calibrate_base(&base, &opts.capture, all_payloads);
+        let partial = sc.spawn(|| calibrate_base(&base, &opts.capture, lighter));
+        let full = calibrate_base(&base, &opts.capture, opts.capture.payloads_kg.clone());
         (full, partial.join().unwrap_or_else(|_| Err(crate::error::ModelError::Dimension("a calibration panicked".into()))))
     });
     let (full, partial) = (full?, partial?);
@@ -334,6 +350,9 @@ mod tests {
             assert!((t.rms_deg - none.rms_deg).abs() < 0.2, "{t:?} against {none:?}");
         }
         // Metal biases one coil: the calibration as it was suffers, a recalibration recovers.
+        // The payload row names what it left out of this capture's payloads.
+        assert_eq!(by("9 kg").size, "calibrated at 0 and 4.5 kg; used at 9 kg");
+        assert_eq!(listed(&[0.0, 2.3, 4.5, 6.8]), "0, 2.3, 4.5 and 6.8");
         let metal = by("metal");
         assert!(metal.rms_deg > 1.5 * none.rms_deg && metal.recalibrated_rms_deg < metal.rms_deg, "{metal:?}");
         // Growing coils move the inductances with the pressure, which a
