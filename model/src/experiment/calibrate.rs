@@ -109,20 +109,13 @@ pub fn capture(rig: &mut Rig, opts: &CaptureOptions) -> Result<Vec<CalibrationSa
     capture_with(rig, opts, |_, r| Ok(CalibrationSample { inductance_h: r.inductance_h, imu: r.imu, truth: Some(r.true_rotation) }))
 }
 
-/// The samples a capture of `opts` would take: payloads × holds × samples per hold.
-pub fn capture_len(opts: &CaptureOptions) -> usize {
-    let holds = (opts.seconds_per_payload / opts.hold_s).round().max(1.0) as usize;
-    let per_hold = (opts.hold_s / opts.sample_period_s).round().max(1.0) as usize;
-    opts.payloads_kg.len() * holds * per_hold
-}
-
 /// [`capture`], each sample made by `record` from the rig and its reading
 /// (an experiment that reads more than the four coils reads it there).
 pub fn capture_with<T>(rig: &mut Rig, opts: &CaptureOptions, mut record: impl FnMut(&mut Rig, Reading) -> Result<T>) -> Result<Vec<T>> {
     opts.validate()?;
     let holds = (opts.seconds_per_payload / opts.hold_s).round().max(1.0) as usize;
     let per_hold = (opts.hold_s / opts.sample_period_s).round().max(1.0) as usize;
-    let mut out = Vec::with_capacity(capture_len(opts));
+    let mut out = Vec::with_capacity(opts.payloads_kg.len() * holds * per_hold);
     for (k, &payload) in opts.payloads_kg.iter().enumerate() {
         rig.joint_mut().set_payload_kg(payload)?;
         rig.joint_mut().set_commands_pa([opts.p_base_pa; 4])?;
