@@ -33,7 +33,7 @@ use super::sensor::CHANNELS;
 use crate::error::{ModelError, Result};
 use crate::geometry::JointGeometry;
 use crate::inductance::{Loop, coil_loop, mutual};
-use crate::kinematics::{Bend, section_frame};
+use crate::kinematics::{Bend, Frame, frame_along, section_frame};
 
 /// How the inactive channels load the driven one (defaults: docs/simulator.md).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -64,7 +64,7 @@ struct Grid {
 }
 
 impl Grid {
-    fn build(half_range_rad: f64, n: usize, f: impl Fn(Bend) -> Result<f64> + Sync) -> Result<Self> {
+    fn build(half_range_rad: f64, n: usize, f: impl Fn(Bend) -> Result<f64>) -> Result<Self> {
         let step = 2.0 * half_range_rad / (n - 1) as f64;
         let at = |i: usize| -half_range_rad + step * i as f64;
         let rows = (0..n)
@@ -106,13 +106,13 @@ const ACROSS: [(usize, usize); 4] = [(0, 2), (0, 3), (1, 2), (1, 3)];
 pub fn drawn_loops(geometry: &JointGeometry, proximal: Bend, distal: Bend, c: usize) -> Result<Vec<Loop>> {
     let (bellows, is_distal) = *CHANNELS.get(c).ok_or_else(|| ModelError::Geometry(format!("no channel {c}")))?;
     let hs = geometry.half_length_m();
-    let start = if is_distal { section_frame(proximal, hs) } else { crate::kinematics::Frame::identity() };
+    let start = if is_distal { section_frame(proximal, hs) } else { Frame::identity() };
     let bend = if is_distal { distal } else { proximal };
     geometry
         .circuit
         .arc_positions_m
         .iter()
-        .map(|&s| coil_loop(&(start * section_frame(bend.scaled(s / hs), s)), geometry.bellows_offset_m, bellows, geometry.loop_radius_m))
+        .map(|&s| coil_loop(&(start * frame_along(bend, hs, s)), geometry.bellows_offset_m, bellows, geometry.loop_radius_m))
         .collect()
 }
 
