@@ -61,6 +61,20 @@ fn control_and_calib_report_their_timing() {
 }
 
 #[test]
+fn viewer_reports_bellowsds_cpu_with_and_without_a_viewer() {
+    // Half-second windows at a 30 Hz scene: the fields, not the figures.
+    let j = bench_json(&["viewer", "--seconds", "0.5", "--rounds", "1", "--scene-hz", "30"]);
+    assert_eq!((j["rounds"].as_u64(), j["scene_hz"].as_f64()), (Some(1), Some(30.0)), "{j}");
+    for f in ["cpu_without_viewer_pct", "cpu_with_viewer_pct", "cpu_ratio", "cpu_ratio_min", "cpu_ratio_max"] {
+        positive(&j, f);
+    }
+    // Pose and raw at the sample rate (about 491 Hz each), scene and tf at 30 Hz.
+    let rate = positive(&j, "viewer_messages_per_s");
+    assert!((600.0..2000.0).contains(&rate), "{rate} messages a second: {j}");
+    assert!(j["us_per_message"].as_f64().is_some_and(f64::is_finite), "{j}");
+}
+
+#[test]
 fn bad_arguments_are_refused_with_a_message() {
     let out = Command::new(env!("CARGO_BIN_EXE_bellows-bench")).args(["stream", "--cpus", "4096"]).output().expect("runs");
     assert!(!out.status.success());

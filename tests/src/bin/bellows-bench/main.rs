@@ -122,6 +122,17 @@ enum Cmd {
         /// Windows of each kind.
         #[arg(long, default_value_t = 3)]
         rounds: usize,
+        /// The view's scene and transform rate (`foxglove_scene_hz`); a
+        /// joint's messages go out once a scene period, so this sets the
+        /// writes a second too.
+        #[arg(long, default_value_t = 60.0)]
+        scene_hz: f64,
+        /// Run the whole measurement on these CPUs (comma-separated), as
+        /// `stream --cpus` does. On one CPU, the viewer's wake-ups need no
+        /// interrupt between CPUs, and the figures spread far less over runs
+        /// on a VM. Default: every CPU.
+        #[arg(long, value_delimiter = ',')]
+        cpus: Vec<usize>,
         /// One JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -247,7 +258,10 @@ fn main() -> Result<()> {
         Cmd::Stall { threads, seconds, json } => stall(threads, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Export { samples, json } => export(samples, json),
-        Cmd::Viewer { seconds, rounds, json } => viewer(seconds, rounds, json),
+        Cmd::Viewer { seconds, rounds, scene_hz, cpus, json } => {
+            pin_to(&cpus)?;
+            viewer(seconds, rounds, scene_hz, &cpus, json)
+        }
         Cmd::Python { samples, rate, stream_s, rounds, json } => python(samples, rate, stream_s, rounds, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
@@ -286,6 +300,25 @@ fn cpu_seconds(pid: u32) -> Result<f64> {
     let s: f64 = f.get(12).context("stime")?.parse()?;
     // USER_HZ is 100 on every mainstream Linux configuration.
     Ok((u + s) / 100.0)
+}
+
+/// A process's CPU time to the nanosecond: the sum over its threads of
+/// the time the scheduler ran them (`/proc/PID/task/TID/schedstat`), with
+/// the threads it was summed over. /proc/PID/stat counts in ticks of 10 ms,
+/// a tenth of what a 2 % process spends in a 5 s window; this is exact, but
+/// loses a thread that exits, so a caller compares the threads at both ends.
+fn thread_cpu(pid: u32) -> Result<(f64, Vec<u32>)> {
+    let (mut ns, mut tids) = (0u64, Vec::new());
+    for e in std::fs::read_dir(format!("/proc/{pid}/task"))? {
+        let e = e?;
+        let Some(tid) = e.file_name().to_str().and_then(|t| t.parse::<u32>().ok()) else { continue };
+        // A thread may exit between the listing and the read: then it is not counted.
+        let Ok(stat) = std::fs::read_to_string(e.path().join("schedstat")) else { continue };
+        ns += stat.split_whitespace().next().context("malformed schedstat")?.parse::<u64>()?;
+        tids.push(tid);
+    }
+    tids.sort_unstable();
+    Ok((ns as f64 * 1e-9, tids))
 }
 
 use bellows_e2e::Killed as Reaped;

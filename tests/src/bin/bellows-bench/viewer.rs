@@ -2,7 +2,7 @@
 //!
 //! bellowsd runs as its own process on a simulated joint that runs in this
 //! process (so that the simulator's share of a core is not bellowsd's), with
-//! its live view on a port of its own. Its CPU (utime + stime from /proc) is
+//! its live view on a port of its own. Its CPU (its threads' schedstat, see `thread_cpu`) is
 //! read over alternating windows without a viewer and with one viewer
 //! subscribed to every channel at the default rates; the viewer is a
 //! minimal Foxglove WebSocket client here, counting what it receives.
@@ -34,13 +34,14 @@ async fn view(
     }
 }
 
-pub(crate) fn viewer(seconds: f64, rounds: usize, json_out: bool) -> Result<()> {
+pub(crate) fn viewer(seconds: f64, rounds: usize, scene_hz: f64, cpus: &[usize], json_out: bool) -> Result<()> {
     anyhow::ensure!(seconds > 0.0 && rounds > 0, "--seconds must be positive and --rounds at least 1");
     let bellowsd =
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let dir = bellows_e2e::scratch_dir("viewer-bench");
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() })?;
-    let (server, _port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), None, "127.0.0.1:0")?;
+    let config = format!("foxglove_scene_hz = {scene_hz:?}\n");
+    let (server, _port) = spawn_bellowsd(&bellowsd, 1, &dir, mock.link_path(), Some(&config), "127.0.0.1:0")?;
     let view_addr =
         bellows_e2e::ready_foxglove(&dir.join("ready.json")).map_err(anyhow::Error::msg)?.context("the live view did not start")?;
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -49,11 +50,15 @@ pub(crate) fn viewer(seconds: f64, rounds: usize, json_out: bool) -> Result<()> 
         // Settle: the pipeline and the simulator up to speed.
         tokio::time::sleep(Duration::from_secs(2)).await;
         let (mut without, mut with, mut messages, mut viewed) = (Vec::new(), Vec::new(), 0u64, 0.0);
+        // bellowsd's share of a core over one window: to the nanosecond
+        // when its threads stayed the same, else in /proc/PID/stat's ticks.
         let window = |pid| async move {
-            let c0 = cpu_seconds(pid)?;
+            let ((c0, threads0), ticks0) = (thread_cpu(pid)?, cpu_seconds(pid)?);
             let t0 = Instant::now();
             tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
-            anyhow::Ok((cpu_seconds(pid)? - c0) / t0.elapsed().as_secs_f64())
+            let ((c1, threads1), ticks1) = (thread_cpu(pid)?, cpu_seconds(pid)?);
+            let cpu = if threads0 == threads1 { c1 - c0 } else { ticks1 - ticks0 };
+            anyhow::Ok(cpu / t0.elapsed().as_secs_f64())
         };
         for _ in 0..rounds {
             without.push(window(pid).await?);
@@ -82,6 +87,8 @@ pub(crate) fn viewer(seconds: f64, rounds: usize, json_out: bool) -> Result<()> 
         anyhow::Ok(json!({
             "rounds": rounds,
             "window_s": seconds,
+            "cpus": cpus,
+            "scene_hz": scene_hz,
             "cpu_without_viewer_pct": 100.0 * mean(&without),
             "cpu_with_viewer_pct": 100.0 * mean(&with),
             "cpu_ratio": mean(&with) / mean(&without),
