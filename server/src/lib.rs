@@ -108,7 +108,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     warn_about_access(&auth, addr, config.tls.is_some());
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
     let view = match view_listener {
-        Some(l) => viewer::start(l, &config.foxglove, &joints, &shutdown).await,
+        Some(l) => viewer::start(l, &config.foxglove, &joints, &shutdown),
         None => None,
     };
     if let Some(v) = &view {

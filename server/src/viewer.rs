@@ -1,29 +1,25 @@
 //! The Foxglove live view: every joint on the Foxglove WebSocket protocol
-//! (`foxglove.websocket.v1`), through the Foxglove SDK's server, for
+//! (`foxglove.websocket.v1`, which the SDK names `foxglove.sdk.v1`), for
 //! Foxglove and Lichtblick.
 //!
-//! The SDK's server binds its own socket and has no connection cap or
-//! handshake timeout, so it listens on a loopback port of its own and
-//! bellowsd fronts it: the front port is the one users see, and it gives
-//! the view gRPC's limits, a cap on viewers (more are closed at accept) and
-//! a deadline for the WebSocket upgrade request, before it relays the
-//! connection. The SDK's queue per viewer is bounded and drops the oldest
-//! message when full.
+//! The SDK defines the protocol and routes each channel to its
+//! subscribers; [`session`] owns the socket, for the reason its doc gives.
+//! The port has gRPC's limits: a cap on viewers (more are closed at
+//! accept), a deadline and a size bound for the WebSocket upgrade, and a
+//! bounded queue per viewer that drops the oldest message when full.
 //!
 //! The channels of each joint are fed by a task of its own from the joint's
 //! broadcasts (poses, raw samples, controller ticks, IMU readings), as a
-//! StreamPose subscriber is, in a burst every 10 ms: a viewer that falls behind loses messages
-//! and never holds up the sensor, the controller or a gRPC stream. Nothing
-//! is encoded for a channel no viewer subscribes to. Poses are sent in the
-//! bytes already encoded for gRPC.
-//!
-//! The SDK names the protocol `foxglove.sdk.v1`; viewers that offer its
-//! first name, `foxglove.websocket.v1`, are relayed under it (see
-//! [`LEGACY_SUBPROTOCOL`]).
+//! StreamPose subscriber is, in a burst every 10 ms: a viewer that falls
+//! behind loses messages and never holds up the sensor, the controller or
+//! a gRPC stream. Nothing is encoded for a channel no viewer subscribes
+//! to. Poses are sent in the bytes already encoded for gRPC.
 //!
 //! The protocol carries no token, so the view is read-only (it advertises
-//! no client publishing, services or parameters) and loopback-only unless
-//! `--insecure` (config.rs). docs/foxglove.md says so.
+//! no client publishing, services or parameters, and refuses them) and
+//! loopback-only unless `--insecure` (config.rs). docs/foxglove.md says so.
+
+mod session;
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -31,10 +27,9 @@ use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use bellows_viz::{Decimator, JointLook, Topic};
-use foxglove::{Context, PartialMetadata, RawChannel, WebSocketServer, WebSocketServerHandle};
+use foxglove::{Context, PartialMetadata, RawChannel};
 use prost::Message;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, broadcast};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
@@ -43,20 +38,25 @@ use crate::config::{FoxgloveListen, FoxgloveSettings};
 use crate::error::ServerError;
 use crate::joint::{JointRuntime, PoseEvent};
 
-/// How often a joint's messages go to the SDK, in one burst: a display
-/// frame at 60 Hz is 16.7 ms, so the view is at most this much later than
-/// gRPC's streams.
-const BATCH: Duration = Duration::from_millis(10);
+pub use session::SUBPROTOCOLS;
+use session::{Greeting, Limits};
 
-/// The longest upgrade request accepted (a browser's is under 2 KiB).
-const MAX_REQUEST_BYTES: usize = 16 * 1024;
+/// How often a joint's messages go to the viewers, in one burst: once a
+/// scene period, so that each burst carries about one scene and the poses
+/// and raw samples since the last, and the view is at most a display frame
+/// later than gRPC's streams (16.7 ms at the default 60 Hz). A burst is one
+/// write to each viewer's socket, and the writes, not the messages, are
+/// most of what a viewer costs (docs/performance.md). Kept within 5 to 20
+/// ms, whatever the scene rate.
+fn burst_period(scene_hz: f64) -> Duration {
+    Duration::from_secs_f64((1.0 / scene_hz).clamp(0.005, 0.020))
+}
 
 /// The live view, while it serves.
 pub struct LiveView {
     addr: SocketAddr,
-    server: Option<WebSocketServerHandle>,
     stop: CancellationToken,
-    /// The channels' context: the SDK's server holds it weakly, so it lives here.
+    /// The channels' context, which routes each to its viewers.
     _context: Arc<Context>,
 }
 
@@ -66,13 +66,9 @@ impl LiveView {
         self.addr
     }
 
-    /// Closes every viewer and the ports.
-    pub fn stop(mut self) {
+    /// Closes every viewer and the port.
+    pub fn stop(self) {
         self.stop.cancel();
-        if let Some(s) = self.server.take() {
-            // Dropping the SDK's shutdown handle aborts its client tasks at once.
-            drop(s.stop());
-        }
     }
 }
 
@@ -106,45 +102,49 @@ pub async fn bind(settings: &FoxgloveSettings) -> Result<Option<TcpListener>, Se
 }
 
 /// Serves `joints` on `listener` until `shutdown`. `None`, logged, if the
-/// SDK's server cannot start: gRPC serves on without the view.
-pub async fn start(
+/// listener has no address: gRPC serves on without the view.
+pub fn start(
     listener: TcpListener,
     settings: &FoxgloveSettings,
     joints: &BTreeMap<String, Arc<JointRuntime>>,
     shutdown: &CancellationToken,
 ) -> Option<LiveView> {
-    let addr = listener.local_addr().ok()?;
-    let ctx = Context::new();
-    let server = match WebSocketServer::new()
-        .name(format!("bellowsd {}", env!("CARGO_PKG_VERSION")))
-        .bind("127.0.0.1", 0)
-        .context(&ctx)
-        .message_backlog_size(settings.viewer_queue)
-        .start()
-        .await
-    {
-        Ok(s) => s,
+    let addr = match listener.local_addr() {
+        Ok(a) => a,
         Err(e) => {
-            warn!(error = %e, "the Foxglove live view did not start; serving without it");
+            warn!(error = %e, "the Foxglove live view's port has no address; serving without it");
             return None;
         }
     };
-    let inner = SocketAddr::from(([127, 0, 0, 1], server.port()));
+    let ctx = Context::new();
     let stop = shutdown.child_token();
-    tokio::spawn(front(listener, inner, settings.max_viewers, settings.handshake_timeout, stop.clone()));
+    let mut feeds = Vec::with_capacity(joints.len());
     for j in joints.values() {
         match JointChannels::new(&ctx, j) {
-            Ok(c) => c.spawn(Arc::clone(j), settings.scene_hz, &stop),
+            Ok(c) => feeds.push((c, Arc::clone(j))),
             Err(e) => warn!(joint = %j.name(), error = %e, "no Foxglove channels for this joint"),
         }
     }
+    let channels: Vec<Arc<RawChannel>> = feeds.iter().flat_map(|(c, _)| c.channels.values().cloned()).collect();
+    let greeting = Greeting::new(&format!("bellowsd {}", env!("CARGO_PKG_VERSION")), ns(SystemTime::now()).to_string(), &channels);
+    let limits = Limits { queue: settings.viewer_queue, handshake: settings.handshake_timeout };
+    tokio::spawn(accept(listener, Arc::clone(&ctx), Arc::new(greeting), limits, settings.max_viewers, stop.clone()));
+    for (c, j) in feeds {
+        c.spawn(j, settings.scene_hz, &stop);
+    }
     info!(%addr, joints = joints.len(), scene_hz = settings.scene_hz, max_viewers = settings.max_viewers, "Foxglove live view serving (read-only)");
-    Some(LiveView { addr, server: Some(server), stop, _context: ctx })
+    Some(LiveView { addr, stop, _context: ctx })
 }
 
-/// The front port: caps viewers, gives each a deadline for its upgrade
-/// request, then relays it to the SDK's server.
-async fn front(listener: TcpListener, inner: SocketAddr, max_viewers: usize, deadline: Duration, stop: CancellationToken) {
+/// The view's port: caps viewers, then serves each in a task of its own.
+async fn accept(
+    listener: TcpListener,
+    ctx: Arc<Context>,
+    greeting: Arc<Greeting>,
+    limits: Limits,
+    max_viewers: usize,
+    stop: CancellationToken,
+) {
     let viewers = Arc::new(Semaphore::new(max_viewers));
     loop {
         let accepted = tokio::select! {
@@ -165,126 +165,15 @@ async fn front(listener: TcpListener, inner: SocketAddr, max_viewers: usize, dea
             drop(stream);
             continue;
         };
-        let stop = stop.clone();
+        let (ctx, greeting, stop) = (Arc::clone(&ctx), Arc::clone(&greeting), stop.clone());
         tokio::spawn(async move {
             let _permit = permit;
-            match relay(stream, inner, deadline, stop).await {
+            match session::serve(stream, peer, ctx, greeting, limits, stop).await {
                 Ok(()) => debug!(%peer, "Foxglove viewer gone"),
                 Err(e) => debug!(%peer, error = %e, "Foxglove viewer closed"),
             }
         });
     }
-}
-
-/// The subprotocol the Foxglove SDK's server speaks.
-const SDK_SUBPROTOCOL: &str = "foxglove.sdk.v1";
-
-/// The same protocol under its first name: what @foxglove/ws-protocol's
-/// client, foxglove_bridge before 3.x and Lichtblick before its PR #819
-/// offer. Foxglove states the two are the same protocol renamed (its
-/// discussion #1131); docs/foxglove.md has the sources.
-pub const LEGACY_SUBPROTOCOL: &str = "foxglove.websocket.v1";
-
-/// Reads the upgrade request (at most [`MAX_REQUEST_BYTES`], within
-/// `deadline`), then relays both ways until either side closes.
-/// A viewer that offers only `foxglove.websocket.v1` is offered to the SDK
-/// as `foxglove.sdk.v1`, and the answer is named back, so both kinds of
-/// viewer connect.
-async fn relay(mut viewer: TcpStream, inner: SocketAddr, deadline: Duration, stop: CancellationToken) -> std::io::Result<()> {
-    viewer.set_nodelay(true)?;
-    let head = tokio::time::timeout(deadline, read_head(&mut viewer))
-        .await
-        .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "no WebSocket upgrade request in time"))??;
-    let renamed = rename_offer(&head);
-    let mut server = TcpStream::connect(inner).await?;
-    server.set_nodelay(true)?;
-    server.write_all(renamed.as_deref().unwrap_or(&head)).await?;
-    if renamed.is_some() {
-        let answer = tokio::time::timeout(deadline, read_head(&mut server))
-            .await
-            .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "the SDK did not answer the upgrade"))??;
-        viewer.write_all(&rename_answer(&answer)).await?;
-    }
-    tokio::select! {
-        r = tokio::io::copy_bidirectional(&mut viewer, &mut server) => r.map(|_| ()),
-        _ = stop.cancelled() => Ok(()),
-    }
-}
-
-/// The bytes up to and including the blank line that ends an HTTP header
-/// (and whatever came with them).
-async fn read_head(from: &mut TcpStream) -> std::io::Result<Vec<u8>> {
-    let mut head = Vec::with_capacity(1024);
-    let mut buf = [0u8; 2048];
-    loop {
-        let n = from.read(&mut buf).await?;
-        if n == 0 {
-            return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "closed before the HTTP header ended"));
-        }
-        head.extend_from_slice(&buf[..n]);
-        if header_end(&head).is_some() {
-            return Ok(head);
-        }
-        if head.len() > MAX_REQUEST_BYTES {
-            return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, "HTTP header longer than 16 KiB"));
-        }
-    }
-}
-
-/// Where the header ends: the index just after its blank line.
-fn header_end(bytes: &[u8]) -> Option<usize> {
-    bytes.windows(4).position(|w| w == b"\r\n\r\n").map(|i| i + 4)
-}
-
-/// `head` with each Sec-WebSocket-Protocol header's value replaced by what
-/// `f` makes of it, and whatever followed the header; `None` if `f` changed none.
-fn with_protocol_header(head: &[u8], f: impl Fn(&str) -> Option<String>) -> Option<Vec<u8>> {
-    let end = header_end(head)?;
-    let text = std::str::from_utf8(&head[..end]).ok()?;
-    let mut out = String::with_capacity(text.len() + 8);
-    let mut changed = false;
-    for line in text.split_inclusive("\r\n") {
-        let (name, value) = line.split_once(':').unwrap_or((line, ""));
-        if name.trim().eq_ignore_ascii_case("sec-websocket-protocol")
-            && let Some(v) = f(value.trim())
-        {
-            out.push_str(name);
-            out.push_str(": ");
-            out.push_str(&v);
-            out.push_str("\r\n");
-            changed = true;
-        } else {
-            out.push_str(line);
-        }
-    }
-    changed.then(|| {
-        let mut bytes = out.into_bytes();
-        bytes.extend_from_slice(&head[end..]);
-        bytes
-    })
-}
-
-/// The request renamed for the SDK, if it offers `foxglove.websocket.v1` and
-/// none of the SDK's own names; `None` to pass it on as it is.
-fn rename_offer(head: &[u8]) -> Option<Vec<u8>> {
-    let end = header_end(head)?;
-    let text = std::str::from_utf8(&head[..end]).ok()?;
-    let offered: Vec<&str> = text
-        .split("\r\n")
-        .filter_map(|l| l.split_once(':'))
-        .filter(|(n, _)| n.trim().eq_ignore_ascii_case("sec-websocket-protocol"))
-        .flat_map(|(_, v)| v.split(','))
-        .map(str::trim)
-        .collect();
-    if offered.iter().any(|p| p.starts_with(SDK_SUBPROTOCOL)) || !offered.contains(&LEGACY_SUBPROTOCOL) {
-        return None;
-    }
-    with_protocol_header(head, |_| Some(SDK_SUBPROTOCOL.to_string()))
-}
-
-/// The SDK's answer with the subprotocol named as the viewer offered it.
-fn rename_answer(head: &[u8]) -> Vec<u8> {
-    with_protocol_header(head, |v| (v == SDK_SUBPROTOCOL).then(|| LEGACY_SUBPROTOCOL.to_string())).unwrap_or_else(|| head.to_vec())
 }
 
 /// A joint's channels.
@@ -334,16 +223,16 @@ impl JointChannels {
         Arc::clone(self.channels.get(&t).expect("every live topic has a channel"))
     }
 
-    /// One task per joint: every [`BATCH`] it takes what its sources
+    /// One task per joint: every [`burst_period`] it takes what its sources
     /// (poses, raw samples, controller ticks, the IMU) produced meanwhile and
-    /// hands it to the SDK at once. A burst wakes the SDK's sender and the
-    /// front port's relay once rather than once per message:
+    /// logs it to the channels at once, so that each viewer's writer wakes
+    /// and writes once a burst rather than once a message:
     /// bellows-bench viewer measures what a viewer costs.
     fn spawn(self, j: Arc<JointRuntime>, scene_hz: f64, stop: &CancellationToken) {
-        tokio::spawn(self.run(j, Decimator::new(scene_hz), stop.clone()));
+        tokio::spawn(self.run(j, Decimator::new(scene_hz), burst_period(scene_hz), stop.clone()));
     }
 
-    async fn run(self, j: Arc<JointRuntime>, mut decimate: Decimator, stop: CancellationToken) {
+    async fn run(self, j: Arc<JointRuntime>, mut decimate: Decimator, period: Duration, stop: CancellationToken) {
         let mut poses = j.subscribe();
         let mut raws = j.subscribe_raw();
         let mut ticks = j.control().subscribe_ticks();
@@ -351,7 +240,7 @@ impl JointChannels {
         // Wall time at the link's epoch, which raw sample times count from (as StreamRaw).
         let base = SystemTime::now() - j.link().epoch().elapsed();
         let mut raw_missed = 0u64;
-        let mut every = tokio::time::interval(BATCH);
+        let mut every = tokio::time::interval(period);
         every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         loop {
             tokio::select! {
@@ -447,29 +336,10 @@ impl JointChannels {
 mod tests {
     use super::*;
 
-    const OFFER: &str = "GET / HTTP/1.1\r\nHost: 127.0.0.1:8765\r\nUpgrade: websocket\r\nSec-WebSocket-Key: x\r\nsec-websocket-protocol: foxglove.websocket.v1\r\n\r\n";
-
     #[test]
-    fn a_viewer_offering_the_first_name_is_offered_under_the_sdks() {
-        let renamed = String::from_utf8(rename_offer(OFFER.as_bytes()).expect("renamed")).expect("text");
-        assert!(renamed.contains("sec-websocket-protocol: foxglove.sdk.v1\r\n"), "{renamed}");
-        assert!(renamed.starts_with("GET / HTTP/1.1\r\nHost: 127.0.0.1:8765\r\n") && renamed.ends_with("\r\n\r\n"));
-        // The SDK's answer goes back under the name offered, with what followed it (the first frame).
-        let answer = b"HTTP/1.1 101 Switching Protocols\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n\x81\x02{}";
-        let back = rename_answer(answer);
-        assert!(back.starts_with(b"HTTP/1.1 101 Switching Protocols\r\nSec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n"));
-        assert!(back.ends_with(b"\r\n\r\n\x81\x02{}"));
-    }
-
-    #[test]
-    fn the_sdks_own_names_and_other_requests_pass_as_they_are() {
-        let both = OFFER.replace("foxglove.websocket.v1", "foxglove.websocket.v1, foxglove.sdk.v1");
-        assert!(rename_offer(both.as_bytes()).is_none());
-        let v11 = OFFER.replace("foxglove.websocket.v1", "foxglove.sdk.v1.1");
-        assert!(rename_offer(v11.as_bytes()).is_none());
-        let none = OFFER.replace("sec-websocket-protocol: foxglove.websocket.v1\r\n", "");
-        assert!(rename_offer(none.as_bytes()).is_none());
-        assert!(rename_offer(b"GET / HTTP/1.1\r\n").is_none(), "an unfinished header");
-        assert_eq!(rename_answer(b"HTTP/1.1 400 Bad Request\r\n\r\n"), b"HTTP/1.1 400 Bad Request\r\n\r\n");
+    fn a_burst_is_a_scene_period_within_5_to_20_ms() {
+        assert_eq!(burst_period(60.0), Duration::from_secs_f64(1.0 / 60.0));
+        assert_eq!(burst_period(1000.0), Duration::from_millis(5));
+        assert_eq!(burst_period(1.0), Duration::from_millis(20));
     }
 }

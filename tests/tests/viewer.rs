@@ -219,7 +219,7 @@ async fn the_views_port_caps_viewers_and_times_out_silent_ones() {
             let protocol = head.lines().find(|l| l.to_ascii_lowercase().starts_with("sec-websocket-protocol:")).unwrap_or("");
             assert!(protocol.ends_with(answer), "{offer}: {head}");
         }
-        // No subprotocol: the SDK refuses the upgrade.
+        // No subprotocol: the upgrade is refused.
         let mut s = TcpStream::connect(view).expect("connects");
         s.write_all(upgrade(None).as_bytes()).expect("writes");
         assert!(answer_head(&mut s).starts_with("HTTP/1.1 400"));
@@ -394,6 +394,68 @@ async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
     assert!(grpc_hz > 0.95 * sensor_hz, "the gRPC stream got {grpc_hz:.0} of {sensor_hz:.0} poses a second");
     drop(ws);
     server.stop().await.expect("stops");
+}
+
+/// A viewer offering the SDK's newest subprotocol, `foxglove.sdk.v1.1`, gets
+/// the schemas once each in a table, its pose messages under its own
+/// subscription id, and a Close frame when bellowsd stops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_viewer_of_the_sdks_newest_subprotocol_gets_a_schema_table_and_a_close() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
+    let dir = scratch_dir("view-v11");
+    let mut cfg = Config::default_mock();
+    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
+    cfg.ready_file = Some(dir.join("ready.json"));
+    let server = spawn_server(cfg).await;
+    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+
+    let mut req = format!("ws://{view}").into_client_request().expect("request");
+    req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.sdk.v1, foxglove.sdk.v1.1"));
+    let (mut ws, answer) = tokio_tungstenite::connect_async(req).await.expect("upgrades");
+    assert_eq!(answer.headers().get("sec-websocket-protocol").and_then(|v| v.to_str().ok()), Some("foxglove.sdk.v1.1"));
+    let mut json = Vec::new();
+    while json.len() < 2 {
+        if let Some(Ok(Message::Text(t))) = ws.next().await {
+            json.push(serde_json::from_str::<serde_json::Value>(&t).expect("json"));
+        }
+    }
+    assert_eq!(json[0]["op"], "serverInfo");
+    let adv = &json[1];
+    assert_eq!(adv["op"], "advertise");
+    let (schemas, channels) = (adv["schemas"].as_array().expect("a schema table"), adv["channels"].as_array().expect("channels"));
+    assert_eq!(channels.len(), Topic::LIVE.len());
+    assert!(channels.iter().all(|c| c["schemaId"].as_u64().is_some_and(|id| schemas.iter().any(|s| s["id"] == id))), "{adv}");
+    assert!(schemas.len() <= channels.len(), "each schema once");
+    let pose = channels.iter().find(|c| c["topic"] == "/joint0/pose").expect("the pose channel");
+
+    let sub = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": 42, "channelId": pose["id"]}]});
+    ws.send(Message::text(sub.to_string())).await.expect("subscribes");
+    let mut poses = 0;
+    while poses < 50 {
+        match tokio::time::timeout(Duration::from_secs(5), ws.next()).await.expect("poses arrive") {
+            Some(Ok(Message::Binary(b))) => {
+                assert_eq!((b[0], u32::from_le_bytes([b[1], b[2], b[3], b[4]])), (1, 42), "message data under the viewer's id");
+                <pb::Pose as prost::Message>::decode(&b[13..]).expect("a bellows.v1.Pose");
+                poses += 1;
+            }
+            Some(Ok(_)) => {}
+            other => panic!("the view ended: {other:?}"),
+        }
+    }
+    let stopping = tokio::spawn(server.stop());
+    let closed = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match ws.next().await {
+                Some(Ok(Message::Close(_))) => return true,
+                Some(Ok(_)) => {}
+                _ => return false,
+            }
+        }
+    })
+    .await;
+    assert_eq!(closed.ok(), Some(true), "bellowsd closes the view with a Close frame when it stops");
+    stopping.await.expect("joins").expect("stops");
 }
 
 /// ExportRun refuses what it cannot do with the gRPC code a client can act on.
