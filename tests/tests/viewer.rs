@@ -143,6 +143,19 @@ async fn a_foxglove_client_decodes_every_channel_and_its_poses_are_grpcs() {
     assert_eq!(tf.as_array().map(Vec::len), Some(3), "{tf}");
 }
 
+/// An in-process server with its live view on a free port, changed by
+/// `tune`; and the view's address, from its ready file.
+async fn view_server(name: &str, tune: impl FnOnce(&mut Config)) -> (bellows_e2e::TestServer, std::net::SocketAddr) {
+    let dir = scratch_dir(name);
+    let mut cfg = Config::default_mock();
+    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
+    cfg.ready_file = Some(dir.join("ready.json"));
+    tune(&mut cfg);
+    let server = spawn_server(cfg).await;
+    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+    (server, view)
+}
+
 /// Reads what the server sends until it closes (or `within` passes).
 fn read_until_closed(s: &mut TcpStream, within: Duration) -> (Vec<u8>, Option<Duration>) {
     s.set_read_timeout(Some(Duration::from_millis(100))).expect("timeout");
@@ -184,14 +197,11 @@ fn answer_head(s: &mut TcpStream) -> String {
 /// it answers both names of the protocol, and nothing else.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_views_port_caps_viewers_and_times_out_silent_ones() {
-    let dir = scratch_dir("view-limits");
-    let mut cfg = Config::default_mock();
-    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
-    cfg.foxglove.max_viewers = 2;
-    cfg.foxglove.handshake_timeout = Duration::from_millis(800);
-    cfg.ready_file = Some(dir.join("ready.json"));
-    let server = spawn_server(cfg).await;
-    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+    let (server, view) = view_server("view-limits", |cfg| {
+        cfg.foxglove.max_viewers = 2;
+        cfg.foxglove.handshake_timeout = Duration::from_millis(800);
+    })
+    .await;
 
     let checks = tokio::task::spawn_blocking(move || {
         // Two silent connections hold the two places; a third is closed at once.
@@ -363,12 +373,7 @@ async fn an_exported_run_reads_in_python_and_its_scene_draws_in_a_browser() {
 /// keep their rate.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
-    let dir = scratch_dir("view-stall");
-    let mut cfg = Config::default_mock();
-    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
-    cfg.ready_file = Some(dir.join("ready.json"));
-    let server = spawn_server(cfg).await;
-    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+    let (server, view) = view_server("view-stall", |_| {}).await;
     let mut c = connect_streaming(&server.url(), "joint0").await;
 
     // The viewer: subscribed to every channel, then never read again.
@@ -403,12 +408,7 @@ async fn a_stalled_viewer_never_slows_the_sensor_or_a_grpc_stream() {
 async fn a_viewer_of_the_sdks_newest_subprotocol_gets_a_schema_table_and_a_close() {
     use futures_util::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
-    let dir = scratch_dir("view-v11");
-    let mut cfg = Config::default_mock();
-    cfg.foxglove.listen = FoxgloveListen::At("127.0.0.1:0".parse().expect("addr"));
-    cfg.ready_file = Some(dir.join("ready.json"));
-    let server = spawn_server(cfg).await;
-    let view = bellows_e2e::until(20, "the ready file", || bellows_e2e::ready_foxglove(&dir.join("ready.json")).ok().flatten()).await;
+    let (server, view) = view_server("view-v11", |_| {}).await;
 
     let mut req = format!("ws://{view}").into_client_request().expect("request");
     req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.sdk.v1, foxglove.sdk.v1.1"));
