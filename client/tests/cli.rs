@@ -184,6 +184,13 @@ fn experiment_robustness_prints_every_effect_with_its_size_and_recoveries() {
         let out = bellows(bad);
         assert_eq!(out.status.code(), Some(1), "{bad:?} should be refused");
     }
+    // Flags that each row sets itself are refused by name, not taken and ignored.
+    let out = bellows(&["experiment", "robustness", "--no-effects", "--capacitors", "x7r", "--temperature-c", "30"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    for flag in ["--no-effects", "--capacitors", "--temperature-c"] {
+        assert!(err.contains(flag), "{flag} not named: {err}");
+    }
 }
 
 #[test]

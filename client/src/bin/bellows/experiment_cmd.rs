@@ -461,6 +461,24 @@ fn robustness_report(a: &RobustnessArgs, c: &CommonArgs) -> Result<(Value, Strin
 
 pub fn run_robustness(a: RobustnessArgs) -> Result<()> {
     single_noise(&a.common)?;
+    // Each row sets its own temperature and effects on a joint without the
+    // error sources (the procedure in docs/experiments.md), so these would
+    // be taken and ignored: refused instead.
+    let c = &a.common;
+    let ignored = [
+        ("--temperature-c", c.temperature_c != 25.0),
+        ("--temperature-ramp-k-per-min", c.temperature_ramp_k_per_min != 0.0),
+        ("--temperature-span-k", c.temperature_span_k != 10.0),
+        ("--capacitors", !matches!(c.capacitors, CapacitorsArg::C0g)),
+        ("--no-effects", c.no_effects),
+    ];
+    let given: Vec<&str> = ignored.iter().filter(|(_, set)| *set).map(|(flag, _)| *flag).collect();
+    if !given.is_empty() {
+        bail!(
+            "{}: robustness sets each row's temperature and effects itself, on a joint without the error sources; use --ramp-k for the temperature rows' ramp",
+            given.join(", ")
+        );
+    }
     if !(a.ramp_k.is_finite() && (0.0..=50.0).contains(&a.ramp_k)) {
         bail!("--ramp-k {}: 0 to 50 kelvin", a.ramp_k);
     }
