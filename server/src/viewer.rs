@@ -10,8 +10,8 @@
 //!
 //! The channels of each joint are fed by a task of its own from the joint's
 //! broadcasts (poses, raw samples, controller ticks, IMU readings), as a
-//! StreamPose subscriber is, in a burst every 10 ms: a viewer that falls
-//! behind loses messages and never holds up the sensor, the controller or
+//! StreamPose subscriber is, in a burst once a scene period: a viewer that
+//! falls behind loses messages and never holds up the sensor, the controller or
 //! a gRPC stream. Nothing is encoded for a channel no viewer subscribes
 //! to. Poses are sent in the bytes already encoded for gRPC.
 //!
@@ -45,9 +45,9 @@ use session::{Greeting, Limits};
 /// scene period, so that each burst carries about one scene and the poses
 /// and raw samples since the last, and the view is at most a display frame
 /// later than gRPC's streams (16.7 ms at the default 60 Hz). A burst is one
-/// write to each viewer's socket, and the writes, not the messages, are
-/// most of what a viewer costs (docs/performance.md). Kept within 5 to 20
-/// ms, whatever the scene rate.
+/// write to each viewer's socket, and a write costs as much as 30 to 50
+/// messages (docs/performance.md). Kept within 5 to 20 ms, whatever the
+/// scene rate.
 fn burst_period(scene_hz: f64) -> Duration {
     Duration::from_secs_f64((1.0 / scene_hz).clamp(0.005, 0.020))
 }
