@@ -167,8 +167,7 @@ async fn accept(
         };
         let (ctx, greeting, stop) = (Arc::clone(&ctx), Arc::clone(&greeting), stop.clone());
         tokio::spawn(async move {
-            let _permit = permit;
-            match session::serve(stream, peer, ctx, greeting, limits, stop).await {
+            match session::serve(stream, permit, peer, ctx, greeting, limits, stop).await {
                 Ok(()) => debug!(%peer, "Foxglove viewer gone"),
                 Err(e) => debug!(%peer, error = %e, "Foxglove viewer closed"),
             }

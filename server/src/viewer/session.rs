@@ -32,7 +32,7 @@ use foxglove::{ChannelId, Context, FoxgloveError, Metadata, RawChannel, Sink, Si
 use futures_util::{SinkExt, StreamExt};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, ReadBuf};
 use tokio::net::TcpStream;
-use tokio::sync::Notify;
+use tokio::sync::{Notify, OwnedSemaphorePermit};
 use tokio_tungstenite::WebSocketStream;
 use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::http::{HeaderValue, StatusCode};
@@ -102,9 +102,11 @@ pub(super) struct Limits {
     pub handshake: Duration,
 }
 
-/// Serves one viewer on `stream` until it closes, errs or `stop`.
+/// Serves one viewer on `stream`, which holds `place` under the view's cap
+/// while it is open, until it closes, errs or `stop`.
 pub(super) async fn serve(
     stream: TcpStream,
+    place: OwnedSemaphorePermit,
     peer: SocketAddr,
     ctx: Arc<Context>,
     greeting: Arc<Greeting>,
@@ -112,7 +114,7 @@ pub(super) async fn serve(
     stop: CancellationToken,
 ) -> Result<(), WsError> {
     stream.set_nodelay(true)?;
-    let (ws, protocol) = tokio::time::timeout(limits.handshake, upgrade(stream))
+    let (ws, protocol) = tokio::time::timeout(limits.handshake, upgrade(stream, place))
         .await
         .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "no WebSocket upgrade in time"))??;
     let viewer = Arc::new(Viewer::new(peer, limits.queue, Arc::clone(&greeting)));
@@ -191,8 +193,10 @@ async fn pump(tx: &mut Tx, viewer: &Viewer) -> Result<(), WsError> {
 /// Reads the upgrade request (at most [`MAX_REQUEST_BYTES`]), then answers
 /// it with tungstenite, choosing the newest of [`SUBPROTOCOLS`] offered.
 /// A request that offers none is answered 400.
-async fn upgrade(mut stream: TcpStream) -> Result<(WebSocketStream<Rewound>, &'static str), WsError> {
-    let head = read_head(&mut stream).await?;
+async fn upgrade(stream: TcpStream, place: OwnedSemaphorePermit) -> Result<(WebSocketStream<Rewound>, &'static str), WsError> {
+    // From here the place and the socket go together, whatever ends the connection.
+    let mut conn = Rewound { head: Vec::new(), at: 0, _place: place, inner: stream };
+    conn.head = read_head(&mut conn.inner).await?;
     let mut chosen = None;
     let choose = |req: &Request, mut res: Response| -> Result<Response, ErrorResponse> {
         let offered: Vec<&str> = req
@@ -222,7 +226,7 @@ async fn upgrade(mut stream: TcpStream) -> Result<(WebSocketStream<Rewound>, &'s
         .read_buffer_size(4096)
         .max_message_size(Some(MAX_CLIENT_MESSAGE_BYTES))
         .max_frame_size(Some(MAX_CLIENT_MESSAGE_BYTES));
-    let ws = tokio_tungstenite::accept_hdr_async_with_config(Rewound { head, at: 0, inner: stream }, choose, Some(config)).await?;
+    let ws = tokio_tungstenite::accept_hdr_async_with_config(conn, choose, Some(config)).await?;
     // The callback ran and accepted, or the upgrade failed above.
     let protocol = chosen.unwrap_or(SUBPROTOCOLS[2]);
     Ok((ws, protocol))
@@ -256,9 +260,14 @@ async fn read_head(from: &mut TcpStream) -> std::io::Result<Vec<u8>> {
 /// The connection with the bytes already read from it in front: the
 /// request header, read here under a size limit, then read again by
 /// tungstenite's handshake.
+///
+/// It also holds the connection's place under the view's cap, declared
+/// before the socket so that it is given back before the socket closes:
+/// a viewer that sees the close and connects again finds the place free.
 struct Rewound {
     head: Vec<u8>,
     at: usize,
+    _place: OwnedSemaphorePermit,
     inner: TcpStream,
 }
 
