@@ -126,15 +126,48 @@ impl Backbone {
     /// (Eq. 2's rotation), composed with the middle plate's on the distal
     /// half. The same as converting `at(s).rotation`, at a fraction of the cost.
     fn turn_at(&self, s_m: f64) -> UnitQuaternion<f64> {
-        let local = |b: Bend, s: f64| UnitQuaternion::from_scaled_axis(V3::new(b.u_rad, b.v_rad, 0.0) * (s / self.hs_m));
-        if s_m <= self.hs_m { local(self.proximal, s_m) } else { local(self.proximal, self.hs_m) * local(self.distal, s_m - self.hs_m) }
+        if s_m <= self.hs_m {
+            self.local_turn(self.proximal, s_m)
+        } else {
+            self.local_turn(self.proximal, self.hs_m) * self.local_turn(self.distal, s_m - self.hs_m)
+        }
     }
 
-    /// The segments from arc length `from` to `to`.
+    /// The turn over arc length `s_m` of a section bent by `b`.
+    fn local_turn(&self, b: Bend, s_m: f64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_scaled_axis(V3::new(b.u_rad, b.v_rad, 0.0) * (s_m / self.hs_m))
+    }
+
+    /// The segments from arc length `from` to `to`, both within one section.
+    ///
+    /// Along a constant-curvature section the frames are a one-parameter
+    /// group, F(s + ds) = F(s)·F(ds), so each frame is the last one times one
+    /// step. The turns, about one fixed axis in the section's xy-plane, step
+    /// their half-angle's cosine and sine by the same rotation, so that
+    /// their z stays exactly 0 as in [`Backbone::local_turn`] (a zero is
+    /// not sent). Three trigonometric evaluations a section instead of
+    /// two a frame.
     fn segments(&self, from: f64, to: f64) -> Segments {
-        let s = |k: usize| from + (to - from) * k as f64 / (2 * SEGMENTS) as f64;
-        let frames: Vec<Frame> = (0..=2 * SEGMENTS).map(|k| self.at(s(k))).collect();
-        let turns = (0..=2 * SEGMENTS).map(|k| quaternion(&self.turn_at(s(k)))).collect();
+        let n = 2 * SEGMENTS;
+        let ds = (to - from) / n as f64;
+        let distal = from >= self.hs_m;
+        let (bend, start) = if distal { (self.distal, self.hs_m) } else { (self.proximal, 0.0) };
+        let step = frame_along(bend, self.hs_m, ds);
+        let rate = V3::new(bend.u_rad, bend.v_rad, 0.0) / self.hs_m;
+        let (axis, per_m) = (rate.try_normalize(0.0).unwrap_or_else(V3::x), rate.norm());
+        let (sin_step, cos_step) = (0.5 * per_m * ds).sin_cos();
+        let (mut sin_h, mut cos_h) = (0.5 * per_m * (from - start)).sin_cos();
+        let below = distal.then(|| self.local_turn(self.proximal, self.hs_m));
+        let mut f = self.at(from);
+        let mut frames = Vec::with_capacity(n + 1);
+        let mut turns = Vec::with_capacity(n + 1);
+        for _ in 0..=n {
+            frames.push(f);
+            let local = UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(cos_h, axis.x * sin_h, axis.y * sin_h, 0.0));
+            turns.push(quaternion(&below.map_or(local, |b| b * local)));
+            f *= step;
+            (sin_h, cos_h) = (sin_h * cos_step + cos_h * sin_step, cos_h * cos_step - sin_h * sin_step);
+        }
         Segments { frames, turns }
     }
 }
@@ -365,6 +398,31 @@ mod tests {
             let at = 0.197 * k as f64 / 20.0;
             let q = UnitQuaternion::from_rotation_matrix(&bb.at(at).rotation);
             assert!(q.angle_to(&bb.turn_at(at)) < 1e-12, "at {at}: {q:?} against {:?}", bb.turn_at(at));
+        }
+    }
+
+    #[test]
+    fn the_segments_stepped_frames_are_the_frames_at_their_arc_lengths() {
+        let s = snap(Some(Bend { u_rad: 0.9, v_rad: -0.7 }));
+        let hs = 0.0985;
+        let bb = Backbone::new(s.proximal, s.distal, hs);
+        for (from, to) in [(0.0, hs), (hs, 2.0 * hs)] {
+            let seg = bb.segments(from, to);
+            assert_eq!(seg.frames.len(), 2 * SEGMENTS + 1);
+            for (k, (f, q)) in seg.frames.iter().zip(&seg.turns).enumerate() {
+                let at = from + (to - from) * k as f64 / (2 * SEGMENTS) as f64;
+                if from == 0.0 {
+                    // As turn_at's: a proximal turn's z is exactly 0, and so not sent.
+                    assert_eq!(q.z, 0.0, "at {at}");
+                }
+                let want = bb.at(at);
+                assert!((f.translation.vector - want.translation.vector).norm() < 1e-12, "position at {at}");
+                // Matrices, not angle_to: its acos near 1 magnifies rounding to 1e-8.
+                let d = (f.rotation.matrix() - want.rotation.matrix()).norm();
+                assert!(d < 1e-12, "rotation at {at}: {d:e}");
+                let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+                assert!(q.angle_to(&bb.turn_at(at)) < 1e-12, "turn at {at}");
+            }
         }
     }
 
