@@ -9,6 +9,8 @@
 //! time in the experiments.
 
 pub mod coupling;
+#[cfg(feature = "clap")]
+pub mod flags;
 pub mod imu;
 pub mod joint;
 pub mod ldc;

@@ -51,23 +51,8 @@ struct Args {
     /// Build the joint exactly to drawing (no coil or capacitor errors, perfect IMU).
     #[arg(long)]
     exact: bool,
-    /// The plant without a real joint's error sources (no hysteresis or
-    /// creep, no dead band, rigid and uncoupled coils, no IMU latency or
-    /// drift, 25 °C), for comparison (docs/simulator.md).
-    #[arg(long)]
-    no_effects: bool,
-    /// Ambient temperature at start, °C.
-    #[arg(long, default_value_t = 25.0)]
-    temperature_c: f64,
-    /// Ambient ramp from the start, kelvin per minute (stops after --temperature-span-k).
-    #[arg(long, default_value_t = 0.0)]
-    temperature_ramp_k_per_min: f64,
-    /// How far the ramp goes, kelvin.
-    #[arg(long, default_value_t = 10.0)]
-    temperature_span_k: f64,
-    /// The tank capacitors' dielectric: c0g (the paper's NP0) or x7r.
-    #[arg(long, value_enum, default_value_t = Capacitors::C0g)]
-    capacitors: Capacitors,
+    #[command(flatten)]
+    plant: bellows_model::sim::flags::PlantFlags,
     /// Switch off the LDC1614's conversion noise.
     #[arg(long)]
     no_noise: bool,
@@ -85,12 +70,6 @@ struct Args {
     harness: Option<PathBuf>,
 }
 
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Capacitors {
-    C0g,
-    X7r,
-}
-
 fn main() -> Result<()> {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
     let args = Args::parse();
@@ -98,21 +77,8 @@ fn main() -> Result<()> {
     for f in &args.faults {
         f.apply(&mut faults);
     }
-    let mut sim = if args.exact { SimConfig::exact() } else { SimConfig::default() };
-    if args.no_effects {
-        sim = sim.without_effects();
-    }
-    sim.seed = args.seed;
-    sim.thermal = bellows_model::sim::thermal::ThermalParams {
-        start_c: args.temperature_c,
-        ramp_k_per_s: args.temperature_ramp_k_per_min / 60.0,
-        ramp_span_k: args.temperature_span_k,
-        dielectric: match args.capacitors {
-            Capacitors::C0g => bellows_model::sim::thermal::Dielectric::C0G,
-            Capacitors::X7r => bellows_model::sim::thermal::Dielectric::X7R,
-        },
-        ..sim.thermal
-    };
+    let built = if args.exact { SimConfig::exact() } else { SimConfig::default() };
+    let mut sim = args.plant.apply(SimConfig { seed: args.seed, ..built });
     sim.validate().context("the simulated joint")?;
     sim.rod.payload_kg = args.payload_kg;
     sim.rod.tip_force_n = [args.tip_force_n, 0.0, 0.0];

@@ -8,8 +8,8 @@ use bellows_model::experiment::lateral::{self, LateralOptions, PAPER_V_ERR_DEG, 
 use bellows_model::experiment::robustness::{self, RobustnessOptions};
 use bellows_model::experiment::track::{self, Feedback, TrackOptions, TrackReport};
 use bellows_model::experiment::{Rig, calibrate::CalibrateReport};
+use bellows_model::sim::flags::PlantFlags;
 use bellows_model::sim::joint::{DEFAULT_SEED, SimConfig};
-use bellows_model::sim::thermal::{Dielectric, ThermalParams};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{Value, json};
 
@@ -36,23 +36,8 @@ pub struct CommonArgs {
     /// minutes over five payloads, 132; `robustness` 60).
     #[arg(long)]
     calibration_seconds: Option<f64>,
-    /// Ambient temperature of the simulated joint at start, °C.
-    #[arg(long, default_value_t = 25.0)]
-    temperature_c: f64,
-    /// Ambient ramp from the start, kelvin per minute (stops after --temperature-span-k).
-    #[arg(long, default_value_t = 0.0)]
-    temperature_ramp_k_per_min: f64,
-    /// How far the ramp goes, kelvin.
-    #[arg(long, default_value_t = 10.0)]
-    temperature_span_k: f64,
-    /// The tank capacitors' dielectric: c0g (the paper's NP0) or x7r.
-    #[arg(long, value_enum, default_value_t = CapacitorsArg::C0g)]
-    capacitors: CapacitorsArg,
-    /// The plant without a real joint's error sources (docs/simulator.md):
-    /// no hysteresis or creep, no dead band, rigid uncoupled coils, a prompt
-    /// IMU whose tare holds, 25 °C.
-    #[arg(long)]
-    no_effects: bool,
+    #[command(flatten)]
+    plant: PlantFlags,
     /// The simulated IMU's white noise, 1σ per axis, degrees (default: the
     /// simulator's 0.25°). `calibrate` takes a list (0,0.1,0.25,0.5) and
     /// reports Table III at each, so a reader can see how much of it is the
@@ -66,12 +51,6 @@ pub struct CommonArgs {
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum CapacitorsArg {
-    C0g,
-    X7r,
 }
 
 #[derive(Debug, Args)]
@@ -184,23 +163,10 @@ fn capture_options(c: &CommonArgs) -> CaptureOptions {
 }
 
 fn sim(c: &CommonArgs) -> SimConfig {
-    let mut s = SimConfig { seed: c.seed, ..Default::default() };
-    if c.no_effects {
-        s = s.without_effects();
-    }
+    let mut s = c.plant.apply(SimConfig { seed: c.seed, ..Default::default() });
     if let Some(deg) = c.imu_noise_deg.first() {
         s.imu.noise_rad = deg.to_radians();
     }
-    s.thermal = ThermalParams {
-        start_c: c.temperature_c,
-        ramp_k_per_s: c.temperature_ramp_k_per_min / 60.0,
-        ramp_span_k: c.temperature_span_k,
-        dielectric: match c.capacitors {
-            CapacitorsArg::C0g => Dielectric::C0G,
-            CapacitorsArg::X7r => Dielectric::X7R,
-        },
-        ..s.thermal
-    };
     s
 }
 
@@ -464,15 +430,7 @@ pub fn run_robustness(a: RobustnessArgs) -> Result<()> {
     // Each row sets its own temperature and effects on a joint without the
     // error sources (the procedure in docs/experiments.md), so these would
     // be taken and ignored: refused instead.
-    let c = &a.common;
-    let ignored = [
-        ("--temperature-c", c.temperature_c != 25.0),
-        ("--temperature-ramp-k-per-min", c.temperature_ramp_k_per_min != 0.0),
-        ("--temperature-span-k", c.temperature_span_k != 10.0),
-        ("--capacitors", !matches!(c.capacitors, CapacitorsArg::C0g)),
-        ("--no-effects", c.no_effects),
-    ];
-    let given: Vec<&str> = ignored.iter().filter(|(_, set)| *set).map(|(flag, _)| *flag).collect();
+    let given = a.common.plant.changed();
     if !given.is_empty() {
         bail!(
             "{}: robustness sets each row's temperature and effects itself, on a joint without the error sources; use --ramp-k for the temperature rows' ramp",
