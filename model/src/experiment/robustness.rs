@@ -149,37 +149,25 @@ fn effects(base: &SimConfig, opts: &RobustnessOptions, capture_s: f64) -> Vec<Ef
         verify_payloads: None,
         metal: 0.0,
     };
-    let ramp = |d: Dielectric| ThermalParams {
-        ramp_k_per_s: opts.ramp_k / capture_s,
-        ramp_span_k: opts.ramp_k,
-        dielectric: d,
-        ..ThermalParams::default()
+    let k = opts.ramp_k;
+    // A temperature row: the capacitors of `d`, ramped over each capture.
+    let temperature = |d: Dielectric, name: &str, capacitors: &str| Effect {
+        ramp: Some(ThermalParams { ramp_k_per_s: k / capture_s, ramp_span_k: k, dielectric: d, ..ThermalParams::default() }),
+        ..plain(
+            name,
+            format!("+{k} K over each capture; {capacitors}, copper +0.39 %/K, clock 0.4 ppm/K"),
+            SimConfig { thermal: ThermalParams { dielectric: d, ..base.thermal }, ..base.clone() },
+        )
     };
-    let with_dielectric = |d: Dielectric| SimConfig { thermal: ThermalParams { dielectric: d, ..base.thermal }, ..base.clone() };
     let memory = MemoryParams::default();
     let defaults = SimConfig::default();
     // The payload row: the heaviest of the capture's payloads, left out.
     let heaviest = opts.capture.payloads_kg.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let lighter: Vec<f64> = opts.capture.payloads_kg.iter().copied().filter(|&m| m < heaviest).collect();
-    let k = opts.ramp_k;
     vec![
         plain("none", "the calibrated joint on fresh data".into(), base.clone()),
-        Effect {
-            ramp: Some(ramp(Dielectric::C0G)),
-            ..plain(
-                "temperature ramp, C0G capacitors",
-                format!("+{k} K over each capture; C0G 0 ± 30 ppm/K, copper +0.39 %/K, clock 0.4 ppm/K"),
-                with_dielectric(Dielectric::C0G),
-            )
-        },
-        Effect {
-            ramp: Some(ramp(Dielectric::X7R)),
-            ..plain(
-                "temperature ramp, X7R capacitors",
-                format!("+{k} K over each capture; X7R −500 ppm/K ± 30 %, copper +0.39 %/K, clock 0.4 ppm/K"),
-                with_dielectric(Dielectric::X7R),
-            )
-        },
+        temperature(Dielectric::C0G, "temperature ramp, C0G capacitors", "C0G 0 ± 30 ppm/K"),
+        temperature(Dielectric::X7R, "temperature ramp, X7R capacitors", "X7R −500 ppm/K ± 30 %"),
         plain(
             "hysteresis and creep",
             format!(
