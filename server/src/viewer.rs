@@ -38,7 +38,6 @@ use crate::config::{FoxgloveListen, FoxgloveSettings};
 use crate::error::ServerError;
 use crate::joint::{JointRuntime, PoseEvent};
 
-pub use session::SUBPROTOCOLS;
 use session::{Greeting, Limits};
 
 /// How often a joint's messages go to the viewers, in one burst: once a

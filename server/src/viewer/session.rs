@@ -42,7 +42,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::debug;
 
 /// The longest upgrade request accepted (a browser's is under 2 KiB).
-pub(super) const MAX_REQUEST_BYTES: usize = 16 * 1024;
+const MAX_REQUEST_BYTES: usize = 16 * 1024;
 
 /// The longest message a viewer may send: its requests are subscriptions,
 /// a few hundred bytes.
@@ -61,7 +61,7 @@ const MAX_CONTROL_BACKLOG: usize = 256;
 /// `@foxglove/ws-protocol`'s client, foxglove_bridge before 3.x and
 /// Lichtblick before its PR #819 offer. Foxglove states that the last two
 /// are one protocol renamed (docs/foxglove.md has the sources).
-pub const SUBPROTOCOLS: [&str; 3] = ["foxglove.sdk.v1.1", "foxglove.sdk.v1", "foxglove.websocket.v1"];
+const SUBPROTOCOLS: [&str; 3] = ["foxglove.sdk.v1.1", "foxglove.sdk.v1", "foxglove.websocket.v1"];
 
 /// What every viewer is told at connection: made once when the view starts.
 pub(super) struct Greeting {
@@ -233,7 +233,7 @@ async fn upgrade(stream: TcpStream, place: OwnedSemaphorePermit) -> Result<(WebS
 }
 
 /// The newest of [`SUBPROTOCOLS`] in `offered`.
-pub(super) fn choose_subprotocol(offered: &[&str]) -> Option<&'static str> {
+fn choose_subprotocol(offered: &[&str]) -> Option<&'static str> {
     SUBPROTOCOLS.into_iter().find(|p| offered.contains(p))
 }
 
