@@ -235,6 +235,15 @@ pub fn python_client() -> Option<PathBuf> {
 pub async fn foxglove_viewer(
     addr: SocketAddr,
 ) -> anyhow::Result<(tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, usize)> {
+    foxglove_viewer_of(addr, |_| true).await
+}
+
+/// As [`foxglove_viewer`], subscribed only to the advertised channels whose
+/// topic `wanted` accepts (e.g. `/joint0/tf`); returns how many those were.
+pub async fn foxglove_viewer_of(
+    addr: SocketAddr,
+    wanted: impl Fn(&str) -> bool,
+) -> anyhow::Result<(tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, usize)> {
     use futures_util::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
     let mut req = format!("ws://{addr}").into_client_request()?;
@@ -251,6 +260,7 @@ pub async fn foxglove_viewer(
             .as_array()
             .into_iter()
             .flatten()
+            .filter(|ch| ch["topic"].as_str().is_some_and(&wanted))
             .enumerate()
             .map(|(i, ch)| serde_json::json!({"id": i + 1, "channelId": ch["id"]}))
             .collect();

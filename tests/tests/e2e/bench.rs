@@ -72,6 +72,14 @@ fn viewer_reports_bellowsds_cpu_with_and_without_a_viewer() {
     let rate = positive(&j, "viewer_messages_per_s");
     assert!((600.0..2000.0).contains(&rate), "{rate} messages a second: {j}");
     assert!(j["us_per_message"].as_f64().is_some_and(f64::is_finite), "{j}");
+    // Only the transforms: one small message a scene period.
+    let j = bench_json(&["viewer", "--seconds", "0.5", "--rounds", "1", "--scene-hz", "30", "--topics", "tf"]);
+    assert_eq!(j["topics"], serde_json::json!(["tf"]), "{j}");
+    let rate = positive(&j, "viewer_messages_per_s");
+    assert!((20.0..40.0).contains(&rate), "{rate} transforms a second at 30 Hz: {j}");
+    let out = Command::new(env!("CARGO_BIN_EXE_bellows-bench")).args(["viewer", "--topics", "tf,poses"]).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no channel \"poses\""), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]

@@ -133,6 +133,13 @@ enum Cmd {
         /// on a VM. Default: every CPU.
         #[arg(long, value_delimiter = ',')]
         cpus: Vec<usize>,
+        /// The viewer subscribes only to these of each joint's channels
+        /// (comma-separated: tf, scene, pose, raw, control, imu), to see
+        /// what each costs. `--topics tf` is a write a scene period and
+        /// little else, which is the floor a viewer at that rate costs.
+        /// Default: every channel, as the figure is measured.
+        #[arg(long, value_delimiter = ',')]
+        topics: Vec<String>,
         /// One JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -258,9 +265,9 @@ fn main() -> Result<()> {
         Cmd::Stall { threads, seconds, json } => stall(threads, seconds, json),
         Cmd::Ingest { samples, json } => ingest(samples, json),
         Cmd::Export { samples, json } => export(samples, json),
-        Cmd::Viewer { seconds, rounds, scene_hz, cpus, json } => {
+        Cmd::Viewer { seconds, rounds, scene_hz, cpus, topics, json } => {
             pin_to(&cpus)?;
-            viewer(seconds, rounds, scene_hz, &cpus, json)
+            viewer(seconds, rounds, scene_hz, &cpus, &topics, json)
         }
         Cmd::Python { samples, rate, stream_s, rounds, json } => python(samples, rate, stream_s, rounds, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),

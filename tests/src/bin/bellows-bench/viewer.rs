@@ -4,20 +4,25 @@
 //! process (so that the simulator's share of a core is not bellowsd's), with
 //! its live view on a port of its own. Its CPU (its threads' schedstat, see `thread_cpu`) is
 //! read over alternating windows without a viewer and with one viewer
-//! subscribed to every channel at the default rates; the viewer is a
-//! minimal Foxglove WebSocket client here, counting what it receives.
+//! subscribed to every channel at the default rates (or to the channels of
+//! `--topics`); the viewer is a minimal Foxglove WebSocket client here,
+//! counting what it receives.
 
 use super::*;
 use futures_util::StreamExt;
 use tokio_tungstenite::tungstenite::Message;
 
-/// A viewer subscribed to every channel; counts the messages it receives.
+/// A viewer subscribed to the channels of `topics` (each joint's, by the
+/// topic's last part; every channel if empty); counts the messages it receives.
 async fn view(
     addr: std::net::SocketAddr,
+    topics: Arc<[String]>,
     received: Arc<std::sync::atomic::AtomicU64>,
     stop: tokio_util::sync::CancellationToken,
 ) -> Result<()> {
-    let (mut ws, _) = bellows_e2e::foxglove_viewer(addr).await?;
+    let wanted = |topic: &str| topics.is_empty() || topic.rsplit('/').next().is_some_and(|t| topics.iter().any(|w| w == t));
+    let (mut ws, subscribed) = bellows_e2e::foxglove_viewer_of(addr, wanted).await?;
+    anyhow::ensure!(subscribed > 0, "the view advertised none of the channels {topics:?}");
     loop {
         let msg = tokio::select! {
             _ = stop.cancelled() => return Ok(()),
@@ -34,8 +39,13 @@ async fn view(
     }
 }
 
-pub(crate) fn viewer(seconds: f64, rounds: usize, scene_hz: f64, cpus: &[usize], json_out: bool) -> Result<()> {
+pub(crate) fn viewer(seconds: f64, rounds: usize, scene_hz: f64, cpus: &[usize], topics: &[String], json_out: bool) -> Result<()> {
     anyhow::ensure!(seconds > 0.0 && rounds > 0, "--seconds must be positive and --rounds at least 1");
+    let known: Vec<&str> = bellows_viz::Topic::LIVE.iter().map(|t| t.suffix()).collect();
+    if let Some(bad) = topics.iter().find(|t| !known.contains(&t.as_str())) {
+        anyhow::bail!("--topics: no channel {bad:?}; a joint's channels are {}", known.join(", "));
+    }
+    let topics: Arc<[String]> = topics.into();
     let bellowsd =
         bellows_e2e::workspace_bin("bellowsd").context("bellowsd not found beside this binary: cargo build --release -p bellows-server")?;
     let dir = bellows_e2e::scratch_dir("viewer-bench");
@@ -64,13 +74,16 @@ pub(crate) fn viewer(seconds: f64, rounds: usize, scene_hz: f64, cpus: &[usize],
             without.push(window(pid).await?);
             let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
             let stop = tokio_util::sync::CancellationToken::new();
-            let task = tokio::spawn(view(view_addr, Arc::clone(&received), stop.clone()));
+            let task = tokio::spawn(view(view_addr, Arc::clone(&topics), Arc::clone(&received), stop.clone()));
             // Connected and subscribed before the window opens.
             let t = Instant::now();
             while received.load(std::sync::atomic::Ordering::Relaxed) == 0 && t.elapsed() < Duration::from_secs(10) {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
-            anyhow::ensure!(received.load(std::sync::atomic::Ordering::Relaxed) > 0, "the viewer received nothing");
+            anyhow::ensure!(
+                received.load(std::sync::atomic::Ordering::Relaxed) > 0,
+                "the viewer received nothing in 10 s (control and imu carry nothing here: the bench's joint is not controlled and has no IMU)"
+            );
             let before = received.load(std::sync::atomic::Ordering::Relaxed);
             let t0 = Instant::now();
             with.push(window(pid).await?);
@@ -89,6 +102,7 @@ pub(crate) fn viewer(seconds: f64, rounds: usize, scene_hz: f64, cpus: &[usize],
             "window_s": seconds,
             "cpus": cpus,
             "scene_hz": scene_hz,
+            "topics": if topics.is_empty() { known.clone() } else { topics.iter().map(String::as_str).collect() },
             "cpu_without_viewer_pct": 100.0 * mean(&without),
             "cpu_with_viewer_pct": 100.0 * mean(&with),
             "cpu_ratio": mean(&with) / mean(&without),
