@@ -84,6 +84,12 @@ impl Encoded {
         let _ = m.encode(&mut self.bytes);
         self.messages.push((topic, self.bytes.len()));
     }
+
+    /// A scene, in the bytes prost would write, by the scene's own encoder.
+    fn push_scene(&mut self, u: &foxglove::messages::SceneUpdate) {
+        bellows_viz::encode_scene_into(u, &mut self.bytes);
+        self.messages.push((Topic::Scene, self.bytes.len()));
+    }
 }
 
 /// Turns a run's samples, in order, into their messages.
@@ -122,7 +128,7 @@ impl Messages {
             out.push(Topic::Pose, &crate::convert::logged_pose(rec, 0, p, self.arm_m, self.fallback_calibration));
             if self.decimate.pass(log_time) {
                 let snap = snapshot(rec, log_time);
-                out.push(Topic::Scene, &bellows_viz::scene_update(&self.look, &snap));
+                out.push_scene(&bellows_viz::scene_update(&self.look, &snap));
                 out.push(Topic::Tf, &bellows_viz::frame_transforms(&self.look, &snap));
             }
         }

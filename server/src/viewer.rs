@@ -303,7 +303,7 @@ impl JointChannels {
             (*j.control().record.borrow()).map(|r| bellows_model::kinematics::Bend { u_rad: r.setpoint_rad[0], v_rad: r.setpoint_rad[1] });
         let Some(snap) = bellows_viz::proto::from_pose(p, setpoint) else { return };
         if scene.has_sinks() {
-            scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap).encode_to_vec(), at(t));
+            scene.log_with_meta(&bellows_viz::encode_scene(&bellows_viz::scene_update(&self.look, &snap)), at(t));
         }
         if tf.has_sinks() {
             tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap).encode_to_vec(), at(t));
