@@ -4,13 +4,16 @@
 //! update (update → entity → cylinder → pose → vector). prost's generated
 //! `encode` writes each nested message's length before its content, and
 //! works that length out by walking the message, so a vector's fields are
-//! visited once for every message it is inside: about six times. Here the
-//! lengths of a cylinder's parts are worked out once, from the few numbers
-//! that are not zero, and the bytes written after them. The output is
-//! byte for byte prost's (the tests hold it to `encode_to_vec` for every
-//! scene the view draws); only cylinders and spheres, the primitives the
-//! scene is made of, are written here, and every other field of an entity
-//! goes through prost's own field encoders.
+//! visited once for every message it is inside: about six times. Here a
+//! primitive's lengths, its own and its parts', are counted together from
+//! the few numbers that are not zero, twice in all: once for its entity's
+//! length, which comes first, and once as it is written. The bytes go into
+//! a slice sized from those counts, with no growth or capacity checks.
+//!
+//! The output is byte for byte prost's (the tests hold it to
+//! `encode_to_vec` for every scene the view draws); only cylinders and
+//! spheres, the primitives the scene is made of, are written here, and
+//! every other field of an entity goes through prost's own field encoders.
 //!
 //! `cargo bench -p bellows-viz` compares the two.
 
@@ -28,14 +31,14 @@ pub fn encode_scene(u: &SceneUpdate) -> Vec<u8> {
 /// `u`'s protobuf encoding appended to `buf`, as `prost::Message::encode` does.
 pub fn encode_scene_into(u: &SceneUpdate, buf: &mut Vec<u8>) {
     let entities: Vec<usize> = u.entities.iter().map(entity_len).collect();
-    let len = message::encoded_len_repeated(1, &u.deletions) + entities.iter().map(|&n| field_len(2, n)).sum::<usize>();
+    let deletions = message::encoded_len_repeated(1, &u.deletions);
+    let len = deletions + entities.iter().map(|&n| field_len(2, n)).sum::<usize>();
     let start = buf.len();
     buf.resize(start + len, 0);
-    let mut out = Out { rest: &mut buf[start..], short: false };
-    out.prost(message::encoded_len_repeated(1, &u.deletions), |b| message::encode_repeated(1, &u.deletions, b));
+    let mut out = Out::writer(&mut buf[start..]);
+    out.prost(deletions, |b| message::encode_repeated(1, &u.deletions, b));
     for (e, &n) in u.entities.iter().zip(&entities) {
-        out.delimited(2, n);
-        out.entity(e);
+        out.nested(2, n, |o| o.entity(e));
     }
     let (short, left) = (out.short, out.rest.len());
     if short || left != 0 {
@@ -46,6 +49,13 @@ pub fn encode_scene_into(u: &SceneUpdate, buf: &mut Vec<u8>) {
         buf.truncate(start);
         u.encode_raw(buf);
     }
+}
+
+/// An entity's length: its fields, walked as they are written but counted.
+fn entity_len(e: &SceneEntity) -> usize {
+    let mut count = Out::counter();
+    count.entity(e);
+    count.counted
 }
 
 /// A field's key: (tag << 3 | wire type), one byte for the tags used here.
@@ -76,75 +86,101 @@ fn color_len(c: &Color) -> usize {
     double_len(1, c.r) + double_len(2, c.g) + double_len(3, c.b) + double_len(4, c.a)
 }
 
-/// A pose's length and those of its two parts.
-fn pose_lens(p: &Pose) -> (usize, Option<usize>, Option<usize>) {
-    let position = p.position.as_ref().map(vector3_len);
-    let orientation = p.orientation.as_ref().map(quaternion_len);
-    (position.map_or(0, |n| field_len(1, n)) + orientation.map_or(0, |n| field_len(2, n)), position, orientation)
+/// A pose's content length, and its two parts'.
+struct PoseLens {
+    len: usize,
+    position: usize,
+    orientation: usize,
 }
 
-fn cylinder_len(c: &CylinderPrimitive) -> usize {
-    c.pose.as_ref().map_or(0, |p| field_len(1, pose_lens(p).0))
-        + c.size.as_ref().map_or(0, |v| field_len(2, vector3_len(v)))
-        + double_len(3, c.bottom_scale)
-        + double_len(4, c.top_scale)
-        + c.color.as_ref().map_or(0, |k| field_len(5, color_len(k)))
+impl PoseLens {
+    fn of(p: &Pose) -> Self {
+        let position = p.position.as_ref().map_or(0, vector3_len);
+        let orientation = p.orientation.as_ref().map_or(0, quaternion_len);
+        let len =
+            p.position.as_ref().map_or(0, |_| field_len(1, position)) + p.orientation.as_ref().map_or(0, |_| field_len(2, orientation));
+        PoseLens { len, position, orientation }
+    }
 }
 
-fn sphere_len(s: &SpherePrimitive) -> usize {
-    s.pose.as_ref().map_or(0, |p| field_len(1, pose_lens(p).0))
-        + s.size.as_ref().map_or(0, |v| field_len(2, vector3_len(v)))
-        + s.color.as_ref().map_or(0, |k| field_len(3, color_len(k)))
+/// A primitive's content length, and its parts': a cylinder's or a sphere's.
+struct PrimitiveLens {
+    len: usize,
+    pose: Option<PoseLens>,
+    size: usize,
+    color: usize,
 }
 
-/// An entity's length, its fields in prost's order (by tag): prost's
-/// encoders for all but the spheres (9) and cylinders (10).
-fn entity_len(e: &SceneEntity) -> usize {
-    use prost::encoding::{bool as pbool, string};
-    e.timestamp.as_ref().map_or(0, |t| message::encoded_len(1, t))
-        + if e.frame_id.is_empty() { 0 } else { string::encoded_len(2, &e.frame_id) }
-        + if e.id.is_empty() { 0 } else { string::encoded_len(3, &e.id) }
-        + e.lifetime.as_ref().map_or(0, |d| message::encoded_len(4, d))
-        + if e.frame_locked { pbool::encoded_len(5, &e.frame_locked) } else { 0 }
-        + message::encoded_len_repeated(6, &e.metadata)
-        + message::encoded_len_repeated(7, &e.arrows)
-        + message::encoded_len_repeated(8, &e.cubes)
-        + e.spheres.iter().map(|s| field_len(9, sphere_len(s))).sum::<usize>()
-        + e.cylinders.iter().map(|c| field_len(10, cylinder_len(c))).sum::<usize>()
-        + message::encoded_len_repeated(11, &e.lines)
-        + message::encoded_len_repeated(12, &e.triangles)
-        + message::encoded_len_repeated(13, &e.texts)
-        + message::encoded_len_repeated(14, &e.models)
+impl PrimitiveLens {
+    /// `scales` is the length of what lies between size and colour (a cylinder's two scales).
+    fn of(pose: Option<&Pose>, size: Option<&Vector3>, scales: usize, color_tag: u32, color: Option<&Color>) -> Self {
+        let pose = pose.map(PoseLens::of);
+        let (size_len, color_len) = (size.map_or(0, vector3_len), color.map_or(0, color_len));
+        let len = pose.as_ref().map_or(0, |p| field_len(1, p.len))
+            + size.map_or(0, |_| field_len(2, size_len))
+            + scales
+            + color.map_or(0, |_| field_len(color_tag, color_len));
+        PrimitiveLens { len, pose, size: size_len, color: color_len }
+    }
+
+    fn cylinder(c: &CylinderPrimitive) -> Self {
+        Self::of(c.pose.as_ref(), c.size.as_ref(), double_len(3, c.bottom_scale) + double_len(4, c.top_scale), 5, c.color.as_ref())
+    }
+
+    fn sphere(s: &SpherePrimitive) -> Self {
+        Self::of(s.pose.as_ref(), s.size.as_ref(), 0, 3, s.color.as_ref())
+    }
 }
 
-/// The part of the output not yet written, sized beforehand from the
-/// lengths above: each double is a copy into it, with no capacity check or
-/// growth as a `Vec`'s `BufMut` has. `short` records a write past its end.
-struct Out<'a> {
+/// Where the fields go: into the part of the output not yet written, sized
+/// beforehand from the lengths above (each double a copy into it, with no
+/// capacity check or growth as a `Vec`'s `BufMut` has); or, for an
+/// entity's length, nowhere, only counted. `COUNT` says which, as a
+/// parameter, so that each of the two walks is compiled without the
+/// other's branches.
+struct Out<'a, const COUNT: bool> {
     rest: &'a mut [u8],
+    counted: usize,
+    /// A write went past the end of `rest`.
     short: bool,
 }
 
-impl Out<'_> {
+impl<'a> Out<'a, false> {
+    fn writer(rest: &'a mut [u8]) -> Self {
+        Out { rest, counted: 0, short: false }
+    }
+}
+
+impl Out<'_, true> {
+    fn counter() -> Self {
+        Out { rest: &mut [], counted: 0, short: false }
+    }
+}
+
+impl<const COUNT: bool> Out<'_, COUNT> {
     fn put(&mut self, bytes: &[u8]) {
-        if self.rest.len() < bytes.len() {
+        if COUNT {
+            self.counted += bytes.len();
+        } else if self.rest.len() < bytes.len() {
             self.short = true;
-            return;
+        } else {
+            let (head, tail) = std::mem::take(&mut self.rest).split_at_mut(bytes.len());
+            head.copy_from_slice(bytes);
+            self.rest = tail;
         }
-        let (head, tail) = std::mem::take(&mut self.rest).split_at_mut(bytes.len());
-        head.copy_from_slice(bytes);
-        self.rest = tail;
     }
 
     /// A field that prost encodes, `len` bytes as prost counts them: into the
     /// same slice, which is a `BufMut` too, and only if it fits (a `&mut
     /// [u8]` panics when written past its end).
     fn prost(&mut self, len: usize, write: impl FnOnce(&mut &mut [u8])) {
-        if self.rest.len() < len {
+        if COUNT {
+            self.counted += len;
+        } else if self.rest.len() < len {
             self.short = true;
-            return;
+        } else {
+            write(&mut self.rest);
         }
-        write(&mut self.rest);
     }
 
     fn varint(&mut self, mut v: u64) {
@@ -159,10 +195,16 @@ impl Out<'_> {
         self.put(&b[..=n]);
     }
 
-    /// A length-delimited field's key and length.
-    fn delimited(&mut self, tag: u32, len: usize) {
+    /// A nested message's field: its key and `len`, then its content
+    /// (only counted, not walked, when counting).
+    fn nested(&mut self, tag: u32, len: usize, content: impl FnOnce(&mut Self)) {
         self.varint(key(tag, WireType::LengthDelimited));
         self.varint(len as u64);
+        if COUNT {
+            self.counted += len;
+        } else {
+            content(self);
+        }
     }
 
     fn double(&mut self, tag: u32, x: f64) {
@@ -176,65 +218,73 @@ impl Out<'_> {
         }
     }
 
-    fn vector3(&mut self, tag: u32, v: &Vector3) {
-        self.delimited(tag, vector3_len(v));
-        self.double(1, v.x);
-        self.double(2, v.y);
-        self.double(3, v.z);
+    fn vector3(&mut self, tag: u32, v: &Vector3, len: usize) {
+        self.nested(tag, len, |o| {
+            o.double(1, v.x);
+            o.double(2, v.y);
+            o.double(3, v.z);
+        });
     }
 
-    fn color(&mut self, tag: u32, c: &Color) {
-        self.delimited(tag, color_len(c));
-        self.double(1, c.r);
-        self.double(2, c.g);
-        self.double(3, c.b);
-        self.double(4, c.a);
+    fn color(&mut self, tag: u32, c: &Color, len: usize) {
+        self.nested(tag, len, |o| {
+            o.double(1, c.r);
+            o.double(2, c.g);
+            o.double(3, c.b);
+            o.double(4, c.a);
+        });
     }
 
-    fn pose(&mut self, tag: u32, p: &Pose) {
-        let (len, _, orientation) = pose_lens(p);
-        self.delimited(tag, len);
-        if let Some(v) = &p.position {
-            self.vector3(1, v);
+    fn pose(&mut self, p: &Pose, lens: &PoseLens) {
+        self.nested(1, lens.len, |o| {
+            if let Some(v) = &p.position {
+                o.vector3(1, v, lens.position);
+            }
+            if let Some(q) = &p.orientation {
+                o.nested(2, lens.orientation, |o| {
+                    o.double(1, q.x);
+                    o.double(2, q.y);
+                    o.double(3, q.z);
+                    o.double(4, q.w);
+                });
+            }
+        });
+    }
+
+    /// A primitive's pose (1) and size (2), the parts a cylinder and a sphere share.
+    fn pose_and_size(&mut self, pose: Option<&Pose>, size: Option<&Vector3>, lens: &PrimitiveLens) {
+        if let (Some(p), Some(l)) = (pose, &lens.pose) {
+            self.pose(p, l);
         }
-        if let (Some(q), Some(n)) = (&p.orientation, orientation) {
-            self.delimited(2, n);
-            self.double(1, q.x);
-            self.double(2, q.y);
-            self.double(3, q.z);
-            self.double(4, q.w);
+        if let Some(v) = size {
+            self.vector3(2, v, lens.size);
         }
     }
 
     fn cylinder(&mut self, c: &CylinderPrimitive) {
-        self.delimited(10, cylinder_len(c));
-        if let Some(p) = &c.pose {
-            self.pose(1, p);
-        }
-        if let Some(v) = &c.size {
-            self.vector3(2, v);
-        }
-        self.double(3, c.bottom_scale);
-        self.double(4, c.top_scale);
-        if let Some(k) = &c.color {
-            self.color(5, k);
-        }
+        let lens = PrimitiveLens::cylinder(c);
+        self.nested(10, lens.len, |o| {
+            o.pose_and_size(c.pose.as_ref(), c.size.as_ref(), &lens);
+            o.double(3, c.bottom_scale);
+            o.double(4, c.top_scale);
+            if let Some(k) = &c.color {
+                o.color(5, k, lens.color);
+            }
+        });
     }
 
     fn sphere(&mut self, s: &SpherePrimitive) {
-        self.delimited(9, sphere_len(s));
-        if let Some(p) = &s.pose {
-            self.pose(1, p);
-        }
-        if let Some(v) = &s.size {
-            self.vector3(2, v);
-        }
-        if let Some(k) = &s.color {
-            self.color(3, k);
-        }
+        let lens = PrimitiveLens::sphere(s);
+        self.nested(9, lens.len, |o| {
+            o.pose_and_size(s.pose.as_ref(), s.size.as_ref(), &lens);
+            if let Some(k) = &s.color {
+                o.color(3, k, lens.color);
+            }
+        });
     }
 
-    /// An entity's fields, as [`entity_len`] counts them.
+    /// An entity's fields, in prost's order (by tag): prost's encoders for
+    /// all but the spheres (9) and cylinders (10).
     fn entity(&mut self, e: &SceneEntity) {
         use prost::encoding::{bool as pbool, string};
         if let Some(t) = &e.timestamp {
