@@ -44,7 +44,7 @@ use session::{Greeting, Limits};
 /// scene period, so that each burst carries about one scene and the poses
 /// and raw samples since the last, and the view is at most a display frame
 /// later than gRPC's streams (16.7 ms at the default 60 Hz). A burst is one
-/// write to each viewer's socket, and a write costs as much as 30 to 50
+/// write to each viewer's socket, and a write costs as much as 60 to 80
 /// messages (docs/performance.md). Kept within 5 to 20 ms, whatever the
 /// scene rate.
 fn burst_period(scene_hz: f64) -> Duration {
