@@ -221,6 +221,11 @@ pub struct Config {
     pub ready_file: Option<PathBuf>,
     /// The Foxglove live view.
     pub foxglove: FoxgloveSettings,
+    /// Threads for heavy work (fits, exports, whole-run reads): at most all
+    /// cores but one, so that the sample path always has a core ([`crate::heavy`]).
+    pub heavy_threads: usize,
+    /// Heavy jobs waiting at once; more are refused with RESOURCE_EXHAUSTED.
+    pub heavy_queue_max: usize,
 }
 
 impl Config {
@@ -238,6 +243,8 @@ impl Config {
             max_connections: crate::net::ConnectionLimits::default().max_connections,
             ready_file: None,
             foxglove: FoxgloveSettings::default(),
+            heavy_threads: crate::heavy::default_threads(),
+            heavy_queue_max: 64,
         }
     }
 
@@ -287,6 +294,16 @@ impl Config {
             return Err(ServerError::Config(format!("max_connections {} must be 1 to 65536", self.max_connections)));
         }
         self.foxglove.validate(self.insecure)?;
+        let most = crate::heavy::default_threads();
+        if !(1..=most).contains(&self.heavy_threads) {
+            return Err(ServerError::Config(format!(
+                "heavy_threads {} must be 1 to {most} (all cores but one: heavy work must leave the sample path a core)",
+                self.heavy_threads
+            )));
+        }
+        if !(1..=4096).contains(&self.heavy_queue_max) {
+            return Err(ServerError::Config(format!("heavy_queue_max {} must be 1 to 4096 jobs", self.heavy_queue_max)));
+        }
         if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
             return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
         }
@@ -340,6 +357,10 @@ pub struct FileConfig {
     pub foxglove_max_viewers: Option<usize>,
     /// Messages queued per viewer (1024).
     pub foxglove_viewer_queue: Option<usize>,
+    /// Threads for heavy work: fits, exports, whole-run reads (all cores but one).
+    pub heavy_threads: Option<usize>,
+    /// Heavy jobs waiting at once before more are refused (64).
+    pub heavy_queue_max: Option<usize>,
 }
 
 /// One joint in the TOML file.

@@ -28,6 +28,97 @@ use tokio_util::sync::CancellationToken;
 
 use crate::error::ServerError;
 
+/// How often the server's runtime stamps its beat.
+const BEAT_PERIOD: Duration = Duration::from_millis(10);
+
+/// The heartbeat of the server's own runtime, the one that reads every
+/// client's messages off its connection. When a session's deadman fires,
+/// the beat tells whose silence it was: a client that sent nothing, or a
+/// server whose runtime did not run (starved by the OS, or blocked by work
+/// that should have been elsewhere) and so read nothing.
+#[derive(Clone)]
+pub struct RuntimeBeat {
+    inner: Arc<BeatInner>,
+}
+
+struct BeatInner {
+    base: Instant,
+    /// When the runtime last ran its beat, µs since `base`.
+    last_us: AtomicU64,
+    /// The latest gaps between beats longer than twice the period: (end, length), µs.
+    stalls: Mutex<std::collections::VecDeque<(u64, u64)>>,
+}
+
+/// Stalls remembered: enough for any deadman window, at one stall per two beat periods.
+const STALLS_KEPT: usize = 64;
+
+impl RuntimeBeat {
+    /// Starts the beat on the current runtime; it stops with `stop`.
+    pub fn start(stop: CancellationToken) -> Self {
+        let beat = RuntimeBeat {
+            inner: Arc::new(BeatInner {
+                base: Instant::now(),
+                last_us: AtomicU64::new(0),
+                stalls: Mutex::new(std::collections::VecDeque::with_capacity(STALLS_KEPT)),
+            }),
+        };
+        let inner = Arc::clone(&beat.inner);
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(BEAT_PERIOD);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tokio::select! {
+                    () = stop.cancelled() => return,
+                    _ = tick.tick() => inner.beat(),
+                }
+            }
+        });
+        beat
+    }
+
+    /// How long, within the last `window` before `now`, the runtime went
+    /// without running: the longest of the gap still open now and the gaps
+    /// that ended inside the window.
+    pub fn stalled_within(&self, now: Instant, window: Duration) -> Duration {
+        let i = &self.inner;
+        let now_us = now.saturating_duration_since(i.base).as_micros() as u64;
+        let open = now_us.saturating_sub(i.last_us.load(Ordering::Relaxed));
+        let stalls = i.stalls.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let since = now_us.saturating_sub(window.as_micros() as u64);
+        let recent = stalls.iter().filter(|(end, _)| *end >= since).map(|(_, len)| *len).max().unwrap_or(0);
+        Duration::from_micros(open.max(recent))
+    }
+}
+
+impl BeatInner {
+    fn beat(&self) {
+        let now = self.base.elapsed().as_micros() as u64;
+        let gap = now.saturating_sub(self.last_us.swap(now, Ordering::Relaxed));
+        if gap > 2 * BEAT_PERIOD.as_micros() as u64 {
+            let mut stalls = self.stalls.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            if stalls.len() == STALLS_KEPT {
+                stalls.pop_front();
+            }
+            stalls.push_back((now, gap));
+        }
+    }
+}
+
+/// The words of a deadman end: whose silence it was. The server is to blame
+/// when its own runtime, which reads the client's messages, stood still for
+/// at least half of the silence.
+pub fn deadman_detail(silent: Duration, deadman: Duration, server_stall: Duration) -> String {
+    let head = format!("no message for {} ms (deadman {} ms)", silent.as_millis(), deadman.as_millis());
+    if server_stall * 2 >= silent {
+        format!(
+            "{head}: the server's own silence, not the client's: the runtime that reads the client's messages did not run for {} ms",
+            server_stall.as_millis()
+        )
+    } else {
+        format!("{head}: the client sent nothing")
+    }
+}
+
 /// What a joint does when control ends or fails.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -375,6 +466,31 @@ impl JointControl {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_deadman_end_names_whose_silence_it_was() {
+        let ms = Duration::from_millis;
+        let client = deadman_detail(ms(260), ms(250), ms(12));
+        assert!(client.starts_with("no message for 260 ms (deadman 250 ms)") && client.contains("the client sent nothing"), "{client}");
+        let server = deadman_detail(ms(260), ms(250), ms(240));
+        assert!(server.contains("the server's own silence") && server.contains("240 ms"), "{server}");
+    }
+
+    /// Real time, with a reason: the beat measures the runtime's own thread
+    /// being blocked, which a paused clock cannot show. Only lower bounds are
+    /// asserted (a busy machine makes a stall longer, never shorter).
+    #[tokio::test]
+    async fn the_beat_sees_its_runtime_blocked() {
+        let beat = RuntimeBeat::start(CancellationToken::new());
+        tokio::time::sleep(BEAT_PERIOD * 3).await;
+        // Blocks this current-thread runtime, so its beat cannot run.
+        std::thread::sleep(Duration::from_millis(120));
+        assert!(beat.stalled_within(Instant::now(), Duration::from_secs(1)) >= Duration::from_millis(120));
+        // Once it runs again, the gap is remembered inside a window that covers it, and not outside.
+        tokio::time::sleep(BEAT_PERIOD * 3).await;
+        let at = Instant::now();
+        assert!(beat.stalled_within(at, Duration::from_secs(30)) >= Duration::from_millis(120));
+    }
 
     #[test]
     fn lease_is_exclusive_and_names_its_holder() {

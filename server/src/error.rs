@@ -31,6 +31,10 @@ pub enum ServerError {
     /// The request conflicts with the present state.
     #[error("{0}")]
     FailedPrecondition(String),
+    /// A limit of the server's own is reached (a queue, a count in flight);
+    /// the message names the limit's key.
+    #[error("{0}")]
+    Exhausted(String),
     /// I/O (binding, files).
     #[error("{context}: {source}")]
     Io {
@@ -55,6 +59,7 @@ impl From<ServerError> for Status {
             ServerError::Model(_) => Code::InvalidArgument,
             ServerError::Io { .. } => Code::Internal,
             ServerError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ServerError::Exhausted(_) => Code::ResourceExhausted,
             ServerError::Store(crate::store::StoreError::UnknownRun(_) | crate::store::StoreError::UnknownCalibration(..)) => {
                 Code::NotFound
             }

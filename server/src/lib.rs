@@ -22,6 +22,7 @@ pub mod control;
 pub mod convert;
 pub mod drive;
 pub mod error;
+pub mod heavy;
 pub mod joint;
 pub mod limits;
 pub mod mcap_export;
@@ -75,7 +76,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let schema = store.schema_version().await?;
     info!(db = %config.db.display(), schema, "run store open");
     let (writer, _writer_stats) = store::writer::Writer::spawn(store.clone());
-    spawn_retention(&config, &store, &shutdown);
+    let heavy = heavy::HeavyWork::start(config.heavy_threads, config.heavy_queue_max)?;
+    spawn_retention(&config, &store, &heavy, &shutdown);
     // Devices get their own token: they must outlive the gRPC server's
     // shutdown long enough to acknowledge the safe state.
     let devices = CancellationToken::new();
@@ -98,12 +100,13 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     };
 
     let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
-    let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints));
+    let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints), heavy.clone());
     for j in joints.values() {
         calibration::restore(&store, j).await;
     }
-    let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone());
-    let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone());
+    let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone(), heavy.clone());
+    let beat = control::RuntimeBeat::start(shutdown.clone());
+    let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone(), beat);
     let auth = auth::Auth::new(config.tokens.clone());
     warn_about_access(&auth, addr, config.tls.is_some());
     info!(%addr, joints = joints.len(), epoch, tls = config.tls.is_some(), tokens = config.tokens.len(), "bellowsd serving");
@@ -190,10 +193,11 @@ fn load_tls(config: &Config) -> Result<Option<tokio_rustls::TlsAcceptor>, Server
 
 /// Retention in the background for each joint that has a limit: once at
 /// start and then every minute, until `shutdown`.
-fn spawn_retention(config: &Config, store: &store::Store, shutdown: &CancellationToken) {
-    // Retention runs in the background, once at start and then every minute.
+fn spawn_retention(config: &Config, store: &store::Store, heavy: &heavy::HeavyWork, shutdown: &CancellationToken) {
+    // Retention runs in the background, once at start and then every minute,
+    // as a heavy job: it sums and deletes whole runs.
     for j in config.joints.iter().filter(|j| j.retention_max_age.is_some() || j.retention_max_bytes.is_some()) {
-        let (store, name, stop) = (store.clone(), j.name.clone(), shutdown.clone());
+        let (store, heavy, name, stop) = (store.clone(), heavy.clone(), j.name.clone(), shutdown.clone());
         let age = j.retention_max_age.map(|d| d.as_micros() as i64);
         let bytes = j.retention_max_bytes.map(|b| b.min(i64::MAX as u64) as i64);
         tokio::spawn(async move {
@@ -201,11 +205,15 @@ fn spawn_retention(config: &Config, store: &store::Store, shutdown: &Cancellatio
             loop {
                 tokio::select! {
                     _ = stop.cancelled() => return,
-                    _ = tick.tick() => match store.apply_retention(&name, age, bytes).await {
-                        Ok(ids) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
-                        Ok(_) => {}
-                        Err(e) => warn!(joint = %name, error = %e, "retention failed"),
-                    },
+                    _ = tick.tick() => {
+                        let (store, joint) = (store.clone(), name.clone());
+                        match heavy.run("retention", async move { store.apply_retention(&joint, age, bytes).await }).await {
+                            Ok(Ok(ids)) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
+                            Ok(Ok(_)) => {}
+                            Ok(Err(e)) => warn!(joint = %name, error = %e, "retention failed"),
+                            Err(e) => warn!(joint = %name, error = %e, "retention could not run"),
+                        }
+                    }
                 }
             }
         });

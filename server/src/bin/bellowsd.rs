@@ -75,6 +75,12 @@ fn config(args: Args) -> Result<Config> {
         if let Some(m) = file.max_connections {
             cfg.max_connections = m;
         }
+        if let Some(n) = file.heavy_threads {
+            cfg.heavy_threads = n;
+        }
+        if let Some(n) = file.heavy_queue_max {
+            cfg.heavy_queue_max = n;
+        }
         if let Some(l) = &file.foxglove_listen {
             cfg.foxglove.listen = l.parse().map_err(|e| anyhow::anyhow!("{}: foxglove_listen: {e}", path.display()))?;
         }

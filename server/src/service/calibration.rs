@@ -17,6 +17,7 @@ use crate::auth::caller_name as caller;
 use crate::calibration::{activate, fit_document, parse_document, run_samples, store_document};
 use crate::convert::calibration_info as info;
 use crate::error::ServerError;
+use crate::heavy::HeavyWork;
 use crate::joint::JointRuntime;
 use crate::recording::{start_recording, stop_recording};
 use crate::store::writer::Writer;
@@ -28,14 +29,15 @@ pub struct CalibrationApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     store: Store,
     writer: Writer,
+    heavy: HeavyWork,
 }
 
 use crate::convert::bounded_duration as duration;
 
 impl CalibrationApi {
     /// The service over `store`.
-    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer) -> Self {
-        CalibrationApi { joints, store, writer }
+    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer, heavy: HeavyWork) -> Self {
+        CalibrationApi { joints, store, writer, heavy }
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
@@ -172,13 +174,11 @@ impl CalibrationService for CalibrationApi {
         if !(0.01..=0.9).contains(&fraction) {
             return Err(ServerError::InvalidArgument(format!("holdout_fraction {fraction} must be 0.01 to 0.9")).into());
         }
-        let mut train = Vec::new();
         for &id in &req.run_ids {
             let run = self.store.get_run(id).await.map_err(ServerError::from)?;
             if run.joint != j.config().name {
                 return Err(ServerError::InvalidArgument(format!("run {id} is of joint {}, not {}", run.joint, j.config().name)).into());
             }
-            train.extend(run_samples(&self.store, id, i64::MIN, i64::MAX).await?);
         }
         if let Some(id) = req.holdout_run_ids.iter().find(|id| req.run_ids.contains(id)) {
             return Err(ServerError::InvalidArgument(format!(
@@ -186,35 +186,47 @@ impl CalibrationService for CalibrationApi {
             ))
             .into());
         }
-        let holdout = if req.holdout_run_ids.is_empty() {
-            let cut = ((train.len() as f64) * (1.0 - fraction)).round() as usize;
-            train.split_off(cut.min(train.len()))
-        } else {
-            let mut h = Vec::new();
-            for &id in &req.holdout_run_ids {
-                self.store.get_run(id).await.map_err(ServerError::from)?;
-                h.extend(run_samples(&self.store, id, i64::MIN, i64::MAX).await?);
-            }
-            h
-        };
-        let provenance = Provenance {
-            method: "fit from runs: two-variable degree-4 least squares on the IMU read as one section".into(),
-            author: who.clone(),
-            source_runs: req.run_ids.clone(),
-            holdout_runs: req.holdout_run_ids.clone(),
-            holdout_time_ranges_us: vec![],
-            notes: if req.holdout_run_ids.is_empty() {
-                format!("last {:.0} % of the samples held out", fraction * 100.0)
-            } else {
-                String::new()
-            },
-        };
-        let (doc, report) = fit_document(j, &train, &holdout, provenance)?;
-        let stored = store_document(&self.store, j, doc, &who).await?;
-        if req.activate {
-            activate(&self.store, j, stored.version, &who, req.force).await?;
+        for &id in &req.holdout_run_ids {
+            self.store.get_run(id).await.map_err(ServerError::from)?;
         }
-        Ok(Response::new(pb::FitCalibrationResponse { info: Some(info(&stored, req.activate)), report: Some(report) }))
+        // Reading the runs, the fit and its checks: a heavy job.
+        let (store, job_joint) = (self.store.clone(), Arc::clone(j));
+        let job = async move {
+            let j = &job_joint;
+            let mut train = Vec::new();
+            for &id in &req.run_ids {
+                train.extend(run_samples(&store, id, i64::MIN, i64::MAX).await?);
+            }
+            let holdout = if req.holdout_run_ids.is_empty() {
+                let cut = ((train.len() as f64) * (1.0 - fraction)).round() as usize;
+                train.split_off(cut.min(train.len()))
+            } else {
+                let mut h = Vec::new();
+                for &id in &req.holdout_run_ids {
+                    h.extend(run_samples(&store, id, i64::MIN, i64::MAX).await?);
+                }
+                h
+            };
+            let provenance = Provenance {
+                method: "fit from runs: two-variable degree-4 least squares on the IMU read as one section".into(),
+                author: who.clone(),
+                source_runs: req.run_ids.clone(),
+                holdout_runs: req.holdout_run_ids.clone(),
+                holdout_time_ranges_us: vec![],
+                notes: if req.holdout_run_ids.is_empty() {
+                    format!("last {:.0} % of the samples held out", fraction * 100.0)
+                } else {
+                    String::new()
+                },
+            };
+            let (doc, report) = fit_document(j, &train, &holdout, provenance)?;
+            let stored = store_document(&store, j, doc, &who).await?;
+            if req.activate {
+                activate(&store, j, stored.version, &who, req.force).await?;
+            }
+            Ok::<_, ServerError>(pb::FitCalibrationResponse { info: Some(info(&stored, req.activate)), report: Some(report) })
+        };
+        Ok(Response::new(self.heavy.run("FitCalibration", job).await??))
     }
 
     type CaptureCalibrationStream = ReceiverStream<Result<pb::CaptureCalibrationResponse, Status>>;
@@ -273,6 +285,7 @@ impl CalibrationService for CalibrationApi {
         let (tx, rx) = mpsc::channel(64);
         let task = Capture {
             j,
+            heavy: self.heavy.clone(),
             store: self.store.clone(),
             writer: self.writer.clone(),
             who,
@@ -298,6 +311,7 @@ impl CalibrationService for CalibrationApi {
 /// A capture in progress.
 struct Capture {
     j: Arc<JointRuntime>,
+    heavy: HeavyWork,
     store: Store,
     writer: Writer,
     who: String,
@@ -429,14 +443,6 @@ impl Capture {
                 ..Default::default()
             })),
         }));
-        let mut train = Vec::new();
-        for (a, b) in train_r {
-            train.extend(run_samples(&self.store, self.run_id, a, b).await?);
-        }
-        let mut verify = Vec::new();
-        for (a, b) in verify_r {
-            verify.extend(run_samples(&self.store, self.run_id, a, b).await?);
-        }
         let provenance = Provenance {
             method: "capture (Section IV-A): pseudo-random ΔP sequence, two-variable degree-4 least squares on the IMU read as one section"
                 .into(),
@@ -454,11 +460,26 @@ impl Capture {
                 self.seed
             ),
         };
-        let (doc, report) = fit_document(&self.j, &train, &verify, provenance)?;
-        let stored = store_document(&self.store, &self.j, doc, &self.who).await?;
-        if self.activate {
-            activate(&self.store, &self.j, stored.version, &self.who, self.force).await?;
-        }
+        // Reading the capture back, the fit and its checks: a heavy job.
+        let (store, j, who, run_id, activate_it, force) =
+            (self.store.clone(), Arc::clone(&self.j), self.who.clone(), self.run_id, self.activate, self.force);
+        let job = async move {
+            let mut train = Vec::new();
+            for (a, b) in train_r {
+                train.extend(run_samples(&store, run_id, a, b).await?);
+            }
+            let mut verify = Vec::new();
+            for (a, b) in verify_r {
+                verify.extend(run_samples(&store, run_id, a, b).await?);
+            }
+            let (doc, report) = fit_document(&j, &train, &verify, provenance)?;
+            let stored = store_document(&store, &j, doc, &who).await?;
+            if activate_it {
+                activate(&store, &j, stored.version, &who, force).await?;
+            }
+            Ok::<_, ServerError>((stored, report))
+        };
+        let (stored, report) = self.heavy.run("capture fit", job).await??;
         info!(joint = %self.j.config().name, version = stored.version, rmse_deg = report.two_variable_rmse_deg, "calibration captured");
         Ok(pb::CaptureResult { info: Some(info(&stored, self.activate)), report: Some(report), run_id: self.run_id })
     }

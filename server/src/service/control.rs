@@ -23,7 +23,7 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{info, instrument, warn};
 
 use crate::auth::caller_name as caller;
-use crate::control::{ControlRecord, ControlSettings, Lease, MicrosHistogram, TimingSummary};
+use crate::control::{ControlRecord, ControlSettings, Lease, MicrosHistogram, RuntimeBeat, TimingSummary};
 use crate::convert::{self, timestamp};
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
@@ -49,6 +49,7 @@ pub struct ControlApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     store: Store,
     writer: Writer,
+    beat: RuntimeBeat,
 }
 
 /// Checks a setpoint from a client.
@@ -112,9 +113,10 @@ enum Source {
 }
 
 impl ControlApi {
-    /// The service.
-    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer) -> Self {
-        ControlApi { joints, store, writer }
+    /// The service; `beat` is the heartbeat of the runtime that serves its
+    /// connections, for telling a client's silence from the server's.
+    pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, store: Store, writer: Writer, beat: RuntimeBeat) -> Self {
+        ControlApi { joints, store, writer, beat }
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
@@ -219,6 +221,7 @@ impl ControlService for ControlApi {
             store: self.store.clone(),
             writer: self.writer.clone(),
             target: Target::Fixed(target),
+            beat: self.beat.clone(),
         };
         let name = format!("control-{}", session.joint.config().name);
         let session_no = session.lease.session;
@@ -334,6 +337,7 @@ struct Session {
     store: Store,
     writer: Writer,
     target: Target,
+    beat: RuntimeBeat,
 }
 
 /// Why a session ended, with the words for the client.
@@ -450,10 +454,8 @@ impl Session {
     async fn tick(&mut self, st: &mut Loop, now: Instant, late: Duration, last_heard: Instant) -> Result<(), End> {
         let silent = now.saturating_duration_since(last_heard);
         if silent > self.settings.deadman {
-            return Err((
-                pb::SessionEndReason::Deadman,
-                format!("no message for {} ms (deadman {} ms)", silent.as_millis(), self.settings.deadman.as_millis()),
-            ));
+            let stall = self.beat.stalled_within(now, silent);
+            return Err((pb::SessionEndReason::Deadman, crate::control::deadman_detail(silent, self.settings.deadman, stall)));
         }
         if !self.joint.connected() {
             return Err((pb::SessionEndReason::DeviceDisconnected, "the device disconnected".into()));

@@ -13,6 +13,7 @@ use tracing::{info, instrument};
 use crate::auth::caller_name as caller;
 use crate::convert::run_to_proto;
 use crate::error::ServerError;
+use crate::heavy::HeavyWork;
 use crate::joint::JointRuntime;
 use crate::recording::{start_recording, stop_recording};
 use crate::store::writer::Writer;
@@ -24,6 +25,7 @@ pub struct RunApi {
     store: Store,
     writer: Writer,
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
+    heavy: HeavyWork,
 }
 
 /// Most bytes of runs in one ListRuns response: under gRPC's default 4 MiB
@@ -38,35 +40,102 @@ const READ_BATCH: usize = 500;
 /// gRPC clients (grpcio's default among them) accept in one message.
 const COLUMNS_BATCH: usize = 2048;
 
-/// Reads a run's samples acquired in [from, to) (by whole blocks: the
-/// consumer filters the edges) on a task of its own, eight blocks (about
-/// 2 000 samples) a page, so that a long run never sits in memory whole. A
-/// store error goes to `errors`, the consumer's response stream.
-fn spawn_records<R: Send + 'static>(
+/// Sums of squares of a re-estimate: the recorded poses against the same
+/// inductances through another calibration, and both against the IMU.
+#[derive(Debug, Default)]
+struct ReEstimateSums {
+    n: i64,
+    outside: i64,
+    imu_n: i64,
+    d_angle: f64,
+    d_tip: f64,
+    d_bend: [f64; 4],
+    e_old: f64,
+    e_new: f64,
+}
+
+/// Re-estimates every sample of `run_id` through `cal` (wired as `order`),
+/// reading the run a page at a time (a heavy job).
+async fn re_estimate_run(
+    store: &Store,
+    run_id: i64,
+    cal: &bellows_model::estimator::JointCalibration,
+    order: [usize; 4],
+    h: f64,
+) -> Result<ReEstimateSums, ServerError> {
+    let z = nalgebra::Vector3::z();
+    let mut t = ReEstimateSums::default();
+    let mut after = i64::MIN;
+    while let Some(records) = store.read_records(run_id, i64::MIN, i64::MAX, &mut after, 16).await? {
+        for rec in records {
+            let l = order.map(|c| rec.inductance_h[c.min(3)]);
+            let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
+            t.n += 1;
+            t.outside += i64::from(!new.in_range);
+            let p = &new.pose;
+            t.d_angle += bellows_model::kinematics::angle_between(&old.tip_axis(), &p.tip_axis()).powi(2);
+            t.d_tip += (old.tip_position_m() - p.tip_position_m()).norm_squared();
+            let nb = [p.distal.u_rad, p.distal.v_rad, p.proximal.u_rad, p.proximal.v_rad];
+            for k in 0..4 {
+                t.d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
+            }
+            if let Some(imu) = rec.imu_rotation() {
+                let truth = imu * z;
+                t.e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
+                t.e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
+                t.imu_n += 1;
+            }
+        }
+    }
+    Ok(t)
+}
+
+/// Blocks of the run log per page of a streaming read (about 2 000 samples):
+/// one heavy job each, so that a long read never sits in memory whole and
+/// never holds a heavy-work thread while its client reads.
+const PAGE_BLOCKS: i64 = 8;
+
+/// A ReadRun in progress, moved into each page's job and back out.
+struct ReadState {
     store: Store,
     run_id: i64,
     from: i64,
     to: i64,
-    errors: mpsc::Sender<Result<R, Status>>,
-) -> mpsc::Receiver<Vec<crate::store::record::SampleRecord>> {
-    let (records_tx, records) = mpsc::channel(4);
-    tokio::spawn(async move {
-        let mut after = i64::MIN;
-        loop {
-            let page = match store.read_records(run_id, from, to, &mut after, 8).await {
-                Ok(Some(r)) => r,
-                Ok(None) => return,
-                Err(e) => {
-                    let _ = errors.send(Err(Status::from(ServerError::from(e)))).await;
-                    return;
-                }
-            };
-            if records_tx.send(page).await.is_err() {
-                return; // the consumer stopped
+    after: i64,
+    every: u64,
+    omit_raw: bool,
+    ctx: crate::convert::RunContext,
+    /// Samples in [from, to) seen so far (for `every`).
+    n: u64,
+    batch: ReadBatch,
+}
+
+impl ReadState {
+    /// Reads and converts one page; returns the full messages and whether
+    /// the read is done (the last, partial message included).
+    async fn page(mut self) -> (Self, Result<(Vec<pb::ReadRunResponse>, bool), ServerError>) {
+        let page = match self.store.read_records(self.run_id, self.from, self.to, &mut self.after, PAGE_BLOCKS).await {
+            Ok(p) => p,
+            Err(e) => return (self, Err(e.into())),
+        };
+        let mut out = Vec::new();
+        let Some(page) = page else {
+            if !self.batch.is_empty() {
+                out.push(self.batch.take());
+            }
+            return (self, Ok((out, true)));
+        };
+        for rec in page.iter().filter(|r| r.acquired_us >= self.from && r.acquired_us < self.to) {
+            self.n += 1;
+            if !(self.n - 1).is_multiple_of(self.every) {
+                continue;
+            }
+            if self.batch.push(crate::convert::run_row(rec, &self.ctx, self.omit_raw)) {
+                out.push(self.batch.take());
             }
         }
-    });
-    records
+        (self, Ok((out, false)))
+    }
 }
 
 /// The ReadRun message being filled: rows, or columns for a columnar read.
@@ -171,8 +240,8 @@ async fn summary(store: &Store, run: &Run) -> Result<RunSummary, ServerError> {
 
 impl RunApi {
     /// A service over `store`, recording through `writer`.
-    pub fn new(store: Store, writer: Writer, joints: Arc<BTreeMap<String, Arc<JointRuntime>>>) -> Self {
-        RunApi { store, writer, joints }
+    pub fn new(store: Store, writer: Writer, joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, heavy: HeavyWork) -> Self {
+        RunApi { store, writer, joints, heavy }
     }
 
     /// Ends every running run (server shutdown), committing what was recorded.
@@ -252,7 +321,9 @@ impl RunService for RunApi {
             from_us: us(&req.start_after),
             to_us: us(&req.start_before),
         };
-        let runs = self.store.list_runs(&filter, size, before).await.map_err(ServerError::from)?;
+        let store = self.store.clone();
+        let runs =
+            self.heavy.run("ListRuns", async move { store.list_runs(&filter, size, before).await }).await?.map_err(ServerError::from)?;
         // Bounded in bytes as well as in count: a page stops before the run
         // that would take it past LIST_BYTES, and the next page starts there.
         let mut out = Vec::with_capacity(runs.len());
@@ -281,7 +352,8 @@ impl RunService for RunApi {
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let events = events.into_iter().map(|(t, kind, detail)| pb::RunEvent { time: ts(Some(t)), kind, detail }).collect();
         // GetRun always has the summaries, kept or computed now.
-        run.summary = Some(summary(&self.store, &run).await?);
+        let (store, of) = (self.store.clone(), run.clone());
+        run.summary = Some(self.heavy.run("run summary", async move { summary(&store, &of).await }).await??);
         Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)), events }))
     }
 
@@ -297,28 +369,48 @@ impl RunService for RunApi {
         if from > to {
             return Err(ServerError::InvalidArgument("from_time is after to_time".into()).into());
         }
-        let every = u64::from(req.every.max(1));
         let (tx, rx) = mpsc::channel(8);
-        // The log is read on one thread and the messages built on another,
-        // so that a long read uses both cores (and the runtime's thread is
-        // left to encoding and the socket).
-        let mut records = spawn_records(self.store.clone(), req.run_id, from, to, tx.clone());
-        tokio::task::spawn_blocking(move || {
-            let mut n = 0u64;
-            let mut batch = ReadBatch::new(req.columnar);
-            while let Some(page) = records.blocking_recv() {
-                for rec in page.iter().filter(|r| r.acquired_us >= from && r.acquired_us < to) {
-                    n += 1;
-                    if !(n - 1).is_multiple_of(every) {
-                        continue;
+        let mut state = ReadState {
+            store: self.store.clone(),
+            run_id: req.run_id,
+            from,
+            to,
+            after: i64::MIN,
+            every: u64::from(req.every.max(1)),
+            omit_raw: req.omit_raw,
+            ctx,
+            n: 0,
+            batch: ReadBatch::new(req.columnar),
+        };
+        let heavy = self.heavy.clone();
+        // Each page is read and converted on the heavy-work pool; only the
+        // sending happens here, paced by the client.
+        tokio::spawn(async move {
+            loop {
+                let (next, result) = match heavy.run("ReadRun page", state.page()).await {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        return;
                     }
-                    if batch.push(crate::convert::run_row(rec, &ctx, req.omit_raw)) && tx.blocking_send(Ok(batch.take())).is_err() {
-                        return; // the client left
+                };
+                state = next;
+                match result {
+                    Ok((messages, done)) => {
+                        for m in messages {
+                            if tx.send(Ok(m)).await.is_err() {
+                                return; // the client left
+                            }
+                        }
+                        if done {
+                            return;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        return;
                     }
                 }
-            }
-            if !batch.is_empty() {
-                let _ = tx.blocking_send(Ok(batch.take()));
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
@@ -343,35 +435,44 @@ impl RunService for RunApi {
         let run = self.store.get_run(req.run_id).await.map_err(ServerError::from)?;
         let events = self.store.events(run.run_id).await.map_err(ServerError::from)?;
         let (tx, rx) = mpsc::channel(8);
-        let mut records = spawn_records(self.store.clone(), run.run_id, i64::MIN, i64::MAX, tx.clone());
-        // Messages are built on one thread and written (and compressed) on
-        // another: the writer alone is half the work.
-        let (encoded_tx, mut encoded) = mpsc::channel::<crate::mcap_export::Encoded>(4);
-        let mut messages = crate::mcap_export::Messages::new(&run, scene_hz);
-        tokio::task::spawn_blocking(move || {
-            while let Some(batch) = records.blocking_recv() {
-                let mut out = crate::mcap_export::Encoded::default();
-                for r in &batch {
-                    messages.sample(r, &mut out);
+        let pieces = Pieces::default();
+        let writer = crate::mcap_export::McapRun::new(PieceSink::new(pieces.clone()), &run, events)?;
+        let mut state = ExportState {
+            store: self.store.clone(),
+            run_id: run.run_id,
+            after: i64::MIN,
+            messages: crate::mcap_export::Messages::new(&run, scene_hz),
+            writer: Some(writer),
+        };
+        let heavy = self.heavy.clone();
+        // Each page is read, turned into messages, written and compressed on
+        // the heavy-work pool; the finished pieces are sent from here.
+        tokio::spawn(async move {
+            loop {
+                let (next, result) = match heavy.run("ExportRun page", state.page()).await {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        return;
+                    }
+                };
+                state = next;
+                for data in pieces.take() {
+                    if tx.send(Ok(pb::ExportRunResponse { data, summary: None })).await.is_err() {
+                        return; // the client left
+                    }
                 }
-                if encoded_tx.blocking_send(out).is_err() {
-                    return; // the writer stopped
-                }
-            }
-        });
-        tokio::task::spawn_blocking(move || {
-            let sink = PieceSink { tx: tx.clone(), piece: Vec::with_capacity(EXPORT_PIECE), bytes: 0 };
-            let written = (|| {
-                let mut w = crate::mcap_export::McapRun::new(sink, &run, events)?;
-                while let Some(batch) = encoded.blocking_recv() {
-                    w.write_samples(&batch)?;
-                }
-                w.finish()
-            })();
-            match written.and_then(|(samples, per_topic, sink)| sink.end(samples, per_topic)) {
-                Ok(bytes) => info!(run = run.run_id, bytes, "run exported as MCAP"),
-                Err(e) => {
-                    let _ = tx.blocking_send(Err(Status::from(e)));
+                match result {
+                    Ok(None) => {}
+                    Ok(Some(summary)) => {
+                        info!(run = state.run_id, bytes = summary.bytes, "run exported as MCAP");
+                        let _ = tx.send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) })).await;
+                        return;
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into())).await;
+                        return;
+                    }
                 }
             }
         });
@@ -406,47 +507,21 @@ impl RunService for RunApi {
             (Arc::new(cal), order)
         };
         let h = run.cable_length_m().unwrap_or(j.config().geometry.cable_length_m);
-        let z = nalgebra::Vector3::z();
-        let (mut n, mut outside, mut imu_n) = (0i64, 0i64, 0i64);
-        let (mut d_angle, mut d_tip, mut d_bend) = (0.0, 0.0, [0.0f64; 4]);
-        let (mut e_old, mut e_new) = (0.0, 0.0);
-        let mut after = i64::MIN;
-        while let Some(records) =
-            self.store.read_records(run.run_id, i64::MIN, i64::MAX, &mut after, 16).await.map_err(ServerError::from)?
-        {
-            for rec in records {
-                let l = order.map(|c| rec.inductance_h[c.min(3)]);
-                let (Some(old), Ok(new)) = (rec.pose(h), cal.estimate(l, h)) else { continue };
-                n += 1;
-                outside += i64::from(!new.in_range);
-                let p = &new.pose;
-                d_angle += bellows_model::kinematics::angle_between(&old.tip_axis(), &p.tip_axis()).powi(2);
-                d_tip += (old.tip_position_m() - p.tip_position_m()).norm_squared();
-                let nb = [p.distal.u_rad, p.distal.v_rad, p.proximal.u_rad, p.proximal.v_rad];
-                for k in 0..4 {
-                    d_bend[k] += (rec.bends_rad[k] - nb[k]).powi(2);
-                }
-                if let Some(imu) = rec.imu_rotation() {
-                    let truth = imu * z;
-                    e_old += bellows_model::estimator::orientation_error_rad(&old, &truth).powi(2);
-                    e_new += bellows_model::estimator::orientation_error_rad(p, &truth).powi(2);
-                    imu_n += 1;
-                }
-            }
-        }
+        let (store, run_id) = (self.store.clone(), run.run_id);
+        let t = self.heavy.run("ReEstimate", async move { re_estimate_run(&store, run_id, &cal, order, h).await }).await??;
         let rms = |s: f64, n: i64| if n > 0 { (s / n as f64).sqrt() } else { f64::NAN };
         Ok(Response::new(pb::ReEstimateResponse {
             run_id: run.run_id,
             calibration_version: req.calibration_version,
             recorded_calibrations: run.calibrations(),
-            samples: n,
-            rms_difference_deg: rms(d_angle, n).to_degrees(),
-            rms_bend_difference_rad: d_bend.iter().map(|s| rms(*s, n)).collect(),
-            rms_tip_difference_m: rms(d_tip, n),
-            imu_samples: imu_n,
-            recorded_rms_imu_error_deg: (imu_n > 0).then(|| rms(e_old, imu_n).to_degrees()),
-            reestimated_rms_imu_error_deg: (imu_n > 0).then(|| rms(e_new, imu_n).to_degrees()),
-            outside_range_samples: outside,
+            samples: t.n,
+            rms_difference_deg: rms(t.d_angle, t.n).to_degrees(),
+            rms_bend_difference_rad: t.d_bend.iter().map(|s| rms(*s, t.n)).collect(),
+            rms_tip_difference_m: rms(t.d_tip, t.n),
+            imu_samples: t.imu_n,
+            recorded_rms_imu_error_deg: (t.imu_n > 0).then(|| rms(t.e_old, t.imu_n).to_degrees()),
+            reestimated_rms_imu_error_deg: (t.imu_n > 0).then(|| rms(t.e_new, t.imu_n).to_degrees()),
+            outside_range_samples: t.outside,
         }))
     }
 
@@ -465,32 +540,39 @@ impl RunService for RunApi {
 /// small enough for gRPC's default 4 MiB message limit.
 const EXPORT_PIECE: usize = 1 << 20;
 
-/// Where an export's writer writes: pieces sent on the response stream.
+/// Finished pieces of an export, waiting to be sent: the writer fills it on
+/// a heavy-work thread, the stream's task empties it after each page.
+#[derive(Clone, Default)]
+struct Pieces(Arc<std::sync::Mutex<Vec<Vec<u8>>>>);
+
+impl Pieces {
+    fn push(&self, piece: Vec<u8>) {
+        self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(piece);
+    }
+
+    fn take(&self) -> Vec<Vec<u8>> {
+        std::mem::take(&mut *self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner))
+    }
+}
+
+/// Where an export's writer writes: pieces of [`EXPORT_PIECE`] bytes.
 struct PieceSink {
-    tx: mpsc::Sender<Result<pb::ExportRunResponse, Status>>,
+    done: Pieces,
     piece: Vec<u8>,
     bytes: u64,
 }
 
 impl PieceSink {
-    fn send_piece(&mut self) -> std::io::Result<()> {
-        let data = std::mem::replace(&mut self.piece, Vec::with_capacity(EXPORT_PIECE));
-        self.tx
-            .blocking_send(Ok(pb::ExportRunResponse { data, summary: None }))
-            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left"))
+    fn new(done: Pieces) -> Self {
+        PieceSink { done, piece: Vec::with_capacity(EXPORT_PIECE), bytes: 0 }
     }
 
-    /// Sends the last piece and the summary; returns the file's size.
-    fn end(mut self, samples: u64, per_topic: BTreeMap<String, u64>) -> Result<u64, ServerError> {
-        let io = |e| ServerError::Io { context: "sending the export".into(), source: e };
+    /// Hands on the last piece; returns the file's size.
+    fn end(mut self) -> u64 {
         if !self.piece.is_empty() {
-            self.send_piece().map_err(io)?;
+            self.done.push(std::mem::take(&mut self.piece));
         }
-        let summary = pb::ExportSummary { samples, messages_per_topic: per_topic.into_iter().collect(), bytes: self.bytes };
-        self.tx
-            .blocking_send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) }))
-            .map_err(|_| io(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client left")))?;
-        Ok(self.bytes)
+        self.bytes
     }
 }
 
@@ -499,13 +581,55 @@ impl std::io::Write for PieceSink {
         self.piece.extend_from_slice(buf);
         self.bytes += buf.len() as u64;
         if self.piece.len() >= EXPORT_PIECE {
-            self.send_piece()?;
+            let piece = std::mem::replace(&mut self.piece, Vec::with_capacity(EXPORT_PIECE));
+            self.done.push(piece);
         }
         Ok(buf.len())
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
         Ok(())
+    }
+}
+
+/// An ExportRun in progress, moved into each page's job and back out.
+struct ExportState {
+    store: Store,
+    run_id: i64,
+    after: i64,
+    messages: crate::mcap_export::Messages,
+    /// Taken when the file is finished.
+    writer: Option<crate::mcap_export::McapRun<PieceSink>>,
+}
+
+impl ExportState {
+    /// Reads one page and writes its messages; at the end of the run,
+    /// finishes the file and returns its summary.
+    async fn page(mut self) -> (Self, Result<Option<pb::ExportSummary>, ServerError>) {
+        let result = self.step().await;
+        (self, result)
+    }
+
+    async fn step(&mut self) -> Result<Option<pb::ExportSummary>, ServerError> {
+        let Some(writer) = self.writer.as_mut() else {
+            return Err(ServerError::FailedPrecondition("the export has already finished".into()));
+        };
+        match self.store.read_records(self.run_id, i64::MIN, i64::MAX, &mut self.after, PAGE_BLOCKS).await? {
+            Some(page) => {
+                let mut out = crate::mcap_export::Encoded::default();
+                for r in &page {
+                    self.messages.sample(r, &mut out);
+                }
+                writer.write_samples(&out)?;
+                Ok(None)
+            }
+            None => {
+                let Some(writer) = self.writer.take() else { return Ok(None) };
+                let (samples, per_topic, sink) = writer.finish()?;
+                let bytes = sink.end();
+                Ok(Some(pb::ExportSummary { samples, messages_per_topic: per_topic.into_iter().collect(), bytes }))
+            }
+        }
     }
 }
 
@@ -523,7 +647,8 @@ mod tests {
         let dir = bellows_test_support::scratch_dir("runs-duplex");
         let store = crate::store::Store::open(&dir.join("bellows.db")).await.expect("opens");
         let (writer, _) = crate::store::writer::Writer::spawn(store.clone());
-        let api = RunApi::new(store.clone(), writer, Arc::new(BTreeMap::new()));
+        let heavy = crate::heavy::HeavyWork::start(1, 16).expect("the pool starts");
+        let api = RunApi::new(store.clone(), writer, Arc::new(BTreeMap::new()), heavy);
         let (client_io, server_io) = tokio::io::duplex(64 * 1024);
         tokio::spawn(
             tonic::transport::Server::builder().add_service(RunServiceServer::new(api)).serve_with_incoming(tokio_stream::once(Ok::<
