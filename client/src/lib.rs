@@ -287,6 +287,9 @@ pub struct JointInfo {
     pub subscriber_drops: u64,
     /// Reconnections.
     pub reconnects: u64,
+    /// Times the bridge's output watchdog fired: the host fell silent and the
+    /// bridge set its safe outputs on its own.
+    pub watchdog_trips: u64,
     /// Stream epoch.
     pub epoch: u64,
     /// Last sequence number.
@@ -331,6 +334,7 @@ impl From<pb::Joint> for JointInfo {
             samples_lost: c.samples_lost,
             subscriber_drops: c.subscriber_drops,
             reconnects: c.reconnects,
+            watchdog_trips: c.watchdog_trips,
             epoch: j.epoch,
             last_sequence: j.last_sequence,
             device_path: j.device_path,

@@ -12,12 +12,16 @@
 //!
 //! - on at most `cores − 1` threads (one on 2 cores), one job at a time per
 //!   thread, the rest queued in order, so that one core is always free of it;
-//! - at the lowest scheduling priority (nice 19), so that where the
-//!   pipeline, a session's thread or the mock's simulation need that core
-//!   too, the kernel gives it to them first;
+//! - at a background priority (nice 10, what `nice` gives by default), so
+//!   that where the pipeline, a session's thread or the mock's simulation
+//!   need that core too, the kernel gives it to them first. Not nice 19:
+//!   beside two CPU burners at nice 0 that leaves a job about 1.5 % of a core,
+//!   and a fit then takes an hour; at 10 it keeps about a tenth;
 //! - on each thread's own current-thread runtime, so that a job can await
 //!   the store (whose SQLite connections have threads of their own) without
-//!   touching the server's runtime.
+//!   touching the server's runtime. That runtime keeps running between jobs:
+//!   the store's pool hands a connection back through a task spawned where
+//!   it is dropped, and a runtime that only ran during jobs would leak it.
 //!
 //! A streaming call (ReadRun, ExportRun) submits one job per page rather
 //! than one for the whole run: a client that reads slowly then holds no
@@ -26,8 +30,8 @@
 
 use std::future::Future;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
@@ -38,9 +42,10 @@ use crate::error::ServerError;
 /// A job as the pool's threads run it: a future to drive to its end.
 type Job = Pin<Box<dyn Future<Output = ()> + Send>>;
 
-/// The nice value of the pool's threads: the lowest priority there is, so
-/// that any runnable thread of the sample path wins a core from them.
-const NICE: i32 = 19;
+/// The nice value of the pool's threads: a tenth of a nice-0 thread's CPU
+/// weight, so that any runnable thread of the sample path wins a core from
+/// them, and they still progress on a machine loaded by others.
+const NICE: i32 = 10;
 
 /// A job longer than this is logged at info level, with what it was.
 const LONG_JOB: Duration = Duration::from_secs(1);
@@ -52,7 +57,7 @@ pub struct HeavyWork {
 }
 
 struct Inner {
-    queue: std::sync::mpsc::SyncSender<(&'static str, Job)>,
+    queue: tokio::sync::mpsc::Sender<(&'static str, Job)>,
     threads: usize,
     queue_max: usize,
     /// Jobs submitted and not yet finished (queued or running).
@@ -72,8 +77,8 @@ impl HeavyWork {
     /// Starts `threads` worker threads with room for `queue_max` jobs waiting.
     /// The threads end once every clone of the pool is dropped.
     pub fn start(threads: usize, queue_max: usize) -> Result<HeavyWork, ServerError> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<(&'static str, Job)>(queue_max);
-        let rx = Arc::new(Mutex::new(rx));
+        let (tx, rx) = tokio::sync::mpsc::channel::<(&'static str, Job)>(queue_max.max(1));
+        let rx = Arc::new(tokio::sync::Mutex::new(rx));
         let inner = Arc::new(Inner {
             queue: tx,
             threads,
@@ -126,12 +131,12 @@ impl HeavyWork {
         if let Err(e) = self.inner.queue.try_send((what, wrapped)) {
             self.inner.pending.fetch_sub(1, Ordering::Relaxed);
             return Err(match e {
-                std::sync::mpsc::TrySendError::Full(_) => ServerError::Exhausted(format!(
+                tokio::sync::mpsc::error::TrySendError::Full(_) => ServerError::Exhausted(format!(
                     "the server's heavy-work queue is full ({} jobs waiting, heavy_queue_max); try again when the running fits, \
                      exports and reads have finished",
                     self.inner.queue_max
                 )),
-                std::sync::mpsc::TrySendError::Disconnected(_) => {
+                tokio::sync::mpsc::error::TrySendError::Closed(_) => {
                     ServerError::Unavailable("the server's heavy-work threads have stopped".into())
                 }
             });
@@ -162,7 +167,8 @@ impl HeavyWork {
 
 /// One worker: lowers its own priority, then runs jobs one at a time on a
 /// runtime of its own until the pool is gone.
-fn worker(rx: &Mutex<std::sync::mpsc::Receiver<(&'static str, Job)>>, pool: &std::sync::Weak<Inner>) {
+fn worker(rx: &tokio::sync::Mutex<tokio::sync::mpsc::Receiver<(&'static str, Job)>>, pool: &std::sync::Weak<Inner>) {
+    use futures_util::FutureExt;
     let niced = lower_priority();
     if let Some(p) = pool.upgrade() {
         p.niced.fetch_add(usize::from(niced), Ordering::Relaxed);
@@ -174,19 +180,18 @@ fn worker(rx: &Mutex<std::sync::mpsc::Receiver<(&'static str, Job)>>, pool: &std
             return;
         }
     };
-    loop {
-        // The lock is held only while waiting for the next job, never while running one.
-        let next = match rx.lock() {
-            Ok(rx) => rx.recv(),
-            Err(poisoned) => poisoned.into_inner().recv(),
-        };
-        let Ok((what, job)) = next else { return };
-        // A job that panics loses its caller's answer (who gets UNAVAILABLE),
-        // not the thread: the pool keeps its size.
-        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| rt.block_on(job))).is_err() {
-            warn!(what, "a heavy job panicked");
+    rt.block_on(async {
+        loop {
+            // The lock is held only while waiting for the next job, never while running one.
+            let next = rx.lock().await.recv().await;
+            let Some((what, job)) = next else { return };
+            // A job that panics loses its caller's answer (who gets
+            // UNAVAILABLE), not the thread: the pool keeps its size.
+            if std::panic::AssertUnwindSafe(job).catch_unwind().await.is_err() {
+                warn!(what, "a heavy job panicked");
+            }
         }
-    }
+    });
 }
 
 /// Counts a job as finished when dropped: at its end, or as a panic unwinds.
@@ -199,7 +204,7 @@ impl Drop for Finished {
     }
 }
 
-/// Lowers the calling thread to nice 19. On Linux the nice value is a
+/// Lowers the calling thread to nice [`NICE`]. On Linux the nice value is a
 /// thread's own (setpriority(2) on a thread id); raising it needs no privilege.
 fn lower_priority() -> bool {
     #[cfg(target_os = "linux")]
@@ -221,6 +226,7 @@ fn lower_priority() -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Mutex;
 
     #[tokio::test]
     async fn jobs_run_one_at_a_time_in_order_and_return_their_output() {

@@ -19,6 +19,8 @@ mod calibration;
 mod cli;
 #[path = "e2e/control.rs"]
 mod control;
+#[path = "e2e/heavy.rs"]
+mod heavy;
 
 use bellows_e2e::client;
 

@@ -113,10 +113,10 @@ fn main() -> ExitCode {
         Command::Joint(a) => server_cmd::run(server_cmd::joint(&cli.server, a)),
         Command::Pose(a) => server_cmd::run(server_cmd::pose(&cli.server, a)),
         Command::Raw(a) => server_cmd::run(server_cmd::raw(&cli.server, a)),
-        Command::Device(c) => server_cmd::run(server_cmd::device(&cli.server, c)),
-        Command::Calib(c) => server_cmd::run(calib_cmd::run(&cli.server, c)),
-        Command::Control(c) => server_cmd::run(control_cmd::run(&cli.server, c)),
-        Command::Runs(c) => server_cmd::run(runs_cmd::run(&cli.server, c)),
+        Command::Device(c) => server_cmd::run_watched(&cli.server, server_cmd::device(&cli.server, c)),
+        Command::Calib(c) => server_cmd::run_watched(&cli.server, calib_cmd::run(&cli.server, c)),
+        Command::Control(c) => server_cmd::run_watched(&cli.server, control_cmd::run(&cli.server, c)),
+        Command::Runs(c) => server_cmd::run_watched(&cli.server, runs_cmd::run(&cli.server, c)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

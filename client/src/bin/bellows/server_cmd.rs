@@ -124,6 +124,11 @@ pub async fn joint(s: &ServerArgs, a: JointArgs) -> Result<(), ClientError> {
     println!("calibration      {}", bellows_client::calibration_label(j.active_calibration));
     println!("samples          {} (lost {}, CRC errors {}, reconnects {})", j.samples, j.samples_lost, j.crc_errors, j.reconnects);
     println!("subscriber drops {}", j.subscriber_drops);
+    println!(
+        "watchdog trips   {}{}",
+        j.watchdog_trips,
+        if j.watchdog_trips > 0 { " (the bridge set its safe outputs on its own: the host fell silent)" } else { "" }
+    );
     println!("epoch, sequence  {} {}", j.epoch, j.last_sequence);
     Ok(())
 }
@@ -216,6 +221,40 @@ pub fn exit_code(e: &ClientError) -> u8 {
 pub fn run<F: std::future::Future<Output = Result<(), ClientError>>>(f: F) -> Result<(), (u8, String)> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| (1, e.to_string()))?;
     rt.block_on(f).map_err(|e| (exit_code(&e), e.to_string()))
+}
+
+/// [`run`] for a command that acts on a server's joints: afterwards it says
+/// on stderr if a joint's bridge output watchdog fired meanwhile, since the
+/// joint then went to its safe outputs whatever the command reported.
+pub fn run_watched<F: std::future::Future<Output = Result<(), ClientError>>>(s: &ServerArgs, f: F) -> Result<(), (u8, String)> {
+    run(async move {
+        let before = watchdog_trips(s).await;
+        let result = f.await;
+        if let Some(before) = before {
+            for (joint, after) in watchdog_trips(s).await.unwrap_or_default() {
+                let was = before.iter().find(|(j, _)| *j == joint).map_or(0, |(_, n)| *n);
+                if after > was {
+                    eprintln!(
+                        "bellows: warning: joint {joint}'s bridge output watchdog fired during this command ({} time{}): \
+                         the bridge set its safe outputs because it heard nothing from bellowsd; see `bellows joint {joint}`",
+                        after - was,
+                        if after - was == 1 { "" } else { "s" }
+                    );
+                }
+            }
+        }
+        result
+    })
+}
+
+/// Every joint's watchdog trip counter, or None if the server cannot be asked (within 2 s).
+async fn watchdog_trips(s: &ServerArgs) -> Option<Vec<(String, u64)>> {
+    let ask = async {
+        let mut c = s.connect().await.ok()?;
+        let joints = c.list_joints().await.ok()?;
+        Some(joints.into_iter().map(|j| (j.name, j.watchdog_trips)).collect())
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(2), ask).await.ok().flatten()
 }
 
 #[derive(Debug, Args)]
