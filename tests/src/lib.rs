@@ -9,7 +9,12 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use bellows_model::experiment::Rig;
+use bellows_model::experiment::calibrate::{CaptureOptions, capture};
+use bellows_model::sim::joint::SimConfig;
 use bellows_server::config::Config;
+use bellows_server::store::record::{SampleRecord, pose_flags};
+use bellows_server::store::{RunState, Store};
 pub use bellows_test_support::{Killed, eventually, ready_foxglove, ready_grpc, ready_grpc_async, scratch_dir, until};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
@@ -268,4 +273,54 @@ pub async fn foxglove_viewer_of(
         ws.send(Message::Text(serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string().into())).await?;
         return Ok((ws, n));
     }
+}
+
+/// The records of a capture of the simulated joint (virtual time, 20 Hz),
+/// repeated to `count` samples a millisecond apart from `t0_us`: what a
+/// long capture's run holds, written without waiting minutes for one.
+pub fn calibration_records(count: usize, t0_us: i64, seed: u64) -> Vec<SampleRecord> {
+    let sim = SimConfig { seed, ..SimConfig::default() };
+    let mut rig = Rig::new(&sim, 0.2e6).expect("the simulated rig");
+    let opts = CaptureOptions { payloads_kg: vec![0.0], seconds_per_payload: 30.0, sequence_seed: seed, ..CaptureOptions::default() };
+    let captured = capture(&mut rig, &opts).expect("a capture");
+    (0..count)
+        .map(|k| {
+            let c = &captured[k % captured.len()];
+            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&c.imu);
+            SampleRecord {
+                sequence: k as u64 + 1,
+                acquired_us: t0_us + k as i64 * 1000,
+                status: 0x004F,
+                raw: [0x0209_2C4C; 4],
+                quality: [0; 4],
+                inductance_h: c.inductance_h,
+                bends_rad: [0.0; 4],
+                setpoint_rad: [f64::NAN; 2],
+                pressures_pa: [f64::NAN; 4],
+                imu: [q.i, q.j, q.k, q.w],
+                frequency_hz: [4.4e6; 4],
+                pressures_ack_pa: [f64::NAN; 4],
+                calibration_version: 0,
+                pose_flags: pose_flags::VALID | pose_flags::ESTIMATED,
+            }
+        })
+        .collect()
+}
+
+/// Writes a completed run of joint0 through the store's writer, as
+/// `bellows-bench ingest` does; returns its id.
+pub async fn write_run(store: &Store, label: &str, recs: Vec<SampleRecord>) -> i64 {
+    let (w, _) = bellows_server::store::writer::Writer::spawn(store.clone());
+    let run = store.start_run("joint0", label, "", "test", 0, "{}").await.expect("a run");
+    for chunk in recs.chunks(10_000) {
+        for r in chunk {
+            w.sample(run, *r, 0);
+        }
+        // Paced by commits, so that the writer never has to drop.
+        w.flush().await.expect("flushed");
+    }
+    store.end_run(run, RunState::Completed).await.expect("ended");
+    let stored = store.get_run(run).await.expect("the run");
+    assert_eq!((stored.sample_count, stored.writer_lost), (recs.len() as i64, 0), "the writer lost samples");
+    run
 }

@@ -1,14 +1,10 @@
 //! Heavy calls beside control: a fit, an export and a re-estimate of large
-//! runs during a control hold, with two CPU burners beside bellowsd, starve
-//! neither the sample path nor the session.
+//! runs during a control hold starve neither the sample path nor the session.
 
 use super::*;
 
-use bellows_model::experiment::Rig;
-use bellows_model::experiment::calibrate::{CaptureOptions, capture};
-use bellows_model::sim::joint::SimConfig;
-use bellows_server::store::record::{SampleRecord, pose_flags};
-use bellows_server::store::{RunState, Store};
+use bellows_e2e::{calibration_records as records, write_run};
+use bellows_server::store::Store;
 
 /// Threads that spin until dropped: the load of `stress-ng --cpu 2`, at the
 /// same priority as everything else on the machine.
@@ -41,56 +37,6 @@ impl Drop for Burners {
             let _ = t.join();
         }
     }
-}
-
-/// The records of a capture of the simulated joint (virtual time, 20 Hz),
-/// repeated to `count` samples a millisecond apart from `t0_us`: what a
-/// long capture's run holds, written without waiting minutes for one.
-fn records(count: usize, t0_us: i64, seed: u64) -> Vec<SampleRecord> {
-    let sim = SimConfig { seed, ..SimConfig::default() };
-    let mut rig = Rig::new(&sim, 0.2e6).expect("the simulated rig");
-    let opts = CaptureOptions { payloads_kg: vec![0.0], seconds_per_payload: 30.0, sequence_seed: seed, ..CaptureOptions::default() };
-    let captured = capture(&mut rig, &opts).expect("a capture");
-    (0..count)
-        .map(|k| {
-            let c = &captured[k % captured.len()];
-            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&c.imu);
-            SampleRecord {
-                sequence: k as u64 + 1,
-                acquired_us: t0_us + k as i64 * 1000,
-                status: 0x004F,
-                raw: [0x0209_2C4C; 4],
-                quality: [0; 4],
-                inductance_h: c.inductance_h,
-                bends_rad: [0.0; 4],
-                setpoint_rad: [f64::NAN; 2],
-                pressures_pa: [f64::NAN; 4],
-                imu: [q.i, q.j, q.k, q.w],
-                frequency_hz: [4.4e6; 4],
-                pressures_ack_pa: [f64::NAN; 4],
-                calibration_version: 0,
-                pose_flags: pose_flags::VALID | pose_flags::ESTIMATED,
-            }
-        })
-        .collect()
-}
-
-/// Writes a completed run of joint0 through the store's writer, as
-/// `bellows-bench ingest` does; returns its id.
-async fn write_run(store: &Store, label: &str, recs: Vec<SampleRecord>) -> i64 {
-    let (w, _) = bellows_server::store::writer::Writer::spawn(store.clone());
-    let run = store.start_run("joint0", label, "", "test", 0, "{}").await.expect("a run");
-    for chunk in recs.chunks(10_000) {
-        for r in chunk {
-            w.sample(run, *r, 0);
-        }
-        // Paced by commits, so that the writer never has to drop.
-        w.flush().await.expect("flushed");
-    }
-    store.end_run(run, RunState::Completed).await.expect("ended");
-    let stored = store.get_run(run).await.expect("the run");
-    assert_eq!((stored.sample_count, stored.writer_lost), (recs.len() as i64, 0), "the writer lost samples");
-    run
 }
 
 /// In a debug build, a fit of 74 000 samples or more on the runtime's thread
@@ -192,9 +138,9 @@ async fn a_fit_an_export_and_a_re_estimate_during_a_hold_starve_nothing() {
             },
         }
     };
-    let (fit, export, re_estimate) = results.expect("the heavy calls finished before the session ended");
     drop(_burners);
     assert_eq!(ended.reason(), pb::SessionEndReason::Finished, "the hold ended as {:?}: {}", ended.reason(), ended.detail);
+    let (fit, export, re_estimate) = results.expect("the heavy calls finished before the session ended");
     assert_eq!(stale, 0, "{stale} of {ticks} ticks had a stale sample");
     assert!(ticks > 100, "{ticks} ticks");
     let j = c.clone().get_joint("joint0").await.expect("the joint");

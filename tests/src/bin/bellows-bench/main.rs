@@ -19,6 +19,9 @@
 //! `python`: the Python client reading a run into a DataFrame, beside Rust's
 //! ReadRun of it, and following the pose stream with its CPU measured.
 //!
+//! `heavy`: a fit, an export and a re-estimate of long runs during a
+//! control hold, beside the same hold alone.
+//!
 //! The floors under `stream`'s latency tail: `pty` (the pseudo-terminal
 //! path alone) and `stall` (how long the machine keeps a thread that never
 //! blocks off its CPU).
@@ -37,6 +40,7 @@ use serde_json::json;
 
 mod calib;
 mod control;
+mod heavy;
 mod machine;
 mod python;
 mod store;
@@ -45,6 +49,7 @@ mod viewer;
 
 use calib::calib;
 use control::control;
+use heavy::heavy;
 use machine::{pty, stall};
 use python::python;
 use store::{export, ingest};
@@ -179,6 +184,21 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Heavy calls during a control hold: a fit, an MCAP export and a
+    /// re-estimate of long runs (written through the store's writer), with
+    /// the hold's stale ticks, the watchdog's trips and the tick jitter,
+    /// beside the same hold alone.
+    Heavy {
+        /// Samples in the fit's training run (its holdout run has a tenth as many).
+        #[arg(long, default_value_t = 300_000)]
+        fit_samples: usize,
+        /// Samples in the run exported and re-estimated.
+        #[arg(long, default_value_t = 600_000)]
+        export_samples: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Calibration figures: fitting 200 000 samples, and activation latency under a live pose stream.
     Calib {
         /// Samples in the timed fit.
@@ -272,6 +292,11 @@ fn main() -> Result<()> {
         Cmd::Python { samples, rate, stream_s, rounds, json } => python(samples, rate, stream_s, rounds, json),
         Cmd::Control { period_ms, subscribers, seconds, json } => control(period_ms, subscribers, seconds, json),
         Cmd::Calib { samples, activations, json } => calib(samples, activations, json),
+        Cmd::Heavy { fit_samples, export_samples, json } => tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()?
+            .block_on(heavy(fit_samples, export_samples, json)),
     }
 }
 
