@@ -9,6 +9,13 @@
 
 use crate::error::DeviceError;
 
+/// The highest signal voltage a channel may name (DAC full scale, signal, monitor).
+pub const MAX_SIGNAL_V: f64 = 100.0;
+/// The highest gauge pressure a regulator's range may reach: 10 MPa.
+pub const MAX_PRESSURE_PA: f64 = 10.0e6;
+/// The lowest: vacuum, as gauge pressure.
+pub const MIN_PRESSURE_PA: f64 = -101_325.0;
+
 /// Scaling of one output.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RegulatorChannel {
@@ -53,6 +60,25 @@ impl RegulatorChannel {
         let all = [self.dac_full_scale_v, self.signal_min_v, self.signal_max_v, self.pressure_min_pa, self.pressure_max_pa, self.limit_pa];
         if all.iter().any(|v| !v.is_finite()) {
             return Err(DeviceError::InvalidArgument("regulator scaling has a non-finite value".into()));
+        }
+        // Physical bounds: no pneumatic regulator a bellows joint uses spans
+        // more than 10 MPa, none goes below vacuum, and none is driven by
+        // more than 100 V; a value past them is a typo, not a part.
+        for (name, v) in [("dac_full_scale_v", self.dac_full_scale_v), ("signal_max_v", self.signal_max_v)]
+            .into_iter()
+            .chain(self.monitor_full_scale_v.map(|m| ("monitor_full_scale_v", m)))
+        {
+            if v > MAX_SIGNAL_V {
+                return Err(DeviceError::InvalidArgument(format!(
+                    "regulator {name} {v} V is above {MAX_SIGNAL_V} V, beyond any regulator's signal"
+                )));
+            }
+        }
+        if self.pressure_max_pa > MAX_PRESSURE_PA || self.pressure_min_pa < MIN_PRESSURE_PA {
+            return Err(DeviceError::InvalidArgument(format!(
+                "regulator pressure range {}–{} Pa lies outside {MIN_PRESSURE_PA}–{MAX_PRESSURE_PA} Pa gauge (vacuum to 10 MPa)",
+                self.pressure_min_pa, self.pressure_max_pa
+            )));
         }
         if self.dac_full_scale_v <= 0.0 || self.signal_max_v <= self.signal_min_v || self.signal_min_v < 0.0 {
             return Err(DeviceError::InvalidArgument(format!(
@@ -121,19 +147,34 @@ impl RegulatorChannel {
 pub struct RegulatorConfig {
     /// Scaling and limit of each output.
     pub channels: [RegulatorChannel; 4],
-    /// Pressures of the safe state (also the bridge watchdog's), pascals; 0 Pa gauge by default.
+    /// The rest state's pressures (the bridge watchdog's safe outputs),
+    /// pascals: one uniform pressure, P_base unless configured.
     pub safe_pa: [f64; 4],
+    /// How far the rest state's four pressures may differ, pascals.
+    #[serde(default = "default_safe_tolerance_pa")]
+    pub safe_tolerance_pa: f64,
+}
+
+/// The default of `safe_tolerance_pa`: 5 kPa, about the regulators' own repeatability.
+pub const DEFAULT_SAFE_TOLERANCE_PA: f64 = 5_000.0;
+
+fn default_safe_tolerance_pa() -> f64 {
+    DEFAULT_SAFE_TOLERANCE_PA
 }
 
 impl Default for RegulatorConfig {
+    /// Four default channels at rest at the paper's P_base, 0.2 MPa.
     fn default() -> Self {
-        RegulatorConfig { channels: [RegulatorChannel::default(); 4], safe_pa: [0.0; 4] }
+        RegulatorConfig { channels: [RegulatorChannel::default(); 4], safe_pa: [0.2e6; 4], safe_tolerance_pa: DEFAULT_SAFE_TOLERANCE_PA }
     }
 }
 
 impl RegulatorConfig {
     /// Checks every channel.
     pub fn validate(&self) -> Result<(), DeviceError> {
+        if !(self.safe_tolerance_pa.is_finite() && (0.0..=100_000.0).contains(&self.safe_tolerance_pa)) {
+            return Err(DeviceError::InvalidArgument(format!("safe_tolerance_pa {} must be 0 to 100000 Pa", self.safe_tolerance_pa)));
+        }
         for (i, c) in self.channels.iter().enumerate() {
             c.validate().map_err(|e| DeviceError::InvalidArgument(format!("regulator {}: {e}", i + 1)))?;
             let safe = self.safe_pa[i];
@@ -145,6 +186,17 @@ impl RegulatorConfig {
                     c.limit_pa
                 )));
             }
+        }
+        let (lo, hi) = self.safe_pa.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(*p), h.max(*p)));
+        if hi - lo > self.safe_tolerance_pa {
+            return Err(DeviceError::InvalidArgument(format!(
+                "safe_pa {:?} Pa is not one uniform pressure: its values differ by {} Pa, more than safe_tolerance_pa ({} Pa). \
+                 The rest state holds every bellows at one pressure; unequal ones store energy that bends the joint hard \
+                 the moment one regulator of a pair lags",
+                self.safe_pa,
+                hi - lo,
+                self.safe_tolerance_pa
+            )));
         }
         Ok(())
     }

@@ -73,6 +73,45 @@ impl JointConfig {
     pub fn pressure_limit_pa(&self) -> f64 {
         self.regulators.channels.iter().map(|c| c.limit_pa).fold(f64::INFINITY, f64::min)
     }
+
+    /// The range output `i` (0…3) can command: from its regulator's
+    /// minimum to the lower of its limit and P_max, pascals.
+    pub fn commandable_pa(&self, i: usize) -> (f64, f64) {
+        let c = &self.regulators.channels[i.min(3)];
+        (c.pressure_min_pa, c.limit_pa.min(self.control.law.p_max_pa))
+    }
+
+    /// P_base, P_max and the rest state against every regulator's range: a
+    /// pressure a regulator cannot produce would be answered as set while
+    /// the bridge sets another.
+    fn check_pressures_against_regulators(&self) -> Result<(), ServerError> {
+        let law = &self.control.law;
+        let name = &self.name;
+        for (i, c) in self.regulators.channels.iter().enumerate() {
+            let (lo, hi) = (c.pressure_min_pa, c.limit_pa);
+            for (what, p) in [("P_base (p_base_pa)", law.p_base_pa), ("P_max (p_max_pa)", law.p_max_pa)] {
+                if !(lo..=hi).contains(&p) {
+                    return Err(ServerError::Config(format!(
+                        "joint {name}: {what} {p} Pa lies outside regulator {}'s range {lo}–{hi} Pa (pressure_min_pa to limit_pa)",
+                        i + 1
+                    )));
+                }
+            }
+        }
+        if let Some(p) = self.regulators.safe_pa.iter().find(|p| **p > law.p_base_pa) {
+            return Err(ServerError::Config(format!(
+                "joint {name}: safe_pa {:?} Pa has {p} Pa, above P_base ({} Pa): the rest state may not hold more than the controller's base",
+                self.regulators.safe_pa, law.p_base_pa
+            )));
+        }
+        if !(1_200..=4_000_000).contains(&self.baud) {
+            return Err(ServerError::Config(format!(
+                "joint {name}: baud {} must be 1200 to 4000000 (0 is B0, which hangs up a real tty)",
+                self.baud
+            )));
+        }
+        Ok(())
+    }
 }
 
 impl JointConfig {
@@ -275,6 +314,7 @@ impl Config {
             }
             j.regulators.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.control.validate(j.pressure_limit_pa()).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
+            j.check_pressures_against_regulators()?;
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
                 return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
             }
@@ -407,8 +447,11 @@ pub struct FileRegulators {
     pub all: Option<FileRegulatorChannel>,
     /// Fields per channel, regulators 1…4.
     pub channels: Option<Vec<FileRegulatorChannel>>,
-    /// Pressures of the safe state (and of the bridge's watchdog), pascals.
+    /// The rest state's pressures (the bridge watchdog's safe outputs),
+    /// pascals: one uniform pressure at or below P_base (P_base if left out).
     pub safe_pa: Option<[f64; 4]>,
+    /// How far the rest state's four pressures may differ, pascals (5000).
+    pub safe_tolerance_pa: Option<f64>,
 }
 
 /// One regulator's scaling in the TOML file (fields as in `RegulatorChannel`).
@@ -467,6 +510,9 @@ impl FileRegulators {
         }
         if let Some(s) = self.safe_pa {
             r.safe_pa = s;
+        }
+        if let Some(t) = self.safe_tolerance_pa {
+            r.safe_tolerance_pa = t;
         }
         Ok(())
     }
@@ -605,6 +651,8 @@ impl FileJoint {
         if let Some(c) = &self.controller {
             c.apply(&mut j.control).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
         }
+        // The rest state is P_base unless the file names another.
+        j.regulators.safe_pa = [j.control.law.p_base_pa; 4];
         if let Some(r) = self.max_holdout_rmse_deg {
             j.max_holdout_rmse_deg = r;
         }
@@ -645,6 +693,46 @@ mod tests {
         assert!(c.validate().unwrap_err().to_string().contains("foxglove_max_viewers"));
     }
 
+    /// The rest state is one uniform pressure at or below P_base, P_base by
+    /// default; every pressure the controller may ask for is one each
+    /// regulator can produce; the regulators' scaling and the link's baud
+    /// have physical bounds.
+    #[test]
+    fn the_rest_state_and_the_regulators_are_checked_at_start() {
+        let joint = |toml: &str| -> Result<Config, String> {
+            let f: FileConfig =
+                toml::from_str(&format!("[[joints]]\nname = \"j\"\ndevice = \"mock\"\n{toml}")).map_err(|e| e.to_string())?;
+            let mut c = Config::default_mock();
+            c.joints = vec![f.joints.into_iter().next().ok_or("a joint")?.into_joint().map_err(|e| e.to_string())?];
+            c.validate().map_err(|e| e.to_string())?;
+            Ok(c)
+        };
+        let ok = joint("").expect("the defaults");
+        assert_eq!(ok.joints[0].regulators.safe_pa, [ok.joints[0].control.law.p_base_pa; 4], "the rest state defaults to P_base");
+        let moved = joint("[joints.controller]\np_base_pa = 150000").expect("another P_base");
+        assert_eq!(moved.joints[0].regulators.safe_pa, [0.15e6; 4]);
+        // Two bellows at the regulators' limit and two vented: refused by name.
+        let e = joint("[joints.regulators]\nsafe_pa = [410000, 0, 410000, 0]").unwrap_err();
+        assert!(e.contains("safe_pa") && e.contains("not one uniform pressure") && e.contains("safe_tolerance_pa"), "{e}");
+        joint("[joints.regulators]\nsafe_pa = [0, 4000, 0, 0]").expect("within the 5 kPa tolerance");
+        joint("[joints.regulators]\nsafe_pa = [0, 0, 0, 0]").expect("vented is a rest state too");
+        let e = joint("[joints.regulators]\nsafe_pa = [250000, 250000, 250000, 250000]").unwrap_err();
+        assert!(e.contains("safe_pa") && e.contains("above P_base"), "{e}");
+        // A regulator whose minimum is above P_base cannot produce it.
+        let e = joint("[joints.regulators.all]\npressure_min_pa = 300000").unwrap_err();
+        assert!(e.contains("200000 Pa") && e.contains("300000–410000 Pa"), "{e}");
+        let e = joint("[joints.regulators.all]\npressure_min_pa = 300000\n[joints.regulators]\nsafe_pa = [300000, 300000, 300000, 300000]")
+            .unwrap_err();
+        assert!(e.contains("P_base") && e.contains("regulator 1's range 300000–410000 Pa"), "{e}");
+        // Physical bounds.
+        let e = joint("[joints.regulators.all]\npressure_max_pa = 1e300\nlimit_pa = 1e300").unwrap_err();
+        assert!(e.contains("10 MPa"), "{e}");
+        let e = joint("[joints.regulators.all]\nmonitor_full_scale_v = 1e308").unwrap_err();
+        assert!(e.contains("monitor_full_scale_v") && e.contains("100 V"), "{e}");
+        let e = joint("baud = 0").unwrap_err();
+        assert!(e.contains("baud 0") && e.contains("B0"), "{e}");
+    }
+
     #[test]
     fn default_is_valid_and_refuses_unsafe_listeners() {
         let mut c = Config::default_mock();
@@ -661,7 +749,7 @@ mod tests {
     #[test]
     fn regulators_are_scaled_per_channel_in_toml() {
         let text = "[[joints]]\nname = \"j\"\ndevice = \"/dev/ttyACM0\"\n\
-            [joints.regulators]\nsafe_pa = [0, 0, 10000, 0]\n\
+            [joints.regulators]\nsafe_pa = [0, 0, 4000, 0]\n\
             [joints.regulators.all]\nmonitor_full_scale_v = 10.0\n\
             [[joints.regulators.channels]]\n[[joints.regulators.channels]]\nsignal_min_v = 2.0\n\
             [[joints.regulators.channels]]\npressure_max_pa = 1.0e6\nlimit_pa = 0.5e6\n[[joints.regulators.channels]]\n";
@@ -671,7 +759,7 @@ mod tests {
         assert!(r.channels.iter().all(|c| c.monitor_full_scale_v == Some(10.0)));
         assert_eq!((r.channels[1].signal_min_v, r.channels[0].signal_min_v), (2.0, 0.0));
         assert_eq!((r.channels[2].pressure_max_pa, r.channels[2].limit_pa), (1.0e6, 0.5e6));
-        assert_eq!(r.safe_pa[2], 10000.0);
+        assert_eq!(r.safe_pa[2], 4000.0);
         r.validate().expect("valid");
         let three = "[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[[joints.regulators.channels]]\n[[joints.regulators.channels]]\n[[joints.regulators.channels]]\n";
         let f: FileConfig = toml::from_str(three).expect("parses");

@@ -106,9 +106,19 @@ impl std::str::FromStr for Command {
                 if kg < 0.0 {
                     return Err("payload must not be negative".into());
                 }
+                // The capture's bound: ten times the paper's heaviest payload.
+                if kg > 50.0 {
+                    return Err(format!("payload {kg} kg is above 50 kg, more than the joint can hold"));
+                }
                 Command::Payload(kg)
             }
-            Some("tip-force") => Command::TipForce(number(words.next())?),
+            Some("tip-force") => {
+                let n = number(words.next())?;
+                if n.abs() > 1000.0 {
+                    return Err(format!("tip-force {n} N is beyond ±1000 N"));
+                }
+                Command::TipForce(n)
+            }
             Some("metal") => {
                 let word = words.next().unwrap_or_default();
                 // A channel is a whole number 0–3, not a float cast down (−1 → 0, 1.7 → 1).
@@ -221,7 +231,9 @@ mod tests {
             ("metal 1 0.7", "fraction"),
             ("payload -1", "negative"),
             ("payload nan", "finite"),
+            ("payload 1e308", "above 50 kg"),
             ("tip-force", "missing"),
+            ("tip-force 1e300", "1000 N"),
             ("fault gremlins", "unknown fault"),
             ("status now", "unexpected"),
             ("fly", "unknown command"),

@@ -258,15 +258,21 @@ impl ControlService for ControlApi {
                 ServerError::FailedPrecondition(format!("joint {} is controlled by {holder}; Stop the session first", req.joint)).into()
             );
         }
-        // Refused, not clamped: a command the joint will not follow must not look accepted.
-        let limit = j.control().settings().law.p_max_pa.min(j.config().pressure_limit_pa());
-        if let Some(i) = p.iter().position(|v| !(0.0..=limit).contains(v)) {
-            return Err(ServerError::InvalidArgument(format!(
-                "P{} = {} Pa is outside 0 to {limit} Pa (the lower of P_max and the regulators' limit)",
-                i + 1,
-                p[i]
-            ))
-            .into());
+        // Refused, not clamped: a command the joint will not follow must not
+        // look accepted. Each output's range runs from its regulator's
+        // minimum (which it produces for any lower command) to the lower of
+        // its limit and P_max.
+        for (i, v) in p.iter().enumerate() {
+            let (lo, hi) = j.config().commandable_pa(i);
+            if !(lo..=hi).contains(v) {
+                return Err(ServerError::InvalidArgument(format!(
+                    "P{} = {v} Pa is outside {lo} to {hi} Pa: regulator {}'s range from its minimum (pressure_min_pa) to the lower of \
+                     its limit and P_max",
+                    i + 1,
+                    i + 1
+                ))
+                .into());
+            }
         }
         let clamped = p;
         j.link().set_pressures_pa(clamped).await.map_err(ServerError::from)?;

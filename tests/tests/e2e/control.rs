@@ -129,6 +129,26 @@ async fn control_converges_holds_the_lease_and_records_a_run() {
     server.stop().await.expect("clean stop");
 }
 
+/// A pressure a regulator cannot produce is refused with its range, not
+/// answered as set while the bridge sets another: with a regulator whose
+/// minimum is 300 kPa, [0, 0, 0, 0] was answered [0, 0, 0, 0] while the
+/// bridge acknowledged 300 kPa on each.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn set_pressures_refuses_what_a_regulator_cannot_produce() {
+    let mut j = JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 });
+    for ch in &mut j.regulators.channels {
+        ch.pressure_min_pa = 0.3e6;
+    }
+    j.control.law.p_base_pa = 0.3e6;
+    j.regulators.safe_pa = [0.3e6; 4];
+    let (server, c) = serving(Config { joints: vec![j], ..Config::default_mock() }).await;
+    let e = c.set_pressures("joint0", [0.0; 4]).await.unwrap_err();
+    assert!(matches!(&e, ClientError::InvalidArgument(m) if m.contains("P1 = 0 Pa is outside 300000 to 410000 Pa")), "{e}");
+    let answered = c.set_pressures("joint0", [0.3e6, 0.35e6, 0.35e6, 0.3e6]).await.expect("inside every range");
+    assert_eq!(answered, vec![0.3e6, 0.35e6, 0.35e6, 0.3e6]);
+    server.stop().await.expect("clean stop");
+}
+
 /// The mock outside the server, so a test can read its outputs and inject faults.
 async fn external(tag: &str) -> (MockDevice, bellows_e2e::TestServer, Client) {
     let dir = scratch_dir(tag);
@@ -362,8 +382,8 @@ async fn the_safe_state_is_reported_as_acknowledged_or_unknown_after_a_disconnec
         .expect("after the disconnect the session must end within 20 s");
     assert!(!e.safe_state_acknowledged && e.safe_pressures_pa.is_empty(), "{e:?}");
     assert!(e.safe_state_detail.starts_with("unknown") && e.safe_state_detail.contains("watchdog"), "{e:?}");
-    // What the bridge really did: the watchdog's safe outputs (0 Pa).
-    until_snapshot(&mock, |m| m.watchdog_tripped && m.outputs == [0; 4]).await;
+    // What the bridge really did: the watchdog's safe outputs, the rest state (P_base).
+    until_snapshot(&mock, |m| m.watchdog_tripped && m.outputs == base_counts()).await;
     // Back again; a stall: the bridge answers nothing, and keeps its outputs.
     eventually(15, || {
         let mut c = c.clone();
