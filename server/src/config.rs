@@ -358,6 +358,18 @@ impl Config {
             if t.token.trim().is_empty() {
                 return Err(ServerError::Config(format!("token of {:?} is blank", crate::limits::clip(&t.name))));
             }
+            // HTTP/2 header values are visible ASCII: a token with anything
+            // else (a zero-width space, NUL, a letter with an accent) is one
+            // that no client can send, so it is refused rather than stored.
+            if let Some(c) = t.token.chars().find(|c| !c.is_ascii_graphic()) {
+                return Err(ServerError::Config(format!(
+                    "token of {:?} holds {:?} (U+{:04X}): a token must be visible ASCII (no spaces or control characters), \
+                     since it travels in an HTTP/2 header",
+                    crate::limits::clip(&t.name),
+                    c,
+                    u32::from(c)
+                )));
+            }
             if t.token.chars().count() < 16 || t.name.trim().is_empty() {
                 return Err(ServerError::Config(format!("token {:?} needs a name and at least 16 characters of secret", t.name)));
             }
@@ -802,16 +814,23 @@ mod tests {
     }
 
     #[test]
-    fn tokens_are_counted_in_characters_and_blank_ones_refused() {
+    fn tokens_are_visible_ascii_of_16_characters_and_blank_ones_refused() {
         let mut c = Config::default_mock();
         let entry = |token: &str| crate::auth::TokenEntry { name: "ada".into(), token: token.into(), role: crate::auth::Role::Admin };
         c.tokens = vec![entry(&" ".repeat(20))];
         assert!(c.validate().unwrap_err().to_string().contains("blank"));
-        // 15 characters of two bytes each: 30 bytes, still too short.
-        c.tokens = vec![entry(&"é".repeat(15))];
+        c.tokens = vec![entry(&"a".repeat(15))];
         assert!(c.validate().unwrap_err().to_string().contains("16 characters"));
-        c.tokens = vec![entry(&"é".repeat(16))];
+        c.tokens = vec![entry(&"a".repeat(16))];
         c.validate().expect("16 characters");
+        // Tokens no client can send in an HTTP/2 header.
+        for bad in ["\u{200B}".repeat(16), format!("{}\0", "a".repeat(16)), "é".repeat(16), format!("{} {}", "a".repeat(8), "b".repeat(8))]
+        {
+            c.tokens = vec![entry(&bad)];
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("visible ASCII") && e.contains("U+"), "{bad:?}: {e}");
+        }
+        c.tokens = vec![entry(&"a".repeat(16))];
         c.joints[0].name = "j".repeat(65);
         assert!(c.validate().unwrap_err().to_string().contains("limit is 64"));
     }

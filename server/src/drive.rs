@@ -57,10 +57,10 @@ pub fn to_proto(d: &DriveCalibration) -> pb::DriveCalibration {
     }
 }
 
-/// Releases the control lease when the calibration ends, however it ends.
-struct LeaseGuard<'a> {
-    j: &'a JointRuntime,
-    session: u64,
+/// Releases the control lease when the work that took it ends, however it ends.
+pub(crate) struct LeaseGuard<'a> {
+    pub(crate) j: &'a JointRuntime,
+    pub(crate) session: u64,
 }
 
 impl Drop for LeaseGuard<'_> {

@@ -182,13 +182,41 @@ fn load_tls(config: &Config) -> Result<Option<tokio_rustls::TlsAcceptor>, Server
     let tls = match &config.tls {
         None => None,
         Some(tls) => {
-            let read = |p: &std::path::Path| {
-                std::fs::read(p).map_err(|e| ServerError::Io { context: format!("reading {}", p.display()), source: e })
-            };
+            let read = |p: &std::path::Path| read_small_file(p, TLS_FILE_MAX_BYTES);
             Some(net::tls_acceptor(&read(&tls.cert)?, &read(&tls.key)?)?)
         }
     };
     Ok(tls)
+}
+
+/// The largest TLS certificate or key file read: a chain of a few
+/// certificates is kilobytes, and `/dev/zero` must not fill memory.
+pub const TLS_FILE_MAX_BYTES: u64 = 1 << 20;
+
+/// Reads `path` if it is a regular file of at most `max` bytes: a FIFO
+/// would hang start-up and a device would never end.
+pub fn read_small_file(path: &std::path::Path, max: u64) -> Result<Vec<u8>, ServerError> {
+    use std::io::Read;
+    let io = |e| ServerError::Io { context: format!("reading {}", path.display()), source: e };
+    // The type is checked before opening: opening a FIFO blocks until a writer comes.
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() {
+        return Err(ServerError::Config(format!("{} is not a regular file; TLS files must be regular files", path.display())));
+    }
+    if meta.len() > max {
+        return Err(ServerError::Config(format!(
+            "{} has {} bytes, more than the {max} bytes a TLS file may have",
+            path.display(),
+            meta.len()
+        )));
+    }
+    let mut out = Vec::new();
+    // Bounded again while reading: the file may grow between the check and the read.
+    std::fs::File::open(path).map_err(io)?.take(max + 1).read_to_end(&mut out).map_err(io)?;
+    if out.len() as u64 > max {
+        return Err(ServerError::Config(format!("{} grew past the {max} bytes a TLS file may have", path.display())));
+    }
+    Ok(out)
 }
 
 /// Retention in the background for each joint that has a limit: once at
@@ -338,4 +366,30 @@ async fn wind_down(
     // Everything that writes has stopped: release the database now rather
     // than when the last background task happens to drop its handle.
     store.close().await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `cert = "/dev/zero"` grew RSS by gigabytes, and a FIFO hung start-up:
+    /// only regular files of at most the bound are read.
+    #[test]
+    fn tls_files_are_regular_files_under_the_bound() {
+        let e = read_small_file(std::path::Path::new("/dev/zero"), TLS_FILE_MAX_BYTES).unwrap_err().to_string();
+        assert!(e.contains("/dev/zero is not a regular file"), "{e}");
+        let dir = bellows_test_support::scratch_dir("tls-files");
+        let fifo = dir.join("fifo");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status().expect("mkfifo runs");
+        assert!(made.success());
+        let e = read_small_file(&fifo, TLS_FILE_MAX_BYTES).unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        let big = dir.join("big.pem");
+        std::fs::write(&big, vec![b'a'; TLS_FILE_MAX_BYTES as usize + 1]).expect("writes");
+        let e = read_small_file(&big, TLS_FILE_MAX_BYTES).unwrap_err().to_string();
+        assert!(e.contains("more than the 1048576 bytes"), "{e}");
+        let ok = dir.join("ok.pem");
+        std::fs::write(&ok, b"pem").expect("writes");
+        assert_eq!(read_small_file(&ok, TLS_FILE_MAX_BYTES).expect("reads"), b"pem");
+    }
 }

@@ -275,10 +275,27 @@ async fn a_valid_device_config_is_applied_and_streaming_resumes() {
         .await
         .expect("valid")
         .into_inner();
-    assert!(applied.ldc_config.expect("set").channels.iter().all(|c| c.rcount == 0x0800));
+    let mut cfg = applied.ldc_config.expect("set");
+    assert!(cfg.channels.iter().all(|c| c.rcount == 0x0800));
     let before = c.get_joint("joint0").await.expect("joint").samples;
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    assert!(c.get_joint("joint0").await.expect("joint").samples > before + 50, "streaming resumed");
+    eventually(10, || {
+        let mut c = c.clone();
+        async move { (c.get_joint("joint0").await.ok()?.samples > before + 50).then_some(()) }
+    })
+    .await;
+    // While a session holds the joint, a change is refused as CalibrateDrive is.
+    let s = c.open_control("joint0", pb::FeedbackSource::Inductance, None, "holds").await.expect("opens");
+    cfg.channels[0].idrive += 1;
+    let e = raw
+        .set_device_config(pb::SetDeviceConfigRequest { joint: "joint0".into(), ldc_config: Some(cfg.clone()) })
+        .await
+        .expect_err("refused during a session");
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("joint joint0 is controlled by anonymous") && e.message().contains("Stop it or wait"), "{}", e.message());
+    let drive =
+        raw.calibrate_drive(pb::CalibrateDriveRequest { joint: "joint0".into(), ..Default::default() }).await.expect_err("also refused");
+    assert_eq!(drive.message().split(" (session").next(), e.message().split(" (session").next(), "the same message");
+    s.finish().await.expect("finish");
     server.stop().await.expect("clean shutdown");
 }
 

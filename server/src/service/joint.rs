@@ -426,6 +426,11 @@ impl JointService for JointApi {
         let j = self.joint(&req.joint)?;
         let p = req.ldc_config.ok_or_else(|| ServerError::InvalidArgument("ldc_config is required".into()))?;
         let cfg = convert::ldc_from_proto(&p)?;
+        // A new IDRIVE or clock source moves the estimate: never under a
+        // controller acting on it. The lease, as CalibrateDrive takes it,
+        // refuses while a session holds the joint, with the same message.
+        let lease = j.control().acquire(&j.config().name, &format!("device configuration by {caller}"))?;
+        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
         let before = j.link().ldc_config().channels.map(|c| c.idrive);
         let idrive = cfg.channels.map(|c| c.idrive);
         // A new IDRIVE is a drive calibration made by hand: stored before it is
