@@ -293,7 +293,7 @@ mod tests {
         busy.await.expect("joins").expect("runs");
         assert_eq!(queued.await.expect("joins").expect("runs"), 1);
         // A panicking job answers UNAVAILABLE, and the thread goes on.
-        let e = pool.run("panics", async { panic!("on purpose") }).await.map(|()| ()).expect_err("it panicked");
+        let e = pool.run::<(), _>("panics", async { panic!("on purpose") }).await.expect_err("it panicked");
         assert!(matches!(e, ServerError::Unavailable(_)), "{e:?}");
         assert_eq!(pool.run("after", async { 3 }).await.expect("the thread survived"), 3);
     }
