@@ -237,43 +237,74 @@ pub struct RunFilter {
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
-    /// The exclusive lock on `DB.lock`, held until [`Store::close`] or until
-    /// the last clone is dropped (and released by the kernel if the process dies).
+    /// The exclusive `flock` on the database file, held until [`Store::close`]
+    /// or until the last clone is dropped (and released by the kernel if the
+    /// process dies).
     lock: std::sync::Arc<std::sync::Mutex<Option<std::fs::File>>>,
     /// The last write's outcome: `None` while writes succeed, or why the last one failed.
     failure: std::sync::Arc<tokio::sync::watch::Sender<Option<String>>>,
 }
 
-/// Takes the exclusive lock on `DB.lock` beside the database and writes this
-/// process's PID into it. One server per database: a second one would mark
-/// the first one's live run interrupted while the first still writes into it.
-/// SQLite's exclusive locking mode is no answer, since it would lock the
-/// server's own connection pool out of the file.
+/// Takes an exclusive `flock` on the database file itself and writes this
+/// process's PID into `DB.lock` beside its real path. One server per
+/// database: a second one would mark the first one's live run interrupted
+/// while the first still writes into it.
+///
+/// The lock is on the file, not on a name beside the path as typed, so a
+/// symlink or a hard link to the same file finds it taken. `flock` (what
+/// std's `File::try_lock` takes on Linux) does not interact with SQLite's
+/// own POSIX record locks on a local file system; an OFD or POSIX lock
+/// would. SQLite's exclusive locking mode is no answer either: it would
+/// lock the server's own connection pool out of the file. The refusal names
+/// the holder's PID from the kernel's lock table where it can, and from the
+/// PID file otherwise.
 fn lock_database(db: &Path) -> Result<std::fs::File, StoreError> {
-    use std::io::{Read, Seek, Write};
-    let lock = std::path::PathBuf::from(format!("{}.lock", db.display()));
-    let name = lock.display().to_string();
+    use std::io::Write;
+    let name = db.display().to_string();
     let err = |source| StoreError::LockFile { lock: name.clone(), source };
-    let mut file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&lock).map_err(err)?;
+    let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(db).map_err(err)?;
+    let real = std::fs::canonicalize(db).unwrap_or_else(|_| db.to_path_buf());
+    let pid_file = std::path::PathBuf::from(format!("{}.lock", real.display()));
     match file.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
-            let mut pid = String::new();
-            let _ = file.read_to_string(&mut pid);
-            let holder = pid.trim().chars().take(20).collect::<String>();
+            let holder = flock_holder(&file)
+                .or_else(|| std::fs::read_to_string(&pid_file).ok().map(|p| p.trim().chars().take(20).collect::<String>()))
+                .filter(|h| !h.is_empty());
             return Err(StoreError::Locked {
                 db: db.display().to_string(),
-                lock: name,
-                holder: if holder.is_empty() { "unknown".into() } else { holder },
+                lock: pid_file.display().to_string(),
+                holder: holder.unwrap_or_else(|| "unknown".into()),
             });
         }
         Err(std::fs::TryLockError::Error(e)) => return Err(err(e)),
     }
-    file.set_len(0).map_err(err)?;
-    file.rewind().map_err(err)?;
-    writeln!(file, "{}", std::process::id()).map_err(err)?;
-    file.flush().map_err(err)?;
+    let pid_err = |source| StoreError::LockFile { lock: pid_file.display().to_string(), source };
+    let mut pid = std::fs::File::create(&pid_file).map_err(pid_err)?;
+    writeln!(pid, "{}", std::process::id()).map_err(pid_err)?;
     Ok(file)
+}
+
+/// The PID that holds a `flock` on `file`'s inode, from `/proc/locks`
+/// (Linux: `N: FLOCK ADVISORY WRITE PID MAJ:MIN:INODE START END`).
+fn flock_holder(file: &std::fs::File) -> Option<String> {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::MetadataExt;
+        let meta = file.metadata().ok()?;
+        let ino = meta.ino().to_string();
+        let locks = std::fs::read_to_string("/proc/locks").ok()?;
+        locks.lines().find_map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let (kind, pid, id) = (f.get(1)?, f.get(4)?, f.get(5)?);
+            (*kind == "FLOCK" && id.rsplit(':').next() == Some(ino.as_str())).then(|| (*pid).to_string())
+        })
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = file;
+        None
+    }
 }
 
 impl Store {

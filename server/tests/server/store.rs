@@ -239,6 +239,29 @@ async fn a_second_store_on_one_database_is_refused_with_the_holders_pid() {
     assert_eq!(third.get_run(run).await.expect("run").run_id, run);
 }
 
+/// The lock follows the file, not the path as typed: a symlink, and a hard
+/// link in another directory, to a held database are refused, naming the
+/// holder's PID; before, each took a lock of its own and marked the first
+/// server's live run interrupted.
+#[tokio::test]
+async fn a_link_to_a_held_database_is_refused_with_the_holders_pid() {
+    let path = temp_db("lock-links");
+    let first = Store::open(&path).await.expect("opens");
+    let run = first.start_run("joint0", "live", "", "ada", 0, "{}").await.expect("run");
+    let elsewhere = temp_db("lock-links-other");
+    let dir = elsewhere.parent().expect("a directory");
+    let symlink = dir.join("symlink.db");
+    let hard = dir.join("hard.db");
+    std::os::unix::fs::symlink(&path, &symlink).expect("a symlink");
+    std::fs::hard_link(&path, &hard).expect("a hard link");
+    for other in [&symlink, &hard] {
+        let e = Store::open(other).await.expect_err("the database is held");
+        assert!(matches!(&e, StoreError::Locked { holder, .. } if *holder == std::process::id().to_string()), "{}: {e}", other.display());
+    }
+    assert_eq!(first.get_run(run).await.expect("run").state, RunState::Running, "the live run was left alone");
+    first.close().await;
+}
+
 #[tokio::test]
 async fn drive_calibrations_are_kept_per_joint_and_the_newest_is_in_force() {
     use bellows_server::store::{DriveCalibration, DriveMethod};
