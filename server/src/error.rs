@@ -55,6 +55,8 @@ impl From<ServerError> for Status {
             ServerError::Unavailable(_) => Code::Unavailable,
             ServerError::Device(D::InvalidConfig(_) | D::InvalidArgument(_)) => Code::InvalidArgument,
             ServerError::Device(D::NotConnected(_) | D::Timeout(_) | D::Serial { .. }) => Code::Unavailable,
+            // The device answered, but not as asked (a refusal, the wrong
+            // chip, an old protocol): the joint's state, not the request's.
             ServerError::Device(_) => Code::FailedPrecondition,
             ServerError::Model(_) => Code::InvalidArgument,
             ServerError::Io { .. } => Code::Internal,
@@ -64,16 +66,80 @@ impl From<ServerError> for Status {
                 Code::NotFound
             }
             ServerError::Store(crate::store::StoreError::InvalidArgument(_)) => Code::InvalidArgument,
-            ServerError::Store(crate::store::StoreError::NewerSchema { .. } | crate::store::StoreError::Referenced { .. }) => {
-                Code::FailedPrecondition
-            }
-            ServerError::Store(_) => Code::Internal,
+            ServerError::Store(crate::store::StoreError::Referenced { .. }) => Code::FailedPrecondition,
+            // Storage faults are the server's, never the request's: a full
+            // disk the client can wait out, anything else the store cannot
+            // do now.
+            ServerError::Store(e) if e.is_full() => Code::ResourceExhausted,
+            ServerError::Store(crate::store::StoreError::Damaged(_)) => Code::Internal,
+            ServerError::Store(_) => Code::Unavailable,
         };
         if code == Code::Internal {
             // Details stay in the log; the client learns only that it failed.
             tracing::error!(error = %e, "internal error");
             return Status::new(code, "internal error");
         }
+        if let ServerError::Store(s) = &e
+            && matches!(code, Code::Unavailable | Code::ResourceExhausted)
+        {
+            // The log has the whole cause; the client is told what to do.
+            tracing::error!(error = %e, "the run store failed");
+            let what = if code == Code::ResourceExhausted {
+                "the server's disk or database is full; free space on it, then try again"
+            } else {
+                "the server's run store cannot do this now; try again, and see the server's log"
+            };
+            let detail = match s {
+                crate::store::StoreError::Write { detail, .. } => crate::limits::clip(detail).to_string(),
+                other => crate::limits::clip(&other.to_string()).to_string(),
+            };
+            return Status::new(code, format!("{what} ({detail})"));
+        }
         Status::new(code, e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::StoreError;
+
+    fn code(e: ServerError) -> Code {
+        Status::from(e).code()
+    }
+
+    /// Every class of server fault reaches the client as one: storage as
+    /// RESOURCE_EXHAUSTED (full) or UNAVAILABLE, damaged data as INTERNAL,
+    /// and only the request's own faults as INVALID_ARGUMENT or NOT_FOUND.
+    /// (StopRun on a full disk answered INVALID_ARGUMENT.)
+    #[tokio::test]
+    async fn storage_faults_are_the_servers_and_client_faults_the_clients() {
+        // A real SQLITE_FULL from a real database at its page limit.
+        let pool = sqlx::sqlite::SqlitePoolOptions::new().max_connections(1).connect("sqlite::memory:").await.expect("a database");
+        sqlx::query("CREATE TABLE t (b BLOB)").execute(&pool).await.expect("a table");
+        sqlx::query("PRAGMA max_page_count = 2").execute(&pool).await.expect("a limit");
+        let full = sqlx::query("INSERT INTO t VALUES (zeroblob(100000))").execute(&pool).await.expect_err("the database is full");
+        let full = StoreError::Sql(full);
+        assert!(full.is_full(), "{full}");
+        let st = Status::from(ServerError::Store(full));
+        assert_eq!(st.code(), Code::ResourceExhausted);
+        assert!(st.message().contains("full"), "{}", st.message());
+        // What the writer's flush answers on a full disk (the StopRun path), and on any other failure.
+        let flush_full = StoreError::Write { full: true, detail: "database or disk is full".into() };
+        assert_eq!(code(ServerError::Store(flush_full)), Code::ResourceExhausted);
+        let enospc = StoreError::Sql(sqlx::Error::Io(std::io::Error::from_raw_os_error(28)));
+        assert_eq!(code(ServerError::Store(enospc)), Code::ResourceExhausted);
+        assert_eq!(code(ServerError::Store(StoreError::Write { full: false, detail: "the writer has stopped".into() })), Code::Unavailable);
+        assert_eq!(code(ServerError::Store(StoreError::Sql(sqlx::Error::PoolTimedOut))), Code::Unavailable);
+        assert_eq!(code(ServerError::Store(StoreError::Sql(sqlx::Error::PoolClosed))), Code::Unavailable);
+        let io = StoreError::LockFile { lock: "x".into(), source: std::io::Error::other("EIO") };
+        assert_eq!(code(ServerError::Store(io)), Code::Unavailable);
+        assert_eq!(code(ServerError::Store(StoreError::Damaged("stored version 9999999999".into()))), Code::Internal);
+        // The request's own faults stay the client's.
+        assert_eq!(code(ServerError::Store(StoreError::UnknownRun(5))), Code::NotFound);
+        assert_eq!(code(ServerError::Store(StoreError::InvalidArgument("time range is reversed".into()))), Code::InvalidArgument);
+        assert_eq!(code(ServerError::InvalidArgument("x".into())), Code::InvalidArgument);
+        assert_eq!(code(ServerError::Exhausted("heavy_queue_max".into())), Code::ResourceExhausted);
+        assert_eq!(code(ServerError::Io { context: "x".into(), source: std::io::Error::other("y") }), Code::Internal);
     }
 }

@@ -78,6 +78,44 @@ pub enum StoreError {
     /// No such calibration version.
     #[error("joint {0} has no calibration version {1}")]
     UnknownCalibration(String, u32),
+    /// The run writer could not commit (or has stopped): the server's fault,
+    /// never the request's.
+    #[error("the run writer could not commit: {detail}")]
+    Write {
+        /// Whether the disk or the database is full.
+        full: bool,
+        /// Why, in words.
+        detail: String,
+    },
+    /// A stored value that no longer decodes: the database's fault.
+    #[error("stored data: {0}")]
+    Damaged(String),
+}
+
+impl StoreError {
+    /// Whether this is the disk or the database being full (SQLITE_FULL,
+    /// ENOSPC), which the client can wait out, unlike other storage faults.
+    pub fn is_full(&self) -> bool {
+        match self {
+            StoreError::Write { full, .. } => *full,
+            StoreError::Sql(e) => sql_is_full(e),
+            StoreError::LockFile { source, .. } => io_is_full(source),
+            _ => false,
+        }
+    }
+}
+
+fn io_is_full(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(28)
+}
+
+/// SQLITE_FULL (13, and its extended codes) or an I/O error of a full disk.
+fn sql_is_full(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => d.code().and_then(|c| c.parse::<i64>().ok()).is_some_and(|c| c & 0xFF == 13),
+        sqlx::Error::Io(io) => io_is_full(io),
+        _ => false,
+    }
 }
 
 /// The migrations, embedded at compile time (see build.rs).
@@ -117,7 +155,7 @@ impl FromStr for RunState {
             "completed" => RunState::Completed,
             "interrupted" => RunState::Interrupted,
             "failed" => RunState::Failed,
-            other => return Err(StoreError::InvalidArgument(format!("unknown run state {other:?}"))),
+            other => return Err(StoreError::Damaged(format!("unknown run state {other:?}"))),
         })
     }
 }
@@ -652,7 +690,7 @@ impl Store {
             .bind(joint)
             .fetch_one(&mut *tx)
             .await?;
-        let version = u32::try_from(next).map_err(|_| StoreError::InvalidArgument("too many calibration versions".into()))?;
+        let version = u32::try_from(next).map_err(|_| StoreError::Damaged("too many calibration versions".into()))?;
         let created = now_us();
         let doc = document(version, created);
         sqlx::query(
@@ -765,7 +803,7 @@ impl Store {
         for ch in 0..4 {
             let code: i64 = r.try_get(format!("idrive{ch}").as_str())?;
             // The table's CHECK keeps codes in 0–31.
-            idrive[ch] = u16::try_from(code).map_err(|_| StoreError::InvalidArgument(format!("stored IDRIVE {code} is out of range")))?;
+            idrive[ch] = u16::try_from(code).map_err(|_| StoreError::Damaged(format!("stored IDRIVE {code} is out of range")))?;
             rp_ohm[ch] = r.try_get(format!("rp{ch}_ohm").as_str())?;
         }
         let method = match r.try_get::<String, _>("method")?.as_str() {
@@ -847,7 +885,7 @@ fn calibration_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<StoredCalibration
     let v: i64 = r.try_get("version")?;
     Ok(StoredCalibration {
         joint: r.try_get("joint")?,
-        version: u32::try_from(v).map_err(|_| StoreError::InvalidArgument(format!("stored version {v} is out of range")))?,
+        version: u32::try_from(v).map_err(|_| StoreError::Damaged(format!("stored version {v} is out of range")))?,
         created_at_us: r.try_get("created_at_us")?,
         author: r.try_get("author")?,
         method: r.try_get("method")?,

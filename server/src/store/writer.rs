@@ -30,7 +30,7 @@ pub const QUEUE: usize = 65_536;
 enum Msg {
     Sample(i64, SampleRecord, u64),
     Event(i64, i64, String, String),
-    Flush(oneshot::Sender<Result<(), String>>),
+    Flush(oneshot::Sender<Result<(), StoreError>>),
 }
 
 /// Handle to the writer task.
@@ -80,8 +80,9 @@ impl Writer {
     /// Commits everything handed over so far.
     pub async fn flush(&self) -> Result<(), StoreError> {
         let (tx, rx) = oneshot::channel();
-        self.tx.send(Msg::Flush(tx)).await.map_err(|_| StoreError::InvalidArgument("writer stopped".into()))?;
-        rx.await.map_err(|_| StoreError::InvalidArgument("writer stopped".into()))?.map_err(StoreError::InvalidArgument)
+        let stopped = || StoreError::Write { full: false, detail: "the writer has stopped".into() };
+        self.tx.send(Msg::Flush(tx)).await.map_err(|_| stopped())?;
+        rx.await.map_err(|_| stopped())?
     }
 }
 
@@ -117,7 +118,7 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
                 Some(Msg::Flush(reply)) => {
                     let r = commit(&store, &mut p, &stats, &lost).await;
                     store.report_write(&r);
-                    let _ = reply.send(r.map_err(|e| e.to_string()));
+                    let _ = reply.send(r.map_err(|e| StoreError::Write { full: e.is_full(), detail: e.to_string() }));
                 }
             },
             _ = tick.tick() => {
