@@ -89,6 +89,15 @@ pub async fn store_document(
     crate::limits::bytes("provenance.notes", &p.notes, crate::limits::NOTES_MAX_BYTES)?;
     crate::limits::chars("provenance.method", &p.method, crate::limits::LABEL_MAX_CHARS)?;
     crate::limits::chars("provenance.author", &p.author, crate::limits::LABEL_MAX_CHARS)?;
+    for (field, ids) in [("provenance.source_runs", &p.source_runs), ("provenance.holdout_runs", &p.holdout_runs)] {
+        if ids.len() > crate::limits::PROVENANCE_RUNS_MAX {
+            return Err(ServerError::InvalidArgument(format!(
+                "{field} names {} runs; the limit is {} (PROVENANCE_RUNS_MAX)",
+                ids.len(),
+                crate::limits::PROVENANCE_RUNS_MAX
+            )));
+        }
+    }
     doc.joint = j.config().name.clone();
     if doc.provenance.author.is_empty() {
         doc.provenance.author = author.to_string();

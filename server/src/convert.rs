@@ -524,6 +524,21 @@ pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb
         holdout_orientation_rmse_deg: doc.as_ref().and_then(|d| d.statistics.holdout_orientation_rmse_deg),
         inductance_min_h: ranges.map(|r| r.iter().map(|x| x.min).collect()).unwrap_or_default(),
         inductance_max_h: ranges.map(|r| r.iter().map(|x| x.max).collect()).unwrap_or_default(),
+        foreign_runs: doc
+            .as_ref()
+            .map(|d| {
+                let referenced: std::collections::BTreeSet<i64> = s.referenced_runs.iter().copied().collect();
+                let ids: std::collections::BTreeSet<i64> = d
+                    .provenance
+                    .source_runs
+                    .iter()
+                    .chain(&d.provenance.holdout_runs)
+                    .copied()
+                    .filter(|id| !referenced.contains(id))
+                    .collect();
+                ids.into_iter().collect()
+            })
+            .unwrap_or_default(),
     }
 }
 

@@ -63,3 +63,8 @@ mod tests {
         assert!(bytes("notes", &"x".repeat(NOTES_MAX_BYTES + 1), NOTES_MAX_BYTES).is_err());
     }
 }
+
+/// Run ids a calibration's provenance may name (source and holdout runs
+/// each): a paper's capture names one or a few, and an unbounded list once
+/// exempted every future run from retention.
+pub const PROVENANCE_RUNS_MAX: usize = 10_000;

@@ -709,16 +709,24 @@ impl Store {
         for (role, path) in [("source", "$.provenance.source_runs"), ("holdout", "$.provenance.holdout_runs")] {
             sqlx::query(
                 "INSERT OR IGNORE INTO calibration_runs (joint, version, run_id, role) \
-                 SELECT ?, ?, r.value, ? FROM json_each(?, ?) r WHERE r.type = 'integer'",
+                 SELECT ?, ?, r.value, ? FROM json_each(?, ?) r \
+                 WHERE r.type = 'integer' AND r.value IN (SELECT run_id FROM runs WHERE joint = ?)",
             )
             .bind(joint)
             .bind(next)
             .bind(role)
             .bind(&doc)
             .bind(path)
+            .bind(joint)
             .execute(&mut *tx)
             .await?;
         }
+        let referenced: Vec<i64> =
+            sqlx::query_scalar("SELECT DISTINCT run_id FROM calibration_runs WHERE joint = ? AND version = ? ORDER BY run_id")
+                .bind(joint)
+                .bind(next)
+                .fetch_all(&mut *tx)
+                .await?;
         tx.commit().await?;
         Ok(StoredCalibration {
             joint: joint.into(),
@@ -728,12 +736,13 @@ impl Store {
             method: method.into(),
             content_hash: content_hash.into(),
             document: doc,
+            referenced_runs: referenced,
         })
     }
 
     /// One calibration version.
     pub async fn get_calibration(&self, joint: &str, version: u32) -> Result<StoredCalibration, StoreError> {
-        let row = sqlx::query("SELECT * FROM calibrations WHERE joint = ? AND version = ?")
+        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? AND c.version = ?")
             .bind(joint)
             .bind(i64::from(version))
             .fetch_optional(&self.pool)
@@ -743,7 +752,7 @@ impl Store {
 
     /// The version of `joint` whose content hash is `hash`, if one was stored.
     pub async fn calibration_by_hash(&self, joint: &str, hash: &str) -> Result<Option<StoredCalibration>, StoreError> {
-        let row = sqlx::query("SELECT * FROM calibrations WHERE joint = ? AND content_hash = ? ORDER BY version LIMIT 1")
+        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? AND c.content_hash = ? ORDER BY c.version LIMIT 1")
             .bind(joint)
             .bind(hash)
             .fetch_optional(&self.pool)
@@ -753,7 +762,7 @@ impl Store {
 
     /// Every version of `joint`'s calibrations, oldest first.
     pub async fn list_calibrations(&self, joint: &str) -> Result<Vec<StoredCalibration>, StoreError> {
-        let rows = sqlx::query("SELECT * FROM calibrations WHERE joint = ? ORDER BY version").bind(joint).fetch_all(&self.pool).await?;
+        let rows = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? ORDER BY c.version").bind(joint).fetch_all(&self.pool).await?;
         rows.iter().map(calibration_from_row).collect()
     }
 
@@ -879,6 +888,11 @@ pub struct StoredCalibration {
     pub content_hash: String,
     /// The JSON document.
     pub document: String,
+    /// The runs of this joint its provenance names, which it keeps from
+    /// deletion and retention (a run deleted by force stays named here).
+    /// An id of its provenance that is not here is foreign: another joint's,
+    /// another server's, or one never issued.
+    pub referenced_runs: Vec<i64>,
 }
 
 fn calibration_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<StoredCalibration, StoreError> {
@@ -891,6 +905,12 @@ fn calibration_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<StoredCalibration
         method: r.try_get("method")?,
         content_hash: r.try_get("content_hash")?,
         document: r.try_get("document")?,
+        referenced_runs: r
+            .try_get::<Option<String>, _>("referenced")
+            .ok()
+            .flatten()
+            .and_then(|j| serde_json::from_str(&j).ok())
+            .unwrap_or_default(),
     })
 }
 

@@ -393,3 +393,31 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
     assert!(!gone.contains(&1) && !gone.contains(&2), "retention deleted a calibration's run: {gone:?}");
     assert!(store.get_run(1).await.is_ok() && store.get_run(2).await.is_ok(), "the calibration's runs are kept");
 }
+
+/// Ids a calibration names that are not runs of its joint here (another
+/// joint's, or not yet issued) are provenance only: they pin nothing, and
+/// the document says which are foreign. Before, 200 000 such ids exempted
+/// every future run from retention.
+#[tokio::test]
+async fn foreign_provenance_runs_pin_nothing() {
+    let path = temp_db("foreign");
+    let store = Store::open(&path).await.expect("opens");
+    let own = store.start_run("joint0", "capture", "", "ada", 0, "{}").await.expect("run");
+    let other = store.start_run("joint1", "other", "", "ada", 0, "{}").await.expect("run");
+    for r in [own, other] {
+        store.end_run(r, RunState::Completed).await.expect("ended");
+    }
+    let future = other + 1;
+    let doc = format!(r#"{{"provenance": {{"source_runs": [{own}, {other}, {future}], "holdout_runs": [{future}]}}}}"#);
+    let stored = store.insert_calibration("joint0", "ada", "fit", "h", |_, _| doc.clone()).await.expect("stored");
+    assert_eq!(stored.referenced_runs, vec![own], "only this joint's existing run is pinned");
+    let again = store.get_calibration("joint0", stored.version).await.expect("reads");
+    assert_eq!(again.referenced_runs, vec![own]);
+    // The id that was not yet issued is not kept from retention once it is.
+    let next = store.start_run("joint0", "later", "", "ada", 0, "{}").await.expect("run");
+    assert_eq!(next, future);
+    store.end_run(next, RunState::Completed).await.expect("ended");
+    let deleted = store.apply_retention("joint0", Some(-1_000_000), None).await.expect("retention");
+    assert!(deleted.contains(&future) && !deleted.contains(&own), "{deleted:?}");
+    store.close().await;
+}

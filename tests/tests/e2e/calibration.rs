@@ -291,3 +291,26 @@ async fn capture_fit_activate_and_reestimate_against_the_mock() {
     assert_eq!(e.code(), Code::NotFound);
     server.stop().await.expect("clean stop");
 }
+
+/// A provenance names at most 10 000 runs of each kind, and the ids that are
+/// not runs of this joint here come back as `foreign_runs`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn provenance_run_lists_are_bounded_and_foreign_ids_named() {
+    let (server, c) = serving(Config::default_mock()).await;
+    let mut doc = model_document();
+    doc.provenance.source_runs = (1..=10_001).collect();
+    let e = upload(&c, &doc).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::InvalidArgument(m) if m.contains("provenance.source_runs names 10001 runs") && m.contains("10000")),
+        "{e}"
+    );
+    let run =
+        c.runs().start_run(pb::StartRunRequest { joint: "joint0".into(), label: "own".into(), ..Default::default() }).await.expect("a run");
+    let own = run.into_inner().run.expect("run").run_id;
+    c.runs().stop_run(pb::StopRunRequest { run_id: own }).await.expect("stops");
+    doc.provenance.source_runs = vec![own, 200_000];
+    doc.provenance.holdout_runs = vec![300_000];
+    let info = upload(&c, &doc).await.expect("stores");
+    assert_eq!(info.foreign_runs, vec![200_000, 300_000]);
+    server.stop().await.expect("clean stop");
+}

@@ -167,7 +167,7 @@ fn info_json(i: &pb::CalibrationInfo) -> serde_json::Value {
         "created_us": i.create_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
         "source_runs": i.source_runs, "holdout_runs": i.holdout_runs, "active": i.active,
         "holdout_orientation_rmse_deg": i.holdout_orientation_rmse_deg,
-        "inductance_min_h": i.inductance_min_h, "inductance_max_h": i.inductance_max_h,
+        "inductance_min_h": i.inductance_min_h, "inductance_max_h": i.inductance_max_h, "foreign_runs": i.foreign_runs,
     })
 }
 
@@ -193,17 +193,30 @@ fn read(path: &PathBuf) -> Result<String, ClientError> {
 
 /// Runs as a calibration's provenance names them: "run 6", or "deleted run 6"
 /// for one deleted since (documents are never rewritten).
-async fn runs_named(c: &bellows_client::Client, ids: &[i64]) -> Result<String, ClientError> {
+/// Runs named in a provenance, in words: `run N`, `deleted run N`, or
+/// `foreign run N` (not a run of this joint on this server, which the
+/// calibration keeps as provenance only). At most [`NAMED_RUNS`] are named.
+async fn runs_named(c: &bellows_client::Client, ids: &[i64], foreign: &[i64]) -> Result<String, ClientError> {
     let mut out = Vec::new();
-    for &id in ids {
+    for &id in ids.iter().take(NAMED_RUNS) {
+        if foreign.contains(&id) {
+            out.push(format!("foreign run {id}"));
+            continue;
+        }
         match c.runs().get_run(pb::GetRunRequest { run_id: id }).await {
             Ok(_) => out.push(format!("run {id}")),
             Err(s) if s.code() == tonic::Code::NotFound => out.push(format!("deleted run {id}")),
             Err(s) => return Err(s.into()),
         }
     }
+    if ids.len() > NAMED_RUNS {
+        out.push(format!("and {} more", ids.len() - NAMED_RUNS));
+    }
     Ok(if out.is_empty() { "none".into() } else { out.join(", ") })
 }
+
+/// Runs of a provenance that `calib show` names one by one.
+const NAMED_RUNS: usize = 20;
 
 /// Version 0 is not a stored document: say so rather than "no calibration version 0".
 fn stored_version(version: u32, what: &str) -> Result<(), ClientError> {
@@ -295,7 +308,11 @@ async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -
     println!("  hash     {}", i.content_hash);
     println!("  author   {}", i.author);
     println!("  method   {}", i.method);
-    println!("  runs     fitted on {}; verified on {}", runs_named(c, &i.source_runs).await?, runs_named(c, &i.holdout_runs).await?);
+    println!(
+        "  runs     fitted on {}; verified on {}",
+        runs_named(c, &i.source_runs, &i.foreign_runs).await?,
+        runs_named(c, &i.holdout_runs, &i.foreign_runs).await?
+    );
     if let Some(r) = i.holdout_orientation_rmse_deg {
         println!("  RMSE     {r:.3}° on the verification data");
     }

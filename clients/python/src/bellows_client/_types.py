@@ -384,6 +384,9 @@ class CalibrationInfo(_Dict):
     holdout_orientation_rmse_deg: float | None
     inductance_min_h: list[float]
     inductance_max_h: list[float]
+    # Provenance ids that are not runs of this joint on this server: kept as
+    # history, they keep nothing from deletion or retention.
+    foreign_runs: list[int]
 
     @staticmethod
     def of(i: calibration_pb2.CalibrationInfo) -> CalibrationInfo:
@@ -402,6 +405,7 @@ class CalibrationInfo(_Dict):
             ),
             inductance_min_h=list(i.inductance_min_h),
             inductance_max_h=list(i.inductance_max_h),
+            foreign_runs=list(i.foreign_runs),
         )
 
 

@@ -38,6 +38,7 @@ class CalibrationInfo(_message.Message):
     HOLDOUT_ORIENTATION_RMSE_DEG_FIELD_NUMBER: _builtins.int
     INDUCTANCE_MIN_H_FIELD_NUMBER: _builtins.int
     INDUCTANCE_MAX_H_FIELD_NUMBER: _builtins.int
+    FOREIGN_RUNS_FIELD_NUMBER: _builtins.int
     joint: _builtins.str
     version: _builtins.int
     content_hash: _builtins.str
@@ -59,6 +60,13 @@ class CalibrationInfo(_message.Message):
 
     @_builtins.property
     def inductance_max_h(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]: ...
+    @_builtins.property
+    def foreign_runs(self) -> _containers.RepeatedScalarFieldContainer[_builtins.int]:
+        """Ids of source_runs and holdout_runs that are not runs of this joint on
+        this server (an imported document's, another rig's, or never issued):
+        kept as provenance, but they keep nothing from deletion or retention.
+        """
+
     def __init__(
         self,
         *,
@@ -74,10 +82,11 @@ class CalibrationInfo(_message.Message):
         holdout_orientation_rmse_deg: _builtins.float | None = ...,
         inductance_min_h: _abc.Iterable[_builtins.float] | None = ...,
         inductance_max_h: _abc.Iterable[_builtins.float] | None = ...,
+        foreign_runs: _abc.Iterable[_builtins.int] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "create_time", b"create_time", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "active", b"active", "author", b"author", "content_hash", b"content_hash", "create_time", b"create_time", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg", "holdout_runs", b"holdout_runs", "inductance_max_h", b"inductance_max_h", "inductance_min_h", b"inductance_min_h", "joint", b"joint", "method", b"method", "source_runs", b"source_runs", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "active", b"active", "author", b"author", "content_hash", b"content_hash", "create_time", b"create_time", "foreign_runs", b"foreign_runs", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg", "holdout_runs", b"holdout_runs", "inductance_max_h", b"inductance_max_h", "inductance_min_h", b"inductance_min_h", "joint", b"joint", "method", b"method", "source_runs", b"source_runs", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__holdout_orientation_rmse_deg: _TypeAlias = _typing.Literal["holdout_orientation_rmse_deg"]  # noqa: Y015
     _WhichOneofArgType__holdout_orientation_rmse_deg: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg"]  # noqa: Y015
