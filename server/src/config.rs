@@ -265,6 +265,12 @@ pub struct Config {
     pub heavy_threads: usize,
     /// Heavy jobs waiting at once; more are refused with RESOURCE_EXHAUSTED.
     pub heavy_queue_max: usize,
+    /// Poses read back from the run log for resumed streams and not yet sent, in all.
+    pub resume_poses_max: usize,
+    /// The same, for each caller (a token's name, or anonymous).
+    pub resume_poses_per_caller: usize,
+    /// HTTP/2 streams open at once on one connection (max_concurrent_streams).
+    pub max_streams_per_connection: u32,
 }
 
 impl Config {
@@ -284,6 +290,9 @@ impl Config {
             foxglove: FoxgloveSettings::default(),
             heavy_threads: crate::heavy::default_threads(),
             heavy_queue_max: 64,
+            resume_poses_max: crate::service::joint::DEFAULT_RESUME_POSES_MAX,
+            resume_poses_per_caller: crate::service::joint::DEFAULT_RESUME_POSES_PER_CALLER,
+            max_streams_per_connection: 128,
         }
     }
 
@@ -340,6 +349,16 @@ impl Config {
                 "heavy_threads {} must be 1 to {most} (all cores but one: heavy work must leave the sample path a core)",
                 self.heavy_threads
             )));
+        }
+        if !(256..=10_000_000).contains(&self.resume_poses_max) || !(256..=self.resume_poses_max).contains(&self.resume_poses_per_caller) {
+            return Err(ServerError::Config(format!(
+                "resume_poses_max {} must be 256 to 10000000, and resume_poses_per_caller {} 256 to resume_poses_max \
+                 (a resumed stream reads pages of 256 poses)",
+                self.resume_poses_max, self.resume_poses_per_caller
+            )));
+        }
+        if !(1..=10_000).contains(&self.max_streams_per_connection) {
+            return Err(ServerError::Config(format!("max_streams_per_connection {} must be 1 to 10000", self.max_streams_per_connection)));
         }
         if !(1..=4096).contains(&self.heavy_queue_max) {
             return Err(ServerError::Config(format!("heavy_queue_max {} must be 1 to 4096 jobs", self.heavy_queue_max)));
@@ -413,6 +432,12 @@ pub struct FileConfig {
     pub heavy_threads: Option<usize>,
     /// Heavy jobs waiting at once before more are refused (64).
     pub heavy_queue_max: Option<usize>,
+    /// Poses read back for resumed streams and not yet sent, in all (65536).
+    pub resume_poses_max: Option<usize>,
+    /// The same, per caller (16384).
+    pub resume_poses_per_caller: Option<usize>,
+    /// HTTP/2 streams open at once on one connection (128).
+    pub max_streams_per_connection: Option<u32>,
 }
 
 /// One joint in the TOML file.

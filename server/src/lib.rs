@@ -99,7 +99,8 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         return Err(ServerError::Config("reflection v1alpha did not build".into()));
     };
 
-    let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()));
+    let api = JointApi::new(Arc::clone(&joints), shutdown.clone(), Some(store.clone()))
+        .with_resume_budget(service::joint::ResumeBudget::new(config.resume_poses_max, config.resume_poses_per_caller));
     let runs = service::runs::RunApi::new(store.clone(), writer.clone(), Arc::clone(&joints), heavy.clone());
     for j in joints.values() {
         calibration::restore(&store, j).await;
@@ -126,6 +127,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         // does not answer one in 10 s is closed.
         .http2_keepalive_interval(Some(Duration::from_secs(20)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        // Streams per connection are bounded: tonic sets no limit of its own,
+        // and each stream holds a subscriber's state.
+        .max_concurrent_streams(Some(config.max_streams_per_connection))
         .layer(auth::AuthLayer::new(auth))
         .add_service(service::pose_wire::JointServer::new(api))
         .add_service(bellows_proto::v1::run_service_server::RunServiceServer::new(runs.clone()))

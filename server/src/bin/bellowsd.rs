@@ -81,6 +81,15 @@ fn config(args: Args) -> Result<Config> {
         if let Some(n) = file.heavy_queue_max {
             cfg.heavy_queue_max = n;
         }
+        if let Some(n) = file.resume_poses_max {
+            cfg.resume_poses_max = n;
+        }
+        if let Some(n) = file.resume_poses_per_caller {
+            cfg.resume_poses_per_caller = n;
+        }
+        if let Some(n) = file.max_streams_per_connection {
+            cfg.max_streams_per_connection = n;
+        }
         if let Some(l) = &file.foxglove_listen {
             cfg.foxglove.listen = l.parse().map_err(|e| anyhow::anyhow!("{}: foxglove_listen: {e}", path.display()))?;
         }

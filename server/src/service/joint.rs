@@ -27,13 +27,54 @@ pub struct JointApi {
     joints: Arc<BTreeMap<String, Arc<JointRuntime>>>,
     shutdown: CancellationToken,
     store: Option<crate::store::Store>,
+    resume: ResumeBudget,
+}
+
+/// Poses read back from the run log for resumed streams and not yet sent,
+/// bounded in all and per caller: a resume is read a page at a time as its
+/// client consumes it, and a page takes its poses from both budgets until
+/// the last of them is sent. A client that never reads holds one page.
+#[derive(Clone)]
+pub struct ResumeBudget {
+    all: Arc<tokio::sync::Semaphore>,
+    per_caller: usize,
+    callers: Arc<std::sync::Mutex<std::collections::HashMap<String, Arc<tokio::sync::Semaphore>>>>,
+}
+
+/// Default of `resume_poses_max`: poses in flight for every resumed stream together.
+pub const DEFAULT_RESUME_POSES_MAX: usize = 65_536;
+/// Default of `resume_poses_per_caller`.
+pub const DEFAULT_RESUME_POSES_PER_CALLER: usize = 16_384;
+
+impl ResumeBudget {
+    /// Budgets of `all` poses in flight, and `per_caller` for each caller.
+    pub fn new(all: usize, per_caller: usize) -> Self {
+        ResumeBudget { all: Arc::new(tokio::sync::Semaphore::new(all)), per_caller: per_caller.min(all), callers: Arc::default() }
+    }
+
+    fn caller(&self, name: &str) -> Arc<tokio::sync::Semaphore> {
+        let mut callers = self.callers.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        Arc::clone(callers.entry(name.to_string()).or_insert_with(|| Arc::new(tokio::sync::Semaphore::new(self.per_caller))))
+    }
+}
+
+impl Default for ResumeBudget {
+    fn default() -> Self {
+        ResumeBudget::new(DEFAULT_RESUME_POSES_MAX, DEFAULT_RESUME_POSES_PER_CALLER)
+    }
 }
 
 impl JointApi {
     /// A service over `joints`; streams end when `shutdown` fires; resumes
     /// older than the ring are back-filled from `store`'s run logs.
     pub fn new(joints: Arc<BTreeMap<String, Arc<JointRuntime>>>, shutdown: CancellationToken, store: Option<crate::store::Store>) -> Self {
-        JointApi { joints, shutdown, store }
+        JointApi { joints, shutdown, store, resume: ResumeBudget::default() }
+    }
+
+    /// The same service with the resume budgets of `budget`.
+    pub fn with_resume_budget(mut self, budget: ResumeBudget) -> Self {
+        self.resume = budget;
+        self
     }
 
     fn joint(&self, name: &str) -> Result<&Arc<JointRuntime>, ServerError> {
@@ -52,6 +93,7 @@ impl JointApi {
         &self,
         r: Request<pb::StreamPoseRequest>,
     ) -> Result<Response<PoseStream<M>>, Status> {
+        let caller = crate::auth::caller_name(&r);
         let req = r.into_inner();
         let j = Arc::clone(self.joint(&req.joint)?);
         let contract = contract(&req)?;
@@ -59,6 +101,7 @@ impl JointApi {
         // Subscribe before reading the ring, so nothing falls between the two.
         let events = j.subscribe();
         let mut backlog = Vec::new();
+        let mut backfill = None;
         let mut last_sent = 0;
         if let Some(resume) = req.resume {
             let newest = j.last_sequence();
@@ -85,23 +128,13 @@ impl JointApi {
                 if let Some(oldest) = oldest
                     && oldest > from
                 {
-                    // Older than the ring: from the run log where the joint was recording, a gap elsewhere.
-                    let logged = match &self.store {
-                        Some(store) => backfill(store, &j, from, oldest - 1).await?,
-                        None => Vec::new(),
-                    };
-                    let mut next = from;
-                    for ev in logged {
-                        let seq = ev.last_sequence();
-                        if seq > next {
-                            backlog.push(PoseEvent::Gap { first: next, last: seq - 1, reason: "not in the in-memory ring or a run log" });
-                        }
-                        next = seq + 1;
-                        backlog.push(ev);
-                    }
-                    if next < oldest {
-                        backlog.push(PoseEvent::Gap { first: next, last: oldest - 1, reason: "not in the in-memory ring or a run log" });
-                    }
+                    // Older than the ring: from the run log where the joint
+                    // was recording, read as the client consumes it; a gap
+                    // elsewhere.
+                    backfill = Some(match &self.store {
+                        Some(store) => Backfill::new(store.clone(), &j, from, oldest, &self.resume, &caller).await?,
+                        None => Backfill::empty(from, oldest),
+                    });
                 }
                 backlog.extend(from_ring);
                 last_sent = resume.last_sequence;
@@ -109,7 +142,7 @@ impl JointApi {
         }
         debug!(joint = %j.config().name, ?contract, resume_from = last_sent, "pose stream opened");
         let fwd = Forwarder::new(contract, last_sent, j.subscriber_drop_counter());
-        Ok(Response::new(PoseStream::new(fwd, events, early, backlog, self.shutdown.clone())))
+        Ok(Response::new(PoseStream::new(fwd, events, early, backfill, backlog, self.shutdown.clone())))
     }
 }
 
@@ -260,6 +293,10 @@ pub struct PoseStream<M> {
     fwd: Forwarder,
     /// Sent before anything else, outside the contract: the news that a resume point is of another epoch.
     early: Option<M>,
+    /// The run log's part of a resume, read a page at a time, then the ring's.
+    backfill: BackfillState,
+    /// The page being sent, with the budget it holds until its last pose is out.
+    page: (std::collections::VecDeque<PoseEvent>, Option<PagePermits>),
     backlog: std::collections::VecDeque<PoseEvent>,
     /// The pending receive; it owns the receiver and gives it back with each event.
     recv: tokio_util::sync::ReusableBoxFuture<'static, Received>,
@@ -272,12 +309,18 @@ impl<M: PoseMessage> PoseStream<M> {
         fwd: Forwarder,
         events: broadcast::Receiver<PoseEvent>,
         early: Option<M>,
+        backfill: Option<Backfill>,
         backlog: Vec<PoseEvent>,
         shutdown: CancellationToken,
     ) -> Self {
         PoseStream {
             fwd,
             early,
+            backfill: match backfill {
+                Some(b) => BackfillState::Idle(Box::new(b)),
+                None => BackfillState::Done,
+            },
+            page: (std::collections::VecDeque::new(), None),
             backlog: backlog.into(),
             recv: tokio_util::sync::ReusableBoxFuture::new(receive(events)),
             shutdown: Box::pin(shutdown.cancelled_owned()),
@@ -300,6 +343,33 @@ impl<M: PoseMessage + Unpin> tokio_stream::Stream for PoseStream<M> {
         }
         if let Some(msg) = this.early.take() {
             return Poll::Ready(Some(Ok(msg)));
+        }
+        loop {
+            while let Some(ev) = this.page.0.pop_front() {
+                if let Some(msg) = this.fwd.admit(&ev) {
+                    return Poll::Ready(Some(Ok(msg)));
+                }
+            }
+            // The page is out: its budget goes back before the next is read.
+            this.page.1 = None;
+            match std::mem::replace(&mut this.backfill, BackfillState::Done) {
+                BackfillState::Done => break,
+                BackfillState::Idle(b) => this.backfill = BackfillState::Reading(Box::pin(b.next_page())),
+                BackfillState::Reading(f) => this.backfill = BackfillState::Reading(f),
+            }
+            let BackfillState::Reading(f) = &mut this.backfill else { break };
+            match ready!(f.as_mut().poll(cx)) {
+                Ok(Some((b, events, permits))) => {
+                    this.page = (events.into(), permits);
+                    this.backfill = BackfillState::Idle(b);
+                }
+                Ok(None) => this.backfill = BackfillState::Done,
+                Err(e) => {
+                    this.done = true;
+                    this.backfill = BackfillState::Done;
+                    return Poll::Ready(Some(Err(e.into())));
+                }
+            }
         }
         while let Some(ev) = this.backlog.pop_front() {
             if let Some(msg) = this.fwd.admit(&ev) {
@@ -475,44 +545,150 @@ impl JointService for JointApi {
     }
 }
 
-/// Poses with sequence numbers in [first, last] rebuilt from the joint's run
-/// logs of this epoch (at most 100 000, to bound the memory of one resume).
-async fn backfill(store: &crate::store::Store, j: &JointRuntime, first: u64, last: u64) -> Result<Vec<PoseEvent>, ServerError> {
-    let filter = crate::store::RunFilter { joint: Some(j.config().name.clone()), ..Default::default() };
-    let runs = store.list_runs(&filter, 50, None).await?;
-    let mut out = Vec::new();
-    let h = j.config().geometry.cable_length_m;
-    // Newest runs first; sequences only mean something within this server run.
-    for run in runs.iter().rev() {
-        if run.started_at_us < (j.epoch() as i64) {
-            continue;
-        }
-        let calibration = run.calibrations().last().copied().unwrap_or(0);
-        // The block holding `first` may start up to 255 sequences before it.
-        let mut after = i64::try_from(first).unwrap_or(i64::MAX).saturating_sub(257);
-        while let Some(records) = store.read_records(run.run_id, i64::MIN, i64::MAX, &mut after, 16).await? {
-            for r in records.iter().filter(|r| r.sequence >= first && r.sequence <= last) {
-                let Some(pose) = r.pose(h) else { continue };
-                out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
-                    r,
-                    j.epoch(),
-                    &pose,
-                    j.config().arm_length_m,
-                    calibration,
-                )))));
-                if out.len() >= 100_000 {
-                    return Ok(out);
+/// Blocks of the run log read per page of a resume: 256 poses, so that a
+/// stream whose client never reads holds little.
+const BACKFILL_PAGE_BLOCKS: i64 = 1;
+
+/// Budget a page holds until its last pose is sent.
+struct PagePermits {
+    _all: tokio::sync::OwnedSemaphorePermit,
+    _caller: tokio::sync::OwnedSemaphorePermit,
+}
+
+/// Where a stream's read of the run log stands.
+enum BackfillState {
+    /// Between pages.
+    Idle(Box<Backfill>),
+    /// A page being read (or waiting for budget).
+    Reading(Pin<Box<dyn Future<Output = Result<Option<(Box<Backfill>, Vec<PoseEvent>, Option<PagePermits>)>, ServerError>> + Send>>),
+    /// Nothing more from the log.
+    Done,
+}
+
+/// The run log's part of a resume: poses of sequences [next, end) of this
+/// epoch, rebuilt from the runs recorded in it, a page at a time, with gaps
+/// where no run holds them.
+struct Backfill {
+    store: Option<crate::store::Store>,
+    epoch: u64,
+    h_m: f64,
+    arm_length_m: Option<f64>,
+    /// The runs of this epoch, oldest first: (id, calibration).
+    runs: std::collections::VecDeque<(i64, u32)>,
+    /// The read position in the first of `runs`.
+    after: i64,
+    /// The next sequence to send, and the first the ring holds.
+    next: u64,
+    end: u64,
+    budget: Option<(Arc<tokio::sync::Semaphore>, Arc<tokio::sync::Semaphore>)>,
+}
+
+impl Backfill {
+    async fn new(
+        store: crate::store::Store,
+        j: &JointRuntime,
+        first: u64,
+        end: u64,
+        budget: &ResumeBudget,
+        caller: &str,
+    ) -> Result<Self, ServerError> {
+        let filter = crate::store::RunFilter { joint: Some(j.config().name.clone()), ..Default::default() };
+        let listed = store.list_runs(&filter, 50, None).await?;
+        // Sequences only mean something within this server run.
+        let runs = listed
+            .iter()
+            .rev()
+            .filter(|r| r.started_at_us >= j.epoch() as i64)
+            .map(|r| (r.run_id, r.calibrations().last().copied().unwrap_or(0)))
+            .collect();
+        Ok(Backfill {
+            store: Some(store),
+            epoch: j.epoch(),
+            h_m: j.config().geometry.cable_length_m,
+            arm_length_m: j.config().arm_length_m,
+            runs,
+            // The block holding `first` may start up to 255 sequences before it.
+            after: i64::try_from(first).unwrap_or(i64::MAX).saturating_sub(257),
+            next: first,
+            end,
+            budget: Some((Arc::clone(&budget.all), budget.caller(caller))),
+        })
+    }
+
+    /// Only the gap: no store to read from.
+    fn empty(first: u64, end: u64) -> Self {
+        Backfill { store: None, epoch: 0, h_m: 0.0, arm_length_m: None, runs: Default::default(), after: 0, next: first, end, budget: None }
+    }
+
+    fn gap(&mut self, to: u64) -> PoseEvent {
+        let g = PoseEvent::Gap { first: self.next, last: to - 1, reason: "not in the in-memory ring or a run log" };
+        self.next = to;
+        g
+    }
+
+    /// The next page: its events and the budget it holds; `None` once done.
+    async fn next_page(mut self: Box<Self>) -> Result<Option<(Box<Backfill>, Vec<PoseEvent>, Option<PagePermits>)>, ServerError> {
+        let page = u32::try_from(BACKFILL_PAGE_BLOCKS * 256).unwrap_or(u32::MAX);
+        loop {
+            if self.next >= self.end {
+                return Ok(None);
+            }
+            let (Some(store), Some(&(run, calibration))) = (self.store.clone(), self.runs.front()) else {
+                let end = self.end;
+                let g = self.gap(end);
+                return Ok(Some((self, vec![g], None)));
+            };
+            // Budget first, so that nothing is decoded that could not be held.
+            let permits = match &self.budget {
+                Some((all, caller)) => {
+                    let caller = Arc::clone(caller).acquire_many_owned(page).await.map_err(|_| closed())?;
+                    let all = Arc::clone(all).acquire_many_owned(page).await.map_err(|_| closed())?;
+                    Some(PagePermits { _all: all, _caller: caller })
+                }
+                None => None,
+            };
+            let records = store.read_records(run, i64::MIN, i64::MAX, &mut self.after, BACKFILL_PAGE_BLOCKS).await?;
+            let mut out = Vec::new();
+            match records {
+                None => {
+                    // This run is read; the next starts from its first block.
+                    self.runs.pop_front();
+                    self.after = i64::MIN;
+                }
+                Some(records) => {
+                    for r in &records {
+                        if r.sequence < self.next || r.sequence >= self.end {
+                            continue;
+                        }
+                        let Some(pose) = r.pose(self.h_m) else { continue };
+                        if r.sequence > self.next {
+                            out.push(self.gap(r.sequence));
+                        }
+                        out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
+                            r,
+                            self.epoch,
+                            &pose,
+                            self.arm_length_m,
+                            calibration,
+                        )))));
+                        self.next = r.sequence + 1;
+                    }
+                    // The page's block starts past the end: no later block of this run holds one.
+                    if self.after >= 0 && self.after as u64 >= self.end {
+                        self.runs.pop_front();
+                        self.after = i64::MIN;
+                    }
                 }
             }
-            // The page's last block starts past `last`: no later block holds one of them.
-            if after as u64 > last {
-                break;
+            if !out.is_empty() {
+                return Ok(Some((self, out, permits)));
             }
         }
     }
-    out.sort_by_key(|e| e.last_sequence());
-    out.dedup_by_key(|e| e.last_sequence());
-    Ok(out)
+}
+
+fn closed() -> ServerError {
+    ServerError::Unavailable("the server is shutting down".into())
 }
 
 fn state_word(j: &JointRuntime) -> String {
@@ -559,7 +735,7 @@ mod tests {
         let drops = Arc::default();
         let fwd = Forwarder::new(contract(&req).expect("a valid contract"), last_sent, Arc::clone(&drops));
         let shutdown = CancellationToken::new();
-        (tx, PoseStream::new(fwd, rx, None, backlog, shutdown.clone()), shutdown, drops)
+        (tx, PoseStream::new(fwd, rx, None, None, backlog, shutdown.clone()), shutdown, drops)
     }
 
     /// The next message as (pose sequence or gap's last, missed, is a gap).
@@ -645,7 +821,7 @@ mod tests {
         let (tx, rx) = broadcast::channel(16);
         let fwd = Forwarder::new(contract(&queue(10)).expect("valid"), 0, Arc::default());
         let early = <pb::StreamPoseResponse as PoseMessage>::gap(41, u64::MAX, "server restarted (epoch changed)", 0);
-        let mut s = PoseStream::new(fwd, rx, Some(early), Vec::new(), CancellationToken::new());
+        let mut s = PoseStream::new(fwd, rx, Some(early), None, Vec::new(), CancellationToken::new());
         send(&tx, [1]);
         assert_eq!(next(&mut s).await, (u64::MAX, 0, true));
         assert_eq!(next(&mut s).await, (1, 0, false));
