@@ -21,6 +21,8 @@ mod cli;
 mod control;
 #[path = "e2e/heavy.rs"]
 mod heavy;
+#[path = "e2e/limits.rs"]
+mod limits;
 
 use bellows_e2e::client;
 

@@ -354,11 +354,21 @@ impl<M: PoseMessage + Unpin> tokio_stream::Stream for PoseStream<M> {
             this.page.1 = None;
             match std::mem::replace(&mut this.backfill, BackfillState::Done) {
                 BackfillState::Done => break,
-                BackfillState::Idle(b) => this.backfill = BackfillState::Reading(Box::pin(b.next_page())),
+                BackfillState::Idle(b) => {
+                    // On a task of its own: the body that polls this stream
+                    // may stop polling it at any moment (a full flow-control
+                    // window), and a read left half-done there would hold
+                    // one of the store's few connections for ever.
+                    let (tx, rx) = tokio::sync::oneshot::channel();
+                    tokio::spawn(async move {
+                        let _ = tx.send(b.next_page().await);
+                    });
+                    this.backfill = BackfillState::Reading(rx);
+                }
                 BackfillState::Reading(f) => this.backfill = BackfillState::Reading(f),
             }
             let BackfillState::Reading(f) = &mut this.backfill else { break };
-            match ready!(f.as_mut().poll(cx)) {
+            match ready!(Pin::new(f).poll(cx)).unwrap_or_else(|_| Err(closed())) {
                 Ok(Some((b, events, permits))) => {
                     this.page = (events.into(), permits);
                     this.backfill = BackfillState::Idle(b);
@@ -549,6 +559,9 @@ impl JointService for JointApi {
 /// stream whose client never reads holds little.
 const BACKFILL_PAGE_BLOCKS: i64 = 1;
 
+/// A page of a resume: what is left to read, the page's events, and the budget they hold.
+type Page = (Box<Backfill>, Vec<PoseEvent>, Option<PagePermits>);
+
 /// Budget a page holds until its last pose is sent.
 struct PagePermits {
     _all: tokio::sync::OwnedSemaphorePermit,
@@ -559,8 +572,8 @@ struct PagePermits {
 enum BackfillState {
     /// Between pages.
     Idle(Box<Backfill>),
-    /// A page being read (or waiting for budget).
-    Reading(Pin<Box<dyn Future<Output = Result<Option<(Box<Backfill>, Vec<PoseEvent>, Option<PagePermits>)>, ServerError>> + Send>>),
+    /// A page being read (or waiting for budget) on a task of its own.
+    Reading(tokio::sync::oneshot::Receiver<Result<Option<Page>, ServerError>>),
     /// Nothing more from the log.
     Done,
 }
@@ -627,7 +640,7 @@ impl Backfill {
     }
 
     /// The next page: its events and the budget it holds; `None` once done.
-    async fn next_page(mut self: Box<Self>) -> Result<Option<(Box<Backfill>, Vec<PoseEvent>, Option<PagePermits>)>, ServerError> {
+    async fn next_page(mut self: Box<Self>) -> Result<Option<Page>, ServerError> {
         let page = u32::try_from(BACKFILL_PAGE_BLOCKS * 256).unwrap_or(u32::MAX);
         loop {
             if self.next >= self.end {
