@@ -130,9 +130,103 @@ pub fn orientation_error_rad(estimate: &JointPose, true_axis: &Vector3<f64>) -> 
     angle_between(&estimate.tip_axis(), true_axis)
 }
 
+/// The whole-joint bends a calibration can read, as the model predicts
+/// them: for each bend direction φ, the largest θ at which the inductances
+/// the model gives for the joint (both halves bending θ/2, as the controller
+/// drives them) still lie inside the calibration's fitted ranges. A setpoint
+/// beyond it would be read as outside the calibrated range, and the
+/// controller would hold and then go safe; it is refused before the joint
+/// moves instead.
+///
+/// The model is not the joint (its as-built errors are a few per cent of
+/// L), so the bound is approximate to within the ranges' margin; the
+/// runtime check on every estimate stays in force behind it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibratedReach {
+    /// θ_max at φ = k · 2π / len, radians.
+    theta_max_rad: Vec<f64>,
+}
+
+/// Directions of a [`CalibratedReach`]: every 5°.
+const REACH_DIRECTIONS: usize = 72;
+/// Bisection steps per direction: π/2 / 2¹² ≈ 0.02°.
+const REACH_STEPS: usize = 12;
+
+impl CalibratedReach {
+    /// The reach of `cal` on a joint of `geometry`, searched up to θ = π/2.
+    pub fn of(cal: &JointCalibration, geometry: &JointGeometry) -> Result<Self> {
+        let reads = |b: Bend| -> Result<bool> {
+            let l = crate::inductance::section_inductances(geometry, b.scaled(0.5))?;
+            Ok(cal.distal.in_range([l[0], l[1]], RANGE_MARGIN) && cal.proximal.in_range([l[2], l[3]], RANGE_MARGIN))
+        };
+        let mut theta_max_rad = Vec::with_capacity(REACH_DIRECTIONS);
+        for k in 0..REACH_DIRECTIONS {
+            let phi = k as f64 * std::f64::consts::TAU / REACH_DIRECTIONS as f64;
+            let top = std::f64::consts::FRAC_PI_2;
+            let t = if reads(Bend::from_theta_phi(top, phi))? {
+                top
+            } else if !reads(Bend::STRAIGHT)? {
+                0.0
+            } else {
+                let (mut lo, mut hi) = (0.0, top);
+                for _ in 0..REACH_STEPS {
+                    let mid = 0.5 * (lo + hi);
+                    if reads(Bend::from_theta_phi(mid, phi))? {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                lo
+            };
+            theta_max_rad.push(t);
+        }
+        Ok(CalibratedReach { theta_max_rad })
+    }
+
+    /// The largest θ the calibration reads toward `phi_rad`, radians
+    /// (interpolated between the directions searched).
+    pub fn theta_max_rad(&self, phi_rad: f64) -> f64 {
+        let n = self.theta_max_rad.len();
+        let x = phi_rad.rem_euclid(std::f64::consts::TAU) / std::f64::consts::TAU * n as f64;
+        let k = (x.floor() as usize).min(n - 1);
+        let f = x - k as f64;
+        self.theta_max_rad[k] * (1.0 - f) + self.theta_max_rad[(k + 1) % n] * f
+    }
+
+    /// Whether the calibration reads a whole-joint bend of `b`.
+    pub fn contains(&self, b: Bend) -> bool {
+        b.theta_rad() <= self.theta_max_rad(b.phi_rad())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The model's own calibration reads what its fit grid covered, and a
+    /// calibration fitted on a smaller part of the range refuses beyond it.
+    #[test]
+    fn the_reach_of_a_calibration_is_the_range_it_was_fitted_on() {
+        let g = JointGeometry::default();
+        let (cal, _) = JointCalibration::from_model(&g).expect("the model calibration");
+        let reach = CalibratedReach::of(&cal, &g).expect("its reach");
+        assert!(reach.contains(Bend::new(0.0, 0.5).expect("a bend")));
+        // Narrow the proximal half's fitted ranges to their middle third: the
+        // reach shrinks, and large bends fall outside it.
+        let mut narrow = cal.clone();
+        for p in [&mut narrow.proximal.u, &mut narrow.proximal.v] {
+            for r in &mut p.ranges {
+                let (c, w) = (0.5 * (r.min + r.max), (r.max - r.min) / 6.0);
+                (r.min, r.max) = (c - w, c + w);
+            }
+        }
+        let small = CalibratedReach::of(&narrow, &g).expect("its reach");
+        let phi = 0.3;
+        assert!(small.theta_max_rad(phi) < reach.theta_max_rad(phi) - 0.1, "{} vs {}", small.theta_max_rad(phi), reach.theta_max_rad(phi));
+        assert!(!small.contains(Bend::from_theta_phi(reach.theta_max_rad(phi) * 0.9, phi)));
+        assert!(small.contains(Bend::STRAIGHT));
+    }
     use crate::inductance::section_inductances;
 
     #[test]

@@ -52,7 +52,48 @@ pub struct ControlApi {
     beat: RuntimeBeat,
 }
 
-/// Checks a setpoint from a client.
+/// What a session's setpoints are checked against: the joint's range, and,
+/// under inductance feedback, what the active calibration can read.
+#[derive(Debug, Clone)]
+struct Reach {
+    /// `None` under IMU feedback, where the calibration does not judge the pose.
+    calibrated: Option<(u32, bellows_model::estimator::CalibratedReach)>,
+}
+
+impl Reach {
+    fn of(j: &JointRuntime, source: Source) -> Result<Reach, ServerError> {
+        if source == Source::Imu {
+            return Ok(Reach { calibrated: None });
+        }
+        let cal = j.calibration().clone();
+        let reach = bellows_model::estimator::CalibratedReach::of(&cal.calibration, &j.config().geometry)?;
+        Ok(Reach { calibrated: Some((cal.version, reach)) })
+    }
+
+    /// Checks a setpoint from a client: the joint's range, then the
+    /// calibration's. A setpoint the calibration cannot read would be held
+    /// and then abandoned as a sensor fault once the joint got there; it is
+    /// refused before the joint moves, in the request's unit (radians).
+    fn setpoint(&self, s: &pb::Setpoint) -> Result<Bend, ServerError> {
+        let b = setpoint(s)?;
+        if let Some((version, reach)) = &self.calibrated
+            && !reach.contains(b)
+        {
+            let phi = b.phi_rad();
+            return Err(ServerError::InvalidArgument(format!(
+                "setpoint ({:.3}, {:.3}) rad bends {:.3} rad toward φ = {phi:.3} rad, beyond what calibration {version} reads there \
+                 ({:.3} rad, the range it was fitted on); capture a calibration over a wider range, or use IMU feedback",
+                s.u_rad,
+                s.v_rad,
+                b.theta_rad(),
+                reach.theta_max_rad(phi)
+            )));
+        }
+        Ok(b)
+    }
+}
+
+/// Checks a setpoint from a client against the joint's range.
 fn setpoint(s: &pb::Setpoint) -> Result<Bend, ServerError> {
     let b = Bend::new(s.u_rad, s.v_rad).map_err(|e| ServerError::InvalidArgument(format!("setpoint: {e}")))?;
     if b.theta_rad() > MAX_SETPOINT_RAD {
@@ -84,7 +125,7 @@ impl Target {
         }
     }
 
-    fn from_trajectory(t: &pb::Trajectory, now: Instant) -> Result<Target, ServerError> {
+    fn from_trajectory(t: &pb::Trajectory, now: Instant, reach: &Reach) -> Result<Target, ServerError> {
         if t.points.is_empty() || t.points.len() > 100_000 {
             return Err(ServerError::InvalidArgument("a trajectory needs 1 to 100 000 points".into()));
         }
@@ -99,7 +140,7 @@ impl Target {
                 return Err(ServerError::InvalidArgument(format!("trajectory point {i} is earlier than the one before")));
             }
             let sp = p.setpoint.as_ref().ok_or_else(|| ServerError::InvalidArgument(format!("trajectory point {i} has no setpoint")))?;
-            points.push((at, setpoint(sp).map_err(|e| ServerError::InvalidArgument(format!("trajectory point {i}: {e}")))?));
+            points.push((at, reach.setpoint(sp).map_err(|e| ServerError::InvalidArgument(format!("trajectory point {i}: {e}")))?));
         }
         Ok(Target::Trajectory { start: now, points })
     }
@@ -164,8 +205,9 @@ impl ControlService for ControlApi {
         if !j.connected() {
             return Err(ServerError::Unavailable(format!("joint {}'s device is not connected", j.config().name)).into());
         }
+        let reach = Reach::of(&j, source)?;
         let target = match &open.setpoint {
-            Some(s) => setpoint(s)?,
+            Some(s) => reach.setpoint(s)?,
             // Bumpless: without a setpoint the joint holds where it is.
             None => {
                 let fb = j.feedback();
@@ -222,6 +264,7 @@ impl ControlService for ControlApi {
             writer: self.writer.clone(),
             target: Target::Fixed(target),
             beat: self.beat.clone(),
+            reach,
         };
         let name = format!("control-{}", session.joint.config().name);
         let session_no = session.lease.session;
@@ -344,6 +387,7 @@ struct Session {
     writer: Writer,
     target: Target,
     beat: RuntimeBeat,
+    reach: Reach,
 }
 
 /// Why a session ended, with the words for the client.
@@ -432,7 +476,7 @@ impl Session {
     async fn on_command(&mut self, command: Option<pb::control_request::Command>) -> Option<End> {
         use pb::control_request::Command;
         match command {
-            Some(Command::Setpoint(s)) => match setpoint(&s) {
+            Some(Command::Setpoint(s)) => match self.reach.setpoint(&s) {
                 Ok(b) => {
                     self.target = Target::Fixed(b);
                     self.event("setpoint", &format!("({:.4}, {:.4}) rad", b.u_rad, b.v_rad)).await;
@@ -440,7 +484,7 @@ impl Session {
                 }
                 Err(e) => Some((pb::SessionEndReason::InvalidRequest, e.to_string())),
             },
-            Some(Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now()) {
+            Some(Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now(), &self.reach) {
                 Ok(target) => {
                     self.target = target;
                     self.event("setpoint", &format!("trajectory of {} points", t.points.len())).await;

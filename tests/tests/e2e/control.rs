@@ -421,6 +421,9 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
             (r.min, r.max) = (r.min * 1.5, r.max * 1.5);
         }
     }
+    // The session opens on the model's calibration, which reads the setpoint;
+    // the absurd one is activated under it, as a hot swap would be.
+    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.1)), "invalid").await.expect("opens");
     let json = serde_json::to_string(&doc).expect("json");
     let info = c
         .calibrations()
@@ -440,10 +443,63 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
     })
     .await;
     assert!(!p.valid && p.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");
-    let mut s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.1)), "invalid").await.expect("opens");
     let (held, e) = held_until_ended(&mut s).await;
     assert!(held, "the controller must hold on an invalid pose, not act on it");
     assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");
     until_snapshot(&mock, |m| m.outputs == base_counts()).await;
+    server.stop().await.expect("clean stop");
+}
+
+/// A setpoint inside ±90° but beyond what the active calibration reads is
+/// refused at the request, with the calibration's reach in radians; before,
+/// it was accepted and the session was abandoned 200 ms later as a sensor
+/// fault. IMU feedback is not held to the calibration.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_setpoint_beyond_the_calibrated_range_is_refused_before_the_joint_moves() {
+    use bellows_model::document::{CalibrationDocument, Provenance, Statistics};
+    use bellows_model::estimator::JointCalibration;
+    let (server, c) = serving(Config::default_mock()).await;
+    let g = bellows_model::geometry::JointGeometry::default();
+    let (mut cal, _) = JointCalibration::from_model(&g).expect("the model calibration");
+    // A calibration fitted over the middle of the range only.
+    for p in [&mut cal.proximal.u, &mut cal.proximal.v, &mut cal.distal.u, &mut cal.distal.v] {
+        for r in &mut p.ranges {
+            let (mid, w) = (0.5 * (r.min + r.max), (r.max - r.min) / 4.0);
+            (r.min, r.max) = (mid - w, mid + w);
+        }
+    }
+    let doc = CalibrationDocument::new(
+        &cal,
+        &g,
+        [104e-12; 4],
+        Provenance { method: "test: narrow".into(), ..Default::default() },
+        Statistics::default(),
+    );
+    let json = serde_json::to_string(&doc).expect("serialises");
+    let info = c
+        .calibrations()
+        .upload_calibration(pb::UploadCalibrationRequest { joint: "joint0".into(), document_json: json })
+        .await
+        .expect("stored");
+    let version = info.into_inner().info.expect("info").version;
+    c.calibrations()
+        .activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version, force: true })
+        .await
+        .expect("activated");
+    let e = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((-1.396, 0.0)), "far").await.err().expect("refused");
+    assert!(
+        matches!(&e, ClientError::InvalidArgument(m) if m.contains(&format!("beyond what calibration {version} reads")) && m.contains("rad")),
+        "{e}"
+    );
+    assert_eq!(c.clone().get_joint("joint0").await.expect("joint").control_holder, "", "no session was opened");
+    // A small bend is inside; a far one is refused mid-session too, which ends it as an invalid request.
+    let mut s = c.open_control("joint0", pb::FeedbackSource::Inductance, Some((0.0, 0.02)), "near").await.expect("opens");
+    s.set(-1.396, 0.0).await.expect("sent");
+    let e = until_event(&mut s, 5, true, ended).await;
+    assert_eq!(e.reason(), pb::SessionEndReason::InvalidRequest, "{e:?}");
+    assert!(e.detail.contains("beyond what calibration"), "{e:?}");
+    // Under IMU feedback the calibration does not judge the pose.
+    let s = c.open_control("joint0", pb::FeedbackSource::Imu, Some((-1.396, 0.0)), "imu").await.expect("IMU feedback opens");
+    s.finish().await.expect("finish");
     server.stop().await.expect("clean stop");
 }
