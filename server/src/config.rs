@@ -179,7 +179,7 @@ impl std::str::FromStr for FoxgloveListen {
 }
 
 /// The Foxglove live view's settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FoxgloveSettings {
     /// Where it listens.
     pub listen: FoxgloveListen,
@@ -191,7 +191,18 @@ pub struct FoxgloveSettings {
     pub viewer_queue: usize,
     /// Time a viewer has to send its whole WebSocket upgrade request.
     pub handshake_timeout: Duration,
+    /// Time the view waits for a viewer's socket to take a burst; a viewer
+    /// that reads nothing for this long is closed and its place freed.
+    pub write_timeout: Duration,
+    /// Origins whose pages may open the view (a browser sends its page's
+    /// origin; native clients send none, and are let in). Any other origin
+    /// is answered 403 before the upgrade, so that a page elsewhere cannot
+    /// read the joint through `ws://127.0.0.1:8765`.
+    pub allowed_origins: Vec<String>,
 }
+
+/// The origin of Foxglove's own web app, allowed by default.
+pub const FOXGLOVE_APP_ORIGIN: &str = "https://app.foxglove.dev";
 
 impl Default for FoxgloveSettings {
     fn default() -> Self {
@@ -201,6 +212,8 @@ impl Default for FoxgloveSettings {
             max_viewers: 16,
             viewer_queue: 1024,
             handshake_timeout: Duration::from_secs(10),
+            write_timeout: Duration::from_secs(5),
+            allowed_origins: vec![FOXGLOVE_APP_ORIGIN.to_string()],
         }
     }
 }
@@ -218,6 +231,15 @@ impl FoxgloveSettings {
         if !(16..=1_000_000).contains(&self.viewer_queue) {
             return Err(ServerError::Config(format!("foxglove_viewer_queue {} must be 16 to 1000000 messages", self.viewer_queue)));
         }
+        if self.write_timeout < Duration::from_millis(100) || self.write_timeout > Duration::from_secs(300) {
+            return Err(ServerError::Config("foxglove_write_timeout_s must be 0.1 to 300 s".into()));
+        }
+        if let Some(o) = self.allowed_origins.iter().find(|o| !valid_origin(o)) {
+            return Err(ServerError::Config(format!(
+                "foxglove.allowed_origins {:?} is not an origin (scheme://host[:port], no path, e.g. \"https://app.foxglove.dev\")",
+                crate::limits::clip(o)
+            )));
+        }
         if self.handshake_timeout.is_zero() || self.handshake_timeout > Duration::from_secs(300) {
             return Err(ServerError::Config("the Foxglove handshake timeout must be above 0 and at most 300 s".into()));
         }
@@ -231,6 +253,16 @@ impl FoxgloveSettings {
         }
         Ok(())
     }
+}
+
+/// Whether `o` is an origin as a browser sends it: `scheme://host[:port]`.
+fn valid_origin(o: &str) -> bool {
+    let Some((scheme, rest)) = o.split_once("://") else { return false };
+    !scheme.is_empty()
+        && scheme.chars().all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c))
+        && !rest.is_empty()
+        && !rest.contains(['/', '?', '#', ' '])
+        && o.is_ascii()
 }
 
 /// The validated server configuration.
@@ -428,6 +460,10 @@ pub struct FileConfig {
     pub foxglove_max_viewers: Option<usize>,
     /// Messages queued per viewer (1024).
     pub foxglove_viewer_queue: Option<usize>,
+    /// Seconds a viewer's socket may take no data before the viewer is closed (5).
+    pub foxglove_write_timeout_s: Option<f64>,
+    /// The view's `[foxglove]` table.
+    pub foxglove: Option<FileFoxglove>,
     /// Threads for heavy work: fits, exports, whole-run reads (all cores but one).
     pub heavy_threads: Option<usize>,
     /// Heavy jobs waiting at once before more are refused (64).
@@ -438,6 +474,15 @@ pub struct FileConfig {
     pub resume_poses_per_caller: Option<usize>,
     /// HTTP/2 streams open at once on one connection (128).
     pub max_streams_per_connection: Option<u32>,
+}
+
+/// The `[foxglove]` table of the TOML file.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileFoxglove {
+    /// Origins whose pages may open the view; requests without an Origin
+    /// (native clients) are always let in. Default: Foxglove's web app.
+    pub allowed_origins: Option<Vec<String>>,
 }
 
 /// One joint in the TOML file.

@@ -126,7 +126,15 @@ pub fn start(
     }
     let channels: Vec<Arc<RawChannel>> = feeds.iter().flat_map(|(c, _)| c.channels.values().cloned()).collect();
     let greeting = Greeting::new(&format!("bellowsd {}", env!("CARGO_PKG_VERSION")), ns(SystemTime::now()).to_string(), &channels);
-    let limits = Limits { queue: settings.viewer_queue, handshake: settings.handshake_timeout };
+    let limits = Limits {
+        queue: settings.viewer_queue,
+        handshake: settings.handshake_timeout,
+        write: settings.write_timeout,
+        origins: Arc::new(settings.allowed_origins.clone()),
+    };
+    if !addr.ip().is_loopback() {
+        warn!(%addr, "the Foxglove view on a non-loopback address (--insecure) has no authentication: anyone who reaches this port sees every joint");
+    }
     tokio::spawn(accept(listener, Arc::clone(&ctx), Arc::new(greeting), limits, settings.max_viewers, stop.clone()));
     for (c, j) in feeds {
         c.spawn(j, settings.scene_hz, &stop);
@@ -164,7 +172,7 @@ async fn accept(
             drop(stream);
             continue;
         };
-        let (ctx, greeting, stop) = (Arc::clone(&ctx), Arc::clone(&greeting), stop.clone());
+        let (ctx, greeting, stop, limits) = (Arc::clone(&ctx), Arc::clone(&greeting), stop.clone(), limits.clone());
         tokio::spawn(async move {
             match session::serve(stream, permit, peer, ctx, greeting, limits, stop).await {
                 Ok(()) => debug!(%peer, "Foxglove viewer gone"),

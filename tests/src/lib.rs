@@ -249,11 +249,22 @@ pub async fn foxglove_viewer_of(
     addr: SocketAddr,
     wanted: impl Fn(&str) -> bool,
 ) -> anyhow::Result<(tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, usize)> {
+    let stream = tokio::net::TcpStream::connect(addr).await?;
+    foxglove_viewer_on(tokio_tungstenite::MaybeTlsStream::Plain(stream), addr, wanted).await
+}
+
+/// As [`foxglove_viewer_of`], over a connection the caller made (with a
+/// small receive buffer, say).
+pub async fn foxglove_viewer_on(
+    stream: tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+    addr: SocketAddr,
+    wanted: impl Fn(&str) -> bool,
+) -> anyhow::Result<(tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, usize)> {
     use futures_util::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest, http::HeaderValue};
     let mut req = format!("ws://{addr}").into_client_request()?;
     req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.websocket.v1"));
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    let (mut ws, _) = tokio_tungstenite::client_async(req, stream).await?;
     loop {
         let msg = ws.next().await.ok_or_else(|| anyhow::anyhow!("the view closed before advertising its channels"))??;
         let Message::Text(t) = msg else { continue };

@@ -172,10 +172,72 @@ fn read_until_closed(s: &mut TcpStream, within: Duration) -> (Vec<u8>, Option<Du
 }
 
 fn upgrade(protocols: Option<&str>) -> String {
+    upgrade_from(protocols, None)
+}
+
+/// An upgrade request as a page of `origin` would send it.
+fn upgrade_from(protocols: Option<&str>, origin: Option<&str>) -> String {
     let offer = protocols.map(|p| format!("Sec-WebSocket-Protocol: {p}\r\n")).unwrap_or_default();
+    let origin = origin.map(|o| format!("Origin: {o}\r\n")).unwrap_or_default();
     format!(
-        "GET / HTTP/1.1\r\nHost: localhost\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{offer}\r\n"
+        "GET / HTTP/1.1\r\nHost: localhost\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{offer}{origin}\r\n"
     )
+}
+
+/// A page of another origin cannot open the view: Foxglove's web app and
+/// native clients (which send no Origin) can, any other origin is answered
+/// 403 before the upgrade.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_view_refuses_pages_of_other_origins() {
+    let (server, view) = view_server("view-origins", |_| {}).await;
+    let answers = tokio::task::spawn_blocking(move || {
+        [None, Some("https://app.foxglove.dev"), Some("https://evil.example"), Some("null")]
+            .map(|origin| {
+                let mut s = TcpStream::connect(view).expect("connects");
+                s.write_all(upgrade_from(Some("foxglove.websocket.v1"), origin).as_bytes()).expect("writes");
+                (origin, answer_head(&mut s))
+            })
+            .to_vec()
+    })
+    .await
+    .expect("joins");
+    for (origin, head) in answers {
+        let allowed = matches!(origin, None | Some("https://app.foxglove.dev"));
+        let want = if allowed { "HTTP/1.1 101" } else { "HTTP/1.1 403" };
+        assert!(head.starts_with(want), "{origin:?}: {head}");
+    }
+    server.stop().await.expect("clean stop");
+}
+
+/// 16 viewers that subscribe to everything and then stop reading do not
+/// hold the view's 16 places: each is closed once its socket takes nothing
+/// for the write deadline (1 s here), and a 17th viewer is served within
+/// 15 s. Before, they held every place for as long as they lived.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn viewers_that_stop_reading_are_closed_and_their_places_freed() {
+    let (server, view) = view_server("view-stalled", |cfg| cfg.foxglove.write_timeout = Duration::from_secs(1)).await;
+    let mut stalled = Vec::new();
+    for _ in 0..16 {
+        // A small receive buffer, so that the socket fills in moments.
+        let socket = tokio::net::TcpSocket::new_v4().expect("a socket");
+        socket.set_recv_buffer_size(4096).expect("a small buffer");
+        let stream = socket.connect(view).await.expect("connects");
+        let (ws, n) =
+            bellows_e2e::foxglove_viewer_on(tokio_tungstenite::MaybeTlsStream::Plain(stream), view, |_| true).await.expect("subscribes");
+        assert!(n > 0);
+        stalled.push(ws); // and never read again
+    }
+    let since = Instant::now();
+    let served = loop {
+        assert!(since.elapsed() < Duration::from_secs(15), "no place freed for a 17th viewer in 15 s");
+        if let Ok(Ok((ws, _))) = tokio::time::timeout(Duration::from_secs(5), bellows_e2e::foxglove_viewer(view)).await {
+            break ws;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    drop(served);
+    drop(stalled);
+    server.stop().await.expect("clean stop");
 }
 
 /// The answer's status line and header, up to the blank line.

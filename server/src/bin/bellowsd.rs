@@ -102,6 +102,13 @@ fn config(args: Args) -> Result<Config> {
         if let Some(n) = file.foxglove_viewer_queue {
             cfg.foxglove.viewer_queue = n;
         }
+        if let Some(t) = file.foxglove_write_timeout_s {
+            cfg.foxglove.write_timeout = std::time::Duration::try_from_secs_f64(t)
+                .map_err(|_| anyhow::anyhow!("foxglove_write_timeout_s {t} is not a number of seconds"))?;
+        }
+        if let Some(o) = file.foxglove.and_then(|f| f.allowed_origins) {
+            cfg.foxglove.allowed_origins = o;
+        }
     }
     if let Some(l) = args.listen {
         cfg.listen = l;

@@ -94,10 +94,14 @@ impl Greeting {
 }
 
 /// A viewer's limits.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub(super) struct Limits {
     /// Data messages queued for the viewer; past this the oldest is dropped.
     pub queue: usize,
+    /// How long a burst may take to be written before the viewer is closed.
+    pub write: Duration,
+    /// Origins allowed to open the view (requests without one always are).
+    pub origins: Arc<Vec<String>>,
     /// The whole upgrade (request read and answered) must fit in this.
     pub handshake: Duration,
 }
@@ -114,7 +118,7 @@ pub(super) async fn serve(
     stop: CancellationToken,
 ) -> Result<(), WsError> {
     stream.set_nodelay(true)?;
-    let (ws, protocol) = tokio::time::timeout(limits.handshake, upgrade(stream, place))
+    let (ws, protocol) = tokio::time::timeout(limits.handshake, upgrade(stream, place, &limits.origins))
         .await
         .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "no WebSocket upgrade in time"))??;
     let viewer = Arc::new(Viewer::new(peer, limits.queue, Arc::clone(&greeting)));
@@ -130,7 +134,7 @@ pub(super) async fn serve(
     // The writer is a task of its own: in one task with the reader, every
     // burst's wake would poll the reader too, and tungstenite zero-fills its
     // read buffer at every poll.
-    let mut writer = tokio::spawn(write(tx, Arc::clone(&viewer), stop));
+    let mut writer = tokio::spawn(write(tx, Arc::clone(&viewer), limits.write, stop));
     let reader = async {
         while let Some(m) = rx.next().await {
             match m? {
@@ -161,9 +165,9 @@ type Tx = futures_util::stream::SplitSink<WebSocketStream<Rewound>, Message>;
 
 /// Writes what the viewer's outbox gains until the viewer is closed, or
 /// `stop`: then a Close frame, unless the viewer has stopped reading.
-async fn write(mut tx: Tx, viewer: Arc<Viewer>, stop: CancellationToken) -> Result<(), WsError> {
+async fn write(mut tx: Tx, viewer: Arc<Viewer>, deadline: Duration, stop: CancellationToken) -> Result<(), WsError> {
     tokio::select! {
-        r = pump(&mut tx, &viewer) => return r,
+        r = pump(&mut tx, &viewer, deadline) => return r,
         _ = stop.cancelled() => {}
     }
     let _ = tokio::time::timeout(Duration::from_secs(1), tx.send(Message::Close(None))).await;
@@ -173,32 +177,58 @@ async fn write(mut tx: Tx, viewer: Arc<Viewer>, stop: CancellationToken) -> Resu
 /// Everything queued at each wake, in one flush. Cancelling it between
 /// two messages is safe: tungstenite keeps what it has not yet written,
 /// whole frames in order, in front of whatever comes next.
-async fn pump(tx: &mut Tx, viewer: &Viewer) -> Result<(), WsError> {
+async fn pump(tx: &mut Tx, viewer: &Viewer, deadline: Duration) -> Result<(), WsError> {
     loop {
         viewer.wake.notified().await;
         let (batch, overrun) = viewer.take();
-        for m in batch {
-            tx.feed(m).await?;
-        }
+        // A viewer whose socket takes nothing for `deadline` has stopped
+        // reading: it is closed, and its place under the cap freed, rather
+        // than holding it with the writer blocked for ever.
+        let stalled = || std::io::Error::new(std::io::ErrorKind::TimedOut, "the viewer read nothing within the write deadline");
+        tokio::time::timeout(deadline, async {
+            for m in batch {
+                tx.feed(m).await?;
+            }
+            Ok::<(), WsError>(())
+        })
+        .await
+        .map_err(|_| stalled())??;
         if overrun {
             tx.feed(Message::from(&Status::error("bellowsd closes this connection: it left too many of its requests' answers unread")))
                 .await?;
             tx.send(Message::Close(None)).await.ok();
             return Ok(());
         }
-        tx.flush().await?;
+        tokio::time::timeout(deadline, tx.flush()).await.map_err(|_| stalled())??;
     }
 }
 
 /// Reads the upgrade request (at most [`MAX_REQUEST_BYTES`]), then answers
 /// it with tungstenite, choosing the newest of [`SUBPROTOCOLS`] offered.
 /// A request that offers none is answered 400.
-async fn upgrade(stream: TcpStream, place: OwnedSemaphorePermit) -> Result<(WebSocketStream<Rewound>, &'static str), WsError> {
+async fn upgrade(
+    stream: TcpStream,
+    place: OwnedSemaphorePermit,
+    origins: &[String],
+) -> Result<(WebSocketStream<Rewound>, &'static str), WsError> {
     // From here the place and the socket go together, whatever ends the connection.
     let mut conn = Rewound { head: Vec::new(), at: 0, _place: place, inner: stream };
     conn.head = read_head(&mut conn.inner).await?;
     let mut chosen = None;
     let choose = |req: &Request, mut res: Response| -> Result<Response, ErrorResponse> {
+        // A browser says which page opens the socket; a page of another
+        // origin must not read the joint through a port on this machine.
+        if let Some(origin) = req.headers().get("origin") {
+            let allowed = origin.to_str().is_ok_and(|o| origins.iter().any(|a| a.eq_ignore_ascii_case(o.trim())));
+            if !allowed {
+                let mut e = ErrorResponse::new(Some(format!(
+                    "origin {:?} may not open this view (foxglove.allowed_origins)",
+                    crate::limits::clip(&String::from_utf8_lossy(origin.as_bytes()))
+                )));
+                *e.status_mut() = StatusCode::FORBIDDEN;
+                return Err(e);
+            }
+        }
         let offered: Vec<&str> = req
             .headers()
             .get_all("sec-websocket-protocol")
