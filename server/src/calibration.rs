@@ -74,14 +74,25 @@ pub fn plausibility(cal: &JointCalibration, order: [usize; 4], j: &JointRuntime)
         .map_err(|e| ServerError::InvalidArgument(format!("calibration is not plausible for joint {}: {e}", j.config().name)))
 }
 
+/// How a stored document's holdout figure is known.
+#[derive(Debug, Clone, Copy)]
+pub enum Verification {
+    /// This server computed it (a fit or a capture): the figure, degrees.
+    Computed(f64),
+    /// An uploaded or imported document: re-estimate the holdout runs it
+    /// names that this server holds; without any, it stays unverified.
+    FromHoldoutRuns,
+}
+
 /// Stores `doc` as the next version of `j` by `author`, unless it is
 /// malformed or physically absurd for the joint (upload, import and fit all
-/// come through here).
+/// come through here), with the holdout figure `verification` says.
 pub async fn store_document(
     store: &Store,
     j: &JointRuntime,
     mut doc: CalibrationDocument,
     author: &str,
+    verification: Verification,
 ) -> Result<StoredCalibration, ServerError> {
     let (cal, order) = doc.validate().map_err(|e| ServerError::InvalidArgument(format!("calibration document: {e}")))?;
     plausibility(&cal, order, j)?;
@@ -119,8 +130,54 @@ pub async fn store_document(
             serde_json::to_string_pretty(&d).unwrap_or_default()
         })
         .await?;
-    info!(joint = %j.config().name, version = stored.version, hash = %stored.content_hash, by = author, "calibration stored");
+    let verified = match verification {
+        Verification::Computed(rmse) => Some(rmse),
+        Verification::FromHoldoutRuns => verify_on_holdout_runs(store, j, &doc, (&cal, order), &stored.referenced_runs).await?,
+    };
+    let mut stored = stored;
+    if let Some(rmse) = verified.filter(|r| r.is_finite()) {
+        store.set_verified_holdout(&j.config().name, stored.version, rmse).await?;
+        stored.verified_holdout_rmse_deg = Some(rmse);
+    }
+    info!(joint = %j.config().name, version = stored.version, hash = %stored.content_hash, by = author, verified_rmse_deg = ?stored.verified_holdout_rmse_deg, "calibration stored");
     Ok(stored)
+}
+
+/// The orientation RMSE (degrees) of `cal` against the IMU over the holdout
+/// runs `doc` names that are this joint's runs here (`held`), within its
+/// holdout time ranges if it gives any; `None` if there are none to check.
+/// A whole-run read: it runs inside the caller's heavy job.
+async fn verify_on_holdout_runs(
+    store: &Store,
+    j: &JointRuntime,
+    doc: &CalibrationDocument,
+    (cal, order): (&JointCalibration, [usize; 4]),
+    held: &[i64],
+) -> Result<Option<f64>, ServerError> {
+    let runs: Vec<i64> = doc.provenance.holdout_runs.iter().copied().filter(|r| held.contains(r)).collect();
+    if runs.is_empty() {
+        return Ok(None);
+    }
+    let ranges: Vec<(i64, i64)> = if doc.provenance.holdout_time_ranges_us.is_empty() {
+        vec![(i64::MIN, i64::MAX)]
+    } else {
+        doc.provenance.holdout_time_ranges_us.iter().map(|r| (r[0], r[1])).collect()
+    };
+    let h = j.config().geometry.cable_length_m;
+    let z = nalgebra::Vector3::z();
+    let (mut sum, mut n) = (0.0, 0usize);
+    for run in runs {
+        for &(a, b) in &ranges {
+            for s in run_samples(store, run, a, b).await? {
+                let l = order.map(|c| s.inductance_h[c.min(3)]);
+                let Ok(e) = cal.estimate(l, h) else { continue };
+                let err = bellows_model::estimator::orientation_error_rad(&e.pose, &(s.imu * z));
+                sum += err * err;
+                n += 1;
+            }
+        }
+    }
+    Ok((n >= 10).then(|| (sum / n as f64).sqrt().to_degrees()))
 }
 
 /// Makes `version` (0: the model default) the one `j`'s pipeline uses. The
@@ -143,17 +200,32 @@ pub async fn activate(store: &Store, j: &JointRuntime, version: u32, by: &str, f
         // Stored before these checks existed, or under another LDC1614 configuration.
         plausibility(&cal, order, j).map_err(|e| ServerError::FailedPrecondition(format!("calibration {version}: {e}")))?;
         let limit = j.config().max_holdout_rmse_deg;
-        if let Some(rmse) = doc.statistics.holdout_orientation_rmse_deg
-            && rmse > limit
-        {
-            if !force {
-                return Err(ServerError::FailedPrecondition(format!(
-                    "calibration {version} of {} verified at {rmse:.2}° RMSE on its holdout data, above this joint's limit of \
-                     {limit}° (max_holdout_rmse_deg); activate it with force (`bellows calib activate {version} --force`) if you mean to",
-                    j.config().name
-                )));
+        match stored.verified_holdout_rmse_deg {
+            Some(rmse) if rmse > limit => {
+                if !force {
+                    return Err(ServerError::FailedPrecondition(format!(
+                        "calibration {version} of {} verified at {rmse:.2}° RMSE on its holdout data, above this joint's limit of \
+                         {limit}° (max_holdout_rmse_deg); activate it with force (`bellows calib activate {version} --force`) if you mean to",
+                        j.config().name
+                    )));
+                }
+                warn!(joint = %j.config().name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
             }
-            warn!(joint = %j.config().name, version, rmse_deg = rmse, limit_deg = limit, by, "calibration above the holdout RMSE limit activated by force");
+            Some(_) => {}
+            None => {
+                // An uploaded document's own figure is a claim: a document
+                // shifted by 1.5 rad that claimed 0.4° once went through.
+                if !force {
+                    let claim = doc.statistics.holdout_orientation_rmse_deg.map_or("none".to_string(), |r| format!("{r:.2}°"));
+                    return Err(ServerError::FailedPrecondition(format!(
+                        "calibration {version} of {} is unverified: its holdout figure ({claim}) is the document's own claim, and this \
+                         server holds none of the holdout runs it names to check it on; activate it with force \
+                         (`bellows calib activate {version} --force`) if you trust it",
+                        j.config().name
+                    )));
+                }
+                warn!(joint = %j.config().name, version, by, "unverified calibration activated by force");
+            }
         }
         ActiveCalibration { version, model_default: false, calibration: Arc::new(cal), channel_order: order }
     };

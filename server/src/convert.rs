@@ -524,6 +524,7 @@ pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb
         holdout_orientation_rmse_deg: doc.as_ref().and_then(|d| d.statistics.holdout_orientation_rmse_deg),
         inductance_min_h: ranges.map(|r| r.iter().map(|x| x.min).collect()).unwrap_or_default(),
         inductance_max_h: ranges.map(|r| r.iter().map(|x| x.max).collect()).unwrap_or_default(),
+        verified_holdout_rmse_deg: s.verified_holdout_rmse_deg,
         foreign_runs: doc
             .as_ref()
             .map(|d| {

@@ -42,6 +42,11 @@ pub fn bytes(what: &str, s: &str, max_bytes: usize) -> Result<(), ServerError> {
     Ok(())
 }
 
+/// Run ids a calibration's provenance may name (source and holdout runs
+/// each): a paper's capture names one or a few, and an unbounded list once
+/// exempted every future run from retention.
+pub const PROVENANCE_RUNS_MAX: usize = 10_000;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -63,8 +68,3 @@ mod tests {
         assert!(bytes("notes", &"x".repeat(NOTES_MAX_BYTES + 1), NOTES_MAX_BYTES).is_err());
     }
 }
-
-/// Run ids a calibration's provenance may name (source and holdout runs
-/// each): a paper's capture names one or a few, and an unbounded list once
-/// exempted every future run from retention.
-pub const PROVENANCE_RUNS_MAX: usize = 10_000;

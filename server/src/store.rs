@@ -736,13 +736,25 @@ impl Store {
             method: method.into(),
             content_hash: content_hash.into(),
             document: doc,
+            verified_holdout_rmse_deg: None,
             referenced_runs: referenced,
         })
     }
 
+    /// Records the holdout RMSE this server computed for a calibration (degrees).
+    pub async fn set_verified_holdout(&self, joint: &str, version: u32, rmse_deg: f64) -> Result<(), StoreError> {
+        sqlx::query("INSERT OR REPLACE INTO calibration_verifications (joint, version, rmse_deg) VALUES (?, ?, ?)")
+            .bind(joint)
+            .bind(i64::from(version))
+            .bind(rmse_deg)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
     /// One calibration version.
     pub async fn get_calibration(&self, joint: &str, version: u32) -> Result<StoredCalibration, StoreError> {
-        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? AND c.version = ?")
+        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced, (SELECT v.rmse_deg FROM calibration_verifications v WHERE v.joint = c.joint AND v.version = c.version) AS verified_holdout_rmse_deg FROM calibrations c WHERE c.joint = ? AND c.version = ?")
             .bind(joint)
             .bind(i64::from(version))
             .fetch_optional(&self.pool)
@@ -752,7 +764,7 @@ impl Store {
 
     /// The version of `joint` whose content hash is `hash`, if one was stored.
     pub async fn calibration_by_hash(&self, joint: &str, hash: &str) -> Result<Option<StoredCalibration>, StoreError> {
-        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? AND c.content_hash = ? ORDER BY c.version LIMIT 1")
+        let row = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced, (SELECT v.rmse_deg FROM calibration_verifications v WHERE v.joint = c.joint AND v.version = c.version) AS verified_holdout_rmse_deg FROM calibrations c WHERE c.joint = ? AND c.content_hash = ? ORDER BY c.version LIMIT 1")
             .bind(joint)
             .bind(hash)
             .fetch_optional(&self.pool)
@@ -762,7 +774,7 @@ impl Store {
 
     /// Every version of `joint`'s calibrations, oldest first.
     pub async fn list_calibrations(&self, joint: &str) -> Result<Vec<StoredCalibration>, StoreError> {
-        let rows = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced FROM calibrations c WHERE c.joint = ? ORDER BY c.version").bind(joint).fetch_all(&self.pool).await?;
+        let rows = sqlx::query("SELECT c.*, (SELECT json_group_array(cr.run_id) FROM calibration_runs cr WHERE cr.joint = c.joint AND cr.version = c.version) AS referenced, (SELECT v.rmse_deg FROM calibration_verifications v WHERE v.joint = c.joint AND v.version = c.version) AS verified_holdout_rmse_deg FROM calibrations c WHERE c.joint = ? ORDER BY c.version").bind(joint).fetch_all(&self.pool).await?;
         rows.iter().map(calibration_from_row).collect()
     }
 
@@ -888,6 +900,9 @@ pub struct StoredCalibration {
     pub content_hash: String,
     /// The JSON document.
     pub document: String,
+    /// The holdout RMSE this server computed itself, degrees; `None` if its
+    /// figure is only the document's claim (unverified).
+    pub verified_holdout_rmse_deg: Option<f64>,
     /// The runs of this joint its provenance names, which it keeps from
     /// deletion and retention (a run deleted by force stays named here).
     /// An id of its provenance that is not here is foreign: another joint's,
@@ -905,6 +920,7 @@ fn calibration_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<StoredCalibration
         method: r.try_get("method")?,
         content_hash: r.try_get("content_hash")?,
         document: r.try_get("document")?,
+        verified_holdout_rmse_deg: r.try_get("verified_holdout_rmse_deg")?,
         referenced_runs: r
             .try_get::<Option<String>, _>("referenced")
             .ok()

@@ -14,7 +14,7 @@ use tonic::{Request, Response, Status};
 use tracing::{info, instrument, warn};
 
 use crate::auth::caller_name as caller;
-use crate::calibration::{activate, fit_document, parse_document, run_samples, store_document};
+use crate::calibration::{Verification, activate, fit_document, parse_document, run_samples, store_document};
 use crate::convert::calibration_info as info;
 use crate::error::ServerError;
 use crate::heavy::HeavyWork;
@@ -67,7 +67,12 @@ impl CalibrationApi {
                 j.config().name
             )));
         }
-        let stored = store_document(&self.store, j, doc, who).await?;
+        // Verifying the document on the holdout runs it names reads them: a heavy job.
+        let (store, job_joint, who) = (self.store.clone(), Arc::clone(j), who.to_string());
+        let stored = self
+            .heavy
+            .run("calibration upload", async move { store_document(&store, &job_joint, doc, &who, Verification::FromHoldoutRuns).await })
+            .await??;
         Ok(info(&stored, false))
     }
 }
@@ -137,7 +142,10 @@ impl CalibrationService for CalibrationApi {
                 .into());
             }
         };
-        activate(&self.store, j, previous, &who, false).await?;
+        // A rollback returns to a version that was in force before, so the
+        // holdout gate, which its activation then passed or was forced past,
+        // is not asked again.
+        activate(&self.store, j, previous, &who, true).await?;
         Ok(Response::new(pb::RollbackCalibrationResponse { active_version: previous }))
     }
 
@@ -220,7 +228,7 @@ impl CalibrationService for CalibrationApi {
                 },
             };
             let (doc, report) = fit_document(j, &train, &holdout, provenance)?;
-            let stored = store_document(&store, j, doc, &who).await?;
+            let stored = store_document(&store, j, doc, &who, Verification::Computed(report.two_variable_rmse_deg)).await?;
             if req.activate {
                 activate(&store, j, stored.version, &who, req.force).await?;
             }
@@ -473,7 +481,7 @@ impl Capture {
                 verify.extend(run_samples(&store, run_id, a, b).await?);
             }
             let (doc, report) = fit_document(&j, &train, &verify, provenance)?;
-            let stored = store_document(&store, &j, doc, &who).await?;
+            let stored = store_document(&store, &j, doc, &who, Verification::Computed(report.two_variable_rmse_deg)).await?;
             if activate_it {
                 activate(&store, &j, stored.version, &who, force).await?;
             }

@@ -13,6 +13,7 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
     let cancel = CancellationToken::new();
     let cfg = JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 });
     let rt = JointRuntime::start(cfg.clone(), None, 1, Duration::from_secs(5), None, cancel.clone()).expect("starts");
+    let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
     let mut events = rt.subscribe();
     // Wait for poses.
     let first = loop {
@@ -21,7 +22,11 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
             PoseEvent::Gap { .. } => {}
         }
     };
-    let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
+    // The newest sequence published before the swap: the sample in the
+    // pipeline's hands at the swap may keep the old version, the one after
+    // it may not. Counted in samples, not time, so a busy machine, which
+    // queues more of them in the subscriber meanwhile, changes nothing.
+    let published = rt.last_sequence();
     rt.set_calibration(ActiveCalibration {
         version: 2,
         model_default: false,
@@ -45,6 +50,9 @@ async fn calibration_hot_swap_keeps_the_stream_whole() {
             PoseEvent::Gap { reason, .. } => panic!("unexpected gap: {reason}"),
         }
     }
-    assert!(swapped_at.is_some_and(|s| s <= first + 10), "the new calibration applies within a few samples");
+    assert!(
+        swapped_at.is_some_and(|s| s <= published + 2),
+        "the new calibration applies to the next sample the pipeline takes: swapped at {swapped_at:?}, {published} published before"
+    );
     cancel.cancel();
 }

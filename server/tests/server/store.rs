@@ -33,7 +33,7 @@ fn record(seq: u64) -> SampleRecord {
 async fn record_flush_read_and_filter() {
     let path = temp_db("rw");
     let store = Store::open(&path).await.expect("opens");
-    assert_eq!(store.schema_version().await.expect("version"), 6);
+    assert_eq!(store.schema_version().await.expect("version"), 7);
     let a = store.start_run("joint0", "sweep", "", "ada", 0, "{}").await.expect("run");
     let b = store.start_run("joint1", "hold", "", "otto", 0, "{}").await.expect("run");
     let (w, stats) = Writer::spawn(store.clone());
@@ -119,7 +119,7 @@ async fn a_database_from_a_newer_schema_is_refused() {
             .expect("pretend a newer binary migrated it");
     }
     match Store::open(&path).await {
-        Err(StoreError::NewerSchema { found: 99, known: 6 }) => {}
+        Err(StoreError::NewerSchema { found: 99, known: 7 }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -180,7 +180,7 @@ async fn migrating_an_existing_database_keeps_its_runs() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 6);
+    assert_eq!(store.schema_version().await.expect("version"), 7);
     let runs = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
     assert_eq!(runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(), vec!["old"]);
     // Migration 6: the versions in effect, once strings, are numbers, 0 the model default.
@@ -360,7 +360,7 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
         pool.close().await;
     }
     let store = Store::open(&path).await.expect("migrates");
-    assert_eq!(store.schema_version().await.expect("version"), 6);
+    assert_eq!(store.schema_version().await.expect("version"), 7);
     // Nothing was lost in the migration.
     let count = |sql: &'static str| {
         let pool = store.pool().clone();

@@ -33,6 +33,12 @@ async fn activate(c: &Client, version: u32) -> Result<(), ClientError> {
     Ok(())
 }
 
+/// Activates an uploaded document whose holdout claim the server cannot check.
+async fn activate_unverified(c: &Client, version: u32) -> Result<(), ClientError> {
+    c.calibrations().activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version, force: true }).await?;
+    Ok(())
+}
+
 /// A calibration that verified badly needs force to drive the joint, an
 /// identical upload is the stored version again, and oversized free text is refused.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -43,7 +49,7 @@ async fn a_poorly_verified_calibration_needs_force_and_duplicates_are_one_versio
     let v = upload(&c, &doc).await.expect("stores").version;
     let e = activate(&c, v).await.unwrap_err();
     assert!(
-        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("7.50° RMSE") && message.contains("limit of 5°") && message.contains("--force")),
+        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("unverified") && message.contains("(7.50°)") && message.contains("--force")),
         "{e}"
     );
     assert_eq!(
@@ -130,8 +136,8 @@ async fn upload_validation_versions_rollback_export_and_import() {
     assert_eq!((v1.version, v2.version), (1, 2));
     assert_ne!(v1.content_hash, v2.content_hash);
     assert_eq!(v1.inductance_min_h.len(), 4);
-    activate(&c, 1).await.expect("activates");
-    activate(&c, 2).await.expect("activates");
+    activate_unverified(&c, 1).await.expect("activates");
+    activate_unverified(&c, 2).await.expect("activates");
     assert_eq!(c.get_joint("joint0").await.expect("joint").active_calibration, 2);
     let r = c.calibrations().rollback_calibration(pb::RollbackCalibrationRequest { joint: "joint0".into() }).await.expect("rolls back");
     assert_eq!(r.into_inner().active_version, 1);
@@ -186,7 +192,7 @@ async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
         .run_id;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
     let before = collect(&mut s, 50).await;
-    activate(&c, v).await.expect("activates");
+    activate_unverified(&c, v).await.expect("activates");
     let after = collect(&mut s, 300).await;
     let all: Vec<&StreamItem> = before.iter().chain(&after).collect();
     let mut last = None;
@@ -312,5 +318,49 @@ async fn provenance_run_lists_are_bounded_and_foreign_ids_named() {
     doc.provenance.holdout_runs = vec![300_000];
     let info = upload(&c, &doc).await.expect("stores");
     assert_eq!(info.foreign_runs, vec![200_000, 300_000]);
+    server.stop().await.expect("clean stop");
+}
+
+/// An uploaded document's own holdout figure is a claim. A document shifted
+/// by 0.5 rad that claims 0.4° is unverified, so it needs force; naming a
+/// holdout run this server holds, it is verified on that run, where its
+/// real error shows, and refused above the limit. Before, the claim alone
+/// let it through.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_uploaded_calibration_is_judged_on_what_the_server_can_check() {
+    let (server, mut c) = serving(Config::default_mock()).await;
+    let mut shifted = model_document();
+    shifted.distal.v.coefficients[0] += 0.5;
+    shifted.statistics.holdout_orientation_rmse_deg = Some(0.4);
+    let v = upload(&c, &shifted).await.expect("stores");
+    assert_eq!(v.verified_holdout_rmse_deg, None);
+    let e = activate(&c, v.version).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("unverified") && message.contains("(0.40°)")),
+        "{e}"
+    );
+    // A run with the IMU, held by this server, named as the holdout.
+    let run = c
+        .runs()
+        .start_run(pb::StartRunRequest { joint: "joint0".into(), label: "holdout".into(), ..Default::default() })
+        .await
+        .expect("run");
+    let run = run.into_inner().run.expect("run").run_id;
+    let start = c.get_pose("joint0").await.expect("pose").sequence;
+    eventually(20, || {
+        let mut c = c.clone();
+        async move { (c.get_pose("joint0").await.ok()?.sequence > start + 300).then_some(()) }
+    })
+    .await;
+    c.runs().stop_run(pb::StopRunRequest { run_id: run }).await.expect("stops");
+    shifted.provenance.holdout_runs = vec![run];
+    let v = upload(&c, &shifted).await.expect("stores");
+    let verified = v.verified_holdout_rmse_deg.expect("verified on the run");
+    assert!(verified > 10.0, "a 0.5 rad shift verified at {verified}°");
+    let e = activate(&c, v.version).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Other { code: Code::FailedPrecondition, message } if message.contains("verified at") && message.contains("limit of 5°")),
+        "{e}"
+    );
     server.stop().await.expect("clean stop");
 }

@@ -28,7 +28,7 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
     let file = dir.join("cal.json");
     std::fs::write(&file, serde_json::to_string_pretty(&doc).expect("json")).expect("write");
     let f = file.to_str().expect("utf-8 path");
-    let out = bellows(&url, &["calib", "upload", f, "--activate"]);
+    let out = bellows(&url, &["calib", "upload", f, "--activate", "--force"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let list = ok_json(&url, &["calib", "list", "--json"]);
     assert_eq!(list["active_version"], 1);
@@ -128,7 +128,7 @@ async fn drive_current_is_calibrated_on_request_stored_and_applied_by_the_next_s
     let doc = bellows_model::document::CalibrationDocument::new(&cal, &g, [104e-12; 4], Default::default(), Default::default());
     let file = scratch_dir("drive-cal").join("cal.json");
     std::fs::write(&file, serde_json::to_string(&doc).expect("json")).expect("write");
-    assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8"), "--activate"]).status.success());
+    assert!(bellows(&url, &["calib", "upload", file.to_str().expect("utf-8"), "--activate", "--force"]).status.success());
     let late = bellows(&url, &["device", "calibrate-drive", "--timeout", "1"]);
     let err = String::from_utf8_lossy(&late.stderr);
     assert!(!late.status.success() && err.contains("within 2° of straight") && err.contains("proximal"), "{err}");

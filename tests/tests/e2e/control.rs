@@ -434,7 +434,7 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
         .info
         .expect("info");
     c.calibrations()
-        .activate_calibration(pb::ActivateCalibrationRequest { joint: "arm".into(), version: info.version, force: false })
+        .activate_calibration(pb::ActivateCalibrationRequest { joint: "arm".into(), version: info.version, force: true })
         .await
         .expect("activates");
     let p = eventually(5, || {

@@ -167,6 +167,7 @@ fn info_json(i: &pb::CalibrationInfo) -> serde_json::Value {
         "created_us": i.create_time.as_ref().map(|t| t.seconds * 1_000_000 + i64::from(t.nanos) / 1000),
         "source_runs": i.source_runs, "holdout_runs": i.holdout_runs, "active": i.active,
         "holdout_orientation_rmse_deg": i.holdout_orientation_rmse_deg,
+        "verified_holdout_rmse_deg": i.verified_holdout_rmse_deg, "verified": i.verified_holdout_rmse_deg.is_some(),
         "inductance_min_h": i.inductance_min_h, "inductance_max_h": i.inductance_max_h, "foreign_runs": i.foreign_runs,
     })
 }
@@ -281,7 +282,11 @@ async fn list(cal: &mut CalClient, a: JointJson) -> Result<(), ClientError> {
             "{:>3} {:>7} {:>10} {:<12} {:<16} {}",
             if i.active { "*" } else { "" },
             i.version,
-            i.holdout_orientation_rmse_deg.map_or("—".into(), |x| format!("{x:.3}")),
+            match (i.verified_holdout_rmse_deg, i.holdout_orientation_rmse_deg) {
+                (Some(v), _) => format!("{v:.3}"),
+                (None, Some(r)) => format!("{r:.3}?"),
+                (None, None) => "—".into(),
+            },
             i.author,
             // By characters: the hash comes from the server, and a byte slice could split one.
             i.content_hash.chars().take(16).collect::<String>(),
@@ -313,8 +318,10 @@ async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -
         runs_named(c, &i.source_runs, &i.foreign_runs).await?,
         runs_named(c, &i.holdout_runs, &i.foreign_runs).await?
     );
-    if let Some(r) = i.holdout_orientation_rmse_deg {
-        println!("  RMSE     {r:.3}° on the verification data");
+    match (i.verified_holdout_rmse_deg, i.holdout_orientation_rmse_deg) {
+        (Some(v), _) => println!("  RMSE     {v:.3}° on the verification data (verified by this server)"),
+        (None, Some(r)) => println!("  RMSE     {r:.3}° claimed by the document: unverified (activating it needs --force)"),
+        (None, None) => println!("  RMSE     unverified: no holdout figure (activating it needs --force)"),
     }
     for (k, name) in ["L1a", "L2a", "L3b", "L4b"].iter().enumerate() {
         if let (Some(lo), Some(hi)) = (i.inductance_min_h.get(k), i.inductance_max_h.get(k)) {

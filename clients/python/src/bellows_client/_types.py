@@ -387,6 +387,9 @@ class CalibrationInfo(_Dict):
     # Provenance ids that are not runs of this joint on this server: kept as
     # history, they keep nothing from deletion or retention.
     foreign_runs: list[int]
+    # The holdout RMSE this server computed itself, degrees; None: unverified
+    # (holdout_orientation_rmse_deg is the document's claim, activation needs force).
+    verified_holdout_rmse_deg: float | None
 
     @staticmethod
     def of(i: calibration_pb2.CalibrationInfo) -> CalibrationInfo:
@@ -406,6 +409,7 @@ class CalibrationInfo(_Dict):
             inductance_min_h=list(i.inductance_min_h),
             inductance_max_h=list(i.inductance_max_h),
             foreign_runs=list(i.foreign_runs),
+            verified_holdout_rmse_deg=(i.verified_holdout_rmse_deg if i.HasField("verified_holdout_rmse_deg") else None),
         )
 
 

@@ -39,6 +39,7 @@ class CalibrationInfo(_message.Message):
     INDUCTANCE_MIN_H_FIELD_NUMBER: _builtins.int
     INDUCTANCE_MAX_H_FIELD_NUMBER: _builtins.int
     FOREIGN_RUNS_FIELD_NUMBER: _builtins.int
+    VERIFIED_HOLDOUT_RMSE_DEG_FIELD_NUMBER: _builtins.int
     joint: _builtins.str
     version: _builtins.int
     content_hash: _builtins.str
@@ -48,6 +49,12 @@ class CalibrationInfo(_message.Message):
     """True for the version the pipeline uses now."""
     holdout_orientation_rmse_deg: _builtins.float
     """RMS orientation error on held-out data (Table III's measure), when known."""
+    verified_holdout_rmse_deg: _builtins.float
+    """The holdout RMSE this server computed itself, degrees: by the fit or
+    capture that made the calibration, or on the holdout runs an uploaded
+    document names. Absent: unverified (holdout_orientation_rmse_deg is then
+    the document's own claim), and activating it needs force.
+    """
     @_builtins.property
     def create_time(self) -> _timestamp_pb2.Timestamp: ...
     @_builtins.property
@@ -83,14 +90,20 @@ class CalibrationInfo(_message.Message):
         inductance_min_h: _abc.Iterable[_builtins.float] | None = ...,
         inductance_max_h: _abc.Iterable[_builtins.float] | None = ...,
         foreign_runs: _abc.Iterable[_builtins.int] | None = ...,
+        verified_holdout_rmse_deg: _builtins.float | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "create_time", b"create_time", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "_verified_holdout_rmse_deg", b"_verified_holdout_rmse_deg", "create_time", b"create_time", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg", "verified_holdout_rmse_deg", b"verified_holdout_rmse_deg"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "active", b"active", "author", b"author", "content_hash", b"content_hash", "create_time", b"create_time", "foreign_runs", b"foreign_runs", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg", "holdout_runs", b"holdout_runs", "inductance_max_h", b"inductance_max_h", "inductance_min_h", b"inductance_min_h", "joint", b"joint", "method", b"method", "source_runs", b"source_runs", "version", b"version"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg", "_verified_holdout_rmse_deg", b"_verified_holdout_rmse_deg", "active", b"active", "author", b"author", "content_hash", b"content_hash", "create_time", b"create_time", "foreign_runs", b"foreign_runs", "holdout_orientation_rmse_deg", b"holdout_orientation_rmse_deg", "holdout_runs", b"holdout_runs", "inductance_max_h", b"inductance_max_h", "inductance_min_h", b"inductance_min_h", "joint", b"joint", "method", b"method", "source_runs", b"source_runs", "verified_holdout_rmse_deg", b"verified_holdout_rmse_deg", "version", b"version"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__holdout_orientation_rmse_deg: _TypeAlias = _typing.Literal["holdout_orientation_rmse_deg"]  # noqa: Y015
     _WhichOneofArgType__holdout_orientation_rmse_deg: _TypeAlias = _typing.Literal["_holdout_orientation_rmse_deg", b"_holdout_orientation_rmse_deg"]  # noqa: Y015
+    _WhichOneofReturnType__verified_holdout_rmse_deg: _TypeAlias = _typing.Literal["verified_holdout_rmse_deg"]  # noqa: Y015
+    _WhichOneofArgType__verified_holdout_rmse_deg: _TypeAlias = _typing.Literal["_verified_holdout_rmse_deg", b"_verified_holdout_rmse_deg"]  # noqa: Y015
+    @_typing.overload
     def WhichOneof(self, oneof_group: _WhichOneofArgType__holdout_orientation_rmse_deg) -> _WhichOneofReturnType__holdout_orientation_rmse_deg | None: ...
+    @_typing.overload
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__verified_holdout_rmse_deg) -> _WhichOneofReturnType__verified_holdout_rmse_deg | None: ...
 
 Global___CalibrationInfo: _TypeAlias = CalibrationInfo  # noqa: Y015
 
