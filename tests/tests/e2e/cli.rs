@@ -32,6 +32,10 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let list = ok_json(&url, &["calib", "list", "--json"]);
     assert_eq!(list["active_version"], 1);
+    // The joint's counters include the bridge watchdog's trips, in JSON and in words.
+    assert_eq!(ok_json(&url, &["joint", "joint0", "--json"])["watchdog_trips"], 0);
+    let words = bellows(&url, &["joint", "joint0"]);
+    assert!(String::from_utf8_lossy(&words.stdout).contains("watchdog trips   0"), "{}", String::from_utf8_lossy(&words.stdout));
     assert_eq!(list["calibrations"][0]["version"], 1);
     let exported = dir.join("out.json");
     assert!(bellows(&url, &["calib", "export", "1", "--out", exported.to_str().expect("path")]).status.success());

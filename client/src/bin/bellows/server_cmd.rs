@@ -231,20 +231,28 @@ pub fn run_watched<F: std::future::Future<Output = Result<(), ClientError>>>(s: 
         let before = watchdog_trips(s).await;
         let result = f.await;
         if let Some(before) = before {
-            for (joint, after) in watchdog_trips(s).await.unwrap_or_default() {
-                let was = before.iter().find(|(j, _)| *j == joint).map_or(0, |(_, n)| *n);
-                if after > was {
-                    eprintln!(
-                        "bellows: warning: joint {joint}'s bridge output watchdog fired during this command ({} time{}): \
-                         the bridge set its safe outputs because it heard nothing from bellowsd; see `bellows joint {joint}`",
-                        after - was,
-                        if after - was == 1 { "" } else { "s" }
-                    );
-                }
+            for warning in watchdog_warnings(&before, &watchdog_trips(s).await.unwrap_or_default()) {
+                eprintln!("{warning}");
             }
         }
         result
     })
+}
+
+/// The warnings for joints whose watchdog trip counter rose from `before` to `after`.
+fn watchdog_warnings(before: &[(String, u64)], after: &[(String, u64)]) -> Vec<String> {
+    after
+        .iter()
+        .filter_map(|(joint, now)| {
+            let was = before.iter().find(|(j, _)| j == joint).map_or(0, |(_, n)| *n);
+            let fired = now.checked_sub(was).filter(|n| *n > 0)?;
+            Some(format!(
+                "bellows: warning: joint {joint}'s bridge output watchdog fired during this command ({fired} time{}): \
+                 the bridge set its safe outputs because it heard nothing from bellowsd; see `bellows joint {joint}`",
+                if fired == 1 { "" } else { "s" }
+            ))
+        })
+        .collect()
 }
 
 /// Every joint's watchdog trip counter, or None if the server cannot be asked (within 2 s).
@@ -505,5 +513,19 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
             print_config(&got, &cfg, a.json);
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_watchdog_that_fired_during_a_command_is_said_per_joint() {
+        let before = vec![("a".to_string(), 2), ("b".to_string(), 0)];
+        let after = vec![("a".to_string(), 2), ("b".to_string(), 1), ("c".to_string(), 3)];
+        let w = super::watchdog_warnings(&before, &after);
+        assert_eq!(w.len(), 2, "{w:?}");
+        assert!(w[0].contains("joint b's bridge output watchdog fired during this command (1 time)"), "{}", w[0]);
+        assert!(w[1].contains("joint c") && w[1].contains("(3 times)"), "{}", w[1]);
+        assert!(super::watchdog_warnings(&after, &after).is_empty());
     }
 }
