@@ -309,9 +309,11 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
     let _ = s.heartbeat().await;
     bellowsd.0.kill().expect("SIGKILL");
     let _ = bellowsd.0.wait();
-    let snap = until_fw(&mut fw, 5, |m| m.outputs == [0; 4]).await;
+    // The watchdog applies the rest state, P_base on all four (docs/control.md), as 12-bit DAC codes.
+    let rest = bellows_device::regulator::RegulatorConfig::default().counts([0.2e6; 4]).map(|c| c >> 4);
+    let snap = until_fw(&mut fw, 5, |m| m.outputs.map(|o| o >> 4) == rest).await;
     let f = snap.firmware.expect("stats");
-    let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == [0; 4]).expect("the safe write");
+    let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == rest).expect("the safe write");
     let silent_for = at - f.last_host_byte_s;
     // bellowsd configures the bridge's watchdog to 250 ms; the firmware
     // checks it every 1 ms tick, and the DAC write takes under 0.2 ms.
