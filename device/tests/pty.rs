@@ -329,7 +329,9 @@ async fn shutdown_leaves_the_outputs_safe() {
     until_snapshot(&mock, "outputs commanded", |s| s.outputs == counts).await;
     cancel.cancel();
     wait_state(&link, |s| matches!(s, LinkState::Stopped), 5).await;
-    until_snapshot(&mock, "outputs safe after shutdown", |s| s.outputs == [0; 4]).await;
+    // The rest state: by default P_base on all four (docs/control.md).
+    let rest = bellows_device::regulator::RegulatorConfig::default().safe_counts();
+    until_snapshot(&mock, "outputs at rest after shutdown", |s| s.outputs == rest).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -95,6 +95,49 @@ async fn re_estimate_run(
 /// never holds a heavy-work thread while its client reads.
 const PAGE_BLOCKS: i64 = 8;
 
+/// A streaming read of a run, one heavy job a page: each page's work
+/// moves the state into the job and back out with the page's messages.
+trait Paged: Send + Sized + 'static {
+    /// What the stream sends.
+    type Message: Send + 'static;
+    /// One page: the state back, the page's messages, and whether it was the last.
+    fn page(self) -> impl std::future::Future<Output = (Self, Result<(Vec<Self::Message>, bool), ServerError>)> + Send;
+}
+
+/// Runs `state`'s pages on the heavy pool one after another and sends each
+/// page's messages on `tx`, paced by the client, until the last page, an
+/// error (sent as the stream's status) or the client leaving.
+fn spawn_paged<P: Paged>(heavy: HeavyWork, what: &'static str, mut state: P, tx: mpsc::Sender<Result<P::Message, Status>>) {
+    tokio::spawn(async move {
+        loop {
+            let (next, result) = match heavy.run(what, state.page()).await {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
+            };
+            state = next;
+            match result {
+                Ok((messages, done)) => {
+                    for m in messages {
+                        if tx.send(Ok(m)).await.is_err() {
+                            return; // the client left
+                        }
+                    }
+                    if done {
+                        return;
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
+            }
+        }
+    });
+}
+
 /// A ReadRun in progress, moved into each page's job and back out.
 struct ReadState {
     store: Store,
@@ -110,7 +153,9 @@ struct ReadState {
     batch: ReadBatch,
 }
 
-impl ReadState {
+impl Paged for ReadState {
+    type Message = pb::ReadRunResponse;
+
     /// Reads and converts one page; returns the full messages and whether
     /// the read is done (the last, partial message included).
     async fn page(mut self) -> (Self, Result<(Vec<pb::ReadRunResponse>, bool), ServerError>) {
@@ -370,7 +415,7 @@ impl RunService for RunApi {
             return Err(ServerError::InvalidArgument("from_time is after to_time".into()).into());
         }
         let (tx, rx) = mpsc::channel(8);
-        let mut state = ReadState {
+        let state = ReadState {
             store: self.store.clone(),
             run_id: req.run_id,
             from,
@@ -382,46 +427,18 @@ impl RunService for RunApi {
             n: 0,
             batch: ReadBatch::new(req.columnar),
         };
-        let heavy = self.heavy.clone();
         // Each page is read and converted on the heavy-work pool; only the
         // sending happens here, paced by the client.
-        tokio::spawn(async move {
-            loop {
-                let (next, result) = match heavy.run("ReadRun page", state.page()).await {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                };
-                state = next;
-                match result {
-                    Ok((messages, done)) => {
-                        for m in messages {
-                            if tx.send(Ok(m)).await.is_err() {
-                                return; // the client left
-                            }
-                        }
-                        if done {
-                            return;
-                        }
-                    }
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                }
-            }
-        });
+        spawn_paged(self.heavy.clone(), "ReadRun page", state, tx);
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
     type ExportRunStream = ReceiverStream<Result<pb::ExportRunResponse, Status>>;
 
-    /// The run as a file, made in three stages so that both cores work: a
-    /// task reads and decodes the log's blocks, a blocking thread builds each
-    /// sample's messages, another writes the file and sends it on in pieces
-    /// of [`EXPORT_PIECE`] bytes.
+    /// The run as a file: a page at a time, a heavy job reads and decodes
+    /// the log's blocks, builds each sample's messages and writes (and
+    /// compresses) them; the stream sends the file on in pieces of
+    /// [`EXPORT_PIECE`] bytes, paced by the client.
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
     async fn export_run(&self, r: Request<pb::ExportRunRequest>) -> Result<Response<Self::ExportRunStream>, Status> {
         let req = r.into_inner();
@@ -437,45 +454,17 @@ impl RunService for RunApi {
         let (tx, rx) = mpsc::channel(8);
         let pieces = Pieces::default();
         let writer = crate::mcap_export::McapRun::new(PieceSink::new(pieces.clone()), &run, events)?;
-        let mut state = ExportState {
+        let state = ExportState {
             store: self.store.clone(),
             run_id: run.run_id,
             after: i64::MIN,
             messages: crate::mcap_export::Messages::new(&run, scene_hz),
             writer: Some(writer),
+            pieces,
         };
-        let heavy = self.heavy.clone();
         // Each page is read, turned into messages, written and compressed on
         // the heavy-work pool; the finished pieces are sent from here.
-        tokio::spawn(async move {
-            loop {
-                let (next, result) = match heavy.run("ExportRun page", state.page()).await {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                };
-                state = next;
-                for data in pieces.take() {
-                    if tx.send(Ok(pb::ExportRunResponse { data, summary: None })).await.is_err() {
-                        return; // the client left
-                    }
-                }
-                match result {
-                    Ok(None) => {}
-                    Ok(Some(summary)) => {
-                        info!(run = state.run_id, bytes = summary.bytes, "run exported as MCAP");
-                        let _ = tx.send(Ok(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) })).await;
-                        return;
-                    }
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                }
-            }
-        });
+        spawn_paged(self.heavy.clone(), "ExportRun page", state, tx);
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
@@ -600,16 +589,31 @@ struct ExportState {
     messages: crate::mcap_export::Messages,
     /// Taken when the file is finished.
     writer: Option<crate::mcap_export::McapRun<PieceSink>>,
+    /// What the writer has finished and the stream not yet sent.
+    pieces: Pieces,
+}
+
+impl Paged for ExportState {
+    type Message = pb::ExportRunResponse;
+
+    /// Reads one page and writes its messages; at the end of the run,
+    /// finishes the file and adds its summary.
+    async fn page(mut self) -> (Self, Result<(Vec<pb::ExportRunResponse>, bool), ServerError>) {
+        let result = self.step().await.map(|summary| {
+            let mut out: Vec<pb::ExportRunResponse> =
+                self.pieces.take().into_iter().map(|data| pb::ExportRunResponse { data, summary: None }).collect();
+            let done = summary.is_some();
+            if let Some(summary) = summary {
+                info!(run = self.run_id, bytes = summary.bytes, "run exported as MCAP");
+                out.push(pb::ExportRunResponse { data: Vec::new(), summary: Some(summary) });
+            }
+            (out, done)
+        });
+        (self, result)
+    }
 }
 
 impl ExportState {
-    /// Reads one page and writes its messages; at the end of the run,
-    /// finishes the file and returns its summary.
-    async fn page(mut self) -> (Self, Result<Option<pb::ExportSummary>, ServerError>) {
-        let result = self.step().await;
-        (self, result)
-    }
-
     async fn step(&mut self) -> Result<Option<pb::ExportSummary>, ServerError> {
         let Some(writer) = self.writer.as_mut() else {
             return Err(ServerError::FailedPrecondition("the export has already finished".into()));

@@ -32,6 +32,10 @@ async fn calib_control_and_runs_commands_work_against_a_server() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let list = ok_json(&url, &["calib", "list", "--json"]);
     assert_eq!(list["active_version"], 1);
+    // An uploaded document's holdout figure is its own claim: calib show says so.
+    let shown = bellows(&url, &["calib", "show", "1"]);
+    assert!(String::from_utf8_lossy(&shown.stdout).contains("unverified"), "{}", String::from_utf8_lossy(&shown.stdout));
+    assert_eq!(ok_json(&url, &["calib", "show", "1", "--json"])["info"]["verified"], false);
     // The joint's counters include the bridge watchdog's trips, in JSON and in words.
     assert_eq!(ok_json(&url, &["joint", "joint0", "--json"])["watchdog_trips"], 0);
     let words = bellows(&url, &["joint", "joint0"]);
