@@ -240,6 +240,23 @@ async fn viewers_that_stop_reading_are_closed_and_their_places_freed() {
     server.stop().await.expect("clean stop");
 }
 
+/// The answer to `request` from a connection that got a place under the
+/// view's cap. The place of a viewer that just closed is freed once the
+/// server has seen the close, so a connection closed at accept without an
+/// answer is tried again (for 10 s at most): an event, not a time.
+fn answer_once_placed(view: std::net::SocketAddr, request: &str) -> String {
+    let since = Instant::now();
+    loop {
+        let mut s = TcpStream::connect(view).expect("connects");
+        let _ = s.write_all(request.as_bytes());
+        let head = answer_head(&mut s);
+        if !head.is_empty() || since.elapsed() > Duration::from_secs(10) {
+            return head;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The answer's status line and header, up to the blank line.
 fn answer_head(s: &mut TcpStream) -> String {
     s.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
@@ -284,17 +301,14 @@ async fn the_views_port_caps_viewers_and_times_out_silent_ones() {
         // Their places are free again: an upgrade offering the protocol's first name
         // is answered under that name, one offering the SDK's under the SDK's.
         for (offer, answer) in [("foxglove.websocket.v1", "foxglove.websocket.v1"), ("foxglove.sdk.v1", "foxglove.sdk.v1")] {
-            let mut s = TcpStream::connect(view).expect("connects");
-            s.write_all(upgrade(Some(offer)).as_bytes()).expect("writes");
-            let head = answer_head(&mut s);
+            let head = answer_once_placed(view, &upgrade(Some(offer)));
             assert!(head.starts_with("HTTP/1.1 101"), "{offer}: {head}");
             let protocol = head.lines().find(|l| l.to_ascii_lowercase().starts_with("sec-websocket-protocol:")).unwrap_or("");
             assert!(protocol.ends_with(answer), "{offer}: {head}");
         }
         // No subprotocol: the upgrade is refused.
-        let mut s = TcpStream::connect(view).expect("connects");
-        s.write_all(upgrade(None).as_bytes()).expect("writes");
-        assert!(answer_head(&mut s).starts_with("HTTP/1.1 400"));
+        let head = answer_once_placed(view, &upgrade(None));
+        assert!(head.starts_with("HTTP/1.1 400"), "{head}");
         // A header that never ends is cut off at 16 KiB, well before the deadline.
         let mut s = TcpStream::connect(view).expect("connects");
         let _ = s.write_all(&[b'a'; 17 * 1024]);

@@ -409,7 +409,9 @@ class CalibrationInfo(_Dict):
             inductance_min_h=list(i.inductance_min_h),
             inductance_max_h=list(i.inductance_max_h),
             foreign_runs=list(i.foreign_runs),
-            verified_holdout_rmse_deg=(i.verified_holdout_rmse_deg if i.HasField("verified_holdout_rmse_deg") else None),
+            verified_holdout_rmse_deg=(
+                i.verified_holdout_rmse_deg if i.HasField("verified_holdout_rmse_deg") else None
+            ),
         )
 
 

@@ -62,7 +62,8 @@ pub(crate) fn calib(n: usize, activations: usize, json_out: bool) -> Result<()> 
         for k in 0..activations {
             let version = 1 + (k % 2) as u32;
             let t = Instant::now();
-            cals.activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version, force: false }).await?;
+            // Force: the bench's documents are uploaded, so unverified; it times the hand-over, not the gate.
+            cals.activate_calibration(pb::ActivateCalibrationRequest { joint: "joint0".into(), version, force: true }).await?;
             loop {
                 let m = tokio::time::timeout(Duration::from_secs(5), s.message()).await??.context("stream ended")?;
                 if let Some(pb::stream_pose_response::Event::Pose(p)) = m.event
