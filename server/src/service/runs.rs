@@ -100,9 +100,12 @@ const PAGE_BLOCKS: i64 = 8;
 trait Paged: Send + Sized + 'static {
     /// What the stream sends.
     type Message: Send + 'static;
-    /// One page: the state back, the page's messages, and whether it was the last.
-    fn page(self) -> impl std::future::Future<Output = (Self, Result<(Vec<Self::Message>, bool), ServerError>)> + Send;
+    /// One page: the state back, and the page's messages with whether it was the last.
+    fn page(self) -> impl std::future::Future<Output = (Self, PageResult<Self::Message>)> + Send;
 }
+
+/// A page's messages, and whether it was the last.
+type PageResult<M> = Result<(Vec<M>, bool), ServerError>;
 
 /// Runs `state`'s pages on the heavy pool one after another and sends each
 /// page's messages on `tx`, paced by the client, until the last page, an
@@ -158,7 +161,7 @@ impl Paged for ReadState {
 
     /// Reads and converts one page; returns the full messages and whether
     /// the read is done (the last, partial message included).
-    async fn page(mut self) -> (Self, Result<(Vec<pb::ReadRunResponse>, bool), ServerError>) {
+    async fn page(mut self) -> (Self, PageResult<pb::ReadRunResponse>) {
         let page = match self.store.read_records(self.run_id, self.from, self.to, &mut self.after, PAGE_BLOCKS).await {
             Ok(p) => p,
             Err(e) => return (self, Err(e.into())),
@@ -598,7 +601,7 @@ impl Paged for ExportState {
 
     /// Reads one page and writes its messages; at the end of the run,
     /// finishes the file and adds its summary.
-    async fn page(mut self) -> (Self, Result<(Vec<pb::ExportRunResponse>, bool), ServerError>) {
+    async fn page(mut self) -> (Self, PageResult<pb::ExportRunResponse>) {
         let result = self.step().await.map(|summary| {
             let mut out: Vec<pb::ExportRunResponse> =
                 self.pieces.take().into_iter().map(|data| pb::ExportRunResponse { data, summary: None }).collect();
