@@ -183,6 +183,17 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
 /// before anything else starts: a bad file must not leave a database or a
 /// started device behind.
 fn load_tls(config: &Config) -> Result<Option<tokio_rustls::TlsAcceptor>, ServerError> {
+    tls_acceptor_of(config)
+}
+
+/// Checks `config` as `run` would before it opens anything: every value,
+/// and the TLS files read and parsed (`bellowsd --check-config`).
+pub fn check(config: &Config) -> Result<(), ServerError> {
+    config.validate()?;
+    tls_acceptor_of(config).map(|_| ())
+}
+
+fn tls_acceptor_of(config: &Config) -> Result<Option<tokio_rustls::TlsAcceptor>, ServerError> {
     let tls = match &config.tls {
         None => None,
         Some(tls) => {

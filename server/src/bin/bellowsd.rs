@@ -18,6 +18,10 @@ struct Args {
     /// TOML configuration file.
     #[arg(long, env = "BELLOWS_CONFIG")]
     config: Option<PathBuf>,
+    /// Check this configuration file (every value, the TLS files read) with
+    /// the other flags, say whether it is valid, and exit, as `nginx -t` does.
+    #[arg(long, value_name = "FILE", conflicts_with = "config")]
+    check_config: Option<PathBuf>,
     /// Address to listen on.
     #[arg(long, env = "BELLOWS_LISTEN")]
     listen: Option<std::net::SocketAddr>,
@@ -140,13 +144,41 @@ fn config(args: Args) -> Result<Config> {
     Ok(cfg)
 }
 
-fn main() -> Result<()> {
+/// Exit code of a configuration that does not validate, or of a server that failed.
+const EXIT_FAILED: u8 = 1;
+
+fn main() -> std::process::ExitCode {
+    // The error in words, once: not anyhow's Debug form, which appends a
+    // backtrace under RUST_BACKTRACE=1, as many Rust users keep it set.
+    match serve() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("bellowsd: {e:#}");
+            std::process::ExitCode::from(EXIT_FAILED)
+        }
+    }
+}
+
+fn serve() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .init();
-    let args = Args::parse();
+    let mut args = Args::parse();
+    if let Some(file) = args.check_config.take() {
+        args.config = Some(file.clone());
+        let cfg = config(args)?;
+        bellows_server::check(&cfg)?;
+        println!(
+            "bellowsd: {} is valid ({} joint{}, gRPC on {})",
+            file.display(),
+            cfg.joints.len(),
+            if cfg.joints.len() == 1 { "" } else { "s" },
+            cfg.listen
+        );
+        return Ok(());
+    }
     let threads = args.threads;
     let cfg = config(args)?;
     // One thread by default: every task here only moves data between channels

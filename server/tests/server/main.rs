@@ -41,3 +41,31 @@ async fn connect(port: u16) -> Client {
     }
     panic!("bellowsd did not come up");
 }
+
+/// `bellowsd --check-config FILE` validates a configuration and exits, as
+/// `nginx -t` does: 0 with a line saying so, or 1 with the fault named, in
+/// words, without a backtrace even under RUST_BACKTRACE=1.
+#[test]
+fn check_config_validates_a_file_and_exits() {
+    let bellowsd = env!("CARGO_BIN_EXE_bellowsd");
+    let dir = scratch("check-config");
+    let example = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/bellowsd.toml");
+    let ok = std::process::Command::new(bellowsd).arg("--check-config").arg(&example).env("RUST_LOG", "warn").output().expect("runs");
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("is valid (1 joint"), "{}", String::from_utf8_lossy(&ok.stdout));
+    assert!(!dir.join("bellows.db").exists());
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[joints.regulators]\nsafe_pa = [410000, 0, 410000, 0]\n")
+        .expect("writes");
+    let out = std::process::Command::new(bellowsd)
+        .arg("--check-config")
+        .arg(&bad)
+        .env("RUST_BACKTRACE", "1")
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("safe_pa") && err.contains("not one uniform pressure"), "{err}");
+    assert!(!err.contains("backtrace") && err.lines().count() <= 2, "{err}");
+}
