@@ -856,7 +856,13 @@ impl Conn {
                         c.bus_recoveries.fetch_add(1, Ordering::Relaxed);
                         warn!(port = %self.path, recoveries = detail, "the bridge found the I²C bus stuck and recovered it (nine SCL clocks, then STOP)");
                     }
-                    other => warn!(port = %self.path, code = other, detail, "bridge reported a fault"),
+                    other => warn!(
+                        port = %self.path,
+                        code = other,
+                        name = error_code::name(other).unwrap_or("unknown"),
+                        detail,
+                        "bridge reported a fault"
+                    ),
                 },
                 Ok(BridgeMessage::Status(_)) if self.replies.len() > 64 => {}
                 Ok(m) => {

@@ -149,6 +149,23 @@ pub mod error_code {
     /// transfer step that never finished) and recovered it with nine SCL
     /// clocks and a STOP; detail = recoveries since reset. Asynchronous.
     pub const I2C_BUS_RECOVERED: u8 = 8;
+
+    /// The code's name, as the protocol page and the firmware's protocol.h
+    /// spell it, for logs and errors that a person reads; `None` for a code
+    /// this host does not know.
+    pub fn name(code: u8) -> Option<&'static str> {
+        Some(match code {
+            UNKNOWN_TYPE => "UNKNOWN_TYPE",
+            BAD_LENGTH => "BAD_LENGTH",
+            BAD_ARGUMENT => "BAD_ARGUMENT",
+            I2C => "I2C",
+            WATCHDOG => "WATCHDOG",
+            OVERFLOW => "OVERFLOW",
+            NO_DATA_READY => "NO_DATA_READY",
+            I2C_BUS_RECOVERED => "I2C_BUS_RECOVERED",
+            _ => return None,
+        })
+    }
 }
 
 /// A message from the bridge to the host.
@@ -486,6 +503,17 @@ impl BridgeMessage {
 mod tests {
     use super::super::frame::{FrameDecoder, encode_frame};
     use super::*;
+
+    #[test]
+    fn error_codes_have_their_names() {
+        assert_eq!(error_code::name(error_code::NO_DATA_READY), Some("NO_DATA_READY"));
+        assert_eq!(error_code::name(error_code::WATCHDOG), Some("WATCHDOG"));
+        assert_eq!(error_code::name(0), None);
+        assert_eq!(error_code::name(99), None);
+        for code in 1..=8 {
+            assert!(error_code::name(code).is_some(), "code {code} has no name");
+        }
+    }
     use proptest::prelude::*;
 
     fn host_strategy() -> impl Strategy<Value = HostMessage> {
