@@ -16,7 +16,7 @@ pub enum ControlCommand {
     /// Change the controller configuration (admin); unspecified fields keep their values.
     #[command(allow_negative_numbers = true)]
     SetConfig(SetConfigArgs),
-    /// Open-loop pressures P1…P4 in kPa (operator; refused while a session controls the joint).
+    /// Open-loop pressures P1…P4, in kPa (--pressures-kpa) or Pa (--pressures-pa) (operator; refused while a session controls the joint).
     #[command(allow_negative_numbers = true)]
     Pressures(PressuresArgs),
     /// End any session and put the joint in its safe state.
