@@ -154,6 +154,7 @@ async fn verify_on_holdout_runs(
     (cal, order): (&JointCalibration, [usize; 4]),
     held: &[i64],
 ) -> Result<Option<f64>, ServerError> {
+    let held: std::collections::BTreeSet<i64> = held.iter().copied().collect();
     let runs: Vec<i64> = doc.provenance.holdout_runs.iter().copied().filter(|r| held.contains(r)).collect();
     if runs.is_empty() {
         return Ok(None);

@@ -104,12 +104,6 @@ impl JointConfig {
                 self.regulators.safe_pa, law.p_base_pa
             )));
         }
-        if !(1_200..=4_000_000).contains(&self.baud) {
-            return Err(ServerError::Config(format!(
-                "joint {name}: baud {} must be 1200 to 4000000 (0 is B0, which hangs up a real tty)",
-                self.baud
-            )));
-        }
         Ok(())
     }
 }
@@ -356,6 +350,12 @@ impl Config {
             j.regulators.validate().map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.control.validate(j.pressure_limit_pa()).map_err(|e| ServerError::Config(format!("joint {}: {e}", j.name)))?;
             j.check_pressures_against_regulators()?;
+            if !(1_200..=4_000_000).contains(&j.baud) {
+                return Err(ServerError::Config(format!(
+                    "joint {}: baud {} must be 1200 to 4000000 (0 is B0, which hangs up a real tty)",
+                    j.name, j.baud
+                )));
+            }
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
                 return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
             }

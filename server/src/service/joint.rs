@@ -359,9 +359,14 @@ impl<M: PoseMessage + Unpin> tokio_stream::Stream for PoseStream<M> {
                     // may stop polling it at any moment (a full flow-control
                     // window), and a read left half-done there would hold
                     // one of the store's few connections for ever.
-                    let (tx, rx) = tokio::sync::oneshot::channel();
+                    // The task ends with the stream: one whose client left
+                    // while its page waited for budget must not wait on.
+                    let (mut tx, rx) = tokio::sync::oneshot::channel();
                     tokio::spawn(async move {
-                        let _ = tx.send(b.next_page().await);
+                        tokio::select! {
+                            page = b.next_page() => { let _ = tx.send(page); }
+                            () = tx.closed() => {}
+                        }
                     });
                     this.backfill = BackfillState::Reading(rx);
                 }
