@@ -1,6 +1,6 @@
 //! Prints the byte-level example of every bridge message for docs/bridge-protocol.md.
 
-use bellows_device::protocol::message::{capability, error_code};
+use bellows_device::protocol::message::{capability, error_code, reset_cause};
 use bellows_device::protocol::{BridgeMessage, HostMessage, Sample, Status, encode_bridge, encode_host};
 
 fn hex(b: &[u8]) -> String {
@@ -28,7 +28,7 @@ fn main() {
     let bridge = [
         BridgeMessage::IdentifyReply {
             protocol_version: 2,
-            firmware: [0, 1, 0],
+            firmware: [0, 2, 0],
             capabilities: capability::LDC1614 | capability::REGULATORS | capability::OUTPUT_WATCHDOG,
             clock_hz: 1_000_000,
             channels: 4,
@@ -54,6 +54,13 @@ fn main() {
             // 0.2 MPa read back through each regulator's monitor: 330 of 1023, scaled to 16 bits.
             monitors: [330 << 6; 4],
         }),
+        BridgeMessage::Boot {
+            protocol_version: 2,
+            firmware: [0, 2, 0],
+            reset_cause: reset_cause::WATCHDOG_FIRMWARE,
+            reset_flags: 0,
+            boot_count: 3,
+        },
     ];
     for (seq, m) in bridge.iter().enumerate() {
         let mut out = Vec::new();

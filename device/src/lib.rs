@@ -13,6 +13,7 @@ pub mod ldc1614;
 pub mod link;
 pub mod protocol;
 pub mod regulator;
+pub mod tty;
 
 pub use error::DeviceError;
 pub mod mock;

@@ -24,7 +24,7 @@ use tracing::{debug, info, warn};
 use crate::clock::ClockSync;
 use crate::error::DeviceError;
 use crate::ldc1614::{self, ChannelReading, LdcConfig, RegisterBus};
-use crate::protocol::message::{PROTOCOL_VERSION, error_code};
+use crate::protocol::message::{PROTOCOL_VERSION, error_code, reset_cause};
 use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, encode_host};
 use crate::regulator::RegulatorConfig;
 
@@ -63,6 +63,14 @@ pub struct LinkConfig {
     pub backoff_max: Duration,
     /// Capacity of the sample broadcast.
     pub sample_buffer: usize,
+    /// After an open that reset the board (docs/hardware.md, "DTR"): how
+    /// long the host writes nothing unless a Boot frame comes first. An
+    /// Arduino's bootloader reads what arrives while it runs, and Optiboot
+    /// 4.4 takes a stray 'd' and three bytes for a flash write.
+    pub boot_quiet: Duration,
+    /// After an open: how long Identify is sent, every `request_timeout`,
+    /// before the attempt counts as failed. The port stays open for all of it.
+    pub boot_timeout: Duration,
 }
 
 impl LinkConfig {
@@ -84,6 +92,8 @@ impl LinkConfig {
             backoff_min: Duration::from_millis(100),
             backoff_max: Duration::from_secs(2),
             sample_buffer: 4096,
+            boot_quiet: Duration::from_millis(1600),
+            boot_timeout: Duration::from_millis(4000),
         }
     }
 
@@ -104,6 +114,13 @@ impl LinkConfig {
         if self.heartbeat_interval >= self.watchdog_timeout {
             return Err(DeviceError::InvalidArgument("heartbeat interval must be shorter than the watchdog timeout".into()));
         }
+        if self.boot_timeout > Duration::from_secs(60) || self.boot_quiet >= self.boot_timeout {
+            return Err(DeviceError::InvalidArgument(format!(
+                "boot quiet time {} ms must be shorter than the boot timeout {} ms, which is at most 60 s",
+                self.boot_quiet.as_millis(),
+                self.boot_timeout.as_millis()
+            )));
+        }
         if self.request_attempts == 0 || self.sample_buffer == 0 {
             return Err(DeviceError::InvalidArgument("request attempts and sample buffer must be at least 1".into()));
         }
@@ -120,6 +137,35 @@ pub struct BridgeInfo {
     pub firmware: [u8; 3],
     /// Capability bits.
     pub capabilities: u32,
+}
+
+/// What the bridge's last Boot frame said.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BootInfo {
+    /// Firmware version.
+    pub firmware: [u8; 3],
+    /// [`reset_cause`] code.
+    pub reset_cause: u8,
+    /// The reset flags the firmware read (MCUSR's bits), 0 when cleared.
+    pub reset_flags: u8,
+    /// The firmware's own boot count since power-on.
+    pub boot_count: u16,
+}
+
+impl BootInfo {
+    /// The reset cause's name (`unknown` for a code this host does not know).
+    pub fn cause_name(&self) -> &'static str {
+        reset_cause::name(self.reset_cause).unwrap_or("unknown")
+    }
+}
+
+/// Something the link did on its own that belongs in the run log.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkEvent {
+    /// `bridge_rebooted`, `chip_reconfigured` or `bridge_restarted`.
+    pub kind: &'static str,
+    /// What happened, in words.
+    pub detail: String,
 }
 
 /// State of the link, with the reason when it is not connected.
@@ -215,6 +261,15 @@ pub struct LinkCounters {
     pub i2c_errors: AtomicU64,
     /// I²C bus recoveries the bridge reported (Error I2C_BUS_RECOVERED).
     pub bus_recoveries: AtomicU64,
+    /// Boot frames received from the bridge.
+    pub boots: AtomicU64,
+    /// Boot frames in mid-session: the bridge rebooted and was set up again.
+    pub bridge_reboots: AtomicU64,
+    /// Times the chip was re-configured after the bridge saw no data-ready edge.
+    pub chip_reconfigures: AtomicU64,
+    /// Times streaming was started again on a bridge that had stopped it
+    /// while it still answered.
+    pub bridge_restarts: AtomicU64,
 }
 
 /// A snapshot of [`LinkCounters`].
@@ -240,6 +295,14 @@ pub struct CountersSnapshot {
     pub i2c_errors: u64,
     /// I²C bus recoveries.
     pub bus_recoveries: u64,
+    /// Boot frames received.
+    pub boots: u64,
+    /// Bridge reboots noticed in mid-session.
+    pub bridge_reboots: u64,
+    /// Chip re-configurations after NO_DATA_READY.
+    pub chip_reconfigures: u64,
+    /// Streams started again on a bridge that had stopped streaming.
+    pub bridge_restarts: u64,
 }
 
 impl LinkCounters {
@@ -257,6 +320,10 @@ impl LinkCounters {
             watchdog_trips: r(&self.watchdog_trips),
             i2c_errors: r(&self.i2c_errors),
             bus_recoveries: r(&self.bus_recoveries),
+            boots: r(&self.boots),
+            bridge_reboots: r(&self.bridge_reboots),
+            chip_reconfigures: r(&self.chip_reconfigures),
+            bridge_restarts: r(&self.bridge_restarts),
         }
     }
 }
@@ -283,6 +350,8 @@ pub struct Link {
     watchdog_timeout: Duration,
     acknowledged: watch::Receiver<Option<[u16; 4]>>,
     monitors: watch::Receiver<Option<[u16; 4]>>,
+    boot: watch::Receiver<Option<BootInfo>>,
+    events: broadcast::Sender<LinkEvent>,
 }
 
 impl Link {
@@ -300,7 +369,11 @@ impl Link {
         let watchdog_timeout = config.watchdog_timeout;
         let (ack_tx, acknowledged) = watch::channel(None);
         let (monitors_tx, monitors) = watch::channel(None);
+        let (boot_tx, boot) = watch::channel(None);
+        let (events, _) = broadcast::channel(64);
         let task = LinkTask {
+            boot: Arc::new(boot_tx),
+            events: events.clone(),
             acknowledged: ack_tx,
             monitors: Arc::new(monitors_tx),
             config,
@@ -317,7 +390,32 @@ impl Link {
             tx_seq: 0,
         };
         tokio::spawn(task.run());
-        Ok(Link { commands: cmd_tx, samples: sample_tx, latest, state, ldc, counters, epoch, watchdog_timeout, acknowledged, monitors })
+        Ok(Link {
+            commands: cmd_tx,
+            samples: sample_tx,
+            latest,
+            state,
+            ldc,
+            counters,
+            epoch,
+            watchdog_timeout,
+            acknowledged,
+            monitors,
+            boot,
+            events,
+        })
+    }
+
+    /// The bridge's last Boot frame (kept across reconnections); `None`
+    /// before one, or for a firmware that sends none.
+    pub fn boot(&self) -> Option<BootInfo> {
+        *self.boot.borrow()
+    }
+
+    /// A receiver of the link's own events (reboots noticed, chips
+    /// re-configured, streams restarted) from now on.
+    pub fn subscribe_events(&self) -> broadcast::Receiver<LinkEvent> {
+        self.events.subscribe()
     }
 
     /// A receiver of every sample from now on.
@@ -442,12 +540,18 @@ struct LinkTask {
     acknowledged: watch::Sender<Option<[u16; 4]>>,
     /// The monitor readings of the bridge's last status frame on this connection.
     monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
+    /// The bridge's last Boot frame.
+    boot: Arc<watch::Sender<Option<BootInfo>>>,
+    events: broadcast::Sender<LinkEvent>,
 }
 
 /// How a session ended without an error.
 enum SessionEnd {
     Cancelled,
     ReconnectRequested,
+    /// A Boot frame in mid-session: the bridge restarted and must be set up
+    /// again, on the same open port.
+    Rebooted(BootInfo),
 }
 
 fn is_permanent(e: &DeviceError) -> bool {
@@ -472,7 +576,8 @@ impl LinkTask {
             let result = self.session().await;
             match result {
                 Ok(SessionEnd::Cancelled) => break,
-                Ok(SessionEnd::ReconnectRequested) => {
+                // A session acts on a reboot itself; none ends with one.
+                Ok(SessionEnd::ReconnectRequested | SessionEnd::Rebooted(_)) => {
                     attempt = 0;
                     backoff = self.config.backoff_min;
                     self.state.send_replace(LinkState::Reconnecting { reason: "reconnect requested".into(), attempt: 0 });
@@ -532,6 +637,16 @@ impl LinkTask {
         let path = self.config.path.display().to_string();
         let builder = tokio_serial::new(path.clone(), self.config.baud);
         let port = SerialStream::open(&builder).map_err(|e| DeviceError::Serial { path: path.clone(), source: e.into() })?;
+        let opened = Instant::now();
+        // HUPCL still set: the last close dropped DTR, so this open reset an
+        // Arduino (crate::tty). Cleared now, so that no later reconnection
+        // to this device resets it.
+        let fd = std::os::fd::AsRawFd::as_raw_fd(&port);
+        let reset_expected = crate::tty::hupcl(fd).unwrap_or(true);
+        if reset_expected && let Err(e) = crate::tty::set_hupcl(fd, false) {
+            warn!(port = %path, error = %e, "could not clear HUPCL: every reconnection will reset the board");
+        }
+        debug!(port = %path, reset_expected, "port open");
         let mut conn = Conn {
             port,
             path: path.clone(),
@@ -559,9 +674,38 @@ impl LinkTask {
                 streaming: false,
                 upper_channels: UpperChannels::default(),
                 monitors: Arc::clone(&self.monitors),
+                last_stream_sign: Instant::now(),
             },
+            boot: None,
+            boot_watch: Arc::clone(&self.boot),
+            chip_silent: false,
         };
-        let result = self.drive(&mut conn).await;
+        let mut quiet_until = reset_expected.then(|| opened + self.config.boot_quiet);
+        let mut identify_until = opened + self.config.boot_timeout;
+        let result = loop {
+            match self.drive(&mut conn, quiet_until, identify_until).await {
+                Ok(SessionEnd::Rebooted(boot)) => {
+                    self.counters.bridge_reboots.fetch_add(1, Ordering::Relaxed);
+                    let detail = format!(
+                        "the bridge restarted (reset cause {}, boot {} since power-on, firmware {}.{}.{}); set up again",
+                        boot.cause_name(),
+                        boot.boot_count,
+                        boot.firmware[0],
+                        boot.firmware[1],
+                        boot.firmware[2]
+                    );
+                    warn!(port = %conn.path, cause = boot.cause_name(), boot_count = boot.boot_count, "bridge rebooted in mid-session");
+                    let _ = self.events.send(LinkEvent { kind: "bridge_rebooted", detail });
+                    self.acknowledged.send_replace(None);
+                    // It has booted: no quiet time, and Identify from now.
+                    quiet_until = None;
+                    identify_until = Instant::now() + self.config.boot_timeout;
+                    self.connection += 1;
+                    conn.sink.connection = self.connection;
+                }
+                other => break other,
+            }
+        };
         // Whatever the outputs were, they are unknown once the connection is gone.
         self.acknowledged.send_replace(None);
         self.monitors.send_replace(None);
@@ -573,13 +717,20 @@ impl LinkTask {
         result
     }
 
-    async fn drive(&mut self, conn: &mut Conn) -> Result<SessionEnd, DeviceError> {
-        let info = match conn.request(&HostMessage::Identify, "identify").await? {
-            BridgeMessage::IdentifyReply { protocol_version, firmware, capabilities, .. } => {
-                BridgeInfo { protocol_version, firmware, capabilities }
+    async fn drive(&mut self, conn: &mut Conn, quiet_until: Option<Instant>, identify_until: Instant) -> Result<SessionEnd, DeviceError> {
+        let cancel = self.cancel.clone();
+        let handshake = async {
+            if let Some(until) = quiet_until {
+                conn.await_boot(until).await?;
             }
-            other => return Err(DeviceError::InvalidArgument(format!("unexpected reply to identify: {other:?}"))),
+            conn.identify(identify_until).await
         };
+        let info = tokio::select! {
+            r = handshake => r?,
+            _ = cancel.cancelled() => return Ok(SessionEnd::Cancelled),
+        };
+        // A Boot frame before the Identify reply is this start's own.
+        conn.boot = None;
         if info.protocol_version != PROTOCOL_VERSION {
             return Err(DeviceError::ProtocolVersion { found: info.protocol_version, expected: PROTOCOL_VERSION });
         }
@@ -607,7 +758,12 @@ impl LinkTask {
         let mut heartbeat = tokio::time::interval(self.config.heartbeat_interval);
         heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut buf = [0u8; 4096];
+        let mut recovery = Recovery::new();
         loop {
+            if let Some(boot) = conn.boot.take() {
+                return Ok(SessionEnd::Rebooted(boot));
+            }
+            self.recover(conn, &mut recovery).await?;
             let silence = tokio::time::sleep_until((conn.last_rx + self.config.silence_timeout).into());
             tokio::select! {
                 _ = self.cancel.cancelled() => {
@@ -686,6 +842,56 @@ impl LinkTask {
         }
     }
 
+    /// Sets a chip or a bridge that stopped streaming going again: the chip
+    /// re-configured after NO_DATA_READY (an LDC1614 whose supply sagged is
+    /// back at its defaults, asleep), the stream restarted when neither
+    /// samples nor NO_DATA_READY come from a bridge that still answers. Each
+    /// is counted and sent as an event; a fault that persists is retried with
+    /// a back-off, so that a chip with no clock does not keep the bus busy.
+    async fn recover(&mut self, conn: &mut Conn, r: &mut Recovery) -> Result<(), DeviceError> {
+        if !conn.sink.streaming {
+            return Ok(());
+        }
+        let now = Instant::now();
+        let period = Duration::from_secs_f64(conn.sink.ldc.set_period_s());
+        let (kind, detail) = if conn.chip_silent {
+            (
+                "chip_reconfigured",
+                format!(
+                    "no data-ready edge for more than {} set periods: the LDC1614 was configured again",
+                    crate::protocol::message::NO_DATA_READY_PERIODS
+                ),
+            )
+        } else if now.duration_since(conn.sink.last_stream_sign) > (period * 20).max(Duration::from_millis(300)) {
+            (
+                "bridge_restarted",
+                format!(
+                    "no sample for {} ms from a bridge that still answers: streaming started again",
+                    now.duration_since(conn.sink.last_stream_sign).as_millis()
+                ),
+            )
+        } else {
+            return Ok(());
+        };
+        let samples = self.counters.samples.load(Ordering::Relaxed);
+        if samples > r.samples_at + 16 {
+            // It streamed after the last recovery: a new fault starts the back-off again.
+            r.backoff = Recovery::BACKOFF_MIN;
+        }
+        if now < r.next_at {
+            return Ok(());
+        }
+        conn.chip_silent = false;
+        r.samples_at = samples;
+        r.next_at = now + r.backoff;
+        r.backoff = (r.backoff * 2).min(Recovery::BACKOFF_MAX);
+        warn!(port = %conn.path, kind, "{detail}");
+        let counter = if kind == "chip_reconfigured" { &self.counters.chip_reconfigures } else { &self.counters.bridge_restarts };
+        counter.fetch_add(1, Ordering::Relaxed);
+        let _ = self.events.send(LinkEvent { kind, detail });
+        self.start_chip(conn).await
+    }
+
     /// Runs the drive-current calibration, keeps its codes, and streams again on them.
     async fn calibrate_drive(&mut self, conn: &mut Conn) -> Result<[u16; 4], DeviceError> {
         conn.request(&HostMessage::StopStream, "stop stream").await?;
@@ -716,7 +922,26 @@ impl LinkTask {
         conn.sink.upper_channels = UpperChannels::default();
         conn.request(&HostMessage::StartStream { period_us, dwell_ns }, "start stream").await?;
         conn.sink.streaming = true;
+        conn.sink.last_stream_sign = Instant::now();
+        conn.chip_silent = false;
         Ok(())
+    }
+}
+
+/// When the link may next re-configure a chip or restart a stream.
+struct Recovery {
+    next_at: Instant,
+    backoff: Duration,
+    /// The link's sample count at the last recovery.
+    samples_at: u64,
+}
+
+impl Recovery {
+    const BACKOFF_MIN: Duration = Duration::from_millis(500);
+    const BACKOFF_MAX: Duration = Duration::from_secs(8);
+
+    fn new() -> Self {
+        Recovery { next_at: Instant::now(), backoff: Self::BACKOFF_MIN, samples_at: 0 }
     }
 }
 
@@ -752,6 +977,8 @@ struct SampleSink {
     streaming: bool,
     upper_channels: UpperChannels,
     monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
+    /// The last sample or NO_DATA_READY: a sign that the bridge is streaming.
+    last_stream_sign: Instant,
 }
 
 /// Whether channels 2 and 3 convert at all. DEVICE_ID cannot tell an
@@ -801,9 +1028,69 @@ struct Conn {
     request_timeout: Duration,
     attempts: u32,
     sink: SampleSink,
+    /// A Boot frame not yet acted on.
+    boot: Option<BootInfo>,
+    boot_watch: Arc<watch::Sender<Option<BootInfo>>>,
+    /// The bridge reported NO_DATA_READY and the chip has not been set up since.
+    chip_silent: bool,
 }
 
 impl Conn {
+    /// Reads (writing nothing) until a Boot frame has come or `until`.
+    async fn await_boot(&mut self, until: Instant) -> Result<(), DeviceError> {
+        let mut buf = [0u8; 2048];
+        while self.boot.is_none() {
+            match tokio::time::timeout_at(until.into(), self.port.read(&mut buf)).await {
+                Err(_) => {
+                    debug!(port = %self.path, "no Boot frame within the quiet time: a firmware that sends none, or a board that did not reset");
+                    return Ok(());
+                }
+                Ok(n) => {
+                    let n = self.read_result(n)?;
+                    self.ingest(&buf[..n]);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends Identify every request timeout until the reply, or `until`.
+    async fn identify(&mut self, until: Instant) -> Result<BridgeInfo, DeviceError> {
+        let mut buf = [0u8; 2048];
+        loop {
+            let seq = self.send(&HostMessage::Identify).await?;
+            let attempt_end = (Instant::now() + self.request_timeout).min(until.max(Instant::now()));
+            loop {
+                if let Some(i) = self.replies.iter().position(|(_, m)| m.answers(&HostMessage::Identify, seq)) {
+                    return match self.replies.remove(i).1 {
+                        BridgeMessage::IdentifyReply { protocol_version, firmware, capabilities, .. } => {
+                            Ok(BridgeInfo { protocol_version, firmware, capabilities })
+                        }
+                        other => Err(DeviceError::InvalidArgument(format!("unexpected reply to identify: {other:?}"))),
+                    };
+                }
+                match tokio::time::timeout_at(attempt_end.into(), self.port.read(&mut buf)).await {
+                    Err(_) => break,
+                    Ok(n) => {
+                        let n = self.read_result(n)?;
+                        self.ingest(&buf[..n]);
+                    }
+                }
+            }
+            if Instant::now() >= until {
+                return Err(DeviceError::Timeout("identify"));
+            }
+        }
+    }
+
+    fn read_result(&self, n: std::io::Result<usize>) -> Result<usize, DeviceError> {
+        match n {
+            Err(e) => Err(DeviceError::Serial { path: self.path.clone(), source: e }),
+            Ok(0) => Err(DeviceError::Serial { path: self.path.clone(), source: std::io::Error::from(std::io::ErrorKind::UnexpectedEof) }),
+            Ok(n) => Ok(n),
+        }
+    }
+
     async fn send(&mut self, msg: &HostMessage) -> Result<u16, DeviceError> {
         let seq = self.tx_seq;
         self.tx_seq = self.tx_seq.wrapping_add(1);
@@ -839,7 +1126,17 @@ impl Conn {
                 self.sink.monitors.send_replace(Some(st.monitors));
             }
             match parsed {
-                Ok(BridgeMessage::Sample(s)) => self.on_sample(s, received_s),
+                Ok(BridgeMessage::Sample(s)) => {
+                    self.sink.last_stream_sign = now;
+                    self.on_sample(s, received_s);
+                }
+                Ok(BridgeMessage::Boot { firmware, reset_cause, reset_flags, boot_count, .. }) => {
+                    let b = BootInfo { firmware, reset_cause, reset_flags, boot_count };
+                    c.boots.fetch_add(1, Ordering::Relaxed);
+                    info!(port = %self.path, cause = b.cause_name(), boot_count, firmware = ?firmware, "bridge booted");
+                    self.boot_watch.send_replace(Some(b));
+                    self.boot = Some(b);
+                }
                 Ok(BridgeMessage::Error { for_seq: 0, for_type: 0, code, detail }) => match code {
                     error_code::WATCHDOG => {
                         c.watchdog_trips.fetch_add(1, Ordering::Relaxed);
@@ -851,6 +1148,11 @@ impl Conn {
                     error_code::I2C => {
                         c.i2c_errors.fetch_add(1, Ordering::Relaxed);
                         warn!(port = %self.path, register = detail, "the bridge could not read the LDC1614 over I²C");
+                    }
+                    error_code::NO_DATA_READY => {
+                        self.sink.last_stream_sign = now;
+                        self.chip_silent = true;
+                        warn!(port = %self.path, periods = detail, "the bridge saw no data-ready edge from the LDC1614 (reset, asleep, no clock, or INTB unwired)");
                     }
                     error_code::I2C_BUS_RECOVERED => {
                         c.bus_recoveries.fetch_add(1, Ordering::Relaxed);

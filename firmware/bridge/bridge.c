@@ -2,6 +2,7 @@
 
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/wdt.h>
 
 #include "clock.h"
 #include "config.h"
@@ -59,6 +60,74 @@ static uint8_t rx_buf[RX_FRAME_MAX];
 static uint8_t rx_len;
 static uint8_t rx_overlong;
 
+/* --- boot ---------------------------------------------------------------- */
+
+/* What main.c's .init3 code saved before it cleared MCUSR. */
+extern uint8_t boot_mcusr;
+extern uint8_t boot_r2;
+
+/* RAM that no reset but power-on changes (.noinit): the boot count, valid
+ * while boot_magic holds its value, and the marker the watchdog interrupt
+ * leaves before the reset it lets happen. */
+#define BOOT_MAGIC 0xB311u
+#define WDT_MARKER 0xA5u
+static uint16_t boot_magic __attribute__((section(".noinit")));
+static uint16_t boot_count __attribute__((section(".noinit")));
+static volatile uint8_t wdt_marker __attribute__((section(".noinit")));
+
+/* MCUSR's flags */
+#define FLAG_PORF 0x01
+#define FLAG_EXTRF 0x02
+#define FLAG_BORF 0x04
+#define FLAG_WDRF 0x08
+
+/* The reset flags: MCUSR if the bootloader left them there, else r2 if it
+ * handed them over (Optiboot 4.6+). r2 after a reset with no bootloader is
+ * whatever the last program left, so a value with bits beyond MCUSR's four
+ * is not taken for flags. */
+static uint8_t boot_flags(void)
+{
+	if (boot_mcusr & 0x0F)
+		return boot_mcusr & 0x0F;
+	if (boot_r2 && !(boot_r2 & 0xF0))
+		return boot_r2;
+	return 0;
+}
+
+static void send_boot(void)
+{
+	uint8_t flags = boot_flags();
+	uint8_t cause;
+	uint8_t ram_valid = boot_magic == BOOT_MAGIC && !(flags & FLAG_PORF);
+	if (flags & FLAG_PORF)
+		cause = RESET_POWER_ON;
+	else if (ram_valid && wdt_marker == WDT_MARKER)
+		cause = RESET_WATCHDOG_FIRMWARE;
+	else if (flags & FLAG_BORF)
+		cause = RESET_BROWN_OUT;
+	else if (flags & FLAG_WDRF)
+		cause = RESET_WATCHDOG;
+	else if (flags & FLAG_EXTRF)
+		cause = RESET_EXTERNAL;
+	else
+		cause = RESET_UNKNOWN;
+	if (!ram_valid) {
+		boot_magic = BOOT_MAGIC;
+		boot_count = 0;
+	}
+	boot_count++;
+	wdt_marker = 0;
+	uint8_t p[8];
+	p[0] = PROTOCOL_VERSION;
+	p[1] = FIRMWARE_MAJOR;
+	p[2] = FIRMWARE_MINOR;
+	p[3] = FIRMWARE_PATCH;
+	p[4] = cause;
+	p[5] = flags;
+	put_u16(p + 6, boot_count);
+	uart_send(MSG_BOOT, p, sizeof p);
+}
+
 /* --- outputs ------------------------------------------------------------- */
 
 /* MCP4728 Fast Write: two bytes a channel, 0 0 PD1 PD0 D11..D8 then D7..D0,
@@ -73,6 +142,32 @@ static uint8_t dac_write(const uint16_t counts[4])
 		b[2 * ch + 1] = (uint8_t)code;
 	}
 	return twi_write(DAC_ADDRESS, b, sizeof b);
+}
+
+/* The same, tried up to DAC_WRITE_TRIES times: for the writes nobody is
+ * waiting on to retry (the boot write, the watchdogs'). */
+static uint8_t dac_write_tried(const uint16_t counts[4])
+{
+	uint8_t r = TWI_NACK;
+	for (uint8_t i = 0; i < DAC_WRITE_TRIES && r != TWI_OK; i++)
+		r = dac_write(counts);
+	return r;
+}
+
+/* The AVR watchdog's interrupt: the main loop has not come round for 120 ms.
+ * It may have stopped anywhere, in the middle of an I2C transfer too, so the
+ * transfer is abandoned (TWCR = 0), the bus freed, and the outputs put at
+ * rest with the TWI's own timeouts. It never returns into what it
+ * interrupted: it waits for the reset that the watchdog's next timeout
+ * makes, leaving a marker so that the next boot says why. */
+ISR(WDT_vect)
+{
+	TWCR = 0;
+	twi_recover();
+	dac_write_tried(wd_safe);
+	wdt_marker = WDT_MARKER;
+	for (;;) {
+	}
 }
 
 /* --- sending ------------------------------------------------------------- */
@@ -235,7 +330,7 @@ static void handle(const struct frame *f)
 	const uint8_t *p = f->payload;
 	static const uint8_t want_len[] = {
 #ifdef BRIDGE_TEST_HOOKS
-		[0x7F] = 0,
+		[0x7E] = 0, [0x7F] = 0,
 #endif
 		[MSG_IDENTIFY] = 0,        [MSG_WRITE_REGISTER] = 3, [MSG_READ_REGISTER] = 1,
 		[MSG_START_STREAM] = 8,    [MSG_STOP_STREAM] = 0,    [MSG_SET_OUTPUTS] = 8,
@@ -349,6 +444,13 @@ static void handle(const struct frame *f)
 		send_ack(f->seq, f->type);
 		for (;;) {
 		}
+	/* 0x7E stalls it in the middle of an I2C transfer to the DAC: START,
+	 * its address and one byte, and no STOP. */
+	case 0x7E:
+		send_ack(f->seq, f->type);
+		twi_test_begin(DAC_ADDRESS, 0x0F);
+		for (;;) {
+		}
 #endif
 	default: /* a gap in the table: not a host message */
 		send_error(f->seq, f->type, ERR_UNKNOWN_TYPE, 0);
@@ -413,10 +515,13 @@ static void timers(void)
 	/* The output watchdog: silence from the host puts the outputs safe. */
 	if (!wd_tripped && now_ms - wd_last_heard_ms > wd_timeout_ms) {
 		wd_tripped = 1;
-		for (uint8_t ch = 0; ch < 4; ch++)
-			outputs[ch] = wd_safe[ch];
-		if (dac_write(outputs) != TWI_OK)
+		/* Status reports what the DAC was told: the old counts if this failed. */
+		if (dac_write_tried(wd_safe) == TWI_OK) {
+			for (uint8_t ch = 0; ch < 4; ch++)
+				outputs[ch] = wd_safe[ch];
+		} else {
 			i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
+		}
 		send_error(0, 0, ERR_WATCHDOG, 0);
 	}
 	if (!streaming)
@@ -432,10 +537,10 @@ static void timers(void)
 		edge_unstamped = 1;
 		sei();
 	}
-	/* No edge for four set periods: INTB unwired, the chip asleep or
-	 * unpowered. Said once until an edge comes. */
+	/* No edge for NO_DATA_READY_PERIODS set periods: INTB unwired, the chip
+	 * asleep, reset or unpowered. Said once until an edge comes. */
 	uint32_t waited = (now_us - last_edge_us) / period_us;
-	if (!edge_pending && waited > 4 && !no_drdy_reported) {
+	if (!edge_pending && waited > NO_DATA_READY_PERIODS && !no_drdy_reported) {
 		no_drdy_reported = 1;
 		send_error(0, 0, ERR_NO_DATA_READY, waited > 0xFFFF ? 0xFFFF : (uint16_t)waited);
 	}
@@ -454,9 +559,11 @@ void bridge_init(void)
 	sei();
 	/* After any reset the regulators start vented: the DAC may hold what it
 	 * was last told, or its EEPROM's power-up values. */
-	if (dac_write(wd_safe) != TWI_OK)
-		i2c_errors++;
+	uint8_t vented = dac_write_tried(wd_safe) == TWI_OK;
 	uart_init();
+	send_boot();
+	if (!vented)
+		i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
 	/* INTB: open drain, pulled up; INT0 on the falling edge. */
 	DDRD &= (uint8_t)~_BV(PD2);
 	PORTD |= _BV(PD2);

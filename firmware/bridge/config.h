@@ -12,7 +12,7 @@
 
 /* The firmware's version, reported by IdentifyReply. */
 #define FIRMWARE_MAJOR 0
-#define FIRMWARE_MINOR 1
+#define FIRMWARE_MINOR 2
 #define FIRMWARE_PATCH 0
 
 /* The UART: 1 000 000 baud, 8N1, with U2X: UBRR = F_CPU / (8 * baud) - 1 = 1,
@@ -36,8 +36,15 @@
  * within this long means a stuck bus: at 400 kHz a byte takes 22.5 us. */
 #define TWI_STEP_TIMEOUT_US 1000UL
 
-/* Output watchdog at power-up: 250 ms, safe counts 0 (0 Pa gauge). */
+/* Output watchdog at power-up: 250 ms, safe counts 0 (0 Pa gauge, vented). */
 #define WATCHDOG_DEFAULT_MS 250
+/* A DAC write that fails is tried this many times in all before it is
+ * reported as failed (a NACK while the MCP4728's EEPROM is busy, a
+ * disturbed bus). */
+#define DAC_WRITE_TRIES 3
+/* No data-ready edge for more than this many set periods while streaming:
+ * Error NO_DATA_READY, after which the host re-configures the chip. */
+#define NO_DATA_READY_PERIODS 2
 /* Status frames while streaming, every this many ms. */
 #define STATUS_INTERVAL_MS 100
 /* Samples are stamped in the INTB interrupt; the firmware's own latency

@@ -33,6 +33,7 @@
 #define MSG_ACK 0x84
 #define MSG_ERROR 0x85
 #define MSG_STATUS 0x86
+#define MSG_BOOT 0x87
 
 /* Error codes */
 #define ERR_UNKNOWN_TYPE 1
@@ -43,6 +44,14 @@
 #define ERR_OVERFLOW 6
 #define ERR_NO_DATA_READY 7
 #define ERR_I2C_BUS_RECOVERED 8
+
+/* Boot reset causes (docs/bridge-protocol.md, Boot) */
+#define RESET_UNKNOWN 0
+#define RESET_POWER_ON 1
+#define RESET_EXTERNAL 2
+#define RESET_BROWN_OUT 3
+#define RESET_WATCHDOG 4
+#define RESET_WATCHDOG_FIRMWARE 5
 
 /* Capabilities */
 #define CAP_LDC1614 (1UL << 0)

@@ -177,3 +177,16 @@ uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n)
 	r = finish(r);
 	return r;
 }
+
+void twi_recover(void)
+{
+	recover();
+}
+
+#ifdef BRIDGE_TEST_HOOKS
+void twi_test_begin(uint8_t addr, uint8_t byte)
+{
+	if (start((uint8_t)(addr << 1)) == TWI_OK)
+		put(byte);
+}
+#endif

@@ -23,6 +23,16 @@ uint8_t twi_read_reg16(uint8_t addr, uint8_t reg, uint16_t *value);
 /* S addr+W data... P. */
 uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n);
 
+/* Abandons whatever transfer was under way and frees the bus (nine clocks
+ * and a STOP), then turns the TWI back on: for the watchdog interrupt,
+ * which may land in the middle of a transfer. */
+void twi_recover(void);
+
+#ifdef BRIDGE_TEST_HOOKS
+/* START, SLA+W and one byte, and nothing after: a transfer left open. */
+void twi_test_begin(uint8_t addr, uint8_t byte);
+#endif
+
 /* Bus recoveries so far (each nine clocks and a STOP), after a step timed
  * out or when SDA was held low before a START. The bridge reports every new
  * one in an Error I2C_BUS_RECOVERED frame. */

@@ -2,7 +2,7 @@
  * bellows firmware harness: runs the bridge firmware's ELF, the very file
  * that `make flash` writes to a board, in simavr, in wall-clock time.
  *
- *   harness --elf build/bridge.elf --socket PATH
+ *   harness --elf build/bridge.elf --socket PATH [--board uno|nano-old|bare] [--boot-ms MS]
  *
  * - The UART is a pseudo-terminal. The host (bellowsd) opens its slave like
  *   any serial port; bytes cross at the UART's own pace.
@@ -22,6 +22,19 @@
  *   silent bus NACKs every address; a stuck one also holds SDA (PC4) low
  *   until nine falling edges on SCL (PC5) are counted, as a slave interrupted
  *   mid-byte lets go after the master clocks it out.
+ *
+ * - The board around the MCU (--board): an Uno's or Nano's DTR line resets
+ *   the MCU when the host opens the port, if HUPCL was set when it was last
+ *   closed (read through the pty's master, which shares the slave's termios);
+ *   every reset costs the fuses' 65 ms start-up delay, and a bootloader's
+ *   time passes before the ELF runs. `uno` is Optiboot 4.4 as Arduino ships
+ *   it: only an external reset runs it (--boot-ms, then its own watchdog
+ *   reset), it clears MCUSR and hands nothing over in r2. `nano-old` is
+ *   ATmegaBOOT: it runs after every reset, leaves MCUSR alone, and after a
+ *   watchdog reset never reaches the ELF (the watchdog keeps running at its
+ *   shortest period), until a power cycle. `bare` is no board: the ELF runs
+ *   at once and opens reset nothing. Bytes that reach the MCU while a
+ *   bootloader runs are counted, not delivered.
  *
  * The socket protocol (little-endian) is documented in docs/firmware.md and
  * implemented on the other side by device/src/mock/firmware.rs.
@@ -74,18 +87,47 @@ enum {
 	EV_LATENCY_SUM = 6, /* value: the sum of those latencies since the last report, us */
 	EV_LATENCY_N = 7,   /* value: how many */
 	EV_IDLE_CYCLES_PER_SET = 8, /* value: idle cycles per sample frame since the last report */
-	EV_RESET = 9,       /* value: the MCU was reset (its count) */
+	EV_RESET = 9,       /* value: the MCU was reset; its cause (RC_*) */
+	EV_OPEN = 10,       /* value: the host opened the port (opens so far) */
+	EV_BOOT_LOOPS = 11, /* value: boot-loop resets so far (nano-old after a watchdog reset) */
+	EV_BOOTLOADER_RX = 12, /* value: bytes that reached the MCU while a bootloader ran, so far */
 };
+
+/* Reset causes in EV_RESET, as the boot frame numbers them. */
+enum { RC_POWER_ON = 1, RC_EXTERNAL = 2, RC_BROWN_OUT = 3, RC_WATCHDOG = 4 };
 
 /* Faults the model asks for (reply byte 2). */
 enum { FAULT_NONE = 0, FAULT_SILENT = 1, FAULT_STUCK = 2 };
 
 /* Commands the model sends in a reply (byte 4), with an argument (bytes 5..7). */
-enum { CMD_NONE = 0, CMD_REOPEN_PTY = 1 /* arg: ms until the new pty */ };
+enum {
+	CMD_NONE = 0,
+	CMD_REOPEN_PTY = 1,  /* arg: ms until the new pty */
+	CMD_RESET_BRIDGE = 2, /* a brown-out reset of the MCU */
+	CMD_POWER_CYCLE = 3, /* power off and on: RAM lost, PORF */
+};
 
 /* The ATmega328P's TWCR in data space, and its TWINT bit. */
 #define TWCR_ADDR 0xBC
 #define TWINT_BIT 0x80
+/* MCUSR and WDTCSR in data space, and their bits. */
+#define MCUSR_ADDR 0x54
+#define WDTCSR_ADDR 0x60
+#define PORF 0x01
+#define EXTRF 0x02
+#define BORF 0x04
+#define WDRF 0x08
+#define WDCE 0x10
+#define WDE 0x08
+
+enum board { BOARD_BARE, BOARD_UNO, BOARD_NANO_OLD };
+static enum board board = BOARD_BARE;
+/* The bootloader's own time: Optiboot 4.4's LED flashes and its 1 s wait. */
+static uint32_t boot_ms = 1375;
+/* SUT/CKSEL of the Arduino fuses: 16K CK + 65 ms after every reset. */
+#define RESET_DELAY_MS 65
+/* ATmegaBOOT's boot loop: the reset delay plus the 15 ms watchdog. */
+#define BOOT_LOOP_MS (RESET_DELAY_MS + 15)
 
 #define REQ_HEADER 16
 #define REPLY_HEADER 16
@@ -198,6 +240,7 @@ struct reply {
 };
 
 static void apply_reply(const struct reply *r);
+static void board_reset(uint8_t cause);
 
 static void transact(uint8_t op, uint8_t addr, const uint8_t *data, uint8_t len, struct reply *r)
 {
@@ -303,6 +346,10 @@ static void apply_reply(const struct reply *r)
 		pty_master = -1;
 		reopen_at_ns = wall_ns() + (uint64_t)r->cmd_arg * 1000000ULL;
 	}
+	if (r->cmd == CMD_RESET_BRIDGE)
+		board_reset(RC_BROWN_OUT);
+	if (r->cmd == CMD_POWER_CYCLE)
+		board_reset(RC_POWER_ON);
 }
 
 /* --- I2C ----------------------------------------------------------------- */
@@ -397,6 +444,16 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 static avr_irq_t *uart_in;
 static uint8_t uart_xon = 1;
 static uint8_t host_present;
+/* Whether HUPCL was set when the host last closed the port (a fresh tty: set). */
+static uint8_t hupcl_at_close = 1;
+static uint32_t opens;
+/* Bytes that arrived while a bootloader ran (not delivered to the ELF). */
+static uint32_t bootloader_rx_bytes;
+/* The MCU is held (in reset or a bootloader) until this cycle; 0: it runs. */
+static avr_cycle_count_t held_until;
+/* nano-old after a watchdog reset: the bootloader resets for ever. */
+static uint8_t boot_looping;
+static uint32_t boot_loops;
 /* 64 KiB: a host that stalls for half a second (a loaded CI machine) loses
  * nothing; a USB-serial chip has far less, but its host reads in the kernel. */
 static uint8_t out_buf[65536];
@@ -474,11 +531,15 @@ static void open_pty(void)
 	struct termios t;
 	if (tcgetattr(s, &t) == 0) {
 		cfmakeraw(&t);
+		/* A USB-serial tty starts with HUPCL set (a pty does not): its last
+		 * close drops DTR, and the next open resets the board. */
+		t.c_cflag |= HUPCL;
 		tcsetattr(s, TCSANOW, &t);
 	}
 	close(s);
 	pty_master = m;
 	host_present = 0;
+	hupcl_at_close = 1;
 	out_len = 0;
 	in_len = in_pos = 0;
 	send_req(OP_PTY, 0, (const uint8_t *)name, (uint8_t)strlen(name));
@@ -497,6 +558,7 @@ static void pump_pty(void)
 		return;
 	}
 	if (in_pos >= in_len) {
+		uint8_t was = host_present;
 		ssize_t n = read(pty_master, in_buf, sizeof in_buf);
 		if (n > 0) {
 			host_present = 1;
@@ -507,6 +569,24 @@ static void pump_pty(void)
 		} else if (n < 0 && errno == EIO) {
 			host_present = 0;
 		}
+		if (was && !host_present) {
+			struct termios t;
+			hupcl_at_close = tcgetattr(pty_master, &t) == 0 && (t.c_cflag & HUPCL);
+		}
+		if (!was && host_present) {
+			opens++;
+			send_event(EV_OPEN, opens);
+			/* The open raised DTR; it was low only if the last close dropped it. */
+			if (board != BOARD_BARE && hupcl_at_close)
+				board_reset(RC_EXTERNAL);
+		}
+	}
+	if (held_until && in_pos < in_len) {
+		/* No ELF runs to take them: a bootloader reads them (Optiboot 4.4
+		 * erases flash page 0 on a stray 'd' and three bytes). */
+		bootloader_rx_bytes += (uint32_t)(in_len - in_pos);
+		send_event(EV_BOOTLOADER_RX, bootloader_rx_bytes);
+		in_pos = in_len;
 	}
 	uint32_t fed = 0;
 	while (uart_xon && in_pos < in_len) {
@@ -564,6 +644,97 @@ static uint32_t stack_used(void)
 	return ramend - 0x100;
 }
 
+/* --- the board ----------------------------------------------------------- */
+
+/* Writes an I/O register through simavr's own handler, as an instruction would. */
+static void io_write(uint16_t addr, uint8_t v)
+{
+	avr_io_addr_t a = AVR_DATA_TO_IO(addr);
+	if (avr->io[a].w.c)
+		avr->io[a].w.c(avr, addr, v, avr->io[a].w.param);
+	else
+		avr->data[addr] = v;
+}
+
+/* What the bootloader leaves when it jumps to the ELF. */
+static uint8_t flags_at_start;
+
+/* The pins after a reset: INTB as the model says, the bus pulled up. */
+static void repins(void)
+{
+	avr_raise_irq(intb_pin, intb_level);
+	avr_raise_irq(sda_pin, sda_held ? 0 : 1);
+}
+
+/* A reset of the MCU (the harness's own; `already` when simavr's watchdog
+ * has just done it), then the fuses' delay and the bootloader's time. */
+static void board_reset_at(uint8_t cause, int already)
+{
+	if (!already)
+		avr_reset(avr);
+	/* A transfer the reset cut short reaches no slave. */
+	wlen = 0;
+	selected = 0;
+	/* r2 is what the last program left; Optiboot 4.4 and ATmegaBOOT hand nothing over. */
+	avr->data[2] = 0;
+	if (cause == RC_POWER_ON) {
+		/* RAM after power-up is not zero: .noinit must not be trusted. */
+		for (uint32_t a = 0x100; a <= avr->ramend; a++)
+			avr->data[a] = (uint8_t)(a * 37u + 0x5Au);
+		boot_looping = 0;
+	}
+	static const uint8_t flag_of[] = { [RC_POWER_ON] = PORF, [RC_EXTERNAL] = EXTRF, [RC_BROWN_OUT] = BORF, [RC_WATCHDOG] = WDRF };
+	uint8_t flags = flag_of[cause];
+	send_event(EV_RESET, cause);
+	repins();
+	if (board == BOARD_BARE) {
+		avr->data[MCUSR_ADDR] = flags;
+		held_until = 0;
+		return;
+	}
+	uint64_t hold_ms = RESET_DELAY_MS;
+	if (board == BOARD_UNO) {
+		/* Optiboot 4.4: only an external reset enters the bootloader, which
+		 * ends in its own watchdog reset (and the delay again). */
+		if (flags & EXTRF)
+			hold_ms += boot_ms + RESET_DELAY_MS;
+		flags_at_start = 0;
+	} else {
+		hold_ms += boot_ms;
+		flags_at_start = flags;
+		if (flags & WDRF)
+			boot_looping = 1;
+	}
+	avr->data[MCUSR_ADDR] = 0;
+	held_until = avr->cycle + ns_to_cycles(hold_ms * 1000000ULL);
+}
+
+static void board_reset(uint8_t cause)
+{
+	board_reset_at(cause, 0);
+}
+
+/* The hold is over: the bootloader jumps to the ELF at 0, or (nano-old
+ * after a watchdog reset) the watchdog resets it again. */
+static void board_release(void)
+{
+	if (boot_looping) {
+		boot_loops++;
+		send_event(EV_BOOT_LOOPS, boot_loops);
+		held_until = avr->cycle + ns_to_cycles(BOOT_LOOP_MS * 1000000ULL);
+		return;
+	}
+	held_until = 0;
+	/* The bootloader turned its watchdog off (simavr's restarts it at 15 ms
+	 * after a watchdog reset): WDRF cleared first, as the part requires. */
+	avr->data[MCUSR_ADDR] = 0;
+	io_write(WDTCSR_ADDR, WDCE | WDE);
+	io_write(WDTCSR_ADDR, 0);
+	avr->data[MCUSR_ADDR] = flags_at_start;
+	avr->data[2] = 0;
+	avr->pc = 0;
+}
+
 /* --- main ---------------------------------------------------------------- */
 
 static volatile sig_atomic_t stop;
@@ -578,13 +749,33 @@ int main(int argc, char **argv)
 {
 	const char *elf = NULL, *socket_path = NULL;
 	for (int i = 1; i + 1 < argc; i += 2) {
-		if (!strcmp(argv[i], "--elf"))
+		if (!strcmp(argv[i], "--elf")) {
 			elf = argv[i + 1];
-		else if (!strcmp(argv[i], "--socket"))
+		} else if (!strcmp(argv[i], "--socket")) {
 			socket_path = argv[i + 1];
+		} else if (!strcmp(argv[i], "--board")) {
+			if (!strcmp(argv[i + 1], "uno"))
+				board = BOARD_UNO;
+			else if (!strcmp(argv[i + 1], "nano-old"))
+				board = BOARD_NANO_OLD;
+			else if (!strcmp(argv[i + 1], "bare"))
+				board = BOARD_BARE;
+			else {
+				fprintf(stderr, "harness: --board is uno, nano-old or bare, not %s\n", argv[i + 1]);
+				return 2;
+			}
+		} else if (!strcmp(argv[i], "--boot-ms")) {
+			char *end;
+			unsigned long v = strtoul(argv[i + 1], &end, 10);
+			if (*end || v > 60000) {
+				fprintf(stderr, "harness: --boot-ms is 0 to 60000, not %s\n", argv[i + 1]);
+				return 2;
+			}
+			boot_ms = (uint32_t)v;
+		}
 	}
 	if (!elf || !socket_path) {
-		fprintf(stderr, "usage: harness --elf FIRMWARE.elf --socket PATH\n");
+		fprintf(stderr, "usage: harness --elf FIRMWARE.elf --socket PATH [--board uno|nano-old|bare] [--boot-ms MS]\n");
 		return 2;
 	}
 	trace = getenv("HARNESS_TRACE") != NULL;
@@ -655,17 +846,35 @@ int main(int argc, char **argv)
 	uint64_t next_pump = 0, next_tick = 0, next_report = 0;
 	uint64_t idle_at_report = 0, cycle_at_report = 0;
 	uint32_t sets_at_report = 0;
-	uint32_t resets = 0;
+	/* Power-up: the reset delay, and no bootloader (neither runs on power-on). */
+	if (board != BOARD_BARE) {
+		/* ATmegaBOOT runs after every reset, power-on too; Optiboot 4.4 only after an external one. */
+		uint64_t hold_ms = RESET_DELAY_MS + (board == BOARD_NANO_OLD ? boot_ms : 0);
+		avr->data[MCUSR_ADDR] = 0;
+		flags_at_start = board == BOARD_NANO_OLD ? PORF : 0;
+		held_until = ns_to_cycles(hold_ms * 1000000ULL);
+	} else {
+		avr->data[MCUSR_ADDR] = PORF;
+	}
 	while (!stop) {
-		int state = avr_run(avr);
-		if (state == cpu_Done || state == cpu_Crashed) {
-			fprintf(stderr, "harness: the AVR stopped (state %d) at pc 0x%04x\n", state, avr->pc);
-			return 3;
-		}
-		if (avr->pc == 0 && avr->cycle > 0 && state == cpu_Running) {
-			/* A reset (the AVR watchdog's, or a jump to 0). */
-			resets++;
-			send_event(EV_RESET, resets);
+		if (held_until) {
+			/* Time passes; the ELF does not run. */
+			avr->cycle += 800;
+			if (avr->cycle >= held_until)
+				board_release();
+		} else {
+			int state = avr_run(avr);
+			if (state == cpu_Done || state == cpu_Crashed) {
+				fprintf(stderr, "harness: the AVR stopped (state %d) at pc 0x%04x\n", state, avr->pc);
+				return 3;
+			}
+			if (avr->pc == 0 && avr->cycle > 0 && state == cpu_Running) {
+				/* A reset: the AVR watchdog's (simavr sets WDRF), or a jump to 0. */
+				if (avr->data[MCUSR_ADDR] & WDRF)
+					board_reset_at(RC_WATCHDOG, 1);
+				else
+					send_event(EV_RESET, 0);
+			}
 		}
 		uint64_t t = sim_ns();
 		if (t < next_pump)

@@ -18,7 +18,7 @@ use bellows_model::sim::{SimConfig, SimJoint};
 
 use super::chip::EmulatedLdc;
 use crate::ldc1614::registers::{self as reg};
-use crate::protocol::message::{PROTOCOL_VERSION, capability, error_code, sample_flags};
+use crate::protocol::message::{PROTOCOL_VERSION, capability, error_code, reset_cause, sample_flags};
 use crate::protocol::{BridgeMessage, FrameDecoder, HostMessage, Sample, Status, encode_bridge};
 
 /// Fixed properties of the emulated bridge hardware.
@@ -60,7 +60,7 @@ pub struct BridgeHardware {
 impl Default for BridgeHardware {
     fn default() -> Self {
         BridgeHardware {
-            firmware: [0, 1, 0],
+            firmware: [0, 2, 0],
             f_clk_hz: 40e6,
             internal_osc_hz: 43.4e6,
             i2c_address: reg::I2C_ADDRESS_LOW,
@@ -191,6 +191,8 @@ pub struct MockBridge {
     selected_address: u8,
     /// Stuck buses recovered since power-up.
     bus_recoveries: u16,
+    /// Boots since power-on, as the firmware keeps them.
+    boot_count: u16,
 }
 
 /// The faults of the chip and the plant, applied to them: metal near a
@@ -293,7 +295,38 @@ impl MockBridge {
             last_rx_decode_errors: 0,
             selected_address: reg::I2C_ADDRESS_LOW,
             bus_recoveries: 0,
+            boot_count: 0,
         })
+    }
+
+    /// The MCU restarts (`cause`, a [`reset_cause`] code), as the reference
+    /// firmware does: streaming stops, the outputs are vented, the output
+    /// watchdog goes back to its power-up setting, the chip is addressed at
+    /// 0x2A again, and a Boot frame is the first thing sent. The chip and
+    /// the joint are other parts and carry on.
+    pub fn reset(&mut self, cause: u8, now_s: f64) {
+        self.stream = None;
+        self.pending_edge = None;
+        self.out.clear();
+        self.decoder = FrameDecoder::new();
+        self.outputs = [0; 4];
+        self.watchdog = Watchdog { timeout_s: self.hw.watchdog_timeout_s, safe_counts: [0; 4], last_heard_s: now_s, tripped: false };
+        self.selected_address = reg::I2C_ADDRESS_LOW;
+        self.no_drdy_reported = false;
+        self.boot_count = if cause == reset_cause::POWER_ON { 1 } else { self.boot_count.wrapping_add(1) };
+        let f = self.hw.firmware;
+        self.send(BridgeMessage::Boot {
+            protocol_version: PROTOCOL_VERSION,
+            firmware: f,
+            reset_cause: cause,
+            reset_flags: 0,
+            boot_count: self.boot_count,
+        });
+    }
+
+    /// Boot frames the bridge has sent since power-on.
+    pub fn boot_count(&self) -> u16 {
+        self.boot_count
     }
 
     /// The simulated joint (payload, tip force, metal bias, truth).
@@ -617,8 +650,8 @@ impl MockBridge {
                 self.read_set(edge, start, stream);
             }
             // INTB unwired, the chip asleep or unpowered: say so once.
-            let waited = (now_s - self.last_edge_s) / stream.period_s;
-            if waited > 4.0 && !self.no_drdy_reported {
+            let waited = ((now_s - self.last_edge_s) / stream.period_s).floor();
+            if waited > f64::from(crate::protocol::message::NO_DATA_READY_PERIODS) && !self.no_drdy_reported {
                 self.no_drdy_reported = true;
                 self.send(BridgeMessage::Error {
                     for_seq: 0,

@@ -89,6 +89,10 @@ pub enum Command {
     Metal(usize, f64),
     /// `disconnect SECONDS`.
     Disconnect(f64),
+    /// `reset-bridge`: the bridge's MCU resets, as by a brown-out.
+    ResetBridge,
+    /// `power-cycle`: the board loses power and gets it back.
+    PowerCycle,
     /// `status`.
     Status,
 }
@@ -134,7 +138,13 @@ impl std::str::FromStr for Command {
             }
             Some("disconnect") => Command::Disconnect(number(words.next())?.max(0.0)),
             Some("status") => Command::Status,
-            Some(other) => return Err(format!("unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, status)")),
+            Some("reset-bridge") => Command::ResetBridge,
+            Some("power-cycle") => Command::PowerCycle,
+            Some(other) => {
+                return Err(format!(
+                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, power-cycle, status)"
+                ));
+            }
             None => return Err("empty command".into()),
         };
         match words.next() {
@@ -171,6 +181,8 @@ pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<Str
         Command::Payload(kg) => mock.control(Control::SetPayloadKg(kg)),
         Command::TipForce(n) => mock.control(Control::SetTipForceN([n, 0.0, 0.0])),
         Command::Disconnect(s) => mock.control(Control::Disconnect(s)),
+        Command::ResetBridge => mock.control(Control::ResetBridge),
+        Command::PowerCycle => mock.control(Control::PowerCycle),
         Command::Status => return Ok(status_json(&mock.snapshot()).to_string()),
     }
     Ok("ok".into())
@@ -207,6 +219,12 @@ pub fn status_json(s: &MockSnapshot) -> serde_json::Value {
             "scl_falls": f.scl_falls,
             "resets": f.resets,
             "harness_running": f.harness_running,
+        })),
+        "board": s.firmware.as_ref().map(|f| serde_json::json!({
+            "opens": f.board.opens,
+            "resets": f.board.resets.iter().map(|r| serde_json::json!({"cause": r.cause, "sim_time_s": r.sim_time_s})).collect::<Vec<_>>(),
+            "boot_loops": f.board.boot_loops,
+            "bootloader_rx_bytes": f.board.bootloader_rx_bytes,
         })),
     })
 }

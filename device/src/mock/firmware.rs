@@ -61,8 +61,11 @@ pub struct FirmwareStats {
     pub scl_falls: u32,
     /// Bus recoveries the harness saw complete.
     pub recoveries_seen: u32,
-    /// Times the MCU was reset after power-up (the AVR watchdog).
+    /// Times the MCU was reset after power-up (the AVR watchdog, a DTR
+    /// reset, `reset-bridge`, `power-cycle`).
     pub resets: u32,
+    /// The board around the MCU, as the harness saw it.
+    pub board: BoardStats,
     /// simavr time of the last byte the host sent, seconds.
     pub last_host_byte_s: f64,
     /// The DAC's writes, simavr seconds and the four 12-bit codes, newest
@@ -71,6 +74,75 @@ pub struct FirmwareStats {
     /// Whether the harness process is running.
     pub harness_running: bool,
 }
+
+/// The board the firmware runs on in the harness: what happens around the
+/// MCU when the host opens the port and after a reset (docs/firmware.md,
+/// "The board").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Board {
+    /// An Arduino Uno (or a new-bootloader Nano): opening the port resets the
+    /// MCU through DTR, and Optiboot 4.4 runs before the firmware.
+    #[default]
+    Uno,
+    /// A Nano with the old bootloader (ATmegaBOOT), which boot-loops after a
+    /// watchdog reset until the board is power-cycled.
+    NanoOld,
+    /// No board: the ELF runs at once and opening the port resets nothing
+    /// (for tests of the firmware alone).
+    Bare,
+}
+
+impl Board {
+    /// The name `--board` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Board::Uno => "uno",
+            Board::NanoOld => "nano-old",
+            Board::Bare => "bare",
+        }
+    }
+}
+
+impl std::str::FromStr for Board {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Board, String> {
+        match s {
+            "uno" => Ok(Board::Uno),
+            "nano-old" => Ok(Board::NanoOld),
+            "bare" => Ok(Board::Bare),
+            other => Err(format!("--board is uno, nano-old or bare, not {other:?}")),
+        }
+    }
+}
+
+/// One reset of the MCU.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoardReset {
+    /// `power_on`, `external` (DTR), `brown_out` (`reset-bridge`),
+    /// `watchdog`, or `jump` (the program jumped to 0).
+    pub cause: &'static str,
+    /// When, simavr seconds.
+    pub sim_time_s: f64,
+}
+
+/// What the board model counted.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BoardStats {
+    /// Times the host opened the port.
+    pub opens: u32,
+    /// Every reset after power-up, oldest first (the last 64).
+    pub resets: Vec<BoardReset>,
+    /// Resets of an old bootloader's boot loop.
+    pub boot_loops: u32,
+    /// Bytes that reached the MCU while a bootloader ran (a host that talks
+    /// then can make Optiboot 4.4 erase the firmware's first page).
+    pub bootloader_rx_bytes: u32,
+}
+
+/// Optiboot 4.4's time before the firmware runs after a DTR reset, ms: its
+/// LED flashes and its 1 s wait for an upload.
+pub const OPTIBOOT_BOOT_MS: u32 = 1375;
 
 /// How to start the firmware in the loop.
 #[derive(Debug, Clone)]
@@ -90,6 +162,10 @@ pub struct FirmwareOptions {
     pub sim: SimConfig,
     /// Faults of the chip, the plant and the bus from the start.
     pub faults: Faults,
+    /// The board around the MCU.
+    pub board: Board,
+    /// The bootloader's time after an external reset, ms.
+    pub boot_ms: u32,
 }
 
 impl FirmwareOptions {
@@ -103,6 +179,8 @@ impl FirmwareOptions {
             hardware: BridgeHardware::default(),
             sim: SimConfig::default(),
             faults: Faults::default(),
+            board: Board::default(),
+            boot_ms: OPTIBOOT_BOOT_MS,
         }
     }
 }
@@ -160,12 +238,17 @@ mod event {
     pub const LATENCY_N: u8 = 7;
     pub const IDLE_CYCLES_PER_SET: u8 = 8;
     pub const RESET: u8 = 9;
+    pub const OPEN: u8 = 10;
+    pub const BOOT_LOOPS: u8 = 11;
+    pub const BOOTLOADER_RX: u8 = 12;
 }
 
 const FAULT_NONE: u8 = 0;
 const FAULT_SILENT: u8 = 1;
 const FAULT_STUCK: u8 = 2;
 const CMD_REOPEN_PTY: u8 = 1;
+const CMD_RESET_BRIDGE: u8 = 2;
+const CMD_POWER_CYCLE: u8 = 3;
 const NO_EDGE: u64 = u64::MAX;
 
 impl FirmwareMock {
@@ -192,6 +275,10 @@ impl FirmwareMock {
             .arg(&opts.elf)
             .arg("--socket")
             .arg(&socket)
+            .arg("--board")
+            .arg(opts.board.name())
+            .arg("--boot-ms")
+            .arg(opts.boot_ms.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
@@ -360,6 +447,8 @@ struct Bus {
     link_device: Option<PathBuf>,
     stats: FirmwareStats,
     reopen_ms: Option<u32>,
+    /// Board commands waiting for the next reply to carry them.
+    board_commands: std::collections::VecDeque<u8>,
     latency_sum_us: f64,
 }
 
@@ -381,6 +470,7 @@ impl Bus {
             link_device: None,
             stats: FirmwareStats::default(),
             reopen_ms: None,
+            board_commands: std::collections::VecDeque::new(),
             latency_sum_us: 0.0,
         };
         bus.set_faults(opts.faults.clone());
@@ -518,6 +608,8 @@ impl Bus {
             if let Some(ms) = self.reopen_ms.take() {
                 h[4] = CMD_REOPEN_PTY;
                 h[5..8].copy_from_slice(&ms.min(0xFF_FFFF).to_le_bytes()[..3]);
+            } else if let Some(cmd) = self.board_commands.pop_front() {
+                h[4] = cmd;
             }
             let next = if self.chip.intb_asserted() { None } else { self.chip.next_set_end_s(self.f_clk_hz()) };
             let next_ns = next.map_or(NO_EDGE, |t| (t.max(0.0) * 1e9).ceil() as u64);
@@ -544,7 +636,23 @@ impl Bus {
             event::LATENCY_MAX_NS => s.latency_max_us = f64::from(v) * 1e-3,
             event::LATENCY_SUM_US => self.latency_sum_us = f64::from(v),
             event::LATENCY_N => s.latency_mean_us = if v > 0 { self.latency_sum_us / f64::from(v) } else { 0.0 },
-            event::RESET => s.resets = v,
+            event::RESET => {
+                let cause = match v {
+                    1 => "power_on",
+                    2 => "external",
+                    3 => "brown_out",
+                    4 => "watchdog",
+                    _ => "jump",
+                };
+                s.resets += 1;
+                s.board.resets.push(BoardReset { cause, sim_time_s: s.sim_time_s });
+                if s.board.resets.len() > 64 {
+                    s.board.resets.remove(0);
+                }
+            }
+            event::OPEN => s.board.opens = v,
+            event::BOOT_LOOPS => s.board.boot_loops = v,
+            event::BOOTLOADER_RX => s.board.bootloader_rx_bytes = v,
             _ => {}
         }
     }
@@ -589,6 +697,8 @@ impl Bus {
                             last_link = None;
                             self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32);
                         }
+                        Control::ResetBridge => self.board_commands.push_back(CMD_RESET_BRIDGE),
+                        Control::PowerCycle => self.board_commands.push_back(CMD_POWER_CYCLE),
                     },
                     Err(mpsc::TryRecvError::Empty) => break,
                 }

@@ -18,6 +18,7 @@ use serialport::{SerialPort, TTYPort};
 
 use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge, SetTruth};
 use super::imu::MockImu;
+use crate::protocol::message::reset_cause;
 
 /// How to start the mock.
 #[derive(Debug, Clone, Default)]
@@ -54,6 +55,11 @@ pub enum Control {
     SetMetalBias(usize, f64),
     /// Close the bridge's pty now and recreate it after this many seconds.
     Disconnect(f64),
+    /// Reset the bridge's MCU, as a brown-out does: the firmware starts again.
+    ResetBridge,
+    /// Power the board off and on: the MCU starts from power-on, RAM lost
+    /// (the only way out of an old bootloader's boot loop).
+    PowerCycle,
 }
 
 /// What the mock reports about itself.
@@ -135,6 +141,9 @@ fn wait_readable(ports: &[&TTYPort], wait: Duration) {
 pub(crate) fn open_pty() -> std::io::Result<Pty> {
     let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
     let slave_path = slave.name().map(PathBuf::from).ok_or_else(|| std::io::Error::other("pty slave has no name"))?;
+    // A USB-serial tty starts with HUPCL set (a pty does not): the board
+    // models reset on the first open, as an Arduino does (crate::tty).
+    crate::tty::set_hupcl(std::os::fd::AsRawFd::as_raw_fd(&slave), true)?;
     // The slave was opened exclusively (TIOCEXCL); close it so the host can open it.
     drop(slave);
     master.set_timeout(Duration::ZERO).map_err(std::io::Error::other)?;
@@ -247,6 +256,8 @@ fn run(
     let mut imu_pty = imu_pty;
     let mut reconnect_at: Option<f64> = None;
     let mut host_connected = false;
+    // Whether the host's last close dropped DTR (a fresh port: it will).
+    let mut hupcl_at_close = true;
     let mut imu_connected = false;
     let mut reconnects = 0u64;
     let mut bytes_dropped = 0u64;
@@ -281,6 +292,8 @@ fn run(
                         bridge.host_lost();
                         reconnect_at = Some(now + secs.max(0.0));
                     }
+                    Control::ResetBridge => bridge.reset(reset_cause::BROWN_OUT, now),
+                    Control::PowerCycle => bridge.reset(reset_cause::POWER_ON, now),
                 },
                 Err(mpsc::TryRecvError::Empty) => break,
             }
@@ -312,6 +325,7 @@ fn run(
                         s.link_device = p.slave_path.clone();
                     }
                     link = Some(p);
+                    hupcl_at_close = true;
                     reconnects += 1;
                     reconnect_at = None;
                 }
@@ -320,20 +334,33 @@ fn run(
         }
         // Bridge port: read what the host sent.
         if let Some(p) = link.as_mut() {
-            match p.master.read(&mut buf) {
-                Ok(n) if n > 0 => {
+            let was = host_connected;
+            let got = match p.master.read(&mut buf) {
+                Ok(n) => {
                     host_connected = true;
-                    bridge.receive(&buf[..n], now);
+                    n
                 }
-                Ok(_) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => host_connected = true,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                    host_connected = true;
+                    0
+                }
                 Err(_) => {
                     // EIO: no process has the slave open.
                     if host_connected {
                         bridge.host_lost();
+                        hupcl_at_close = crate::tty::hupcl(std::os::fd::AsRawFd::as_raw_fd(&p.master)).unwrap_or(true);
                     }
                     host_connected = false;
+                    0
                 }
+            };
+            // The open raised DTR: a reset if the last close had dropped it.
+            // The emulated board has no bootloader: the Boot frame goes at once.
+            if host_connected && !was && hupcl_at_close {
+                bridge.reset(reset_cause::EXTERNAL, now);
+            }
+            if got > 0 {
+                bridge.receive(&buf[..got], now);
             }
         }
         let sent_before = bridge.counters().samples_sent;

@@ -14,6 +14,12 @@ use super::frame::RawFrame;
 /// sure to come from one conversion set. Version 1 polled STATUS.
 pub const PROTOCOL_VERSION: u8 = 2;
 
+/// While streaming, a bridge that has seen no data-ready edge for more than
+/// this many set periods reports Error NO_DATA_READY (once, until an edge
+/// comes), and the host re-configures the chip: an LDC1614 whose supply
+/// sagged has reset to its defaults, asleep.
+pub const NO_DATA_READY_PERIODS: u32 = 2;
+
 /// Bits of [`Sample::flags`]: why the bridge cannot be sure that a sample's
 /// four channels come from one conversion set. Any bit set flags the sample.
 pub mod sample_flags {
@@ -72,6 +78,44 @@ pub mod kind {
     pub const ERROR: u8 = 0x85;
     /// Bridge: periodic status.
     pub const STATUS: u8 = 0x86;
+    /// Bridge: the firmware has just started (sent once, unasked).
+    pub const BOOT: u8 = 0x87;
+}
+
+/// Why the bridge's MCU last started, as its [`BridgeMessage::Boot`] says.
+///
+/// The firmware reads the reset flags the bootloader hands over in r2
+/// (Optiboot 4.6 and later) and the MCUSR register otherwise; Arduino's
+/// Optiboot 4.4 clears MCUSR and hands nothing over, so on an Uno or a
+/// new-bootloader Nano most resets read [`UNKNOWN`]. A reset the firmware's
+/// own watchdog caused is known on any bootloader: the firmware leaves a
+/// marker in RAM that no reset clears before it lets the watchdog fire.
+pub mod reset_cause {
+    /// The flags were cleared before the firmware could read them.
+    pub const UNKNOWN: u8 = 0;
+    /// Power was applied (PORF).
+    pub const POWER_ON: u8 = 1;
+    /// The RESET pin: a DTR reset by a host opening the port, or the button (EXTRF).
+    pub const EXTERNAL: u8 = 2;
+    /// The supply sagged below the brown-out level (BORF).
+    pub const BROWN_OUT: u8 = 3;
+    /// An AVR watchdog reset the firmware did not ask for (WDRF): a bootloader's own timeout.
+    pub const WATCHDOG: u8 = 4;
+    /// The firmware's watchdog: its main loop stalled, and it put the outputs at rest first.
+    pub const WATCHDOG_FIRMWARE: u8 = 5;
+
+    /// The cause's name as logs, events and JSON spell it; `None` for a code this host does not know.
+    pub fn name(cause: u8) -> Option<&'static str> {
+        Some(match cause {
+            UNKNOWN => "unknown",
+            POWER_ON => "power_on",
+            EXTERNAL => "external",
+            BROWN_OUT => "brown_out",
+            WATCHDOG => "watchdog",
+            WATCHDOG_FIRMWARE => "watchdog_firmware",
+            _ => return None,
+        })
+    }
 }
 
 /// A message from the host to the bridge.
@@ -95,7 +139,7 @@ pub enum HostMessage {
     StartStream {
         /// The chip's conversion set period as the host computes it, µs
         /// (≥ 100): the bridge reports Error NO_DATA_READY when no edge comes
-        /// within four periods, and the mock's stress mode converts at it.
+        /// within [`NO_DATA_READY_PERIODS`], and the mock's stress mode converts at it.
         period_us: u32,
         /// The shortest channel dwell (settle + conversion + switch delay),
         /// ns: channel k's MSB must be read within (k + 1) dwells of the edge.
@@ -142,8 +186,9 @@ pub mod error_code {
     pub const WATCHDOG: u8 = 5;
     /// Samples were lost: the host did not keep up, or the bus did not.
     pub const OVERFLOW: u8 = 6;
-    /// No data-ready edge for four set periods while streaming (a chip that
-    /// is asleep, unpowered, or has INTB unwired); detail = periods waited.
+    /// No data-ready edge for more than [`NO_DATA_READY_PERIODS`] set periods
+    /// while streaming (a chip that is asleep, reset, unpowered, or has INTB
+    /// unwired); detail = periods waited.
     pub const NO_DATA_READY: u8 = 7;
     /// The bridge found the I²C bus stuck (SDA held low before a START, or a
     /// transfer step that never finished) and recovered it with nine SCL
@@ -213,6 +258,22 @@ pub enum BridgeMessage {
     },
     /// Periodic status (every 100 ms while streaming, and on request).
     Status(Status),
+    /// The firmware has just started: sent once, unasked, before it reads
+    /// any command. One in mid-session means the bridge rebooted.
+    Boot {
+        /// [`PROTOCOL_VERSION`] of the bridge.
+        protocol_version: u8,
+        /// Firmware version (major, minor, patch).
+        firmware: [u8; 3],
+        /// [`reset_cause`].
+        reset_cause: u8,
+        /// The reset flags as the firmware read them (MCUSR's bits: PORF 0,
+        /// EXTRF 1, BORF 2, WDRF 3); 0 when the bootloader cleared them.
+        reset_flags: u8,
+        /// Boots since power-on, this one included (kept in RAM that resets
+        /// other than power-on leave alone).
+        boot_count: u16,
+    },
 }
 
 /// A sample as the bridge read it.
@@ -381,7 +442,7 @@ impl BridgeMessage {
             BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
             BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
             BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
-            BridgeMessage::Sample(_) => false,
+            BridgeMessage::Sample(_) | BridgeMessage::Boot { .. } => false,
         }
     }
 
@@ -394,6 +455,7 @@ impl BridgeMessage {
             BridgeMessage::Ack { .. } => kind::ACK,
             BridgeMessage::Error { .. } => kind::ERROR,
             BridgeMessage::Status(_) => kind::STATUS,
+            BridgeMessage::Boot { .. } => kind::BOOT,
         }
     }
 
@@ -440,6 +502,13 @@ impl BridgeMessage {
                 out.push(s.watchdog_tripped);
                 put_u16x4(&mut out, &s.outputs);
                 put_u16x4(&mut out, &s.monitors);
+            }
+            BridgeMessage::Boot { protocol_version, firmware, reset_cause, reset_flags, boot_count } => {
+                out.push(*protocol_version);
+                out.extend_from_slice(firmware);
+                out.push(*reset_cause);
+                out.push(*reset_flags);
+                out.extend_from_slice(&boot_count.to_le_bytes());
             }
         }
         out
@@ -494,6 +563,16 @@ impl BridgeMessage {
                     monitors: r.u16x4(),
                 })
             }
+            kind::BOOT => {
+                let mut r = check(t, p, 8)?;
+                BridgeMessage::Boot {
+                    protocol_version: r.u8(),
+                    firmware: [r.u8(), r.u8(), r.u8()],
+                    reset_cause: r.u8(),
+                    reset_flags: r.u8(),
+                    boot_count: r.u16(),
+                }
+            }
             other => return Err(MessageError::UnknownType(other)),
         })
     }
@@ -513,6 +592,13 @@ mod tests {
         for code in 1..=8 {
             assert!(error_code::name(code).is_some(), "code {code} has no name");
         }
+    }
+
+    #[test]
+    fn reset_causes_have_the_names_events_use() {
+        let names: Vec<_> = (0..=5).map(|c| reset_cause::name(c).expect("named")).collect();
+        assert_eq!(names, ["unknown", "power_on", "external", "brown_out", "watchdog", "watchdog_firmware"]);
+        assert_eq!(reset_cause::name(6), None);
     }
     use proptest::prelude::*;
 
@@ -563,6 +649,15 @@ mod tests {
                         monitors,
                     })
                 }),
+            (any::<u8>(), any::<[u8; 3]>(), any::<u8>(), any::<u8>(), any::<u16>()).prop_map(
+                |(protocol_version, firmware, reset_cause, reset_flags, boot_count)| BridgeMessage::Boot {
+                    protocol_version,
+                    firmware,
+                    reset_cause,
+                    reset_flags,
+                    boot_count
+                }
+            ),
         ]
     }
 
