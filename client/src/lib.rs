@@ -290,6 +290,14 @@ pub struct JointInfo {
     /// Times the bridge's output watchdog fired: the host fell silent and the
     /// bridge set its safe outputs on its own.
     pub watchdog_trips: u64,
+    /// Times the bridge rebooted in mid-session and was set up again.
+    pub bridge_reboots: u64,
+    /// Times the LDC1614 was configured again after it stopped converting.
+    pub chip_reconfigures: u64,
+    /// Times a bridge that had stopped streaming was started again.
+    pub bridge_restarts: u64,
+    /// The bridge's boots.
+    pub bridge: BridgeBoot,
     /// Stream epoch.
     pub epoch: u64,
     /// Last sequence number.
@@ -300,6 +308,18 @@ pub struct JointInfo {
     pub control_holder: String,
     /// Loop timing of the running or last control session.
     pub control_timing: Option<ControlTiming>,
+}
+
+/// What the bridge said of itself when it last started.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct BridgeBoot {
+    /// Boot frames this server received from the bridge.
+    pub boots: u64,
+    /// The firmware's own count of boots since power-on.
+    pub firmware_boot_count: u32,
+    /// Why its MCU last started (`power_on`, `external`, `brown_out`,
+    /// `watchdog`, `watchdog_firmware`, `unknown`; "" before a Boot frame).
+    pub reset_cause: String,
 }
 
 /// Control loop timing, microseconds.
@@ -335,6 +355,13 @@ impl From<pb::Joint> for JointInfo {
             subscriber_drops: c.subscriber_drops,
             reconnects: c.reconnects,
             watchdog_trips: c.watchdog_trips,
+            bridge_reboots: c.bridge_reboots,
+            chip_reconfigures: c.chip_reconfigures,
+            bridge_restarts: c.bridge_restarts,
+            bridge: j
+                .bridge
+                .map(|b| BridgeBoot { boots: b.boots, firmware_boot_count: b.firmware_boot_count, reset_cause: b.reset_cause })
+                .unwrap_or_default(),
             epoch: j.epoch,
             last_sequence: j.last_sequence,
             device_path: j.device_path,

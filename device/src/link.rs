@@ -388,6 +388,7 @@ impl Link {
             link_seq: 0,
             connection: 0,
             tx_seq: 0,
+            after_reboot: false,
         };
         tokio::spawn(task.run());
         Ok(Link {
@@ -536,6 +537,8 @@ struct LinkTask {
     connection: u64,
     /// The next frame sequence number, carried across connections.
     tx_seq: u16,
+    /// The next set-up follows a reboot in mid-session (not a reconnection).
+    after_reboot: bool,
     /// DAC counts the bridge acknowledged on this connection.
     acknowledged: watch::Sender<Option<[u16; 4]>>,
     /// The monitor readings of the bridge's last status frame on this connection.
@@ -581,6 +584,12 @@ impl LinkTask {
                     attempt = 0;
                     backoff = self.config.backoff_min;
                     self.state.send_replace(LinkState::Reconnecting { reason: "reconnect requested".into(), attempt: 0 });
+                    // The port closed: a pause before it opens again, as a person
+                    // unplugging would leave, so that the device sees the close.
+                    tokio::select! {
+                        _ = tokio::time::sleep(self.config.backoff_min) => {}
+                        _ = self.cancel.cancelled() => break,
+                    }
                 }
                 Err(e) if is_permanent(&e) => {
                     warn!(port = %self.config.path.display(), error = %e, "bridge link failed");
@@ -701,6 +710,7 @@ impl LinkTask {
                     quiet_until = None;
                     identify_until = Instant::now() + self.config.boot_timeout;
                     self.connection += 1;
+                    self.after_reboot = true;
                     conn.sink.connection = self.connection;
                 }
                 other => break other,
@@ -750,7 +760,8 @@ impl LinkTask {
         let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
         conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
         self.start_chip(conn).await?;
-        if self.connection > 0 {
+        // A set-up after a reboot is on the same connection of the port, not a reconnection.
+        if self.connection > 0 && !std::mem::take(&mut self.after_reboot) {
             self.counters.reconnects.fetch_add(1, Ordering::Relaxed);
         }
         info!(port = %conn.path, firmware = ?info.firmware, "bridge connected");

@@ -1,5 +1,5 @@
 /*
- * Stack high-water mark: the free RAM between the end of .bss and the stack
+ * Stack high-water mark: the free RAM between the end of .noinit and the stack
  * is painted with a pattern at start-up, and whatever the stack has reached
  * no longer holds it. stack_unused() counts the untouched bytes on the
  * board; the simavr harness reads the same pattern from the simulated RAM.

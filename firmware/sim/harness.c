@@ -659,11 +659,17 @@ static void io_write(uint16_t addr, uint8_t v)
 /* What the bootloader leaves when it jumps to the ELF. */
 static uint8_t flags_at_start;
 
-/* The pins after a reset: INTB as the model says, the bus pulled up. */
+/* The pins after a reset: INTB as the model says, the bus pulled up. The
+ * reset cleared the port's input latch; simavr passes a pin's level on only
+ * when it changes, so each is driven to the other level first (INT0 is off
+ * until the firmware clears its flag and enables it). */
 static void repins(void)
 {
+	avr_raise_irq(intb_pin, !intb_level);
 	avr_raise_irq(intb_pin, intb_level);
-	avr_raise_irq(sda_pin, sda_held ? 0 : 1);
+	uint8_t sda = sda_held ? 0 : 1;
+	avr_raise_irq(sda_pin, !sda);
+	avr_raise_irq(sda_pin, sda);
 }
 
 /* A reset of the MCU (the harness's own; `already` when simavr's watchdog
@@ -686,6 +692,8 @@ static void board_reset_at(uint8_t cause, int already)
 	static const uint8_t flag_of[] = { [RC_POWER_ON] = PORF, [RC_EXTERNAL] = EXTRF, [RC_BROWN_OUT] = BORF, [RC_WATCHDOG] = WDRF };
 	uint8_t flags = flag_of[cause];
 	send_event(EV_RESET, cause);
+	if (trace)
+		fprintf(stderr, "%llu board: reset, cause %d\n", (unsigned long long)sim_ns() / 1000, cause);
 	repins();
 	if (board == BOARD_BARE) {
 		avr->data[MCUSR_ADDR] = flags;
@@ -733,6 +741,8 @@ static void board_release(void)
 	avr->data[MCUSR_ADDR] = flags_at_start;
 	avr->data[2] = 0;
 	avr->pc = 0;
+	if (trace)
+		fprintf(stderr, "%llu board: the ELF starts, MCUSR %02x\n", (unsigned long long)sim_ns() / 1000, flags_at_start);
 }
 
 /* --- main ---------------------------------------------------------------- */

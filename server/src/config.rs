@@ -33,6 +33,12 @@ pub struct JointConfig {
     pub device: DeviceSource,
     /// Baud rate of the bridge's port.
     pub baud: u32,
+    /// After an open that reset the board: how long the host writes nothing
+    /// unless the bridge's Boot frame comes first (docs/bridge-protocol.md,
+    /// "Opening the port").
+    pub boot_quiet: std::time::Duration,
+    /// After an open: how long Identify is sent before the attempt fails.
+    pub boot_timeout: std::time::Duration,
     /// IMU serial port, if any.
     pub imu: Option<PathBuf>,
     /// Geometry as built to drawing (snapshotted into runs).
@@ -115,6 +121,8 @@ impl JointConfig {
             name: name.into(),
             device,
             baud: 1_000_000,
+            boot_quiet: std::time::Duration::from_millis(1600),
+            boot_timeout: std::time::Duration::from_millis(4000),
             imu: None,
             geometry: JointGeometry::default(),
             tank_capacitance_f: [104e-12; 4],
@@ -356,6 +364,14 @@ impl Config {
                     j.name, j.baud
                 )));
             }
+            if j.boot_timeout > std::time::Duration::from_secs(60) || j.boot_quiet >= j.boot_timeout {
+                return Err(ServerError::Config(format!(
+                    "joint {}: boot_quiet_ms {} must be shorter than boot_timeout_ms {}, which is at most 60000",
+                    j.name,
+                    j.boot_quiet.as_millis(),
+                    j.boot_timeout.as_millis()
+                )));
+            }
             if let Some(c) = j.tank_capacitance_f.iter().find(|c| !c.is_finite() || **c <= 0.0) {
                 return Err(ServerError::Config(format!("joint {}: tank capacitance {c} F must be positive", j.name)));
             }
@@ -495,6 +511,10 @@ pub struct FileJoint {
     pub device: String,
     /// Baud rate.
     pub baud: Option<u32>,
+    /// Quiet time after an open that reset the board, ms.
+    pub boot_quiet_ms: Option<u64>,
+    /// Time to keep sending Identify after an open, ms.
+    pub boot_timeout_ms: Option<u64>,
     /// IMU serial path.
     pub imu: Option<PathBuf>,
     /// Payload of the mock, kg.
@@ -717,6 +737,12 @@ impl FileJoint {
         if let Some(b) = self.baud {
             j.baud = b;
         }
+        if let Some(ms) = self.boot_quiet_ms {
+            j.boot_quiet = std::time::Duration::from_millis(ms);
+        }
+        if let Some(ms) = self.boot_timeout_ms {
+            j.boot_timeout = std::time::Duration::from_millis(ms);
+        }
         j.imu = self.imu;
         if let Some(c) = self.tank_capacitance_f {
             j.tank_capacitance_f = c;
@@ -811,6 +837,9 @@ mod tests {
         assert!(e.contains("10 MPa"), "{e}");
         let e = joint("[joints.regulators.all]\nmonitor_full_scale_v = 1e308").unwrap_err();
         assert!(e.contains("monitor_full_scale_v") && e.contains("100 V"), "{e}");
+        let e = joint("boot_quiet_ms = 5000").unwrap_err();
+        assert!(e.contains("boot_quiet_ms 5000") && e.contains("boot_timeout_ms 4000"), "{e}");
+        assert!(joint("boot_quiet_ms = 500\nboot_timeout_ms = 2000").is_ok());
         let e = joint("baud = 0").unwrap_err();
         assert!(e.contains("baud 0") && e.contains("B0"), "{e}");
     }

@@ -569,6 +569,14 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
             watchdog_trips: c.watchdog_trips,
             i2c_errors: c.i2c_errors,
             bus_recoveries: c.bus_recoveries,
+            bridge_reboots: c.bridge_reboots,
+            chip_reconfigures: c.chip_reconfigures,
+            bridge_restarts: c.bridge_restarts,
+        }),
+        bridge: Some(pb::BridgeBoot {
+            boots: c.boots,
+            firmware_boot_count: j.link().boot().map_or(0, |b| u32::from(b.boot_count)),
+            reset_cause: j.link().boot().map(|b| b.cause_name().to_string()).unwrap_or_default(),
         }),
         device_path: match &j.config().device {
             crate::config::DeviceSource::Serial(p) => p.display().to_string(),

@@ -293,6 +293,8 @@ impl JointRuntime {
         info!(joint = %config.name, idrive = ?codes, stored = drive.is_some(), "drive current");
         let mut link_cfg = LinkConfig::new(path);
         link_cfg.baud = config.baud;
+        link_cfg.boot_quiet = config.boot_quiet;
+        link_cfg.boot_timeout = config.boot_timeout;
         link_cfg.i2c_address = config.i2c_address;
         link_cfg.ldc = config.ldc;
         link_cfg.tank_capacitance_f = config.tank_capacitance_f;
@@ -360,6 +362,7 @@ impl JointRuntime {
             control: Arc::clone(&control),
             link: link.clone(),
             regulators: config.regulators,
+            link_events: Some(link.subscribe_events()),
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
@@ -467,6 +470,8 @@ struct Pipeline {
     link: Link,
     /// Regulator scaling, to turn acknowledged DAC counts back into pascals.
     regulators: bellows_device::regulator::RegulatorConfig,
+    /// What the link did on its own (reboots, re-configurations, restarts), for the run log.
+    link_events: Option<broadcast::Receiver<bellows_device::link::LinkEvent>>,
 }
 
 impl Pipeline {
@@ -474,6 +479,20 @@ impl Pipeline {
         loop {
             let sample = tokio::select! {
                 _ = cancel.cancelled() => return,
+                e = async { self.link_events.as_mut()?.recv().await.into() }, if self.link_events.is_some() => {
+                    match e {
+                        Some(Ok(e)) => {
+                            info!(joint = %self.name, kind = e.kind, detail = %e.detail, "device event");
+                            self.event(e.kind, e.detail);
+                        }
+                        Some(Err(broadcast::error::RecvError::Lagged(n))) => {
+                            warn!(joint = %self.name, missed = n, "device events were missed; the joint's counters still count them");
+                        }
+                        // The link is gone: nothing more will come.
+                        Some(Err(broadcast::error::RecvError::Closed)) | None => self.link_events = None,
+                    }
+                    continue;
+                }
                 r = self.samples.recv() => r,
             };
             match sample {

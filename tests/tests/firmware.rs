@@ -14,6 +14,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use bellows_client::Client;
+use bellows_device::mock::firmware::Board;
 use bellows_device::mock::{Control, FaultSpec, FirmwareMock, FirmwareOptions, FirmwareStats, MockSnapshot};
 use bellows_e2e::{client, eventually, scratch_dir, spawn_server};
 use bellows_proto::v1 as pb;
@@ -194,7 +195,7 @@ async fn identify_reports_the_firmware_and_another_protocol_is_refused() {
     let _simavr = simavr_slot().await;
     let Some((fw, server, mut c)) = rig("fw-identify").await else { return };
     let j = c.get_joint("arm").await.expect("joint");
-    assert_eq!(j.bridge_firmware, "0.1.0");
+    assert_eq!(j.bridge_firmware, "0.2.0");
     assert_eq!(j.device_state, "connected");
     server.stop().await.expect("clean stop");
     drop(fw);
@@ -353,7 +354,7 @@ async fn a_stuck_or_silent_bus_is_recovered_and_reported() {
         async move { Some(counters(&c, "arm").await).filter(|k| k.bus_recoveries >= 1) }
     })
     .await;
-    assert_eq!(cs.bus_recoveries, 1);
+    assert_eq!(cs.bus_recoveries, 1, "{cs:?}");
     let before = c.get_joint("arm").await.expect("joint").samples;
     tokio::time::sleep(Duration::from_millis(300)).await;
     assert!(c.get_joint("arm").await.expect("joint").samples > before + 50, "streaming goes on after the recovery");
@@ -434,6 +435,45 @@ fn decode(frame: &[u8]) -> bellows_device::protocol::RawFrame {
     got.expect("one frame")
 }
 
+/// Reads frames until one of type `kind` arrives (`secs` of wall time:
+/// generous, simavr on a loaded machine runs slower than the wall clock);
+/// the frames before it are dropped.
+fn frame_of_type(port: &mut dyn serialport::SerialPort, pending: &mut Vec<u8>, kind: u8, secs: u64) -> bellows_device::protocol::RawFrame {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(end) = pending.iter().position(|&b| b == 0) {
+            let frame: Vec<u8> = pending.drain(..=end).collect();
+            if frame.len() > 1 {
+                let raw = decode(&frame);
+                if raw.msg_type == kind {
+                    return raw;
+                }
+            }
+            continue;
+        }
+        assert!(Instant::now() < deadline, "no frame of type {kind:#04x} from the firmware within {secs} s");
+        let mut buf = [0u8; 256];
+        match port.read(&mut buf) {
+            Ok(n) => pending.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(e) => panic!("reading the pty: {e}"),
+        }
+    }
+}
+
+/// Opens the firmware's port as a host would, and waits for its Boot frame:
+/// on the board model the open resets the MCU and the bootloader's time
+/// passes first. Returns the port, the bytes read past the Boot frame, and
+/// the Boot frame's message.
+fn open_booted(fw: &FirmwareMock) -> (Box<dyn serialport::SerialPort>, Vec<u8>, bellows_device::protocol::BridgeMessage) {
+    use bellows_device::protocol::message::kind;
+    let mut port = serialport::new(fw.link_path().to_string_lossy(), 1_000_000).timeout(Duration::from_millis(50)).open().expect("opens");
+    let mut pending = Vec::new();
+    let raw = frame_of_type(port.as_mut(), &mut pending, kind::BOOT, 30);
+    let boot = bellows_device::protocol::BridgeMessage::parse(&raw).expect("a Boot frame parses");
+    (port, pending, boot)
+}
+
 /// The byte examples of docs/bridge-protocol.md, replayed to the firmware:
 /// every host frame is sent as the page prints it, and every reply the page
 /// shows comes back byte for byte (re-framed with the firmware's own seq).
@@ -446,11 +486,12 @@ async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
     let rows = wire_rows();
     assert!(rows.iter().filter(|r| r.host).count() >= 10, "the page's host rows");
     let expected = |name: &str| rows.iter().find(|r| !r.host && r.message.starts_with(name)).expect("a bridge row");
-    let mut port = serialport::new(fw.link_path().to_string_lossy(), 1_000_000).timeout(Duration::from_millis(50)).open().expect("opens");
-    let mut pending = Vec::new();
-    // The power-up watchdog (250 ms of silence) has likely fired already: say
-    // nothing until it has, so that its Error does not interleave.
-    until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.sim_time_s > 0.4)).await;
+    assert!(rows.iter().any(|r| !r.host && r.message.starts_with("Boot")), "the page shows a Boot frame");
+    let (mut port, mut pending, _) = open_booted(&fw);
+    // The power-up watchdog (250 ms of silence after the boot) fires first:
+    // say nothing until it has, so that its Error does not interleave.
+    let booted_s = stats(&mut fw).sim_time_s;
+    until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.sim_time_s > booted_s + 0.4)).await;
     std::thread::sleep(Duration::from_millis(50));
     let mut scratch = [0u8; 4096];
     while port.read(&mut scratch).is_ok_and(|n| n > 0) {}
@@ -518,38 +559,108 @@ async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
     assert_eq!(raw.payload, expected("Error").payload, "Error I2C for 0x1D");
 }
 
-/// A main loop that stalls is reset by the AVR watchdog (120 ms), and the
-/// firmware's first act after the reset is to put the outputs in their safe
-/// state. The stall comes from a test-only command (`BRIDGE_TEST_HOOKS`).
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_stalled_main_loop_is_reset_by_the_avr_watchdog_and_starts_safe() {
-    let _simavr = simavr_slot().await;
-    use bellows_device::protocol::{HostMessage, encode_frame, encode_host};
-    if firmware_elf().is_none() {
-        return;
-    }
+/// The firmware built with its test hooks (`BRIDGE_TEST_HOOKS`): 0x7F stalls
+/// the main loop, 0x7E stalls it inside an I²C transfer to the DAC.
+fn hooks_elf() -> Option<PathBuf> {
+    firmware_elf()?;
     make(&["BUILD=build/hooks", "EXTRA_CFLAGS=-DBRIDGE_TEST_HOOKS", "build/hooks/bridge.elf"]).expect("builds");
-    let mut fw = spawn_firmware("fw-wdt", &firmware_dir().join("build/hooks/bridge.elf"), &[]);
-    let mut port = serialport::new(fw.link_path().to_string_lossy(), 1_000_000).timeout(Duration::from_millis(50)).open().expect("opens");
-    // Bytes sent before the firmware has enabled its UART are lost, as on a board.
-    until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.sim_time_s > 0.3)).await;
+    Some(firmware_dir().join("build/hooks/bridge.elf"))
+}
+
+/// The firmware on `board`, with its test hooks.
+fn spawn_hooked(tag: &str, board: Board) -> Option<FirmwareMock> {
+    let elf = hooks_elf()?;
+    let dir = scratch_dir(tag);
+    let mut opts = FirmwareOptions::new(elf);
+    opts.harness = Some(firmware_dir().join("build/harness"));
+    opts.link = Some(dir.join("bridge"));
+    opts.imu_link = Some(dir.join("imu"));
+    opts.board = board;
+    Some(FirmwareMock::spawn(opts).expect("the firmware starts in simavr"))
+}
+
+/// A main loop that stalls, here in the middle of an I²C transfer to the
+/// DAC, is interrupted by the AVR watchdog (120 ms), which abandons the
+/// transfer, frees the bus and puts every output at rest before the reset
+/// that follows; on an old-bootloader Nano, whose boot loop after a watchdog
+/// reset never reaches the firmware, the outputs stay at rest and never go
+/// back to the last command, until a power cycle brings the firmware back.
+/// The stall comes from a test-only command (`BRIDGE_TEST_HOOKS`). Times are
+/// simavr's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stall_inside_an_i2c_transfer_leaves_the_outputs_at_rest_even_through_an_old_bootloaders_boot_loop() {
+    let _simavr = simavr_slot().await;
+    use bellows_device::protocol::message::{kind, reset_cause};
+    use bellows_device::protocol::{BridgeMessage, HostMessage, encode_frame, encode_host};
+    let Some(mut fw) = spawn_hooked("fw-wdt", Board::NanoOld) else { return };
+    let (mut port, mut pending, _) = open_booted(&fw);
+    // Rest: the counts the host configures as the watchdog's safe state.
+    let rest = [13_000u16; 4];
     let mut frame = Vec::new();
-    encode_host(&HostMessage::SetOutputs { counts: [40_000; 4] }, 1, &mut frame);
+    encode_host(&HostMessage::ConfigureWatchdog { timeout_ms: 1000, safe_counts: rest }, 1, &mut frame);
+    encode_host(&HostMessage::SetOutputs { counts: [40_000; 4] }, 2, &mut frame);
     port.write_all(&frame).expect("writes");
-    until_fw(&mut fw, 5, |m| m.outputs.iter().all(|&o| o >> 4 == 40_000 >> 4)).await;
+    until_fw(&mut fw, 10, |m| m.outputs.iter().all(|&o| o >> 4 == 40_000 >> 4)).await;
     let mut stall = Vec::new();
-    encode_frame(0x7F, 2, &[], &mut stall);
+    encode_frame(0x7E, 3, &[], &mut stall);
     port.write_all(&stall).expect("writes");
-    let snap = until_fw(&mut fw, 5, |m| m.firmware.as_ref().is_some_and(|f| f.resets >= 1) && m.outputs == [0; 4]).await;
+    // The rest write, then the watchdog's reset, then the boot loop.
+    let snap = until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.board.boot_loops >= 3)).await;
     let f = snap.firmware.expect("stats");
-    let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == [0; 4]).expect("the safe write after the reset");
-    let after = at - f.last_host_byte_s;
-    // WDTO_120MS is 16K cycles of the 128 kHz watchdog oscillator, 125 ms, and
-    // the restart and the DAC write take well under a millisecond; the output
-    // watchdog (250 ms) cannot have done it, the loop being stalled.
-    assert!((0.100..0.2).contains(&after), "outputs safe {:.1} ms after the stall", after * 1e3);
-    assert_eq!(f.resets, 1);
-    eprintln!("AVR watchdog: reset and outputs safe {:.1} ms after the stall (simavr time)", after * 1e3);
+    let stalled_at = f.last_host_byte_s;
+    let after: Vec<_> = f.dac_writes.iter().filter(|(t, _)| *t > stalled_at).collect();
+    assert!(!after.is_empty(), "no DAC write after the stall: {:?}", f.dac_writes);
+    let (at, codes) = *after[0];
+    assert_eq!(codes, rest.map(|c| c >> 4), "the first write after the stall is the rest state");
+    assert!(at - stalled_at < 0.250, "outputs at rest {:.1} ms after the stall", (at - stalled_at) * 1e3);
+    assert!(after.iter().all(|(_, c)| *c != [40_000 >> 4; 4]), "the last command came back: {after:?}");
+    assert_eq!(snap.outputs.map(|o| o >> 4), rest.map(|c| c >> 4), "the DAC holds the rest state through the boot loop");
+    let wdt = f.board.resets.iter().find(|r| r.cause == "watchdog").expect("a watchdog reset");
+    assert!(wdt.sim_time_s > at, "the reset came after the rest write");
+    eprintln!(
+        "AVR watchdog: outputs at rest {:.1} ms after a stall inside a TWI transfer, reset at {:.1} ms; {} boot loops (simavr time)",
+        (at - stalled_at) * 1e3,
+        (wdt.sim_time_s - stalled_at) * 1e3,
+        f.board.boot_loops
+    );
+    // Only a power cycle ends the loop; the firmware then starts from power-on.
+    fw.control(Control::PowerCycle);
+    let raw = frame_of_type(port.as_mut(), &mut pending, kind::BOOT, 30);
+    match BridgeMessage::parse(&raw).expect("parses") {
+        BridgeMessage::Boot { reset_cause: c, boot_count, .. } => {
+            // ATmegaBOOT leaves MCUSR: PORF says power-on, and RAM is new.
+            assert_eq!((c, boot_count), (reset_cause::POWER_ON, 1));
+        }
+        other => panic!("{other:?}"),
+    }
+    let snap = until_fw(&mut fw, 10, |m| m.outputs == [0; 4]).await;
+    assert_eq!(snap.outputs, [0; 4], "vented after power-up");
+}
+
+/// On an Uno (Optiboot 4.4) the firmware's own watchdog reset is known by
+/// the marker it leaves: the Boot frame after it says `watchdog_firmware`,
+/// where the bootloader has cleared MCUSR.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_its_own_watchdog_reset_the_firmware_says_so_on_any_bootloader() {
+    let _simavr = simavr_slot().await;
+    use bellows_device::protocol::message::{kind, reset_cause};
+    use bellows_device::protocol::{BridgeMessage, encode_frame};
+    let Some(fw) = spawn_hooked("fw-wdt-uno", Board::Uno) else { return };
+    let (mut port, mut pending, first) = open_booted(&fw);
+    let BridgeMessage::Boot { reset_cause: c0, boot_count: n0, .. } = first else { panic!("{first:?}") };
+    // Optiboot 4.4 cleared MCUSR after the DTR reset and handed nothing over.
+    assert_eq!(c0, reset_cause::UNKNOWN);
+    let mut stall = Vec::new();
+    encode_frame(0x7F, 1, &[], &mut stall);
+    port.write_all(&stall).expect("writes");
+    let raw = frame_of_type(port.as_mut(), &mut pending, kind::BOOT, 30);
+    match BridgeMessage::parse(&raw).expect("parses") {
+        BridgeMessage::Boot { reset_cause: c, boot_count, .. } => {
+            assert_eq!(c, reset_cause::WATCHDOG_FIRMWARE);
+            assert_eq!(boot_count, n0 + 1, "the count survives a reset that is not power-on");
+        }
+        other => panic!("{other:?}"),
+    }
 }
 
 /// `make flash` flashes the hex with avrdude over the board's bootloader;
@@ -632,4 +743,92 @@ async fn bellows_mock_runs_the_firmware_and_refuses_what_it_decides_itself() {
     assert!(ask("fault slow-read=500").contains("refused with --firmware"));
     assert_eq!(ask("fault i2c-stuck").trim(), "ok");
     assert!(dir.join("bridge").exists(), "the link to the firmware's pty");
+}
+
+/// The board: bellowsd's first open of an Uno resets it through DTR, and
+/// bellowsd says nothing while Optiboot runs, then streams within 3 s of its
+/// start; it clears HUPCL, so that a reconnection is one open and no reset,
+/// and streams again within 1 s. Times are simavr's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_an_uno_bellowsd_waits_out_the_bootloader_and_a_reconnection_resets_nothing() {
+    let _simavr = simavr_slot().await;
+    let Some(elf) = firmware_elf() else { return };
+    let mut fw = spawn_firmware("fw-uno", &elf, &[]);
+    let started_s = stats(&mut fw).sim_time_s;
+    let server = spawn_server(serial_config(&fw)).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    let f = stats(&mut fw);
+    let streaming_after = f.sim_time_s - started_s;
+    assert!(streaming_after < 3.0, "streaming {streaming_after:.2} s after bellowsd started");
+    assert_eq!(f.board.opens, 1, "{:?}", f.board);
+    assert_eq!(f.board.resets.iter().map(|r| r.cause).collect::<Vec<_>>(), ["external"], "{:?}", f.board);
+    assert_eq!(f.board.bootloader_rx_bytes, 0, "bellowsd talked to the bootloader");
+    let j = c.get_joint("arm").await.expect("joint");
+    assert_eq!((j.bridge.boots, j.bridge.reset_cause.as_str()), (1, "unknown"), "{:?}", j.bridge);
+    // A reconnection: the same device, HUPCL cleared at the first open.
+    let samples = counters(&c, "arm").await.samples;
+    let mut raw = c.joint_service();
+    raw.reconnect_device(pb::ReconnectDeviceRequest { joint: "arm".into() }).await.expect("reconnect");
+    let snap = until_fw(&mut fw, 20, |m| m.firmware.as_ref().is_some_and(|f| f.board.opens >= 2)).await;
+    let reopened_s = snap.firmware.expect("stats").board.last_open_s;
+    joint_until(&c, 20, "samples after the reconnection", |j| j.samples > samples + 10).await;
+    let f = stats(&mut fw);
+    let back_after = f.sim_time_s - reopened_s;
+    assert!(back_after < 1.0, "streaming {back_after:.2} s after the reopen");
+    assert_eq!(f.board.opens, 2);
+    assert_eq!(f.board.resets.len(), 1, "the reconnection reset the board: {:?}", f.board.resets);
+    assert_eq!(f.board.bootloader_rx_bytes, 0);
+    eprintln!("uno: streaming {streaming_after:.2} s after start through Optiboot; {back_after:.2} s after a reopen (simavr time)");
+    server.stop().await.expect("clean stop");
+}
+
+/// A brown-out reset of the bridge in a control session: the firmware's
+/// first act vents every output (within the 65 ms reset delay and its
+/// init), bellowsd notices the Boot frame, sets the bridge up again on the
+/// same port and streams within 2 s, and the run log has the event.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bridge_that_reboots_in_a_control_session_is_vented_and_set_up_again() {
+    let _simavr = simavr_slot().await;
+    let Some(elf) = firmware_elf() else { return };
+    let mut fw = spawn_firmware("fw-reboot", &elf, &[]);
+    let mut cfg = serial_config(&fw);
+    // The set-up after the reboot takes a few hundred ms: a fault hold that
+    // outlasts it keeps the session, and its run, going through the gap.
+    cfg.joints[0].control.fault_hold = Duration::from_secs(2);
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.2)), "reboot").await.expect("opens");
+    let run_id = s.opened.run_id;
+    until_fw(&mut fw, 10, |m| m.outputs.iter().any(|&o| o > 0x1000)).await;
+    let _ = s.heartbeat().await;
+    let samples = counters(&c, "arm").await.samples;
+    fw.control(Control::ResetBridge);
+    let snap = until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.board.resets.iter().any(|r| r.cause == "brown_out"))).await;
+    let reset_s = snap.firmware.as_ref().expect("stats").board.resets.iter().find(|r| r.cause == "brown_out").expect("reset").sim_time_s;
+    let snap =
+        until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.dac_writes.iter().any(|(t, c)| *t > reset_s && *c == [0; 4])))
+            .await;
+    let f = snap.firmware.expect("stats");
+    let (vented_s, _) = *f.dac_writes.iter().find(|(t, c)| *t > reset_s && *c == [0; 4]).expect("vented");
+    assert!(vented_s - reset_s < 0.075, "vented {:.1} ms after the reset", (vented_s - reset_s) * 1e3);
+    let j = joint_until(&c, 20, "streaming after the reboot", |j| j.bridge_reboots == 1 && j.samples > samples + 50).await;
+    let back_s = stats(&mut fw).sim_time_s - reset_s;
+    assert!(back_s < 2.0, "streaming {back_s:.2} s after the reset");
+    assert_eq!(j.reconnects, 0, "set up again on the same port: {j:?}");
+    assert_eq!(j.bridge.reset_cause, "unknown", "Optiboot 4.4 clears MCUSR: {:?}", j.bridge);
+    drop(s);
+    let runs = c.runs();
+    let got = bellows_e2e::eventually(10, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id }).await.ok()?.into_inner();
+            r.events.iter().any(|e| e.kind == "bridge_rebooted").then_some(r)
+        }
+    })
+    .await;
+    assert!(got.events.iter().any(|e| e.kind == "reconnect"), "the gap is in the run log: {:?}", got.events);
+    eprintln!("reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time)", (vented_s - reset_s) * 1e3);
+    server.stop().await.expect("clean stop");
 }

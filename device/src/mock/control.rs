@@ -222,6 +222,7 @@ pub fn status_json(s: &MockSnapshot) -> serde_json::Value {
         })),
         "board": s.firmware.as_ref().map(|f| serde_json::json!({
             "opens": f.board.opens,
+            "last_open_s": f.board.last_open_s,
             "resets": f.board.resets.iter().map(|r| serde_json::json!({"cause": r.cause, "sim_time_s": r.sim_time_s})).collect::<Vec<_>>(),
             "boot_loops": f.board.boot_loops,
             "bootloader_rx_bytes": f.board.bootloader_rx_bytes,

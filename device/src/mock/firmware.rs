@@ -131,6 +131,8 @@ pub struct BoardReset {
 pub struct BoardStats {
     /// Times the host opened the port.
     pub opens: u32,
+    /// When the host last opened it, simavr seconds.
+    pub last_open_s: f64,
     /// Every reset after power-up, oldest first (the last 64).
     pub resets: Vec<BoardReset>,
     /// Resets of an old bootloader's boot loop.
@@ -650,7 +652,10 @@ impl Bus {
                     s.board.resets.remove(0);
                 }
             }
-            event::OPEN => s.board.opens = v,
+            event::OPEN => {
+                s.board.opens = v;
+                s.board.last_open_s = s.sim_time_s;
+            }
             event::BOOT_LOOPS => s.board.boot_loops = v,
             event::BOOTLOADER_RX => s.board.bootloader_rx_bytes = v,
             _ => {}

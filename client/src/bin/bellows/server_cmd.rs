@@ -129,6 +129,16 @@ pub async fn joint(s: &ServerArgs, a: JointArgs) -> Result<(), ClientError> {
         j.watchdog_trips,
         if j.watchdog_trips > 0 { " (the bridge set its safe outputs on its own: the host fell silent)" } else { "" }
     );
+    println!(
+        "bridge boots     {} (firmware's count {}, last reset {})",
+        j.bridge.boots,
+        j.bridge.firmware_boot_count,
+        if j.bridge.reset_cause.is_empty() { "not reported" } else { &j.bridge.reset_cause }
+    );
+    println!(
+        "recoveries       {} bridge reboots, {} chip re-configurations, {} stream restarts",
+        j.bridge_reboots, j.chip_reconfigures, j.bridge_restarts
+    );
     println!("epoch, sequence  {} {}", j.epoch, j.last_sequence);
     Ok(())
 }

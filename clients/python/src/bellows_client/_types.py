@@ -233,6 +233,7 @@ class Joint(_Dict):
     commanded_pressure_pa: list[float]
     measured_pressure_pa: list[float]
     counters: dict[str, int]
+    bridge: dict[str, int | str]
 
     @staticmethod
     def of(j: joint_pb2.Joint) -> Joint:
@@ -251,6 +252,11 @@ class Joint(_Dict):
             commanded_pressure_pa=list(j.commanded_pressure_pa),
             measured_pressure_pa=list(j.measured_pressure_pa),
             counters={f.name: int(getattr(c, f.name)) for f in c.DESCRIPTOR.fields},
+            bridge={
+                "boots": int(j.bridge.boots),
+                "firmware_boot_count": int(j.bridge.firmware_boot_count),
+                "reset_cause": j.bridge.reset_cause,
+            },
         )
 
 

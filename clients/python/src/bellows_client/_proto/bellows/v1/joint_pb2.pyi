@@ -95,6 +95,9 @@ class JointCounters(_message.Message):
     WATCHDOG_TRIPS_FIELD_NUMBER: _builtins.int
     I2C_ERRORS_FIELD_NUMBER: _builtins.int
     BUS_RECOVERIES_FIELD_NUMBER: _builtins.int
+    BRIDGE_REBOOTS_FIELD_NUMBER: _builtins.int
+    CHIP_RECONFIGURES_FIELD_NUMBER: _builtins.int
+    BRIDGE_RESTARTS_FIELD_NUMBER: _builtins.int
     samples: _builtins.int
     crc_errors: _builtins.int
     malformed_frames: _builtins.int
@@ -109,6 +112,18 @@ class JointCounters(_message.Message):
     """I²C failures the bridge reported on its own reads of the LDC1614."""
     bus_recoveries: _builtins.int
     """Stuck I²C buses the bridge recovered (nine SCL clocks, then STOP)."""
+    bridge_reboots: _builtins.int
+    """Boot frames in mid-session: the bridge's MCU restarted (a brown-out, its
+    watchdog) and was set up again without a reconnection.
+    """
+    chip_reconfigures: _builtins.int
+    """Times the LDC1614 was configured again after the bridge saw no
+    data-ready edge (a chip reset by a supply sag, or with no clock).
+    """
+    bridge_restarts: _builtins.int
+    """Times streaming was started again on a bridge that had stopped it while
+    it still answered.
+    """
     def __init__(
         self,
         *,
@@ -123,14 +138,51 @@ class JointCounters(_message.Message):
         watchdog_trips: _builtins.int = ...,
         i2c_errors: _builtins.int = ...,
         bus_recoveries: _builtins.int = ...,
+        bridge_reboots: _builtins.int = ...,
+        chip_reconfigures: _builtins.int = ...,
+        bridge_restarts: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["bridge_overflows", b"bridge_overflows", "bus_recoveries", b"bus_recoveries", "crc_errors", b"crc_errors", "i2c_errors", b"i2c_errors", "malformed_frames", b"malformed_frames", "reconnects", b"reconnects", "samples", b"samples", "samples_lost", b"samples_lost", "sequence_gaps", b"sequence_gaps", "subscriber_drops", b"subscriber_drops", "watchdog_trips", b"watchdog_trips"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["bridge_overflows", b"bridge_overflows", "bridge_reboots", b"bridge_reboots", "bridge_restarts", b"bridge_restarts", "bus_recoveries", b"bus_recoveries", "chip_reconfigures", b"chip_reconfigures", "crc_errors", b"crc_errors", "i2c_errors", b"i2c_errors", "malformed_frames", b"malformed_frames", "reconnects", b"reconnects", "samples", b"samples", "samples_lost", b"samples_lost", "sequence_gaps", b"sequence_gaps", "subscriber_drops", b"subscriber_drops", "watchdog_trips", b"watchdog_trips"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___JointCounters: _TypeAlias = JointCounters  # noqa: Y015
+
+@_typing.final
+class BridgeBoot(_message.Message):
+    """What the bridge said of itself when it last started."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    BOOTS_FIELD_NUMBER: _builtins.int
+    FIRMWARE_BOOT_COUNT_FIELD_NUMBER: _builtins.int
+    RESET_CAUSE_FIELD_NUMBER: _builtins.int
+    boots: _builtins.int
+    """Boot frames this server has received from the joint's bridge (1 after a
+    clean start that reset the board, 2 after one more reset).
+    """
+    firmware_boot_count: _builtins.int
+    """The firmware's own count of boots since power-on (0 before any Boot frame)."""
+    reset_cause: _builtins.str
+    """Why its MCU last started: power_on, external, brown_out, watchdog,
+    watchdog_firmware or unknown ("" before any Boot frame).
+    """
+    def __init__(
+        self,
+        *,
+        boots: _builtins.int = ...,
+        firmware_boot_count: _builtins.int = ...,
+        reset_cause: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["boots", b"boots", "firmware_boot_count", b"firmware_boot_count", "reset_cause", b"reset_cause"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___BridgeBoot: _TypeAlias = BridgeBoot  # noqa: Y015
 
 @_typing.final
 class LdcChannelConfig(_message.Message):
@@ -249,6 +301,7 @@ class Joint(_message.Message):
     CONTROL_TIMING_FIELD_NUMBER: _builtins.int
     COMMANDED_PRESSURE_PA_FIELD_NUMBER: _builtins.int
     MEASURED_PRESSURE_PA_FIELD_NUMBER: _builtins.int
+    BRIDGE_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     device_state: Global___DeviceState.ValueType
     device_state_reason: _builtins.str
@@ -289,6 +342,10 @@ class Joint(_message.Message):
         channel has one, or while disconnected.
         """
 
+    @_builtins.property
+    def bridge(self) -> Global___BridgeBoot:
+        """The bridge's boots."""
+
     def __init__(
         self,
         *,
@@ -307,10 +364,11 @@ class Joint(_message.Message):
         control_timing: _control_pb2.ControlTiming | None = ...,
         commanded_pressure_pa: _abc.Iterable[_builtins.float] | None = ...,
         measured_pressure_pa: _abc.Iterable[_builtins.float] | None = ...,
+        bridge: Global___BridgeBoot | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["control_timing", b"control_timing", "counters", b"counters", "ldc_config", b"ldc_config"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["bridge", b"bridge", "control_timing", b"control_timing", "counters", b"counters", "ldc_config", b"ldc_config"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["active_calibration", b"active_calibration", "bridge_firmware", b"bridge_firmware", "calibration_is_model_default", b"calibration_is_model_default", "commanded_pressure_pa", b"commanded_pressure_pa", "control_holder", b"control_holder", "control_timing", b"control_timing", "counters", b"counters", "device_path", b"device_path", "device_state", b"device_state", "device_state_reason", b"device_state_reason", "epoch", b"epoch", "last_sequence", b"last_sequence", "ldc_config", b"ldc_config", "measured_pressure_pa", b"measured_pressure_pa", "name", b"name"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["active_calibration", b"active_calibration", "bridge", b"bridge", "bridge_firmware", b"bridge_firmware", "calibration_is_model_default", b"calibration_is_model_default", "commanded_pressure_pa", b"commanded_pressure_pa", "control_holder", b"control_holder", "control_timing", b"control_timing", "counters", b"counters", "device_path", b"device_path", "device_state", b"device_state", "device_state_reason", b"device_state_reason", "epoch", b"epoch", "last_sequence", b"last_sequence", "ldc_config", b"ldc_config", "measured_pressure_pa", b"measured_pressure_pa", "name", b"name"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
