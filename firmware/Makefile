@@ -56,7 +56,10 @@ $(error make flash needs PORT=/dev/ttyACM0 (or /dev/ttyUSB0, the board's serial 
 endif
 endif
 
+# The board must run Optiboot: an old-bootloader Nano (ATmegaBOOT) boot-loops
+# after a watchdog reset until it is power-cycled (docs/hardware.md).
 flash: $(BUILD)/bridge.hex
+	@echo "flashing over the board's bootloader, which must be Optiboot (an old-bootloader Nano boot-loops after a watchdog reset: docs/hardware.md)"
 	avrdude -p $(MCU) -c $(PROGRAMMER) -P $(PORT) -b $(BAUD) -D -U flash:w:$<:i
 
 # The harness links libsimavr (GPL-3): see sim/LICENSE-NOTE. Nothing else does.

@@ -676,6 +676,7 @@ fn make_flash_prints_the_avrdude_command() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("avrdude -p atmega328p -c arduino -P /dev/null -b 115200 -D -U flash:w:build/bridge.hex:i"), "{text}");
+    assert!(text.contains("must be Optiboot"), "make flash names the bootloader it needs: {text}");
     // Without a port it says what to give.
     let out = std::process::Command::new("make").arg("-C").arg(firmware_dir()).args(["flash", "PORT="]).output().expect("make runs");
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("PORT="), "{}", String::from_utf8_lossy(&out.stderr));

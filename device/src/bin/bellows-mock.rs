@@ -5,7 +5,8 @@
 //! Control while running: connect to the `--control` Unix socket and send one
 //! command per line; each gets one reply line (`bellows_device::mock::control`):
 //! `fault KIND[=VALUE]`, `clear`, `payload KG`, `tip-force NEWTONS`,
-//! `metal CH FRACTION`, `disconnect SECONDS`, `status` (a JSON object).
+//! `metal CH FRACTION`, `disconnect SECONDS`, `reset-bridge`, `power-cycle`,
+//! `status` (a JSON object).
 //!
 //! With `--firmware build/bridge.elf` the bridge is the real firmware, run in
 //! simavr by `firmware/build/harness` against the same chip and joint (see
@@ -20,6 +21,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use bellows_device::mock::control::{AnyMock, handle};
+use bellows_device::mock::firmware::Board;
 use bellows_device::mock::{BridgeHardware, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions};
 use bellows_model::sim::SimConfig;
 use clap::Parser;
@@ -68,6 +70,16 @@ struct Args {
     /// The simavr harness for --firmware (default: `harness` beside the ELF).
     #[arg(long, requires = "firmware")]
     harness: Option<PathBuf>,
+    /// The board around the firmware's MCU: `uno` (opening the port resets
+    /// it; Optiboot 4.4), `nano-old` (ATmegaBOOT, which boot-loops after a
+    /// watchdog reset), or `bare` (no board: for tests of the firmware alone).
+    #[arg(long, requires = "firmware", default_value = "uno")]
+    board: Board,
+    /// The bootloader's time after an external reset, ms (Optiboot 4.4's LED
+    /// flashes and its 1 s wait).
+    #[arg(long, requires = "firmware", default_value_t = bellows_device::mock::firmware::OPTIBOOT_BOOT_MS,
+          value_parser = clap::value_parser!(u32).range(0..=60_000))]
+    boot_ms: u32,
 }
 
 fn main() -> Result<()> {
@@ -95,6 +107,8 @@ fn main() -> Result<()> {
                 hardware,
                 sim,
                 faults: faults.clone(),
+                board: args.board,
+                boot_ms: args.boot_ms,
                 ..FirmwareOptions::new(elf)
             };
             AnyMock::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)
