@@ -7,6 +7,7 @@
 //! The maths it needs (the simulated joint) comes from `bellows-model`.
 
 pub mod clock;
+pub mod dac;
 pub mod error;
 pub mod imu;
 pub mod ldc1614;

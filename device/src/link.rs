@@ -939,6 +939,21 @@ impl LinkTask {
     }
 }
 
+/// ERR_DAC's detail bits in words.
+pub fn dac_problems(detail: u16) -> String {
+    const NAMES: [&str; 7] = [
+        "the reference is not the internal 2.048 V",
+        "the gain is not 2",
+        "a channel is powered down",
+        "the codes are not the ones written",
+        "the read-back failed",
+        "the EEPROM does not hold the vented state",
+        "the part stayed busy with its EEPROM",
+    ];
+    let said: Vec<&str> = NAMES.iter().enumerate().filter(|(i, _)| detail & (1 << i) != 0).map(|(_, n)| *n).collect();
+    if said.is_empty() { "none".into() } else { said.join("; ") }
+}
+
 /// When the link may next re-configure a chip or restart a stream.
 struct Recovery {
     next_at: Instant,
@@ -1164,6 +1179,14 @@ impl Conn {
                         self.sink.last_stream_sign = now;
                         self.chip_silent = true;
                         warn!(port = %self.path, periods = detail, "the bridge saw no data-ready edge from the LDC1614 (reset, asleep, no clock, or INTB unwired)");
+                    }
+                    error_code::DAC => {
+                        warn!(
+                            port = %self.path,
+                            detail = format_args!("{detail:#06x}"),
+                            problems = %dac_problems(detail),
+                            "the bridge's DAC did not take its set-up: its outputs may not be what the host commands (docs/hardware.md)"
+                        );
                     }
                     error_code::I2C_BUS_RECOVERED => {
                         c.bus_recoveries.fetch_add(1, Ordering::Relaxed);

@@ -8,6 +8,7 @@ pub mod control;
 pub mod faults_spec;
 pub mod firmware;
 pub mod imu;
+pub mod mcp4728;
 pub mod pty;
 pub mod virtual_link;
 

@@ -154,6 +154,102 @@ static uint8_t dac_write_tried(const uint16_t counts[4])
 	return r;
 }
 
+/* Any other command to the DAC, tried the same way. */
+static uint8_t dac_command(const uint8_t *b, uint8_t n)
+{
+	uint8_t r = TWI_NACK;
+	for (uint8_t i = 0; i < DAC_WRITE_TRIES && r != TWI_OK; i++)
+		r = twi_write(DAC_ADDRESS, b, n);
+	return r;
+}
+
+/* The MCP4728's commands (DS22187E §5.6): the internal 2.048 V reference and
+ * gain 2 on all four channels, so that full scale is 4.096 V whatever the
+ * USB rail (VDD) is, and normal mode (no power-down) on all four. */
+static const uint8_t DAC_VREF_INTERNAL[1] = { 0x8F };
+static const uint8_t DAC_GAIN_2[1] = { 0xCF };
+static const uint8_t DAC_PD_NORMAL[2] = { 0xA0, 0x00 };
+/* Each channel's register as the set-up leaves it: VREF 1, PD 00, gain 1,
+ * code 0 (upper byte VREF PD1 PD0 Gx D11..D8). */
+#define DAC_UPPER_VENTED 0x90
+
+/* The 24 bytes of the last read-back: per channel, the input register and
+ * the EEPROM, each a status byte and two register bytes. */
+static uint8_t dac_state[24];
+
+/* What the read-back says against the set-up: ERR_DAC's detail bits (0 if
+ * the set-up took). `codes` checks the input codes are 0 too. */
+static uint16_t dac_check(uint8_t eeprom, uint8_t codes)
+{
+	uint16_t bad = 0;
+	if (twi_read(DAC_ADDRESS, dac_state, sizeof dac_state) != TWI_OK)
+		return 1u << 4;
+	for (uint8_t ch = 0; ch < 4; ch++) {
+		for (uint8_t e = 0; e <= eeprom; e++) {
+			const uint8_t *r = dac_state + 6 * ch + 3 * e;
+			if (!(r[1] & 0x80))
+				bad |= e ? 1u << 5 : 1u << 0;
+			if (!(r[1] & 0x10))
+				bad |= e ? 1u << 5 : 1u << 1;
+			if (r[1] & 0x60)
+				bad |= e ? 1u << 5 : 1u << 2;
+			if ((codes || e) && ((r[1] & 0x0F) || r[2]))
+				bad |= e ? 1u << 5 : 1u << 3;
+		}
+	}
+	return bad;
+}
+
+/* At every boot, the DAC is set up, not trusted: the vented codes first
+ * (Fast Write, normal mode), so that a part whose EEPROM holds other codes
+ * stops driving them at once; then the reference, the gain and the
+ * power-down bits explicitly; then the part is read back. Returns ERR_DAC's
+ * detail, 0 when all of it took. */
+static uint16_t dac_setup(void)
+{
+	uint16_t bad = 0;
+	if (dac_write_tried(wd_safe) != TWI_OK)
+		bad |= 1u << 3;
+	if (dac_command(DAC_VREF_INTERNAL, 1) != TWI_OK)
+		bad |= 1u << 0;
+	if (dac_command(DAC_GAIN_2, 1) != TWI_OK)
+		bad |= 1u << 1;
+	if (dac_command(DAC_PD_NORMAL, 2) != TWI_OK)
+		bad |= 1u << 2;
+	return bad | dac_check(0, 1);
+}
+
+/* Writes the vented state to the outputs, then to the EEPROM (Sequential
+ * Write from channel A: VREF PD1 PD0 Gx D11..D8, D7..D0 per channel), waits
+ * for RDY (the part acknowledges nothing while its EEPROM is busy, 25 ms
+ * typical and 50 ms at most), and reads it back. ERR_DAC's detail, or 0. */
+static uint16_t dac_persist_safe(void)
+{
+	static const uint16_t vented[4] = { 0, 0, 0, 0 };
+	uint8_t seq[9] = { 0x50 };
+	for (uint8_t ch = 0; ch < 4; ch++) {
+		seq[1 + 2 * ch] = DAC_UPPER_VENTED;
+		seq[2 + 2 * ch] = 0;
+	}
+	if (dac_write_tried(vented) != TWI_OK)
+		return 1u << 3;
+	for (uint8_t ch = 0; ch < 4; ch++)
+		outputs[ch] = 0;
+	if (twi_write(DAC_ADDRESS, seq, sizeof seq) != TWI_OK)
+		return 1u << 5;
+	/* RDY/BSY is bit 7 of each status byte; poll it for up to 100 ms. */
+	uint32_t t0 = clock_ms();
+	for (;;) {
+		uint8_t st;
+		if (twi_read(DAC_ADDRESS, &st, 1) == TWI_OK && (st & 0x80))
+			break;
+		if (clock_ms() - t0 > 100)
+			return 1u << 6;
+		wdt_reset(); /* a 50 ms EEPROM write must not look like a stalled loop */
+	}
+	return dac_check(1, 1);
+}
+
 /* The AVR watchdog's interrupt: the main loop has not come round for 120 ms.
  * It may have stopped anywhere, in the middle of an I2C transfer too, so the
  * transfer is abandoned (TWCR = 0), the bus freed, and the outputs put at
@@ -336,6 +432,7 @@ static void handle(const struct frame *f)
 		[MSG_START_STREAM] = 8,    [MSG_STOP_STREAM] = 0,    [MSG_SET_OUTPUTS] = 8,
 		[MSG_HEARTBEAT] = 0,       [MSG_CONFIGURE_WATCHDOG] = 10,
 		[MSG_GET_STATUS] = 0,      [MSG_SELECT_CHIP] = 1,
+		[MSG_READ_DAC] = 0,        [MSG_PERSIST_DAC_SAFE] = 0,
 	};
 	wd_last_heard_ms = clock_ms(); /* any valid frame feeds the watchdog */
 	if (f->type == 0 || f->type >= sizeof want_len) {
@@ -437,6 +534,20 @@ static void handle(const struct frame *f)
 			send_ack(f->seq, f->type);
 		}
 		break;
+	case MSG_READ_DAC:
+		if (twi_read(DAC_ADDRESS, dac_state, sizeof dac_state) == TWI_OK)
+			uart_send(MSG_DAC_STATE, dac_state, sizeof dac_state);
+		else
+			i2c_failed(f->seq, f->type, 0x100 | DAC_ADDRESS);
+		break;
+	case MSG_PERSIST_DAC_SAFE: {
+		uint16_t bad = dac_persist_safe();
+		if (bad)
+			send_error(f->seq, f->type, ERR_DAC, bad);
+		else
+			send_ack(f->seq, f->type);
+		break;
+	}
 #ifdef BRIDGE_TEST_HOOKS
 	/* Built only for the in-the-loop tests (make EXTRA_CFLAGS=-DBRIDGE_TEST_HOOKS):
 	 * 0x7F stalls the main loop, so that the AVR watchdog must reset the MCU. */
@@ -558,12 +669,13 @@ void bridge_init(void)
 	twi_init();
 	sei();
 	/* After any reset the regulators start vented: the DAC may hold what it
-	 * was last told, or its EEPROM's power-up values. */
-	uint8_t vented = dac_write_tried(wd_safe) == TWI_OK;
+	 * was last told, or its EEPROM's power-up values, at a reference the
+	 * firmware did not choose. */
+	uint16_t dac_bad = dac_setup();
 	uart_init();
 	send_boot();
-	if (!vented)
-		i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
+	if (dac_bad)
+		send_error(0, 0, ERR_DAC, dac_bad);
 	/* INTB: open drain, pulled up; INT0 on the falling edge. */
 	DDRD &= (uint8_t)~_BV(PD2);
 	PORTD |= _BV(PD2);

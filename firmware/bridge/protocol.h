@@ -25,6 +25,8 @@
 #define MSG_CONFIGURE_WATCHDOG 0x08
 #define MSG_GET_STATUS 0x09
 #define MSG_SELECT_CHIP 0x0A
+#define MSG_READ_DAC 0x0B
+#define MSG_PERSIST_DAC_SAFE 0x0C
 
 /* bridge -> host */
 #define MSG_IDENTIFY_REPLY 0x81
@@ -34,6 +36,7 @@
 #define MSG_ERROR 0x85
 #define MSG_STATUS 0x86
 #define MSG_BOOT 0x87
+#define MSG_DAC_STATE 0x88
 
 /* Error codes */
 #define ERR_UNKNOWN_TYPE 1
@@ -44,6 +47,7 @@
 #define ERR_OVERFLOW 6
 #define ERR_NO_DATA_READY 7
 #define ERR_I2C_BUS_RECOVERED 8
+#define ERR_DAC 9
 
 /* Boot reset causes (docs/bridge-protocol.md, Boot) */
 #define RESET_UNKNOWN 0

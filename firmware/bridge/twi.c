@@ -178,6 +178,16 @@ uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n)
 	return r;
 }
 
+uint8_t twi_read(uint8_t addr, uint8_t *data, uint8_t n)
+{
+	bus_free();
+	uint8_t r = start((uint8_t)((addr << 1) | 1));
+	for (uint8_t i = 0; r == TWI_OK && i < n; i++)
+		r = get(i + 1 < n, &data[i]);
+	r = finish(r);
+	return r;
+}
+
 void twi_recover(void)
 {
 	recover();

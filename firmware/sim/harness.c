@@ -68,8 +68,8 @@
 enum {
 	OP_HELLO = 1,   /* data: the pty slave's path; reply data: present addresses */
 	OP_POINTER = 2, /* first byte written after SLA+W; reply status: ACK or NACK */
-	OP_DATA = 3,    /* the bytes written after it, at STOP or Sr; no reply */
-	OP_READ = 4,    /* two bytes read after SLA+R; reply data: the bytes */
+	OP_DATA = 3,    /* the bytes written after it (maybe none), at STOP or Sr; no reply */
+	OP_READ = 4,    /* data: bytes of this read had so far, u8; reply data: the next two */
 	OP_TICK = 5,    /* time only; reply: the INTB level, the next edge, and data:
 	                 * the four monitor voltages at ADC0..3, mV, u16 each */
 	OP_EVENT = 6,   /* data: kind u8, value u32; no reply */
@@ -363,12 +363,19 @@ static uint8_t wbuf[64];
 static uint8_t wlen;
 static uint8_t rbuf[2];
 static uint8_t rlen, rpos;
+/* Bytes given to the AVR in this read transaction (the DAC reads 24). */
+static uint8_t read_total;
+/* The write under way has had its first byte (the model has seen it). */
+static uint8_t wrote_first;
 
+/* A write ends at STOP or Sr: its bytes after the first go to the model,
+ * none too (a one-byte command, such as the DAC's Write VREF). */
 static void flush_write(void)
 {
-	if (wlen > 0)
+	if (wrote_first)
 		send_req(OP_DATA, cur_addr, wbuf, wlen);
 	wlen = 0;
+	wrote_first = 0;
 }
 
 static void twi_status(struct avr_irq_t *irq, uint32_t value, void *param)
@@ -405,6 +412,7 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 		cur_addr = m.u.twi.addr >> 1;
 		byte_index = 0;
 		rlen = rpos = 0;
+		read_total = 0;
 		selected = present[cur_addr] && fault == FAULT_NONE;
 		if (selected)
 			avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_ACK, m.u.twi.addr, 1));
@@ -419,6 +427,7 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 			uint8_t b = m.u.twi.data;
 			transact(OP_POINTER, cur_addr, &b, 1, &r);
 			ack = r.status == 0;
+			wrote_first = ack;
 		} else if (wlen < sizeof wbuf) {
 			wbuf[wlen++] = m.u.twi.data;
 		}
@@ -429,12 +438,14 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 	if (msg & TWI_COND_READ) {
 		if (rpos >= rlen) {
 			struct reply r;
-			transact(OP_READ, cur_addr, NULL, 0, &r);
+			transact(OP_READ, cur_addr, &read_total, 1, &r);
 			rlen = r.len > 2 ? 2 : r.len;
 			memcpy(rbuf, r.data, rlen);
 			rpos = 0;
 		}
 		uint8_t b = rpos < rlen ? rbuf[rpos++] : 0xFF;
+		if (read_total < 255)
+			read_total++;
 		avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_READ, m.u.twi.addr, b));
 	}
 }
@@ -680,6 +691,7 @@ static void board_reset_at(uint8_t cause, int already)
 		avr_reset(avr);
 	/* A transfer the reset cut short reaches no slave. */
 	wlen = 0;
+	wrote_first = 0;
 	selected = 0;
 	/* r2 is what the last program left; Optiboot 4.4 and ATmegaBOOT hand nothing over. */
 	avr->data[2] = 0;

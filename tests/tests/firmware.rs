@@ -833,3 +833,38 @@ async fn a_bridge_that_reboots_in_a_control_session_is_vented_and_set_up_again()
     eprintln!("reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time)", (vented_s - reset_s) * 1e3);
     server.stop().await.expect("clean stop");
 }
+
+/// A used MCP4728, whose EEPROM a previous program left at codes 2000 on
+/// the internal reference at gain 2, powers up pressurising the joint: the
+/// firmware vents it within its init after the reset delay, sets the
+/// reference, gain and power-down bits itself, and a held pressure then
+/// reaches the plant within 1 % of full scale. Times are simavr's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_used_dac_eeprom_is_vented_at_boot_and_set_up_not_trusted() {
+    let _simavr = simavr_slot().await;
+    let Some(elf) = firmware_elf() else { return };
+    let dir = scratch_dir("fw-dac-eeprom");
+    let mut opts = FirmwareOptions::new(&elf);
+    opts.harness = Some(firmware_dir().join("build/harness"));
+    opts.link = Some(dir.join("bridge"));
+    opts.imu_link = Some(dir.join("imu"));
+    opts.dac_eeprom = "codes=2000:2000:2000:2000,vref=internal,gain=2".parse().expect("parses");
+    let mut fw = FirmwareMock::spawn(opts).expect("starts");
+    let snap = until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| !f.dac_writes.is_empty())).await;
+    let f = snap.firmware.expect("stats");
+    let (vented_s, codes) = f.dac_writes[0];
+    assert_eq!(codes, [0; 4], "the first write vents");
+    assert!(vented_s < 0.065 + 0.010, "vented {:.1} ms after power-up", vented_s * 1e3);
+    let dac = snap.dac.expect("the DAC model");
+    assert!(dac.input.iter().all(|c| c.vref_internal && c.gain2 && c.pd == 0), "{dac:?}");
+    assert!(dac.eeprom.iter().all(|c| c.code == 2000), "the EEPROM is the user's until --persist-safe: {dac:?}");
+    let server = spawn_server(serial_config(&fw)).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    let command = [0.25e6, 0.15e6, 0.3e6, 0.2e6];
+    c.set_pressures("arm", command).await.expect("set");
+    let full = bellows_device::mock::BridgeHardware::default().dac_full_scale_pa;
+    let snap = until_fw(&mut fw, 20, |m| m.pressures_pa.iter().zip(&command).all(|(p, q)| (p - q).abs() < 0.01 * full)).await;
+    eprintln!("used DAC EEPROM: vented {:.1} ms after power-up; plant {:?} Pa for {command:?}", vented_s * 1e3, snap.pressures_pa);
+    server.stop().await.expect("clean stop");
+}

@@ -107,6 +107,16 @@ pub struct Faults {
     pub metal_bias: [f64; 4],
     /// The link drops for one second every this many seconds (a flaky cable), from when it is set.
     pub flaky_period_s: Option<f64>,
+    /// No clock on the LDC1614's CLKIN pin: a chip configured for CLKIN
+    /// converts nothing, and INTB never falls (one on its internal oscillator runs).
+    pub no_clkin: bool,
+    /// Two DAC channels wired to each other's regulator (channels 0–3).
+    pub dac_swap: Option<(usize, usize)>,
+}
+
+/// Whether the chip has a reference clock: CLKIN is missing under `no_clkin`.
+pub(crate) fn chip_clocked(chip: &EmulatedLdc, faults: &Faults) -> bool {
+    !(faults.no_clkin && chip.external_clock())
 }
 
 /// Output watchdog state.
@@ -491,6 +501,23 @@ impl MockBridge {
                     }
                 }
             }
+            // The emulated bridge's DAC is an ideal part, set up as the
+            // firmware sets it: its outputs are the commanded codes, and its
+            // EEPROM holds the vented state.
+            HostMessage::ReadDac => {
+                let mut bytes = [0u8; 24];
+                for ch in 0..4 {
+                    let input = crate::dac::DacChannel { code: self.outputs[ch] >> 4, ..crate::dac::DacChannel::VENTED };
+                    let e = crate::dac::DacChannel::VENTED;
+                    let status = 0xC0 | ((ch as u8) << 4);
+                    bytes[6 * ch..6 * ch + 6].copy_from_slice(&[status, input.upper(), input.code as u8, status, e.upper(), e.code as u8]);
+                }
+                BridgeMessage::DacState { bytes }
+            }
+            HostMessage::PersistDacSafe => {
+                self.outputs = [0; 4];
+                ack
+            }
             HostMessage::ReadRegister { addr } => {
                 self.advance(now_s);
                 match self.chip.read(addr) {
@@ -592,8 +619,8 @@ impl MockBridge {
         }
         step_joint(&mut self.joint, &mut self.physics_time_s, now_s);
         refresh_tanks(&self.faults, &self.hw, &mut self.chip, &self.joint);
-        if self.hw.stress {
-            return; // stress mode converts at the poll instead
+        if self.hw.stress || !chip_clocked(&self.chip, &self.faults) {
+            return; // stress mode converts at the poll instead; no clock, no conversions
         }
         let f_clk = self.f_clk_hz();
         let frequencies = self.frequencies();

@@ -30,6 +30,10 @@ pub enum FaultSpec {
     I2cSilent,
     /// `i2c-stuck`: a device holds SDA low until the master clocks it out (one recovery).
     I2cStuck,
+    /// `no-clkin`: no clock on the LDC1614's CLKIN pin.
+    NoClkin,
+    /// `dac-swap=CH,CH`: two DAC channels wired to each other's regulator.
+    DacSwap(usize, usize),
 }
 
 fn channel(v: &str) -> Result<usize, String> {
@@ -93,6 +97,16 @@ impl std::str::FromStr for FaultSpec {
             "amplitude" => FaultSpec::Amplitude(channel(value.ok_or("amplitude needs a channel")?)?),
             "i2c-silent" => FaultSpec::I2cSilent,
             "i2c-stuck" => FaultSpec::I2cStuck,
+            "no-clkin" => FaultSpec::NoClkin,
+            "dac-swap" => {
+                let v = value.ok_or("dac-swap needs two channels, dac-swap=CH,CH")?;
+                let (a, b) = v.split_once(',').ok_or("dac-swap needs two channels, dac-swap=CH,CH")?;
+                let (a, b) = (channel(a.trim())?, channel(b.trim())?);
+                if a == b {
+                    return Err(format!("dac-swap={a},{b} swaps a channel with itself"));
+                }
+                FaultSpec::DacSwap(a, b)
+            }
             "flaky" => {
                 let p = number(kind, value)?;
                 if p <= 1.0 {
@@ -102,7 +116,7 @@ impl std::str::FromStr for FaultSpec {
             }
             other => {
                 return Err(format!(
-                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH, i2c-silent, i2c-stuck)"
+                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH, i2c-silent, i2c-stuck, no-clkin, dac-swap=CH,CH)"
                 ));
             }
         })
@@ -123,6 +137,8 @@ impl FaultSpec {
             FaultSpec::Amplitude(c) => faults.amplitude = Some(c),
             FaultSpec::I2cSilent => faults.i2c_silent = true,
             FaultSpec::I2cStuck => faults.i2c_stuck = true,
+            FaultSpec::NoClkin => faults.no_clkin = true,
+            FaultSpec::DacSwap(a, b) => faults.dac_swap = Some((a, b)),
             FaultSpec::Metal(ch, x) => faults.metal_bias[ch] = x,
             FaultSpec::Flaky(p) => faults.flaky_period_s = Some(p),
         }
@@ -146,6 +162,11 @@ mod tests {
         assert_eq!("amplitude=3".parse(), Ok(FaultSpec::Amplitude(3)));
         assert_eq!("i2c-silent".parse(), Ok(FaultSpec::I2cSilent));
         assert_eq!("i2c-stuck".parse(), Ok(FaultSpec::I2cStuck));
+        assert_eq!("no-clkin".parse(), Ok(FaultSpec::NoClkin));
+        assert_eq!("dac-swap=0,2".parse(), Ok(FaultSpec::DacSwap(0, 2)));
+        for bad in ["dac-swap=1,1", "dac-swap=0", "dac-swap=0,4"] {
+            assert!(bad.parse::<FaultSpec>().is_err(), "{bad}");
+        }
         assert!("slow-read=-1".parse::<FaultSpec>().is_err());
         assert!("amplitude=4".parse::<FaultSpec>().is_err());
         let mut f = Faults::default();

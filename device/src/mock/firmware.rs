@@ -27,6 +27,7 @@ use bellows_model::sim::{SimConfig, SimJoint};
 use super::bridge::{BridgeHardware, Faults};
 use super::chip::EmulatedLdc;
 use super::imu::MockImu;
+use super::mcp4728::{DacEeprom, Mcp4728, Written};
 use super::pty::{Control, MockSnapshot, open_pty, relink, unplug};
 use crate::ldc1614::registers as reg;
 
@@ -168,6 +169,8 @@ pub struct FirmwareOptions {
     pub board: Board,
     /// The bootloader's time after an external reset, ms.
     pub boot_ms: u32,
+    /// What the DAC's EEPROM holds at power-up (a factory part: codes 0, VDD, gain 1).
+    pub dac_eeprom: DacEeprom,
 }
 
 impl FirmwareOptions {
@@ -183,6 +186,7 @@ impl FirmwareOptions {
             faults: Faults::default(),
             board: Board::default(),
             boot_ms: OPTIBOOT_BOOT_MS,
+            dac_eeprom: DacEeprom::default(),
         }
     }
 }
@@ -405,36 +409,11 @@ fn read_request(s: &mut UnixStream) -> std::io::Result<Request> {
     Ok(Request { op: h[0], addr: h[1], t_s: t_ns as f64 * 1e-9, data })
 }
 
-/// The MCP4728: Fast Write (two bytes per channel, first byte's top two bits
-/// 00) and Multi-Write (0b01000 DAC1 DAC0 UDAC, then three bytes per channel)
-/// (MCP4728 datasheet §5.6). Other commands are acknowledged and ignored.
-#[derive(Debug, Default)]
-struct Mcp4728 {
-    codes: [u16; 4],
-    first: u8,
-}
-
-impl Mcp4728 {
-    fn write(&mut self, bytes: &[u8]) -> bool {
-        let all: Vec<u8> = std::iter::once(self.first).chain(bytes.iter().copied()).collect();
-        match all.first().map(|b| b >> 6) {
-            Some(0b00) => {
-                for (ch, pair) in all.chunks_exact(2).take(4).enumerate() {
-                    self.codes[ch] = (u16::from(pair[0] & 0x0F) << 8) | u16::from(pair[1]);
-                }
-                true
-            }
-            Some(0b01) if all[0] >> 3 == 0b01000 => {
-                for cmd in all.chunks_exact(3) {
-                    let ch = usize::from((cmd[0] >> 1) & 0b11);
-                    self.codes[ch] = (u16::from(cmd[1] & 0x0F) << 8) | u16::from(cmd[2]);
-                }
-                true
-            }
-            _ => false,
-        }
-    }
-}
+/// The DAC output voltage the board's regulator stages are designed for at
+/// full scale, volts: the MCP4728's internal 2.048 V reference at gain 2,
+/// which the firmware sets at every boot (docs/hardware.md, "0–10 V for the
+/// regulators": an op-amp gain of 2.44 makes it 10 V).
+pub const DAC_DESIGN_FULL_SCALE_V: f64 = 4.096;
 
 /// Everything on the firmware's bus, and the joint.
 struct Bus {
@@ -442,6 +421,8 @@ struct Bus {
     chip: EmulatedLdc,
     joint: SimJoint,
     dac: Mcp4728,
+    /// The first byte of the DAC write under way (the command), until its STOP.
+    dac_first: Option<u8>,
     faults: Faults,
     pointer: u8,
     physics_time_s: f64,
@@ -464,7 +445,8 @@ impl Bus {
             hw: opts.hardware.clone(),
             chip,
             joint,
-            dac: Mcp4728::default(),
+            dac: Mcp4728::new(opts.dac_eeprom),
+            dac_first: None,
             faults: Faults::default(),
             pointer: 0,
             physics_time_s: 0.0,
@@ -499,10 +481,18 @@ impl Bus {
         }
         self.now_s = t_s;
         let full = self.hw.dac_full_scale_pa;
-        let commands = self.dac.codes.map(|c| f64::from(c) / 4095.0 * full);
+        // Regulator r is wired to DAC channel wiring[r] (a dac-swap fault crosses two).
+        let mut wiring = [0, 1, 2, 3];
+        if let Some((a, b)) = self.faults.dac_swap {
+            wiring.swap(a, b);
+        }
+        let commands = wiring.map(|ch| self.dac.output_v(ch) / DAC_DESIGN_FULL_SCALE_V * full);
         let _ = self.joint.set_commands_pa(commands);
         super::bridge::step_joint(&mut self.joint, &mut self.physics_time_s, t_s);
         super::bridge::refresh_tanks(&self.faults, &self.hw, &mut self.chip, &self.joint);
+        if !super::bridge::chip_clocked(&self.chip, &self.faults) {
+            return;
+        }
         let f_clk = self.f_clk_hz();
         let f = self.frequencies();
         while self.chip.advance(t_s, f_clk, |_| f).is_some() {}
@@ -535,7 +525,9 @@ impl Bus {
                     self.pointer = b;
                     status = u8::from(!reg::exists(b));
                 } else if req.addr == MCP4728_ADDRESS {
-                    self.dac.first = b;
+                    // Busy with its EEPROM, the part acknowledges no command.
+                    status = u8::from(self.dac.busy(req.t_s));
+                    self.dac_first = (status == 0).then_some(b);
                 } else {
                     status = 1;
                 }
@@ -546,10 +538,15 @@ impl Bus {
                 if req.addr == self.hw.i2c_address && req.data.len() == 2 {
                     let v = u16::from_be_bytes([req.data[0], req.data[1]]);
                     let _ = self.chip.write(self.pointer, v, req.t_s);
-                } else if req.addr == MCP4728_ADDRESS && self.dac.write(&req.data) {
-                    self.stats.dac_writes.push((req.t_s, self.dac.codes));
-                    if self.stats.dac_writes.len() > 256 {
-                        self.stats.dac_writes.remove(0);
+                } else if req.addr == MCP4728_ADDRESS
+                    && let Some(first) = self.dac_first.take()
+                {
+                    let bytes: Vec<u8> = std::iter::once(first).chain(req.data.iter().copied()).collect();
+                    if let Some(Written::Outputs | Written::Eeprom) = self.dac.write(&bytes, req.t_s) {
+                        self.stats.dac_writes.push((req.t_s, self.dac.codes()));
+                        if self.stats.dac_writes.len() > 256 {
+                            self.stats.dac_writes.remove(0);
+                        }
                     }
                 }
                 false
@@ -567,6 +564,10 @@ impl Bus {
                         }
                     }
                     data = v.to_be_bytes().to_vec();
+                } else if req.addr == MCP4728_ADDRESS {
+                    // The harness says how many bytes of this read it has had.
+                    let index = usize::from(req.data.first().copied().unwrap_or(0));
+                    data = self.dac.read(index, 2, req.t_s);
                 } else {
                     data = vec![0; 2];
                 }
@@ -613,7 +614,8 @@ impl Bus {
             } else if let Some(cmd) = self.board_commands.pop_front() {
                 h[4] = cmd;
             }
-            let next = if self.chip.intb_asserted() { None } else { self.chip.next_set_end_s(self.f_clk_hz()) };
+            let clocked = super::bridge::chip_clocked(&self.chip, &self.faults);
+            let next = if self.chip.intb_asserted() || !clocked { None } else { self.chip.next_set_end_s(self.f_clk_hz()) };
             let next_ns = next.map_or(NO_EDGE, |t| (t.max(0.0) * 1e9).ceil() as u64);
             h[8..16].copy_from_slice(&next_ns.to_le_bytes());
             s.write_all(&h)?;
@@ -747,7 +749,8 @@ impl Bus {
                     if let Some(dev) = &self.link_device {
                         s.link_device = dev.clone();
                     }
-                    s.outputs = self.dac.codes.map(|c| c << 4);
+                    s.outputs = self.dac.codes().map(|c| c << 4);
+                    s.dac = Some(self.dac.clone());
                     s.pressures_pa = self.joint.pressures_pa();
                     s.inductances_h = self.joint.inductances_h().unwrap_or_default();
                     s.idrive = self.chip.idrive();
@@ -768,22 +771,6 @@ impl Bus {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_dac_model_takes_fast_and_multi_writes() {
-        // Fast write: A = 0x123, B = 0xFFF, C = 0, D = 0x800.
-        let mut d = Mcp4728 { first: 0x01, ..Default::default() };
-        assert!(d.write(&[0x23, 0x0F, 0xFF, 0x00, 0x00, 0x08, 0x00]));
-        assert_eq!(d.codes, [0x123, 0xFFF, 0, 0x800]);
-        // Multi-write to channel C: 0b01000 10 0, then VREF/PD/gain and the code.
-        d.first = 0b0100_0100;
-        assert!(d.write(&[0x0A, 0xBC]));
-        assert_eq!(d.codes, [0x123, 0xFFF, 0xABC, 0x800]);
-        // Another command (a sequential write to EEPROM) is ignored.
-        d.first = 0b0101_0000;
-        assert!(!d.write(&[0, 0]));
-        assert_eq!(d.codes[2], 0xABC);
-    }
 
     #[test]
     fn faults_the_firmware_decides_for_itself_are_refused() {

@@ -94,6 +94,8 @@ pub struct MockSnapshot {
     /// With the real firmware in simavr ([`super::FirmwareMock`]): what its
     /// harness measured. `None` for the emulated firmware.
     pub firmware: Option<super::firmware::FirmwareStats>,
+    /// With the real firmware: the MCP4728 as it stands.
+    pub dac: Option<super::mcp4728::Mcp4728>,
 }
 
 /// A running mock; stops when dropped.

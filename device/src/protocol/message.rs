@@ -66,6 +66,10 @@ pub mod kind {
     pub const GET_STATUS: u8 = 0x09;
     /// Host → bridge: which I²C address the LDC1614 is at.
     pub const SELECT_CHIP: u8 = 0x0A;
+    /// Host: read the DAC's 24 bytes back.
+    pub const READ_DAC: u8 = 0x0B;
+    /// Host: write the vented state to the DAC's EEPROM.
+    pub const PERSIST_DAC_SAFE: u8 = 0x0C;
     /// Bridge: identify reply.
     pub const IDENTIFY_REPLY: u8 = 0x81;
     /// Bridge: a register's value.
@@ -80,6 +84,8 @@ pub mod kind {
     pub const STATUS: u8 = 0x86;
     /// Bridge: the firmware has just started (sent once, unasked).
     pub const BOOT: u8 = 0x87;
+    /// Bridge: the DAC's 24 bytes, in answer to ReadDac.
+    pub const DAC_STATE: u8 = 0x88;
 }
 
 /// Why the bridge's MCU last started, as its [`BridgeMessage::Boot`] says.
@@ -170,6 +176,13 @@ pub enum HostMessage {
         /// The chip's 7-bit I²C address.
         i2c_address: u8,
     },
+    /// Read the MCP4728's 24 bytes back ([`BridgeMessage::DacState`]).
+    ReadDac,
+    /// Write the vented state (code 0, the internal reference, gain 2,
+    /// normal mode) to the outputs and then to the MCP4728's EEPROM, so that
+    /// a power-up before the firmware runs vents the joint too; Ack once the
+    /// part reads ready again (tens of ms), Error DAC if it did not take.
+    PersistDacSafe,
 }
 
 /// Error codes of [`BridgeMessage::Error`].
@@ -194,6 +207,11 @@ pub mod error_code {
     /// transfer step that never finished) and recovered it with nine SCL
     /// clocks and a STOP; detail = recoveries since reset. Asynchronous.
     pub const I2C_BUS_RECOVERED: u8 = 8;
+    /// The DAC did not take its set-up: its read-back differs from what was
+    /// written. Detail bits: 0 the reference, 1 the gain, 2 the power-down
+    /// bits, 3 the codes, 4 the read itself failed, 5 the EEPROM (for
+    /// PersistDacSafe), 6 the part stayed busy.
+    pub const DAC: u8 = 9;
 
     /// The code's name, as the protocol page and the firmware's protocol.h
     /// spell it, for logs and errors that a person reads; `None` for a code
@@ -208,6 +226,7 @@ pub mod error_code {
             OVERFLOW => "OVERFLOW",
             NO_DATA_READY => "NO_DATA_READY",
             I2C_BUS_RECOVERED => "I2C_BUS_RECOVERED",
+            DAC => "DAC",
             _ => return None,
         })
     }
@@ -273,6 +292,11 @@ pub enum BridgeMessage {
         /// Boots since power-on, this one included (kept in RAM that resets
         /// other than power-on leave alone).
         boot_count: u16,
+    },
+    /// The MCP4728's 24 bytes (docs/hardware.md; [`crate::dac::DacReadback`] decodes them).
+    DacState {
+        /// As read.
+        bytes: [u8; 24],
     },
 }
 
@@ -374,6 +398,8 @@ impl HostMessage {
             HostMessage::ConfigureWatchdog { .. } => kind::CONFIGURE_WATCHDOG,
             HostMessage::GetStatus => kind::GET_STATUS,
             HostMessage::SelectChip { .. } => kind::SELECT_CHIP,
+            HostMessage::ReadDac => kind::READ_DAC,
+            HostMessage::PersistDacSafe => kind::PERSIST_DAC_SAFE,
         }
     }
 
@@ -381,7 +407,12 @@ impl HostMessage {
     pub fn payload(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(10);
         match self {
-            HostMessage::Identify | HostMessage::StopStream | HostMessage::Heartbeat | HostMessage::GetStatus => {}
+            HostMessage::Identify
+            | HostMessage::StopStream
+            | HostMessage::Heartbeat
+            | HostMessage::GetStatus
+            | HostMessage::ReadDac
+            | HostMessage::PersistDacSafe => {}
             HostMessage::WriteRegister { addr, value } => {
                 out.push(*addr);
                 out.extend_from_slice(&value.to_le_bytes());
@@ -424,6 +455,8 @@ impl HostMessage {
             }
             kind::GET_STATUS => check(t, p, 0).map(|_| HostMessage::GetStatus)?,
             kind::SELECT_CHIP => HostMessage::SelectChip { i2c_address: check(t, p, 1)?.u8() },
+            kind::READ_DAC => check(t, p, 0).map(|_| HostMessage::ReadDac)?,
+            kind::PERSIST_DAC_SAFE => check(t, p, 0).map(|_| HostMessage::PersistDacSafe)?,
             other => return Err(MessageError::UnknownType(other)),
         })
     }
@@ -442,6 +475,7 @@ impl BridgeMessage {
             BridgeMessage::IdentifyReply { .. } => matches!(msg, HostMessage::Identify),
             BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
             BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
+            BridgeMessage::DacState { .. } => matches!(msg, HostMessage::ReadDac),
             BridgeMessage::Sample(_) | BridgeMessage::Boot { .. } => false,
         }
     }
@@ -456,6 +490,7 @@ impl BridgeMessage {
             BridgeMessage::Error { .. } => kind::ERROR,
             BridgeMessage::Status(_) => kind::STATUS,
             BridgeMessage::Boot { .. } => kind::BOOT,
+            BridgeMessage::DacState { .. } => kind::DAC_STATE,
         }
     }
 
@@ -510,6 +545,7 @@ impl BridgeMessage {
                 out.push(*reset_flags);
                 out.extend_from_slice(&boot_count.to_le_bytes());
             }
+            BridgeMessage::DacState { bytes } => out.extend_from_slice(bytes),
         }
         out
     }
@@ -573,6 +609,14 @@ impl BridgeMessage {
                     boot_count: r.u16(),
                 }
             }
+            kind::DAC_STATE => {
+                let mut r = check(t, p, 24)?;
+                let mut bytes = [0u8; 24];
+                for b in &mut bytes {
+                    *b = r.u8();
+                }
+                BridgeMessage::DacState { bytes }
+            }
             other => return Err(MessageError::UnknownType(other)),
         })
     }
@@ -589,7 +633,7 @@ mod tests {
         assert_eq!(error_code::name(error_code::WATCHDOG), Some("WATCHDOG"));
         assert_eq!(error_code::name(0), None);
         assert_eq!(error_code::name(99), None);
-        for code in 1..=8 {
+        for code in 1..=9 {
             assert!(error_code::name(code).is_some(), "code {code} has no name");
         }
     }
@@ -615,6 +659,8 @@ mod tests {
                 .prop_map(|(timeout_ms, safe_counts)| HostMessage::ConfigureWatchdog { timeout_ms, safe_counts }),
             Just(HostMessage::GetStatus),
             any::<u8>().prop_map(|i2c_address| HostMessage::SelectChip { i2c_address }),
+            Just(HostMessage::ReadDac),
+            Just(HostMessage::PersistDacSafe),
         ]
     }
 
@@ -658,6 +704,7 @@ mod tests {
                     boot_count
                 }
             ),
+            any::<[u8; 24]>().prop_map(|bytes| BridgeMessage::DacState { bytes }),
         ]
     }
 
