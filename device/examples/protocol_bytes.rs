@@ -1,7 +1,7 @@
 //! Prints the byte-level example of every bridge message for docs/bridge-protocol.md.
 
 use bellows_device::protocol::message::{capability, error_code, reset_cause};
-use bellows_device::protocol::{BridgeMessage, HostMessage, Sample, Status, encode_bridge, encode_host};
+use bellows_device::protocol::{BridgeMessage, HostMessage, Sample, Status, StatusScope, encode_bridge, encode_host};
 
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02X}")).collect::<Vec<_>>().join(" ")
@@ -19,6 +19,9 @@ fn main() {
         HostMessage::ConfigureWatchdog { timeout_ms: 250, safe_counts: [0; 4] },
         HostMessage::GetStatus,
         HostMessage::SelectChip { i2c_address: 0x2A },
+        HostMessage::ReadDac,
+        HostMessage::PersistDacSafe,
+        HostMessage::ScanBus,
     ];
     for (seq, m) in host.iter().enumerate() {
         let mut out = Vec::new();
@@ -53,6 +56,13 @@ fn main() {
             outputs: [21140; 4],
             // 0.2 MPa read back through each regulator's monitor: 330 of 1023, scaled to 16 bits.
             monitors: [330 << 6; 4],
+            scope: Some(StatusScope {
+                int0_edges: 650,
+                sets_read: 640,
+                intb_low: 0,
+                register_read_ticks: 268,
+                edge_to_last_read_max_us: 1210,
+            }),
         }),
         BridgeMessage::Boot {
             protocol_version: 2,
@@ -61,6 +71,13 @@ fn main() {
             reset_flags: 0,
             boot_count: 3,
         },
+        BridgeMessage::DacState {
+            bytes: [
+                0xC0, 0x90, 0x00, 0xC0, 0x90, 0x00, 0xD0, 0x90, 0x00, 0xD0, 0x90, 0x00, 0xE0, 0x90, 0x00, 0xE0, 0x90, 0x00, 0xF0, 0x90,
+                0x00, 0xF0, 0x90, 0x00,
+            ],
+        },
+        BridgeMessage::BusScan { present: 0b101, dac_address: 0x60 },
     ];
     for (seq, m) in bridge.iter().enumerate() {
         let mut out = Vec::new();

@@ -24,7 +24,12 @@ impl DacChannel {
 
     /// From the register's upper and lower bytes.
     pub fn from_bytes(hi: u8, lo: u8) -> Self {
-        DacChannel { code: (u16::from(hi & 0x0F) << 8) | u16::from(lo), vref_internal: hi & 0x80 != 0, gain2: hi & 0x10 != 0, pd: (hi >> 5) & 3 }
+        DacChannel {
+            code: (u16::from(hi & 0x0F) << 8) | u16::from(lo),
+            vref_internal: hi & 0x80 != 0,
+            gain2: hi & 0x10 != 0,
+            pd: (hi >> 5) & 3,
+        }
     }
 
     /// The register the firmware sets at every boot and writes to EEPROM

@@ -51,6 +51,32 @@ pub async fn configure(bus: &mut impl RegisterBus, config: &LdcConfig) -> Result
     Ok(())
 }
 
+/// How long the chip's amplitude control is given before INIT_IDRIVE is read, seconds.
+pub const DRIVE_SETTLE_S: f64 = 0.1;
+
+/// Reads of INIT_IDRIVE that must agree before a code is kept.
+const IDRIVE_READS_AGREE: usize = 2;
+
+/// Channel `ch`'s INIT_IDRIVE once two reads, a few sets apart, agree: the
+/// amplitude loop may still be stepping when the first is read. Refused
+/// after eight reads without two in a row alike.
+async fn settled_idrive(bus: &mut impl RegisterBus, ch: usize, set_period_s: f64) -> Result<u16, DeviceError> {
+    let mut last = None;
+    let mut alike = 0;
+    for _ in 0..8 {
+        let code = (bus.read_register(reg::drive_current(ch)).await? >> 6) & 0x1F;
+        alike = if last == Some(code) { alike + 1 } else { 1 };
+        if alike >= IDRIVE_READS_AGREE {
+            return Ok(code);
+        }
+        last = Some(code);
+        bus.wait(4.0 * set_period_s).await;
+    }
+    Err(DeviceError::InvalidArgument(format!(
+        "channel {ch}: the chip's amplitude control did not settle (INIT_IDRIVE changed between every two reads); check the coil and its tank"
+    )))
+}
+
 /// Drive-current auto-calibration (DS-A §8.1.5.2): run once with automatic
 /// amplitude control, read the chip's INIT_IDRIVE per channel, and return a
 /// configuration with those IDRIVE values. The chip is left in sleep.
@@ -62,12 +88,13 @@ pub async fn calibrate_drive_current(bus: &mut impl RegisterBus, config: &LdcCon
     let auto = (active & !(reg::config::RP_OVERRIDE_EN | reg::config::AUTO_AMP_DIS)) | reg::config::SLEEP_MODE_EN;
     bus.write_register(reg::CONFIG, auto).await?;
     bus.write_register(reg::CONFIG, auto & !reg::config::SLEEP_MODE_EN).await?;
-    // Wake-up (16 384/f_INT) plus a few sets for the amplitude loop to settle.
-    bus.wait(16_384.0 / 35e6 + 4.0 * config.set_period_s()).await;
+    // Wake-up (16 384/f_INT) plus time for the amplitude loop to settle: at
+    // least DRIVE_SETTLE_S, as Klipper's ldc1612 driver waits, and never less
+    // than a few sets.
+    bus.wait((16_384.0 / 35e6 + 4.0 * config.set_period_s()).max(DRIVE_SETTLE_S)).await;
     let mut out = *config;
     for ch in 0..4 {
-        let v = bus.read_register(reg::drive_current(ch)).await?;
-        out.channels[ch].idrive = (v >> 6) & 0x1F;
+        out.channels[ch].idrive = settled_idrive(bus, ch, config.set_period_s()).await?;
     }
     bus.write_register(reg::CONFIG, active | reg::config::SLEEP_MODE_EN).await?;
     out.validate()?;

@@ -334,7 +334,23 @@ enum Command {
     ReadRegister(u8, oneshot::Sender<Result<u16, DeviceError>>),
     Reconfigure(Box<LdcConfig>, oneshot::Sender<Result<(), DeviceError>>),
     CalibrateDrive(oneshot::Sender<Result<[u16; 4], DeviceError>>),
+    ReadDac(oneshot::Sender<Result<crate::dac::DacReadback, DeviceError>>),
+    PersistDacSafe(oneshot::Sender<Result<crate::dac::DacReadback, DeviceError>>),
+    ScanBus(oneshot::Sender<Result<BusScan, DeviceError>>),
     Reconnect,
+}
+
+/// Which of the bridge's expected I²C addresses acknowledged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct BusScan {
+    /// An LDC1614 with ADDR low (0x2A) answered.
+    pub ldc_0x2a: bool,
+    /// An LDC1614 with ADDR high (0x2B) answered.
+    pub ldc_0x2b: bool,
+    /// The DAC answered at `dac_address`.
+    pub dac: bool,
+    /// The DAC's 7-bit address the firmware was built for.
+    pub dac_address: u8,
 }
 
 /// Handle to a running link.
@@ -352,6 +368,7 @@ pub struct Link {
     monitors: watch::Receiver<Option<[u16; 4]>>,
     boot: watch::Receiver<Option<BootInfo>>,
     events: broadcast::Sender<LinkEvent>,
+    scope: watch::Receiver<Option<crate::protocol::StatusScope>>,
 }
 
 impl Link {
@@ -370,9 +387,11 @@ impl Link {
         let (ack_tx, acknowledged) = watch::channel(None);
         let (monitors_tx, monitors) = watch::channel(None);
         let (boot_tx, boot) = watch::channel(None);
+        let (scope_tx, scope) = watch::channel(None);
         let (events, _) = broadcast::channel(64);
         let task = LinkTask {
             boot: Arc::new(boot_tx),
+            scope: Arc::new(scope_tx),
             events: events.clone(),
             acknowledged: ack_tx,
             monitors: Arc::new(monitors_tx),
@@ -404,6 +423,7 @@ impl Link {
             monitors,
             boot,
             events,
+            scope,
         })
     }
 
@@ -517,6 +537,31 @@ impl Link {
         self.call(Command::CalibrateDrive).await
     }
 
+    /// The MCP4728's 24 bytes, read back now, decoded.
+    pub async fn read_dac(&self) -> Result<crate::dac::DacReadback, DeviceError> {
+        self.call(Command::ReadDac).await
+    }
+
+    /// Writes the vented state to the DAC's outputs and EEPROM, so that a
+    /// power-up before the firmware runs is vented too; the read-back after.
+    /// An EEPROM has a limited number of writes: this is a bring-up step.
+    pub async fn persist_dac_safe(&self) -> Result<crate::dac::DacReadback, DeviceError> {
+        self.call(Command::PersistDacSafe).await
+    }
+
+    /// Which of 0x2A, 0x2B and the DAC's address acknowledge. Streaming
+    /// stops for the scan (a few hundred µs) and starts again.
+    pub async fn scan_bus(&self) -> Result<BusScan, DeviceError> {
+        self.call(Command::ScanBus).await
+    }
+
+    /// What the bridge's last status frame on this connection said of its
+    /// bus and INTB; `None` before one, from a firmware that does not send
+    /// it, and from the moment a connection is lost.
+    pub fn scope(&self) -> Option<crate::protocol::StatusScope> {
+        *self.scope.borrow()
+    }
+
     /// Drops the connection and connects again (also leaves the failed state).
     pub async fn reconnect(&self) -> Result<(), DeviceError> {
         self.commands.send(Command::Reconnect).await.map_err(|_| DeviceError::NotConnected("link stopped".into()))
@@ -545,6 +590,8 @@ struct LinkTask {
     monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
     /// The bridge's last Boot frame.
     boot: Arc<watch::Sender<Option<BootInfo>>>,
+    /// The scope fields of the bridge's last status frame on this connection.
+    scope: Arc<watch::Sender<Option<crate::protocol::StatusScope>>>,
     events: broadcast::Sender<LinkEvent>,
 }
 
@@ -683,6 +730,7 @@ impl LinkTask {
                 streaming: false,
                 upper_channels: UpperChannels::default(),
                 monitors: Arc::clone(&self.monitors),
+                scope: Arc::clone(&self.scope),
                 last_stream_sign: Instant::now(),
             },
             boot: None,
@@ -719,6 +767,7 @@ impl LinkTask {
         // Whatever the outputs were, they are unknown once the connection is gone.
         self.acknowledged.send_replace(None);
         self.monitors.send_replace(None);
+        self.scope.send_replace(None);
         self.link_seq = conn.sink.link_seq;
         self.tx_seq = conn.tx_seq.wrapping_add(1000);
         if result.is_err() {
@@ -745,10 +794,19 @@ impl LinkTask {
             return Err(DeviceError::ProtocolVersion { found: info.protocol_version, expected: PROTOCOL_VERSION });
         }
         conn.request(&HostMessage::StopStream, "stop stream").await?;
+        // The watchdog's rest state first: it holds whatever follows, a
+        // board without its chip included.
+        let safe = self.config.regulators.safe_counts();
+        let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
+        conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
         let address = self.config.i2c_address;
         conn.request(&HostMessage::SelectChip { i2c_address: address }, "select chip").await?;
-        match ldc1614::check_identity(conn).await {
-            Err(DeviceError::Refused { code: error_code::I2C, .. }) => return Err(DeviceError::NoChipAt { address }),
+        let chip = match ldc1614::check_identity(conn).await {
+            Err(DeviceError::Refused { code: error_code::I2C, .. }) => Err(DeviceError::NoChipAt { address }),
+            r => r,
+        };
+        match chip {
+            Err(e) if is_permanent(&e) => return self.diagnose(conn, e).await,
             r => r?,
         }
         info!(
@@ -756,9 +814,6 @@ impl LinkTask {
             address = format_args!("{address:#04x}"),
             "LDC1614 identity read (an LDC1612 reads the same; channels 2 and 3 are checked once streaming)"
         );
-        let safe = self.config.regulators.safe_counts();
-        let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
-        conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
         self.start_chip(conn).await?;
         // A set-up after a reboot is on the same connection of the port, not a reconnection.
         if self.connection > 0 && !std::mem::take(&mut self.after_reboot) {
@@ -834,6 +889,29 @@ impl LinkTask {
                         }
                         let _ = reply.send(r);
                     }
+                    Some(Command::ReadDac(reply)) => {
+                        let _ = reply.send(conn.read_dac().await);
+                    }
+                    Some(Command::PersistDacSafe(reply)) => {
+                        let r = match conn.request(&HostMessage::PersistDacSafe, "persist the DAC's vented state").await {
+                            Ok(_) => {
+                                info!(port = %conn.path, "the DAC's EEPROM now holds the vented state");
+                                self.acknowledged.send_replace(Some([0; 4]));
+                                conn.read_dac().await
+                            }
+                            Err(DeviceError::Refused { code: error_code::DAC, detail, .. }) => Err(DeviceError::InvalidArgument(format!(
+                                "the DAC did not take the vented state: {}",
+                                dac_problems(detail)
+                            ))),
+                            Err(e) => Err(e),
+                        };
+                        let _ = reply.send(r);
+                    }
+                    Some(Command::ScanBus(reply)) => {
+                        let r = self.scan_bus(conn).await;
+                        let restarted = self.start_chip(conn).await;
+                        let _ = reply.send(restarted.and(r));
+                    }
                     Some(Command::CalibrateDrive(reply)) => {
                         let r = self.calibrate_drive(conn).await;
                         if r.is_err() {
@@ -901,6 +979,65 @@ impl LinkTask {
         counter.fetch_add(1, Ordering::Relaxed);
         let _ = self.events.send(LinkEvent { kind, detail });
         self.start_chip(conn).await
+    }
+
+    /// A bridge that answers on a board whose chip does not: the link is
+    /// failed (nothing streams, and no heartbeat feeds the bridge's watchdog,
+    /// which puts the outputs at rest), but the port stays open for the
+    /// bring-up tools (bus scan, register access, the DAC) to say why, until
+    /// a reconnect or a new configuration asks to try again.
+    async fn diagnose(&mut self, conn: &mut Conn, e: DeviceError) -> Result<SessionEnd, DeviceError> {
+        warn!(port = %conn.path, error = %e, "bridge link failed; the bridge still answers the bring-up tools");
+        let reason = e.to_string();
+        self.state.send_replace(LinkState::Failed { reason: reason.clone() });
+        let mut buf = [0u8; 2048];
+        loop {
+            if let Some(boot) = conn.boot.take() {
+                return Ok(SessionEnd::Rebooted(boot));
+            }
+            tokio::select! {
+                _ = self.cancel.cancelled() => return Ok(SessionEnd::Cancelled),
+                n = conn.port.read(&mut buf) => {
+                    let n = conn.read_result(n)?;
+                    conn.ingest(&buf[..n]);
+                }
+                cmd = self.commands.recv() => match cmd {
+                    None => return Ok(SessionEnd::Cancelled),
+                    Some(Command::Reconnect) => return Ok(SessionEnd::ReconnectRequested),
+                    Some(Command::Reconfigure(cfg, reply)) => {
+                        self.config.ldc = *cfg;
+                        self.ldc.send_replace(*cfg);
+                        let _ = reply.send(Ok(()));
+                        return Ok(SessionEnd::ReconnectRequested);
+                    }
+                    Some(Command::ReadRegister(a, reply)) => {
+                        let _ = reply.send(conn.read_register(a).await);
+                    }
+                    Some(Command::WriteRegister(a, v, reply)) => {
+                        let _ = reply.send(conn.write_register(a, v).await);
+                    }
+                    Some(Command::ReadDac(reply)) => {
+                        let _ = reply.send(conn.read_dac().await);
+                    }
+                    Some(Command::ScanBus(reply)) => {
+                        let _ = reply.send(self.scan_bus(conn).await);
+                    }
+                    Some(other) => reject(other, &format!("link failed: {reason}")),
+                }
+            }
+        }
+    }
+
+    /// Stops streaming and asks the bridge which addresses acknowledge.
+    async fn scan_bus(&mut self, conn: &mut Conn) -> Result<BusScan, DeviceError> {
+        conn.request(&HostMessage::StopStream, "stop stream").await?;
+        conn.sink.streaming = false;
+        match conn.request(&HostMessage::ScanBus, "scan the bus").await? {
+            BridgeMessage::BusScan { present, dac_address } => {
+                Ok(BusScan { ldc_0x2a: present & 1 != 0, ldc_0x2b: present & 2 != 0, dac: present & 4 != 0, dac_address })
+            }
+            other => Err(DeviceError::InvalidArgument(format!("unexpected reply to a bus scan: {other:?}"))),
+        }
     }
 
     /// Runs the drive-current calibration, keeps its codes, and streams again on them.
@@ -986,6 +1123,12 @@ fn reject(cmd: Command, why: &str) {
         Command::ReadRegister(_, r) => {
             let _ = r.send(Err(e()));
         }
+        Command::ReadDac(r) | Command::PersistDacSafe(r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::ScanBus(r) => {
+            let _ = r.send(Err(e()));
+        }
         Command::Reconnect => {}
     }
 }
@@ -1005,6 +1148,7 @@ struct SampleSink {
     monitors: Arc<watch::Sender<Option<[u16; 4]>>>,
     /// The last sample or NO_DATA_READY: a sign that the bridge is streaming.
     last_stream_sign: Instant,
+    scope: Arc<watch::Sender<Option<crate::protocol::StatusScope>>>,
 }
 
 /// Whether channels 2 and 3 convert at all. DEVICE_ID cannot tell an
@@ -1150,6 +1294,9 @@ impl Conn {
             // Every status frame carries the regulators' monitor readings.
             if let Ok(BridgeMessage::Status(st)) = &parsed {
                 self.sink.monitors.send_replace(Some(st.monitors));
+                if st.scope.is_some() {
+                    self.sink.scope.send_replace(st.scope);
+                }
             }
             match parsed {
                 Ok(BridgeMessage::Sample(s)) => {
@@ -1279,6 +1426,15 @@ impl Conn {
             debug!(port = %self.path, what, "no reply, resending");
         }
         Err(DeviceError::Timeout(what))
+    }
+}
+
+impl Conn {
+    async fn read_dac(&mut self) -> Result<crate::dac::DacReadback, DeviceError> {
+        match self.request(&HostMessage::ReadDac, "read the DAC").await? {
+            BridgeMessage::DacState { bytes } => Ok(crate::dac::DacReadback::parse(&bytes)),
+            other => Err(DeviceError::InvalidArgument(format!("unexpected reply to a DAC read: {other:?}"))),
+        }
     }
 }
 

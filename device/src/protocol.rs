@@ -7,7 +7,7 @@ pub mod frame;
 pub mod message;
 
 pub use frame::{DecoderStats, FrameDecoder, FrameError, RawFrame, encode_frame};
-pub use message::{BridgeMessage, HostMessage, MessageError, Sample, Status};
+pub use message::{BridgeMessage, HostMessage, MessageError, Sample, Status, StatusScope};
 
 /// Encodes `msg` as one frame with sequence number `seq`, delimiter included.
 pub fn encode_host(msg: &HostMessage, seq: u16, out: &mut Vec<u8>) {

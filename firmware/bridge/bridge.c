@@ -43,6 +43,12 @@ static uint32_t wd_last_heard_ms;
 static uint8_t wd_tripped;
 
 static uint32_t overflows;
+/* What a scope would show (Status): INT0 interrupts, the last STATUS read's
+ * length in Timer1 ticks, and the longest edge-to-last-read since the last
+ * status. */
+static volatile uint32_t int0_edges;
+static uint16_t register_read_ticks;
+static uint16_t edge_to_last_read_max_us;
 static uint16_t i2c_errors;
 static uint16_t rx_errors;
 static uint16_t reported_recoveries;
@@ -288,7 +294,7 @@ static void send_error(uint16_t seq, uint8_t type, uint8_t code, uint16_t detail
 
 static void send_status(void)
 {
-	uint8_t p[31];
+	uint8_t p[44];
 	uint8_t *q = put_u32(p, clock_us());
 	q = put_u16(q, uart_tx_pending());
 	q = put_u32(q, overflows);
@@ -299,6 +305,16 @@ static void send_status(void)
 		q = put_u16(q, outputs[ch]);
 	for (uint8_t ch = 0; ch < 4; ch++)
 		q = put_u16(q, monitors[ch]);
+	uint32_t edges;
+	cli();
+	edges = int0_edges;
+	sei();
+	q = put_u32(q, edges);
+	q = put_u32(q, sample_seq);
+	*q++ = INTB_LOW() ? 1 : 0;
+	q = put_u16(q, register_read_ticks);
+	put_u16(q, edge_to_last_read_max_us);
+	edge_to_last_read_max_us = 0;
 	uart_send(MSG_STATUS, p, sizeof p);
 }
 
@@ -329,6 +345,7 @@ static void report_recoveries(void)
 
 ISR(INT0_vect)
 {
+	int0_edges++;
 	if (!streaming || edge_pending)
 		return;
 	edge_us = clock_us();
@@ -357,7 +374,9 @@ static void read_set(void)
 	edge_unstamped = 0;
 	uint16_t status;
 	uint16_t msb[4], lsb[4];
+	uint16_t t0 = TCNT1;
 	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
+	register_read_ticks = (uint16_t)(TCNT1 - t0);
 	uint8_t failed_at = LDC_STATUS;
 	for (uint8_t ch = 0; r == TWI_OK && ch < 4; ch++) {
 		failed_at = LDC_DATA_MSB(ch);
@@ -377,6 +396,10 @@ static void read_set(void)
 		i2c_failed(0, 0, failed_at);
 		return;
 	}
+	uint32_t took = clock_us() - edge;
+	uint16_t took16 = took > 0xFFFF ? 0xFFFF : (uint16_t)took;
+	if (took16 > edge_to_last_read_max_us)
+		edge_to_last_read_max_us = took16;
 	if (flags) {
 		uint32_t missed = lost >= 1 ? lost : 1;
 		overflows += missed;
@@ -393,24 +416,27 @@ static void read_set(void)
 	uart_send(MSG_SAMPLE, p, sizeof p);
 }
 
-/* A data-ready from before the start is of unknown age: read STATUS to
- * clear it (which releases INTB) and wait for the next falling edge. If INTB
- * is low again already, a set landed between the read and the flag being
- * cleared; its edge was not stamped, so it is released the same way and
- * dropped rather than sent with a guessed time. */
+/* Streaming starts at the next falling edge of INTB. STATUS is read only
+ * after INTB (DS-A §8.1.8): a data-ready from before the start (INTB already
+ * low) is of unknown age, so STATUS is read to release it, and the set is
+ * dropped rather than sent with a guessed time; with INTB high there is
+ * nothing to read until the edge. If INTB is low again after the read, a set
+ * landed meanwhile, and it is released the same way. */
 static uint8_t start_stream(void)
 {
 	uint16_t status;
 	uint8_t r = TWI_OK;
 	for (uint8_t tries = 0; tries < 3; tries++) {
-		r = twi_read_reg16(chip_address, LDC_STATUS, &status);
 		cli();
 		EIFR = _BV(INTF0);
 		edge_pending = 0;
 		streaming = 1;
 		uint8_t low = INTB_LOW();
 		sei();
-		if (r != TWI_OK || !low)
+		if (!low)
+			break;
+		r = twi_read_reg16(chip_address, LDC_STATUS, &status);
+		if (r != TWI_OK)
 			break;
 	}
 	last_edge_us = clock_us();
@@ -433,6 +459,7 @@ static void handle(const struct frame *f)
 		[MSG_HEARTBEAT] = 0,       [MSG_CONFIGURE_WATCHDOG] = 10,
 		[MSG_GET_STATUS] = 0,      [MSG_SELECT_CHIP] = 1,
 		[MSG_READ_DAC] = 0,        [MSG_PERSIST_DAC_SAFE] = 0,
+		[MSG_SCAN_BUS] = 0,
 	};
 	wd_last_heard_ms = clock_ms(); /* any valid frame feeds the watchdog */
 	if (f->type == 0 || f->type >= sizeof want_len) {
@@ -532,6 +559,16 @@ static void handle(const struct frame *f)
 		} else {
 			chip_address = p[0];
 			send_ack(f->seq, f->type);
+		}
+		break;
+	case MSG_SCAN_BUS:
+		if (streaming) {
+			send_error(f->seq, f->type, ERR_BAD_ARGUMENT, 0);
+		} else {
+			uint8_t r[2];
+			r[0] = (uint8_t)(twi_probe(LDC_ADDRESS_LOW) | twi_probe(LDC_ADDRESS_HIGH) << 1 | twi_probe(DAC_ADDRESS) << 2);
+			r[1] = DAC_ADDRESS;
+			uart_send(MSG_BUS_SCAN, r, sizeof r);
 		}
 		break;
 	case MSG_READ_DAC:

@@ -27,6 +27,7 @@
 #define MSG_SELECT_CHIP 0x0A
 #define MSG_READ_DAC 0x0B
 #define MSG_PERSIST_DAC_SAFE 0x0C
+#define MSG_SCAN_BUS 0x0D
 
 /* bridge -> host */
 #define MSG_IDENTIFY_REPLY 0x81
@@ -37,6 +38,7 @@
 #define MSG_STATUS 0x86
 #define MSG_BOOT 0x87
 #define MSG_DAC_STATE 0x88
+#define MSG_BUS_SCAN 0x89
 
 /* Error codes */
 #define ERR_UNKNOWN_TYPE 1
@@ -67,9 +69,9 @@
 #define FLAG_MISSED_EDGE (1 << 1)
 
 /* The largest payload the protocol allows, and the largest the firmware sends
- * (Status: 31 bytes). */
+ * (Status: 44 bytes). */
 #define PAYLOAD_MAX 200
-#define TX_PAYLOAD_MAX 32
+#define TX_PAYLOAD_MAX 44
 
 /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection; check value
  * over "123456789" is 0x29B1. */

@@ -178,6 +178,12 @@ uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n)
 	return r;
 }
 
+uint8_t twi_probe(uint8_t addr)
+{
+	bus_free();
+	return finish(start((uint8_t)(addr << 1))) == TWI_OK;
+}
+
 uint8_t twi_read(uint8_t addr, uint8_t *data, uint8_t n)
 {
 	bus_free();

@@ -23,6 +23,9 @@ uint8_t twi_read_reg16(uint8_t addr, uint8_t reg, uint16_t *value);
 /* S addr+W data... P. */
 uint8_t twi_write(uint8_t addr, const uint8_t *data, uint8_t n);
 
+/* S addr+W P: whether a device acknowledges `addr`. */
+uint8_t twi_probe(uint8_t addr);
+
 /* S addr+R data... P: n bytes, each acknowledged but the last. */
 uint8_t twi_read(uint8_t addr, uint8_t *data, uint8_t n);
 

@@ -76,6 +76,11 @@ pub fn required_role(path: &str) -> Option<Role> {
         | "/bellows.v1.ControlService/Stop" => Role::Operator,
         "/bellows.v1.JointService/SetDeviceConfig"
         | "/bellows.v1.JointService/CalibrateDrive"
+        | "/bellows.v1.JointService/ReadRegister"
+        | "/bellows.v1.JointService/WriteRegister"
+        | "/bellows.v1.JointService/GetDac"
+        | "/bellows.v1.JointService/PersistDacSafe"
+        | "/bellows.v1.JointService/SelfTest"
         | "/bellows.v1.RunService/DeleteRun"
         | "/bellows.v1.ControlService/SetControllerConfig" => Role::Admin,
         // A method this table does not know needs the highest role: fail safe.

@@ -543,6 +543,31 @@ pub fn calibration_info(s: &crate::store::StoredCalibration, active: bool) -> pb
     }
 }
 
+/// The DAC's read-back as the API reports it.
+pub fn dac_to_proto(d: &bellows_device::dac::DacReadback) -> pb::DacState {
+    let reg = |c: &bellows_device::dac::DacChannel| pb::DacRegister {
+        code: u32::from(c.code),
+        vref_internal: c.vref_internal,
+        gain2: c.gain2,
+        pd: u32::from(c.pd),
+    };
+    pb::DacState {
+        input: d.input.iter().map(reg).collect(),
+        eeprom: d.eeprom.iter().map(reg).collect(),
+        ready: d.ready,
+        powered: d.powered,
+        eeprom_vented: d.eeprom_vented(),
+        output_v: d
+            .input
+            .iter()
+            .map(|c| {
+                let full = if c.vref_internal { if c.gain2 { 4.096 } else { 2.048 } } else { 5.0 };
+                if c.pd != 0 { 0.0 } else { full * f64::from(c.code) / 4096.0 }
+            })
+            .collect(),
+    }
+}
+
 /// A joint's state as the API reports it.
 pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
     let state = j.link().state().borrow().clone();
@@ -573,10 +598,18 @@ pub fn joint_to_proto(j: &crate::joint::JointRuntime) -> pb::Joint {
             chip_reconfigures: c.chip_reconfigures,
             bridge_restarts: c.bridge_restarts,
         }),
-        bridge: Some(pb::BridgeBoot {
-            boots: c.boots,
-            firmware_boot_count: j.link().boot().map_or(0, |b| u32::from(b.boot_count)),
-            reset_cause: j.link().boot().map(|b| b.cause_name().to_string()).unwrap_or_default(),
+        bridge: Some({
+            let scope = j.link().scope().unwrap_or_default();
+            pb::BridgeBoot {
+                boots: c.boots,
+                firmware_boot_count: j.link().boot().map_or(0, |b| u32::from(b.boot_count)),
+                reset_cause: j.link().boot().map(|b| b.cause_name().to_string()).unwrap_or_default(),
+                int0_edges: u64::from(scope.int0_edges),
+                sets_read: u64::from(scope.sets_read),
+                intb_low: scope.intb_low != 0,
+                register_read_us: scope.register_read_us(),
+                edge_to_last_read_max_us: f64::from(scope.edge_to_last_read_max_us),
+            }
         }),
         device_path: match &j.config().device {
             crate::config::DeviceSource::Serial(p) => p.display().to_string(),

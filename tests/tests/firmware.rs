@@ -868,3 +868,138 @@ async fn a_used_dac_eeprom_is_vented_at_boot_and_set_up_not_trusted() {
     eprintln!("used DAC EEPROM: vented {:.1} ms after power-up; plant {:?} Pa for {command:?}", vented_s * 1e3, snap.pressures_pa);
     server.stop().await.expect("clean stop");
 }
+
+/// The firmware on the board model with `opts` adjusted, a server on it, and a client.
+async fn rig_with(tag: &str, adjust: impl FnOnce(&mut FirmwareOptions)) -> Option<(FirmwareMock, bellows_e2e::TestServer, Client)> {
+    let elf = firmware_elf()?;
+    let dir = scratch_dir(tag);
+    let mut opts = FirmwareOptions::new(&elf);
+    opts.harness = Some(firmware_dir().join("build/harness"));
+    opts.link = Some(dir.join("bridge"));
+    opts.imu_link = Some(dir.join("imu"));
+    adjust(&mut opts);
+    let fw = FirmwareMock::spawn(opts).expect("the firmware starts in simavr");
+    let server = spawn_server(serial_config(&fw)).await;
+    let c = client(&server.url()).await;
+    Some((fw, server, c))
+}
+
+async fn selftest(c: &Client, air_on_ok: bool) -> pb::SelfTestResponse {
+    c.joint_service().self_test(pb::SelfTestRequest { joint: "arm".into(), air_on_ok }).await.expect("self-test runs").into_inner()
+}
+
+fn check<'a>(r: &'a pb::SelfTestResponse, name: &str) -> &'a pb::SelfTestCheck {
+    r.checks.iter().find(|c| c.name == name).unwrap_or_else(|| panic!("no check {name}: {r:?}"))
+}
+
+/// `bellows device selftest` on the board model: every check passes (with
+/// the air on), and the CLI prints the JSON the issue names and exits 0;
+/// then each fault a bench meets fails the check that should catch it, in
+/// words that say what to do, and the server goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn selftest_passes_on_the_board_and_each_fault_fails_its_own_check() {
+    let _simavr = simavr_slot().await;
+    let Some((fw, server, mut c)) = rig_with("fw-selftest", |_| {}).await else { return };
+    first_pose(&mut c, "arm").await;
+    let r = selftest(&c, true).await;
+    let names: Vec<&str> = r.checks.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(
+        names,
+        ["bus_scan", "ldc_identity", "ldc_registers", "data_ready", "channels", "dac_state", "dac_loopback", "twi_speed", "intb"]
+    );
+    assert!(r.ok && r.checks.iter().all(|c| c.ok && !c.skipped), "{r:#?}");
+    // Without --air-on-ok the loopback is skipped with its reason, and the test still passes.
+    let bin = bellows_e2e::workspace_bin("bellows").expect("the bellows CLI is built");
+    let out = std::process::Command::new(&bin)
+        .args(["--server", &server.url(), "device", "selftest", "--joint", "arm", "--json"])
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["ok"], true, "{v}");
+    let loopback = v["checks"].as_array().expect("checks").iter().find(|c| c["name"] == "dac_loopback").expect("dac_loopback");
+    assert!(
+        loopback["ok"] == true && loopback["skipped"] == true && loopback["detail"].as_str().is_some_and(|d| d.contains("--air-on-ok")),
+        "{loopback}"
+    );
+    // Crossed DAC wires: the loopback names the two channels.
+    let mut faults = bellows_device::mock::Faults::default();
+    FaultSpec::DacSwap(0, 2).apply(&mut faults);
+    fw.control(Control::SetFaults(faults));
+    let r = selftest(&c, true).await;
+    let lb = check(&r, "dac_loopback");
+    assert!(!r.ok && !lb.ok && lb.detail.contains("A and C"), "{lb:?}");
+    assert!(check(&r, "bus_scan").ok && check(&r, "dac_state").ok, "{r:#?}");
+    // The air off: nothing rises.
+    fw.control(Control::SetFaults(Default::default()));
+    let mut faults = bellows_device::mock::Faults::default();
+    faults.air_off = true;
+    fw.control(Control::SetFaults(faults));
+    let lb = selftest(&c, true).await.checks.into_iter().find(|c| c.name == "dac_loopback").expect("loopback");
+    assert!(!lb.ok && lb.detail.contains("air supply is off"), "{lb:?}");
+    // No clock on CLKIN: data_ready names it.
+    let mut faults = bellows_device::mock::Faults::default();
+    FaultSpec::NoClkin.apply(&mut faults);
+    fw.control(Control::SetFaults(faults));
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let r = selftest(&c, false).await;
+    let dr = check(&r, "data_ready");
+    assert!(!dr.ok && dr.detail.contains("CLKIN") && dr.detail.contains("oscillator"), "{dr:?}");
+    assert!(check(&r, "bus_scan").ok && check(&r, "ldc_identity").ok, "{r:#?}");
+    // A silent bus: the scan says nothing answers.
+    let mut faults = bellows_device::mock::Faults::default();
+    FaultSpec::I2cSilent.apply(&mut faults);
+    fw.control(Control::SetFaults(faults));
+    // The link finds no chip, and keeps the port open for the bring-up tools.
+    joint_until(&c, 30, "the link failed on the silent bus", |j| j.device_state == "failed").await;
+    let r = selftest(&c, false).await;
+    let bs = check(&r, "bus_scan");
+    assert!(!bs.ok && bs.detail.contains("no device answers"), "{bs:?}");
+    // The devices answer again: a reconnect brings the joint back.
+    fw.control(Control::SetFaults(Default::default()));
+    c.reconnect_device("arm").await.expect("reconnect");
+    joint_until(&c, 30, "streaming again", |j| j.device_state == "connected").await;
+    server.stop().await.expect("clean stop");
+}
+
+/// The LDC1614 strapped to 0x2B on a board configured for 0x2A: the scan
+/// says where it is and what to set. A used DAC EEPROM fails dac_state until
+/// `--persist-safe` writes the vented state, after which it passes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn selftest_finds_the_chip_at_the_other_address_and_a_used_dac_eeprom() {
+    let _simavr = simavr_slot().await;
+    let Some((fw, server, c)) = rig_with("fw-selftest-addr", |o| o.hardware.i2c_address = 0x2B).await else { return };
+    joint_until(&c, 30, "the link failed: no chip at 0x2a", |j| j.device_state == "failed").await;
+    let r = selftest(&c, false).await;
+    let bs = check(&r, "bus_scan");
+    assert!(!bs.ok && bs.detail.contains("0x2b, not at the configured 0x2a") && bs.detail.contains("i2c_address = 0x2b"), "{bs:?}");
+    server.stop().await.expect("clean stop");
+    drop(fw);
+    let used = "codes=2000:2000:2000:2000,vref=internal,gain=2".parse().expect("parses");
+    let Some((mut fw, server, mut c)) = rig_with("fw-selftest-dac", |o| o.dac_eeprom = used).await else { return };
+    first_pose(&mut c, "arm").await;
+    let r = selftest(&c, false).await;
+    let ds = check(&r, "dac_state");
+    assert!(!r.ok && !ds.ok && ds.detail.contains("--persist-safe"), "{ds:?}");
+    let bin = bellows_e2e::workspace_bin("bellows").expect("the bellows CLI is built");
+    let out = std::process::Command::new(&bin)
+        .args(["--server", &server.url(), "device", "dac", "--joint", "arm", "--persist-safe", "--json"])
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["eeprom_vented"], true, "{v}");
+    let dac = fw.snapshot().dac.expect("the DAC model");
+    assert!(dac.eeprom.iter().all(|e| e.code == 0 && e.vref_internal && e.gain2), "{dac:?}");
+    let r = selftest(&c, false).await;
+    assert!(r.ok, "{r:#?}");
+    // Register access: read CONFIG back, and a register the chip lacks is refused.
+    let mut raw = c.joint_service();
+    let v = raw.read_register(pb::ReadRegisterRequest { joint: "arm".into(), addr: 0x7F }).await.expect("read").into_inner().value;
+    assert_eq!(v, 0x3055);
+    let e = raw.read_register(pb::ReadRegisterRequest { joint: "arm".into(), addr: 0x1D }).await.expect_err("no such register");
+    assert!(e.message().contains("no register 0x1d"), "{e:?}");
+    server.stop().await.expect("clean stop");
+}

@@ -5,8 +5,8 @@
 //! Control while running: connect to the `--control` Unix socket and send one
 //! command per line; each gets one reply line (`bellows_device::mock::control`):
 //! `fault KIND[=VALUE]`, `clear`, `payload KG`, `tip-force NEWTONS`,
-//! `metal CH FRACTION`, `disconnect SECONDS`, `reset-bridge`, `power-cycle`,
-//! `status` (a JSON object).
+//! `metal CH FRACTION`, `disconnect SECONDS`, `reset-bridge`, `reset-chip`,
+//! `air off|on`, `power-cycle`, `status` (a JSON object).
 //!
 //! With `--firmware build/bridge.elf` the bridge is the real firmware, run in
 //! simavr by `firmware/build/harness` against the same chip and joint (see
@@ -22,6 +22,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use bellows_device::mock::control::{AnyMock, handle};
 use bellows_device::mock::firmware::Board;
+use bellows_device::mock::mcp4728::DacEeprom;
 use bellows_device::mock::{BridgeHardware, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions};
 use bellows_model::sim::SimConfig;
 use clap::Parser;
@@ -75,6 +76,13 @@ struct Args {
     /// watchdog reset), or `bare` (no board: for tests of the firmware alone).
     #[arg(long, requires = "firmware", default_value = "uno")]
     board: Board,
+    /// The LDC1614's I²C address: 0x2a (ADDR low) or 0x2b (ADDR high).
+    #[arg(long, value_parser = parse_ldc_address, default_value = "0x2a")]
+    ldc_address: u8,
+    /// What the firmware's DAC holds in EEPROM at power-up, for a used part:
+    /// codes=C0:C1:C2:C3,vref=vdd|internal,gain=1|2 (a factory part: codes 0, VDD, gain 1).
+    #[arg(long, requires = "firmware", value_name = "SPEC")]
+    dac_eeprom: Option<DacEeprom>,
     /// The bootloader's time after an external reset, ms (Optiboot 4.4's LED
     /// flashes and its 1 s wait).
     #[arg(long, requires = "firmware", default_value_t = bellows_device::mock::firmware::OPTIBOOT_BOOT_MS,
@@ -94,7 +102,7 @@ fn main() -> Result<()> {
     sim.validate().context("the simulated joint")?;
     sim.rod.payload_kg = args.payload_kg;
     sim.rod.tip_force_n = [args.tip_force_n, 0.0, 0.0];
-    let hardware = BridgeHardware { stress: args.stress, noise: !args.no_noise, ..Default::default() };
+    let hardware = BridgeHardware { stress: args.stress, noise: !args.no_noise, i2c_address: args.ldc_address, ..Default::default() };
     let running = match &args.firmware {
         Some(elf) => {
             if args.stress {
@@ -109,6 +117,7 @@ fn main() -> Result<()> {
                 faults: faults.clone(),
                 board: args.board,
                 boot_ms: args.boot_ms,
+                dac_eeprom: args.dac_eeprom.unwrap_or_default(),
                 ..FirmwareOptions::new(elf)
             };
             AnyMock::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)
@@ -164,6 +173,14 @@ fn main() -> Result<()> {
         let _ = std::fs::remove_file(path);
     }
     Ok(())
+}
+
+fn parse_ldc_address(s: &str) -> Result<u8, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "0x2a" | "42" => Ok(0x2A),
+        "0x2b" | "43" => Ok(0x2B),
+        other => Err(format!("an LDC1614 is at 0x2a or 0x2b, not {other}")),
+    }
 }
 
 fn serve_control(stream: std::os::unix::net::UnixStream, mock: &Mutex<AnyMock>, faults: &Mutex<Faults>) {

@@ -21,6 +21,11 @@ pub enum ClockSource {
 }
 
 impl ClockSource {
+    /// Whether it is CLKIN (an oscillator on the board) rather than the internal one.
+    pub fn is_external(&self) -> bool {
+        matches!(self, ClockSource::External { .. })
+    }
+
     /// The clock frequency, hertz.
     pub fn f_clk_hz(&self) -> f64 {
         match *self {

@@ -34,6 +34,47 @@ pub const MANUFACTURER_ID: u8 = 0x7E;
 /// DEVICE_ID (0x7F), reads 0x3055 for the LDC1612 and LDC1614.
 pub const DEVICE_ID: u8 = 0x7F;
 
+/// The register's name as the datasheet spells it, for messages; `None` for
+/// an address the chip does not have.
+pub fn name(addr: u8) -> Option<&'static str> {
+    const BLOCKS: [(u8, [&str; 4]); 5] = [
+        (RCOUNT0, ["RCOUNT0", "RCOUNT1", "RCOUNT2", "RCOUNT3"]),
+        (OFFSET0, ["OFFSET0", "OFFSET1", "OFFSET2", "OFFSET3"]),
+        (SETTLECOUNT0, ["SETTLECOUNT0", "SETTLECOUNT1", "SETTLECOUNT2", "SETTLECOUNT3"]),
+        (CLOCK_DIVIDERS0, ["CLOCK_DIVIDERS0", "CLOCK_DIVIDERS1", "CLOCK_DIVIDERS2", "CLOCK_DIVIDERS3"]),
+        (DRIVE_CURRENT0, ["DRIVE_CURRENT0", "DRIVE_CURRENT1", "DRIVE_CURRENT2", "DRIVE_CURRENT3"]),
+    ];
+    for (base, names) in BLOCKS {
+        if (base..base + 4).contains(&addr) {
+            return Some(names[usize::from(addr - base)]);
+        }
+    }
+    Some(match addr {
+        0x00 => "DATA0_MSB",
+        0x01 => "DATA0_LSB",
+        0x02 => "DATA1_MSB",
+        0x03 => "DATA1_LSB",
+        0x04 => "DATA2_MSB",
+        0x05 => "DATA2_LSB",
+        0x06 => "DATA3_MSB",
+        0x07 => "DATA3_LSB",
+        STATUS => "STATUS",
+        ERROR_CONFIG => "ERROR_CONFIG",
+        CONFIG => "CONFIG",
+        MUX_CONFIG => "MUX_CONFIG",
+        RESET_DEV => "RESET_DEV",
+        MANUFACTURER_ID => "MANUFACTURER_ID",
+        DEVICE_ID => "DEVICE_ID",
+        _ => return None,
+    })
+}
+
+/// The bits of a register that read back as written: DRIVE_CURRENTx's
+/// INIT_IDRIVE field is the chip's own (read-only) and is left out.
+pub fn written_bits(addr: u8) -> u16 {
+    if (DRIVE_CURRENT0..DRIVE_CURRENT0 + 4).contains(&addr) { 0xF800 } else { 0xFFFF }
+}
+
 /// MANUFACTURER_ID of Texas Instruments.
 pub const TI_MANUFACTURER_ID: u16 = 0x5449;
 /// DEVICE_ID of the LDC1612/LDC1614 (DS-A; some third-party headers are wrong).

@@ -112,6 +112,22 @@ pub struct Faults {
     pub no_clkin: bool,
     /// Two DAC channels wired to each other's regulator (channels 0–3).
     pub dac_swap: Option<(usize, usize)>,
+    /// The air supply is off: no regulator can make pressure, and every
+    /// monitor reads 0 (`air off` on the control socket).
+    pub air_off: bool,
+}
+
+/// The regulators' commands from the DAC's, with the wiring and the air
+/// supply the faults say.
+pub(crate) fn regulator_commands(dac_pa: [f64; 4], faults: &Faults) -> [f64; 4] {
+    if faults.air_off {
+        return [0.0; 4];
+    }
+    let mut wiring = [0, 1, 2, 3];
+    if let Some((a, b)) = faults.dac_swap {
+        wiring.swap(a, b);
+    }
+    wiring.map(|ch| dac_pa[ch])
 }
 
 /// Whether the chip has a reference clock: CLKIN is missing under `no_clkin`.
@@ -149,6 +165,8 @@ pub struct BridgeCounters {
     pub mixed_flagged: u64,
     /// Ground truth: samples of one whole set that were flagged all the same.
     pub clean_flagged: u64,
+    /// Falling INTB edges, as the firmware's INT0 interrupt counts them.
+    pub int0_edges: u32,
 }
 
 /// What the emulation knows about one sample that a firmware cannot.
@@ -399,7 +417,13 @@ impl MockBridge {
 
     /// Pressure the DACs command, pascals.
     fn commands_pa(&self) -> [f64; 4] {
-        self.outputs.map(|c| f64::from(c) / 65535.0 * self.hw.dac_full_scale_pa)
+        regulator_commands(self.outputs.map(|c| f64::from(c) / 65535.0 * self.hw.dac_full_scale_pa), &self.faults)
+    }
+
+    /// The LDC1614 resets, as when its supply sags: every register at its
+    /// default, the chip asleep. The bridge goes on as it was.
+    pub fn reset_chip(&mut self, now_s: f64) {
+        let _ = self.chip.write(reg::RESET_DEV, 0x8000, now_s);
     }
 
     fn send(&mut self, msg: BridgeMessage) {
@@ -518,6 +542,21 @@ impl MockBridge {
                 self.outputs = [0; 4];
                 ack
             }
+            HostMessage::ScanBus => {
+                if self.stream.is_some() {
+                    refuse(error_code::BAD_ARGUMENT, 0)
+                } else {
+                    let ldc = if self.faults.i2c_silent {
+                        0
+                    } else if self.hw.i2c_address == reg::I2C_ADDRESS_LOW {
+                        1
+                    } else {
+                        2
+                    };
+                    let dac = if self.faults.i2c_silent { 0 } else { 4 };
+                    BridgeMessage::BusScan { present: ldc | dac, dac_address: super::firmware::MCP4728_ADDRESS }
+                }
+            }
             HostMessage::ReadRegister { addr } => {
                 self.advance(now_s);
                 match self.chip.read(addr) {
@@ -597,6 +636,13 @@ impl MockBridge {
             watchdog_tripped: u8::from(self.watchdog.tripped),
             outputs: self.outputs,
             monitors: self.monitors(),
+            scope: Some(crate::protocol::StatusScope {
+                int0_edges: self.counters.int0_edges,
+                sets_read: self.sample_seq,
+                intb_low: u8::from(self.chip.intb_asserted()),
+                register_read_ticks: (self.hw.i2c_register_read_s * 2e6).round() as u16,
+                edge_to_last_read_max_us: (READS_PER_SET * self.hw.i2c_register_read_s * 1e6).round() as u16,
+            }),
         }
     }
 
@@ -625,6 +671,7 @@ impl MockBridge {
         let f_clk = self.f_clk_hz();
         let frequencies = self.frequencies();
         while let Some(edge) = self.chip.advance(now_s, f_clk, |_| frequencies) {
+            self.counters.int0_edges = self.counters.int0_edges.wrapping_add(1);
             if self.stream.is_some() && self.pending_edge.is_none() {
                 self.pending_edge = Some(edge);
                 self.last_edge_s = edge;

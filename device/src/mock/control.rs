@@ -91,6 +91,10 @@ pub enum Command {
     Disconnect(f64),
     /// `reset-bridge`: the bridge's MCU resets, as by a brown-out.
     ResetBridge,
+    /// `reset-chip`: the LDC1614 resets to its defaults, asleep.
+    ResetChip,
+    /// `air off|on`: the air supply.
+    Air(bool),
     /// `power-cycle`: the board loses power and gets it back.
     PowerCycle,
     /// `status`.
@@ -139,10 +143,16 @@ impl std::str::FromStr for Command {
             Some("disconnect") => Command::Disconnect(number(words.next())?.max(0.0)),
             Some("status") => Command::Status,
             Some("reset-bridge") => Command::ResetBridge,
+            Some("reset-chip") => Command::ResetChip,
+            Some("air") => match words.next() {
+                Some("on") => Command::Air(true),
+                Some("off") => Command::Air(false),
+                other => return Err(format!("air takes on or off, not {other:?}")),
+            },
             Some("power-cycle") => Command::PowerCycle,
             Some(other) => {
                 return Err(format!(
-                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, power-cycle, status)"
+                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, reset-chip, air, power-cycle, status)"
                 ));
             }
             None => return Err("empty command".into()),
@@ -161,6 +171,7 @@ pub fn next_faults(cmd: &Command, faults: &Faults, firmware: bool) -> Result<Fau
         Command::Fault(spec) => spec.apply(&mut next),
         Command::Clear => next = Faults::default(),
         Command::Metal(ch, x) => FaultSpec::Metal(*ch, *x).apply(&mut next),
+        Command::Air(on) => next.air_off = !on,
         _ => return Ok(next),
     }
     if firmware && let Some(why) = refused_fault(&next) {
@@ -174,7 +185,7 @@ pub fn next_faults(cmd: &Command, faults: &Faults, firmware: bool) -> Result<Fau
 pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<String, String> {
     let cmd: Command = line.parse()?;
     match cmd {
-        Command::Fault(_) | Command::Clear | Command::Metal(..) => {
+        Command::Fault(_) | Command::Clear | Command::Metal(..) | Command::Air(_) => {
             *faults = next_faults(&cmd, faults, mock.is_firmware())?;
             mock.control(Control::SetFaults(faults.clone()));
         }
@@ -182,6 +193,7 @@ pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<Str
         Command::TipForce(n) => mock.control(Control::SetTipForceN([n, 0.0, 0.0])),
         Command::Disconnect(s) => mock.control(Control::Disconnect(s)),
         Command::ResetBridge => mock.control(Control::ResetBridge),
+        Command::ResetChip => mock.control(Control::ResetChip),
         Command::PowerCycle => mock.control(Control::PowerCycle),
         Command::Status => return Ok(status_json(&mock.snapshot()).to_string()),
     }
@@ -206,6 +218,14 @@ pub fn status_json(s: &MockSnapshot) -> serde_json::Value {
         "watchdog_tripped": s.watchdog_tripped,
         "inductances_h": s.inductances_h,
         "reconnects": s.reconnects,
+        "dac": s.dac.as_ref().map(|d| serde_json::json!({
+            "input": d.input.map(|c| c.code),
+            "eeprom": d.eeprom.map(|c| c.code),
+            "vref": d.input.map(|c| if c.vref_internal { "internal" } else { "vdd" }),
+            "gain": d.input.map(|c| if c.gain2 { 2 } else { 1 }),
+            "pd": d.input.map(|c| c.pd),
+            "output_v": (0..4).map(|ch| d.output_v(ch)).collect::<Vec<_>>(),
+        })),
         "firmware": s.firmware.as_ref().map(|f| serde_json::json!({
             "sim_time_s": f.sim_time_s,
             "sets_sent": f.sets_sent,

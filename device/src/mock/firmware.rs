@@ -481,12 +481,8 @@ impl Bus {
         }
         self.now_s = t_s;
         let full = self.hw.dac_full_scale_pa;
-        // Regulator r is wired to DAC channel wiring[r] (a dac-swap fault crosses two).
-        let mut wiring = [0, 1, 2, 3];
-        if let Some((a, b)) = self.faults.dac_swap {
-            wiring.swap(a, b);
-        }
-        let commands = wiring.map(|ch| self.dac.output_v(ch) / DAC_DESIGN_FULL_SCALE_V * full);
+        let dac = [0, 1, 2, 3].map(|ch| self.dac.output_v(ch) / DAC_DESIGN_FULL_SCALE_V * full);
+        let commands = super::bridge::regulator_commands(dac, &self.faults);
         let _ = self.joint.set_commands_pa(commands);
         super::bridge::step_joint(&mut self.joint, &mut self.physics_time_s, t_s);
         super::bridge::refresh_tanks(&self.faults, &self.hw, &mut self.chip, &self.joint);
@@ -705,7 +701,15 @@ impl Bus {
                             self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32);
                         }
                         Control::ResetBridge => self.board_commands.push_back(CMD_RESET_BRIDGE),
-                        Control::PowerCycle => self.board_commands.push_back(CMD_POWER_CYCLE),
+                        Control::ResetChip => {
+                            let t = self.now_s;
+                            let _ = self.chip.write(reg::RESET_DEV, 0x8000, t);
+                        }
+                        Control::PowerCycle => {
+                            // The DAC loses power too, and loads its EEPROM when it comes back.
+                            self.dac.power_on();
+                            self.board_commands.push_back(CMD_POWER_CYCLE);
+                        }
                     },
                     Err(mpsc::TryRecvError::Empty) => break,
                 }

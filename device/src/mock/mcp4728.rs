@@ -36,7 +36,9 @@ impl std::str::FromStr for DacEeprom {
                 "codes" => {
                     let codes: Vec<u16> = v
                         .split(':')
-                        .map(|c| c.parse::<u16>().ok().filter(|c| *c <= 4095).ok_or_else(|| format!("--dac-eeprom: code {c:?} is not 0 to 4095")))
+                        .map(|c| {
+                            c.parse::<u16>().ok().filter(|c| *c <= 4095).ok_or_else(|| format!("--dac-eeprom: code {c:?} is not 0 to 4095"))
+                        })
                         .collect::<Result<_, _>>()?;
                     e.codes = codes.try_into().map_err(|_| "--dac-eeprom: codes needs four values, C0:C1:C2:C3".to_string())?;
                 }

@@ -57,6 +57,8 @@ pub enum Control {
     Disconnect(f64),
     /// Reset the bridge's MCU, as a brown-out does: the firmware starts again.
     ResetBridge,
+    /// Reset the LDC1614, as a sag on its supply does: defaults, asleep.
+    ResetChip,
     /// Power the board off and on: the MCU starts from power-on, RAM lost
     /// (the only way out of an old bootloader's boot loop).
     PowerCycle,
@@ -295,6 +297,7 @@ fn run(
                         reconnect_at = Some(now + secs.max(0.0));
                     }
                     Control::ResetBridge => bridge.reset(reset_cause::BROWN_OUT, now),
+                    Control::ResetChip => bridge.reset_chip(now),
                     Control::PowerCycle => bridge.reset(reset_cause::POWER_ON, now),
                 },
                 Err(mpsc::TryRecvError::Empty) => break,

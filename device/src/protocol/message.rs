@@ -70,6 +70,8 @@ pub mod kind {
     pub const READ_DAC: u8 = 0x0B;
     /// Host: write the vented state to the DAC's EEPROM.
     pub const PERSIST_DAC_SAFE: u8 = 0x0C;
+    /// Host: which of the bus's expected addresses acknowledge.
+    pub const SCAN_BUS: u8 = 0x0D;
     /// Bridge: identify reply.
     pub const IDENTIFY_REPLY: u8 = 0x81;
     /// Bridge: a register's value.
@@ -86,6 +88,8 @@ pub mod kind {
     pub const BOOT: u8 = 0x87;
     /// Bridge: the DAC's 24 bytes, in answer to ReadDac.
     pub const DAC_STATE: u8 = 0x88;
+    /// Bridge: which addresses acknowledged, in answer to ScanBus.
+    pub const BUS_SCAN: u8 = 0x89;
 }
 
 /// Why the bridge's MCU last started, as its [`BridgeMessage::Boot`] says.
@@ -183,6 +187,10 @@ pub enum HostMessage {
     /// a power-up before the firmware runs vents the joint too; Ack once the
     /// part reads ready again (tens of ms), Error DAC if it did not take.
     PersistDacSafe,
+    /// Address each of 0x2A, 0x2B and the DAC's address (START, SLA+W,
+    /// STOP) and say which acknowledge ([`BridgeMessage::BusScan`]). Refused
+    /// with BAD_ARGUMENT while streaming.
+    ScanBus,
 }
 
 /// Error codes of [`BridgeMessage::Error`].
@@ -298,6 +306,13 @@ pub enum BridgeMessage {
         /// As read.
         bytes: [u8; 24],
     },
+    /// Which addresses acknowledged: bit 0 0x2A, bit 1 0x2B, bit 2 the DAC.
+    BusScan {
+        /// The bits.
+        present: u8,
+        /// The DAC's 7-bit address the firmware was built for.
+        dac_address: u8,
+    },
 }
 
 /// A sample as the bridge read it.
@@ -339,6 +354,34 @@ pub struct Status {
     /// wired reads whatever its pin floats to; the host uses only the
     /// channels its configuration says have one.
     pub monitors: [u16; 4],
+    /// What a scope on INTB and the bus would show; `None` from a firmware
+    /// that sends the 31-byte status of protocol 2 without it.
+    pub scope: Option<StatusScope>,
+}
+
+/// The bridge's own measurements of its bus and its data-ready line, in the
+/// 44-byte status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StatusScope {
+    /// Falling INTB edges (INT0 interrupts) since the firmware started.
+    pub int0_edges: u32,
+    /// Sets read and sent since the firmware started.
+    pub sets_read: u32,
+    /// INTB's level now: 1 while it is held low (a set waiting to be read).
+    pub intb_low: u8,
+    /// The last STATUS register read, START to STOP, in the firmware's
+    /// timer ticks of 0.5 µs: with 48 bit times a read, the bus's real rate.
+    pub register_read_ticks: u16,
+    /// The longest time from a data-ready edge to the end of its set's last
+    /// read since the last status, µs.
+    pub edge_to_last_read_max_us: u16,
+}
+
+impl StatusScope {
+    /// The register read in µs.
+    pub fn register_read_us(&self) -> f64 {
+        f64::from(self.register_read_ticks) * 0.5
+    }
 }
 
 /// Why a well-framed payload is not a valid message.
@@ -400,6 +443,7 @@ impl HostMessage {
             HostMessage::SelectChip { .. } => kind::SELECT_CHIP,
             HostMessage::ReadDac => kind::READ_DAC,
             HostMessage::PersistDacSafe => kind::PERSIST_DAC_SAFE,
+            HostMessage::ScanBus => kind::SCAN_BUS,
         }
     }
 
@@ -412,7 +456,8 @@ impl HostMessage {
             | HostMessage::Heartbeat
             | HostMessage::GetStatus
             | HostMessage::ReadDac
-            | HostMessage::PersistDacSafe => {}
+            | HostMessage::PersistDacSafe
+            | HostMessage::ScanBus => {}
             HostMessage::WriteRegister { addr, value } => {
                 out.push(*addr);
                 out.extend_from_slice(&value.to_le_bytes());
@@ -457,6 +502,7 @@ impl HostMessage {
             kind::SELECT_CHIP => HostMessage::SelectChip { i2c_address: check(t, p, 1)?.u8() },
             kind::READ_DAC => check(t, p, 0).map(|_| HostMessage::ReadDac)?,
             kind::PERSIST_DAC_SAFE => check(t, p, 0).map(|_| HostMessage::PersistDacSafe)?,
+            kind::SCAN_BUS => check(t, p, 0).map(|_| HostMessage::ScanBus)?,
             other => return Err(MessageError::UnknownType(other)),
         })
     }
@@ -476,6 +522,7 @@ impl BridgeMessage {
             BridgeMessage::RegisterValue { addr, .. } => matches!(msg, HostMessage::ReadRegister { addr: a } if a == addr),
             BridgeMessage::Status(_) => matches!(msg, HostMessage::GetStatus),
             BridgeMessage::DacState { .. } => matches!(msg, HostMessage::ReadDac),
+            BridgeMessage::BusScan { .. } => matches!(msg, HostMessage::ScanBus),
             BridgeMessage::Sample(_) | BridgeMessage::Boot { .. } => false,
         }
     }
@@ -491,6 +538,7 @@ impl BridgeMessage {
             BridgeMessage::Status(_) => kind::STATUS,
             BridgeMessage::Boot { .. } => kind::BOOT,
             BridgeMessage::DacState { .. } => kind::DAC_STATE,
+            BridgeMessage::BusScan { .. } => kind::BUS_SCAN,
         }
     }
 
@@ -537,6 +585,13 @@ impl BridgeMessage {
                 out.push(s.watchdog_tripped);
                 put_u16x4(&mut out, &s.outputs);
                 put_u16x4(&mut out, &s.monitors);
+                if let Some(sc) = &s.scope {
+                    out.extend_from_slice(&sc.int0_edges.to_le_bytes());
+                    out.extend_from_slice(&sc.sets_read.to_le_bytes());
+                    out.push(sc.intb_low);
+                    out.extend_from_slice(&sc.register_read_ticks.to_le_bytes());
+                    out.extend_from_slice(&sc.edge_to_last_read_max_us.to_le_bytes());
+                }
             }
             BridgeMessage::Boot { protocol_version, firmware, reset_cause, reset_flags, boot_count } => {
                 out.push(*protocol_version);
@@ -546,6 +601,7 @@ impl BridgeMessage {
                 out.extend_from_slice(&boot_count.to_le_bytes());
             }
             BridgeMessage::DacState { bytes } => out.extend_from_slice(bytes),
+            BridgeMessage::BusScan { present, dac_address } => out.extend_from_slice(&[*present, *dac_address]),
         }
         out
     }
@@ -587,8 +643,8 @@ impl BridgeMessage {
                 BridgeMessage::Error { for_seq: r.u16(), for_type: r.u8(), code: r.u8(), detail: r.u16() }
             }
             kind::STATUS => {
-                let mut r = check(t, p, 31)?;
-                BridgeMessage::Status(Status {
+                let mut r = if p.len() == 31 { check(t, p, 31)? } else { check(t, p, 44)? };
+                let mut st = Status {
                     time_us: r.u32(),
                     buffered: r.u16(),
                     overflows: r.u32(),
@@ -597,7 +653,18 @@ impl BridgeMessage {
                     watchdog_tripped: r.u8(),
                     outputs: r.u16x4(),
                     monitors: r.u16x4(),
-                })
+                    scope: None,
+                };
+                if p.len() == 44 {
+                    st.scope = Some(StatusScope {
+                        int0_edges: r.u32(),
+                        sets_read: r.u32(),
+                        intb_low: r.u8(),
+                        register_read_ticks: r.u16(),
+                        edge_to_last_read_max_us: r.u16(),
+                    });
+                }
+                BridgeMessage::Status(st)
             }
             kind::BOOT => {
                 let mut r = check(t, p, 8)?;
@@ -616,6 +683,10 @@ impl BridgeMessage {
                     *b = r.u8();
                 }
                 BridgeMessage::DacState { bytes }
+            }
+            kind::BUS_SCAN => {
+                let mut r = check(t, p, 2)?;
+                BridgeMessage::BusScan { present: r.u8(), dac_address: r.u8() }
             }
             other => return Err(MessageError::UnknownType(other)),
         })
@@ -661,6 +732,7 @@ mod tests {
             any::<u8>().prop_map(|i2c_address| HostMessage::SelectChip { i2c_address }),
             Just(HostMessage::ReadDac),
             Just(HostMessage::PersistDacSafe),
+            Just(HostMessage::ScanBus),
         ]
     }
 
@@ -682,19 +754,27 @@ mod tests {
                 code,
                 detail
             }),
-            (any::<u32>(), any::<u16>(), any::<u32>(), any::<u16>(), any::<u16>(), any::<u8>(), any::<[u16; 4]>(), any::<[u16; 4]>())
-                .prop_map(|(time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs, monitors)| {
-                    BridgeMessage::Status(Status {
-                        time_us,
-                        buffered,
-                        overflows,
-                        i2c_errors,
-                        rx_errors,
-                        watchdog_tripped,
-                        outputs,
-                        monitors,
-                    })
-                }),
+            (
+                (any::<u32>(), any::<u16>(), any::<u32>(), any::<u16>(), any::<u16>(), any::<u8>(), any::<[u16; 4]>(), any::<[u16; 4]>()),
+                proptest::option::of((any::<u32>(), any::<u32>(), any::<u8>(), any::<u16>(), any::<u16>()))
+            )
+                .prop_map(
+                    |((time_us, buffered, overflows, i2c_errors, rx_errors, watchdog_tripped, outputs, monitors), scope)| {
+                        BridgeMessage::Status(Status {
+                            time_us,
+                            buffered,
+                            overflows,
+                            i2c_errors,
+                            rx_errors,
+                            watchdog_tripped,
+                            outputs,
+                            monitors,
+                            scope: scope.map(|(int0_edges, sets_read, intb_low, register_read_ticks, edge_to_last_read_max_us)| {
+                                StatusScope { int0_edges, sets_read, intb_low, register_read_ticks, edge_to_last_read_max_us }
+                            }),
+                        })
+                    }
+                ),
             (any::<u8>(), any::<[u8; 3]>(), any::<u8>(), any::<u8>(), any::<u16>()).prop_map(
                 |(protocol_version, firmware, reset_cause, reset_flags, boot_count)| BridgeMessage::Boot {
                     protocol_version,
@@ -705,6 +785,7 @@ mod tests {
                 }
             ),
             any::<[u8; 24]>().prop_map(|bytes| BridgeMessage::DacState { bytes }),
+            (any::<u8>(), any::<u8>()).prop_map(|(present, dac_address)| BridgeMessage::BusScan { present, dac_address }),
         ]
     }
 

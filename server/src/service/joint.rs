@@ -558,6 +558,77 @@ impl JointService for JointApi {
         j.link().reconnect().await.map_err(ServerError::from)?;
         Ok(Response::new(pb::ReconnectDeviceResponse {}))
     }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint, addr = r.get_ref().addr))]
+    async fn read_register(&self, r: Request<pb::ReadRegisterRequest>) -> Result<Response<pb::ReadRegisterResponse>, Status> {
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let addr = register_address(req.addr)?;
+        let value = j.link().read_register(addr).await.map_err(ServerError::from)?;
+        Ok(Response::new(pb::ReadRegisterResponse { value: u32::from(value) }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint, addr = r.get_ref().addr))]
+    async fn write_register(&self, r: Request<pb::WriteRegisterRequest>) -> Result<Response<pb::WriteRegisterResponse>, Status> {
+        let caller = crate::auth::caller_name(&r);
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let addr = register_address(req.addr)?;
+        let value = u16::try_from(req.value)
+            .map_err(|_| ServerError::InvalidArgument(format!("value {:#x} is not a 16-bit register value", req.value)))?;
+        let name = &j.config().name;
+        let lease = j.control().acquire(name, &format!("register write by {caller}"))?;
+        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
+        j.link().write_register(addr, value).await.map_err(ServerError::from)?;
+        let reg_name = bellows_device::ldc1614::registers::name(addr).unwrap_or("?");
+        j.record_event("register_write", &format!("{reg_name} ({addr:#04x}) = {value:#06x} by {caller}")).await;
+        tracing::info!(joint = %name, register = reg_name, value = format_args!("{value:#06x}"), by = %caller, "LDC1614 register written");
+        Ok(Response::new(pb::WriteRegisterResponse {}))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn get_dac(&self, r: Request<pb::GetDacRequest>) -> Result<Response<pb::GetDacResponse>, Status> {
+        let j = self.joint(&r.get_ref().joint)?;
+        let d = j.link().read_dac().await.map_err(ServerError::from)?;
+        Ok(Response::new(pb::GetDacResponse { dac: Some(convert::dac_to_proto(&d)) }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn persist_dac_safe(&self, r: Request<pb::PersistDacSafeRequest>) -> Result<Response<pb::PersistDacSafeResponse>, Status> {
+        let caller = crate::auth::caller_name(&r);
+        let j = self.joint(&r.get_ref().joint)?;
+        let name = &j.config().name;
+        let lease = j.control().acquire(name, &format!("DAC EEPROM write by {caller}"))?;
+        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
+        let d = j.link().persist_dac_safe().await.map_err(ServerError::from)?;
+        j.control().set_commanded([0.0; 4]);
+        j.record_event("dac_persisted", &format!("the DAC's EEPROM now powers up vented, by {caller}")).await;
+        Ok(Response::new(pb::PersistDacSafeResponse { dac: Some(convert::dac_to_proto(&d)) }))
+    }
+
+    #[instrument(skip_all, fields(joint = %r.get_ref().joint))]
+    async fn self_test(&self, r: Request<pb::SelfTestRequest>) -> Result<Response<pb::SelfTestResponse>, Status> {
+        let caller = crate::auth::caller_name(&r);
+        let req = r.into_inner();
+        let j = self.joint(&req.joint)?;
+        let checks = crate::selftest::run(j, &caller, req.air_on_ok).await?;
+        let ok = checks.iter().all(|c| c.ok);
+        Ok(Response::new(pb::SelfTestResponse {
+            ok,
+            checks: checks
+                .into_iter()
+                .map(|c| pb::SelfTestCheck { name: c.name.to_string(), ok: c.ok, detail: c.detail, skipped: c.skipped })
+                .collect(),
+        }))
+    }
+}
+
+/// An LDC1614 register address from a request: one the chip has.
+fn register_address(addr: u32) -> Result<u8, ServerError> {
+    u8::try_from(addr)
+        .ok()
+        .filter(|a| bellows_device::ldc1614::registers::name(*a).is_some())
+        .ok_or_else(|| ServerError::InvalidArgument(format!("the LDC1614 has no register {addr:#x} (DS-A §7.6)")))
 }
 
 /// Blocks of the run log read per page of a resume: 256 poses, so that a

@@ -362,6 +362,78 @@ pub enum DeviceCommand {
         #[arg(long, default_value = "joint0")]
         joint: String,
     },
+    /// Check a bridge board part by part (admin): the bus, the LDC1614's
+    /// identity and registers, data-ready, the channels, the DAC's state, its
+    /// wiring to the regulators (with --air-on-ok), the bus speed and INTB.
+    /// Holds the control lease; exits 1 if a check fails. Never prompts.
+    Selftest {
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+        /// The air supply is on and the joint may move: run dac_loopback,
+        /// which puts 20 kPa on one bellows at a time.
+        #[arg(long)]
+        air_on_ok: bool,
+        /// One JSON object: {"ok", "checks": [{"name", "ok", "detail", "skipped"}]}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Read or write one LDC1614 register through the bridge (admin; a write
+    /// holds the control lease, and the next reconnection writes the
+    /// configuration again).
+    Register {
+        #[command(subcommand)]
+        op: RegisterOp,
+    },
+    /// The MCP4728's input registers and EEPROM, read back (admin).
+    Dac {
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+        /// Write the vented state to the outputs and then the EEPROM, once,
+        /// so that a power-up before the firmware runs vents the joint too
+        /// (holds the control lease).
+        #[arg(long)]
+        persist_safe: bool,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `bellows device register`.
+#[derive(Debug, clap::Subcommand)]
+pub enum RegisterOp {
+    /// Read register ADDR (0x1A or 26).
+    Read {
+        /// Register address.
+        #[arg(value_parser = parse_u16)]
+        addr: u16,
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+    },
+    /// Write VALUE to register ADDR.
+    Write {
+        /// Register address.
+        #[arg(value_parser = parse_u16)]
+        addr: u16,
+        /// Value, 0 to 0xFFFF.
+        #[arg(value_parser = parse_u16)]
+        value: u16,
+        /// Joint name.
+        #[arg(long, default_value = "joint0")]
+        joint: String,
+    },
+}
+
+/// A 16-bit number written as `0x1A` or `26`.
+fn parse_u16(s: &str) -> Result<u16, String> {
+    let r = match s.strip_prefix("0x").or_else(|| s.strip_prefix("0X")) {
+        Some(h) => u16::from_str_radix(h, 16),
+        None => s.parse(),
+    };
+    r.map_err(|_| format!("{s:?} is not a number from 0 to 0xFFFF (0x1A or 26)"))
 }
 
 #[derive(Debug, Args)]
@@ -489,6 +561,54 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
             println!("reconnecting");
             Ok(())
         }
+        DeviceCommand::Selftest { joint, air_on_ok, json } => {
+            let r = raw.self_test(bellows_proto::v1::SelfTestRequest { joint, air_on_ok }).await?.into_inner();
+            if json {
+                let checks: Vec<_> = r
+                    .checks
+                    .iter()
+                    .map(|c| serde_json::json!({"name": c.name, "ok": c.ok, "detail": c.detail, "skipped": c.skipped}))
+                    .collect();
+                println!("{}", serde_json::json!({"ok": r.ok, "checks": checks}));
+            } else {
+                for c in &r.checks {
+                    let mark = if c.skipped {
+                        "skip"
+                    } else if c.ok {
+                        "ok"
+                    } else {
+                        "FAIL"
+                    };
+                    println!("{mark:<5} {:<14} {}", c.name, c.detail);
+                }
+                println!("{}", if r.ok { "self-test passed" } else { "self-test FAILED" });
+            }
+            if r.ok { Ok(()) } else { Err(ClientError::Local("a self-test check failed".into())) }
+        }
+        DeviceCommand::Register { op } => match op {
+            RegisterOp::Read { addr, joint } => {
+                let v =
+                    raw.read_register(bellows_proto::v1::ReadRegisterRequest { joint, addr: u32::from(addr) }).await?.into_inner().value;
+                println!("{addr:#04x} = {v:#06x}");
+                Ok(())
+            }
+            RegisterOp::Write { addr, value, joint } => {
+                raw.write_register(bellows_proto::v1::WriteRegisterRequest { joint, addr: u32::from(addr), value: u32::from(value) })
+                    .await?;
+                println!("{addr:#04x} ← {value:#06x}");
+                Ok(())
+            }
+        },
+        DeviceCommand::Dac { joint, persist_safe, json } => {
+            let d = if persist_safe {
+                raw.persist_dac_safe(bellows_proto::v1::PersistDacSafeRequest { joint }).await?.into_inner().dac
+            } else {
+                raw.get_dac(bellows_proto::v1::GetDacRequest { joint }).await?.into_inner().dac
+            }
+            .unwrap_or_default();
+            print_dac(&d, json, persist_safe);
+            Ok(())
+        }
         DeviceCommand::Config(a) => {
             let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner();
             let mut cfg = got.ldc_config.clone().unwrap_or_default();
@@ -526,8 +646,57 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
     }
 }
 
+fn dac_register_json(r: &bellows_proto::v1::DacRegister) -> serde_json::Value {
+    serde_json::json!({"code": r.code, "vref": if r.vref_internal { "internal" } else { "vdd" }, "gain": if r.gain2 { 2 } else { 1 }, "pd": r.pd})
+}
+
+fn print_dac(d: &bellows_proto::v1::DacState, json: bool, persisted: bool) {
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "input": d.input.iter().map(dac_register_json).collect::<Vec<_>>(),
+                "eeprom": d.eeprom.iter().map(dac_register_json).collect::<Vec<_>>(),
+                "ready": d.ready,
+                "powered": d.powered,
+                "eeprom_vented": d.eeprom_vented,
+                "output_v": d.output_v,
+            })
+        );
+        return;
+    }
+    let row = |r: &bellows_proto::v1::DacRegister| {
+        format!("{:>4}  {:<8} ×{}  PD {:02b}", r.code, if r.vref_internal { "internal" } else { "VDD" }, if r.gain2 { 2 } else { 1 }, r.pd)
+    };
+    println!("ch  input                       EEPROM                      output");
+    for (i, name) in ["A", "B", "C", "D"].iter().enumerate() {
+        let (Some(input), Some(eeprom)) = (d.input.get(i), d.eeprom.get(i)) else { continue };
+        println!("{name}   {:<27} {:<27} {:.3} V", row(input), row(eeprom), d.output_v.get(i).copied().unwrap_or(f64::NAN));
+    }
+    println!(
+        "{}; {}",
+        if d.ready { "ready" } else { "busy writing its EEPROM" },
+        if d.eeprom_vented {
+            "a power-up before the firmware runs is vented"
+        } else {
+            "a power-up before the firmware runs drives the EEPROM's codes: bellows device dac --persist-safe"
+        }
+    );
+    if persisted {
+        println!("the vented state is in the EEPROM");
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn registers_and_values_are_hex_or_decimal() {
+        assert_eq!(super::parse_u16("0x1A"), Ok(0x1A));
+        assert_eq!(super::parse_u16("26"), Ok(26));
+        assert!(super::parse_u16("0x10000").is_err());
+        assert!(super::parse_u16("twelve").is_err());
+    }
+
     #[test]
     fn a_watchdog_that_fired_during_a_command_is_said_per_joint() {
         let before = vec![("a".to_string(), 2), ("b".to_string(), 0)];

@@ -421,6 +421,21 @@ pub(crate) fn baseline_server(
         async fn calibrate_drive(&self, _: Request<pb::CalibrateDriveRequest>) -> Result<Response<pb::CalibrateDriveResponse>, Status> {
             Err(Status::unimplemented("baseline"))
         }
+        async fn read_register(&self, _: Request<pb::ReadRegisterRequest>) -> Result<Response<pb::ReadRegisterResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn write_register(&self, _: Request<pb::WriteRegisterRequest>) -> Result<Response<pb::WriteRegisterResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn get_dac(&self, _: Request<pb::GetDacRequest>) -> Result<Response<pb::GetDacResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn persist_dac_safe(&self, _: Request<pb::PersistDacSafeRequest>) -> Result<Response<pb::PersistDacSafeResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
+        async fn self_test(&self, _: Request<pb::SelfTestRequest>) -> Result<Response<pb::SelfTestResponse>, Status> {
+            Err(Status::unimplemented("baseline"))
+        }
     }
 
     let rt = if threads <= 1 {
