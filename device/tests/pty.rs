@@ -237,7 +237,8 @@ async fn sets_arrive_whole_and_stamped_at_data_ready() {
 async fn slow_reads_are_flagged_and_amplitude_only_warns() {
     let mock = exact_mock();
     let (_link, cancel, mut rx) = connect(&mock, false).await;
-    mock.control(Control::SetFaults(Faults { slow_read_s: 600e-6, amplitude: Some(2), ..Default::default() }));
+    // 400 µs late: channel 0 (read by 668 µs) is already the next set's, channel 1 (by 937 µs) not yet.
+    mock.control(Control::SetFaults(Faults { slow_read_s: 400e-6, amplitude: Some(2), ..Default::default() }));
     tokio::time::sleep(Duration::from_millis(100)).await;
     while rx.try_recv().is_ok() {}
     let samples = next_samples(&mut rx, 200).await;

@@ -29,10 +29,17 @@ static uint32_t dwell_ns;
 /* The data-ready edge, stamped in the INT0 interrupt. */
 static volatile uint8_t edge_pending;
 static volatile uint32_t edge_us;
+/* The same edge in Timer1 ticks (0.5 us), for the cheap 16-bit lateness
+ * sums of a set read within 32 ms of it. */
+static volatile uint16_t edge_ticks;
+/* NO_DATA_READY_PERIODS set periods, us: set at the stream's start, so that
+ * the millisecond timer compares instead of dividing. */
+static uint32_t no_drdy_after_us;
 /* The pending edge was found by INTB's level, not stamped in the interrupt:
  * its set is of unknown age, and the sample is flagged MISSED_EDGE. */
 static uint8_t edge_unstamped;
-static uint32_t last_edge_us;
+/* Written by the INTB interrupt too, when it starts a set's reads. */
+static volatile uint32_t last_edge_us;
 static uint8_t no_drdy_reported;
 static uint32_t sample_seq;
 
@@ -264,7 +271,7 @@ static uint16_t dac_persist_safe(void)
  * makes, leaving a marker so that the next boot says why. */
 ISR(WDT_vect)
 {
-	TWCR = 0;
+	twi_abandon();
 	twi_recover();
 	dac_write_tried(wd_safe);
 	wdt_marker = WDT_MARKER;
@@ -343,75 +350,118 @@ static void report_recoveries(void)
 
 /* --- streaming ----------------------------------------------------------- */
 
+static void read_set_at_edge(void);
+static volatile uint8_t set_reading;
+
 ISR(INT0_vect)
 {
 	int0_edges++;
 	if (!streaming || edge_pending)
 		return;
+	edge_ticks = TCNT1;
 	edge_us = clock_us();
 	edge_pending = 1;
+	if (!set_reading && twi_idle())
+		read_set_at_edge();
 }
 
 /* STATUS, then DATA0..3 MSB and LSB, channel 0 first, each MSB's end judged
  * against when that channel's next result can land (docs/bridge-protocol.md,
- * "Streaming", steps 3-5). */
-static void read_set(void)
+ * "Streaming", steps 3-5). The nine reads run in the background on the TWI
+ * interrupt (read_set_begin), and the main loop sleeps through their bus
+ * time; read_set_end judges and sends the sample once they are done. */
+static const uint8_t set_regs[9] = {
+	LDC_STATUS,        LDC_DATA_MSB(0), LDC_DATA_LSB(0), LDC_DATA_MSB(1), LDC_DATA_LSB(1),
+	LDC_DATA_MSB(2),   LDC_DATA_LSB(2), LDC_DATA_MSB(3), LDC_DATA_LSB(3),
+};
+static uint16_t set_values[9];
+/* TCNT1 at the end of each channel's MSB read. */
+static uint16_t set_msb_end_ticks[4];
+static uint32_t set_edge;
+static uint16_t set_edge_ticks;
+static uint32_t set_lost;
+static uint8_t set_flags;
+
+/* A set's reads started in the INTB interrupt itself, when the TWI is
+ * idle: within microseconds of the edge, whatever the main loop is doing
+ * (a status frame, a host command). Its edge is fresh: nothing was lost. */
+static void read_set_at_edge(void)
+{
+	set_reading = 1;
+	set_edge = edge_us;
+	set_edge_ticks = edge_ticks;
+	edge_pending = 0;
+	last_edge_us = set_edge;
+	no_drdy_reported = 0;
+	set_flags = 0;
+	set_lost = 0;
+	twi_async_begin(chip_address, set_regs, set_values, sizeof set_regs, set_msb_end_ticks);
+}
+
+/* A set's reads started by the main loop: its edge came while the TWI was
+ * busy, or was found by INTB's level. */
+static void read_set_begin(void)
 {
 	uint32_t edge;
 	cli();
 	edge = edge_us;
+	set_edge_ticks = edge_ticks;
 	edge_pending = 0;
+	set_reading = 1; /* claimed before the interrupt can start another */
 	sei();
 	last_edge_us = edge;
 	no_drdy_reported = 0;
-	uint8_t flags = 0;
+	set_flags = 0;
 	uint32_t start = clock_us();
 	/* A 32-bit division costs about 40 us here: only when a set was lost. */
 	uint32_t held = start - edge;
-	uint32_t lost = held >= period_us ? held / period_us : 0;
-	if (lost >= 1 || edge_unstamped)
-		flags |= FLAG_MISSED_EDGE;
+	set_lost = held >= period_us ? held / period_us : 0;
+	if (set_lost >= 1 || edge_unstamped)
+		set_flags |= FLAG_MISSED_EDGE;
 	edge_unstamped = 0;
-	uint16_t status;
-	uint16_t msb[4], lsb[4];
-	uint16_t t0 = TCNT1;
-	uint8_t r = twi_read_reg16(chip_address, LDC_STATUS, &status);
-	register_read_ticks = (uint16_t)(TCNT1 - t0);
-	uint8_t failed_at = LDC_STATUS;
-	for (uint8_t ch = 0; r == TWI_OK && ch < 4; ch++) {
-		failed_at = LDC_DATA_MSB(ch);
-		r = twi_read_reg16(chip_address, LDC_DATA_MSB(ch), &msb[ch]);
-		uint32_t end_ns = (clock_us() - edge) * 1000UL;
+	set_edge = edge;
+	twi_async_begin(chip_address, set_regs, set_values, sizeof set_regs, set_msb_end_ticks);
+}
+
+static void read_set_end(void)
+{
+	uint8_t r = twi_async_poll();
+	if (r == TWI_BUSY)
+		return;
+	set_reading = 0;
+	if (r != TWI_OK) {
+		i2c_failed(0, 0, LDC_STATUS);
+		return;
+	}
+	register_read_ticks = twi_async_first_ticks;
+	uint32_t edge = set_edge;
+	uint8_t flags = set_flags;
+	/* A set whose edge is a period old or more is flagged already, and its
+	 * 16-bit tick sums could have wrapped. */
+	for (uint8_t ch = 0; ch < 4 && set_lost == 0; ch++) {
+		uint32_t end_ns = (uint32_t)(uint16_t)(set_msb_end_ticks[ch] - set_edge_ticks) * 500UL;
 		uint32_t lands_ns = dwell_ns * (uint32_t)(ch + 1);
 		if (lands_ns < dwell_ns) /* a dwell over a second: never late */
 			lands_ns = 0xFFFFFFFFUL;
 		if (end_ns > lands_ns)
 			flags |= FLAG_LATE_READ;
-		if (r == TWI_OK) {
-			failed_at = LDC_DATA_LSB(ch);
-			r = twi_read_reg16(chip_address, LDC_DATA_LSB(ch), &lsb[ch]);
-		}
-	}
-	if (r != TWI_OK) {
-		i2c_failed(0, 0, failed_at);
-		return;
 	}
 	uint32_t took = clock_us() - edge;
 	uint16_t took16 = took > 0xFFFF ? 0xFFFF : (uint16_t)took;
 	if (took16 > edge_to_last_read_max_us)
 		edge_to_last_read_max_us = took16;
 	if (flags) {
-		uint32_t missed = lost >= 1 ? lost : 1;
+		uint32_t missed = set_lost >= 1 ? set_lost : 1;
 		overflows += missed;
-		if (lost >= 1)
+		if (set_lost >= 1)
 			send_error(0, 0, ERR_OVERFLOW, missed > 0xFFFF ? 0xFFFF : (uint16_t)missed);
 	}
 	uint8_t p[27];
 	uint8_t *q = put_u32(p, sample_seq++);
 	q = put_u32(q, edge);
-	q = put_u16(q, status);
+	q = put_u16(q, set_values[0]);
 	for (uint8_t ch = 0; ch < 4; ch++)
-		q = put_u32(q, (uint32_t)msb[ch] << 16 | lsb[ch]);
+		q = put_u32(q, (uint32_t)set_values[1 + 2 * ch] << 16 | set_values[2 + 2 * ch]);
 	*q = flags;
 	uart_send(MSG_SAMPLE, p, sizeof p);
 }
@@ -509,6 +559,8 @@ static void handle(const struct frame *f)
 		}
 		period_us = period;
 		dwell_ns = dwell;
+		/* More than NO_DATA_READY_PERIODS whole periods: the division's floor. */
+		no_drdy_after_us = (NO_DATA_READY_PERIODS + 1) * period - 1;
 		if (start_stream() == TWI_OK)
 			send_ack(f->seq, f->type);
 		else
@@ -660,8 +712,9 @@ static void timers(void)
 {
 	uint32_t now_ms = clock_ms();
 	adc_poll();
-	/* The output watchdog: silence from the host puts the outputs safe. */
-	if (!wd_tripped && now_ms - wd_last_heard_ms > wd_timeout_ms) {
+	/* The output watchdog: silence from the host puts the outputs safe (the
+	 * DAC's write waits for a set's background reads, at most 1.3 ms). */
+	if (!wd_tripped && !set_reading && now_ms - wd_last_heard_ms > wd_timeout_ms) {
 		wd_tripped = 1;
 		/* Status reports what the DAC was told: the old counts if this failed. */
 		if (dac_write_tried(wd_safe) == TWI_OK) {
@@ -674,21 +727,29 @@ static void timers(void)
 	}
 	if (!streaming)
 		return;
+	/* The clock and the last edge together, with interrupts off: the INTB
+	 * interrupt may take an edge (and start its reads, STATUS, which
+	 * releases INTB, not yet read) between two separate reads of them, and
+	 * an edge later than `now` would read as a silence of 71 minutes. */
+	cli();
+	uint32_t now_us = clock_us();
+	uint32_t since_edge_us = now_us - last_edge_us;
+	uint8_t pending = edge_pending;
 	/* INTB low with no edge taken: an edge was lost (or INTB was low when
 	 * streaming began). Read it as an edge now; its lateness is judged as
 	 * any other's. */
-	uint32_t now_us = clock_us();
-	if (!edge_pending && INTB_LOW() && now_us - last_edge_us > period_us) {
-		cli();
+	if (!pending && !set_reading && INTB_LOW() && since_edge_us > period_us) {
+		edge_ticks = TCNT1;
 		edge_us = now_us;
 		edge_pending = 1;
 		edge_unstamped = 1;
-		sei();
+		pending = 1;
 	}
+	sei();
 	/* No edge for NO_DATA_READY_PERIODS set periods: INTB unwired, the chip
 	 * asleep, reset or unpowered. Said once until an edge comes. */
-	uint32_t waited = (now_us - last_edge_us) / period_us;
-	if (!edge_pending && waited > NO_DATA_READY_PERIODS && !no_drdy_reported) {
+	if (!pending && !set_reading && !no_drdy_reported && since_edge_us > no_drdy_after_us) {
+		uint32_t waited = since_edge_us / period_us;
 		no_drdy_reported = 1;
 		send_error(0, 0, ERR_NO_DATA_READY, waited > 0xFFFF ? 0xFFFF : (uint16_t)waited);
 	}
@@ -727,17 +788,27 @@ void bridge_init(void)
 
 void bridge_poll(void)
 {
+	/* During a set's background reads only the millisecond timers run. */
+	if (set_reading && twi_async_running()) {
+		if (clock_ms_ticked) {
+			clock_ms_ticked = 0;
+			timers();
+		}
+		return;
+	}
+	/* A set's reads first; host frames between sets only, since a command
+	 * may need the bus (the RX ring holds 1.3 ms of host bytes at 1 Mbaud). */
 	do {
-		if (streaming && edge_pending)
-			read_set();
-	} while (uart_rx_available() && receive());
+		if (set_reading)
+			read_set_end();
+		if (!set_reading && streaming && edge_pending)
+			read_set_begin();
+	} while (!set_reading && uart_rx_available() && receive());
 	/* The timers once a millisecond: the loop also wakes for every byte the
-	 * UART sends, and the timers' 32-bit divisions would cost more than a
-	 * byte takes to send. */
-	static uint32_t last_ms;
-	uint32_t ms = clock_ms();
-	if (ms != last_ms) {
-		last_ms = ms;
+	 * UART sends and every step of a set's reads, and the timers' work
+	 * would cost more than a byte takes to send. */
+	if (clock_ms_ticked) {
+		clock_ms_ticked = 0;
 		timers();
 		report_recoveries();
 	}
@@ -745,5 +816,9 @@ void bridge_poll(void)
 
 uint8_t bridge_busy(void)
 {
+	if (clock_ms_ticked)
+		return 1;
+	if (set_reading)
+		return !twi_async_running(); /* the reads are done: collect them */
 	return (streaming && edge_pending) || uart_rx_available();
 }

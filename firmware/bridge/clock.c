@@ -12,6 +12,7 @@
 
 static volatile uint32_t overflows;
 static volatile uint32_t ms;
+volatile uint8_t clock_ms_ticked;
 
 void clock_init(void)
 {
@@ -32,6 +33,7 @@ ISR(TIMER1_COMPA_vect)
 {
 	OCR1A += 2000;
 	ms++;
+	clock_ms_ticked = 1;
 }
 
 uint32_t clock_us(void)

@@ -18,4 +18,8 @@ uint32_t clock_us(void);
 /* Milliseconds since reset, from the compare interrupt. */
 uint32_t clock_ms(void);
 
+/* Set by the compare interrupt every millisecond; the main loop clears it
+ * when it has run its timers. A byte, so that asking costs nothing. */
+extern volatile uint8_t clock_ms_ticked;
+
 #endif

@@ -51,12 +51,16 @@ int main(void)
 	for (;;) {
 		wdt_reset();
 		bridge_poll();
+		/* Back to sleep after every interrupt that left nothing to do (a
+		 * step of a set's I2C reads, a byte the UART sent): the millisecond
+		 * tick makes bridge_busy true, so the watchdog is fed each ms. */
 		cli();
-		if (!bridge_busy()) {
+		while (!bridge_busy()) {
 			SMCR = _BV(SE); /* idle mode: SM2..0 = 000 */
 			sei(); /* the instruction after SEI runs before any interrupt */
 			sleep_cpu();
 			SMCR = 0;
+			cli();
 		}
 		sei();
 	}

@@ -3,6 +3,7 @@
  * that `make flash` writes to a board, in simavr, in wall-clock time.
  *
  *   harness --elf build/bridge.elf --socket PATH [--board uno|nano-old|bare] [--boot-ms MS]
+ *           [--twi real|simavr] [--twi-rise-ns NS]
  *
  * - The UART is a pseudo-terminal. The host (bellowsd) opens its slave like
  *   any serial port; bytes cross at the UART's own pace.
@@ -35,6 +36,19 @@
  *   shortest period), until a power cycle. `bare` is no board: the ELF runs
  *   at once and opens reset nothing. Bytes that reach the MCU while a
  *   bootloader runs are counted, not delivered.
+ *
+ * - I2C at its real timing (--twi real, the default): simavr 1.6 counts 9 us
+ *   a byte whatever TWBR says and nothing for START, repeated START and
+ *   STOP, and its step timer cannot be slowed from outside. The harness
+ *   wraps simavr's TWCR write handler: after it, the step timer it set is
+ *   found in the cycle-timer pool and moved to when the step really ends: a
+ *   byte is 9 SCL periods of (16 + 2 TWBR 4^TWPS) / F_CPU plus 9 rise times;
+ *   START, Sr and STOP one SCL period each, as the TWI's bit-rate generator
+ *   times them, and never less than their fast-mode minimums (t_HD;STA,
+ *   t_SU;STA + t_HD;STA, t_SU;STO); t_BUF (1.3 us) before the next START. A
+ *   register read is then 48 bit times on the bus. The interrupt moves with it,
+ *   and writing TWINT = 1 clears the flag and its pending interrupt, as on
+ *   the part, so that an interrupt-driven firmware sees no storm.
  *
  * The socket protocol (little-endian) is documented in docs/firmware.md and
  * implemented on the other side by device/src/mock/firmware.rs.
@@ -91,6 +105,8 @@ enum {
 	EV_OPEN = 10,       /* value: the host opened the port (opens so far) */
 	EV_BOOT_LOOPS = 11, /* value: boot-loop resets so far (nano-old after a watchdog reset) */
 	EV_BOOTLOADER_RX = 12, /* value: bytes that reached the MCU while a bootloader ran, so far */
+	EV_REGISTER_READ_NS = 13, /* value: the last register read's bus time (its steps' own durations), ns */
+	EV_REGISTER_READ_ELAPSED_NS = 14, /* value: the same read, START to the end of STOP with the master's gaps, ns */
 };
 
 /* Reset causes in EV_RESET, as the boot frame numbers them. */
@@ -352,6 +368,125 @@ static void apply_reply(const struct reply *r)
 		board_reset(RC_POWER_ON);
 }
 
+/* --- I2C at its real timing ---------------------------------------------- */
+
+#define TWBR_ADDR 0xB8
+#define TWSR_ADDR 0xB9
+#define TWEN_BIT 0x04
+#define TWSTO_BIT 0x10
+#define TWSTA_BIT 0x20
+/* Fast-mode minimums (UM10204 Table 10), ns. */
+#define T_HD_STA_NS 600
+#define T_SU_STA_NS 600
+#define T_SU_STO_NS 600
+#define T_BUF_NS 1300
+
+static int twi_real = 1;
+static uint32_t twi_rise_ns = 300;
+static avr_twi_t *twi_dev;
+static avr_io_write_t twcr_orig;
+static void *twcr_orig_param;
+static uint64_t bus_free_at_ns;
+static uint8_t in_transfer;
+/* The transfer under way, for the register-read time. */
+static uint64_t txn_start_ns, txn_bus_ns;
+static uint8_t txn_restarts, txn_reads;
+
+/* One SCL period through the rise time, ns. */
+static uint64_t scl_period_ns(void)
+{
+	uint32_t twbr = avr->data[TWBR_ADDR];
+	uint32_t twps = avr->data[TWSR_ADDR] & 3;
+	uint64_t cycles = 16 + 2ULL * twbr * (1u << (2 * twps));
+	return cycles * 1000000000ULL / freq + twi_rise_ns;
+}
+
+/* A START, Sr or STOP: one SCL period, never less than its fast-mode minimum. */
+static uint64_t condition_ns(uint64_t minimum_ns)
+{
+	uint64_t p = scl_period_ns();
+	return p > minimum_ns ? p : minimum_ns;
+}
+
+static avr_cycle_count_t stop_done(struct avr_t *a, avr_cycle_count_t when, void *param)
+{
+	(void)when;
+	(void)param;
+	a->data[TWCR_ADDR] &= (uint8_t)~TWSTO_BIT;
+	return 0;
+}
+
+/* The TWI's own step timer, if one is pending. */
+static avr_cycle_timer_slot_p twi_timer(void)
+{
+	for (avr_cycle_timer_slot_p t = avr->cycle_timers.timer; t; t = t->next)
+		if (t->param == twi_dev)
+			return t;
+	return NULL;
+}
+
+static void twcr_write(struct avr_t *a, avr_io_addr_t addr, uint8_t v, void *param)
+{
+	(void)param;
+	twcr_orig(a, addr, v, twcr_orig_param);
+	if (!(v & TWEN_BIT)) {
+		in_transfer = 0;
+		return;
+	}
+	uint64_t now = sim_ns();
+	if (v & TWSTO_BIT) {
+		if (twi_real) {
+			/* simavr did the STOP at once: TWSTO reads set until it is on
+			 * the bus, and the bus is free t_BUF after. */
+			uint64_t stop = condition_ns(T_SU_STO_NS);
+			a->data[TWCR_ADDR] |= TWSTO_BIT;
+			avr_cycle_timer_register(a, ns_to_cycles(stop) + 1, stop_done, NULL);
+			bus_free_at_ns = now + stop + T_BUF_NS;
+			if (in_transfer && txn_restarts == 1 && txn_reads == 2) {
+				send_event(EV_REGISTER_READ_NS, (uint32_t)(txn_bus_ns + stop));
+				send_event(EV_REGISTER_READ_ELAPSED_NS, (uint32_t)(now + stop - txn_start_ns));
+			}
+		}
+		in_transfer = 0;
+		return;
+	}
+	if (!(v & TWINT_BIT))
+		return;
+	avr_cycle_timer_slot_p t = twi_timer();
+	if (!t)
+		return;
+	uint64_t d;
+	if (v & TWSTA_BIT) {
+		if (in_transfer) {
+			d = condition_ns(T_SU_STA_NS + T_HD_STA_NS);
+			txn_restarts++;
+			txn_bus_ns += d;
+		} else {
+			uint64_t wait = bus_free_at_ns > now ? bus_free_at_ns - now : 0;
+			d = condition_ns(T_HD_STA_NS);
+			in_transfer = 1;
+			txn_start_ns = now + wait;
+			txn_bus_ns = d;
+			txn_restarts = 0;
+			txn_reads = 0;
+			d += wait;
+		}
+	} else {
+		d = 9 * scl_period_ns();
+		txn_bus_ns += d;
+	}
+	/* The step has begun: TWINT is clear, and so is its interrupt, until the
+	 * step ends. simavr 1.6 keeps TWINT raised ("sticky") and would leave
+	 * the previous step's flag for a polling firmware to read. */
+	avr_clear_interrupt(a, &twi_dev->twi);
+	a->data[TWCR_ADDR] &= (uint8_t)~TWINT_BIT;
+	if (twi_real) {
+		avr_cycle_timer_t fn = t->timer;
+		avr_cycle_timer_cancel(a, fn, twi_dev);
+		avr_cycle_timer_register(a, ns_to_cycles(d) + 1, fn, twi_dev);
+	}
+}
+
 /* --- I2C ----------------------------------------------------------------- */
 
 static avr_irq_t *twi_in;
@@ -436,6 +571,7 @@ static void twi_msg(struct avr_irq_t *irq, uint32_t value, void *param)
 			avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_ACK, m.u.twi.addr, 1));
 	}
 	if (msg & TWI_COND_READ) {
+		txn_reads++;
 		if (rpos >= rlen) {
 			struct reply r;
 			transact(OP_READ, cur_addr, &read_total, 1, &r);
@@ -786,6 +922,23 @@ int main(int argc, char **argv)
 				fprintf(stderr, "harness: --board is uno, nano-old or bare, not %s\n", argv[i + 1]);
 				return 2;
 			}
+		} else if (!strcmp(argv[i], "--twi")) {
+			if (!strcmp(argv[i + 1], "real"))
+				twi_real = 1;
+			else if (!strcmp(argv[i + 1], "simavr"))
+				twi_real = 0;
+			else {
+				fprintf(stderr, "harness: --twi is real or simavr, not %s\n", argv[i + 1]);
+				return 2;
+			}
+		} else if (!strcmp(argv[i], "--twi-rise-ns")) {
+			char *end;
+			unsigned long v = strtoul(argv[i + 1], &end, 10);
+			if (*end || v > 10000) {
+				fprintf(stderr, "harness: --twi-rise-ns is 0 to 10000, not %s\n", argv[i + 1]);
+				return 2;
+			}
+			twi_rise_ns = (uint32_t)v;
 		} else if (!strcmp(argv[i], "--boot-ms")) {
 			char *end;
 			unsigned long v = strtoul(argv[i + 1], &end, 10);
@@ -846,6 +999,19 @@ int main(int argc, char **argv)
 	twi_in = avr_io_getirq(avr, AVR_IOCTL_TWI_GETIRQ(0), TWI_IRQ_INPUT);
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TWI_GETIRQ(0), TWI_IRQ_OUTPUT), twi_msg, NULL);
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TWI_GETIRQ(0), TWI_IRQ_STATUS), twi_status, NULL);
+	/* The TWI's own write handler on TWCR, wrapped for its real timing; its
+	 * parameter is the TWI's state, which owns the step timer. */
+	{
+		avr_io_addr_t a = AVR_DATA_TO_IO(TWCR_ADDR);
+		twcr_orig = avr->io[a].w.c;
+		twcr_orig_param = avr->io[a].w.param;
+		twi_dev = (avr_twi_t *)twcr_orig_param;
+		if (!twcr_orig) {
+			fprintf(stderr, "harness: simavr has no TWCR handler to wrap\n");
+			return 2;
+		}
+		avr->io[a].w.c = twcr_write;
+	}
 
 	/* Pins: INTB released, the bus idle (both lines pulled high). */
 	intb_pin = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);

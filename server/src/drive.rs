@@ -11,7 +11,7 @@
 
 use std::time::{Duration, Instant};
 
-use bellows_device::ldc1614::drive::{idrive_for_rp, parallel_resistance_ohm, rp_for_idrive};
+use bellows_device::ldc1614::drive::{idrive_for_rp, parallel_resistance_ohm, rp_for_idrive, settlecount_for_tank};
 use bellows_model::design::design;
 use bellows_proto::v1 as pb;
 use tracing::info;
@@ -39,6 +39,18 @@ pub fn expected(config: &JointConfig) -> Result<[(u16, f64); 4], ServerError> {
     Ok(std::array::from_fn(|ch| {
         let rp = parallel_resistance_ohm(d.inductance_h, config.tank_capacitance_f[ch], d.resistance_ohm);
         (idrive_for_rp(rp), rp)
+    }))
+}
+
+/// Each channel's SETTLECOUNT by DS-A eq. 10 for the joint's own tanks:
+/// Q = R_P · √(C/L), from `rp_ohm` (a drive calibration's) or else the
+/// model's coil resistance, at the tank's frequency with the joint straight.
+pub fn settlecounts(config: &JointConfig, rp_ohm: Option<[f64; 4]>) -> Result<[u16; 4], ServerError> {
+    let d = design(&config.geometry, 0.0, None)?;
+    Ok(std::array::from_fn(|ch| {
+        let c = config.tank_capacitance_f[ch];
+        let rp = rp_ohm.map_or_else(|| parallel_resistance_ohm(d.inductance_h, c, d.resistance_ohm), |r| r[ch]);
+        settlecount_for_tank(d.inductance_h, c, rp, config.ldc.f_ref_hz(ch))
     }))
 }
 

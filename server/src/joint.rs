@@ -291,6 +291,13 @@ impl JointRuntime {
             c.idrive = code;
         }
         info!(joint = %config.name, idrive = ?codes, stored = drive.is_some(), "drive current");
+        // SETTLECOUNT for the tanks as they are (DS-A eq. 10), from the
+        // stored drive calibration's R_P where there is one.
+        let settle = crate::drive::settlecounts(&config, drive.as_ref().map(|d| d.rp_ohm))?;
+        for (c, n) in config.ldc.channels.iter_mut().zip(settle) {
+            c.settlecount = n;
+        }
+        info!(joint = %config.name, settlecount = ?settle, sets_per_s = 1.0 / config.ldc.set_period_s(), "settle count from the tanks' Q");
         let mut link_cfg = LinkConfig::new(path);
         link_cfg.baud = config.baud;
         link_cfg.boot_quiet = config.boot_quiet;

@@ -56,10 +56,6 @@ pub const LOOPBACK_PA: f64 = 20e3;
 /// address, two data bytes (five bytes of nine bits) and P.
 pub const REGISTER_READ_BIT_TIMES: f64 = 48.0;
 
-/// The slowest bus the configuration's read budget allows for, Hz: below
-/// it, a set's reads no longer fit the time a channel's next result takes.
-const TWI_MIN_HZ: f64 = 300e3;
-
 /// Runs every check on joint `j` for `by`; `air_on_ok` allows `dac_loopback`.
 pub async fn run(j: &JointRuntime, by: &str, air_on_ok: bool) -> Result<Vec<Check>, ServerError> {
     let name = j.config().name.clone();
@@ -79,7 +75,7 @@ pub async fn run(j: &JointRuntime, by: &str, air_on_ok: bool) -> Result<Vec<Chec
         Err(e) => Check::fail("dac_state", format!("the DAC could not be read: {e}")),
     });
     checks.push(dac_loopback(j, air_on_ok, &lease.cancel).await);
-    checks.push(twi_speed(link.scope()));
+    checks.push(twi_speed(link.scope(), &link.ldc_config()));
     checks.push(intb(scope_window));
     Ok(checks)
 }
@@ -395,28 +391,27 @@ async fn settle(
     last
 }
 
-fn twi_speed(scope: Option<StatusScope>) -> Check {
+fn twi_speed(scope: Option<StatusScope>, ldc: &bellows_device::ldc1614::LdcConfig) -> Check {
     let Some(s) = scope.filter(|s| s.register_read_ticks > 0) else {
         return Check::skip("twi_speed", "skipped: the firmware reports no register read time (a firmware before 0.2, or no set read yet)");
     };
     let us = s.register_read_us();
     let hz = REGISTER_READ_BIT_TIMES / (us * 1e-6);
-    Check::of(
-        "twi_speed",
-        hz >= TWI_MIN_HZ,
-        if hz >= TWI_MIN_HZ {
+    let budget = ldc.read_budget_at(us * 1e-6);
+    let seen = format!(
+        "one register read took {us:.1} µs by the firmware's timer: {REGISTER_READ_BIT_TIMES} bit times at an effective {:.0} kHz (the bus's rate with the firmware's time between steps)",
+        hz * 1e-3
+    );
+    if budget.whole() {
+        Check::pass("twi_speed", format!("{seen}; a set's nine reads fit the configuration with {:.0} µs to spare", budget.slack_s * 1e6))
+    } else {
+        Check::fail(
+            "twi_speed",
             format!(
-                "one register read took {us:.1} µs: {REGISTER_READ_BIT_TIMES} bit times at {:.0} kHz, the firmware's timer says",
-                hz * 1e-3
-            )
-        } else {
-            format!(
-                "one register read took {us:.1} µs, a bus of {:.0} kHz, under the {:.0} kHz the read budget needs: the pull-ups are too weak for the bus's capacitance (4.7 kΩ on each side of the shifter), or the rise time is too long",
-                hz * 1e-3,
-                TWI_MIN_HZ * 1e-3
-            )
-        },
-    )
+                "{seen}: too slow for the configuration ({budget}). Check the pull-ups (4.7 kΩ on each side of the level shifter for 400 kHz) and the bus's length and capacitance"
+            ),
+        )
+    }
 }
 
 fn intb(window: Option<(StatusScope, StatusScope)>) -> Check {
@@ -459,13 +454,16 @@ mod tests {
 
     #[test]
     fn twi_speed_reads_the_bus_rate_from_one_register_read() {
+        let ldc = bellows_device::ldc1614::LdcConfig::default();
         // 48 bit times at 357 kHz (400 kHz with 300 ns rise) is 134.4 µs: 269 ticks of 0.5 µs.
         let s = StatusScope { register_read_ticks: 269, ..Default::default() };
-        let c = twi_speed(Some(s));
+        let c = twi_speed(Some(s), &ldc);
         assert!(c.ok && c.detail.contains("357 kHz"), "{c:?}");
+        // A 100 kHz bus: 480 µs a read, and channel 0 is read after its next result.
         let slow = StatusScope { register_read_ticks: 960, ..Default::default() };
-        assert!(!twi_speed(Some(slow)).ok);
-        assert!(twi_speed(None).skipped);
+        let c = twi_speed(Some(slow), &ldc);
+        assert!(!c.ok && c.detail.contains("pull-ups"), "{c:?}");
+        assert!(twi_speed(None, &ldc).skipped);
     }
 
     #[test]

@@ -154,8 +154,11 @@ async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
         .expect("counters")
 }
 
-/// 10 s of poses at the default configuration: every set read whole, none
-/// lost, no CRC error, and the host's rate within 1 % of the chip's set rate.
+/// 10 s of poses at the default configuration on the real-timing bus (400
+/// kHz, 300 ns rise): every set read whole, none lost, no CRC error, the
+/// host's rate within 1 % of the chip's set rate, and at least a quarter of
+/// the CPU idle. The harness times one register read at 48 bit times ± 1.
+/// Times are simavr's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
     let _simavr = simavr_slot().await;
@@ -185,6 +188,10 @@ async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
         s1.idle_permille, s1.idle_cycles_per_set, s1.latency_mean_us, s1.latency_max_us, s1.stack_used_bytes
     );
     assert!(s1.stack_used_bytes > 0 && s1.stack_used_bytes < 1024, "{s1:?}");
+    assert!(s1.idle_permille >= 250, "idle {} ‰ on the real-timing bus", s1.idle_permille);
+    // 48 bit times of 2.5 µs (400 kHz) plus a 300 ns rise each: 134.4 µs, ± one bit.
+    let bit_us = 2.5 + 0.3;
+    assert!((s1.register_read_us / bit_us - 48.0).abs() <= 1.0, "a register read took {:.1} µs on the bus", s1.register_read_us);
     server.stop().await.expect("clean stop");
 }
 
@@ -530,7 +537,16 @@ async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
             {
                 assert_eq!(*for_seq, decode(&row.frame).seq)
             }
-            (m, BridgeMessage::Status(_)) if m.starts_with("GetStatus") => {}
+            (m, BridgeMessage::Status(st)) if m.starts_with("GetStatus") => {
+                assert!(st.scope.is_some(), "the firmware's status carries the scope fields: {st:?}");
+            }
+            (m, BridgeMessage::DacState { bytes }) if m.starts_with("ReadDac") => {
+                let d = bellows_device::dac::DacReadback::parse(bytes);
+                assert!(d.input.iter().all(|c| c.vref_internal && c.gain2 && c.pd == 0), "the firmware set the DAC up: {d:?}");
+            }
+            (m, BridgeMessage::BusScan { present, dac_address }) if m.starts_with("ScanBus") => {
+                assert_eq!((*present, *dac_address), (0b101, 0x60), "the LDC1614 at 0x2A and the DAC answer");
+            }
             (m, BridgeMessage::Ack { for_type, .. })
                 if m.starts_with("SetOutputs") || m.starts_with("ConfigureWatchdog") || m.starts_with("SelectChip") =>
             {
@@ -933,9 +949,7 @@ async fn selftest_passes_on_the_board_and_each_fault_fails_its_own_check() {
     assert!(check(&r, "bus_scan").ok && check(&r, "dac_state").ok, "{r:#?}");
     // The air off: nothing rises.
     fw.control(Control::SetFaults(Default::default()));
-    let mut faults = bellows_device::mock::Faults::default();
-    faults.air_off = true;
-    fw.control(Control::SetFaults(faults));
+    fw.control(Control::SetFaults(bellows_device::mock::Faults { air_off: true, ..Default::default() }));
     let lb = selftest(&c, true).await.checks.into_iter().find(|c| c.name == "dac_loopback").expect("loopback");
     assert!(!lb.ok && lb.detail.contains("air supply is off"), "{lb:?}");
     // No clock on CLKIN: data_ready names it.

@@ -85,6 +85,11 @@ enum Cmd {
         /// Seconds to stream (simavr's, which the harness keeps at the wall clock's rate).
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// The I²C bus: `real` (400 kHz as the TWI runs it, with a 300 ns
+        /// rise), or `simavr` (simavr 1.6's own timing: 9 µs a byte, no time
+        /// for START and STOP).
+        #[arg(long, default_value = "real")]
+        twi: bellows_device::mock::firmware::Twi,
         /// Print one JSON object (the default; kept for symmetry with the other benches).
         #[arg(long)]
         json: bool,
@@ -107,7 +112,7 @@ fn main() -> Result<()> {
         Cmd::Mock { stress, seconds } => mock(stress, seconds),
         Cmd::Host { rate, seconds } => host(rate, seconds),
         Cmd::Sets { seconds, json: _ } => sets(seconds),
-        Cmd::Firmware { elf, seconds, json: _ } => firmware(&elf, seconds),
+        Cmd::Firmware { elf, seconds, twi, json: _ } => firmware(&elf, seconds, twi),
     }
 }
 
@@ -483,7 +488,7 @@ fn sets(seconds: f64) -> Result<()> {
 /// address, two data bytes) of 9 µs each, its model's "one TWI cycle = 1 µs".
 const SIMAVR_REGISTER_READ_S: f64 = 5.0 * 9e-6;
 
-fn firmware(elf: &std::path::Path, seconds: f64) -> Result<()> {
+fn firmware(elf: &std::path::Path, seconds: f64, twi: bellows_device::mock::firmware::Twi) -> Result<()> {
     use bellows_device::link::{Link, LinkConfig, LinkState};
     use bellows_device::mock::{FirmwareMock, FirmwareOptions};
     if !(seconds.is_finite() && seconds > 0.0) {
@@ -491,12 +496,19 @@ fn firmware(elf: &std::path::Path, seconds: f64) -> Result<()> {
     }
     let dir = std::env::temp_dir().join(format!("bellows-fw-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let mut fw = FirmwareMock::spawn(FirmwareOptions { link: Some(dir.join("bridge")), ..FirmwareOptions::new(elf) })
+    let mut fw = FirmwareMock::spawn(FirmwareOptions { link: Some(dir.join("bridge")), twi, ..FirmwareOptions::new(elf) })
         .context("starting the firmware in simavr (make -C firmware all harness builds it)")?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let out = rt.block_on(async {
         let cancel = tokio_util::sync::CancellationToken::new();
-        let cfg = LinkConfig::new(fw.link_path());
+        let mut cfg = LinkConfig::new(fw.link_path());
+        // bellowsd's default: SETTLECOUNT from DS-A eq. 10 for the paper's tanks.
+        let d = bellows_model::design::design(&bellows_model::geometry::JointGeometry::default(), 0.0, None)?;
+        for (ch, c) in cfg.ldc.channels.iter_mut().enumerate() {
+            let tank = cfg.tank_capacitance_f[ch];
+            let rp = ldc1614::drive::parallel_resistance_ohm(d.inductance_h, tank, d.resistance_ohm);
+            c.settlecount = ldc1614::drive::settlecount_for_tank(d.inductance_h, tank, rp, cfg.ldc.clock.f_clk_hz() / f64::from(c.fref_divider.max(1)));
+        }
         let ldc = cfg.ldc;
         let link = Link::spawn(cfg, cancel.clone())?;
         let mut rx = link.subscribe();
@@ -554,8 +566,18 @@ fn firmware(elf: &std::path::Path, seconds: f64) -> Result<()> {
             "idle_permille": mean(&idle_permille),
             "latency_mean_us": latency_mean_us,
             "latency_max_us": lat_max,
-            "latency_mean_real_bus_us": latency_mean_us + real_bus_extra_us,
+            "latency_mean_real_bus_us": if twi == bellows_device::mock::firmware::Twi::Simavr { latency_mean_us + real_bus_extra_us } else { latency_mean_us },
             "stack_used_bytes": s1.stack_used_bytes,
+            "twi": twi.name(),
+            "idle_fraction": mean(&idle_permille) / 1000.0,
+            // The firmware's own timer on its last STATUS read, and the bus's START-to-STOP as the harness timed it.
+            "register_read_us": link.scope().map_or(f64::NAN, |s| s.register_read_us()),
+            "bus_register_read_us": s1.register_read_us,
+            "settlecount": ldc.channels[0].settlecount,
+            // The link's own recoveries: none in a healthy run.
+            "chip_reconfigures": link.counters().chip_reconfigures,
+            "bridge_restarts": link.counters().bridge_restarts,
+            "bridge_reboots": link.counters().bridge_reboots,
         }))
     })?;
     fw.stop();

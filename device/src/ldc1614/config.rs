@@ -140,9 +140,25 @@ impl Default for LdcConfig {
     }
 }
 
-/// One 16-bit register read at 400 kHz I²C: S, address + W, register, Sr,
-/// address + R, two data bytes, P: 39 bit times (DS-A §7.5.1, Fig. 12).
-pub const I2C_REGISTER_READ_S: f64 = 39.0 / 400e3;
+/// Bit times of one 16-bit register read: S, address + W, register, Sr,
+/// address + R, two data bytes, P (DS-A §7.5.1, Fig. 12): five bytes of nine
+/// bits and three conditions.
+pub const I2C_REGISTER_READ_BITS: f64 = 48.0;
+
+/// One bit at 400 kHz through the bus's rise time, seconds: the TWI's SCL
+/// period stretches by the rise time, which fast mode allows up to 300 ns.
+pub const I2C_BIT_S: f64 = 1.0 / 400e3 + 300e-9;
+
+/// One 16-bit register read on a real 400 kHz bus, seconds (134.4 µs).
+pub const I2C_REGISTER_READ_S: f64 = I2C_REGISTER_READ_BITS * I2C_BIT_S;
+
+/// The SETTLECOUNT a tank needs (DS-A eq. 10): SETTLECOUNT ≥ Q · f_REF /
+/// (16 · f_SENSOR), so that the oscillation has settled before the
+/// conversion starts. Rounded up; at least 4, the chip's own floor.
+pub fn settlecount_for(q: f64, f_ref_hz: f64, f_sensor_hz: f64) -> u16 {
+    let n = (q * f_ref_hz / (16.0 * f_sensor_hz)).ceil();
+    if n.is_finite() { n.clamp(4.0, f64::from(u16::MAX)) as u16 } else { u16::MAX }
+}
 
 /// What a firmware adds before its first read: the interrupt's latency, with margin.
 pub const BRIDGE_LATENCY_S: f64 = 10e-6;
@@ -172,7 +188,7 @@ impl std::fmt::Display for ReadBudget {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "a set takes {:.1} µs to read at 400 kHz against a dwell of {:.1} µs and a set period of {:.1} µs (slack {:.1} µs)",
+            "a set takes {:.1} µs to read against a dwell of {:.1} µs and a set period of {:.1} µs (slack {:.1} µs)",
             self.read_time_s * 1e6,
             self.dwell_s * 1e6,
             self.set_period_s * 1e6,
@@ -215,8 +231,14 @@ impl LdcConfig {
     /// Whether a bridge reading on data-ready at 400 kHz can read each set
     /// whole with this configuration, and by what margin.
     pub fn read_budget(&self) -> ReadBudget {
+        self.read_budget_at(I2C_REGISTER_READ_S)
+    }
+
+    /// The same budget with each register read taking `read_s` (a bridge's
+    /// own measurement, its time between steps included).
+    pub fn read_budget_at(&self, read_s: f64) -> ReadBudget {
         let dwell_s = self.min_dwell_s();
-        let r = I2C_REGISTER_READ_S;
+        let r = read_s;
         // STATUS, then channel k's MSB is the (2 + 2k)-th read; it must end
         // within (k + 1) dwells of the edge.
         let slack_s =
@@ -367,10 +389,10 @@ mod tests {
     fn the_read_budget_of_the_default_and_of_a_fast_configuration() {
         let b = LdcConfig::default().read_budget();
         // Dwell (16·1238 + 4 + 16·32)/40 MHz + 0.817 µs = 508.9 µs; the MSB of
-        // channel 0 is read 10 + 2·97.5 = 205 µs after the edge.
+        // channel 0 is read 10 + 2·134.4 = 278.8 µs after the edge.
         assert!((b.dwell_s * 1e6 - 508.9).abs() < 0.1, "{b}");
-        assert!((b.slack_s * 1e6 - 303.9).abs() < 0.1, "{b}");
-        assert!((b.read_time_s * 1e6 - 887.5).abs() < 1e-6);
+        assert!((b.slack_s * 1e6 - 230.1).abs() < 0.1, "{b}");
+        assert!((b.read_time_s * 1e6 - 1219.6).abs() < 1e-6);
         assert!(b.whole());
         let mut fast = LdcConfig::default();
         for c in &mut fast.channels {
@@ -380,6 +402,14 @@ mod tests {
         let b = fast.read_budget();
         assert!(!b.whole(), "a 66 µs dwell cannot be read whole: {b}");
         assert!(b.to_string().contains("against a dwell of"));
+    }
+
+    #[test]
+    fn settlecount_follows_eq_10_and_a_read_is_48_bit_times() {
+        // Q 180 at f_REF 40 MHz and a 4.6 MHz tank: 180 · 40 / (16 · 4.6) = 97.8, so 98.
+        assert_eq!(settlecount_for(180.0, 40e6, 4.6e6), 98);
+        assert_eq!(settlecount_for(1.0, 40e6, 40e6), 4, "the chip's floor");
+        assert!((I2C_REGISTER_READ_S * 1e6 - 134.4).abs() < 1e-9);
     }
 
     #[test]

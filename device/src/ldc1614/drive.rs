@@ -44,6 +44,15 @@ pub fn parallel_resistance_ohm(l_h: f64, c_f: f64, r_series_ohm: f64) -> f64 {
     l_h / (r_series_ohm * c_f)
 }
 
+/// The SETTLECOUNT a tank of inductance `l_h`, capacitance `c_f` and
+/// parallel resistance `rp_ohm` needs at `f_ref_hz` (DS-A eq. 10), with its
+/// Q = R_P · √(C/L) at its own frequency.
+pub fn settlecount_for_tank(l_h: f64, c_f: f64, rp_ohm: f64, f_ref_hz: f64) -> u16 {
+    let q = rp_ohm * (c_f / l_h).sqrt();
+    let f_sensor = 1.0 / (std::f64::consts::TAU * (l_h * c_f).sqrt());
+    super::config::settlecount_for(q, f_ref_hz, f_sensor)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -40,10 +40,10 @@ pub struct BridgeHardware {
     pub dac_full_scale_pa: f64,
     /// Interval of unsolicited status frames while streaming, seconds.
     pub status_interval_s: f64,
-    /// Time one 16-bit register read takes on the I²C bus, seconds: at
-    /// 400 kHz, S + address + register + Sr + address + two data bytes + P
-    /// is 39 bit times, 97.5 µs. A sample is nine of them (STATUS, then
-    /// DATA0..3 MSB and LSB).
+    /// Time one 16-bit register read takes on the I²C bus, seconds: S +
+    /// address + register + Sr + address + two data bytes + P is 48 bit
+    /// times, 134.4 µs at 400 kHz through a 300 ns rise. A sample is nine of
+    /// them (STATUS, then DATA0..3 MSB and LSB).
     pub i2c_register_read_s: f64,
     /// From the INTB edge to the first I²C read: the interrupt's latency, seconds.
     pub isr_latency_s: f64,

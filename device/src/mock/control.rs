@@ -237,6 +237,7 @@ pub fn status_json(s: &MockSnapshot) -> serde_json::Value {
             "latency_max_us": f.latency_max_us,
             "latency_mean_us": f.latency_mean_us,
             "scl_falls": f.scl_falls,
+            "register_read_us": f.register_read_us,
             "resets": f.resets,
             "harness_running": f.harness_running,
         })),

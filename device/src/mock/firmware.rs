@@ -67,6 +67,9 @@ pub struct FirmwareStats {
     pub resets: u32,
     /// The board around the MCU, as the harness saw it.
     pub board: BoardStats,
+    /// The last register read on the bus, START to the end of STOP, µs
+    /// (with `Twi::Real`; 0 otherwise).
+    pub register_read_us: f64,
     /// simavr time of the last byte the host sent, seconds.
     pub last_host_byte_s: f64,
     /// The DAC's writes, simavr seconds and the four 12-bit codes, newest
@@ -113,6 +116,40 @@ impl std::str::FromStr for Board {
             "nano-old" => Ok(Board::NanoOld),
             "bare" => Ok(Board::Bare),
             other => Err(format!("--board is uno, nano-old or bare, not {other:?}")),
+        }
+    }
+}
+
+/// How the harness times the firmware's I²C bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Twi {
+    /// As the bus really runs: each byte 9 SCL periods from TWBR and TWPS
+    /// plus 9 rise times, START, Sr and STOP their fast-mode minimums.
+    #[default]
+    Real,
+    /// As simavr 1.6 times it: 9 µs a byte whatever TWBR says, nothing for
+    /// START, Sr and STOP (a bus about twice as fast as 400 kHz).
+    Simavr,
+}
+
+impl Twi {
+    /// The name `--twi` takes, and the bench's JSON says.
+    pub fn name(self) -> &'static str {
+        match self {
+            Twi::Real => "real",
+            Twi::Simavr => "simavr",
+        }
+    }
+}
+
+impl std::str::FromStr for Twi {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Twi, String> {
+        match s {
+            "real" => Ok(Twi::Real),
+            "simavr" => Ok(Twi::Simavr),
+            other => Err(format!("--twi is real or simavr, not {other:?}")),
         }
     }
 }
@@ -171,6 +208,10 @@ pub struct FirmwareOptions {
     pub boot_ms: u32,
     /// What the DAC's EEPROM holds at power-up (a factory part: codes 0, VDD, gain 1).
     pub dac_eeprom: DacEeprom,
+    /// How the I²C bus is timed.
+    pub twi: Twi,
+    /// The bus's rise time, ns (300: the fast-mode limit).
+    pub twi_rise_ns: u32,
 }
 
 impl FirmwareOptions {
@@ -187,6 +228,8 @@ impl FirmwareOptions {
             board: Board::default(),
             boot_ms: OPTIBOOT_BOOT_MS,
             dac_eeprom: DacEeprom::default(),
+            twi: Twi::default(),
+            twi_rise_ns: 300,
         }
     }
 }
@@ -247,6 +290,7 @@ mod event {
     pub const OPEN: u8 = 10;
     pub const BOOT_LOOPS: u8 = 11;
     pub const BOOTLOADER_RX: u8 = 12;
+    pub const REGISTER_READ_NS: u8 = 13;
 }
 
 const FAULT_NONE: u8 = 0;
@@ -285,6 +329,10 @@ impl FirmwareMock {
             .arg(opts.board.name())
             .arg("--boot-ms")
             .arg(opts.boot_ms.to_string())
+            .arg("--twi")
+            .arg(opts.twi.name())
+            .arg("--twi-rise-ns")
+            .arg(opts.twi_rise_ns.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
@@ -656,6 +704,7 @@ impl Bus {
             }
             event::BOOT_LOOPS => s.board.boot_loops = v,
             event::BOOTLOADER_RX => s.board.bootloader_rx_bytes = v,
+            event::REGISTER_READ_NS => s.register_read_us = f64::from(v) * 1e-3,
             _ => {}
         }
     }
