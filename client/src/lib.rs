@@ -311,7 +311,7 @@ pub struct JointInfo {
 }
 
 /// What the bridge said of itself when it last started.
-#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct BridgeBoot {
     /// Boot frames this server received from the bridge.
     pub boots: u64,
@@ -320,6 +320,16 @@ pub struct BridgeBoot {
     /// Why its MCU last started (`power_on`, `external`, `brown_out`,
     /// `watchdog`, `watchdog_firmware`, `unknown`; "" before a Boot frame).
     pub reset_cause: String,
+    /// Falling INTB edges the firmware took since it started.
+    pub int0_edges: u64,
+    /// Sets it read since it started.
+    pub sets_read: u64,
+    /// INTB held low at its last status.
+    pub intb_low: bool,
+    /// Its last STATUS register read, by its own timer, µs.
+    pub register_read_us: f64,
+    /// The longest data-ready edge to the end of its set's reads, over its last status interval, µs.
+    pub edge_to_last_read_max_us: f64,
 }
 
 /// Control loop timing, microseconds.
@@ -360,7 +370,16 @@ impl From<pb::Joint> for JointInfo {
             bridge_restarts: c.bridge_restarts,
             bridge: j
                 .bridge
-                .map(|b| BridgeBoot { boots: b.boots, firmware_boot_count: b.firmware_boot_count, reset_cause: b.reset_cause })
+                .map(|b| BridgeBoot {
+                    boots: b.boots,
+                    firmware_boot_count: b.firmware_boot_count,
+                    reset_cause: b.reset_cause,
+                    int0_edges: b.int0_edges,
+                    sets_read: b.sets_read,
+                    intb_low: b.intb_low,
+                    register_read_us: b.register_read_us,
+                    edge_to_last_read_max_us: b.edge_to_last_read_max_us,
+                })
                 .unwrap_or_default(),
             epoch: j.epoch,
             last_sequence: j.last_sequence,

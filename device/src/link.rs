@@ -337,6 +337,7 @@ enum Command {
     ReadDac(oneshot::Sender<Result<crate::dac::DacReadback, DeviceError>>),
     PersistDacSafe(oneshot::Sender<Result<crate::dac::DacReadback, DeviceError>>),
     ScanBus(oneshot::Sender<Result<BusScan, DeviceError>>),
+    SetRest([f64; 4], oneshot::Sender<Result<(), DeviceError>>),
     Reconnect,
 }
 
@@ -369,6 +370,7 @@ pub struct Link {
     boot: watch::Receiver<Option<BootInfo>>,
     events: broadcast::Sender<LinkEvent>,
     scope: watch::Receiver<Option<crate::protocol::StatusScope>>,
+    rest: Arc<std::sync::Mutex<[f64; 4]>>,
 }
 
 impl Link {
@@ -388,6 +390,7 @@ impl Link {
         let (monitors_tx, monitors) = watch::channel(None);
         let (boot_tx, boot) = watch::channel(None);
         let (scope_tx, scope) = watch::channel(None);
+        let rest = Arc::new(std::sync::Mutex::new(config.regulators.safe_pa));
         let (events, _) = broadcast::channel(64);
         let task = LinkTask {
             boot: Arc::new(boot_tx),
@@ -424,7 +427,13 @@ impl Link {
             boot,
             events,
             scope,
+            rest,
         })
+    }
+
+    /// The rest state the bridge's output watchdog applies, pascals.
+    pub fn rest_pa(&self) -> [f64; 4] {
+        *self.rest.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// The bridge's last Boot frame (kept across reconnections); `None`
@@ -535,6 +544,14 @@ impl Link {
     /// straight and unpressurised): the caller's job.
     pub async fn calibrate_drive(&self) -> Result<[u16; 4], DeviceError> {
         self.call(Command::CalibrateDrive).await
+    }
+
+    /// Moves the rest state the bridge's output watchdog applies (pascals,
+    /// uniform) and sends it to the bridge now; kept across reconnections.
+    pub async fn set_rest_pa(&self, pressures: [f64; 4]) -> Result<(), DeviceError> {
+        self.call(|tx| Command::SetRest(pressures, tx)).await?;
+        *self.rest.lock().unwrap_or_else(|p| p.into_inner()) = pressures;
+        Ok(())
     }
 
     /// The MCP4728's 24 bytes, read back now, decoded.
@@ -892,6 +909,13 @@ impl LinkTask {
                     Some(Command::ReadDac(reply)) => {
                         let _ = reply.send(conn.read_dac().await);
                     }
+                    Some(Command::SetRest(p, reply)) => {
+                        self.config.regulators.safe_pa = p;
+                        let safe = self.config.regulators.safe_counts();
+                        let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
+                        let r = conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await.map(|_| ());
+                        let _ = reply.send(r);
+                    }
                     Some(Command::PersistDacSafe(reply)) => {
                         let r = match conn.request(&HostMessage::PersistDacSafe, "persist the DAC's vented state").await {
                             Ok(_) => {
@@ -1127,6 +1151,9 @@ fn reject(cmd: Command, why: &str) {
             let _ = r.send(Err(e()));
         }
         Command::ScanBus(r) => {
+            let _ = r.send(Err(e()));
+        }
+        Command::SetRest(_, r) => {
             let _ = r.send(Err(e()));
         }
         Command::Reconnect => {}

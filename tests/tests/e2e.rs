@@ -163,6 +163,61 @@ async fn a_subscriber_resumes_from_the_ring_without_loss() {
     server.stop().await.expect("clean shutdown");
 }
 
+/// A bridge that stops streaming but goes on answering (its heartbeats are
+/// acknowledged, so the link looks up) is noticed and started again, with a
+/// counter on the joint and an event in the run log; a reset of the bridge
+/// (its Boot frame in mid-session) is set up again on the same port.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bridge_that_stops_streaming_or_reboots_is_started_again_without_a_person() {
+    let dir = scratch_dir("restart");
+    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() }).expect("mock");
+    let mut cfg = Config::default_mock();
+    cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
+    let server = spawn_server(cfg).await;
+    let mut c = client(&server.url()).await;
+    first_pose(&mut c, "arm").await;
+    let j = c.get_joint("arm").await.expect("joint");
+    assert_eq!((j.bridge.boots, j.bridge.reset_cause.as_str()), (1, "external"), "the open reset the emulated board: {:?}", j.bridge);
+    let mut runs = c.runs();
+    let run = runs
+        .start_run(pb::StartRunRequest { joint: "arm".into(), label: "restart".into(), notes: String::new() })
+        .await
+        .expect("starts")
+        .into_inner()
+        .run
+        .expect("run")
+        .run_id;
+    mock.control(Control::ForgetStream);
+    let j = eventually(10, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.bridge_restarts == 1) }
+    })
+    .await;
+    let samples = j.samples;
+    eventually(10, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.samples > samples + 100) }
+    })
+    .await;
+    mock.control(Control::ResetBridge);
+    let j = eventually(10, || {
+        let mut c = c.clone();
+        async move { c.get_joint("arm").await.ok().filter(|j| j.bridge_reboots == 1 && j.device_state == "connected") }
+    })
+    .await;
+    assert_eq!((j.bridge.boots, j.bridge.reset_cause.as_str(), j.reconnects), (2, "brown_out", 0), "{j:?}");
+    let got = eventually(10, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id: run }).await.ok()?.into_inner();
+            (r.events.iter().any(|e| e.kind == "bridge_restarted") && r.events.iter().any(|e| e.kind == "bridge_rebooted")).then_some(r)
+        }
+    })
+    .await;
+    assert!(got.events.iter().any(|e| e.kind == "bridge_rebooted" && e.detail.contains("brown_out")), "{:?}", got.events);
+    server.stop().await.expect("clean shutdown");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
     // The mock runs here, so the test can pull its plug.

@@ -311,21 +311,27 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
     let (mut bellowsd, url) = bellows_e2e::spawn_bellowsd(&dir, &[std::ffi::OsStr::new("--config"), config.as_os_str()]).await;
     let mut c = client(&url).await;
     first_pose(&mut c, "arm").await;
+    // P_base moved at run time: the watchdog's rest state moves with it.
+    let mut cfg = c.controller_config("arm").await.expect("config");
+    cfg.p_base_pa = 0.15e6;
+    c.set_controller_config("arm", cfg).await.expect("a lower P_base");
     let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.25)), "killed").await.expect("opens");
     // Wait for the joint to be pressurised through the DAC.
     until_fw(&mut fw, 10, |m| m.outputs.iter().all(|&o| o > 0x1000)).await;
     let _ = s.heartbeat().await;
     bellowsd.0.kill().expect("SIGKILL");
     let _ = bellowsd.0.wait();
-    // The watchdog applies the rest state, P_base on all four (docs/control.md), as 12-bit DAC codes.
-    let rest = bellows_device::regulator::RegulatorConfig::default().counts([0.2e6; 4]).map(|c| c >> 4);
+    // The watchdog applies the rest state, P_base as set-config left it on all
+    // four (docs/control.md), as 12-bit DAC codes.
+    let rest = bellows_device::regulator::RegulatorConfig::default().counts([0.15e6; 4]).map(|c| c >> 4);
     let snap = until_fw(&mut fw, 5, |m| m.outputs.map(|o| o >> 4) == rest).await;
     let f = snap.firmware.expect("stats");
     let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == rest).expect("the safe write");
     let silent_for = at - f.last_host_byte_s;
     // bellowsd configures the bridge's watchdog to 250 ms; the firmware
-    // checks it every 1 ms tick, and the DAC write takes under 0.2 ms.
-    assert!((0.250..0.2535).contains(&silent_for), "outputs went safe {:.2} ms after the host's last byte", silent_for * 1e3);
+    // checks it every 1 ms tick, lets a set's reads on the bus finish first
+    // (1.3 ms at most at 400 kHz), and the DAC write takes under 0.3 ms.
+    assert!((0.250..0.2555).contains(&silent_for), "outputs went safe {:.2} ms after the host's last byte", silent_for * 1e3);
     eprintln!("firmware watchdog: outputs safe {:.3} ms after the host fell silent (simavr time)", silent_for * 1e3);
     drop(s);
 }
@@ -1015,5 +1021,42 @@ async fn selftest_finds_the_chip_at_the_other_address_and_a_used_dac_eeprom() {
     assert_eq!(v, 0x3055);
     let e = raw.read_register(pb::ReadRegisterRequest { joint: "arm".into(), addr: 0x1D }).await.expect_err("no such register");
     assert!(e.message().contains("no register 0x1d"), "{e:?}");
+    server.stop().await.expect("clean stop");
+}
+
+/// An LDC1614 that resets in mid-session (its supply sagged): the bridge
+/// sees no data-ready edge and says NO_DATA_READY, and bellowsd configures
+/// the chip again and streams within 1 s, with the event in the run log.
+/// Times are simavr's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_chip_that_resets_is_configured_again_within_a_second() {
+    let _simavr = simavr_slot().await;
+    let Some((mut fw, server, c)) = rig("fw-chip-reset").await else { return };
+    let mut runs = c.runs();
+    let run = runs
+        .start_run(pb::StartRunRequest { joint: "arm".into(), label: "chip reset".into(), notes: String::new() })
+        .await
+        .expect("starts")
+        .into_inner()
+        .run
+        .expect("run")
+        .run_id;
+    let samples = counters(&c, "arm").await.samples;
+    let reset_s = stats(&mut fw).sim_time_s;
+    fw.control(Control::ResetChip);
+    let j = joint_until(&c, 20, "re-configured and streaming", |j| j.chip_reconfigures >= 1 && j.samples > samples + 50).await;
+    let back_s = stats(&mut fw).sim_time_s - reset_s;
+    assert!(back_s < 1.0, "streaming {back_s:.2} s after the chip reset");
+    assert_eq!((j.bridge_reboots, j.reconnects), (0, 0), "{j:?}");
+    let got = eventually(10, || {
+        let mut runs = runs.clone();
+        async move {
+            let r = runs.get_run(pb::GetRunRequest { run_id: run }).await.ok()?.into_inner();
+            r.events.iter().any(|e| e.kind == "chip_reconfigured").then_some(r)
+        }
+    })
+    .await;
+    assert!(!got.events.is_empty());
+    eprintln!("chip reset: streaming again {back_s:.2} s after it (simavr time)");
     server.stop().await.expect("clean stop");
 }

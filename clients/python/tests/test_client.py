@@ -37,6 +37,9 @@ def test_joints_and_a_pose_in_si_units(server: Bellowsd) -> None:
         assert [j.name for j in joints] == ["joint0"]
         j = wait_for("the joint connects", lambda: (x := c.joint("joint0")).device_state == "CONNECTED" and x)
         assert j.counters["samples"] > 0 and j.epoch > 0
+        # The simulated bridge was reset by the server's open of its port, as an Arduino's DTR does.
+        assert j.bridge["boots"] == 1 and j.bridge["reset_cause"] == "external", j.bridge
+        assert j.counters["bridge_reboots"] == 0 and j.counters["chip_reconfigures"] == 0
         p = wait_for("a pose", lambda: c.pose("joint0"))
         assert len(p.inductance_h) == 4 and all(5e-6 < x < 5e-5 for x in p.inductance_h)
         assert abs(p.overall.u_rad) < math.pi / 2 and p.overall.u_deg == pytest.approx(math.degrees(p.overall.u_rad))

@@ -520,6 +520,7 @@ fn firmware(elf: &std::path::Path, seconds: f64, twi: bellows_device::mock::firm
         while rx.try_recv().is_ok() {}
         let s0 = fw.snapshot().firmware.context("no firmware stats")?;
         let (mut samples, mut flagged, mut lagged) = (0u64, 0u64, 0u64);
+        let mut edge_to_read_max_us = 0f64;
         let (mut lat_mean, mut lat_max, mut idle_per_set, mut idle_permille) = (Vec::new(), 0f64, Vec::new(), Vec::new());
         let mut next_report = s0.sim_time_s + 1.2;
         let s1 = loop {
@@ -534,6 +535,9 @@ fn firmware(elf: &std::path::Path, seconds: f64, twi: bellows_device::mock::firm
             }
             let now = fw.snapshot().firmware.context("no firmware stats")?;
             // The harness reports once a simulated second; take each report once.
+            if let Some(sc) = link.scope() {
+                edge_to_read_max_us = edge_to_read_max_us.max(f64::from(sc.edge_to_last_read_max_us));
+            }
             if now.sim_time_s >= next_report {
                 next_report += 1.0;
                 lat_mean.push(now.latency_mean_us);
@@ -574,6 +578,8 @@ fn firmware(elf: &std::path::Path, seconds: f64, twi: bellows_device::mock::firm
             "register_read_us": link.scope().map_or(f64::NAN, |s| s.register_read_us()),
             "bus_register_read_us": s1.register_read_us,
             "settlecount": ldc.channels[0].settlecount,
+            // The firmware's own: its INTB edge to the end of the set's last read, the longest of the run.
+            "edge_to_last_read_max_us": edge_to_read_max_us,
             // The link's own recoveries: none in a healthy run.
             "chip_reconfigures": link.counters().chip_reconfigures,
             "bridge_restarts": link.counters().bridge_restarts,

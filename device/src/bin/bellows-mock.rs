@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use bellows_device::mock::control::{AnyMock, handle};
-use bellows_device::mock::firmware::Board;
+use bellows_device::mock::firmware::{Board, Twi};
 use bellows_device::mock::mcp4728::DacEeprom;
 use bellows_device::mock::{BridgeHardware, FaultSpec, Faults, FirmwareMock, FirmwareOptions, MockDevice, MockOptions};
 use bellows_model::sim::SimConfig;
@@ -76,6 +76,13 @@ struct Args {
     /// watchdog reset), or `bare` (no board: for tests of the firmware alone).
     #[arg(long, requires = "firmware", default_value = "uno")]
     board: Board,
+    /// How the harness times the firmware's I²C bus: `real` (400 kHz as the
+    /// TWI runs it) or `simavr` (simavr 1.6's own: 9 µs a byte).
+    #[arg(long, requires = "firmware", default_value = "real")]
+    twi: Twi,
+    /// The bus's rise time for --twi real, ns (300: the fast-mode limit).
+    #[arg(long, requires = "firmware", default_value_t = 300, value_parser = clap::value_parser!(u32).range(0..=10_000))]
+    twi_rise_ns: u32,
     /// The LDC1614's I²C address: 0x2a (ADDR low) or 0x2b (ADDR high).
     #[arg(long, value_parser = parse_ldc_address, default_value = "0x2a")]
     ldc_address: u8,
@@ -118,6 +125,8 @@ fn main() -> Result<()> {
                 board: args.board,
                 boot_ms: args.boot_ms,
                 dac_eeprom: args.dac_eeprom.unwrap_or_default(),
+                twi: args.twi,
+                twi_rise_ns: args.twi_rise_ns,
                 ..FirmwareOptions::new(elf)
             };
             AnyMock::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)

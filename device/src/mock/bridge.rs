@@ -420,6 +420,12 @@ impl MockBridge {
         regulator_commands(self.outputs.map(|c| f64::from(c) / 65535.0 * self.hw.dac_full_scale_pa), &self.faults)
     }
 
+    /// Streaming stops, with no word to the host; everything else goes on.
+    pub fn forget_stream(&mut self) {
+        self.stream = None;
+        self.pending_edge = None;
+    }
+
     /// The LDC1614 resets, as when its supply sags: every register at its
     /// default, the chip asleep. The bridge goes on as it was.
     pub fn reset_chip(&mut self, now_s: f64) {

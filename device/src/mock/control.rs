@@ -93,6 +93,8 @@ pub enum Command {
     ResetBridge,
     /// `reset-chip`: the LDC1614 resets to its defaults, asleep.
     ResetChip,
+    /// `forget-stream`: the emulated bridge stops streaming without a word.
+    ForgetStream,
     /// `air off|on`: the air supply.
     Air(bool),
     /// `power-cycle`: the board loses power and gets it back.
@@ -144,6 +146,7 @@ impl std::str::FromStr for Command {
             Some("status") => Command::Status,
             Some("reset-bridge") => Command::ResetBridge,
             Some("reset-chip") => Command::ResetChip,
+            Some("forget-stream") => Command::ForgetStream,
             Some("air") => match words.next() {
                 Some("on") => Command::Air(true),
                 Some("off") => Command::Air(false),
@@ -152,7 +155,7 @@ impl std::str::FromStr for Command {
             Some("power-cycle") => Command::PowerCycle,
             Some(other) => {
                 return Err(format!(
-                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, reset-chip, air, power-cycle, status)"
+                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, reset-chip, forget-stream, air, power-cycle, status)"
                 ));
             }
             None => return Err("empty command".into()),
@@ -194,6 +197,10 @@ pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<Str
         Command::Disconnect(s) => mock.control(Control::Disconnect(s)),
         Command::ResetBridge => mock.control(Control::ResetBridge),
         Command::ResetChip => mock.control(Control::ResetChip),
+        Command::ForgetStream if mock.is_firmware() => {
+            return Err("forget-stream is refused with --firmware: the firmware decides its own streaming".into());
+        }
+        Command::ForgetStream => mock.control(Control::ForgetStream),
         Command::PowerCycle => mock.control(Control::PowerCycle),
         Command::Status => return Ok(status_json(&mock.snapshot()).to_string()),
     }

@@ -750,6 +750,8 @@ impl Bus {
                             self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32);
                         }
                         Control::ResetBridge => self.board_commands.push_back(CMD_RESET_BRIDGE),
+                        // The firmware decides its own streaming; the control line refuses this for it.
+                        Control::ForgetStream => {}
                         Control::ResetChip => {
                             let t = self.now_s;
                             let _ = self.chip.write(reg::RESET_DEV, 0x8000, t);

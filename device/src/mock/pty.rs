@@ -59,6 +59,10 @@ pub enum Control {
     ResetBridge,
     /// Reset the LDC1614, as a sag on its supply does: defaults, asleep.
     ResetChip,
+    /// The bridge stops streaming without a word and goes on answering, as a
+    /// firmware that lost its state but not its link would (the emulated
+    /// bridge only: the real firmware decides for itself).
+    ForgetStream,
     /// Power the board off and on: the MCU starts from power-on, RAM lost
     /// (the only way out of an old bootloader's boot loop).
     PowerCycle,
@@ -298,6 +302,7 @@ fn run(
                     }
                     Control::ResetBridge => bridge.reset(reset_cause::BROWN_OUT, now),
                     Control::ResetChip => bridge.reset_chip(now),
+                    Control::ForgetStream => bridge.forget_stream(),
                     Control::PowerCycle => bridge.reset(reset_cause::POWER_ON, now),
                 },
                 Err(mpsc::TryRecvError::Empty) => break,

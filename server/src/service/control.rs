@@ -366,6 +366,18 @@ impl ControlService for ControlApi {
         let j = self.joint(&req.joint)?;
         let p = req.config.ok_or_else(|| ServerError::InvalidArgument("config is missing".into()))?;
         let s = convert::control_from_proto(&p, j.config().pressure_limit_pa())?;
+        let old = *j.control().settings.lock().unwrap_or_else(|p| p.into_inner());
+        // The bridge's watchdog holds the rest state, P_base unless the
+        // configuration set another: it moves with P_base, first, so that the
+        // host's safe state and the watchdog's stay the same one (a bridge
+        // that cannot be told leaves the configuration as it was).
+        let follows = j.link().rest_pa() == [old.law.p_base_pa; 4];
+        if old.law.p_base_pa != s.law.p_base_pa && follows {
+            j.link().set_rest_pa([s.law.p_base_pa; 4]).await.map_err(|e| {
+                ServerError::Unavailable(format!("P_base not changed: the bridge's watchdog could not be given the new rest state: {e}"))
+            })?;
+            j.record_event("rest_state", &format!("the bridge's watchdog now rests at {:.0} Pa, P_base", s.law.p_base_pa)).await;
+        }
         *j.control().settings.lock().unwrap_or_else(|p| p.into_inner()) = s;
         j.record_event("config_change", &format!("controller by {who}: {}", serde_json::to_string(&s).unwrap_or_default())).await;
         info!(joint = %j.config().name, by = %who, "controller configuration changed");

@@ -233,7 +233,7 @@ class Joint(_Dict):
     commanded_pressure_pa: list[float]
     measured_pressure_pa: list[float]
     counters: dict[str, int]
-    bridge: dict[str, int | str]
+    bridge: dict[str, int | float | bool | str]
 
     @staticmethod
     def of(j: joint_pb2.Joint) -> Joint:
@@ -256,6 +256,11 @@ class Joint(_Dict):
                 "boots": int(j.bridge.boots),
                 "firmware_boot_count": int(j.bridge.firmware_boot_count),
                 "reset_cause": j.bridge.reset_cause,
+                "int0_edges": int(j.bridge.int0_edges),
+                "sets_read": int(j.bridge.sets_read),
+                "intb_low": bool(j.bridge.intb_low),
+                "register_read_us": float(j.bridge.register_read_us),
+                "edge_to_last_read_max_us": float(j.bridge.edge_to_last_read_max_us),
             },
         )
 

@@ -152,13 +152,21 @@ Global___JointCounters: _TypeAlias = JointCounters  # noqa: Y015
 
 @_typing.final
 class BridgeBoot(_message.Message):
-    """What the bridge said of itself when it last started."""
+    """What the bridge says of itself: its boots, and what a scope on its bus
+    and its INTB line would show (from its last status frame; the scope
+    fields are 0 before one, or from a firmware that does not send them).
+    """
 
     DESCRIPTOR: _descriptor.Descriptor
 
     BOOTS_FIELD_NUMBER: _builtins.int
     FIRMWARE_BOOT_COUNT_FIELD_NUMBER: _builtins.int
     RESET_CAUSE_FIELD_NUMBER: _builtins.int
+    INT0_EDGES_FIELD_NUMBER: _builtins.int
+    SETS_READ_FIELD_NUMBER: _builtins.int
+    INTB_LOW_FIELD_NUMBER: _builtins.int
+    REGISTER_READ_US_FIELD_NUMBER: _builtins.int
+    EDGE_TO_LAST_READ_MAX_US_FIELD_NUMBER: _builtins.int
     boots: _builtins.int
     """Boot frames this server has received from the joint's bridge (1 after a
     clean start that reset the board, 2 after one more reset).
@@ -169,20 +177,363 @@ class BridgeBoot(_message.Message):
     """Why its MCU last started: power_on, external, brown_out, watchdog,
     watchdog_firmware or unknown ("" before any Boot frame).
     """
+    int0_edges: _builtins.int
+    """Falling INTB edges the firmware's INT0 interrupt took since it started."""
+    sets_read: _builtins.int
+    """Sets it read and sent since it started."""
+    intb_low: _builtins.bool
+    """INTB held low at the last status (a set waiting to be read)."""
+    register_read_us: _builtins.float
+    """The last STATUS register read, START to STOP, by the firmware's timer, µs."""
+    edge_to_last_read_max_us: _builtins.float
+    """The longest data-ready edge to the end of its set's reads over the last
+    status interval, µs.
+    """
     def __init__(
         self,
         *,
         boots: _builtins.int = ...,
         firmware_boot_count: _builtins.int = ...,
         reset_cause: _builtins.str = ...,
+        int0_edges: _builtins.int = ...,
+        sets_read: _builtins.int = ...,
+        intb_low: _builtins.bool = ...,
+        register_read_us: _builtins.float = ...,
+        edge_to_last_read_max_us: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["boots", b"boots", "firmware_boot_count", b"firmware_boot_count", "reset_cause", b"reset_cause"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["boots", b"boots", "edge_to_last_read_max_us", b"edge_to_last_read_max_us", "firmware_boot_count", b"firmware_boot_count", "int0_edges", b"int0_edges", "intb_low", b"intb_low", "register_read_us", b"register_read_us", "reset_cause", b"reset_cause", "sets_read", b"sets_read"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___BridgeBoot: _TypeAlias = BridgeBoot  # noqa: Y015
+
+@_typing.final
+class ReadRegisterRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    JOINT_FIELD_NUMBER: _builtins.int
+    ADDR_FIELD_NUMBER: _builtins.int
+    joint: _builtins.str
+    addr: _builtins.int
+    """The LDC1614 register address, 0x00 to 0x7F."""
+    def __init__(
+        self,
+        *,
+        joint: _builtins.str = ...,
+        addr: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["addr", b"addr", "joint", b"joint"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ReadRegisterRequest: _TypeAlias = ReadRegisterRequest  # noqa: Y015
+
+@_typing.final
+class ReadRegisterResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    VALUE_FIELD_NUMBER: _builtins.int
+    value: _builtins.int
+    def __init__(
+        self,
+        *,
+        value: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["value", b"value"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___ReadRegisterResponse: _TypeAlias = ReadRegisterResponse  # noqa: Y015
+
+@_typing.final
+class WriteRegisterRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    JOINT_FIELD_NUMBER: _builtins.int
+    ADDR_FIELD_NUMBER: _builtins.int
+    VALUE_FIELD_NUMBER: _builtins.int
+    joint: _builtins.str
+    addr: _builtins.int
+    value: _builtins.int
+    """0 to 0xFFFF."""
+    def __init__(
+        self,
+        *,
+        joint: _builtins.str = ...,
+        addr: _builtins.int = ...,
+        value: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["addr", b"addr", "joint", b"joint", "value", b"value"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___WriteRegisterRequest: _TypeAlias = WriteRegisterRequest  # noqa: Y015
+
+@_typing.final
+class WriteRegisterResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    def __init__(
+        self,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___WriteRegisterResponse: _TypeAlias = WriteRegisterResponse  # noqa: Y015
+
+@_typing.final
+class DacRegister(_message.Message):
+    """One MCP4728 channel's register (input or EEPROM)."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CODE_FIELD_NUMBER: _builtins.int
+    VREF_INTERNAL_FIELD_NUMBER: _builtins.int
+    GAIN2_FIELD_NUMBER: _builtins.int
+    PD_FIELD_NUMBER: _builtins.int
+    code: _builtins.int
+    """The 12-bit code."""
+    vref_internal: _builtins.bool
+    """The internal 2.048 V reference; false: VDD."""
+    gain2: _builtins.bool
+    """Gain 2 (internal reference only)."""
+    pd: _builtins.int
+    """Power-down bits PD1:PD0; 0 is normal."""
+    def __init__(
+        self,
+        *,
+        code: _builtins.int = ...,
+        vref_internal: _builtins.bool = ...,
+        gain2: _builtins.bool = ...,
+        pd: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["code", b"code", "gain2", b"gain2", "pd", b"pd", "vref_internal", b"vref_internal"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___DacRegister: _TypeAlias = DacRegister  # noqa: Y015
+
+@_typing.final
+class DacState(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    INPUT_FIELD_NUMBER: _builtins.int
+    EEPROM_FIELD_NUMBER: _builtins.int
+    READY_FIELD_NUMBER: _builtins.int
+    POWERED_FIELD_NUMBER: _builtins.int
+    EEPROM_VENTED_FIELD_NUMBER: _builtins.int
+    OUTPUT_V_FIELD_NUMBER: _builtins.int
+    ready: _builtins.bool
+    """RDY/BSY: no EEPROM write under way."""
+    powered: _builtins.bool
+    """POR: powered and past its power-on reset."""
+    eeprom_vented: _builtins.bool
+    """A power-up before the firmware runs would vent the joint."""
+    @_builtins.property
+    def input(self) -> _containers.RepeatedCompositeFieldContainer[Global___DacRegister]:
+        """A..D: what the outputs show."""
+
+    @_builtins.property
+    def eeprom(self) -> _containers.RepeatedCompositeFieldContainer[Global___DacRegister]:
+        """A..D: what a power-up loads."""
+
+    @_builtins.property
+    def output_v(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
+        """A..D, volts at the DAC's pins, from the input registers (VDD taken as 5 V)."""
+
+    def __init__(
+        self,
+        *,
+        input: _abc.Iterable[Global___DacRegister] | None = ...,
+        eeprom: _abc.Iterable[Global___DacRegister] | None = ...,
+        ready: _builtins.bool = ...,
+        powered: _builtins.bool = ...,
+        eeprom_vented: _builtins.bool = ...,
+        output_v: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["eeprom", b"eeprom", "eeprom_vented", b"eeprom_vented", "input", b"input", "output_v", b"output_v", "powered", b"powered", "ready", b"ready"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___DacState: _TypeAlias = DacState  # noqa: Y015
+
+@_typing.final
+class GetDacRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    JOINT_FIELD_NUMBER: _builtins.int
+    joint: _builtins.str
+    def __init__(
+        self,
+        *,
+        joint: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["joint", b"joint"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___GetDacRequest: _TypeAlias = GetDacRequest  # noqa: Y015
+
+@_typing.final
+class GetDacResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DAC_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def dac(self) -> Global___DacState: ...
+    def __init__(
+        self,
+        *,
+        dac: Global___DacState | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["dac", b"dac"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["dac", b"dac"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___GetDacResponse: _TypeAlias = GetDacResponse  # noqa: Y015
+
+@_typing.final
+class PersistDacSafeRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    JOINT_FIELD_NUMBER: _builtins.int
+    joint: _builtins.str
+    def __init__(
+        self,
+        *,
+        joint: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["joint", b"joint"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___PersistDacSafeRequest: _TypeAlias = PersistDacSafeRequest  # noqa: Y015
+
+@_typing.final
+class PersistDacSafeResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DAC_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def dac(self) -> Global___DacState:
+        """The read-back after the write."""
+
+    def __init__(
+        self,
+        *,
+        dac: Global___DacState | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["dac", b"dac"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["dac", b"dac"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___PersistDacSafeResponse: _TypeAlias = PersistDacSafeResponse  # noqa: Y015
+
+@_typing.final
+class SelfTestRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    JOINT_FIELD_NUMBER: _builtins.int
+    AIR_ON_OK_FIELD_NUMBER: _builtins.int
+    joint: _builtins.str
+    air_on_ok: _builtins.bool
+    """The air supply is on and the joint may move: allows dac_loopback, which
+    puts 20 kPa on one bellows at a time.
+    """
+    def __init__(
+        self,
+        *,
+        joint: _builtins.str = ...,
+        air_on_ok: _builtins.bool = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["air_on_ok", b"air_on_ok", "joint", b"joint"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SelfTestRequest: _TypeAlias = SelfTestRequest  # noqa: Y015
+
+@_typing.final
+class SelfTestCheck(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    NAME_FIELD_NUMBER: _builtins.int
+    OK_FIELD_NUMBER: _builtins.int
+    DETAIL_FIELD_NUMBER: _builtins.int
+    SKIPPED_FIELD_NUMBER: _builtins.int
+    name: _builtins.str
+    """bus_scan, ldc_identity, ldc_registers, data_ready, channels, dac_state,
+    dac_loopback, twi_speed, intb.
+    """
+    ok: _builtins.bool
+    """Passed, or skipped."""
+    detail: _builtins.str
+    """What was found, in words a bench user acts on; for a skipped check, why."""
+    skipped: _builtins.bool
+    """Not run (its reason in detail)."""
+    def __init__(
+        self,
+        *,
+        name: _builtins.str = ...,
+        ok: _builtins.bool = ...,
+        detail: _builtins.str = ...,
+        skipped: _builtins.bool = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["detail", b"detail", "name", b"name", "ok", b"ok", "skipped", b"skipped"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SelfTestCheck: _TypeAlias = SelfTestCheck  # noqa: Y015
+
+@_typing.final
+class SelfTestResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    OK_FIELD_NUMBER: _builtins.int
+    CHECKS_FIELD_NUMBER: _builtins.int
+    ok: _builtins.bool
+    """Every check passed or was skipped."""
+    @_builtins.property
+    def checks(self) -> _containers.RepeatedCompositeFieldContainer[Global___SelfTestCheck]: ...
+    def __init__(
+        self,
+        *,
+        ok: _builtins.bool = ...,
+        checks: _abc.Iterable[Global___SelfTestCheck] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["checks", b"checks", "ok", b"ok"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SelfTestResponse: _TypeAlias = SelfTestResponse  # noqa: Y015
 
 @_typing.final
 class LdcChannelConfig(_message.Message):

@@ -81,6 +81,31 @@ class JointServiceStub:
                 request_serializer=bellows_dot_v1_dot_joint__pb2.ReconnectDeviceRequest.SerializeToString,
                 response_deserializer=bellows_dot_v1_dot_joint__pb2.ReconnectDeviceResponse.FromString,
                 _registered_method=True)
+        self.ReadRegister = channel.unary_unary(
+                '/bellows.v1.JointService/ReadRegister',
+                request_serializer=bellows_dot_v1_dot_joint__pb2.ReadRegisterRequest.SerializeToString,
+                response_deserializer=bellows_dot_v1_dot_joint__pb2.ReadRegisterResponse.FromString,
+                _registered_method=True)
+        self.WriteRegister = channel.unary_unary(
+                '/bellows.v1.JointService/WriteRegister',
+                request_serializer=bellows_dot_v1_dot_joint__pb2.WriteRegisterRequest.SerializeToString,
+                response_deserializer=bellows_dot_v1_dot_joint__pb2.WriteRegisterResponse.FromString,
+                _registered_method=True)
+        self.GetDac = channel.unary_unary(
+                '/bellows.v1.JointService/GetDac',
+                request_serializer=bellows_dot_v1_dot_joint__pb2.GetDacRequest.SerializeToString,
+                response_deserializer=bellows_dot_v1_dot_joint__pb2.GetDacResponse.FromString,
+                _registered_method=True)
+        self.PersistDacSafe = channel.unary_unary(
+                '/bellows.v1.JointService/PersistDacSafe',
+                request_serializer=bellows_dot_v1_dot_joint__pb2.PersistDacSafeRequest.SerializeToString,
+                response_deserializer=bellows_dot_v1_dot_joint__pb2.PersistDacSafeResponse.FromString,
+                _registered_method=True)
+        self.SelfTest = channel.unary_unary(
+                '/bellows.v1.JointService/SelfTest',
+                request_serializer=bellows_dot_v1_dot_joint__pb2.SelfTestRequest.SerializeToString,
+                response_deserializer=bellows_dot_v1_dot_joint__pb2.SelfTestResponse.FromString,
+                _registered_method=True)
 
 
 class JointServiceServicer:
@@ -155,6 +180,45 @@ class JointServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ReadRegister(self, request, context):
+        """Reads one LDC1614 register through the bridge. Admin.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def WriteRegister(self, request, context):
+        """Writes one LDC1614 register through the bridge (the next reconnection
+        writes the configuration again). Admin; takes the control lease.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetDac(self, request, context):
+        """The MCP4728's input registers and EEPROM, read back. Admin.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def PersistDacSafe(self, request, context):
+        """Writes the vented state to the DAC's outputs and then its EEPROM, so
+        that a power-up before the firmware runs is vented too. Admin; takes the
+        control lease. An EEPROM wears: a bring-up step, not a routine one.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def SelfTest(self, request, context):
+        """Checks a bridge board part by part (docs/firmware.md, "Bringing a new
+        board up"). Admin; takes the control lease.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_JointServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -202,6 +266,31 @@ def add_JointServiceServicer_to_server(servicer, server):
                     servicer.ReconnectDevice,
                     request_deserializer=bellows_dot_v1_dot_joint__pb2.ReconnectDeviceRequest.FromString,
                     response_serializer=bellows_dot_v1_dot_joint__pb2.ReconnectDeviceResponse.SerializeToString,
+            ),
+            'ReadRegister': grpc.unary_unary_rpc_method_handler(
+                    servicer.ReadRegister,
+                    request_deserializer=bellows_dot_v1_dot_joint__pb2.ReadRegisterRequest.FromString,
+                    response_serializer=bellows_dot_v1_dot_joint__pb2.ReadRegisterResponse.SerializeToString,
+            ),
+            'WriteRegister': grpc.unary_unary_rpc_method_handler(
+                    servicer.WriteRegister,
+                    request_deserializer=bellows_dot_v1_dot_joint__pb2.WriteRegisterRequest.FromString,
+                    response_serializer=bellows_dot_v1_dot_joint__pb2.WriteRegisterResponse.SerializeToString,
+            ),
+            'GetDac': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetDac,
+                    request_deserializer=bellows_dot_v1_dot_joint__pb2.GetDacRequest.FromString,
+                    response_serializer=bellows_dot_v1_dot_joint__pb2.GetDacResponse.SerializeToString,
+            ),
+            'PersistDacSafe': grpc.unary_unary_rpc_method_handler(
+                    servicer.PersistDacSafe,
+                    request_deserializer=bellows_dot_v1_dot_joint__pb2.PersistDacSafeRequest.FromString,
+                    response_serializer=bellows_dot_v1_dot_joint__pb2.PersistDacSafeResponse.SerializeToString,
+            ),
+            'SelfTest': grpc.unary_unary_rpc_method_handler(
+                    servicer.SelfTest,
+                    request_deserializer=bellows_dot_v1_dot_joint__pb2.SelfTestRequest.FromString,
+                    response_serializer=bellows_dot_v1_dot_joint__pb2.SelfTestResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -449,6 +538,141 @@ class JointService:
             '/bellows.v1.JointService/ReconnectDevice',
             bellows_dot_v1_dot_joint__pb2.ReconnectDeviceRequest.SerializeToString,
             bellows_dot_v1_dot_joint__pb2.ReconnectDeviceResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ReadRegister(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/bellows.v1.JointService/ReadRegister',
+            bellows_dot_v1_dot_joint__pb2.ReadRegisterRequest.SerializeToString,
+            bellows_dot_v1_dot_joint__pb2.ReadRegisterResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def WriteRegister(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/bellows.v1.JointService/WriteRegister',
+            bellows_dot_v1_dot_joint__pb2.WriteRegisterRequest.SerializeToString,
+            bellows_dot_v1_dot_joint__pb2.WriteRegisterResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetDac(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/bellows.v1.JointService/GetDac',
+            bellows_dot_v1_dot_joint__pb2.GetDacRequest.SerializeToString,
+            bellows_dot_v1_dot_joint__pb2.GetDacResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PersistDacSafe(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/bellows.v1.JointService/PersistDacSafe',
+            bellows_dot_v1_dot_joint__pb2.PersistDacSafeRequest.SerializeToString,
+            bellows_dot_v1_dot_joint__pb2.PersistDacSafeResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SelfTest(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/bellows.v1.JointService/SelfTest',
+            bellows_dot_v1_dot_joint__pb2.SelfTestRequest.SerializeToString,
+            bellows_dot_v1_dot_joint__pb2.SelfTestResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -59,6 +59,23 @@ class JointServiceStub:
     """
     ReconnectDevice: _grpc.UnaryUnaryMultiCallable[_joint_pb2.ReconnectDeviceRequest, _joint_pb2.ReconnectDeviceResponse]
     """Drops the device connection and connects again."""
+    ReadRegister: _grpc.UnaryUnaryMultiCallable[_joint_pb2.ReadRegisterRequest, _joint_pb2.ReadRegisterResponse]
+    """Reads one LDC1614 register through the bridge. Admin."""
+    WriteRegister: _grpc.UnaryUnaryMultiCallable[_joint_pb2.WriteRegisterRequest, _joint_pb2.WriteRegisterResponse]
+    """Writes one LDC1614 register through the bridge (the next reconnection
+    writes the configuration again). Admin; takes the control lease.
+    """
+    GetDac: _grpc.UnaryUnaryMultiCallable[_joint_pb2.GetDacRequest, _joint_pb2.GetDacResponse]
+    """The MCP4728's input registers and EEPROM, read back. Admin."""
+    PersistDacSafe: _grpc.UnaryUnaryMultiCallable[_joint_pb2.PersistDacSafeRequest, _joint_pb2.PersistDacSafeResponse]
+    """Writes the vented state to the DAC's outputs and then its EEPROM, so
+    that a power-up before the firmware runs is vented too. Admin; takes the
+    control lease. An EEPROM wears: a bring-up step, not a routine one.
+    """
+    SelfTest: _grpc.UnaryUnaryMultiCallable[_joint_pb2.SelfTestRequest, _joint_pb2.SelfTestResponse]
+    """Checks a bridge board part by part (docs/firmware.md, "Bringing a new
+    board up"). Admin; takes the control lease.
+    """
 
 @_typing.type_check_only
 class JointServiceAsyncStub(JointServiceStub):
@@ -91,6 +108,23 @@ class JointServiceAsyncStub(JointServiceStub):
     """
     ReconnectDevice: _aio.UnaryUnaryMultiCallable[_joint_pb2.ReconnectDeviceRequest, _joint_pb2.ReconnectDeviceResponse]  # type: ignore[assignment]
     """Drops the device connection and connects again."""
+    ReadRegister: _aio.UnaryUnaryMultiCallable[_joint_pb2.ReadRegisterRequest, _joint_pb2.ReadRegisterResponse]  # type: ignore[assignment]
+    """Reads one LDC1614 register through the bridge. Admin."""
+    WriteRegister: _aio.UnaryUnaryMultiCallable[_joint_pb2.WriteRegisterRequest, _joint_pb2.WriteRegisterResponse]  # type: ignore[assignment]
+    """Writes one LDC1614 register through the bridge (the next reconnection
+    writes the configuration again). Admin; takes the control lease.
+    """
+    GetDac: _aio.UnaryUnaryMultiCallable[_joint_pb2.GetDacRequest, _joint_pb2.GetDacResponse]  # type: ignore[assignment]
+    """The MCP4728's input registers and EEPROM, read back. Admin."""
+    PersistDacSafe: _aio.UnaryUnaryMultiCallable[_joint_pb2.PersistDacSafeRequest, _joint_pb2.PersistDacSafeResponse]  # type: ignore[assignment]
+    """Writes the vented state to the DAC's outputs and then its EEPROM, so
+    that a power-up before the firmware runs is vented too. Admin; takes the
+    control lease. An EEPROM wears: a bring-up step, not a routine one.
+    """
+    SelfTest: _aio.UnaryUnaryMultiCallable[_joint_pb2.SelfTestRequest, _joint_pb2.SelfTestResponse]  # type: ignore[assignment]
+    """Checks a bridge board part by part (docs/firmware.md, "Bringing a new
+    board up"). Admin; takes the control lease.
+    """
 
 class JointServiceServicer(metaclass=_abc_1.ABCMeta):
     """The joints a server owns: their device state, their pose, their raw sensor
@@ -174,5 +208,52 @@ class JointServiceServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_joint_pb2.ReconnectDeviceResponse, _abc.Awaitable[_joint_pb2.ReconnectDeviceResponse]]:
         """Drops the device connection and connects again."""
+
+    @_abc_1.abstractmethod
+    def ReadRegister(
+        self,
+        request: _joint_pb2.ReadRegisterRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_joint_pb2.ReadRegisterResponse, _abc.Awaitable[_joint_pb2.ReadRegisterResponse]]:
+        """Reads one LDC1614 register through the bridge. Admin."""
+
+    @_abc_1.abstractmethod
+    def WriteRegister(
+        self,
+        request: _joint_pb2.WriteRegisterRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_joint_pb2.WriteRegisterResponse, _abc.Awaitable[_joint_pb2.WriteRegisterResponse]]:
+        """Writes one LDC1614 register through the bridge (the next reconnection
+        writes the configuration again). Admin; takes the control lease.
+        """
+
+    @_abc_1.abstractmethod
+    def GetDac(
+        self,
+        request: _joint_pb2.GetDacRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_joint_pb2.GetDacResponse, _abc.Awaitable[_joint_pb2.GetDacResponse]]:
+        """The MCP4728's input registers and EEPROM, read back. Admin."""
+
+    @_abc_1.abstractmethod
+    def PersistDacSafe(
+        self,
+        request: _joint_pb2.PersistDacSafeRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_joint_pb2.PersistDacSafeResponse, _abc.Awaitable[_joint_pb2.PersistDacSafeResponse]]:
+        """Writes the vented state to the DAC's outputs and then its EEPROM, so
+        that a power-up before the firmware runs is vented too. Admin; takes the
+        control lease. An EEPROM wears: a bring-up step, not a routine one.
+        """
+
+    @_abc_1.abstractmethod
+    def SelfTest(
+        self,
+        request: _joint_pb2.SelfTestRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_joint_pb2.SelfTestResponse, _abc.Awaitable[_joint_pb2.SelfTestResponse]]:
+        """Checks a bridge board part by part (docs/firmware.md, "Bringing a new
+        board up"). Admin; takes the control lease.
+        """
 
 def add_JointServiceServicer_to_server(servicer: JointServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
