@@ -1191,7 +1191,7 @@ struct UpperChannels {
 
 impl UpperChannels {
     /// Sets without a sign of channels 2 and 3 before the chip is called two-channel
-    /// (about 0.13 s at the default 491 sets/s: long enough that a noisy start cannot trip it).
+    /// (about 0.13 s at the default rate: long enough that a noisy start cannot trip it).
     const LIMIT: u32 = 64;
 
     fn observe(&mut self, status: u16, data: &[u32; 4]) {

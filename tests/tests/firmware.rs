@@ -1015,6 +1015,17 @@ async fn selftest_finds_the_chip_at_the_other_address_and_a_used_dac_eeprom() {
     assert!(dac.eeprom.iter().all(|e| e.code == 0 && e.vref_internal && e.gain2), "{dac:?}");
     let r = selftest(&c, false).await;
     assert!(r.ok, "{r:#?}");
+    // The bring-up tools hold the control lease: refused, as CalibrateDrive is, while a session holds the joint.
+    let s = c.open_control("arm", pb::FeedbackSource::Inductance, Some((0.0, 0.0)), "holder").await.expect("opens");
+    let e = c.joint_service().self_test(pb::SelfTestRequest { joint: "arm".into(), air_on_ok: false }).await.expect_err("held");
+    assert!(e.message().contains("is controlled by"), "{e:?}");
+    let e = c
+        .joint_service()
+        .write_register(pb::WriteRegisterRequest { joint: "arm".into(), addr: 0x1A, value: 0x1601 })
+        .await
+        .expect_err("held");
+    assert!(e.message().contains("is controlled by"), "{e:?}");
+    drop(s);
     // Register access: read CONFIG back, and a register the chip lacks is refused.
     let mut raw = c.joint_service();
     let v = raw.read_register(pb::ReadRegisterRequest { joint: "arm".into(), addr: 0x7F }).await.expect("read").into_inner().value;

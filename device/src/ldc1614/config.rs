@@ -89,7 +89,7 @@ pub struct ChannelConfig {
 
 impl Default for ChannelConfig {
     /// For 3.5–7 MHz tanks with a 40 MHz clock: RCOUNT 0x04D6 (TI's example
-    /// value, about 491 four-channel sets/s; full resolution would need 0xFFFF),
+    /// value, about 490 four-channel sets/s with SETTLECOUNT 32; full resolution would need 0xFFFF),
     /// SETTLECOUNT 32 (above Q·f_REF/(16 f) = 26 for Q = 36 at 3.56 MHz),
     /// dividers 1, IDRIVE 1 (≈ 18 µA, 1.4 V on ~60 kΩ; a server replaces it
     /// with the joint's stored or model-derived code).

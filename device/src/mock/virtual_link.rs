@@ -144,7 +144,7 @@ mod tests {
         assert!(matches!(id, BridgeMessage::IdentifyReply { protocol_version: 2, channels: 4, .. }));
         let cfg = LdcConfig::default();
         let s = stream(&mut l, &cfg, 2.0);
-        // ~491 sets/s for 2 s, every one delivered, in order, each a whole set.
+        // ~490 sets/s (SETTLECOUNT 32) for 2 s, every one delivered, in order, each a whole set.
         assert!(s.len() > 960, "{}", s.len());
         for w in s.windows(2) {
             assert_eq!(w[1].sample_seq, w[0].sample_seq + 1);

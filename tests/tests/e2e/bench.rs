@@ -68,7 +68,7 @@ fn viewer_reports_bellowsds_cpu_with_and_without_a_viewer() {
     for f in ["cpu_without_viewer_pct", "cpu_with_viewer_pct", "cpu_ratio", "cpu_ratio_min", "cpu_ratio_max"] {
         positive(&j, f);
     }
-    // Pose and raw at the sample rate (about 491 Hz each), scene and tf at 30 Hz.
+    // Pose and raw at the sample rate (about 470 Hz each), scene and tf at 30 Hz.
     let rate = positive(&j, "viewer_messages_per_s");
     assert!((600.0..2000.0).contains(&rate), "{rate} messages a second: {j}");
     assert!(j["us_per_message"].as_f64().is_some_and(f64::is_finite), "{j}");
