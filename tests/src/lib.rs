@@ -89,6 +89,18 @@ pub async fn first_pose(c: &bellows_client::Client, joint: &str, secs: u64) -> b
     .await
 }
 
+/// Starts recording a run of `joint` labelled `label`; its id.
+pub async fn start_run(c: &bellows_client::Client, joint: &str, label: &str) -> i64 {
+    c.runs()
+        .start_run(bellows_proto::v1::StartRunRequest { joint: joint.into(), label: label.into(), notes: String::new() })
+        .await
+        .expect("the run starts")
+        .into_inner()
+        .run
+        .expect("a run")
+        .run_id
+}
+
 /// Connects to `url` and waits until `joint` has a pose (20 s at most).
 pub async fn connect_streaming(url: &str, joint: &str) -> bellows_client::Client {
     let c = eventually(20, || async { bellows_client::Client::connect(url).await.ok() }).await;

@@ -163,30 +163,30 @@ async fn a_subscriber_resumes_from_the_ring_without_loss() {
     server.stop().await.expect("clean shutdown");
 }
 
-/// A bridge that stops streaming but goes on answering (its heartbeats are
-/// acknowledged, so the link looks up) is noticed and started again, with a
-/// counter on the joint and an event in the run log; a reset of the bridge
-/// (its Boot frame in mid-session) is set up again on the same port.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_bridge_that_stops_streaming_or_reboots_is_started_again_without_a_person() {
-    let dir = scratch_dir("restart");
+/// The emulated bridge behind a pty in this test (so that the test can
+/// control it), a server on it as joint `arm`, and a client that has seen a pose.
+async fn pty_rig(tag: &str) -> (MockDevice, bellows_e2e::TestServer, bellows_client::Client) {
+    let dir = scratch_dir(tag);
     let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() }).expect("mock");
     let mut cfg = Config::default_mock();
     cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
     let server = spawn_server(cfg).await;
     let mut c = client(&server.url()).await;
     first_pose(&mut c, "arm").await;
+    (mock, server, c)
+}
+
+/// A bridge that stops streaming but goes on answering (its heartbeats are
+/// acknowledged, so the link looks up) is noticed and started again, with a
+/// counter on the joint and an event in the run log; a reset of the bridge
+/// (its Boot frame in mid-session) is set up again on the same port.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bridge_that_stops_streaming_or_reboots_is_started_again_without_a_person() {
+    let (mock, server, mut c) = pty_rig("restart").await;
     let j = c.get_joint("arm").await.expect("joint");
     assert_eq!((j.bridge.boots, j.bridge.reset_cause.as_str()), (1, "external"), "the open reset the emulated board: {:?}", j.bridge);
-    let mut runs = c.runs();
-    let run = runs
-        .start_run(pb::StartRunRequest { joint: "arm".into(), label: "restart".into(), notes: String::new() })
-        .await
-        .expect("starts")
-        .into_inner()
-        .run
-        .expect("run")
-        .run_id;
+    let runs = c.runs();
+    let run = bellows_e2e::start_run(&c, "arm", "restart").await;
     mock.control(Control::ForgetStream);
     let j = eventually(10, || {
         let mut c = c.clone();
@@ -221,13 +221,7 @@ async fn a_bridge_that_stops_streaming_or_reboots_is_started_again_without_a_per
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
     // The mock runs here, so the test can pull its plug.
-    let dir = scratch_dir("unplug");
-    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), ..Default::default() }).expect("mock");
-    let mut cfg = Config::default_mock();
-    cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
-    let server = spawn_server(cfg).await;
-    let mut c = client(&server.url()).await;
-    first_pose(&mut c, "arm").await;
+    let (mock, server, mut c) = pty_rig("unplug").await;
     let channel = tonic::transport::Endpoint::from_shared(server.url()).expect("url").connect().await.expect("connect");
     let mut health = HealthClient::new(channel);
     let status = |h: &mut HealthClient<tonic::transport::Channel>, name: &'static str| {

@@ -1043,15 +1043,8 @@ async fn selftest_finds_the_chip_at_the_other_address_and_a_used_dac_eeprom() {
 async fn a_chip_that_resets_is_configured_again_within_a_second() {
     let _simavr = simavr_slot().await;
     let Some((mut fw, server, c)) = rig("fw-chip-reset").await else { return };
-    let mut runs = c.runs();
-    let run = runs
-        .start_run(pb::StartRunRequest { joint: "arm".into(), label: "chip reset".into(), notes: String::new() })
-        .await
-        .expect("starts")
-        .into_inner()
-        .run
-        .expect("run")
-        .run_id;
+    let runs = c.runs();
+    let run = bellows_e2e::start_run(&c, "arm", "chip reset").await;
     let samples = counters(&c, "arm").await.samples;
     let reset_s = stats(&mut fw).sim_time_s;
     fw.control(Control::ResetChip);
