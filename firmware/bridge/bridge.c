@@ -48,6 +48,8 @@ static uint16_t wd_timeout_ms = WATCHDOG_DEFAULT_MS;
 static uint16_t wd_safe[4];
 static uint32_t wd_last_heard_ms;
 static uint8_t wd_tripped;
+/* The output watchdog ran out during a set's reads: it trips as they end. */
+static uint8_t wd_due;
 
 static uint32_t overflows;
 /* What a scope would show (Status): INT0 interrupts, the last STATUS read's
@@ -708,22 +710,33 @@ static void adc_poll(void)
 	adc_start();
 }
 
+static void watchdog_trip(void)
+{
+	wd_due = 0;
+	wd_tripped = 1;
+	/* Status reports what the DAC was told: the old counts if this failed. */
+	if (dac_write_tried(wd_safe) == TWI_OK) {
+		for (uint8_t ch = 0; ch < 4; ch++)
+			outputs[ch] = wd_safe[ch];
+	} else {
+		i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
+	}
+	send_error(0, 0, ERR_WATCHDOG, 0);
+}
+
 static void timers(void)
 {
 	uint32_t now_ms = clock_ms();
 	adc_poll();
-	/* The output watchdog: silence from the host puts the outputs safe (the
-	 * DAC's write waits for a set's background reads, at most 1.3 ms). */
-	if (!wd_tripped && !set_reading && now_ms - wd_last_heard_ms > wd_timeout_ms) {
-		wd_tripped = 1;
-		/* Status reports what the DAC was told: the old counts if this failed. */
-		if (dac_write_tried(wd_safe) == TWI_OK) {
-			for (uint8_t ch = 0; ch < 4; ch++)
-				outputs[ch] = wd_safe[ch];
-		} else {
-			i2c_failed(0, 0, 0x100 | DAC_ADDRESS);
-		}
-		send_error(0, 0, ERR_WATCHDOG, 0);
+	/* The output watchdog: silence from the host puts the outputs safe. A
+	 * set's background reads hold the bus, and sets follow each other
+	 * closely, so a timeout found during them trips the moment they end
+	 * (bridge_poll), not at a later tick that happens to fall between sets. */
+	if (!wd_tripped && now_ms - wd_last_heard_ms > wd_timeout_ms) {
+		if (set_reading)
+			wd_due = 1;
+		else
+			watchdog_trip();
 	}
 	if (!streaming)
 		return;
@@ -801,6 +814,8 @@ void bridge_poll(void)
 	do {
 		if (set_reading)
 			read_set_end();
+		if (!set_reading && wd_due && !wd_tripped)
+			watchdog_trip();
 		if (!set_reading && streaming && edge_pending)
 			read_set_begin();
 	} while (!set_reading && uart_rx_available() && receive());

@@ -28,6 +28,11 @@ void uart_init(void)
 	UBRR0 = (uint16_t)(F_CPU / (8UL * UART_BAUD) - 1);
 	UCSR0C = _BV(UCSZ01) | _BV(UCSZ00); /* 8N1 */
 	UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+	/* A delimiter first: a reset that cut a frame short left the host's
+	 * decoder holding its start, and without this the first frame after
+	 * the reset (the Boot frame) would be decoded onto it and lost. */
+	tx_ring[tx_head++] = 0;
+	UCSR0B |= _BV(UDRIE0);
 }
 
 ISR(USART_RX_vect)

@@ -329,8 +329,8 @@ async fn the_output_watchdog_makes_the_joint_safe_when_bellowsd_is_killed() {
     let (at, _) = *f.dac_writes.iter().rev().find(|(_, codes)| *codes == rest).expect("the safe write");
     let silent_for = at - f.last_host_byte_s;
     // bellowsd configures the bridge's watchdog to 250 ms; the firmware
-    // checks it every 1 ms tick, lets a set's reads on the bus finish first
-    // (1.3 ms at most at 400 kHz), and the DAC write takes under 0.3 ms.
+    // checks it every 1 ms tick, trips it as soon as a set's reads on the bus
+    // end (2 ms at most at 400 kHz), and the DAC write takes under 0.3 ms.
     assert!((0.250..0.2555).contains(&silent_for), "outputs went safe {:.2} ms after the host's last byte", silent_for * 1e3);
     eprintln!("firmware watchdog: outputs safe {:.3} ms after the host fell silent (simavr time)", silent_for * 1e3);
     drop(s);
@@ -828,13 +828,13 @@ async fn a_bridge_that_reboots_in_a_control_session_is_vented_and_set_up_again()
     let _ = s.heartbeat().await;
     let samples = counters(&c, "arm").await.samples;
     fw.control(Control::ResetBridge);
-    let snap = until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.board.resets.iter().any(|r| r.cause == "brown_out"))).await;
-    let reset_s = snap.firmware.as_ref().expect("stats").board.resets.iter().find(|r| r.cause == "brown_out").expect("reset").sim_time_s;
-    let snap =
-        until_fw(&mut fw, 10, |m| m.firmware.as_ref().is_some_and(|f| f.dac_writes.iter().any(|(t, c)| *t > reset_s && *c == [0; 4])))
-            .await;
-    let f = snap.firmware.expect("stats");
-    let (vented_s, _) = *f.dac_writes.iter().find(|(t, c)| *t > reset_s && *c == [0; 4]).expect("vented");
+    let first_write = |m: &MockSnapshot| {
+        let r = m.firmware.as_ref()?.board.resets.iter().find(|r| r.cause == "brown_out")?;
+        Some((r.sim_time_s, r.first_dac_write?))
+    };
+    let snap = until_fw(&mut fw, 10, |m| first_write(m).is_some()).await;
+    let (reset_s, (vented_s, codes)) = first_write(&snap).expect("a reset and a write after it");
+    assert_eq!(codes, [0; 4], "the first write after the reset vents every output");
     assert!(vented_s - reset_s < 0.075, "vented {:.1} ms after the reset", (vented_s - reset_s) * 1e3);
     let j = joint_until(&c, 20, "streaming after the reboot", |j| j.bridge_reboots == 1 && j.samples > samples + 50).await;
     let back_s = stats(&mut fw).sim_time_s - reset_s;
@@ -852,7 +852,7 @@ async fn a_bridge_that_reboots_in_a_control_session_is_vented_and_set_up_again()
     })
     .await;
     assert!(got.events.iter().any(|e| e.kind == "reconnect"), "the gap is in the run log: {:?}", got.events);
-    eprintln!("reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time)", (vented_s - reset_s) * 1e3);
+    eprintln!("reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time); {:?}", (vented_s - reset_s) * 1e3, j.bridge);
     server.stop().await.expect("clean stop");
 }
 

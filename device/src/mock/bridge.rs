@@ -330,7 +330,7 @@ impl MockBridge {
     /// The MCU restarts (`cause`, a [`reset_cause`] code), as the reference
     /// firmware does: streaming stops, the outputs are vented, the output
     /// watchdog goes back to its power-up setting, the chip is addressed at
-    /// 0x2A again, and a Boot frame is the first thing sent. The chip and
+    /// 0x2A again, and a 0x00 and a Boot frame are the first things sent. The chip and
     /// the joint are other parts and carry on.
     pub fn reset(&mut self, cause: u8, now_s: f64) {
         self.stream = None;
@@ -342,6 +342,9 @@ impl MockBridge {
         self.selected_address = reg::I2C_ADDRESS_LOW;
         self.no_drdy_reported = false;
         self.boot_count = if cause == reset_cause::POWER_ON { 1 } else { self.boot_count.wrapping_add(1) };
+        // A delimiter first, as the firmware's UART sends at start: a frame
+        // the reset cut short ends there instead of swallowing the Boot frame.
+        self.out.push(0);
         let f = self.hw.firmware;
         self.send(BridgeMessage::Boot {
             protocol_version: PROTOCOL_VERSION,

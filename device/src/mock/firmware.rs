@@ -162,6 +162,9 @@ pub struct BoardReset {
     pub cause: &'static str,
     /// When, simavr seconds.
     pub sim_time_s: f64,
+    /// The first write to the DAC's outputs after it (simavr seconds, codes):
+    /// kept here so that later writes cannot push it out of `dac_writes`.
+    pub first_dac_write: Option<(f64, [u16; 4])>,
 }
 
 /// What the board model counted.
@@ -588,6 +591,11 @@ impl Bus {
                     let bytes: Vec<u8> = std::iter::once(first).chain(req.data.iter().copied()).collect();
                     if let Some(Written::Outputs | Written::Eeprom) = self.dac.write(&bytes, req.t_s) {
                         self.stats.dac_writes.push((req.t_s, self.dac.codes()));
+                        if let Some(r) = self.stats.board.resets.last_mut()
+                            && r.first_dac_write.is_none()
+                        {
+                            r.first_dac_write = Some((req.t_s, self.dac.codes()));
+                        }
                         if self.stats.dac_writes.len() > 256 {
                             self.stats.dac_writes.remove(0);
                         }
@@ -693,7 +701,7 @@ impl Bus {
                     _ => "jump",
                 };
                 s.resets += 1;
-                s.board.resets.push(BoardReset { cause, sim_time_s: s.sim_time_s });
+                s.board.resets.push(BoardReset { cause, sim_time_s: s.sim_time_s, first_dac_write: None });
                 if s.board.resets.len() > 64 {
                     s.board.resets.remove(0);
                 }
