@@ -5,12 +5,9 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use bellows_device::ldc1614::{ChannelConfig, ClockSource, LdcConfig};
 use bellows_device::link::{LinkSample, LinkState};
-use bellows_model::kinematics::{Bend, JointPose};
 use bellows_proto::v1 as pb;
-use nalgebra::Vector3;
 
 use crate::error::ServerError;
-use crate::joint::ActiveCalibration;
 
 /// A protobuf timestamp for a system time.
 pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
@@ -25,14 +22,6 @@ pub fn timestamp_from_us(us: i64) -> prost_types::Timestamp {
 
 fn duration(d: Duration) -> prost_types::Duration {
     prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
-}
-
-fn bend(b: &Bend) -> pb::Bend {
-    pb::Bend { u_rad: b.u_rad, v_rad: b.v_rad, theta_rad: b.theta_rad(), phi_rad: b.phi_rad() }
-}
-
-fn vec3(v: &Vector3<f64>) -> pb::Vector3 {
-    pb::Vector3 { x: v.x, y: v.y, z: v.z }
 }
 
 /// The API's device state, its reason and the firmware version.
@@ -116,123 +105,6 @@ pub fn ldc_from_proto(p: &pb::LdcConfig) -> Result<LdcConfig, ServerError> {
     Ok(cfg)
 }
 
-/// What the pipeline found about one estimate, beside the channels' flags.
-#[derive(Debug, Clone, Default)]
-pub struct PoseFlags {
-    /// An input lay outside the calibrated range (a warning).
-    pub outside_range: bool,
-    /// The pose repeats the last good one.
-    pub held: bool,
-    /// Why the pose may not be used; empty when it may.
-    pub invalid_reasons: Vec<String>,
-}
-
-impl PoseFlags {
-    /// PoseQuality.valid: nothing rejected, the estimate one the joint can take, and not a held one.
-    pub fn valid(&self) -> bool {
-        self.invalid_reasons.is_empty() && !self.held
-    }
-
-    /// PoseQuality.ok: valid, and no flag of any kind (sensor warnings, the
-    /// calibrated range, the model-default calibration).
-    pub fn ok(&self, sensor_ok: bool, model_default: bool) -> bool {
-        sensor_ok && !self.outside_range && !model_default && self.valid()
-    }
-
-    /// The run log's [`pose_flags`](crate::store::record::pose_flags) of this judgement.
-    pub fn record_bits(&self, sensor_ok: bool, model_default: bool, estimated: bool) -> u16 {
-        use crate::store::record::pose_flags as pf;
-        [
-            (self.ok(sensor_ok, model_default), pf::OK),
-            (self.valid(), pf::VALID),
-            (self.held, pf::HELD),
-            (self.outside_range, pf::OUTSIDE_CALIBRATED_RANGE),
-            (model_default, pf::MODEL_DEFAULT_CALIBRATION),
-            (estimated, pf::ESTIMATED),
-        ]
-        .into_iter()
-        .filter(|(on, _)| *on)
-        .fold(0, |bits, (_, bit)| bits | bit)
-    }
-}
-
-/// Why a stored sample's pose may not be used: its rejected channels and,
-/// with an estimate, what makes the pose one the joint cannot take.
-fn recorded_invalid_reasons(quality: &[u16; 4], pose: Option<&JointPose>) -> Vec<String> {
-    let mut reasons: Vec<String> =
-        quality.iter().enumerate().filter_map(|(ch, q)| bellows_device::ldc1614::Quality(*q).rejection(ch)).collect();
-    match pose {
-        Some(p) => reasons.extend(bellows_model::plausibility::pose_invalid_reasons(p)),
-        None => reasons.push("no estimate".into()),
-    }
-    reasons
-}
-
-/// What every pose message is made of, whichever source made the estimate
-/// (the live pipeline, or a run log replayed for a resume).
-#[derive(Debug, Clone, Copy)]
-pub struct PoseParts<'a> {
-    /// The joint's sequence number.
-    pub sequence: u64,
-    /// The stream epoch.
-    pub epoch: u64,
-    /// When the sample was acquired.
-    pub acquired: SystemTime,
-    /// When the estimate was made.
-    pub host_time: SystemTime,
-    /// The estimated pose.
-    pub pose: &'a JointPose,
-    /// The end of the arm, if the joint has one.
-    pub arm_tip: Option<Vector3<f64>>,
-    /// The IMU read as one section, where a fresh reading exists.
-    pub imu: Option<bellows_model::kinematics::Bend>,
-}
-
-/// One live pose estimate as the API sends it: `parts` with the sample's
-/// channels, the calibration it was made with and what the pipeline found.
-pub fn pose_to_proto(parts: PoseParts<'_>, sample: &LinkSample, cal: &ActiveCalibration, flags: PoseFlags) -> pb::Pose {
-    let channel_flags: Vec<pb::ChannelFlags> =
-        sample.channels.iter().map(|c| pb::ChannelFlags { flags: c.quality.names().into_iter().map(String::from).collect() }).collect();
-    let sensor_ok = sample.channels.iter().all(|c| c.quality.is_ok());
-    let quality = pb::PoseQuality {
-        ok: flags.ok(sensor_ok, cal.model_default),
-        channel_flags,
-        outside_calibrated_range: flags.outside_range,
-        model_default_calibration: cal.model_default,
-        held: flags.held,
-        valid: flags.valid(),
-        invalid_reasons: flags.invalid_reasons,
-    };
-    let inductance_h = sample.channels.iter().map(|c| c.inductance_h.unwrap_or(f64::NAN)).collect();
-    pose_message(parts, inductance_h, cal.version, quality)
-}
-
-/// A pose message from its parts, inductances, calibration version and quality.
-fn pose_message(parts: PoseParts<'_>, inductance_h: Vec<f64>, calibration: u32, quality: pb::PoseQuality) -> pb::Pose {
-    let PoseParts { sequence, epoch, acquired, host_time, pose, arm_tip, imu } = parts;
-    let q = pose.quaternion();
-    let tip = pose.tip_position_m();
-    pb::Pose {
-        sequence,
-        epoch,
-        acquired_time: Some(timestamp(acquired)),
-        host_time: Some(timestamp(host_time)),
-        inductance_h,
-        proximal: Some(bend(&pose.proximal)),
-        distal: Some(bend(&pose.distal)),
-        overall: Some(bend(&pose.overall)),
-        twist_rad: pose.twist_rad,
-        orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
-        tip_position_m: Some(vec3(&tip)),
-        lateral_displacement_x_m: tip.x,
-        lateral_displacement_y_m: tip.y,
-        arm_tip_position_m: arm_tip.as_ref().map(vec3),
-        calibration,
-        quality: Some(quality),
-        imu: imu.as_ref().map(bend),
-    }
-}
-
 /// A raw sample as StreamRaw sends it.
 pub fn raw_to_proto(sequence: u64, epoch: u64, acquired: SystemTime, s: &LinkSample, missed: u64) -> pb::StreamRawResponse {
     pb::StreamRawResponse {
@@ -263,46 +135,6 @@ pub fn raw_channel(
         flags: quality.names().into_iter().map(String::from).collect(),
         rejected: quality.rejects(),
     }
-}
-
-/// A pose rebuilt from a run log record (for resuming streams older than the ring).
-pub fn logged_pose(r: &crate::store::record::SampleRecord, epoch: u64, pose: &JointPose, arm_m: Option<f64>, calibration: u32) -> pb::Pose {
-    let at = UNIX_EPOCH + Duration::from_micros(r.acquired_us.max(0) as u64);
-    let flags: Vec<pb::ChannelFlags> = r
-        .quality
-        .iter()
-        .map(|q| pb::ChannelFlags { flags: bellows_device::ldc1614::Quality(*q).names().into_iter().map(String::from).collect() })
-        .collect();
-    use crate::store::record::pose_flags as pf;
-    // Format 2 records say how the pipeline judged them; older ones are judged again here.
-    let (calibration, model_default) = match r.pose_flag(pf::MODEL_DEFAULT_CALIBRATION) {
-        Some(m) => (r.calibration_version, m),
-        None => (calibration, calibration == 0),
-    };
-    let judged = PoseFlags {
-        outside_range: r.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE).unwrap_or(false),
-        held: r.pose_flag(pf::HELD).unwrap_or(false),
-        invalid_reasons: recorded_invalid_reasons(&r.quality, Some(pose)),
-    };
-    let quality = pb::PoseQuality {
-        ok: judged.ok(r.quality.iter().all(|q| *q == 0), model_default),
-        channel_flags: flags,
-        outside_calibrated_range: judged.outside_range,
-        model_default_calibration: model_default,
-        held: judged.held,
-        valid: judged.valid(),
-        invalid_reasons: judged.invalid_reasons,
-    };
-    let parts = PoseParts {
-        sequence: r.sequence,
-        epoch,
-        acquired: at,
-        host_time: at,
-        pose,
-        arm_tip: arm_m.map(|a| pose.arm_tip_m(a)),
-        imu: crate::joint::imu_bend(r.imu),
-    };
-    pose_message(parts, r.inductance_h.to_vec(), calibration, quality)
 }
 
 /// Loop timing for the API.
@@ -389,15 +221,13 @@ pub fn control_from_proto(p: &pb::ControllerConfig, limit_pa: f64) -> Result<cra
     Ok(s)
 }
 
-/// What a run's samples need from the run to be turned into RunSamples.
+/// What a run's samples need from the run to be turned into rows.
 #[derive(Debug, Clone, Copy)]
 pub struct RunContext {
     /// The run's start, µs since 1970 (for `t_s`).
     pub started_us: i64,
-    /// The joint's cable length when it was recorded, metres.
-    pub h_m: f64,
-    /// The calibration version to name for records that do not carry one (format 1).
-    pub fallback_calibration: u32,
+    /// How its records are judged again.
+    pub replay: crate::sample::ReplayContext,
 }
 
 impl RunContext {
@@ -406,69 +236,16 @@ impl RunContext {
     pub fn of(run: &crate::store::Run) -> Self {
         let h_m = run.cable_length_m().unwrap_or_else(|| bellows_model::geometry::JointGeometry::default().cable_length_m);
         let fallback = run.calibrations().last().copied().unwrap_or(0);
-        RunContext { started_us: run.started_at_us, h_m, fallback_calibration: fallback }
+        let shape = crate::sample::JointShape { h_m, arm_length_m: None };
+        RunContext {
+            started_us: run.started_at_us,
+            replay: crate::sample::ReplayContext { epoch: 0, shape, fallback_calibration: fallback },
+        }
     }
-}
 
-fn finite<const N: usize>(v: [f64; N]) -> Option<[f64; N]> {
-    v.iter().all(|x| x.is_finite()).then_some(v)
-}
-
-/// Every column of a stored sample, computed once, here: the halves, the
-/// whole joint, the tip, the IMU's reading as a bend, the flags by name.
-pub fn run_sample(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> pb::RunSample {
-    run_row(rec, ctx, omit_raw).into_sample()
-}
-
-/// A stored sample's values, for a row read ([`run_sample`]) or a columnar
-/// one (`bellows_proto::columns::ColumnsBuilder::push_row`) alike.
-pub fn run_row(rec: &crate::store::record::SampleRecord, ctx: &RunContext, omit_raw: bool) -> bellows_proto::columns::Row {
-    use crate::store::record::pose_flags as pf;
-    let pose = rec.pose(ctx.h_m);
-    let nan = f64::NAN;
-    let model_default = rec.pose_flag(pf::MODEL_DEFAULT_CALIBRATION);
-    let version = if model_default.is_some() { rec.calibration_version } else { ctx.fallback_calibration };
-    let held = rec.pose_flag(pf::HELD);
-    let judged = PoseFlags {
-        outside_range: false,
-        held: held == Some(true),
-        invalid_reasons: recorded_invalid_reasons(&rec.quality, pose.as_ref()),
-    };
-    bellows_proto::columns::Row {
-        sequence: rec.sequence,
-        acquired_time_us: rec.acquired_us,
-        t_s: (rec.acquired_us - ctx.started_us) as f64 * 1e-6,
-        status: u32::from(rec.status),
-        raw: (!omit_raw).then_some(rec.raw),
-        quality: (!omit_raw).then(|| rec.quality.map(u32::from)),
-        frequency_hz: rec.frequency_hz,
-        inductance_h: rec.inductance_h,
-        // A clean channel's "" allocates nothing.
-        channel_flags: rec.quality.map(|q| bellows_device::ldc1614::Quality(q).names().join("|")),
-        distal_u_rad: rec.bends_rad[0],
-        distal_v_rad: rec.bends_rad[1],
-        proximal_u_rad: rec.bends_rad[2],
-        proximal_v_rad: rec.bends_rad[3],
-        overall_u_rad: pose.as_ref().map_or(nan, |p| p.overall.u_rad),
-        overall_v_rad: pose.as_ref().map_or(nan, |p| p.overall.v_rad),
-        tip_position_m: pose.as_ref().map(|p| {
-            let t = p.tip_position_m();
-            [t[0], t[1], t[2]]
-        }),
-        lateral_displacement_x_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[0]),
-        lateral_displacement_y_m: pose.as_ref().map_or(nan, |p| p.lateral_displacement_m()[1]),
-        calibration: version,
-        valid: judged.valid(),
-        invalid_reasons: judged.invalid_reasons,
-        held,
-        outside_calibrated_range: rec.pose_flag(pf::OUTSIDE_CALIBRATED_RANGE),
-        model_default_calibration: Some(model_default.unwrap_or(version == 0)),
-        imu_quaternion: finite(rec.imu),
-        imu_bend_rad: crate::joint::imu_bend(rec.imu).map(|b| [b.u_rad, b.v_rad]),
-        setpoint_u_rad: rec.setpoint_rad[0],
-        setpoint_v_rad: rec.setpoint_rad[1],
-        pressures_pa: finite(rec.pressures_pa),
-        pressures_ack_pa: finite(rec.pressures_ack_pa),
+    /// A stored sample's row: every column, computed once by its judged sample.
+    pub fn row(&self, rec: &crate::store::record::SampleRecord, omit_raw: bool) -> bellows_proto::columns::Row {
+        crate::sample::JudgedSample::from_record(*rec, &self.replay).row(self.started_us, omit_raw)
     }
 }
 

@@ -16,45 +16,47 @@ use bellows_model::estimator::{Estimate, JointCalibration};
 use bellows_proto::v1 as pb;
 use tokio::sync::{broadcast, watch};
 use tokio_util::sync::CancellationToken;
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 use crate::config::{DeviceSource, JointConfig};
 use crate::control::{ControlRecord, Feedback, JointControl};
-use crate::convert;
 use crate::error::ServerError;
 
-/// A calibration in use, with its version.
-#[derive(Debug, Clone)]
-pub struct ActiveCalibration {
-    /// Version: 0 for the model-generated default, else the stored version.
-    pub version: u32,
-    /// True for the calibration generated from the model.
-    pub model_default: bool,
-    /// The polynomials.
-    pub calibration: Arc<JointCalibration>,
-    /// LDC1614 channel of each circuit, in the estimator's order [L1a, L2a, L3b, L4b].
-    pub channel_order: [usize; 4],
-}
+pub use crate::sample::ActiveCalibration;
 
 /// A published pose and, made once on first use, its protobuf encoding.
 ///
 /// Every subscriber sends the same bytes, so the pose is encoded once per
-/// sample rather than once per subscriber (see `service::pose_wire`).
+/// sample rather than once per subscriber (see `service::pose_wire`). The
+/// judged sample it was made from travels with it, for outputs that are not
+/// the proto (the viewer's snapshot).
 #[derive(Debug)]
 pub struct SharedPose {
     pose: pb::Pose,
+    judged: Option<crate::sample::JudgedSample>,
     encoded: std::sync::OnceLock<tonic::codegen::Bytes>,
 }
 
 impl SharedPose {
-    /// Shares `pose`.
+    /// Shares `pose`, made elsewhere than from a judged sample.
     pub fn new(pose: pb::Pose) -> Self {
-        SharedPose { pose, encoded: std::sync::OnceLock::new() }
+        SharedPose { pose, judged: None, encoded: std::sync::OnceLock::new() }
+    }
+
+    /// Shares the pose of `judged`; `None` when it has none.
+    pub fn judged(judged: crate::sample::JudgedSample) -> Option<Self> {
+        let pose = judged.pose()?;
+        Some(SharedPose { pose, judged: Some(judged), encoded: std::sync::OnceLock::new() })
     }
 
     /// The pose.
     pub fn pose(&self) -> &pb::Pose {
         &self.pose
+    }
+
+    /// The judged sample the pose was made from, if it was.
+    pub fn sample(&self) -> Option<&crate::sample::JudgedSample> {
+        self.judged.as_ref()
     }
 
     /// The pose's protobuf encoding (a `bellows.v1.Pose` message body).
@@ -436,13 +438,7 @@ impl JointRuntime {
     }
 }
 
-/// The IMU quaternion (x, y, z, w) read as one constant-curvature section, if finite.
-/// The IMU's orientation (x, y, z, w) read as one section, if it is a reading.
-pub fn imu_bend(q: [f64; 4]) -> Option<bellows_model::kinematics::Bend> {
-    // Every sample: only the tip axis is needed, not the twist.
-    let r = crate::store::record::imu_rotation(q)?;
-    bellows_model::kinematics::bend_from_axis(&(r * nalgebra::Vector3::z())).ok()
-}
+pub use crate::sample::imu_bend;
 
 struct Pipeline {
     name: String,
@@ -579,87 +575,41 @@ impl Pipeline {
         let sequence = self.next_sequence;
         self.next_sequence += 1;
         let _ = self.raw.send((sequence, s));
-        let cal = self.calibration.borrow().clone();
-        let l = [0, 1, 2, 3].map(|c| s.channels[c].inductance_h);
-        // Why this sample's pose may not be used; empty when it may.
-        let mut invalid: Vec<String> = s.channels.iter().enumerate().filter_map(|(ch, c)| c.quality.rejection(ch)).collect();
-        let mut held = false;
-        // The estimator reads circuits; the calibration says which channel each is on.
-        let circuits = cal.channel_order.map(|c| l[c.min(3)]);
-        let estimate = match circuits {
-            [Some(a), Some(b), Some(c), Some(d)] => match cal.calibration.estimate([a, b, c, d], self.h_m) {
-                Ok(e) => {
-                    // Whatever the calibration says, the pose must be one the joint can take.
-                    let implausible = bellows_model::plausibility::pose_invalid_reasons(&e.pose);
-                    if implausible.is_empty() {
-                        self.last_good = Some(e.clone());
-                    }
-                    invalid.extend(implausible);
-                    Some(e)
-                }
-                Err(err) => {
-                    held = true;
-                    invalid.push(format!("estimate failed: {err}"));
-                    self.last_good.clone()
-                }
-            },
-            _ => {
-                held = true;
-                self.last_good.clone()
-            }
-        };
-        let valid = invalid.is_empty();
-        let acquired = self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0));
-        let imu = self.imu_now();
-        let imu_bend = imu_bend(imu);
-        self.feedback.send_replace(Some(Feedback {
-            sequence,
-            received: self.link_epoch.0 + Duration::from_secs_f64(s.received_s.max(0.0)),
-            estimate: if valid { estimate.as_ref().map(|e| e.pose.overall) } else { None },
-            valid,
-            in_range: estimate.as_ref().is_some_and(|e| e.in_range),
-            imu: imu_bend,
-        }));
-        // One judgement of the estimate, for the run log and the pose message alike.
-        let flags = convert::PoseFlags { outside_range: estimate.as_ref().is_some_and(|e| !e.in_range), held, invalid_reasons: invalid };
-        let sensor_ok = s.channels.iter().all(|c| c.quality.is_ok());
+        let judged = self.judge(sequence, &s);
+        self.feedback.send_replace(Some(judged.feedback(self.link_epoch.0 + Duration::from_secs_f64(s.received_s.max(0.0)))));
         // Raw data is always recorded, estimate or not, so a run can be re-estimated later.
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
-            let control = *self.control_record.borrow();
-            let b = estimate.as_ref().map(|e| [e.pose.distal.u_rad, e.pose.distal.v_rad, e.pose.proximal.u_rad, e.pose.proximal.v_rad]);
-            let rec = crate::store::record::SampleRecord {
-                sequence,
-                acquired_us: acquired.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0),
-                status: s.status,
-                raw: [0, 1, 2, 3].map(|c| s.channels[c].raw),
-                quality: [0, 1, 2, 3].map(|c| s.channels[c].quality.0),
-                inductance_h: l.map(|x| x.unwrap_or(f64::NAN)),
-                bends_rad: b.unwrap_or([f64::NAN; 4]),
-                setpoint_rad: control.map_or([f64::NAN; 2], |c| c.setpoint_rad),
-                // Commanded from any source (a session, open-loop pressures, a
-                // capture, the safe state), held until the next command.
-                pressures_pa: control.map(|c| c.pressures_pa).or_else(|| self.control.commanded()).unwrap_or([f64::NAN; 4]),
-                imu,
-                frequency_hz: [0, 1, 2, 3].map(|c| s.channels[c].frequency_hz.unwrap_or(f64::NAN)),
-                pressures_ack_pa: self.link.acknowledged_counts().map_or([f64::NAN; 4], |c| self.regulators.pressures_pa(c)),
-                calibration_version: cal.version,
-                pose_flags: flags.record_bits(sensor_ok, cal.model_default, estimate.is_some()),
-            };
-            w.sample(run, rec, s.lost_before);
+            w.sample(run, judged.record, s.lost_before);
         }
-        let Some(estimate) = estimate else { return };
-        let parts = convert::PoseParts {
-            sequence,
-            epoch: self.epoch,
-            acquired,
-            host_time: SystemTime::now(),
-            pose: &estimate.pose,
-            arm_tip: self.arm_length_m.map(|a| estimate.pose.arm_tip_m(a)),
-            imu: imu_bend,
-        };
-        let pose = convert::pose_to_proto(parts, &s, &cal, flags);
-        let pose = Arc::new(SharedPose::new(pose));
+        let Some(pose) = SharedPose::judged(judged) else { return };
+        let pose = Arc::new(pose);
         self.latest.send_replace(Some(Arc::clone(&pose)));
         self.publish(PoseEvent::Pose(pose));
+    }
+
+    /// The judgement of one sample, with what the pipeline knows beside it:
+    /// the times, the IMU, what was commanded and acknowledged.
+    fn judge(&mut self, sequence: u64, s: &LinkSample) -> crate::sample::JudgedSample {
+        let cal = self.calibration.borrow().clone();
+        let control = *self.control_record.borrow();
+        let us = |t: SystemTime| t.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0);
+        let at = crate::sample::Observed {
+            sequence,
+            epoch: self.epoch,
+            acquired_us: us(self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0))),
+            host_us: us(SystemTime::now()),
+            imu: self.imu_now(),
+            setpoint_rad: control.map_or([f64::NAN; 2], |c| c.setpoint_rad),
+            // Commanded from any source (a session, open-loop pressures, a
+            // capture, the safe state), held until the next command.
+            pressures_pa: control.map(|c| c.pressures_pa).or_else(|| self.control.commanded()).unwrap_or([f64::NAN; 4]),
+            pressures_ack_pa: self.link.acknowledged_counts().map_or([f64::NAN; 4], |c| self.regulators.pressures_pa(c)),
+        };
+        let shape = crate::sample::JointShape { h_m: self.h_m, arm_length_m: self.arm_length_m };
+        let (judged, failure) = crate::sample::judge(s, at, &cal, shape, &mut self.last_good);
+        if let Some(e) = failure {
+            debug!(joint = %self.name, sequence, error = %e, "estimate failed; the pose is held");
+        }
+        judged
     }
 }

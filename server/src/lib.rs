@@ -28,6 +28,7 @@ pub mod limits;
 pub mod mcap_export;
 pub mod net;
 pub mod recording;
+pub mod sample;
 pub mod selftest;
 pub mod service;
 pub mod store;

@@ -30,7 +30,7 @@ use bellows_device::ldc1614::Quality;
 use bellows_model::geometry::JointGeometry;
 use bellows_model::kinematics::Bend;
 use bellows_proto::v1 as pb;
-use bellows_viz::{ChannelQuality, Decimator, JointLook, Snapshot, Topic};
+use bellows_viz::{Decimator, JointLook, Topic};
 use foxglove::messages::{Log, log};
 use mcap::records::MessageHeader;
 use mcap::write::NoSeek;
@@ -97,8 +97,7 @@ pub struct Messages {
     look: JointLook,
     decimate: Decimator,
     last_log_ns: u64,
-    arm_m: Option<f64>,
-    fallback_calibration: u32,
+    replay: crate::sample::ReplayContext,
     ticks: u64,
 }
 
@@ -106,14 +105,13 @@ impl Messages {
     /// For `run`'s samples, with the scene and tf at `scene_hz`.
     pub fn new(run: &Run, scene_hz: f64) -> Self {
         let look = look_of(run);
-        Messages {
-            arm_m: (look.arm_length_m > 0.0).then_some(look.arm_length_m),
-            look,
-            decimate: Decimator::new(scene_hz),
-            last_log_ns: 0,
-            fallback_calibration: run.calibrations().last().copied().unwrap_or(0),
-            ticks: 0,
-        }
+        let shape = crate::sample::JointShape {
+            h_m: look.geometry.cable_length_m,
+            arm_length_m: (look.arm_length_m > 0.0).then_some(look.arm_length_m),
+        };
+        let replay =
+            crate::sample::ReplayContext { epoch: 0, shape, fallback_calibration: run.calibrations().last().copied().unwrap_or(0) };
+        Messages { look, decimate: Decimator::new(scene_hz), last_log_ns: 0, replay, ticks: 0 }
     }
 
     /// Adds the next sample's messages to `out`.
@@ -123,19 +121,21 @@ impl Messages {
         self.last_log_ns = log_time;
         out.push(Topic::Raw, &raw_message(rec));
         let h_m = self.look.geometry.cable_length_m;
-        let pose = rec.pose(h_m);
-        if let Some(p) = &pose {
-            out.push(Topic::Pose, &crate::convert::logged_pose(rec, 0, p, self.arm_m, self.fallback_calibration));
-            if self.decimate.pass(log_time) {
-                let snap = snapshot(rec, log_time);
+        let judged = crate::sample::JudgedSample::from_record(*rec, &self.replay);
+        if let Some(p) = judged.pose() {
+            out.push(Topic::Pose, &p);
+            if self.decimate.pass(log_time)
+                && let Some(snap) = judged.snapshot(log_time)
+            {
                 out.push_scene(&bellows_viz::scene_update(&self.look, &snap));
                 out.push(Topic::Tf, &bellows_viz::frame_transforms(&self.look, &snap));
             }
         }
-        if let Some(tick) = self.tick(rec, pose.as_ref().map(|p| p.overall)) {
+        let pose = judged.pose.as_ref();
+        if let Some(tick) = self.tick(rec, pose.map(|p| p.overall)) {
             out.push(Topic::Control, &tick);
         }
-        let top = pose.as_ref().map(|p| p.tip_position_m()).map_or([0.0, 0.0, h_m], |v| [v.x, v.y, v.z]);
+        let top = pose.map(|p| p.tip_position_m()).map_or([0.0, 0.0, h_m], |v| [v.x, v.y, v.z]);
         if let Some(imu) = bellows_viz::imu_pose(&self.look, t, top, rec.imu) {
             out.push(Topic::Imu, &imu);
         }
@@ -313,28 +313,5 @@ fn raw_message(rec: &SampleRecord) -> pb::StreamRawResponse {
             })
             .collect(),
         missed: 0,
-    }
-}
-
-/// What the scene needs of a stored sample with an estimate.
-fn snapshot(rec: &SampleRecord, time_ns: u64) -> Snapshot {
-    let [ua, va, ub, vb] = rec.bends_rad;
-    let quality = |q: u16| {
-        let q = Quality(q);
-        if q.rejects() {
-            ChannelQuality::Rejected
-        } else if q.is_ok() {
-            ChannelQuality::Good
-        } else {
-            ChannelQuality::Flagged
-        }
-    };
-    let [su, sv] = rec.setpoint_rad;
-    Snapshot {
-        time_ns,
-        proximal: Bend { u_rad: ub, v_rad: vb },
-        distal: Bend { u_rad: ua, v_rad: va },
-        channels: rec.quality.map(quality),
-        setpoint: (su.is_finite() && sv.is_finite()).then_some(Bend { u_rad: su, v_rad: sv }),
     }
 }

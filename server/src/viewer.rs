@@ -255,7 +255,7 @@ impl JointChannels {
             }
             loop {
                 match poses.try_recv() {
-                    Ok(PoseEvent::Pose(p)) => self.pose(&j, &p, &mut decimate),
+                    Ok(PoseEvent::Pose(p)) => self.pose(&p, &mut decimate),
                     Ok(PoseEvent::Gap { .. }) => {}
                     Err(broadcast::error::TryRecvError::Lagged(n)) => j.count_subscriber_drops(n),
                     Err(broadcast::error::TryRecvError::Empty) => break,
@@ -298,7 +298,7 @@ impl JointChannels {
     }
 
     /// A pose on `/JOINT/pose` and, when the scene is due, its scene and transforms.
-    fn pose(&self, j: &JointRuntime, p: &crate::joint::SharedPose, decimate: &mut Decimator) {
+    fn pose(&self, p: &crate::joint::SharedPose, decimate: &mut Decimator) {
         let (pose, scene, tf) = (self.channel(Topic::Pose), self.channel(Topic::Scene), self.channel(Topic::Tf));
         let t = bellows_viz::proto::time_ns(p.acquired_time.as_ref());
         if pose.has_sinks() {
@@ -307,9 +307,7 @@ impl JointChannels {
         if !decimate.pass(t) || !(scene.has_sinks() || tf.has_sinks()) {
             return;
         }
-        let setpoint =
-            (*j.control().record.borrow()).map(|r| bellows_model::kinematics::Bend { u_rad: r.setpoint_rad[0], v_rad: r.setpoint_rad[1] });
-        let Some(snap) = bellows_viz::proto::from_pose(p, setpoint) else { return };
+        let Some(snap) = p.sample().and_then(|s| s.snapshot(t)) else { return };
         if scene.has_sinks() {
             scene.log_with_meta(&bellows_viz::encode_scene(&bellows_viz::scene_update(&self.look, &snap)), at(t));
         }

@@ -313,6 +313,7 @@ pub fn calibration_records(count: usize, t0_us: i64, seed: u64) -> Vec<SampleRec
             SampleRecord {
                 sequence: k as u64 + 1,
                 acquired_us: t0_us + k as i64 * 1000,
+                host_us: t0_us + k as i64 * 1000,
                 status: 0x004F,
                 raw: [0x0209_2C4C; 4],
                 quality: [0; 4],

@@ -852,7 +852,11 @@ async fn a_bridge_that_reboots_in_a_control_session_is_vented_and_set_up_again()
     })
     .await;
     assert!(got.events.iter().any(|e| e.kind == "reconnect"), "the gap is in the run log: {:?}", got.events);
-    eprintln!("reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time); {:?}", (vented_s - reset_s) * 1e3, j.bridge);
+    eprintln!(
+        "reboot: vented {:.1} ms after the reset, streaming {back_s:.2} s after it (simavr time); {:?}",
+        (vented_s - reset_s) * 1e3,
+        j.bridge
+    );
     server.stop().await.expect("clean stop");
 }
 

@@ -749,17 +749,16 @@ impl Backfill {
                         if r.sequence < self.next || r.sequence >= self.end {
                             continue;
                         }
-                        let Some(pose) = r.pose(self.h_m) else { continue };
+                        let replay = crate::sample::ReplayContext {
+                            epoch: self.epoch,
+                            shape: crate::sample::JointShape { h_m: self.h_m, arm_length_m: self.arm_length_m },
+                            fallback_calibration: calibration,
+                        };
+                        let Some(pose) = SharedPose::judged(crate::sample::JudgedSample::from_record(*r, &replay)) else { continue };
                         if r.sequence > self.next {
                             out.push(self.gap(r.sequence));
                         }
-                        out.push(PoseEvent::Pose(Arc::new(SharedPose::new(convert::logged_pose(
-                            r,
-                            self.epoch,
-                            &pose,
-                            self.arm_length_m,
-                            calibration,
-                        )))));
+                        out.push(PoseEvent::Pose(Arc::new(pose)));
                         self.next = r.sequence + 1;
                     }
                     // The page's block starts past the end: no later block of this run holds one.

@@ -178,7 +178,7 @@ impl Paged for ReadState {
             if !(self.n - 1).is_multiple_of(self.every) {
                 continue;
             }
-            if self.batch.push(crate::convert::run_row(rec, &self.ctx, self.omit_raw)) {
+            if self.batch.push(self.ctx.row(rec, self.omit_raw)) {
                 out.push(self.batch.take());
             }
         }

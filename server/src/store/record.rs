@@ -1,25 +1,38 @@
 //! The packed form of one sample in a block.
 //!
-//! **Format 2** (written now), fixed 256 bytes, little-endian, in this order:
+//! **Format 3** (written now), fixed 264 bytes, little-endian, in this order:
 //! sequence u64, acquired_us i64, status u16, raw u32×4, quality u16×4,
 //! inductance_h f64×4, bends f64×4 (u_a, v_a, u_b, v_b), setpoint f64×2
 //! (u, v), pressures_pa f64×4 (commanded), imu f64×4 (quaternion x, y, z, w),
 //! then frequency_hz f64×4, pressures_ack_pa f64×4 (acknowledged by the
 //! bridge), calibration_version u32 (0: the model default), pose_flags u16
-//! ([`pose_flags`]).
+//! ([`pose_flags`]), then host_us i64 (when the host judged the sample).
 //!
-//! **Format 1** (older runs) is the first 186 bytes of that; read, its new
+//! **Format 2** is the first 256 bytes of that; read, its host time is its
+//! acquired time. **Format 1** is the first 186 bytes; read, its later
 //! fields are absent (NaN, and [`pose_flags::UNKNOWN`]).
 //!
 //! A value that does not exist (a rejected channel, no command, no IMU) is
 //! NaN. Raw data is always kept, so any run can be re-estimated.
 
 /// Format number written with each block.
-pub const FORMAT: i64 = 2;
+pub const FORMAT: i64 = 3;
 /// Bytes per record of format 1.
 pub const LEN_V1: usize = 8 + 8 + 2 + 16 + 8 + 32 + 32 + 16 + 32 + 32;
+/// Bytes per record of format 2.
+pub const LEN_V2: usize = LEN_V1 + 32 + 32 + 4 + 2;
 /// Bytes per record of the format written now.
-pub const LEN: usize = LEN_V1 + 32 + 32 + 4 + 2;
+pub const LEN: usize = LEN_V2 + 8;
+
+/// Bytes per record of `format`; `None` for a format this build does not know.
+pub fn record_len(format: i64) -> Option<usize> {
+    match format {
+        1 => Some(LEN_V1),
+        2 => Some(LEN_V2),
+        3 => Some(LEN),
+        _ => None,
+    }
+}
 
 /// Bits of [`SampleRecord::pose_flags`]: the pose's quality as the pipeline judged it.
 pub mod pose_flags {
@@ -35,6 +48,8 @@ pub mod pose_flags {
     pub const MODEL_DEFAULT_CALIBRATION: u16 = 1 << 4;
     /// The sample has an estimate at all (bends are meaningful).
     pub const ESTIMATED: u16 = 1 << 5;
+    /// The calibration could not turn the inductances into bends (the pose is held).
+    pub const ESTIMATE_FAILED: u16 = 1 << 6;
     /// Recorded before the flags were (format 1): nothing is known.
     pub const UNKNOWN: u16 = 1 << 15;
 }
@@ -46,6 +61,8 @@ pub struct SampleRecord {
     pub sequence: u64,
     /// Acquisition time, µs since 1970.
     pub acquired_us: i64,
+    /// When the host judged the sample (made its estimate), µs since 1970.
+    pub host_us: i64,
     /// STATUS register.
     pub status: u16,
     /// Raw DATA words.
@@ -93,6 +110,7 @@ impl SampleRecord {
         }
         out.extend_from_slice(&self.calibration_version.to_le_bytes());
         out.extend_from_slice(&self.pose_flags.to_le_bytes());
+        out.extend_from_slice(&self.host_us.to_le_bytes());
     }
 
     /// Decodes one record of the format written now; `None` if `b` is not exactly [`LEN`] bytes.
@@ -102,12 +120,7 @@ impl SampleRecord {
 
     /// Decodes one record of `format`; `None` for an unknown format or a wrong length.
     pub fn decode_format(b: &[u8], format: i64) -> Option<Self> {
-        let expected = match format {
-            1 => LEN_V1,
-            2 => LEN,
-            _ => return None,
-        };
-        if b.len() != expected {
+        if record_len(format) != Some(b.len()) {
             return None;
         }
         let mut at = 0;
@@ -141,9 +154,11 @@ impl SampleRecord {
         } else {
             (0, pose_flags::UNKNOWN)
         };
+        let host_us = if format >= 3 { u64_(take(8)) as i64 } else { acquired_us };
         Some(SampleRecord {
             sequence,
             acquired_us,
+            host_us,
             status,
             raw,
             quality,
@@ -197,7 +212,7 @@ impl SampleRecord {
 /// Splits a block's blob of `format` into records; a blob of the wrong size
 /// yields nothing past the damage, and an unknown format nothing at all.
 pub fn decode_block(data: &[u8], format: i64) -> impl Iterator<Item = SampleRecord> + '_ {
-    let len = if format == 1 { LEN_V1 } else { LEN };
+    let len = record_len(format).unwrap_or(usize::MAX);
     data.chunks_exact(len).filter_map(move |b| SampleRecord::decode_format(b, format))
 }
 
@@ -210,7 +225,7 @@ mod tests {
         #[test]
         fn records_round_trip(seq in any::<u64>(), t in any::<i64>(), st in any::<u16>(), raw in any::<[u32; 4]>(), q in any::<[u16; 4]>(), l in any::<[f64; 4]>()) {
             let r = SampleRecord {
-                sequence: seq, acquired_us: t, status: st, raw, quality: q, inductance_h: l, bends_rad: [0.1, -0.2, f64::NAN, 0.0],
+                sequence: seq, acquired_us: t, host_us: t.wrapping_add(900), status: st, raw, quality: q, inductance_h: l, bends_rad: [0.1, -0.2, f64::NAN, 0.0],
                 setpoint_rad: [f64::NAN; 2], pressures_pa: [2e5; 4], imu: [0.0, 0.0, 0.0, 1.0], frequency_hz: [4.6e6, f64::NAN, 4.5e6, 4.4e6],
                 pressures_ack_pa: [f64::NAN; 4], calibration_version: 7, pose_flags: pose_flags::VALID | pose_flags::ESTIMATED,
             };
@@ -232,10 +247,11 @@ mod tests {
     }
 
     #[test]
-    fn a_format_1_record_reads_with_its_new_fields_absent() {
+    fn older_formats_read_with_their_later_fields_absent() {
         let r = SampleRecord {
             sequence: 5,
             acquired_us: 10,
+            host_us: 11,
             status: 0x4F,
             raw: [1, 2, 3, 4],
             quality: [0; 4],
@@ -251,7 +267,10 @@ mod tests {
         };
         let mut b = Vec::new();
         r.encode(&mut b);
-        // A format-1 record is the first 186 bytes of a format-2 one.
+        // Format 2 is the first 256 bytes: everything but the host's time.
+        let two: Vec<SampleRecord> = decode_block(&b[..LEN_V2], 2).collect();
+        assert_eq!((two.len(), two[0].host_us, two[0].calibration_version, two[0].pose_flags), (1, 10, 3, pose_flags::OK));
+        // A format-1 record is the first 186 bytes.
         let old: Vec<u8> = b[..LEN_V1].iter().chain(&b[..LEN_V1]).copied().collect();
         let back: Vec<SampleRecord> = decode_block(&old, 1).collect();
         assert_eq!(back.len(), 2);

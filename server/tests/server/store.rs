@@ -14,6 +14,7 @@ fn record(seq: u64) -> SampleRecord {
     SampleRecord {
         sequence: seq,
         acquired_us: 1_000_000 + seq as i64 * 1000,
+        host_us: 1_000_000 + seq as i64 * 1000 + 300,
         status: 0x4F,
         raw: [seq as u32; 4],
         quality: [0; 4],

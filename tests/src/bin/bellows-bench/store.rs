@@ -6,6 +6,7 @@ fn sample(seq: u64) -> bellows_server::store::record::SampleRecord {
     bellows_server::store::record::SampleRecord {
         sequence: seq,
         acquired_us: 1_800_000_000_000_000 + seq as i64 * 1000,
+        host_us: 1_800_000_000_000_000 + seq as i64 * 1000 + 400,
         status: 0x004F,
         raw: [0x0209_2C4C + seq as u32; 4],
         quality: [0; 4],
@@ -178,12 +179,13 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
                     seq += 1;
                     sample(seq).encode(&mut data);
                 }
-                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, 2, ?)")
+                sqlx::query("INSERT INTO sample_blocks (run_id, first_sequence, last_sequence, t_first_us, t_last_us, sample_count, format, data) VALUES (?, ?, ?, ?, ?, 256, ?, ?)")
                     .bind(run)
                     .bind(first as i64)
                     .bind(seq as i64)
                     .bind(sample(first).acquired_us)
                     .bind(sample(seq).acquired_us)
+                    .bind(bellows_server::store::record::FORMAT)
                     .bind(data)
                     .execute(&mut *tx)
                     .await?;
