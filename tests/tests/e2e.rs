@@ -19,6 +19,8 @@ mod calibration;
 mod cli;
 #[path = "e2e/control.rs"]
 mod control;
+#[path = "e2e/docs.rs"]
+mod docs;
 #[path = "e2e/heavy.rs"]
 mod heavy;
 #[path = "e2e/limits.rs"]

@@ -1,8 +1,9 @@
 //! The bridge's messages, split by direction, with their byte layouts.
 //!
 //! All multi-byte fields are little-endian. docs/bridge-protocol.md is the
-//! specification; these types are its only implementation on the host and in
-//! the mock, so the two cannot drift apart.
+//! specification. The host and the emulated bridge share these types, so
+//! the two cannot drift apart; the firmware's C (`firmware/bridge/protocol.h`)
+//! is checked against them by a test that parses its codes and lengths.
 
 use super::frame::RawFrame;
 
