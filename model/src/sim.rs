@@ -1,12 +1,12 @@
 //! The simulated joint: the plant the mock device reports on.
 //!
 //! Deliberately richer than the estimator's model, so that experiments on it
-//! test something: non-uniform curvature from the loads ([`rod`]), regulators
-//! with lag and saturation ([`regulator`]), as-built coil errors the host does
-//! not know ([`sensor`]), the LDC1614's conversion ([`ldc`]) and a noisy,
-//! biased IMU ([`imu`]). Everything is pure and steps in whatever time it is
-//! given, so the same code runs in real time inside the mock and in virtual
-//! time in the experiments.
+//! test something. Its error sources are listed once, with their sizes and
+//! sources, in docs/simulator.md; each module here models some of them
+//! ([`rod`], [`memory`], [`regulator`], [`sensor`], [`coupling`], [`ldc`],
+//! [`thermal`], [`imu`]). Everything is pure and steps in whatever time it
+//! is given, so the same code runs in real time inside the mock and in
+//! virtual time in the experiments.
 
 pub mod coupling;
 #[cfg(feature = "clap")]

@@ -43,10 +43,8 @@ struct Args {
     /// Lateral force at the distal plate towards bellows 1, newtons.
     #[arg(long, default_value_t = 0.0)]
     tip_force_n: f64,
-    /// Fault to inject from the start: corrupt=RATE, drop=RATE, stall, drift=PPM,
-    /// broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS,
-    /// slow-read=MICROSECONDS, amplitude=CH. Repeatable.
-    #[arg(long = "fault", value_name = "KIND[=VALUE]")]
+    /// Fault to inject from the start (repeatable; the list: --help).
+    #[arg(long = "fault", value_name = "KIND[=VALUE]", long_help = bellows_device::mock::faults_spec::fault_help())]
     faults: Vec<FaultSpec>,
     /// Seed of the as-built errors, the IMU bias and all noise.
     #[arg(long, default_value_t = bellows_model::sim::joint::DEFAULT_SEED)]

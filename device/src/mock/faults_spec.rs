@@ -1,7 +1,116 @@
 //! Fault specifications as users write them: `KIND[=VALUE]`, on the
 //! `bellows-mock` command line and over its control socket.
+//!
+//! [`FAULT_KINDS`] is the one list of them: parsing refuses a kind it does
+//! not hold, and the unknown-fault message, `bellows-mock --help` and
+//! docs/simulator.md's list are made from it (a test holds the doc to it).
 
 use super::bridge::Faults;
+
+/// One kind of fault, as the list of them shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FaultKind {
+    /// What the user writes before any `=`.
+    pub name: &'static str,
+    /// The value's form after `=`, if the kind takes one.
+    pub value: Option<&'static str>,
+    /// What it does, in a few words.
+    pub help: &'static str,
+    /// A value that parses, for the list's own test.
+    pub example: Option<&'static str>,
+}
+
+impl FaultKind {
+    /// `name` or `name=VALUE`.
+    pub fn usage(&self) -> String {
+        match self.value {
+            Some(v) => format!("{}={v}", self.name),
+            None => self.name.to_string(),
+        }
+    }
+}
+
+/// Every fault the mock can inject.
+pub const FAULT_KINDS: &[FaultKind] = &[
+    FaultKind {
+        name: "corrupt",
+        value: Some("RATE"),
+        help: "each byte to the host is bit-flipped with this probability",
+        example: Some("0.01"),
+    },
+    FaultKind { name: "drop", value: Some("RATE"), help: "each frame to the host is dropped with this probability", example: Some("0.01") },
+    FaultKind { name: "stall", value: None, help: "the firmware hangs: no replies, no samples, outputs frozen", example: None },
+    FaultKind { name: "drift", value: Some("PPM"), help: "the bridge crystal runs fast (or slow, negative)", example: Some("-150") },
+    FaultKind {
+        name: "broken-coil",
+        value: Some("CH"),
+        help: "that coil's tank does not oscillate: code 0, amplitude and zero-count errors (rejected)",
+        example: Some("2"),
+    },
+    FaultKind {
+        name: "over-range",
+        value: Some("CH"),
+        help: "that channel's frequency is driven above f_REF: ERR_OR (rejected)",
+        example: Some("1"),
+    },
+    FaultKind {
+        name: "metal",
+        value: Some("CH[:FRACTION]"),
+        help: "that channel's inductance drops by the fraction (0.005 unless given)",
+        example: Some("1:0.02"),
+    },
+    FaultKind {
+        name: "flaky",
+        value: Some("SECONDS"),
+        help: "the pty is closed and recreated (a new device node behind the same link) for 1 s every SECONDS",
+        example: Some("5"),
+    },
+    FaultKind {
+        name: "slow-read",
+        value: Some("MICROSECONDS"),
+        help: "the bridge waits this long after each data-ready edge before it reads; beyond a dwell its samples are mixed and flagged `set_uncertain`",
+        example: Some("800"),
+    },
+    FaultKind {
+        name: "amplitude",
+        value: Some("CH"),
+        help: "that tank's R_P is halved: an amplitude warning, the data valid and used",
+        example: Some("0"),
+    },
+    FaultKind {
+        name: "i2c-silent",
+        value: None,
+        help: "no device on the I²C bus answers its address (unpowered, unplugged)",
+        example: None,
+    },
+    FaultKind { name: "i2c-stuck", value: None, help: "a device holds SDA low until the bridge recovers the bus, once", example: None },
+    FaultKind {
+        name: "no-clkin",
+        value: None,
+        help: "no clock on the LDC1614's CLKIN: a chip configured for it converts nothing",
+        example: None,
+    },
+    FaultKind { name: "dac-swap", value: Some("CH,CH"), help: "two DAC channels wired to each other's regulator", example: Some("0,2") },
+];
+
+/// The kinds as one line: `corrupt=RATE, drop=RATE, stall, …`.
+pub fn fault_kinds_line() -> String {
+    FAULT_KINDS.iter().map(FaultKind::usage).collect::<Vec<_>>().join(", ")
+}
+
+/// The `--fault` flag's help.
+pub fn fault_help() -> String {
+    let mut s = String::from("Fault to inject from the start (repeatable):\n");
+    for k in FAULT_KINDS {
+        s.push_str(&format!("  {:<28} {}\n", k.usage(), k.help));
+    }
+    s
+}
+
+/// The kinds as the docs list them: one Markdown item each.
+pub fn fault_kinds_markdown() -> String {
+    FAULT_KINDS.iter().map(|k| format!("- `{}`: {}.\n", k.usage(), k.help)).collect()
+}
 
 /// A parsed `--fault` argument.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,6 +178,9 @@ impl std::str::FromStr for FaultSpec {
             Some((k, v)) => (k.trim(), Some(v.trim())),
             None => (s.trim(), None),
         };
+        if !FAULT_KINDS.iter().any(|k| k.name == kind) {
+            return Err(format!("unknown fault {kind:?} ({})", fault_kinds_line()));
+        }
         Ok(match kind {
             "corrupt" => FaultSpec::Corrupt(rate(kind, value)?),
             "drop" => FaultSpec::Drop(rate(kind, value)?),
@@ -114,11 +226,7 @@ impl std::str::FromStr for FaultSpec {
                 }
                 FaultSpec::Flaky(p)
             }
-            other => {
-                return Err(format!(
-                    "unknown fault {other:?} (corrupt=RATE, drop=RATE, stall, drift=PPM, broken-coil=CH, over-range=CH, metal=CH[:FRACTION], flaky=SECONDS, slow-read=MICROSECONDS, amplitude=CH, i2c-silent, i2c-stuck, no-clkin, dac-swap=CH,CH)"
-                ));
-            }
+            other => return Err(format!("fault {other:?} is listed but not parsed: a bellows-mock bug")),
         })
     }
 }
@@ -148,6 +256,27 @@ impl FaultSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_listed_kind_parses_and_nothing_else_does() {
+        for k in FAULT_KINDS {
+            let spec = match k.example {
+                Some(v) => format!("{}={v}", k.name),
+                None => k.name.to_string(),
+            };
+            assert!(spec.parse::<FaultSpec>().is_ok(), "{spec}: {:?}", spec.parse::<FaultSpec>());
+        }
+        let e = "warp=9".parse::<FaultSpec>().expect_err("not a fault");
+        assert!(e.contains(&fault_kinds_line()), "{e}");
+        assert!(fault_help().contains("i2c-stuck") && fault_help().contains("dac-swap=CH,CH"));
+    }
+
+    #[test]
+    fn the_docs_list_every_kind() {
+        let doc = include_str!("../../../docs/simulator.md");
+        let list = fault_kinds_markdown();
+        assert!(doc.contains(&list), "docs/simulator.md's fault list must be, verbatim:\n{list}");
+    }
 
     #[test]
     fn parses_every_kind_and_refuses_nonsense() {
