@@ -146,7 +146,7 @@ struct Watchdog {
 
 /// Counters the bridge reports in its status frames, and the ground truth
 /// only the emulation knows.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct BridgeCounters {
     /// Samples sent.
     pub samples_sent: u64,

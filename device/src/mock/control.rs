@@ -67,102 +67,146 @@ impl AnyMock {
     }
 }
 
-/// A number the command line gave: present and finite.
-fn number(w: Option<&str>) -> Result<f64, String> {
-    let w = w.ok_or("missing value")?;
+fn finite(w: &str) -> Result<f64, String> {
     let x: f64 = w.parse().map_err(|_| format!("{w:?} is not a number"))?;
     x.is_finite().then_some(x).ok_or_else(|| "value must be finite".to_string())
 }
 
+fn payload_kg(w: &str) -> Result<f64, String> {
+    let kg = finite(w)?;
+    if kg < 0.0 {
+        return Err("payload must not be negative".into());
+    }
+    // The capture's bound: ten times the paper's heaviest payload.
+    if kg > 50.0 {
+        return Err(format!("payload {kg} kg is above 50 kg, more than the joint can hold"));
+    }
+    Ok(kg)
+}
+
+fn tip_force_n(w: &str) -> Result<f64, String> {
+    let n = finite(w)?;
+    if n.abs() > 1000.0 {
+        return Err(format!("tip-force {n} N is beyond ±1000 N"));
+    }
+    Ok(n)
+}
+
+fn metal_channel(w: &str) -> Result<usize, String> {
+    // A channel is a whole number 0–3, not a float cast down (−1 → 0, 1.7 → 1).
+    match w.parse::<usize>() {
+        Ok(c) if c <= 3 => Ok(c),
+        _ => Err(format!("channel {w:?} must be 0, 1, 2 or 3")),
+    }
+}
+
+fn metal_fraction(w: &str) -> Result<f64, String> {
+    let x = finite(w)?;
+    if !(0.0..0.5).contains(&x) {
+        return Err("metal CH FRACTION needs a fraction in [0, 0.5)".into());
+    }
+    Ok(x)
+}
+
+fn seconds(w: &str) -> Result<f64, String> {
+    Ok(finite(w)?.max(0.0))
+}
+
+fn air(w: &str) -> Result<bool, String> {
+    match w {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        other => Err(format!("air takes on or off, not {other:?}")),
+    }
+}
+
 /// What one control line asks for, parsed and checked, before it is done.
-#[derive(Debug, Clone, PartialEq)]
+/// Parsed by clap (`help` lists the commands), one line a command.
+#[derive(Debug, Clone, PartialEq, clap::Subcommand)]
 pub enum Command {
-    /// `fault KIND[=VALUE]`: add a fault to those in force.
-    Fault(FaultSpec),
-    /// `clear`: no faults.
+    /// Add a fault to those in force (the kinds: bellows-mock --help).
+    Fault {
+        /// KIND[=VALUE]
+        #[arg(value_parser = |s: &str| s.parse::<FaultSpec>())]
+        spec: FaultSpec,
+    },
+    /// No faults.
     Clear,
-    /// `payload KG`.
-    Payload(f64),
-    /// `tip-force NEWTONS` (towards bellows 1).
-    TipForce(f64),
-    /// `metal CH FRACTION`.
-    Metal(usize, f64),
-    /// `disconnect SECONDS`.
-    Disconnect(f64),
-    /// `reset-bridge`: the bridge's MCU resets, as by a brown-out.
+    /// The payload at the end of the arm, kg.
+    Payload {
+        /// KG
+        #[arg(value_parser = payload_kg, allow_negative_numbers = true)]
+        kg: f64,
+    },
+    /// A lateral force at the distal plate towards bellows 1, newtons.
+    TipForce {
+        /// NEWTONS
+        #[arg(value_parser = tip_force_n, allow_negative_numbers = true)]
+        newtons: f64,
+    },
+    /// Metal near channel CH's bellows lowers its inductance by FRACTION.
+    Metal {
+        /// CH (0–3)
+        #[arg(value_parser = metal_channel, allow_negative_numbers = true)]
+        channel: usize,
+        /// FRACTION, in [0, 0.5)
+        #[arg(value_parser = metal_fraction, allow_negative_numbers = true)]
+        fraction: f64,
+    },
+    /// The bridge's port goes away for SECONDS and comes back.
+    Disconnect {
+        /// SECONDS
+        #[arg(value_parser = seconds, allow_negative_numbers = true)]
+        seconds: f64,
+    },
+    /// The bridge's MCU resets, as by a brown-out.
     ResetBridge,
-    /// `reset-chip`: the LDC1614 resets to its defaults, asleep.
+    /// The LDC1614 resets to its defaults, asleep.
     ResetChip,
-    /// `forget-stream`: the emulated bridge stops streaming without a word.
+    /// The emulated bridge stops streaming without a word.
     ForgetStream,
-    /// `air off|on`: the air supply.
-    Air(bool),
-    /// `power-cycle`: the board loses power and gets it back.
+    /// The air supply, on or off.
+    Air {
+        /// on|off
+        #[arg(value_parser = air, action = clap::ArgAction::Set)]
+        on: bool,
+    },
+    /// The board loses power and gets it back.
     PowerCycle,
-    /// `status`.
+    /// Every field of the mock's state, as one JSON line.
     Status,
+}
+
+/// One control line.
+#[derive(Debug, clap::Parser)]
+#[command(no_binary_name = true, name = "bellows-mock control", disable_help_flag = true, help_template = "{subcommands}")]
+struct Line {
+    #[command(subcommand)]
+    command: Command,
 }
 
 impl std::str::FromStr for Command {
     type Err = String;
 
     fn from_str(line: &str) -> Result<Command, String> {
-        let mut words = line.split_whitespace();
-        let cmd = match words.next() {
-            Some("fault") => Command::Fault(words.next().ok_or("fault needs KIND[=VALUE]")?.parse()?),
-            Some("clear") => Command::Clear,
-            Some("payload") => {
-                let kg = number(words.next())?;
-                if kg < 0.0 {
-                    return Err("payload must not be negative".into());
-                }
-                // The capture's bound: ten times the paper's heaviest payload.
-                if kg > 50.0 {
-                    return Err(format!("payload {kg} kg is above 50 kg, more than the joint can hold"));
-                }
-                Command::Payload(kg)
+        use clap::Parser;
+        let words: Vec<&str> = line.split_whitespace().collect();
+        if words.is_empty() {
+            return Err("empty command (help lists them)".into());
+        }
+        match Line::try_parse_from(&words) {
+            Ok(l) => Ok(l.command),
+            // The reply is one line: clap's lines, joined, without its
+            // "error: " (the reply adds its own).
+            Err(e) => {
+                let text = e.render().to_string();
+                let lines: Vec<String> = text
+                    .lines()
+                    .map(|l| l.split_whitespace().collect::<Vec<_>>().join(" "))
+                    .filter(|l| !l.is_empty() && !l.starts_with("For more information"))
+                    .collect();
+                Err(lines.join("; ").trim_start_matches("error: ").to_string())
             }
-            Some("tip-force") => {
-                let n = number(words.next())?;
-                if n.abs() > 1000.0 {
-                    return Err(format!("tip-force {n} N is beyond ±1000 N"));
-                }
-                Command::TipForce(n)
-            }
-            Some("metal") => {
-                let word = words.next().unwrap_or_default();
-                // A channel is a whole number 0–3, not a float cast down (−1 → 0, 1.7 → 1).
-                let ch = match word.parse::<usize>() {
-                    Ok(c) if c <= 3 => c,
-                    _ => return Err(format!("metal CH FRACTION: channel {word:?} must be 0, 1, 2 or 3")),
-                };
-                let x = number(words.next())?;
-                if !(0.0..0.5).contains(&x) {
-                    return Err("metal CH FRACTION needs a fraction in [0, 0.5)".into());
-                }
-                Command::Metal(ch, x)
-            }
-            Some("disconnect") => Command::Disconnect(number(words.next())?.max(0.0)),
-            Some("status") => Command::Status,
-            Some("reset-bridge") => Command::ResetBridge,
-            Some("reset-chip") => Command::ResetChip,
-            Some("forget-stream") => Command::ForgetStream,
-            Some("air") => match words.next() {
-                Some("on") => Command::Air(true),
-                Some("off") => Command::Air(false),
-                other => return Err(format!("air takes on or off, not {other:?}")),
-            },
-            Some("power-cycle") => Command::PowerCycle,
-            Some(other) => {
-                return Err(format!(
-                    "unknown command {other:?} (fault, clear, payload, tip-force, metal, disconnect, reset-bridge, reset-chip, forget-stream, air, power-cycle, status)"
-                ));
-            }
-            None => return Err("empty command".into()),
-        };
-        match words.next() {
-            Some(extra) => Err(format!("unexpected {extra:?} after the command")),
-            None => Ok(cmd),
         }
     }
 }
@@ -171,10 +215,10 @@ impl std::str::FromStr for Command {
 pub fn next_faults(cmd: &Command, faults: &Faults, firmware: bool) -> Result<Faults, String> {
     let mut next = faults.clone();
     match cmd {
-        Command::Fault(spec) => spec.apply(&mut next),
+        Command::Fault { spec } => spec.apply(&mut next),
         Command::Clear => next = Faults::default(),
-        Command::Metal(ch, x) => FaultSpec::Metal(*ch, *x).apply(&mut next),
-        Command::Air(on) => next.air_off = !on,
+        Command::Metal { channel, fraction } => FaultSpec::Metal(*channel, *fraction).apply(&mut next),
+        Command::Air { on } => next.air_off = !on,
         _ => return Ok(next),
     }
     if firmware && let Some(why) = refused_fault(&next) {
@@ -186,15 +230,20 @@ pub fn next_faults(cmd: &Command, faults: &Faults, firmware: bool) -> Result<Fau
 /// Carries out one control line on `mock`, whose faults in force are
 /// `faults`; the reply line (`ok`, or the status JSON), or the error.
 pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<String, String> {
-    let cmd: Command = line.parse()?;
+    let cmd: Command = match line.parse() {
+        Ok(c) => c,
+        // `help` is answered, not refused.
+        Err(text) if line.split_whitespace().next() == Some("help") => return Ok(text),
+        Err(e) => return Err(e),
+    };
     match cmd {
-        Command::Fault(_) | Command::Clear | Command::Metal(..) | Command::Air(_) => {
+        Command::Fault { .. } | Command::Clear | Command::Metal { .. } | Command::Air { .. } => {
             *faults = next_faults(&cmd, faults, mock.is_firmware())?;
             mock.control(Control::SetFaults(faults.clone()));
         }
-        Command::Payload(kg) => mock.control(Control::SetPayloadKg(kg)),
-        Command::TipForce(n) => mock.control(Control::SetTipForceN([n, 0.0, 0.0])),
-        Command::Disconnect(s) => mock.control(Control::Disconnect(s)),
+        Command::Payload { kg } => mock.control(Control::SetPayloadKg(kg)),
+        Command::TipForce { newtons } => mock.control(Control::SetTipForceN([newtons, 0.0, 0.0])),
+        Command::Disconnect { seconds } => mock.control(Control::Disconnect(seconds)),
         Command::ResetBridge => mock.control(Control::ResetBridge),
         Command::ResetChip => mock.control(Control::ResetChip),
         Command::ForgetStream if mock.is_firmware() => {
@@ -207,55 +256,10 @@ pub fn handle(line: &str, mock: &mut AnyMock, faults: &mut Faults) -> Result<Str
     Ok("ok".into())
 }
 
-/// The `status` reply.
+/// The `status` reply: the snapshot, every field of it.
 pub fn status_json(s: &MockSnapshot) -> serde_json::Value {
-    serde_json::json!({
-        "time_s": s.time_s,
-        "host_connected": s.host_connected,
-        "link_device": s.link_device,
-        "samples_sent": s.counters.samples_sent,
-        "overflows": s.counters.overflows,
-        "mixed_passed": s.counters.mixed_passed,
-        "mixed_flagged": s.counters.mixed_flagged,
-        "clean_flagged": s.counters.clean_flagged,
-        "rx_errors": s.counters.rx_errors,
-        "frames_dropped": s.counters.frames_dropped,
-        "outputs": s.outputs,
-        "pressures_pa": s.pressures_pa,
-        "watchdog_tripped": s.watchdog_tripped,
-        "inductances_h": s.inductances_h,
-        "reconnects": s.reconnects,
-        "dac": s.dac.as_ref().map(|d| serde_json::json!({
-            "input": d.input.map(|c| c.code),
-            "eeprom": d.eeprom.map(|c| c.code),
-            "vref": d.input.map(|c| if c.vref_internal { "internal" } else { "vdd" }),
-            "gain": d.input.map(|c| if c.gain2 { 2 } else { 1 }),
-            "pd": d.input.map(|c| c.pd),
-            "output_v": (0..4).map(|ch| d.output_v(ch)).collect::<Vec<_>>(),
-        })),
-        "firmware": s.firmware.as_ref().map(|f| serde_json::json!({
-            "sim_time_s": f.sim_time_s,
-            "sets_sent": f.sets_sent,
-            "mixed_sets": f.mixed_sets,
-            "whole_sets": f.whole_sets,
-            "stack_used_bytes": f.stack_used_bytes,
-            "idle_permille": f.idle_permille,
-            "idle_cycles_per_set": f.idle_cycles_per_set,
-            "latency_max_us": f.latency_max_us,
-            "latency_mean_us": f.latency_mean_us,
-            "scl_falls": f.scl_falls,
-            "register_read_us": f.register_read_us,
-            "resets": f.resets,
-            "harness_running": f.harness_running,
-        })),
-        "board": s.firmware.as_ref().map(|f| serde_json::json!({
-            "opens": f.board.opens,
-            "last_open_s": f.board.last_open_s,
-            "resets": f.board.resets.iter().map(|r| serde_json::json!({"cause": r.cause, "sim_time_s": r.sim_time_s})).collect::<Vec<_>>(),
-            "boot_loops": f.board.boot_loops,
-            "bootloader_rx_bytes": f.board.bootloader_rx_bytes,
-        })),
-    })
+    // A snapshot is plain data (numbers, strings, arrays): it always serialises.
+    serde_json::to_value(s).unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -265,11 +269,15 @@ mod tests {
 
     #[test]
     fn commands_parse_and_nonsense_is_refused_with_the_reason() {
-        assert_eq!("metal 2 0.1".parse(), Ok(Command::Metal(2, 0.1)));
-        assert_eq!("payload 9".parse(), Ok(Command::Payload(9.0)));
-        assert_eq!("disconnect -3".parse(), Ok(Command::Disconnect(0.0)));
-        assert_eq!("fault i2c-stuck".parse(), Ok(Command::Fault(FaultSpec::I2cStuck)));
+        assert_eq!("metal 2 0.1".parse(), Ok(Command::Metal { channel: 2, fraction: 0.1 }));
+        assert_eq!("payload 9".parse(), Ok(Command::Payload { kg: 9.0 }));
+        assert_eq!("disconnect -3".parse(), Ok(Command::Disconnect { seconds: 0.0 }));
+        assert_eq!("fault i2c-stuck".parse(), Ok(Command::Fault { spec: FaultSpec::I2cStuck }));
+        assert_eq!("air off".parse(), Ok(Command::Air { on: false }));
         assert_eq!("status".parse(), Ok(Command::Status));
+        // help lists every command, on one line.
+        let help = "help".parse::<Command>().expect_err("help is a reply, not a command");
+        assert!(!help.contains('\n') && help.contains("reset-bridge") && help.contains("power-cycle"), "{help}");
         for bad in ["metal -1 0.1", "metal 1.7 0.1", "metal 4 0.1", "metal x 0.1"] {
             let e = bad.parse::<Command>().expect_err(bad);
             assert!(e.contains("must be 0, 1, 2 or 3"), "{bad}: {e}");
@@ -279,11 +287,11 @@ mod tests {
             ("payload -1", "negative"),
             ("payload nan", "finite"),
             ("payload 1e308", "above 50 kg"),
-            ("tip-force", "missing"),
+            ("tip-force", "required"),
             ("tip-force 1e300", "1000 N"),
             ("fault gremlins", "unknown fault"),
-            ("status now", "unexpected"),
-            ("fly", "unknown command"),
+            ("status now", "unexpected argument"),
+            ("fly", "unrecognized subcommand"),
             ("", "empty"),
         ] {
             let e = bad.parse::<Command>().expect_err(bad);
@@ -294,7 +302,7 @@ mod tests {
     #[test]
     fn metal_and_flaky_are_faults_like_any_other_and_clear_ends_them() {
         let f = next_faults(&"fault metal=1:0.02".parse().expect("parses"), &Faults::default(), false).expect("ok");
-        let f = next_faults(&Command::Metal(3, 0.01), &f, false).expect("ok");
+        let f = next_faults(&Command::Metal { channel: 3, fraction: 0.01 }, &f, false).expect("ok");
         let f = next_faults(&"fault flaky=4".parse().expect("parses"), &f, false).expect("ok");
         assert_eq!((f.metal_bias, f.flaky_period_s), ([0.0, 0.02, 0.0, 0.01], Some(4.0)));
         assert_eq!(next_faults(&Command::Clear, &f, false).expect("ok"), Faults::default());
@@ -315,6 +323,10 @@ mod tests {
         assert!(handle("metal 1.5 0.1", &mut mock, &mut faults).is_err());
         let status: serde_json::Value = serde_json::from_str(&handle("status", &mut mock, &mut faults).expect("status")).expect("json");
         assert!(status["firmware"].is_null() && status["outputs"].is_array(), "{status}");
+        // Every field of the snapshot, the counters at the top level.
+        for key in ["imu_device", "bytes_dropped", "idrive", "auto_amplitude_wakes", "samples_sent", "mixed_passed", "time_s"] {
+            assert!(!status[key].is_null(), "{key} in {status}");
+        }
         mock.stop();
     }
 }

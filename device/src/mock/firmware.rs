@@ -35,7 +35,7 @@ use crate::ldc1614::registers as reg;
 pub const MCP4728_ADDRESS: u8 = 0x60;
 
 /// What the firmware in the loop reports beyond the pure mock's snapshot.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct FirmwareStats {
     /// simavr's time: seconds the AVR has run.
     pub sim_time_s: f64,
@@ -155,7 +155,7 @@ impl std::str::FromStr for Twi {
 }
 
 /// One reset of the MCU.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct BoardReset {
     /// `power_on`, `external` (DTR), `brown_out` (`reset-bridge`),
     /// `watchdog`, or `jump` (the program jumped to 0).
@@ -168,7 +168,7 @@ pub struct BoardReset {
 }
 
 /// What the board model counted.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct BoardStats {
     /// Times the host opened the port.
     pub opens: u32,

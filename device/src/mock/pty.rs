@@ -69,7 +69,9 @@ pub enum Control {
 }
 
 /// What the mock reports about itself.
-#[derive(Debug, Clone, Default)]
+/// Serialised as the mock's `status` reply: every field, the counters at the
+/// top level, and the DAC as [`DacView`].
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct MockSnapshot {
     /// Device path of the bridge's pty slave now.
     pub link_device: PathBuf,
@@ -78,6 +80,7 @@ pub struct MockSnapshot {
     /// Whether a host has the bridge's port open.
     pub host_connected: bool,
     /// Firmware counters.
+    #[serde(flatten)]
     pub counters: BridgeCounters,
     /// Regulator outputs (DAC counts).
     pub outputs: [u16; 4],
@@ -101,7 +104,32 @@ pub struct MockSnapshot {
     /// harness measured. `None` for the emulated firmware.
     pub firmware: Option<super::firmware::FirmwareStats>,
     /// With the real firmware: the MCP4728 as it stands.
+    #[serde(serialize_with = "dac_view")]
     pub dac: Option<super::mcp4728::Mcp4728>,
+}
+
+/// The MCP4728 as `status` shows it: its registers, its supply and the
+/// outputs they make.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DacView {
+    /// Input registers A..D (what the outputs show).
+    pub input: [crate::dac::DacChannel; 4],
+    /// EEPROM A..D (what a power-up loads).
+    pub eeprom: [crate::dac::DacChannel; 4],
+    /// The supply, volts.
+    pub vdd_v: f64,
+    /// Each output, volts.
+    pub output_v: [f64; 4],
+}
+
+fn dac_view<S: serde::Serializer>(d: &Option<super::mcp4728::Mcp4728>, s: S) -> Result<S::Ok, S::Error> {
+    let view = d.as_ref().map(|d| DacView {
+        input: d.input,
+        eeprom: d.eeprom,
+        vdd_v: d.vdd_v,
+        output_v: std::array::from_fn(|ch| d.output_v(ch)),
+    });
+    serde::Serialize::serialize(&view, s)
 }
 
 /// A running mock; stops when dropped.
