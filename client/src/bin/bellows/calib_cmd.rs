@@ -11,6 +11,17 @@ use serde_json::json;
 
 use crate::server_cmd::{JointJson, ServerArgs, proto_duration};
 
+/// `--activate [--force]`, as every command that makes a version takes it.
+#[derive(Debug, Clone, Copy, clap::Args)]
+struct Activation {
+    /// Activate the new version.
+    #[arg(long)]
+    activate: bool,
+    /// With --activate: even if its holdout RMSE is above the joint's limit (max_holdout_rmse_deg).
+    #[arg(long, requires = "activate")]
+    force: bool,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum CalibCommand {
     /// Every stored version, and which is active.
@@ -40,9 +51,8 @@ pub struct VersionArgs {
     /// Version number.
     #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// JSON output.
     #[arg(long)]
     json: bool,
@@ -53,10 +63,9 @@ pub struct ActivateArgs {
     /// Version number.
     #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// Activate even if its holdout RMSE is above the joint's limit (max_holdout_rmse_deg, 5°).
+    #[command(flatten)]
+    joint: crate::JointArg,
+    /// Activate even if its holdout RMSE is above the joint's limit (max_holdout_rmse_deg).
     #[arg(long)]
     force: bool,
 }
@@ -65,15 +74,10 @@ pub struct ActivateArgs {
 pub struct FileArgs {
     /// The JSON document.
     file: PathBuf,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// Activate it at once.
-    #[arg(long)]
-    activate: bool,
-    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    joint: crate::JointArg,
+    #[command(flatten)]
+    activation: Activation,
 }
 
 #[derive(Debug, Args)]
@@ -81,9 +85,8 @@ pub struct ExportArgs {
     /// Version number.
     #[arg(id = "calibration_version", value_name = "VERSION")]
     version: u32,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// Write here instead of standard output.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -97,15 +100,10 @@ pub struct FitArgs {
     /// Runs to verify on (default: the last 20 % of the samples).
     #[arg(long, num_args = 1..)]
     holdout: Vec<i64>,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// Activate the new version.
-    #[arg(long)]
-    activate: bool,
-    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    joint: crate::JointArg,
+    #[command(flatten)]
+    activation: Activation,
     /// JSON output.
     #[arg(long)]
     json: bool,
@@ -134,15 +132,10 @@ pub struct CaptureArgs {
     /// Seed of the sequence.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
-    /// Activate the new version.
-    #[arg(long)]
-    activate: bool,
-    /// With --activate: even if its holdout RMSE is above the joint's limit (5°).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    joint: crate::JointArg,
+    #[command(flatten)]
+    activation: Activation,
     /// JSON output (no progress bar).
     #[arg(long)]
     json: bool,
@@ -156,9 +149,8 @@ pub struct PlotArgs {
     /// The PNG to write.
     #[arg(long)]
     out: PathBuf,
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
 }
 
 fn info_json(i: &pb::CalibrationInfo) -> serde_json::Value {
@@ -240,11 +232,12 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
         CalibCommand::Import(a) => store(&mut cal, a, true).await?,
         CalibCommand::Export(a) => export(&mut cal, a).await?,
         CalibCommand::Activate(a) => {
-            cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.clone(), version: a.version, force: a.force }).await?;
+            cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint.to_string(), version: a.version, force: a.force })
+                .await?;
             println!("joint {}: version {} active", a.joint, a.version);
         }
         CalibCommand::Rollback(a) => {
-            let r = cal.rollback_calibration(pb::RollbackCalibrationRequest { joint: a.joint.clone() }).await?.into_inner();
+            let r = cal.rollback_calibration(pb::RollbackCalibrationRequest { joint: a.joint.to_string() }).await?.into_inner();
             if a.json {
                 println!("{}", json!({"active_version": r.active_version}));
             } else {
@@ -260,7 +253,7 @@ pub async fn run(server: &ServerArgs, cmd: CalibCommand) -> Result<(), ClientErr
 
 /// `calib list`: the stored versions and the active one.
 async fn list(cal: &mut CalClient, a: JointJson) -> Result<(), ClientError> {
-    let r = cal.list_calibrations(pb::ListCalibrationsRequest { joint: a.joint.clone() }).await?.into_inner();
+    let r = cal.list_calibrations(pb::ListCalibrationsRequest { joint: a.joint.to_string() }).await?.into_inner();
     if a.json {
         println!(
             "{}",
@@ -299,7 +292,7 @@ async fn list(cal: &mut CalClient, a: JointJson) -> Result<(), ClientError> {
 /// `calib show`: one version's document and fit report.
 async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -> Result<(), ClientError> {
     stored_version(a.version, "show")?;
-    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner();
+    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.to_string(), version: a.version }).await?.into_inner();
     let i = r.info.unwrap_or_default();
     let doc: Option<CalibrationDocument> = serde_json::from_str(&r.document_json).ok();
     if a.json {
@@ -340,7 +333,11 @@ async fn show(c: &bellows_client::Client, cal: &mut CalClient, a: VersionArgs) -
 /// `calib export`: one version's document, to a file or stdout.
 async fn export(cal: &mut CalClient, a: ExportArgs) -> Result<(), ClientError> {
     stored_version(a.version, "export")?;
-    let doc = cal.export_calibration(pb::ExportCalibrationRequest { joint: a.joint, version: a.version }).await?.into_inner().document_json;
+    let doc = cal
+        .export_calibration(pb::ExportCalibrationRequest { joint: a.joint.to_string(), version: a.version })
+        .await?
+        .into_inner()
+        .document_json;
     match a.out {
         Some(p) => {
             std::fs::write(&p, doc).map_err(|e| ClientError::Local(format!("writing {}: {e}", p.display())))?;
@@ -355,12 +352,12 @@ async fn export(cal: &mut CalClient, a: ExportArgs) -> Result<(), ClientError> {
 async fn fit(cal: &mut CalClient, a: FitArgs) -> Result<(), ClientError> {
     let r = cal
         .fit_calibration(pb::FitCalibrationRequest {
-            joint: a.joint,
+            joint: a.joint.to_string(),
             run_ids: a.runs,
             holdout_run_ids: a.holdout,
             holdout_fraction: 0.0,
-            activate: a.activate,
-            force: a.force,
+            activate: a.activation.activate,
+            force: a.activation.force,
         })
         .await?
         .into_inner();
@@ -377,7 +374,7 @@ async fn fit(cal: &mut CalClient, a: FitArgs) -> Result<(), ClientError> {
 /// `calib plot`: a version's fit against its data.
 async fn plot(c: &bellows_client::Client, cal: &mut CalClient, a: PlotArgs) -> Result<(), ClientError> {
     stored_version(a.version, "plot")?;
-    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.clone(), version: a.version }).await?.into_inner();
+    let r = cal.get_calibration(pb::GetCalibrationRequest { joint: a.joint.to_string(), version: a.version }).await?.into_inner();
     let doc: CalibrationDocument = serde_json::from_str(&r.document_json).map_err(|e| ClientError::Other {
         code: tonic::Code::Internal,
         message: format!("the server sent a document this client cannot read: {e}"),
@@ -417,14 +414,19 @@ async fn store(cal: &mut CalClient, a: FileArgs, import: bool) -> Result<(), Cli
     let document_json = read(&a.file)?;
     let joint = a.joint.clone();
     let info = if import {
-        cal.import_calibration(pb::ImportCalibrationRequest { joint, document_json }).await?.into_inner().info
+        cal.import_calibration(pb::ImportCalibrationRequest { joint: joint.to_string(), document_json }).await?.into_inner().info
     } else {
-        cal.upload_calibration(pb::UploadCalibrationRequest { joint, document_json }).await?.into_inner().info
+        cal.upload_calibration(pb::UploadCalibrationRequest { joint: joint.to_string(), document_json }).await?.into_inner().info
     }
     .unwrap_or_default();
     println!("{} as version {} (hash {})", if import { "imported" } else { "stored" }, info.version, info.content_hash);
-    if a.activate {
-        cal.activate_calibration(pb::ActivateCalibrationRequest { joint: a.joint, version: info.version, force: a.force }).await?;
+    if a.activation.activate {
+        cal.activate_calibration(pb::ActivateCalibrationRequest {
+            joint: a.joint.to_string(),
+            version: info.version,
+            force: a.activation.force,
+        })
+        .await?;
         println!("version {} active", info.version);
     }
     Ok(())
@@ -436,7 +438,7 @@ fn ts(us: i64) -> prost_types::Timestamp {
 
 async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError> {
     let req = pb::CaptureCalibrationRequest {
-        joint: a.joint,
+        joint: a.joint.to_string(),
         duration: Some(proto_duration(a.duration_s)),
         verify_duration: a.verify_s.map(proto_duration),
         payloads_kg: a.payloads_kg,
@@ -444,8 +446,8 @@ async fn capture(cal: &mut CalClient, a: CaptureArgs) -> Result<(), ClientError>
         // 0 asks the server for its default (90 kPa).
         dp_max_pa: a.dp_max_pa.or(a.dp_max_kpa.map(|k| k * 1e3)).unwrap_or(0.0),
         seed: a.seed,
-        activate: a.activate,
-        force: a.force,
+        activate: a.activation.activate,
+        force: a.activation.force,
     };
     let mut s = cal.capture_calibration(req).await?.into_inner();
     let bar = (!a.json).then(|| {

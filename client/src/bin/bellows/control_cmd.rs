@@ -20,17 +20,10 @@ pub enum ControlCommand {
     #[command(allow_negative_numbers = true)]
     Pressures(PressuresArgs),
     /// End any session and put the joint in its safe state.
-    Stop(JointArg),
+    Stop(crate::JointArg),
     /// Hold a whole-joint setpoint for a while, printing the controller's ticks.
     #[command(allow_negative_numbers = true)]
     Hold(HoldArgs),
-}
-
-#[derive(Debug, Args)]
-pub struct JointArg {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -41,9 +34,8 @@ pub enum SafeArg {
 
 #[derive(Debug, Args)]
 pub struct SetConfigArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// k_p, 1/s.
     #[arg(long, alias = "k-p")]
     k_p_per_s: Option<f64>,
@@ -81,9 +73,8 @@ pub struct SetConfigArgs {
 
 #[derive(Debug, Args)]
 pub struct PressuresArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// P1,P2,P3,P4, kPa.
     #[arg(long, value_delimiter = ',', num_args = 1.., required_unless_present = "pressures_pa", conflicts_with = "pressures_pa")]
     pressures_kpa: Vec<f64>,
@@ -100,9 +91,8 @@ pub enum FeedbackArg {
 
 #[derive(Debug, Args)]
 pub struct HoldArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// u of the whole joint, degrees.
     #[arg(long, default_value_t = 0.0, conflicts_with = "u_rad")]
     u_deg: f64,
@@ -202,7 +192,7 @@ pub async fn run(server: &ServerArgs, cmd: ControlCommand) -> Result<(), ClientE
             Ok(())
         }
         ControlCommand::Stop(a) => {
-            let r = c.stop_control(&a.joint).await?;
+            let r = c.stop_control(&a.name).await?;
             let kpa: Vec<String> = r.safe_pressures_pa.iter().map(|p| format!("{:.1}", p / 1e3)).collect();
             let state =
                 if r.safe_state_acknowledged { format!("[{}] kPa, acknowledged", kpa.join(", ")) } else { r.safe_state_detail.clone() };

@@ -119,9 +119,8 @@ pub struct TrackArgs {
     /// With --realtime: seconds per step (10 to 600: the first and last 5 s are scored).
     #[arg(long, default_value_t = 10.0)]
     realtime_step_s: f64,
-    /// With --realtime: the joint.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]

@@ -18,6 +18,27 @@ use std::process::ExitCode;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
+/// `--joint NAME`, as every command that acts on one joint takes it.
+#[derive(Debug, Clone, clap::Args)]
+pub struct JointArg {
+    /// Joint name.
+    #[arg(long = "joint", value_name = "NAME", default_value = "joint0")]
+    pub name: String,
+}
+
+impl std::ops::Deref for JointArg {
+    type Target = str;
+    fn deref(&self) -> &str {
+        &self.name
+    }
+}
+
+impl std::fmt::Display for JointArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name)
+    }
+}
+
 /// Shape sensing for bellows-driven continuum joints.
 #[derive(Debug, Parser)]
 #[command(name = "bellows", version, propagate_version = true)]

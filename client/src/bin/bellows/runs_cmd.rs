@@ -11,9 +11,8 @@ use crate::server_cmd::ServerArgs;
 pub enum RunsCommand {
     /// Start recording a joint; prints the run id.
     Start {
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
         /// Label.
         #[arg(long)]
         label: String,
@@ -223,7 +222,8 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
     let mut runs = c.runs();
     match cmd {
         RunsCommand::Start { joint, label, notes, json } => {
-            let r = runs.start_run(pb::StartRunRequest { joint, label, notes }).await?.into_inner().run.unwrap_or_default();
+            let r =
+                runs.start_run(pb::StartRunRequest { joint: joint.to_string(), label, notes }).await?.into_inner().run.unwrap_or_default();
             if json {
                 println!("{}", json!({"run_id": r.run_id}));
             } else {

@@ -44,9 +44,8 @@ pub fn proto_duration(seconds: f64) -> prost_types::Duration {
 /// A joint and whether to print JSON: the arguments of many commands.
 #[derive(Debug, Args)]
 pub struct JointJson {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    pub joint: String,
+    #[command(flatten)]
+    pub joint: crate::JointArg,
     /// JSON output.
     #[arg(long)]
     pub json: bool,
@@ -70,9 +69,8 @@ pub struct JointArgs {
 
 #[derive(Debug, Args)]
 pub struct PoseArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// Keep printing poses as they come (reconnects and resumes on its own).
     #[arg(long)]
     follow: bool,
@@ -277,9 +275,8 @@ async fn watchdog_trips(s: &ServerArgs) -> Option<Vec<(String, u64)>> {
 
 #[derive(Debug, Args)]
 pub struct RawArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// Stop after this many samples.
     #[arg(long, default_value_t = 20)]
     count: u64,
@@ -294,7 +291,7 @@ pub struct RawArgs {
 pub async fn raw(s: &ServerArgs, a: RawArgs) -> Result<(), ClientError> {
     let c = s.connect().await?;
     let mut raw = c.joint_service();
-    let req = bellows_proto::v1::StreamRawRequest { joint: a.joint.clone(), decimation: a.every };
+    let req = bellows_proto::v1::StreamRawRequest { joint: a.joint.to_string(), decimation: a.every };
     let mut stream = raw.stream_raw(req).await?.into_inner();
     if !a.json {
         println!("{:>8} {:>8}  {:>6}  channel: code  frequency (MHz)  inductance (µH)  flags", "sequence", "bridge", "status");
@@ -346,9 +343,8 @@ pub enum DeviceCommand {
     /// amplitude control and stores the IDRIVE codes, which every later
     /// connection applies. Refused while a control session holds the joint.
     CalibrateDrive {
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
         /// Seconds to wait for the vented joint to read within 2° of straight.
         #[arg(long = "timeout-s", alias = "timeout", default_value_t = 30.0)]
         timeout: f64,
@@ -358,18 +354,16 @@ pub enum DeviceCommand {
     },
     /// Drop the device connection and connect again.
     Reconnect {
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
     },
     /// Check a bridge board part by part (admin): the bus, the LDC1614's
     /// identity and registers, data-ready, the channels, the DAC's state, its
     /// wiring to the regulators (with --air-on-ok), the bus speed and INTB.
     /// Holds the control lease; exits 1 if a check fails. Never prompts.
     Selftest {
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
         /// The air supply is on and the joint may move: run dac_loopback,
         /// which puts 20 kPa on one bellows at a time.
         #[arg(long)]
@@ -387,9 +381,8 @@ pub enum DeviceCommand {
     },
     /// The MCP4728's input registers and EEPROM, read back (admin).
     Dac {
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
         /// Write the vented state to the outputs and then the EEPROM, once,
         /// so that a power-up before the firmware runs vents the joint too
         /// (holds the control lease).
@@ -409,9 +402,8 @@ pub enum RegisterOp {
         /// Register address.
         #[arg(value_parser = parse_u16)]
         addr: u16,
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
     },
     /// Write VALUE to register ADDR.
     Write {
@@ -421,9 +413,8 @@ pub enum RegisterOp {
         /// Value, 0 to 0xFFFF.
         #[arg(value_parser = parse_u16)]
         value: u16,
-        /// Joint name.
-        #[arg(long, default_value = "joint0")]
-        joint: String,
+        #[command(flatten)]
+        joint: crate::JointArg,
     },
 }
 
@@ -438,9 +429,8 @@ fn parse_u16(s: &str) -> Result<u16, String> {
 
 #[derive(Debug, Args)]
 pub struct DeviceConfigArgs {
-    /// Joint name.
-    #[arg(long, default_value = "joint0")]
-    joint: String,
+    #[command(flatten)]
+    joint: crate::JointArg,
     /// New RCOUNT (conversion time).
     #[arg(long)]
     rcount: Option<u32>,
@@ -538,7 +528,10 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
                 eprintln!("venting {joint} and waiting for it to read straight (up to {timeout:.0} s)…");
             }
             let r = raw
-                .calibrate_drive(bellows_proto::v1::CalibrateDriveRequest { joint, straight_timeout: Some(straight_timeout) })
+                .calibrate_drive(bellows_proto::v1::CalibrateDriveRequest {
+                    joint: joint.to_string(),
+                    straight_timeout: Some(straight_timeout),
+                })
                 .await?
                 .into_inner();
             let d = r.drive_calibration.unwrap_or_default();
@@ -557,12 +550,12 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
             Ok(())
         }
         DeviceCommand::Reconnect { joint } => {
-            raw.reconnect_device(bellows_proto::v1::ReconnectDeviceRequest { joint }).await?;
+            raw.reconnect_device(bellows_proto::v1::ReconnectDeviceRequest { joint: joint.to_string() }).await?;
             println!("reconnecting");
             Ok(())
         }
         DeviceCommand::Selftest { joint, air_on_ok, json } => {
-            let r = raw.self_test(bellows_proto::v1::SelfTestRequest { joint, air_on_ok }).await?.into_inner();
+            let r = raw.self_test(bellows_proto::v1::SelfTestRequest { joint: joint.to_string(), air_on_ok }).await?.into_inner();
             if json {
                 let checks: Vec<_> = r
                     .checks
@@ -587,30 +580,37 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
         }
         DeviceCommand::Register { op } => match op {
             RegisterOp::Read { addr, joint } => {
-                let v =
-                    raw.read_register(bellows_proto::v1::ReadRegisterRequest { joint, addr: u32::from(addr) }).await?.into_inner().value;
+                let v = raw
+                    .read_register(bellows_proto::v1::ReadRegisterRequest { joint: joint.to_string(), addr: u32::from(addr) })
+                    .await?
+                    .into_inner()
+                    .value;
                 println!("{addr:#04x} = {v:#06x}");
                 Ok(())
             }
             RegisterOp::Write { addr, value, joint } => {
-                raw.write_register(bellows_proto::v1::WriteRegisterRequest { joint, addr: u32::from(addr), value: u32::from(value) })
-                    .await?;
+                raw.write_register(bellows_proto::v1::WriteRegisterRequest {
+                    joint: joint.to_string(),
+                    addr: u32::from(addr),
+                    value: u32::from(value),
+                })
+                .await?;
                 println!("{addr:#04x} ← {value:#06x}");
                 Ok(())
             }
         },
         DeviceCommand::Dac { joint, persist_safe, json } => {
             let d = if persist_safe {
-                raw.persist_dac_safe(bellows_proto::v1::PersistDacSafeRequest { joint }).await?.into_inner().dac
+                raw.persist_dac_safe(bellows_proto::v1::PersistDacSafeRequest { joint: joint.to_string() }).await?.into_inner().dac
             } else {
-                raw.get_dac(bellows_proto::v1::GetDacRequest { joint }).await?.into_inner().dac
+                raw.get_dac(bellows_proto::v1::GetDacRequest { joint: joint.to_string() }).await?.into_inner().dac
             }
             .unwrap_or_default();
             print_dac(&d, json, persist_safe);
             Ok(())
         }
         DeviceCommand::Config(a) => {
-            let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner();
+            let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner();
             let mut cfg = got.ldc_config.clone().unwrap_or_default();
             let changes = [a.rcount, a.settlecount, a.idrive, a.fin_divider, a.fref_divider];
             if changes.iter().any(Option::is_some) {
@@ -631,12 +631,12 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
                         ch.fref_divider = v;
                     }
                 }
-                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint.clone(), ldc_config: Some(cfg) };
+                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint.to_string(), ldc_config: Some(cfg) };
                 cfg = raw.set_device_config(req).await?.into_inner().ldc_config.unwrap_or_default();
             }
             // Show the stored drive calibration as it is after the change.
             let got = if changes.iter().any(Option::is_some) {
-                raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.clone() }).await?.into_inner()
+                raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner()
             } else {
                 got
             };
