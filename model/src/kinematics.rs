@@ -183,8 +183,6 @@ pub struct JointPose {
     pub tip: Frame,
     /// The whole joint read as one constant-curvature section (the one-section inverse of the tip orientation).
     pub overall: Bend,
-    /// Twist of the tip about its own z-axis left over by that reading, radians.
-    pub twist_rad: f64,
 }
 
 impl JointPose {
@@ -194,8 +192,19 @@ impl JointPose {
         distal.check()?;
         positive("cable length h", h_m)?;
         let tip = section_frame(proximal, 0.5 * h_m) * section_frame(distal, 0.5 * h_m);
-        let (overall, twist_rad) = bend_from_rotation(&tip.rotation)?;
-        Ok(JointPose { proximal, distal, tip, overall, twist_rad })
+        // The overall bend needs only the tip's axis; the twist is worked
+        // out when asked for (a run's rows never ask, and it costs a third
+        // of the pose's trigonometry).
+        let overall = bend_from_axis(&(tip.rotation * Vector3::z()))?;
+        Ok(JointPose { proximal, distal, tip, overall })
+    }
+
+    /// Twist of the tip about its own z-axis left over by reading the whole
+    /// joint as one section ([`JointPose::overall`]), radians.
+    pub fn twist_rad(&self) -> f64 {
+        let twist_rot = bend_rotation(self.overall).inverse() * self.tip.rotation;
+        let tm = twist_rot.matrix();
+        tm[(1, 0)].atan2(tm[(0, 0)])
     }
 
     /// Tip orientation as a unit quaternion.
@@ -359,7 +368,7 @@ mod tests {
         assert!((pose.tip.to_homogeneous() - whole.to_homogeneous()).abs().max() < 1e-15);
         assert!((pose.overall.u_rad - 0.42).abs() < 1e-14);
         assert!((pose.overall.v_rad + 0.74).abs() < 1e-14);
-        assert!(pose.twist_rad.abs() < 1e-15);
+        assert!(pose.twist_rad().abs() < 1e-15);
     }
 
     #[test]

@@ -71,7 +71,7 @@ pub fn pose_invalid_reasons(pose: &JointPose) -> Vec<String> {
         }
     }
     let tip = pose.tip_position_m();
-    if !(tip.iter().all(|x| x.is_finite()) && pose.twist_rad.is_finite()) {
+    if !(tip.iter().all(|x| x.is_finite()) && pose.twist_rad().is_finite()) {
         reasons.push("tip position or twist is not finite".into());
     }
     let q = pose.quaternion();

@@ -351,7 +351,7 @@ impl JudgedSample {
             proximal: Some(bend(&pose.proximal)),
             distal: Some(bend(&pose.distal)),
             overall: Some(bend(&pose.overall)),
-            twist_rad: pose.twist_rad,
+            twist_rad: pose.twist_rad(),
             orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
             tip_position_m: Some(vec3(&tip)),
             lateral_displacement_x_m: tip.x,

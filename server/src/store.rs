@@ -350,6 +350,9 @@ impl Store {
     /// migrates the database at `path`, and marks runs left `running` by a
     /// previous process as interrupted.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        /// How much of the database file SQLite maps (a 64-bit address
+        /// space takes it whole; pages are the kernel's to keep or drop).
+        const MMAP_BYTES: u64 = 1 << 30;
         let lock = lock_database(path)?;
         let opts = SqliteConnectOptions::new()
             .filename(path)
@@ -359,6 +362,9 @@ impl Store {
             // (only a power loss can undo the last transactions).
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
+            // Reading a run reads every page of its blocks: mapped, SQLite
+            // reads them where they lie instead of a pread and a copy each.
+            .pragma("mmap_size", MMAP_BYTES.to_string())
             .busy_timeout(std::time::Duration::from_secs(5));
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(opts).await?;
         // A damaged file must not start a server that then fails every run

@@ -123,38 +123,33 @@ impl SampleRecord {
         if record_len(format) != Some(b.len()) {
             return None;
         }
+        // Fixed offsets, read straight into arrays: a run's read decodes
+        // every record, so nothing here allocates.
         let mut at = 0;
         let mut take = |n: usize| {
             let s = &b[at..at + n];
             at += n;
             s
         };
-        let u64_ = |s: &[u8]| u64::from_le_bytes(s.try_into().unwrap_or([0; 8]));
-        let f64_ = |s: &[u8]| f64::from_le_bytes(s.try_into().unwrap_or([0; 8]));
-        let sequence = u64_(take(8));
-        let acquired_us = u64_(take(8)) as i64;
-        let status = u16::from_le_bytes(take(2).try_into().unwrap_or([0; 2]));
-        let mut raw = [0u32; 4];
-        for r in &mut raw {
-            *r = u32::from_le_bytes(take(4).try_into().unwrap_or([0; 4]));
+        fn arr<const N: usize>(s: &[u8]) -> [u8; N] {
+            s.try_into().unwrap_or([0; N])
         }
-        let mut quality = [0u16; 4];
-        for q in &mut quality {
-            *q = u16::from_le_bytes(take(2).try_into().unwrap_or([0; 2]));
-        }
-        let mut f = |n: usize| (0..n).map(|_| f64_(take(8))).collect::<Vec<f64>>();
-        let l = f(4);
-        let bends = f(4);
-        let sp = f(2);
-        let p = f(4);
-        let imu = f(4);
-        let (freq, ack) = if format >= 2 { (f(4), f(4)) } else { (vec![f64::NAN; 4], vec![f64::NAN; 4]) };
-        let (calibration_version, pose_flags) = if format >= 2 {
-            (u32::from_le_bytes(take(4).try_into().unwrap_or([0; 4])), u16::from_le_bytes(take(2).try_into().unwrap_or([0; 2])))
-        } else {
-            (0, pose_flags::UNKNOWN)
-        };
-        let host_us = if format >= 3 { u64_(take(8)) as i64 } else { acquired_us };
+        let sequence = u64::from_le_bytes(arr(take(8)));
+        let acquired_us = i64::from_le_bytes(arr(take(8)));
+        let status = u16::from_le_bytes(arr(take(2)));
+        let raw: [u32; 4] = std::array::from_fn(|_| u32::from_le_bytes(arr(take(4))));
+        let quality: [u16; 4] = std::array::from_fn(|_| u16::from_le_bytes(arr(take(2))));
+        let mut f = || f64::from_le_bytes(arr(take(8)));
+        let inductance_h: [f64; 4] = std::array::from_fn(|_| f());
+        let bends_rad: [f64; 4] = std::array::from_fn(|_| f());
+        let setpoint_rad: [f64; 2] = std::array::from_fn(|_| f());
+        let pressures_pa: [f64; 4] = std::array::from_fn(|_| f());
+        let imu: [f64; 4] = std::array::from_fn(|_| f());
+        let (frequency_hz, pressures_ack_pa): ([f64; 4], [f64; 4]) =
+            if format >= 2 { (std::array::from_fn(|_| f()), std::array::from_fn(|_| f())) } else { ([f64::NAN; 4], [f64::NAN; 4]) };
+        let (calibration_version, pose_flags) =
+            if format >= 2 { (u32::from_le_bytes(arr(take(4))), u16::from_le_bytes(arr(take(2)))) } else { (0, pose_flags::UNKNOWN) };
+        let host_us = if format >= 3 { i64::from_le_bytes(arr(take(8))) } else { acquired_us };
         Some(SampleRecord {
             sequence,
             acquired_us,
@@ -162,13 +157,13 @@ impl SampleRecord {
             status,
             raw,
             quality,
-            inductance_h: [l[0], l[1], l[2], l[3]],
-            bends_rad: [bends[0], bends[1], bends[2], bends[3]],
-            setpoint_rad: [sp[0], sp[1]],
-            pressures_pa: [p[0], p[1], p[2], p[3]],
-            imu: [imu[0], imu[1], imu[2], imu[3]],
-            frequency_hz: [freq[0], freq[1], freq[2], freq[3]],
-            pressures_ack_pa: [ack[0], ack[1], ack[2], ack[3]],
+            inductance_h,
+            bends_rad,
+            setpoint_rad,
+            pressures_pa,
+            imu,
+            frequency_hz,
+            pressures_ack_pa,
             calibration_version,
             pose_flags,
         })

@@ -193,11 +193,22 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
             tx.commit().await?;
         }
         let baseline = seq as f64 / t0.elapsed().as_secs_f64();
-        // 3. A run of `samples` read back through bellowsd's ReadRun over gRPC.
+        // 3. A run of `samples` read back through bellowsd's ReadRun over gRPC,
+        // written at what the writer was just seen to take (with a margin
+        // for this machine's noise), halved again if it still loses some.
         let db = dir.join("read.db");
-        let rstore = Store::open(&db).await?;
-        let (_, lost) = feed(&rstore, (samples as f64 / 2.0).max(1000.0), 2.0).await?;
-        anyhow::ensure!(lost == 0, "the writer lost {lost} samples while building the read test");
+        let mut offered = (best.0 * 0.7).clamp(1000.0, 300_000.0);
+        let rstore = loop {
+            let _ = std::fs::remove_file(&db);
+            let rstore = Store::open(&db).await?;
+            let (_, lost) = feed(&rstore, offered, samples as f64 / offered).await?;
+            if lost == 0 {
+                break rstore;
+            }
+            anyhow::ensure!(offered > 2000.0, "the writer lost {lost} samples even at {offered:.0} samples/s");
+            rstore.close().await;
+            offered /= 2.0;
+        };
         let read_run: i64 = sqlx::query_scalar("SELECT MAX(run_id) FROM runs").fetch_one(rstore.pool()).await?;
         let stored: i64 = rstore.get_run(read_run).await?.sample_count;
         sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(rstore.pool()).await?;
@@ -211,6 +222,16 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
             read += batch.samples.len() as u64;
         }
         let read_rate = read as f64 / t0.elapsed().as_secs_f64();
+        // The same run as columns (numpy, pandas and Arrow read it so).
+        let t0 = Instant::now();
+        let req = pb::ReadRunRequest { run_id: read_run, columnar: true, ..Default::default() };
+        let mut s = runs.read_run(req).await?.into_inner();
+        let mut columnar = 0u64;
+        while let Some(batch) = s.message().await? {
+            columnar += batch.columns.as_ref().map_or(0, |c| u64::from(c.rows));
+        }
+        let columnar_rate = columnar as f64 / t0.elapsed().as_secs_f64();
+        anyhow::ensure!(columnar as i64 == stored, "the columnar ReadRun returned {columnar} of {stored} samples");
         // GetRun of that run, twice: its summaries (IMU and tracking errors) cover every sample.
         let mut get_ms = Vec::new();
         for _ in 0..2 {
@@ -224,8 +245,10 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
         anyhow::Ok(json!({
             "samples_per_s": best.0,
             "lost": best.1,
+            "read_run_offered_samples_per_s": offered,
             "baseline_samples_per_s": baseline,
             "read_samples_per_s": read_rate,
+            "read_columnar_samples_per_s": columnar_rate,
             "read_samples": read,
             "get_run_first_ms": get_ms[0],
             "get_run_again_ms": get_ms[1],
