@@ -850,16 +850,7 @@ impl LinkTask {
             let silence = tokio::time::sleep_until((conn.last_rx + self.config.silence_timeout).into());
             tokio::select! {
                 _ = self.cancel.cancelled() => {
-                    // Leave the joint safe: outputs to the safe state, streaming off. Wait for
-                    // the acknowledgement: bytes still in the pty or USB buffer when the port
-                    // closes can be discarded, and this command must not be.
-                    match conn.request(&HostMessage::SetOutputs { counts: safe }, "safe outputs").await {
-                        Ok(_) => {
-                            self.acknowledged.send_replace(Some(safe));
-                        }
-                        Err(e) => warn!(port = %conn.path, error = %e, "could not confirm the safe state; the bridge watchdog will apply it"),
-                    }
-                    let _ = conn.request(&HostMessage::StopStream, "stop stream").await;
+                    self.leave_safe(conn, safe).await;
                     return Ok(SessionEnd::Cancelled);
                 }
                 n = conn.port.read(&mut buf) => {
@@ -872,79 +863,11 @@ impl LinkTask {
                         return Err(DeviceError::MissingChannels { sets });
                     }
                 }
-                cmd = self.commands.recv() => match cmd {
-                    None => return Ok(SessionEnd::Cancelled),
-                    Some(Command::Reconnect) => return Ok(SessionEnd::ReconnectRequested),
-                    Some(Command::SetPressures(p, reply)) => {
-                        let counts = self.config.regulators.counts(p);
-                        let r = conn
-                            .request(&HostMessage::SetOutputs { counts }, "set outputs")
-                            .await
-                            .map(|_| OutputsWritten { counts, written: conn.last_write });
-                        if r.is_ok() {
-                            self.acknowledged.send_replace(Some(counts));
-                        }
-                        let failed = r.is_err();
-                        let _ = reply.send(r);
-                        if failed {
-                            return Err(DeviceError::Timeout("set outputs"));
-                        }
+                cmd = self.commands.recv() => {
+                    if let Some(end) = self.on_command(conn, cmd).await? {
+                        return Ok(end);
                     }
-                    Some(Command::WriteRegister(a, v, reply)) => {
-                        let _ = reply.send(conn.write_register(a, v).await);
-                    }
-                    Some(Command::ReadRegister(a, reply)) => {
-                        let _ = reply.send(conn.read_register(a).await);
-                    }
-                    Some(Command::Reconfigure(cfg, reply)) => {
-                        let old = self.config.ldc;
-                        self.config.ldc = *cfg;
-                        let r = self.start_chip(conn).await;
-                        if r.is_err() {
-                            self.config.ldc = old;
-                            let _ = self.start_chip(conn).await;
-                        }
-                        let _ = reply.send(r);
-                    }
-                    Some(Command::ReadDac(reply)) => {
-                        let _ = reply.send(conn.read_dac().await);
-                    }
-                    Some(Command::SetRest(p, reply)) => {
-                        self.config.regulators.safe_pa = p;
-                        let safe = self.config.regulators.safe_counts();
-                        let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
-                        let r = conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await.map(|_| ());
-                        let _ = reply.send(r);
-                    }
-                    Some(Command::PersistDacSafe(reply)) => {
-                        let r = match conn.request(&HostMessage::PersistDacSafe, "persist the DAC's vented state").await {
-                            Ok(_) => {
-                                info!(port = %conn.path, "the DAC's EEPROM now holds the vented state");
-                                self.acknowledged.send_replace(Some([0; 4]));
-                                conn.read_dac().await
-                            }
-                            Err(DeviceError::Refused { code: error_code::DAC, detail, .. }) => Err(DeviceError::InvalidArgument(format!(
-                                "the DAC did not take the vented state: {}",
-                                dac_problems(detail)
-                            ))),
-                            Err(e) => Err(e),
-                        };
-                        let _ = reply.send(r);
-                    }
-                    Some(Command::ScanBus(reply)) => {
-                        let r = self.scan_bus(conn).await;
-                        let restarted = self.start_chip(conn).await;
-                        let _ = reply.send(restarted.and(r));
-                    }
-                    Some(Command::CalibrateDrive(reply)) => {
-                        let r = self.calibrate_drive(conn).await;
-                        if r.is_err() {
-                            // Streaming again on the codes in force before.
-                            let _ = self.start_chip(conn).await;
-                        }
-                        let _ = reply.send(r);
-                    }
-                },
+                }
                 _ = heartbeat.tick() => {
                     conn.send(&HostMessage::Heartbeat).await?;
                 }
@@ -953,6 +876,99 @@ impl LinkTask {
                 }
             }
         }
+    }
+
+    /// Leaves the joint safe at shutdown: outputs to the safe state,
+    /// streaming off. It waits for the acknowledgement: bytes still in the
+    /// pty or USB buffer when the port closes can be discarded, and this
+    /// command must not be.
+    async fn leave_safe(&mut self, conn: &mut Conn, safe: [u16; 4]) {
+        match conn.request(&HostMessage::SetOutputs { counts: safe }, "safe outputs").await {
+            Ok(_) => {
+                self.acknowledged.send_replace(Some(safe));
+            }
+            Err(e) => warn!(port = %conn.path, error = %e, "could not confirm the safe state; the bridge watchdog will apply it"),
+        }
+        let _ = conn.request(&HostMessage::StopStream, "stop stream").await;
+    }
+
+    /// Carries out one command from the link's handle while streaming;
+    /// `Some` when it ends the session.
+    async fn on_command(&mut self, conn: &mut Conn, cmd: Option<Command>) -> Result<Option<SessionEnd>, DeviceError> {
+        match cmd {
+            None => return Ok(Some(SessionEnd::Cancelled)),
+            Some(Command::Reconnect) => return Ok(Some(SessionEnd::ReconnectRequested)),
+            Some(Command::SetPressures(p, reply)) => {
+                let counts = self.config.regulators.counts(p);
+                let r = conn
+                    .request(&HostMessage::SetOutputs { counts }, "set outputs")
+                    .await
+                    .map(|_| OutputsWritten { counts, written: conn.last_write });
+                if r.is_ok() {
+                    self.acknowledged.send_replace(Some(counts));
+                }
+                let failed = r.is_err();
+                let _ = reply.send(r);
+                if failed {
+                    return Err(DeviceError::Timeout("set outputs"));
+                }
+            }
+            Some(Command::WriteRegister(a, v, reply)) => {
+                let _ = reply.send(conn.write_register(a, v).await);
+            }
+            Some(Command::ReadRegister(a, reply)) => {
+                let _ = reply.send(conn.read_register(a).await);
+            }
+            Some(Command::Reconfigure(cfg, reply)) => {
+                let old = self.config.ldc;
+                self.config.ldc = *cfg;
+                let r = self.start_chip(conn).await;
+                if r.is_err() {
+                    self.config.ldc = old;
+                    let _ = self.start_chip(conn).await;
+                }
+                let _ = reply.send(r);
+            }
+            Some(Command::ReadDac(reply)) => {
+                let _ = reply.send(conn.read_dac().await);
+            }
+            Some(Command::SetRest(p, reply)) => {
+                self.config.regulators.safe_pa = p;
+                let safe = self.config.regulators.safe_counts();
+                let timeout_ms = self.config.watchdog_timeout.as_millis().min(u128::from(u16::MAX)) as u16;
+                let r =
+                    conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await.map(|_| ());
+                let _ = reply.send(r);
+            }
+            Some(Command::PersistDacSafe(reply)) => {
+                let r = match conn.request(&HostMessage::PersistDacSafe, "persist the DAC's vented state").await {
+                    Ok(_) => {
+                        info!(port = %conn.path, "the DAC's EEPROM now holds the vented state");
+                        self.acknowledged.send_replace(Some([0; 4]));
+                        conn.read_dac().await
+                    }
+                    Err(DeviceError::Refused { code: error_code::DAC, detail, .. }) => {
+                        Err(DeviceError::InvalidArgument(format!("the DAC did not take the vented state: {}", dac_problems(detail))))
+                    }
+                    Err(e) => Err(e),
+                };
+                let _ = reply.send(r);
+            }
+            Some(Command::ScanBus(reply)) => {
+                let r = self.scan_bus(conn).await;
+                let restarted = self.start_chip(conn).await;
+                let _ = reply.send(restarted.and(r));
+            }
+            Some(Command::CalibrateDrive(reply)) => {
+                let r = self.calibrate_drive(conn).await;
+                if r.is_err() {
+                    // Streaming again on the codes in force before.
+                    let _ = self.start_chip(conn).await;
+                }
+                let _ = reply.send(r);
+            }
+        }
+        Ok(None)
     }
 
     /// Sets a chip or a bridge that stopped streaming going again: the chip
@@ -1299,6 +1315,7 @@ impl Conn {
     }
 
     /// Decodes bytes; samples go to the sink, everything else waits for a request.
+    #[allow(clippy::too_many_lines, reason = "one match over the bridge's message types: where each kind of frame goes")]
     fn ingest(&mut self, bytes: &[u8]) {
         let now = Instant::now();
         let received_s = now.duration_since(self.sink.epoch).as_secs_f64();

@@ -265,6 +265,7 @@ impl std::error::Error for ColumnsError {}
 
 /// The samples of a batch, as a row read would have sent them. A batch
 /// whose arrays do not have the lengths `rows` implies is refused.
+#[allow(clippy::too_many_lines, reason = "one column after another, each checked for its length; the list is the RunColumns message")]
 pub fn rows(c: &v1::RunColumns) -> Result<Vec<v1::RunSample>, ColumnsError> {
     let n = c.rows as usize;
     let check = |name: &str, len: usize, per: usize, may_be_empty: bool| {

@@ -331,6 +331,10 @@ impl Config {
     }
 
     /// Checks everything; the error names the first fault.
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one check after another over the whole configuration, each with its own message; split, the order of the checks (the first fault named) would be harder to see"
+    )]
     pub fn validate(&self) -> Result<(), ServerError> {
         if self.joints.is_empty() {
             return Err(ServerError::Config("at least one joint is needed".into()));

@@ -260,46 +260,8 @@ impl JointRuntime {
         writer: Option<crate::store::writer::Writer>,
         cancel: CancellationToken,
     ) -> Result<Arc<JointRuntime>, ServerError> {
-        let mut mock_dir = None;
-        let (mock, path) = match &config.device {
-            DeviceSource::Mock { payload_kg } => {
-                // Unique per joint runtime: two servers in one process (tests) may share an epoch.
-                static MOCKS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-                let n = MOCKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let dir = std::env::temp_dir().join(format!("bellowsd-{}-{epoch}-{n}", std::process::id()));
-                std::fs::create_dir_all(&dir)
-                    .map_err(|e| ServerError::Io { context: "creating the mock's directory".into(), source: e })?;
-                mock_dir = Some(dir.clone());
-                let mut opts = MockOptions {
-                    link: Some(dir.join(&config.name)),
-                    imu_link: Some(dir.join(format!("{}-imu", config.name))),
-                    ..Default::default()
-                };
-                opts.sim.rod.payload_kg = *payload_kg;
-                opts.sim.geometry = config.geometry.clone();
-                let mock =
-                    MockDevice::spawn(opts).map_err(|e| ServerError::Io { context: "starting the simulated joint".into(), source: e })?;
-                let path = mock.link_path().to_path_buf();
-                info!(joint = %config.name, path = %path.display(), "simulated joint on a pseudo-terminal");
-                (Some(mock), path)
-            }
-            DeviceSource::Serial(p) => (None, p.clone()),
-        };
-        let codes = match &drive {
-            Some(d) => d.idrive,
-            None => crate::drive::expected(&config)?.map(|(code, _)| code),
-        };
-        for (c, code) in config.ldc.channels.iter_mut().zip(codes) {
-            c.idrive = code;
-        }
-        info!(joint = %config.name, idrive = ?codes, stored = drive.is_some(), "drive current");
-        // SETTLECOUNT for the tanks as they are (DS-A eq. 10), from the
-        // stored drive calibration's R_P where there is one.
-        let settle = crate::drive::settlecounts(&config, drive.as_ref().map(|d| d.rp_ohm))?;
-        for (c, n) in config.ldc.channels.iter_mut().zip(settle) {
-            c.settlecount = n;
-        }
-        info!(joint = %config.name, settlecount = ?settle, sets_per_s = 1.0 / config.ldc.set_period_s(), "settle count from the tanks' Q");
+        let (mock, path, mock_dir) = spawn_mock(&config, epoch)?;
+        apply_drive(&mut config, drive.as_ref())?;
         let mut link_cfg = LinkConfig::new(path);
         link_cfg.baud = config.baud;
         link_cfg.boot_quiet = config.boot_quiet;
@@ -439,6 +401,61 @@ impl JointRuntime {
 }
 
 pub use crate::sample::imu_bend;
+
+/// The simulated joint behind a pty in a directory of its own, for a joint
+/// configured with one: the mock, the path the link opens, and the directory.
+fn spawn_mock(
+    config: &JointConfig,
+    epoch: u64,
+) -> Result<(Option<MockDevice>, std::path::PathBuf, Option<std::path::PathBuf>), ServerError> {
+    let mut mock_dir = None;
+    let (mock, path) = match &config.device {
+        DeviceSource::Mock { payload_kg } => {
+            // Unique per joint runtime: two servers in one process (tests) may share an epoch.
+            static MOCKS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+            let n = MOCKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let dir = std::env::temp_dir().join(format!("bellowsd-{}-{epoch}-{n}", std::process::id()));
+            std::fs::create_dir_all(&dir).map_err(|e| ServerError::Io { context: "creating the mock's directory".into(), source: e })?;
+            mock_dir = Some(dir.clone());
+            let mut opts = MockOptions {
+                link: Some(dir.join(&config.name)),
+                imu_link: Some(dir.join(format!("{}-imu", config.name))),
+                ..Default::default()
+            };
+            opts.sim.rod.payload_kg = *payload_kg;
+            opts.sim.geometry = config.geometry.clone();
+            let mock =
+                MockDevice::spawn(opts).map_err(|e| ServerError::Io { context: "starting the simulated joint".into(), source: e })?;
+            let path = mock.link_path().to_path_buf();
+            info!(joint = %config.name, path = %path.display(), "simulated joint on a pseudo-terminal");
+            (Some(mock), path)
+        }
+        DeviceSource::Serial(p) => (None, p.clone()),
+    };
+    Ok((mock, path, mock_dir))
+}
+
+/// IDRIVE from the stored drive calibration (or the model's), and
+/// SETTLECOUNT for the tanks as they are (DS-A eq. 10), from the stored
+/// calibration's R_P where there is one.
+fn apply_drive(config: &mut JointConfig, drive: Option<&crate::store::DriveCalibration>) -> Result<(), ServerError> {
+    let codes = match drive {
+        Some(d) => d.idrive,
+        None => crate::drive::expected(config)?.map(|(code, _)| code),
+    };
+    for (c, code) in config.ldc.channels.iter_mut().zip(codes) {
+        c.idrive = code;
+    }
+    info!(joint = %config.name, idrive = ?codes, stored = drive.is_some(), "drive current");
+    // SETTLECOUNT for the tanks as they are (DS-A eq. 10), from the
+    // stored drive calibration's R_P where there is one.
+    let settle = crate::drive::settlecounts(config, drive.map(|d| d.rp_ohm))?;
+    for (c, n) in config.ldc.channels.iter_mut().zip(settle) {
+        c.settlecount = n;
+    }
+    info!(joint = %config.name, settlecount = ?settle, sets_per_s = 1.0 / config.ldc.set_period_s(), "settle count from the tanks' Q");
+    Ok(())
+}
 
 struct Pipeline {
     name: String,

@@ -66,6 +66,7 @@ fn write_ready_file(path: &std::path::Path, grpc: std::net::SocketAddr, foxglove
 
 /// Serves `config` on `listener` until `shutdown` fires, then ends every
 /// stream with a status, puts every joint's outputs in the safe state and returns.
+#[allow(clippy::too_many_lines, reason = "the server's wiring from start to shutdown, in the order it happens")]
 pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationToken) -> Result<(), ServerError> {
     config.validate()?;
     // Everything that can be checked is checked before the database is

@@ -513,6 +513,7 @@ async fn tls_with_a_certificate_made_in_the_test() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::too_many_lines, reason = "one end-to-end story, read top to bottom")]
 async fn runs_record_list_page_read_and_refuse_bad_queries() {
     use bellows_proto::v1::run_service_client::RunServiceClient;
     let (server, c) = serving(Config::default_mock()).await;

@@ -491,6 +491,7 @@ fn open_booted(fw: &FirmwareMock) -> (Box<dyn serialport::SerialPort>, Vec<u8>, 
 /// every host frame is sent as the page prints it, and every reply the page
 /// shows comes back byte for byte (re-framed with the firmware's own seq).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::too_many_lines, reason = "one end-to-end story, read top to bottom")]
 async fn the_protocol_pages_byte_examples_replay_to_the_firmware() {
     let _simavr = simavr_slot().await;
     use bellows_device::protocol::{BridgeMessage, encode_bridge};

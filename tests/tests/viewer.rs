@@ -47,6 +47,7 @@ fn ns(t: Option<&prost_types::Timestamp>) -> u64 {
 /// schemas the server advertised, and every pose it got is the pose gRPC's
 /// StreamPose sent under the same sequence number.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::too_many_lines, reason = "one end-to-end story, read top to bottom")]
 async fn a_foxglove_client_decodes_every_channel_and_its_poses_are_grpcs() {
     let Some(modules) = bellows_e2e::node_modules() else { return };
     let dir = scratch_dir("viewer");

@@ -206,6 +206,7 @@ fn entity(look: &JointLook, t: &Timestamp, id: &str) -> SceneEntity {
 }
 
 /// The scene of `look` at `s`.
+#[allow(clippy::too_many_lines, reason = "the scene's entities in drawing order, one after another")]
 pub fn scene_update(look: &JointLook, s: &Snapshot) -> SceneUpdate {
     let g = &look.geometry;
     let hs = g.half_length_m();

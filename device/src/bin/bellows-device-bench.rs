@@ -488,6 +488,7 @@ fn sets(seconds: f64) -> Result<()> {
 /// address, two data bytes) of 9 µs each, its model's "one TWI cycle = 1 µs".
 const SIMAVR_REGISTER_READ_S: f64 = 5.0 * 9e-6;
 
+#[allow(clippy::too_many_lines, reason = "a bench's procedure, read top to bottom as docs/performance.md describes it")]
 fn firmware(elf: &std::path::Path, seconds: f64, twi: bellows_device::mock::firmware::Twi) -> Result<()> {
     use bellows_device::link::{Link, LinkConfig, LinkState};
     use bellows_device::mock::{FirmwareMock, FirmwareOptions};

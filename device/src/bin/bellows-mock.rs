@@ -107,41 +107,7 @@ fn main() -> Result<()> {
     sim.validate().context("the simulated joint")?;
     sim.rod.payload_kg = args.payload_kg;
     sim.rod.tip_force_n = [args.tip_force_n, 0.0, 0.0];
-    let hardware = BridgeHardware { stress: args.stress, noise: !args.no_noise, i2c_address: args.ldc_address, ..Default::default() };
-    let running = match &args.firmware {
-        Some(elf) => {
-            if args.stress {
-                anyhow::bail!("--stress is refused with --firmware: the firmware decides its own timing");
-            }
-            let opts = FirmwareOptions {
-                harness: args.harness.clone(),
-                link: args.link.clone(),
-                imu_link: args.imu_link.clone(),
-                hardware,
-                sim,
-                faults: faults.clone(),
-                board: args.board,
-                boot_ms: args.boot_ms,
-                dac_eeprom: args.dac_eeprom.unwrap_or_default(),
-                twi: args.twi,
-                twi_rise_ns: args.twi_rise_ns,
-                ..FirmwareOptions::new(elf)
-            };
-            AnyMock::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)
-        }
-        None => {
-            let opts = MockOptions {
-                link: args.link.clone(),
-                imu_link: args.imu_link.clone(),
-                hardware,
-                sim,
-                faults: faults.clone(),
-                sample_log: None,
-                truth_log: None,
-            };
-            AnyMock::Emulated(MockDevice::spawn(opts).context("starting the mock")?)
-        }
-    };
+    let running = start(&args, sim, faults.clone())?;
     let mock = Arc::new(Mutex::new(running));
     {
         let mut m = mock.lock().map_err(|_| anyhow::anyhow!("mock lock poisoned"))?;
@@ -180,6 +146,45 @@ fn main() -> Result<()> {
         let _ = std::fs::remove_file(path);
     }
     Ok(())
+}
+
+/// The mock the flags ask for: the emulated firmware, or the real one in simavr.
+fn start(args: &Args, sim: SimConfig, faults: Faults) -> Result<AnyMock> {
+    let hardware = BridgeHardware { stress: args.stress, noise: !args.no_noise, i2c_address: args.ldc_address, ..Default::default() };
+    Ok(match &args.firmware {
+        Some(elf) => {
+            if args.stress {
+                anyhow::bail!("--stress is refused with --firmware: the firmware decides its own timing");
+            }
+            let opts = FirmwareOptions {
+                harness: args.harness.clone(),
+                link: args.link.clone(),
+                imu_link: args.imu_link.clone(),
+                hardware,
+                sim,
+                faults: faults.clone(),
+                board: args.board,
+                boot_ms: args.boot_ms,
+                dac_eeprom: args.dac_eeprom.unwrap_or_default(),
+                twi: args.twi,
+                twi_rise_ns: args.twi_rise_ns,
+                ..FirmwareOptions::new(elf)
+            };
+            AnyMock::Firmware(FirmwareMock::spawn(opts).context("starting the firmware in simavr")?)
+        }
+        None => {
+            let opts = MockOptions {
+                link: args.link.clone(),
+                imu_link: args.imu_link.clone(),
+                hardware,
+                sim,
+                faults: faults.clone(),
+                sample_log: None,
+                truth_log: None,
+            };
+            AnyMock::Emulated(MockDevice::spawn(opts).context("starting the mock")?)
+        }
+    })
 }
 
 fn parse_ldc_address(s: &str) -> Result<u8, String> {

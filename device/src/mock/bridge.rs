@@ -486,6 +486,10 @@ impl MockBridge {
         }
     }
 
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one match over the host's message types, as the firmware's handle() is, so that the two read side by side"
+    )]
     fn handle(&mut self, msg: HostMessage, seq: u16, now_s: f64) {
         let t = msg.kind();
         if self.faults.i2c_stuck

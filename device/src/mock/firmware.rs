@@ -550,6 +550,7 @@ impl Bus {
     }
 
     /// Answers one request; replies to those that want one.
+    #[allow(clippy::too_many_lines, reason = "one match over the harness's request types, each arm one bus or board operation")]
     fn serve_one(&mut self, s: &mut UnixStream) -> std::io::Result<()> {
         let req = read_request(s)?;
         self.stats.sim_time_s = self.stats.sim_time_s.max(req.t_s);
@@ -717,6 +718,7 @@ impl Bus {
         }
     }
 
+    #[allow(clippy::too_many_lines, reason = "the harness thread's loop: one match over its events, each a counter or a state")]
     fn run(
         mut self,
         mut stream: UnixStream,

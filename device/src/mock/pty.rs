@@ -278,6 +278,10 @@ impl Drop for MockDevice {
     }
 }
 
+#[allow(
+    clippy::too_many_lines,
+    reason = "the mock's loop over its two ptys and its control channel; its control dispatch and IMU port are repeated in firmware.rs's loop, and sharing them is what will shorten it"
+)]
 fn run(
     mut bridge: MockBridge,
     link_pty: Pty,

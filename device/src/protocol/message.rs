@@ -608,6 +608,10 @@ impl BridgeMessage {
     }
 
     /// Parses a frame received by the host.
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one match over the bridge's message types, each arm a payload layout of docs/bridge-protocol.md"
+    )]
     pub fn parse(frame: &RawFrame) -> Result<Self, MessageError> {
         let (t, p) = (frame.msg_type, frame.payload.as_slice());
         Ok(match t {

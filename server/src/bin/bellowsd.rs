@@ -56,6 +56,10 @@ struct Args {
     threads: u16,
 }
 
+#[allow(
+    clippy::too_many_lines,
+    reason = "the merge of flags, file and defaults, key by key; it is to move into config.rs as one function with its tests"
+)]
 fn config(args: Args) -> Result<Config> {
     let mut cfg = Config::default_mock();
     if let Some(path) = &args.config {

@@ -84,6 +84,7 @@ async fn a_poorly_verified_calibration_needs_force_and_duplicates_are_one_versio
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::too_many_lines, reason = "one end-to-end story, read top to bottom")]
 async fn upload_validation_versions_rollback_export_and_import() {
     let (server, mut c) = serving(Config::default_mock()).await;
     // Every fault class is refused with its reason, and nothing is stored.

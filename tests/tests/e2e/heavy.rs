@@ -49,6 +49,7 @@ impl Drop for Burners {
 /// themselves, which the server cannot outrank without privileges, make a
 /// few in tens of thousands of ticks stale; the watchdog still never fires.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::too_many_lines, reason = "one end-to-end story, read top to bottom")]
 async fn a_fit_an_export_and_a_re_estimate_during_a_hold_starve_nothing() {
     const TRAIN: usize = 80_000;
     const HOLDOUT: usize = 10_000;

@@ -617,6 +617,7 @@ async fn realtime_session(
     Ok(run_id)
 }
 
+#[allow(clippy::too_many_lines, reason = "the real-time experiment's steps, in the order they run")]
 async fn realtime(server: &crate::server_cmd::ServerArgs, a: &TrackArgs) -> Result<Value> {
     use bellows_proto::v1 as pb;
     use std::time::Duration;

@@ -237,44 +237,8 @@ fn print_json(value: &impl serde::Serialize) -> Result<()> {
 
 pub fn run(cmd: ModelCommand) -> Result<()> {
     match cmd {
-        ModelCommand::Table1(a) => {
-            let t = table1(&a.geometry.to_geometry()?)?;
-            if a.json {
-                return print_json(&t);
-            }
-            println!("Table I: model estimates of v_a (4th-order polynomials, 243 poses)");
-            println!("{:<32} {:>10} {:>12} {:>12} {:>12} {:>6}", "regression", "RMSE (°)", "R²", "paper RMSE", "paper R²", "terms");
-            for r in &t.rows {
-                println!(
-                    "{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}",
-                    r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms
-                );
-            }
-            println!("rows 3 and 4 with the tensor-product basis (every x^i y^j, i, j ≤ 4):");
-            for r in &t.tensor_rows {
-                println!(
-                    "{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}",
-                    r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms
-                );
-            }
-            Ok(())
-        }
-        ModelCommand::Table2(a) => {
-            let t = table2(&a.geometry.to_geometry()?)?;
-            if a.json {
-                return print_json(&t);
-            }
-            println!("Table II: model error estimating a 2 cm lateral displacement (estimate − truth)");
-            println!("{:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "circuits", "d (mm)", "paper", "l (mm)", "paper", "θ (°)", "paper");
-            for r in &t.rows {
-                println!(
-                    "{:>8} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2}",
-                    r.circuits, r.d_err_mm, r.paper_d_err_mm, r.l_err_mm, r.paper_l_err_mm, r.theta_err_deg, r.paper_theta_err_deg
-                );
-            }
-            println!("(the paper's 1-circuit d error is −(20 + 1.01) where its own θ implies +1.01 − 20; compare magnitudes)");
-            Ok(())
-        }
+        ModelCommand::Table1(a) => table_1(a),
+        ModelCommand::Table2(a) => table_2(a),
         ModelCommand::Fig6(a) => {
             let ratio = fig6_ratio()?;
             if a.json {
@@ -283,78 +247,126 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             println!("|dM/dh'| at h' = 0.05 D is {ratio:.1} times that at h' = 1 D (coaxial loops, D = 1 m)");
             Ok(())
         }
-        ModelCommand::Mutual(a) => {
-            let l1 = Loop::new(a.c1, a.n1, a.r1).context("loop 1")?;
-            let l2 = Loop::new(a.c2, a.n2, a.r2).context("loop 2")?;
-            let m = match a.method {
-                Method::Fast => inductance::mutual_fast(&l1, &l2)?,
-                Method::Neumann => inductance::mutual_neumann(&l1, &l2, NeumannOptions::default())?.0,
-            };
-            if a.json {
-                return print_json(&json!({ "mutual_h": m }));
-            }
-            println!("M = {m:.12e} H");
-            Ok(())
-        }
-        ModelCommand::Section(a) => {
-            let g = a.geometry.to_geometry_for_section(a.hs)?;
-            let hs = a.hs.unwrap_or_else(|| g.half_length_m());
-            let rad = |deg: Option<f64>, rad: Option<f64>| rad.or(deg.map(f64::to_radians)).unwrap_or(0.0);
-            let bend = Bend::new(rad(a.u_deg, a.u_rad), rad(a.v_deg, a.v_rad))?;
-            // Past 180° the coils pass through each other and the integrals cannot converge: say
-            // what is wrong rather than "did not converge".
-            anyhow::ensure!(
-                bend.theta_rad() <= std::f64::consts::PI,
-                "the bend θ = {:.1}° is out of range: a section bends at most 180°",
-                bend.theta_rad().to_degrees()
-            );
-            let l = inductance::section_inductances_with(&g, &g.circuit, bend, hs)?;
-            let mut f = [0.0; 4];
-            for (fi, li) in f.iter_mut().zip(l) {
-                *fi = inductance::resonant_frequency(li, g.tank_capacitance_f)?;
-            }
-            if a.json {
-                return print_json(&json!({ "inductance_h": l, "frequency_hz": f }));
-            }
-            println!("{:>8} {:>14} {:>14}", "bellows", "L (µH)", "f (MHz)");
-            for k in 0..4 {
-                println!("{:>8} {:>14.6} {:>14.6}", k + 1, l[k] * 1e6, f[k] * 1e-6);
-            }
-            Ok(())
-        }
-        ModelCommand::Draw(a) => {
-            let g = a.geometry.to_geometry()?;
-            anyhow::ensure!(a.arm_m.is_finite() && a.arm_m >= 0.0, "--arm-m {} must be 0 or more", a.arm_m);
-            let bend = |u: f64, v: f64| Bend::new(u.to_radians(), v.to_radians());
-            let (p, d) = (bend(a.u_deg_proximal, a.v_deg_proximal)?, bend(a.u_deg_distal, a.v_deg_distal)?);
-            let drawing = bellows_model::drawing::draw(&g, p, d, a.arm_m)?;
-            let title = format!(
-                "proximal (u, v) = ({:.0}°, {:.0}°), distal ({:.0}°, {:.0}°); b = {:.1} cm, h = {:.1} cm",
-                a.u_deg_proximal,
-                a.v_deg_proximal,
-                a.u_deg_distal,
-                a.v_deg_distal,
-                g.bellows_offset_m * 100.0,
-                g.cable_length_m * 100.0
-            );
-            crate::plot::draw_joint(&a.out, &drawing, &title).map_err(|e| anyhow::anyhow!("{e}"))?;
-            println!("drew the joint to {}", a.out.display());
-            Ok(())
-        }
-        ModelCommand::Design(a) => {
-            let g = a.geometry.to_geometry()?;
-            let d = design(&g, a.v_rad.unwrap_or(a.v_deg.to_radians()), a.excitation_hz)?;
-            if a.json {
-                return print_json(&d);
-            }
-            println!("inductance        {:>12.4} µH", d.inductance_h * 1e6);
-            println!("frequency         {:>12.4} MHz", d.frequency_hz * 1e-6);
-            println!("dL/dθ             {:>12.4} µH/rad", d.dl_dtheta_h_per_rad * 1e6);
-            println!("df/dθ             {:>12.2} kHz/rad", d.df_dtheta_hz_per_rad * 1e-3);
-            println!("wire length       {:>12.3} m", d.wire_length_m);
-            println!("resistance        {:>12.3} Ω", d.resistance_ohm);
-            println!("Q (Eq. 8)         {:>12.1}", d.q_factor);
-            Ok(())
-        }
+        ModelCommand::Mutual(a) => mutual(a),
+        ModelCommand::Section(a) => section(a),
+        ModelCommand::Draw(a) => draw(a),
+        ModelCommand::Design(a) => design_cmd(a),
     }
+}
+
+/// `model table1`: the paper's Table I from the model.
+fn table_1(a: TableArgs) -> Result<()> {
+    let t = table1(&a.geometry.to_geometry()?)?;
+    if a.json {
+        return print_json(&t);
+    }
+    println!("Table I: model estimates of v_a (4th-order polynomials, 243 poses)");
+    println!("{:<32} {:>10} {:>12} {:>12} {:>12} {:>6}", "regression", "RMSE (°)", "R²", "paper RMSE", "paper R²", "terms");
+    for r in &t.rows {
+        println!("{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}", r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms);
+    }
+    println!("rows 3 and 4 with the tensor-product basis (every x^i y^j, i, j ≤ 4):");
+    for r in &t.tensor_rows {
+        println!("{:<32} {:>10.4} {:>12.8} {:>12.3} {:>12.7} {:>6}", r.regression, r.rmse_deg, r.r2, r.paper_rmse_deg, r.paper_r2, r.terms);
+    }
+    Ok(())
+}
+
+/// `model table2`: the paper's Table II from the model.
+fn table_2(a: TableArgs) -> Result<()> {
+    let t = table2(&a.geometry.to_geometry()?)?;
+    if a.json {
+        return print_json(&t);
+    }
+    println!("Table II: model error estimating a 2 cm lateral displacement (estimate − truth)");
+    println!("{:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "circuits", "d (mm)", "paper", "l (mm)", "paper", "θ (°)", "paper");
+    for r in &t.rows {
+        println!(
+            "{:>8} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2}",
+            r.circuits, r.d_err_mm, r.paper_d_err_mm, r.l_err_mm, r.paper_l_err_mm, r.theta_err_deg, r.paper_theta_err_deg
+        );
+    }
+    println!("(the paper's 1-circuit d error is −(20 + 1.01) where its own θ implies +1.01 − 20; compare magnitudes)");
+    Ok(())
+}
+
+/// `model mutual`: the mutual inductance of two loops.
+fn mutual(a: MutualArgs) -> Result<()> {
+    let l1 = Loop::new(a.c1, a.n1, a.r1).context("loop 1")?;
+    let l2 = Loop::new(a.c2, a.n2, a.r2).context("loop 2")?;
+    let m = match a.method {
+        Method::Fast => inductance::mutual_fast(&l1, &l2)?,
+        Method::Neumann => inductance::mutual_neumann(&l1, &l2, NeumannOptions::default())?.0,
+    };
+    if a.json {
+        return print_json(&json!({ "mutual_h": m }));
+    }
+    println!("M = {m:.12e} H");
+    Ok(())
+}
+
+/// `model section`: one section's four inductances and frequencies.
+fn section(a: SectionArgs) -> Result<()> {
+    let g = a.geometry.to_geometry_for_section(a.hs)?;
+    let hs = a.hs.unwrap_or_else(|| g.half_length_m());
+    let rad = |deg: Option<f64>, rad: Option<f64>| rad.or(deg.map(f64::to_radians)).unwrap_or(0.0);
+    let bend = Bend::new(rad(a.u_deg, a.u_rad), rad(a.v_deg, a.v_rad))?;
+    // Past 180° the coils pass through each other and the integrals cannot converge: say
+    // what is wrong rather than "did not converge".
+    anyhow::ensure!(
+        bend.theta_rad() <= std::f64::consts::PI,
+        "the bend θ = {:.1}° is out of range: a section bends at most 180°",
+        bend.theta_rad().to_degrees()
+    );
+    let l = inductance::section_inductances_with(&g, &g.circuit, bend, hs)?;
+    let mut f = [0.0; 4];
+    for (fi, li) in f.iter_mut().zip(l) {
+        *fi = inductance::resonant_frequency(li, g.tank_capacitance_f)?;
+    }
+    if a.json {
+        return print_json(&json!({ "inductance_h": l, "frequency_hz": f }));
+    }
+    println!("{:>8} {:>14} {:>14}", "bellows", "L (µH)", "f (MHz)");
+    for k in 0..4 {
+        println!("{:>8} {:>14.6} {:>14.6}", k + 1, l[k] * 1e6, f[k] * 1e-6);
+    }
+    Ok(())
+}
+
+/// `model draw`: the joint drawn to a file.
+fn draw(a: DrawArgs) -> Result<()> {
+    let g = a.geometry.to_geometry()?;
+    anyhow::ensure!(a.arm_m.is_finite() && a.arm_m >= 0.0, "--arm-m {} must be 0 or more", a.arm_m);
+    let bend = |u: f64, v: f64| Bend::new(u.to_radians(), v.to_radians());
+    let (p, d) = (bend(a.u_deg_proximal, a.v_deg_proximal)?, bend(a.u_deg_distal, a.v_deg_distal)?);
+    let drawing = bellows_model::drawing::draw(&g, p, d, a.arm_m)?;
+    let title = format!(
+        "proximal (u, v) = ({:.0}°, {:.0}°), distal ({:.0}°, {:.0}°); b = {:.1} cm, h = {:.1} cm",
+        a.u_deg_proximal,
+        a.v_deg_proximal,
+        a.u_deg_distal,
+        a.v_deg_distal,
+        g.bellows_offset_m * 100.0,
+        g.cable_length_m * 100.0
+    );
+    crate::plot::draw_joint(&a.out, &drawing, &title).map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!("drew the joint to {}", a.out.display());
+    Ok(())
+}
+
+/// `model design`: a coil's figures of merit.
+fn design_cmd(a: DesignArgs) -> Result<()> {
+    let g = a.geometry.to_geometry()?;
+    let d = design(&g, a.v_rad.unwrap_or(a.v_deg.to_radians()), a.excitation_hz)?;
+    if a.json {
+        return print_json(&d);
+    }
+    println!("inductance        {:>12.4} µH", d.inductance_h * 1e6);
+    println!("frequency         {:>12.4} MHz", d.frequency_hz * 1e-6);
+    println!("dL/dθ             {:>12.4} µH/rad", d.dl_dtheta_h_per_rad * 1e6);
+    println!("df/dθ             {:>12.2} kHz/rad", d.df_dtheta_hz_per_rad * 1e-3);
+    println!("wire length       {:>12.3} m", d.wire_length_m);
+    println!("resistance        {:>12.3} Ω", d.resistance_ohm);
+    println!("Q (Eq. 8)         {:>12.1}", d.q_factor);
+    Ok(())
 }

@@ -80,43 +80,15 @@ enum Stroke {
 /// One line of a panel: its legend, colour, stroke, and the value it draws from a sample.
 type StyledLine = (&'static str, RGBColor, Stroke, Box<dyn Fn(&pb::RunSample) -> f64>);
 
-/// Draws the plot of a run whose samples and events were read: each value as
-/// the server computed it (RunSample), none recomputed here.
-pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], events: &[pb::RunEvent]) -> Result<(), ClientError> {
-    if samples.is_empty() {
-        return Err(ClientError::InvalidArgument(format!("run {} has no samples to plot", run.run_id)));
-    }
-    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| err("the embedded font did not load"))?;
-    let t0 = samples[0].acquired_time_us;
-    let t = |us: i64| (us - t0) as f64 * 1e-6;
-    let t_end = t(samples[samples.len() - 1].acquired_time_us).max(1e-3);
-    let root = BitMapBackend::new(out, (1400, 1500)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let (title, body) = root.split_vertically(60);
-    title
-        .draw(&Text::new(
-            format!("run {} · {} · {} · {} samples", run.run_id, run.joint, run.label, run.sample_count),
-            (20, 8),
-            ("sans-serif", 22),
-        ))
-        .map_err(err)?;
-    let model_default = samples.iter().any(|s| s.calibration == 0);
-    if model_default {
-        title
-            .draw(&Text::new(
-                "estimates made under the model-default calibration (not a measured one): expect errors of several degrees",
-                (20, 36),
-                ("sans-serif", 15).into_font().color(&RGBColor(170, 60, 0)),
-            ))
-            .map_err(err)?;
-    }
-    let panels = body.split_evenly((5, 1));
+/// The run plot's five panels: each a y label and its lines, each line a
+/// value of a RunSample as the server computed it.
+fn run_panels() -> [(&'static str, Vec<StyledLine>); 5] {
     let deg = |x: f64| x.to_degrees();
     let at = |v: &[f64], i: usize| v.get(i).copied().unwrap_or(f64::NAN);
     let kpa = |i: usize| move |s: &pb::RunSample| at(&s.pressures_pa, i) * 1e-3;
     let tip_angle = |a: (f64, f64), b: (f64, f64)| tip_angle_deg(a, b).unwrap_or(f64::NAN);
     let orange = RGBColor(230, 120, 0);
-    let panels_lines: [(&str, Vec<StyledLine>); 5] = [
+    [
         (
             "u (°)",
             vec![
@@ -175,7 +147,52 @@ pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], eve
                 ("P4", MAGENTA, Stroke::Dashed(2), Box::new(kpa(3))),
             ],
         ),
-    ];
+    ]
+}
+
+/// The run plot's title, and a warning when the estimates were made under
+/// the model-default calibration.
+fn draw_title(
+    title: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    run: &pb::Run,
+    samples: &[pb::RunSample],
+) -> Result<(), ClientError> {
+    title
+        .draw(&Text::new(
+            format!("run {} · {} · {} · {} samples", run.run_id, run.joint, run.label, run.sample_count),
+            (20, 8),
+            ("sans-serif", 22),
+        ))
+        .map_err(err)?;
+    let model_default = samples.iter().any(|s| s.calibration == 0);
+    if model_default {
+        title
+            .draw(&Text::new(
+                "estimates made under the model-default calibration (not a measured one): expect errors of several degrees",
+                (20, 36),
+                ("sans-serif", 15).into_font().color(&RGBColor(170, 60, 0)),
+            ))
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+/// Draws the plot of a run whose samples and events were read: each value as
+/// the server computed it (RunSample), none recomputed here.
+pub fn draw(out: &std::path::Path, run: &pb::Run, samples: &[pb::RunSample], events: &[pb::RunEvent]) -> Result<(), ClientError> {
+    if samples.is_empty() {
+        return Err(ClientError::InvalidArgument(format!("run {} has no samples to plot", run.run_id)));
+    }
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| err("the embedded font did not load"))?;
+    let t0 = samples[0].acquired_time_us;
+    let t = |us: i64| (us - t0) as f64 * 1e-6;
+    let t_end = t(samples[samples.len() - 1].acquired_time_us).max(1e-3);
+    let root = BitMapBackend::new(out, (1400, 1500)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let (title, body) = root.split_vertically(60);
+    draw_title(&title, run, samples)?;
+    let panels = body.split_evenly((5, 1));
+    let panels_lines = run_panels();
     for (k, (area, (ylabel, lines))) in panels.iter().zip(panels_lines.iter()).enumerate() {
         let (lo, hi, clipped) = robust_range(lines.iter().flat_map(|(_, _, _, f)| samples.iter().map(f)).collect());
         let ydesc = if clipped { format!("{ylabel}, clipped") } else { ylabel.to_string() };
@@ -246,6 +263,7 @@ type Pick = fn(&VerifyRow) -> f64;
 /// `bellows calib plot`: a calibration's estimate against the IMU over its
 /// verification samples (like Fig. 9: u and v of the whole joint), and the
 /// distribution of the orientation error (the angle between tip axes).
+#[allow(clippy::too_many_lines, reason = "one figure's drawing calls, in the order they are drawn")]
 pub fn draw_calibration(
     out: &std::path::Path,
     doc: &bellows_model::document::CalibrationDocument,
@@ -358,6 +376,7 @@ pub fn draw_calibration(
 
 /// `bellows model draw`: the joint of the model at a pose, in 3-D: the cable,
 /// the bellows, every coil, the plates, the arm and the frames at the plates.
+#[allow(clippy::too_many_lines, reason = "one figure's drawing calls, in the order they are drawn")]
 pub fn draw_joint(out: &std::path::Path, d: &bellows_model::drawing::JointDrawing, title: &str) -> Result<(), ClientError> {
     use plotters::coord::ranged3d::ProjectionMatrixBuilder;
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).map_err(|_| err("the embedded font did not load"))?;

@@ -521,63 +521,13 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
     let c = s.connect().await?;
     let mut raw = c.joint_service();
     match cmd {
-        DeviceCommand::CalibrateDrive { joint, timeout, json } => {
-            // One the server cannot hold (negative, NaN) it refuses, naming straight_timeout.
-            let straight_timeout = proto_duration(timeout);
-            if !json {
-                eprintln!("venting {joint} and waiting for it to read straight (up to {timeout:.0} s)…");
-            }
-            let r = raw
-                .calibrate_drive(bellows_proto::v1::CalibrateDriveRequest {
-                    joint: joint.to_string(),
-                    straight_timeout: Some(straight_timeout),
-                })
-                .await?
-                .into_inner();
-            let d = r.drive_calibration.unwrap_or_default();
-            if json {
-                println!(
-                    "{}",
-                    serde_json::json!({"drive_calibration": drive_json(&d), "bend_deg": r.bend_deg, "straight_by": r.straight_by})
-                );
-            } else {
-                print_drive(&d);
-                match r.bend_deg {
-                    Some(b) => println!("made {b:.2}° from straight (read by the {}); applied now and at every connection", r.straight_by),
-                    None => println!("made once the vented joint came to rest; applied now and at every connection"),
-                }
-            }
-            Ok(())
-        }
+        DeviceCommand::CalibrateDrive { joint, timeout, json } => calibrate_drive(&c, &joint, timeout, json).await,
         DeviceCommand::Reconnect { joint } => {
             raw.reconnect_device(bellows_proto::v1::ReconnectDeviceRequest { joint: joint.to_string() }).await?;
             println!("reconnecting");
             Ok(())
         }
-        DeviceCommand::Selftest { joint, air_on_ok, json } => {
-            let r = raw.self_test(bellows_proto::v1::SelfTestRequest { joint: joint.to_string(), air_on_ok }).await?.into_inner();
-            if json {
-                let checks: Vec<_> = r
-                    .checks
-                    .iter()
-                    .map(|c| serde_json::json!({"name": c.name, "ok": c.ok, "detail": c.detail, "skipped": c.skipped}))
-                    .collect();
-                println!("{}", serde_json::json!({"ok": r.ok, "checks": checks}));
-            } else {
-                for c in &r.checks {
-                    let mark = if c.skipped {
-                        "skip"
-                    } else if c.ok {
-                        "ok"
-                    } else {
-                        "FAIL"
-                    };
-                    println!("{mark:<5} {:<14} {}", c.name, c.detail);
-                }
-                println!("{}", if r.ok { "self-test passed" } else { "self-test FAILED" });
-            }
-            if r.ok { Ok(()) } else { Err(ClientError::Local("a self-test check failed".into())) }
-        }
+        DeviceCommand::Selftest { joint, air_on_ok, json } => selftest(&c, &joint, air_on_ok, json).await,
         DeviceCommand::Register { op } => match op {
             RegisterOp::Read { addr, joint } => {
                 let v = raw
@@ -609,41 +559,94 @@ pub async fn device(s: &ServerArgs, cmd: DeviceCommand) -> Result<(), ClientErro
             print_dac(&d, json, persist_safe);
             Ok(())
         }
-        DeviceCommand::Config(a) => {
-            let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner();
-            let mut cfg = got.ldc_config.clone().unwrap_or_default();
-            let changes = [a.rcount, a.settlecount, a.idrive, a.fin_divider, a.fref_divider];
-            if changes.iter().any(Option::is_some) {
-                for ch in &mut cfg.channels {
-                    if let Some(v) = a.rcount {
-                        ch.rcount = v;
-                    }
-                    if let Some(v) = a.settlecount {
-                        ch.settlecount = v;
-                    }
-                    if let Some(v) = a.idrive {
-                        ch.idrive = v;
-                    }
-                    if let Some(v) = a.fin_divider {
-                        ch.fin_divider = v;
-                    }
-                    if let Some(v) = a.fref_divider {
-                        ch.fref_divider = v;
-                    }
-                }
-                let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint.to_string(), ldc_config: Some(cfg) };
-                cfg = raw.set_device_config(req).await?.into_inner().ldc_config.unwrap_or_default();
-            }
-            // Show the stored drive calibration as it is after the change.
-            let got = if changes.iter().any(Option::is_some) {
-                raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner()
-            } else {
-                got
-            };
-            print_config(&got, &cfg, a.json);
-            Ok(())
+        DeviceCommand::Config(a) => device_config(&c, a).await,
+    }
+}
+
+/// `device calibrate-drive`: the joint vented, and IDRIVE made from its straight readings.
+async fn calibrate_drive(c: &bellows_client::Client, joint: &str, timeout: f64, json: bool) -> Result<(), ClientError> {
+    let mut raw = c.joint_service();
+    // One the server cannot hold (negative, NaN) it refuses, naming straight_timeout.
+    let straight_timeout = proto_duration(timeout);
+    if !json {
+        eprintln!("venting {joint} and waiting for it to read straight (up to {timeout:.0} s)…");
+    }
+    let r = raw
+        .calibrate_drive(bellows_proto::v1::CalibrateDriveRequest { joint: joint.to_string(), straight_timeout: Some(straight_timeout) })
+        .await?
+        .into_inner();
+    let d = r.drive_calibration.unwrap_or_default();
+    if json {
+        println!("{}", serde_json::json!({"drive_calibration": drive_json(&d), "bend_deg": r.bend_deg, "straight_by": r.straight_by}));
+    } else {
+        print_drive(&d);
+        match r.bend_deg {
+            Some(b) => println!("made {b:.2}° from straight (read by the {}); applied now and at every connection", r.straight_by),
+            None => println!("made once the vented joint came to rest; applied now and at every connection"),
         }
     }
+    Ok(())
+}
+
+/// `device selftest`: the bring-up checks, each with its verdict.
+async fn selftest(c: &bellows_client::Client, joint: &str, air_on_ok: bool, json: bool) -> Result<(), ClientError> {
+    let mut raw = c.joint_service();
+    let r = raw.self_test(bellows_proto::v1::SelfTestRequest { joint: joint.to_string(), air_on_ok }).await?.into_inner();
+    if json {
+        let checks: Vec<_> =
+            r.checks.iter().map(|c| serde_json::json!({"name": c.name, "ok": c.ok, "detail": c.detail, "skipped": c.skipped})).collect();
+        println!("{}", serde_json::json!({"ok": r.ok, "checks": checks}));
+    } else {
+        for c in &r.checks {
+            let mark = if c.skipped {
+                "skip"
+            } else if c.ok {
+                "ok"
+            } else {
+                "FAIL"
+            };
+            println!("{mark:<5} {:<14} {}", c.name, c.detail);
+        }
+        println!("{}", if r.ok { "self-test passed" } else { "self-test FAILED" });
+    }
+    if r.ok { Ok(()) } else { Err(ClientError::Local("a self-test check failed".into())) }
+}
+
+/// `device config`: the LDC1614's configuration, changed where flags are given.
+async fn device_config(c: &bellows_client::Client, a: DeviceConfigArgs) -> Result<(), ClientError> {
+    let mut raw = c.joint_service();
+    let got = raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner();
+    let mut cfg = got.ldc_config.clone().unwrap_or_default();
+    let changes = [a.rcount, a.settlecount, a.idrive, a.fin_divider, a.fref_divider];
+    if changes.iter().any(Option::is_some) {
+        for ch in &mut cfg.channels {
+            if let Some(v) = a.rcount {
+                ch.rcount = v;
+            }
+            if let Some(v) = a.settlecount {
+                ch.settlecount = v;
+            }
+            if let Some(v) = a.idrive {
+                ch.idrive = v;
+            }
+            if let Some(v) = a.fin_divider {
+                ch.fin_divider = v;
+            }
+            if let Some(v) = a.fref_divider {
+                ch.fref_divider = v;
+            }
+        }
+        let req = bellows_proto::v1::SetDeviceConfigRequest { joint: a.joint.to_string(), ldc_config: Some(cfg) };
+        cfg = raw.set_device_config(req).await?.into_inner().ldc_config.unwrap_or_default();
+    }
+    // Show the stored drive calibration as it is after the change.
+    let got = if changes.iter().any(Option::is_some) {
+        raw.get_device_config(bellows_proto::v1::GetDeviceConfigRequest { joint: a.joint.to_string() }).await?.into_inner()
+    } else {
+        got
+    };
+    print_config(&got, &cfg, a.json);
+    Ok(())
 }
 
 fn dac_register_json(r: &bellows_proto::v1::DacRegister) -> serde_json::Value {

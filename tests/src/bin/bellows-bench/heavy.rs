@@ -53,6 +53,7 @@ where
     Ok((h, out.context("the session ended before the work did")?))
 }
 
+#[allow(clippy::too_many_lines, reason = "a bench's procedure, read top to bottom as docs/performance.md describes it")]
 pub(crate) async fn heavy(fit_samples: usize, export_samples: usize, json_out: bool) -> Result<()> {
     let dir = bellows_e2e::scratch_dir("bench-heavy");
     let db = dir.join("bellows.db");

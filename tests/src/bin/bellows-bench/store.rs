@@ -147,6 +147,7 @@ pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
     print_report(&report, json_out)
 }
 
+#[allow(clippy::too_many_lines, reason = "a bench's procedure, read top to bottom as docs/performance.md describes it")]
 pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
     use bellows_server::store::Store;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;

@@ -120,6 +120,7 @@ pub(crate) struct StreamBench<'a> {
     pub(crate) cpus: &'a [usize],
 }
 
+#[allow(clippy::too_many_lines, reason = "a bench's procedure, read top to bottom as docs/performance.md describes it")]
 pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     let StreamBench { subscribers, rate, seconds, server_threads, client_threads, connections, tls, cpus } = *b;
     let valid = rate > 0.0 && rate <= 5000.0 && subscribers > 0 && seconds > 0.0;
@@ -364,6 +365,7 @@ async fn baseline(
 /// The baseline: StreamPose forwarding one prebuilt pose per tick, stamped
 /// with the send time in host_time, through a broadcast and per-subscriber
 /// forwarders — the shape of a bare tonic fan-out, with no estimation.
+#[allow(clippy::too_many_lines, reason = "a bench's procedure, read top to bottom as docs/performance.md describes it")]
 pub(crate) fn baseline_server(
     listen: std::net::SocketAddr,
     rate: f64,
