@@ -257,8 +257,13 @@ impl<W: Write + Send> Exporter<W> {
                 w.write_all(self.line.as_bytes()).map_err(io_err)
             }
             Out::Jsonl(w) => {
-                let mut m = serde_json::Map::with_capacity(self.columns.len());
-                for c in &self.columns {
+                // Keys in the documented column order (a map would sort them).
+                let mut line = Vec::with_capacity(64 * self.columns.len());
+                line.push(b'{');
+                for (i, c) in self.columns.iter().enumerate() {
+                    if i > 0 {
+                        line.push(b',');
+                    }
                     let v = match (c.get)(s) {
                         Value::U64(v) => v.into(),
                         Value::U32(v) => v.into(),
@@ -268,10 +273,12 @@ impl<W: Write + Send> Exporter<W> {
                         Value::Str(t) => t.map_or(serde_json::Value::Null, serde_json::Value::String),
                         Value::Bool(b) => b.map_or(serde_json::Value::Null, serde_json::Value::Bool),
                     };
-                    m.insert(c.name.clone(), v);
+                    serde_json::to_writer(&mut line, &c.name).map_err(io_err)?;
+                    line.push(b':');
+                    serde_json::to_writer(&mut line, &v).map_err(io_err)?;
                 }
-                serde_json::to_writer(&mut *w, &serde_json::Value::Object(m)).map_err(io_err)?;
-                w.write_all(b"\n").map_err(io_err)
+                line.extend_from_slice(b"}\n");
+                w.write_all(&line).map_err(io_err)
             }
             Out::Parquet { writer, schema, builders, pending } => {
                 for (c, b) in self.columns.iter().zip(builders.iter_mut()) {
@@ -418,6 +425,11 @@ mod tests {
         assert_eq!(v["ch0_frequency_hz"], 4.42e6);
         assert_eq!(v["calibration_version"], 3);
         assert_eq!(v["valid"], false);
+        // The keys come in the columns' order, as CSV's header has them.
+        let text = String::from_utf8(bytes.clone()).expect("utf-8");
+        let keys: Vec<String> = e.columns.iter().map(|c| c.name.clone()).collect();
+        let at: Vec<usize> = keys.iter().map(|k| text.find(&format!("\"{k}\":")).expect("every column a key")).collect();
+        assert!(at.windows(2).all(|w| w[0] < w[1]), "keys out of the columns' order: {text}");
     }
 
     #[test]

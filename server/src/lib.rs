@@ -285,8 +285,16 @@ async fn start_joints(
     Ok(Arc::new(joints))
 }
 
-/// Health: the server as a whole follows the store's writes, and each joint
-/// follows its device link, until `shutdown`.
+/// The services this server offers, by their fully qualified names.
+pub const SERVICE_NAMES: [&str; 4] = [
+    bellows_proto::v1::joint_service_server::SERVICE_NAME,
+    bellows_proto::v1::control_service_server::SERVICE_NAME,
+    bellows_proto::v1::run_service_server::SERVICE_NAME,
+    bellows_proto::v1::calibration_service_server::SERVICE_NAME,
+];
+
+/// Health: the server as a whole and each of its services follow the
+/// store's writes, and each joint follows its device link, until `shutdown`.
 fn spawn_health(
     reporter: &tonic_health::server::HealthReporter,
     store: &store::Store,
@@ -299,12 +307,17 @@ fn spawn_health(
         tokio::spawn(async move {
             loop {
                 let why = failure.borrow_and_update().clone();
-                match &why {
+                let status = match &why {
                     Some(e) => {
                         warn!(error = %e, "the run store is failing: health NOT_SERVING");
-                        reporter.set_service_status("", ServingStatus::NotServing).await;
+                        ServingStatus::NotServing
                     }
-                    None => reporter.set_service_status("", ServingStatus::Serving).await,
+                    None => ServingStatus::Serving,
+                };
+                // The whole server (""), and each service by its fully
+                // qualified name, as the health protocol's clients ask.
+                for service in std::iter::once("").chain(SERVICE_NAMES) {
+                    reporter.set_service_status(service, status).await;
                 }
                 tokio::select! {
                     () = stop.cancelled() => return,

@@ -232,6 +232,9 @@ async fn device_unplug_shows_in_health_and_the_stream_then_recovers() {
     };
     assert_eq!(status(&mut health, "arm").await.expect("known"), ServingStatus::Serving);
     assert_eq!(status(&mut health, "").await.expect("overall"), ServingStatus::Serving);
+    for service in ["bellows.v1.JointService", "bellows.v1.ControlService", "bellows.v1.RunService", "bellows.v1.CalibrationService"] {
+        assert_eq!(status(&mut health, service).await.expect("a service by its full name"), ServingStatus::Serving, "{service}");
+    }
     let mut s = c.stream_pose("arm", StreamOptions::default(), None).await.expect("stream");
     collect(&mut s, 20).await;
     mock.control(Control::Disconnect(1.0));
