@@ -416,7 +416,10 @@ impl Config {
             return Err(ServerError::Config(format!("heavy_queue_max {} must be 1 to 4096 jobs", self.heavy_queue_max)));
         }
         if self.ring.is_zero() || self.ring > Duration::from_secs(600) {
-            return Err(ServerError::Config("the in-memory ring must hold between 1 ms and 10 minutes".into()));
+            return Err(ServerError::Config(format!(
+                "ring_seconds {} must be above 0 and at most 600 (the in-memory ring of recent poses)",
+                self.ring.as_secs_f64()
+            )));
         }
         let protected = self.tls.is_some() && !self.tokens.is_empty();
         if !self.listen.ip().is_loopback() && !protected && !self.insecure {
@@ -778,6 +781,130 @@ impl FileJoint {
     }
 }
 
+/// What bellowsd's flags (and their environment variables) set, over the
+/// configuration file.
+#[derive(Debug, Clone, Default)]
+pub struct Flags {
+    /// `--listen`.
+    pub listen: Option<SocketAddr>,
+    /// `--db`.
+    pub db: Option<PathBuf>,
+    /// `--device`: "mock" or a serial path, for the first joint.
+    pub device: Option<String>,
+    /// `--imu`: the first joint's IMU.
+    pub imu: Option<PathBuf>,
+    /// `--insecure`.
+    pub insecure: bool,
+    /// `--max-connections`.
+    pub max_connections: Option<usize>,
+    /// `--ready-file`.
+    pub ready_file: Option<PathBuf>,
+    /// `--foxglove`.
+    pub foxglove: Option<FoxgloveListen>,
+}
+
+impl Config {
+    /// The server's configuration: the defaults (one simulated joint), then
+    /// the file `file` = (its name, for messages; its text) if given, then
+    /// the flags; validated once, whole.
+    pub fn load(file: Option<(&str, &str)>, flags: Flags) -> Result<Config, ServerError> {
+        let mut cfg = Config::default_mock();
+        if let Some((source, text)) = file {
+            let parsed: FileConfig = toml::from_str(text).map_err(|e| ServerError::Config(format!("parsing {source}: {e}")))?;
+            cfg.apply_file(parsed, source)?;
+        }
+        cfg.apply_flags(flags);
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn apply_file(&mut self, file: FileConfig, source: &str) -> Result<(), ServerError> {
+        if let Some(l) = file.listen {
+            self.listen = l;
+        }
+        if let Some(d) = file.db {
+            self.db = d;
+        }
+        if let Some(r) = file.ring_seconds {
+            // The range is validate()'s to check; here only that it is a duration.
+            self.ring = Duration::try_from_secs_f64(r)
+                .map_err(|_| ServerError::Config(format!("{source}: ring_seconds {r} is not a number of seconds")))?;
+        }
+        if !file.joints.is_empty() {
+            self.joints = file.joints.into_iter().map(|j| j.into_joint()).collect::<Result<_, _>>()?;
+        }
+        self.tokens = file.tokens;
+        self.tls = file.tls;
+        if let Some(m) = file.max_connections {
+            self.max_connections = m;
+        }
+        if let Some(n) = file.heavy_threads {
+            self.heavy_threads = n;
+        }
+        if let Some(n) = file.heavy_queue_max {
+            self.heavy_queue_max = n;
+        }
+        if let Some(n) = file.resume_poses_max {
+            self.resume_poses_max = n;
+        }
+        if let Some(n) = file.resume_poses_per_caller {
+            self.resume_poses_per_caller = n;
+        }
+        if let Some(n) = file.max_streams_per_connection {
+            self.max_streams_per_connection = n;
+        }
+        if let Some(l) = &file.foxglove_listen {
+            self.foxglove.listen = l.parse().map_err(|e| ServerError::Config(format!("{source}: foxglove_listen: {e}")))?;
+        }
+        if let Some(hz) = file.foxglove_scene_hz {
+            self.foxglove.scene_hz = hz;
+        }
+        if let Some(n) = file.foxglove_max_viewers {
+            self.foxglove.max_viewers = n;
+        }
+        if let Some(n) = file.foxglove_viewer_queue {
+            self.foxglove.viewer_queue = n;
+        }
+        if let Some(t) = file.foxglove_write_timeout_s {
+            self.foxglove.write_timeout = Duration::try_from_secs_f64(t)
+                .map_err(|_| ServerError::Config(format!("{source}: foxglove_write_timeout_s {t} is not a number of seconds")))?;
+        }
+        if let Some(o) = file.foxglove.and_then(|f| f.allowed_origins) {
+            self.foxglove.allowed_origins = o;
+        }
+        Ok(())
+    }
+
+    fn apply_flags(&mut self, flags: Flags) {
+        if let Some(l) = flags.listen {
+            self.listen = l;
+        }
+        if let Some(d) = flags.db {
+            self.db = d;
+        }
+        if let Some(dev) = flags.device {
+            let device = if dev == "mock" { DeviceSource::Mock { payload_kg: 0.0 } } else { DeviceSource::Serial(dev.into()) };
+            match self.joints.first_mut() {
+                Some(j) => j.device = device,
+                None => self.joints.push(JointConfig::new("joint0", device)),
+            }
+        }
+        if let Some(imu) = flags.imu
+            && let Some(j) = self.joints.first_mut()
+        {
+            j.imu = Some(imu);
+        }
+        self.insecure = flags.insecure;
+        if let Some(m) = flags.max_connections {
+            self.max_connections = m;
+        }
+        self.ready_file = flags.ready_file;
+        if let Some(f) = flags.foxglove {
+            self.foxglove.listen = f;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -983,5 +1110,36 @@ mod tests {
         let bad: FileConfig =
             toml::from_str("[[joints]]\nname = \"j\"\ndevice = \"mock\"\n[joints.controller]\ndeadman_ms = -5").expect("toml");
         assert!(bad.joints.into_iter().next().expect("one").into_joint().unwrap_err().to_string().contains("deadman_ms"));
+    }
+
+    #[test]
+    fn flags_beat_the_file_which_beats_the_defaults() {
+        let file = "listen = \"127.0.0.1:6000\"\ndb = \"from-file.db\"\nring_seconds = 30\n[[joints]]\nname = \"arm\"\ndevice = \"mock\"\n";
+        let flags = Flags { db: Some("from-flag.db".into()), device: Some("/dev/ttyACM0".into()), ..Flags::default() };
+        let c = Config::load(Some(("lab.toml", file)), flags).expect("valid");
+        assert_eq!(c.listen, "127.0.0.1:6000".parse().expect("an address"));
+        assert_eq!(c.db, PathBuf::from("from-flag.db"));
+        assert_eq!(c.ring, Duration::from_secs(30));
+        assert_eq!(c.joints.len(), 1);
+        assert_eq!((c.joints[0].name.as_str(), &c.joints[0].device), ("arm", &DeviceSource::Serial("/dev/ttyACM0".into())));
+        // Nothing given: the defaults, one simulated joint.
+        let d = Config::load(None, Flags::default()).expect("the defaults are valid");
+        assert_eq!(d.joints.len(), 1);
+        assert!(matches!(d.joints[0].device, DeviceSource::Mock { .. }));
+    }
+
+    #[test]
+    fn a_bad_file_is_refused_naming_the_file_and_the_key() {
+        for (text, says) in [
+            ("ring_seconds = 0", "ring_seconds 0 must be above 0"),
+            ("ring_seconds = 900", "ring_seconds 900 must be above 0 and at most 600"),
+            ("ring_seconds = -1", "ring_seconds"),
+            ("foxglove_listen = \"nowhere\"", "lab.toml: foxglove_listen"),
+            ("listen = 5", "parsing lab.toml"),
+            ("no_such_key = 1", "no_such_key"),
+        ] {
+            let e = Config::load(Some(("lab.toml", text)), Flags::default()).expect_err(text).to_string();
+            assert!(e.contains(says), "{text}: {e}");
+        }
     }
 }

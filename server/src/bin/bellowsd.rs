@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use bellows_server::config::{Config, DeviceSource, FileConfig, FoxgloveListen, JointConfig};
+use bellows_server::config::{Config, Flags, FoxgloveListen};
 use clap::Parser;
 use tokio_util::sync::CancellationToken;
 
@@ -56,96 +56,25 @@ struct Args {
     threads: u16,
 }
 
-#[allow(
-    clippy::too_many_lines,
-    reason = "the merge of flags, file and defaults, key by key; it is to move into config.rs as one function with its tests"
-)]
 fn config(args: Args) -> Result<Config> {
-    let mut cfg = Config::default_mock();
-    if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let file: FileConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        if let Some(l) = file.listen {
-            cfg.listen = l;
+    let file = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            Some((path.display().to_string(), text))
         }
-        if let Some(d) = file.db {
-            cfg.db = d;
-        }
-        if let Some(r) = file.ring_seconds {
-            anyhow::ensure!(r.is_finite() && r > 0.0 && r <= 600.0, "ring_seconds must be positive and at most 600");
-            cfg.ring = std::time::Duration::from_secs_f64(r);
-        }
-        if !file.joints.is_empty() {
-            cfg.joints = file.joints.into_iter().map(|j| j.into_joint()).collect::<Result<_, _>>()?;
-        }
-        cfg.tokens = file.tokens;
-        cfg.tls = file.tls;
-        if let Some(m) = file.max_connections {
-            cfg.max_connections = m;
-        }
-        if let Some(n) = file.heavy_threads {
-            cfg.heavy_threads = n;
-        }
-        if let Some(n) = file.heavy_queue_max {
-            cfg.heavy_queue_max = n;
-        }
-        if let Some(n) = file.resume_poses_max {
-            cfg.resume_poses_max = n;
-        }
-        if let Some(n) = file.resume_poses_per_caller {
-            cfg.resume_poses_per_caller = n;
-        }
-        if let Some(n) = file.max_streams_per_connection {
-            cfg.max_streams_per_connection = n;
-        }
-        if let Some(l) = &file.foxglove_listen {
-            cfg.foxglove.listen = l.parse().map_err(|e| anyhow::anyhow!("{}: foxglove_listen: {e}", path.display()))?;
-        }
-        if let Some(hz) = file.foxglove_scene_hz {
-            cfg.foxglove.scene_hz = hz;
-        }
-        if let Some(n) = file.foxglove_max_viewers {
-            cfg.foxglove.max_viewers = n;
-        }
-        if let Some(n) = file.foxglove_viewer_queue {
-            cfg.foxglove.viewer_queue = n;
-        }
-        if let Some(t) = file.foxglove_write_timeout_s {
-            cfg.foxglove.write_timeout = std::time::Duration::try_from_secs_f64(t)
-                .map_err(|_| anyhow::anyhow!("foxglove_write_timeout_s {t} is not a number of seconds"))?;
-        }
-        if let Some(o) = file.foxglove.and_then(|f| f.allowed_origins) {
-            cfg.foxglove.allowed_origins = o;
-        }
-    }
-    if let Some(l) = args.listen {
-        cfg.listen = l;
-    }
-    if let Some(d) = args.db {
-        cfg.db = d;
-    }
-    if let Some(dev) = args.device {
-        let device = if dev == "mock" { DeviceSource::Mock { payload_kg: 0.0 } } else { DeviceSource::Serial(dev.into()) };
-        match cfg.joints.first_mut() {
-            Some(j) => j.device = device,
-            None => cfg.joints.push(JointConfig::new("joint0", device)),
-        }
-    }
-    if let Some(imu) = args.imu
-        && let Some(j) = cfg.joints.first_mut()
-    {
-        j.imu = Some(imu);
-    }
-    cfg.insecure = args.insecure;
-    if let Some(m) = args.max_connections {
-        cfg.max_connections = m;
-    }
-    cfg.ready_file = args.ready_file;
-    if let Some(f) = args.foxglove {
-        cfg.foxglove.listen = f;
-    }
-    cfg.validate()?;
-    Ok(cfg)
+        None => None,
+    };
+    let flags = Flags {
+        listen: args.listen,
+        db: args.db,
+        device: args.device,
+        imu: args.imu,
+        insecure: args.insecure,
+        max_connections: args.max_connections,
+        ready_file: args.ready_file,
+        foxglove: args.foxglove,
+    };
+    Ok(Config::load(file.as_ref().map(|(name, text)| (name.as_str(), text.as_str())), flags)?)
 }
 
 /// Exit code of a configuration that does not validate, or of a server that failed.
