@@ -80,7 +80,7 @@ class Bellowsd:
         with bc.Client(self.address, timeout_s=5) as c:
             while time.monotonic() < deadline:
                 try:
-                    if c.joint("joint0").device_state == "CONNECTED" and c.pose("joint0").sequence > 0:
+                    if c.joint("joint0").device_state == "connected" and c.pose("joint0").sequence > 0:
                         return
                 except bc.BellowsError:
                     pass

@@ -36,7 +36,7 @@ def test_joints_poses_and_streams(server: Bellowsd) -> None:
     async def go() -> None:
         async with aio.Client(server.address) as c:
             assert [j.name for j in await c.joints()] == ["joint0"]
-            assert (await c.joint()).device_state == "CONNECTED"
+            assert (await c.joint()).device_state == "connected"
             p = await c.pose()
             assert isinstance(p, bc.Pose) and p.quality.valid
             poses = await first(c.stream_poses(policy="queue"), 100)
@@ -86,7 +86,7 @@ def test_runs_control_and_calibrations(own_server: Bellowsd, tmp_path: Path) -> 
             assert (await c.runs.get(run)).controlled_samples > 0
             assert "setpoint" in [e.kind for e in await c.runs.events(run)]
             df = await c.runs.read(run)
-            arrays = await c.runs.read(run, every=2, as_frame=False)
+            arrays = await c.runs.read_arrays(run, every=2)
             assert len(df) == stopped.sample_count and len(arrays["sequence"]) == math.ceil(len(df) / 2)
             m = await c.runs.export(run, tmp_path / "run.mcap")
             assert m.samples == len(df)

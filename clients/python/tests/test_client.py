@@ -35,7 +35,7 @@ def test_joints_and_a_pose_in_si_units(server: Bellowsd) -> None:
     with bc.Client(server.address) as c:
         joints = c.joints()
         assert [j.name for j in joints] == ["joint0"]
-        j = wait_for("the joint connects", lambda: (x := c.joint("joint0")).device_state == "CONNECTED" and x)
+        j = wait_for("the joint connects", lambda: (x := c.joint("joint0")).device_state == "connected" and x)
         assert j.counters["samples"] > 0 and j.epoch > 0
         # The simulated bridge was reset by the server's open of its port, as an Arduino's DTR does.
         assert j.bridge["boots"] == 1 and j.bridge["reset_cause"] == "external", j.bridge
@@ -188,7 +188,7 @@ def test_read_equals_the_clis_csv_export(server: Bellowsd, cli: Path, tmp_path: 
     with bc.Client(server.address) as c:
         run = _controlled_run(c)
         df = c.runs.read(run)
-        raw = c.runs.read(run, as_frame=False)
+        raw = c.runs.read_arrays(run)
     out = tmp_path / "run.csv"
     subprocess.run(
         [str(cli), "--server", server.url, "runs", "export", str(run), "--format", "csv", "--out", str(out)], check=True
@@ -218,6 +218,24 @@ def test_read_equals_the_clis_csv_export(server: Bellowsd, cli: Path, tmp_path: 
         part = c.runs.read(run, start=t.iloc[100].to_pydatetime(), end=t.iloc[200].to_pydatetime(), every=10)
         assert part["sequence"].tolist() == df["sequence"].iloc[100:200:10].tolist()
         c.runs.delete(run)
+
+
+def test_read_equals_pandas_read_parquet_of_the_clis_export(server: Bellowsd, cli: Path, tmp_path: Path) -> None:
+    with bc.Client(server.address) as c:
+        run = _controlled_run(c, 1.0)
+        df = c.runs.read(run)
+        by_time = c.runs.read(run, index="time")
+        with pytest.raises(ValueError, match="index"):
+            c.runs.read(run, index="sequence")
+    out = tmp_path / "run.parquet"
+    subprocess.run(
+        [str(cli), "--server", server.url, "runs", "export", str(run), "--format", "parquet", "--out", str(out)],
+        check=True,
+    )
+    pq = pd.read_parquet(out)
+    assert {n: str(t) for n, t in df.dtypes.items()} == {n: str(t) for n, t in pq.dtypes.items()}
+    pd.testing.assert_frame_equal(df, pq)
+    assert by_time.index.name == "time" and (by_time.index == df["time"]).all()
 
 
 def test_exports_write_mcap_csv_and_parquet_whole(server: Bellowsd, tmp_path: Path) -> None:

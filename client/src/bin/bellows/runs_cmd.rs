@@ -381,7 +381,7 @@ async fn export_mcap(runs: &mut Runs, run: i64, scene_hz: Option<f64>, out: &std
     use std::io::Write;
     let req = pb::ExportRunRequest { run_id: run, format: pb::ExportFormat::Mcap as i32, scene_hz: scene_hz.unwrap_or(0.0) };
     let mut stream = runs.export_run(req).await?.into_inner();
-    let partial = out.with_extension("partial");
+    let partial = partial_path(out);
     let local = |what: &str, e: std::io::Error| ClientError::Local(format!("{what} {}: {e}", partial.display()));
     let mut file = std::io::BufWriter::new(std::fs::File::create(&partial).map_err(|e| local("creating", e))?);
     let mut summary = None;
@@ -480,4 +480,21 @@ async fn reestimate(runs: &mut Runs, run: i64, calibration: u32, json: bool) -> 
         }
     }
     Ok(())
+}
+
+/// Where a file is written before it is whole: its own name with
+/// `.partial` after it (`run.mcap.partial`), as the Python client names it.
+fn partial_path(out: &std::path::Path) -> std::path::PathBuf {
+    let mut name = out.as_os_str().to_owned();
+    name.push(".partial");
+    name.into()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_partial_file_is_the_final_name_and_partial() {
+        assert_eq!(super::partial_path(std::path::Path::new("out/run.mcap")), std::path::PathBuf::from("out/run.mcap.partial"));
+        assert_eq!(super::partial_path(std::path::Path::new("run")), std::path::PathBuf::from("run.partial"));
+    }
 }

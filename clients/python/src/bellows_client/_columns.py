@@ -7,12 +7,15 @@ and masked (numpy) or <NA> (pandas) in the optional truth columns; never 0.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from ._proto.bellows.v1 import runs_pb2
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 # RunColumns fields read as one value a sample, and their export column names.
 _SCALARS: list[tuple[str, str]] = [
@@ -173,25 +176,38 @@ class Accumulator:
 
         return self._columns(text, truth)
 
-    def frame(self) -> Any:
-        """The columns as a pandas DataFrame: ``time`` as datetime64[us, UTC],
-        text as categoricals (a run has few distinct flags), the optional
-        truths as the nullable "boolean" dtype."""
+    def frame(self) -> pd.DataFrame:
+        """The columns as a pandas DataFrame with the dtypes
+        ``pandas.read_parquet`` gives the Parquet export: ``time`` as
+        datetime64[us, UTC], text as pandas' string dtype (missing where
+        absent), and the truths that may be unknown as ``bool`` when every
+        one is known, else as objects holding None where one is not."""
         import pandas as pd
 
-        texts = pd.Index(self._texts, dtype=object)
+        texts = np.array(self._texts, dtype=object)
+        # pyarrow gives an Arrow string column pandas' string dtype where
+        # pandas infers strings (pandas 3 does), and objects where it does not.
+        pandas_3 = int(pd.__version__.split(".", 1)[0]) >= 3
+        infer_string = pandas_3 or bool(pd.get_option("future.infer_string"))
+        string_dtype: Any = "str" if infer_string else object
 
         def text(codes: npt.NDArray[np.intp], absent_empty: bool) -> Any:
+            values = texts[codes]
             if absent_empty:
-                codes = np.where(codes == 0, -1, codes)
-            return pd.Categorical.from_codes(codes, categories=texts)
+                values[codes == 0] = None
+            return pd.array(values, dtype=string_dtype) if infer_string else values
 
         def truth(codes: npt.NDArray[np.int8]) -> Any:
-            return pd.arrays.BooleanArray(codes == 1, codes < 0)
+            if (codes >= 0).all():
+                return codes == 1
+            out = np.where(codes == 1, True, False).astype(object)
+            out[codes < 0] = None
+            return out
 
         cols = self._columns(text, truth)
         cols["time"] = pd.DatetimeIndex(cols["time"]).tz_localize("UTC")
-        return pd.DataFrame(cols, copy=False)
+        frame: pd.DataFrame = pd.DataFrame(cols, copy=False)
+        return frame
 
 
 def column_names() -> list[str]:

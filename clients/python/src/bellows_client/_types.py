@@ -221,6 +221,7 @@ class Joint(_Dict):
     """A joint the server owns, and its state."""
 
     name: str
+    #: "connecting", "connected", "reconnecting", "failed" or "stopped", as the Rust client spells it.
     device_state: str
     device_state_reason: str
     bridge_firmware: str
@@ -240,7 +241,7 @@ class Joint(_Dict):
         c = j.counters
         return Joint(
             name=j.name,
-            device_state=_enum(joint_pb2.DeviceState, j.device_state, "DEVICE_STATE_"),
+            device_state=_enum(joint_pb2.DeviceState, j.device_state, "DEVICE_STATE_").lower(),
             device_state_reason=j.device_state_reason,
             bridge_firmware=j.bridge_firmware,
             device_path=j.device_path,

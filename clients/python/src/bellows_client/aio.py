@@ -15,7 +15,7 @@ import os
 from collections.abc import AsyncIterator, Callable, Sequence
 from datetime import datetime
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import grpc
 import grpc.aio
@@ -52,9 +52,13 @@ from ._types import (
     SafeState,
     Tick,
 )
-from .client import _pandas_available, _parquet
+from .client import _indexed, _parquet, _require_pandas
 
 __all__ = ["Client", "ControlSession"]
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+    import pandas as pd
 
 T = TypeVar("T")
 
@@ -225,11 +229,23 @@ class Runs:
         start: datetime | None = None,
         end: datetime | None = None,
         every: int = 1,
-        as_frame: bool | None = None,
-    ) -> Any:
+        index: str | None = None,
+    ) -> pd.DataFrame:
+        """The run's samples as a pandas DataFrame (:meth:`bellows_client.Client` ``runs.read``)."""
+        _require_pandas()
         acc = await self._accumulate(run_id, start=start, end=end, every=every)
-        frame = _pandas_available() if as_frame is None else as_frame
-        return acc.frame() if frame else acc.arrays()
+        return _indexed(acc.frame(), index)
+
+    async def read_arrays(
+        self,
+        run_id: int,
+        *,
+        start: datetime | None = None,
+        end: datetime | None = None,
+        every: int = 1,
+    ) -> dict[str, npt.NDArray[Any]]:
+        """The same columns as :meth:`read`, as numpy arrays, without pandas."""
+        return (await self._accumulate(run_id, start=start, end=end, every=every)).arrays()
 
     async def delete(self, run_id: int, force: bool = False) -> None:
         await self._c._unary(self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force))

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from datetime import datetime
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import grpc
 from google.protobuf import json_format
@@ -47,15 +47,31 @@ from ._types import (
     Tick,
 )
 
+if TYPE_CHECKING:
+    import numpy.typing as npt
+    import pandas as pd
+
 T = TypeVar("T")
 
 
-def _pandas_available() -> bool:
+def _require_pandas() -> None:
     try:
         import pandas  # noqa: F401
     except ImportError:
-        return False
-    return True
+        raise ImportError(
+            "runs.read() returns a pandas DataFrame and needs pandas: pip install 'bellows-client[pandas]' "
+            "(runs.read_arrays() gives numpy arrays without it)"
+        ) from None
+
+
+def _indexed(frame: pd.DataFrame, index: str | None) -> pd.DataFrame:
+    """``frame`` indexed by one of its columns: ``time`` or ``t_s``, or none."""
+    if index is None:
+        return frame
+    if index not in ("time", "t_s"):
+        raise ValueError(f'index must be None, "time" or "t_s", not {index!r}')
+    indexed: pd.DataFrame = frame.set_index(index, drop=False)
+    return indexed
 
 
 def _parquet(frame: Any, path: os.PathLike[str]) -> None:
@@ -261,15 +277,28 @@ class Runs:
         start: datetime | None = None,
         end: datetime | None = None,
         every: int = 1,
-        as_frame: bool | None = None,
-    ) -> Any:
+        index: str | None = None,
+    ) -> pd.DataFrame:
         """The run's samples from ``start`` (inclusive) to ``end``
-        (exclusive), every ``every``-th: a pandas DataFrame whose columns are
-        the CSV export's, with the same names and units (docs/runs.md), or,
-        without pandas (or with ``as_frame=False``), a dict of numpy arrays."""
+        (exclusive), every ``every``-th, as a pandas DataFrame whose columns
+        are the export's, with the same names, units and dtypes as
+        ``pandas.read_parquet`` gives for its Parquet export (docs/runs.md).
+        ``index``: ``"time"`` or ``"t_s"`` to index by that column (kept as
+        a column too), or None. Needs the ``[pandas]`` extra."""
+        _require_pandas()
         acc = self._accumulate(run_id, start=start, end=end, every=every)
-        frame = _pandas_available() if as_frame is None else as_frame
-        return acc.frame() if frame else acc.arrays()
+        return _indexed(acc.frame(), index)
+
+    def read_arrays(
+        self,
+        run_id: int,
+        *,
+        start: datetime | None = None,
+        end: datetime | None = None,
+        every: int = 1,
+    ) -> dict[str, npt.NDArray[Any]]:
+        """The same columns as :meth:`read`, as numpy arrays, without pandas."""
+        return self._accumulate(run_id, start=start, end=end, every=every).arrays()
 
     def delete(self, run_id: int, force: bool = False) -> None:
         """Deletes a run (admin); ``force`` even if calibrations were fitted on it."""
