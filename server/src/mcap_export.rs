@@ -84,12 +84,6 @@ impl Encoded {
         let _ = m.encode(&mut self.bytes);
         self.messages.push((topic, self.bytes.len()));
     }
-
-    /// A scene, in the bytes prost would write, by the scene's own encoder.
-    fn push_scene(&mut self, u: &foxglove::messages::SceneUpdate) {
-        bellows_viz::encode_scene_into(u, &mut self.bytes);
-        self.messages.push((Topic::Scene, self.bytes.len()));
-    }
 }
 
 /// Turns a run's samples, in order, into their messages.
@@ -127,7 +121,7 @@ impl Messages {
             if self.decimate.pass(log_time)
                 && let Some(snap) = judged.snapshot(log_time)
             {
-                out.push_scene(&bellows_viz::scene_update(&self.look, &snap));
+                out.push(Topic::Scene, &bellows_viz::scene_update(&self.look, &snap));
                 out.push(Topic::Tf, &bellows_viz::frame_transforms(&self.look, &snap));
             }
         }

@@ -309,7 +309,7 @@ impl JointChannels {
         }
         let Some(snap) = p.sample().and_then(|s| s.snapshot(t)) else { return };
         if scene.has_sinks() {
-            scene.log_with_meta(&bellows_viz::encode_scene(&bellows_viz::scene_update(&self.look, &snap)), at(t));
+            scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap).encode_to_vec(), at(t));
         }
         if tf.has_sinks() {
             tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap).encode_to_vec(), at(t));

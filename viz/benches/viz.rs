@@ -1,7 +1,6 @@
 //! Criterion benches of what the live view builds for a viewer: one scene
 //! and one set of transforms, each built and encoded as the view sends it
-//! (60 of each a second per joint at the default rate), and the scene's
-//! two encoders side by side.
+//! (60 of each a second per joint at the default rate).
 
 use std::hint::black_box;
 
@@ -21,18 +20,16 @@ fn benches(c: &mut Criterion) {
         setpoint,
     };
     let (free, held) = (snap(None), snap(Some(Bend { u_rad: 0.2, v_rad: 0.1 })));
-    // As the live view and the export send it: built, then bellows_viz::encode_scene.
+    // As the live view and the export send it: built, then encoded.
     c.bench_function("scene_update + encode, not controlled", |b| {
-        b.iter(|| bellows_viz::encode_scene(&bellows_viz::scene_update(&look, black_box(&free))))
+        b.iter(|| bellows_viz::scene_update(&look, black_box(&free)).encode_to_vec())
     });
     c.bench_function("scene_update + encode, controlled (ghost)", |b| {
-        b.iter(|| bellows_viz::encode_scene(&bellows_viz::scene_update(&look, black_box(&held))))
+        b.iter(|| bellows_viz::scene_update(&look, black_box(&held)).encode_to_vec())
     });
     c.bench_function("scene_update alone", |b| b.iter(|| bellows_viz::scene_update(&look, black_box(&free))));
     let built = bellows_viz::scene_update(&look, &free);
-    // The same bytes: bellows_viz::wire's one pass against prost's generated encoder.
-    c.bench_function("scene encode alone (encode_scene)", |b| b.iter(|| bellows_viz::encode_scene(black_box(&built))));
-    c.bench_function("scene encode alone (prost encode_to_vec)", |b| b.iter(|| black_box(&built).encode_to_vec()));
+    c.bench_function("scene encode alone", |b| b.iter(|| black_box(&built).encode_to_vec()));
     c.bench_function("frame_transforms + encode", |b| b.iter(|| bellows_viz::frame_transforms(&look, black_box(&free)).encode_to_vec()));
     println!(
         "encoded bytes: scene {} (controlled {}), transforms {}",

@@ -9,8 +9,6 @@
 //! - [`channels`]: every topic of a joint, with its schema and what it carries;
 //! - [`scene`]: the `foxglove.SceneUpdate` of a pose, and the
 //!   `foxglove.FrameTransforms` of its plates;
-//! - [`wire`]: the scene's protobuf bytes, written in one pass rather than by
-//!   prost's nested length walks;
 //! - [`Decimator`]: the rule that thins the scene and transforms to a rate,
 //!   the same live and in an export (docs/foxglove.md).
 //!
@@ -20,14 +18,12 @@
 pub mod channels;
 pub mod proto;
 pub mod scene;
-pub mod wire;
 
 use bellows_model::geometry::JointGeometry;
 use bellows_model::kinematics::Bend;
 
 pub use channels::{Topic, schema};
 pub use scene::{frame_transforms, imu_pose, scene_update};
-pub use wire::{encode_scene, encode_scene_into};
 
 /// What the pose does not say about how a joint looks: its build.
 #[derive(Debug, Clone)]
