@@ -52,11 +52,13 @@ static uint8_t wd_tripped;
 static uint8_t wd_due;
 
 static uint32_t overflows;
-/* What a scope would show (Status): INT0 interrupts, the last STATUS read's
- * length in Timer1 ticks, and the longest edge-to-last-read since the last
- * status. */
+/* What a scope would show (Status): INT0 interrupts, the shortest STATUS
+ * read in Timer1 ticks over the last status interval (the bus's own speed:
+ * other interrupts and the host's commands only ever lengthen a read), and
+ * the longest edge-to-last-read since the last status. */
 static volatile uint32_t int0_edges;
 static uint16_t register_read_ticks;
+static uint16_t register_read_min_ticks;
 static uint16_t edge_to_last_read_max_us;
 static uint16_t i2c_errors;
 static uint16_t rx_errors;
@@ -321,6 +323,9 @@ static void send_status(void)
 	q = put_u32(q, edges);
 	q = put_u32(q, sample_seq);
 	*q++ = INTB_LOW() ? 1 : 0;
+	if (register_read_min_ticks != 0)
+		register_read_ticks = register_read_min_ticks;
+	register_read_min_ticks = 0;
 	q = put_u16(q, register_read_ticks);
 	put_u16(q, edge_to_last_read_max_us);
 	edge_to_last_read_max_us = 0;
@@ -435,7 +440,8 @@ static void read_set_end(void)
 		i2c_failed(0, 0, LDC_STATUS);
 		return;
 	}
-	register_read_ticks = twi_async_first_ticks;
+	if (register_read_min_ticks == 0 || twi_async_first_ticks < register_read_min_ticks)
+		register_read_min_ticks = twi_async_first_ticks;
 	uint32_t edge = set_edge;
 	uint8_t flags = set_flags;
 	/* A set whose edge is a period old or more is flagged already, and its

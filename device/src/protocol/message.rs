@@ -370,8 +370,9 @@ pub struct StatusScope {
     pub sets_read: u32,
     /// INTB's level now: 1 while it is held low (a set waiting to be read).
     pub intb_low: u8,
-    /// The last STATUS register read, START to STOP, in the firmware's
-    /// timer ticks of 0.5 µs: with 48 bit times a read, the bus's real rate.
+    /// The shortest STATUS register read since the last status, START to
+    /// STOP, in the firmware's timer ticks of 0.5 µs: with 48 bit times a
+    /// read, the bus's real rate (interference only lengthens a read).
     pub register_read_ticks: u16,
     /// The longest time from a data-ready edge to the end of its set's last
     /// read since the last status, µs.
