@@ -11,19 +11,12 @@ use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
-#[path = "e2e/bench.rs"]
 mod bench;
-#[path = "e2e/calibration.rs"]
 mod calibration;
-#[path = "e2e/cli.rs"]
 mod cli;
-#[path = "e2e/control.rs"]
 mod control;
-#[path = "e2e/docs.rs"]
 mod docs;
-#[path = "e2e/heavy.rs"]
 mod heavy;
-#[path = "e2e/limits.rs"]
 mod limits;
 
 use bellows_e2e::client;
