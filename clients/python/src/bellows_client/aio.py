@@ -116,15 +116,19 @@ class Client:
         finally:
             call.cancel()
 
-    async def joints(self) -> list[Joint]:
-        r = await self._unary(self._joints.ListJoints, joint_pb2.ListJointsRequest())
+    async def joints(self, *, timeout: float | None = None) -> list[Joint]:
+        r = await self._unary(self._joints.ListJoints, joint_pb2.ListJointsRequest(), timeout_s=timeout)
         return [Joint.of(j) for j in r.joints]
 
-    async def joint(self, joint: str = "joint0") -> Joint:
-        return Joint.of((await self._unary(self._joints.GetJoint, joint_pb2.GetJointRequest(joint=joint))).joint)
+    async def joint(self, joint: str = "joint0", *, timeout: float | None = None) -> Joint:
+        return Joint.of(
+            (await self._unary(self._joints.GetJoint, joint_pb2.GetJointRequest(joint=joint), timeout_s=timeout)).joint
+        )
 
-    async def pose(self, joint: str = "joint0") -> Pose:
-        return Pose.of((await self._unary(self._joints.GetPose, joint_pb2.GetPoseRequest(joint=joint))).pose)
+    async def pose(self, joint: str = "joint0", *, timeout: float | None = None) -> Pose:
+        return Pose.of(
+            (await self._unary(self._joints.GetPose, joint_pb2.GetPoseRequest(joint=joint), timeout_s=timeout)).pose
+        )
 
     async def stream_poses(
         self,
@@ -176,12 +180,16 @@ class Runs:
     def __init__(self, c: Client) -> None:
         self._c = c
 
-    async def start(self, joint: str = "joint0", label: str = "", notes: str = "") -> int:
+    async def start(
+        self, joint: str = "joint0", label: str = "", notes: str = "", *, timeout: float | None = None
+    ) -> int:
         req = runs_pb2.StartRunRequest(joint=joint, label=label, notes=notes)
-        return int((await self._c._unary(self._c._runs.StartRun, req)).run.run_id)
+        return int((await self._c._unary(self._c._runs.StartRun, req, timeout_s=timeout)).run.run_id)
 
-    async def stop(self, run_id: int) -> Run:
-        return Run.of((await self._c._unary(self._c._runs.StopRun, runs_pb2.StopRunRequest(run_id=run_id))).run)
+    async def stop(self, run_id: int, *, timeout: float | None = None) -> Run:
+        return Run.of(
+            (await self._c._unary(self._c._runs.StopRun, runs_pb2.StopRunRequest(run_id=run_id), timeout_s=timeout)).run
+        )
 
     async def list(
         self,
@@ -191,22 +199,25 @@ class Runs:
         state: str | None = None,
         start_after: datetime | None = None,
         start_before: datetime | None = None,
+        timeout: float | None = None,
     ) -> builtins.list[Run]:
         out: builtins.list[Run] = []
         token = ""
         while True:
             req = calls.list_request(joint, label, state, start_after, start_before, token)
-            r = await self._c._unary(self._c._runs.ListRuns, req)
+            r = await self._c._unary(self._c._runs.ListRuns, req, timeout_s=timeout)
             out += [Run.of(x) for x in r.runs]
             token = r.next_page_token
             if not token:
                 return out
 
-    async def get(self, run_id: int) -> Run:
-        return Run.of((await self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))).run)
+    async def get(self, run_id: int, *, timeout: float | None = None) -> Run:
+        return Run.of(
+            (await self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id), timeout_s=timeout)).run
+        )
 
-    async def events(self, run_id: int) -> builtins.list[RunEvent]:
-        r = await self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
+    async def events(self, run_id: int, *, timeout: float | None = None) -> builtins.list[RunEvent]:
+        r = await self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id), timeout_s=timeout)
         return [RunEvent.of(e) for e in r.events]
 
     async def _accumulate(
@@ -247,8 +258,10 @@ class Runs:
         """The same columns as :meth:`read`, as numpy arrays, without pandas."""
         return (await self._accumulate(run_id, start=start, end=end, every=every)).arrays()
 
-    async def delete(self, run_id: int, force: bool = False) -> None:
-        await self._c._unary(self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force))
+    async def delete(self, run_id: int, force: bool = False, *, timeout: float | None = None) -> None:
+        await self._c._unary(
+            self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force), timeout_s=timeout
+        )
 
     async def export(
         self, run_id: int, path: str | os.PathLike[str], format: str = "mcap", *, scene_hz: float | None = None
@@ -280,48 +293,65 @@ class Runs:
         finally:
             tmp.unlink(missing_ok=True)
 
-    async def reestimate(self, run_id: int, calibration: int) -> ReEstimate:
+    async def reestimate(self, run_id: int, calibration: int, *, timeout: float | None = None) -> ReEstimate:
         req = runs_pb2.ReEstimateRequest(run_id=run_id, calibration_version=calibration)
-        return ReEstimate.of(await self._c._unary(self._c._runs.ReEstimate, req, timeout_s=600))
+        return ReEstimate.of(await self._c._unary(self._c._runs.ReEstimate, req, timeout_s=timeout or 600))
 
 
 class Calibrations:
     def __init__(self, c: Client) -> None:
         self._c = c
 
-    async def list(self, joint: str = "joint0") -> builtins.list[CalibrationInfo]:
-        r = await self._c._unary(self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint))
+    async def list(self, joint: str = "joint0", *, timeout: float | None = None) -> builtins.list[CalibrationInfo]:
+        r = await self._c._unary(
+            self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint), timeout_s=timeout
+        )
         return [CalibrationInfo.of(i) for i in r.calibrations]
 
-    async def active(self, joint: str = "joint0") -> int:
-        r = await self._c._unary(self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint))
+    async def active(self, joint: str = "joint0", *, timeout: float | None = None) -> int:
+        r = await self._c._unary(
+            self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint), timeout_s=timeout
+        )
         return int(r.active_version)
 
-    async def get(self, version: int, joint: str = "joint0") -> Calibration:
+    async def get(self, version: int, joint: str = "joint0", *, timeout: float | None = None) -> Calibration:
         req = calibration_pb2.GetCalibrationRequest(joint=joint, version=version)
-        r = await self._c._unary(self._c._cal.GetCalibration, req)
+        r = await self._c._unary(self._c._cal.GetCalibration, req, timeout_s=timeout)
         return Calibration(CalibrationInfo.of(r.info), calls.parse_document(r.document_json))
 
     async def upload(
-        self, doc_or_path: calls.Document, activate: bool = False, *, force: bool = False, joint: str = "joint0"
+        self,
+        doc_or_path: calls.Document,
+        activate: bool = False,
+        *,
+        force: bool = False,
+        joint: str = "joint0",
+        timeout: float | None = None,
     ) -> CalibrationInfo:
         req = calibration_pb2.UploadCalibrationRequest(joint=joint, document_json=calls.document_json(doc_or_path))
-        info = CalibrationInfo.of((await self._c._unary(self._c._cal.UploadCalibration, req)).info)
+        info = CalibrationInfo.of((await self._c._unary(self._c._cal.UploadCalibration, req, timeout_s=timeout)).info)
         return await self.activate(info.version, force=force, joint=joint) if activate else info
 
-    async def activate(self, version: int, force: bool = False, *, joint: str = "joint0") -> CalibrationInfo:
+    async def activate(
+        self, version: int, force: bool = False, *, joint: str = "joint0", timeout: float | None = None
+    ) -> CalibrationInfo:
         req = calibration_pb2.ActivateCalibrationRequest(joint=joint, version=version, force=force)
-        return CalibrationInfo.of((await self._c._unary(self._c._cal.ActivateCalibration, req)).info)
+        return CalibrationInfo.of((await self._c._unary(self._c._cal.ActivateCalibration, req, timeout_s=timeout)).info)
 
-    async def rollback(self, joint: str = "joint0") -> int:
+    async def rollback(self, joint: str = "joint0", *, timeout: float | None = None) -> int:
         req = calibration_pb2.RollbackCalibrationRequest(joint=joint)
-        return int((await self._c._unary(self._c._cal.RollbackCalibration, req)).active_version)
+        return int((await self._c._unary(self._c._cal.RollbackCalibration, req, timeout_s=timeout)).active_version)
 
     async def export(
-        self, version: int, path: str | os.PathLike[str] | None = None, *, joint: str = "joint0"
+        self,
+        version: int,
+        path: str | os.PathLike[str] | None = None,
+        *,
+        joint: str = "joint0",
+        timeout: float | None = None,
     ) -> dict[str, Any]:
         req = calibration_pb2.ExportCalibrationRequest(joint=joint, version=version)
-        text = (await self._c._unary(self._c._cal.ExportCalibration, req)).document_json
+        text = (await self._c._unary(self._c._cal.ExportCalibration, req, timeout_s=timeout)).document_json
         if path is not None:
             with open(path, "w") as f:
                 f.write(text)
@@ -335,9 +365,10 @@ class Calibrations:
         activate: bool = False,
         force: bool = False,
         joint: str = "joint0",
+        timeout: float | None = None,
     ) -> FitResult:
         req = calls.fit_request(joint, runs, holdout, activate, force)
-        r = await self._c._unary(self._c._cal.FitCalibration, req, timeout_s=600)
+        r = await self._c._unary(self._c._cal.FitCalibration, req, timeout_s=timeout or 600)
         return FitResult(CalibrationInfo.of(r.info), FitReport.of(r.report))
 
     async def capture(
@@ -383,16 +414,20 @@ class Control:
         v = None if v_deg is None else math.radians(v_deg)
         return ControlSession(self._c, calls.open_request(joint, feedback, label, u, v), heartbeat_s)
 
-    async def stop(self, joint: str = "joint0") -> SafeState:
-        return SafeState.of_stop(await self._c._unary(self._c._control.Stop, control_pb2.StopRequest(joint=joint)))
+    async def stop(self, joint: str = "joint0", *, timeout: float | None = None) -> SafeState:
+        return SafeState.of_stop(
+            await self._c._unary(self._c._control.Stop, control_pb2.StopRequest(joint=joint), timeout_s=timeout)
+        )
 
-    async def set_pressures(self, pressures_pa: Sequence[float], joint: str = "joint0") -> list[float]:
+    async def set_pressures(
+        self, pressures_pa: Sequence[float], joint: str = "joint0", *, timeout: float | None = None
+    ) -> list[float]:
         req = control_pb2.SetPressuresRequest(joint=joint, pressures_pa=list(pressures_pa))
-        return list((await self._c._unary(self._c._control.SetPressures, req)).pressures_pa)
+        return list((await self._c._unary(self._c._control.SetPressures, req, timeout_s=timeout)).pressures_pa)
 
-    async def config(self, joint: str = "joint0") -> dict[str, Any]:
+    async def config(self, joint: str = "joint0", *, timeout: float | None = None) -> dict[str, Any]:
         req = control_pb2.GetControllerConfigRequest(joint=joint)
-        r = await self._c._unary(self._c._control.GetControllerConfig, req)
+        r = await self._c._unary(self._c._control.GetControllerConfig, req, timeout_s=timeout)
         return json_format.MessageToDict(r.config, preserving_proto_field_name=True)
 
 

@@ -146,18 +146,20 @@ class Client:
 
     # Joints and poses.
 
-    def joints(self) -> list[Joint]:
+    def joints(self, *, timeout: float | None = None) -> list[Joint]:
         """The joints this server owns."""
-        r = self._unary(self._joints.ListJoints, joint_pb2.ListJointsRequest())
+        r = self._unary(self._joints.ListJoints, joint_pb2.ListJointsRequest(), timeout_s=timeout)
         return [Joint.of(j) for j in r.joints]
 
-    def joint(self, joint: str = "joint0") -> Joint:
+    def joint(self, joint: str = "joint0", *, timeout: float | None = None) -> Joint:
         """One joint's device state, calibration and counters."""
-        return Joint.of(self._unary(self._joints.GetJoint, joint_pb2.GetJointRequest(joint=joint)).joint)
+        return Joint.of(
+            self._unary(self._joints.GetJoint, joint_pb2.GetJointRequest(joint=joint), timeout_s=timeout).joint
+        )
 
-    def pose(self, joint: str = "joint0") -> Pose:
+    def pose(self, joint: str = "joint0", *, timeout: float | None = None) -> Pose:
         """The latest pose estimate."""
-        return Pose.of(self._unary(self._joints.GetPose, joint_pb2.GetPoseRequest(joint=joint)).pose)
+        return Pose.of(self._unary(self._joints.GetPose, joint_pb2.GetPoseRequest(joint=joint), timeout_s=timeout).pose)
 
     def stream_poses(
         self,
@@ -218,14 +220,16 @@ class Runs:
     def __init__(self, c: Client) -> None:
         self._c = c
 
-    def start(self, joint: str = "joint0", label: str = "", notes: str = "") -> int:
+    def start(self, joint: str = "joint0", label: str = "", notes: str = "", *, timeout: float | None = None) -> int:
         """Starts recording a joint; returns the run id."""
         req = runs_pb2.StartRunRequest(joint=joint, label=label, notes=notes)
-        return int(self._c._unary(self._c._runs.StartRun, req).run.run_id)
+        return int(self._c._unary(self._c._runs.StartRun, req, timeout_s=timeout).run.run_id)
 
-    def stop(self, run_id: int) -> Run:
+    def stop(self, run_id: int, *, timeout: float | None = None) -> Run:
         """Stops a run; returns it as it ended."""
-        return Run.of(self._c._unary(self._c._runs.StopRun, runs_pb2.StopRunRequest(run_id=run_id)).run)
+        return Run.of(
+            self._c._unary(self._c._runs.StopRun, runs_pb2.StopRunRequest(run_id=run_id), timeout_s=timeout).run
+        )
 
     def list(
         self,
@@ -235,6 +239,7 @@ class Runs:
         state: str | None = None,
         start_after: datetime | None = None,
         start_before: datetime | None = None,
+        timeout: float | None = None,
     ) -> builtins.list[Run]:
         """Runs, newest first, every page; ``state`` is "running",
         "completed", "interrupted" or "failed"."""
@@ -242,19 +247,21 @@ class Runs:
         token = ""
         while True:
             req = calls.list_request(joint, label, state, start_after, start_before, token)
-            r = self._c._unary(self._c._runs.ListRuns, req)
+            r = self._c._unary(self._c._runs.ListRuns, req, timeout_s=timeout)
             out += [Run.of(x) for x in r.runs]
             token = r.next_page_token
             if not token:
                 return out
 
-    def get(self, run_id: int) -> Run:
+    def get(self, run_id: int, *, timeout: float | None = None) -> Run:
         """One run with its summary (the RMS errors computed if need be)."""
-        return Run.of(self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id)).run)
+        return Run.of(
+            self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id), timeout_s=timeout).run
+        )
 
-    def events(self, run_id: int) -> builtins.list[RunEvent]:
+    def events(self, run_id: int, *, timeout: float | None = None) -> builtins.list[RunEvent]:
         """The run's events in time order."""
-        r = self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id))
+        r = self._c._unary(self._c._runs.GetRun, runs_pb2.GetRunRequest(run_id=run_id), timeout_s=timeout)
         return [RunEvent.of(e) for e in r.events]
 
     def _accumulate(
@@ -300,9 +307,11 @@ class Runs:
         """The same columns as :meth:`read`, as numpy arrays, without pandas."""
         return self._accumulate(run_id, start=start, end=end, every=every).arrays()
 
-    def delete(self, run_id: int, force: bool = False) -> None:
+    def delete(self, run_id: int, force: bool = False, *, timeout: float | None = None) -> None:
         """Deletes a run (admin); ``force`` even if calibrations were fitted on it."""
-        self._c._unary(self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force))
+        self._c._unary(
+            self._c._runs.DeleteRun, runs_pb2.DeleteRunRequest(run_id=run_id, force=force), timeout_s=timeout
+        )
 
     def export(
         self, run_id: int, path: str | os.PathLike[str], format: str = "mcap", *, scene_hz: float | None = None
@@ -338,11 +347,11 @@ class Runs:
         finally:
             tmp.unlink(missing_ok=True)
 
-    def reestimate(self, run_id: int, calibration: int) -> ReEstimate:
+    def reestimate(self, run_id: int, calibration: int, *, timeout: float | None = None) -> ReEstimate:
         """The run's estimates recomputed under stored version ``calibration``
         (0: the model default), compared with those recorded."""
         req = runs_pb2.ReEstimateRequest(run_id=run_id, calibration_version=calibration)
-        return ReEstimate.of(self._c._unary(self._c._runs.ReEstimate, req, timeout_s=600))
+        return ReEstimate.of(self._c._unary(self._c._runs.ReEstimate, req, timeout_s=timeout or 600))
 
 
 class Calibrations:
@@ -352,48 +361,65 @@ class Calibrations:
     def __init__(self, c: Client) -> None:
         self._c = c
 
-    def list(self, joint: str = "joint0") -> builtins.list[CalibrationInfo]:
+    def list(self, joint: str = "joint0", *, timeout: float | None = None) -> builtins.list[CalibrationInfo]:
         """Every stored version, oldest first."""
-        r = self._c._unary(self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint))
+        r = self._c._unary(
+            self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint), timeout_s=timeout
+        )
         return [CalibrationInfo.of(i) for i in r.calibrations]
 
-    def active(self, joint: str = "joint0") -> int:
+    def active(self, joint: str = "joint0", *, timeout: float | None = None) -> int:
         """The active version (0: the model default)."""
-        r = self._c._unary(self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint))
+        r = self._c._unary(
+            self._c._cal.ListCalibrations, calibration_pb2.ListCalibrationsRequest(joint=joint), timeout_s=timeout
+        )
         return int(r.active_version)
 
-    def get(self, version: int, joint: str = "joint0") -> Calibration:
+    def get(self, version: int, joint: str = "joint0", *, timeout: float | None = None) -> Calibration:
         """One version with its document."""
         req = calibration_pb2.GetCalibrationRequest(joint=joint, version=version)
-        r = self._c._unary(self._c._cal.GetCalibration, req)
+        r = self._c._unary(self._c._cal.GetCalibration, req, timeout_s=timeout)
         return Calibration(CalibrationInfo.of(r.info), calls.parse_document(r.document_json))
 
     def upload(
-        self, doc_or_path: calls.Document, activate: bool = False, *, force: bool = False, joint: str = "joint0"
+        self,
+        doc_or_path: calls.Document,
+        activate: bool = False,
+        *,
+        force: bool = False,
+        joint: str = "joint0",
+        timeout: float | None = None,
     ) -> CalibrationInfo:
         """Validates and stores a document (a dict, JSON text or a path) as a
         new version (admin); ``activate`` makes it the one in use."""
         req = calibration_pb2.UploadCalibrationRequest(joint=joint, document_json=calls.document_json(doc_or_path))
-        info = CalibrationInfo.of(self._c._unary(self._c._cal.UploadCalibration, req).info)
+        info = CalibrationInfo.of(self._c._unary(self._c._cal.UploadCalibration, req, timeout_s=timeout).info)
         return self.activate(info.version, force=force, joint=joint) if activate else info
 
-    def activate(self, version: int, force: bool = False, *, joint: str = "joint0") -> CalibrationInfo:
+    def activate(
+        self, version: int, force: bool = False, *, joint: str = "joint0", timeout: float | None = None
+    ) -> CalibrationInfo:
         """Makes ``version`` the one the pipeline uses (admin); ``force``
         past the joint's holdout-RMSE limit."""
         req = calibration_pb2.ActivateCalibrationRequest(joint=joint, version=version, force=force)
-        return CalibrationInfo.of(self._c._unary(self._c._cal.ActivateCalibration, req).info)
+        return CalibrationInfo.of(self._c._unary(self._c._cal.ActivateCalibration, req, timeout_s=timeout).info)
 
-    def rollback(self, joint: str = "joint0") -> int:
+    def rollback(self, joint: str = "joint0", *, timeout: float | None = None) -> int:
         """Activates the version active before this one; returns it."""
         req = calibration_pb2.RollbackCalibrationRequest(joint=joint)
-        return int(self._c._unary(self._c._cal.RollbackCalibration, req).active_version)
+        return int(self._c._unary(self._c._cal.RollbackCalibration, req, timeout_s=timeout).active_version)
 
     def export(
-        self, version: int, path: str | os.PathLike[str] | None = None, *, joint: str = "joint0"
+        self,
+        version: int,
+        path: str | os.PathLike[str] | None = None,
+        *,
+        joint: str = "joint0",
+        timeout: float | None = None,
     ) -> dict[str, Any]:
         """A version's document, for another server or an archive; also written to ``path`` if given."""
         req = calibration_pb2.ExportCalibrationRequest(joint=joint, version=version)
-        text = self._c._unary(self._c._cal.ExportCalibration, req).document_json
+        text = self._c._unary(self._c._cal.ExportCalibration, req, timeout_s=timeout).document_json
         if path is not None:
             with open(path, "w") as f:
                 f.write(text)
@@ -407,11 +433,12 @@ class Calibrations:
         activate: bool = False,
         force: bool = False,
         joint: str = "joint0",
+        timeout: float | None = None,
     ) -> FitResult:
         """Fits a new version on recorded runs (admin). ``holdout`` is a list
         of runs to verify on, or the fraction of samples held out (0.2)."""
         req = calls.fit_request(joint, runs, holdout, activate, force)
-        r = self._c._unary(self._c._cal.FitCalibration, req, timeout_s=600)
+        r = self._c._unary(self._c._cal.FitCalibration, req, timeout_s=timeout or 600)
         return FitResult(CalibrationInfo.of(r.info), FitReport.of(r.report))
 
     def capture(
@@ -465,18 +492,24 @@ class Control:
             self._c, calls.open_request(joint, feedback, label, _rad(u_deg), _rad(v_deg)), heartbeat_s
         )
 
-    def stop(self, joint: str = "joint0") -> SafeState:
+    def stop(self, joint: str = "joint0", *, timeout: float | None = None) -> SafeState:
         """Ends any session and puts every bellows of the joint in its safe state."""
-        return SafeState.of_stop(self._c._unary(self._c._control.Stop, control_pb2.StopRequest(joint=joint)))
+        return SafeState.of_stop(
+            self._c._unary(self._c._control.Stop, control_pb2.StopRequest(joint=joint), timeout_s=timeout)
+        )
 
-    def set_pressures(self, pressures_pa: Sequence[float], joint: str = "joint0") -> list[float]:
+    def set_pressures(
+        self, pressures_pa: Sequence[float], joint: str = "joint0", *, timeout: float | None = None
+    ) -> list[float]:
         """Open-loop pressures P1…P4 (refused while a session holds the joint); returns them as clamped."""
         req = control_pb2.SetPressuresRequest(joint=joint, pressures_pa=list(pressures_pa))
-        return list(self._c._unary(self._c._control.SetPressures, req).pressures_pa)
+        return list(self._c._unary(self._c._control.SetPressures, req, timeout_s=timeout).pressures_pa)
 
-    def config(self, joint: str = "joint0") -> dict[str, Any]:
+    def config(self, joint: str = "joint0", *, timeout: float | None = None) -> dict[str, Any]:
         """The joint's controller configuration (gains, limits, timing), as bellows.v1's JSON."""
-        r = self._c._unary(self._c._control.GetControllerConfig, control_pb2.GetControllerConfigRequest(joint=joint))
+        r = self._c._unary(
+            self._c._control.GetControllerConfig, control_pb2.GetControllerConfigRequest(joint=joint), timeout_s=timeout
+        )
         return json_format.MessageToDict(r.config, preserving_proto_field_name=True)
 
 
