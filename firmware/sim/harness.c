@@ -339,6 +339,12 @@ static avr_cycle_count_t edge_due(struct avr_t *a, avr_cycle_count_t when, void 
 
 static int pty_master = -1;
 static uint64_t reopen_at_ns;
+/* A reset the model asked for, done by the main loop: a reply can arrive
+ * inside one of simavr's cycle-timer callbacks (an INTB edge's, a TWI
+ * step's), and avr_reset() there rebuilds the very timer list simavr is
+ * walking, which loses timers (the firmware's clock and watchdog among
+ * them) and leaves the MCU asleep for good. -1: none. */
+static int reset_pending = -1;
 
 static void apply_reply(const struct reply *r)
 {
@@ -363,9 +369,9 @@ static void apply_reply(const struct reply *r)
 		reopen_at_ns = wall_ns() + (uint64_t)r->cmd_arg * 1000000ULL;
 	}
 	if (r->cmd == CMD_RESET_BRIDGE)
-		board_reset(RC_BROWN_OUT);
+		reset_pending = RC_BROWN_OUT;
 	if (r->cmd == CMD_POWER_CYCLE)
-		board_reset(RC_POWER_ON);
+		reset_pending = RC_POWER_ON;
 }
 
 /* --- I2C at its real timing ---------------------------------------------- */
@@ -1045,6 +1051,11 @@ int main(int argc, char **argv)
 		avr->data[MCUSR_ADDR] = PORF;
 	}
 	while (!stop) {
+		if (reset_pending >= 0) {
+			uint8_t cause = (uint8_t)reset_pending;
+			reset_pending = -1;
+			board_reset(cause);
+		}
 		if (held_until) {
 			/* Time passes; the ELF does not run. */
 			avr->cycle += 800;
