@@ -23,6 +23,7 @@
 //! ```
 
 pub mod export;
+pub mod runs;
 pub mod seeds;
 
 /// The generated `bellows.v1` messages and service clients, so that a caller

@@ -212,6 +212,11 @@ async fn a_controlled_run_exports_every_column_in_csv_jsonl_and_parquet() {
         let out = bellows(&url, &["runs", "export", &id, "--format", format, "--out", &path(ext)]);
         assert!(out.status.success(), "{format}: {}", String::from_utf8_lossy(&out.stderr));
     }
+    // A run that does not exist: an error, and neither the file nor its partial one.
+    let missing = bellows(&url, &["runs", "export", "987654", "--format", "csv", "--out", &path("missing.csv")]);
+    assert!(!missing.status.success());
+    assert!(!std::path::Path::new(&path("missing.csv")).exists() && !std::path::Path::new(&path("missing.csv.partial")).exists());
+    assert!(std::fs::read_dir(&dir).expect("the dir").flatten().all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
     let names: Vec<String> = bellows_client::export::columns().into_iter().map(|c| c.name).collect();
     // CSV.
     let csv = std::fs::read_to_string(path("csv")).expect("csv");

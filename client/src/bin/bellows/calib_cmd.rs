@@ -395,13 +395,9 @@ async fn plot(c: &bellows_client::Client, cal: &mut CalClient, a: PlotArgs) -> R
     let mut rr = c.runs();
     for run in runs {
         for (from, to) in &ranges {
-            let mut s = rr
-                .read_run(pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, every: 0, omit_raw: true, columnar: false })
-                .await?
-                .into_inner();
-            while let Some(b) = s.message().await? {
-                samples.extend(b.samples.into_iter().filter(|s| s.imu_quaternion.len() == 4 && s.inductance_h.len() == 4));
-            }
+            let req = pb::ReadRunRequest { run_id: run, from_time: *from, to_time: *to, omit_raw: true, ..Default::default() };
+            let read = bellows_client::runs::read_samples(&mut rr, req).await?;
+            samples.extend(read.into_iter().filter(|s| s.imu_quaternion.len() == 4 && s.inductance_h.len() == 4));
         }
     }
     crate::plot::draw_calibration(&a.out, &doc, &calibration, order, &samples)?;

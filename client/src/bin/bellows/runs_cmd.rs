@@ -240,11 +240,10 @@ pub async fn run(s: &ServerArgs, cmd: RunsCommand) -> Result<(), ClientError> {
         RunsCommand::List(a) => list(&mut runs, a).await?,
         RunsCommand::Show { run, json } => show(&mut runs, run, json).await?,
         RunsCommand::Read { run, from, to, every, json } => read(&mut runs, run, from, to, every, json).await?,
-        RunsCommand::Export { run, format: ExportFormat::Mcap, out, scene_hz } => export_mcap(&mut runs, run, scene_hz, &out).await?,
-        RunsCommand::Export { scene_hz: Some(_), .. } => {
+        RunsCommand::Export { format, scene_hz: Some(_), .. } if !matches!(format, ExportFormat::Mcap) => {
             return Err(ClientError::Local("--scene-hz is for --format mcap".into()));
         }
-        RunsCommand::Export { run, format, out, scene_hz: None } => export(&mut runs, run, format, out).await?,
+        RunsCommand::Export { run, format, out, scene_hz } => export(&mut runs, run, format, scene_hz, out).await?,
         RunsCommand::Plot { run, out } => plot(&mut runs, run, out).await?,
         RunsCommand::Reestimate { run, calibration, json } => reestimate(&mut runs, run, calibration, json).await?,
         RunsCommand::Delete { run, force } => {
@@ -262,24 +261,13 @@ async fn list(runs: &mut Runs, a: ListArgs) -> Result<(), ClientError> {
         Some(s) => pb::RunState::from_str_name(&format!("RUN_STATE_{}", s.to_uppercase()))
             .ok_or_else(|| ClientError::InvalidArgument(format!("--state {s:?}: use running, completed, interrupted or failed")))?,
     };
-    let mut all = Vec::new();
-    let mut token = String::new();
-    loop {
-        let req = pb::ListRunsRequest {
-            joint: a.joint.clone().unwrap_or_default(),
-            label: a.label.clone().unwrap_or_default(),
-            state: state as i32,
-            page_size: 200,
-            page_token: token.clone(),
-            ..Default::default()
-        };
-        let r = runs.list_runs(req).await?.into_inner();
-        all.extend(r.runs);
-        if r.next_page_token.is_empty() {
-            break;
-        }
-        token = r.next_page_token;
-    }
+    let filter = pb::ListRunsRequest {
+        joint: a.joint.clone().unwrap_or_default(),
+        label: a.label.clone().unwrap_or_default(),
+        state: state as i32,
+        ..Default::default()
+    };
+    let all = bellows_client::runs::list_runs(runs, filter).await?;
     if a.json {
         println!("{}", serde_json::Value::Array(all.iter().map(listed_json).collect()));
     } else {
@@ -374,60 +362,35 @@ async fn read(runs: &mut Runs, run: i64, from: Option<String>, to: Option<String
     Ok(())
 }
 
-/// `runs export --format mcap`: the server makes the file; it arrives in
-/// pieces, written to `OUT.partial` and renamed once whole, so a failed
-/// export leaves no file that looks complete.
-async fn export_mcap(runs: &mut Runs, run: i64, scene_hz: Option<f64>, out: &std::path::Path) -> Result<(), ClientError> {
-    use std::io::Write;
-    let req = pb::ExportRunRequest { run_id: run, format: pb::ExportFormat::Mcap as i32, scene_hz: scene_hz.unwrap_or(0.0) };
-    let mut stream = runs.export_run(req).await?.into_inner();
-    let partial = partial_path(out);
-    let local = |what: &str, e: std::io::Error| ClientError::Local(format!("{what} {}: {e}", partial.display()));
-    let mut file = std::io::BufWriter::new(std::fs::File::create(&partial).map_err(|e| local("creating", e))?);
-    let mut summary = None;
-    let result = async {
-        while let Some(m) = stream.message().await? {
-            file.write_all(&m.data).map_err(|e| local("writing", e))?;
-            if m.summary.is_some() {
-                summary = m.summary;
-            }
-        }
-        file.flush().map_err(|e| local("writing", e))
-    }
-    .await;
-    let Some(summary) = summary.filter(|_| result.is_ok()) else {
-        let _ = std::fs::remove_file(&partial);
-        return Err(result.err().unwrap_or_else(|| ClientError::Local("the export ended without its summary".into())));
+/// `runs export`: the run to a file: MCAP made by the server, or the
+/// export's columns made here; written to `OUT.partial` and renamed once
+/// whole, so a failed export leaves no file that looks complete.
+async fn export(
+    runs: &mut Runs,
+    run: i64,
+    format: ExportFormat,
+    scene_hz: Option<f64>,
+    out: std::path::PathBuf,
+) -> Result<(), ClientError> {
+    use bellows_client::export::Format;
+    use bellows_client::runs::ExportAs;
+    let what = match format {
+        ExportFormat::Csv => ExportAs::Columns(Format::Csv),
+        ExportFormat::Jsonl => ExportAs::Columns(Format::Jsonl),
+        ExportFormat::Parquet => ExportAs::Columns(Format::Parquet),
+        ExportFormat::Mcap => ExportAs::Mcap { scene_hz },
     };
-    drop(file);
-    std::fs::rename(&partial, out).map_err(|e| ClientError::Local(format!("renaming {} to {}: {e}", partial.display(), out.display())))?;
-    println!("{} samples written to {} ({} bytes)", summary.samples, out.display(), summary.bytes);
-    for (topic, n) in &summary.messages_per_topic {
-        println!("  {topic}: {n} messages");
-    }
-    Ok(())
-}
-
-/// `runs export`: every column to a file.
-async fn export(runs: &mut Runs, run: i64, format: ExportFormat, out: std::path::PathBuf) -> Result<(), ClientError> {
-    use bellows_client::export::{Exporter, Format};
-    let format = match format {
-        ExportFormat::Csv => Format::Csv,
-        ExportFormat::Jsonl => Format::Jsonl,
-        ExportFormat::Parquet => Format::Parquet,
-        ExportFormat::Mcap => return Err(ClientError::Local("MCAP is written by export_mcap".into())),
-    };
-    let file = std::fs::File::create(&out).map_err(|e| ClientError::Local(format!("creating {}: {e}", out.display())))?;
-    let mut e = Exporter::new(format, std::io::BufWriter::with_capacity(1 << 20, file))?;
-    // Columnar: fewer, larger messages to decode (bellows_proto::columns).
-    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, columnar: true, ..Default::default() }).await?.into_inner();
-    while let Some(batch) = stream.message().await? {
-        for s in &bellows_client::batch_samples(batch)? {
-            e.push(s)?;
+    let done = bellows_client::runs::export_run(runs, run, what, &out).await?;
+    if matches!(what, ExportAs::Mcap { .. }) {
+        println!("{} samples written to {} ({} bytes)", done.samples, out.display(), done.bytes);
+        let mut topics: Vec<_> = done.messages_per_topic.iter().collect();
+        topics.sort();
+        for (topic, n) in topics {
+            println!("  {topic}: {n} messages");
         }
+    } else {
+        println!("{} samples written to {}", done.samples, out.display());
     }
-    let n = e.finish()?;
-    println!("{n} samples written to {}", out.display());
     Ok(())
 }
 
@@ -436,11 +399,8 @@ async fn plot(runs: &mut Runs, run: i64, out: std::path::PathBuf) -> Result<(), 
     let got = runs.get_run(pb::GetRunRequest { run_id: run }).await?.into_inner();
     let r = got.run.unwrap_or_default();
     let every = crate::plot::every_for(r.sample_count);
-    let mut stream = runs.read_run(pb::ReadRunRequest { run_id: run, every, omit_raw: true, ..Default::default() }).await?.into_inner();
-    let mut samples = Vec::new();
-    while let Some(batch) = stream.message().await? {
-        samples.extend(batch.samples);
-    }
+    let req = pb::ReadRunRequest { run_id: run, every, omit_raw: true, ..Default::default() };
+    let samples = bellows_client::runs::read_samples(runs, req).await?;
     crate::plot::draw(&out, &r, &samples, &got.events)?;
     println!("{} samples of run {run} plotted to {}", samples.len(), out.display());
     Ok(())
@@ -480,21 +440,4 @@ async fn reestimate(runs: &mut Runs, run: i64, calibration: u32, json: bool) -> 
         }
     }
     Ok(())
-}
-
-/// Where a file is written before it is whole: its own name with
-/// `.partial` after it (`run.mcap.partial`), as the Python client names it.
-fn partial_path(out: &std::path::Path) -> std::path::PathBuf {
-    let mut name = out.as_os_str().to_owned();
-    name.push(".partial");
-    name.into()
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_partial_file_is_the_final_name_and_partial() {
-        assert_eq!(super::partial_path(std::path::Path::new("out/run.mcap")), std::path::PathBuf::from("out/run.mcap.partial"));
-        assert_eq!(super::partial_path(std::path::Path::new("run")), std::path::PathBuf::from("run.partial"));
-    }
 }
