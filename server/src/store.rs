@@ -691,7 +691,10 @@ impl Store {
         content_hash: &str,
         document: impl Fn(u32, i64) -> String,
     ) -> Result<StoredCalibration, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        // IMMEDIATE: a transaction that reads and then writes would, begun
+        // deferred, fail at once (SQLITE_BUSY, no busy wait) whenever the
+        // run writer committed between its read and its write.
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let next: i64 = sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) + 1 FROM calibrations WHERE joint = ?")
             .bind(joint)
             .fetch_one(&mut *tx)

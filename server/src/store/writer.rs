@@ -143,7 +143,8 @@ async fn commit(store: &Store, p: &mut Pending, stats: &WriterStats, lost: &Refu
     if p.blocks.is_empty() && p.events.is_empty() && refused.is_empty() && p.link_lost.values().all(|v| *v == 0) {
         return Ok(());
     }
-    let mut tx = store.pool().begin().await?;
+    // IMMEDIATE: the write lock first, through the busy timeout.
+    let mut tx = store.pool().begin_with("BEGIN IMMEDIATE").await?;
     let mut counts: HashMap<i64, i64> = HashMap::new();
     for (run, recs) in &p.blocks {
         let (Some(first), Some(last)) = (recs.first(), recs.last()) else { continue };

@@ -422,3 +422,34 @@ async fn foreign_provenance_runs_pin_nothing() {
     assert!(deleted.contains(&future) && !deleted.contains(&own), "{deleted:?}");
     store.close().await;
 }
+
+/// Versions stored while the run writer commits, as a fit beside a
+/// recording does: each is a read (the next number) and then a write, and
+/// none may fail because a block was committed in between.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrations_are_stored_while_the_writer_commits() {
+    let store = Store::open(&temp_db("busy")).await.expect("opens");
+    let run = store.start_run("joint0", "recording", "", "ada", 0, "{}").await.expect("run");
+    let (w, _) = Writer::spawn(store.clone());
+    let feeding = tokio::spawn({
+        let w = w.clone();
+        async move {
+            for s in 1..=40_000u64 {
+                w.sample(run, record(s), 0);
+                if s % 256 == 0 {
+                    // A block a millisecond, as a joint at 256 kHz would fill them: a commit between
+                    // nearly any two statements of the versions below.
+                    tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+                }
+            }
+        }
+    });
+    let mut versions = Vec::new();
+    for k in 0..60 {
+        let c = store.insert_calibration("joint0", "ada", "fit", &format!("h{k}"), |v, _| format!("{{\"v\": {v}}}")).await;
+        versions.push(c.expect("a version stored beside the writer").version);
+    }
+    feeding.await.expect("fed");
+    w.flush().await.expect("commits");
+    assert_eq!(versions, (1..=60).collect::<Vec<u32>>());
+}
