@@ -48,10 +48,6 @@ def test_joints_and_a_pose_in_si_units(server: Bellowsd) -> None:
         d = p.to_dict()
         assert d["overall"]["u_rad"] == p.overall.u_rad and d["quality"]["valid"] is True
         json.dumps(d, default=str)  # plain values all the way down
-        # A call's own timeout, over the client's: a microsecond cannot be met.
-        with pytest.raises(bc.BellowsError) as late:
-            c.joint("joint0", timeout=1e-6)
-        assert late.value.code == "DEADLINE_EXCEEDED", late.value
         assert c.joint("joint0", timeout=10).name == "joint0"
 
 

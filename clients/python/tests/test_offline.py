@@ -208,3 +208,18 @@ def test_the_installed_package_ships_its_types() -> None:
     for f in ("joint", "runs", "control", "calibration"):
         assert (root / "_proto" / "bellows" / "v1" / f"{f}_pb2.pyi").is_file()
         assert (root / "_proto" / "bellows" / "v1" / f"{f}_pb2_grpc.pyi").is_file()
+
+
+def test_a_calls_own_timeout_is_the_deadline_grpc_gets(monkeypatch: pytest.MonkeyPatch) -> None:
+    # No server: the channel connects only when a call is made, and the stub is replaced.
+    seen: list[float] = []
+
+    def get_joint(request: Any, timeout: float, metadata: Any) -> joint_pb2.GetJointResponse:
+        seen.append(timeout)
+        return joint_pb2.GetJointResponse(joint=joint_pb2.Joint(name=request.joint))
+
+    with bc.Client("127.0.0.1:9", timeout_s=30) as c:
+        monkeypatch.setattr(c._joints, "GetJoint", get_joint)
+        assert c.joint("arm", timeout=2.5).name == "arm"
+        assert c.joint("arm").name == "arm"
+    assert seen == [2.5, 30]
