@@ -400,8 +400,6 @@ impl JointRuntime {
     }
 }
 
-pub use crate::sample::imu_bend;
-
 /// The simulated joint behind a pty in a directory of its own, for a joint
 /// configured with one: the mock, the path the link opens, and the directory.
 fn spawn_mock(
