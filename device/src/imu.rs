@@ -18,6 +18,7 @@ use tokio_serial::SerialStream;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info};
 
+use crate::clock::SharedClock;
 use crate::yost::{self, cmd};
 
 /// One orientation reading.
@@ -33,18 +34,18 @@ pub struct ImuReading {
 const INTERVAL: Duration = Duration::from_millis(10);
 
 /// Starts the reader; readings appear on the returned `watch`.
-pub fn spawn(path: PathBuf, baud: u32, cancel: CancellationToken) -> watch::Receiver<Option<ImuReading>> {
+pub fn spawn(path: PathBuf, baud: u32, clock: SharedClock, cancel: CancellationToken) -> watch::Receiver<Option<ImuReading>> {
     let (tx, rx) = watch::channel(None);
     tokio::spawn(async move {
         let mut backoff = Duration::from_millis(100);
         while !cancel.is_cancelled() {
-            match session(&path, baud, &tx, &cancel).await {
+            match session(&path, baud, &clock, &tx, &cancel).await {
                 Ok(()) => return,
                 Err(e) => {
                     debug!(port = %path.display(), error = %e, "IMU link down");
                     tokio::select! {
                         _ = cancel.cancelled() => return,
-                        _ = tokio::time::sleep(backoff) => {}
+                        () = clock.sleep(backoff) => {}
                     }
                     backoff = (backoff * 2).min(Duration::from_secs(2));
                 }
@@ -57,6 +58,7 @@ pub fn spawn(path: PathBuf, baud: u32, cancel: CancellationToken) -> watch::Rece
 async fn session(
     path: &std::path::Path,
     baud: u32,
+    clock: &SharedClock,
     tx: &watch::Sender<Option<ImuReading>>,
     cancel: &CancellationToken,
 ) -> std::io::Result<()> {
@@ -83,7 +85,7 @@ async fn session(
                 let _ = port.write_all(&yost::encode_command(yost::START, cmd::STOP_STREAMING, &[])).await;
                 return Ok(());
             }
-            r = tokio::time::timeout(Duration::from_secs(1), port.read(&mut chunk)) => match r {
+            r = clock.timeout(Duration::from_secs(1), port.read(&mut chunk)) => match r {
                 Err(_) => return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "IMU silent for 1 s")),
                 Ok(r) => r?,
             },
@@ -97,7 +99,7 @@ async fn session(
         while buf.len() >= len {
             match yost::quaternion_from_bytes(&buf[..len]) {
                 Some(q) => {
-                    tx.send_replace(Some(ImuReading { orientation: q, received: SystemTime::now() }));
+                    tx.send_replace(Some(ImuReading { orientation: q, received: clock.wall() }));
                     buf.drain(..len);
                 }
                 None => {

@@ -21,7 +21,7 @@ use tokio_serial::SerialStream;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use crate::clock::ClockSync;
+use crate::clock::{ClockSync, SharedClock};
 use crate::error::DeviceError;
 use crate::ldc1614::{self, ChannelReading, LdcConfig, RegisterBus};
 use crate::protocol::message::{PROTOCOL_VERSION, error_code, reset_cause};
@@ -71,6 +71,8 @@ pub struct LinkConfig {
     /// After an open: how long Identify is sent, every `request_timeout`,
     /// before the attempt counts as failed. The port stays open for all of it.
     pub boot_timeout: Duration,
+    /// The clock the link waits on and stamps samples with.
+    pub clock: SharedClock,
 }
 
 impl LinkConfig {
@@ -94,6 +96,7 @@ impl LinkConfig {
             sample_buffer: 4096,
             boot_quiet: Duration::from_millis(1600),
             boot_timeout: Duration::from_millis(4000),
+            clock: crate::clock::real(),
         }
     }
 
@@ -384,7 +387,7 @@ impl Link {
         let (state_tx, state) = watch::channel(LinkState::Connecting);
         let (ldc_tx, ldc) = watch::channel(config.ldc);
         let counters = Arc::new(LinkCounters::default());
-        let epoch = Instant::now();
+        let epoch = config.clock.now();
         let watchdog_timeout = config.watchdog_timeout;
         let (ack_tx, acknowledged) = watch::channel(None);
         let (monitors_tx, monitors) = watch::channel(None);
@@ -651,7 +654,7 @@ impl LinkTask {
                     // The port closed: a pause before it opens again, as a person
                     // unplugging would leave, so that the device sees the close.
                     tokio::select! {
-                        _ = tokio::time::sleep(self.config.backoff_min) => {}
+                        () = self.config.clock.sleep(self.config.backoff_min) => {}
                         _ = self.cancel.cancelled() => break,
                     }
                 }
@@ -685,8 +688,7 @@ impl LinkTask {
                     let reason = e.to_string();
                     debug!(port = %self.config.path.display(), attempt, %reason, "bridge link down");
                     self.state.send_replace(LinkState::Reconnecting { reason, attempt });
-                    let sleep = tokio::time::sleep(backoff);
-                    tokio::pin!(sleep);
+                    let mut sleep = self.config.clock.sleep(backoff);
                     // Commands during the backoff fail fast instead of waiting.
                     loop {
                         tokio::select! {
@@ -706,33 +708,22 @@ impl LinkTask {
         self.state.send_replace(LinkState::Stopped);
     }
 
-    async fn session(&mut self) -> Result<SessionEnd, DeviceError> {
-        let path = self.config.path.display().to_string();
-        let builder = tokio_serial::new(path.clone(), self.config.baud);
-        let port = SerialStream::open(&builder).map_err(|e| DeviceError::Serial { path: path.clone(), source: e.into() })?;
-        let opened = Instant::now();
-        // HUPCL still set: the last close dropped DTR, so this open reset an
-        // Arduino (crate::tty). Cleared now, so that no later reconnection
-        // to this device resets it.
-        let fd = std::os::fd::AsRawFd::as_raw_fd(&port);
-        let reset_expected = crate::tty::hupcl(fd).unwrap_or(true);
-        if reset_expected && let Err(e) = crate::tty::set_hupcl(fd, false) {
-            warn!(port = %path, error = %e, "could not clear HUPCL: every reconnection will reset the board");
-        }
-        debug!(port = %path, reset_expected, "port open");
-        let mut conn = Conn {
+    /// The state of a connection on a port just opened (at `clock`'s now).
+    fn connection_on(&self, port: SerialStream, path: String, clock: SharedClock) -> Conn {
+        let opened = clock.now();
+        Conn {
             port,
-            path: path.clone(),
+            path,
             decoder: FrameDecoder::new(),
             // Numbering goes on across connections, so that replies still in
             // flight from the last one cannot match this one's requests.
             tx_seq: self.tx_seq,
             replies: Vec::new(),
-            clock: ClockSync::new(),
+            sync: ClockSync::new(),
             expected_bridge_seq: None,
             last_frame_seq: None,
-            last_rx: Instant::now(),
-            last_write: Instant::now(),
+            last_rx: opened,
+            last_write: opened,
             request_timeout: self.config.request_timeout,
             attempts: self.config.request_attempts,
             sink: SampleSink {
@@ -748,12 +739,31 @@ impl LinkTask {
                 upper_channels: UpperChannels::default(),
                 monitors: Arc::clone(&self.monitors),
                 scope: Arc::clone(&self.scope),
-                last_stream_sign: Instant::now(),
+                last_stream_sign: opened,
             },
             boot: None,
             boot_watch: Arc::clone(&self.boot),
             chip_silent: false,
-        };
+            clock,
+        }
+    }
+
+    async fn session(&mut self) -> Result<SessionEnd, DeviceError> {
+        let path = self.config.path.display().to_string();
+        let builder = tokio_serial::new(path.clone(), self.config.baud);
+        let port = SerialStream::open(&builder).map_err(|e| DeviceError::Serial { path: path.clone(), source: e.into() })?;
+        let clock = Arc::clone(&self.config.clock);
+        let opened = clock.now();
+        // HUPCL still set: the last close dropped DTR, so this open reset an
+        // Arduino (crate::tty). Cleared now, so that no later reconnection
+        // to this device resets it.
+        let fd = std::os::fd::AsRawFd::as_raw_fd(&port);
+        let reset_expected = crate::tty::hupcl(fd).unwrap_or(true);
+        if reset_expected && let Err(e) = crate::tty::set_hupcl(fd, false) {
+            warn!(port = %path, error = %e, "could not clear HUPCL: every reconnection will reset the board");
+        }
+        debug!(port = %path, reset_expected, "port open");
+        let mut conn = self.connection_on(port, path, clock);
         let mut quiet_until = reset_expected.then(|| opened + self.config.boot_quiet);
         let mut identify_until = opened + self.config.boot_timeout;
         let result = loop {
@@ -773,7 +783,7 @@ impl LinkTask {
                     self.acknowledged.send_replace(None);
                     // It has booted: no quiet time, and Identify from now.
                     quiet_until = None;
-                    identify_until = Instant::now() + self.config.boot_timeout;
+                    identify_until = conn.clock.now() + self.config.boot_timeout;
                     self.connection += 1;
                     self.after_reboot = true;
                     conn.sink.connection = self.connection;
@@ -782,6 +792,7 @@ impl LinkTask {
             }
         };
         // Whatever the outputs were, they are unknown once the connection is gone.
+        conn.clock.link_closed();
         self.acknowledged.send_replace(None);
         self.monitors.send_replace(None);
         self.scope.send_replace(None);
@@ -818,11 +829,8 @@ impl LinkTask {
         conn.request(&HostMessage::ConfigureWatchdog { timeout_ms, safe_counts: safe }, "configure watchdog").await?;
         let address = self.config.i2c_address;
         conn.request(&HostMessage::SelectChip { i2c_address: address }, "select chip").await?;
-        let chip = match ldc1614::check_identity(conn).await {
-            Err(DeviceError::Refused { code: error_code::I2C, .. }) => Err(DeviceError::NoChipAt { address }),
-            r => r,
-        };
-        match chip {
+        match ldc1614::check_identity(conn).await {
+            Err(DeviceError::Refused { code: error_code::I2C, .. }) => return self.diagnose(conn, DeviceError::NoChipAt { address }).await,
             Err(e) if is_permanent(&e) => return self.diagnose(conn, e).await,
             r => r?,
         }
@@ -838,16 +846,16 @@ impl LinkTask {
         }
         info!(port = %conn.path, firmware = ?info.firmware, "bridge connected");
         self.state.send_replace(LinkState::Connected(info));
-        let mut heartbeat = tokio::time::interval(self.config.heartbeat_interval);
-        heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut next_heartbeat = conn.clock.now() + self.config.heartbeat_interval;
         let mut buf = [0u8; 4096];
-        let mut recovery = Recovery::new();
+        let mut recovery = Recovery::new(conn.clock.now());
         loop {
             if let Some(boot) = conn.boot.take() {
                 return Ok(SessionEnd::Rebooted(boot));
             }
             self.recover(conn, &mut recovery).await?;
-            let silence = tokio::time::sleep_until((conn.last_rx + self.config.silence_timeout).into());
+            let (silence, heartbeat) =
+                (conn.clock.sleep_until(conn.last_rx + self.config.silence_timeout), conn.clock.sleep_until(next_heartbeat));
             tokio::select! {
                 _ = self.cancel.cancelled() => {
                     self.leave_safe(conn, safe).await;
@@ -868,10 +876,11 @@ impl LinkTask {
                         return Ok(end);
                     }
                 }
-                _ = heartbeat.tick() => {
+                () = heartbeat => {
                     conn.send(&HostMessage::Heartbeat).await?;
+                    next_heartbeat = conn.clock.now() + self.config.heartbeat_interval;
                 }
-                _ = silence => {
+                () = silence => {
                     return Err(DeviceError::NotConnected(format!("bridge silent for {} ms", self.config.silence_timeout.as_millis())));
                 }
             }
@@ -981,7 +990,7 @@ impl LinkTask {
         if !conn.sink.streaming {
             return Ok(());
         }
-        let now = Instant::now();
+        let now = conn.clock.now();
         let period = Duration::from_secs_f64(conn.sink.ldc.set_period_s());
         let (kind, detail) = if conn.chip_silent {
             (
@@ -1110,7 +1119,7 @@ impl LinkTask {
         conn.sink.upper_channels = UpperChannels::default();
         conn.request(&HostMessage::StartStream { period_us, dwell_ns }, "start stream").await?;
         conn.sink.streaming = true;
-        conn.sink.last_stream_sign = Instant::now();
+        conn.sink.last_stream_sign = conn.clock.now();
         conn.chip_silent = false;
         Ok(())
     }
@@ -1143,8 +1152,8 @@ impl Recovery {
     const BACKOFF_MIN: Duration = Duration::from_millis(500);
     const BACKOFF_MAX: Duration = Duration::from_secs(8);
 
-    fn new() -> Self {
-        Recovery { next_at: Instant::now(), backoff: Self::BACKOFF_MIN, samples_at: 0 }
+    fn new(now: Instant) -> Self {
+        Recovery { next_at: now, backoff: Self::BACKOFF_MIN, samples_at: 0 }
     }
 }
 
@@ -1232,7 +1241,7 @@ struct Conn {
     decoder: FrameDecoder,
     tx_seq: u16,
     replies: Vec<(u16, BridgeMessage)>,
-    clock: ClockSync,
+    sync: ClockSync,
     expected_bridge_seq: Option<u32>,
     last_frame_seq: Option<u16>,
     last_rx: Instant,
@@ -1246,6 +1255,7 @@ struct Conn {
     boot_watch: Arc<watch::Sender<Option<BootInfo>>>,
     /// The bridge reported NO_DATA_READY and the chip has not been set up since.
     chip_silent: bool,
+    clock: SharedClock,
 }
 
 impl Conn {
@@ -1253,7 +1263,7 @@ impl Conn {
     async fn await_boot(&mut self, until: Instant) -> Result<(), DeviceError> {
         let mut buf = [0u8; 2048];
         while self.boot.is_none() {
-            match tokio::time::timeout_at(until.into(), self.port.read(&mut buf)).await {
+            match self.clock.timeout_at(until, self.port.read(&mut buf)).await {
                 Err(_) => {
                     debug!(port = %self.path, "no Boot frame within the quiet time: a firmware that sends none, or a board that did not reset");
                     return Ok(());
@@ -1272,7 +1282,8 @@ impl Conn {
         let mut buf = [0u8; 2048];
         loop {
             let seq = self.send(&HostMessage::Identify).await?;
-            let attempt_end = (Instant::now() + self.request_timeout).min(until.max(Instant::now()));
+            let now = self.clock.now();
+            let attempt_end = (now + self.request_timeout).min(until.max(now));
             loop {
                 if let Some(i) = self.replies.iter().position(|(_, m)| m.answers(&HostMessage::Identify, seq)) {
                     return match self.replies.remove(i).1 {
@@ -1282,7 +1293,7 @@ impl Conn {
                         other => Err(DeviceError::InvalidArgument(format!("unexpected reply to identify: {other:?}"))),
                     };
                 }
-                match tokio::time::timeout_at(attempt_end.into(), self.port.read(&mut buf)).await {
+                match self.clock.timeout_at(attempt_end, self.port.read(&mut buf)).await {
                     Err(_) => break,
                     Ok(n) => {
                         let n = self.read_result(n)?;
@@ -1290,7 +1301,7 @@ impl Conn {
                     }
                 }
             }
-            if Instant::now() >= until {
+            if self.clock.now() >= until {
                 return Err(DeviceError::Timeout("identify"));
             }
         }
@@ -1310,14 +1321,16 @@ impl Conn {
         let mut bytes = Vec::with_capacity(24);
         encode_host(msg, seq, &mut bytes);
         self.port.write_all(&bytes).await.map_err(|e| DeviceError::Serial { path: self.path.clone(), source: e })?;
-        self.last_write = Instant::now();
+        self.clock.sent(bytes.len());
+        self.last_write = self.clock.now();
         Ok(seq)
     }
 
     /// Decodes bytes; samples go to the sink, everything else waits for a request.
     #[allow(clippy::too_many_lines, reason = "one match over the bridge's message types: where each kind of frame goes")]
     fn ingest(&mut self, bytes: &[u8]) {
-        let now = Instant::now();
+        self.clock.read(bytes.len());
+        let now = self.clock.now();
         let received_s = now.duration_since(self.sink.epoch).as_secs_f64();
         let before = self.decoder.stats();
         let mut frames = Vec::new();
@@ -1420,7 +1433,7 @@ impl Conn {
             sink.counters.samples_lost.fetch_add(lost, Ordering::Relaxed);
         }
         self.expected_bridge_seq = Some(s.sample_seq.wrapping_add(1));
-        let acquired_s = self.clock.observe(s.time_us, received_s);
+        let acquired_s = self.sync.observe(s.time_us, received_s);
         sink.upper_channels.observe(s.status, &s.data);
         let channels = ldc1614::convert(&sink.ldc, &sink.tank, s.status, &s.data, s.flags != 0);
         let sample = LinkSample {
@@ -1428,7 +1441,7 @@ impl Conn {
             link_seq: sink.link_seq,
             lost_before: lost,
             connection: sink.connection,
-            bridge_time_us: self.clock.unwrap(s.time_us),
+            bridge_time_us: self.sync.unwrap(s.time_us),
             acquired_s,
             received_s,
             status: s.status,
@@ -1446,7 +1459,7 @@ impl Conn {
         let mut buf = [0u8; 2048];
         for _ in 0..self.attempts {
             let seq = self.send(msg).await?;
-            let deadline = tokio::time::Instant::now() + self.request_timeout;
+            let deadline = self.clock.now() + self.request_timeout;
             loop {
                 if let Some(i) = self.replies.iter().position(|(_, m)| m.answers(msg, seq)) {
                     let (_, reply) = self.replies.remove(i);
@@ -1455,7 +1468,7 @@ impl Conn {
                     }
                     return Ok(reply);
                 }
-                match tokio::time::timeout_at(deadline, self.port.read(&mut buf)).await {
+                match self.clock.timeout_at(deadline, self.port.read(&mut buf)).await {
                     Err(_) => break, // timed out: resend
                     Ok(Err(e)) => return Err(DeviceError::Serial { path: self.path.clone(), source: e }),
                     Ok(Ok(0)) => {
@@ -1495,6 +1508,6 @@ impl RegisterBus for Conn {
     }
 
     async fn wait(&mut self, seconds: f64) {
-        tokio::time::sleep(Duration::from_secs_f64(seconds.max(0.0))).await;
+        self.clock.sleep(Duration::from_secs_f64(seconds.max(0.0))).await;
     }
 }

@@ -404,7 +404,7 @@ async fn the_imu_reader_streams_the_plates_orientation() {
     })
     .expect("mock starts");
     let cancel = CancellationToken::new();
-    let mut rx = bellows_device::imu::spawn(mock.imu_path().to_path_buf(), 115_200, cancel.clone());
+    let mut rx = bellows_device::imu::spawn(mock.imu_path().to_path_buf(), 115_200, bellows_device::clock::real(), cancel.clone());
     let mut readings = 0;
     let start = std::time::Instant::now();
     while readings < 50 {

@@ -305,6 +305,9 @@ pub struct Config {
     pub resume_poses_per_caller: usize,
     /// HTTP/2 streams open at once on one connection (max_concurrent_streams).
     pub max_streams_per_connection: u32,
+    /// The clock every joint's link, pipeline, control sessions and the run
+    /// writer share: the real one, or a test's [`bellows_device::clock::MockClock`].
+    pub clock: bellows_device::clock::SharedClock,
 }
 
 impl Config {
@@ -327,6 +330,7 @@ impl Config {
             resume_poses_max: crate::service::joint::DEFAULT_RESUME_POSES_MAX,
             resume_poses_per_caller: crate::service::joint::DEFAULT_RESUME_POSES_PER_CALLER,
             max_streams_per_connection: 128,
+            clock: bellows_device::clock::real(),
         }
     }
 

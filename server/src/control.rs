@@ -21,6 +21,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use bellows_device::clock::SharedClock;
 use bellows_model::control::ControllerConfig;
 use bellows_model::kinematics::Bend;
 use tokio::sync::watch;
@@ -54,22 +55,21 @@ const STALLS_KEPT: usize = 64;
 
 impl RuntimeBeat {
     /// Starts the beat on the current runtime; it stops with `stop`.
-    pub fn start(stop: CancellationToken) -> Self {
+    pub fn start(clock: SharedClock, stop: CancellationToken) -> Self {
         let beat = RuntimeBeat {
             inner: Arc::new(BeatInner {
-                base: Instant::now(),
+                base: clock.now(),
                 last_us: AtomicU64::new(0),
                 stalls: Mutex::new(std::collections::VecDeque::with_capacity(STALLS_KEPT)),
             }),
         };
         let inner = Arc::clone(&beat.inner);
         tokio::spawn(async move {
-            let mut tick = tokio::time::interval(BEAT_PERIOD);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             loop {
+                let next = clock.now() + BEAT_PERIOD;
                 tokio::select! {
                     () = stop.cancelled() => return,
-                    _ = tick.tick() => inner.beat(),
+                    () = clock.sleep_until(next) => inner.beat(clock.since(inner.base)),
                 }
             }
         });
@@ -91,8 +91,8 @@ impl RuntimeBeat {
 }
 
 impl BeatInner {
-    fn beat(&self) {
-        let now = self.base.elapsed().as_micros() as u64;
+    fn beat(&self, at: Duration) {
+        let now = at.as_micros() as u64;
         let gap = now.saturating_sub(self.last_us.swap(now, Ordering::Relaxed));
         if gap > 2 * BEAT_PERIOD.as_micros() as u64 {
             let mut stalls = self.stalls.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -476,20 +476,39 @@ mod tests {
         assert!(server.contains("the server's own silence") && server.contains("240 ms"), "{server}");
     }
 
-    /// Real time, with a reason: the beat measures the runtime's own thread
-    /// being blocked, which a paused clock cannot show. Only lower bounds are
-    /// asserted (a busy machine makes a stall longer, never shorter).
+    /// On the mock clock: a move of 120 ms in one step is a runtime that did
+    /// not run for 120 ms, whatever the machine was doing meanwhile.
     #[tokio::test]
     async fn the_beat_sees_its_runtime_blocked() {
-        let beat = RuntimeBeat::start(CancellationToken::new());
-        tokio::time::sleep(BEAT_PERIOD * 3).await;
-        // Blocks this current-thread runtime, so its beat cannot run.
-        std::thread::sleep(Duration::from_millis(120));
-        assert!(beat.stalled_within(Instant::now(), Duration::from_secs(1)) >= Duration::from_millis(120));
+        let clock = bellows_device::clock::MockClock::new();
+        let c: SharedClock = Arc::new(clock.clone());
+        let beat = RuntimeBeat::start(Arc::clone(&c), CancellationToken::new());
+        let step = |d: Duration| {
+            let clock = clock.clone();
+            async move {
+                // The beat's next wait is registered before the clock moves past it.
+                while clock.next_deadline().is_none() {
+                    tokio::task::yield_now().await;
+                }
+                clock.advance(d);
+                tokio::task::yield_now().await;
+            }
+        };
+        for _ in 0..3 {
+            step(BEAT_PERIOD).await;
+        }
+        assert!(beat.stalled_within(c.now(), Duration::from_secs(1)) < BEAT_PERIOD * 2, "a beat every period is no stall");
+        step(Duration::from_millis(120)).await;
+        assert!(beat.stalled_within(c.now(), Duration::from_secs(1)) >= Duration::from_millis(120));
         // Once it runs again, the gap is remembered inside a window that covers it, and not outside.
-        tokio::time::sleep(BEAT_PERIOD * 3).await;
-        let at = Instant::now();
-        assert!(beat.stalled_within(at, Duration::from_secs(30)) >= Duration::from_millis(120));
+        for _ in 0..3 {
+            step(BEAT_PERIOD).await;
+        }
+        assert!(beat.stalled_within(c.now(), Duration::from_secs(30)) >= Duration::from_millis(120));
+        for _ in 0..20 {
+            step(BEAT_PERIOD).await;
+        }
+        assert!(beat.stalled_within(c.now(), Duration::from_millis(100)) < Duration::from_millis(120));
     }
 
     #[test]

@@ -19,7 +19,7 @@ use tracing::info;
 use crate::config::JointConfig;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
-use crate::store::{DriveCalibration, DriveMethod, Store, now_us};
+use crate::store::{DriveCalibration, DriveMethod, Store};
 
 /// How near straight the joint must read before amplitude control runs: the
 /// coils are then at their farthest from their neighbours (DS-A §8.1.5.2, step 1).
@@ -54,9 +54,9 @@ pub fn settlecounts(config: &JointConfig, rp_ohm: Option<[f64; 4]>) -> Result<[u
     }))
 }
 
-/// The record of `idrive` made now by `method`, with the RP each code implies.
-pub fn record(idrive: [u16; 4], method: DriveMethod) -> DriveCalibration {
-    DriveCalibration { idrive, rp_ohm: idrive.map(rp_for_idrive), made_at_us: now_us(), method }
+/// The record of `idrive` made at `made_at_us` by `method`, with the RP each code implies.
+pub fn record(idrive: [u16; 4], method: DriveMethod, made_at_us: i64) -> DriveCalibration {
+    DriveCalibration { idrive, rp_ohm: idrive.map(rp_for_idrive), made_at_us, method }
 }
 
 /// The API's form.
@@ -103,7 +103,7 @@ pub async fn calibrate(
         r = j.link().calibrate_drive() => r?,
         () = lease.cancel.cancelled() => return Err(ServerError::FailedPrecondition("drive calibration stopped".into())),
     };
-    let d = record(codes, DriveMethod::Auto);
+    let d = record(codes, DriveMethod::Auto, j.now_us());
     store.save_drive_calibration(name, &d, by).await?;
     j.set_drive_calibration(Some(d));
     j.record_event("drive_calibration", &format!("IDRIVE {codes:?} by amplitude control, straight by {straight:?}")).await;
@@ -157,7 +157,8 @@ async fn wait_straight(
     timeout: Duration,
     cancel: &tokio_util::sync::CancellationToken,
 ) -> Result<Straightness, ServerError> {
-    let started = Instant::now();
+    let clock = j.clock();
+    let started = clock.now();
     let deadline = started + timeout;
     let mut latest = j.latest();
     let mut last_seen = "no valid pose arrived".to_string();
@@ -167,7 +168,7 @@ async fn wait_straight(
         let measured = !j.calibration().model_default;
         let imu = j.feedback().as_ref().and_then(|f| f.imu);
         if let Some(p) = pose.filter(|p| p.quality.as_ref().is_some_and(|q| q.valid)) {
-            let now = Instant::now();
+            let now = clock.now();
             if measured {
                 let mag = |b: &Option<pb::Bend>| b.as_ref().map_or(f64::INFINITY, |b| b.u_rad.hypot(b.v_rad));
                 let (prox, dist) = (mag(&p.proximal), mag(&p.distal));
@@ -202,7 +203,7 @@ async fn wait_straight(
                 }
             }
         }
-        let left = deadline.saturating_duration_since(Instant::now());
+        let left = deadline.saturating_duration_since(clock.now());
         if left.is_zero() {
             return Err(ServerError::FailedPrecondition(format!(
                 "joint {} did not read within {:.0}° of straight in {:.0} s with the regulators vented ({last_seen}); \
@@ -216,7 +217,7 @@ async fn wait_straight(
             r = latest.changed() => if r.is_err() {
                 return Err(ServerError::Unavailable(format!("joint {} stopped", j.config().name)));
             },
-            () = tokio::time::sleep(left) => {}
+            () = clock.sleep(left) => {}
             () = cancel.cancelled() => return Err(ServerError::FailedPrecondition("drive calibration stopped".into())),
         }
     }
@@ -245,7 +246,7 @@ mod tests {
 
     #[test]
     fn a_record_states_the_rp_each_code_implies() {
-        let d = record([1, 2, 3, 4], DriveMethod::Manual);
+        let d = record([1, 2, 3, 4], DriveMethod::Manual, 946_684_800_000_000);
         for ch in 0..4 {
             let v = bellows_device::ldc1614::drive::amplitude_v(d.idrive[ch], d.rp_ohm[ch]);
             assert!((v - 1.5).abs() < 1e-9);

@@ -10,6 +10,7 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
+use bellows_device::clock::SharedClock;
 use bellows_device::link::{Link, LinkConfig, LinkSample, LinkState};
 use bellows_device::mock::{MockDevice, MockOptions};
 use bellows_model::estimator::{Estimate, JointCalibration};
@@ -138,6 +139,8 @@ pub struct JointRuntime {
     mock_dir: Option<std::path::PathBuf>,
     /// The IMU's latest reading, if the joint has an IMU.
     imu: Option<watch::Receiver<Option<bellows_device::imu::ImuReading>>>,
+    /// The server's clock: its link, pipeline and control sessions run on it.
+    clock: SharedClock,
 }
 
 /// Capacity of a joint's pose broadcast: a subscriber more than this many
@@ -258,9 +261,10 @@ impl JointRuntime {
         epoch: u64,
         ring: Duration,
         writer: Option<crate::store::writer::Writer>,
+        clock: SharedClock,
         cancel: CancellationToken,
     ) -> Result<Arc<JointRuntime>, ServerError> {
-        let (mock, path, mock_dir) = spawn_mock(&config, epoch)?;
+        let (mock, path, mock_dir) = spawn_mock(&config, epoch, &clock)?;
         apply_drive(&mut config, drive.as_ref())?;
         let mut link_cfg = LinkConfig::new(path);
         link_cfg.baud = config.baud;
@@ -270,10 +274,11 @@ impl JointRuntime {
         link_cfg.ldc = config.ldc;
         link_cfg.tank_capacitance_f = config.tank_capacitance_f;
         link_cfg.regulators = config.regulators;
+        link_cfg.clock = Arc::clone(&clock);
         let link = Link::spawn(link_cfg, cancel.child_token())?;
         // The IMU, if the joint has one (the simulated joint always does).
         let imu_path = config.imu.clone().or_else(|| mock.as_ref().map(|m| m.imu_path().to_path_buf()));
-        let imu = imu_path.map(|p| bellows_device::imu::spawn(p, 115_200, cancel.child_token()));
+        let imu = imu_path.map(|p| bellows_device::imu::spawn(p, 115_200, Arc::clone(&clock), cancel.child_token()));
         let (cal, stats) = JointCalibration::from_model(&config.geometry)?;
         info!(joint = %config.name, rmse_v_deg = stats.distal_v.rmse.to_degrees(), "model-generated default calibration");
         let model_default = ActiveCalibration { version: 0, model_default: true, calibration: Arc::new(cal), channel_order: [0, 1, 2, 3] };
@@ -306,13 +311,14 @@ impl JointRuntime {
             drive_calibration: Mutex::new(drive),
             mock_dir,
             imu: imu.clone(),
+            clock: Arc::clone(&clock),
         });
         let pipeline = Pipeline {
             name: config.name.clone(),
             arm_length_m: config.arm_length_m,
             h_m: config.geometry.cable_length_m,
             epoch,
-            link_epoch: (link.epoch(), SystemTime::now() - link.epoch().elapsed()),
+            link_epoch: (link.epoch(), clock.wall() - clock.since(link.epoch())),
             samples: link.subscribe(),
             calibration: cal_rx,
             events,
@@ -334,9 +340,30 @@ impl JointRuntime {
             link: link.clone(),
             regulators: config.regulators,
             link_events: Some(link.subscribe_events()),
+            clock,
         };
         tokio::spawn(pipeline.run(cancel));
         Ok(rt)
+    }
+
+    /// The clock this joint runs on.
+    pub fn clock(&self) -> &SharedClock {
+        &self.clock
+    }
+
+    /// Microseconds since 1970 on this joint's clock, the run log's unit.
+    pub fn now_us(&self) -> i64 {
+        bellows_device::clock::unix_us(self.clock.wall()) as i64
+    }
+
+    /// Wall time of an instant on this joint's clock (a link sample's
+    /// arrival, a control tick), for the run log and for clients.
+    pub fn wall_at(&self, at: std::time::Instant) -> SystemTime {
+        let now = self.clock.now();
+        match now.checked_duration_since(at) {
+            Some(ago) => self.clock.wall() - ago,
+            None => self.clock.wall() + at.saturating_duration_since(now),
+        }
     }
 
     /// The IMU's readings as they come, if the joint has an IMU.
@@ -385,7 +412,7 @@ impl JointRuntime {
         // Copy the id out: the watch guard must not live across the await.
         let run = *self.recording.borrow();
         if let (Some(w), Some(run)) = (&self.writer, run) {
-            w.event(run, crate::store::now_us(), kind, detail).await;
+            w.event(run, self.now_us(), kind, detail).await;
         }
     }
 
@@ -405,6 +432,7 @@ impl JointRuntime {
 fn spawn_mock(
     config: &JointConfig,
     epoch: u64,
+    clock: &SharedClock,
 ) -> Result<(Option<MockDevice>, std::path::PathBuf, Option<std::path::PathBuf>), ServerError> {
     let mut mock_dir = None;
     let (mock, path) = match &config.device {
@@ -418,6 +446,7 @@ fn spawn_mock(
             let mut opts = MockOptions {
                 link: Some(dir.join(&config.name)),
                 imu_link: Some(dir.join(format!("{}-imu", config.name))),
+                clock: Some(Arc::clone(clock)),
                 ..Default::default()
             };
             opts.sim.rod.payload_kg = *payload_kg;
@@ -490,6 +519,7 @@ struct Pipeline {
     regulators: bellows_device::regulator::RegulatorConfig,
     /// What the link did on its own (reboots, re-configurations, restarts), for the run log.
     link_events: Option<broadcast::Receiver<bellows_device::link::LinkEvent>>,
+    clock: SharedClock,
 }
 
 impl Pipeline {
@@ -532,7 +562,7 @@ impl Pipeline {
         let Some(rx) = &self.imu else { return [f64::NAN; 4] };
         let r = *rx.borrow();
         match r {
-            Some(r) if r.received.elapsed().is_ok_and(|age| age < Duration::from_millis(100)) => {
+            Some(r) if self.clock.wall().duration_since(r.received).is_ok_and(|age| age < Duration::from_millis(100)) => {
                 let q = r.orientation;
                 [q.i, q.j, q.k, q.w]
             }
@@ -544,7 +574,7 @@ impl Pipeline {
     fn event(&self, kind: &'static str, detail: String) {
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
             let w = w.clone();
-            let t = crate::store::now_us();
+            let t = bellows_device::clock::unix_us(self.clock.wall()) as i64;
             tokio::spawn(async move { w.event(run, t, kind, &detail).await });
         }
     }
@@ -612,7 +642,7 @@ impl Pipeline {
             sequence,
             epoch: self.epoch,
             acquired_us: us(self.link_epoch.1 + Duration::from_secs_f64(s.acquired_s.max(0.0))),
-            host_us: us(SystemTime::now()),
+            host_us: us(self.clock.wall()),
             imu: self.imu_now(),
             setpoint_rad: control.map_or([f64::NAN; 2], |c| c.setpoint_rad),
             // Commanded from any source (a session, open-loop pressures, a

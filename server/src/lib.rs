@@ -51,7 +51,7 @@ use crate::service::joint::{JointApi, new_epoch};
 
 /// How long shutdown waits for clients to end their streams before it
 /// closes their connections.
-const DRAIN: Duration = Duration::from_secs(5);
+pub const DRAIN: Duration = Duration::from_secs(5);
 
 /// Writes the ready file: to a temporary name beside it, then renamed, so
 /// that a reader never sees half of it.
@@ -75,7 +75,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
     let view_listener = viewer::bind(&config.foxglove).await?;
     let addr = listener.local_addr().map_err(|e| ServerError::Io { context: "reading the listener's address".into(), source: e })?;
     let epoch = new_epoch();
-    let store = store::Store::open(&config.db).await?;
+    let store = store::Store::open(&config.db).await?.with_clock(Arc::clone(&config.clock));
     let schema = store.schema_version().await?;
     info!(db = %config.db.display(), schema, "run store open");
     let (writer, _writer_stats) = store::writer::Writer::spawn(store.clone());
@@ -109,7 +109,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         calibration::restore(&store, j).await;
     }
     let calibrations = service::calibration::CalibrationApi::new(Arc::clone(&joints), store.clone(), writer.clone(), heavy.clone());
-    let beat = control::RuntimeBeat::start(shutdown.clone());
+    let beat = control::RuntimeBeat::start(Arc::clone(&config.clock), shutdown.clone());
     let control = service::control::ControlApi::new(Arc::clone(&joints), store.clone(), writer.clone(), beat);
     let auth = auth::Auth::new(config.tokens.clone());
     warn_about_access(&auth, addr, config.tls.is_some());
@@ -162,7 +162,7 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: CancellationTo
         r = &mut serve => r.map_err(|e| ServerError::Io { context: "serving gRPC".into(), source: std::io::Error::other(e) }),
         () = async {
             shutdown.cancelled().await;
-            tokio::time::sleep(DRAIN).await;
+            config.clock.sleep(DRAIN).await;
         } => {
             // A client that reads nothing leaves its stream unpolled, so it never ends by itself.
             warn!(after = ?DRAIN, "clients still connected at shutdown; closing their connections");
@@ -237,6 +237,9 @@ pub fn read_small_file(path: &std::path::Path, max: u64) -> Result<Vec<u8>, Serv
     Ok(out)
 }
 
+/// How often retention looks at the run log.
+const RETENTION_PERIOD: Duration = Duration::from_secs(60);
+
 /// Retention in the background for each joint that has a limit: once at
 /// start and then every minute, until `shutdown`.
 fn spawn_retention(config: &Config, store: &store::Store, heavy: &heavy::HeavyWork, shutdown: &CancellationToken) {
@@ -246,12 +249,14 @@ fn spawn_retention(config: &Config, store: &store::Store, heavy: &heavy::HeavyWo
         let (store, heavy, name, stop) = (store.clone(), heavy.clone(), j.name.clone(), shutdown.clone());
         let age = j.retention_max_age.map(|d| d.as_micros() as i64);
         let bytes = j.retention_max_bytes.map(|b| b.min(i64::MAX as u64) as i64);
+        let clock = Arc::clone(&config.clock);
         tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs(60));
+            let mut at = clock.now();
             loop {
                 tokio::select! {
-                    _ = stop.cancelled() => return,
-                    _ = tick.tick() => {
+                    () = stop.cancelled() => return,
+                    () = clock.sleep_until(at) => {
+                        at = clock.now() + RETENTION_PERIOD;
                         let (store, joint) = (store.clone(), name.clone());
                         match heavy.run("retention", async move { store.apply_retention(&joint, age, bytes).await }).await {
                             Ok(Ok(ids)) if !ids.is_empty() => info!(joint = %name, runs = ?ids, "retention deleted runs"),
@@ -279,7 +284,8 @@ async fn start_joints(
     let mut joints = BTreeMap::new();
     for j in &config.joints {
         let drive = store.drive_calibration(&j.name).await?;
-        let rt = JointRuntime::start(j.clone(), drive, epoch, config.ring, Some(writer.clone()), devices.clone())?;
+        let rt =
+            JointRuntime::start(j.clone(), drive, epoch, config.ring, Some(writer.clone()), Arc::clone(&config.clock), devices.clone())?;
         joints.insert(j.name.clone(), rt);
     }
     Ok(Arc::new(joints))

@@ -281,6 +281,8 @@ pub struct Store {
     lock: std::sync::Arc<std::sync::Mutex<Option<std::fs::File>>>,
     /// The last write's outcome: `None` while writes succeed, or why the last one failed.
     failure: std::sync::Arc<tokio::sync::watch::Sender<Option<String>>>,
+    /// Stamps new rows and dates retention: the server's clock.
+    clock: bellows_device::clock::SharedClock,
 }
 
 /// Takes an exclusive `flock` on the database file itself and writes this
@@ -406,7 +408,25 @@ impl Store {
             pool,
             lock: std::sync::Arc::new(std::sync::Mutex::new(Some(lock))),
             failure: std::sync::Arc::new(tokio::sync::watch::channel(None).0),
+            clock: bellows_device::clock::real(),
         })
+    }
+
+    /// The same store, stamping with `clock` (the server's, which a test may move by hand).
+    #[must_use]
+    pub fn with_clock(mut self, clock: bellows_device::clock::SharedClock) -> Store {
+        self.clock = clock;
+        self
+    }
+
+    /// The clock this store stamps with.
+    pub fn clock(&self) -> &bellows_device::clock::SharedClock {
+        &self.clock
+    }
+
+    /// Microseconds since 1970 on this store's clock.
+    pub fn now_us(&self) -> i64 {
+        bellows_device::clock::unix_us(self.clock.wall()) as i64
     }
 
     /// Records the outcome of a write the server depends on (the run
@@ -463,7 +483,7 @@ impl Store {
         .bind(label)
         .bind(notes)
         .bind(started_by)
-        .bind(now_us())
+        .bind(self.now_us())
         .bind(versions)
         .bind(config)
         .execute(&self.pool)
@@ -476,7 +496,7 @@ impl Store {
     pub async fn end_run(&self, run_id: i64, state: RunState) -> Result<(), StoreError> {
         let n = sqlx::query("UPDATE runs SET state = ?, ended_at_us = ? WHERE run_id = ? AND state = 'running'")
             .bind(state.as_str())
-            .bind(now_us())
+            .bind(self.now_us())
             .bind(run_id)
             .execute(&self.pool)
             .await?
@@ -618,7 +638,7 @@ impl Store {
     pub async fn apply_retention(&self, joint: &str, max_age_us: Option<i64>, max_bytes: Option<i64>) -> Result<Vec<i64>, StoreError> {
         let mut deleted = Vec::new();
         if let Some(age) = max_age_us {
-            let cutoff = now_us() - age;
+            let cutoff = self.now_us() - age;
             let ids: Vec<i64> = sqlx::query_scalar(
                 "SELECT run_id FROM runs WHERE joint = ? AND state != 'running' AND started_at_us < ? \
                      AND run_id NOT IN (SELECT run_id FROM calibration_runs) ORDER BY run_id",
@@ -700,7 +720,7 @@ impl Store {
             .fetch_one(&mut *tx)
             .await?;
         let version = u32::try_from(next).map_err(|_| StoreError::Damaged("too many calibration versions".into()))?;
-        let created = now_us();
+        let created = self.now_us();
         let doc = document(version, created);
         sqlx::query(
             "INSERT INTO calibrations (joint, version, created_at_us, author, method, content_hash, document) VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -792,7 +812,7 @@ impl Store {
         sqlx::query("INSERT INTO calibration_activations (joint, version, activated_at_us, activated_by) VALUES (?, ?, ?, ?)")
             .bind(joint)
             .bind(i64::from(version))
-            .bind(now_us())
+            .bind(self.now_us())
             .bind(by)
             .execute(&self.pool)
             .await?;

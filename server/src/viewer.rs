@@ -244,7 +244,7 @@ impl JointChannels {
         let mut ticks = j.control().subscribe_ticks();
         let mut imu = j.imu();
         // Wall time at the link's epoch, which raw sample times count from (as StreamRaw).
-        let base = SystemTime::now() - j.link().epoch().elapsed();
+        let base = j.clock().wall() - j.clock().since(j.link().epoch());
         let mut raw_missed = 0u64;
         let mut every = tokio::time::interval(period);
         every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);

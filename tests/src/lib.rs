@@ -15,6 +15,7 @@ use bellows_model::sim::joint::SimConfig;
 use bellows_server::config::Config;
 use bellows_server::store::record::{SampleRecord, pose_flags};
 use bellows_server::store::{RunState, Store};
+pub mod virtual_time;
 pub use bellows_test_support::{Killed, eventually, ready_foxglove, ready_grpc, ready_grpc_async, scratch_dir, until};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;

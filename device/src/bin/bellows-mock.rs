@@ -181,6 +181,7 @@ fn start(args: &Args, sim: SimConfig, faults: Faults) -> Result<AnyMock> {
                 faults: faults.clone(),
                 sample_log: None,
                 truth_log: None,
+                clock: None,
             };
             AnyMock::Emulated(MockDevice::spawn(opts).context("starting the mock")?)
         }

@@ -18,6 +18,7 @@ use serialport::{SerialPort, TTYPort};
 
 use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge, SetTruth};
 use super::imu::MockImu;
+use crate::clock::SharedClock;
 use crate::protocol::message::reset_cause;
 
 /// How to start the mock.
@@ -40,6 +41,8 @@ pub struct MockOptions {
     /// whole, and when its data-ready edge really came, in seconds since
     /// [`MockDevice::started`]); full means dropped, never waited on.
     pub truth_log: Option<mpsc::SyncSender<SetTruth>>,
+    /// The clock the simulated joint runs on; `None`, the real one.
+    pub clock: Option<SharedClock>,
 }
 
 /// A change made while the mock runs.
@@ -159,18 +162,28 @@ const MAX_WAIT_S: f64 = 2e-3;
 ///
 /// Only ports with a host are watched: a master whose slave is closed
 /// reports a hang-up at once and would make this spin.
-fn wait_readable(ports: &[&TTYPort], wait: Duration) {
+///
+/// On a clock that moves by hand, `moves` is that clock's socket: a move
+/// wakes the wait too, and `wait` is real time, only a bound.
+fn wait_readable(ports: &[&TTYPort], moves: Option<&mut std::os::unix::net::UnixStream>, wait: Duration) {
     use nix::poll::{PollFd, PollFlags, ppoll};
-    use std::os::fd::AsRawFd;
-    if ports.is_empty() {
+    use std::os::fd::{AsFd, AsRawFd};
+    if ports.is_empty() && moves.is_none() {
         std::thread::sleep(wait);
         return;
     }
     let mut fds: Vec<PollFd> = ports.iter().map(|p| PollFd::new(p.as_raw_fd(), PollFlags::POLLIN)).collect();
+    if let Some(m) = &moves {
+        fds.push(PollFd::new(m.as_fd().as_raw_fd(), PollFlags::POLLIN));
+    }
     let timeout = nix::sys::time::TimeSpec::from_duration(wait);
     if ppoll(&mut fds, Some(timeout), None).is_err() {
         // EINTR or the like: sleep instead, the loop looks at the ports next time round.
         std::thread::sleep(wait);
+    }
+    if let Some(m) = moves {
+        let mut b = [0u8; 64];
+        while matches!(std::io::Read::read(m, &mut b), Ok(n) if n > 0) {}
     }
 }
 
@@ -226,10 +239,11 @@ impl MockDevice {
         }));
         let (tx, rx) = mpsc::channel();
         let snap = Arc::clone(&snapshot);
-        let started = Instant::now();
+        let clock = opts.clock.clone().unwrap_or_else(crate::clock::real);
+        let started = clock.now();
         let thread = std::thread::Builder::new()
             .name("bellows-mock".into())
-            .spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap, started))?;
+            .spawn(move || run(bridge, link_pty, imu_pty, opts, rx, snap, (clock, started)))?;
         Ok(MockDevice { started, control: tx, snapshot, thread: Some(thread), link, imu_link, created_links })
     }
 
@@ -289,8 +303,9 @@ fn run(
     opts: MockOptions,
     rx: mpsc::Receiver<Option<Control>>,
     snapshot: Arc<Mutex<MockSnapshot>>,
-    start: Instant,
+    (clock, start): (SharedClock, Instant),
 ) {
+    let mut moves = clock.moves();
     let mut imu = MockImu::new();
     let mut link = Some(link_pty);
     let mut imu_pty = imu_pty;
@@ -305,7 +320,7 @@ fn run(
     let mut buf = [0u8; 4096];
     let mut last_snapshot = -1.0;
     loop {
-        let now = start.elapsed().as_secs_f64();
+        let now = clock.since(start).as_secs_f64();
         // Control messages.
         loop {
             match rx.try_recv() {
@@ -327,6 +342,7 @@ fn run(
                     }
                     Control::Disconnect(secs) => {
                         unplug(opts.link.as_deref());
+                        clock.link_closed();
                         link = None;
                         host_connected = false;
                         bridge.host_lost();
@@ -352,6 +368,7 @@ fn run(
             && now >= t
         {
             unplug(opts.link.as_deref());
+            clock.link_closed();
             link = None;
             host_connected = false;
             bridge.host_lost();
@@ -389,6 +406,7 @@ fn run(
                 Err(_) => {
                     // EIO: no process has the slave open.
                     if host_connected {
+                        clock.link_closed();
                         bridge.host_lost();
                         hupcl_at_close = crate::tty::hupcl(std::os::fd::AsRawFd::as_raw_fd(&p.master)).unwrap_or(true);
                     }
@@ -402,6 +420,7 @@ fn run(
                 bridge.reset(reset_cause::EXTERNAL, now);
             }
             if got > 0 {
+                clock.read(got);
                 bridge.receive(&buf[..got], now);
             }
         }
@@ -420,10 +439,13 @@ fn run(
         {
             if p.master.write_all(&out).is_err() {
                 bytes_dropped += out.len() as u64;
-            } else if let Some(log) = &opts.sample_log {
-                let at = std::time::SystemTime::now();
-                for seq in sent_before..bridge.counters().samples_sent {
-                    let _ = log.try_send((seq as u32, at));
+            } else {
+                clock.sent(out.len());
+                if let Some(log) = &opts.sample_log {
+                    let at = clock.wall();
+                    for seq in sent_before..bridge.counters().samples_sent {
+                        let _ = log.try_send((seq as u32, at));
+                    }
                 }
             }
         }
@@ -463,11 +485,14 @@ fn run(
         // the wake-ups while streaming at 1 kHz, and a host's command is
         // read as soon as it arrives.
         let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + MAX_WAIT_S);
-        let wait = Duration::from_secs_f64((next - start.elapsed().as_secs_f64()).max(5e-5));
+        let wait = match moves {
+            Some(_) => Duration::from_secs_f64(MAX_WAIT_S),
+            None => Duration::from_secs_f64((next - clock.since(start).as_secs_f64()).max(5e-5)),
+        };
         let fds: Vec<_> = [(host_connected, link.as_ref().map(|p| &p.master)), (imu_connected, Some(&imu_pty.master))]
             .into_iter()
             .filter_map(|(connected, port)| port.filter(|_| connected))
             .collect();
-        wait_readable(&fds, wait);
+        wait_readable(&fds, moves.as_mut(), wait);
     }
 }

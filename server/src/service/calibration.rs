@@ -21,7 +21,7 @@ use crate::heavy::HeavyWork;
 use crate::joint::JointRuntime;
 use crate::recording::{start_recording, stop_recording};
 use crate::store::writer::Writer;
-use crate::store::{RunState, Store, now_us};
+use crate::store::{RunState, Store};
 
 /// The calibration service.
 #[derive(Clone)]
@@ -386,7 +386,8 @@ impl Capture {
             if self.payloads.is_empty() { vec![None] } else { self.payloads.iter().copied().map(Some).collect() };
         let holds = |d: Duration| ((d.as_secs_f64() / self.hold.as_secs_f64()).round() as usize).max(1);
         let total = payloads.len() as f64 * (self.length + self.verify + SETTLE).as_secs_f64();
-        let started = std::time::Instant::now();
+        let clock = self.j.clock();
+        let started = clock.now();
         let (mut train, mut verify) = (Vec::new(), Vec::new());
         for (k, payload) in payloads.iter().enumerate() {
             if let (Some(p), Some(m)) = (payload, &self.j.mock()) {
@@ -398,13 +399,13 @@ impl Capture {
                 ("capture", self.length, self.seed.wrapping_add(k as u64), &mut train),
                 ("verify", self.verify, self.seed.wrapping_add(0x1000 + k as u64), &mut verify),
             ] {
-                let from = now_us();
+                let from = self.j.now_us();
                 for dp in pressure_sequence(seed, holds(seconds), self.dp_max) {
                     self.command(dp).await?;
                     let samples = self.j.counters_samples();
                     let progress = pb::CaptureProgress {
                         phase: phase.into(),
-                        fraction: (started.elapsed().as_secs_f64() / total).min(1.0),
+                        fraction: (clock.since(started).as_secs_f64() / total).min(1.0),
                         samples,
                         payload_kg: payload.unwrap_or(f64::NAN),
                         dp2_pa: dp[0],
@@ -419,7 +420,7 @@ impl Capture {
                     }));
                     self.wait(self.hold).await?;
                 }
-                ranges.push((from, now_us()));
+                ranges.push((from, self.j.now_us()));
             }
         }
         Ok((train, verify))
@@ -438,7 +439,7 @@ impl Capture {
     async fn wait(&self, d: Duration) -> Result<(), ServerError> {
         tokio::select! {
             _ = self.cancel.cancelled() => Err(ServerError::FailedPrecondition("the capture was stopped".into())),
-            _ = tokio::time::sleep(d) => Ok(()),
+            () = self.j.clock().sleep(d) => Ok(()),
         }
     }
 

@@ -8,6 +8,7 @@
 //! tick itself, because the async timer's 1 ms granularity would otherwise
 //! make every tick up to a millisecond late.
 
+use bellows_device::clock::Clock;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -235,7 +236,7 @@ impl ControlService for ControlApi {
         if let Some(w) = j.writer() {
             let detail =
                 format!("session {} by {who}, feedback {source:?}, setpoint ({:.4}, {:.4}) rad", lease.session, target.u_rad, target.v_rad);
-            w.event(run_id, crate::store::now_us(), "control_start", &detail).await;
+            w.event(run_id, j.now_us(), "control_start", &detail).await;
         }
         let (tx, rx) = mpsc::channel(TICK_BUFFER);
         let opened = pb::ControlResponse {
@@ -421,13 +422,10 @@ struct Loop {
 /// timer has wakened it `COARSE_MARGIN` early) and schedules the next, skipping
 /// the ticks already missed rather than bursting to catch up. Returns now and
 /// how late the tick is.
-fn tick_time(next: &mut Instant, period: Duration) -> (Instant, Duration) {
-    let wait = next.saturating_duration_since(Instant::now());
-    if !wait.is_zero() {
-        // This thread is the session's own: blocking it delays nothing else.
-        std::thread::sleep(wait);
-    }
-    let now = Instant::now();
+fn tick_time(clock: &dyn Clock, next: &mut Instant, period: Duration) -> (Instant, Duration) {
+    // This thread is the session's own: blocking it delays nothing else.
+    clock.block_until(*next);
+    let now = clock.now();
     let late = now.saturating_duration_since(*next);
     *next += period;
     if *next <= now {
@@ -439,7 +437,7 @@ fn tick_time(next: &mut Instant, period: Duration) -> (Instant, Duration) {
 
 impl Session {
     async fn event(&self, kind: &str, detail: &str) {
-        self.writer.event(self.run_id, crate::store::now_us(), kind, detail).await;
+        self.writer.event(self.run_id, self.joint.now_us(), kind, detail).await;
     }
 
     async fn run(mut self) {
@@ -451,10 +449,11 @@ impl Session {
         // Bumpless: the integrator starts from what the regulators were last told.
         ctrl.start_from(self.joint.control().commanded().unwrap_or([cfg.p_base_pa; 4]));
         let period = Duration::from_secs_f64(cfg.period_s);
-        let start = Instant::now();
+        let clock = Arc::clone(self.joint.clock());
+        let start = clock.now();
         let mut st = Loop { ctrl, start, fault_since: None, stats: Stats::default(), pending: None, last_summary: start };
         let mut next = start + period;
-        let mut last_heard = Instant::now();
+        let mut last_heard = start;
         let end: End = loop {
             tokio::select! {
                 biased;
@@ -464,7 +463,7 @@ impl Session {
                 }
                 msg = self.inbound.next() => match msg {
                     Some(Ok(m)) => {
-                        last_heard = Instant::now();
+                        last_heard = clock.now();
                         if let Some(end) = self.on_command(m.command).await {
                             break end;
                         }
@@ -472,8 +471,8 @@ impl Session {
                     Some(Err(s)) => break (pb::SessionEndReason::ClientGone, format!("the client's stream broke: {}", s.message())),
                     None => break (pb::SessionEndReason::ClientGone, "the client closed its stream".into()),
                 },
-                _ = tokio::time::sleep_until(tokio::time::Instant::from_std(next.checked_sub(COARSE_MARGIN).unwrap_or(next))) => {
-                    let (now, late) = tick_time(&mut next, period);
+                () = clock.sleep_until(next.checked_sub(COARSE_MARGIN).unwrap_or(next)) => {
+                    let (now, late) = tick_time(&*clock, &mut next, period);
                     if let Err(end) = self.tick(&mut st, now, late, last_heard).await {
                         break end;
                     }
@@ -496,7 +495,7 @@ impl Session {
                 }
                 Err(e) => Some((pb::SessionEndReason::InvalidRequest, e.to_string())),
             },
-            Some(Command::Trajectory(t)) => match Target::from_trajectory(&t, Instant::now(), &self.reach) {
+            Some(Command::Trajectory(t)) => match Target::from_trajectory(&t, self.joint.clock().now(), &self.reach) {
                 Ok(target) => {
                     self.target = target;
                     self.event("setpoint", &format!("trajectory of {} points", t.points.len())).await;
@@ -548,7 +547,7 @@ impl Session {
         st.stats.ticks += 1;
         let tick = pb::ControllerTick {
             tick: st.stats.ticks,
-            time: Some(timestamp(std::time::SystemTime::now())),
+            time: Some(timestamp(self.joint.wall_at(now))),
             sample_sequence: fb.map_or(0, |f| f.sequence),
             setpoint: Some(pb::Setpoint { u_rad: sp.u_rad, v_rad: sp.v_rad }),
             estimate: Some(pb::Setpoint { u_rad: used.u_rad, v_rad: used.v_rad }),
@@ -573,8 +572,8 @@ impl Session {
                 return Err((pb::SessionEndReason::ClientGone, "the client stopped listening".into()));
             }
         }
-        if st.last_summary.elapsed() >= Duration::from_secs(1) {
-            st.last_summary = Instant::now();
+        if now.saturating_duration_since(st.last_summary) >= Duration::from_secs(1) {
+            st.last_summary = now;
             *self.joint.control().timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(st.stats.summary());
         }
         Ok(())

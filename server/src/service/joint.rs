@@ -141,7 +141,7 @@ impl JointApi {
             }
         }
         debug!(joint = %j.config().name, ?contract, resume_from = last_sent, "pose stream opened");
-        let fwd = Forwarder::new(contract, last_sent, j.subscriber_drop_counter());
+        let fwd = Forwarder::new(contract, last_sent, j.subscriber_drop_counter(), Arc::clone(j.clock()));
         Ok(Response::new(PoseStream::new(fwd, events, early, backfill, backlog, self.shutdown.clone())))
     }
 }
@@ -206,14 +206,21 @@ struct Forwarder {
     missed: u64,
     counter: u64,
     next_allowed: Option<Instant>,
+    /// The joint's clock, which the rate limit counts on.
+    clock: bellows_device::clock::SharedClock,
     drops: Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl Forwarder {
     /// A subscriber under `contract` that has had everything up to
     /// `last_sent`, counting its drops into the joint's `drops`.
-    fn new(contract: Contract, last_sent: u64, drops: Arc<std::sync::atomic::AtomicU64>) -> Self {
-        Forwarder { contract, last_sent, missed: 0, counter: 0, next_allowed: None, drops }
+    fn new(
+        contract: Contract,
+        last_sent: u64,
+        drops: Arc<std::sync::atomic::AtomicU64>,
+        clock: bellows_device::clock::SharedClock,
+    ) -> Self {
+        Forwarder { contract, last_sent, missed: 0, counter: 0, next_allowed: None, drops, clock }
     }
 
     /// Counts `n` poses as missed by this subscriber.
@@ -250,7 +257,7 @@ impl Forwarder {
             return false;
         }
         if let Some(iv) = self.contract.min_interval {
-            let now = Instant::now();
+            let now = self.clock.now();
             if self.next_allowed.is_some_and(|t| now < t) {
                 return false;
             }
@@ -459,7 +466,7 @@ impl JointService for JointApi {
         let mut raw = j.subscribe_raw();
         let shutdown = self.shutdown.clone();
         // Wall time at the link's epoch, which sample times count from.
-        let base = SystemTime::now() - j.link().epoch().elapsed();
+        let base = j.clock().wall() - j.clock().since(j.link().epoch());
         let epoch = j.epoch();
         tokio::spawn(async move {
             let (mut missed, mut n) = (0u64, 0u64);
@@ -520,7 +527,7 @@ impl JointService for JointApi {
         let idrive = cfg.channels.map(|c| c.idrive);
         // A new IDRIVE is a drive calibration made by hand: stored before it is
         // applied, so that the codes in force are always the stored ones.
-        let manual = (idrive != before).then(|| crate::drive::record(idrive, crate::store::DriveMethod::Manual));
+        let manual = (idrive != before).then(|| crate::drive::record(idrive, crate::store::DriveMethod::Manual, j.now_us()));
         if let Some(d) = &manual {
             self.drive_store()?.save_drive_calibration(&j.config().name, d, &caller).await.map_err(ServerError::from)?;
         }
@@ -821,7 +828,7 @@ mod tests {
     ) -> (broadcast::Sender<PoseEvent>, PoseStream<pb::StreamPoseResponse>, CancellationToken, Arc<std::sync::atomic::AtomicU64>) {
         let (tx, rx) = broadcast::channel(capacity);
         let drops = Arc::default();
-        let fwd = Forwarder::new(contract(&req).expect("a valid contract"), last_sent, Arc::clone(&drops));
+        let fwd = Forwarder::new(contract(&req).expect("a valid contract"), last_sent, Arc::clone(&drops), bellows_device::clock::real());
         let shutdown = CancellationToken::new();
         (tx, PoseStream::new(fwd, rx, None, None, backlog, shutdown.clone()), shutdown, drops)
     }
@@ -907,7 +914,7 @@ mod tests {
     #[tokio::test]
     async fn an_epoch_gap_comes_first_and_does_not_hold_back_what_follows() {
         let (tx, rx) = broadcast::channel(16);
-        let fwd = Forwarder::new(contract(&queue(10)).expect("valid"), 0, Arc::default());
+        let fwd = Forwarder::new(contract(&queue(10)).expect("valid"), 0, Arc::default(), bellows_device::clock::real());
         let early = <pb::StreamPoseResponse as PoseMessage>::gap(41, u64::MAX, "server restarted (epoch changed)", 0);
         let mut s = PoseStream::new(fwd, rx, Some(early), None, Vec::new(), CancellationToken::new());
         send(&tx, [1]);

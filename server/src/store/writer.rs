@@ -96,8 +96,8 @@ struct Pending {
 
 async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>, lost: Arc<Refused>) {
     let mut p = Pending::default();
-    let mut tick = tokio::time::interval(FLUSH_INTERVAL);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let clock = std::sync::Arc::clone(store.clock());
+    let mut tick = clock.sleep(FLUSH_INTERVAL);
     loop {
         tokio::select! {
             m = rx.recv() => match m {
@@ -121,8 +121,10 @@ async fn run(store: Store, mut rx: mpsc::Receiver<Msg>, stats: Arc<WriterStats>,
                     let _ = reply.send(r.map_err(|e| StoreError::Write { full: e.is_full(), detail: e.to_string() }));
                 }
             },
-            _ = tick.tick() => {
+            () = &mut tick => {
+                // The next flush an interval after this one ends, as a missed tick is delayed.
                 let r = commit(&store, &mut p, &stats, &lost).await;
+                tick = clock.sleep(FLUSH_INTERVAL);
                 store.report_write(&r);
                 if let Err(e) = r {
                     tracing::error!(error = %e, "run writer could not commit; retrying at the next flush");

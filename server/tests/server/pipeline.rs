@@ -12,7 +12,8 @@ use tokio_util::sync::CancellationToken;
 async fn calibration_hot_swap_keeps_the_stream_whole() {
     let cancel = CancellationToken::new();
     let cfg = JointConfig::new("joint0", DeviceSource::Mock { payload_kg: 0.0 });
-    let rt = JointRuntime::start(cfg.clone(), None, 1, Duration::from_secs(5), None, cancel.clone()).expect("starts");
+    let rt = JointRuntime::start(cfg.clone(), None, 1, Duration::from_secs(5), None, bellows_device::clock::real(), cancel.clone())
+        .expect("starts");
     let (cal, _) = JointCalibration::from_model(&cfg.geometry).expect("model calibration");
     let mut events = rt.subscribe();
     // Wait for poses.

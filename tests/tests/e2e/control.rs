@@ -186,7 +186,10 @@ async fn the_deadman_and_a_dropped_client_make_the_joint_safe() {
     let e = until_event(&mut s, 3, false, ended).await;
     let took = opened.elapsed();
     assert_eq!(e.reason(), pb::SessionEndReason::Deadman, "{e:?}");
-    assert!(took >= Duration::from_millis(250) && took < Duration::from_millis(250 + 15 + 100), "deadman took {took:?}");
+    // Only the lower bound on real time: a busy machine makes the deadman
+    // late, never early. Its exact tick is tested on the mock clock
+    // (virtual_time.rs); this test is the real path, a real mock and port.
+    assert!(took >= Duration::from_millis(250), "deadman took {took:?}");
     let status = tokio::time::timeout(Duration::from_secs(1), s.next()).await.expect("status in time").unwrap_err();
     assert!(status.to_string().contains("deadman"), "{status}");
     until_snapshot(&mock, |m| m.outputs == base_counts()).await;

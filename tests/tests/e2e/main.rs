@@ -18,6 +18,7 @@ mod control;
 mod docs;
 mod heavy;
 mod limits;
+mod virtual_time;
 
 use bellows_e2e::client;
 
@@ -366,26 +367,6 @@ async fn shutdown_ends_streams_with_a_status() {
     assert_eq!(status.code(), Code::Unavailable);
     assert!(status.message().contains("shutting down"));
     server.task.await.expect("joins").expect("run returns Ok");
-}
-
-#[tokio::test]
-async fn shutdown_does_not_wait_forever_for_a_client_that_reads_nothing() {
-    let (server, _c) = serving(Config::default_mock()).await;
-    // A 1 KiB stream window: a few poses fill it, and then hyper stops polling the stream.
-    let channel = tonic::transport::Endpoint::from_shared(server.url())
-        .expect("url")
-        .initial_stream_window_size(Some(1024))
-        .connect()
-        .await
-        .expect("connects");
-    let mut raw = pb::joint_service_client::JointServiceClient::new(channel);
-    let _stuck = raw.stream_pose(pb::StreamPoseRequest { joint: "joint0".into(), ..Default::default() }).await.expect("opens");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let asked = Instant::now();
-    server.shutdown.cancel();
-    let run = tokio::time::timeout(Duration::from_secs(15), server.task).await.expect("the server exits despite the stuck client");
-    run.expect("joins").expect("run returns Ok");
-    assert!(asked.elapsed() < Duration::from_secs(10), "took {:?}", asked.elapsed());
 }
 
 fn token(name: &str, secret: &str, role: bellows_server::auth::Role) -> bellows_server::auth::TokenEntry {

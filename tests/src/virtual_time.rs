@@ -1,0 +1,103 @@
+//! A server's time in a test's hands.
+//!
+//! The server, its simulated joint and its run writer run on one
+//! [`MockClock`]; the test moves it in small steps. Before each step it
+//! waits until every task and thread the last step woke has run, and the
+//! mock device and the link have read every byte the other sent
+//! ([`MockClock::settled`]), so that no timeout on the clock (the link's
+//! request timeout, its silence watchdog, a session's deadman) fires
+//! because the machine ran a task late. A busy machine makes such a test
+//! slower, never wrong.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bellows_device::clock::{Clock, MockClock, SharedClock};
+
+/// The default step: shorter than any period the joint keeps (a set takes
+/// about 1.7 ms), so that the mock device and the link see time go by as
+/// they would on a real one.
+pub const STEP: Duration = Duration::from_millis(1);
+
+/// Real time a step may wait to settle before it goes on anyway: only a
+/// bound. Bytes can stay counted when a port closes between a write and its
+/// read; the wait must not hang on them.
+const SETTLE_BOUND: Duration = Duration::from_secs(2);
+
+/// A mock clock and the steps that move it.
+#[derive(Debug, Clone, Default)]
+pub struct VirtualTime {
+    /// The clock itself.
+    pub clock: MockClock,
+}
+
+impl VirtualTime {
+    /// A clock at zero.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The clock, for [`bellows_server::config::Config::clock`].
+    pub fn shared(&self) -> SharedClock {
+        Arc::new(self.clock.clone())
+    }
+
+    /// Clock time since the start.
+    pub fn elapsed(&self) -> Duration {
+        self.clock.elapsed()
+    }
+
+    /// Waits (in real time, bounded) until the clock has settled.
+    async fn settle(&self) {
+        let since = Instant::now();
+        loop {
+            tokio::task::yield_now().await;
+            if self.clock.settled() {
+                return;
+            }
+            if since.elapsed() > SETTLE_BOUND {
+                let (woken, bytes) = self.clock.unsettled();
+                eprintln!(
+                    "virtual time: going on unsettled after {SETTLE_BOUND:?}: {woken} woken waits not yet run, {bytes} bytes in flight"
+                );
+                return;
+            }
+            tokio::time::sleep(Duration::from_micros(50)).await;
+        }
+    }
+
+    /// Moves the clock on by `d`, a [`STEP`] at a time.
+    pub async fn run_for(&self, d: Duration) {
+        let end = self.elapsed() + d;
+        while self.elapsed() < end {
+            self.settle().await;
+            self.clock.advance(STEP.min(end - self.elapsed()));
+        }
+        self.settle().await;
+    }
+
+    /// Moves the clock a [`STEP`] at a time until `done` answers `Some`,
+    /// asking it every `every` of clock time; panics once `limit` of clock
+    /// time has gone by without it.
+    pub async fn until<T, F, Fut>(&self, limit: Duration, every: Duration, what: &str, mut done: F) -> T
+    where
+        F: FnMut() -> Fut,
+        Fut: Future<Output = Option<T>>,
+    {
+        let end = self.elapsed() + limit;
+        loop {
+            self.settle().await;
+            if let Some(v) = done().await {
+                return v;
+            }
+            assert!(self.elapsed() < end, "{what}: not within {limit:?} of clock time");
+            self.run_for(every).await;
+        }
+    }
+
+    /// The clock's reading now.
+    pub fn now(&self) -> Instant {
+        Clock::now(&self.clock)
+    }
+}
