@@ -846,7 +846,7 @@ impl LinkTask {
         }
         info!(port = %conn.path, firmware = ?info.firmware, "bridge connected");
         self.state.send_replace(LinkState::Connected(info));
-        let mut heartbeat = conn.clock.sleep(self.config.heartbeat_interval);
+        let mut next_heartbeat = conn.clock.now() + self.config.heartbeat_interval;
         let mut buf = [0u8; 4096];
         let mut recovery = Recovery::new(conn.clock.now());
         loop {
@@ -854,7 +854,8 @@ impl LinkTask {
                 return Ok(SessionEnd::Rebooted(boot));
             }
             self.recover(conn, &mut recovery).await?;
-            let silence = conn.clock.sleep_until(conn.last_rx + self.config.silence_timeout);
+            let (silence, heartbeat) =
+                (conn.clock.sleep_until(conn.last_rx + self.config.silence_timeout), conn.clock.sleep_until(next_heartbeat));
             tokio::select! {
                 _ = self.cancel.cancelled() => {
                     self.leave_safe(conn, safe).await;
@@ -875,9 +876,9 @@ impl LinkTask {
                         return Ok(end);
                     }
                 }
-                () = &mut heartbeat => {
+                () = heartbeat => {
                     conn.send(&HostMessage::Heartbeat).await?;
-                    heartbeat = conn.clock.sleep(self.config.heartbeat_interval);
+                    next_heartbeat = conn.clock.now() + self.config.heartbeat_interval;
                 }
                 () = silence => {
                     return Err(DeviceError::NotConnected(format!("bridge silent for {} ms", self.config.silence_timeout.as_millis())));
