@@ -93,6 +93,7 @@ async fn session(
         if n == 0 {
             return Err(std::io::ErrorKind::UnexpectedEof.into());
         }
+        clock.read(n);
         buf.extend_from_slice(&chunk[..n]);
         // The reply to the streamed command: four big-endian floats.
         let len = yost::reply_len(yost::cmd::TARED_QUATERNION);

@@ -50,20 +50,11 @@ impl VirtualTime {
 
     /// Waits (in real time, bounded) until the clock has settled.
     async fn settle(&self) {
-        let since = Instant::now();
-        loop {
-            tokio::task::yield_now().await;
-            if self.clock.settled() {
-                return;
-            }
-            if since.elapsed() > SETTLE_BOUND {
-                let (woken, bytes) = self.clock.unsettled();
-                eprintln!(
-                    "virtual time: going on unsettled after {SETTLE_BOUND:?}: {woken} woken waits not yet run, {bytes} bytes in flight"
-                );
-                return;
-            }
-            tokio::time::sleep(Duration::from_micros(50)).await;
+        // Lets the tasks the last step woke start before asking.
+        tokio::task::yield_now().await;
+        if !self.clock.wait_settled(SETTLE_BOUND).await {
+            let (woken, bytes) = self.clock.unsettled();
+            eprintln!("virtual time: going on unsettled after {SETTLE_BOUND:?}: {woken} woken waits not yet run, {bytes} bytes in flight");
         }
     }
 
@@ -99,5 +90,38 @@ impl VirtualTime {
     /// The clock's reading now.
     pub fn now(&self) -> Instant {
         Clock::now(&self.clock)
+    }
+
+    /// Runs `fut` to its end, moving the clock a [`STEP`] at a time while
+    /// it waits; panics once `limit` of clock time has gone by.
+    pub async fn while_running<T>(&self, limit: Duration, fut: impl Future<Output = T>) -> T {
+        tokio::pin!(fut);
+        let end = self.elapsed() + limit;
+        loop {
+            tokio::select! {
+                biased;
+                v = &mut fut => return v,
+                () = async {
+                    self.settle().await;
+                    assert!(self.elapsed() < end, "not done within {limit:?} of clock time");
+                    self.clock.advance(STEP);
+                } => {}
+            }
+        }
+    }
+
+    /// A server on `config` (its clock replaced by this one) whose joint has
+    /// made a valid pose, and a client of it.
+    pub async fn serving(&self, mut config: bellows_server::config::Config) -> (crate::TestServer, bellows_client::Client) {
+        config.clock = self.shared();
+        let server = crate::spawn_server(config).await;
+        let c = crate::client(&server.url()).await;
+        let joint = c.clone().list_joints().await.expect("the joints").into_iter().next().expect("a joint").name;
+        self.until(Duration::from_secs(10), Duration::from_millis(20), "a first pose", || {
+            let (mut c, joint) = (c.clone(), joint.clone());
+            async move { c.get_pose(&joint).await.ok().filter(|p| p.valid) }
+        })
+        .await;
+        (server, c)
     }
 }

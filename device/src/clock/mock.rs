@@ -25,6 +25,8 @@ struct Inner {
     base: Instant,
     state: Mutex<State>,
     moved: Condvar,
+    /// Told whenever the clock may have become settled.
+    settling: tokio::sync::Notify,
 }
 
 #[derive(Debug, Default)]
@@ -56,7 +58,14 @@ impl Default for MockClock {
 impl MockClock {
     /// A clock reading zero: [`Clock::now`] is the `Instant` it was made at.
     pub fn new() -> Self {
-        MockClock { inner: Arc::new(Inner { base: Instant::now(), state: Mutex::default(), moved: Condvar::new() }) }
+        MockClock {
+            inner: Arc::new(Inner {
+                base: Instant::now(),
+                state: Mutex::default(),
+                moved: Condvar::new(),
+                settling: tokio::sync::Notify::new(),
+            }),
+        }
     }
 
     /// The instant this clock started at.
@@ -109,6 +118,23 @@ impl MockClock {
         st.woken.is_empty() && st.in_flight <= 0
     }
 
+    /// Resolves once [`MockClock::settled`] holds, or at `bound` of real
+    /// time, whichever is first; says which.
+    pub async fn wait_settled(&self, bound: std::time::Duration) -> bool {
+        let until = tokio::time::Instant::now() + bound;
+        loop {
+            let told = self.inner.settling.notified();
+            tokio::pin!(told);
+            told.as_mut().enable();
+            if self.settled() {
+                return true;
+            }
+            if tokio::time::timeout_at(until, told).await.is_err() {
+                return self.settled();
+            }
+        }
+    }
+
     /// Waits the last move made due that have not yet run, and bytes in
     /// flight: what [`MockClock::settled`] waits for, to say what a test
     /// that waited too long was waiting on.
@@ -159,6 +185,8 @@ impl Clock for MockClock {
         }
         st.blocked.remove(&id);
         st.woken.remove(&id);
+        drop(st);
+        self.inner.settling.notify_waiters();
     }
 
     fn sent(&self, bytes: usize) {
@@ -167,10 +195,12 @@ impl Clock for MockClock {
 
     fn read(&self, bytes: usize) {
         self.inner.lock().in_flight -= bytes as i64;
+        self.inner.settling.notify_waiters();
     }
 
     fn link_closed(&self) {
         self.inner.lock().in_flight = 0;
+        self.inner.settling.notify_waiters();
     }
 
     fn moves(&self) -> Option<UnixStream> {
@@ -199,6 +229,8 @@ impl Future for MockSleep {
             if let Some(id) = this.id.take() {
                 st.sleepers.remove(&id);
                 st.woken.remove(&id);
+                drop(st);
+                this.inner.settling.notify_waiters();
             }
             return Poll::Ready(());
         }
@@ -217,6 +249,8 @@ impl Drop for MockSleep {
             let mut st = self.inner.lock();
             st.sleepers.remove(&id);
             st.woken.remove(&id);
+            drop(st);
+            self.inner.settling.notify_waiters();
         }
     }
 }

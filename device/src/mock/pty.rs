@@ -456,13 +456,21 @@ fn run(
                 imu_connected = true;
                 imu.receive(&buf[..n], now, reading);
             }
-            Err(e) if e.kind() != std::io::ErrorKind::TimedOut => imu_connected = false,
+            Err(e) if e.kind() != std::io::ErrorKind::TimedOut => {
+                if imu_connected {
+                    clock.link_closed();
+                }
+                imu_connected = false;
+            }
             _ => {}
         }
         imu.poll(now, reading);
         let out = imu.take_output();
-        if imu_connected && !out.is_empty() && imu_pty.master.write_all(&out).is_err() {
-            bytes_dropped += out.len() as u64;
+        if imu_connected && !out.is_empty() {
+            match imu_pty.master.write_all(&out) {
+                Ok(()) => clock.sent(out.len()),
+                Err(_) => bytes_dropped += out.len() as u64,
+            }
         }
         if now - last_snapshot > 0.02 {
             last_snapshot = now;

@@ -5,23 +5,13 @@ use std::time::Duration;
 
 use bellows_client::ControlSession;
 use bellows_e2e::virtual_time::VirtualTime;
-use bellows_e2e::{client, spawn_server};
 use bellows_proto::v1 as pb;
 use bellows_proto::v1::control_response::Event;
 use bellows_server::config::Config;
 
 /// A server on the simulated joint, on `vt`'s clock, that has made a pose.
 async fn on_the_clock(vt: &VirtualTime) -> (bellows_e2e::TestServer, bellows_client::Client) {
-    let mut cfg = Config::default_mock();
-    cfg.clock = vt.shared();
-    let server = spawn_server(cfg).await;
-    let c = client(&server.url()).await;
-    vt.until(Duration::from_secs(10), Duration::from_millis(20), "a first pose", || {
-        let mut c = c.clone();
-        async move { c.get_pose("joint0").await.ok().filter(|p| p.valid) }
-    })
-    .await;
-    (server, c)
+    vt.serving(Config::default_mock()).await
 }
 
 /// The next event of `s` if one has arrived, without waiting; `None` too
@@ -45,16 +35,8 @@ async fn the_deadman_ends_a_silent_session_at_the_first_tick_past_its_limit() {
     let settings = c.controller_config("joint0").await.expect("the controller's settings");
     let deadman_s = seconds_of(settings.deadman.as_ref());
     let period_s = seconds_of(settings.loop_period.as_ref());
-    let opening = {
-        let c = c.clone();
-        tokio::spawn(async move { c.open_control("joint0", pb::FeedbackSource::Imu, None, "deadman").await })
-    };
-    let limit = vt.elapsed() + Duration::from_secs(5);
-    while !opening.is_finished() {
-        assert!(vt.elapsed() < limit, "the session did not open");
-        vt.run_for(Duration::from_millis(1)).await;
-    }
-    let mut s = opening.await.expect("joins").expect("opens");
+    let mut s =
+        vt.while_running(Duration::from_secs(5), c.open_control("joint0", pb::FeedbackSource::Imu, None, "deadman")).await.expect("opens");
     // Silence from here. Every tick carries its time on the server's clock.
     let mut ticks = Vec::new();
     let limit = vt.elapsed() + Duration::from_secs(2);
