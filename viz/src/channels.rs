@@ -85,7 +85,41 @@ pub fn schema(topic: Topic) -> Schema {
     };
     // foxglove's generated messages always carry their schema; the fallback
     // keeps the function total without an unwrap.
-    foxglove.unwrap_or_else(|| Schema::new(topic.schema_name(), "protobuf", bellows_proto::v1::FILE_DESCRIPTOR_SET))
+    foxglove.unwrap_or_else(|| Schema::new(topic.schema_name(), "protobuf", bellows_schema(topic.schema_name())))
+}
+
+/// The descriptor set a viewer needs for the bellows message `name`: the
+/// file that defines it and the files it imports, transitively, without
+/// their comments (`source_code_info`). A viewer resolves fields, not
+/// documentation, and the whole commented set is sent once per channel to
+/// every viewer that connects. Reflection keeps the full set.
+pub fn bellows_schema(name: &str) -> Vec<u8> {
+    use prost::Message;
+    use std::collections::BTreeSet;
+    let Ok(mut all) = prost_types::FileDescriptorSet::decode(bellows_proto::v1::FILE_DESCRIPTOR_SET) else {
+        // Built by this crate's own build script from the protos: it decodes.
+        return bellows_proto::v1::FILE_DESCRIPTOR_SET.to_vec();
+    };
+    let (package, short) = name.rsplit_once('.').unwrap_or(("", name));
+    let Some(home) = all.file.iter().find(|f| f.package() == package && f.message_type.iter().any(|m| m.name() == short)) else {
+        return bellows_proto::v1::FILE_DESCRIPTOR_SET.to_vec();
+    };
+    let mut wanted = BTreeSet::from([home.name().to_string()]);
+    let mut todo = vec![home.name().to_string()];
+    while let Some(f) = todo.pop() {
+        let deps = all.file.iter().find(|x| x.name() == f).map(|x| x.dependency.clone()).unwrap_or_default();
+        for d in deps {
+            if wanted.insert(d.clone()) {
+                todo.push(d);
+            }
+        }
+    }
+    // Imports before the files that import them, as they came.
+    all.file.retain(|f| wanted.contains(f.name()));
+    for f in &mut all.file {
+        f.source_code_info = None;
+    }
+    all.encode_to_vec()
 }
 
 #[cfg(test)]
@@ -111,6 +145,25 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn bellows_schemas_carry_their_own_files_without_comments() {
+        let full = bellows_proto::v1::FILE_DESCRIPTOR_SET.len();
+        let mut sent = 0;
+        for t in Topic::LIVE {
+            let s = schema(t);
+            if !t.schema_name().starts_with("bellows.") {
+                continue;
+            }
+            let fds = prost_types::FileDescriptorSet::decode(&s.data[..]).expect("a FileDescriptorSet");
+            assert!(fds.file.iter().all(|f| f.source_code_info.is_none()), "{} carries comments", t.schema_name());
+            assert!(s.data.len() * 2 < full, "{}: {} bytes of a {full}-byte set", t.schema_name(), s.data.len());
+            sent += s.data.len();
+        }
+        assert!(sent < full, "the three bellows schemas are {sent} bytes, more than one whole commented set ({full})");
+        let every: usize = Topic::LIVE.iter().map(|t| schema(*t).data.len()).sum();
+        eprintln!("schemas a viewer receives: {every} bytes for the six live channels; the whole commented bellows set is {full}");
     }
 
     #[test]
