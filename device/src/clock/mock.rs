@@ -203,13 +203,59 @@ impl Clock for MockClock {
         self.inner.settling.notify_waiters();
     }
 
-    fn moves(&self) -> Option<UnixStream> {
+    fn moves(&self) -> Option<Box<dyn super::Moves>> {
         let (ours, theirs) = UnixStream::pair().ok()?;
         // Neither side blocks: the clock writes, the reader drains what is there.
         ours.set_nonblocking(true).ok()?;
         theirs.set_nonblocking(true).ok()?;
-        self.inner.lock().movers.push(ours);
-        Some(theirs)
+        let mut st = self.inner.lock();
+        st.movers.push(ours);
+        st.next_id += 1;
+        let id = st.next_id;
+        Some(Box::new(MockMoves { inner: Arc::clone(&self.inner), socket: theirs, id }))
+    }
+}
+
+/// A thread's hold on a [`MockClock`]: while the clock has passed the
+/// deadline it last gave, the clock is not settled.
+struct MockMoves {
+    inner: Arc<Inner>,
+    socket: UnixStream,
+    id: u64,
+}
+
+impl super::Moves for MockMoves {
+    fn socket(&self) -> &UnixStream {
+        &self.socket
+    }
+
+    fn drain(&mut self) {
+        let mut b = [0u8; 64];
+        while matches!(std::io::Read::read(&mut self.socket, &mut b), Ok(n) if n > 0) {}
+    }
+
+    fn due_at(&mut self, deadline: Instant) {
+        let mut st = self.inner.lock();
+        st.woken.remove(&self.id);
+        if self.inner.base + st.offset >= deadline {
+            // Due already: the thread runs again before the clock settles.
+            st.woken.insert(self.id);
+            st.blocked.remove(&self.id);
+        } else {
+            st.blocked.insert(self.id, deadline);
+        }
+        drop(st);
+        self.inner.settling.notify_waiters();
+    }
+}
+
+impl Drop for MockMoves {
+    fn drop(&mut self) {
+        let mut st = self.inner.lock();
+        st.woken.remove(&self.id);
+        st.blocked.remove(&self.id);
+        drop(st);
+        self.inner.settling.notify_waiters();
     }
 }
 
@@ -299,6 +345,7 @@ mod tests {
     fn a_blocked_thread_and_a_mover_socket_see_the_clock_move() {
         let clock = MockClock::new();
         let mut moves = clock.moves().expect("a socket pair");
+        moves.due_at(clock.now() + Duration::from_millis(2));
         let deadline = clock.now() + Duration::from_millis(3);
         let c = clock.clone();
         let t = std::thread::spawn(move || c.block_until(deadline));
@@ -306,7 +353,10 @@ mod tests {
         clock.advance(Duration::from_millis(1));
         t.join().expect("the thread wakes");
         let mut b = [0u8; 8];
-        assert!(moves.read(&mut b).expect("readable") >= 1);
+        assert!(moves.socket().read(&mut b).expect("readable") >= 1);
+        assert!(!clock.settled(), "the clock passed the mover's deadline: it waits for the mover");
+        moves.due_at(clock.now() + Duration::from_millis(1));
+        assert!(clock.settled());
         assert_eq!(clock.wall(), SystemTime::UNIX_EPOCH + Duration::from_secs(WALL_BASE_S) + Duration::from_millis(3));
     }
 

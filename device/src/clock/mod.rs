@@ -53,10 +53,11 @@ pub trait Clock: Send + Sync + std::fmt::Debug + 'static {
     /// tick, and the mock device.
     fn block_until(&self, deadline: Instant);
 
-    /// A socket that becomes readable whenever the clock moves, for a thread
-    /// that must wait on file descriptors and on this clock at once (the
-    /// mock device polls its ptys). `None` for a clock that moves by itself.
-    fn moves(&self) -> Option<std::os::unix::net::UnixStream> {
+    /// For a thread that must wait on file descriptors and on this clock at
+    /// once (the mock device polls its ptys): a socket that becomes readable
+    /// whenever the clock moves, and a way to say when the thread is next
+    /// due. `None` for a clock that moves by itself.
+    fn moves(&self) -> Option<Box<dyn Moves>> {
         None
     }
 
@@ -100,6 +101,20 @@ impl dyn Clock {
         let deadline = self.now() + d;
         self.timeout_at(deadline, fut).await
     }
+}
+
+/// A thread's hold on a clock moved by hand ([`Clock::moves`]).
+pub trait Moves: Send {
+    /// Readable once the clock has moved since the last [`Moves::drain`].
+    fn socket(&self) -> &std::os::unix::net::UnixStream;
+
+    /// Reads away the moves the socket has announced.
+    fn drain(&mut self);
+
+    /// The thread has done its work at the clock's present reading and is
+    /// next due at `deadline`: until a move passes it again, the clock does
+    /// not wait on this thread to settle.
+    fn due_at(&mut self, deadline: Instant);
 }
 
 /// A [`timeout`](dyn Clock::timeout) ran out.

@@ -165,7 +165,7 @@ const MAX_WAIT_S: f64 = 2e-3;
 ///
 /// On a clock that moves by hand, `moves` is that clock's socket: a move
 /// wakes the wait too, and `wait` is real time, only a bound.
-fn wait_readable(ports: &[&TTYPort], moves: Option<&mut std::os::unix::net::UnixStream>, wait: Duration) {
+fn wait_readable(ports: &[&TTYPort], moves: Option<&mut Box<dyn crate::clock::Moves>>, wait: Duration) {
     use nix::poll::{PollFd, PollFlags, ppoll};
     use std::os::fd::{AsFd, AsRawFd};
     if ports.is_empty() && moves.is_none() {
@@ -174,7 +174,7 @@ fn wait_readable(ports: &[&TTYPort], moves: Option<&mut std::os::unix::net::Unix
     }
     let mut fds: Vec<PollFd> = ports.iter().map(|p| PollFd::new(p.as_raw_fd(), PollFlags::POLLIN)).collect();
     if let Some(m) = &moves {
-        fds.push(PollFd::new(m.as_fd().as_raw_fd(), PollFlags::POLLIN));
+        fds.push(PollFd::new(m.socket().as_fd().as_raw_fd(), PollFlags::POLLIN));
     }
     let timeout = nix::sys::time::TimeSpec::from_duration(wait);
     if ppoll(&mut fds, Some(timeout), None).is_err() {
@@ -182,8 +182,7 @@ fn wait_readable(ports: &[&TTYPort], moves: Option<&mut std::os::unix::net::Unix
         std::thread::sleep(wait);
     }
     if let Some(m) = moves {
-        let mut b = [0u8; 64];
-        while matches!(std::io::Read::read(m, &mut b), Ok(n) if n > 0) {}
+        m.drain();
     }
 }
 
@@ -493,8 +492,14 @@ fn run(
         // the wake-ups while streaming at 1 kHz, and a host's command is
         // read as soon as it arrives.
         let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + MAX_WAIT_S);
-        let wait = match moves {
-            Some(_) => Duration::from_secs_f64(MAX_WAIT_S),
+        let wait = match moves.as_mut() {
+            // On a clock moved by hand: woken by a move, and due again at
+            // `next`. The bridge has done all it can at this reading, so a
+            // deadline it reports at or before it is due at the next one.
+            Some(m) => {
+                m.due_at(start + Duration::from_secs_f64(next.max(now + 1e-6).max(0.0)));
+                Duration::from_secs_f64(MAX_WAIT_S)
+            }
             None => Duration::from_secs_f64((next - clock.since(start).as_secs_f64()).max(5e-5)),
         };
         let fds: Vec<_> = [(host_connected, link.as_ref().map(|p| &p.master)), (imu_connected, Some(&imu_pty.master))]

@@ -218,9 +218,12 @@ async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
     server.stop().await.expect("clean stop");
 }
 
+/// On the mock clock: the capture's 14 s of holds take as long as the
+/// server's work on them.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn capture_fit_activate_and_reestimate_against_the_mock() {
-    let (server, mut c) = serving(Config::default_mock()).await;
+    let vt = bellows_e2e::virtual_time::VirtualTime::new();
+    let (server, mut c) = vt.serving(Config::default_mock()).await;
     let dur = |s: f64| Some(prost_types::Duration { seconds: s.trunc() as i64, nanos: (s.fract() * 1e9) as i32 });
     let req = pb::CaptureCalibrationRequest {
         joint: "joint0".into(),
@@ -231,23 +234,29 @@ async fn capture_fit_activate_and_reestimate_against_the_mock() {
         activate: true,
         ..Default::default()
     };
-    let mut s = c.calibrations().capture_calibration(req.clone()).await.expect("starts").into_inner();
+    let mut s =
+        vt.while_running(Duration::from_secs(5), c.calibrations().capture_calibration(req.clone())).await.expect("starts").into_inner();
     // While it runs the joint is leased to the capture.
     let holder = c.get_joint("joint0").await.expect("joint").control_holder;
     assert!(holder.starts_with("calibration capture by"), "{holder}");
     let err = c.calibrations().capture_calibration(req).await.expect_err("a second capture must be refused");
     assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
-    let (mut progress, mut result) = (0, None);
-    while let Some(m) = tokio::time::timeout(Duration::from_secs(30), s.message()).await.expect("in time").expect("ok") {
-        match m.event {
-            Some(pb::capture_calibration_response::Event::Progress(p)) => {
-                assert!((0.0..=1.0).contains(&p.fraction));
-                progress += 1;
+    let (progress, result) = vt
+        .while_running(Duration::from_secs(60), async {
+            let (mut progress, mut result) = (0, None);
+            while let Some(m) = s.message().await.expect("ok") {
+                match m.event {
+                    Some(pb::capture_calibration_response::Event::Progress(p)) => {
+                        assert!((0.0..=1.0).contains(&p.fraction));
+                        progress += 1;
+                    }
+                    Some(pb::capture_calibration_response::Event::Result(r)) => result = Some(r),
+                    None => {}
+                }
             }
-            Some(pb::capture_calibration_response::Event::Result(r)) => result = Some(r),
-            None => {}
-        }
-    }
+            (progress, result)
+        })
+        .await;
     let r = result.expect("a result");
     assert!(progress > 10, "{progress} progress messages");
     let report = r.report.expect("report");
