@@ -99,10 +99,19 @@ def test_a_raw_stream_reconnects_across_a_server_restart_and_reports_the_loss(ow
         assert isinstance(last, bc.RawSample)
         own_server.stop()
         own_server.start()
-        after = list(itertools.islice(stream, 50))
-        assert isinstance(after[0], bc.Gap) and after[0].reason == "server restarted", after[0]
-        assert after[0].first_sequence == last.sequence + 1
-        assert all(isinstance(x, bc.RawSample) and x.epoch != last.epoch for x in after[1:])
+        after = list(itertools.islice(stream, 150))
+        # Samples the old server sent before it stopped come first, in order
+        # (how many depends on how long the stop took), then the gap.
+        old = [
+            x
+            for x in itertools.takewhile(lambda x: isinstance(x, bc.RawSample) and x.epoch == last.epoch, after)
+            if isinstance(x, bc.RawSample)
+        ]
+        assert [x.sequence for x in old] == list(range(last.sequence + 1, last.sequence + 1 + len(old)))
+        rest = after[len(old) :]
+        assert isinstance(rest[0], bc.Gap) and rest[0].reason == "server restarted", rest[0]
+        assert rest[0].first_sequence == (old[-1].sequence if old else last.sequence) + 1
+        assert len(rest) > 10 and all(isinstance(x, bc.RawSample) and x.epoch != last.epoch for x in rest[1:])
 
 
 def test_errors_are_one_family_with_the_servers_message(server: Bellowsd) -> None:
