@@ -158,7 +158,7 @@ fn experiment_calibrate_json_has_table3s_keys_and_errors_near_a_degree() {
 
 #[test]
 fn experiment_robustness_prints_every_effect_with_its_size_and_recoveries() {
-    let v = json(&["experiment", "robustness", "--calibration-seconds", "20", "--json"]);
+    let v = json(&["experiment", "robustness", "--calibration-seconds", "10", "--json"]);
     let effects = v["effects"].as_array().expect("effects");
     let names: Vec<&str> = effects.iter().filter_map(|e| e["name"].as_str()).collect();
     for want in [

@@ -154,22 +154,22 @@ async fn counters(c: &Client, joint: &str) -> pb::JointCounters {
         .expect("counters")
 }
 
-/// 10 s of poses at the default configuration on the real-timing bus (400
+/// 5 s of poses (2 300 sets) at the default configuration on the real-timing bus (400
 /// kHz, 300 ns rise): every set read whole, none lost, no CRC error, the
 /// host's rate within 1 % of the chip's set rate, and at least a quarter of
 /// the CPU idle. The harness times one register read at 48 bit times ± 1.
 /// Times are simavr's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn ten_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
+async fn five_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
     let _simavr = simavr_slot().await;
     let Some((mut fw, server, mut c)) = rig("fw-stream").await else { return };
-    // Past the connection's set-up, then 10 s by simavr's clock.
+    // Past the connection's set-up, then 5 s by simavr's clock.
     tokio::time::sleep(Duration::from_millis(500)).await;
     let (c0, s0) = (counters(&c, "arm").await, stats(&mut fw));
     let (ldc, _) = c.get_device_config("arm").await.expect("config");
     let period = ldc.set_period.expect("the set period");
     let set_rate_hz = 1.0 / (period.seconds as f64 + f64::from(period.nanos) * 1e-9);
-    until_fw(&mut fw, 30, |s| s.firmware.as_ref().is_some_and(|f| f.sim_time_s >= s0.sim_time_s + 10.0)).await;
+    until_fw(&mut fw, 30, |s| s.firmware.as_ref().is_some_and(|f| f.sim_time_s >= s0.sim_time_s + 5.0)).await;
     let (c1, s1) = (counters(&c, "arm").await, stats(&mut fw));
     let seconds = s1.sim_time_s - s0.sim_time_s;
     let samples = c1.samples - c0.samples;

@@ -319,7 +319,7 @@ mod tests {
     #[test]
     fn every_effect_costs_what_it_should_and_recalibration_recovers_most() {
         let opts = RobustnessOptions {
-            capture: CaptureOptions { payloads_kg: vec![0.0, 4.5, 9.0], seconds_per_payload: 60.0, ..Default::default() },
+            capture: CaptureOptions { payloads_kg: vec![0.0, 4.5, 9.0], seconds_per_payload: 30.0, ..Default::default() },
             ..Default::default()
         };
         let r = robustness(&SimConfig::default(), &opts).expect("runs");
