@@ -148,23 +148,75 @@ async fn reconnects_after_the_mock_recreates_its_pty() {
 }
 
 /// A flaky cable set at run time (`fault flaky=SECONDS` on the control
-/// socket): the link drops for a second every period, and the host comes back
-/// each time; cleared, it stops.
+/// socket): the link drops for a second every period, the host retries with
+/// a doubling backoff and comes back in a window the cable is up; cleared,
+/// the flakes stop.
+///
+/// On the mock clock: the flakes, the outages and the backoff are all timed
+/// on it, so the test takes as long as the work and its times are exact.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flaky_link_set_at_run_time_drops_and_comes_back() {
+    use bellows_device::clock::MockClock;
     use bellows_device::mock::FaultSpec;
-    let mock = exact_mock();
-    let (link, cancel, _rx) = connect(&mock, false).await;
+    let clock = MockClock::new();
+    let shared: bellows_device::clock::SharedClock = std::sync::Arc::new(clock.clone());
+    let mock = MockDevice::spawn(MockOptions {
+        link: Some(temp_link("bridge")),
+        hardware: BridgeHardware { noise: false, ..Default::default() },
+        sim: SimConfig::exact(),
+        clock: Some(std::sync::Arc::clone(&shared)),
+        ..Default::default()
+    })
+    .expect("mock starts");
+    let cancel = CancellationToken::new();
+    let mut cfg = LinkConfig::new(mock.link_path());
+    cfg.ldc = fast_ldc();
+    cfg.clock = shared;
+    let link = Link::spawn(cfg, cancel.clone()).expect("valid config");
+    let step = Duration::from_millis(1);
+    let state = |pred: fn(&LinkState) -> bool| {
+        let link = link.clone();
+        move || pred(&link.state().borrow()).then_some(())
+    };
+    let connected = |s: &LinkState| matches!(s, LinkState::Connected(_));
+    clock.run_until(Duration::from_secs(10), step, state(connected)).await.expect("connects");
     let mut faults = Faults::default();
     FaultSpec::Flaky(1.5).apply(&mut faults);
     mock.control(Control::SetFaults(faults));
-    wait_state(&link, |s| matches!(s, LinkState::Reconnecting { .. }), 5).await;
-    wait_state(&link, |s| matches!(s, LinkState::Connected(_)), 10).await;
-    until_snapshot(&mock, "a flake", |s| s.reconnects >= 1).await;
+    let t0 = clock.elapsed();
+    let reconnecting = |s: &LinkState| matches!(s, LinkState::Reconnecting { .. });
+    clock.run_until(Duration::from_secs(5), step, state(reconnecting)).await.expect("the first flake drops the link");
+    // One period after the fault was set, on the clock, give or take the link's silence watchdog.
+    let dropped = clock.elapsed() - t0;
+    assert!(dropped >= Duration::from_millis(1500) && dropped <= Duration::from_millis(1500 + 600), "dropped after {dropped:?}");
+    // Each failed attempt (the pty gone during an outage) waits twice as
+    // long as the last, from the link's 100 ms up to its 2 s.
+    let mut attempts = Vec::new();
+    clock
+        .run_until(Duration::from_secs(15), step, || match &*link.state().borrow() {
+            LinkState::Connected(_) => Some(()),
+            LinkState::Reconnecting { attempt, .. } => {
+                if attempts.last().is_none_or(|(a, _)| a != attempt) {
+                    attempts.push((*attempt, clock.elapsed()));
+                }
+                None
+            }
+            _ => None,
+        })
+        .await
+        .expect("the link comes back in an up window");
+    let gaps: Vec<Duration> = attempts.windows(2).map(|w| w[1].1 - w[0].1).collect();
+    assert!(gaps.len() >= 3, "{attempts:?}");
+    for (i, g) in gaps.iter().enumerate() {
+        let want = Duration::from_millis(100 << i).min(Duration::from_secs(2));
+        assert!(g.abs_diff(want) <= Duration::from_millis(10), "attempt {} came {g:?} after the last, not {want:?}: {attempts:?}", i + 2);
+    }
+    clock.run_until(Duration::from_secs(1), step, || (mock.snapshot().reconnects >= 1).then_some(())).await.expect("a flake");
     mock.control(Control::SetFaults(Faults::default()));
     let flakes = mock.snapshot().reconnects;
-    tokio::time::sleep(Duration::from_millis(3500)).await;
+    clock.run_for(Duration::from_millis(3500), step).await;
     assert!(mock.snapshot().reconnects <= flakes + 1, "cleared, the flakes stop");
+    assert!(connected(&link.state().borrow()), "connected again: {:?}", *link.state().borrow());
     cancel.cancel();
 }
 

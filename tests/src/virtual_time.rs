@@ -20,11 +20,6 @@ use bellows_device::clock::{Clock, MockClock, SharedClock};
 /// they would on a real one.
 pub const STEP: Duration = Duration::from_millis(1);
 
-/// Real time a step may wait to settle before it goes on anyway: only a
-/// bound. Bytes can stay counted when a port closes between a write and its
-/// read; the wait must not hang on them.
-const SETTLE_BOUND: Duration = Duration::from_secs(2);
-
 /// A mock clock and the steps that move it.
 #[derive(Debug, Clone, Default)]
 pub struct VirtualTime {
@@ -48,24 +43,13 @@ impl VirtualTime {
         self.clock.elapsed()
     }
 
-    /// Waits (in real time, bounded) until the clock has settled.
     async fn settle(&self) {
-        // Lets the tasks the last step woke start before asking.
-        tokio::task::yield_now().await;
-        if !self.clock.wait_settled(SETTLE_BOUND).await {
-            let (woken, bytes) = self.clock.unsettled();
-            eprintln!("virtual time: going on unsettled after {SETTLE_BOUND:?}: {woken} woken waits not yet run, {bytes} bytes in flight");
-        }
+        self.clock.settle().await;
     }
 
     /// Moves the clock on by `d`, a [`STEP`] at a time.
     pub async fn run_for(&self, d: Duration) {
-        let end = self.elapsed() + d;
-        while self.elapsed() < end {
-            self.settle().await;
-            self.clock.advance(STEP.min(end - self.elapsed()));
-        }
-        self.settle().await;
+        self.clock.run_for(d, STEP).await;
     }
 
     /// Moves the clock a [`STEP`] at a time until `done` answers `Some`,

@@ -49,6 +49,10 @@ struct State {
 /// 2000-01-01T00:00:00Z.
 const WALL_BASE_S: u64 = 946_684_800;
 
+/// Real time [`MockClock::settle`] waits before it goes on anyway: only a
+/// bound, long enough for any task on a busy machine to have run.
+pub const SETTLE_BOUND: Duration = Duration::from_secs(2);
+
 impl Default for MockClock {
     fn default() -> Self {
         Self::new()
@@ -132,6 +136,44 @@ impl MockClock {
             if tokio::time::timeout_at(until, told).await.is_err() {
                 return self.settled();
             }
+        }
+    }
+
+    /// Waits until the clock has settled ([`MockClock::settled`]), at most
+    /// [`SETTLE_BOUND`] of real time: bytes can stay counted when a port
+    /// closes between a write and its read, and a test must not hang on them.
+    pub async fn settle(&self) {
+        // Lets the tasks the last move woke start before asking.
+        tokio::task::yield_now().await;
+        if !self.wait_settled(SETTLE_BOUND).await {
+            let (woken, bytes) = self.unsettled();
+            tracing::warn!(woken, bytes, "mock clock: going on unsettled after {SETTLE_BOUND:?}");
+        }
+    }
+
+    /// Moves the clock on by `d`, `step` at a time, each once the clock has settled.
+    pub async fn run_for(&self, d: Duration, step: Duration) {
+        let end = self.elapsed() + d;
+        while self.elapsed() < end {
+            self.settle().await;
+            self.advance(step.min(end - self.elapsed()));
+        }
+        self.settle().await;
+    }
+
+    /// Moves the clock `step` at a time, settling each, until `done` answers
+    /// `Some`; `None` once `limit` of clock time has gone by without it.
+    pub async fn run_until<T>(&self, limit: Duration, step: Duration, mut done: impl FnMut() -> Option<T>) -> Option<T> {
+        let end = self.elapsed() + limit;
+        loop {
+            self.settle().await;
+            if let Some(v) = done() {
+                return Some(v);
+            }
+            if self.elapsed() >= end {
+                return None;
+            }
+            self.advance(step);
         }
     }
 
