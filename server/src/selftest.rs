@@ -372,24 +372,45 @@ async fn dac_loopback(j: &JointRuntime, air_on_ok: bool, cancel: &tokio_util::sy
     if bad.is_empty() { Check::pass("dac_loopback", found.join("; ")) } else { Check::fail("dac_loopback", bad.join("; ")) }
 }
 
-/// The monitors once `done` holds, or after 3 s: a regulator takes tens to
-/// hundreds of ms, and the monitors come with each 100 ms status frame.
+/// The monitors once `done` holds, once they have held still for
+/// [`STILL_FOR`] without it (a bellows that does not rise, or the wrong
+/// one risen, will not change its mind), or after 3 s: a regulator takes
+/// tens to hundreds of ms, and the monitors come with each 100 ms status frame.
 async fn settle(
     monitors: &impl Fn() -> Option<[f64; 4]>,
     cancel: &tokio_util::sync::CancellationToken,
     done: impl Fn(&[f64; 4]) -> bool,
 ) -> Option<[f64; 4]> {
-    let deadline = Instant::now() + Duration::from_secs(3);
-    let mut last = None;
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs(3);
+    let mut last: Option<[f64; 4]> = None;
+    let mut still_since = started;
     while Instant::now() < deadline && !cancel.is_cancelled() {
         tokio::time::sleep(Duration::from_millis(100)).await;
-        last = monitors();
-        if last.as_ref().is_some_and(&done) {
-            break;
+        let now = monitors();
+        if now.as_ref().is_some_and(&done) {
+            return now;
         }
+        let moved = match (last, now) {
+            (Some(a), Some(b)) => a.iter().zip(b).any(|(x, y)| (x - y).abs() > STILL_PA || x.is_nan() != y.is_nan()),
+            _ => true,
+        };
+        if moved {
+            still_since = Instant::now();
+        } else if still_since.elapsed() >= STILL_FOR {
+            return now;
+        }
+        last = now;
     }
     last
 }
+
+/// How long the monitors must hold within [`STILL_PA`] for a loopback step
+/// to be judged without waiting out its 3 s.
+const STILL_FOR: Duration = Duration::from_millis(700);
+
+/// A change of a monitor reading smaller than this is noise, Pa.
+const STILL_PA: f64 = 1.5e3;
 
 fn twi_speed(scope: Option<StatusScope>, ldc: &bellows_device::ldc1614::LdcConfig) -> Check {
     let Some(s) = scope.filter(|s| s.register_read_ticks > 0) else {
