@@ -267,6 +267,16 @@ fn valid_origin(o: &str) -> bool {
         && o.is_ascii()
 }
 
+/// Default of `resume_poses_max`: poses in flight for every resumed stream together.
+pub const DEFAULT_RESUME_POSES_MAX: usize = 65_536;
+/// Default of `resume_poses_per_caller`.
+pub const DEFAULT_RESUME_POSES_PER_CALLER: usize = 16_384;
+
+/// The default number of heavy-work threads: all cores but one, at least one.
+pub fn default_heavy_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1))
+}
+
 /// The validated server configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -295,7 +305,7 @@ pub struct Config {
     /// The Foxglove live view.
     pub foxglove: FoxgloveSettings,
     /// Threads for heavy work (fits, exports, whole-run reads): at most all
-    /// cores but one, so that the sample path always has a core ([`crate::heavy`]).
+    /// cores but one, so that the sample path always has a core (the heavy-work pool).
     pub heavy_threads: usize,
     /// Heavy jobs waiting at once; more are refused with RESOURCE_EXHAUSTED.
     pub heavy_queue_max: usize,
@@ -325,10 +335,10 @@ impl Config {
             max_connections: crate::net::ConnectionLimits::default().max_connections,
             ready_file: None,
             foxglove: FoxgloveSettings::default(),
-            heavy_threads: crate::heavy::default_threads(),
+            heavy_threads: default_heavy_threads(),
             heavy_queue_max: 64,
-            resume_poses_max: crate::service::joint::DEFAULT_RESUME_POSES_MAX,
-            resume_poses_per_caller: crate::service::joint::DEFAULT_RESUME_POSES_PER_CALLER,
+            resume_poses_max: DEFAULT_RESUME_POSES_MAX,
+            resume_poses_per_caller: DEFAULT_RESUME_POSES_PER_CALLER,
             max_streams_per_connection: 128,
             clock: bellows_device::clock::real(),
         }
@@ -399,7 +409,7 @@ impl Config {
             return Err(ServerError::Config(format!("max_connections {} must be 1 to 65536", self.max_connections)));
         }
         self.foxglove.validate(self.insecure)?;
-        let most = crate::heavy::default_threads();
+        let most = default_heavy_threads();
         if !(1..=most).contains(&self.heavy_threads) {
             return Err(ServerError::Config(format!(
                 "heavy_threads {} must be 1 to {most} (all cores but one: heavy work must leave the sample path a core)",

@@ -247,33 +247,6 @@ pub struct SafeOutcome {
     pub detail: String,
 }
 
-/// Commands `safe` and reports what the bridge acknowledged. When it does not
-/// (link down, bridge stalled), the state is unknown: what the bridge's own
-/// output watchdog does then is said, not assumed to have happened.
-pub async fn apply_safe_state(j: &crate::joint::JointRuntime, safe: [f64; 4]) -> SafeOutcome {
-    let regulators = &j.config().regulators;
-    match j.link().set_pressures_pa(safe).await {
-        Ok(w) => {
-            let p = regulators.pressures_pa(w.counts);
-            j.control().set_commanded(p);
-            SafeOutcome { acknowledged_pa: Some(p), detail: format!("acknowledged by the bridge: DAC counts {:?}", w.counts) }
-        }
-        Err(e) => {
-            let watchdog = regulators.pressures_pa(regulators.safe_counts()).map(|p| (p / 1e3).round());
-            tracing::warn!(joint = %j.config().name, error = %e, "the bridge did not acknowledge the safe state");
-            SafeOutcome {
-                acknowledged_pa: None,
-                detail: format!(
-                    "unknown: the bridge did not acknowledge the safe state ({e}); a bridge that is running sets its \
-                     watchdog's safe outputs, {watchdog:?} kPa, once the host has been silent for {} ms, and a stalled \
-                     one keeps the outputs it had",
-                    j.link().watchdog_timeout().as_millis()
-                ),
-            }
-        }
-    }
-}
-
 /// A histogram of microsecond durations, 1 µs buckets up to 50 ms: exact
 /// percentiles at that resolution without keeping every tick.
 #[derive(Debug, Clone)]

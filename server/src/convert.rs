@@ -1,7 +1,7 @@
 //! Conversions between the domain types and the `bellows.v1` messages, in
 //! one place so that units and conventions are decided once.
 
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime};
 
 use bellows_device::ldc1614::{ChannelConfig, ClockSource, LdcConfig};
 use bellows_device::link::{LinkSample, LinkState};
@@ -9,16 +9,7 @@ use bellows_proto::v1 as pb;
 
 use crate::error::ServerError;
 
-/// A protobuf timestamp for a system time.
-pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
-    let d = t.duration_since(UNIX_EPOCH).unwrap_or_default();
-    prost_types::Timestamp { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
-}
-
-/// A protobuf timestamp for microseconds since 1970 (the store's times).
-pub fn timestamp_from_us(us: i64) -> prost_types::Timestamp {
-    prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 }
-}
+pub use crate::sample::{timestamp, timestamp_from_us};
 
 fn duration(d: Duration) -> prost_types::Duration {
     prost_types::Duration { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
@@ -414,4 +405,14 @@ pub fn measured_pressures(j: &crate::joint::JointRuntime) -> Vec<f64> {
         return Vec::new();
     }
     j.link().monitor_counts().map(|m| (0..4).map(|ch| channels[ch].monitor_pa(m[ch]).unwrap_or(f64::NAN)).collect()).unwrap_or_default()
+}
+
+/// A stored drive calibration in the API's form.
+pub fn drive_to_proto(d: &crate::store::DriveCalibration) -> pb::DriveCalibration {
+    pb::DriveCalibration {
+        idrive: d.idrive.iter().map(|&c| u32::from(c)).collect(),
+        rp_ohm: d.rp_ohm.to_vec(),
+        made_at: Some(timestamp_from_us(d.made_at_us)),
+        method: d.method.as_str().to_string(),
+    }
 }

@@ -68,10 +68,7 @@ struct Inner {
     niced: AtomicUsize,
 }
 
-/// The default number of threads: all cores but one, at least one.
-pub fn default_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get().saturating_sub(1).max(1))
-}
+pub use crate::config::default_heavy_threads as default_threads;
 
 impl HeavyWork {
     /// Starts `threads` worker threads with room for `queue_max` jobs waiting.

@@ -345,8 +345,8 @@ impl JudgedSample {
         Some(pb::Pose {
             sequence: r.sequence,
             epoch: self.epoch,
-            acquired_time: Some(crate::convert::timestamp_from_us(r.acquired_us)),
-            host_time: Some(crate::convert::timestamp_from_us(r.host_us)),
+            acquired_time: Some(timestamp_from_us(r.acquired_us)),
+            host_time: Some(timestamp_from_us(r.host_us)),
             inductance_h: r.inductance_h.to_vec(),
             proximal: Some(bend(&pose.proximal)),
             distal: Some(bend(&pose.distal)),
@@ -454,6 +454,17 @@ fn bend(b: &Bend) -> pb::Bend {
 
 fn vec3(v: &Vector3<f64>) -> pb::Vector3 {
     pb::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+/// A protobuf timestamp for a system time.
+pub fn timestamp(t: std::time::SystemTime) -> prost_types::Timestamp {
+    let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    prost_types::Timestamp { seconds: d.as_secs() as i64, nanos: d.subsec_nanos() as i32 }
+}
+
+/// A protobuf timestamp for microseconds since 1970 (the store's times).
+pub fn timestamp_from_us(us: i64) -> prost_types::Timestamp {
+    prost_types::Timestamp { seconds: us.div_euclid(1_000_000), nanos: (us.rem_euclid(1_000_000) * 1000) as i32 }
 }
 
 #[cfg(test)]

@@ -16,9 +16,9 @@ use bellows_device::ldc1614::registers as reg;
 use bellows_device::protocol::StatusScope;
 use tracing::info;
 
-use crate::drive::LeaseGuard;
 use crate::error::ServerError;
 use crate::joint::JointRuntime;
+use crate::joint::drive::LeaseGuard;
 
 /// One check's outcome.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

@@ -338,7 +338,7 @@ impl ControlService for ControlApi {
         let safe = settings.safe_pressures(j.control().commanded());
         // Commanded again even after a session applied it: the answer is then
         // what the bridge acknowledges now, not what the session meant to set.
-        let outcome = crate::control::apply_safe_state(j, safe).await;
+        let outcome = j.apply_safe_state(safe).await;
         j.record_event("stop", &format!("safe state by {who}: {}", outcome.detail)).await;
         info!(joint = %j.config().name, by = %who, session_ended = ended, acknowledged = outcome.acknowledged_pa.is_some(), "stop");
         Ok(Response::new(pb::StopResponse {
@@ -663,7 +663,7 @@ impl Session {
     async fn finish(self, (reason, detail): End, stats: Stats) {
         let j = &self.joint;
         let safe = self.settings.safe_pressures(j.control().commanded());
-        let outcome = crate::control::apply_safe_state(j, safe).await;
+        let outcome = j.apply_safe_state(safe).await;
         j.control().record.send_replace(None);
         let summary = stats.summary();
         *j.control().timing.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);

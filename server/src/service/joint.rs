@@ -41,10 +41,7 @@ pub struct ResumeBudget {
     callers: Arc<std::sync::Mutex<std::collections::HashMap<String, Arc<tokio::sync::Semaphore>>>>,
 }
 
-/// Default of `resume_poses_max`: poses in flight for every resumed stream together.
-pub const DEFAULT_RESUME_POSES_MAX: usize = 65_536;
-/// Default of `resume_poses_per_caller`.
-pub const DEFAULT_RESUME_POSES_PER_CALLER: usize = 16_384;
+pub use crate::config::{DEFAULT_RESUME_POSES_MAX, DEFAULT_RESUME_POSES_PER_CALLER};
 
 impl ResumeBudget {
     /// Budgets of `all` poses in flight, and `per_caller` for each caller.
@@ -506,7 +503,7 @@ impl JointService for JointApi {
         Ok(Response::new(pb::GetDeviceConfigResponse {
             ldc_config: Some(convert::ldc_to_proto(&j.link().ldc_config())),
             tank_capacitance_f: j.config().tank_capacitance_f.to_vec(),
-            drive_calibration: j.drive_calibration().as_ref().map(crate::drive::to_proto),
+            drive_calibration: j.drive_calibration().as_ref().map(crate::convert::drive_to_proto),
             i2c_address: u32::from(j.config().i2c_address),
         }))
     }
@@ -522,7 +519,7 @@ impl JointService for JointApi {
         // controller acting on it. The lease, as CalibrateDrive takes it,
         // refuses while a session holds the joint, with the same message.
         let lease = j.control().acquire(&j.config().name, &format!("device configuration by {caller}"))?;
-        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
+        let _guard = crate::joint::drive::LeaseGuard { j, session: lease.session };
         let before = j.link().ldc_config().channels.map(|c| c.idrive);
         let idrive = cfg.channels.map(|c| c.idrive);
         // A new IDRIVE is a drive calibration made by hand: stored before it is
@@ -551,9 +548,9 @@ impl JointService for JointApi {
             crate::drive::DEFAULT_STRAIGHT_TIMEOUT,
             (0.0, crate::drive::MAX_STRAIGHT_TIMEOUT.as_secs_f64()),
         )?;
-        let (d, straight) = crate::drive::calibrate(j, store, &caller, timeout).await?;
+        let (d, straight) = crate::joint::drive::calibrate(j, store, &caller, timeout).await?;
         Ok(Response::new(pb::CalibrateDriveResponse {
-            drive_calibration: Some(crate::drive::to_proto(&d)),
+            drive_calibration: Some(crate::convert::drive_to_proto(&d)),
             bend_deg: straight.bend_rad().map(f64::to_degrees),
             straight_by: straight.source().to_string(),
         }))
@@ -585,7 +582,7 @@ impl JointService for JointApi {
             .map_err(|_| ServerError::InvalidArgument(format!("value {:#x} is not a 16-bit register value", req.value)))?;
         let name = &j.config().name;
         let lease = j.control().acquire(name, &format!("register write by {caller}"))?;
-        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
+        let _guard = crate::joint::drive::LeaseGuard { j, session: lease.session };
         j.link().write_register(addr, value).await.map_err(ServerError::from)?;
         let reg_name = bellows_device::ldc1614::registers::name(addr).unwrap_or("?");
         j.record_event("register_write", &format!("{reg_name} ({addr:#04x}) = {value:#06x} by {caller}")).await;
@@ -606,7 +603,7 @@ impl JointService for JointApi {
         let j = self.joint(&r.get_ref().joint)?;
         let name = &j.config().name;
         let lease = j.control().acquire(name, &format!("DAC EEPROM write by {caller}"))?;
-        let _guard = crate::drive::LeaseGuard { j, session: lease.session };
+        let _guard = crate::joint::drive::LeaseGuard { j, session: lease.session };
         let d = j.link().persist_dac_safe().await.map_err(ServerError::from)?;
         j.control().set_commanded([0.0; 4]);
         j.record_event("dac_persisted", &format!("the DAC's EEPROM now powers up vented, by {caller}")).await;

@@ -6,6 +6,8 @@
 //! never waits on a subscriber: poses go out on a `broadcast`, where a slow
 //! subscriber falls behind on its own and is told how many it missed.
 
+pub mod drive;
+
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
@@ -20,7 +22,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
 use crate::config::{DeviceSource, JointConfig};
-use crate::control::{ControlRecord, Feedback, JointControl};
+use crate::control::{ControlRecord, Feedback, JointControl, SafeOutcome};
 use crate::error::ServerError;
 
 pub use crate::sample::ActiveCalibration;
@@ -656,5 +658,35 @@ impl Pipeline {
             debug!(joint = %self.name, sequence, error = %e, "estimate failed; the pose is held");
         }
         judged
+    }
+}
+
+impl JointRuntime {
+    /// Commands `safe` and reports what the bridge acknowledged. When it does not
+    /// (link down, bridge stalled), the state is unknown: what the bridge's own
+    /// output watchdog does then is said, not assumed to have happened.
+    pub async fn apply_safe_state(&self, safe: [f64; 4]) -> SafeOutcome {
+        let j = self;
+        let regulators = &j.config().regulators;
+        match j.link().set_pressures_pa(safe).await {
+            Ok(w) => {
+                let p = regulators.pressures_pa(w.counts);
+                j.control().set_commanded(p);
+                SafeOutcome { acknowledged_pa: Some(p), detail: format!("acknowledged by the bridge: DAC counts {:?}", w.counts) }
+            }
+            Err(e) => {
+                let watchdog = regulators.pressures_pa(regulators.safe_counts()).map(|p| (p / 1e3).round());
+                tracing::warn!(joint = %j.config().name, error = %e, "the bridge did not acknowledge the safe state");
+                SafeOutcome {
+                    acknowledged_pa: None,
+                    detail: format!(
+                        "unknown: the bridge did not acknowledge the safe state ({e}); a bridge that is running sets its \
+                         watchdog's safe outputs, {watchdog:?} kPa, once the host has been silent for {} ms, and a stalled \
+                         one keeps the outputs it had",
+                        j.link().watchdog_timeout().as_millis()
+                    ),
+                }
+            }
+        }
     }
 }
