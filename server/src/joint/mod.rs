@@ -119,6 +119,9 @@ pub struct JointRuntime {
     calibration: watch::Sender<ActiveCalibration>,
     /// Stream epoch of this server run.
     epoch: u64,
+    /// When this runtime started, µs since 1970 on its clock: the runs it
+    /// recorded started at or after it.
+    started_us: i64,
     /// Poses not delivered to slow subscribers.
     subscriber_drops: Arc<std::sync::atomic::AtomicU64>,
     /// Last sequence number assigned.
@@ -313,6 +316,7 @@ impl JointRuntime {
             drive_calibration: Mutex::new(drive),
             mock_dir,
             imu: imu.clone(),
+            started_us: bellows_device::clock::unix_us(clock.wall()) as i64,
             clock: Arc::clone(&clock),
         });
         let pipeline = Pipeline {
@@ -351,6 +355,11 @@ impl JointRuntime {
     /// The clock this joint runs on.
     pub fn clock(&self) -> &SharedClock {
         &self.clock
+    }
+
+    /// When this runtime started, µs since 1970 on its clock.
+    pub fn started_us(&self) -> i64 {
+        self.started_us
     }
 
     /// Microseconds since 1970 on this joint's clock, the run log's unit.

@@ -691,7 +691,7 @@ impl Backfill {
         let runs = listed
             .iter()
             .rev()
-            .filter(|r| r.started_at_us >= j.epoch() as i64)
+            .filter(|r| r.started_at_us >= j.started_us())
             .map(|r| (r.run_id, r.calibrations().last().copied().unwrap_or(0)))
             .collect();
         Ok(Backfill {

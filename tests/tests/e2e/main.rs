@@ -585,26 +585,34 @@ async fn runs_record_list_page_read_and_refuse_bad_queries() {
     server.stop().await.expect("clean shutdown");
 }
 
+/// On the mock clock: the ring moves past the resume point in 1.5 s of
+/// the server's time, however long the machine takes over it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_resume_older_than_the_ring_is_backfilled_from_the_run_log() {
     use bellows_proto::v1::run_service_client::RunServiceClient;
     let mut cfg = Config::default_mock();
-    // A ring of about 200 poses (0.4 s at the default rate).
+    // A ring of about 60 poses (0.1 s at the default rate).
     cfg.ring = Duration::from_millis(100);
-    let (server, mut c) = serving(cfg).await;
+    let vt = bellows_e2e::virtual_time::VirtualTime::new();
+    let (server, mut c) = vt.serving(cfg).await;
+    let limit = Duration::from_secs(10);
     let before_run = c.get_pose("joint0").await.expect("pose").sequence;
     let mut runs = RunServiceClient::with_interceptor(c.channel(), c.interceptor());
     runs.start_run(pb::StartRunRequest { joint: "joint0".into(), label: "resume".into(), notes: String::new() }).await.expect("starts");
     let mut s = c.stream_pose("joint0", StreamOptions::default(), None).await.expect("stream");
-    let first = poses(&collect(&mut s, 100).await);
+    let first = poses(&vt.while_running(limit, collect(&mut s, 100)).await);
     let (last_seq, _) = *first.last().expect("poses");
     let epoch = c.get_pose("joint0").await.expect("pose").epoch;
     drop(s);
     // Long enough for the ring to move well past the resume point.
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    vt.run_for(Duration::from_millis(1500)).await;
     let mut s = c.stream_pose("joint0", StreamOptions::default(), Some((epoch, last_seq))).await.expect("stream");
-    let items = collect(&mut s, 900).await;
-    assert!(items.iter().all(|i| matches!(i, StreamItem::Pose(..))), "no gap while the joint was recording");
+    let items = vt.while_running(limit, collect(&mut s, 900)).await;
+    assert!(
+        items.iter().all(|i| matches!(i, StreamItem::Pose(..))),
+        "no gap while the joint was recording: {:?}",
+        items.iter().find(|i| !matches!(i, StreamItem::Pose(..)))
+    );
     let seqs = poses(&items);
     assert_eq!(seqs[0].0, last_seq + 1);
     for w in seqs.windows(2) {
@@ -612,7 +620,7 @@ async fn a_resume_older_than_the_ring_is_backfilled_from_the_run_log() {
     }
     // From before the run started: a gap for what was never recorded, then poses.
     let mut s = c.stream_pose("joint0", StreamOptions::default(), Some((epoch, before_run.saturating_sub(200)))).await.expect("stream");
-    match collect(&mut s, 1).await.remove(0) {
+    match vt.while_running(limit, collect(&mut s, 1)).await.remove(0) {
         StreamItem::Gap { reason, .. } => assert!(reason.contains("run log"), "{reason}"),
         other => panic!("expected a gap first, got {other:?}"),
     }
