@@ -260,11 +260,10 @@ impl<W: Write> McapRun<W> {
     }
 }
 
-/// The chunks' compression. LZ4, not zstd: with the file written on one
-/// thread and the scene at 60 Hz, bellows-bench export measured zstd at
-/// level one at 99 600–111 000 samples/s for a 600 000-sample run, and LZ4
-/// at 154 000; the files are about twice as large (171 against 84 bytes a
-/// sample there). Both are MCAP's standard codecs.
+/// The chunks' compression. LZ4, not zstd: it compresses several times
+/// faster for files about twice as large, and the export is written on one
+/// thread (docs/foxglove.md, "Two choices and why"). Both are MCAP's
+/// standard codecs.
 const COMPRESSION: mcap::Compression = mcap::Compression::Lz4;
 
 /// The run's metadata as MCAP metadata: strings, named as in bellows.v1.Run.

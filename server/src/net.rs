@@ -247,8 +247,8 @@ async fn accept_loop(
         if std::mem::take(&mut failing) {
             info!(%peer, "accepting connections again");
         }
-        // TCP_NODELAY on every connection: with Nagle's algorithm and delayed
-        // ACKs small pose messages wait ~10 ms (measured with bellows-bench stream).
+        // TCP_NODELAY on every connection: with Nagle's algorithm, a small
+        // pose message waits for the peer's delayed ACK.
         if let Err(e) = tcp.set_nodelay(true) {
             debug!(%peer, error = %e, "could not set TCP_NODELAY");
         }

@@ -49,9 +49,9 @@ struct Args {
     /// a warning and no view.
     #[arg(long, env = "BELLOWS_FOXGLOVE", value_name = "ADDR|off|default")]
     foxglove: Option<FoxgloveListen>,
-    /// Runtime threads: 1 runs everything on one thread (the lowest CPU and
-    /// latency measured on 2 cores, up to 64 subscribers; 2 threads about
-    /// doubled the CPU there); more spread connections over cores.
+    /// Runtime threads: 1 runs everything on one thread, which hands no
+    /// wake-ups between cores (docs/performance.md compares); more spread
+    /// connections over cores.
     #[arg(long, env = "BELLOWS_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
     threads: u16,
 }

@@ -142,7 +142,7 @@ enum Cmd {
         /// (comma-separated: tf, scene, pose, raw, control, imu), to see
         /// what each costs. `--topics tf` is a write a scene period and
         /// little else, which is the floor a viewer at that rate costs.
-        /// Default: every channel, as the figure is measured.
+        /// Default: every channel, as a Foxglove layout subscribes.
         #[arg(long, value_delimiter = ',')]
         topics: Vec<String>,
         /// One JSON object instead of a table.

@@ -152,9 +152,8 @@ pub(crate) fn stream(b: &StreamBench<'_>, json_out: bool) -> Result<()> {
     let (tls_files, opts, config, scheme) = tls_setup(&dir, tls)?;
     let (server, port) = spawn_bellowsd(&bellowsd, server_threads, &dir, mock.link_path(), config.as_deref(), "off")?;
     // One thread by default: with the streams on one connection it has no
-    // wake-ups to hand to another thread (measured at 64 subscribers: p99
-    // 1.46-1.68 ms single-threaded, 1.73-1.78 ms with two workers). With a
-    // connection each, one thread cannot keep up with 64 (p99 8.6 ms).
+    // wake-ups to hand to another thread. With a connection each, one
+    // thread falls behind at many subscribers (docs/performance.md).
     let rt = if client_threads == 0 {
         tokio::runtime::Builder::new_current_thread().enable_all().build()?
     } else {
