@@ -68,8 +68,6 @@ struct Inner {
     niced: AtomicUsize,
 }
 
-pub use crate::config::default_heavy_threads as default_threads;
-
 impl HeavyWork {
     /// Starts `threads` worker threads with room for `queue_max` jobs waiting.
     /// The threads end once every clone of the pool is dropped.
@@ -315,6 +313,6 @@ mod tests {
     #[test]
     fn default_threads_leave_a_core_free() {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        assert_eq!(default_threads(), cores.saturating_sub(1).max(1));
+        assert_eq!(crate::config::default_heavy_threads(), cores.saturating_sub(1).max(1));
     }
 }

@@ -426,7 +426,7 @@ impl Store {
 
     /// Microseconds since 1970 on this store's clock.
     pub fn now_us(&self) -> i64 {
-        bellows_device::clock::unix_us(self.clock.wall()) as i64
+        self.clock.now_us()
     }
 
     /// Records the outcome of a write the server depends on (the run

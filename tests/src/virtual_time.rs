@@ -11,9 +11,9 @@
 
 use std::future::Future;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use bellows_device::clock::{Clock, MockClock, SharedClock};
+use bellows_device::clock::{MockClock, SharedClock};
 
 /// The default step: shorter than any period the joint keeps (a set takes
 /// about 1.7 ms), so that the mock device and the link see time go by as
@@ -43,10 +43,6 @@ impl VirtualTime {
         self.clock.elapsed()
     }
 
-    async fn settle(&self) {
-        self.clock.settle().await;
-    }
-
     /// Moves the clock on by `d`, a [`STEP`] at a time.
     pub async fn run_for(&self, d: Duration) {
         self.clock.run_for(d, STEP).await;
@@ -62,18 +58,13 @@ impl VirtualTime {
     {
         let end = self.elapsed() + limit;
         loop {
-            self.settle().await;
+            self.clock.settle().await;
             if let Some(v) = done().await {
                 return v;
             }
             assert!(self.elapsed() < end, "{what}: not within {limit:?} of clock time");
             self.run_for(every).await;
         }
-    }
-
-    /// The clock's reading now.
-    pub fn now(&self) -> Instant {
-        Clock::now(&self.clock)
     }
 
     /// Runs `fut` to its end, moving the clock a [`STEP`] at a time while
@@ -86,7 +77,7 @@ impl VirtualTime {
                 biased;
                 v = &mut fut => return v,
                 () = async {
-                    self.settle().await;
+                    self.clock.settle().await;
                     assert!(self.elapsed() < end, "not done within {limit:?} of clock time");
                     self.clock.advance(STEP);
                 } => {}

@@ -85,7 +85,23 @@ pub fn schema(topic: Topic) -> Schema {
     };
     // foxglove's generated messages always carry their schema; the fallback
     // keeps the function total without an unwrap.
-    foxglove.unwrap_or_else(|| Schema::new(topic.schema_name(), "protobuf", bellows_schema(topic.schema_name())))
+    foxglove.unwrap_or_else(|| Schema::new(topic.schema_name(), "protobuf", bellows_schema_once(topic)))
+}
+
+/// [`bellows_schema`] of a bellows topic, worked out once per process: every
+/// viewer connection and every export asks for it.
+fn bellows_schema_once(topic: Topic) -> std::borrow::Cow<'static, [u8]> {
+    use std::sync::OnceLock;
+    static POSE: OnceLock<Vec<u8>> = OnceLock::new();
+    static RAW: OnceLock<Vec<u8>> = OnceLock::new();
+    static CONTROL: OnceLock<Vec<u8>> = OnceLock::new();
+    let cell = match topic {
+        Topic::Pose => &POSE,
+        Topic::Raw => &RAW,
+        Topic::Control => &CONTROL,
+        Topic::Tf | Topic::Scene | Topic::Imu | Topic::Events => return bellows_schema(topic.schema_name()).into(),
+    };
+    cell.get_or_init(|| bellows_schema(topic.schema_name())).as_slice().into()
 }
 
 /// The descriptor set a viewer needs for the bellows message `name`: the

@@ -82,6 +82,11 @@ impl dyn Clock {
         self.sleep_until(self.now() + d)
     }
 
+    /// Wall time now as microseconds since the Unix epoch, the run log's unit.
+    pub fn now_us(&self) -> i64 {
+        unix_us(self.wall()) as i64
+    }
+
     /// Time since `earlier` by this clock, zero if `earlier` is later.
     pub fn since(&self, earlier: Instant) -> Duration {
         self.now().saturating_duration_since(earlier)

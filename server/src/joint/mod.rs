@@ -316,7 +316,7 @@ impl JointRuntime {
             drive_calibration: Mutex::new(drive),
             mock_dir,
             imu: imu.clone(),
-            started_us: bellows_device::clock::unix_us(clock.wall()) as i64,
+            started_us: clock.now_us(),
             clock: Arc::clone(&clock),
         });
         let pipeline = Pipeline {
@@ -364,7 +364,7 @@ impl JointRuntime {
 
     /// Microseconds since 1970 on this joint's clock, the run log's unit.
     pub fn now_us(&self) -> i64 {
-        bellows_device::clock::unix_us(self.clock.wall()) as i64
+        self.clock.now_us()
     }
 
     /// Wall time of an instant on this joint's clock (a link sample's
@@ -585,7 +585,7 @@ impl Pipeline {
     fn event(&self, kind: &'static str, detail: String) {
         if let (Some(w), Some(run)) = (&self.writer, *self.recording.borrow()) {
             let w = w.clone();
-            let t = bellows_device::clock::unix_us(self.clock.wall()) as i64;
+            let t = self.clock.now_us();
             tokio::spawn(async move { w.event(run, t, kind, &detail).await });
         }
     }
@@ -648,7 +648,7 @@ impl Pipeline {
     fn judge(&mut self, sequence: u64, s: &LinkSample) -> crate::sample::JudgedSample {
         let cal = self.calibration.borrow().clone();
         let control = *self.control_record.borrow();
-        let us = |t: SystemTime| t.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as i64).unwrap_or(0);
+        let us = |t: SystemTime| bellows_device::clock::unix_us(t) as i64;
         let at = crate::sample::Observed {
             sequence,
             epoch: self.epoch,

@@ -41,7 +41,7 @@ pub struct ResumeBudget {
     callers: Arc<std::sync::Mutex<std::collections::HashMap<String, Arc<tokio::sync::Semaphore>>>>,
 }
 
-pub use crate::config::{DEFAULT_RESUME_POSES_MAX, DEFAULT_RESUME_POSES_PER_CALLER};
+use crate::config::{DEFAULT_RESUME_POSES_MAX, DEFAULT_RESUME_POSES_PER_CALLER};
 
 impl ResumeBudget {
     /// Budgets of `all` poses in flight, and `per_caller` for each caller.
