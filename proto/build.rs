@@ -15,6 +15,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     // Kept for gRPC server reflection.
     std::fs::write(out.join("bellows_descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
-    tonic_prost_build::configure().compile_fds(fds)?;
+    // ReadRunResponse is written by hand, to carry samples the server has
+    // already encoded (src/read.rs says why).
+    tonic_prost_build::configure()
+        .codec_path("crate::codec::SliceCodec")
+        .extern_path(".bellows.v1.ReadRunResponse", "crate::read::ReadRunResponse")
+        .compile_fds(fds)?;
     Ok(())
 }

@@ -178,7 +178,7 @@ impl Paged for ReadState {
             if !(self.n - 1).is_multiple_of(self.every) {
                 continue;
             }
-            if self.batch.push(self.ctx.row(rec, self.omit_raw)) {
+            if self.batch.push(&self.ctx.row(rec, self.omit_raw)) {
                 out.push(self.batch.take());
             }
         }
@@ -188,7 +188,8 @@ impl Paged for ReadState {
 
 /// The ReadRun message being filled: rows, or columns for a columnar read.
 enum ReadBatch {
-    Rows(Vec<pb::RunSample>),
+    /// Rows, encoded as they come (bellows_proto::read says why).
+    Rows(bellows_proto::read::EncodedSamples),
     // Boxed: a builder is 800 bytes of arrays' headers, made once a read.
     Columns(Box<bellows_proto::columns::ColumnsBuilder>),
 }
@@ -198,19 +199,19 @@ impl ReadBatch {
         if columnar {
             ReadBatch::Columns(Box::new(bellows_proto::columns::ColumnsBuilder::new()))
         } else {
-            ReadBatch::Rows(Vec::with_capacity(READ_BATCH))
+            ReadBatch::Rows(Default::default())
         }
     }
 
     /// Adds a sample; true once the message is full.
-    fn push(&mut self, row: bellows_proto::columns::Row) -> bool {
+    fn push(&mut self, row: &bellows_proto::columns::Row) -> bool {
         match self {
-            ReadBatch::Rows(b) => {
-                b.push(row.into_sample());
-                b.len() == READ_BATCH
+            ReadBatch::Rows(encoded) => {
+                encoded.push_row(row);
+                encoded.len() == READ_BATCH
             }
             ReadBatch::Columns(c) => {
-                c.push_row(&row);
+                c.push_row(row);
                 c.rows() == COLUMNS_BATCH
             }
         }
@@ -218,7 +219,7 @@ impl ReadBatch {
 
     fn is_empty(&self) -> bool {
         match self {
-            ReadBatch::Rows(b) => b.is_empty(),
+            ReadBatch::Rows(encoded) => encoded.is_empty(),
             ReadBatch::Columns(c) => c.rows() == 0,
         }
     }
@@ -226,8 +227,8 @@ impl ReadBatch {
     /// The message, leaving this batch empty for the next.
     fn take(&mut self) -> pb::ReadRunResponse {
         match self {
-            ReadBatch::Rows(b) => pb::ReadRunResponse { samples: std::mem::take(b), columns: None },
-            ReadBatch::Columns(c) => pb::ReadRunResponse { samples: vec![], columns: Some(c.take()) },
+            ReadBatch::Rows(encoded) => pb::ReadRunResponse::of_encoded(encoded),
+            ReadBatch::Columns(c) => pb::ReadRunResponse { columns: Some(c.take()), ..Default::default() },
         }
     }
 }

@@ -60,9 +60,14 @@ async fn serve_database(
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     cfg.listen = addr;
+    let joint = cfg.joints[0].name.clone();
     let shutdown = tokio_util::sync::CancellationToken::new();
     let server = tokio::spawn(bellows_server::run(listener, cfg, shutdown.clone()));
     let c = connect_when_up(&format!("http://{addr}"), &Default::default()).await;
+    // Timed from the simulated joint's first pose: until then its start
+    // (the plant's coupling tables, a third of a core-second) shares the
+    // read's two cores.
+    bellows_e2e::first_pose(&c, &joint, 20).await;
     Ok((c.runs(), shutdown, server))
 }
 
@@ -77,6 +82,16 @@ pub(crate) async fn build_run(db: &std::path::Path, samples: u64) -> Result<(i64
     let stored = store.get_run(run).await?.sample_count as u64;
     store.close().await;
     Ok((run, stored))
+}
+
+/// Reads of the run, each way, in `ingest`.
+const READS: usize = 3;
+
+/// The middle value of `v` (of an odd count).
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
@@ -216,23 +231,33 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
         let bytes = std::fs::metadata(&db)?.len() as f64;
         drop(rstore);
         let (mut runs, shutdown, server) = serve_database(&db).await?;
-        let t0 = Instant::now();
-        let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
+        // Each read three times, the median reported: one read of a 2-vCPU
+        // VM's is at the mercy of its neighbours.
+        let mut read_rates = Vec::new();
         let mut read = 0u64;
-        while let Some(batch) = s.message().await? {
-            read += batch.samples.len() as u64;
+        for _ in 0..READS {
+            let t0 = Instant::now();
+            let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
+            read = 0;
+            while let Some(batch) = s.message().await? {
+                read += batch.samples.len() as u64;
+            }
+            read_rates.push(read as f64 / t0.elapsed().as_secs_f64());
+            anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
         }
-        let read_rate = read as f64 / t0.elapsed().as_secs_f64();
         // The same run as columns (numpy, pandas and Arrow read it so).
-        let t0 = Instant::now();
-        let req = pb::ReadRunRequest { run_id: read_run, columnar: true, ..Default::default() };
-        let mut s = runs.read_run(req).await?.into_inner();
-        let mut columnar = 0u64;
-        while let Some(batch) = s.message().await? {
-            columnar += batch.columns.as_ref().map_or(0, |c| u64::from(c.rows));
+        let mut columnar_rates = Vec::new();
+        for _ in 0..READS {
+            let t0 = Instant::now();
+            let req = pb::ReadRunRequest { run_id: read_run, columnar: true, ..Default::default() };
+            let mut s = runs.read_run(req).await?.into_inner();
+            let mut columnar = 0u64;
+            while let Some(batch) = s.message().await? {
+                columnar += batch.columns.as_ref().map_or(0, |c| u64::from(c.rows));
+            }
+            columnar_rates.push(columnar as f64 / t0.elapsed().as_secs_f64());
+            anyhow::ensure!(columnar as i64 == stored, "the columnar ReadRun returned {columnar} of {stored} samples");
         }
-        let columnar_rate = columnar as f64 / t0.elapsed().as_secs_f64();
-        anyhow::ensure!(columnar as i64 == stored, "the columnar ReadRun returned {columnar} of {stored} samples");
         // GetRun of that run, twice: its summaries (IMU and tracking errors) cover every sample.
         let mut get_ms = Vec::new();
         for _ in 0..2 {
@@ -242,14 +267,15 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
         }
         shutdown.cancel();
         let _ = server.await;
-        anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
         anyhow::Ok(json!({
             "samples_per_s": best.0,
             "lost": best.1,
             "read_run_offered_samples_per_s": offered,
             "baseline_samples_per_s": baseline,
-            "read_samples_per_s": read_rate,
-            "read_columnar_samples_per_s": columnar_rate,
+            "read_samples_per_s": median(&read_rates),
+            "read_samples_per_s_each": read_rates,
+            "read_columnar_samples_per_s": median(&columnar_rates),
+            "read_columnar_samples_per_s_each": columnar_rates,
             "read_samples": read,
             "get_run_first_ms": get_ms[0],
             "get_run_again_ms": get_ms[1],
