@@ -83,12 +83,24 @@ def test_a_pose_stream_resumes_across_a_server_restart(own_server: Bellowsd) -> 
         assert isinstance(last, bc.Pose)
         own_server.stop()
         own_server.start()
-        after = list(itertools.islice(stream, 200))
-        gaps = [x for x in after if isinstance(x, bc.Gap)]
-        poses = [x for x in after if isinstance(x, bc.Pose)]
+        # What the old server sent before it stopped may still be on its
+        # way (more of it the slower this process reads): read up to the new
+        # epoch's first pose, as far as the old epoch could have got.
+        after: list[bc.Pose | bc.Gap] = []
+        for x in itertools.islice(stream, 20_000):
+            after.append(x)
+            if isinstance(x, bc.Pose) and x.epoch != last.epoch:
+                break
+        gaps = [i for i, x in enumerate(after) if isinstance(x, bc.Gap)]
         assert gaps, "a restart loses poses, and the stream says so"
-        assert poses and all(p.epoch != last.epoch for p in poses), "the stream goes on in the new epoch"
-        assert after.index(gaps[0]) < after.index(poses[0]), "the gap comes before the new epoch's poses"
+        old = [x for x in after[: gaps[0]] if isinstance(x, bc.Pose)]
+        assert [p.sequence for p in old] == list(range(last.sequence + 1, last.sequence + 1 + len(old))), (
+            "before the gap, the old epoch's poses go on in order"
+        )
+        assert all(p.epoch == last.epoch for p in old)
+        new = after[-1]
+        assert isinstance(new, bc.Pose) and new.epoch != last.epoch, "the stream goes on in the new epoch"
+        assert all(isinstance(x, bc.Gap) for x in after[gaps[0] : -1]), "after the gap, only the new epoch"
 
 
 def test_a_raw_stream_reconnects_across_a_server_restart_and_reports_the_loss(own_server: Bellowsd) -> None:
