@@ -73,11 +73,12 @@ fn firmware_elf() -> Option<PathBuf> {
     }
 }
 
-/// One simavr at a time: a harness keeps a core busy while it keeps up with
-/// the wall clock, and eleven of them beside the rest of the suite would slow
-/// every timing-sensitive test on a two-core machine.
+/// Two simavrs at a time. A harness throttled to the wall clock takes about
+/// a quarter of a core (16 MHz of AVR), and its rig in this process less
+/// than half of one, so two rigs leave room on a two-core machine; eighteen
+/// beside the rest of the suite would not.
 async fn simavr_slot() -> tokio::sync::SemaphorePermit<'static> {
-    static SLOT: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(1);
+    static SLOT: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
     SLOT.acquire().await.expect("the semaphore is never closed")
 }
 
