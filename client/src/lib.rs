@@ -181,15 +181,20 @@ impl From<Option<pb::Bend>> for Bend {
     }
 }
 
-/// A pose estimate.
+/// A pose estimate (bellows.v1.Pose), field for field the Python client's
+/// `Pose`: its JSON is `Pose.to_dict()`'s, times as RFC 3339.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Pose {
     /// Sequence number (monotonic per joint within the epoch).
     pub sequence: u64,
-    /// Stream epoch.
+    /// The server run (epoch) that numbered it.
     pub epoch: u64,
-    /// Acquisition time.
+    /// When the sample was acquired.
+    #[serde(serialize_with = "rfc3339_opt")]
     pub acquired_time: Option<SystemTime>,
+    /// When the server received it.
+    #[serde(serialize_with = "rfc3339_opt")]
+    pub host_time: Option<SystemTime>,
     /// [L1a, L2a, L3b, L4b], henries (NaN where a channel was flagged).
     pub inductance_h: Vec<f64>,
     /// Proximal half.
@@ -198,16 +203,33 @@ pub struct Pose {
     pub distal: Bend,
     /// The whole joint as one constant-curvature section.
     pub overall: Bend,
+    /// Twist about the tip's axis, radians.
+    pub twist_rad: f64,
     /// Tip orientation quaternion (x, y, z, w).
-    pub orientation: [f64; 4],
+    pub orientation_xyzw: [f64; 4],
     /// Tip position, metres.
     pub tip_position_m: [f64; 3],
+    /// Lateral displacement of the tip (its x), metres: what no IMU sees.
+    pub lateral_displacement_x_m: f64,
+    /// Lateral displacement of the tip (its y), metres.
+    pub lateral_displacement_y_m: f64,
     /// End of the arm, metres, if configured.
     pub arm_tip_position_m: Option<[f64; 3]>,
     /// The calibration version the estimate was made with (0: the model-generated default).
     pub calibration: u32,
+    /// What may be wrong with it.
+    pub quality: Quality,
+    /// The IMU read as one section, when an IMU is read.
+    pub imu: Option<Bend>,
+    /// Poses this subscriber missed just before this one (streams only).
+    pub missed: u64,
+}
+
+/// What may be wrong with a pose: `ok` when nothing is, `valid` when it may be used.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
+pub struct Quality {
     /// No flag is set at all (warnings included).
-    pub quality_ok: bool,
+    pub ok: bool,
     /// The pose may be used: no channel rejected, and the estimate is one the
     /// joint can take. Warnings (amplitude, stale, …) leave it true. Decide on this.
     pub valid: bool,
@@ -215,8 +237,34 @@ pub struct Pose {
     pub invalid_reasons: Vec<String>,
     /// Each channel's quality flags by name.
     pub channel_flags: Vec<Vec<String>>,
+    /// The estimate lies outside the range its calibration was fitted over.
+    pub outside_calibrated_range: bool,
+    /// Made with the model-generated default, not a fitted calibration.
+    pub model_default_calibration: bool,
+    /// The last good estimate, held while the channels are rejected.
+    pub held: bool,
+}
+
+impl Quality {
     /// What is flagged, in words (empty when nothing is).
-    pub quality_notes: Vec<String>,
+    pub fn notes(&self) -> Vec<String> {
+        let mut notes = Vec::new();
+        for (ch, f) in self.channel_flags.iter().enumerate() {
+            if !f.is_empty() {
+                notes.push(format!("ch{ch}: {}", f.join(",")));
+            }
+        }
+        if self.outside_calibrated_range {
+            notes.push("outside calibrated range".into());
+        }
+        if self.model_default_calibration {
+            notes.push("model-default calibration".into());
+        }
+        if self.held {
+            notes.push("held (last good estimate)".into());
+        }
+        notes
+    }
 }
 
 fn time(t: Option<prost_types::Timestamp>) -> Option<SystemTime> {
@@ -225,42 +273,45 @@ fn time(t: Option<prost_types::Timestamp>) -> Option<SystemTime> {
     SystemTime::UNIX_EPOCH.checked_add(d)
 }
 
+/// A time as RFC 3339 in UTC (microseconds), `null` when unknown.
+fn rfc3339_opt<S: serde::Serializer>(t: &Option<SystemTime>, s: S) -> Result<S::Ok, S::Error> {
+    match t.and_then(|t| t.duration_since(SystemTime::UNIX_EPOCH).ok()) {
+        Some(d) => s.serialize_str(&export::rfc3339(i64::try_from(d.as_micros()).unwrap_or(i64::MAX))),
+        None => s.serialize_none(),
+    }
+}
+
 impl From<pb::Pose> for Pose {
     fn from(p: pb::Pose) -> Self {
         let v3 = |v: Option<pb::Vector3>| v.map(|v| [v.x, v.y, v.z]).unwrap_or([f64::NAN; 3]);
         let q = p.quality.unwrap_or_default();
-        let mut notes = Vec::new();
-        for (ch, f) in q.channel_flags.iter().enumerate() {
-            if !f.flags.is_empty() {
-                notes.push(format!("ch{ch}: {}", f.flags.join(",")));
-            }
-        }
-        if q.outside_calibrated_range {
-            notes.push("outside calibrated range".into());
-        }
-        if q.model_default_calibration {
-            notes.push("model-default calibration".into());
-        }
-        if q.held {
-            notes.push("held (last good estimate)".into());
-        }
         Pose {
             sequence: p.sequence,
             epoch: p.epoch,
             acquired_time: time(p.acquired_time),
+            host_time: time(p.host_time),
             inductance_h: p.inductance_h,
             proximal: p.proximal.into(),
             distal: p.distal.into(),
             overall: p.overall.into(),
-            orientation: p.orientation.map(|q| [q.x, q.y, q.z, q.w]).unwrap_or([0.0, 0.0, 0.0, 1.0]),
+            twist_rad: p.twist_rad,
+            orientation_xyzw: p.orientation.map(|q| [q.x, q.y, q.z, q.w]).unwrap_or([0.0, 0.0, 0.0, 1.0]),
             tip_position_m: v3(p.tip_position_m),
+            lateral_displacement_x_m: p.lateral_displacement_x_m,
+            lateral_displacement_y_m: p.lateral_displacement_y_m,
             arm_tip_position_m: p.arm_tip_position_m.map(|v| [v.x, v.y, v.z]),
             calibration: p.calibration,
-            quality_ok: q.ok,
-            valid: q.valid,
-            invalid_reasons: q.invalid_reasons,
-            channel_flags: q.channel_flags.into_iter().map(|f| f.flags).collect(),
-            quality_notes: notes,
+            quality: Quality {
+                ok: q.ok,
+                valid: q.valid,
+                invalid_reasons: q.invalid_reasons,
+                channel_flags: q.channel_flags.into_iter().map(|f| f.flags).collect(),
+                outside_calibrated_range: q.outside_calibrated_range,
+                model_default_calibration: q.model_default_calibration,
+                held: q.held,
+            },
+            imu: p.imu.map(|b| Some(b).into()),
+            missed: 0,
         }
     }
 }
@@ -718,7 +769,7 @@ impl ControlSession {
 /// Converts one stream message.
 pub fn stream_item(m: pb::StreamPoseResponse) -> Option<StreamItem> {
     match m.event? {
-        pb::stream_pose_response::Event::Pose(p) => Some(StreamItem::Pose(Box::new(p.into()), m.missed)),
+        pb::stream_pose_response::Event::Pose(p) => Some(StreamItem::Pose(Box::new(Pose { missed: m.missed, ..p.into() }), m.missed)),
         pb::stream_pose_response::Event::Gap(g) => {
             Some(StreamItem::Gap { first: g.first_sequence, last: g.last_sequence, reason: g.reason })
         }

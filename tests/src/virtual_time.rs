@@ -94,7 +94,7 @@ impl VirtualTime {
         let joint = c.clone().list_joints().await.expect("the joints").into_iter().next().expect("a joint").name;
         self.until(Duration::from_secs(10), Duration::from_millis(20), "a first pose", || {
             let (mut c, joint) = (c.clone(), joint.clone());
-            async move { c.get_pose(&joint).await.ok().filter(|p| p.valid) }
+            async move { c.get_pose(&joint).await.ok().filter(|p| p.quality.valid) }
         })
         .await;
         (server, c)

@@ -183,7 +183,7 @@ async fn five_seconds_of_poses_arrive_whole_at_the_chip_set_rate() {
     assert_eq!(c1.bridge_overflows - c0.bridge_overflows, 0);
     // The poses are the model's: valid, from the firmware's samples.
     let p = c.get_pose("arm").await.expect("pose");
-    assert!(p.valid, "{p:?}");
+    assert!(p.quality.valid, "{p:?}");
     eprintln!(
         "firmware: {rate:.2} sets/s against {set_rate_hz:.2}; idle {} ‰, {} idle cycles a set; INTB to last byte {:.0} µs mean, {:.0} µs max; stack {} B",
         s1.idle_permille, s1.idle_cycles_per_set, s1.latency_mean_us, s1.latency_max_us, s1.stack_used_bytes
@@ -347,7 +347,7 @@ async fn bellowsd_reconnects_when_the_link_closes_and_reopens() {
     let j = joint_until(&c, 30, "reconnected", |j| j.device_state == "connected" && j.reconnects >= 1).await;
     let before = j.samples;
     joint_until(&c, 20, "streaming again", |j| j.samples > before + 100).await;
-    assert!(c.get_pose("arm").await.expect("pose").valid);
+    assert!(c.get_pose("arm").await.expect("pose").quality.valid);
     server.stop().await.expect("clean stop");
 }
 

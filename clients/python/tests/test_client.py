@@ -7,7 +7,7 @@ import json
 import math
 import subprocess
 import time
-from datetime import timedelta
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -204,6 +204,38 @@ def test_runs_start_list_get_events_reestimate_delete(server: Bellowsd) -> None:
         c.runs.delete(run)
         with pytest.raises(bc.NotFound):
             c.runs.get(run)
+
+
+def _shape(v: object) -> object:
+    """A value's keys and kinds, recursively: what two clients' JSON must share."""
+    if isinstance(v, dict):
+        return {k: _shape(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_shape(x) for x in v[:1]]
+    if isinstance(v, bool):
+        return "bool"
+    # JSON has no NaN: serde writes null.
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "null"
+    if isinstance(v, int | float):
+        return "number"
+    return type(v).__name__
+
+
+def test_the_clis_pose_json_has_the_python_poses_fields(server: Bellowsd, cli: Path) -> None:
+    with bc.Client(server.address) as c:
+        ours = c.pose("joint0")
+    out = subprocess.run(
+        [str(cli), "--server", server.url, "pose", "--joint", "joint0", "--json"], check=True, capture_output=True
+    )
+    theirs = json.loads(out.stdout)
+    mine = ours.to_dict()
+    # Times are RFC 3339 in the CLI's JSON, datetimes in Python's.
+    for name in ("acquired_time", "host_time"):
+        assert datetime.fromisoformat(theirs[name]).tzinfo is not None, theirs[name]
+        mine[name] = theirs[name]
+    assert _shape(theirs) == _shape(mine)
+    assert theirs["epoch"] == ours.epoch and theirs["sequence"] >= ours.sequence
 
 
 def test_read_equals_the_clis_csv_export(server: Bellowsd, cli: Path, tmp_path: Path) -> None:

@@ -353,20 +353,20 @@ async fn raw_marks_rejecting_flags_and_warnings_and_the_pose_follows() {
     assert!(!ch.rejected && ch.inductance_h.is_some(), "{ch:?}");
     let p = eventually(5, || {
         let mut c = c.clone();
-        async move { c.get_pose("arm").await.ok().filter(|p| p.channel_flags[2].iter().any(|f| f == "amplitude")) }
+        async move { c.get_pose("arm").await.ok().filter(|p| p.quality.channel_flags[2].iter().any(|f| f == "amplitude")) }
     })
     .await;
-    assert!(p.valid, "a warning must not invalidate the pose: {:?}", p.quality_notes);
+    assert!(p.quality.valid, "a warning must not invalidate the pose: {:?}", p.quality.notes());
     mock.control(Control::SetFaults(Faults { broken_coil: Some(1), ..Default::default() }));
     let m = raw_until(&c, "arm", |m| m.channels[1].rejected).await;
     let ch = &m.channels[1];
     assert!(ch.inductance_h.is_none() && ch.flags.iter().any(|f| f == "code_zero" || f == "zero_count"), "{ch:?}");
     let p = eventually(5, || {
         let mut c = c.clone();
-        async move { c.get_pose("arm").await.ok().filter(|p| !p.valid) }
+        async move { c.get_pose("arm").await.ok().filter(|p| !p.quality.valid) }
     })
     .await;
-    assert!(p.invalid_reasons.iter().any(|r| r.contains("channel 1")), "{:?}", p.invalid_reasons);
+    assert!(p.quality.invalid_reasons.iter().any(|r| r.contains("channel 1")), "{:?}", p.quality.invalid_reasons);
     server.stop().await.expect("clean stop");
 }
 
@@ -445,7 +445,7 @@ async fn an_invalid_pose_from_a_plausible_calibration_is_a_sensor_fault_to_the_c
         async move { c.get_pose("arm").await.ok().filter(|p| p.calibration == 1) }
     })
     .await;
-    assert!(!p.valid && p.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");
+    assert!(!p.quality.valid && p.quality.invalid_reasons.iter().any(|r| r.contains("outside the joint's range")), "{p:?}");
     let (held, e) = held_until_ended(&mut s).await;
     assert!(held, "the controller must hold on an invalid pose, not act on it");
     assert_eq!(e.reason(), pb::SessionEndReason::SensorFault, "{e:?}");

@@ -141,11 +141,10 @@ pub async fn joint(s: &ServerArgs, a: JointArgs) -> Result<(), ClientError> {
     Ok(())
 }
 
-fn print_pose(p: &bellows_client::Pose, missed: u64, json: bool) {
+fn print_pose(p: &bellows_client::Pose, json: bool) {
     if json {
-        let mut v = serde_json::to_value(p).unwrap_or_default();
-        v["missed"] = missed.into();
-        println!("{v}");
+        // Serialising plain fields (numbers, strings, lists) cannot fail.
+        println!("{}", serde_json::to_string(p).unwrap_or_default());
         return;
     }
     println!(
@@ -160,10 +159,10 @@ fn print_pose(p: &bellows_client::Pose, missed: u64, json: bool) {
         p.tip_position_m[0] * 1e3,
         p.tip_position_m[1] * 1e3,
         p.tip_position_m[2] * 1e3,
-        match (p.valid, p.quality_notes.is_empty()) {
-            (false, _) => format!("INVALID: {}", p.invalid_reasons.join("; ")),
-            (true, true) => String::from("ok"),
-            (true, false) => p.quality_notes.join("; "),
+        match (p.quality.valid, p.quality.notes()) {
+            (false, _) => format!("INVALID: {}", p.quality.invalid_reasons.join("; ")),
+            (true, notes) if notes.is_empty() => String::from("ok"),
+            (true, notes) => notes.join("; "),
         }
     );
 }
@@ -175,7 +174,7 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
     if !a.follow {
         let mut c = s.connect().await?;
         let p = c.get_pose(&a.joint).await?;
-        print_pose(&p, 0, a.json);
+        print_pose(&p, a.json);
         return Ok(());
     }
     let opts = StreamOptions { max_rate_hz: a.rate, latest_only: true, ..Default::default() };
@@ -192,8 +191,8 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
     };
     loop {
         match stream.next_reporting(Duration::from_secs(30), &mut retrying).await? {
-            StreamItem::Pose(p, missed) => {
-                print_pose(&p, missed, a.json);
+            StreamItem::Pose(p, _) => {
+                print_pose(&p, a.json);
                 n += 1;
                 if a.count.is_some_and(|c| n >= c) {
                     return Ok(());
