@@ -334,6 +334,8 @@ pub struct JointControl {
     sessions: AtomicU64,
     /// Whether the lease is held, for waiting on its release without polling.
     held: watch::Sender<bool>,
+    /// The joint's clock, which a wait for the lease runs out on.
+    clock: SharedClock,
     /// Every controller tick, for the Foxglove live view (`/JOINT/control`):
     /// a broadcast, so a viewer that falls behind loses ticks and never holds
     /// up the controller.
@@ -342,8 +344,9 @@ pub struct JointControl {
 
 impl JointControl {
     /// Control state with `settings`.
-    pub fn new(settings: ControlSettings) -> Self {
+    pub fn new(settings: ControlSettings, clock: SharedClock) -> Self {
         JointControl {
+            clock,
             settings: Mutex::new(settings),
             lease: Mutex::new(None),
             commanded: Mutex::new(None),
@@ -400,7 +403,7 @@ impl JointControl {
     /// Waits until no session holds the lease, for at most `limit`; whether it is free.
     pub async fn released(&self, limit: Duration) -> bool {
         let mut held = self.held.subscribe();
-        tokio::time::timeout(limit, held.wait_for(|h| !*h)).await.is_ok_and(|r| r.is_ok())
+        self.clock.timeout(limit, held.wait_for(|h| !*h)).await.is_ok_and(|r| r.is_ok())
     }
 
     /// Releases the lease if `session` still holds it.
@@ -486,7 +489,7 @@ mod tests {
 
     #[test]
     fn lease_is_exclusive_and_names_its_holder() {
-        let c = JointControl::new(ControlSettings::default());
+        let c = JointControl::new(ControlSettings::default(), bellows_device::clock::real());
         let a = c.acquire("joint0", "alice").expect("free");
         let err = c.acquire("joint0", "bob").unwrap_err().to_string();
         assert!(err.contains("alice") && err.contains("session 1"), "{err}");
@@ -498,19 +501,29 @@ mod tests {
         assert!(c.acquire("joint0", "bob").is_ok());
     }
 
-    #[tokio::test(start_paused = true)]
+    /// On the mock clock: the wait runs out exactly at its limit, or ends
+    /// when the lease is released, whatever the machine is doing.
+    #[tokio::test]
     async fn waiting_for_the_lease_ends_when_it_is_released_or_at_the_limit() {
-        let c = std::sync::Arc::new(JointControl::new(ControlSettings::default()));
+        let clock = bellows_device::clock::MockClock::new();
+        let c = Arc::new(JointControl::new(ControlSettings::default(), Arc::new(clock.clone())));
         assert!(c.released(Duration::from_secs(1)).await, "free from the start");
         let a = c.acquire("joint0", "alice").expect("free");
-        assert!(!c.released(Duration::from_millis(100)).await, "held: the wait runs out");
-        let c2 = std::sync::Arc::clone(&c);
-        let release = tokio::spawn(async move {
-            tokio::time::sleep(Duration::from_millis(30)).await;
-            c2.release(a.session);
-        });
-        assert!(c.released(Duration::from_secs(5)).await, "released after 30 ms");
-        release.await.expect("joins");
+        let wait = |limit: Duration| {
+            let c = Arc::clone(&c);
+            tokio::spawn(async move { c.released(limit).await })
+        };
+        let step = Duration::from_millis(1);
+        let held = wait(Duration::from_millis(100));
+        clock.run_for(Duration::from_millis(99), step).await;
+        assert!(!held.is_finished(), "the wait ran out early");
+        clock.run_for(step, step).await;
+        assert!(!held.await.expect("joins"), "held: the wait runs out at 100 ms");
+        let released = wait(Duration::from_secs(5));
+        clock.run_for(Duration::from_millis(30), step).await;
+        c.release(a.session);
+        assert!(released.await.expect("joins"), "released after 30 ms");
+        assert_eq!(clock.elapsed(), Duration::from_millis(130));
     }
 
     #[test]

@@ -249,9 +249,10 @@ fn run_state_to_proto(s: crate::store::RunState) -> pb::RunState {
     }
 }
 
-/// A run as the API shows it.
-pub fn run_to_proto(r: &crate::store::Run) -> pb::Run {
-    let end = r.ended_at_us.unwrap_or_else(crate::store::now_us);
+/// A run as the API shows it; a running run's duration is up to `now_us`
+/// (the store's clock).
+pub fn run_to_proto(r: &crate::store::Run, now_us: i64) -> pb::Run {
+    let end = r.ended_at_us.unwrap_or(now_us);
     pb::Run {
         run_id: r.run_id,
         joint: r.joint.clone(),

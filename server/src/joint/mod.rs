@@ -294,7 +294,7 @@ impl JointRuntime {
         let ring_buf = Arc::new(Mutex::new(VecDeque::new()));
         let last_sequence = Arc::new(std::sync::atomic::AtomicU64::new(0));
         let (recording, recording_rx) = watch::channel(None);
-        let control = Arc::new(JointControl::new(config.control));
+        let control = Arc::new(JointControl::new(config.control, Arc::clone(&clock)));
         let (feedback_tx, feedback) = watch::channel(None);
         let rt = Arc::new(JointRuntime {
             config: config.clone(),

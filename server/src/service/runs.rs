@@ -319,7 +319,7 @@ impl RunService for RunApi {
         }
         let id = start_recording(&self.store, j, &req.label, &req.notes, &who).await?;
         let run = self.store.get_run(id).await.map_err(ServerError::from)?;
-        Ok(Response::new(pb::StartRunResponse { run: Some(run_to_proto(&run)) }))
+        Ok(Response::new(pb::StartRunResponse { run: Some(run_to_proto(&run, self.store.now_us())) }))
     }
 
     #[instrument(skip_all, fields(run = r.get_ref().run_id))]
@@ -337,7 +337,7 @@ impl RunService for RunApi {
             }
         }
         let run = self.store.get_run(id).await.map_err(ServerError::from)?;
-        Ok(Response::new(pb::StopRunResponse { run: Some(run_to_proto(&run)) }))
+        Ok(Response::new(pb::StopRunResponse { run: Some(run_to_proto(&run, self.store.now_us())) }))
     }
 
     #[instrument(skip_all)]
@@ -378,7 +378,7 @@ impl RunService for RunApi {
         let mut out = Vec::with_capacity(runs.len());
         let mut bytes = 0usize;
         for r in &runs {
-            let p = run_to_proto(r);
+            let p = run_to_proto(r, self.store.now_us());
             let len = prost::Message::encoded_len(&p) + 8;
             if !out.is_empty() && bytes + len > LIST_BYTES {
                 break;
@@ -403,7 +403,7 @@ impl RunService for RunApi {
         // GetRun always has the summaries, kept or computed now.
         let (store, of) = (self.store.clone(), run.clone());
         run.summary = Some(self.heavy.run("run summary", async move { summary(&store, &of).await }).await??);
-        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run)), events }))
+        Ok(Response::new(pb::GetRunResponse { run: Some(run_to_proto(&run, self.store.now_us())), events }))
     }
 
     type ReadRunStream = ReceiverStream<Result<pb::ReadRunResponse, Status>>;

@@ -211,6 +211,28 @@ pub fn decode_block(data: &[u8], format: i64) -> impl Iterator<Item = SampleReco
     data.chunks_exact(len).filter_map(move |b| SampleRecord::decode_format(b, format))
 }
 
+/// A plain sample of sequence `seq`, 1 ms apart, for the store's tests.
+#[cfg(test)]
+pub(crate) fn test_record(seq: u64) -> SampleRecord {
+    SampleRecord {
+        sequence: seq,
+        acquired_us: 1_000_000 + seq as i64 * 1000,
+        host_us: 1_000_000 + seq as i64 * 1000 + 300,
+        status: 0x4F,
+        raw: [seq as u32; 4],
+        quality: [0; 4],
+        inductance_h: [1.2e-5; 4],
+        bends_rad: [0.1, 0.2, 0.3, 0.4],
+        setpoint_rad: [f64::NAN; 2],
+        pressures_pa: [f64::NAN; 4],
+        imu: [f64::NAN; 4],
+        frequency_hz: [4.6e6; 4],
+        pressures_ack_pa: [f64::NAN; 4],
+        calibration_version: 0,
+        pose_flags: pose_flags::VALID,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

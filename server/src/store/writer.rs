@@ -197,3 +197,51 @@ async fn commit(store: &Store, p: &mut Pending, stats: &WriterStats, lost: &Refu
     p.link_lost.clear();
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::Ordering;
+
+    use bellows_device::clock::MockClock;
+    use sqlx::SqlitePool;
+
+    use super::*;
+    use crate::store::record::test_record;
+
+    /// Waits, on real time but bounded, for what another task does without
+    /// the clock: a channel drained, an SQLite commit.
+    async fn until(what: &str, mut done: impl FnMut() -> bool) {
+        let give_up = tokio::time::Instant::now() + Duration::from_secs(10);
+        while !done() {
+            assert!(tokio::time::Instant::now() < give_up, "{what} did not happen in 10 s");
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+    }
+
+    /// On the mock clock: samples short of a block wait in memory until the
+    /// flush interval has passed on the store's clock, and no longer.
+    #[sqlx::test(migrator = "crate::store::MIGRATOR")]
+    async fn samples_short_of_a_block_are_committed_when_the_flush_interval_passes(pool: SqlitePool) {
+        let clock = MockClock::new();
+        let store = Store::of_test_pool(pool).with_clock(Arc::new(clock.clone()));
+        let run = store.start_run("joint0", "flush", "", "ada", 0, "{}").await.expect("run");
+        let (w, stats) = Writer::spawn(store.clone());
+        until("the writer's first wait", || clock.next_deadline().is_some()).await;
+        for s in 1..=10 {
+            w.sample(run, test_record(s), 0);
+        }
+        until("the writer taking the samples", || w.tx.capacity() == QUEUE).await;
+        // Twice the interval of real time, and nothing commits: the writer
+        // goes by the store's clock, not the wall's.
+        tokio::time::sleep(2 * FLUSH_INTERVAL).await;
+        assert_eq!(stats.committed.load(Ordering::Relaxed), 0, "committed on the wall clock");
+        clock.advance(FLUSH_INTERVAL - Duration::from_millis(1));
+        clock.settle().await;
+        tokio::task::yield_now().await;
+        assert_eq!(stats.committed.load(Ordering::Relaxed), 0, "committed before the interval");
+        clock.advance(Duration::from_millis(1));
+        until("the commit at the interval", || stats.committed.load(Ordering::Relaxed) == 10).await;
+        assert_eq!(store.get_run(run).await.expect("reads").sample_count, 10);
+        assert_eq!(clock.elapsed(), FLUSH_INTERVAL, "the clock did not move while the commit ran");
+    }
+}

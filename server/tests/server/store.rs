@@ -5,7 +5,11 @@ use bellows_server::store::writer::Writer;
 use bellows_server::store::{RunFilter, RunState, Store, StoreError};
 
 fn temp_db(tag: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("bellows-store-{tag}-{}-{}", std::process::id(), bellows_server::store::now_us()));
+    let dir = std::env::temp_dir().join(format!(
+        "bellows-store-{tag}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos())
+    ));
     std::fs::create_dir_all(&dir).expect("dir");
     dir.join("bellows.db")
 }
@@ -126,42 +130,6 @@ async fn a_database_from_a_newer_schema_is_refused() {
 }
 
 #[tokio::test]
-async fn retention_removes_old_and_oversized_runs_but_never_a_running_one() {
-    let path = temp_db("retention");
-    let store = Store::open(&path).await.expect("opens");
-    let (w, _) = Writer::spawn(store.clone());
-    let mut ids = Vec::new();
-    for i in 0..4 {
-        let id = store.start_run("joint0", &format!("r{i}"), "", "ada", 1, "{}").await.expect("run");
-        for s in 1..=300 {
-            w.sample(id, record(s + 1000 * i), 0);
-        }
-        w.flush().await.expect("commits");
-        if i < 3 {
-            store.end_run(id, RunState::Completed).await.expect("ends");
-        }
-        ids.push(id);
-    }
-    let other = store.start_run("joint1", "keep", "", "ada", 1, "{}").await.expect("run");
-    store.end_run(other, RunState::Completed).await.expect("ends");
-    // Make the first two look two days old.
-    for id in &ids[..2] {
-        sqlx::query("UPDATE runs SET started_at_us = started_at_us - 172800000000 WHERE run_id = ?")
-            .bind(id)
-            .execute(store.pool())
-            .await
-            .expect("age");
-    }
-    let gone = store.apply_retention("joint0", Some(86_400_000_000), None).await.expect("applies");
-    assert_eq!(gone, ids[..2].to_vec());
-    // A size limit smaller than one run leaves only the running run.
-    let gone = store.apply_retention("joint0", None, Some(1000)).await.expect("applies");
-    assert_eq!(gone, vec![ids[2]]);
-    assert_eq!(store.get_run(ids[3]).await.expect("running run kept").state, RunState::Running);
-    assert!(store.get_run(other).await.is_ok(), "another joint's runs are untouched");
-}
-
-#[tokio::test]
 async fn migrating_an_existing_database_keeps_its_runs() {
     use bellows_server::store::MIGRATOR;
     let path = temp_db("migrate");
@@ -195,24 +163,6 @@ async fn migrating_an_existing_database_keeps_its_runs() {
     // The old run has no kept summaries until they are computed.
     let old = runs[0].run_id;
     assert_eq!(store.get_run(old).await.expect("reads").summary, None);
-}
-
-#[tokio::test]
-async fn kept_run_summaries_hold_only_for_the_samples_they_cover() {
-    use bellows_server::store::RunSummary;
-    let store = Store::open(&temp_db("summary")).await.expect("opens");
-    let run = store.start_run("joint0", "hold", "", "ada", 0, "{}").await.expect("run");
-    let sum = RunSummary { imu_rms_deg: Some(1.25), imu_samples: 900, tracking_rms_deg: None, controlled_samples: 0 };
-    let other = store.start_run("joint0", "other", "", "ada", 0, "{}").await.expect("run");
-    let present = store.get_run(run).await.expect("reads").sample_count;
-    store.save_run_summary(run, present, &sum).await.expect("keeps");
-    assert_eq!(store.get_run(run).await.expect("reads").summary, Some(sum));
-    let listed = store.list_runs(&RunFilter::default(), 10, None).await.expect("lists");
-    let summaries: Vec<_> = listed.iter().map(|r| (r.run_id, r.summary)).collect();
-    assert_eq!(summaries, vec![(other, None), (run, Some(sum))], "listing has them too, and only for the run they belong to");
-    // Computed over other samples than the run has now (samples committed since): stale, not returned.
-    store.save_run_summary(run, present + 1000, &sum).await.expect("keeps");
-    assert_eq!(store.get_run(run).await.expect("reads").summary, None);
 }
 
 /// One server per database: a second open while the first lives is refused
@@ -393,34 +343,6 @@ async fn run_ids_are_never_reused_and_runs_behind_calibrations_are_kept() {
     let gone = store.apply_retention("joint0", Some(0), None).await.expect("retention");
     assert!(!gone.contains(&1) && !gone.contains(&2), "retention deleted a calibration's run: {gone:?}");
     assert!(store.get_run(1).await.is_ok() && store.get_run(2).await.is_ok(), "the calibration's runs are kept");
-}
-
-/// Ids a calibration names that are not runs of its joint here (another
-/// joint's, or not yet issued) are provenance only: they pin nothing, and
-/// the document says which are foreign. Before, 200 000 such ids exempted
-/// every future run from retention.
-#[tokio::test]
-async fn foreign_provenance_runs_pin_nothing() {
-    let path = temp_db("foreign");
-    let store = Store::open(&path).await.expect("opens");
-    let own = store.start_run("joint0", "capture", "", "ada", 0, "{}").await.expect("run");
-    let other = store.start_run("joint1", "other", "", "ada", 0, "{}").await.expect("run");
-    for r in [own, other] {
-        store.end_run(r, RunState::Completed).await.expect("ended");
-    }
-    let future = other + 1;
-    let doc = format!(r#"{{"provenance": {{"source_runs": [{own}, {other}, {future}], "holdout_runs": [{future}]}}}}"#);
-    let stored = store.insert_calibration("joint0", "ada", "fit", "h", |_, _| doc.clone()).await.expect("stored");
-    assert_eq!(stored.referenced_runs, vec![own], "only this joint's existing run is pinned");
-    let again = store.get_calibration("joint0", stored.version).await.expect("reads");
-    assert_eq!(again.referenced_runs, vec![own]);
-    // The id that was not yet issued is not kept from retention once it is.
-    let next = store.start_run("joint0", "later", "", "ada", 0, "{}").await.expect("run");
-    assert_eq!(next, future);
-    store.end_run(next, RunState::Completed).await.expect("ended");
-    let deleted = store.apply_retention("joint0", Some(-1_000_000), None).await.expect("retention");
-    assert!(deleted.contains(&future) && !deleted.contains(&own), "{deleted:?}");
-    store.close().await;
 }
 
 /// Versions stored while the run writer commits, as a fit beside a
