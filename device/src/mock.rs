@@ -2,6 +2,7 @@
 //! byte, reporting on the simulated joint of `bellows_model::sim`, plus a
 //! Yost 3-Space IMU, with faults to inject.
 
+mod board;
 pub mod bridge;
 pub mod chip;
 pub mod control;

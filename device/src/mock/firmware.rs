@@ -24,9 +24,9 @@ use std::time::{Duration, Instant};
 
 use bellows_model::sim::{SimConfig, SimJoint};
 
+use super::board::{ImuPort, MockBoard, take_controls};
 use super::bridge::{BridgeHardware, Faults};
 use super::chip::EmulatedLdc;
-use super::imu::MockImu;
 use super::mcp4728::{DacEeprom, Mcp4728, Written};
 use super::pty::{Control, MockSnapshot, open_pty, relink, unplug};
 use crate::ldc1614::registers as reg;
@@ -371,6 +371,7 @@ impl FirmwareMock {
         stream.set_read_timeout(None)?;
         let link_device = bus.link_device.clone().ok_or_else(|| std::io::Error::other("the harness sent no pty"))?;
         relink(opts.link.as_deref(), &link_device)?;
+        bus.last_link = Some(link_device.clone());
         let snapshot = Arc::new(Mutex::new(MockSnapshot {
             link_device: link_device.clone(),
             imu_device: imu_pty.slave_path.clone(),
@@ -382,9 +383,7 @@ impl FirmwareMock {
         let link = opts.link.clone().unwrap_or_else(|| link_device.clone());
         let imu_link = opts.imu_link.clone().unwrap_or_else(|| imu_pty.slave_path.clone());
         let created = [opts.link.clone(), opts.imu_link.clone()].into_iter().flatten().collect();
-        let link_opt = opts.link.clone();
-        let thread =
-            std::thread::Builder::new().name("bellows-fw-bus".into()).spawn(move || bus.run(stream, imu_pty, link_opt, rx, snap))?;
+        let thread = std::thread::Builder::new().name("bellows-fw-bus".into()).spawn(move || bus.run(stream, imu_pty, rx, snap))?;
         Ok(FirmwareMock { control: tx, snapshot, thread: Some(thread), child: Some(child), link, imu_link, created, dir })
     }
 
@@ -484,6 +483,49 @@ struct Bus {
     /// Board commands waiting for the next reply to carry them.
     board_commands: std::collections::VecDeque<u8>,
     latency_sum_us: f64,
+    /// The stable path the host opens for the bridge, if one was asked for.
+    link: Option<PathBuf>,
+    /// The harness's pty that `link` last pointed at.
+    last_link: Option<PathBuf>,
+}
+
+impl MockBoard for Bus {
+    fn joint_mut(&mut self) -> &mut SimJoint {
+        &mut self.joint
+    }
+
+    fn faults(&self) -> &Faults {
+        &self.faults
+    }
+
+    fn set_faults(&mut self, faults: Faults) {
+        Bus::set_faults(self, faults);
+    }
+
+    fn disconnect(&mut self, secs: f64) {
+        unplug(self.link.as_deref());
+        // Relinked when the harness says where its new pty is, even at the same path.
+        self.last_link = None;
+        self.reopen_ms = Some((secs * 1e3) as u32);
+    }
+
+    fn reset_bridge(&mut self) {
+        self.board_commands.push_back(CMD_RESET_BRIDGE);
+    }
+
+    fn reset_chip(&mut self) {
+        let t = self.now_s;
+        let _ = self.chip.write(reg::RESET_DEV, 0x8000, t);
+    }
+
+    // The firmware decides its own streaming; the control line refuses this for it.
+    fn forget_stream(&mut self) {}
+
+    fn power_cycle(&mut self) {
+        // The DAC loses power too, and loads its EEPROM when it comes back.
+        self.dac.power_on();
+        self.board_commands.push_back(CMD_POWER_CYCLE);
+    }
 }
 
 impl Bus {
@@ -507,6 +549,8 @@ impl Bus {
             reopen_ms: None,
             board_commands: std::collections::VecDeque::new(),
             latency_sum_us: 0.0,
+            link: opts.link.clone(),
+            last_link: None,
         };
         bus.set_faults(opts.faults.clone());
         Ok(bus)
@@ -718,62 +762,19 @@ impl Bus {
         }
     }
 
-    #[allow(clippy::too_many_lines, reason = "the harness thread's loop: one match over its events, each a counter or a state")]
     fn run(
         mut self,
         mut stream: UnixStream,
         imu_pty: super::pty::Pty,
-        link: Option<PathBuf>,
         rx: mpsc::Receiver<Option<Control>>,
         snapshot: Arc<Mutex<MockSnapshot>>,
     ) {
-        let mut imu = MockImu::new();
-        let mut imu_pty = imu_pty;
-        let mut imu_connected = false;
-        let mut buf = [0u8; 1024];
-        let mut last_link = self.link_device.clone();
+        let mut imu = ImuPort::new(imu_pty);
         let mut reconnects = 0u64;
         let mut last_snapshot = Instant::now();
         loop {
-            loop {
-                match rx.try_recv() {
-                    Ok(None) | Err(mpsc::TryRecvError::Disconnected) => return,
-                    Ok(Some(c)) => match c {
-                        Control::SetFaults(f) => self.set_faults(f),
-                        Control::SetPayloadKg(kg) => {
-                            let _ = self.joint.set_payload_kg(kg);
-                        }
-                        Control::SetTipForceN(f) => {
-                            let _ = self.joint.set_tip_force_n(f);
-                        }
-                        Control::SetMetalBias(ch, x) => {
-                            let mut f = self.faults.clone();
-                            if let Some(m) = f.metal_bias.get_mut(ch) {
-                                *m = x;
-                                self.set_faults(f);
-                            }
-                        }
-                        Control::Disconnect(secs) => {
-                            unplug(link.as_deref());
-                            // Relinked when the harness says where its new pty is, even at the same path.
-                            last_link = None;
-                            self.reopen_ms = Some((secs.max(0.0) * 1e3) as u32);
-                        }
-                        Control::ResetBridge => self.board_commands.push_back(CMD_RESET_BRIDGE),
-                        // The firmware decides its own streaming; the control line refuses this for it.
-                        Control::ForgetStream => {}
-                        Control::ResetChip => {
-                            let t = self.now_s;
-                            let _ = self.chip.write(reg::RESET_DEV, 0x8000, t);
-                        }
-                        Control::PowerCycle => {
-                            // The DAC loses power too, and loads its EEPROM when it comes back.
-                            self.dac.power_on();
-                            self.board_commands.push_back(CMD_POWER_CYCLE);
-                        }
-                    },
-                    Err(mpsc::TryRecvError::Empty) => break,
-                }
+            if !take_controls(&rx, &mut self) {
+                return;
             }
             if self.serve_one(&mut stream).is_err() {
                 // The harness exited (or was killed): nothing more will come.
@@ -784,30 +785,18 @@ impl Bus {
                 }
                 return;
             }
-            if self.link_device != last_link
+            if self.link_device != self.last_link
                 && let Some(dev) = &self.link_device
             {
-                if relink(link.as_deref(), dev).is_ok() {
+                if relink(self.link.as_deref(), dev).is_ok() {
                     reconnects += 1;
                 }
-                last_link = self.link_device.clone();
+                self.last_link = self.link_device.clone();
             }
-            // The IMU on its own pty, in simavr's time like the joint.
-            let now = self.now_s;
+            // The IMU on its own pty, in simavr's time like the joint; no
+            // clock is moved by hand here, so the real one hears its bytes.
             let reading = self.joint.imu_reading();
-            match imu_pty.master.read(&mut buf) {
-                Ok(n) if n > 0 => {
-                    imu_connected = true;
-                    imu.receive(&buf[..n], now, reading);
-                }
-                Err(e) if e.kind() != std::io::ErrorKind::TimedOut => imu_connected = false,
-                _ => {}
-            }
-            imu.poll(now, reading);
-            let out = imu.take_output();
-            if imu_connected && !out.is_empty() {
-                let _ = imu_pty.master.write_all(&out);
-            }
+            imu.pump(self.now_s, reading, &crate::clock::RealClock);
             if last_snapshot.elapsed() > Duration::from_millis(20) {
                 last_snapshot = Instant::now();
                 if let Ok(mut s) = snapshot.lock() {

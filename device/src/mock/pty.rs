@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 use bellows_model::sim::SimConfig;
 use serialport::{SerialPort, TTYPort};
 
+use super::board::{ImuPort, MockBoard, take_controls};
 use super::bridge::{BridgeCounters, BridgeHardware, Faults, MockBridge, SetTruth};
-use super::imu::MockImu;
 use crate::clock::SharedClock;
 use crate::protocol::message::reset_cause;
 
@@ -291,12 +291,165 @@ impl Drop for MockDevice {
     }
 }
 
-#[allow(
-    clippy::too_many_lines,
-    reason = "the mock's loop over its two ptys and its control channel; its control dispatch and IMU port are repeated in firmware.rs's loop, and sharing them is what will shorten it"
-)]
+/// The emulated board as its loop holds it: the bridge, and the host's
+/// side of its link.
+struct Emulated {
+    bridge: MockBridge,
+    link: Option<Pty>,
+    link_path: Option<PathBuf>,
+    host_connected: bool,
+    /// Whether the host's last close dropped DTR (a fresh port: it will).
+    hupcl_at_close: bool,
+    /// When a closed link gets its new pty.
+    reconnect_at: Option<f64>,
+    reconnects: u64,
+    bytes_dropped: u64,
+    /// The loop's reading of the clock, s since the mock started.
+    now: f64,
+    clock: SharedClock,
+}
+
+impl MockBoard for Emulated {
+    fn joint_mut(&mut self) -> &mut bellows_model::sim::SimJoint {
+        self.bridge.joint_mut()
+    }
+
+    fn faults(&self) -> &Faults {
+        self.bridge.faults()
+    }
+
+    fn set_faults(&mut self, faults: Faults) {
+        self.bridge.set_faults(faults);
+    }
+
+    fn disconnect(&mut self, secs: f64) {
+        self.unplug_until(self.now + secs);
+    }
+
+    fn reset_bridge(&mut self) {
+        self.bridge.reset(reset_cause::BROWN_OUT, self.now);
+    }
+
+    fn reset_chip(&mut self) {
+        self.bridge.reset_chip(self.now);
+    }
+
+    fn forget_stream(&mut self) {
+        self.bridge.forget_stream();
+    }
+
+    fn power_cycle(&mut self) {
+        self.bridge.reset(reset_cause::POWER_ON, self.now);
+    }
+}
+
+impl Emulated {
+    /// Closes the host's side of the link until `at`.
+    fn unplug_until(&mut self, at: f64) {
+        unplug(self.link_path.as_deref());
+        self.clock.link_closed();
+        self.link = None;
+        self.host_connected = false;
+        self.bridge.host_lost();
+        self.reconnect_at = Some(at);
+    }
+
+    /// A new pty for the link once its time has come (retried every 0.1 s).
+    fn reconnect_when_due(&mut self, snapshot: &Mutex<MockSnapshot>) {
+        if !self.reconnect_at.is_some_and(|t| self.now >= t) {
+            return;
+        }
+        match open_pty().and_then(|p| relink(self.link_path.as_deref(), &p.slave_path).map(|()| p)) {
+            Ok(p) => {
+                if let Ok(mut s) = snapshot.lock() {
+                    s.link_device = p.slave_path.clone();
+                }
+                self.link = Some(p);
+                self.hupcl_at_close = true;
+                self.reconnects += 1;
+                self.reconnect_at = None;
+            }
+            Err(_) => self.reconnect_at = Some(self.now + 0.1),
+        }
+    }
+
+    /// Hands the bridge what the host sent; a host's open after a close that
+    /// dropped DTR resets it, as DTR does an Uno.
+    fn read_host(&mut self, buf: &mut [u8]) {
+        let Some(p) = self.link.as_mut() else { return };
+        let was = self.host_connected;
+        let got = match p.master.read(buf) {
+            Ok(n) => {
+                self.host_connected = true;
+                n
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                self.host_connected = true;
+                0
+            }
+            Err(_) => {
+                // EIO: no process has the slave open.
+                if self.host_connected {
+                    self.clock.link_closed();
+                    self.bridge.host_lost();
+                    self.hupcl_at_close = crate::tty::hupcl(std::os::fd::AsRawFd::as_raw_fd(&p.master)).unwrap_or(true);
+                }
+                self.host_connected = false;
+                0
+            }
+        };
+        // The emulated board has no bootloader: the Boot frame goes at once.
+        if self.host_connected && !was && self.hupcl_at_close {
+            self.bridge.reset(reset_cause::EXTERNAL, self.now);
+        }
+        if got > 0 {
+            self.clock.read(got);
+            self.bridge.receive(&buf[..got], self.now);
+        }
+    }
+
+    /// Runs the bridge up to now and writes what it made to the host.
+    fn run_bridge(&mut self, opts: &MockOptions) {
+        let sent_before = self.bridge.counters().samples_sent;
+        self.bridge.poll(self.now);
+        let truth = self.bridge.take_truth();
+        if let Some(log) = &opts.truth_log {
+            for t in truth {
+                let _ = log.try_send(t);
+            }
+        }
+        let out = self.bridge.take_output();
+        let Some(p) = self.link.as_mut().filter(|_| self.host_connected && !out.is_empty()) else { return };
+        if p.master.write_all(&out).is_err() {
+            self.bytes_dropped += out.len() as u64;
+            return;
+        }
+        self.clock.sent(out.len());
+        if let Some(log) = &opts.sample_log {
+            let at = self.clock.wall();
+            for seq in sent_before..self.bridge.counters().samples_sent {
+                let _ = log.try_send((seq as u32, at));
+            }
+        }
+    }
+
+    fn publish(&self, s: &mut MockSnapshot) {
+        s.host_connected = self.host_connected;
+        s.counters = self.bridge.counters();
+        s.outputs = self.bridge.outputs();
+        s.idrive = self.bridge.chip().idrive();
+        s.auto_amplitude_wakes = self.bridge.chip().auto_amplitude_wakes;
+        s.pressures_pa = self.bridge.joint().pressures_pa();
+        s.watchdog_tripped = self.bridge.watchdog_tripped();
+        s.inductances_h = self.bridge.joint().inductances_h().unwrap_or_default();
+        s.time_s = self.now;
+        s.reconnects = self.reconnects;
+        s.bytes_dropped = self.bytes_dropped;
+    }
+}
+
 fn run(
-    mut bridge: MockBridge,
+    bridge: MockBridge,
     link_pty: Pty,
     imu_pty: Pty,
     opts: MockOptions,
@@ -305,193 +458,55 @@ fn run(
     (clock, start): (SharedClock, Instant),
 ) {
     let mut moves = clock.moves();
-    let mut imu = MockImu::new();
-    let mut link = Some(link_pty);
-    let mut imu_pty = imu_pty;
-    let mut reconnect_at: Option<f64> = None;
-    let mut host_connected = false;
-    // Whether the host's last close dropped DTR (a fresh port: it will).
-    let mut hupcl_at_close = true;
-    let mut imu_connected = false;
-    let mut reconnects = 0u64;
-    let mut bytes_dropped = 0u64;
+    let mut imu = ImuPort::new(imu_pty);
+    let mut b = Emulated {
+        bridge,
+        link: Some(link_pty),
+        link_path: opts.link.clone(),
+        host_connected: false,
+        hupcl_at_close: true,
+        reconnect_at: None,
+        reconnects: 0,
+        bytes_dropped: 0,
+        now: 0.0,
+        clock: Arc::clone(&clock),
+    };
     let mut next_flake: Option<f64> = None;
     let mut buf = [0u8; 4096];
     let mut last_snapshot = -1.0;
     loop {
-        let now = clock.since(start).as_secs_f64();
-        // Control messages.
-        loop {
-            match rx.try_recv() {
-                Ok(None) | Err(mpsc::TryRecvError::Disconnected) => return,
-                Ok(Some(c)) => match c {
-                    Control::SetFaults(f) => bridge.set_faults(f),
-                    Control::SetPayloadKg(kg) => {
-                        let _ = bridge.joint_mut().set_payload_kg(kg);
-                    }
-                    Control::SetTipForceN(f) => {
-                        let _ = bridge.joint_mut().set_tip_force_n(f);
-                    }
-                    Control::SetMetalBias(ch, x) => {
-                        let mut f = bridge.faults().clone();
-                        if let Some(m) = f.metal_bias.get_mut(ch) {
-                            *m = x;
-                            bridge.set_faults(f);
-                        }
-                    }
-                    Control::Disconnect(secs) => {
-                        unplug(opts.link.as_deref());
-                        clock.link_closed();
-                        link = None;
-                        host_connected = false;
-                        bridge.host_lost();
-                        reconnect_at = Some(now + secs.max(0.0));
-                    }
-                    Control::ResetBridge => bridge.reset(reset_cause::BROWN_OUT, now),
-                    Control::ResetChip => bridge.reset_chip(now),
-                    Control::ForgetStream => bridge.forget_stream(),
-                    Control::PowerCycle => bridge.reset(reset_cause::POWER_ON, now),
-                },
-                Err(mpsc::TryRecvError::Empty) => break,
-            }
+        b.now = clock.since(start).as_secs_f64();
+        if !take_controls(&rx, &mut b) {
+            return;
         }
         // A flaky cable, set at start-up or at run time: the first outage one
-        // period after it is set.
-        match (bridge.faults().flaky_period_s, next_flake) {
+        // period after it is set, each a second long.
+        let now = b.now;
+        match (b.bridge.faults().flaky_period_s, next_flake) {
             (Some(p), None) => next_flake = Some(now + p),
             (None, Some(_)) => next_flake = None,
-            _ => {}
-        }
-        if let Some(p) = bridge.faults().flaky_period_s
-            && let Some(t) = next_flake
-            && now >= t
-        {
-            unplug(opts.link.as_deref());
-            clock.link_closed();
-            link = None;
-            host_connected = false;
-            bridge.host_lost();
-            reconnect_at = Some(now + 1.0);
-            next_flake = Some(t + p);
-        }
-        if let Some(t) = reconnect_at
-            && now >= t
-        {
-            match open_pty().and_then(|p| relink(opts.link.as_deref(), &p.slave_path).map(|()| p)) {
-                Ok(p) => {
-                    if let Ok(mut s) = snapshot.lock() {
-                        s.link_device = p.slave_path.clone();
-                    }
-                    link = Some(p);
-                    hupcl_at_close = true;
-                    reconnects += 1;
-                    reconnect_at = None;
-                }
-                Err(_) => reconnect_at = Some(now + 0.1),
-            }
-        }
-        // Bridge port: read what the host sent.
-        if let Some(p) = link.as_mut() {
-            let was = host_connected;
-            let got = match p.master.read(&mut buf) {
-                Ok(n) => {
-                    host_connected = true;
-                    n
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
-                    host_connected = true;
-                    0
-                }
-                Err(_) => {
-                    // EIO: no process has the slave open.
-                    if host_connected {
-                        clock.link_closed();
-                        bridge.host_lost();
-                        hupcl_at_close = crate::tty::hupcl(std::os::fd::AsRawFd::as_raw_fd(&p.master)).unwrap_or(true);
-                    }
-                    host_connected = false;
-                    0
-                }
-            };
-            // The open raised DTR: a reset if the last close had dropped it.
-            // The emulated board has no bootloader: the Boot frame goes at once.
-            if host_connected && !was && hupcl_at_close {
-                bridge.reset(reset_cause::EXTERNAL, now);
-            }
-            if got > 0 {
-                clock.read(got);
-                bridge.receive(&buf[..got], now);
-            }
-        }
-        let sent_before = bridge.counters().samples_sent;
-        bridge.poll(now);
-        let truth = bridge.take_truth();
-        if let Some(log) = &opts.truth_log {
-            for t in truth {
-                let _ = log.try_send(t);
-            }
-        }
-        let out = bridge.take_output();
-        if let Some(p) = link.as_mut()
-            && host_connected
-            && !out.is_empty()
-        {
-            if p.master.write_all(&out).is_err() {
-                bytes_dropped += out.len() as u64;
-            } else {
-                clock.sent(out.len());
-                if let Some(log) = &opts.sample_log {
-                    let at = clock.wall();
-                    for seq in sent_before..bridge.counters().samples_sent {
-                        let _ = log.try_send((seq as u32, at));
-                    }
-                }
-            }
-        }
-        // IMU port.
-        let reading = bridge.joint_mut().imu_reading();
-        match imu_pty.master.read(&mut buf) {
-            Ok(n) if n > 0 => {
-                imu_connected = true;
-                imu.receive(&buf[..n], now, reading);
-            }
-            Err(e) if e.kind() != std::io::ErrorKind::TimedOut => {
-                if imu_connected {
-                    clock.link_closed();
-                }
-                imu_connected = false;
+            (Some(p), Some(t)) if now >= t => {
+                b.unplug_until(now + 1.0);
+                next_flake = Some(t + p);
             }
             _ => {}
         }
-        imu.poll(now, reading);
-        let out = imu.take_output();
-        if imu_connected && !out.is_empty() {
-            match imu_pty.master.write_all(&out) {
-                Ok(()) => clock.sent(out.len()),
-                Err(_) => bytes_dropped += out.len() as u64,
-            }
-        }
+        b.reconnect_when_due(&snapshot);
+        b.read_host(&mut buf);
+        b.run_bridge(&opts);
+        let reading = b.bridge.joint_mut().imu_reading();
+        b.bytes_dropped += imu.pump(now, reading, clock.as_ref());
         if now - last_snapshot > 0.02 {
             last_snapshot = now;
             if let Ok(mut s) = snapshot.lock() {
-                s.host_connected = host_connected;
-                s.counters = bridge.counters();
-                s.outputs = bridge.outputs();
-                s.idrive = bridge.chip().idrive();
-                s.auto_amplitude_wakes = bridge.chip().auto_amplitude_wakes;
-                s.pressures_pa = bridge.joint().pressures_pa();
-                s.watchdog_tripped = bridge.watchdog_tripped();
-                s.inductances_h = bridge.joint().inductances_h().unwrap_or_default();
-                s.time_s = now;
-                s.reconnects = reconnects;
-                s.bytes_dropped = bytes_dropped;
+                b.publish(&mut s);
             }
         }
         // Wait until the next thing is due or a host writes, whichever comes
         // first. Waking on the ports, not polling them on a timer, halves
         // the wake-ups while streaming at 1 kHz, and a host's command is
         // read as soon as it arrives.
-        let next = bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + MAX_WAIT_S);
+        let next = b.bridge.next_deadline_s().min(imu.next_deadline_s()).min(now + MAX_WAIT_S);
         let wait = match moves.as_mut() {
             // On a clock moved by hand: woken by a move, and due again at
             // `next`. The bridge has done all it can at this reading, so a
@@ -502,7 +517,7 @@ fn run(
             }
             None => Duration::from_secs_f64((next - clock.since(start).as_secs_f64()).max(5e-5)),
         };
-        let fds: Vec<_> = [(host_connected, link.as_ref().map(|p| &p.master)), (imu_connected, Some(&imu_pty.master))]
+        let fds: Vec<_> = [(b.host_connected, b.link.as_ref().map(|p| &p.master)), (imu.connected(), Some(imu.master()))]
             .into_iter()
             .filter_map(|(connected, port)| port.filter(|_| connected))
             .collect();
