@@ -27,7 +27,8 @@ use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use bellows_viz::{Decimator, JointLook, Topic};
-use foxglove::{Context, PartialMetadata, RawChannel};
+use foxglove::messages::{FrameTransforms, PoseInFrame, SceneUpdate};
+use foxglove::{Channel, Context, PartialMetadata, RawChannel};
 use prost::Message;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, broadcast};
@@ -124,7 +125,7 @@ pub fn start(
             Err(e) => warn!(joint = %j.name(), error = %e, "no Foxglove channels for this joint"),
         }
     }
-    let channels: Vec<Arc<RawChannel>> = feeds.iter().flat_map(|(c, _)| c.channels.values().cloned()).collect();
+    let channels: Vec<Arc<RawChannel>> = feeds.iter().flat_map(|(c, _)| c.all.iter().cloned()).collect();
     let greeting = Greeting::new(&format!("bellowsd {}", env!("CARGO_PKG_VERSION")), ns(SystemTime::now()).to_string(), &channels);
     let limits = Limits {
         queue: settings.viewer_queue,
@@ -182,10 +183,20 @@ async fn accept(
     }
 }
 
-/// A joint's channels.
+/// A joint's channels: Foxglove's own messages on typed channels, which
+/// encode them; bellows.v1 messages as bytes, since a pose arrives encoded
+/// already (once, for gRPC and the viewer alike) and their schemas are
+/// bellows' own trimmed descriptor sets.
 struct JointChannels {
     look: JointLook,
-    channels: BTreeMap<Topic, Arc<RawChannel>>,
+    tf: Channel<FrameTransforms>,
+    scene: Channel<SceneUpdate>,
+    imu: Channel<PoseInFrame>,
+    pose: Arc<RawChannel>,
+    raw: Arc<RawChannel>,
+    control: Arc<RawChannel>,
+    /// Every one of them, in [`Topic::LIVE`]'s order, as a viewer's greeting advertises them.
+    all: Vec<Arc<RawChannel>>,
 }
 
 /// How a joint is drawn, from its configuration.
@@ -210,23 +221,24 @@ fn at(log_time_ns: u64) -> PartialMetadata {
 impl JointChannels {
     fn new(ctx: &Arc<Context>, j: &JointRuntime) -> Result<Self, ServerError> {
         let look = look(j);
-        let mut channels = BTreeMap::new();
-        for t in Topic::LIVE {
-            let ch = ctx
-                .channel_builder(t.name(&look.joint))
+        let name = |t: Topic| t.name(&look.joint);
+        let bytes = |t: Topic| {
+            ctx.channel_builder(name(t))
                 .message_encoding("protobuf")
                 .schema(bellows_viz::schema(t))
                 .build_raw()
-                .map_err(|e| ServerError::Config(format!("the Foxglove channel {}: {e}", t.name(&look.joint))))?;
-            channels.insert(t, ch);
-        }
-        Ok(JointChannels { look, channels })
-    }
-
-    fn channel(&self, t: Topic) -> Arc<RawChannel> {
-        // Invariant: `new` made a channel for every live topic.
-        #[allow(clippy::expect_used)]
-        Arc::clone(self.channels.get(&t).expect("every live topic has a channel"))
+                .map_err(|e| ServerError::Config(format!("the Foxglove channel {}: {e}", name(t))))
+        };
+        let (pose, raw, control) = (bytes(Topic::Pose)?, bytes(Topic::Raw)?, bytes(Topic::Control)?);
+        // Foxglove's messages carry their encoding and schema (bellows_viz::schema gives the same).
+        let tf = ctx.channel_builder(name(Topic::Tf)).build::<FrameTransforms>();
+        let scene = ctx.channel_builder(name(Topic::Scene)).build::<SceneUpdate>();
+        let imu = ctx.channel_builder(name(Topic::Imu)).build::<PoseInFrame>();
+        let all = Topic::LIVE
+            .iter()
+            .map(|t| ctx.get_channel_by_topic(&name(*t)).ok_or_else(|| ServerError::Config(format!("no Foxglove channel {}", name(*t)))))
+            .collect::<Result<_, _>>()?;
+        Ok(JointChannels { look, tf, scene, imu, pose, raw, control, all })
     }
 
     /// One task per joint: every [`burst_period`] it takes what its sources
@@ -262,7 +274,7 @@ impl JointChannels {
                     Err(broadcast::error::TryRecvError::Closed) => return,
                 }
             }
-            let raw = self.channel(Topic::Raw);
+            let raw = &self.raw;
             loop {
                 match raws.try_recv() {
                     Ok((seq, s)) if raw.has_sinks() => {
@@ -276,7 +288,7 @@ impl JointChannels {
                     Err(broadcast::error::TryRecvError::Closed) => return,
                 }
             }
-            let control = self.channel(Topic::Control);
+            let control = &self.control;
             loop {
                 match ticks.try_recv() {
                     Ok(tick) if control.has_sinks() => {
@@ -299,28 +311,26 @@ impl JointChannels {
 
     /// A pose on `/JOINT/pose` and, when the scene is due, its scene and transforms.
     fn pose(&self, p: &crate::joint::SharedPose, decimate: &mut Decimator) {
-        let (pose, scene, tf) = (self.channel(Topic::Pose), self.channel(Topic::Scene), self.channel(Topic::Tf));
         let t = bellows_viz::proto::time_ns(p.acquired_time.as_ref());
-        if pose.has_sinks() {
-            pose.log_with_meta(p.encoded(), at(t));
+        if self.pose.has_sinks() {
+            self.pose.log_with_meta(p.encoded(), at(t));
         }
-        if !decimate.pass(t) || !(scene.has_sinks() || tf.has_sinks()) {
+        if !decimate.pass(t) || !(self.scene.has_sinks() || self.tf.has_sinks()) {
             return;
         }
         let Some(snap) = p.sample().and_then(|s| s.snapshot(t)) else { return };
-        if scene.has_sinks() {
-            scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap).encode_to_vec(), at(t));
+        if self.scene.has_sinks() {
+            self.scene.log_with_meta(&bellows_viz::scene_update(&self.look, &snap), at(t));
         }
-        if tf.has_sinks() {
-            tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap).encode_to_vec(), at(t));
+        if self.tf.has_sinks() {
+            self.tf.log_with_meta(&bellows_viz::frame_transforms(&self.look, &snap), at(t));
         }
     }
 
     /// An IMU reading on `/JOINT/imu`, drawn at the estimate's top plate,
     /// where the IMU sits.
     fn imu(&self, j: &JointRuntime, reading: bellows_device::imu::ImuReading) {
-        let imu = self.channel(Topic::Imu);
-        if !imu.has_sinks() {
+        if !self.imu.has_sinks() {
             return;
         }
         let top = j.latest().borrow().as_ref().and_then(|p| p.tip_position_m.as_ref().map(|v| [v.x, v.y, v.z])).unwrap_or([
@@ -331,7 +341,7 @@ impl JointChannels {
         let q = reading.orientation;
         let t = ns(reading.received);
         if let Some(msg) = bellows_viz::imu_pose(&self.look, t, top, [q.i, q.j, q.k, q.w]) {
-            imu.log_with_meta(&msg.encode_to_vec(), at(t));
+            self.imu.log_with_meta(&msg, at(t));
         }
     }
 }
