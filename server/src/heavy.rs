@@ -15,8 +15,9 @@
 //! - at a background priority (nice 10, what `nice` gives by default), so
 //!   that where the pipeline, a session's thread or the mock's simulation
 //!   need that core too, the kernel gives it to them first. Not nice 19:
-//!   beside two CPU burners at nice 0 that leaves a job about 1.5 % of a core,
-//!   and a fit then takes an hour; at 10 it keeps about a tenth;
+//!   the scheduler weighs nice 19 at 15 against nice 0's 1024, so beside two
+//!   CPU burners a job would get next to nothing and a fit would take an
+//!   hour; nice 10's weight of 110 keeps it about a tenth of a core;
 //! - on each thread's own current-thread runtime, so that a job can await
 //!   the store (whose SQLite connections have threads of their own) without
 //!   touching the server's runtime. That runtime keeps running between jobs:

@@ -57,8 +57,8 @@ const ACCEPT_BACKOFF: Duration = Duration::from_millis(50);
 /// 320 bytes. Told there are none, h2 copies frames of up to 1 KiB into its
 /// 16 KiB buffer instead, so the poses of all the streams on one connection
 /// go out in one write per sample rather than one each (each write is a
-/// trip through the TCP stack, about 6 µs of bellowsd's CPU on loopback
-/// here). A connection with one stream writes the same bytes either way;
+/// trip through the TCP stack; `bellows-bench stream` measures the
+/// difference, docs/performance.md). A connection with one stream writes the same bytes either way;
 /// the copy costs far less than the write it saves.
 ///
 /// Under TLS the same holds one layer up: tokio-rustls takes vectored
