@@ -92,3 +92,59 @@ async fn shutdown_closes_a_client_that_reads_nothing_once_the_drain_is_over() {
     .await;
     task.await.expect("joins").expect("run returns Ok");
 }
+
+/// On the clock: a bridge unplugged for a second leaves its pose stream one
+/// gap, which says the device reconnected, and the stream goes on after it
+/// in order. The outage is the mock's second, not the machine's: the poses
+/// either side of the gap are at least that far apart on the clock.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unplugged_bridge_leaves_its_stream_one_gap_and_the_stream_goes_on() {
+    use bellows_client::{StreamItem, StreamOptions, stream_item};
+    use bellows_device::mock::{Control, MockDevice, MockOptions};
+    use bellows_server::config::{DeviceSource, JointConfig};
+    let vt = VirtualTime::new();
+    let dir = bellows_e2e::scratch_dir("vt-unplug");
+    let mock = MockDevice::spawn(MockOptions { link: Some(dir.join("bridge")), clock: Some(vt.shared()), ..Default::default() })
+        .expect("the mock starts");
+    let mut cfg = Config::default_mock();
+    cfg.joints = vec![JointConfig::new("arm", DeviceSource::Serial(mock.link_path().to_path_buf()))];
+    let (server, mut c) = vt.serving(cfg).await;
+    let mut s = vt.while_running(Duration::from_secs(5), c.stream_pose("arm", StreamOptions::default(), None)).await.expect("a stream");
+    // What the stream has delivered, moving the clock until `enough` says so.
+    let mut items = Vec::new();
+    let mut take = async |items: &mut Vec<StreamItem>, limit: Duration, enough: &dyn Fn(&[StreamItem]) -> bool| {
+        let end = vt.elapsed() + limit;
+        while !enough(items) {
+            while let Ok(Ok(Some(m))) = tokio::time::timeout(Duration::ZERO, s.message()).await {
+                items.extend(stream_item(m));
+            }
+            assert!(vt.elapsed() < end, "not within {limit:?} of clock time: {} items", items.len());
+            vt.run_for(Duration::from_millis(1)).await;
+        }
+    };
+    take(&mut items, Duration::from_secs(5), &|i| i.len() >= 20).await;
+    mock.control(Control::Disconnect(1.0));
+    let poses_after_gap = |i: &[StreamItem]| {
+        i.iter().skip_while(|x| !matches!(x, StreamItem::Gap { .. })).filter(|x| matches!(x, StreamItem::Pose(..))).count()
+    };
+    take(&mut items, Duration::from_secs(10), &|i| poses_after_gap(i) >= 20).await;
+    let gaps: Vec<usize> = items.iter().enumerate().filter(|(_, x)| matches!(x, StreamItem::Gap { .. })).map(|(i, _)| i).collect();
+    assert_eq!(gaps.len(), 1, "one gap: {:?}", gaps.iter().map(|&i| &items[i]).collect::<Vec<_>>());
+    let StreamItem::Gap { first, last, reason } = &items[gaps[0]] else { unreachable!("the index of a gap") };
+    assert!(reason.contains("reconnected"), "{reason}");
+    let pose = |x: &StreamItem| match x {
+        StreamItem::Pose(p, _) => Some((p.sequence, p.acquired_time)),
+        StreamItem::Gap { .. } => None,
+    };
+    let before: Vec<_> = items[..gaps[0]].iter().filter_map(pose).collect();
+    let after: Vec<_> = items[gaps[0] + 1..].iter().filter_map(pose).collect();
+    for w in before.windows(2).chain(after.windows(2)) {
+        assert_eq!(w[1].0, w[0].0 + 1, "in order either side of the gap");
+    }
+    let (last_before, first_after) = (before.last().expect("poses before"), after[0]);
+    assert!(*first <= last_before.0 + 1 && first_after.0 > *last, "the gap {first}..{last} covers what is missing");
+    let apart = first_after.1.zip(last_before.1).and_then(|(a, b)| a.duration_since(b).ok()).expect("acquired times");
+    assert!(apart >= Duration::from_secs(1), "the outage on the clock was {apart:?}");
+    drop(mock);
+    server.stop().await.expect("clean stop");
+}
