@@ -9,7 +9,7 @@
 //! nothing else commands the joint while it puts pressure on one bellows at a
 //! time.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use bellows_device::dac::DacReadback;
 use bellows_device::ldc1614::registers as reg;
@@ -183,7 +183,7 @@ async fn data_ready(j: &JointRuntime) -> (Check, Option<(StatusScope, StatusScop
     let window = Duration::from_secs_f64((200.0 * period).clamp(0.3, 2.0));
     let c0 = link.counters();
     let s0 = next_scope(j, Duration::from_millis(500)).await;
-    tokio::time::sleep(window).await;
+    j.clock().sleep(window).await;
     let s1 = next_scope(j, Duration::from_millis(500)).await;
     let c1 = link.counters();
     let sets = c1.samples - c0.samples;
@@ -217,13 +217,14 @@ async fn data_ready(j: &JointRuntime) -> (Check, Option<(StatusScope, StatusScop
 /// The scope fields of the next status frame, within `limit`.
 async fn next_scope(j: &JointRuntime, limit: Duration) -> Option<StatusScope> {
     let before = j.link().scope();
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
+    let clock = j.clock();
+    let deadline = clock.now() + limit;
+    while clock.now() < deadline {
         let now = j.link().scope();
         if now.is_some() && now != before {
             return now;
         }
-        tokio::time::sleep(Duration::from_millis(10)).await;
+        clock.sleep(Duration::from_millis(10)).await;
     }
     j.link().scope()
 }
@@ -325,7 +326,7 @@ async fn dac_loopback(j: &JointRuntime, air_on_ok: bool, cancel: &tokio_util::sy
             break;
         }
         j.control().set_commanded([0.0; 4]);
-        settle(&monitors, cancel, |m| m.iter().all(|x| *x < low)).await;
+        settle(j.clock().as_ref(), &monitors, cancel, |m| m.iter().all(|x| *x < low)).await;
         let mut p = [0.0; 4];
         p[ch] = LOOPBACK_PA;
         if let Err(e) = link.set_pressures_pa(p).await {
@@ -334,7 +335,7 @@ async fn dac_loopback(j: &JointRuntime, air_on_ok: bool, cancel: &tokio_util::sy
         }
         j.control().set_commanded(p);
         let last =
-            settle(&monitors, cancel, |m| m.iter().filter(|x| **x > high).count() == 1 && m.iter().filter(|x| **x > low).count() == 1)
+            settle(j.clock().as_ref(), &monitors, cancel, |m| m.iter().filter(|x| **x > high).count() == 1 && m.iter().filter(|x| **x > low).count() == 1)
                 .await;
         let Some(m) = last else {
             bad.push("no monitor reading from the bridge".into());
@@ -377,16 +378,17 @@ async fn dac_loopback(j: &JointRuntime, air_on_ok: bool, cancel: &tokio_util::sy
 /// one risen, will not change its mind), or after 3 s: a regulator takes
 /// tens to hundreds of ms, and the monitors come with each 100 ms status frame.
 async fn settle(
+    clock: &dyn bellows_device::clock::Clock,
     monitors: &impl Fn() -> Option<[f64; 4]>,
     cancel: &tokio_util::sync::CancellationToken,
     done: impl Fn(&[f64; 4]) -> bool,
 ) -> Option<[f64; 4]> {
-    let started = Instant::now();
+    let started = clock.now();
     let deadline = started + Duration::from_secs(3);
     let mut last: Option<[f64; 4]> = None;
     let mut still_since = started;
-    while Instant::now() < deadline && !cancel.is_cancelled() {
-        tokio::time::sleep(Duration::from_millis(100)).await;
+    while clock.now() < deadline && !cancel.is_cancelled() {
+        clock.sleep(Duration::from_millis(100)).await;
         let now = monitors();
         if now.as_ref().is_some_and(&done) {
             return now;
@@ -396,8 +398,8 @@ async fn settle(
             _ => true,
         };
         if moved {
-            still_since = Instant::now();
-        } else if still_since.elapsed() >= STILL_FOR {
+            still_since = clock.now();
+        } else if clock.now().saturating_duration_since(still_since) >= STILL_FOR {
             return now;
         }
         last = now;
