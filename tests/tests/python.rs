@@ -43,7 +43,7 @@ fn the_python_client_is_lint_clean_strictly_typed_and_passes_its_suite_against_b
     module(&python, "ruff", &["check", ".", "../../examples/python"]);
     module(&python, "ruff", &["format", "--check", ".", "../../examples/python"]);
     module(&python, "mypy", &[]);
-    // Two workers: the suite waits on its servers' real time (captures,
+    // Four workers: the suite waits on its servers' real time (captures,
     // restarts, rate limits), not on the CPU; each test has servers of its own.
-    module(&python, "pytest", &["-q", "-p", "no:cacheprovider", "-n", "2"]);
+    module(&python, "pytest", &["-q", "-p", "no:cacheprovider", "-n", "4"]);
 }
