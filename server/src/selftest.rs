@@ -334,9 +334,10 @@ async fn dac_loopback(j: &JointRuntime, air_on_ok: bool, cancel: &tokio_util::sy
             continue;
         }
         j.control().set_commanded(p);
-        let last =
-            settle(j.clock().as_ref(), &monitors, cancel, |m| m.iter().filter(|x| **x > high).count() == 1 && m.iter().filter(|x| **x > low).count() == 1)
-                .await;
+        let last = settle(j.clock().as_ref(), &monitors, cancel, |m| {
+            m.iter().filter(|x| **x > high).count() == 1 && m.iter().filter(|x| **x > low).count() == 1
+        })
+        .await;
         let Some(m) = last else {
             bad.push("no monitor reading from the bridge".into());
             break;
