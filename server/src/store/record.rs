@@ -211,9 +211,9 @@ pub fn decode_block(data: &[u8], format: i64) -> impl Iterator<Item = SampleReco
     data.chunks_exact(len).filter_map(move |b| SampleRecord::decode_format(b, format))
 }
 
-/// A plain sample of sequence `seq`, 1 ms apart, for the store's tests.
-#[cfg(test)]
-pub(crate) fn test_record(seq: u64) -> SampleRecord {
+/// A plain, valid sample of sequence `seq`, 1 ms apart from the next: what
+/// the store's tests write.
+pub fn example(seq: u64) -> SampleRecord {
     SampleRecord {
         sequence: seq,
         acquired_us: 1_000_000 + seq as i64 * 1000,

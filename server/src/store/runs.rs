@@ -407,7 +407,7 @@ mod tests {
     use sqlx::SqlitePool;
 
     use super::*;
-    use crate::store::record::test_record;
+    use crate::store::record::example;
     use crate::store::writer::Writer;
 
     const DAY: Duration = Duration::from_secs(86_400);
@@ -423,7 +423,7 @@ mod tests {
         for i in 0..4 {
             let id = store.start_run("joint0", &format!("r{i}"), "", "ada", 1, "{}").await.expect("run");
             for s in 1..=300 {
-                w.sample(id, test_record(s + 1000 * i), 0);
+                w.sample(id, example(s + 1000 * i), 0);
             }
             w.flush().await.expect("commits");
             if i < 3 {

@@ -206,7 +206,7 @@ mod tests {
     use sqlx::SqlitePool;
 
     use super::*;
-    use crate::store::record::test_record;
+    use crate::store::record::example;
 
     /// Waits, on real time but bounded, for what another task does without
     /// the clock: a channel drained, an SQLite commit.
@@ -228,7 +228,7 @@ mod tests {
         let (w, stats) = Writer::spawn(store.clone());
         until("the writer's first wait", || clock.next_deadline().is_some()).await;
         for s in 1..=10 {
-            w.sample(run, test_record(s), 0);
+            w.sample(run, example(s), 0);
         }
         until("the writer taking the samples", || w.tx.capacity() == QUEUE).await;
         // Twice the interval of real time, and nothing commits: the writer

@@ -1,6 +1,6 @@
 //! The run store against real SQLite files.
 
-use bellows_server::store::record::{SampleRecord, decode_block};
+use bellows_server::store::record::{decode_block, example as record};
 use bellows_server::store::writer::Writer;
 use bellows_server::store::{RunFilter, RunState, Store, StoreError};
 
@@ -12,26 +12,6 @@ fn temp_db(tag: &str) -> std::path::PathBuf {
     ));
     std::fs::create_dir_all(&dir).expect("dir");
     dir.join("bellows.db")
-}
-
-fn record(seq: u64) -> SampleRecord {
-    SampleRecord {
-        sequence: seq,
-        acquired_us: 1_000_000 + seq as i64 * 1000,
-        host_us: 1_000_000 + seq as i64 * 1000 + 300,
-        status: 0x4F,
-        raw: [seq as u32; 4],
-        quality: [0; 4],
-        inductance_h: [1.2e-5; 4],
-        bends_rad: [0.1, 0.2, 0.3, 0.4],
-        setpoint_rad: [f64::NAN; 2],
-        pressures_pa: [f64::NAN; 4],
-        imu: [f64::NAN; 4],
-        frequency_hz: [4.6e6; 4],
-        pressures_ack_pa: [f64::NAN; 4],
-        calibration_version: 0,
-        pose_flags: bellows_server::store::record::pose_flags::VALID,
-    }
 }
 
 #[tokio::test]
