@@ -452,8 +452,8 @@ impl From<pb::Joint> for JointInfo {
 /// What a pose stream yields.
 #[derive(Debug, Clone, PartialEq)]
 pub enum StreamItem {
-    /// A pose, and how many this subscriber missed before it.
-    Pose(Box<Pose>, u64),
+    /// A pose (its `missed`: how many this subscriber missed before it).
+    Pose(Box<Pose>),
     /// Sequence numbers that will never arrive, and why.
     Gap {
         /// First missing.
@@ -769,7 +769,7 @@ impl ControlSession {
 /// Converts one stream message.
 pub fn stream_item(m: pb::StreamPoseResponse) -> Option<StreamItem> {
     match m.event? {
-        pb::stream_pose_response::Event::Pose(p) => Some(StreamItem::Pose(Box::new(Pose { missed: m.missed, ..p.into() }), m.missed)),
+        pb::stream_pose_response::Event::Pose(p) => Some(StreamItem::Pose(Box::new(Pose { missed: m.missed, ..p.into() }))),
         pb::stream_pose_response::Event::Gap(g) => {
             Some(StreamItem::Gap { first: g.first_sequence, last: g.last_sequence, reason: g.reason })
         }
@@ -829,7 +829,7 @@ impl ResumingStream {
                     Ok(Some(m)) => {
                         if let Some(item) = stream_item(m) {
                             match &item {
-                                StreamItem::Pose(p, _) => self.last = Some((p.epoch, p.sequence)),
+                                StreamItem::Pose(p) => self.last = Some((p.epoch, p.sequence)),
                                 StreamItem::Gap { last, .. } if *last != u64::MAX => {
                                     if let Some((e, _)) = self.last {
                                         self.last = Some((e, *last));

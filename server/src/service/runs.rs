@@ -377,8 +377,9 @@ impl RunService for RunApi {
         // that would take it past LIST_BYTES, and the next page starts there.
         let mut out = Vec::with_capacity(runs.len());
         let mut bytes = 0usize;
+        let now_us = self.store.now_us();
         for r in &runs {
-            let p = run_to_proto(r, self.store.now_us());
+            let p = run_to_proto(r, now_us);
             let len = prost::Message::encoded_len(&p) + 8;
             if !out.is_empty() && bytes + len > LIST_BYTES {
                 break;

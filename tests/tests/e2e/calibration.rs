@@ -199,8 +199,8 @@ async fn activation_swaps_the_calibration_under_a_live_stream_without_a_gap() {
     let mut last = None;
     let mut versions = Vec::new();
     for item in all {
-        let StreamItem::Pose(p, missed) = item else { panic!("a gap during activation: {item:?}") };
-        assert_eq!(*missed, 0);
+        let StreamItem::Pose(p) = item else { panic!("a gap during activation: {item:?}") };
+        assert_eq!(p.missed, 0);
         if let Some(l) = last {
             assert_eq!(p.sequence, l + 1, "sequence jumped");
         }

@@ -56,8 +56,8 @@ async fn resumed_streams_that_are_never_read_hold_bounded_memory() {
             while Instant::now() < until {
                 let m = tokio::time::timeout(Duration::from_secs(5), s.message()).await.expect("a pose in 5 s").expect("ok").expect("open");
                 match stream_item(m) {
-                    Some(StreamItem::Pose(p, m)) => {
-                        missed += m;
+                    Some(StreamItem::Pose(p)) => {
+                        missed += p.missed;
                         if let Some(l) = last {
                             assert_eq!(p.sequence, l + 1, "the live subscriber lost poses");
                         }

@@ -51,7 +51,7 @@ async fn collect(stream: &mut tonic::Streaming<pb::StreamPoseResponse>, n: usize
 }
 
 fn poses(items: &[StreamItem]) -> Vec<(u64, u64)> {
-    items.iter().filter_map(|i| if let StreamItem::Pose(p, missed) = i { Some((p.sequence, *missed)) } else { None }).collect()
+    items.iter().filter_map(|i| if let StreamItem::Pose(p) = i { Some((p.sequence, p.missed)) } else { None }).collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -765,7 +765,7 @@ async fn proxy(
 /// The next pose of `s`, or `None` for a gap.
 async fn next_pose(s: &mut bellows_client::ResumingStream) -> Option<bellows_client::Pose> {
     match s.next(Duration::from_secs(20)).await.expect("an item") {
-        StreamItem::Pose(p, _) => Some(*p),
+        StreamItem::Pose(p) => Some(*p),
         StreamItem::Gap { .. } => None,
     }
 }
@@ -809,7 +809,7 @@ async fn the_resuming_stream_resumes_after_a_drop_and_reports_a_restart() {
         match s.next(Duration::from_secs(20)).await.expect("an item") {
             StreamItem::Gap { first, last, reason } => break (first, last, reason),
             // The old server's last poses, still in flight when it stopped.
-            StreamItem::Pose(p, _) => {
+            StreamItem::Pose(p) => {
                 assert_eq!((p.epoch, p.sequence), (epoch, seq + 1), "a new epoch's pose before the gap");
                 seq = p.sequence;
             }

@@ -133,7 +133,7 @@ async fn an_unplugged_bridge_leaves_its_stream_one_gap_and_the_stream_goes_on() 
     let StreamItem::Gap { first, last, reason } = &items[gaps[0]] else { unreachable!("the index of a gap") };
     assert!(reason.contains("reconnected"), "{reason}");
     let pose = |x: &StreamItem| match x {
-        StreamItem::Pose(p, _) => Some((p.sequence, p.acquired_time)),
+        StreamItem::Pose(p) => Some((p.sequence, p.acquired_time)),
         StreamItem::Gap { .. } => None,
     };
     let before: Vec<_> = items[..gaps[0]].iter().filter_map(pose).collect();

@@ -191,7 +191,7 @@ pub async fn pose(s: &ServerArgs, a: PoseArgs) -> Result<(), ClientError> {
     };
     loop {
         match stream.next_reporting(Duration::from_secs(30), &mut retrying).await? {
-            StreamItem::Pose(p, _) => {
+            StreamItem::Pose(p) => {
                 print_pose(&p, a.json);
                 n += 1;
                 if a.count.is_some_and(|c| n >= c) {

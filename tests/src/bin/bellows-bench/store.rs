@@ -87,11 +87,28 @@ pub(crate) async fn build_run(db: &std::path::Path, samples: u64) -> Result<(i64
 /// Reads of the run, each way, in `ingest`.
 const READS: usize = 3;
 
-/// The middle value of `v` (of an odd count).
+/// The middle value of `v`.
 fn median(v: &[f64]) -> f64 {
     let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    percentile(&v, 0.5)
+}
+
+/// `READS` reads of the run `req` names, rows or columns as it asks, each
+/// checked whole: each read's samples per second.
+async fn timed_reads(runs: &mut bellows_client::RunClient, req: pb::ReadRunRequest, stored: i64) -> Result<Vec<f64>> {
+    let mut rates = Vec::with_capacity(READS);
+    for _ in 0..READS {
+        let t0 = Instant::now();
+        let mut s = runs.read_run(req).await?.into_inner();
+        let mut n = 0u64;
+        while let Some(batch) = s.message().await? {
+            n += batch.samples.len() as u64 + batch.columns.as_ref().map_or(0, |c| u64::from(c.rows));
+        }
+        rates.push(n as f64 / t0.elapsed().as_secs_f64());
+        anyhow::ensure!(n as i64 == stored, "ReadRun (columnar: {}) returned {n} of {stored} samples", req.columnar);
+    }
+    Ok(rates)
 }
 
 pub(crate) fn export(samples: u64, json_out: bool) -> Result<()> {
@@ -233,31 +250,11 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
         let (mut runs, shutdown, server) = serve_database(&db).await?;
         // Each read three times, the median reported: one read of a 2-vCPU
         // VM's is at the mercy of its neighbours.
-        let mut read_rates = Vec::new();
-        let mut read = 0u64;
-        for _ in 0..READS {
-            let t0 = Instant::now();
-            let mut s = runs.read_run(pb::ReadRunRequest { run_id: read_run, ..Default::default() }).await?.into_inner();
-            read = 0;
-            while let Some(batch) = s.message().await? {
-                read += batch.samples.len() as u64;
-            }
-            read_rates.push(read as f64 / t0.elapsed().as_secs_f64());
-            anyhow::ensure!(read as i64 == stored, "ReadRun returned {read} of {stored} samples");
-        }
+        let rows = pb::ReadRunRequest { run_id: read_run, ..Default::default() };
+        let read_rates = timed_reads(&mut runs, rows, stored).await?;
         // The same run as columns (numpy, pandas and Arrow read it so).
-        let mut columnar_rates = Vec::new();
-        for _ in 0..READS {
-            let t0 = Instant::now();
-            let req = pb::ReadRunRequest { run_id: read_run, columnar: true, ..Default::default() };
-            let mut s = runs.read_run(req).await?.into_inner();
-            let mut columnar = 0u64;
-            while let Some(batch) = s.message().await? {
-                columnar += batch.columns.as_ref().map_or(0, |c| u64::from(c.rows));
-            }
-            columnar_rates.push(columnar as f64 / t0.elapsed().as_secs_f64());
-            anyhow::ensure!(columnar as i64 == stored, "the columnar ReadRun returned {columnar} of {stored} samples");
-        }
+        let columns = pb::ReadRunRequest { columnar: true, ..rows };
+        let columnar_rates = timed_reads(&mut runs, columns, stored).await?;
         // GetRun of that run, twice: its summaries (IMU and tracking errors) cover every sample.
         let mut get_ms = Vec::new();
         for _ in 0..2 {
@@ -276,7 +273,7 @@ pub(crate) fn ingest(samples: u64, json_out: bool) -> Result<()> {
             "read_samples_per_s_each": read_rates,
             "read_columnar_samples_per_s": median(&columnar_rates),
             "read_columnar_samples_per_s_each": columnar_rates,
-            "read_samples": read,
+            "read_samples": stored,
             "get_run_first_ms": get_ms[0],
             "get_run_again_ms": get_ms[1],
             "bytes_per_sample": bytes / stored as f64,
